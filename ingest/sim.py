@@ -1,0 +1,248 @@
+"""Seeded simulator of people detections at a T-shaped corridor junction.
+
+The ground truth is an inhomogeneous Poisson process whose intensity is known
+in closed form (`Simulator.intensity`), so tests can compare a fitted model
+with the truth. Three flows share the junction, each with its own daily
+profile (local time) and all with a weekly rhythm:
+
+- the west arm carries the morning arrivals (peak 08:45),
+- the stem carries the lunch crowd (peak 12:30),
+- the east arm carries the evening departures (peak 17:00).
+
+Weekdays differ (Monday busiest, Friday quiet); weekends are almost empty.
+The layout spans about x -8..10 m, y -2..15 m, like the Lincoln junction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from datetime import datetime, timedelta
+from zoneinfo import ZoneInfo
+
+import numpy as np
+
+DAY_S = 86_400.0
+WEEK_S = 7 * DAY_S
+STEP_S = 300.0  # the intensity is integrated in 5-minute steps
+
+# Corridor rectangles (x0, x1, y0, y1), metres: the T's bar and its stem.
+CORRIDORS = ((-8.0, 10.0, -2.0, 2.0), (-2.0, 2.0, 2.0, 15.0))
+BOUNDS = (-8.0, 10.0, -2.0, 15.0)  # x0, x1, y0, y1 of the whole site
+
+# Monday .. Sunday
+WEEKLY_FACTOR = np.array([1.25, 1.1, 1.0, 0.95, 0.6, 0.08, 0.04])
+
+
+@dataclass(frozen=True)
+class Flow:
+    """One stream of people: where they walk and when (local hour of day)."""
+
+    name: str
+    share: float  # fraction of a typical day's detections
+    centre: tuple[float, float]
+    sigma: tuple[float, float]  # spatial spread along x and y, metres
+    peak_hour: float
+    width_h: float  # standard deviation of the daily bump, hours
+
+
+FLOWS = (
+    Flow("west-arm", 0.35, (-4.5, 0.0), (2.0, 0.7), 8.75, 0.9),
+    Flow("stem", 0.30, (0.0, 8.0), (0.7, 3.0), 12.5, 0.8),
+    Flow("east-arm", 0.35, (5.5, 0.0), (2.2, 0.7), 17.0, 1.0),
+)
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Columnar detections, sorted by time. `robot` indexes `robots`."""
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    robot: np.ndarray
+    robots: tuple[str, ...]
+    coverage: tuple[tuple[float, float], ...] = field(default=())  # watched [t0, t1) spans
+
+    def __len__(self) -> int:
+        return int(self.t.size)
+
+    def for_robot(self, name: str) -> Detections:
+        keep = self.robot == self.robots.index(name)
+        return Detections(self.t[keep], self.x[keep], self.y[keep], self.robot[keep],
+                          self.robots, self.coverage)
+
+
+@dataclass(frozen=True)
+class Simulator:
+    """A seeded T-junction with daily and weekly rhythms.
+
+    `detections_per_day` is the expected number of detections over a whole
+    Wednesday (weekly factor 1.0); the real Lincoln days have about 32,000.
+    """
+
+    seed: int = 0
+    detections_per_day: float = 32_000.0
+    tz: str = "UTC"
+    robots: tuple[str, ...] = ("robot1",)
+
+    # -- ground truth -------------------------------------------------------
+    def local_hour_and_weekday(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Local hour of day (float) and weekday (0 = Monday) of Unix times."""
+        t = np.asarray(t, dtype=float)
+        offset = self._utc_offsets(t)
+        local = t + offset
+        days = np.floor(local / DAY_S)
+        hour = (local - days * DAY_S) / 3600.0
+        weekday = ((days.astype(np.int64) + 3) % 7)  # 1970-01-01 was a Thursday
+        return hour, weekday
+
+    def temporal_rate(self, t: np.ndarray) -> np.ndarray:
+        """Expected detections per hour of each flow at times t, shape (flows, n)."""
+        hour, weekday = self.local_hour_and_weekday(t)
+        week = WEEKLY_FACTOR[weekday]
+        rates = []
+        for flow in FLOWS:
+            bump = np.exp(-0.5 * ((hour - flow.peak_hour) / flow.width_h) ** 2)
+            per_hour = self.detections_per_day * flow.share / (flow.width_h * np.sqrt(2 * np.pi))
+            rates.append(per_hour * bump * week)
+        return np.array(rates)
+
+    def intensity(self, x: np.ndarray, y: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """True expected detections per m² per hour at (x, y, t); broadcasts."""
+        x, y, t = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float),
+                                      np.asarray(t, float))
+        rates = self.temporal_rate(t.ravel()).reshape((len(FLOWS), *t.shape))
+        total = np.zeros(t.shape)
+        for k, flow in enumerate(FLOWS):
+            total += rates[k] * _flow_density(flow, x, y)
+        return total
+
+    def expected_count(self, t0: float, t1: float) -> float:
+        """True expected number of detections in [t0, t1) over the whole site."""
+        n = max(1, int(np.ceil((t1 - t0) / 60.0)))
+        edges = np.linspace(t0, t1, n + 1)
+        mids = 0.5 * (edges[:-1] + edges[1:])
+        return float(self.temporal_rate(mids).sum() * (t1 - t0) / n / 3600.0)
+
+    # -- sampling -------------------------------------------------------------
+    def sample(self, start: float, days: float, watch: tuple[float, float] | None = (9.0, 18.0),
+               weekdays_only: bool = True) -> Detections:
+        """Draw detections from `start` (Unix s) for `days` days.
+
+        Only times the robots watch are sampled: local hours `watch` (None =
+        round the clock) and, if `weekdays_only`, Monday to Friday.
+        """
+        rng = np.random.default_rng(self.seed)
+        coverage = self.watched_spans(start, days, watch, weekdays_only)
+        steps = _steps_within(coverage)
+        if steps.size == 0:
+            empty = np.empty(0)
+            return Detections(empty, empty, empty, np.empty(0, np.int64), self.robots, coverage)
+        mids = steps + 0.5 * STEP_S
+        expected = self.temporal_rate(mids) * STEP_S / 3600.0  # (flows, steps)
+        counts = rng.poisson(expected)
+        ts, xs, ys = [], [], []
+        for k, flow in enumerate(FLOWS):
+            n = int(counts[k].sum())
+            ts.append(np.repeat(steps, counts[k]) + rng.uniform(0.0, STEP_S, n))
+            x, y = _draw_positions(flow, n, rng)
+            xs.append(x)
+            ys.append(y)
+        t = np.concatenate(ts)
+        order = np.argsort(t, kind="stable")
+        t, x, y = t[order], np.concatenate(xs)[order], np.concatenate(ys)[order]
+        robot = _robot_of(x, y, len(self.robots))
+        return Detections(t, x, y, robot, self.robots, coverage)
+
+    def watched_spans(self, start: float, days: float, watch: tuple[float, float] | None,
+                      weekdays_only: bool) -> tuple[tuple[float, float], ...]:
+        """The [t0, t1) spans the robots observe, in Unix seconds."""
+        zone = ZoneInfo(self.tz)
+        end = start + days * DAY_S
+        first = datetime.fromtimestamp(start, zone).replace(hour=0, minute=0, second=0,
+                                                            microsecond=0)
+        spans = []
+        day = first
+        while day.timestamp() < end:
+            if not (weekdays_only and day.weekday() >= 5):
+                lo, hi = (0.0, 24.0) if watch is None else watch
+                t0 = _local_time(day, lo, zone)
+                t1 = _local_time(day, hi, zone)
+                t0, t1 = max(t0, start), min(t1, end)
+                if t1 > t0:
+                    spans.append((t0, t1))
+            day = (day + timedelta(days=1, hours=3)).replace(hour=0)
+        return tuple(spans)
+
+    def _utc_offsets(self, t: np.ndarray) -> np.ndarray:
+        if self.tz == "UTC":
+            return np.zeros_like(t)
+        zone = ZoneInfo(self.tz)
+        hours = np.floor(t / 3600.0)
+        unique, inverse = np.unique(hours, return_inverse=True)
+        offsets = np.array([datetime.fromtimestamp(h * 3600.0, zone).utcoffset().total_seconds()
+                            for h in unique])
+        return offsets[inverse].reshape(t.shape)
+
+
+def _local_time(day: datetime, hour: float, zone: ZoneInfo) -> float:
+    midnight = day.replace(hour=0, minute=0, second=0, microsecond=0, tzinfo=zone)
+    return midnight.timestamp() + hour * 3600.0
+
+
+def _steps_within(coverage: tuple[tuple[float, float], ...]) -> np.ndarray:
+    """Start times of the 5-minute steps that fill the coverage spans."""
+    parts = [np.arange(t0, t1 - 1e-9, STEP_S) for t0, t1 in coverage]
+    return np.concatenate(parts) if parts else np.empty(0)
+
+
+def _in_corridors(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    inside = np.zeros(x.shape, dtype=bool)
+    for x0, x1, y0, y1 in CORRIDORS:
+        inside |= (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
+    return inside
+
+
+def _draw_positions(flow: Flow, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussian positions around the flow's centre, kept inside the corridors."""
+    xs, ys, have = [], [], 0
+    while have < n:
+        m = int((n - have) * 1.5) + 16
+        x = rng.normal(flow.centre[0], flow.sigma[0], m)
+        y = rng.normal(flow.centre[1], flow.sigma[1], m)
+        keep = _in_corridors(x, y)
+        xs.append(x[keep])
+        ys.append(y[keep])
+        have += int(keep.sum())
+    return np.concatenate(xs)[:n], np.concatenate(ys)[:n]
+
+
+def _flow_density(flow: Flow, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Spatial density (per m²) of a flow: its Gaussian truncated to the corridors."""
+    g = np.exp(-0.5 * (((x - flow.centre[0]) / flow.sigma[0]) ** 2
+                       + ((y - flow.centre[1]) / flow.sigma[1]) ** 2))
+    g /= 2 * np.pi * flow.sigma[0] * flow.sigma[1]
+    return np.where(_in_corridors(x, y), g / _corridor_mass(flow), 0.0)
+
+
+_MASS_CACHE: dict[str, float] = {}
+
+
+def _corridor_mass(flow: Flow) -> float:
+    """Probability mass of the flow's Gaussian inside the corridors (grid quadrature)."""
+    if flow.name not in _MASS_CACHE:
+        x0, x1, y0, y1 = BOUNDS
+        gx, gy = np.meshgrid(np.arange(x0, x1, 0.02) + 0.01, np.arange(y0, y1, 0.02) + 0.01)
+        g = np.exp(-0.5 * (((gx - flow.centre[0]) / flow.sigma[0]) ** 2
+                           + ((gy - flow.centre[1]) / flow.sigma[1]) ** 2))
+        g /= 2 * np.pi * flow.sigma[0] * flow.sigma[1]
+        _MASS_CACHE[flow.name] = float((g * _in_corridors(gx, gy)).sum() * 0.02 * 0.02)
+    return _MASS_CACHE[flow.name]
+
+
+def _robot_of(x: np.ndarray, y: np.ndarray, n_robots: int) -> np.ndarray:
+    """Which robot sees each detection: robots split the site by bearing from the junction."""
+    if n_robots == 1:
+        return np.zeros(x.shape, dtype=np.int64)
+    bearing = np.mod(np.arctan2(y - 0.5, x) + np.pi / 2, 2 * np.pi)
+    return np.minimum((bearing / (2 * np.pi) * n_robots).astype(np.int64), n_robots - 1)

@@ -1,0 +1,65 @@
+"""zenoh plumbing shared by every whyte process: session config, encodings, shutdown.
+
+Rules this module enforces (see README, "Bus rules"): sessions are opened with
+``with open_session(config)`` so they are always closed; multicast scouting is
+off unless configured; SIGINT/SIGTERM set a stop event that the process loop
+waits on, so the ``with`` block is left and the session closed.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+from collections.abc import Mapping
+from typing import Any
+
+import zenoh
+
+from query.settings import ConfigError
+
+MSGPACK = "application/msgpack"
+
+
+def encoding(schema: str) -> zenoh.Encoding:
+    """The msgpack encoding tagged with a schema name and version, e.g. ``detections/1``."""
+    return zenoh.Encoding(MSGPACK).with_schema(schema)
+
+
+def zenoh_config(config: Mapping[str, Any], mode: str | None = None,
+                 listen: list[str] | None = None, connect: list[str] | None = None) -> zenoh.Config:
+    """A zenoh config from whyte settings (``bus.*``); arguments override them."""
+    path = config["bus.zenoh_config"]
+    try:
+        conf = zenoh.Config.from_file(path) if path else zenoh.Config()
+        conf.insert_json5("mode", json.dumps(mode or config["bus.mode"]))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(config["bus.multicast"])))
+        endpoints_connect = config["bus.connect"] if connect is None else connect
+        endpoints_listen = config["bus.listen"] if listen is None else listen
+        if endpoints_connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(endpoints_connect)))
+        if endpoints_listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(endpoints_listen)))
+    except zenoh.ZError as exc:
+        raise ConfigError(f"bad zenoh configuration: {exc}") from None
+    return conf
+
+
+def open_session(conf: zenoh.Config) -> zenoh.Session:
+    """Open a session, turning zenoh's error into a one-line ConfigError."""
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise ConfigError(f"cannot open zenoh session: {exc}") from None
+
+
+def stop_event_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM (main thread only), for clean shutdown."""
+    stop = threading.Event()
+
+    def handler(signum: int, frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
