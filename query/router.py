@@ -1,0 +1,122 @@
+"""The local zenoh router of a whyte stack (the Python package ships no zenohd).
+
+``python -m query.router --listen tcp/127.0.0.1:7447 [--config whyte.toml]``
+opens a session in router mode and relays pub/sub, queries and liveliness
+between the clients of the site until SIGINT/SIGTERM. With ``router.keep_models``
+it also keeps the latest sample of every ``whyte/*/models/*`` key and answers
+queries for them (``complete=True``), so a query peer that joins after the
+trainer exited still gets the latest snapshot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+from collections.abc import Sequence
+
+import zenoh
+
+from query import keys
+from query.bus import open_session, stop_event_on_signals
+from query.settings import ConfigError, load, register
+
+NAME = "whyte-router"
+
+register("router.listen", ["tcp/127.0.0.1:7447"], "Endpoints the local router listens on.")
+register("router.keep_models", True,
+         "The router keeps the latest model snapshot per key and answers queries for it.")
+
+
+def log(message: str) -> None:
+    print(f"{NAME}: {message}", file=sys.stderr, flush=True)
+
+
+def router_config(listen: Sequence[str], zenoh_config: str = "") -> zenoh.Config:
+    """A router-mode zenoh config listening on `listen`, multicast scouting off."""
+    try:
+        conf = zenoh.Config.from_file(zenoh_config) if zenoh_config else zenoh.Config()
+        conf.insert_json5("mode", json.dumps("router"))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(False))
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    except zenoh.ZError as exc:
+        raise ConfigError(f"bad zenoh router configuration: {exc}") from None
+    return conf
+
+
+class LatestModels:
+    """Latest sample per model key; callbacks only touch a dict under a lock."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._latest: dict[str, tuple[bytes, zenoh.Encoding]] = {}
+        self.errors = 0
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            key = str(sample.key_expr)
+            with self._lock:
+                if sample.kind == zenoh.SampleKind.DELETE:
+                    self._latest.pop(key, None)
+                else:
+                    self._latest[key] = (sample.payload.to_bytes(), sample.encoding)
+        except Exception as exc:  # callbacks must not raise into zenoh
+            self.errors += 1
+            log(f"model cache error: {exc!r}")
+
+    def on_query(self, query: zenoh.Query) -> None:
+        try:
+            with self._lock:
+                items = list(self._latest.items())
+            for key, (payload, enc) in items:
+                if zenoh.KeyExpr(key).intersects(query.key_expr):
+                    query.reply(key, payload, encoding=enc)
+        except Exception as exc:
+            self.errors += 1
+            log(f"model query error: {exc!r}")
+
+
+def run(listen: Sequence[str], zenoh_config: str, keep_models: bool,
+        stop: threading.Event) -> int:
+    conf = router_config(listen, zenoh_config)
+    with open_session(conf) as session:
+        entities = []
+        if keep_models:
+            cache = LatestModels()
+            entities.append(session.declare_subscriber(keys.all_models("*"), cache.on_sample))
+            entities.append(session.declare_queryable(keys.all_models("*"), cache.on_query,
+                                                      complete=True))
+        log(f"listening on {', '.join(listen)} (zid {session.zid()})")
+        try:
+            while not stop.wait(0.5):
+                pass
+        finally:
+            for entity in entities:
+                entity.undeclare()
+    log("stopped")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m query.router",
+                                     description=__doc__.split("\n")[0])
+    parser.add_argument("--config", help="whyte TOML config (router.*, bus.zenoh_config)")
+    parser.add_argument("--listen", action="append",
+                        help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    parser.add_argument("--zenoh-config", help="zenoh JSON5 file loaded first")
+    parser.add_argument("--no-models", action="store_true", help="do not keep model snapshots")
+    args = parser.parse_args(argv)
+    stop = stop_event_on_signals()
+    try:
+        config = load(args.config)
+        listen = args.listen or config["router.listen"]
+        zconf = args.zenoh_config if args.zenoh_config is not None else config["bus.zenoh_config"]
+        return run(listen, zconf, config["router.keep_models"] and not args.no_models, stop)
+    except ConfigError as exc:
+        log(f"error: {exc}")
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
