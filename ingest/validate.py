@@ -1,0 +1,190 @@
+"""Validation of incoming messages, and the dead-letter file for what is refused.
+
+`validate` is pure (bytes, site, limits, clock value in; a message or
+`Rejected` out). `DeadLetters` is the only I/O here: an append-only msgpack
+stream per process and UTC day holding the (bounded) raw bytes, the reason,
+the robot and seq when known, the key and the time of every rejection.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from ingest.errors import Rejected, WireError
+from ingest.wire import DEFAULT_MAX_BYTES, Ack, CoverageReport, DetectionBatch, decode
+from query.keys import check_segment
+
+__all__ = ["DeadLetters", "Limits", "Rejected", "read_dead_letters", "validate"]
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What ingest accepts. `bounds` = (xmin, xmax, ymin, ymax) of the site, metres."""
+
+    bounds: tuple[float, float, float, float]
+    max_future_s: float = 3600.0
+    max_past_s: float = 400 * 86_400.0
+    max_batch: int = 100_000
+    max_bytes: int = 4 * 1024 * 1024
+    max_span_s: float = 86_400.0
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any]) -> Limits:
+        """Limits from resolved settings (`site.bounds`, `ingest.*`)."""
+        import ingest.settings  # noqa: F401  (registers the ingest.* settings)
+
+        return cls(bounds=tuple(config["site.bounds"]),  # type: ignore[arg-type]
+                   max_future_s=float(config["ingest.max_future_s"]),
+                   max_past_s=float(config["ingest.max_past_s"]),
+                   max_batch=int(config["ingest.max_batch"]),
+                   max_bytes=min(int(config["ingest.max_bytes"]), DEFAULT_MAX_BYTES),
+                   max_span_s=float(config["ingest.max_span_s"]))
+
+
+def validate(data: bytes, site: str, limits: Limits, now: float,
+             robot: str | None = None) -> DetectionBatch | CoverageReport:
+    """Decode and check one message; raises `Rejected` (only) naming robot and seq.
+
+    `robot`, if given, is the robot named by the key expression the message
+    arrived on; the payload must name the same robot (no spoofing).
+    """
+    try:
+        msg = decode(data, max_bytes=limits.max_bytes)
+    except WireError as exc:
+        raise Rejected(exc.reason, exc.robot or robot, exc.seq) from None
+    if isinstance(msg, Ack):
+        raise Rejected("an ack is not data", msg.robot, None)
+    _check_identity(msg, site, robot)
+    if isinstance(msg, DetectionBatch):
+        _check_detections(msg, limits, now)
+    else:
+        _check_coverage(msg, limits, now)
+    return msg
+
+
+def _check_identity(msg: DetectionBatch | CoverageReport, site: str, robot: str | None) -> None:
+    if msg.site != site:
+        raise Rejected(f"site {msg.site[:40]!r} is not this site {site!r}", msg.robot, msg.seq)
+    try:
+        check_segment(msg.robot, "robot")
+    except ValueError as exc:
+        raise Rejected(str(exc)[:120], None, msg.seq) from None
+    if robot is not None and msg.robot != robot:
+        raise Rejected(f"payload robot {msg.robot!r} differs from key robot {robot!r}",
+                       msg.robot, msg.seq)
+
+
+def _fail(msg: DetectionBatch | CoverageReport, reason: str) -> Rejected:
+    return Rejected(reason, msg.robot, msg.seq)
+
+
+def _check_detections(msg: DetectionBatch, limits: Limits, now: float) -> None:
+    n = len(msg)
+    if n > limits.max_batch:
+        raise _fail(msg, f"batch of {n} detections exceeds the limit of {limits.max_batch}")
+    if n == 0:
+        return
+    for name in ("t", "x", "y", "confidence"):
+        column = getattr(msg, name)
+        if column is not None and not np.isfinite(column).all():
+            i = int(np.flatnonzero(~np.isfinite(column))[0])
+            raise _fail(msg, f"{name}[{i}] is not finite ({column[i]})")
+    if msg.confidence is not None and ((msg.confidence < 0) | (msg.confidence > 1)).any():
+        raise _fail(msg, "confidence outside [0, 1]")
+    xmin, xmax, ymin, ymax = limits.bounds
+    outside = (msg.x < xmin) | (msg.x > xmax) | (msg.y < ymin) | (msg.y > ymax)
+    if outside.any():
+        i = int(np.flatnonzero(outside)[0])
+        raise _fail(msg, f"detection {i} at ({msg.x[i]:.3f}, {msg.y[i]:.3f}) m is outside "
+                         f"the site bounds {list(limits.bounds)}")
+    _check_times(msg, float(msg.t.min()), float(msg.t.max()), limits, now)
+
+
+def _check_coverage(msg: CoverageReport, limits: Limits, now: float) -> None:
+    values = (msg.t0, msg.t1, *msg.area)
+    if not np.isfinite(values).all():
+        raise _fail(msg, "coverage has a non-finite time or area")
+    if not msg.t0 < msg.t1:
+        raise _fail(msg, f"coverage t0 {msg.t0} is not before t1 {msg.t1}")
+    if msg.t1 - msg.t0 > limits.max_span_s:
+        raise _fail(msg, f"coverage span {msg.t1 - msg.t0:.0f} s exceeds {limits.max_span_s:.0f} s")
+    xmin, xmax, ymin, ymax = msg.area
+    if not (xmin < xmax and ymin < ymax):
+        raise _fail(msg, f"coverage area {list(msg.area)} is empty or inverted")
+    bx0, bx1, by0, by1 = limits.bounds
+    if xmax < bx0 or xmin > bx1 or ymax < by0 or ymin > by1:
+        raise _fail(msg, f"coverage area {list(msg.area)} does not meet the site bounds")
+    _check_times(msg, msg.t0, msg.t1, limits, now)
+
+
+def _check_times(msg: DetectionBatch | CoverageReport, first: float, last: float,
+                 limits: Limits, now: float) -> None:
+    if last > now + limits.max_future_s:
+        raise _fail(msg, f"time {last:.3f} is {last - now:.0f} s in the future "
+                         f"(limit {limits.max_future_s:.0f} s)")
+    if first < now - limits.max_past_s:
+        raise _fail(msg, f"time {first:.3f} is {now - first:.0f} s in the past "
+                         f"(limit {limits.max_past_s:.0f} s)")
+
+
+# -- dead letters ---------------------------------------------------------------
+
+class DeadLetters:
+    """Append-only dead-letter files: one msgpack map per rejected message.
+
+    Files are ``<directory>/<YYYY-MM-DD>-<host>-<pid>.deadletters`` (UTC day),
+    so several ingest processes never share a file. Each record holds
+    ``time, key, reason, robot, seq, raw_len, raw`` with `raw` cut to
+    `max_raw_bytes`. After `max_total_bytes` written by this object, further
+    letters are counted in `dropped` but not written (disk stays bounded).
+    Each record is written with one ``write`` and flushed (not fsynced).
+    """
+
+    def __init__(self, directory: Path, max_raw_bytes: int = 65_536,
+                 max_total_bytes: int = 256 * 1024 * 1024, ident: str | None = None) -> None:
+        self.directory = Path(directory)
+        self.max_raw_bytes = int(max_raw_bytes)
+        self.max_total_bytes = int(max_total_bytes)
+        self.ident = ident or f"{socket.gethostname()}-{os.getpid()}"
+        self.recorded = 0
+        self.dropped = 0
+        self.bytes_written = 0
+
+    def record(self, raw: bytes, rejected: Rejected, key: str, now: float | None = None) -> None:
+        """Write one dead letter (or count it in `dropped` when the byte budget is spent)."""
+        now = time.time() if now is None else float(now)
+        raw = bytes(raw)
+        letter = {"time": now, "key": str(key)[:512], "reason": rejected.reason[:1024],
+                  "robot": rejected.robot, "seq": rejected.seq, "raw_len": len(raw),
+                  "raw": raw[:self.max_raw_bytes]}
+        packed = msgpack.packb(letter, use_bin_type=True)
+        if self.bytes_written + len(packed) > self.max_total_bytes:
+            self.dropped += 1
+            return
+        self.directory.mkdir(parents=True, exist_ok=True)
+        day = time.strftime("%Y-%m-%d", time.gmtime(now))
+        path = self.directory / f"{day}-{self.ident}.deadletters"
+        with open(path, "ab") as handle:
+            handle.write(packed)
+        self.bytes_written += len(packed)
+        self.recorded += 1
+
+
+def read_dead_letters(directory: Path) -> Iterator[dict[str, Any]]:
+    """Every dead letter under `directory`, file by file (a torn last record is skipped)."""
+    for path in sorted(Path(directory).glob("*.deadletters")):
+        unpacker = msgpack.Unpacker(raw=False, strict_map_key=True,
+                                    max_buffer_size=DEFAULT_MAX_BYTES)
+        with open(path, "rb") as handle:
+            while chunk := handle.read(1 << 20):
+                unpacker.feed(chunk)
+                yield from (letter for letter in unpacker if isinstance(letter, dict))
