@@ -34,7 +34,8 @@ register("ingest.spool_dir", "spool",
          "Publisher: root of the disk spools (one directory per site and robot below it).")
 register("ingest.spool_max_bytes", 64 * 1024 * 1024,
          "Publisher: unacknowledged bytes kept at most; the publisher waits when full.")
-register("ingest.spool_segment_bytes", 4 * 1024 * 1024, "Publisher: size of one spool segment file.")
+register("ingest.spool_segment_bytes", 4 * 1024 * 1024,
+         "Publisher: size of one spool segment file.")
 register("ingest.spool_fsync", True,
          "Publisher: fsync the spool after each message (off: survives a process kill, not a "
          "power cut).")

@@ -1,0 +1,207 @@
+"""`whyte-ingest`: the robot-side publisher and the ingest service.
+
+    whyte-ingest publish --config whyte.toml --robot robot1 --sim --robots 3 --days 1
+    whyte-ingest publish --config whyte.toml --robot lincoln1 --file 2017-05-25.txt --speed 60
+    whyte-ingest serve --config whyte.toml
+
+Exit codes: 0 done, 1 failure (e.g. acks never came), 2 bad configuration,
+130 stopped by a signal before the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+
+import ingest.settings  # noqa: F401  (registers the ingest.* settings)
+from ingest.errors import DataError
+from ingest.spool import Spool, SpoolError
+from query import keys
+from query.bus import open_session, stop_event_on_signals, zenoh_config
+from query.settings import ConfigError, load
+
+
+def log(message: str) -> None:
+    print(f"whyte-ingest: {message}", file=sys.stderr, flush=True)
+
+
+def parse_overrides(items: Sequence[str] | None) -> dict[str, str]:
+    overrides = {}
+    for item in items or ():
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--set expects section.key=value, got {item!r}")
+        overrides[name.strip()] = value
+    return overrides
+
+
+def parse_start(text: str, tz: str) -> float | None:
+    """`now` -> None; an ISO date or date-time (naive = site time zone) -> Unix s."""
+    if text == "now":
+        return None
+    try:
+        moment = datetime.fromisoformat(text)
+        if moment.tzinfo is None:
+            moment = moment.replace(tzinfo=ZoneInfo(tz))
+    except (ValueError, ZoneInfoNotFoundError) as exc:
+        raise ConfigError(f"--start expects 'now' or an ISO date/time, got {text!r}: {exc}") \
+            from None
+    return moment.timestamp()
+
+
+# -- publish -------------------------------------------------------------------------
+
+def publish(args: argparse.Namespace, stop: threading.Event) -> int:
+    from ingest import publisher as pub
+
+    config = load(args.config, overrides=parse_overrides(args.set))
+    site = keys.check_segment(config["site.id"], "site")
+    robot = keys.check_segment(args.robot or config["ingest.robot"], "robot")
+    _check_positive(config, "ingest.batch_size", "ingest.batch_age_s",
+                    "ingest.coverage_interval_s", "ingest.retransmit_s")
+    if args.speed < 0:
+        raise ConfigError(f"--speed must be >= 0, got {args.speed}")
+    spool = Spool(Path(config["ingest.spool_dir"]) / site / robot,
+                  max_bytes=config["ingest.spool_max_bytes"],
+                  segment_bytes=config["ingest.spool_segment_bytes"],
+                  fsync=config["ingest.spool_fsync"])
+    source, first_seq = _source(args, config, robot, spool)
+    planned = pub.plan(source, config["ingest.batch_size"], config["ingest.batch_age_s"],
+                       config["ingest.coverage_interval_s"])
+    messages = pub.encoded(source, planned, site, robot, config["ingest.frame"], first_seq,
+                           skip_below=spool.next_seq)
+    settings = pub.PublisherSettings(retransmit_s=config["ingest.retransmit_s"],
+                                     cache_samples=config["ingest.cache_samples"],
+                                     progress_s=config["ingest.progress_s"])
+    name = f"whyte-ingest publish {robot}"
+    plog = pub.stderr_log(name)
+    plog(f"{len(source)} detections, {len(source.spans)} watched spans; seq {first_seq}.., "
+         f"spool next seq {spool.next_seq}, {len(spool.pending)} unacknowledged"
+         + (f", cut a torn tail of {spool.torn_bytes} bytes" if spool.torn_bytes else ""))
+    timeout = None if args.timeout is not None and args.timeout < 0 else (
+        args.timeout if args.timeout is not None else config["ingest.ack_timeout_s"])
+    try:
+        with open_session(zenoh_config(config)) as session, \
+                pub.Publisher(session, site, robot, spool, settings, plog) as publisher:
+            code = publisher.run(messages, args.speed, stop, wait=not args.no_wait,
+                                 timeout_s=timeout)
+    finally:
+        spool.close()
+    plog({0: "done", 1: "failed", 130: "stopped"}.get(code, f"exit {code}"))
+    return code
+
+
+def _check_positive(config: Any, *names: str) -> None:
+    for name in names:
+        if not config[name] > 0:
+            raise ConfigError(f"setting {name} must be > 0, got {config[name]!r}")
+
+
+def _source(args: argparse.Namespace, config: Any, robot: str, spool: Spool):
+    """The replayed source, attached to the spool (a restart reuses the recorded start)."""
+    from ingest import publisher as pub
+
+    tz = config["site.tz"]
+    start = parse_start(args.start, tz)
+    batching = (config["ingest.batch_size"], config["ingest.batch_age_s"],
+                config["ingest.coverage_interval_s"])
+    if args.sim == bool(args.file):
+        raise ConfigError("give exactly one of --sim or --file FILE")
+    if args.sim:
+        if args.robots < 1 or args.days <= 0:
+            raise ConfigError("--robots must be >= 1 and --days > 0")
+        signature = _signature("sim", robot, args.robots, args.days, args.seed, args.per_day,
+                               tz, args.start, batching)
+    else:
+        path = Path(args.file)
+        if not path.is_file():
+            raise ConfigError(f"--file {path}: no such file")
+        signature = _signature("lincoln", str(path.resolve()), path.stat().st_size, tz,
+                               args.start, batching)
+    first_seq, start_used = spool.begin_source(signature, time.time() if start is None else start)
+    try:
+        if args.sim:
+            source = pub.sim_source(robot, args.robots, args.days, args.seed, args.per_day,
+                                    start_used, tz)
+        else:
+            source = pub.lincoln_source(path, start_used, tz, tuple(config["site.bounds"]),
+                                        align_midnight=start is not None)
+    except (OSError, ValueError) as exc:
+        raise ConfigError(str(exc)) from None
+    return source, first_seq
+
+
+def _signature(*parts: object) -> str:
+    return "|".join(str(p) for p in parts)
+
+
+# -- serve ---------------------------------------------------------------------------
+
+def serve(args: argparse.Namespace, stop: threading.Event) -> int:
+    from ingest.serve import run
+
+    config = load(args.config, overrides=parse_overrides(args.set))
+    return run(config, stop)
+
+
+# -- entry point ---------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="whyte-ingest", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("publish", help="replay detections as a robot, through a disk spool")
+    p.add_argument("--config", help="whyte TOML config")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="override a setting (repeatable)")
+    p.add_argument("--robot", help="robot name (default: setting ingest.robot)")
+    p.add_argument("--file", help="Lincoln-format file: t x y ... (optional 3-line header)")
+    p.add_argument("--sim", action="store_true", help="replay the seeded T-junction simulator")
+    p.add_argument("--robots", type=int, default=1, help="simulated robots robot1..N (--sim)")
+    p.add_argument("--days", type=float, default=1.0, help="simulated days (--sim)")
+    p.add_argument("--seed", type=int, default=0, help="simulator seed (--sim)")
+    p.add_argument("--per-day", type=float, default=32_000.0,
+                   help="expected detections of all robots on a Wednesday (--sim)")
+    p.add_argument("--start", default="now",
+                   help="event time of the replay: 'now' or ISO date/time (naive = site tz)")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="event time runs SPEED x faster than wall time; 0 = as fast as possible")
+    p.add_argument("--no-wait", action="store_true",
+                   help="exit after the last message without waiting for acks")
+    p.add_argument("--timeout", type=float, default=None,
+                   help="seconds to wait for acks after the last message (default: setting "
+                        "ingest.ack_timeout_s; negative = forever)")
+    p.set_defaults(func=publish)
+
+    s = sub.add_parser("serve", help="validate every robot's messages and forward them")
+    s.add_argument("--config", help="whyte TOML config")
+    s.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="override a setting (repeatable)")
+    s.set_defaults(func=serve)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    stop = stop_event_on_signals()
+    try:
+        return args.func(args, stop)
+    except (ConfigError, SpoolError, DataError) as exc:
+        log(f"error: {exc}")
+        return 2
+    except ValueError as exc:  # e.g. a bad site or robot name
+        log(f"error: {exc}")
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,409 @@
+"""Robot-side publisher: replays detections onto the bus, exactly once end to end.
+
+Pure part (no I/O): `plan` turns sorted detections and watched spans into a
+deterministic, time-ordered stream of `Planned` messages (batches closed by
+size or by event-time age, coverage reports cut at `coverage_interval_s`).
+Because the plan is a pure function of the source and the batching settings,
+message *i* of a source always gets seq ``seq_base + i``: a restarted robot
+regenerates the same messages and skips those it already spooled.
+
+Bus part: `Publisher.run` paces the plan (``speed`` times faster than wall time,
+0 = as fast as possible), writes each message to the `Spool` *before*
+publishing it (BLOCK, advanced publisher cache), retransmits spooled messages
+the store has not acknowledged within the retransmit timeout (with back-off),
+and trims the spool on acks from ``keys.ack(site, robot)``.
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import os
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from zoneinfo import ZoneInfo
+
+import numpy as np
+import zenoh
+import zenoh.ext
+
+from ingest import wire
+from ingest.spool import Pending, Spool
+from query import keys
+from query.bus import encoding
+
+LEAF_SCHEMA = {"detections": wire.DETECTIONS_SCHEMA, "coverage": wire.COVERAGE_SCHEMA}
+
+
+# -- sources ---------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Source:
+    """Sorted detections of one robot and the spans it watched (Unix s, already re-timed)."""
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    spans: tuple[tuple[float, float], ...]
+    area: tuple[float, float, float, float]
+    signature: str  # identifies the replay (file or simulator arguments) across restarts
+
+    def __len__(self) -> int:
+        return int(self.t.size)
+
+
+def read_lincoln(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                               tuple[float, ...] | None]:
+    """Columns t, x, y of a Lincoln file and its optional header (t0 t1 xmin xmax ymin ymax)."""
+    path = Path(path)
+    with path.open() as handle:
+        head = [handle.readline().split() for _ in range(3)]
+    header = None
+    skip = 0
+    if all(len(line) == 2 for line in head):
+        try:
+            header = tuple(float(v) for line in head for v in line)
+            skip = 3
+        except ValueError:
+            header = None
+    rows = np.loadtxt(path, usecols=(0, 1, 2), skiprows=skip, ndmin=2, dtype=np.float64)
+    order = np.argsort(rows[:, 0], kind="stable")
+    rows = rows[order]
+    return rows[:, 0].copy(), rows[:, 1].copy(), rows[:, 2].copy(), header
+
+
+def local_midnight(t: float, tz: str) -> float:
+    day = datetime.fromtimestamp(t, ZoneInfo(tz))
+    return day.replace(hour=0, minute=0, second=0, microsecond=0).timestamp()
+
+
+def lincoln_source(path: str | Path, start: float, tz: str,
+                   bounds: tuple[float, float, float, float],
+                   align_midnight: bool = True) -> Source:
+    """A Lincoln file re-timed to `start`.
+
+    With `align_midnight` the local midnight of the file's first day moves to
+    `start` (times of day are kept when `start` is a midnight); without, the
+    file's first instant moves to `start` (``--start now``).
+    """
+    t, x, y, header = read_lincoln(path)
+    if t.size == 0 and header is None:
+        raise ValueError(f"{path}: no detections and no header")
+    t0 = header[0] if header else float(t[0])
+    t1 = header[1] if header else float(t[-1])
+    area = (header[2], header[3], header[4], header[5]) if header else tuple(bounds)
+    offset = start - (local_midnight(t0, tz) if align_midnight else t0)
+    signature = json.dumps({"kind": "lincoln", "path": str(Path(path).resolve()),
+                            "rows": int(t.size)})
+    return Source(t + offset, x, y, ((t0 + offset, max(t1, t0) + offset),),
+                  area, signature)  # type: ignore[arg-type]
+
+
+def sim_source(robot: str, robots: int, days: float, seed: int, per_day: float, start: float,
+               tz: str) -> Source:
+    """One robot's share of the seeded T-junction simulator, sampled from `start`."""
+    from ingest.sim import BOUNDS, Simulator
+
+    names = tuple(f"robot{i + 1}" for i in range(robots))
+    if robot not in names:
+        raise ValueError(f"--robot must be one of {', '.join(names)} with --robots {robots}, "
+                         f"got {robot!r}")
+    sample = Simulator(seed=seed, detections_per_day=per_day, tz=tz, robots=names)
+    mine = sample.sample(start, days).for_robot(robot)
+    signature = json.dumps({"kind": "sim", "robot": robot, "robots": robots, "days": days,
+                            "seed": seed, "per_day": per_day, "tz": tz})
+    return Source(mine.t, mine.x, mine.y, tuple(mine.coverage), BOUNDS, signature)
+
+
+# -- the plan (pure) ---------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Planned:
+    """One message to send once event time reaches `ready_t`."""
+
+    ready_t: float
+    leaf: str  # "detections" or "coverage"
+    lo: int = 0  # detections: rows [lo, hi) of the source
+    hi: int = 0
+    t0: float = 0.0  # coverage: watched [t0, t1)
+    t1: float = 0.0
+
+
+def plan_batches(t: np.ndarray, size: int, age_s: float, end_t: float) -> Iterator[Planned]:
+    """Batches of at most `size` rows spanning less than `age_s` of event time."""
+    n = int(t.size)
+    lo = 0
+    while lo < n:
+        hi = min(lo + size, int(np.searchsorted(t, t[lo] + age_s, side="left")))
+        hi = max(hi, lo + 1)
+        full = hi - lo == size
+        ready = float(t[hi - 1]) if full else min(float(t[lo]) + age_s,
+                                                  max(end_t, float(t[hi - 1])))
+        yield Planned(ready, "detections", lo=lo, hi=hi)
+        lo = hi
+
+
+def plan_coverage(spans: Iterable[tuple[float, float]], interval_s: float) -> Iterator[Planned]:
+    """Watched spans cut at multiples of `interval_s`; each chunk is sent when it ends."""
+    for a, b in spans:
+        cut = a
+        while cut < b:
+            nxt = min(b, (np.floor(cut / interval_s) + 1.0) * interval_s)
+            yield Planned(float(nxt), "coverage", t0=float(cut), t1=float(nxt))
+            cut = nxt
+
+
+def plan(source: Source, batch_size: int, batch_age_s: float,
+         coverage_interval_s: float) -> Iterator[Planned]:
+    """The whole message stream of a source, ordered by ready time (batches first on ties)."""
+    end_t = max([b for _, b in source.spans] + ([float(source.t[-1])] if len(source) else []))
+    batches = ((p.ready_t, 0, i, p) for i, p in
+               enumerate(plan_batches(source.t, batch_size, batch_age_s, end_t)))
+    cover = ((p.ready_t, 1, i, p) for i, p in
+             enumerate(plan_coverage(source.spans, coverage_interval_s)))
+    for _, _, _, item in heapq.merge(batches, cover):
+        yield item
+
+
+def build(item: Planned, source: Source, site: str, robot: str, frame: str,
+          seq: int) -> wire.DetectionBatch | wire.CoverageReport:
+    if item.leaf == "detections":
+        sl = slice(item.lo, item.hi)
+        return wire.DetectionBatch(site=site, robot=robot, frame=frame, seq=seq,
+                                   t=source.t[sl], x=source.x[sl], y=source.y[sl])
+    return wire.CoverageReport(site=site, robot=robot, seq=seq, t0=item.t0, t1=item.t1,
+                               area=source.area)
+
+
+Outgoing = tuple[int, float, str, bytes, int]  # seq, ready_t, leaf, payload, detections
+
+
+# -- the bus side ------------------------------------------------------------------
+
+@dataclass
+class PublisherSettings:
+    retransmit_s: float = 5.0
+    retransmit_limit: int = 256  # messages resent per tick at most
+    cache_samples: int = 256
+    heartbeat_s: float = 0.5
+    progress_s: float = 2.0
+    state_sync_s: float = 0.5
+
+
+@dataclass
+class Counters:
+    published: int = 0  # messages sent for the first time
+    detections: int = 0  # detections in those messages
+    retransmitted: int = 0
+    acked: int = 0
+    spool_full_waits: int = 0
+    ack_errors: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+@dataclass
+class _AckBox:
+    """Latest ack payload from the bus (acks are cumulative: keeping the latest loses nothing)."""
+
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    payload: bytes | None = None
+    event: threading.Event = field(default_factory=threading.Event)
+    received: int = 0
+
+    def put(self, payload: bytes) -> None:
+        with self.lock:
+            self.payload = payload
+            self.received += 1
+        self.event.set()
+
+    def take(self) -> bytes | None:
+        with self.lock:
+            payload, self.payload = self.payload, None
+            self.event.clear()
+        return payload
+
+
+class Publisher:
+    """Publishes one robot's messages through its spool; see the module docstring."""
+
+    def __init__(self, session: zenoh.Session, site: str, robot: str, spool: Spool,
+                 settings: PublisherSettings, log: Callable[[str], None]) -> None:
+        self.session = session
+        self.site = site
+        self.robot = robot
+        self.spool = spool
+        self.settings = settings
+        self.log = log
+        self.counters = Counters()
+        self._acks = _AckBox()
+        self._publishers: dict[str, zenoh.ext.AdvancedPublisher] = {}
+        self._entities: list = []
+        self._last_progress = time.monotonic()
+        self._last_progress_detections = 0
+        self._last_state_sync = time.monotonic()
+        self._boot = os.urandom(4).hex()  # distinguishes this process's sends from a restart's
+
+    # -- lifecycle ---------------------------------------------------------------
+    def __enter__(self) -> Publisher:
+        s = self.settings
+        for leaf, key in (("detections", keys.detections(self.site, self.robot)),
+                          ("coverage", keys.coverage(self.site, self.robot))):
+            self._publishers[leaf] = zenoh.ext.declare_advanced_publisher(
+                self.session, key, encoding=encoding(LEAF_SCHEMA[leaf]),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                cache=zenoh.ext.CacheConfig(max_samples=s.cache_samples),
+                sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=s.heartbeat_s),
+                publisher_detection=True)
+        self._entities.append(self.session.declare_subscriber(
+            keys.ack(self.site, self.robot), self._on_ack))
+        self._entities.append(self.session.liveliness().declare_token(
+            keys.alive(self.site, self.robot)))
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for entity in self._entities:
+            entity.undeclare()
+        for pub in self._publishers.values():
+            pub.undeclare()
+        self._entities.clear()
+        self._publishers.clear()
+
+    def _on_ack(self, sample: zenoh.Sample) -> None:
+        try:
+            self._acks.put(sample.payload.to_bytes())
+        except Exception:  # never raise into zenoh
+            self.counters.ack_errors += 1
+
+    # -- sending -------------------------------------------------------------------
+    def send(self, item: Pending) -> None:
+        item.attempts += 1
+        item.sent_at = time.monotonic()
+        tag = f"{self._boot}.{item.attempts}".encode()  # lets ingest drop zenoh-level replays only
+        self._publishers[item.leaf].put(item.payload, attachment=tag)
+
+    def handle_acks(self) -> None:
+        payload = self._acks.take()
+        if payload is None:
+            return
+        try:
+            ack = wire.decode(payload)
+        except wire.WireError as exc:
+            self.counters.ack_errors += 1
+            self.log(f"ignoring a malformed ack: {exc.reason}")
+            return
+        if not isinstance(ack, wire.Ack) or ack.robot != self.robot:
+            self.counters.ack_errors += 1
+            return
+        self.counters.acked += self.spool.ack(ack.stored_through, ack.stored)
+
+    def retransmit(self) -> None:
+        now = time.monotonic()
+        for item in self.spool.overdue(now, self.settings.retransmit_s,
+                                       self.settings.retransmit_limit):
+            if item.attempts:
+                self.counters.retransmitted += 1
+            self.send(item)
+
+    def housekeeping(self, force_progress: bool = False) -> None:
+        self.handle_acks()
+        self.retransmit()
+        now = time.monotonic()
+        if now - self._last_state_sync >= self.settings.state_sync_s:
+            self.spool.sync_state()
+            self._last_state_sync = now
+        if force_progress or now - self._last_progress >= self.settings.progress_s:
+            self.progress(now)
+
+    def progress(self, now: float) -> None:
+        c = self.counters
+        dt = max(now - self._last_progress, 1e-9)
+        rate = (c.detections - self._last_progress_detections) / dt
+        self.log(f"published {c.published} msgs ({c.detections} detections), acked {c.acked}, "
+                 f"backlog {len(self.spool.pending)}, retransmitted {c.retransmitted}, "
+                 f"{rate:,.0f} detections/s")
+        self._last_progress = now
+        self._last_progress_detections = c.detections
+
+    # -- the loop --------------------------------------------------------------------
+    def run(self, messages: Iterable[Outgoing], speed: float, stop: threading.Event,
+            wait: bool, timeout_s: float | None) -> int:
+        """Publish `messages` ((seq, ready_t, leaf, payload, detections), see `encoded`).
+
+        Returns 0 when done (everything acked unless `wait` is False), 1 on an
+        ack timeout, 130 when stopped by a signal before the end.
+        """
+        spool = self.spool
+        for item in list(spool.pending.values()):  # a restart: resend what was never acked
+            self.send(item)
+        if spool.pending:
+            self.log(f"resent {len(spool.pending)} unacknowledged messages from the spool")
+        wall0 = event0 = None
+        for seq, ready_t, leaf, payload, count in messages:
+            if seq < spool.next_seq:  # spooled before a restart
+                continue
+            if wall0 is None:
+                wall0, event0 = time.monotonic(), ready_t
+            if not self._wait_until(wall0, event0, ready_t, speed, stop, len(payload)):
+                return 130
+            self.send(spool.append(seq, leaf, payload))
+            self.counters.published += 1
+            self.counters.detections += count
+            if self._acks.event.is_set() or self.counters.published % 64 == 0:
+                self.housekeeping()
+        return self._finish(stop, wait, timeout_s)
+
+    def _wait_until(self, wall0: float, event0: float, ready_t: float, speed: float,
+                    stop: threading.Event, incoming: int) -> bool:
+        """Sleep until the message is due and the spool has room; False if stopped."""
+        while True:
+            if stop.is_set():
+                return False
+            now = time.monotonic()
+            due = wall0 + (ready_t - event0) / speed if speed > 0 else now
+            full = self.spool.full(incoming)
+            if now >= due and not full:
+                return True
+            if full:
+                self.counters.spool_full_waits += 1
+            self._acks.event.wait(min(0.1, max(due - now, 0.001)) if not full else 0.05)
+            self.housekeeping()
+
+    def _finish(self, stop: threading.Event, wait: bool, timeout_s: float | None) -> int:
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while wait and self.spool.pending and not stop.is_set():
+            if deadline is not None and time.monotonic() > deadline:
+                self.housekeeping(force_progress=True)
+                self.log(f"error: {len(self.spool.pending)} messages still unacknowledged after "
+                         f"{timeout_s:g} s; they stay in the spool and are resent on restart")
+                return 1
+            self._acks.event.wait(0.1)
+            self.housekeeping()
+        self.housekeeping(force_progress=True)
+        if stop.is_set() and wait and self.spool.pending:
+            return 130
+        return 0
+
+
+def encoded(source: Source, planned: Iterable[Planned], site: str, robot: str, frame: str,
+            first_seq: int, skip_below: int = 0) -> Iterator[Outgoing]:
+    """Encode the plan lazily; message i gets seq first_seq + i; seqs < skip_below are skipped."""
+    for i, item in enumerate(planned):
+        seq = first_seq + i
+        if seq < skip_below:
+            continue
+        msg = build(item, source, site, robot, frame, seq)
+        count = item.hi - item.lo if item.leaf == "detections" else 0
+        yield seq, item.ready_t, item.leaf, wire.encode(msg), count
+
+
+def stderr_log(name: str) -> Callable[[str], None]:
+    def log(message: str) -> None:
+        print(f"{name}: {message}", file=sys.stderr, flush=True)
+    return log
