@@ -1,0 +1,22 @@
+"""Settings read by the store (data directory, sync policy, day closing).
+
+Registered in the shared registry of `query.settings`; `[store] data_dir = …`
+in TOML, `WHYTE_STORE_DATA_DIR` in the environment.
+"""
+
+from __future__ import annotations
+
+from query.settings import register
+
+register("store.data_dir", "data",
+         "Directory of the shards (`<data_dir>/<site>/<YYYY-MM-DD>.shard`).")
+register("store.sync_every_records", 500,
+         "Flush and fsync after this many appended records (a record = one message part).")
+register("store.sync_every_bytes", 16 * 1024 * 1024,
+         "Flush and fsync when this many bytes are buffered.")
+register("store.sync_every_s", 0.2,
+         "Flush and fsync when the oldest buffered record is this old (seconds).")
+register("store.fsync", True,
+         "fsync shard files on flush (off: data survives a process kill, not a power cut).")
+register("store.close_grace_s", 3600.0,
+         "A day closes when event time passes its local end by this many seconds.")
