@@ -1,0 +1,444 @@
+"""``whyte-query``: ask a warped-hypertime model where and when people will be.
+
+The model comes from the bus (the latest snapshot of ``--site``/``--area``,
+through ``--connect`` or the ``bus.*`` settings of ``--config``) or from a
+snapshot file (``--snapshot FILE``, no zenoh at all). Every subcommand prints
+a human summary, or one JSON object with ``--json``.
+
+Exit codes: 0 success; 2 bad arguments or no usable model (one line on
+stderr, no traceback); 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from collections.abc import Callable, Sequence
+from datetime import datetime, tzinfo
+from typing import Any, NoReturn
+
+import numpy as np
+
+import query.settings_query  # noqa: F401  (registers query.* settings)
+from query import answers, keys, render
+from query.peer import HeldSnapshot, NoModelError, QueryPeer
+from query.settings import ConfigError, load
+from query.snapshot import SnapshotError
+from query.timeparse import format_duration, parse_duration, parse_time, site_zone
+
+PROG = "whyte-query"
+EPILOG = """\
+times: ISO 8601 with a zone (2026-12-15T09:00+01:00), or in the site's zone:
+  now, now+2h, today 14:00, tomorrow 09:00, monday 08:30 (the next Monday),
+  each optionally followed by +/- a duration. durations: 30m, 1h30m, 2h, 1d.
+
+examples:
+  whyte-query --snapshot model.snap info
+  whyte-query --connect tcp/127.0.0.1:7447 --site lincoln info --json
+  whyte-query --snapshot model.snap at -4.5 0 --from "tomorrow 08:00" --to "tomorrow 09:30"
+  whyte-query --snapshot model.snap map --at "tomorrow 08:45" --cell 0.5
+  whyte-query --snapshot model.snap best-time -4.5 0 --between "tomorrow 06:00" \\
+      "tomorrow 20:00" --duration 30m
+"""
+
+
+class UsageError(Exception):
+    """A bad argument or an unusable model source: one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse whose errors are one line on stderr and exit code 2."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UsageError(f"{message} (see {self.prog} --help)")
+
+
+# -- arguments ----------------------------------------------------------------
+def _common(parser: argparse.ArgumentParser) -> None:
+    """Options accepted before or after the subcommand (absent unless given)."""
+    s = argparse.SUPPRESS
+    group = parser.add_argument_group("model source")
+    group.add_argument("--snapshot", metavar="FILE", default=s,
+                       help="read the model from a snapshot file (offline, no zenoh)")
+    group.add_argument("--connect", metavar="ENDPOINT", action="append", default=s,
+                       help="zenoh endpoint of a router, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    group.add_argument("--config", metavar="FILE", default=s,
+                       help="whyte TOML config (site.*, bus.*, query.*)")
+    group.add_argument("--site", default=s, help="site name (default: setting site.id)")
+    group.add_argument("--area", default=s, help="area of the site (default: query.area)")
+    group.add_argument("--timeout", type=float, metavar="SECONDS", default=s,
+                       help="how long to wait for a snapshot (default: query.timeout)")
+    group.add_argument("--tz", default=s,
+                       help="IANA zone for relative times and output (default: the model's "
+                            "zone if it records one, else setting site.tz)")
+    parser.add_argument("--json", action="store_true", default=s,
+                        help="print one JSON object instead of text")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog=PROG, description=__doc__.split("\n\n")[0],
+                     epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    _common(parser)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+    for name, (add, run, help_text) in COMMANDS.items():
+        child = sub.add_parser(name, help=help_text, description=help_text, epilog=EPILOG,
+                               formatter_class=argparse.RawDescriptionHelpFormatter)
+        add(child)
+        _common(child)
+        child.set_defaults(run=run)
+    return parser
+
+
+def _add_info(p: argparse.ArgumentParser) -> None:
+    del p  # no own arguments
+
+
+def _add_at(p: argparse.ArgumentParser) -> None:
+    p.add_argument("x", type=float, help="x of the place, metres")
+    p.add_argument("y", type=float, help="y of the place, metres")
+    p.add_argument("--from", dest="t_from", required=True, metavar="T1", help="interval start")
+    p.add_argument("--to", dest="t_to", required=True, metavar="T2", help="interval end (> T1)")
+    p.add_argument("--radius", type=float, metavar="R",
+                   help="half-side of the square around (X, Y), metres (default query.radius_m)")
+
+
+def _add_map(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--at", dest="t_at", required=True, metavar="TIME", help="time of the map")
+    p.add_argument("--cell", type=float, metavar="M",
+                   help="cell size, metres (default query.cell_m)")
+    out = p.add_mutually_exclusive_group()
+    out.add_argument("--csv", metavar="FILE", help="write the grid as CSV (x_m, y_m, rates)")
+    out.add_argument("--png", metavar="FILE", help="write a PNG image (needs whyte[png])")
+
+
+def _add_best_time(p: argparse.ArgumentParser) -> None:
+    p.add_argument("x", type=float, help="x of the service, metres")
+    p.add_argument("y", type=float, help="y of the service, metres")
+    p.add_argument("--between", nargs=2, required=True, metavar=("T1", "T2"),
+                   help="the window the service must fit in")
+    p.add_argument("--duration", required=True, metavar="D", help="service duration, e.g. 30m")
+    p.add_argument("--least", action="store_true", help="find when the FEWEST people are met")
+    p.add_argument("--step", metavar="S", help="step between candidate starts (default query.step)")
+    p.add_argument("--radius", type=float, metavar="R",
+                   help="half-side of the square around (X, Y), metres (default query.radius_m)")
+    p.add_argument("--top", type=int, default=3, metavar="N", help="print the N best starts")
+
+
+# -- the model source -----------------------------------------------------------
+class Context:
+    """Resolved settings, the held snapshot and the zone answers are read in."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.json = bool(getattr(args, "json", False))
+        config_path = getattr(args, "config", None)
+        try:
+            self.config = load(config_path)
+        except ConfigError as exc:
+            raise UsageError(str(exc)) from None
+        self.site = getattr(args, "site", None) or self.config["site.id"]
+        self.area = getattr(args, "area", None) or self.config["query.area"]
+        try:
+            keys.model(self.site, self.area)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        self.held = self._held()
+        self.model = self.held.model
+        zone_name = getattr(args, "tz", None) or self.model.metadata.get("tz") \
+            or self.config["site.tz"]
+        try:
+            self.zone: tzinfo = site_zone(zone_name)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        self.zone_name = str(zone_name)
+
+    def _held(self) -> HeldSnapshot:
+        path = getattr(self.args, "snapshot", None)
+        if path is not None:
+            return _from_file(path)
+        timeout = getattr(self.args, "timeout", None)
+        timeout = float(self.config["query.timeout"] if timeout is None else timeout)
+        if not (timeout > 0 and math.isfinite(timeout)):
+            raise UsageError(f"--timeout must be a positive number of seconds, got {timeout:g}")
+        connect = getattr(self.args, "connect", None)
+        from query.bus import zenoh_config
+
+        try:
+            conf = zenoh_config(self.config, connect=connect)
+            with QueryPeer(conf, self.site, self.area, query_timeout_s=timeout) as peer:
+                peer.wait_for_model(timeout)
+                return peer.held  # type: ignore[return-value]
+        except ConfigError as exc:
+            raise UsageError(str(exc)) from None
+        except NoModelError as exc:
+            raise UsageError(f"{exc}; is a trainer or router with the model reachable "
+                             f"(--connect, --site, --area)?") from None
+
+    def time(self, text: str, what: str) -> float:
+        try:
+            return parse_time(text, self.zone).timestamp()
+        except ValueError as exc:
+            raise UsageError(f"{what}: {exc}") from None
+
+    def show(self, t: float) -> str:
+        return datetime.fromtimestamp(t, self.zone).strftime("%a %Y-%m-%d %H:%M")
+
+    def iso(self, t: float) -> str:
+        return datetime.fromtimestamp(t, self.zone).isoformat(timespec="seconds")
+
+
+def _from_file(path: str) -> HeldSnapshot:
+    try:
+        peer = QueryPeer.from_file(path)
+    except FileNotFoundError:
+        raise UsageError(f"snapshot file not found: {path}") from None
+    except IsADirectoryError:
+        raise UsageError(f"snapshot path is a directory: {path}") from None
+    except OSError as exc:
+        raise UsageError(f"cannot read snapshot {path}: {exc.strerror or exc}") from None
+    except SnapshotError as exc:
+        raise UsageError(f"unusable snapshot {path}: {exc}") from None
+    return peer.held  # type: ignore[return-value]
+
+
+# -- subcommands ------------------------------------------------------------------
+def run_info(ctx: Context) -> dict[str, Any]:
+    model, meta = ctx.model, dict(ctx.model.metadata)
+    clusters = []
+    for j in range(model.n_clusters):
+        sd = np.sqrt(np.diag(model.covariances[j])[:2])
+        clusters.append({"x_m": float(model.means[j, 0]), "y_m": float(model.means[j, 1]),
+                         "sd_x_m": float(sd[0]), "sd_y_m": float(sd[1]),
+                         "weight": float(model.alpha[j])})
+    span = _training_span(meta)
+    result = {
+        "key": keys.model(ctx.site, ctx.area),
+        "source": ctx.held.source,
+        "version": ctx.held.version,
+        "size_bytes": ctx.held.size_bytes,
+        "training_span": None if span is None else {"start": ctx.iso(span[0]),
+                                                    "end": ctx.iso(span[1]),
+                                                    "days": (span[1] - span[0]) / 86400.0},
+        "periods_s": [float(p) for p in model.periods_s],
+        "clusters": clusters,
+        "cell_m": model.cell_m,
+        "bin_s": model.bin_s,
+        "tz": ctx.zone_name,
+        "metadata": _jsonable({k: v for k, v in meta.items() if k != "version"}),
+    }
+    if not ctx.json:
+        print(render.info_text(result))
+    return result
+
+
+def _training_span(meta: dict[str, Any]) -> tuple[float, float] | None:
+    for lo, hi in (("train_start", "train_end"), ("t0", "t1"), ("start", "end")):
+        if isinstance(meta.get(lo), int | float) and isinstance(meta.get(hi), int | float):
+            return float(meta[lo]), float(meta[hi])
+    for name in ("training_span", "train_span", "span"):
+        value = meta.get(name)
+        if isinstance(value, list | tuple) and len(value) == 2:
+            return float(value[0]), float(value[1])
+    return None
+
+
+def _radius(ctx: Context) -> float:
+    radius = ctx.args.radius if ctx.args.radius is not None else ctx.config["query.radius_m"]
+    if not (math.isfinite(radius) and radius > 0):
+        raise UsageError(f"--radius must be a positive number of metres, got {radius:g}")
+    return float(radius)
+
+
+def run_at(ctx: Context) -> dict[str, Any]:
+    t0, t1 = ctx.time(ctx.args.t_from, "--from"), ctx.time(ctx.args.t_to, "--to")
+    if t1 <= t0:
+        raise UsageError(f"--to ({ctx.show(t1)}) must be after --from ({ctx.show(t0)})")
+    radius = _radius(ctx)
+    x, y = _point(ctx)
+    expected = answers.expected_near(ctx.model, x, y, t0, t1, radius)
+    result = {"x_m": x, "y_m": y, "region": "square", "radius_m": radius,
+              "side_m": 2 * radius, "from": ctx.iso(t0), "to": ctx.iso(t1),
+              "duration_s": t1 - t0, "expected": expected, "version": ctx.held.version}
+    if not ctx.json:
+        print(f"expected {expected:.1f} people detections in the {2 * radius:g} m x "
+              f"{2 * radius:g} m square centred on ({x:g}, {y:g})")
+        print(f"from {ctx.show(t0)} to {ctx.show(t1)} {ctx.zone_name} "
+              f"({format_duration(t1 - t0)}); model version {ctx.held.version}")
+    return result
+
+
+def _point(ctx: Context) -> tuple[float, float]:
+    x, y = float(ctx.args.x), float(ctx.args.y)
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise UsageError(f"X and Y must be finite numbers of metres, got {x:g}, {y:g}")
+    return x, y
+
+
+def run_map(ctx: Context) -> dict[str, Any]:
+    t = ctx.time(ctx.args.t_at, "--at")
+    cell = ctx.args.cell if ctx.args.cell is not None else ctx.config["query.cell_m"]
+    if not (math.isfinite(cell) and cell > 0):
+        raise UsageError(f"--cell must be a positive number of metres, got {cell:g}")
+    bounds = answers.model_bounds(ctx.model, ctx.config["site.bounds"])
+    try:
+        grid = answers.presence_map(ctx.model, t, cell, bounds)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    written = None
+    if ctx.args.csv:
+        written = _write(ctx.args.csv, lambda f: _write_csv(grid, f), "CSV")
+    elif ctx.args.png:
+        written = _write_png(ctx, grid, ctx.args.png)
+    result = {"at": ctx.iso(t), "cell_m": float(cell), "bounds_m": list(bounds),
+              "shape": [int(grid.rate.shape[0]), int(grid.rate.shape[1])],
+              "x_edges": grid.x_edges.tolist(), "y_edges": grid.y_edges.tolist(),
+              "max_rate_per_m2_h": float(grid.rate.max()),
+              "version": ctx.held.version, "file": written}
+    if ctx.json:
+        result["rate_per_m2_h"] = grid.rate.tolist()
+    elif written:
+        print(f"wrote {written}: {grid.rate.shape[0]} x {grid.rate.shape[1]} cells of {cell:g} m "
+              f"at {ctx.show(t)} {ctx.zone_name}")
+    else:
+        title = (f"predicted presence at {ctx.show(t)} {ctx.zone_name} "
+                 f"(model version {ctx.held.version}, {cell:g} m cells)")
+        print(render.heat_map(grid, title))
+    return result
+
+
+def _write(path: str, write: Callable[[Any], None], what: str) -> str:
+    try:
+        with open(path, "w", newline="") as handle:
+            write(handle)
+    except OSError as exc:
+        raise UsageError(f"cannot write {what} {path}: {exc.strerror or exc}") from None
+    return path
+
+
+def _write_csv(grid: answers.PresenceMap, handle: Any) -> None:
+    xc, yc = grid.centres()
+    per_cell = grid.per_cell_hour
+    writer = csv.writer(handle)
+    writer.writerow(["x_m", "y_m", "rate_per_m2_h", "expected_per_cell_h"])
+    for i, x in enumerate(xc):
+        for j, y in enumerate(yc):
+            writer.writerow([f"{x:.6g}", f"{y:.6g}", f"{grid.rate[i, j]:.6g}",
+                             f"{per_cell[i, j]:.6g}"])
+
+
+def _write_png(ctx: Context, grid: answers.PresenceMap, path: str) -> str:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise UsageError("--png needs matplotlib: pip install 'whyte[png]' "
+                         "(or use --csv)") from None
+    fig, ax = plt.subplots(figsize=(7, 6.5))
+    extent = (grid.x_edges[0], grid.x_edges[-1], grid.y_edges[0], grid.y_edges[-1])
+    image = ax.imshow(grid.rate.T, origin="lower", extent=extent, cmap="magma", aspect="equal")
+    fig.colorbar(image, ax=ax, label="detections per m² per hour")
+    ax.set(xlabel="x (m)", ylabel="y (m)",
+           title=f"{ctx.show(grid.t)} {ctx.zone_name} — model v{ctx.held.version}")
+    try:
+        fig.savefig(path, dpi=100)
+    except OSError as exc:
+        raise UsageError(f"cannot write PNG {path}: {exc.strerror or exc}") from None
+    finally:
+        plt.close(fig)
+    return path
+
+
+def run_best_time(ctx: Context) -> dict[str, Any]:
+    start, end = (ctx.time(text, "--between") for text in ctx.args.between)
+    if end <= start:
+        raise UsageError(f"--between: T2 ({ctx.show(end)}) must be after T1 ({ctx.show(start)})")
+    duration = _duration(ctx.args.duration, "--duration")
+    step = _duration(ctx.args.step or ctx.config["query.step"], "--step")
+    if ctx.args.top < 1:
+        raise UsageError(f"--top must be at least 1, got {ctx.args.top}")
+    radius = _radius(ctx)
+    x, y = _point(ctx)
+    try:
+        ranking = answers.best_times(ctx.model, x, y, start, end, duration, step, radius,
+                                     ctx.args.least)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    best = [{"start": ctx.iso(s), "end": ctx.iso(s + duration), "start_unix": s,
+             "expected": e} for s, e in ranking.ranked(ctx.args.top)]
+    result = {"x_m": x, "y_m": y, "region": "square", "radius_m": radius,
+              "duration_s": duration, "step_s": step, "least": bool(ctx.args.least),
+              "between": [ctx.iso(start), ctx.iso(end)], "candidates": int(ranking.starts.size),
+              "best": best, "version": ctx.held.version}
+    if not ctx.json:
+        which = "fewest" if ctx.args.least else "most"
+        print(f"a {format_duration(duration)} service at ({x:g}, {y:g}) "
+              f"({2 * radius:g} m square) meets the {which} people starting at:")
+        for rank, item in enumerate(ranking.ranked(ctx.args.top), start=1):
+            s, e = item
+            print(f"  {rank}. {ctx.show(s)} → {ctx.show(s + duration)[-5:]}  "
+                  f"expected {e:.1f} detections")
+        print(f"({ranking.starts.size} starts every {format_duration(step)} between "
+              f"{ctx.show(start)} and {ctx.show(end)} {ctx.zone_name}; "
+              f"model version {ctx.held.version})")
+    return result
+
+
+def _duration(text: str, what: str) -> float:
+    if str(text).strip().startswith("-"):
+        raise UsageError(f"{what}: a duration cannot be negative, got {text!r}")
+    try:
+        return parse_duration(text)
+    except ValueError as exc:
+        raise UsageError(f"{what}: {exc}") from None
+
+
+COMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None],
+                          Callable[[Context], dict[str, Any]], str]] = {
+    "info": (_add_info, run_info,
+             "the model: version, training span, periods, clusters, size, fit metrics"),
+    "at": (_add_at, run_at, "expected people detections near (X, Y) between two times"),
+    "map": (_add_map, run_map,
+            "predicted presence over the area at one time: terminal heat map, CSV or PNG"),
+    "best-time": (_add_best_time, run_best_time,
+                  "when a service of given duration at (X, Y) meets the most (or fewest) people"),
+}
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, bytes):
+        return value.hex()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        ctx = Context(args)
+        result = args.run(ctx)
+        if ctx.json:
+            print(json.dumps(_jsonable(result), ensure_ascii=False))
+        return 0
+    except UsageError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

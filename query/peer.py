@@ -1,0 +1,270 @@
+"""A query peer: follows the model snapshots of one site area and answers in-process.
+
+A ``QueryPeer`` subscribes to ``keys.model(site, area)`` and, at start, sends
+a ``get`` on the same key so that a peer joining late receives the latest
+snapshot at once from whoever keeps it (the trainer's or the router's
+latest-value queryable). It always holds the latest *valid* snapshot:
+
+- versions are monotonic: a snapshot whose version is older than or equal to
+  the held one is ignored (counted as ``stale``);
+- a snapshot that does not decode (corrupted, truncated, bad checksum,
+  incompatible format version) is refused with one logged warning, counted as
+  ``refused``, and the previous model is kept.
+
+Callbacks only decode and swap a reference under a lock; the model objects
+are never mutated after decoding, so a caller that took ``peer.model`` keeps
+a consistent model while a newer one arrives. ``QueryPeer.from_file`` loads a
+snapshot file without zenoh.
+
+Only numpy, msgpack and zenoh are needed here (robots run this module).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from query import answers, keys
+from query.bus import open_session, zenoh_config
+
+__all__ = ["HeldSnapshot", "NoModelError", "QueryPeer"]
+
+log = logging.getLogger("whyte.query.peer")
+
+
+class NoModelError(TimeoutError):
+    """No valid model snapshot was received (yet)."""
+
+
+@dataclass(frozen=True)
+class HeldSnapshot:
+    """The snapshot a peer currently answers from."""
+
+    model: Any  # query.model.WhyteModel
+    version: int
+    size_bytes: int
+    received_at: float  # Unix seconds (wall clock) when it was accepted
+    source: str  # "subscriber", "query" or a file path
+
+
+def _decode(data: bytes) -> Any:
+    from query import snapshot  # the model helper's module: numpy + msgpack only
+
+    return snapshot.loads(data)
+
+
+def _snapshot_errors() -> tuple[type[BaseException], ...]:
+    from query import snapshot
+
+    return (snapshot.SnapshotError,)
+
+
+def version_of(model: Any) -> int:
+    """The snapshot version a decoded model carries."""
+    version = getattr(model, "version", None)
+    if version is None:
+        version = model.metadata["version"]
+    return int(version)
+
+
+class QueryPeer:
+    """Holds the latest valid model snapshot of ``(site, area)``; thread-safe.
+
+    ``session_or_config`` is an open ``zenoh.Session`` (borrowed: not closed
+    by the peer), a ``zenoh.Config``, or whyte settings (a mapping with the
+    ``bus.*`` settings); with the last two the peer opens and closes its own
+    session. Use it as a context manager, or call ``close()``.
+    """
+
+    def __init__(self, session_or_config: zenoh.Session | zenoh.Config | Mapping[str, Any] | None,
+                 site: str, area: str = "main", *, query_timeout_s: float = 5.0,
+                 decode: Callable[[bytes], Any] = _decode) -> None:
+        self.site = site
+        self.area = area
+        self.key = keys.model(site, area)
+        self._decode = decode
+        self._changed = threading.Condition()
+        self._held: HeldSnapshot | None = None
+        self._counts = {"received": 0, "accepted": 0, "stale": 0, "refused": 0}
+        self.last_refusal: str | None = None
+        self._session: zenoh.Session | None = None
+        self._own_session = False
+        self._subscriber: zenoh.Subscriber | None = None
+        if session_or_config is not None:
+            self._start(session_or_config, query_timeout_s)
+
+    # -- construction -------------------------------------------------------
+    @classmethod
+    def from_file(cls, path: str | Path, site: str = "offline", area: str = "main",
+                  decode: Callable[[bytes], Any] = _decode) -> QueryPeer:
+        """A peer answering from a snapshot file, without zenoh.
+
+        Raises ``FileNotFoundError``/``OSError`` if the file cannot be read and
+        the snapshot module's ``SnapshotError`` if it does not decode.
+        """
+        data = Path(path).read_bytes()
+        peer = cls(None, site, area, decode=decode)
+        model = decode(data)
+        peer._held = HeldSnapshot(model, version_of(model), len(data), time.time(), str(path))
+        peer._counts.update(received=1, accepted=1)
+        return peer
+
+    def _start(self, source: zenoh.Session | zenoh.Config | Mapping[str, Any],
+               query_timeout_s: float) -> None:
+        if isinstance(source, zenoh.Session):
+            self._session = source
+        else:
+            conf = source if isinstance(source, zenoh.Config) else zenoh_config(source)
+            self._session = open_session(conf)
+            self._own_session = True
+        try:
+            self._subscriber = self._session.declare_subscriber(self.key, self._on_sample)
+            self._session.get(self.key, self._on_reply,
+                              consolidation=zenoh.ConsolidationMode.NONE,
+                              timeout=query_timeout_s)
+        except BaseException:
+            self.close()
+            raise
+
+    # -- callbacks (zenoh threads): decode, then swap under the lock ----------
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self.offer(sample.payload.to_bytes(), "subscriber")
+
+    def _on_reply(self, reply: zenoh.Reply) -> None:
+        if reply.ok is not None:
+            self.offer(reply.ok.payload.to_bytes(), "query")
+        elif reply.err is not None:
+            text = reply.err.payload.to_string()
+            if text != "Timeout":
+                log.warning("latest-snapshot query on %s failed: %s", self.key, text)
+
+    def offer(self, data: bytes, source: str = "offer") -> bool:
+        """Consider one snapshot; True if it became the held one.
+
+        Never raises for bad data: a snapshot that does not decode is refused
+        (logged and counted) and the held model kept.
+        """
+        try:
+            model = self._decode(data)
+            version = version_of(model)
+        except (*_snapshot_errors(), ValueError, KeyError, TypeError) as exc:
+            return self._refuse(f"{type(exc).__name__}: {exc}", len(data), source)
+        candidate = HeldSnapshot(model, version, len(data), time.time(), source)
+        with self._changed:
+            self._counts["received"] += 1
+            held = self._held
+            if held is not None and version <= held.version:
+                self._counts["stale"] += 1
+                log.info("ignored snapshot version %d from %s on %s: holding version %d",
+                         version, source, self.key, held.version)
+                return False
+            self._held = candidate
+            self._counts["accepted"] += 1
+            self._changed.notify_all()
+        log.info("holding snapshot version %d (%d bytes, from %s) for %s",
+                 version, len(data), source, self.key)
+        return True
+
+    def _refuse(self, reason: str, size: int, source: str) -> bool:
+        with self._changed:
+            self._counts["received"] += 1
+            self._counts["refused"] += 1
+            self.last_refusal = reason
+            held = self._held
+        kept = f"keeping version {held.version}" if held else "no model held yet"
+        log.warning("refused snapshot from %s on %s (%d bytes): %s; %s",
+                    source, self.key, size, reason, kept)
+        return False
+
+    # -- state ----------------------------------------------------------------
+    @property
+    def held(self) -> HeldSnapshot | None:
+        """The held snapshot (model, version, size) or None; safe from any thread."""
+        with self._changed:
+            return self._held
+
+    @property
+    def model(self) -> Any:
+        """The latest valid model; raises NoModelError if none was received."""
+        held = self.held
+        if held is None:
+            raise NoModelError(f"no model snapshot received on {self.key}")
+        return held.model
+
+    @property
+    def version(self) -> int | None:
+        held = self.held
+        return None if held is None else held.version
+
+    def stats(self) -> dict[str, Any]:
+        """Counters: received, accepted, stale, refused; the held version; the last refusal."""
+        with self._changed:
+            counts = dict(self._counts)
+            counts["version"] = None if self._held is None else self._held.version
+            counts["last_refusal"] = self.last_refusal
+        return counts
+
+    def wait_for_model(self, timeout: float | None = None, newer_than: int | None = None) -> Any:
+        """Block until a model (newer than version `newer_than`, if given) is held; return it.
+
+        Raises NoModelError after `timeout` seconds (None waits for ever).
+        """
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._changed:
+            while not self._satisfied(newer_than):
+                remaining = None if deadline is None else deadline - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    wanted = "a model" if newer_than is None else f"a version > {newer_than}"
+                    raise NoModelError(f"no snapshot with {wanted} received on {self.key} "
+                                       f"within {timeout:g} s")
+                self._changed.wait(remaining)
+            return self._held.model  # type: ignore[union-attr]
+
+    def _satisfied(self, newer_than: int | None) -> bool:
+        held = self._held
+        return held is not None and (newer_than is None or held.version > newer_than)
+
+    # -- answers (in-process, from the held model) ----------------------------
+    def expected_near(self, x: float, y: float, t0: float, t1: float,
+                      radius_m: float = 1.0) -> float:
+        """Expected detections in the square of half-side `radius_m` around (x, y) in [t0, t1)."""
+        return answers.expected_near(self.model, x, y, t0, t1, radius_m)
+
+    def presence_map(self, t: float, cell_m: float = 0.5,
+                     bounds: tuple[float, float, float, float] | None = None
+                     ) -> answers.PresenceMap:
+        """Predicted presence over the model's area (or `bounds`) at time t."""
+        return answers.presence_map(self.model, t, cell_m, bounds)
+
+    def best_times(self, x: float, y: float, start: float, end: float, duration_s: float,
+                   step_s: float = 900.0, radius_m: float = 1.0,
+                   least: bool = False) -> answers.BestTimes:
+        """Start times in [start, end - duration] ranked by expected detections near (x, y)."""
+        return answers.best_times(self.model, x, y, start, end, duration_s, step_s, radius_m,
+                                  least)
+
+    # -- lifetime -------------------------------------------------------------
+    def close(self) -> None:
+        """Undeclare the subscriber; close the session if the peer opened it. Idempotent."""
+        subscriber, self._subscriber = self._subscriber, None
+        if subscriber is not None:
+            try:
+                subscriber.undeclare()
+            except zenoh.ZError as exc:
+                log.debug("undeclaring the subscriber of %s: %s", self.key, exc)
+        session, self._session = self._session, None
+        if session is not None and self._own_session:
+            session.close()
+
+    def __enter__(self) -> QueryPeer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

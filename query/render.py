@@ -1,0 +1,93 @@
+"""Text rendering for ``whyte-query``: model summaries and terminal heat maps."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from query.answers import PresenceMap
+from query.timeparse import format_duration
+
+SHADES = (" ", "░", "▒", "▓", "█")  # empty, then four levels of the scale
+
+
+def period_text(period_s: float) -> str:
+    """``24 h (1 d)``, ``168 h (7 d)``, ``12 h``, ``8.5 h``."""
+    hours = period_s / 3600.0
+    text = f"{hours:.4g} h"
+    if period_s >= 86_400:
+        text += f" ({period_s / 86_400:.3g} d)"
+    return text
+
+
+def info_text(info: dict[str, Any]) -> str:
+    lines = [f"model      {info['key']}  version {info['version']}",
+             f"size       {info['size_bytes']} bytes  (from {info['source']})"]
+    span = info.get("training_span")
+    if span:
+        lines.append(f"trained on {span['start']} → {span['end']}  ({span['days']:.1f} days)")
+    else:
+        lines.append("trained on (span not recorded in the snapshot)")
+    periods = ", ".join(period_text(p) for p in info["periods_s"]) or "none (static model)"
+    lines.append(f"periods    {periods}")
+    lines.append(f"basic vol. {info['cell_m']:g} m x {info['cell_m']:g} m x "
+                 f"{format_duration(info['bin_s'])}  (weights are detections per basic volume)")
+    lines.append(f"clusters   {len(info['clusters'])}")
+    lines.append("           #   x (m)   y (m)  sd x (m)  sd y (m)    weight")
+    for j, c in enumerate(info["clusters"], start=1):
+        lines.append(f"           {j:<2} {c['x_m']:7.2f} {c['y_m']:7.2f} {c['sd_x_m']:9.2f} "
+                     f"{c['sd_y_m']:9.2f} {c['weight']:9.4g}")
+    meta = info.get("metadata") or {}
+    if meta:
+        lines.append("metadata")
+        for name in sorted(meta):
+            lines.append(f"  {name}: {_short(meta[name])}")
+    return "\n".join(lines)
+
+
+def _short(value: Any, limit: int = 100) -> str:
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    if isinstance(value, list) and all(isinstance(v, float) for v in value):
+        text = "[" + ", ".join(f"{v:.4g}" for v in value) + "]"
+    elif isinstance(value, dict):
+        text = ", ".join(f"{k}={_short(v, 40)}" for k, v in value.items())
+    else:
+        text = str(value)
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+def scale(maximum: float) -> np.ndarray:
+    """Lower bounds of the four shade levels: a linear scale up to `maximum`."""
+    return maximum * np.array([0.05, 0.25, 0.5, 0.75])
+
+
+def shade_indices(rate: np.ndarray) -> np.ndarray:
+    """0 (blank) .. 4 (full block) per cell, linear in rate relative to the map's maximum."""
+    peak = float(np.max(rate)) if rate.size else 0.0
+    if peak <= 0:
+        return np.zeros(rate.shape, dtype=int)
+    return np.searchsorted(scale(peak), rate, side="right")
+
+
+def heat_map(grid: PresenceMap, title: str) -> str:
+    """A unicode heat map (north up, two characters per cell), axes and a legend."""
+    levels = shade_indices(grid.rate)
+    nx, ny = grid.rate.shape
+    _, yc = grid.centres()
+    label_every = max(1, ny // 8)
+    lines = [title]
+    for j in range(ny - 1, -1, -1):
+        label = f"{yc[j]:6.1f} " if (ny - 1 - j) % label_every == 0 else " " * 7
+        row = "".join(SHADES[levels[i, j]] * 2 for i in range(nx))
+        lines.append(f"{label}│{row}│")
+    lines.append(" " * 7 + "└" + "─" * (2 * nx) + "┘")
+    left, right = f"{grid.x_edges[0]:g}", f"{grid.x_edges[-1]:g} m (x)"
+    lines.append(" " * 8 + left + " " * max(1, 2 * nx - len(left) - len(right) + 1) + right)
+    bounds = scale(float(grid.rate.max()))
+    parts = [f"{SHADES[k + 1]} ≥ {bounds[k]:.3g}" for k in range(4)]
+    lines.append("legend: " + "   ".join(parts) + "   detections per m² per hour"
+                 f" (max {grid.rate.max():.3g}; y in m, north up)")
+    return "\n".join(lines)
+

@@ -1,0 +1,115 @@
+"""Shared helpers of the query tests: models, snapshots and zenoh processes."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from query.model import WhyteModel
+
+REPO = Path(__file__).resolve().parents[1]
+DAY_S = 86_400.0
+# (x, y, sd_x, sd_y, peak local hour, width h, weight) like ingest.sim's three flows
+FLOWS = ((-4.5, 0.0, 2.0, 0.7, 8.75, 0.9, 8.0), (0.0, 8.0, 0.7, 3.0, 12.5, 0.8, 6.0),
+         (5.5, 0.0, 2.2, 0.7, 17.0, 1.0, 7.0))
+
+
+def handmade_model(utc_offset_h: float = 0.0, tz: str = "UTC") -> WhyteModel:
+    """A daily model with one cluster per simulator flow (peaks 08:45, 12:30, 17:00 local)."""
+    means, covs, alpha = [], [], []
+    for x, y, sx, sy, hour, width_h, weight in FLOWS:
+        phase = 2 * np.pi * ((hour - utc_offset_h) % 24) / 24
+        angle_sd = 2 * np.pi * width_h / 24
+        means.append([x, y, np.cos(phase), np.sin(phase)])
+        covs.append(np.diag([sx**2, sy**2, angle_sd**2, angle_sd**2]))
+        alpha.append(weight)
+    return WhyteModel([DAY_S], means, covs, alpha, cell_m=0.5, bin_s=600.0,
+                      metadata={"tz": tz, "bounds": [-8.0, 10.0, -2.0, 15.0]})
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_router(port: int, *extra: str) -> subprocess.Popen:
+    """The project's router process on tcp/127.0.0.1:port (multicast off)."""
+    return subprocess.Popen([sys.executable, "-m", "query.router", "--listen",
+                             f"tcp/127.0.0.1:{port}", *extra], cwd=REPO,
+                            env={**os.environ, "PYTHONPATH": str(REPO)},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def wait_port(port: int, timeout: float = 15.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise TimeoutError(f"nothing listens on 127.0.0.1:{port} after {timeout} s")
+
+
+def wait_until(predicate: Callable[[], bool], timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.02)
+
+
+def stop(process: subprocess.Popen, timeout: float = 10.0) -> None:
+    if process.poll() is None:
+        process.terminate()
+        try:
+            process.wait(timeout)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(timeout)
+
+
+def client_config(port: int):
+    """A zenoh client config for the router on 127.0.0.1:port, multicast off."""
+    import json
+
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("client"))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    return conf
+
+
+def corrupt(data: bytes) -> bytes:
+    """The same snapshot with one byte of its body flipped (the checksum must catch it)."""
+    middle = len(data) // 2
+    return data[:middle] + bytes([data[middle] ^ 0xFF]) + data[middle + 1:]
+
+
+def incompatible(data: bytes) -> bytes:
+    """The same snapshot claiming a future format version."""
+    import msgpack
+
+    outer = msgpack.unpackb(data, raw=False)
+    outer["whyte"] = 99
+    return msgpack.packb(outer, use_bin_type=True)
+
+
+def start_publisher(port: int, key: str, files: list[Path], serve: Path | None = None,
+                    subscribers: int = 1) -> subprocess.Popen:
+    command = [sys.executable, str(REPO / "tests" / "query_publisher.py"), "--connect",
+               f"tcp/127.0.0.1:{port}", "--key", key, "--subscribers", str(subscribers)]
+    if serve is not None:
+        command += ["--serve", str(serve)]
+    return subprocess.Popen(command + [str(f) for f in files], cwd=REPO,
+                            env={**os.environ, "PYTHONPATH": str(REPO)}, stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -1,0 +1,69 @@
+"""Test helper process: publishes snapshot files on a model key, then answers its queryable.
+
+    python tests/query_publisher.py --connect tcp/127.0.0.1:PORT --key KEY
+        [--serve FILE] [--subscribers N] FILE...
+
+Waits until N subscribers match the key (so nothing is published into the
+void), publishes each FILE in order (raw bytes, corrupted ones included),
+prints ``published <count>``, then keeps a queryable on KEY answering with
+the bytes of ``--serve`` (the latest valid snapshot, as a trainer would)
+until stdin is closed or SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from query.bus import encoding, stop_event_on_signals
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--connect", required=True)
+    parser.add_argument("--key", required=True)
+    parser.add_argument("--serve", help="snapshot file the queryable answers with")
+    parser.add_argument("--subscribers", type=int, default=1,
+                        help="wait for a matching subscriber before publishing (0: do not)")
+    parser.add_argument("files", nargs="*")
+    args = parser.parse_args(argv)
+    stop = stop_event_on_signals()
+    threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("client"))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([args.connect]))
+    served = Path(args.serve).read_bytes() if args.serve else None
+    enc = encoding("whyte-model/1")
+
+    def on_query(query: zenoh.Query) -> None:
+        if served is not None:
+            query.reply(args.key, served, encoding=enc)
+
+    with zenoh.open(conf) as session:
+        queryable = session.declare_queryable(args.key, on_query, complete=True)
+        publisher = session.declare_publisher(args.key, encoding=enc,
+                                              congestion_control=zenoh.CongestionControl.BLOCK)
+        deadline = time.monotonic() + 15
+        while args.subscribers and not publisher.matching_status.matching:
+            if time.monotonic() > deadline or stop.is_set():
+                print("no subscriber matched", flush=True)
+                return 1
+            time.sleep(0.02)
+        for name in args.files:
+            publisher.put(Path(name).read_bytes())
+        print(f"published {len(args.files)}", flush=True)
+        stop.wait()
+        publisher.undeclare()
+        queryable.undeclare()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
