@@ -1,0 +1,135 @@
+"""One retraining job: fit on the training days, score against the current model, decide.
+
+Pure apart from the clock; runs in a spawned worker process so that fitting
+never blocks the trainer's zenoh session (see `trainer.serve`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from query import snapshot
+from query.model import WhyteModel
+from trainer.domain import Domain
+from trainer.fit import FitOptions, fit
+
+SCORE_CELL_M = 0.5
+SCORE_BIN_S = 1800.0
+
+
+@dataclass(frozen=True)
+class TrainingDay:
+    """One day of raw detections and the spans watched that day (Unix s)."""
+
+    day: str
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    coverage: np.ndarray  # (n, 2) watched [t0, t1) spans
+
+    def __len__(self) -> int:
+        return int(self.t.size)
+
+
+@dataclass(frozen=True)
+class Job:
+    train: Sequence[TrainingDay]
+    holdout: TrainingDay | None  # the most recent day the new model does not train on
+    bounds: tuple[float, float, float, float]
+    closed_hours: str
+    tz: str
+    options: FitOptions
+    version: int
+    current: bytes | None = None  # the published snapshot to beat
+    policy: str = "not-worse"  # or "always"
+    tolerance: float = 0.0  # relative slack on the holdout RMSD
+
+
+@dataclass
+class Outcome:
+    publish: bool
+    reason: str
+    snapshot: bytes | None
+    metrics: dict = field(default_factory=dict)
+
+
+def run(job: Job, progress: Callable[[str], None] | None = None) -> Outcome:
+    """Fit, score on the holdout day, and say whether the result should be published."""
+    started = time.perf_counter()
+    t, x, y, spans = _concatenate(job.train)
+    if t.size == 0:
+        return Outcome(False, "no detections in the training days", None)
+    domain = Domain.from_coverage(spans, job.bounds, job.closed_hours or None, job.tz)
+    model = fit(t, x, y, domain=domain, options=job.options, progress=progress)
+    metrics = {
+        "train_days": [d.day for d in job.train],
+        "train_detections": int(t.size),
+        "fit_s": round(time.perf_counter() - started, 3),
+    }
+    current = _load_current(job.current)
+    if job.holdout is not None and len(job.holdout):
+        metrics["holdout_day"] = job.holdout.day
+        metrics["holdout_rmsd"] = holdout_rmsd(model, job.holdout, job.bounds)
+        if current is not None:
+            metrics["current_holdout_rmsd"] = holdout_rmsd(current, job.holdout, job.bounds)
+    publish, reason = decide(metrics, current is not None, job.policy, job.tolerance)
+    data = snapshot.dumps(model, job.version, training_span=[float(t.min()), float(t.max())],
+                          coverage_s=float(np.sum(spans[:, 1] - spans[:, 0])),
+                          holdout=metrics.get("holdout_day"),
+                          holdout_rmsd=metrics.get("holdout_rmsd"))
+    return Outcome(publish, reason, data, metrics)
+
+
+def decide(metrics: dict, has_current: bool, policy: str, tolerance: float) -> tuple[bool, str]:
+    """Publish when there is nothing yet, when asked to always, or when not worse."""
+    if not has_current:
+        return True, "first model"
+    if policy == "always":
+        return True, "policy: always publish"
+    new, old = metrics.get("holdout_rmsd"), metrics.get("current_holdout_rmsd")
+    if new is None or old is None:
+        return True, "no holdout day to compare on"
+    if new <= old * (1.0 + tolerance):
+        return True, f"holdout RMSD {new:.4g} <= current {old:.4g}"
+    return False, f"holdout RMSD {new:.4g} worse than current {old:.4g}"
+
+
+def holdout_rmsd(model: WhyteModel, day: TrainingDay, bounds) -> float:
+    """RMSD (mean over bins) of predicted vs observed counts on the day's watched bins."""
+    x_edges = np.arange(bounds[0], bounds[1] + SCORE_CELL_M / 2, SCORE_CELL_M)
+    y_edges = np.arange(bounds[2], bounds[3] + SCORE_CELL_M / 2, SCORE_CELL_M)
+    squares, bins = 0.0, 0
+    for t0, t1 in day.coverage:
+        t_edges = np.arange(t0, t1 + SCORE_BIN_S / 2, SCORE_BIN_S)
+        if t_edges.size < 2:
+            continue
+        predicted = model.grid_counts(x_edges, y_edges, t_edges)
+        observed, _ = np.histogramdd(np.column_stack([day.t, day.x, day.y]),
+                                     bins=(t_edges, x_edges, y_edges))
+        squares += float(np.sum((predicted - observed) ** 2))
+        bins += observed.size
+    return float(np.sqrt(squares / bins)) if bins else float("nan")
+
+
+def _concatenate(days: Sequence[TrainingDay]):
+    if not days:
+        empty = np.empty(0)
+        return empty, empty, empty, np.empty((0, 2))
+    t = np.concatenate([d.t for d in days])
+    x = np.concatenate([d.x for d in days])
+    y = np.concatenate([d.y for d in days])
+    spans = np.concatenate([np.asarray(d.coverage, dtype=float).reshape(-1, 2) for d in days])
+    return t, x, y, spans
+
+
+def _load_current(data: bytes | None) -> WhyteModel | None:
+    if data is None:
+        return None
+    try:
+        return snapshot.loads(data)
+    except snapshot.SnapshotError:
+        return None

@@ -1,0 +1,266 @@
+"""`whyte-trainer serve`: retrain when days close (or overnight) and publish snapshots.
+
+The process keeps its zenoh session responsive: callbacks only enqueue, and
+each fit runs in a worker process started with the *spawn* method (never fork
+after a session exists). Every published snapshot is kept on disk; the latest
+is republished at start-up and answered to queries on the model key, so a
+query peer joining late gets it at once (the router keeps a copy too).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import queue
+import sys
+import threading
+import time
+from concurrent.futures import Future, ProcessPoolExecutor
+from datetime import datetime
+from pathlib import Path
+from zoneinfo import ZoneInfo
+
+import zenoh
+
+import trainer.settings_serve  # noqa: F401  (registers the trainer.* settings)
+from query import keys, snapshot
+from query.bus import encoding, open_session, zenoh_config
+from query.settings import Config
+from trainer.fit import FitOptions
+from trainer.jobs import Job, Outcome, run
+from trainer.source import DaySource
+
+SNAPSHOT_SCHEMA = "whyte/snapshot/1"
+NAME = "whyte-trainer"
+
+
+def log(message: str) -> None:
+    print(f"{NAME}: {message}", file=sys.stderr, flush=True)
+
+
+class SnapshotArchive:
+    """Every published snapshot of one area: ``<dir>/<area>/v000001.whyte``, written atomically."""
+
+    def __init__(self, directory: Path, area: str) -> None:
+        self.directory = Path(directory) / keys.check_segment(area, "area")
+        self.directory.mkdir(parents=True, exist_ok=True)
+
+    def versions(self) -> list[int]:
+        found = []
+        for path in self.directory.glob("v*.whyte"):
+            try:
+                found.append(int(path.stem[1:]))
+            except ValueError:
+                continue
+        return sorted(found)
+
+    def save(self, version: int, data: bytes) -> Path:
+        path = self.directory / f"v{version:06d}.whyte"
+        temporary = path.with_suffix(".tmp")
+        with open(temporary, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(temporary, path)
+        return path
+
+    def latest(self) -> tuple[int, bytes] | None:
+        """The newest snapshot that still loads (a corrupt file is skipped, and said so)."""
+        for version in reversed(self.versions()):
+            data = (self.directory / f"v{version:06d}.whyte").read_bytes()
+            try:
+                snapshot.loads(data)
+            except snapshot.SnapshotError as exc:
+                log(f"skipping corrupt snapshot v{version}: {exc}")
+                continue
+            return version, data
+        return None
+
+
+def fit_options(config: Config) -> FitOptions:
+    clusters = int(config["trainer.clusters"])
+    return FitOptions(clusters=clusters or None, max_periods=int(config["trainer.max_periods"]),
+                      seed=int(config["trainer.seed"]))
+
+
+def plan(source: DaySource, days: int, trained_through: str | None) -> tuple[list[str], str | None]:
+    """Which days to train on and which to hold out, or ([], None) if nothing is new."""
+    closed = source.closed_days()
+    if not closed or closed[-1] == trained_through:
+        return [], None
+    if len(closed) == 1:
+        return closed, None
+    return closed[-(days + 1):-1], closed[-1]
+
+
+class Trainer:
+    """Decides when to retrain, runs fits in a worker, publishes and archives snapshots."""
+
+    def __init__(self, config: Config, source: DaySource, archive: SnapshotArchive,
+                 pool: ProcessPoolExecutor) -> None:
+        self.config = config
+        self.source = source
+        self.archive = archive
+        self.pool = pool
+        self.requests: queue.Queue[str] = queue.Queue()
+        self.latest = archive.latest()
+        self.trained_through: str | None = None
+        self.pending: Future | None = None
+        self.pending_days: tuple[list[str], str | None] = ([], None)
+        self.counters = {"fits": 0, "published": 0, "not_published": 0, "failed": 0}
+        self.history: list[dict] = []
+        self._lock = threading.Lock()
+        self._last_hour_run: str | None = None
+
+    # -- requests ---------------------------------------------------------------
+    def on_day_closed(self, sample: zenoh.Sample) -> None:
+        self.requests.put(str(sample.key_expr).split("/")[-2])
+
+    def due_by_clock(self, now: float) -> bool:
+        hour = int(self.config["trainer.retrain_hour"])
+        if hour < 0:
+            return False
+        local = datetime.fromtimestamp(now, ZoneInfo(self.config["site.tz"]))
+        stamp = local.strftime("%Y-%m-%d")
+        if local.hour == hour and self._last_hour_run != stamp:
+            self._last_hour_run = stamp
+            return True
+        return False
+
+    # -- fitting ----------------------------------------------------------------
+    def maybe_start(self) -> bool:
+        """Start a fit if one is wanted and none is running; True if one started."""
+        if self.pending is not None:
+            return False
+        train, holdout = plan(self.source, int(self.config["trainer.days"]), self.trained_through)
+        if not train:
+            return False
+        job = Job(
+            train=[self.source.read(day) for day in train],
+            holdout=self.source.read(holdout) if holdout else None,
+            bounds=tuple(self.config["site.bounds"]),
+            closed_hours=self.config["site.closed"],
+            tz=self.config["site.tz"],
+            options=fit_options(self.config),
+            version=(self.latest[0] if self.latest else 0) + 1,
+            current=self.latest[1] if self.latest else None,
+            policy=self.config["trainer.publish_if"],
+            tolerance=float(self.config["trainer.tolerance"]),
+        )
+        log(f"fitting v{job.version} on {len(train)} day(s) {train[0]}..{train[-1]}"
+            + (f", holding out {holdout}" if holdout else ""))
+        self.pending = self.pool.submit(run, job)
+        self.pending_days = (train, holdout)
+        return True
+
+    def collect(self, publisher: zenoh.Publisher) -> Outcome | None:
+        """Handle a finished fit: archive and publish it when it qualifies."""
+        if self.pending is None:
+            return None
+        if not self.pending.done():
+            return None
+        future, self.pending = self.pending, None
+        train, holdout = self.pending_days
+        self.trained_through = holdout or train[-1]
+        try:
+            outcome = future.result()
+        except Exception as exc:  # a failed fit must not stop the trainer
+            self.counters["failed"] += 1
+            log(f"fit failed: {type(exc).__name__}: {exc}")
+            return None
+        self.counters["fits"] += 1
+        self._record(outcome, publisher)
+        return outcome
+
+    def _record(self, outcome: Outcome, publisher: zenoh.Publisher) -> None:
+        entry = {"published": outcome.publish, "reason": outcome.reason, **outcome.metrics}
+        if outcome.publish and outcome.snapshot is not None:
+            model = snapshot.loads(outcome.snapshot)
+            version = snapshot.snapshot_version(outcome.snapshot)
+            self.archive.save(version, outcome.snapshot)
+            with self._lock:
+                self.latest = (version, outcome.snapshot)
+            publisher.put(outcome.snapshot)
+            self.counters["published"] += 1
+            entry.update(version=version, periods_s=[float(p) for p in model.periods_s],
+                         clusters=model.n_clusters, bytes=len(outcome.snapshot))
+            log(f"published v{version}: periods {_hours(model.periods_s)}, "
+                f"{model.n_clusters} clusters, {len(outcome.snapshot)} B ({outcome.reason})")
+        else:
+            self.counters["not_published"] += 1
+            log(f"not published: {outcome.reason}")
+        self.history.append(entry)
+
+    # -- queryables -------------------------------------------------------------
+    def answer_latest(self, query: zenoh.Query) -> None:
+        with self._lock:
+            latest = self.latest
+        if latest is not None:
+            query.reply(query.key_expr, latest[1], encoding=encoding(SNAPSHOT_SCHEMA))
+
+    def status(self) -> dict:
+        with self._lock:
+            version = self.latest[0] if self.latest else None
+        return {"process": "trainer", "latest_version": version,
+                "fitting": self.pending is not None, "trained_through": self.trained_through,
+                **self.counters, "history": self.history[-50:]}
+
+    def answer_status(self, query: zenoh.Query) -> None:
+        query.reply(query.key_expr, json.dumps(self.status()).encode(),
+                    encoding=zenoh.Encoding.APPLICATION_JSON)
+
+
+def _hours(periods_s) -> str:
+    return ", ".join(f"{p / 3600:.1f} h" for p in periods_s) or "none"
+
+
+def spawn_pool() -> ProcessPoolExecutor:
+    """A one-worker pool started with spawn, warmed up before any zenoh session opens."""
+    pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+    pool.submit(int, 0).result()
+    return pool
+
+
+def serve(config: Config, source: DaySource, stop: threading.Event, ident: str) -> int:
+    site, area = config["site.id"], config["trainer.area"]
+    archive = SnapshotArchive(Path(config["trainer.snapshot_dir"]), area)
+    with spawn_pool() as pool, open_session(zenoh_config(config)) as session:
+        trainer = Trainer(config, source, archive, pool)
+        publisher = session.declare_publisher(
+            keys.model(site, area), encoding=encoding(SNAPSHOT_SCHEMA),
+            congestion_control=zenoh.CongestionControl.BLOCK)
+        entities = [
+            session.declare_queryable(keys.model(site, area), trainer.answer_latest, complete=True),
+            session.declare_queryable(keys.status(site, "trainer", ident), trainer.answer_status),
+        ]
+        if config["trainer.on_day_closed"]:
+            entities.append(session.declare_subscriber(keys.all_days_closed(site),
+                                                       trainer.on_day_closed))
+        if trainer.latest is not None:
+            publisher.put(trainer.latest[1])
+            log(f"republished v{trainer.latest[0]} from {archive.directory}")
+        log(f"serving site {site} area {area}")
+        try:
+            _loop(trainer, publisher, stop)
+        finally:
+            for entity in entities:
+                entity.undeclare()
+            publisher.undeclare()
+    return 0
+
+
+def _loop(trainer: Trainer, publisher: zenoh.Publisher, stop: threading.Event) -> None:
+    wanted = False
+    while not stop.is_set():
+        try:
+            day = trainer.requests.get(timeout=0.1)
+            log(f"day {day} closed")
+            wanted = True
+        except queue.Empty:
+            pass
+        wanted = wanted or trainer.due_by_clock(time.time())
+        trainer.collect(publisher)
+        if wanted and trainer.pending is None:
+            trainer.maybe_start()
+            wanted = False
