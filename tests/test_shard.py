@@ -1,0 +1,340 @@
+"""Shard engine: de-dup across reopen, torn tails, corruption, day routing, closing, late data."""
+
+from __future__ import annotations
+
+import os
+from datetime import datetime
+from pathlib import Path
+from zoneinfo import ZoneInfo
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ingest.wire import CoverageReport, DetectionBatch
+from store.shard import (
+    FRAME,
+    SeqIndex,
+    ShardReader,
+    ShardStore,
+    StoreError,
+    SyncPolicy,
+    scan_file,
+)
+
+T0 = datetime(2026, 3, 4, 10, 0, tzinfo=ZoneInfo("UTC")).timestamp()  # a Wednesday
+MANUAL = SyncPolicy(every_records=10**9, every_bytes=10**12, every_s=1e9, fsync=True)
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def batch(seq: int, n: int = 50, start: float = T0, span_s: float = 60.0, robot: str = "r1",
+          seed: int | None = None) -> DetectionBatch:
+    rng = np.random.default_rng(seq if seed is None else seed)
+    return DetectionBatch("s1", robot, "map", seq, start + np.sort(rng.uniform(0, span_s, n)),
+                          rng.uniform(-8, 10, n), rng.uniform(-2, 15, n))
+
+
+def store(path: Path, tz: str = "UTC", sync: SyncPolicy = MANUAL, **kw) -> ShardStore:
+    return ShardStore(path, "s1", tz, sync, wall_clock=lambda: T0, **kw)
+
+
+def rows(data) -> set[tuple[float, float, float]]:
+    return set(zip(data.t.tolist(), data.x.tolist(), data.y.tolist(), strict=True))
+
+
+def batch_rows(*batches: DetectionBatch) -> set[tuple[float, float, float]]:
+    out: set[tuple[float, float, float]] = set()
+    for b in batches:
+        out |= set(zip(b.t.tolist(), b.x.tolist(), b.y.tolist(), strict=True))
+    return out
+
+
+# -- the index --------------------------------------------------------------------------
+
+@settings(max_examples=200)
+@given(st.lists(st.integers(0, 300), max_size=300))
+def test_seq_index_matches_a_set(seqs):
+    index, oracle = SeqIndex(), set()
+    for seq in seqs:
+        assert index.add(seq) == (seq not in oracle)
+        oracle.add(seq)
+    assert all((s in index) == (s in oracle) for s in range(0, 320))
+    through = -1
+    while through + 1 in oracle:
+        through += 1
+    assert index.through == through
+    assert index.extra(10) == sorted(s for s in oracle if s > through)[:10]
+
+
+def test_index_memory_stays_small_for_reordered_arrivals():
+    index = SeqIndex()
+    rng = np.random.default_rng(1)
+    seqs = np.arange(100_000)
+    for lo in range(0, seqs.size, 64):  # shuffled within windows of 64
+        for seq in rng.permutation(seqs[lo:lo + 64]):
+            index.add(int(seq))
+        assert index.gaps <= 32
+    assert index.through == 99_999 and index.gaps == 0
+
+
+# -- appending, acks, duplicates ------------------------------------------------------------
+
+def test_acks_only_cover_flushed_data(tmp_path):
+    with store(tmp_path) as s:
+        assert s.append(batch(0)) and s.append(batch(1)) and s.append(batch(3))
+        assert s.acks() == {}
+        s.flush()
+        ack = s.acks()["r1"]
+        assert (ack.stored_through, ack.stored) == (1, [3])
+        assert not s.append(batch(1))
+        assert s.counters["duplicates"] == 1 and s.counters["appended"] == 3
+
+
+def test_sync_policy_by_records_and_time(tmp_path):
+    clock = Clock()
+    policy = SyncPolicy(every_records=3, every_bytes=10**9, every_s=0.5, fsync=False)
+    with ShardStore(tmp_path, "s1", "UTC", policy, clock=clock) as s:
+        s.append(batch(0))
+        s.append(batch(1))
+        assert s.acks() == {}
+        s.append(batch(2))  # third record: flushed
+        assert s.acks()["r1"].stored_through == 2
+        s.append(batch(3))
+        assert not s.flush_if_due()
+        clock.now = 0.6
+        assert s.flush_if_due() and s.acks()["r1"].stored_through == 3
+
+
+def test_duplicates_rejected_across_reopen(tmp_path):
+    with store(tmp_path) as s:
+        for seq in (0, 1, 2, 5):
+            s.append(batch(seq))
+        s.append(CoverageReport("s1", "r1", 6, T0, T0 + 600, (0, 1, 0, 1)))
+    with store(tmp_path) as s:
+        assert s.acks()["r1"].stored_through == 2 and s.acks()["r1"].stored == [5, 6]
+        assert not any(s.append(batch(seq)) for seq in (0, 1, 2, 5))
+        assert not s.append(CoverageReport("s1", "r1", 6, T0, T0 + 600, (0, 1, 0, 1)))
+        assert s.counters["duplicates"] == 5
+        assert s.append(batch(3)) and s.append(batch(4))
+        s.flush()
+        assert s.acks()["r1"].stored_through == 6
+        assert len(s.read_day("2026-03-04")) == 6 * 50
+
+
+def test_tombstone_moves_the_ack_past_a_rejected_seq(tmp_path):
+    with store(tmp_path) as s:
+        s.append(batch(0))
+        s.append(batch(2))
+        assert s.append_rejected("r1", 1, "outside the site bounds")
+        assert not s.append(batch(1))
+        s.flush()
+        assert s.acks()["r1"].stored_through == 2
+        assert s.read_day("2026-03-04").rejected == 1
+    with store(tmp_path) as s:
+        assert s.acks()["r1"].stored_through == 2 and s.days()[0].rejected == 1
+
+
+def test_one_store_per_directory_and_site_checks(tmp_path):
+    with store(tmp_path) as s:
+        with pytest.raises(StoreError, match="in use"):
+            store(tmp_path)
+        with pytest.raises(StoreError, match="site"):
+            s.append(DetectionBatch("other", "r1", "map", 0, [T0], [0.0], [0.0]))
+        s.append(batch(0))
+    with pytest.raises(StoreError, match="time zone"):
+        store(tmp_path, tz="Europe/Paris")
+    with pytest.raises(StoreError, match="unknown time zone"):
+        store(tmp_path / "x", tz="Mars/Olympus")
+
+
+# -- torn tails and corruption -------------------------------------------------------------
+
+def write_records(path: Path, count: int) -> Path:
+    with store(path) as s:
+        for seq in range(count):
+            s.append(batch(seq))
+            s.flush()
+    return path / "s1" / "2026-03-04.shard"
+
+
+def test_torn_tail_recovers_to_the_last_whole_record(tmp_path):
+    shard = write_records(tmp_path, 5)
+    scan, _ = scan_file(shard)
+    last_offset = scan.records[-1][0]
+    os.truncate(shard, last_offset + FRAME.size + 7)  # cut inside the last record
+    reports = ShardReader(tmp_path, "s1").verify()
+    assert not reports[0].ok and reports[0].torn_bytes == FRAME.size + 7
+    with store(tmp_path) as s:
+        assert s.counters["torn_bytes_truncated"] == FRAME.size + 7
+        assert s.acks()["r1"].stored_through == 3  # seq 4 was torn
+        assert s.append(batch(4))  # a replay restores it
+    assert ShardReader(tmp_path, "s1").verify()[0].ok
+    assert rows(ShardReader(tmp_path, "s1").read_day("2026-03-04")) == batch_rows(
+        *(batch(i) for i in range(5)))
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.data())
+def test_any_cut_point_keeps_exactly_the_whole_records(tmp_path_factory, data):
+    root = tmp_path_factory.mktemp("cut")
+    shard = write_records(root, 4)
+    scan, _ = scan_file(shard)
+    cut = data.draw(st.integers(0, scan.size - 1))
+    os.truncate(shard, cut)
+    whole = [off for off, length in scan.records if off + FRAME.size + length <= cut]
+    with store(root) as s:
+        kept = len(s.read_day("2026-03-04")) if s.days() else 0
+        assert kept == max(0, len(whole) - 1) * 50  # the first record is the header
+        assert s.acks().get("r1") is None or s.acks()["r1"].stored_through == len(whole) - 2
+
+
+def test_crc_flip_is_found_by_verify_and_skipped(tmp_path):
+    shard = write_records(tmp_path, 4)
+    scan, _ = scan_file(shard)
+    offset, length = scan.records[2]  # second data record
+    raw = bytearray(shard.read_bytes())
+    raw[offset + FRAME.size + length // 2] ^= 0x40
+    shard.write_bytes(bytes(raw))
+    report = ShardReader(tmp_path, "s1").verify()[0]
+    assert not report.ok and len(report.bad_regions) == 1 and report.torn_bytes == 0
+    assert report.records == 3
+    with store(tmp_path) as s:  # the store still opens; the bad record counts as missing
+        assert s.counters["corrupt_regions"] == 1
+        assert s.acks()["r1"].stored_through == 0 and s.acks()["r1"].stored == [2, 3]
+        assert s.append(batch(1))  # the robot's replay fills the hole
+
+
+def test_interrupted_compaction_leaves_the_original(tmp_path):
+    shard = write_records(tmp_path, 2)
+    shard.with_name(shard.name + ".tmp").write_bytes(b"half a compaction")
+    with store(tmp_path) as s:
+        assert len(s.read_day("2026-03-04")) == 100
+    assert not shard.with_name(shard.name + ".tmp").exists()
+
+
+# -- day routing ------------------------------------------------------------------------------
+
+def test_day_routing_in_a_non_utc_zone(tmp_path):
+    zone = ZoneInfo("America/New_York")
+    midnight = datetime(2026, 3, 5, 0, 0, tzinfo=zone).timestamp()  # 05:00 UTC
+    spanning = batch(0, n=200, start=midnight - 30, span_s=60)
+    with store(tmp_path, tz="America/New_York") as s:
+        s.append(spanning)
+        s.append(CoverageReport("s1", "r1", 1, midnight - 3600, midnight + 1800, (0, 1, 0, 1)))
+        s.flush()
+        days = {d.day: d for d in s.days()}
+        assert sorted(days) == ["2026-03-04", "2026-03-05"]
+        before = s.read_day("2026-03-04")
+        after = s.read_day("2026-03-05")
+        assert (before.t < midnight).all() and (after.t >= midnight).all()
+        assert len(before) + len(after) == 200 and rows(before) | rows(after) == batch_rows(
+            spanning)
+        assert before.coverage.t1.tolist() == [midnight]
+        assert after.coverage.t0.tolist() == [midnight]
+        assert days["2026-03-04"].coverage_s == 3600 and days["2026-03-05"].coverage_s == 1800
+        assert s.acks()["r1"].stored_through == 1
+    with store(tmp_path, tz="America/New_York") as s:
+        assert not s.append(spanning)
+
+
+def test_dst_day_is_23_hours_long(tmp_path):
+    zone = ZoneInfo("Europe/London")
+    start = datetime(2026, 3, 29, 0, 0, tzinfo=zone).timestamp()  # clocks go forward
+    end = datetime(2026, 3, 30, 0, 0, tzinfo=zone).timestamp()
+    assert end - start == 23 * 3600
+    with store(tmp_path, tz="Europe/London") as s:
+        s.append(batch(0, n=2, start=end - 1, span_s=0.5))
+        s.append(batch(1, n=2, start=end, span_s=0.5))
+        s.flush()
+        assert [(d.day, d.detections) for d in s.days()] == [("2026-03-29", 2),
+                                                            ("2026-03-30", 2)]
+
+
+def test_a_split_batch_interrupted_between_its_parts_is_completed_by_a_replay(tmp_path):
+    midnight = datetime(2026, 3, 5, tzinfo=ZoneInfo("UTC")).timestamp()
+    spanning = batch(7, n=100, start=midnight - 30, span_s=60)
+    with store(tmp_path) as s:
+        s.append(spanning)
+    second = tmp_path / "s1" / "2026-03-05.shard"
+    second.unlink()  # as if killed after writing the first part only
+    with store(tmp_path) as s:
+        assert "r1" not in s.acks()  # an incomplete message is not acknowledged
+        assert s.append(spanning)  # the replay writes only the missing part
+        s.flush()
+        assert s.acks()["r1"].stored_through == -1 and s.acks()["r1"].stored == [7]
+        first = s.read_day("2026-03-04")
+        later = s.read_day("2026-03-05")
+        assert len(first) + len(later) == 100
+        assert rows(first) | rows(later) == batch_rows(spanning)
+
+
+# -- closing, compaction, late data -------------------------------------------------------------
+
+def test_close_and_compaction_keep_every_record_once(tmp_path):
+    rng = np.random.default_rng(5)
+    batches = [batch(seq, start=T0 + float(rng.uniform(0, 40_000))) for seq in range(40)]
+    with store(tmp_path, grace_s=600) as s:
+        for b in batches[::-1]:
+            s.append(b)
+        assert s.close_days_before(T0 + 14 * 3600 + 300) == []  # not past the end + grace
+        assert s.close_days_before() == []  # default: the latest event time
+        closed = s.close_days_before(datetime(2026, 3, 5, 0, 10, tzinfo=ZoneInfo("UTC"))
+                                     .timestamp())
+        assert closed == ["2026-03-04"]
+        info = s.days()[0]
+        assert info.closed and info.records == 40 and info.detections == 2000
+        data = s.read_day("2026-03-04")
+        assert rows(data) == batch_rows(*batches) and len(data) == 2000
+        assert np.all(np.diff(data.t) >= 0)
+        assert s.close_days_before(T0 + 10 * 86_400) == []  # nothing more to do
+    scan, _ = scan_file(tmp_path / "s1" / "2026-03-04.shard")
+    assert len(scan.records) == 41 and ShardReader(tmp_path, "s1").verify()[0].ok
+    with store(tmp_path) as s:
+        assert s.days()[0].closed and s.acks()["r1"].stored_through == 39
+
+
+def test_late_data_after_closing_is_kept(tmp_path):
+    with store(tmp_path, grace_s=0) as s:
+        s.append(batch(0))
+        assert s.close_days_before(T0 + 2 * 86_400) == ["2026-03-04"]
+        assert s.append(batch(1, start=T0 + 100))  # late for a closed day
+        s.flush()
+        info = s.days()[0]
+        assert info.closed and info.late_records == 1 and info.detections == 100
+        assert s.counters["late_records"] == 1
+    with store(tmp_path, grace_s=0) as s:
+        assert s.days()[0].late_records == 1
+        assert len(s.read_day("2026-03-04")) == 100
+        assert not s.append(batch(1, start=T0 + 100))
+        assert s.close_days_before(T0 + 2 * 86_400) == ["2026-03-04"]  # folded in again
+        assert s.days()[0].late_records == 0 and len(s.read_day("2026-03-04")) == 100
+
+
+def test_read_day_errors_and_reader_without_data(tmp_path):
+    with store(tmp_path) as s:
+        s.append(batch(0))
+        with pytest.raises(StoreError, match="no shard"):
+            s.read_day("2026-01-01")
+        with pytest.raises(StoreError, match="bad day"):
+            s.read_day("yesterday")
+    assert ShardReader(tmp_path / "missing", "s1").days() == []
+
+
+def test_read_day_with_neighbourhood_expansion(tmp_path):
+    expansion = pytest.importorskip("store.expansion")
+    with store(tmp_path) as s:
+        s.append(batch(0, n=10))
+        data = s.read_day("2026-03-04", expand_m=0.5)
+    t, x, _, w = data.expanded
+    assert len(data) == 10  # raw detections are always there
+    assert t.size == 10 * expansion.DEFAULT_POINTS and np.isclose(w.sum(), 10.0)
+    assert np.allclose(np.repeat(data.x, expansion.DEFAULT_POINTS).reshape(10, -1).mean(1),
+                       x.reshape(10, -1).mean(1))
