@@ -36,6 +36,11 @@ class Setting:
 
 REGISTRY: dict[str, Setting] = {}
 
+# Sections of the one config file, each owned by the package that registers its
+# settings. A process checks the sections it has registered strictly and skips
+# the others (their owner checks them), so every process can read the same file.
+SECTIONS = ("site", "bus", "router", "ingest", "store", "trainer", "query")
+
 
 def register(name: str, default: Any, help: str, parse: Callable[[Any], Any] | None = None) -> None:
     if parse is None:
@@ -159,7 +164,11 @@ def _read_toml(path: Path) -> dict[str, Any]:
     for section, table in document.items():
         if not isinstance(table, dict):
             raise ConfigError(f"{path}: top-level key {section!r} must be a [section]")
+        if section not in SECTIONS:
+            raise ConfigError(f"{path}: unknown section [{section}]; known: {', '.join(SECTIONS)}")
+        owned = any(name.startswith(section + ".") for name in REGISTRY)
         for key, raw in table.items():
             name = f"{section}.{key}"
-            values[name] = _parse(name, raw, str(path))
+            if owned or name in REGISTRY:
+                values[name] = _parse(name, raw, str(path))
     return values
