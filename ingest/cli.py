@@ -11,6 +11,7 @@ Exit codes: 0 done, 1 failure (e.g. acks never came), 2 bad configuration,
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import threading
 import time
@@ -30,6 +31,21 @@ from query.settings import ConfigError, load
 
 def log(message: str) -> None:
     print(f"whyte-ingest: {message}", file=sys.stderr, flush=True)
+
+
+SETTINGS_MODULES = ("ingest.settings", "store.settings", "query.settings_query",
+                    "trainer.settings_serve")
+
+
+def load_config(path: str | None, overrides: dict[str, str]):
+    """Load settings after registering every installed package's settings, so that one
+    TOML file with every section (deploy/whyte.toml) is accepted by every process."""
+    import importlib
+
+    for name in SETTINGS_MODULES:
+        with contextlib.suppress(ImportError):
+            importlib.import_module(name)
+    return load(path, overrides=overrides)
 
 
 def parse_overrides(items: Sequence[str] | None) -> dict[str, str]:
@@ -61,7 +77,7 @@ def parse_start(text: str, tz: str) -> float | None:
 def publish(args: argparse.Namespace, stop: threading.Event) -> int:
     from ingest import publisher as pub
 
-    config = load(args.config, overrides=parse_overrides(args.set))
+    config = load_config(args.config, parse_overrides(args.set))
     site = keys.check_segment(config["site.id"], "site")
     robot = keys.check_segment(args.robot or config["ingest.robot"], "robot")
     _check_positive(config, "ingest.batch_size", "ingest.batch_age_s",
@@ -147,7 +163,7 @@ def _signature(*parts: object) -> str:
 def serve(args: argparse.Namespace, stop: threading.Event) -> int:
     from ingest.serve import run
 
-    config = load(args.config, overrides=parse_overrides(args.set))
+    config = load_config(args.config, parse_overrides(args.set))
     return run(config, stop)
 
 

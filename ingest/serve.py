@@ -30,7 +30,7 @@ import zenoh
 import zenoh.ext
 
 import ingest.settings  # noqa: F401  (registers the ingest.* settings)
-from ingest import wire
+from ingest import tombstone, wire
 from ingest.errors import Rejected
 from ingest.validate import DeadLetters, Limits, validate
 from query import keys
@@ -39,7 +39,8 @@ from query.settings import ConfigError
 
 NAME = "whyte-ingest serve"
 LEAVES = ("detections", "coverage")
-SCHEMA = {"detections": wire.DETECTIONS_SCHEMA, "coverage": wire.COVERAGE_SCHEMA}
+SCHEMA = {"detections": wire.DETECTIONS_SCHEMA, "coverage": wire.COVERAGE_SCHEMA,
+          "rejected": tombstone.SCHEMA}
 
 
 def log(message: str) -> None:
@@ -57,6 +58,7 @@ class IngestCounters:
     callback_errors: int = 0
     dropped_at_shutdown: int = 0  # not forwarded because we were stopping (unacked: resent)
     dead_letters: int = 0
+    tombstones: int = 0  # rejection notices sent to the store (its acks move past them)
     dead_letters_unwritten: int = 0
     reasons: dict[str, int] = field(default_factory=dict)
 
@@ -104,8 +106,10 @@ class IngestCore:
         self.dedup = Deduplicator(dedup_size)
         self.counters = IngestCounters()
 
-    def handle(self, key: str, payload: bytes, tag: bytes, now: float) -> tuple[str, str] | None:
-        """(robot, leaf) to forward `payload` to, or None (rejected or a replay)."""
+    def handle(self, key: str, payload: bytes, tag: bytes,
+               now: float) -> tuple[str, str, bytes] | None:
+        """What to send on: (leaf, robot, payload) with leaf detections, coverage or
+        rejected (a tombstone notice), or None (an undecodable rejection or a replay)."""
         c = self.counters
         c.received += 1
         robot, leaf = robot_and_leaf(key)
@@ -119,7 +123,7 @@ class IngestCore:
                                msg.seq)
         except Rejected as rejected:
             self.reject(key, payload, rejected)
-            return None
+            return self.tombstone(robot, payload, rejected)
         ident = (msg.robot, msg.seq, tag)
         if self.dedup.seen(ident):
             c.duplicates += 1
@@ -128,7 +132,21 @@ class IngestCore:
         c.forwarded += 1
         if isinstance(msg, wire.DetectionBatch):
             c.forwarded_detections += len(msg)
-        return msg.robot, leaf
+        return leaf, msg.robot, payload
+
+    def tombstone(self, robot: str | None, payload: bytes,
+                  rejected: Rejected) -> tuple[str, str, bytes] | None:
+        """A rejection notice for the store, only for well-formed messages of the key's robot."""
+        if robot is None or rejected.seq is None or rejected.robot != robot:
+            return None
+        try:
+            msg = wire.decode(payload, max_bytes=self.limits.max_bytes)
+        except wire.WireError:
+            return None
+        if isinstance(msg, wire.Ack) or msg.robot != robot or msg.seq != rejected.seq:
+            return None
+        self.counters.tombstones += 1
+        return "rejected", robot, tombstone.encode(robot, msg.seq, rejected.reason)
 
     def reject(self, key: str, payload: bytes, rejected: Rejected) -> None:
         c = self.counters
@@ -213,7 +231,8 @@ class IngestService:
         with self._lock:
             target = self.core.handle(key, payload, tag, time.time())
         if target is not None:
-            self.forward(*target, payload)
+            leaf, robot, data = target
+            self.forward(robot, leaf, data)
         return True
 
     def run(self, stop: threading.Event) -> None:

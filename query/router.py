@@ -11,6 +11,7 @@ trainer exited still gets the latest snapshot.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import threading
@@ -98,6 +99,17 @@ def run(listen: Sequence[str], zenoh_config: str, keep_models: bool,
     return 0
 
 
+def load_all(path: str | None):
+    """Settings with every installed package's registered (one TOML for the whole stack)."""
+    import importlib
+
+    for name in ("ingest.settings", "store.settings", "query.settings_query",
+                 "trainer.settings_serve"):
+        with contextlib.suppress(ImportError):
+            importlib.import_module(name)
+    return load(path)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m query.router",
                                      description=__doc__.split("\n")[0])
@@ -109,7 +121,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     stop = stop_event_on_signals()
     try:
-        config = load(args.config)
+        config = load_all(args.config)
         listen = args.listen or config["router.listen"]
         zconf = args.zenoh_config if args.zenoh_config is not None else config["bus.zenoh_config"]
         return run(listen, zconf, config["router.keep_models"] and not args.no_models, stop)

@@ -20,3 +20,11 @@ register("store.fsync", True,
          "fsync shard files on flush (off: data survives a process kill, not a power cut).")
 register("store.close_grace_s", 3600.0,
          "A day closes when event time passes its local end by this many seconds.")
+
+# -- `whyte-store serve` on the bus (docs/datapath-bus.md) ------------------------------------
+register("store.queue", 512,
+         "Serve: bounded queue between the zenoh callback and the writer (messages).")
+register("store.ack_repeat_s", 2.0,
+         "Serve: every robot's ack is republished this often (restarted robots learn their state).")
+register("store.progress_s", 5.0, "Serve: seconds between progress lines on stderr.")
+register("store.ident", "", "Store process id in its status key; empty = <host>-<pid>.")

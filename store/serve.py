@@ -1,0 +1,348 @@
+"""`whyte-store serve`: persist validated messages into daily shards and acknowledge them.
+
+Subscribes to ``keys.all_valid(site)``; the zenoh callback only copies the
+payload into a bounded queue (blocking when full: back-pressure to ingest
+and, through BLOCK, to the robots). The writer thread (the main thread)
+decodes and appends into `ShardStore`, which de-duplicates by (robot, seq)
+and flushes/fsyncs per its `SyncPolicy`. After a flush it publishes, per
+robot touched, an `Ack` of what is durable on ``keys.ack(site, robot)``, and
+repeats every robot's ack every ``store.ack_repeat_s`` (restarted robots
+learn their state). When event time passes a day's end plus the grace, the
+day is closed and compacted and ``keys.day_closed(site, day)`` is published.
+
+Queryables: ``keys.shards(site)`` (list of days, msgpack), ``keys.shards(site)
++ "/<day>"`` (one day as msgpack columns, see `day_payload`) and
+``keys.status(site, "store", ident)`` (JSON counters).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import os
+import queue
+import resource
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import zenoh
+
+import store.settings  # noqa: F401  (registers the store.* settings)
+from ingest import tombstone, wire
+from ingest.errors import DataError
+from query import keys
+from query.bus import encoding, open_session, zenoh_config
+from query.settings import ConfigError
+from store.shard import DayData, ShardStore, StoreError, SyncPolicy
+
+NAME = "whyte-store serve"
+DAY_SCHEMA = "whyte/day/1"
+DAYS_SCHEMA = "whyte/days/1"
+
+
+def log(message: str) -> None:
+    print(f"{NAME}: {message}", file=sys.stderr, flush=True)
+
+
+def peak_rss_bytes() -> int:
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024  # Linux: KiB
+
+
+def _f64(a: np.ndarray) -> bytes:
+    return np.ascontiguousarray(a, dtype="<f8").tobytes()
+
+
+def day_payload(data: DayData) -> bytes:
+    """One day as msgpack columns: float64/int32 little-endian ``bin`` arrays.
+
+    ``{"schema": "whyte/day/1", "day", "n", "t", "x", "y", "confidence" (NaN = none),
+    "robot" (int32 codes into "robots"), "robots", "coverage": {"robot", "t0", "t1",
+    "area" (n x 4 row-major)}, "rejected"}``
+    """
+    cov = data.coverage
+    doc = {"schema": DAY_SCHEMA, "day": data.day, "n": len(data), "t": _f64(data.t),
+           "x": _f64(data.x), "y": _f64(data.y), "confidence": _f64(data.confidence),
+           "robot": np.ascontiguousarray(data.robot, dtype="<i4").tobytes(),
+           "robots": list(data.robots),
+           "coverage": {"robot": np.ascontiguousarray(cov.robot, dtype="<i4").tobytes(),
+                        "t0": _f64(cov.t0), "t1": _f64(cov.t1), "area": _f64(cov.area)},
+           "rejected": int(data.rejected)}
+    return msgpack.packb(doc, use_bin_type=True)
+
+
+def read_day_payload(payload: bytes) -> dict[str, Any]:
+    """Inverse of `day_payload` (for trainers and tests): numpy columns."""
+    doc = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_bin_len=1 << 30)
+    if not isinstance(doc, dict) or doc.get("schema") != DAY_SCHEMA:
+        raise DataError("not a whyte day payload")
+    out = dict(doc)
+    for name in ("t", "x", "y", "confidence"):
+        out[name] = np.frombuffer(doc[name], dtype="<f8")
+    out["robot"] = np.frombuffer(doc["robot"], dtype="<i4")
+    cov = doc["coverage"]
+    out["coverage"] = {"robot": np.frombuffer(cov["robot"], dtype="<i4"),
+                       "t0": np.frombuffer(cov["t0"], dtype="<f8"),
+                       "t1": np.frombuffer(cov["t1"], dtype="<f8"),
+                       "area": np.frombuffer(cov["area"], dtype="<f8").reshape(-1, 4)}
+    return out
+
+
+class StoreService:
+    """The bus adapter around `ShardStore`."""
+
+    def __init__(self, session: zenoh.Session, config: Any, shards: ShardStore,
+                 ident: str) -> None:
+        self.session = session
+        self.config = config
+        self.shards = shards
+        self.site = shards.site
+        self.ident = ident
+        self.queue: queue.Queue = queue.Queue(maxsize=max(1, int(config["store.queue"])))
+        self.stop = threading.Event()
+        self.counters = dict.fromkeys(
+            ("received", "stored", "stored_detections", "duplicates", "tombstones", "invalid",
+             "acks_published", "days_closed_published", "callback_errors",
+             "dropped_at_shutdown", "queries"), 0)
+        self._touched: set[str] = set()
+        self._ack_pubs: dict[str, zenoh.Publisher] = {}
+        self._last_flushes = 0
+        self._last_ack = 0.0
+        self._last_repeat = 0.0
+
+    # -- callbacks: only enqueue, answer queries, count ---------------------------------
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            item = (str(sample.key_expr), sample.payload.to_bytes())
+            while True:
+                if self.stop.is_set():
+                    self.counters["dropped_at_shutdown"] += 1
+                    return
+                try:
+                    self.queue.put(item, timeout=0.2)
+                    return
+                except queue.Full:
+                    continue
+        except Exception as exc:
+            self.counters["callback_errors"] += 1
+            log(f"callback error: {exc!r}")
+
+    def on_shards(self, query: zenoh.Query) -> None:
+        try:
+            self.counters["queries"] += 1
+            root = keys.shards(self.site)
+            days = self.shards.days()
+            if query.key_expr.intersects(zenoh.KeyExpr(root)):
+                listing = [dataclasses.asdict(d) for d in days]
+                query.reply(root, msgpack.packb({"schema": DAYS_SCHEMA, "days": listing},
+                                                use_bin_type=True),
+                            encoding=encoding(DAYS_SCHEMA))
+            for info in days:
+                key = f"{root}/{info.day}"
+                if query.key_expr.intersects(zenoh.KeyExpr(key)):
+                    query.reply(key, day_payload(self.shards.read_day(info.day)),
+                                encoding=encoding(DAY_SCHEMA))
+        except Exception as exc:
+            self.counters["callback_errors"] += 1
+            log(f"shards query error: {exc!r}")
+            with contextlib.suppress(Exception):
+                query.reply_err(str(exc)[:200].encode())
+
+    def on_status(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(query.key_expr, json.dumps(self.status()).encode(),
+                        encoding=zenoh.Encoding.APPLICATION_JSON)
+        except Exception as exc:
+            self.counters["callback_errors"] += 1
+            log(f"status query error: {exc!r}")
+
+    def status(self) -> dict[str, Any]:
+        days = self.shards.days()
+        status: dict[str, Any] = dict(self.counters)
+        status.update(process="store", ident=self.ident, queue=self.queue.qsize(),
+                      days=len(days), bytes=sum(d.bytes for d in days),
+                      detections=sum(d.detections for d in days), peak_rss=peak_rss_bytes(),
+                      shard=dict(self.shards.counters))
+        return status
+
+    # -- the writer ----------------------------------------------------------------------
+    def handle(self, key: str, payload: bytes) -> None:
+        c = self.counters
+        c["received"] += 1
+        leaf = key.rsplit("/", 1)[-1]
+        key_robot = key.split("/")[-2]
+        try:
+            if leaf == "rejected":
+                notice = tombstone.decode(payload)
+                if notice.robot != key_robot:
+                    raise wire.WireError("rejection notice for another robot's key")
+                if self.shards.append_rejected(notice.robot, notice.seq, notice.reason):
+                    c["tombstones"] += 1
+                else:
+                    c["duplicates"] += 1
+                self._touched.add(notice.robot)
+                return
+            msg = wire.decode(payload)
+            if not isinstance(msg, wire.DetectionBatch | wire.CoverageReport) or (
+                    msg.robot != key_robot):
+                raise wire.WireError(f"{type(msg).__name__} of robot {msg.robot!r} on {key}")
+            if self.shards.append(msg):
+                c["stored"] += 1
+                if isinstance(msg, wire.DetectionBatch):
+                    c["stored_detections"] += len(msg)
+            else:
+                c["duplicates"] += 1
+            self._touched.add(msg.robot)
+        except (wire.WireError, StoreError) as exc:  # ingest validated it: should not happen
+            c["invalid"] += 1
+            log(f"dropped an unreadable message on {key[:120]}: {exc}")
+
+    def publish_acks(self, robots: set[str] | list[str]) -> None:
+        acks = self.shards.acks()
+        for robot in robots:
+            ack = acks.get(robot)
+            if ack is None:
+                continue
+            pub = self._ack_pubs.get(robot)
+            if pub is None:
+                pub = self.session.declare_publisher(
+                    keys.ack(self.site, robot), encoding=encoding(wire.ACK_SCHEMA),
+                    congestion_control=zenoh.CongestionControl.BLOCK)
+                self._ack_pubs[robot] = pub
+            pub.put(wire.encode(ack))
+            self.counters["acks_published"] += 1
+
+    def after_work(self, now: float) -> None:
+        """Flush when due, then ack what became durable; close days; repeat acks."""
+        self.shards.flush_if_due()
+        flushes = self.shards.counters["flushes"]
+        if self._touched and (flushes != self._last_flushes
+                              or now - self._last_ack >= self.shards.sync.every_s):
+            self.shards.flush()  # everything appended so far is durable: ack it all
+            self.publish_acks(sorted(self._touched))
+            self._touched.clear()
+            self._last_ack = now
+            flushes = self.shards.counters["flushes"]
+        self._last_flushes = flushes
+        if now - self._last_repeat >= float(self.config["store.ack_repeat_s"]):
+            self.publish_acks(sorted(self.shards.acks()))
+            self._last_repeat = now
+        for day in self.shards.close_days_before():
+            self.session.put(keys.day_closed(self.site, day),
+                             json.dumps({"site": self.site, "day": day}).encode(),
+                             encoding=zenoh.Encoding.APPLICATION_JSON,
+                             congestion_control=zenoh.CongestionControl.BLOCK)
+            self.counters["days_closed_published"] += 1
+            log(f"closed day {day}")
+
+    def work(self, timeout: float, limit: int = 256) -> int:
+        done = 0
+        try:
+            item = self.queue.get(timeout=timeout)
+        except queue.Empty:
+            return 0
+        while True:
+            self.handle(*item)
+            done += 1
+            if done >= limit:
+                return done
+            try:
+                item = self.queue.get_nowait()
+            except queue.Empty:
+                return done
+
+    def run(self, stop: threading.Event) -> None:
+        sub = self.session.declare_subscriber(keys.all_valid(self.site), self.on_sample)
+        shards_q = self.session.declare_queryable(keys.shards(self.site) + "/**", self.on_shards,
+                                                  complete=True)
+        status_q = self.session.declare_queryable(keys.status(self.site, "store", self.ident),
+                                                  self.on_status)
+        log(f"serving site {self.site} as {self.ident} into {self.shards.directory}")
+        progress_s = float(self.config["store.progress_s"])
+        last = time.monotonic()
+        try:
+            while not stop.is_set():
+                self.work(0.05)
+                now = time.monotonic()
+                self.after_work(now)
+                if now - last >= progress_s:
+                    self.progress()
+                    last = now
+        finally:
+            self.stop.set()
+            sub.undeclare()
+            while self.work(0.0):  # store what was already received
+                pass
+            self.shards.flush()
+            self.after_work(time.monotonic())
+            self.publish_acks(sorted(self.shards.acks()))
+            for entity in (shards_q, status_q, *self._ack_pubs.values()):
+                entity.undeclare()
+            self.progress()
+
+    def progress(self) -> None:
+        c = self.counters
+        log(f"received {c['received']}, stored {c['stored']} ({c['stored_detections']} "
+            f"detections), duplicates {c['duplicates']}, tombstones {c['tombstones']}, "
+            f"invalid {c['invalid']}, queue {self.queue.qsize()}, "
+            f"peak RSS {peak_rss_bytes() / 1e6:.0f} MB")
+
+
+def run(config: Any, stop: threading.Event) -> int:
+    site = keys.check_segment(config["site.id"], "site")
+    ident = config["store.ident"] or f"{socket.gethostname()}-{os.getpid()}"
+    keys.check_segment(ident, "store.ident")
+    try:
+        policy = SyncPolicy.from_config(config)
+        shards = ShardStore(Path(config["store.data_dir"]), site, config["site.tz"], policy,
+                            grace_s=float(config["store.close_grace_s"]))
+    except (StoreError, ValueError) as exc:
+        raise ConfigError(str(exc)) from None
+    try:
+        log(f"recovered {len(shards.days())} days; torn bytes cut "
+            f"{shards.counters['torn_bytes_truncated']}")
+        with open_session(zenoh_config(config)) as session:
+            StoreService(session, config, shards, ident).run(stop)
+    finally:
+        shards.close()
+    log("stopped")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m store.serve --config FILE`` (the same as ``whyte-store serve``)."""
+    from query.bus import stop_event_on_signals
+
+    parser = argparse.ArgumentParser(prog="whyte-store serve", description=__doc__.split("\n")[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    return serve_command(args, stop_event_on_signals())
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", help="whyte TOML config")
+    parser.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                        help="override a setting (repeatable)")
+
+
+def serve_command(args: argparse.Namespace, stop: threading.Event) -> int:
+    """The `serve` subcommand: exit 2 with one line on bad configuration."""
+    from ingest.cli import load_config, parse_overrides
+
+    try:
+        config = load_config(args.config, parse_overrides(args.set))
+        return run(config, stop)
+    except (ConfigError, DataError, ValueError) as exc:
+        log(f"error: {exc}")
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
