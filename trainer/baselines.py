@@ -36,6 +36,8 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 
+from trainer.domain import Domain
+
 __all__ = ["CellSeries", "FreMEn", "Hist", "Mean", "cell_series", "fremen_periods"]
 
 DAY_S = 86_400.0
@@ -72,7 +74,7 @@ def cell_series(t, x, y, w, observed: Sequence[Span], cell_m: float, bin_s: floa
                 origin_s: float | None = None, cells: np.ndarray | None = None) -> CellSeries:
     """Histogram detections into lattice cells x time bins over the observed spans.
 
-    Bins are aligned to ``origin_s`` (default: the first observed second);
+    Bins are aligned to ``origin_s`` (default: the epoch, as the whyte model's);
     detections outside the observed spans are ignored. ``cells`` (keys from
     ``CellSeries.keys``) fixes the set of cells, e.g. to share it across the
     folds of a cross-validation; by default it is the set of occupied cells.
@@ -82,7 +84,7 @@ def cell_series(t, x, y, w, observed: Sequence[Span], cell_m: float, bin_s: floa
     w = np.ones(t.size) if w is None else np.asarray(w, float).ravel()
     spans = _clean_spans(observed)
     if origin_s is None:
-        origin_s = spans[0][0] if spans else 0.0
+        origin_s = 0.0
     starts, exposure = _observed_bins(spans, origin_s, bin_s)
     slot = _slot_of(t, starts, bin_s)
     inside = (slot >= 0) & _in_spans(t, spans)
@@ -112,23 +114,21 @@ class _CellModel:
         self.tz = tz
 
     # -- fitting ----------------------------------------------------------------
-    def fit(self, t, x, y, weights=None, observed: Sequence[Span] | None = None,
-            bounds: tuple[float, float, float, float] | None = None,
-            origin_s: float | None = None):
-        """Fit on detections; ``observed`` spans (default: first to last detection).
+    def fit(self, t, x, y, weights=None, domain: Domain | None = None):
+        """Fit on detections (t, x, y) with optional weights over a training domain.
 
-        ``bounds`` (xmin, xmax, ymin, ymax) is the modelled area, used for the
-        model size; by default the detections' extent.
+        The domain's counted time (observed and closed spans) is the training
+        time; its bounds are the modelled area (for the model size). Without a
+        domain it is estimated from the detections (``Domain.from_data``).
         """
         t = np.asarray(t, float).ravel()
         if t.size == 0:
             raise ValueError(f"{self.name}: no training detections")
-        if observed is None:
-            observed = [(float(t.min()), float(t.max()) + 1e-6)]
-        series = cell_series(t, x, y, weights, observed, self.cell_m, self.bin_s, origin_s)
-        if bounds is None:
-            bounds = (float(np.min(x)), float(np.max(x)), float(np.min(y)), float(np.max(y)))
-        return self.fit_series(series, bounds)
+        if domain is None:
+            domain = Domain.from_data(t, x, y)
+        spans = [tuple(s) for s in domain.counted]
+        series = cell_series(t, x, y, weights, spans, self.cell_m, self.bin_s)
+        return self.fit_series(series, domain.bounds)
 
     def fit_series(self, series: CellSeries,
                    bounds: tuple[float, float, float, float] | None = None):

@@ -1,0 +1,119 @@
+"""``whyte-trainer``: the trainer's command line, one function per subcommand.
+
+Subcommands register themselves in ``SUBCOMMANDS`` (name -> (add_arguments,
+run)); ``run(args) -> int`` does the work. User errors print one line on
+stderr and exit with code 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+
+from trainer.evaluate import (
+    EvalOptions,
+    EvaluationError,
+    check_options,
+    evaluate,
+    format_report,
+    parse_bins,
+    parse_cells,
+    sample_of,
+)
+from trainer.textdata import TextDataError, read_text
+
+USAGE_ERROR = 2
+
+AddArguments = Callable[[argparse.ArgumentParser], None]
+Run = Callable[[argparse.Namespace], int]
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse whose errors are one line and exit code 2 (no usage dump)."""
+
+    def error(self, message: str):
+        self.exit(USAGE_ERROR, f"{self.prog}: error: {message}\n")
+
+
+# -- evaluate -----------------------------------------------------------------------
+def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--train", nargs="+", required=True, metavar="FILE",
+                        help="training files (t x y [...] per line, optional range header)")
+    parser.add_argument("--test", nargs="+", required=True, metavar="FILE",
+                        help="test files, later than the training files")
+    parser.add_argument("--json", action="store_true",
+                        help="print one JSON object on stdout instead of tables")
+    parser.add_argument("--cells", default="0.1,0.2,0.5,1.0", metavar="M,...",
+                        help="grid cell sizes in metres (default: %(default)s)")
+    parser.add_argument("--bins", default="10,20,30,60", metavar="MIN,...",
+                        help="grid time bins in minutes (default: %(default)s)")
+    parser.add_argument("--weighted", action="store_true",
+                        help="the 4th column is a weight (an aggregated count)")
+    parser.add_argument("--closed", default=None, metavar="HH:MM-HH:MM",
+                        help="closed hours (local, --tz): observed and empty, e.g. 19:00-07:00")
+    parser.add_argument("--tz", default="UTC", metavar="ZONE",
+                        help="IANA time zone of days and closed hours (default: %(default)s)")
+    parser.add_argument("--disc", type=float, default=0.5, metavar="M",
+                        help="disc diameter each detection stands for; 0 = off "
+                             "(default: %(default)s)")
+    parser.add_argument("--clusters", type=int, default=None, metavar="N",
+                        help="whyte's number of clusters (default: chosen by the model)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the baselines' parameter search (default: %(default)s)")
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    def progress(message: str) -> None:
+        print(f"evaluate: {message}", file=sys.stderr, flush=True)
+
+    options = EvalOptions(cells_m=parse_cells(args.cells), bins_min=parse_bins(args.bins),
+                          tz=args.tz, closed=args.closed, disc_m=args.disc,
+                          clusters=args.clusters, seed=args.seed)
+    check_options(options)
+    train = sample_of([read_text(p, args.weighted) for p in args.train], options, "--train")
+    test = sample_of([read_text(p, args.weighted) for p in args.test], options, "--test")
+    progress(f"{len(train)} training and {len(test)} test detections")
+    result = evaluate(train, test, options, progress)
+    if args.json:
+        print(json.dumps(result, sort_keys=False))
+    else:
+        print(format_report(result), end="")
+    return 0
+
+
+SUBCOMMANDS: dict[str, tuple[str, AddArguments, Run]] = {
+    "evaluate": ("fit every method on training files and score it on test files (Fig. 3, "
+                 "Table I)", add_evaluate_arguments, run_evaluate),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="whyte-trainer", description="Fit and evaluate whyte models.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                                parser_class=_Parser)
+    for name, (help_text, add_arguments, run) in SUBCOMMANDS.items():
+        child = sub.add_parser(name, help=help_text, description=help_text)
+        add_arguments(child)
+        child.set_defaults(run=run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exit_:  # --help, or a usage error already printed
+        return int(exit_.code or 0)
+    try:
+        return args.run(args)
+    except (TextDataError, EvaluationError) as exc:
+        print(f"whyte-trainer {args.command}: error: {exc}", file=sys.stderr)
+        return USAGE_ERROR
+    except KeyboardInterrupt:
+        print(f"whyte-trainer {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
