@@ -327,6 +327,7 @@ class DayData:
     rejected: int
     expanded: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None  # t, x, y, w
     expand_m: float | None = None
+    tz: str = ""  # the time zone the shard was written with
 
     def __len__(self) -> int:
         return int(self.t.size)
@@ -558,7 +559,8 @@ def _read_day(path: Path, expand_m: float | None) -> DayData:
         raise CorruptShard(f"{path}: bad wire bytes in a record: {exc.reason}") from None
     finally:
         shard.close()
-    return _day_data(path.stem, columns, robots, spans, rejected, expand_m)
+    tz = str(shard.header.get("tz", "")) if shard.header else ""
+    return _day_data(path.stem, columns, robots, spans, rejected, expand_m, tz)
 
 
 def _add_columns(columns: dict[str, list[np.ndarray]], msg: DetectionBatch, code: int) -> None:
@@ -572,7 +574,7 @@ def _add_columns(columns: dict[str, list[np.ndarray]], msg: DetectionBatch, code
 
 def _day_data(day: str, columns: dict[str, list[np.ndarray]], robots: dict[str, int],
               spans: list[tuple[int, float, float, tuple[float, ...]]], rejected: int,
-              expand_m: float | None) -> DayData:
+              expand_m: float | None, tz: str) -> DayData:
     empty = {"t": np.empty(0), "x": np.empty(0), "y": np.empty(0), "c": np.empty(0),
              "r": np.empty(0, np.int32)}
     arrays = {k: np.concatenate(v) if v else empty[k] for k, v in columns.items()}
@@ -588,7 +590,7 @@ def _day_data(day: str, columns: dict[str, list[np.ndarray]], robots: dict[str, 
         expanded = _expand(arrays["t"], arrays["x"], arrays["y"], float(expand_m))
     return DayData(day, arrays["t"], arrays["x"], arrays["y"], arrays["c"], arrays["r"],
                    tuple(robots), coverage, rejected, expanded,
-                   None if expand_m is None else float(expand_m))
+                   None if expand_m is None else float(expand_m), tz)
 
 
 def _expand(t: np.ndarray, x: np.ndarray, y: np.ndarray, diameter_m: float):

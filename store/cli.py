@@ -1,0 +1,259 @@
+"""`whyte-store`: inspect, check and export the daily shards; run the store service.
+
+    whyte-store ls --config whyte.toml [--json]
+    whyte-store verify --data-dir data --site lincoln [--json]
+    whyte-store export 2026-03-04 --config whyte.toml [--format txt|csv] [--expand 0.5]
+    whyte-store serve --config whyte.toml
+
+Exit codes: 0 fine, 1 `verify` found corruption or a torn tail, 2 bad input
+(configuration, missing data directory, bad or unknown day), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import sys
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+import store.settings  # noqa: F401  (registers the store.* settings)
+from ingest.errors import DataError
+from query.keys import check_segment
+from query.settings import ConfigError, load
+from store.shard import DayData, LocalDays, ShardReader, StoreError, parse_day
+
+
+def log(message: str) -> None:
+    print(f"whyte-store: {message}", file=sys.stderr, flush=True)
+
+
+def parse_overrides(items: Sequence[str] | None) -> dict[str, str]:
+    overrides = {}
+    for item in items or ():
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--set expects section.key=value, got {item!r}")
+        overrides[name.strip()] = value
+    return overrides
+
+
+def resolve(args: argparse.Namespace) -> Any:
+    """Settings from --config, the environment, --set, then --data-dir/--site."""
+    overrides: dict[str, Any] = parse_overrides(getattr(args, "set", None))
+    if getattr(args, "data_dir", None):
+        overrides["store.data_dir"] = args.data_dir
+    if getattr(args, "site", None):
+        overrides["site.id"] = args.site
+    return load(args.config, overrides=overrides)
+
+
+def reader(config: Any) -> ShardReader:
+    site = check_segment(config["site.id"], "site")
+    data_dir = Path(config["store.data_dir"])
+    if not data_dir.is_dir():
+        raise StoreError(f"data directory {data_dir} does not exist")
+    return ShardReader(data_dir, site, config["site.tz"])
+
+
+# -- ls ----------------------------------------------------------------------------------
+
+def cmd_ls(args: argparse.Namespace, out: TextIO) -> int:
+    days = reader(resolve(args)).days()
+    if args.json:
+        json.dump([asdict(d) for d in days], out, indent=1)
+        out.write("\n")
+        return 0
+    if not days:
+        out.write("no shards\n")
+        return 0
+    out.write(f"{'day':<10}  {'detections':>10}  {'robots':>6}  {'coverage h':>10}  "
+              f"{'closed':<6}  {'late':>4}  {'size MB':>8}\n")
+    for d in days:
+        out.write(f"{d.day:<10}  {d.detections:>10}  {len(d.robots):>6}  "
+                  f"{d.coverage_s / 3600:>10.2f}  {'yes' if d.closed else 'no':<6}  "
+                  f"{d.late_records:>4}  {d.bytes / 1e6:>8.2f}\n")
+    return 0
+
+
+# -- verify --------------------------------------------------------------------------------
+
+def cmd_verify(args: argparse.Namespace, out: TextIO) -> int:
+    reports = reader(resolve(args)).verify()
+    bad = [r for r in reports if not r.ok]
+    if args.json:
+        json.dump({"ok": not bad, "shards": [{**asdict(r), "ok": r.ok} for r in reports]},
+                  out, indent=1)
+        out.write("\n")
+        return 1 if bad else 0
+    for r in reports:
+        if r.ok:
+            out.write(f"{r.day}: ok, {r.records} records\n")
+            continue
+        out.write(f"{r.day}: BAD, {r.records} readable records\n")
+        if r.torn_bytes:
+            out.write(f"  torn tail: {r.torn_bytes} bytes after the last whole record\n")
+        for line in [*r.bad_regions, *r.problems]:
+            out.write(f"  {line}\n")
+    out.write(f"{len(reports)} shards, {len(bad)} with problems\n")
+    return 1 if bad else 0
+
+
+# -- export ----------------------------------------------------------------------------------
+
+def cmd_export(args: argparse.Namespace, out: TextIO) -> int:
+    config = resolve(args)
+    day = parse_day(args.day)
+    if args.expand is not None and not args.expand > 0:
+        raise StoreError(f"--expand must be a positive diameter in metres, got {args.expand}")
+    data = reader(config).read_day(day, expand_m=args.expand)
+    local = LocalDays(data.tz or config["site.tz"])
+    domain = (local.start(day), local.end(day), *config["site.bounds"])
+    if args.json:
+        _export_json(data, domain, out)
+    elif args.format == "csv":
+        _export_csv(data, out)
+    else:
+        _export_text(data, domain, out)
+    return 0
+
+
+def _columns(data: DayData) -> tuple[list[np.ndarray], list[str]]:
+    if data.expanded is not None:
+        return list(data.expanded), ["%.6f", "%.5f", "%.5f", "%.6g"]
+    return [data.t, data.x, data.y], ["%.6f", "%.5f", "%.5f"]
+
+
+def _export_text(data: DayData, domain: tuple[float, ...], out: TextIO) -> None:
+    """Lincoln-compatible text: `t0 t1` / `xmin xmax` / `ymin ymax`, then `t x y [w]` rows."""
+    t0, t1, xmin, xmax, ymin, ymax = domain
+    out.write(f"{t0:.6f} {t1:.6f}\n{xmin:g} {xmax:g}\n{ymin:g} {ymax:g}\n")
+    columns, formats = _columns(data)
+    _savetxt(out, np.column_stack(columns), " ".join(formats))
+
+
+def _export_csv(data: DayData, out: TextIO) -> None:
+    if data.expanded is not None:
+        out.write("t,x,y,w\n")
+        columns, formats = _columns(data)
+        _savetxt(out, np.column_stack(columns), ",".join(formats))
+        return
+    out.write("t,x,y,robot,confidence\n")
+    for t, x, y, r, c in zip(data.t, data.x, data.y, data.robot, data.confidence, strict=True):
+        conf = "" if np.isnan(c) else f"{c:.6g}"
+        out.write(f"{t:.6f},{x:.5f},{y:.5f},{data.robots[r]},{conf}\n")
+
+
+def _export_json(data: DayData, domain: tuple[float, ...], out: TextIO) -> None:
+    doc: dict[str, Any] = {
+        "day": data.day, "domain": list(domain), "robots": list(data.robots),
+        "t": data.t.tolist(), "x": data.x.tolist(), "y": data.y.tolist(),
+        "robot": data.robot.tolist(),
+        "coverage": {"robot": data.coverage.robot.tolist(), "t0": data.coverage.t0.tolist(),
+                     "t1": data.coverage.t1.tolist(), "area": data.coverage.area.tolist()},
+    }
+    if data.expanded is not None:
+        doc["expanded"] = dict(zip("txyw", (a.tolist() for a in data.expanded), strict=True))
+        doc["expand_m"] = data.expand_m
+    json.dump(doc, out)
+    out.write("\n")
+
+
+def _savetxt(out: TextIO, table: np.ndarray, fmt: str) -> None:
+    if table.size:
+        buffer = io.StringIO()
+        np.savetxt(buffer, table, fmt=fmt)
+        out.write(buffer.getvalue())
+
+
+# -- serve (the bus process, store/serve.py) -------------------------------------------------
+
+def cmd_serve(args: argparse.Namespace, out: TextIO) -> int:
+    from query.bus import stop_event_on_signals
+    from store.serve import run
+
+    stop: threading.Event = stop_event_on_signals()
+    return run(resolve(args), stop)
+
+
+# -- entry point --------------------------------------------------------------------------------
+
+def _common(parser: argparse.ArgumentParser, json_flag: bool = True) -> None:
+    parser.add_argument("--config", help="whyte TOML config")
+    parser.add_argument("--data-dir", help="data directory (default: setting store.data_dir)")
+    parser.add_argument("--site", help="site id (default: setting site.id)")
+    parser.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                        help="override a setting (repeatable)")
+    if json_flag:
+        parser.add_argument("--json", action="store_true", help="machine-readable output")
+
+
+def add_ls(sub: Any) -> None:
+    p = sub.add_parser("ls", help="list shards: day, detections, robots, coverage, closed, size")
+    _common(p)
+    p.set_defaults(func=cmd_ls)
+
+
+def add_verify(sub: Any) -> None:
+    p = sub.add_parser("verify", help="check every record's framing and checksum (exit 1 if bad)")
+    _common(p)
+    p.set_defaults(func=cmd_verify)
+
+
+def add_export(sub: Any) -> None:
+    p = sub.add_parser("export", help="print one day's detections as `t x y` rows")
+    p.add_argument("day", help="local day YYYY-MM-DD")
+    p.add_argument("--format", choices=("txt", "csv"), default="txt",
+                   help="txt: Lincoln-compatible with the 3-line range header (default); csv")
+    p.add_argument("--expand", type=float, metavar="M", default=None,
+                   help="neighbourhood expansion: each detection as a disc of diameter M metres "
+                        "(adds a weight column)")
+    _common(p)
+    p.set_defaults(func=cmd_export)
+
+
+def add_serve(sub: Any) -> None:
+    p = sub.add_parser("serve", help="persist validated messages into shards and ack them")
+    _common(p, json_flag=False)
+    p.set_defaults(func=cmd_serve)
+
+
+SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (add_ls, add_verify, add_export, add_serve)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="whyte-store", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in SUBCOMMANDS:
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None, out: TextIO | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    out = sys.stdout if out is None else out
+    try:
+        return args.func(args, out)
+    except (ConfigError, DataError) as exc:
+        log(f"error: {exc}")
+        return 2
+    except ValueError as exc:  # e.g. a bad site name
+        log(f"error: {exc}")
+        return 2
+    except BrokenPipeError:  # `whyte-store export DAY | head`
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # no second error when Python flushes at exit
+        return 0
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
