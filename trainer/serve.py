@@ -13,6 +13,7 @@ import json
 import multiprocessing
 import os
 import queue
+import socket
 import sys
 import threading
 import time
@@ -26,7 +27,7 @@ import zenoh
 import trainer.settings_serve  # noqa: F401  (registers the trainer.* settings)
 from query import keys, snapshot
 from query.bus import encoding, open_session, zenoh_config
-from query.settings import Config
+from query.settings import Config, ConfigError, load
 from trainer.fit import FitOptions
 from trainer.jobs import Job, Outcome, run
 from trainer.source import DaySource
@@ -222,11 +223,12 @@ def spawn_pool() -> ProcessPoolExecutor:
     return pool
 
 
-def serve(config: Config, source: DaySource, stop: threading.Event, ident: str) -> int:
+def serve(config: Config, source: DaySource | None, stop: threading.Event, ident: str) -> int:
+    """Serve until `stop`; `source` None reads the shards over this process's session."""
     site, area = config["site.id"], config["trainer.area"]
     archive = SnapshotArchive(Path(config["trainer.snapshot_dir"]), area)
     with spawn_pool() as pool, open_session(zenoh_config(config)) as session:
-        trainer = Trainer(config, source, archive, pool)
+        trainer = Trainer(config, source or _source(config, session), archive, pool)
         publisher = session.declare_publisher(
             keys.model(site, area), encoding=encoding(SNAPSHOT_SCHEMA),
             congestion_control=zenoh.CongestionControl.BLOCK)
@@ -264,3 +266,82 @@ def _loop(trainer: Trainer, publisher: zenoh.Publisher, stop: threading.Event) -
         if wanted and trainer.pending is None:
             trainer.maybe_start()
             wanted = False
+
+
+# -- command line (registered in trainer.cli) -------------------------------------------
+
+def add_serve_arguments(parser) -> None:
+    parser.add_argument("--config", help="whyte TOML config (see deploy/whyte.toml)")
+
+
+def add_run_once_arguments(parser) -> None:
+    add_serve_arguments(parser)
+    parser.add_argument("--publish", action="store_true",
+                        help="publish the new snapshot on the bus (and archive it) if it "
+                             "qualifies under trainer.publish_if")
+    parser.add_argument("--out", help="also write the snapshot to this file")
+
+
+def _source(config: Config, session: zenoh.Session | None) -> DaySource:
+    from trainer.source import BusSource, LocalSource
+
+    if config["trainer.source"] == "local":
+        return LocalSource(Path(config["store.data_dir"]), config["site.id"], config["site.tz"])
+    if config["trainer.source"] != "bus":
+        raise ConfigError(f"trainer.source must be 'bus' or 'local', got "
+                          f"{config['trainer.source']!r}")
+    assert session is not None
+    return BusSource(session, config["site.id"])
+
+
+def _load_config(args) -> Config:
+    import store.settings  # noqa: F401  (store.data_dir, for trainer.source = local)
+
+    return load(args.config)
+
+
+def run_serve(args) -> int:
+    from query.bus import stop_event_on_signals
+
+    config = _load_config(args)
+    stop = stop_event_on_signals()
+    ident = f"{socket.gethostname()}-{os.getpid()}"
+    if config["trainer.source"] == "local":
+        return serve(config, _source(config, None), stop, ident)
+    # the bus source shares the serving session: opened inside serve()
+    return serve(config, None, stop, ident)
+
+
+def run_once(args) -> int:
+    config = _load_config(args)
+    site, area = config["site.id"], config["trainer.area"]
+    archive = SnapshotArchive(Path(config["trainer.snapshot_dir"]), area)
+    with open_session(zenoh_config(config)) as session:
+        source = _source(config, session)
+        train, holdout = plan(source, int(config["trainer.days"]), None)
+        if not train:
+            raise ConfigError("no closed days to train on")
+        latest = archive.latest()
+        print(f"training on {len(train)} day(s) {train[0]}..{train[-1]}"
+              + (f", holding out {holdout}" if holdout else ""), file=sys.stderr, flush=True)
+        job = Job(train=[source.read(d) for d in train],
+                  holdout=source.read(holdout) if holdout else None,
+                  bounds=tuple(config["site.bounds"]), closed_hours=config["site.closed"],
+                  tz=config["site.tz"], options=fit_options(config),
+                  version=(latest[0] if latest else 0) + 1,
+                  current=latest[1] if latest else None,
+                  policy=config["trainer.publish_if"],
+                  tolerance=float(config["trainer.tolerance"]))
+        outcome = run(job, progress=lambda line: print(f"  {line}", file=sys.stderr, flush=True))
+        if outcome.snapshot is None:
+            raise ConfigError(outcome.reason)
+        if args.out:
+            Path(args.out).write_bytes(outcome.snapshot)
+        if args.publish and outcome.publish:
+            archive.save(job.version, outcome.snapshot)
+            session.put(keys.model(site, area), outcome.snapshot,
+                        encoding=encoding(SNAPSHOT_SCHEMA),
+                        congestion_control=zenoh.CongestionControl.BLOCK)
+    print(json.dumps({"version": job.version, "published": bool(args.publish and outcome.publish),
+                      "reason": outcome.reason, **outcome.metrics}))
+    return 0

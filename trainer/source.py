@@ -5,8 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Protocol
 
+import msgpack
 import numpy as np
+import zenoh
 
+from query import keys
+from store.serve import read_day_payload
 from store.shard import DayData, ShardReader
 from trainer.jobs import TrainingDay
 
@@ -36,3 +40,34 @@ class LocalSource:
 
     def read(self, day: str) -> TrainingDay:
         return training_day(self._reader.read_day(day))
+
+
+class BusSource:
+    """The store's shard queryable, so the trainer may run on another machine."""
+
+    def __init__(self, session: zenoh.Session, site: str, timeout_s: float = 30.0) -> None:
+        self._session = session
+        self._root = keys.shards(site)
+        self._timeout_s = timeout_s
+
+    def _get(self, key: str) -> bytes:
+        for reply in self._session.get(key, timeout=self._timeout_s):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+            raise SourceError(f"store answered {key} with an error: "
+                              f"{reply.err.payload.to_bytes()[:200].decode(errors='replace')}")
+        raise SourceError(f"no store answered {key} (is whyte-store serve running?)")
+
+    def closed_days(self) -> list[str]:
+        doc = msgpack.unpackb(self._get(self._root), raw=False, strict_map_key=True)
+        return sorted(day["day"] for day in doc["days"] if day["closed"])
+
+    def read(self, day: str) -> TrainingDay:
+        doc = read_day_payload(self._get(f"{self._root}/{day}"))
+        cov = doc["coverage"]
+        spans = np.column_stack([cov["t0"], cov["t1"]]).reshape(-1, 2)
+        return TrainingDay(day, doc["t"], doc["x"], doc["y"], spans)
+
+
+class SourceError(RuntimeError):
+    """The shards could not be read (store unreachable, malformed answer)."""

@@ -1,0 +1,130 @@
+"""`whyte-stack`: the whole system on one machine.
+
+    whyte-stack up --config whyte.toml     a local zenoh router, store, ingest and trainer
+    whyte-stack demo [--days 7.5] [--json] the same on a temporary directory, with simulated
+                                           robots replaying a week at high speed
+
+Children are separate processes (``python -m <package> ...``) whose log lines
+are prefixed with their name; Ctrl-C (or SIGTERM) stops them all cleanly, in
+reverse order of their start, so buffers are flushed and sessions closed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import query.router  # noqa: F401  (registers the router.* settings the stack reads)
+from query.bus import stop_event_on_signals
+from query.settings import ConfigError, load
+from trainer.supervise import Supervisor, port_open, python_module, wait_until
+
+SERVICES = (
+    ("router", "query.router", ()),
+    ("store", "store", ("serve",)),
+    ("ingest", "ingest", ("serve",)),
+    ("trainer", "trainer", ("serve",)),
+)
+
+
+def log(message: str) -> None:
+    print(f"[stack] {message}", file=sys.stderr, flush=True)
+
+
+def router_port(config) -> int:
+    """The TCP port of the first `router.listen` endpoint (tcp/<host>:<port>)."""
+    endpoints = list(config["router.listen"])
+    if not endpoints:
+        raise ConfigError("router.listen is empty: the stack needs a local router endpoint")
+    try:
+        return int(endpoints[0].rsplit(":", 1)[1].split("#")[0])
+    except (IndexError, ValueError):
+        raise ConfigError(f"router.listen: cannot read a port from {endpoints[0]!r}") from None
+
+
+def start_services(supervisor: Supervisor, config_path: Path, port: int,
+                   timeout_s: float = 30.0) -> None:
+    """Start router, then store, ingest and trainer; return when the router accepts links."""
+    for name, module, args in SERVICES:
+        supervisor.start(name, python_module(module, *args, "--config", str(config_path)))
+        if name == "router":
+            wait_until(lambda: port_open(port), timeout_s, f"the router on port {port}")
+    crashed = supervisor.exited()
+    if crashed:
+        raise RuntimeError(f"{crashed[0].name} exited with code {crashed[0].process.returncode}")
+
+
+def watch(supervisor: Supervisor, stop: threading.Event) -> int:
+    """Wait for Ctrl-C; a service that dies stops the stack with its exit code."""
+    while not stop.wait(0.2):
+        for child in supervisor.exited():
+            log(f"{child.name} exited with code {child.process.returncode}: stopping the stack")
+            return child.process.returncode or 1
+    return 0
+
+
+def up(args: argparse.Namespace, stop: threading.Event) -> int:
+    config = load(args.config)
+    port = router_port(config)
+    with Supervisor() as supervisor:
+        start_services(supervisor, Path(args.config), port)
+        log(f"up: router on port {port}, site {config['site.id']}; Ctrl-C stops everything")
+        code = watch(supervisor, stop)
+        codes = supervisor.stop_all()
+    log("stopped: " + ", ".join(f"{name} {code}" for name, code in codes.items()))
+    return code
+
+
+def demo(args: argparse.Namespace, stop: threading.Event) -> int:
+    from trainer.demo import run_demo
+
+    with tempfile.TemporaryDirectory(prefix="whyte-demo-") as directory:
+        return run_demo(Path(args.dir or directory), args, stop)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="whyte-stack", description=__doc__.split("\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog=__doc__.split("\n", 2)[2])
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("up", help="run router, store, ingest and trainer from one config")
+    p.add_argument("--config", required=True, help="whyte TOML config (see deploy/whyte.toml)")
+    p.set_defaults(func=up)
+    d = sub.add_parser("demo", help="the stack with simulated robots replaying a week")
+    d.add_argument("--days", type=float, default=7.5,
+                   help="simulated days, starting on a Monday (default 7.5: Monday to the next "
+                        "Monday noon, so that every weekday closes)")
+    d.add_argument("--robots", type=int, default=3, help="simulated robots (default 3)")
+    d.add_argument("--speed", type=float, default=7200.0,
+                   help="event time runs SPEED x faster than wall time (default 7200: a day "
+                        "in 12 s)")
+    d.add_argument("--seed", type=int, default=7, help="simulator seed")
+    d.add_argument("--per-day", type=float, default=32_000.0,
+                   help="expected detections on a Wednesday, all robots (default 32000)")
+    d.add_argument("--dir", help="keep the demo's data in DIR instead of a temporary directory")
+    d.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    d.add_argument("--quiet", action="store_true", help="do not relay the processes' logs")
+    d.set_defaults(func=demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    stop = stop_event_on_signals()
+    started = time.monotonic()
+    try:
+        return args.func(args, stop)
+    except (ConfigError, TimeoutError, RuntimeError) as exc:
+        log(f"error: {exc}")
+        return 2 if isinstance(exc, ConfigError) else 1
+    finally:
+        log(f"finished in {time.monotonic() - started:.1f} s")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
