@@ -46,10 +46,13 @@ def expected_near(model: Any, x: float, y: float, t0: float, t1: float,
 
 def model_bounds(model: Any, fallback: tuple[float, float, float, float]
                  ) -> tuple[float, float, float, float]:
-    """The area (xmin, xmax, ymin, ymax) a model covers: its metadata, else `fallback`."""
+    """The area (xmin, xmax, ymin, ymax) a model covers: its metadata, else `fallback`.
+
+    Looks at ``metadata["bounds"]`` then the trainer's ``metadata["coverage"]["bounds"]``.
+    """
     meta = getattr(model, "metadata", {}) or {}
-    for name in ("bounds", "site_bounds", "bounds_m"):
-        value = meta.get(name)
+    coverage = meta.get("coverage") if isinstance(meta.get("coverage"), dict) else {}
+    for value in (meta.get("bounds"), meta.get("bounds_m"), coverage.get("bounds")):
         if isinstance(value, list | tuple) and len(value) == 4:
             x0, x1, y0, y1 = (float(v) for v in value)
             if x0 < x1 and y0 < y1:

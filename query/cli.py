@@ -228,6 +228,7 @@ def run_info(ctx: Context) -> dict[str, Any]:
         "cell_m": model.cell_m,
         "bin_s": model.bin_s,
         "tz": ctx.zone_name,
+        "fit": _jsonable(_fit_metrics(meta)),
         "metadata": _jsonable({k: v for k, v in meta.items() if k != "version"}),
     }
     if not ctx.json:
@@ -235,7 +236,23 @@ def run_info(ctx: Context) -> dict[str, Any]:
     return result
 
 
+FIT_KEYS = ("rmsd", "holdout_rmsd", "score", "baseline_rmsd", "loglik", "n", "dropped", "fit_s",
+            "clusters", "tried_s")
+
+
+def _fit_metrics(meta: dict[str, Any]) -> dict[str, Any]:
+    """The fit metrics a snapshot records (the trainer's, and a ``metrics`` dict if any)."""
+    metrics = {k: meta[k] for k in FIT_KEYS if k in meta}
+    if isinstance(meta.get("metrics"), dict):
+        metrics.update(meta["metrics"])
+    return metrics
+
+
 def _training_span(meta: dict[str, Any]) -> tuple[float, float] | None:
+    """[t0, t1] of the training data: the trainer's coverage summary, or explicit fields."""
+    coverage = meta.get("coverage")
+    if isinstance(coverage, dict):
+        meta = {**coverage, **meta}
     for lo, hi in (("train_start", "train_end"), ("t0", "t1"), ("start", "end")):
         if isinstance(meta.get(lo), int | float) and isinstance(meta.get(hi), int | float):
             return float(meta[lo]), float(meta[hi])
@@ -433,6 +450,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
+    except SystemExit as exc:  # --help
+        return exc.code if isinstance(exc.code, int) else 0
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130

@@ -38,7 +38,11 @@ def info_text(info: dict[str, Any]) -> str:
     for j, c in enumerate(info["clusters"], start=1):
         lines.append(f"           {j:<2} {c['x_m']:7.2f} {c['y_m']:7.2f} {c['sd_x_m']:9.2f} "
                      f"{c['sd_y_m']:9.2f} {c['weight']:9.4g}")
-    meta = info.get("metadata") or {}
+    fit = info.get("fit") or {}
+    lines.append("fit        " + ("  ".join(f"{k} {_short(v, 40)}" for k, v in fit.items())
+                                  or "(no metrics recorded)"))
+    meta = {k: v for k, v in (info.get("metadata") or {}).items()
+            if k not in fit and k != "metrics"}
     if meta:
         lines.append("metadata")
         for name in sorted(meta):

@@ -1,0 +1,311 @@
+"""whyte-query against a snapshot of a model fitted on the simulator, and over the bus."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from datetime import datetime, timedelta
+from zoneinfo import ZoneInfo
+
+import numpy as np
+import pytest
+from query_helpers import REPO, corrupt, free_port, start_publisher, start_router, stop, wait_port
+
+from ingest.sim import BOUNDS, Simulator
+from query import keys, snapshot
+from query.cli import main
+from trainer.domain import Domain
+from trainer.fit import FitOptions, fit
+
+TZ = "Europe/Prague"
+ZONE = ZoneInfo(TZ)
+START = datetime(2026, 11, 30, tzinfo=ZONE)  # a Monday; two weeks of training
+DAY = "2026-12-15"  # the Tuesday after
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    """A model fitted by the trainer on two simulated weeks (mornings to evenings watched)."""
+    sim = Simulator(seed=3, detections_per_day=3000.0, tz=TZ)
+    data = sim.sample(START.timestamp(), 14, watch=(6.0, 21.0))
+    domain = Domain.from_coverage(data.coverage, BOUNDS)
+    options = FitOptions(clusters=3, periods_s=(86_400.0, 604_800.0), seed=0)
+    return fit(data.t, data.x, data.y, domain=domain, options=options)
+
+
+@pytest.fixture(scope="module")
+def snap(fitted, tmp_path_factory):
+    path = tmp_path_factory.mktemp("cli") / "model.snap"
+    path.write_bytes(snapshot.dumps(fitted, 7, trainer="test"))
+    return path
+
+
+def run(capsys, *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def run_json(capsys, snap, *argv: str) -> dict:
+    code, out, err = run(capsys, "--snapshot", str(snap), "--tz", TZ, *argv, "--json")
+    assert code == 0, err
+    return json.loads(out)
+
+
+def local(text: str) -> datetime:
+    return datetime.fromisoformat(text).astimezone(ZONE)
+
+
+# -- info -------------------------------------------------------------------------
+def test_info_text(capsys, snap):
+    code, out, err = run(capsys, "--snapshot", str(snap), "--tz", TZ, "info")
+    assert code == 0, err
+    assert "version 7" in out
+    assert "24 h (1 d), 168 h (7 d)" in out
+    assert f"{snap.stat().st_size} bytes" in out
+    assert "trained on 2026-11-30T06:00:00+01:00" in out
+    assert "rmsd" in out and "clusters   3" in out
+
+
+def test_info_json(capsys, snap, fitted):
+    info = run_json(capsys, snap, "info")
+    assert info["version"] == 7
+    assert info["periods_s"] == [86_400.0, 604_800.0]
+    assert info["size_bytes"] == snap.stat().st_size
+    assert len(info["clusters"]) == 3
+    assert sorted(round(c["x_m"]) for c in info["clusters"]) == sorted(
+        round(x) for x in fitted.means[:, 0])
+    assert info["fit"]["rmsd"] == fitted.metadata["rmsd"]
+    assert local(info["training_span"]["start"]) == START.replace(hour=6)
+    assert info["metadata"]["trainer"] == "test"
+
+
+# -- at -----------------------------------------------------------------------------
+def test_at_matches_the_model(capsys, snap, fitted):
+    result = run_json(capsys, snap, "at", "-4.5", "0", "--from", f"{DAY}T08:00",
+                      "--to", f"{DAY}T09:30", "--radius", "1.5")
+    t0 = datetime.fromisoformat(f"{DAY}T08:00").replace(tzinfo=ZONE).timestamp()
+    expected = fitted.box_counts(-6.0, -3.0, -1.5, 1.5, t0, t0 + 5400)
+    assert result["expected"] == pytest.approx(float(expected), rel=1e-12)
+    assert result["region"] == "square" and result["side_m"] == 3.0
+    assert result["duration_s"] == 5400
+    night = run_json(capsys, snap, "at", "-4.5", "0", "--from", f"{DAY}T02:00",
+                     "--to", f"{DAY}T03:30", "--radius", "1.5")
+    assert night["expected"] < 0.05 * result["expected"]
+
+
+def test_at_text_says_which_region(capsys, snap):
+    code, out, err = run(capsys, "--snapshot", str(snap), "at", "0", "8", "--from",
+                         f"{DAY}T12:00+01:00", "--to", f"{DAY}T13:00+01:00")
+    assert code == 0, err
+    assert "2 m x 2 m square centred on (0, 8)" in out
+    assert "expected" in out and "version 7" in out
+
+
+# -- map ----------------------------------------------------------------------------
+def test_map_terminal_heat_map(capsys, snap):
+    code, out, err = run(capsys, "--snapshot", str(snap), "--tz", TZ, "map", "--at",
+                         f"{DAY}T12:30", "--cell", "1")
+    assert code == 0, err
+    lines = out.splitlines()
+    rows = [line for line in lines if line.count("│") == 2]
+    assert len(rows) == 17  # y from -2 to 15 m in 1 m cells
+    assert {len(row.split("│")[1]) for row in rows} == {36}  # 18 cells, 2 characters each
+    assert "legend:" in lines[-1] and "per m² per hour" in lines[-1]
+    assert "█" in out
+    # at lunch time the darkest cells are in the stem (x near 0, y above 3 m)
+    for row in rows:
+        cells = row.split("│")[1]
+        for i, char in enumerate(cells[::2]):
+            if char == "█":
+                assert -2.0 <= BOUNDS[0] + i + 0.5 <= 2.0
+
+
+def test_map_json_shape_and_peak(capsys, snap, fitted):
+    result = run_json(capsys, snap, "map", "--at", f"{DAY}T08:45")
+    assert result["shape"] == [36, 34]  # 0.5 m cells over 18 m x 17 m
+    rate = np.array(result["rate_per_m2_h"])
+    assert rate.shape == (36, 34)
+    i, j = np.unravel_index(np.argmax(rate), rate.shape)
+    x_edges, y_edges = np.array(result["x_edges"]), np.array(result["y_edges"])
+    assert x_edges[i] < -1.5 and -2 <= y_edges[j] <= 2  # the west arm in the morning
+    t = local(result["at"]).timestamp()
+    np.testing.assert_allclose(rate, fitted.map(x_edges, y_edges, t), rtol=1e-12)
+
+
+def test_map_csv(capsys, snap, tmp_path):
+    out_file = tmp_path / "map.csv"
+    code, out, err = run(capsys, "--snapshot", str(snap), "--tz", TZ, "map", "--at",
+                         f"{DAY}T17:00", "--csv", str(out_file))
+    assert code == 0, err
+    assert f"wrote {out_file}" in out
+    with out_file.open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == 36 * 34
+    assert list(rows[0]) == ["x_m", "y_m", "rate_per_m2_h", "expected_per_cell_h"]
+    top = max(rows, key=lambda r: float(r["rate_per_m2_h"]))
+    assert float(top["x_m"]) > 1.5  # evening: the east arm
+    assert float(top["expected_per_cell_h"]) == pytest.approx(
+        float(top["rate_per_m2_h"]) * 0.25, rel=1e-5)
+
+
+def test_map_png(capsys, snap, tmp_path):
+    pytest.importorskip("matplotlib")
+    out_file = tmp_path / "map.png"
+    code, _, err = run(capsys, "--snapshot", str(snap), "map", "--at", f"{DAY}T08:45+01:00",
+                       "--png", str(out_file))
+    assert code == 0, err
+    assert out_file.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_map_png_without_matplotlib_says_how_to_get_it(capsys, snap, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import fails
+    code, _, err = run(capsys, "--snapshot", str(snap), "map", "--at", f"{DAY}T08:45Z",
+                         "--png", str(tmp_path / "m.png"))
+    assert code == 2
+    assert err.strip() == ("whyte-query: error: --png needs matplotlib: pip install "
+                           "'whyte[png]' (or use --csv)")
+
+
+# -- best-time ----------------------------------------------------------------------
+def test_best_time_finds_the_morning_peak_of_the_west_arm(capsys, snap):
+    result = run_json(capsys, snap, "best-time", "-4.5", "0", "--between", f"{DAY}T06:00",
+                      f"{DAY}T20:00", "--duration", "30m")
+    best = result["best"][0]
+    middle = local(best["start"]) + timedelta(minutes=15)
+    peak = datetime.fromisoformat(f"{DAY}T08:45").replace(tzinfo=ZONE)
+    assert abs(middle - peak) <= timedelta(minutes=30), best
+    assert result["candidates"] == 55  # 06:00 .. 19:30 every 15 minutes
+    assert [b["expected"] for b in result["best"]] == sorted(
+        (b["expected"] for b in result["best"]), reverse=True)
+
+
+def test_best_time_at_the_east_arm_is_the_evening_and_least_avoids_it(capsys, snap):
+    most = run_json(capsys, snap, "best-time", "5.5", "0", "--between", f"{DAY}T06:00",
+                    f"{DAY}T20:00", "--duration", "1h", "--step", "10m", "--top", "1")
+    start = local(most["best"][0]["start"])
+    assert 15 <= start.hour + start.minute / 60 <= 17.5
+    least = run_json(capsys, snap, "best-time", "5.5", "0", "--between", f"{DAY}T06:00",
+                     f"{DAY}T20:00", "--duration", "1h", "--least")
+    assert least["least"] is True
+    assert least["best"][0]["expected"] < 0.05 * most["best"][0]["expected"]
+    assert len(least["best"]) == 3
+
+
+def test_best_time_text(capsys, snap):
+    code, out, err = run(capsys, "--snapshot", str(snap), "--tz", TZ, "best-time", "0", "8",
+                         "--between", f"{DAY}T06:00", f"{DAY}T20:00", "--duration", "45m")
+    assert code == 0, err
+    assert "meets the most people starting at:" in out
+    assert out.count("expected") == 3 and "  1. Tue 2026-12-15 1" in out
+
+
+def test_relative_times_use_the_site_zone_from_the_environment(capsys, snap, monkeypatch):
+    monkeypatch.setenv("WHYTE_SITE_TZ", TZ)
+    code, out, err = run(capsys, "--snapshot", str(snap), "best-time", "-4.5", "0",
+                         "--between", "tomorrow 06:00", "tomorrow 20:00", "--duration", "30m",
+                         "--json")
+    assert code == 0, err
+    start = local(json.loads(out)["best"][0]["start"])
+    assert start.date() == (datetime.now(ZONE) + timedelta(days=1)).date()
+    assert datetime.fromisoformat(json.loads(out)["between"][0]).utcoffset() == \
+        datetime.now(ZONE).replace(hour=6).utcoffset()
+
+
+# -- bad input: one line on stderr, exit code 2 --------------------------------------
+BAD = {
+    "unknown subcommand": ["where", "1", "2"],
+    "no subcommand": [],
+    "unparsable time": ["at", "0", "0", "--from", "soonish", "--to", "now+1h"],
+    "T2 before T1": ["at", "0", "0", "--from", "now+2h", "--to", "now+1h"],
+    "T2 equals T1": ["best-time", "0", "0", "--between", f"{DAY}T09:00Z", f"{DAY}T09:00Z",
+                     "--duration", "30m"],
+    "negative duration": ["best-time", "0", "0", "--between", "now", "now+1d",
+                          "--duration", "-30m"],
+    "bad duration": ["best-time", "0", "0", "--between", "now", "now+1d", "--duration", "30"],
+    "duration longer than the window": ["best-time", "0", "0", "--between", "now", "now+1h",
+                                        "--duration", "2h"],
+    "bad step": ["best-time", "0", "0", "--between", "now", "now+1d", "--duration", "1h",
+                 "--step", "0m"],
+    "negative radius": ["at", "0", "0", "--from", "now", "--to", "now+1h", "--radius", "-1"],
+    "bad number": ["at", "zero", "0", "--from", "now", "--to", "now+1h"],
+    "missing option": ["at", "0", "0", "--from", "now"],
+    "zero cell": ["map", "--at", "now", "--cell", "0"],
+    "bad zone": ["--tz", "Mars/Base", "info"],
+    "csv and png": ["map", "--at", "now", "--csv", "a.csv", "--png", "a.png"],
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_arguments_exit_2_with_one_line(capsys, snap, case):
+    code, out, err = run(capsys, "--snapshot", str(snap), *BAD[case])
+    assert code == 2, (case, out, err)
+    assert err.startswith("whyte-query: error: ") and err.count("\n") == 1, err
+    assert "Traceback" not in err and out == ""
+
+
+def test_missing_and_corrupt_snapshot_files(capsys, snap, tmp_path):
+    code, _, err = run(capsys, "--snapshot", str(tmp_path / "nope.snap"), "info")
+    assert (code, err) == (2, f"whyte-query: error: snapshot file not found: "
+                              f"{tmp_path / 'nope.snap'}\n")
+    bad = tmp_path / "bad.snap"
+    bad.write_bytes(corrupt(snap.read_bytes()))
+    code, _, err = run(capsys, "--snapshot", str(bad), "info")
+    assert code == 2 and "unusable snapshot" in err and "checksum" in err
+    assert err.count("\n") == 1
+    empty = tmp_path / "empty.snap"
+    empty.write_bytes(b"")
+    code, _, err = run(capsys, "--snapshot", str(empty), "info")
+    assert code == 2 and "unusable snapshot" in err
+
+
+def test_help_explains_times_and_exits_0(capsys):
+    code, out, _ = run(capsys, "best-time", "--help")
+    assert code == 0
+    assert "tomorrow 09:00" in out and "--least" in out and "--duration" in out
+
+
+def test_console_entry_point_runs(snap):
+    done = subprocess.run([sys.executable, "-m", "query", "--snapshot", str(snap), "at", "0",
+                           "0", "--from", "now", "--to", "now-1h"], cwd=REPO,
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    assert done.stderr.startswith("whyte-query: error: --to") and "Traceback" not in done.stderr
+
+
+# -- over the bus -------------------------------------------------------------------
+@pytest.mark.bus
+def test_cli_over_the_bus(capsys, snap, tmp_path):
+    port = free_port()
+    router = start_router(port, "--no-models")
+    try:
+        wait_port(port)
+        connect = ["--connect", f"tcp/127.0.0.1:{port}", "--site", "testsite",
+                   "--area", "hall", "--timeout", "5"]
+        code, _, err = run(capsys, *connect[:-1], "0.5", "info")
+        assert code == 2
+        assert "no snapshot with a model received on whyte/testsite/models/hall" in err
+        assert err.count("\n") == 1
+        key = keys.model("testsite", "hall")
+        publisher = start_publisher(port, key, [], serve=snap, subscribers=0)
+        try:
+            assert publisher.stdout.readline().strip() == "published 0"
+            code, out, err = run(capsys, *connect, "info", "--json")
+            assert code == 0, err
+            assert json.loads(out)["version"] == 7
+            assert json.loads(out)["key"] == key
+        finally:
+            publisher.stdin.close()
+            publisher.wait(10)
+    finally:
+        stop(router)
+
+
+def test_unreachable_router_is_one_line(capsys):
+    port = free_port()  # nothing listens there
+    code, _, err = run(capsys, "--connect", f"tcp/127.0.0.1:{port}", "--timeout", "1", "info")
+    assert code == 2
+    assert err.startswith("whyte-query: error: cannot open zenoh session") and \
+        err.count("\n") == 1
