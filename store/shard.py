@@ -24,7 +24,6 @@ by the CLI (never truncates, takes no lock).
 from __future__ import annotations
 
 import fcntl
-import mmap
 import os
 import struct
 import threading
@@ -236,51 +235,54 @@ class Scan:
         return self.size - self.valid_end
 
 
-def _valid_at(view: mmap.mmap, pos: int, size: int) -> int | None:
+def _valid_at(fd: int, pos: int, size: int) -> int | None:
     """Payload length of a whole valid record at `pos`, else None."""
     if pos + FRAME.size > size:
         return None
-    magic, length, crc = FRAME.unpack_from(view, pos)
+    magic, length, crc = FRAME.unpack(os.pread(fd, FRAME.size, pos))
     if magic != MAGIC or length > MAX_RECORD_BYTES or pos + FRAME.size + length > size:
         return None
-    start = pos + FRAME.size
-    if zlib.crc32(view[start:start + length]) != crc:
+    if zlib.crc32(os.pread(fd, length, pos + FRAME.size)) != crc:
         return None
     return length
 
 
-def scan_file(path: Path) -> tuple[Scan, mmap.mmap | None]:
-    """Walk the framing of a shard; corrupt regions are skipped by resynchronising on MAGIC."""
-    with open(path, "rb") as handle:
-        size = os.fstat(handle.fileno()).st_size
-        scan = Scan(path, size)
-        if size == 0:
-            return scan, None
-        view = mmap.mmap(handle.fileno(), 0, access=mmap.ACCESS_READ)
+def scan_file(path: Path) -> tuple[Scan, int]:
+    """Walk the framing of a shard; corrupt regions are skipped by resynchronising on MAGIC.
+
+    Returns the scan and an open read-only descriptor (the caller closes it).
+    Reads with pread, no mmap: memory stays small whatever the file size.
+    """
+    fd = os.open(path, os.O_RDONLY)
+    size = os.fstat(fd).st_size
+    scan = Scan(path, size)
     pos = 0
     while pos < size:
-        length = _valid_at(view, pos, size)
+        length = _valid_at(fd, pos, size)
         if length is not None:
             scan.records.append((pos, length))
             pos += FRAME.size + length
             scan.valid_end = pos
             continue
-        nxt = _resync(view, pos + 1, size)
+        nxt = _resync(fd, pos + 1, size)
         if nxt is None:
             break  # nothing valid after pos: a torn (or garbage) tail
         scan.bad.append(f"bytes {pos}..{nxt} are not a valid record (skipped)")
         pos = nxt
-    return scan, view
+    return scan, fd
 
 
-def _resync(view: mmap.mmap, pos: int, size: int) -> int | None:
-    while True:
-        pos = view.find(MAGIC, pos)
-        if pos < 0:
-            return None
-        if _valid_at(view, pos, size) is not None:
-            return pos
-        pos += 1
+def _resync(fd: int, pos: int, size: int, chunk: int = 1 << 20) -> int | None:
+    """The next offset >= pos holding a whole valid record, or None."""
+    while pos < size:
+        block = os.pread(fd, chunk + len(MAGIC) - 1, pos)
+        at = block.find(MAGIC)
+        while at >= 0:
+            if _valid_at(fd, pos + at, size) is not None:
+                return pos + at
+            at = block.find(MAGIC, at + 1)
+        pos += chunk
+    return None
 
 
 # -- per-day summaries and read-back --------------------------------------------------
@@ -413,19 +415,17 @@ class _ShardFile:
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self.scan, self._view = scan_file(path)
+        self.scan, self._fd = scan_file(path)
         self.header: dict[str, Any] | None = None
         self.problems: list[str] = []
 
     def close(self) -> None:
-        if self._view is not None:
-            self._view.close()
-            self._view = None
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
 
     def payload(self, offset: int, length: int) -> bytes:
-        assert self._view is not None
-        start = offset + FRAME.size
-        return self._view[start:start + length]
+        return os.pread(self._fd, length, offset + FRAME.size)
 
     def records(self) -> Iterator[tuple[int, int, dict[str, Any]]]:
         """(offset, length, record) of every data record; the header is taken aside."""
@@ -680,11 +680,14 @@ class ShardStore:
             path.unlink()
             return
         try:
-            records = list(shard.records())
-            self._check_header(shard, path)
-            for _offset, length, record in records:
+            indexed: list[tuple[str, int, int, int]] = []
+            for _offset, length, record in shard.records():
                 state.count(record, FRAME.size + length)
-                self._index(record)
+                indexed.append((record["robot"], record["seq"], int(record.get("p", 0)),
+                                int(record.get("np", 1))))
+            self._check_header(shard, path)
+            for ident in indexed:
+                self._index(*ident)
         finally:
             shard.close()
         self.counters["corrupt_regions"] += len(shard.scan.bad)
@@ -713,13 +716,11 @@ class ShardStore:
         if problems:
             raise StoreError(f"{path}: " + "; ".join(problems))
 
-    def _index(self, record: dict[str, Any]) -> None:
-        robot, seq = record["robot"], record["seq"]
-        parts = int(record.get("np", 1))
+    def _index(self, robot: str, seq: int, part: int, parts: int) -> None:
         if parts > 1:
             key = (robot, seq)
             _, have = self._partial.setdefault(key, (parts, set()))
-            have.add(int(record["p"]))
+            have.add(part)
             if len(have) < parts:
                 return
             del self._partial[key]
