@@ -4,8 +4,8 @@
     whyte-ingest publish --config whyte.toml --robot lincoln1 --file 2017-05-25.txt --speed 60
     whyte-ingest serve --config whyte.toml
 
-Exit codes: 0 done, 1 failure (e.g. acks never came), 2 bad configuration,
-130 stopped by a signal before the end.
+Exit codes: 0 done or stopped by SIGINT/SIGTERM (the spool keeps what is
+unacknowledged), 1 failure (e.g. acks never came), 2 bad configuration.
 """
 
 from __future__ import annotations
@@ -110,7 +110,7 @@ def publish(args: argparse.Namespace, stop: threading.Event) -> int:
                                  timeout_s=timeout)
     finally:
         spool.close()
-    plog({0: "done", 1: "failed", 130: "stopped"}.get(code, f"exit {code}"))
+    plog("done" if code == 0 else f"failed (exit {code})")
     return code
 
 

@@ -336,8 +336,8 @@ class Publisher:
             wait: bool, timeout_s: float | None) -> int:
         """Publish `messages` ((seq, ready_t, leaf, payload, detections), see `encoded`).
 
-        Returns 0 when done (everything acked unless `wait` is False), 1 on an
-        ack timeout, 130 when stopped by a signal before the end.
+        Returns 0 when done (everything acked unless `wait` is False) or stopped
+        by a signal (what is unacknowledged stays in the spool), 1 on an ack timeout.
         """
         spool = self.spool
         for item in list(spool.pending.values()):  # a restart: resend what was never acked
@@ -351,7 +351,7 @@ class Publisher:
             if wall0 is None:
                 wall0, event0 = time.monotonic(), ready_t
             if not self._wait_until(wall0, event0, ready_t, speed, stop, len(payload)):
-                return 130
+                return self._stopped()
             self.send(spool.append(seq, leaf, payload))
             self.counters.published += 1
             self.counters.detections += count
@@ -385,9 +385,15 @@ class Publisher:
                 return 1
             self._acks.event.wait(0.1)
             self.housekeeping()
+        if stop.is_set():
+            return self._stopped()
         self.housekeeping(force_progress=True)
-        if stop.is_set() and wait and self.spool.pending:
-            return 130
+        return 0
+
+    def _stopped(self) -> int:
+        self.housekeeping(force_progress=True)
+        self.log(f"stopped by a signal; {len(self.spool.pending)} unacknowledged messages stay "
+                 "in the spool (resent on restart)")
         return 0
 
 

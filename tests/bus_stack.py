@@ -1,0 +1,229 @@
+"""Launch harness of the data-path bus tests: real processes on a loopback router.
+
+`Stack` writes one whyte.toml for a test (free port, temporary directories,
+multicast off), starts the router, ingest, store and robot publishers as
+``python -m ...`` subprocesses (stderr to a log file per process), and kills
+whatever is left in `close()`. Waiting is always a poll with a deadline.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+SITE = "site1"
+START = "2026-03-02"  # a Monday, in the past (validation rejects the future)
+START_T = 1772409600.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(predicate: Callable[[], Any], timeout: float, what: str,
+               on_timeout: Callable[[], str] | None = None) -> Any:
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            extra = on_timeout() if on_timeout else ""
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}\n{extra}")
+        time.sleep(0.05)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return repr(value)
+
+
+class Proc:
+    """One child process with its stderr in a file."""
+
+    def __init__(self, name: str, argv: list[str], log_path: Path, env: dict[str, str]) -> None:
+        self.name = name
+        self.argv = argv
+        self.log_path = log_path
+        self._log = log_path.open("ab")
+        self.popen = subprocess.Popen(argv, cwd=REPO, env=env, stdin=subprocess.DEVNULL,
+                                      stdout=self._log, stderr=self._log)
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def kill9(self) -> None:
+        if self.alive():
+            self.popen.send_signal(signal.SIGKILL)
+        self.popen.wait(10)
+
+    def terminate(self, timeout: float = 10.0) -> int:
+        """SIGTERM and wait; AssertionError (after a SIGKILL) if it hangs."""
+        if self.alive():
+            self.popen.send_signal(signal.SIGTERM)
+        try:
+            return self.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.popen.kill()
+            self.popen.wait(10)
+            raise AssertionError(f"{self.name} did not exit within {timeout} s of SIGTERM\n"
+                                 f"{self.log()[-3000:]}") from None
+
+    def wait(self, timeout: float) -> int:
+        try:
+            return self.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"{self.name} still running after {timeout} s\n"
+                                 f"{self.log()[-3000:]}") from None
+
+    def close(self) -> None:
+        if self.alive():
+            self.popen.kill()
+            self.popen.wait(10)
+        self._log.close()
+
+
+class Stack:
+    """The processes of one test, sharing one config file."""
+
+    def __init__(self, root: Path, **settings: dict[str, Any]) -> None:
+        self.root = Path(root)
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        sections: dict[str, dict[str, Any]] = {
+            "site": {"id": SITE, "tz": "UTC"},
+            "bus": {"connect": [self.endpoint], "multicast": False},
+            "ingest": {"spool_dir": str(self.root / "spool"),
+                       "dead_letter_dir": str(self.root / "dead"),
+                       "batch_age_s": 60.0, "spool_fsync": False, "retransmit_s": 1.0,
+                       "progress_s": 1.0, "ack_timeout_s": 60.0},
+            "store": {"data_dir": str(self.root / "data"), "fsync": False,
+                      "ack_repeat_s": 0.5, "progress_s": 1.0, "close_grace_s": 60.0},
+        }
+        for section, values in settings.items():
+            sections.setdefault(section, {}).update(values)
+        lines = []
+        for section, values in sections.items():
+            lines.append(f"[{section}]")
+            lines.extend(f"{k} = {_toml_value(v)}" for k, v in values.items())
+        self.config = self.root / "whyte.toml"
+        self.config.write_text("\n".join(lines) + "\n")
+        self.env = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1"}
+        self.env = {k: v for k, v in self.env.items() if not k.startswith("WHYTE_")}
+        self.procs: dict[str, Proc] = {}
+        self._starts: dict[str, int] = {}
+
+    # -- processes -------------------------------------------------------------------
+    def start(self, name: str, *argv: str) -> Proc:
+        n = self._starts.get(name, 0) + 1
+        self._starts[name] = n
+        old = self.procs.get(name)
+        if old is not None:
+            old.close()
+        proc = Proc(name, [sys.executable, *argv], self.root / f"{name}.{n}.log", self.env)
+        self.procs[name] = proc
+        return proc
+
+    def router(self) -> Proc:
+        proc = self.start("router", "-m", "query.router", "--listen", self.endpoint,
+                          "--config", str(self.config))
+        wait_until(lambda: "listening on" in proc.log() or not proc.alive(), 20,
+                   "the router to listen", proc.log)
+        assert proc.alive(), proc.log()
+        return proc
+
+    def ingest(self, name: str = "ingest") -> Proc:
+        proc = self.start(name, "-m", "ingest", "serve", "--config", str(self.config),
+                          "--set", f"ingest.ident={name}")
+        wait_until(lambda: "serving site" in proc.log() or not proc.alive(), 20,
+                   f"{name} to serve", proc.log)
+        assert proc.alive(), proc.log()
+        return proc
+
+    def store(self) -> Proc:
+        proc = self.start("store", "-m", "store.serve", "--config", str(self.config),
+                          "--set", "store.ident=store")
+        wait_until(lambda: "serving site" in proc.log() or not proc.alive(), 20,
+                   "the store to serve", proc.log)
+        assert proc.alive(), proc.log()
+        return proc
+
+    def publisher(self, robot: str, *extra: str, robots: int = 3, per_day: float = 9000.0,
+                  speed: float = 0.0, seed: int = 7) -> Proc:
+        return self.start(f"pub-{robot}", "-m", "ingest", "publish", "--config",
+                          str(self.config), "--robot", robot, "--sim", "--robots", str(robots),
+                          "--days", "1", "--seed", str(seed), "--per-day", str(per_day),
+                          "--start", START, "--speed", str(speed), *extra)
+
+    def logs(self) -> str:
+        return "\n".join(f"--- {p.name} ---\n{p.log()[-2500:]}" for p in self.procs.values())
+
+    def close(self) -> None:
+        for proc in self.procs.values():
+            proc.close()
+
+
+# -- expected and stored contents -------------------------------------------------------
+
+def expected_detections(robots: list[str], n_robots: int = 3, per_day: float = 9000.0,
+                        seed: int = 7) -> dict[str, np.ndarray]:
+    """Per robot, the (t, x, y) rows the simulator gives it (what the publisher sends)."""
+    from ingest.publisher import sim_source
+
+    out = {}
+    for robot in robots:
+        source = sim_source(robot, n_robots, 1.0, seed, per_day, START_T, "UTC")
+        out[robot] = np.column_stack([source.t, source.x, source.y])
+    return out
+
+
+def stored_detections(data_dir: Path) -> dict[str, np.ndarray]:
+    """Per robot, the (t, x, y) rows held by the shards (read-only view)."""
+    from store.shard import ShardReader
+
+    reader = ShardReader(data_dir, SITE)
+    rows: dict[str, list[np.ndarray]] = {}
+    for info in reader.days():
+        day = reader.read_day(info.day)
+        for code, robot in enumerate(day.robots):
+            keep = day.robot == code
+            rows.setdefault(robot, []).append(np.column_stack([day.t[keep], day.x[keep],
+                                                               day.y[keep]]))
+    return {robot: np.concatenate(parts) for robot, parts in rows.items()}
+
+
+def sorted_rows(rows: np.ndarray) -> np.ndarray:
+    return rows[np.lexsort(rows.T[::-1])]
+
+
+def assert_exactly_once(expected: dict[str, np.ndarray], stored: dict[str, np.ndarray]) -> None:
+    for robot, want in expected.items():
+        have = stored.get(robot, np.empty((0, 3)))
+        assert have.shape == want.shape, (
+            f"{robot}: {len(have)} detections stored, {len(want)} published")
+        assert np.array_equal(sorted_rows(have), sorted_rows(want)), f"{robot}: contents differ"
