@@ -539,7 +539,11 @@ def _load_state(path: Path) -> tuple[_DayState, _ShardFile]:
 
 
 def _read_day(path: Path, expand_m: float | None) -> DayData:
-    shard = _ShardFile(path)
+    return _read_shard(_ShardFile(path), expand_m)
+
+
+def _read_shard(shard: _ShardFile, expand_m: float | None) -> DayData:
+    path = shard.path
     robots: dict[str, int] = {}
     columns: dict[str, list[np.ndarray]] = {"t": [], "x": [], "y": [], "c": [], "r": []}
     spans: list[tuple[int, float, float, tuple[float, ...]]] = []
@@ -642,7 +646,7 @@ class ShardStore:
         self.counters: dict[str, int] = dict.fromkeys(
             ("appended", "appended_detections", "duplicates", "records", "flushes", "fsyncs",
              "late_records", "tombstones", "torn_bytes_truncated", "corrupt_regions",
-             "unreadable_records", "days_closed", "compactions"), 0)
+             "unreadable_records", "days_closed", "compactions", "headers_repaired"), 0)
         self._lock_fd = self._take_lock()
         try:
             self._recover()
@@ -681,17 +685,27 @@ class ShardStore:
             return
         try:
             indexed: list[tuple[str, int, int, int]] = []
-            for _offset, length, record in shard.records():
+            spans: list[tuple[int, int]] = []
+            for offset, length, record in shard.records():
                 state.count(record, FRAME.size + length)
+                spans.append((offset, length))
                 indexed.append((record["robot"], record["seq"], int(record.get("p", 0)),
                                 int(record.get("np", 1))))
+            bad_regions, unreadable = len(shard.scan.bad), len(shard.problems)
+            if shard.header is None:  # header lost to corruption: write a fresh one
+                header = self._header(state.day, closed=False, compacted=-1)
+                _rewrite(path, shard, header, spans)
+                self.counters["headers_repaired"] += 1
+                shard.close()
+                shard = _ShardFile(path)
+                list(shard.records())
             self._check_header(shard, path)
             for ident in indexed:
                 self._index(*ident)
         finally:
             shard.close()
-        self.counters["corrupt_regions"] += len(shard.scan.bad)
-        self.counters["unreadable_records"] += len(shard.problems)
+        self.counters["corrupt_regions"] += bad_regions
+        self.counters["unreadable_records"] += unreadable
         if shard.scan.torn_bytes:
             with open(path, "r+b") as handle:
                 handle.truncate(shard.scan.valid_end)
@@ -707,8 +721,7 @@ class ShardStore:
 
     def _check_header(self, shard: _ShardFile, path: Path) -> None:
         if shard.header is None:
-            raise CorruptShard(f"{path}: no valid shard header; move the file aside "
-                               "(`whyte-store verify` shows what is wrong)")
+            raise CorruptShard(f"{path}: no valid shard header")
         problems = _header_mismatch(shard.header, path, self.site)
         if shard.header.get("tz") != self.tz:
             problems.append(f"written with time zone {shard.header.get('tz')!r}, "
@@ -956,21 +969,13 @@ class ShardStore:
         shard = _ShardFile(state.path)
         try:
             kept = _compaction_order(shard)
-            tmp = state.path.with_name(state.path.name + ".tmp")
-            new_state = _DayState(day, state.path, closed=True, compacted=len(kept))
-            with open(tmp, "wb") as out:
-                head = frame(_pack(self._header(day, closed=True, compacted=len(kept))))
-                out.write(head)
-                new_state.bytes = len(head)
-                for _key, offset, length, record in kept:
-                    out.write(frame(shard.payload(offset, length)))
-                    new_state.count(record, FRAME.size + length)
-                out.flush()
-                os.fsync(out.fileno())
+            header = self._header(day, closed=True, compacted=len(kept))
+            _rewrite(state.path, shard, header, [(offset, length) for _, offset, length, _ in kept])
         finally:
             shard.close()
-        os.replace(tmp, state.path)
-        _fsync_dir(self.directory)
+        new_state = _DayState(day, state.path, closed=True, compacted=len(kept))
+        for _key, _offset, length, record in kept:
+            new_state.count(record, FRAME.size + length)
         new_state.bytes = state.path.stat().st_size
         self._states[day] = new_state
         self.counters["compactions"] += 1
@@ -987,7 +992,9 @@ class ShardStore:
             if day not in self._states:
                 raise StoreError(f"no shard for day {day.isoformat()}")
             self.flush()
-            return _read_day(self._states[day].path, expand_m)
+            path = self._states[day].path
+            shard = _ShardFile(path)  # opened under the lock: a compaction cannot swap it now
+        return _read_shard(shard, expand_m)
 
     @property
     def index_gaps(self) -> int:
@@ -1028,6 +1035,20 @@ def _compaction_order(shard: _ShardFile) -> list[tuple[tuple, int, int, dict[str
         record = {k: v for k, v in record.items() if k != "w"}  # keep memory per record small
         unique[ident] = (sort_key, offset, length, record)
     return sorted(unique.values(), key=lambda item: item[0])
+
+
+def _rewrite(path: Path, shard: _ShardFile, header: dict[str, Any],
+             records: list[tuple[int, int]]) -> None:
+    """Atomically replace `path` by `header` + the given records of `shard` (fsynced)."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as out:
+        out.write(frame(_pack(header)))
+        for offset, length in records:
+            out.write(frame(shard.payload(offset, length)))
+        out.flush()
+        os.fsync(out.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
 
 
 def _write_all(fd: int, data: bytearray) -> None:

@@ -338,3 +338,50 @@ def test_read_day_with_neighbourhood_expansion(tmp_path):
     assert t.size == 10 * expansion.DEFAULT_POINTS and np.isclose(w.sum(), 10.0)
     assert np.allclose(np.repeat(data.x, expansion.DEFAULT_POINTS).reshape(10, -1).mean(1),
                        x.reshape(10, -1).mean(1))
+
+
+def test_a_lost_header_is_rewritten_on_open(tmp_path):
+    shard = write_records(tmp_path, 3)
+    raw = bytearray(shard.read_bytes())
+    raw[FRAME.size + 2] ^= 0xFF  # inside the header's payload
+    shard.write_bytes(bytes(raw))
+    assert not ShardReader(tmp_path, "s1").verify()[0].ok
+    with store(tmp_path) as s:
+        assert s.counters["headers_repaired"] == 1
+        assert s.acks()["r1"].stored_through == 2
+    assert ShardReader(tmp_path, "s1").verify()[0].ok
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.data())
+def test_random_damage_never_raises_anything_but_store_errors(tmp_path_factory, data):
+    root = tmp_path_factory.mktemp("damage")
+    shard = write_records(root, 4)
+    raw = bytearray(shard.read_bytes())
+    for _ in range(data.draw(st.integers(1, 4))):
+        what = data.draw(st.sampled_from(["flip", "insert", "cut", "zeros"]))
+        at = data.draw(st.integers(0, len(raw) - 1))
+        if what == "flip":
+            raw[at] ^= 1 << data.draw(st.integers(0, 7))
+        elif what == "insert":
+            raw[at:at] = data.draw(st.binary(min_size=1, max_size=40))
+        elif what == "cut":
+            del raw[at:]
+        else:
+            raw[at:at + 64] = bytes(len(raw[at:at + 64]))
+        if not raw:
+            raw = bytearray(b"\x00")
+    shard.write_bytes(bytes(raw))
+    ShardReader(root, "s1").verify()  # reports, never raises
+    try:
+        s = store(root)
+    except StoreError:
+        return
+    with s:
+        kept = len(s.read_day("2026-03-04")) if s.days() else 0
+        assert kept <= 200 and kept % 50 == 0
+        assert all(s.append(batch(seq)) == (seq not in s.ack("r1").stored
+                                             and seq > s.ack("r1").stored_through)
+                   for seq in range(4))
+    report = ShardReader(root, "s1").verify()
+    assert all(r.torn_bytes == 0 for r in report)  # the store cut any torn tail
