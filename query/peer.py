@@ -92,7 +92,7 @@ class QueryPeer:
         self._decode = decode
         self._changed = threading.Condition()
         self._held: HeldSnapshot | None = None
-        self._counts = {"received": 0, "accepted": 0, "stale": 0, "refused": 0}
+        self._counts = {"received": 0, "accepted": 0, "stale": 0, "refused": 0, "errors": 0}
         self.last_refusal: str | None = None
         self._session: zenoh.Session | None = None
         self._own_session = False
@@ -135,15 +135,27 @@ class QueryPeer:
 
     # -- callbacks (zenoh threads): decode, then swap under the lock ----------
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        self.offer(sample.payload.to_bytes(), "subscriber")
+        try:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.offer(sample.payload.to_bytes(), "subscriber")
+        except Exception as exc:  # zenoh would only log it: count it ourselves
+            self._callback_error(exc)
 
     def _on_reply(self, reply: zenoh.Reply) -> None:
-        if reply.ok is not None:
-            self.offer(reply.ok.payload.to_bytes(), "query")
-        elif reply.err is not None:
-            text = reply.err.payload.to_string()
-            if text != "Timeout":
-                log.warning("latest-snapshot query on %s failed: %s", self.key, text)
+        try:
+            if reply.ok is not None:
+                self.offer(reply.ok.payload.to_bytes(), "query")
+            elif reply.err is not None:
+                text = reply.err.payload.to_string()
+                if text != "Timeout":
+                    log.warning("latest-snapshot query on %s failed: %s", self.key, text)
+        except Exception as exc:
+            self._callback_error(exc)
+
+    def _callback_error(self, exc: Exception) -> None:
+        with self._changed:
+            self._counts["errors"] += 1
+        log.error("error handling a snapshot on %s: %r", self.key, exc)
 
     def offer(self, data: bytes, source: str = "offer") -> bool:
         """Consider one snapshot; True if it became the held one.
@@ -204,7 +216,7 @@ class QueryPeer:
         return None if held is None else held.version
 
     def stats(self) -> dict[str, Any]:
-        """Counters: received, accepted, stale, refused; the held version; the last refusal."""
+        """Counters (received, accepted, stale, refused, errors), held version, last refusal."""
         with self._changed:
             counts = dict(self._counts)
             counts["version"] = None if self._held is None else self._held.version

@@ -84,7 +84,7 @@ def test_offer_keeps_versions_monotonic_and_refuses_bad_snapshots(snapshots, cap
         assert peer.offer(b"\x00garbage") is False
     assert peer.version == 2
     assert peer.stats() == {"received": 6, "accepted": 1, "stale": 2, "refused": 3,
-                            "version": 2, "last_refusal": peer.last_refusal}
+                            "errors": 0, "version": 2, "last_refusal": peer.last_refusal}
     assert "not valid msgpack" in peer.last_refusal
     messages = [r.getMessage() for r in caplog.records]
     assert any("format version 99" in m and "keeping version 2" in m for m in messages)
