@@ -93,20 +93,34 @@ def _check_detections(msg: DetectionBatch, limits: Limits, now: float) -> None:
         raise _fail(msg, f"batch of {n} detections exceeds the limit of {limits.max_batch}")
     if n == 0:
         return
-    for name in ("t", "x", "y", "confidence"):
+    # Fast path: min/max propagate NaN, so six reductions check finiteness and bounds.
+    t_lo, t_hi = float(msg.t.min()), float(msg.t.max())
+    x_lo, x_hi = float(msg.x.min()), float(msg.x.max())
+    y_lo, y_hi = float(msg.y.min()), float(msg.y.max())
+    xmin, xmax, ymin, ymax = limits.bounds
+    if not (xmin <= x_lo and x_hi <= xmax and ymin <= y_lo and y_hi <= ymax
+            and np.isfinite(t_lo) and np.isfinite(t_hi)):
+        _explain_detections(msg, limits)
+    if msg.confidence is not None:
+        c_lo, c_hi = float(msg.confidence.min()), float(msg.confidence.max())
+        if not (c_lo >= 0.0 and c_hi <= 1.0):
+            raise _fail(msg, "confidence is not a number in [0, 1]")
+    _check_times(msg, t_lo, t_hi, limits, now)
+
+
+def _explain_detections(msg: DetectionBatch, limits: Limits) -> None:
+    """Name the first bad value of a batch that failed the fast check."""
+    for name in ("t", "x", "y"):
         column = getattr(msg, name)
-        if column is not None and not np.isfinite(column).all():
-            i = int(np.flatnonzero(~np.isfinite(column))[0])
+        bad = ~np.isfinite(column)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
             raise _fail(msg, f"{name}[{i}] is not finite ({column[i]})")
-    if msg.confidence is not None and ((msg.confidence < 0) | (msg.confidence > 1)).any():
-        raise _fail(msg, "confidence outside [0, 1]")
     xmin, xmax, ymin, ymax = limits.bounds
     outside = (msg.x < xmin) | (msg.x > xmax) | (msg.y < ymin) | (msg.y > ymax)
-    if outside.any():
-        i = int(np.flatnonzero(outside)[0])
-        raise _fail(msg, f"detection {i} at ({msg.x[i]:.3f}, {msg.y[i]:.3f}) m is outside "
-                         f"the site bounds {list(limits.bounds)}")
-    _check_times(msg, float(msg.t.min()), float(msg.t.max()), limits, now)
+    i = int(np.flatnonzero(outside)[0])
+    raise _fail(msg, f"detection {i} at ({msg.x[i]:.3f}, {msg.y[i]:.3f}) m is outside "
+                     f"the site bounds {list(limits.bounds)}")
 
 
 def _check_coverage(msg: CoverageReport, limits: Limits, now: float) -> None:
