@@ -236,8 +236,8 @@ def run_info(ctx: Context) -> dict[str, Any]:
     return result
 
 
-FIT_KEYS = ("rmsd", "holdout_rmsd", "score", "baseline_rmsd", "loglik", "n", "dropped", "fit_s",
-            "clusters", "tried_s")
+FIT_KEYS = ("rmsd", "holdout", "holdout_rmsd", "current_holdout_rmsd", "score", "loglik", "n",
+            "train_detections", "coverage_s", "dropped", "fit_s", "clusters", "tried_s")
 
 
 def _fit_metrics(meta: dict[str, Any]) -> dict[str, Any]:
@@ -249,17 +249,16 @@ def _fit_metrics(meta: dict[str, Any]) -> dict[str, Any]:
 
 
 def _training_span(meta: dict[str, Any]) -> tuple[float, float] | None:
-    """[t0, t1] of the training data: the trainer's coverage summary, or explicit fields."""
-    coverage = meta.get("coverage")
-    if isinstance(coverage, dict):
-        meta = {**coverage, **meta}
-    for lo, hi in (("train_start", "train_end"), ("t0", "t1"), ("start", "end")):
-        if isinstance(meta.get(lo), int | float) and isinstance(meta.get(hi), int | float):
-            return float(meta[lo]), float(meta[hi])
+    """[t0, t1] of the training data: explicit fields, else the trainer's coverage summary."""
     for name in ("training_span", "train_span", "span"):
         value = meta.get(name)
         if isinstance(value, list | tuple) and len(value) == 2:
             return float(value[0]), float(value[1])
+    coverage = meta.get("coverage") if isinstance(meta.get("coverage"), dict) else {}
+    for source in (meta, coverage):
+        for lo, hi in (("train_start", "train_end"), ("t0", "t1")):
+            if isinstance(source.get(lo), int | float) and isinstance(source.get(hi), int | float):
+                return float(source[lo]), float(source[hi])
     return None
 
 

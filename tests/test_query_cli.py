@@ -38,7 +38,9 @@ def fitted():
 @pytest.fixture(scope="module")
 def snap(fitted, tmp_path_factory):
     path = tmp_path_factory.mktemp("cli") / "model.snap"
-    path.write_bytes(snapshot.dumps(fitted, 7, trainer="test"))
+    span = [START.timestamp() + 6.5 * 3600, START.timestamp() + 11 * 86400 + 20 * 3600]
+    path.write_bytes(snapshot.dumps(fitted, 7, trainer="test", training_span=span,
+                                    holdout="2026-12-11", holdout_rmsd=0.25))
     return path
 
 
@@ -65,7 +67,7 @@ def test_info_text(capsys, snap):
     assert "version 7" in out
     assert "24 h (1 d), 168 h (7 d)" in out
     assert f"{snap.stat().st_size} bytes" in out
-    assert "trained on 2026-11-30T06:00:00+01:00" in out
+    assert "trained on 2026-11-30T06:30:00+01:00 → 2026-12-11T20:00:00+01:00" in out
     assert "rmsd" in out and "clusters   3" in out
 
 
@@ -78,7 +80,9 @@ def test_info_json(capsys, snap, fitted):
     assert sorted(round(c["x_m"]) for c in info["clusters"]) == sorted(
         round(x) for x in fitted.means[:, 0])
     assert info["fit"]["rmsd"] == fitted.metadata["rmsd"]
-    assert local(info["training_span"]["start"]) == START.replace(hour=6)
+    assert info["fit"]["holdout_rmsd"] == 0.25 and info["fit"]["holdout"] == "2026-12-11"
+    assert local(info["training_span"]["start"]) == START.replace(hour=6, minute=30)
+    assert info["training_span"]["days"] == pytest.approx(11 + 13.5 / 24)
     assert info["metadata"]["trainer"] == "test"
 
 
