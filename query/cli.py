@@ -280,7 +280,7 @@ def run_at(ctx: Context) -> dict[str, Any]:
               "side_m": 2 * radius, "from": ctx.iso(t0), "to": ctx.iso(t1),
               "duration_s": t1 - t0, "expected": expected, "version": ctx.held.version}
     if not ctx.json:
-        print(f"expected {expected:.1f} people detections in the {2 * radius:g} m x "
+        print(f"expected {_count(expected)} people detections in the {2 * radius:g} m x "
               f"{2 * radius:g} m square centred on ({x:g}, {y:g})")
         print(f"from {ctx.show(t0)} to {ctx.show(t1)} {ctx.zone_name} "
               f"({format_duration(t1 - t0)}); model version {ctx.held.version}")
@@ -398,11 +398,18 @@ def run_best_time(ctx: Context) -> dict[str, Any]:
         for rank, item in enumerate(ranking.ranked(ctx.args.top), start=1):
             s, e = item
             print(f"  {rank}. {ctx.show(s)} → {ctx.show(s + duration)[-5:]}  "
-                  f"expected {e:.1f} detections")
+                  f"expected {_count(e)} detections")
         print(f"({ranking.starts.size} starts every {format_duration(step)} between "
               f"{ctx.show(start)} and {ctx.show(end)} {ctx.zone_name}; "
               f"model version {ctx.held.version})")
     return result
+
+
+def _count(value: float) -> str:
+    """1 decimal from 10 on, 3 significant digits below (0.412), then "< 0.01"."""
+    if abs(value) >= 10:
+        return f"{value:.1f}"
+    return f"{value:.3g}" if abs(value) >= 0.01 else "< 0.01"
 
 
 def _duration(text: str, what: str) -> float:
