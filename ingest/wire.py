@@ -18,7 +18,6 @@ Field-by-field layout: docs/datapath-formats.md.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -112,7 +111,8 @@ class Ack:
 
     Every seq <= `stored_through` is durably stored (-1: none yet); `stored`
     lists further durably stored seqs above it (ascending, at most
-    MAX_ACK_EXTRA), so a publisher may trim those from its spool too.
+    MAX_ACK_EXTRA; the store lists the highest ones), so a publisher may trim
+    those from its spool too.
     """
 
     site: str
@@ -313,9 +313,3 @@ def _column(head: dict[str, Any], key: str, n: int) -> np.ndarray:
 def _show(value: Any) -> str:
     text = repr(value)
     return text if len(text) <= 40 else f"{type(value).__name__} ({len(text)} chars)"
-
-
-def ack_from_seqs(site: str, robot: str, through: int, extra: Sequence[int]) -> Ack:
-    """An Ack listing at most MAX_ACK_EXTRA of the lowest `extra` seqs above `through`."""
-    above = sorted(s for s in extra if s > through)[:MAX_ACK_EXTRA]
-    return Ack(site=site, robot=robot, stored_through=int(through), stored=above)

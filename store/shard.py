@@ -145,12 +145,19 @@ class SeqIndex:
         return len(self._starts)
 
     def extra(self, limit: int = MAX_ACK_EXTRA) -> list[int]:
-        """The lowest `limit` seqs above the contiguous prefix."""
+        """The highest `limit` seqs above the contiguous prefix, ascending.
+
+        The highest, not the lowest: if a gap never fills (a record lost to
+        disk corruption, a robot whose counter started high), the seqs a
+        publisher still spools are its newest ones, and those are listed.
+        """
         out: list[int] = []
-        for start, end in zip(self._starts, self._ends, strict=True):
-            out.extend(range(start, min(end, start + limit - len(out) - 1) + 1))
+        for start, end in zip(reversed(self._starts), reversed(self._ends), strict=True):
+            take = min(end - start + 1, limit - len(out))
+            out.extend(range(end, end - take, -1))
             if len(out) >= limit:
                 break
+        out.reverse()
         return out
 
 

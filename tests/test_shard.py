@@ -71,7 +71,8 @@ def test_seq_index_matches_a_set(seqs):
     while through + 1 in oracle:
         through += 1
     assert index.through == through
-    assert index.extra(10) == sorted(s for s in oracle if s > through)[:10]
+    assert index.extra(10) == sorted(s for s in oracle if s > through)[-10:]
+    assert index.extra(1000) == sorted(s for s in oracle if s > through)
 
 
 def test_index_memory_stays_small_for_reordered_arrivals():
