@@ -1,0 +1,143 @@
+"""Versioned msgpack snapshot of a `WhyteModel`: plain arrays and metadata, never pickle.
+
+Layout (msgpack map, string keys)::
+
+    {"whyte": FORMAT_VERSION, "body": <bin>, "crc32": <int>}
+
+`body` is itself a msgpack map::
+
+    {"v": model version (int), "p": periods_s, "mu": means, "cov": covariance
+     upper triangles (row-major, per cluster), "a": alpha   — raw little-endian
+     float64 bytes; "c": clusters, "cell": cell_m, "bin": bin_s,
+     "meta": {…plain values…}}
+
+The crc32 covers the body bytes, so any flipped bit is caught before the body
+is parsed. Only upper triangles of the covariances are stored (a 3-cluster,
+2-period model is about 0.9 KiB with its metadata). Arrays round-trip
+bit-exactly, so a loaded model predicts exactly what the trainer's did.
+"""
+
+from __future__ import annotations
+
+import zlib
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from query.model import WhyteModel
+
+FORMAT_VERSION = 1
+MAX_SNAPSHOT_BYTES = 1 << 20  # unpack bound: a model is a few KiB
+
+
+class SnapshotError(ValueError):
+    """A snapshot is corrupt, of an unknown format version, or fails its checksum."""
+
+
+def dumps(model: WhyteModel, version: int, **meta: Any) -> bytes:
+    """Serialise `model` as snapshot `version` (the model's sequence number).
+
+    Extra keyword metadata is merged over `model.metadata`; values must be
+    plain msgpack types (numbers, strings, lists, dicts).
+    """
+    if isinstance(version, bool) or not isinstance(version, int) or version < 0:
+        raise ValueError(f"version must be a non-negative integer, got {version!r}")
+    c, d = model.means.shape
+    iu = np.triu_indices(d)
+    metadata = _plain({**model.metadata, **meta})
+    body = {
+        "v": version,
+        "c": c,
+        "cell": model.cell_m,
+        "bin": model.bin_s,
+        "p": _raw(model.periods_s),
+        "mu": _raw(model.means),
+        "cov": _raw(model.covariances[:, iu[0], iu[1]]),
+        "a": _raw(model.alpha),
+        "meta": metadata,
+    }
+    try:
+        body_bytes = msgpack.packb(body, use_bin_type=True)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"snapshot metadata must be plain msgpack values: {exc}") from None
+    return msgpack.packb({"whyte": FORMAT_VERSION, "body": body_bytes,
+                          "crc32": zlib.crc32(body_bytes)}, use_bin_type=True)
+
+
+def loads(data: bytes) -> WhyteModel:
+    """Parse a snapshot; raises SnapshotError with a clear message if it is unusable."""
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise SnapshotError(f"snapshot must be bytes, got {type(data).__name__}")
+    if len(data) > MAX_SNAPSHOT_BYTES:
+        raise SnapshotError(f"snapshot of {len(data)} bytes exceeds {MAX_SNAPSHOT_BYTES}")
+    outer = _unpack(bytes(data), "snapshot")
+    if not isinstance(outer, dict) or "whyte" not in outer:
+        raise SnapshotError("not a whyte snapshot (no 'whyte' format field)")
+    if outer["whyte"] != FORMAT_VERSION:
+        raise SnapshotError(f"snapshot format version {outer['whyte']!r} is not supported "
+                            f"(this build reads version {FORMAT_VERSION})")
+    body_bytes, crc = outer.get("body"), outer.get("crc32")
+    if not isinstance(body_bytes, bytes) or not isinstance(crc, int):
+        raise SnapshotError("snapshot lacks its body or checksum")
+    if zlib.crc32(body_bytes) != crc:
+        raise SnapshotError("snapshot checksum mismatch: the data is corrupt")
+    body = _unpack(body_bytes, "snapshot body")
+    try:
+        return _model(body)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise SnapshotError(f"snapshot body is malformed: {exc}") from None
+
+
+def snapshot_version(data: bytes) -> int:
+    """The model version stored in a snapshot (validates it fully)."""
+    return int(loads(data).metadata["version"])
+
+
+def _model(body: dict) -> WhyteModel:
+    c = int(body["c"])
+    periods = _array(body["p"], "p")
+    p = periods.size
+    d = 2 + 2 * p
+    means = _array(body["mu"], "mu").reshape(c, d)
+    tri = _array(body["cov"], "cov").reshape(c, d * (d + 1) // 2)
+    covs = np.zeros((c, d, d))
+    iu = np.triu_indices(d)
+    covs[:, iu[0], iu[1]] = tri
+    covs[:, iu[1], iu[0]] = tri
+    meta = dict(body.get("meta") or {})
+    meta["version"] = int(body["v"])
+    return WhyteModel(periods, means, covs, _array(body["a"], "a"), float(body["cell"]),
+                      float(body["bin"]), meta)
+
+
+def _unpack(data: bytes, what: str) -> Any:
+    try:
+        return msgpack.unpackb(data, raw=False, strict_map_key=True,
+                               max_buffer_size=MAX_SNAPSHOT_BYTES)
+    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError,
+            TypeError) as exc:
+        raise SnapshotError(f"{what} is not valid msgpack: {exc}") from None
+
+
+def _raw(a: np.ndarray) -> bytes:
+    return np.ascontiguousarray(a, dtype="<f8").tobytes()
+
+
+def _array(raw: Any, name: str) -> np.ndarray:
+    if not isinstance(raw, bytes) or len(raw) % 8:
+        raise ValueError(f"field {name!r} must be float64 bytes")
+    return np.frombuffer(raw, dtype="<f8").astype(float)
+
+
+def _plain(value: Any) -> Any:
+    """numpy scalars and arrays → plain Python values msgpack can store."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _plain(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    return value

@@ -1,0 +1,330 @@
+"""The observed domain of a training set: where and when detections could have been made.
+
+Three kinds of time (Unix seconds):
+
+- *observed*: spans when the area was watched; detections count as seen and
+  empty space-time counts as "no people";
+- *closed*: spans the site declares empty (closed hours, e.g. 19:00–07:00
+  local). They count as observed with zero detections, as the paper's data
+  treated nights;
+- anything else is *unobserved*: it never enters a volume or a histogram, so a
+  robot away at night does not teach the model that nights are empty.
+
+Space is the bounds rectangle, optionally restricted by a cell mask (the
+estimated domain: cells near detections). Volumes (eq. 8) and histograms
+(eq. 6) are sums over bins of `cell_m` × `bin_s` whose centres fall in the
+domain; a time bin partly covered counts with its covered fraction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from datetime import datetime, timedelta
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+
+import numpy as np
+
+DAY_S = 86_400.0
+
+
+@dataclass(frozen=True, eq=False)
+class Domain:
+    """Where (bounds, optional cell mask) and when (observed, closed spans) was watched."""
+
+    bounds: tuple[float, float, float, float]  # xmin, xmax, ymin, ymax (m)
+    observed: np.ndarray  # (n, 2) disjoint sorted [t0, t1) spans
+    closed: np.ndarray = field(default_factory=lambda: np.empty((0, 2)))  # known empty
+    space_mask: np.ndarray | None = None  # bool (nx, ny) over mask_cell_m cells from bounds' min
+    mask_cell_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        bounds = tuple(float(b) for b in self.bounds)
+        if len(bounds) != 4 or not all(np.isfinite(bounds)) or not (
+                bounds[0] < bounds[1] and bounds[2] < bounds[3]):
+            raise ValueError(f"bounds must be (xmin, xmax, ymin, ymax) with min < max, "
+                             f"got {self.bounds!r}")
+        observed = merge_spans(self.observed)
+        closed = subtract_spans(merge_spans(self.closed), observed)
+        if observed.shape[0] == 0 and closed.shape[0] == 0:
+            raise ValueError("the domain has no observed or closed time")
+        object.__setattr__(self, "bounds", bounds)
+        object.__setattr__(self, "observed", observed)
+        object.__setattr__(self, "closed", closed)
+        if self.space_mask is not None:
+            mask = np.asarray(self.space_mask, dtype=bool)
+            if mask.ndim != 2 or not self.mask_cell_m > 0:
+                raise ValueError("space_mask must be a 2-D bool array with mask_cell_m > 0")
+            object.__setattr__(self, "space_mask", mask)
+
+    # -- constructors ---------------------------------------------------------
+    @classmethod
+    def from_coverage(cls, spans, bounds, closed_hours=None, tz: str = "UTC",
+                      space_mask=None, mask_cell_m: float = 0.0) -> Domain:
+        """Explicit coverage: `spans` [(t0, t1), …] watched; closed hours declared empty.
+
+        `closed_hours` is "HH:MM-HH:MM" (local, may wrap midnight) or a pair of
+        hours; it is laid over every local day the coverage touches.
+        """
+        observed = _spans_array(spans, "spans")
+        closed = np.empty((0, 2))
+        if closed_hours and observed.shape[0]:
+            closed = closed_spans(closed_hours, observed[0, 0], observed[-1, 1], tz)
+        return cls(tuple(bounds), observed, closed, space_mask, mask_cell_m)
+
+    @classmethod
+    def from_data(cls, t, x, y, bounds=None, neighbourhood_s: float = 900.0,
+                  neighbourhood_m: float = 1.0, mask_cell_m: float = 0.25, closed_hours=None,
+                  tz: str = "UTC") -> Domain:
+        """Estimate the domain as the union of neighbourhoods of the detections (the paper).
+
+        Time: the union of [t_i − neighbourhood_s, t_i + neighbourhood_s];
+        space: mask cells within `neighbourhood_m` of any detection. A product
+        of the two, not a joint space-time union: a cell seen once is taken as
+        watched whenever the robot was there.
+        """
+        t, x, y = (np.asarray(a, dtype=float).ravel() for a in (t, x, y))
+        if t.size == 0:
+            raise ValueError("cannot estimate a domain from no detections")
+        if not (t.size == x.size == y.size):
+            raise ValueError(f"t, x, y must have the same length, got {t.size}, {x.size}, {y.size}")
+        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+            raise ValueError("t, x, y must be finite (no NaN or inf)")
+        if bounds is None:
+            pad = neighbourhood_m
+            bounds = (x.min() - pad, x.max() + pad, y.min() - pad, y.max() + pad)
+            if bounds[1] - bounds[0] <= 0 or bounds[3] - bounds[2] <= 0:
+                raise ValueError("detections have no spatial extent and no bounds were given")
+        ts = np.sort(t)
+        observed = merge_spans(np.column_stack([ts - neighbourhood_s, ts + neighbourhood_s]))
+        mask = _near_mask(x, y, tuple(bounds), neighbourhood_m, mask_cell_m)
+        closed = np.empty((0, 2))
+        if closed_hours:
+            closed = closed_spans(closed_hours, observed[0, 0], observed[-1, 1], tz)
+        return cls(tuple(bounds), observed, closed, mask, mask_cell_m)
+
+    # -- time -----------------------------------------------------------------
+    @property
+    def counted(self) -> np.ndarray:
+        """Spans that count in volumes and histograms: observed ∪ closed."""
+        return merge_spans(np.concatenate([self.observed, self.closed]))
+
+    @property
+    def span(self) -> tuple[float, float]:
+        c = self.counted
+        return float(c[0, 0]), float(c[-1, 1])
+
+    def contains_time(self, t) -> np.ndarray:
+        """True where t falls in an observed or closed span."""
+        return in_spans(t, self.counted)
+
+    def time_bins(self, bin_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Centres and covered fractions of the bin_s bins (aligned to the epoch) in the domain."""
+        if not bin_s > 0:
+            raise ValueError(f"bin_s must be > 0, got {bin_s}")
+        counted = self.counted
+        first = np.floor(counted[:, 0] / bin_s).astype(np.int64)
+        last = np.ceil(counted[:, 1] / bin_s).astype(np.int64)
+        ranges = [np.arange(a, b) for a, b in zip(first, last, strict=True)]
+        index = np.unique(np.concatenate(ranges))
+        lo, hi = index * bin_s, (index + 1) * bin_s
+        frac = _overlap(lo, hi, counted) / bin_s
+        keep = frac > 1e-9
+        return (lo[keep] + 0.5 * bin_s), frac[keep]
+
+    def within(self, spans) -> Domain:
+        """The domain restricted to `spans` (e.g. training days)."""
+        spans = merge_spans(_spans_array(spans, "spans"))
+        return Domain(self.bounds, intersect_spans(self.observed, spans),
+                      intersect_spans(self.closed, spans), self.space_mask, self.mask_cell_m)
+
+    # -- space ----------------------------------------------------------------
+    def cells(self, cell_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(x_edges, y_edges, inside): the cell grid over the bounds and its mask (nx, ny)."""
+        if not cell_m > 0:
+            raise ValueError(f"cell_m must be > 0, got {cell_m}")
+        xmin, xmax, ymin, ymax = self.bounds
+        nx = max(1, int(np.ceil((xmax - xmin) / cell_m - 1e-9)))
+        ny = max(1, int(np.ceil((ymax - ymin) / cell_m - 1e-9)))
+        xe, ye = xmin + cell_m * np.arange(nx + 1), ymin + cell_m * np.arange(ny + 1)
+        inside = np.ones((nx, ny), dtype=bool)
+        if self.space_mask is not None:
+            xc, yc = 0.5 * (xe[:-1] + xe[1:]), 0.5 * (ye[:-1] + ye[1:])
+            inside = self.in_space(xc[:, None], yc[None, :])
+        return xe, ye, inside
+
+    def in_space(self, x, y) -> np.ndarray:
+        """True where (x, y) lies in the bounds and, if any, the cell mask."""
+        x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
+        xmin, xmax, ymin, ymax = self.bounds
+        ok = (x >= xmin) & (x <= xmax) & (y >= ymin) & (y <= ymax)
+        if self.space_mask is None:
+            return ok
+        nx, ny = self.space_mask.shape
+        i = np.clip(np.floor((x - xmin) / self.mask_cell_m).astype(np.int64), 0, nx - 1)
+        j = np.clip(np.floor((y - ymin) / self.mask_cell_m).astype(np.int64), 0, ny - 1)
+        return ok & self.space_mask[i, j]
+
+    def summary(self) -> dict:
+        """Plain values for snapshot metadata."""
+        t0, t1 = self.span
+        return {"t0": t0, "t1": t1, "obs_s": float(np.sum(np.diff(self.observed, axis=1))),
+                "closed_s": float(np.sum(np.diff(self.closed, axis=1))),
+                "bounds": [round(b, 3) for b in self.bounds]}
+
+
+# -- interval arithmetic ------------------------------------------------------
+def merge_spans(spans) -> np.ndarray:
+    """Sorted disjoint union of [t0, t1) spans (empty spans dropped)."""
+    s = np.asarray(spans, dtype=float).reshape(-1, 2)
+    s = s[s[:, 1] > s[:, 0]]
+    if s.shape[0] == 0:
+        return np.empty((0, 2))
+    s = s[np.argsort(s[:, 0], kind="stable")]
+    ends = np.maximum.accumulate(s[:, 1])
+    starts_new = np.concatenate([[True], s[1:, 0] > ends[:-1]])
+    group = np.cumsum(starts_new) - 1
+    lo = s[starts_new, 0]
+    hi = np.zeros(lo.size)
+    np.maximum.at(hi, group, s[:, 1])
+    return np.column_stack([lo, hi])
+
+
+def intersect_spans(a, b) -> np.ndarray:
+    a, b = merge_spans(a), merge_spans(b)
+    out = [(max(x0, y0), min(x1, y1)) for x0, x1 in a for y0, y1 in b
+           if min(x1, y1) > max(x0, y0)]
+    return merge_spans(out) if out else np.empty((0, 2))
+
+
+def subtract_spans(a, b) -> np.ndarray:
+    a, b = merge_spans(a), merge_spans(b)
+    out = []
+    for x0, x1 in a:
+        cur = x0
+        for y0, y1 in b:
+            if y1 <= cur or y0 >= x1:
+                continue
+            if y0 > cur:
+                out.append((cur, y0))
+            cur = max(cur, y1)
+        if cur < x1:
+            out.append((cur, x1))
+    return merge_spans(out) if out else np.empty((0, 2))
+
+
+def in_spans(t, spans) -> np.ndarray:
+    t = np.asarray(t, dtype=float)
+    spans = merge_spans(spans)
+    if spans.shape[0] == 0:
+        return np.zeros(t.shape, dtype=bool)
+    k = np.searchsorted(spans[:, 0], t, side="right") - 1
+    kk = np.clip(k, 0, spans.shape[0] - 1)
+    return (k >= 0) & (t < spans[kk, 1])
+
+
+def closed_spans(closed_hours, t0: float, t1: float, tz: str = "UTC") -> np.ndarray:
+    """Closed-hours spans over the local days from the one holding t0 to the one holding t1."""
+    start_h, end_h = parse_closed_hours(closed_hours)
+    try:
+        zone = ZoneInfo(tz)
+    except (ZoneInfoNotFoundError, ValueError):
+        raise ValueError(f"unknown time zone {tz!r}") from None
+    first = datetime.fromtimestamp(t0, zone).replace(hour=0, minute=0, second=0, microsecond=0)
+    last = datetime.fromtimestamp(t1 - 1e-6, zone).replace(hour=0, minute=0, second=0,
+                                                           microsecond=0)
+    day, spans = first - timedelta(days=1), []
+    while day <= last:
+        a = _local(day, start_h, zone)
+        b = _local(day, end_h if end_h > start_h else end_h + 24.0, zone)
+        spans.append((a, b))
+        day = (day + timedelta(days=1, hours=3)).replace(hour=0)
+    end = _local((last + timedelta(days=1, hours=3)).replace(hour=0), 0.0, zone)
+    return intersect_spans(spans, [(_local(first, 0.0, zone), end)])
+
+
+def parse_closed_hours(value) -> tuple[float, float]:
+    """'19:00-07:00' or (19, 7) → (19.0, 7.0) local hours; start == end is rejected."""
+    if isinstance(value, str):
+        try:
+            a, b = value.replace(" ", "").split("-")
+            hours = tuple(int(p.split(":")[0]) + int(p.split(":")[1]) / 60.0 for p in (a, b))
+        except (ValueError, IndexError):
+            raise ValueError(f"closed hours must look like HH:MM-HH:MM, got {value!r}") from None
+    else:
+        try:
+            hours = tuple(float(v) for v in value)
+        except (TypeError, ValueError):
+            raise ValueError(f"closed hours must be 'HH:MM-HH:MM' or (start_h, end_h), "
+                             f"got {value!r}") from None
+        if len(hours) != 2:
+            raise ValueError(f"closed hours need a start and an end, got {value!r}")
+    start, end = hours
+    if not (0 <= start <= 24 and 0 <= end <= 24) or start == end:
+        raise ValueError(f"closed hours must be two different times of day, got {value!r}")
+    return start, end
+
+
+def _local(day: datetime, hour: float, zone: ZoneInfo) -> float:
+    return day.replace(tzinfo=zone).timestamp() + hour * 3600.0
+
+
+def _spans_array(spans, name: str) -> np.ndarray:
+    s = np.asarray(spans, dtype=float)
+    if s.size == 0:
+        return np.empty((0, 2))
+    s = s.reshape(-1, 2) if s.ndim == 1 else s
+    if s.ndim != 2 or s.shape[1] != 2:
+        raise ValueError(f"{name} must be (t0, t1) pairs, got shape {s.shape}")
+    if not np.all(np.isfinite(s)) or np.any(s[:, 1] < s[:, 0]):
+        raise ValueError(f"{name} must be finite (t0, t1) pairs with t0 <= t1")
+    return s
+
+
+def _overlap(lo: np.ndarray, hi: np.ndarray, spans: np.ndarray) -> np.ndarray:
+    """Length of [lo, hi) ∩ spans for each interval (spans disjoint and sorted)."""
+    starts, ends = spans[:, 0], spans[:, 1]
+    cum = np.concatenate([[0.0], np.cumsum(ends - starts)])
+
+    def covered_before(t: np.ndarray) -> np.ndarray:
+        k = np.searchsorted(starts, t, side="right")  # spans starting at or before t
+        kk = np.clip(k - 1, 0, None)
+        part = np.where(k > 0, np.clip(t - starts[kk], 0.0, ends[kk] - starts[kk]), 0.0)
+        return cum[np.clip(k - 1, 0, None)] * (k > 0) + part
+
+    out = covered_before(hi) - covered_before(lo)
+    return np.maximum(out, 0.0)
+
+
+def _near_mask(x, y, bounds, radius_m: float, cell_m: float) -> np.ndarray:
+    """Cells (of cell_m from the bounds' min) whose centre is within radius_m of a detection."""
+    xmin, xmax, ymin, ymax = bounds
+    nx = max(1, int(np.ceil((xmax - xmin) / cell_m)))
+    ny = max(1, int(np.ceil((ymax - ymin) / cell_m)))
+    occupied = np.zeros((nx, ny), dtype=bool)
+    i = np.floor((x - xmin) / cell_m).astype(np.int64)
+    j = np.floor((y - ymin) / cell_m).astype(np.int64)
+    ok = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+    occupied[i[ok], j[ok]] = True
+    reach = int(np.ceil(radius_m / cell_m))
+    mask = np.zeros_like(occupied)
+    for di in range(-reach, reach + 1):
+        for dj in range(-reach, reach + 1):
+            if (di * cell_m) ** 2 + (dj * cell_m) ** 2 > (radius_m + 0.5 * cell_m) ** 2:
+                continue
+            mask |= _pad_shift(_pad_shift(occupied, di, 0), dj, 1)
+    return mask
+
+
+def _pad_shift(a: np.ndarray, shift: int, axis: int) -> np.ndarray:
+    """Shift without wrap-around (vacated cells False)."""
+    if shift == 0:
+        return a
+    out = np.zeros_like(a)
+    src = [slice(None)] * 2
+    dst = [slice(None)] * 2
+    if shift > 0:
+        src[axis], dst[axis] = slice(0, -shift), slice(shift, None)
+    else:
+        src[axis], dst[axis] = slice(-shift, None), slice(0, shift)
+    out[tuple(dst)] = a[tuple(src)]
+    return out

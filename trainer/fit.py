@@ -1,0 +1,362 @@
+"""Fitting the warped-hypertime model: the paper's iterative algorithm.
+
+    periods = []
+    fit a mixture in space (c clusters) → weights α_j = m_j / v_j → RMSD (eq. 6)
+    repeat:
+        residual R(t_k) = model − data counts per observed time bin
+        T = strongest unused period of R (periods.py)
+        fit the mixture in space-hypertime with periods + [T] → RMSD
+        keep T while the RMSD falls; else stop
+    return the best model
+
+Everything that is summed over bins (volumes, histograms, residuals, RMSD)
+runs over the observed domain only (`Domain`), so unobserved time teaches
+nothing. The disc expansion is never materialised for the mixture: the
+disc's covariance enters the EM (em.py); histograms spread each detection over
+the disc stencil.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from query.model import WhyteModel, project_time
+from store.expansion import DEFAULT_POINTS, disc_covariance, disc_stencil
+from trainer.domain import DAY_S, Domain, _near_mask, merge_spans
+from trainer.em import INITS, fit_mixture, posteriors
+from trainer.periods import candidate_periods, strongest_period
+
+Progress = Callable[[str], None] | None
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """Hyper-parameters of `fit` (defaults suit people in buildings)."""
+
+    clusters: int | None = 3  # None: choose on held-out days from cluster_range
+    cluster_range: tuple[int, int] = (1, 6)
+    min_period_s: float = 4 * 3600.0
+    max_period_s: float = 14 * DAY_S
+    max_periods: int = 4
+    periods_s: tuple[float, ...] | None = None  # fixed periods: no search
+    disc_diameter_m: float = 0.5
+    stencil_points: int = DEFAULT_POINTS
+    init: str = "poisson"
+    n_init: int = 3
+    cell_m: float = 0.5
+    bin_s: float = 1800.0
+    seed: int = 0
+    max_iter: int = 300
+    tol: float = 1e-5
+    reg_covar: float = 1e-6
+    subsample: int | None = 20_000
+    space: str = "data"  # "data": cells near detections; "bounds": the whole rectangle
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.clusters is not None and (isinstance(self.clusters, bool)
+                                          or int(self.clusters) != self.clusters
+                                          or self.clusters < 1):
+            raise ValueError(f"clusters must be a positive integer or None, got {self.clusters!r}")
+        lo, hi = self.cluster_range
+        if not 1 <= lo <= hi:
+            raise ValueError(f"cluster_range must be (lo, hi) with 1 <= lo <= hi, got "
+                             f"{self.cluster_range!r}")
+        if not 0 < self.min_period_s <= self.max_period_s:
+            raise ValueError("need 0 < min_period_s <= max_period_s")
+        if self.max_periods < 0:
+            raise ValueError("max_periods must be >= 0")
+        if self.init not in INITS:
+            raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
+        if self.space not in ("data", "bounds"):
+            raise ValueError(f"space must be 'data' or 'bounds', got {self.space!r}")
+        for name in ("cell_m", "bin_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0")
+        if not (np.isfinite(self.disc_diameter_m) and self.disc_diameter_m >= 0):
+            raise ValueError("disc_diameter_m must be >= 0")
+        if self.periods_s is not None and any(not p > 0 for p in self.periods_s):
+            raise ValueError("periods_s must all be > 0")
+
+
+@dataclass
+class _Data:
+    """A training (or held-out) set laid on its observed bins."""
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    w: np.ndarray
+    domain: Domain
+    tc: np.ndarray  # (K,) time-bin centres
+    frac: np.ndarray  # (K,) covered fraction of each bin
+    xc: np.ndarray
+    yc: np.ndarray
+    inside: np.ndarray  # (nx, ny) cells in the spatial domain
+    hist: np.ndarray  # (K, nx, ny) expanded detections per bin
+    dropped: float  # weight outside the domain
+
+
+def fit(t, x, y, weights=None, domain: Domain | None = None,
+        options: FitOptions | None = None, progress: Progress = None) -> WhyteModel:
+    """Fit a warped-hypertime model to detections (t Unix s, x, y m, optional weights).
+
+    `domain` says where and when was observed (default: estimated from the
+    data). `progress`, if given, receives one line of text per step.
+    """
+    opt = options or FitOptions()
+    started = time.perf_counter()
+    t, x, y, w = validate_detections(t, x, y, weights)
+    if domain is None:
+        domain = Domain.from_data(t, x, y)
+    domain = _with_space(domain, x, y, opt)
+    data = prepare(t, x, y, w, domain, opt)
+    selection = None
+    k = opt.clusters
+    if k is None:
+        k, selection = choose_clusters(t, x, y, w, domain, opt, progress)
+    model = search(data, int(k), opt, progress)
+    meta = dict(model.metadata)
+    meta["fit_s"] = round(time.perf_counter() - started, 3)
+    if selection is not None:
+        meta["k_scores"] = selection
+    return WhyteModel(model.periods_s, model.means, model.covariances, model.alpha,
+                      model.cell_m, model.bin_s, meta)
+
+
+def validate_detections(t, x, y, weights=None):
+    """Float arrays (t, x, y, w); clear ValueErrors for bad input."""
+    arrays = []
+    for name, a in (("t", t), ("x", x), ("y", y)):
+        try:
+            arr = np.asarray(a, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name} must be numeric") from None
+        if arr.ndim != 1:
+            raise ValueError(f"{name} must be 1-dimensional, got shape {arr.shape}")
+        arrays.append(arr)
+    t, x, y = arrays
+    if not (t.size == x.size == y.size):
+        raise ValueError(f"t, x, y must have the same length, got {t.size}, {x.size}, {y.size}")
+    if t.size == 0:
+        raise ValueError("no detections to fit")
+    for name, arr in (("t", t), ("x", x), ("y", y)):
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            raise ValueError(f"{name} has {int(bad.sum())} non-finite values (NaN or inf), "
+                             f"first at index {int(np.argmax(bad))}")
+    if weights is None:
+        w = np.ones(t.size)
+    else:
+        w = np.asarray(weights, dtype=float)
+        if w.shape != t.shape:
+            raise ValueError(f"weights must have the shape of t {t.shape}, got {w.shape}")
+        if not np.all(np.isfinite(w)):
+            raise ValueError("weights must be finite")
+        if np.any(w < 0):
+            raise ValueError(f"weights must be >= 0, got {int((w < 0).sum())} negative")
+        if not w.sum() > 0:
+            raise ValueError("weights sum to zero: nothing to fit")
+    return t, x, y, w
+
+
+def prepare(t, x, y, w, domain: Domain, opt: FitOptions) -> _Data:
+    """Keep the detections inside the domain and histogram them over its bins."""
+    keep = domain.contains_time(t) & domain.in_space(x, y) & (w > 0)
+    dropped = float(w[~keep].sum())
+    t, x, y, w = t[keep], x[keep], y[keep], w[keep]
+    if w.sum() <= 0:
+        raise ValueError("no detection falls inside the observed domain")
+    tc, frac = domain.time_bins(opt.bin_s)
+    xe, ye, inside = domain.cells(opt.cell_m)
+    hist = _histogram(t, x, y, w, tc, xe, ye, opt)
+    return _Data(t, x, y, w, domain, tc, frac, 0.5 * (xe[:-1] + xe[1:]),
+                 0.5 * (ye[:-1] + ye[1:]), inside, hist, dropped)
+
+
+def search(data: _Data, k: int, opt: FitOptions, progress: Progress = None) -> WhyteModel:
+    """The iterative period search; returns the model with the lowest RMSD."""
+    say = progress or (lambda _line: None)
+    if opt.periods_s is not None:
+        model, rmsd, _ = fit_periods(data, tuple(opt.periods_s), k, opt)
+        say(f"fixed periods {_hours(opt.periods_s)}: RMSD {rmsd:.4g}")
+        return _annotate(model, data, k, opt, [], [rmsd], list(opt.periods_s))
+    candidates = candidate_periods(opt.min_period_s, opt.max_period_s)
+    periods: list[float] = []
+    best, best_rmsd, residual = fit_periods(data, (), k, opt)
+    say(f"static model, {k} clusters: RMSD {best_rmsd:.4g}")
+    tried, rmsds = [], [best_rmsd]
+    while len(periods) < opt.max_periods:
+        period, _ = strongest_period(data.tc, residual, data.frac, candidates, periods)
+        if period is None:
+            break
+        model, rmsd, res_new = fit_periods(data, (*periods, period), k, opt)
+        tried.append(period)
+        rmsds.append(rmsd)
+        better = rmsd < best_rmsd
+        say(f"period {period / 3600:.4g} h: RMSD {rmsd:.4g} "
+            f"({'kept' if better else 'rejected, stop'})")
+        if not better:
+            break
+        periods.append(period)
+        best, best_rmsd, residual = model, rmsd, res_new
+    return _annotate(best, data, k, opt, tried, rmsds, periods)
+
+
+def fit_periods(data: _Data, periods: tuple[float, ...], k: int,
+                opt: FitOptions) -> tuple[WhyteModel, float, np.ndarray]:
+    """One clustering step: mixture in space-hypertime, weights over the domain.
+
+    Returns the model, its RMSD over the observed bins (eq. 6, root of the
+    mean square) and the residual model − data per time bin.
+    """
+    z = np.column_stack([data.x, data.y, project_time(data.t, periods)])
+    d = z.shape[1]
+    extra = np.zeros((d, d))
+    extra[0, 0] = extra[1, 1] = disc_covariance(opt.disc_diameter_m)
+    mix = fit_mixture(z, data.w, k, init=opt.init, seed=opt.seed, n_init=opt.n_init,
+                      extra_cov=extra, max_iter=opt.max_iter, tol=opt.tol,
+                      reg_covar=opt.reg_covar, subsample=opt.subsample)
+    mass = data.w @ posteriors(z, mix, extra)  # m_j (eq. 7)
+    unit = WhyteModel(periods, mix.means, mix.covariances, np.ones(k), opt.cell_m, opt.bin_s)
+    volume = np.zeros(k)
+    for sl in _time_chunks(data):
+        u = unit.component_grid(data.xc, data.yc, data.tc[sl])
+        volume += np.einsum("cknm,k,nm->c", u, data.frac[sl], data.inside)  # v_j (eq. 8)
+    alpha = np.where(volume > 0, mass / np.maximum(volume, 1e-300), 0.0)
+    model = WhyteModel(periods, mix.means, mix.covariances, alpha, opt.cell_m, opt.bin_s,
+                       {"loglik": round(float(mix.loglik), 6)})
+    sq, residual = 0.0, np.empty(data.tc.size)
+    for sl in _time_chunks(data):
+        pred = model.grid_density(data.xc, data.yc, data.tc[sl]) * data.frac[sl, None, None]
+        diff = (pred - data.hist[sl]) * data.inside
+        sq += float(np.sum(diff * diff))
+        residual[sl] = diff.sum(axis=(1, 2))
+    rmsd = float(np.sqrt(sq / max(1, data.tc.size * int(data.inside.sum()))))
+    return model, rmsd, residual
+
+
+def predicted_histogram(model: WhyteModel, data: _Data) -> np.ndarray:
+    """Model counts on the data's observed bins (K, nx, ny), zero outside the domain."""
+    pred = model.grid_density(data.xc, data.yc, data.tc) * data.frac[:, None, None]
+    return pred * data.inside
+
+
+def holdout_rmsd(model: WhyteModel, data: _Data) -> float:
+    diff = (predicted_histogram(model, data) - data.hist) * data.inside
+    return float(np.sqrt(np.sum(diff * diff) / max(1, data.tc.size * int(data.inside.sum()))))
+
+
+def choose_clusters(t, x, y, w, domain: Domain, opt: FitOptions,
+                    progress: Progress = None) -> tuple[int, dict]:
+    """Pick the cluster count with the lowest RMSD on held-out data.
+
+    With two or more observed days, every fourth day (at least one) is held
+    out. With one day, Poisson thinning: each detection goes to one of two
+    halves at random; both halves are independent Poisson samples of the
+    same half-rate process, so a model fitted on one is scored on the other.
+    """
+    say = progress or (lambda _line: None)
+    days = np.unique(np.floor(t / DAY_S))
+    rng = np.random.default_rng(opt.seed)
+    if days.size >= 2:
+        held = days[3::4] if days.size >= 4 else days[-1:]
+        held_spans = np.column_stack([held * DAY_S, (held + 1) * DAY_S])
+        test_mask = np.isin(np.floor(t / DAY_S), held)
+        train_dom = domain.within(_complement(held_spans, domain.span))
+        test_dom = domain.within(held_spans)
+        train = (t[~test_mask], x[~test_mask], y[~test_mask], w[~test_mask], train_dom)
+        test = (t[test_mask], x[test_mask], y[test_mask], w[test_mask], test_dom)
+        how = f"held-out days {len(held)} of {days.size}"
+    else:
+        half = _thin(w, rng)
+        train = (t, x, y, half, domain)
+        test = (t, x, y, w - half, domain)
+        how = "Poisson thinning (one day)"
+    sub = replace(opt, clusters=None)
+    train_data = prepare(*train[:4], train[4], sub)
+    test_data = prepare(*test[:4], test[4], sub)
+    scores = {}
+    lo, hi = opt.cluster_range
+    for k in range(lo, hi + 1):
+        if k > train_data.w.size:
+            break
+        model = search(train_data, k, sub)
+        scores[k] = holdout_rmsd(model, test_data)
+        say(f"{k} clusters: held-out RMSD {scores[k]:.4g} ({how})")
+    best = min(scores, key=scores.get)
+    return best, {str(k): round(v, 6) for k, v in scores.items()}
+
+
+# -- helpers ------------------------------------------------------------------
+def _histogram(t, x, y, w, tc, xe, ye, opt: FitOptions) -> np.ndarray:
+    """Weight of the expanded detections in each (time bin, cell)."""
+    nk, nx, ny = tc.size, xe.size - 1, ye.size - 1
+    bin_id = np.floor(tc / opt.bin_s).astype(np.int64)
+    det_id = np.floor(t / opt.bin_s).astype(np.int64)
+    k = np.searchsorted(bin_id, det_id)
+    ok_t = (k < nk) & (bin_id[np.minimum(k, nk - 1)] == det_id)
+    dx, dy = disc_stencil(opt.disc_diameter_m, opt.stencil_points)
+    hist = np.zeros(nk * nx * ny)
+    share = w / dx.size
+    for ox, oy in zip(dx, dy, strict=True):
+        i = np.floor((x + ox - xe[0]) / opt.cell_m).astype(np.int64)
+        j = np.floor((y + oy - ye[0]) / opt.cell_m).astype(np.int64)
+        ok = ok_t & (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+        flat = (k[ok] * nx + i[ok]) * ny + j[ok]
+        hist += np.bincount(flat, weights=share[ok], minlength=hist.size)
+    return hist.reshape(nk, nx, ny)
+
+
+def _time_chunks(data: _Data, budget: int = 1 << 22):
+    per_bin = max(1, data.xc.size * data.yc.size * 3)
+    step = max(1, budget // per_bin)
+    for lo in range(0, data.tc.size, step):
+        yield slice(lo, lo + step)
+
+
+def _with_space(domain: Domain, x, y, opt: FitOptions) -> Domain:
+    """Add a cell mask near detections when asked and the domain has none."""
+    if opt.space != "data" or domain.space_mask is not None:
+        return domain
+    cell = min(0.25, opt.cell_m)
+    mask = _near_mask(x, y, domain.bounds, 1.0, cell)
+    return Domain(domain.bounds, domain.observed, domain.closed, mask, cell)
+
+
+def _annotate(model, data, k, opt, tried, rmsds, periods) -> WhyteModel:
+    meta = {
+        "clusters": k,
+        "periods_s": [float(p) for p in periods],
+        "tried_s": [float(p) for p in tried],
+        "rmsd": [round(float(r), 6) for r in rmsds],
+        "n": round(float(data.w.sum()), 3),
+        "dropped": round(data.dropped, 3),
+        "loglik": model.metadata.get("loglik"),
+        "init": opt.init,
+        "disc_m": opt.disc_diameter_m,
+        "coverage": data.domain.summary(),
+    }
+    return WhyteModel(model.periods_s, model.means, model.covariances, model.alpha,
+                      model.cell_m, model.bin_s, meta)
+
+
+def _complement(spans, span) -> np.ndarray:
+    from trainer.domain import subtract_spans
+    return subtract_spans([span], merge_spans(spans))
+
+
+def _thin(w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Binomial thinning: integer weights split binomially, others by a fair coin."""
+    whole = np.isclose(w, np.round(w))
+    half = np.where(rng.random(w.size) < 0.5, w, 0.0)
+    half[whole] = rng.binomial(np.round(w[whole]).astype(np.int64), 0.5)
+    return half
+
+
+def _hours(periods) -> str:
+    return "[" + ", ".join(f"{p / 3600:.4g} h" for p in periods) + "]"
