@@ -386,3 +386,36 @@ def test_random_damage_never_raises_anything_but_store_errors(tmp_path_factory, 
                    for seq in range(4))
     report = ShardReader(root, "s1").verify()
     assert all(r.torn_bytes == 0 for r in report)  # the store cut any torn tail
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.sampled_from(["UTC", "Europe/London", "America/New_York", "Asia/Kolkata"]),
+       st.lists(st.tuples(st.integers(0, 2), st.integers(0, 15), st.floats(0, 3 * 86_400),
+                          st.integers(0, 30), st.booleans()), min_size=1, max_size=25))
+def test_oracle_every_message_stored_once_whatever_the_order(tmp_path_factory, tz, plan):
+    """Appends (with replays, reopens and closes) == the set of distinct messages."""
+    root = tmp_path_factory.mktemp("oracle")
+    messages = {}
+    s = store(root, tz=tz, grace_s=0)
+    try:
+        for robot, seq, offset_s, n, reopen in plan:
+            key = (f"r{robot}", seq)
+            msg = messages.get(key) or batch(seq, n=n, start=T0 + offset_s, span_s=7200,
+                                             robot=f"r{robot}", seed=robot * 100 + seq)
+            assert s.append(msg) == (key not in messages)
+            messages[key] = msg
+            if reopen:
+                s.close()
+                s = store(root, tz=tz, grace_s=0)
+                s.close_days_before(T0 + offset_s)
+        s.flush()
+        stored = [s.read_day(d.day) for d in s.days()]
+        assert sum(len(d) for d in stored) == sum(len(m) for m in messages.values())
+        got = set().union(*(rows(d) for d in stored))
+        assert got == batch_rows(*messages.values())
+        for robot in {k[0] for k in messages}:
+            seqs = sorted(k[1] for k in messages if k[0] == robot)
+            ack = s.acks()[robot]
+            assert [q for q in range(16) if ack.covers(q)] == seqs
+    finally:
+        s.close()

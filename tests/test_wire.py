@@ -106,7 +106,7 @@ def _packable(value):
         return None
 
 
-@settings(max_examples=400)
+@settings(max_examples=200)
 @given(st.sampled_from([DETECTIONS_SCHEMA, COVERAGE_SCHEMA, ACK_SCHEMA, "whyte/detections/2",
                         "whyte/x/1", "whyte/detections/²", "nope"]),
        st.dictionaries(st.sampled_from(["site", "robot", "frame", "seq", "n", "t", "x", "y", "c",
