@@ -129,3 +129,37 @@ def test_console_script_process(data_dir):
     done = subprocess.run([sys.executable, "-m", "store", "ls", "--json"], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 0 and len(json.loads(done.stdout)) == 2
+
+
+def test_export_reads_back_with_the_trainer_text_reader(data_dir):
+    textdata = pytest.importorskip("trainer.textdata")
+    code, text = run("export", "2026-03-04", *common(data_dir))
+    parsed = textdata.parse_lines(text.splitlines(), "export")
+    start = datetime(2026, 3, 4, tzinfo=ZoneInfo(TZ)).timestamp()
+    assert code == 0 and parsed.t.size == 50 and parsed.span == (start, start + 86_400)
+    code, text = run("export", "2026-03-04", "--expand", "0.5", *common(data_dir))
+    if code == 0:
+        weighted = textdata.parse_lines(text.splitlines(), "export", weighted=True)
+        assert np.isclose(weighted.w.sum(), 50.0, rtol=1e-4)
+
+
+LINCOLN = REPO.parent / "shared" / "data" / "lincoln" / "2017-05-25.txt"
+
+
+@pytest.mark.lincoln
+def test_lincoln_day_round_trips_through_a_shard(tmp_path):
+    if not LINCOLN.exists():
+        pytest.skip(f"Lincoln sample data not found at {LINCOLN}")
+    table = np.loadtxt(LINCOLN, usecols=(0, 1, 2))
+    with ShardStore(tmp_path, "lincoln", "Europe/London") as s:
+        for seq, lo in enumerate(range(0, len(table), 1000)):
+            part = table[lo:lo + 1000]
+            s.append(DetectionBatch("lincoln", "robot1", "map", seq, part[:, 0], part[:, 1],
+                                    part[:, 2]))
+    code, text = run("export", "2017-05-25", "--data-dir", str(tmp_path), "--site", "lincoln",
+                     "--set", "site.tz=Europe/London")
+    exported = np.loadtxt(io.StringIO(text), skiprows=3)
+    assert code == 0 and exported.shape == (len(table), 3)
+    order = np.lexsort((table[:, 2], table[:, 1], table[:, 0]))
+    again = np.lexsort((exported[:, 2], exported[:, 1], exported[:, 0]))
+    assert np.allclose(exported[again], table[order], atol=1e-5, rtol=0)
