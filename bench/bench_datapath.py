@@ -263,7 +263,7 @@ progress_s = 1000.0
         raw = run_raw(children, endpoint, per_robot * args.robots, args.batch)
         print(f"raw zenoh publish->receive: {raw:,.0f} detections/s "
               f"({raw / args.batch:,.0f} batches/s of {args.batch})", flush=True)
-        children.start("store", "-m", "store.serve", "--config", str(config))
+        children.start("store", "-m", "store", "serve", "--config", str(config))
         children.start("ingest", "-m", "ingest", "serve", "--config", str(config))
         wait_log(workdir / "store.log", "serving site", 30)
         wait_log(workdir / "ingest.log", "serving site", 30)

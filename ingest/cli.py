@@ -37,14 +37,18 @@ SETTINGS_MODULES = ("ingest.settings", "store.settings", "query.settings_query",
                     "trainer.settings_serve")
 
 
-def load_config(path: str | None, overrides: dict[str, str]):
-    """Load settings after registering every installed package's settings, so that one
-    TOML file with every section (deploy/whyte.toml) is accepted by every process."""
+def register_all_settings() -> None:
+    """Register every installed package's settings, so that one TOML file with every
+    section (deploy/whyte.toml) is accepted by every process."""
     import importlib
 
     for name in SETTINGS_MODULES:
         with contextlib.suppress(ImportError):
             importlib.import_module(name)
+
+
+def load_config(path: str | None, overrides: dict[str, str]):
+    register_all_settings()
     return load(path, overrides=overrides)
 
 

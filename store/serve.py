@@ -17,7 +17,6 @@ Queryables: ``keys.shards(site)`` (list of days, msgpack), ``keys.shards(site)
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import json
@@ -37,12 +36,14 @@ import zenoh
 
 import store.settings  # noqa: F401  (registers the store.* settings)
 from ingest import tombstone, wire
+from ingest.cli import register_all_settings
 from ingest.errors import DataError
 from query import keys
 from query.bus import encoding, open_session, zenoh_config
 from query.settings import ConfigError
 from store.shard import DayData, ShardStore, StoreError, SyncPolicy
 
+register_all_settings()  # one whyte.toml for the whole stack is accepted here too
 NAME = "whyte-store serve"
 DAY_SCHEMA = "whyte/day/1"
 DAYS_SCHEMA = "whyte/days/1"
@@ -315,34 +316,3 @@ def run(config: Any, stop: threading.Event) -> int:
     log("stopped")
     return 0
 
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m store.serve --config FILE`` (the same as ``whyte-store serve``)."""
-    from query.bus import stop_event_on_signals
-
-    parser = argparse.ArgumentParser(prog="whyte-store serve", description=__doc__.split("\n")[0])
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    return serve_command(args, stop_event_on_signals())
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", help="whyte TOML config")
-    parser.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
-                        help="override a setting (repeatable)")
-
-
-def serve_command(args: argparse.Namespace, stop: threading.Event) -> int:
-    """The `serve` subcommand: exit 2 with one line on bad configuration."""
-    from ingest.cli import load_config, parse_overrides
-
-    try:
-        config = load_config(args.config, parse_overrides(args.set))
-        return run(config, stop)
-    except (ConfigError, DataError, ValueError) as exc:
-        log(f"error: {exc}")
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -166,7 +166,7 @@ class Stack:
         return proc
 
     def store(self) -> Proc:
-        proc = self.start("store", "-m", "store.serve", "--config", str(self.config),
+        proc = self.start("store", "-m", "store", "serve", "--config", str(self.config),
                           "--set", "store.ident=store")
         wait_until(lambda: "serving site" in proc.log() or not proc.alive(), 20,
                    "the store to serve", proc.log)

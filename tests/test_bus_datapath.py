@@ -41,7 +41,8 @@ def _wait_publishers(stack: Stack, timeout: float = 60.0) -> None:
 
 def _stop_all(stack: Stack) -> None:
     """SIGTERM each service: each must exit 0 within the deadline (clean shutdown)."""
-    for name in ("ingest", "store", "router"):
+    names = [n for n in ("ingest", "ingest-b") if n in stack.procs] + ["store", "router"]
+    for name in names:
         proc = stack.procs[name]
         assert proc.alive(), f"{name} died\n{proc.log()[-3000:]}"
         started = time.monotonic()
@@ -50,10 +51,11 @@ def _stop_all(stack: Stack) -> None:
         assert time.monotonic() - started < 10.0
 
 
-def test_three_robots_end_to_end_exactly_once(stack):
+def test_three_robots_two_ingests_end_to_end_exactly_once(stack):
     stack.router()
     stack.store()
     stack.ingest()
+    stack.ingest("ingest-b")  # any number of ingest processes: the store de-duplicates
     for robot in ROBOTS:
         stack.publisher(robot)
     _wait_publishers(stack)
@@ -61,7 +63,13 @@ def test_three_robots_end_to_end_exactly_once(stack):
     expected = expected_detections(ROBOTS)
     assert sum(len(v) for v in expected.values()) > 6000
     assert_exactly_once(expected, stored_detections(stack.root / "data"))
-    assert "stopped" in stack.procs["store"].log()
+    store_log = stack.procs["store"].log()
+    assert "stopped" in store_log
+    # both ingests forwarded everything; the store kept one copy of each message
+    last = [line for line in store_log.splitlines() if "duplicates" in line][-1]
+    stored = int(last.split("stored ")[1].split(" ")[0])
+    duplicates = int(last.split("duplicates ")[1].split(",")[0])
+    assert duplicates >= stored * 0.9, last
 
 
 @pytest.mark.parametrize("victim", ["publisher", "ingest", "store", "router"])
@@ -101,7 +109,7 @@ def test_bad_configuration_exits_2_with_one_line(stack):
     bad = stack.root / "bad.toml"
     bad.write_text("[site]\nbounds = [1, 0, 0, 1]\n")
     for argv in (["-m", "ingest", "serve", "--config", str(bad)],
-                 ["-m", "store.serve", "--config", str(bad)],
+                 ["-m", "store", "serve", "--config", str(bad)],
                  ["-m", "ingest", "publish", "--config", str(bad), "--sim"],
                  ["-m", "ingest", "publish", "--config", str(stack.config), "--sim",
                   "--file", "x.txt"],
