@@ -649,6 +649,8 @@ class ShardStore:
         self._fds: dict[date, int] = {}
         self._states: dict[date, _DayState] = {}
         self._new_files = False
+        self._unsynced: set[date] = set()  # days written since the last fsync
+        self._failed = ""  # set by an fsync error: the store must be restarted
         self.event_time_max: float | None = None
         self.counters: dict[str, int] = dict.fromkeys(
             ("appended", "appended_detections", "duplicates", "records", "flushes", "fsyncs",
@@ -897,29 +899,48 @@ class ShardStore:
             return self.counters["flushes"] != before
 
     def flush(self) -> None:
-        """Write every buffered record and fsync (per policy); then acks cover them."""
+        """Write every buffered record and fsync (per policy); then acks cover them.
+
+        A write error (disk full) raises StoreError and keeps what was not
+        written for the next flush, which continues exactly where the write
+        stopped. An fsync error is final: the page cache can no longer be
+        trusted, every later flush raises, and the process should restart
+        (recovery then reads what really is on disk).
+        """
         with self._lock:
-            if not self._buffers and not self._pending:
+            if self._failed:
+                raise StoreError(self._failed)
+            if not (self._buffers or self._pending or self._unsynced):
                 return
-            touched = []
-            for day, data in self._buffers.items():
-                fd = self._fd(day)
-                _write_all(fd, data)
-                touched.append(fd)
+            try:
+                for day in list(self._buffers):
+                    _write_all(self._fd(day), self._buffers[day])
+                    del self._buffers[day]
+                    self._unsynced.add(day)
+            except OSError as exc:
+                self._buffered_bytes = sum(len(b) for b in self._buffers.values())
+                raise StoreError(f"cannot write shards in {self.directory}: {exc}") from None
             if self.sync.fsync:
-                for fd in touched:
-                    os.fsync(fd)
-                    self.counters["fsyncs"] += 1
-                if self._new_files:
-                    _fsync_dir(self.directory)
-            self._new_files = False
-            self._buffers.clear()
+                self._sync_written()
+            self._unsynced.clear()
             self._buffered_records = self._buffered_bytes = 0
             self._first_buffered_at = None
             for robot, seq in self._pending:
                 self._durable.setdefault(robot, SeqIndex()).add(seq)
             self._pending.clear()
             self.counters["flushes"] += 1
+
+    def _sync_written(self) -> None:
+        try:
+            for day in sorted(self._unsynced):
+                os.fsync(self._fds[day])
+                self.counters["fsyncs"] += 1
+            if self._new_files:
+                _fsync_dir(self.directory)
+                self._new_files = False
+        except OSError as exc:
+            self._failed = f"fsync failed in {self.directory} ({exc}); restart the store"
+            raise StoreError(self._failed) from None
 
     def _fd(self, day: date) -> int:
         fd = self._fds.get(day)
@@ -1048,21 +1069,25 @@ def _rewrite(path: Path, shard: _ShardFile, header: dict[str, Any],
              records: list[tuple[int, int]]) -> None:
     """Atomically replace `path` by `header` + the given records of `shard` (fsynced)."""
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as out:
-        out.write(frame(_pack(header)))
-        for offset, length in records:
-            out.write(frame(shard.payload(offset, length)))
-        out.flush()
-        os.fsync(out.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
+    try:
+        with open(tmp, "wb") as out:
+            out.write(frame(_pack(header)))
+            for offset, length in records:
+                out.write(frame(shard.payload(offset, length)))
+            out.flush()
+            os.fsync(out.fileno())
+        os.replace(tmp, path)
+        _fsync_dir(path.parent)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise StoreError(f"cannot rewrite {path}: {exc}") from None
 
 
 def _write_all(fd: int, data: bytearray) -> None:
-    view = memoryview(data)
-    while view:
-        written = os.write(fd, view)
-        view = view[written:]
+    """Write `data`, removing from it what was written (so a failed write can resume)."""
+    while data:
+        written = os.write(fd, data)
+        del data[:written]
 
 
 def _fsync_dir(directory: Path) -> None:

@@ -419,3 +419,52 @@ def test_oracle_every_message_stored_once_whatever_the_order(tmp_path_factory, t
             assert [q for q in range(16) if ack.covers(q)] == seqs
     finally:
         s.close()
+
+
+def test_a_failed_write_resumes_where_it_stopped(tmp_path, monkeypatch):
+    import store.shard as shard_module
+
+    real_write = os.write
+    calls = {"n": 0}
+
+    def disk_full_once(fd, data):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            return real_write(fd, bytes(data[: len(data) // 3]))  # a short write ...
+        if calls["n"] == 2:
+            raise OSError(28, "No space left on device")  # ... then the disk is full
+        return real_write(fd, data)
+
+    with store(tmp_path) as s:
+        for seq in range(3):
+            s.append(batch(seq))
+        monkeypatch.setattr(shard_module.os, "write", disk_full_once)
+        with pytest.raises(StoreError, match="No space left"):
+            s.flush()
+        assert s.acks() == {}  # nothing acknowledged that is not durable
+        s.flush()  # space again: the rest is written
+        assert s.acks()["r1"].stored_through == 2
+    assert ShardReader(tmp_path, "s1").verify()[0].ok
+    with store(tmp_path) as s:
+        assert len(s.read_day("2026-03-04")) == 150 and s.days()[0].records == 3
+
+
+def test_an_fsync_error_is_final(tmp_path, monkeypatch):
+    import store.shard as shard_module
+
+    def broken_fsync(fd):
+        raise OSError(5, "Input/output error")
+
+    s = store(tmp_path)
+    s.append(batch(0))
+    monkeypatch.setattr(shard_module.os, "fsync", broken_fsync)
+    with pytest.raises(StoreError, match="fsync failed"):
+        s.flush()
+    monkeypatch.undo()
+    with pytest.raises(StoreError, match="restart"):
+        s.flush()
+    assert s.acks() == {}
+    with pytest.raises(StoreError):
+        s.close()  # still releases the directory
+    with store(tmp_path) as again:  # a restart recovers what is on disk
+        assert again.acks()["r1"].stored_through == 0
