@@ -248,6 +248,7 @@ class Publisher:
         self._last_progress = time.monotonic()
         self._last_progress_detections = 0
         self._last_state_sync = time.monotonic()
+        self._last_ack_at = float("-inf")  # acks flowing = the store is up: no back-off
         self._boot = os.urandom(4).hex()  # distinguishes this process's sends from a restart's
 
     # -- lifecycle ---------------------------------------------------------------
@@ -302,11 +303,13 @@ class Publisher:
             self.counters.ack_errors += 1
             return
         self.counters.acked += self.spool.ack(ack.stored_through, ack.stored)
+        self._last_ack_at = time.monotonic()
 
     def retransmit(self) -> None:
         now = time.monotonic()
+        store_up = now - self._last_ack_at < self.settings.retransmit_s
         for item in self.spool.overdue(now, self.settings.retransmit_s,
-                                       self.settings.retransmit_limit):
+                                       self.settings.retransmit_limit, backoff=not store_up):
             if item.attempts:
                 self.counters.retransmitted += 1
             self.send(item)

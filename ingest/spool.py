@@ -263,12 +263,18 @@ class Spool:
             os.close(fd)
 
     # -- retransmission -------------------------------------------------------
-    def overdue(self, now: float, timeout_s: float, limit: int) -> list[Pending]:
-        """Pending messages never sent or unacknowledged past their (backed-off) timeout."""
+    def overdue(self, now: float, timeout_s: float, limit: int,
+                backoff: bool = True) -> list[Pending]:
+        """Pending messages never sent or unacknowledged past their timeout.
+
+        With `backoff` the timeout doubles with every attempt (up to 16x): the
+        publisher asks for it while no acks arrive (the store seems down).
+        """
         due = []
         for item in self.pending.values():
-            backoff = timeout_s * (2 ** min(max(item.attempts - 1, 0), 4))
-            if item.sent_at == 0.0 or now - item.sent_at >= backoff:
+            factor = 2 ** min(max(item.attempts - 1, 0), 4) if backoff else 1
+            wait_s = timeout_s * factor
+            if item.sent_at == 0.0 or now - item.sent_at >= wait_s:
                 due.append(item)
                 if len(due) >= limit:
                     break
