@@ -655,7 +655,9 @@ class ShardStore:
         self.counters: dict[str, int] = dict.fromkeys(
             ("appended", "appended_detections", "duplicates", "records", "flushes", "fsyncs",
              "late_records", "tombstones", "torn_bytes_truncated", "corrupt_regions",
-             "unreadable_records", "days_closed", "compactions", "headers_repaired"), 0)
+             "unreadable_records", "days_closed", "compactions", "headers_repaired",
+             "flush_errors"), 0)
+        self.last_error = ""
         self._lock_fd = self._take_lock()
         try:
             self._recover()
@@ -767,6 +769,7 @@ class ShardStore:
             if msg.seq in seen:
                 self.counters["duplicates"] += 1
                 return False
+            self._make_room()
             rt = self._wall_clock() if receive_time is None else float(receive_time)
             parts = self._split(msg, rt)
             self._write_parts(msg, parts, rt)
@@ -775,7 +778,7 @@ class ShardStore:
             self.counters["appended"] += 1
             if isinstance(msg, DetectionBatch):
                 self.counters["appended_detections"] += len(msg)
-            self._flush_if_due()
+            self._flush_after_append()
             return True
 
     def append_rejected(self, robot: str, seq: int, reason: str,
@@ -786,6 +789,7 @@ class ShardStore:
             if seq in seen:
                 self.counters["duplicates"] += 1
                 return False
+            self._make_room()
             rt = self._wall_clock() if receive_time is None else float(receive_time)
             record = {"k": "r", "rt": rt, "robot": robot, "seq": int(seq),
                       "why": str(reason)[:512]}
@@ -793,8 +797,25 @@ class ShardStore:
             seen.add(seq)
             self._pending.append((robot, seq))
             self.counters["tombstones"] += 1
-            self._flush_if_due()
+            self._flush_after_append()
             return True
+
+    def _make_room(self) -> None:
+        """Refuse (StoreError) a new message while writes fail and the buffers are full."""
+        if self._failed:
+            raise StoreError(self._failed)
+        if self._buffered_bytes >= 4 * self.sync.every_bytes:
+            self.flush()  # raises while the disk is still full: the message is not taken
+
+    def _flush_after_append(self) -> None:
+        """The message is buffered either way; a failing flush is retried later."""
+        try:
+            self._flush_if_due()
+        except StoreError as exc:
+            self.counters["flush_errors"] += 1
+            self.last_error = exc.reason
+            if self._failed:
+                raise
 
     def _split(self, msg: DetectionBatch | CoverageReport, rt: float
                ) -> list[tuple[date, DetectionBatch | CoverageReport]]:

@@ -468,3 +468,31 @@ def test_an_fsync_error_is_final(tmp_path, monkeypatch):
         s.close()  # still releases the directory
     with store(tmp_path) as again:  # a restart recovers what is on disk
         assert again.acks()["r1"].stored_through == 0
+
+
+def test_disk_full_during_appends_back_pressures_then_recovers(tmp_path, monkeypatch):
+    import store.shard as shard_module
+
+    real_write = os.write
+    full = {"on": True}
+
+    def write(fd, data):
+        if full["on"]:
+            raise OSError(28, "No space left on device")
+        return real_write(fd, data)
+
+    policy = SyncPolicy(every_records=1, every_bytes=5_000, every_s=1e9, fsync=False)
+    monkeypatch.setattr(shard_module.os, "write", write)
+    with ShardStore(tmp_path, "s1", "UTC", policy) as s:
+        accepted = 0
+        with pytest.raises(StoreError, match="No space left"):
+            for seq in range(100):
+                assert s.append(batch(seq))  # buffered although the flush failed
+                accepted += 1
+        assert 0 < accepted < 100 and s.counters["flush_errors"] == accepted
+        assert s.acks() == {}
+        full["on"] = False
+        s.flush()
+        assert s.acks()["r1"].stored_through == accepted - 1
+        assert s.append(batch(accepted))  # the refused one comes again: now taken
+    assert ShardReader(tmp_path, "s1").verify()[0].ok
