@@ -174,10 +174,10 @@ class Stack:
         return proc
 
     def publisher(self, robot: str, *extra: str, robots: int = 3, per_day: float = 9000.0,
-                  speed: float = 0.0, seed: int = 7) -> Proc:
+                  speed: float = 0.0, seed: int = 7, days: float = 1.0) -> Proc:
         return self.start(f"pub-{robot}", "-m", "ingest", "publish", "--config",
                           str(self.config), "--robot", robot, "--sim", "--robots", str(robots),
-                          "--days", "1", "--seed", str(seed), "--per-day", str(per_day),
+                          "--days", str(days), "--seed", str(seed), "--per-day", str(per_day),
                           "--start", START, "--speed", str(speed), *extra)
 
     def logs(self) -> str:

@@ -1,0 +1,78 @@
+"""The store over the bus: day closing, shard list and day contents for remote trainers;
+the router's latest-model cache for late joiners."""
+
+from __future__ import annotations
+
+import json
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+from bus_stack import SITE, Stack, wait_until
+
+from query import keys
+from store.serve import read_day_payload
+from store.shard import ShardReader
+
+pytestmark = pytest.mark.bus
+
+
+@pytest.fixture
+def stack(tmp_path):
+    s = Stack(tmp_path)
+    yield s
+    s.close()
+
+
+def _client(stack: Stack) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("client"))
+    conf.insert_json5("connect/endpoints", json.dumps([stack.endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def test_days_close_and_shards_are_served_over_the_bus(stack):
+    stack.router()
+    stack.store()
+    stack.ingest()
+    closed: list[str] = []
+    with zenoh.open(_client(stack)) as session:
+        sub = session.declare_subscriber(keys.all_days_closed(SITE),
+                                         lambda s: closed.append(str(s.key_expr)))
+        pub = stack.publisher("robot1", robots=1, per_day=3000.0, days=2.0)
+        assert pub.wait(60) == 0, stack.logs()  # Tuesday's detections close Monday
+        wait_until(lambda: closed, 20, "a day_closed sample", stack.logs)
+        # repeated when late records of a closed day were compacted in (detections and
+        # coverage travel on separate keys, so their order is not kept across the two)
+        assert set(closed) == {keys.day_closed(SITE, "2026-03-02")}
+        listing = [r.ok for r in session.get(keys.shards(SITE), timeout=5.0) if r.ok]
+        days = msgpack.unpackb(listing[0].payload.to_bytes(), raw=False)["days"]
+        assert [d["day"] for d in days] == ["2026-03-02", "2026-03-03"]
+        assert days[0]["closed"] and not days[1]["closed"]
+        replies = [r.ok for r in session.get(keys.shards(SITE) + "/2026-03-02", timeout=10.0)
+                   if r.ok]
+        assert len(replies) == 1
+        remote = read_day_payload(replies[0].payload.to_bytes())
+        sub.undeclare()
+    local = ShardReader(stack.root / "data", SITE).read_day("2026-03-02")
+    assert remote["n"] == len(local) > 0
+    assert np.array_equal(remote["t"], local.t) and np.array_equal(remote["x"], local.x)
+    assert remote["robots"] == list(local.robots)
+    assert len(remote["coverage"]["t0"]) == len(local.coverage.t0) > 0
+
+
+def test_router_keeps_the_latest_model_for_late_joiners(stack):
+    stack.router()
+    key = keys.model(SITE, "main")
+    with zenoh.open(_client(stack)) as trainer:
+        for version in (1, 2, 3):
+            trainer.put(key, json.dumps({"version": version}).encode(),
+                        congestion_control=zenoh.CongestionControl.BLOCK)
+    with zenoh.open(_client(stack)) as late:  # the trainer is gone
+        def latest():
+            got = [r.ok for r in late.get(keys.all_models(SITE), timeout=2.0) if r.ok]
+            return got and json.loads(got[0].payload.to_bytes())["version"] == 3
+        wait_until(latest, 10, "the router to answer with version 3")
+    assert stack.procs["router"].terminate(10) == 0
