@@ -685,6 +685,8 @@ class ShardStore:
             stale.unlink()  # an interrupted compaction: the original is intact
         for path in sorted(p for p in self.directory.iterdir() if p.suffix == SUFFIX):
             self._recover_file(path)
+        ends = [state.t_max for state in self._states.values() if state.t_max > float("-inf")]
+        self.event_time_max = max(ends) if ends else None
 
     def _recover_file(self, path: Path) -> None:
         state = _DayState(parse_day(path.stem), path)

@@ -312,6 +312,7 @@ def test_late_data_after_closing_is_kept(tmp_path):
         assert info.closed and info.late_records == 1 and info.detections == 100
         assert s.counters["late_records"] == 1
     with store(tmp_path, grace_s=0) as s:
+        assert s.event_time_max == float(batch(1, start=T0 + 100).t.max())  # recovered
         assert s.days()[0].late_records == 1
         assert len(s.read_day("2026-03-04")) == 100
         assert not s.append(batch(1, start=T0 + 100))
@@ -496,3 +497,10 @@ def test_disk_full_during_appends_back_pressures_then_recovers(tmp_path, monkeyp
         assert s.acks()["r1"].stored_through == accepted - 1
         assert s.append(batch(accepted))  # the refused one comes again: now taken
     assert ShardReader(tmp_path, "s1").verify()[0].ok
+
+
+def test_sync_policy_from_config():
+    from query.settings import load
+
+    config = load(environ={"WHYTE_STORE_SYNC_EVERY_RECORDS": "7", "WHYTE_STORE_FSYNC": "off"})
+    assert SyncPolicy.from_config(config) == SyncPolicy(7, 16 * 1024 * 1024, 0.2, False)
