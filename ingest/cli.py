@@ -34,7 +34,7 @@ def log(message: str) -> None:
 
 
 SETTINGS_MODULES = ("ingest.settings", "store.settings", "query.settings_query",
-                    "trainer.settings_serve")
+                    "query.router", "trainer.settings_serve")
 
 
 def register_all_settings() -> None:

@@ -104,7 +104,7 @@ def load_all(path: str | None):
     import importlib
 
     for name in ("ingest.settings", "store.settings", "query.settings_query",
-                 "trainer.settings_serve"):
+                 "trainer.settings_serve"):  # query must not import ingest: soft imports
         with contextlib.suppress(ImportError):
             importlib.import_module(name)
     return load(path)
