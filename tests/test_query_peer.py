@@ -25,6 +25,7 @@ from query_helpers import (
 from query import keys, snapshot
 from query.model import WhyteModel
 from query.peer import NoModelError, QueryPeer
+from query.settings import load
 
 SITE, AREA = "testsite", "hall"
 
@@ -184,6 +185,8 @@ def test_late_peer_gets_the_snapshot_from_the_router_after_the_trainer_exited(sn
 
 @pytest.mark.bus
 def test_no_model_on_the_bus_times_out(router):
-    with (QueryPeer(client_config(router), SITE, "empty") as peer,
+    settings = load(environ={}, overrides={"bus.connect": [f"tcp/127.0.0.1:{router}"]})
+    with (QueryPeer(settings, SITE, "empty") as peer,  # whyte settings: the peer's own session
           pytest.raises(NoModelError, match="whyte/testsite/models/empty")):
         peer.wait_for_model(0.3)
+    assert peer.stats()["received"] == 0
