@@ -41,8 +41,9 @@ def info_text(info: dict[str, Any]) -> str:
     fit = info.get("fit") or {}
     lines.append("fit        " + ("  ".join(f"{k} {_short(v, 40)}" for k, v in fit.items())
                                   or "(no metrics recorded)"))
+    shown = {"metrics", "training_span", "periods_s", "tz"}  # printed above already
     meta = {k: v for k, v in (info.get("metadata") or {}).items()
-            if k not in fit and k != "metrics"}
+            if k not in fit and k not in shown}
     if meta:
         lines.append("metadata")
         for name in sorted(meta):
