@@ -30,6 +30,8 @@ from query.snapshot import SnapshotError
 from query.timeparse import format_duration, parse_duration, parse_time, site_zone
 
 PROG = "whyte-query"
+DESCRIPTION = ("Ask a warped-hypertime model where and when people will be: from the latest\n"
+               "snapshot on the bus (--connect/--config) or from a snapshot file (--snapshot).")
 EPILOG = """\
 times: ISO 8601 with a zone (2026-12-15T09:00+01:00), or in the site's zone:
   now, now+2h, today 14:00, tomorrow 09:00, monday 08:30 (the next Monday),
@@ -42,6 +44,8 @@ examples:
   whyte-query --snapshot model.snap map --at "tomorrow 08:45" --cell 0.5
   whyte-query --snapshot model.snap best-time -4.5 0 --between "tomorrow 06:00" \\
       "tomorrow 20:00" --duration 30m
+
+exit codes: 0 success, 2 bad arguments or no usable model (one line on stderr), 130 Ctrl-C.
 """
 
 
@@ -79,7 +83,7 @@ def _common(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog=PROG, description=__doc__.split("\n\n")[0],
+    parser = _Parser(prog=PROG, description=DESCRIPTION,
                      epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     _common(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
