@@ -278,7 +278,10 @@ class Hist(_CellModel):
         return np.minimum((day / DAY_S * self.intervals).astype(np.int64), self.intervals - 1)
 
     def _rate_at(self, t: np.ndarray) -> np.ndarray:
-        return self.rate_[:, self._part_of(t)]
+        # A time belongs to the part of its training bin's centre, as the counts did:
+        # this keeps the mass exact when parts do not line up with bins.
+        centre = (np.floor(t / self.bin_s) + 0.5) * self.bin_s
+        return self.rate_[:, self._part_of(centre)]
 
     def params_per_cell(self) -> int:
         return int(self.intervals)

@@ -12,6 +12,8 @@ import json
 import sys
 from collections.abc import Callable
 
+from query.settings import ConfigError
+from trainer import serve
 from trainer.evaluate import (
     EvalOptions,
     EvaluationError,
@@ -22,6 +24,7 @@ from trainer.evaluate import (
     parse_cells,
     sample_of,
 )
+from trainer.source import SourceError
 from trainer.textdata import TextDataError, read_text
 
 USAGE_ERROR = 2
@@ -35,6 +38,19 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str):
         self.exit(USAGE_ERROR, f"{self.prog}: error: {message}\n")
+
+
+def _clusters(text: str) -> int | str:
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a positive integer or 'auto', got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer or 'auto', got {text!r}")
+    return value
 
 
 # -- evaluate -----------------------------------------------------------------------
@@ -58,8 +74,9 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--disc", type=float, default=0.5, metavar="M",
                         help="disc diameter each detection stands for; 0 = off "
                              "(default: %(default)s)")
-    parser.add_argument("--clusters", type=int, default=None, metavar="N",
-                        help="whyte's number of clusters (default: chosen by the model)")
+    parser.add_argument("--clusters", type=_clusters, default=None, metavar="N|auto",
+                        help="whyte's number of clusters, or 'auto' to choose it on held-out "
+                             "training days (default: the model's default, 3)")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the baselines' parameter search (default: %(default)s)")
 
@@ -86,6 +103,10 @@ def run_evaluate(args: argparse.Namespace) -> int:
 SUBCOMMANDS: dict[str, tuple[str, AddArguments, Run]] = {
     "evaluate": ("fit every method on training files and score it on test files (Fig. 3, "
                  "Table I)", add_evaluate_arguments, run_evaluate),
+    "serve": ("retrain when the store closes a day (and/or overnight) and publish snapshots",
+              serve.add_serve_arguments, serve.run_serve),
+    "run-once": ("retrain now from the closed days, with progress; optionally publish",
+                 serve.add_run_once_arguments, serve.run_once),
 }
 
 
@@ -107,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(exit_.code or 0)
     try:
         return args.run(args)
-    except (TextDataError, EvaluationError) as exc:
+    except (TextDataError, EvaluationError, ConfigError, SourceError) as exc:
         print(f"whyte-trainer {args.command}: error: {exc}", file=sys.stderr)
         return USAGE_ERROR
     except KeyboardInterrupt:

@@ -49,6 +49,7 @@ HIST_INTERVALS = (1, 2, 3, 4, 6, 8, 12, 24)
 FREMEN_COMPONENTS = (1, 2, 3, 4, 5)
 METHODS = ("whyte", "mean", "hist", "fremen")
 SCORINGS = ("domain", "watched")
+DEFAULT_CLUSTERS = None  # leave FitOptions' own default (the paper's 3 for a T junction)
 
 Progress = Callable[[str], None]
 
@@ -64,7 +65,7 @@ class EvalOptions:
     tz: str = "UTC"
     closed: str | None = None  # "HH:MM-HH:MM" local, counted as observed and empty
     disc_m: float = 0.5  # expansion diameter for every method's training data; 0 = off
-    clusters: int | None = None  # whyte's cluster count; None = the model's own choice
+    clusters: int | str | None = None  # whyte's clusters; None: FitOptions' default; "auto"
     seed: int = 0  # parameter-search randomness (Poisson thinning)
 
 
@@ -123,8 +124,10 @@ def check_options(options: EvalOptions) -> None:
             raise EvaluationError(f"--closed: {exc}") from None
     if not (np.isfinite(options.disc_m) and options.disc_m >= 0):
         raise EvaluationError(f"--disc: expected a diameter in metres >= 0, got {options.disc_m}")
-    if options.clusters is not None and options.clusters < 1:
-        raise EvaluationError(f"--clusters: expected a positive integer, got {options.clusters}")
+    if options.clusters not in (None, "auto") and not (
+            isinstance(options.clusters, int) and options.clusters >= 1):
+        raise EvaluationError(f"--clusters: expected a positive integer or 'auto', "
+                              f"got {options.clusters!r}")
     for minutes in options.bins_min:
         if minutes * 60.0 > DAY_S:
             raise EvaluationError(f"--bins: a bin of {minutes:g} min is longer than a day")
@@ -280,11 +283,15 @@ def _default_whyte_fit(train: Sample, options: EvalOptions, say: Progress):
     from query.snapshot import dumps
     from trainer.fit import FitOptions, fit
 
-    kwargs = {"disc_m": options.disc_m}
-    if options.clusters is not None:
-        kwargs["clusters"] = options.clusters
+    kwargs: dict = {"disc_diameter_m": options.disc_m}
+    if options.clusters != DEFAULT_CLUSTERS:
+        kwargs["clusters"] = None if options.clusters == "auto" else options.clusters
+    try:
+        fit_options = FitOptions(**kwargs)
+    except ValueError as exc:
+        raise EvaluationError(f"whyte options: {exc}") from None
     model = fit(train.t, train.x, train.y, weights=train.w, domain=train.domain,
-                options=FitOptions(**kwargs), progress=lambda m: say(f"whyte: {m}"))
+                options=fit_options, progress=lambda m: say(f"whyte: {m}"))
     info = {"clusters": model.n_clusters,
             "periods_h": [round(float(p) / 3600.0, 3) for p in model.periods_s],
             "bytes": len(dumps(model, 0))}
