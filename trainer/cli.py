@@ -18,6 +18,7 @@ from trainer.evaluate import (
     EvalOptions,
     EvaluationError,
     check_options,
+    check_samples,
     evaluate,
     format_report,
     parse_bins,
@@ -91,6 +92,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     check_options(options)
     train = sample_of([read_text(p, args.weighted) for p in args.train], options, "--train")
     test = sample_of([read_text(p, args.weighted) for p in args.test], options, "--test")
+    check_samples(train, test)
     progress(f"{len(train)} training and {len(test)} test detections")
     result = evaluate(train, test, options, progress)
     if args.json:

@@ -243,12 +243,7 @@ def evaluate(train: Sample, test: Sample, options: EvalOptions = EvalOptions(),
     """
     say = progress or (lambda _msg: None)
     check_options(options)
-    if len(train) == 0 or len(test) == 0:
-        raise EvaluationError("the training and the test set must both hold detections")
-    if test.spans[0, 0] < train.spans[-1, 1] - 1e-6:
-        raise EvaluationError(
-            f"the test data must come after the training data: test starts "
-            f"{_iso(test.spans[0, 0])}, training ends {_iso(train.spans[-1, 1])}")
+    check_samples(train, test)
     methods = {name: {"fit_s": 0.0, "model_bytes": {}, "params": {}} for name in METHODS}
     whyte_model, whyte_info = _fit_whyte(train, options, say, whyte_fit, methods)
     points = _expanded(train, options.disc_m)
@@ -263,6 +258,16 @@ def evaluate(train: Sample, test: Sample, options: EvalOptions = EvalOptions(),
                                      test_points, whyte_model, options, methods, chosen))
     _finish_methods(methods, chosen, train, whyte_info, folds[0])
     return {"methods": methods, "grids": grids}
+
+
+def check_samples(train: Sample, test: Sample) -> None:
+    """Both sets hold detections and the test set's domain starts after training's ends."""
+    if len(train) == 0 or len(test) == 0:
+        raise EvaluationError("the training and the test set must both hold detections")
+    if test.spans[0, 0] < train.spans[-1, 1] - 1e-6:
+        raise EvaluationError(
+            f"the test data must come after the training data: test starts "
+            f"{_iso(test.spans[0, 0])}, training ends {_iso(train.spans[-1, 1])}")
 
 
 def _iso(t: float) -> str:

@@ -1,0 +1,289 @@
+"""The text reader, the evaluation core and `whyte-trainer evaluate`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import trainer.evaluate as ev
+from ingest.sim import Simulator
+from trainer.baselines import Hist
+from trainer.cli import main
+from trainer.evaluate import EvalOptions, EvaluationError, evaluate, format_report, sample_of
+from trainer.textdata import TextData, TextDataError, parse_lines, read_text
+
+DAY = 86_400.0
+MONDAY = 1_700_438_400.0  # 2023-11-20 00:00 UTC
+LINCOLN = Path(__file__).resolve().parents[2] / "shared/data/lincoln"
+FAST = EvalOptions(cells_m=(0.5, 1.0), bins_min=(30.0, 60.0))
+
+
+# -- text files ---------------------------------------------------------------------
+def test_reads_the_first_three_columns_and_ignores_the_rest():
+    data = parse_lines(["1495706022.77 2.5404 -0.8932 7.9005 1.1034 WP4\n",
+                        "\n", "# comment\n", "1495706023.31 -0.3481 5.1655 11.5 -4.5 WP11\n"])
+    np.testing.assert_allclose(data.t, [1495706022.77, 1495706023.31])
+    np.testing.assert_allclose(data.x, [2.5404, -0.3481])
+    np.testing.assert_allclose(data.w, [1.0, 1.0])
+    assert data.span is None and data.bounds is None
+
+
+def test_a_range_header_is_the_domain_and_weights_are_the_fourth_column():
+    data = parse_lines(["100 200\n", "-1 1\n", "0 5\n", "150 0.5 1.0 3\n", "160 0 2 1\n"],
+                       weighted=True)
+    assert data.span == (100.0, 200.0)
+    assert data.bounds == (-1.0, 1.0, 0.0, 5.0)
+    np.testing.assert_allclose(data.w, [3.0, 1.0])
+
+
+@pytest.mark.parametrize(("lines", "weighted", "message"), [
+    (["1 2 3\n", "4 five 6\n"], False, r"x\.txt:2: not a number: 'five'"),
+    (["1 2 3\n", "4 nan 6\n"], False, r"x\.txt:2: value must be finite"),
+    (["1 2 inf\n"], False, r"x\.txt:1: value must be finite"),
+    (["1 2\n", "3 4\n"], False, r"range header has 2 of its 3 lines"),
+    (["1 2 3\n", "4 5\n"], False, r"x\.txt:2: expected at least 3 columns"),
+    (["1 2 3\n"], True, r"x\.txt:1: expected at least 4 columns \(t x y weight\)"),
+    (["1 2 3 -1\n"], True, r"x\.txt:1: weight must be >= 0"),
+    (["5 1\n", "0 1\n", "0 1\n"], False, r"x\.txt:1: range header 't0 t1' needs min < max"),
+    (["0 10\n", "0 1\n", "0 1\n", "5 0.5 2\n"], False, r"x\.txt:4: .* outside the range header"),
+])
+def test_malformed_lines_name_the_file_and_line(lines, weighted, message):
+    with pytest.raises(TextDataError, match=message):
+        parse_lines(lines, "x.txt", weighted)
+
+
+def test_missing_files_are_a_clear_error(tmp_path):
+    with pytest.raises(TextDataError, match="no such file"):
+        read_text(tmp_path / "absent.txt")
+
+
+# -- samples and domains ------------------------------------------------------------
+def _text(t, x, y, name="f", span=None, bounds=None) -> TextData:
+    t = np.asarray(t, float)
+    return TextData(t, np.asarray(x, float), np.asarray(y, float), np.ones(t.size), span,
+                    bounds, name)
+
+
+def test_without_header_the_domain_is_whole_days_and_each_days_watch():
+    t = MONDAY + np.array([9.5, 12.0, 17.0]) * 3600
+    sample = sample_of([_text(t, [0, 1, 2], [0, 1, 2])], EvalOptions(disc_m=0.5), "train")
+    np.testing.assert_allclose(sample.spans, [[MONDAY, MONDAY + DAY]])
+    np.testing.assert_allclose(sample.watched, [[t[0], t[-1]]])
+    np.testing.assert_allclose(sample.domain.observed, [[t[0], t[-1]]])
+    assert sample.domain.bounds == (-0.25, 2.25, -0.25, 2.25)  # extent + disc radius
+
+
+def test_closed_hours_count_as_observed_over_the_whole_days():
+    t = MONDAY + np.array([9.5, 17.0]) * 3600
+    options = EvalOptions(closed="19:00-07:00")
+    sample = sample_of([_text(t, [0, 1], [0, 1])], options, "train")
+    closed = sample.domain.closed
+    np.testing.assert_allclose(closed, [[MONDAY, MONDAY + 7 * 3600],
+                                        [MONDAY + 19 * 3600, MONDAY + DAY]])
+
+
+def test_a_header_span_is_observed_whole():
+    data = _text([150.0], [0.5], [0.5], span=(100.0, 1000.0), bounds=(0.0, 1.0, 0.0, 1.0))
+    sample = sample_of([data], EvalOptions(), "test")
+    np.testing.assert_allclose(sample.domain.observed, [[100.0, 1000.0]])
+    np.testing.assert_allclose(sample.spans, [[100.0, 1000.0]])
+
+
+# -- the evaluation core --------------------------------------------------------------
+def _sim_days(first_day: int, days: int, seed: int):
+    sim = Simulator(seed=seed, detections_per_day=2500)
+    return sim.sample(MONDAY + first_day * DAY, days, watch=(9.0, 18.0))
+
+
+def _sample(d, options=FAST, name="s"):
+    return sample_of([_text(d.t, d.x, d.y, name)], options, name)
+
+
+class _StandIn:
+    """A whyte stand-in for tests of the evaluation itself: a 0.5 m Hist."""
+
+    def __init__(self, model):
+        self.model = model
+
+    def grid_counts(self, x_edges, y_edges, t_edges):
+        return self.model.grid_counts(x_edges, y_edges, t_edges)
+
+
+def _stand_in_fit(train, options, say):
+    points = ev._expanded(train, options.disc_m)
+    hist = Hist(12, cell_m=0.5, bin_s=1800.0).fit(points.t, points.x, points.y, points.w,
+                                                  train.domain)
+    return _StandIn(hist), {"clusters": 0, "periods_h": [24.0], "bytes": 123}
+
+
+@pytest.fixture(scope="module")
+def result():
+    train = _sample(_sim_days(0, 2, seed=1), name="train")
+    test = _sample(_sim_days(2, 1, seed=2), name="test")
+    return evaluate(train, test, FAST, whyte_fit=_stand_in_fit)
+
+
+def test_the_result_has_the_documented_shape(result):
+    assert set(result) == {"methods", "grids"}
+    assert set(result["methods"]) == {"whyte", "mean", "hist", "fremen"}
+    for method in result["methods"].values():
+        assert isinstance(method["fit_s"], float) and method["fit_s"] >= 0
+        assert set(method["model_bytes"]) == {"1", "0.5", "0.2", "0.1"}
+        assert all(isinstance(v, int) and v > 0 for v in method["model_bytes"].values())
+        assert isinstance(method["params"], dict)
+    assert len(result["grids"]) == 2 * 2 * 2
+    for grid in result["grids"]:
+        assert grid["scoring"] in ("domain", "watched")
+        assert set(grid["rmsd"]) == set(grid["ratio"]) == {"whyte", "mean", "hist", "fremen"}
+        assert grid["ratio"]["mean"] == 0.0
+        assert grid["ratio"]["hist"] == pytest.approx(
+            1 - grid["rmsd"]["hist"] / grid["rmsd"]["mean"])
+    json.dumps(result)  # plain values only
+
+
+def test_watched_scoring_keeps_only_the_bins_of_the_robots_watch(result):
+    by = {(g["cell_m"], g["bin_min"], g["scoring"]): g for g in result["grids"]}
+    domain, watched = by[(1.0, 60.0, "domain")], by[(1.0, 60.0, "watched")]
+    assert watched["boxes"] == pytest.approx(domain["boxes"] * 9 / 24, rel=0.01)
+
+
+def test_the_baselines_beat_mean_on_rhythmic_data(result):
+    watched = [g for g in result["grids"] if g["scoring"] == "watched"]
+    assert all(g["ratio"]["hist"] > 0.2 for g in watched)
+    assert all(g["ratio"]["fremen"] > 0.0 for g in watched)
+
+
+def test_parameters_are_chosen_on_training_data_only():
+    train = _sample(_sim_days(0, 2, seed=1), name="train")
+    runs = [evaluate(train, _sample(_sim_days(first, 1, seed=seed), name="test"), FAST,
+                     whyte_fit=_stand_in_fit) for first, seed in ((2, 2), (3, 9))]
+    for method in ("hist", "fremen"):
+        a, b = (r["methods"][method]["params"] for r in runs)
+        assert a == b
+        assert a["selection"] == "leave-one-day-out"
+    scores = [[g["rmsd"]["hist"] for g in r["grids"]] for r in runs]
+    assert scores[0] != scores[1]  # the test sets did differ
+
+
+def test_one_training_day_selects_by_poisson_thinning():
+    train = _sample(_sim_days(0, 1, seed=1), name="train")
+    test = _sample(_sim_days(1, 1, seed=2), name="test")
+    out = evaluate(train, test, EvalOptions(cells_m=(1.0,), bins_min=(60.0,)),
+                   whyte_fit=_stand_in_fit)
+    assert out["methods"]["hist"]["params"]["selection"] == "poisson-thinning"
+
+
+def test_test_before_train_is_refused():
+    train = _sample(_sim_days(2, 1, seed=1), name="train")
+    test = _sample(_sim_days(0, 1, seed=2), name="test")
+    with pytest.raises(EvaluationError, match="test data must come after the training data"):
+        evaluate(train, test, FAST, whyte_fit=_stand_in_fit)
+
+
+def test_the_report_shows_every_table(result):
+    text = format_report(result)
+    for needle in ("scoring 'domain'", "scoring 'watched'", "Model size (Table I",
+                   "Fit time:", "whyte: 0 clusters, periods 24 h", "hist: h chosen by"):
+        assert needle in text
+
+
+# -- the command line --------------------------------------------------------------------
+def _write(path: Path, d) -> Path:
+    path.write_text("".join(f"{t:.3f} {x:.4f} {y:.4f} WP1\n" for t, x, y in zip(d.t, d.x, d.y,
+                                                                                strict=True)))
+    return path
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    return (_write(root / "mon.txt", _sim_days(0, 1, seed=1)),
+            _write(root / "tue.txt", _sim_days(1, 1, seed=3)),
+            _write(root / "wed.txt", _sim_days(2, 1, seed=2)))
+
+
+def test_json_prints_exactly_one_object(files, monkeypatch, capsys):
+    monkeypatch.setattr(ev, "_default_whyte_fit", _stand_in_fit)
+    code = main(["evaluate", "--train", str(files[0]), str(files[1]), "--test", str(files[2]),
+                 "--cells", "1", "--bins", "60", "--json"])
+    out = capsys.readouterr()
+    assert code == 0
+    result = json.loads(out.out)
+    assert [g["scoring"] for g in result["grids"]] == ["domain", "watched"]
+    assert "evaluate:" in out.err  # progress goes to stderr
+
+
+def test_the_human_report_is_the_default(files, monkeypatch, capsys):
+    monkeypatch.setattr(ev, "_default_whyte_fit", _stand_in_fit)
+    assert main(["evaluate", "--train", str(files[0]), "--test", str(files[2]),
+                 "--cells", "1", "--bins", "60"]) == 0
+    assert "Model size (Table I" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    (["--cells", "0.1,x"], "--cells: expected"),
+    (["--cells", "0,1"], "--cells: expected positive"),
+    (["--bins", "-5"], "--bins: expected positive"),
+    (["--bins", "2000"], "longer than a day"),
+    (["--closed", "25:00-07:00"], "--closed:"),
+    (["--closed", "evening"], "--closed:"),
+    (["--tz", "Mars/Olympus"], "--tz: unknown time zone"),
+    (["--disc", "-1"], "--disc:"),
+    (["--clusters", "0"], "--clusters"),
+])
+def test_bad_options_are_one_line_and_exit_2(files, extra, message, capsys):
+    code = main(["evaluate", "--train", str(files[0]), "--test", str(files[2]), *extra])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert message in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_bad_files_are_one_line_and_exit_2(files, tmp_path, capsys):
+    bad = tmp_path / "bad.txt"
+    bad.write_text("1 2 3\n4 5 oops\n")
+    empty = tmp_path / "empty.txt"
+    empty.write_text("")
+    nan = tmp_path / "nan.txt"
+    nan.write_text("1 2 3\nnan 1 1\n")
+    cases = [
+        (["--train", str(tmp_path / "absent.txt"), "--test", str(files[2])], "no such file"),
+        (["--train", str(bad), "--test", str(files[2])], "bad.txt:2: not a number: 'oops'"),
+        (["--train", str(nan), "--test", str(files[2])], "nan.txt:2: value must be finite"),
+        (["--train", str(empty), "--test", str(files[2])], "empty.txt: no detections"),
+        (["--train", str(files[2]), "--test", str(files[0])], "must come after the training"),
+    ]
+    for args, message in cases:
+        code = main(["evaluate", *args])
+        err = capsys.readouterr().err
+        assert code == 2, args
+        assert message in err
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_missing_arguments_exit_2(capsys):
+    assert main(["evaluate", "--train", "a.txt"]) == 2
+    assert "--test" in capsys.readouterr().err
+    assert main([]) == 2
+
+
+# -- the Lincoln sample ----------------------------------------------------------------
+@pytest.mark.lincoln
+def test_lincoln_whyte_beats_mean_and_the_json_has_the_documented_shape(capsys):
+    if not LINCOLN.is_dir():
+        pytest.skip(f"Lincoln sample data set not found at {LINCOLN}")
+    code = main(["evaluate", "--train", str(LINCOLN / "2017-05-25.txt"),
+                 "--test", str(LINCOLN / "2017-05-26.txt"), "--cells", "0.5,1",
+                 "--bins", "30,60", "--json"])
+    assert code == 0
+    result = json.loads(capsys.readouterr().out)
+    assert set(result["methods"]) == {"whyte", "mean", "hist", "fremen"}
+    assert len(result["grids"]) == 8
+    sizes = result["methods"]["whyte"]["model_bytes"]
+    assert len(set(sizes.values())) == 1  # one continuous model for every resolution
+    assert sizes["0.1"] < result["methods"]["mean"]["model_bytes"]["0.1"]
+    domain = [g for g in result["grids"] if g["scoring"] == "domain"]
+    assert all(g["ratio"]["whyte"] > 0 for g in domain)
