@@ -5,7 +5,8 @@
 One run measures, through one Python zenoh router on 127.0.0.1:
 
 1. the reference: raw zenoh publish -> receive of the same encoded batches
-   (a plain BLOCK publisher, a plain subscriber that only counts), and
+   (a plain BLOCK publisher, a plain subscriber that only counts; then one
+   that also decodes each batch with `ingest.wire.decode`), and
 2. the product: `--robots` robot publishers (the real `ingest.publisher`
    library with its disk spool; batches pre-encoded) -> `whyte-ingest serve`
    -> `whyte-store serve` (fsync per its sync policy). Durable throughput is
@@ -70,8 +71,10 @@ def client_config(endpoint: str):
 
 # -- roles run as subprocesses ---------------------------------------------------------
 
-def role_raw_sub(endpoint: str, expect: int, out: str) -> int:
+def role_raw_sub(endpoint: str, expect: int, out: str, decode: bool) -> int:
     import zenoh
+
+    from ingest import wire
 
     got = {"n": 0, "bytes": 0, "first": 0.0, "last": 0.0}
     done = threading.Event()
@@ -81,7 +84,10 @@ def role_raw_sub(endpoint: str, expect: int, out: str) -> int:
         if not got["n"]:
             got["first"] = now
         got["n"] += 1
-        got["bytes"] += len(sample.payload.to_bytes())
+        payload = sample.payload.to_bytes()
+        got["bytes"] += len(payload)
+        if decode:
+            wire.decode(payload)
         got["last"] = now
         if got["n"] >= expect:
             done.set()
@@ -192,10 +198,10 @@ def store_status(endpoint: str) -> dict:
     return {}
 
 
-def run_raw(children: Children, endpoint: str, count: int, size: int) -> float:
-    out = children.workdir / "raw.json"
+def run_raw(children: Children, endpoint: str, count: int, size: int, decode: bool) -> float:
+    out = children.workdir / f"raw-{decode}.json"
     children.start("raw-sub", __file__, "--role", "raw-sub", "--endpoint", endpoint,
-                   "--count", str(count), "--out", str(out))
+                   "--count", str(count), "--out", str(out), *(["--decode"] if decode else []))
     wait_file(Path(str(out) + ".ready"), 30)
     pub = children.start("raw-pub", __file__, "--role", "raw-pub", "--endpoint", endpoint,
                          "--count", str(count), "--batch", str(size))
@@ -221,9 +227,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--robot", help=argparse.SUPPRESS)
     parser.add_argument("--spool", help=argparse.SUPPRESS)
     parser.add_argument("--out", help=argparse.SUPPRESS)
+    parser.add_argument("--decode", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.role == "raw-sub":
-        return role_raw_sub(args.endpoint, args.count, args.out)
+        return role_raw_sub(args.endpoint, args.count, args.out, args.decode)
     if args.role == "raw-pub":
         return role_raw_pub(args.endpoint, args.count, args.batch)
     if args.role == "robot":
@@ -260,9 +267,13 @@ progress_s = 1000.0
     try:
         children.start("router", "-m", "query.router", "--listen", endpoint, "--no-models")
         wait_log(workdir / "router.log", "listening", 30)
-        raw = run_raw(children, endpoint, per_robot * args.robots, args.batch)
-        print(f"raw zenoh publish->receive: {raw:,.0f} detections/s "
+        raw = run_raw(children, endpoint, per_robot * args.robots, args.batch, decode=False)
+        print(f"raw zenoh publish->receive (via the router, BLOCK): {raw:,.0f} detections/s "
               f"({raw / args.batch:,.0f} batches/s of {args.batch})", flush=True)
+        raw_decoded = run_raw(children, endpoint, per_robot * args.robots, args.batch,
+                              decode=True)
+        print(f"raw zenoh publish->receive + wire.decode: {raw_decoded:,.0f} detections/s",
+              flush=True)
         children.start("store", "-m", "store", "serve", "--config", str(config))
         children.start("ingest", "-m", "ingest", "serve", "--config", str(config))
         wait_log(workdir / "store.log", "serving site", 30)
@@ -295,7 +306,8 @@ progress_s = 1000.0
     print(f"robot -> ingest -> store, durable: {durable:,.0f} detections/s "
           f"({acked:,} detections acked in {last - first:.2f} s, {args.robots} robots, "
           f"store fsync {args.fsync})")
-    print(f"ratio durable / raw: {durable / raw:.2f}" if raw else "ratio: n/a")
+    print(f"ratio durable / raw: {durable / raw:.2f}; durable / raw+decode: "
+          f"{durable / raw_decoded:.2f}" if raw and raw_decoded else "ratio: n/a")
     print(f"store: stored {stored:,} detections, duplicates {status.get('duplicates')}, "
           f"peak RSS {status.get('peak_rss', 0) / 1e6:.0f} MB")
     print(f"shards: {shard_bytes / max(stored, 1) * 1e6 / 1e6:.1f} MB per million detections")

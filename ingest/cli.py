@@ -84,7 +84,7 @@ def publish(args: argparse.Namespace, stop: threading.Event) -> int:
     config = load_config(args.config, parse_overrides(args.set))
     site = keys.check_segment(config["site.id"], "site")
     robot = keys.check_segment(args.robot or config["ingest.robot"], "robot")
-    _check_positive(config, "ingest.batch_size", "ingest.batch_age_s",
+    _check_positive(config, "ingest.batch_size", "ingest.batch_age_s", "ingest.window_bytes",
                     "ingest.coverage_interval_s", "ingest.retransmit_s")
     if args.speed < 0:
         raise ConfigError(f"--speed must be >= 0, got {args.speed}")
@@ -98,6 +98,7 @@ def publish(args: argparse.Namespace, stop: threading.Event) -> int:
     messages = pub.encoded(source, planned, site, robot, config["ingest.frame"], first_seq,
                            skip_below=spool.next_seq)
     settings = pub.PublisherSettings(retransmit_s=config["ingest.retransmit_s"],
+                                     window_bytes=config["ingest.window_bytes"],
                                      cache_samples=config["ingest.cache_samples"],
                                      progress_s=config["ingest.progress_s"])
     name = f"whyte-ingest publish {robot}"

@@ -22,6 +22,7 @@ import os
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -189,6 +190,7 @@ Outgoing = tuple[int, float, str, bytes, int]  # seq, ready_t, leaf, payload, de
 class PublisherSettings:
     retransmit_s: float = 5.0
     retransmit_limit: int = 256  # messages resent per tick at most
+    window_bytes: int = 8 << 20  # sent but unacknowledged bytes at most (flow control)
     cache_samples: int = 256
     heartbeat_s: float = 0.5
     progress_s: float = 2.0
@@ -248,7 +250,9 @@ class Publisher:
         self._last_progress = time.monotonic()
         self._last_progress_detections = 0
         self._last_state_sync = time.monotonic()
-        self._last_ack_at = float("-inf")  # acks flowing = the store is up: no back-off
+        self._unsent: deque[Pending] = deque()
+        self._last_ack_progress = float("-inf")  # when an ack last freed spooled messages
+        self._highest_acked = -1
         self._boot = os.urandom(4).hex()  # distinguishes this process's sends from a restart's
 
     # -- lifecycle ---------------------------------------------------------------
@@ -284,10 +288,23 @@ class Publisher:
 
     # -- sending -------------------------------------------------------------------
     def send(self, item: Pending) -> None:
-        item.attempts += 1
-        item.sent_at = time.monotonic()
+        self.spool.mark_sent(item, time.monotonic())
         tag = f"{self._boot}.{item.attempts}".encode()  # lets ingest drop zenoh-level replays only
         self._publishers[item.leaf].put(item.payload, attachment=tag)
+
+    def pump(self) -> None:
+        """Send spooled, never-sent messages in seq order while the window has room.
+
+        The window (`window_bytes` sent but unacknowledged) keeps the pipeline
+        shallow: a stage blocked for seconds would make zenoh close links
+        (BLOCK waits at most `wait_before_close`) and lose what was in them.
+        """
+        unsent, spool = self._unsent, self.spool
+        while unsent and (spool.in_flight_bytes < self.settings.window_bytes
+                          or not spool.in_flight_bytes):
+            item = unsent.popleft()
+            if item.seq in spool.pending and not item.attempts:
+                self.send(item)
 
     def handle_acks(self) -> None:
         payload = self._acks.take()
@@ -302,20 +319,34 @@ class Publisher:
         if not isinstance(ack, wire.Ack) or ack.robot != self.robot:
             self.counters.ack_errors += 1
             return
-        self.counters.acked += self.spool.ack(ack.stored_through, ack.stored)
-        self._last_ack_at = time.monotonic()
+        freed = self.spool.ack(ack.stored_through, ack.stored)
+        self.counters.acked += freed
+        self._highest_acked = max(self._highest_acked, ack.stored_through,
+                                  max(ack.stored, default=-1))
+        if freed:
+            self._last_ack_progress = time.monotonic()
 
     def retransmit(self) -> None:
+        """Resend what looks lost.
+
+        While acks make progress, only holes below the highest acknowledged seq
+        are resent (after the timeout): later messages are still in flight, and
+        resending them would only add load to a busy pipeline. When acks stall
+        for a timeout (the store is down, or the newest messages were lost),
+        every message unacknowledged past its timeout is resent, with back-off.
+        """
         now = time.monotonic()
-        store_up = now - self._last_ack_at < self.settings.retransmit_s
-        for item in self.spool.overdue(now, self.settings.retransmit_s,
-                                       self.settings.retransmit_limit, backoff=not store_up):
+        s = self.settings
+        stalled = now - self._last_ack_progress >= s.retransmit_s
+        for item in self.spool.overdue(now, s.retransmit_s, s.retransmit_limit, backoff=stalled,
+                                       below=None if stalled else self._highest_acked):
             if item.attempts:
                 self.counters.retransmitted += 1
             self.send(item)
 
     def housekeeping(self, force_progress: bool = False) -> None:
         self.handle_acks()
+        self.pump()
         self.retransmit()
         now = time.monotonic()
         if now - self._last_state_sync >= self.settings.state_sync_s:
@@ -343,10 +374,10 @@ class Publisher:
         by a signal (what is unacknowledged stays in the spool), 1 on an ack timeout.
         """
         spool = self.spool
-        for item in list(spool.pending.values()):  # a restart: resend what was never acked
-            self.send(item)
+        self._unsent.extend(spool.pending.values())  # a restart: resend what was never acked
         if spool.pending:
-            self.log(f"resent {len(spool.pending)} unacknowledged messages from the spool")
+            self.log(f"resending {len(spool.pending)} unacknowledged messages from the spool")
+        self.pump()
         wall0 = event0 = None
         for seq, ready_t, leaf, payload, count in messages:
             if seq < spool.next_seq:  # spooled before a restart
@@ -355,7 +386,8 @@ class Publisher:
                 wall0, event0 = time.monotonic(), ready_t
             if not self._wait_until(wall0, event0, ready_t, speed, stop, len(payload)):
                 return self._stopped()
-            self.send(spool.append(seq, leaf, payload))
+            self._unsent.append(spool.append(seq, leaf, payload))
+            self.pump()
             self.counters.published += 1
             self.counters.detections += count
             if self._acks.event.is_set() or self.counters.published % 64 == 0:

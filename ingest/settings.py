@@ -34,6 +34,9 @@ register("ingest.spool_dir", "spool",
          "Publisher: root of the disk spools (one directory per site and robot below it).")
 register("ingest.spool_max_bytes", 64 * 1024 * 1024,
          "Publisher: unacknowledged bytes kept at most; the publisher waits when full.")
+register("ingest.window_bytes", 8 * 1024 * 1024,
+         "Publisher: sent but unacknowledged bytes at most (flow control; the rest waits in "
+         "the spool).")
 register("ingest.spool_segment_bytes", 4 * 1024 * 1024,
          "Publisher: size of one spool segment file.")
 register("ingest.spool_fsync", True,

@@ -72,6 +72,7 @@ class Spool:
         self.fsync = fsync
         self.pending: OrderedDict[int, Pending] = OrderedDict()
         self.pending_bytes = 0
+        self.in_flight_bytes = 0  # pending bytes sent at least once (the flow-control window)
         self.acked_through = -1
         self.next_seq = 0
         self.source = ""
@@ -213,7 +214,16 @@ class Spool:
     def _drop(self, seq: int) -> int:
         item = self.pending.pop(seq)
         self.pending_bytes -= len(item.payload)
+        if item.attempts:
+            self.in_flight_bytes -= len(item.payload)
         return 1
+
+    def mark_sent(self, item: Pending, now: float) -> None:
+        """Record one send of `item` (the first one puts its bytes in flight)."""
+        if not item.attempts:
+            self.in_flight_bytes += len(item.payload)
+        item.attempts += 1
+        item.sent_at = now
 
     def _trim_segments(self) -> None:
         """Delete segments whose every message is acknowledged (never the one being written)."""
@@ -263,18 +273,23 @@ class Spool:
             os.close(fd)
 
     # -- retransmission -------------------------------------------------------
-    def overdue(self, now: float, timeout_s: float, limit: int,
-                backoff: bool = True) -> list[Pending]:
-        """Pending messages never sent or unacknowledged past their timeout.
+    def overdue(self, now: float, timeout_s: float, limit: int, backoff: bool = True,
+                below: int | None = None) -> list[Pending]:
+        """Sent messages unacknowledged past their timeout (never-sent ones are not due).
 
-        With `backoff` the timeout doubles with every attempt (up to 16x): the
-        publisher asks for it while no acks arrive (the store seems down).
+        With `backoff` the timeout doubles with every attempt (up to 16x). With
+        `below`, only seqs lower than it are considered (holes under what the
+        store already acknowledged, i.e. lost rather than still in flight).
         """
         due = []
         for item in self.pending.values():
+            if below is not None and item.seq >= below:
+                break
+            if not item.attempts:
+                break  # never sent: the publisher's window sends these, in order
             factor = 2 ** min(max(item.attempts - 1, 0), 4) if backoff else 1
             wait_s = timeout_s * factor
-            if item.sent_at == 0.0 or now - item.sent_at >= wait_s:
+            if now - item.sent_at >= wait_s:
                 due.append(item)
                 if len(due) >= limit:
                     break
