@@ -75,6 +75,19 @@ def test_source_keeps_its_seq_base_and_start(tmp_path):
     assert again.begin_source("b", 5.0) == (4, 5.0)  # another source continues the seq space
 
 
+def test_in_flight_bytes_follow_sends_and_acks(tmp_path):
+    spool = Spool(tmp_path, fsync=False)
+    _fill(spool, 4)
+    assert spool.in_flight_bytes == 0
+    spool.mark_sent(spool.pending[0], 1.0)
+    spool.mark_sent(spool.pending[1], 1.0)
+    spool.mark_sent(spool.pending[1], 2.0)  # a resend is not more bytes in flight
+    assert spool.in_flight_bytes == 200
+    assert [i.seq for i in spool.overdue(100.0, 1.0, 10)] == [0, 1]  # never-sent ones wait
+    spool.ack(0)
+    assert spool.in_flight_bytes == 100 and spool.pending_bytes == 300
+
+
 def test_bounded_and_overdue_with_backoff(tmp_path):
     spool = Spool(tmp_path, max_bytes=450, fsync=False)
     _fill(spool, 4)
