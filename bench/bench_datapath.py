@@ -116,7 +116,8 @@ def role_raw_pub(endpoint: str, count: int, size: int) -> int:
     return 0
 
 
-def role_robot(endpoint: str, robot: str, count: int, size: int, spool: str, out: str) -> int:
+def role_robot(endpoint: str, robot: str, count: int, size: int, spool: str, out: str,
+               spool_fsync: bool) -> int:
     import zenoh
 
     from ingest.publisher import Publisher, PublisherSettings
@@ -124,7 +125,7 @@ def role_robot(endpoint: str, robot: str, count: int, size: int, spool: str, out
 
     payloads = batches(robot, count, size)
     messages = ((seq, 0.0, "detections", payload, size) for seq, payload in enumerate(payloads))
-    sp = Spool(Path(spool) / robot, max_bytes=64 << 20, fsync=False)
+    sp = Spool(Path(spool) / robot, max_bytes=64 << 20, fsync=spool_fsync)
     settings = PublisherSettings(retransmit_s=10.0, progress_s=1e9)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
@@ -219,7 +220,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--robots", type=int, default=2)
     parser.add_argument("--batch", type=int, default=1000)
     parser.add_argument("--fsync", choices=("on", "off"), default="on",
-                        help="store fsync (the spool of the bench robots is not fsynced)")
+                        help="store fsync after each flush (default on)")
+    parser.add_argument("--spool-fsync", choices=("on", "off"), default="off",
+                        help="robot spool fsync after each message (default off here; the "
+                             "product default ingest.spool_fsync is on)")
     parser.add_argument("--keep", action="store_true", help="keep the work directory")
     parser.add_argument("--role", help=argparse.SUPPRESS)
     parser.add_argument("--endpoint", help=argparse.SUPPRESS)
@@ -235,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
         return role_raw_pub(args.endpoint, args.count, args.batch)
     if args.role == "robot":
         return role_robot(args.endpoint, args.robot, args.count, args.batch, args.spool,
-                          args.out)
+                          args.out, args.spool_fsync == "on")
     return orchestrate(args)
 
 
@@ -284,7 +288,7 @@ progress_s = 1000.0
             children.start(f"robot{i + 1}", __file__, "--role", "robot", "--endpoint",
                            endpoint, "--robot", f"robot{i + 1}", "--count", str(per_robot),
                            "--batch", str(args.batch), "--spool", str(workdir / "spool"),
-                           "--out", str(out))
+                           "--out", str(out), "--spool-fsync", args.spool_fsync)
             outs.append(out)
         for out in outs:
             wait_file(Path(str(out) + ".ready"), 120)
@@ -305,7 +309,7 @@ progress_s = 1000.0
     stored = status.get("stored_detections", 0)
     print(f"robot -> ingest -> store, durable: {durable:,.0f} detections/s "
           f"({acked:,} detections acked in {last - first:.2f} s, {args.robots} robots, "
-          f"store fsync {args.fsync})")
+          f"store fsync {args.fsync}, robot spool fsync {args.spool_fsync})")
     print(f"ratio durable / raw: {durable / raw:.2f}; durable / raw+decode: "
           f"{durable / raw_decoded:.2f}" if raw and raw_decoded else "ratio: n/a")
     print(f"store: stored {stored:,} detections, duplicates {status.get('duplicates')}, "
