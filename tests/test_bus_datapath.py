@@ -72,7 +72,8 @@ def test_three_robots_two_ingests_end_to_end_exactly_once(stack):
     assert duplicates >= stored * 0.9, last
 
 
-@pytest.mark.parametrize("victim", ["publisher", "ingest", "store", "router"])
+@pytest.mark.parametrize("victim", ["publisher", "publisher-sigterm", "ingest", "store",
+                                    "router"])
 def test_kill9_and_restart_mid_stream_keeps_exactly_once(stack, victim):
     stack.router()
     stack.store()
@@ -80,7 +81,7 @@ def test_kill9_and_restart_mid_stream_keeps_exactly_once(stack, victim):
     speed = "6000"  # ~9 h of event time in ~5 s
     for robot in ROBOTS:
         stack.publisher(robot, "--speed", speed)
-    victim_name = {"publisher": "pub-robot2"}.get(victim, victim)
+    victim_name = "pub-robot2" if victim.startswith("publisher") else victim
     proc = stack.procs[victim_name]
     # mid-stream: some messages of robot2 are acknowledged, the stream is not over
     wait_until(lambda: "acked" in stack.procs["pub-robot2"].log()
@@ -88,9 +89,13 @@ def test_kill9_and_restart_mid_stream_keeps_exactly_once(stack, victim):
                20, "robot2 to get acks", stack.logs)
     time.sleep(0.5)
     assert stack.procs["pub-robot2"].alive(), "the stream ended before the kill"
-    proc.kill9()
+    if victim == "publisher-sigterm":  # a clean stop: exit 0, the spool keeps the rest
+        assert proc.terminate(10) == 0, proc.log()
+        assert "stay in the spool" in proc.log()
+    else:
+        proc.kill9()
     time.sleep(0.5)
-    if victim == "publisher":
+    if victim.startswith("publisher"):
         stack.publisher("robot2", "--speed", speed)
     elif victim == "ingest":
         stack.ingest()
@@ -99,7 +104,7 @@ def test_kill9_and_restart_mid_stream_keeps_exactly_once(stack, victim):
     else:
         stack.router()
     _wait_publishers(stack)
-    if victim == "publisher":
+    if victim.startswith("publisher"):
         assert "unacknowledged" in stack.procs["pub-robot2"].log()
     _stop_all(stack)
     assert_exactly_once(expected_detections(ROBOTS), stored_detections(stack.root / "data"))
