@@ -56,6 +56,7 @@ class IngestCounters:
     duplicates: int = 0
     misses: int = 0  # samples zenoh reported as lost for good (the spool resends them)
     callback_errors: int = 0
+    internal_errors: int = 0  # exceptions while handling a message (dead-lettered)
     dropped_at_shutdown: int = 0  # not forwarded because we were stopping (unacked: resent)
     dead_letters: int = 0
     tombstones: int = 0  # rejection notices sent to the store (its acks move past them)
@@ -229,7 +230,14 @@ class IngestService:
         except queue.Empty:
             return False
         with self._lock:
-            target = self.core.handle(key, payload, tag, time.time())
+            try:
+                target = self.core.handle(key, payload, tag, time.time())
+            except Exception as exc:  # a bug must not stop the data path: count and dead-letter
+                robot, _ = robot_and_leaf(key)
+                self.core.counters.internal_errors += 1
+                self.core.reject(key, payload, Rejected(f"internal error: {exc!r}"[:300], robot,
+                                                        None))
+                return True
         if target is not None:
             leaf, robot, data = target
             self.forward(robot, leaf, data)

@@ -23,6 +23,7 @@ deleted once every seq in it is acknowledged; the spool is bounded by
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
 import struct
@@ -83,15 +84,26 @@ class Spool:
         self._segments: list[_Segment] = []
         self._file = None
         self._state_dirty = False
+        self._lock_fd = -1
         self._open()
 
     # -- opening and recovery -------------------------------------------------
     def _open(self) -> None:
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
+            self._lock_fd = os.open(self.directory / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                os.close(self._lock_fd)
+                self._lock_fd = -1
+                raise SpoolError(f"spool {self.directory} is in use by another publisher") \
+                    from None
             self._load_state()
             for path in sorted(self.directory.glob("seg-*.log")):
                 self._load_segment(path)
+        except SpoolError:
+            raise
         except OSError as exc:
             raise SpoolError(f"spool {self.directory}: {exc}") from None
         self._trim_segments()
@@ -302,5 +314,11 @@ class Spool:
                 os.fsync(self._file.fileno())
             self._file.close()
             self._file = None
-        self.sync_state()
-        self._trim_segments()
+        if self._lock_fd < 0:
+            return
+        try:
+            self.sync_state()
+            self._trim_segments()
+        finally:
+            os.close(self._lock_fd)  # releases the lock
+            self._lock_fd = -1

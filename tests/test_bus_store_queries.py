@@ -41,8 +41,16 @@ def test_days_close_and_shards_are_served_over_the_bus(stack):
     with zenoh.open(_client(stack)) as session:
         sub = session.declare_subscriber(keys.all_days_closed(SITE),
                                          lambda s: closed.append(str(s.key_expr)))
+        alive: list[tuple[str, str]] = []
+        token_sub = session.liveliness().declare_subscriber(
+            keys.all_robots(SITE, "alive"), lambda s: alive.append((str(s.key_expr),
+                                                                     str(s.kind))), history=True)
         pub = stack.publisher("robot1", robots=1, per_day=3000.0, days=2.0)
         assert pub.wait(60) == 0, stack.logs()  # Tuesday's detections close Monday
+        wait_until(lambda: len(alive) >= 2, 10, "the robot's token to come and go")
+        assert [kind for _, kind in alive][:2] == ["SampleKind.PUT", "SampleKind.DELETE"]
+        assert alive[0][0] == keys.alive(SITE, "robot1")
+        token_sub.undeclare()
         wait_until(lambda: closed, 20, "a day_closed sample", stack.logs)
         # repeated when late records of a closed day were compacted in (detections and
         # coverage travel on separate keys, so their order is not kept across the two)

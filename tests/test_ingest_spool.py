@@ -50,6 +50,14 @@ def test_restart_resumes_after_spooled_and_acked(tmp_path):
     assert last.next_seq == 10 and not last.pending
 
 
+def test_one_publisher_per_spool(tmp_path):
+    spool = Spool(tmp_path, fsync=False)
+    with pytest.raises(SpoolError, match="in use"):
+        Spool(tmp_path, fsync=False)
+    spool.close()
+    Spool(tmp_path, fsync=False).close()
+
+
 def test_torn_tail_is_cut_to_the_last_whole_record(tmp_path):
     spool = Spool(tmp_path, fsync=False)
     _fill(spool, 5)
