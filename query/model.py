@@ -47,9 +47,12 @@ class WhyteModel:
     def __init__(self, periods_s, means, covariances, alpha, cell_m: float, bin_s: float,
                  metadata: Mapping[str, Any] | None = None) -> None:
         periods = _frozen(periods_s, 1, "periods_s")
-        means = _frozen(means, 2, "means")
-        covs = _frozen(covariances, 3, "covariances")
-        alpha = _frozen(alpha, 1, "alpha")
+        # Means, covariances and weights are held at float32 precision (as
+        # float64 values): far below the model's statistical error, it halves
+        # the snapshot and keeps loaded models bit-identical to fitted ones.
+        means = _frozen(means, 2, "means", single=True)
+        covs = _frozen(covariances, 3, "covariances", single=True)
+        alpha = _frozen(alpha, 1, "alpha", single=True)
         c, d = means.shape
         if d != 2 + 2 * periods.size:
             raise ValueError(f"means must have 2 + 2 × {periods.size} = {2 + 2 * periods.size} "
@@ -189,7 +192,7 @@ class WhyteModel:
     def grid_counts(self, x_edges, y_edges, t_edges) -> np.ndarray:
         """Expected detections in each cell × interval: shape (nt, nx, ny).
 
-        Integrates the density with Gauss–Legendre nodes in each cell and
+        Integrates the density / b with Gauss–Legendre nodes in each cell and
         interval (more nodes where cells are large against the kernels' widths).
         """
         xe, ye, te = (_edges(e, n) for e, n in ((x_edges, "x_edges"), (y_edges, "y_edges"),
@@ -264,18 +267,25 @@ class WhyteModel:
             s_hh = self.covariances[:, 2:, 2:]
             self._hyper_precision = np.linalg.inv(s_hh)
             self._gain = self.covariances[:, :2, 2:] @ self._hyper_precision  # Σ_sh Σ_hh⁻¹
-            self._sigma_hyper_min = float(np.sqrt(np.min(np.linalg.eigvalsh(s_hh))))
+            # The time scale on which a kernel changes at a fixed place: its
+            # hypertime width, or the time its spatial centre takes to move by
+            # its spatial width (the centre moves with gain Σ_sh Σ_hh⁻¹).
+            sigma_h = np.sqrt(np.min(np.linalg.eigvalsh(s_hh), axis=1))
+            sigma_s = np.sqrt(np.min(np.linalg.eigvalsh(cond_var), axis=1))
+            gain = np.linalg.norm(self._gain, ord=2, axis=(1, 2))
+            self._sigma_hyper_min = float(np.min(np.minimum(
+                sigma_h, sigma_s / np.maximum(gain, 1e-12))))
         for name in ("periods_s", "means", "covariances", "alpha"):
             getattr(self, name).flags.writeable = False
 
     def _space_nodes(self, extent_m: float) -> int:
-        return int(np.clip(np.ceil(extent_m / self._sigma_space_min), 1, 16))
+        return int(np.clip(np.ceil(2.0 * extent_m / self._sigma_space_min) + 1, 1, 16))
 
     def _time_nodes(self, extent_s: float) -> int:
         if self.n_periods == 0:
             return 1
         scale_s = self._sigma_hyper_min * float(np.min(self.periods_s)) / (2 * np.pi)
-        return int(np.clip(np.ceil(extent_s / max(scale_s, 1e-9)), 1, 24))
+        return int(np.clip(np.ceil(2.0 * extent_s / max(scale_s, 1e-9)) + 1, 1, 32))
 
 
 def project_time(t, periods_s) -> np.ndarray:
@@ -294,8 +304,11 @@ def project_time(t, periods_s) -> np.ndarray:
     return out
 
 
-def _frozen(a, ndim: int, name: str) -> np.ndarray:
+def _frozen(a, ndim: int, name: str, single: bool = False) -> np.ndarray:
     arr = np.array(a, dtype="<f8", copy=True)
+    if single:
+        with np.errstate(over="ignore"):
+            arr = arr.astype("<f4").astype("<f8")
     if arr.ndim != ndim:
         raise ValueError(f"{name} must be {ndim}-dimensional, got shape {arr.shape}")
     return arr
@@ -320,11 +333,11 @@ def _centres(edges, name: str) -> np.ndarray:
 
 
 def _gauss_nodes(edges: np.ndarray, q: int) -> tuple[np.ndarray, np.ndarray]:
-    """Gauss–Legendre nodes in each interval (flattened) and weights summing to 1 per interval."""
+    """Gauss–Legendre nodes in each interval (flattened) and weights summing to its length."""
     u, w = np.polynomial.legendre.leggauss(q)
     lo, hi = edges[:-1, None], edges[1:, None]
     nodes = lo + (hi - lo) * (0.5 * (u[None, :] + 1.0))
-    return nodes.ravel(), np.broadcast_to(0.5 * w, nodes.shape).ravel()
+    return nodes.ravel(), (0.5 * w[None, :] * (hi - lo)).ravel()
 
 
 def _affine(lo: np.ndarray, hi: np.ndarray, u: np.ndarray) -> np.ndarray:

@@ -6,14 +6,15 @@ Layout (msgpack map, string keys)::
 
 `body` is itself a msgpack map::
 
-    {"v": model version (int), "p": periods_s, "mu": means, "cov": covariance
-     upper triangles (row-major, per cluster), "a": alpha   — raw little-endian
-     float64 bytes; "c": clusters, "cell": cell_m, "bin": bin_s,
+    {"v": model version (int), "p": periods_s (raw little-endian float64),
+     "mu": means, "cov": covariance upper triangles (row-major, per cluster),
+     "a": alpha (raw little-endian float32: the model holds them at float32
+     precision), "c": clusters, "cell": cell_m, "bin": bin_s,
      "meta": {…plain values…}}
 
 The crc32 covers the body bytes, so any flipped bit is caught before the body
 is parsed. Only upper triangles of the covariances are stored (a 3-cluster,
-2-period model is about 0.9 KiB with its metadata). Arrays round-trip
+2-period model is about 0.7 KiB with its metadata). Arrays round-trip
 bit-exactly, so a loaded model predicts exactly what the trainer's did.
 """
 
@@ -52,9 +53,9 @@ def dumps(model: WhyteModel, version: int, **meta: Any) -> bytes:
         "cell": model.cell_m,
         "bin": model.bin_s,
         "p": _raw(model.periods_s),
-        "mu": _raw(model.means),
-        "cov": _raw(model.covariances[:, iu[0], iu[1]]),
-        "a": _raw(model.alpha),
+        "mu": _raw(model.means, "<f4"),
+        "cov": _raw(model.covariances[:, iu[0], iu[1]], "<f4"),
+        "a": _raw(model.alpha, "<f4"),
         "meta": metadata,
     }
     try:
@@ -99,35 +100,47 @@ def _model(body: dict) -> WhyteModel:
     periods = _array(body["p"], "p")
     p = periods.size
     d = 2 + 2 * p
-    means = _array(body["mu"], "mu").reshape(c, d)
-    tri = _array(body["cov"], "cov").reshape(c, d * (d + 1) // 2)
+    means = _array(body["mu"], "mu", "<f4").reshape(c, d)
+    tri = _array(body["cov"], "cov", "<f4").reshape(c, d * (d + 1) // 2)
     covs = np.zeros((c, d, d))
     iu = np.triu_indices(d)
     covs[:, iu[0], iu[1]] = tri
     covs[:, iu[1], iu[0]] = tri
     meta = dict(body.get("meta") or {})
     meta["version"] = int(body["v"])
-    return WhyteModel(periods, means, covs, _array(body["a"], "a"), float(body["cell"]),
+    return WhyteModel(periods, means, covs, _array(body["a"], "a", "<f4"), float(body["cell"]),
                       float(body["bin"]), meta)
 
 
 def _unpack(data: bytes, what: str) -> Any:
+    unpacker = msgpack.Unpacker(raw=False, strict_map_key=True,
+                                max_buffer_size=MAX_SNAPSHOT_BYTES)
     try:
-        return msgpack.unpackb(data, raw=False, strict_map_key=True,
-                               max_buffer_size=MAX_SNAPSHOT_BYTES)
-    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError,
+        unpacker.feed(data)
+        value = unpacker.unpack()
+    except msgpack.OutOfData:
+        raise SnapshotError(f"{what} is not valid msgpack: truncated") from None
+    except (msgpack.FormatError, msgpack.StackError, msgpack.BufferFull, ValueError,
             TypeError) as exc:
         raise SnapshotError(f"{what} is not valid msgpack: {exc}") from None
+    try:
+        unpacker.unpack()
+    except msgpack.OutOfData:
+        return value
+    except (msgpack.FormatError, msgpack.StackError, ValueError, TypeError):
+        pass
+    raise SnapshotError(f"{what} is not valid msgpack: extra bytes after the data")
 
 
-def _raw(a: np.ndarray) -> bytes:
-    return np.ascontiguousarray(a, dtype="<f8").tobytes()
+def _raw(a: np.ndarray, dtype: str = "<f8") -> bytes:
+    return np.ascontiguousarray(a, dtype=dtype).tobytes()
 
 
-def _array(raw: Any, name: str) -> np.ndarray:
-    if not isinstance(raw, bytes) or len(raw) % 8:
-        raise ValueError(f"field {name!r} must be float64 bytes")
-    return np.frombuffer(raw, dtype="<f8").astype(float)
+def _array(raw: Any, name: str, dtype: str = "<f8") -> np.ndarray:
+    size = np.dtype(dtype).itemsize
+    if not isinstance(raw, bytes) or len(raw) % size:
+        raise ValueError(f"field {name!r} must be {dtype} bytes")
+    return np.frombuffer(raw, dtype=dtype).astype(float)
 
 
 def _plain(value: Any) -> Any:

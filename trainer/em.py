@@ -37,14 +37,17 @@ class Mixture:
 
 def fit_mixture(z: np.ndarray, w: np.ndarray, k: int, *, init: str = "poisson",
                 seed: int = 0, n_init: int = 1, extra_cov: np.ndarray | None = None,
-                max_iter: int = 200, tol: float = 1e-5, reg_covar: float = 1e-6,
-                subsample: int | None = 20_000, refine_iter: int = 50) -> Mixture:
+                floor: np.ndarray | None = None, max_iter: int = 200, tol: float = 1e-5,
+                reg_covar: float = 1e-6, subsample: int | None = 20_000,
+                refine_iter: int = 50) -> Mixture:
     """Fit a k-component mixture to points z (n, d) with weights w (n,).
 
     With `subsample`, each start first runs to convergence on a weighted
     random subsample of that many points, the best start is then refined on
     all points for at most `refine_iter` iterations: the full data only
-    polishes an already converged solution.
+    polishes an already converged solution. `floor` (d,) is a per-axis
+    variance added to every covariance (in the data's units), on top of the
+    relative `reg_covar`.
     """
     z = np.asarray(z, dtype=float)
     w = np.asarray(w, dtype=float)
@@ -56,6 +59,7 @@ def fit_mixture(z: np.ndarray, w: np.ndarray, k: int, *, init: str = "poisson",
     centre, scale = _weighted_moments(z, w)
     zs = (z - centre) / scale
     ds = np.zeros((d, d)) if extra_cov is None else np.asarray(extra_cov) / np.outer(scale, scale)
+    reg = reg_covar + (np.zeros(d) if floor is None else np.asarray(floor, float) / scale**2)
     rng = np.random.default_rng(seed)
     work_z, work_w = zs, w
     if subsample and n > subsample:
@@ -65,13 +69,13 @@ def fit_mixture(z: np.ndarray, w: np.ndarray, k: int, *, init: str = "poisson",
     for _ in range(max(1, n_init)):
         seeds = seed_means(work_z, work_w, k, init, rng)
         resp = _hard_resp(work_z, seeds)
-        params = _m_step(work_z, work_w, resp, ds, reg_covar)
-        params, ll, it, ok = _em(work_z, work_w, params, ds, reg_covar, max_iter, tol)
+        params = _m_step(work_z, work_w, resp, ds, reg)
+        params, ll, it, ok = _em(work_z, work_w, params, ds, reg, max_iter, tol)
         if best is None or ll > best[1]:
             best = (params, ll, it, ok)
     params, ll, it, ok = best
     if work_z is not zs:
-        params, ll, it2, ok = _em(zs, w, params, ds, reg_covar, refine_iter, tol)
+        params, ll, it2, ok = _em(zs, w, params, ds, reg, refine_iter, tol)
         it += it2
     pi, mu, cov = params
     return Mixture(pi, centre + mu * scale, cov * np.outer(scale, scale), ll, it, ok)
@@ -162,7 +166,7 @@ def _m_step(z, w, resp, ds, reg):
         diff = z - mu[j]
         cov[j] = (wr[:, j, None] * diff).T @ diff / nk[j]
         cov[j] += ds
-        cov[j].flat[:: d + 1] += reg
+        cov[j][np.diag_indices(d)] += reg
     return nk / nk.sum(), mu, cov
 
 

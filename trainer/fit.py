@@ -28,7 +28,7 @@ from query.model import WhyteModel, project_time
 from store.expansion import DEFAULT_POINTS, disc_covariance, disc_stencil
 from trainer.domain import DAY_S, Domain, _near_mask, merge_spans
 from trainer.em import INITS, fit_mixture, posteriors
-from trainer.periods import candidate_periods, strongest_period
+from trainer.periods import candidate_periods, shortlist, strongest_period
 
 Progress = Callable[[str], None] | None
 
@@ -42,6 +42,7 @@ class FitOptions:
     min_period_s: float = 4 * 3600.0
     max_period_s: float = 14 * DAY_S
     max_periods: int = 4
+    screen: int = 0  # >0: shortlist this many per ranking and pick by RMSD (slower)
     periods_s: tuple[float, ...] | None = None  # fixed periods: no search
     disc_diameter_m: float = 0.5
     stencil_points: int = DEFAULT_POINTS
@@ -68,6 +69,8 @@ class FitOptions:
                              f"{self.cluster_range!r}")
         if not 0 < self.min_period_s <= self.max_period_s:
             raise ValueError("need 0 < min_period_s <= max_period_s")
+        if self.screen < 0:
+            raise ValueError("screen must be >= 0")
         if self.max_periods < 0:
             raise ValueError("max_periods must be >= 0")
         if self.init not in INITS:
@@ -185,13 +188,14 @@ def search(data: _Data, k: int, opt: FitOptions, progress: Progress = None) -> W
         model, rmsd, _ = fit_periods(data, tuple(opt.periods_s), k, opt)
         say(f"fixed periods {_hours(opt.periods_s)}: RMSD {rmsd:.4g}")
         return _annotate(model, data, k, opt, [], [rmsd], list(opt.periods_s))
-    candidates = candidate_periods(opt.min_period_s, opt.max_period_s)
+    span = data.domain.span
+    candidates = candidate_periods(opt.min_period_s, opt.max_period_s, span[1] - span[0])
     periods: list[float] = []
     best, best_rmsd, residual = fit_periods(data, (), k, opt)
     say(f"static model, {k} clusters: RMSD {best_rmsd:.4g}")
     tried, rmsds = [], [best_rmsd]
     while len(periods) < opt.max_periods:
-        period, _ = strongest_period(data.tc, residual, data.frac, candidates, periods)
+        period = _next_period(data, residual, candidates, periods, k, opt, say)
         if period is None:
             break
         model, rmsd, res_new = fit_periods(data, (*periods, period), k, opt)
@@ -207,20 +211,35 @@ def search(data: _Data, k: int, opt: FitOptions, progress: Progress = None) -> W
     return _annotate(best, data, k, opt, tried, rmsds, periods)
 
 
+def _next_period(data, residual, candidates, periods, k, opt, say) -> float | None:
+    """The strongest unused period; with screening, the shortlisted one of lowest RMSD."""
+    if opt.screen <= 0:
+        return strongest_period(data.tc, residual, data.frac, candidates, periods)[0]
+    picks = shortlist(data.tc, residual, data.frac, candidates, periods, opt.screen)
+    if len(picks) <= 1:
+        return picks[0] if picks else None
+    scores = {p: fit_periods(data, (*periods, p), k, opt, quick=True)[1] for p in picks}
+    say("screened " + ", ".join(f"{p / 3600:.4g} h (RMSD {r:.4g})" for p, r in scores.items()))
+    return min(scores, key=scores.get)
+
+
 def fit_periods(data: _Data, periods: tuple[float, ...], k: int,
-                opt: FitOptions) -> tuple[WhyteModel, float, np.ndarray]:
+                opt: FitOptions, quick: bool = False) -> tuple[WhyteModel, float, np.ndarray]:
     """One clustering step: mixture in space-hypertime, weights over the domain.
 
     Returns the model, its RMSD over the observed bins (eq. 6, root of the
-    mean square) and the residual model − data per time bin.
+    mean square) and the residual model − data per time bin. `quick` fits
+    the mixture on the subsample only, once (for screening candidates).
     """
     z = np.column_stack([data.x, data.y, project_time(data.t, periods)])
     d = z.shape[1]
     extra = np.zeros((d, d))
     extra[0, 0] = extra[1, 1] = disc_covariance(opt.disc_diameter_m)
-    mix = fit_mixture(z, data.w, k, init=opt.init, seed=opt.seed, n_init=opt.n_init,
-                      extra_cov=extra, max_iter=opt.max_iter, tol=opt.tol,
-                      reg_covar=opt.reg_covar, subsample=opt.subsample)
+    mix = fit_mixture(z, data.w, k, init=opt.init, seed=opt.seed,
+                      n_init=1 if quick else opt.n_init, extra_cov=extra,
+                      floor=hypertime_floor(periods, opt.bin_s), max_iter=opt.max_iter,
+                      tol=opt.tol, reg_covar=opt.reg_covar, subsample=opt.subsample,
+                      refine_iter=0 if quick else 50)
     mass = data.w @ posteriors(z, mix, extra)  # m_j (eq. 7)
     unit = WhyteModel(periods, mix.means, mix.covariances, np.ones(k), opt.cell_m, opt.bin_s)
     volume = np.zeros(k)
@@ -238,6 +257,20 @@ def fit_periods(data: _Data, periods: tuple[float, ...], k: int,
         residual[sl] = diff.sum(axis=(1, 2))
     rmsd = float(np.sqrt(sq / max(1, data.tc.size * int(data.inside.sum()))))
     return model, rmsd, residual
+
+
+def hypertime_floor(periods, bin_s: float) -> np.ndarray:
+    """Per-axis variance floor: no kernel narrower in phase than half a time bin.
+
+    Hypertime points lie on circles, so a component can shrink across its
+    circle without limit and the likelihood grows without bound; a phase
+    resolution of half a bin (2π · bin_s / 2T per period) is all the data
+    can tell anyway. Space needs no floor: the disc kernel is one.
+    """
+    floor = [0.0, 0.0]
+    for period in periods:
+        floor += [(np.pi * bin_s / period) ** 2] * 2
+    return np.asarray(floor)
 
 
 def predicted_histogram(model: WhyteModel, data: _Data) -> np.ndarray:

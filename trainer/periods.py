@@ -17,19 +17,50 @@ from __future__ import annotations
 
 import numpy as np
 
+DAY_S = 86_400.0
 
-def candidate_periods(min_period_s: float, max_period_s: float) -> np.ndarray:
-    """T_max / τ for τ = 1 … ⌊T_max / T_min⌋, longest first."""
+
+def candidate_periods(min_period_s: float, max_period_s: float, span_s: float | None = None,
+                      prior_s: tuple[float, ...] = (DAY_S,)) -> np.ndarray:
+    """T_max / τ for τ = 1 … ⌊T_max / T_min⌋, longest first.
+
+    With `span_s` (the training time line's length), periods longer than it
+    are dropped — a period needs at least one whole cycle of data to be told
+    from a trend — except the `prior_s` ones (the day: human presence keeps
+    it even when the training data are a single working day).
+    """
     if not (0 < min_period_s <= max_period_s):
         raise ValueError(f"need 0 < min_period_s <= max_period_s, got {min_period_s}, "
                          f"{max_period_s}")
     tau = np.arange(1, int(np.floor(max_period_s / min_period_s + 1e-9)) + 1)
-    return max_period_s / tau
+    periods = max_period_s / tau
+    if span_s is not None:
+        keep = periods <= span_s * (1 + 1e-9)
+        for prior in prior_s:
+            keep |= np.isclose(periods, prior, rtol=1e-9)
+        periods = periods[keep]
+    return periods
 
 
 def amplitude_spectrum(t: np.ndarray, residual: np.ndarray, weight: np.ndarray,
                        periods_s: np.ndarray, ridge: float = 1e-9) -> np.ndarray:
     """Least-squares sinusoid amplitude of `residual` at each period (weighted bins)."""
+    return _least_squares(t, residual, weight, periods_s, ridge)[0]
+
+
+def power_spectrum(t: np.ndarray, residual: np.ndarray, weight: np.ndarray,
+                   periods_s: np.ndarray, ridge: float = 1e-9) -> np.ndarray:
+    """Share of the residual's weighted variance a sinusoid of each period explains (0..1).
+
+    This is what the search ranks by: unlike the amplitude it cannot be
+    inflated by a period much longer than the observed stretches (where cos,
+    sin and the offset are nearly collinear); on uniform gap-free samples it
+    is proportional to |γ_τ|², so it ranks as the paper's spectrum does.
+    """
+    return _least_squares(t, residual, weight, periods_s, ridge)[1]
+
+
+def _least_squares(t, residual, weight, periods_s, ridge):
     t = np.asarray(t, float)
     r = np.asarray(residual, float)
     w = np.asarray(weight, float)
@@ -51,7 +82,11 @@ def amplitude_spectrum(t: np.ndarray, residual: np.ndarray, weight: np.ndarray,
     wr = w * r
     rhs = np.stack([np.full(y, wr.sum()), cos @ wr, sin @ wr], axis=1)
     coef = np.linalg.solve(normal, rhs[..., None])[..., 0]
-    return np.hypot(coef[:, 1], coef[:, 2])
+    mean_ss = wr.sum() ** 2 / max(s1, 1e-300)
+    total_ss = float(wr @ r) - mean_ss
+    explained = np.einsum("yk,yk->y", coef, rhs) - mean_ss
+    power = np.clip(explained / total_ss, 0.0, 1.0) if total_ss > 0 else np.zeros(y)
+    return np.hypot(coef[:, 1], coef[:, 2]), power
 
 
 def fremen_spectrum(t: np.ndarray, residual: np.ndarray, periods_s: np.ndarray) -> np.ndarray:
@@ -62,12 +97,50 @@ def fremen_spectrum(t: np.ndarray, residual: np.ndarray, periods_s: np.ndarray) 
     return np.abs((np.cos(phase) @ r - 1j * (np.sin(phase) @ r)) / max(r.size, 1))
 
 
-def strongest_period(t, residual, weight, candidates_s, used_s=(), rel_tol: float = 1e-3):
-    """The candidate with the largest amplitude not already used; (period, spectrum)."""
-    amps = amplitude_spectrum(t, residual, weight, candidates_s)
-    order = np.argsort(-amps, kind="stable")
+def strongest_period(t, residual, weight, candidates_s, used_s=(), rel_tol: float = 1e-3,
+                     tie: float = 0.05):
+    """The unused candidate of largest amplitude; (period, amplitudes).
+
+    Candidates within `tie` of the largest amplitude are near-ties, settled
+    by the share of variance they explain: on weekday-only data 7 d and its
+    sub-harmonic 56 h have the same amplitude after the day is modelled, but
+    7 d explains clearly more.
+    """
+    amps, power = _least_squares(t, residual, weight, candidates_s, 1e-9)
     used = np.asarray(list(used_s), float)
-    for i in order:
-        if used.size == 0 or np.all(np.abs(candidates_s[i] - used) > rel_tol * used):
-            return float(candidates_s[i]), amps
-    return None, amps
+    free = np.array([used.size == 0 or bool(np.all(np.abs(p - used) > rel_tol * used))
+                     for p in candidates_s], dtype=bool)
+    if not free.any():
+        return None, amps
+    best = np.max(amps[free])
+    near = free & (amps >= (1.0 - tie) * best)
+    i = int(np.argmax(np.where(near, power, -np.inf)))
+    return float(candidates_s[i]), amps
+
+
+def shortlist(t, residual, weight, candidates_s, used_s=(), per_ranking: int = 2,
+              rel_tol: float = 1e-3) -> list[float]:
+    """The top unused candidates by amplitude, then by explained variance (no repeats).
+
+    The two rankings disagree on gappy data in telling ways: inside a 9-hour
+    daily window the amplitude ranks 24 h first (its sinusoid must be large
+    to bend across the window) while the explained variance prefers the
+    window's own 4-hour comb; after the day is modelled, weekday-only data
+    make 7 d and 56 h tie in amplitude while 7 d explains clearly more
+    variance. The fit settles between the shortlisted periods by RMSD.
+    """
+    used = np.asarray(list(used_s), float)
+    amps, power = _least_squares(t, residual, weight, candidates_s, 1e-9)
+    picks: list[float] = []
+    for score in (amps, power):
+        taken = 0
+        for i in np.argsort(-score, kind="stable"):
+            if taken >= per_ranking:
+                break
+            period = float(candidates_s[i])
+            if used.size and np.any(np.abs(period - used) <= rel_tol * used):
+                continue
+            taken += 1
+            if period not in picks:
+                picks.append(period)
+    return picks
