@@ -186,6 +186,22 @@ def test_best_time_finds_the_morning_peak_of_the_west_arm(capsys, snap):
         (b["expected"] for b in result["best"]), reverse=True)
 
 
+def test_best_time_with_the_periods_the_trainer_searched(capsys, tmp_path):
+    """The same scheduling answer when the trainer also finds the periods itself."""
+    sim = Simulator(seed=5, detections_per_day=3000.0, tz=TZ)
+    data = sim.sample(START.timestamp(), 14, watch=(6.0, 21.0))
+    model = fit(data.t, data.x, data.y, domain=Domain.from_coverage(data.coverage, BOUNDS),
+                options=FitOptions(clusters=3, seed=0))
+    assert any(abs(p - 86_400.0) < 600 for p in model.periods_s), model.periods_s
+    path = tmp_path / "searched.snap"
+    path.write_bytes(snapshot.dumps(model, 1))
+    result = run_json(capsys, path, "best-time", "-4.5", "0", "--between", f"{DAY}T06:00",
+                      f"{DAY}T20:00", "--duration", "30m")
+    middle = local(result["best"][0]["start"]) + timedelta(minutes=15)
+    peak = datetime.fromisoformat(f"{DAY}T08:45").replace(tzinfo=ZONE)
+    assert abs(middle - peak) <= timedelta(minutes=30), result["best"][0]
+
+
 def test_best_time_at_the_east_arm_is_the_evening_and_least_avoids_it(capsys, snap):
     most = run_json(capsys, snap, "best-time", "5.5", "0", "--between", f"{DAY}T06:00",
                     f"{DAY}T20:00", "--duration", "1h", "--step", "10m", "--top", "1")
