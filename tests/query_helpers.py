@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import subprocess
@@ -45,7 +46,7 @@ def start_router(port: int, *extra: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "query.router", "--listen",
                              f"tcp/127.0.0.1:{port}", *extra], cwd=REPO,
                             env={**os.environ, "PYTHONPATH": str(REPO)},
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 def wait_port(port: int, timeout: float = 15.0) -> None:
@@ -67,6 +68,7 @@ def wait_until(predicate: Callable[[], bool], timeout: float, what: str) -> None
 
 
 def stop(process: subprocess.Popen, timeout: float = 10.0) -> None:
+    """SIGTERM (then SIGKILL after `timeout`), and close the pipes."""
     if process.poll() is None:
         process.terminate()
         try:
@@ -74,6 +76,25 @@ def stop(process: subprocess.Popen, timeout: float = 10.0) -> None:
         except subprocess.TimeoutExpired:
             process.kill()
             process.wait(timeout)
+    _close_pipes(process)
+
+
+def finish(process: subprocess.Popen, timeout: float = 10.0) -> tuple[int, str]:
+    """Close stdin (the publisher helper then exits); return its exit code and stderr."""
+    try:
+        _, err = process.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        stop(process)
+        raise
+    _close_pipes(process)
+    return process.returncode, err or ""
+
+
+def _close_pipes(process: subprocess.Popen) -> None:
+    for pipe in (process.stdin, process.stdout, process.stderr):
+        if pipe is not None and not pipe.closed:
+            with contextlib.suppress(BrokenPipeError):
+                pipe.close()
 
 
 def client_config(port: int):

@@ -11,7 +11,16 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 import pytest
-from query_helpers import REPO, corrupt, free_port, start_publisher, start_router, stop, wait_port
+from query_helpers import (
+    REPO,
+    corrupt,
+    finish,
+    free_port,
+    start_publisher,
+    start_router,
+    stop,
+    wait_port,
+)
 
 from ingest.sim import BOUNDS, Simulator
 from query import keys, snapshot
@@ -317,8 +326,7 @@ def test_cli_over_the_bus(capsys, snap, tmp_path):
             assert json.loads(out)["version"] == 7
             assert json.loads(out)["key"] == key
         finally:
-            publisher.stdin.close()
-            publisher.wait(10)
+            assert finish(publisher)[0] == 0
     finally:
         stop(router)
 

@@ -12,6 +12,7 @@ import pytest
 from query_helpers import (
     client_config,
     corrupt,
+    finish,
     free_port,
     handmade_model,
     incompatible,
@@ -160,9 +161,8 @@ def test_peer_follows_the_bus_and_a_late_peer_gets_the_latest_at_once(router, sn
                 assert late.held.source == "query"
             assert waited < 2.0, f"late peer waited {waited:.2f} s"
         finally:
-            publisher.stdin.close()
-            publisher.wait(10)
-    assert publisher.returncode == 0, publisher.stderr.read()
+            code, err = finish(publisher)
+    assert code == 0, err
 
 
 @pytest.mark.bus
@@ -174,8 +174,7 @@ def test_late_peer_gets_the_snapshot_from_the_router_after_the_trainer_exited(sn
         key = keys.model(SITE, AREA)
         publisher = start_publisher(port, key, [snapshots["v1"], snapshots["v2"]])
         assert publisher.stdout.readline().strip() == "published 2"
-        publisher.stdin.close()
-        assert publisher.wait(10) == 0
+        assert finish(publisher)[0] == 0
         with QueryPeer(client_config(port), SITE, AREA) as late:
             late.wait_for_model(5.0)
             assert late.version == 2
