@@ -43,7 +43,7 @@ __all__ = ["CellSeries", "FreMEn", "Hist", "Mean", "cell_series", "fremen_period
 DAY_S = 86_400.0
 WEEK_S = 7 * DAY_S
 FLOAT_BYTES = 8  # parameters are stored as float64
-SUBSTEP_S = 300.0  # prediction integrates rates over sub-steps of at most 5 min
+SUBSTEP_S = 600.0  # prediction integrates rates over sub-steps of at most 10 min
 
 Span = tuple[float, float]
 
@@ -264,9 +264,7 @@ class Hist(_CellModel):
             raise ValueError(f"hist: intervals must be >= 1, got {self.intervals}")
         part = self._part_of(series.starts + 0.5 * series.bin_s)
         seen = np.bincount(part, weights=series.exposure_s, minlength=h)
-        counts = np.zeros((series.ix.size, h))
-        for k in range(h):  # h <= 24: a loop over parts, vectorised over cells
-            counts[:, k] = series.counts[:, part == k].sum(axis=1)
+        counts = series.counts @ (part[:, None] == np.arange(h)[None, :])  # (cells, h)
         mean = series.counts.sum(axis=1) / series.exposure_s.sum()
         with np.errstate(divide="ignore", invalid="ignore"):
             rate = counts / seen
@@ -323,18 +321,39 @@ class FreMEn(_CellModel):
         self.omega_ = 2 * np.pi / spectrum.periods_s[top]  # (cells, f) rad/s
         self.amp_ = 2 * amp[rows, top]
         self.phase_ = np.angle(spectrum.gamma[rows, top])
+        self._prepare_basis(spectrum.periods_s, top)
         self.scale_ = np.ones(amp.shape[0])
         expected = self.bin_counts(series.starts, series.bin_s) @ (series.exposure_s / series.bin_s)
         with np.errstate(divide="ignore", invalid="ignore"):
             self.scale_ = np.where(expected > 0, self.total_ / expected, 0.0)
         return self
 
+    def _prepare_basis(self, periods_s: np.ndarray, top: np.ndarray) -> None:
+        """Coefficients on the periods any cell uses, so rates are one matrix product.
+
+        cos(w t + phi) = cos(w t) cos(phi) - sin(w t) sin(phi): with the cos and
+        sin of each used period over the times as rows, every cell's rate is
+        its coefficient row times that basis (cells share the 84 candidates).
+        """
+        used, column = np.unique(top, return_inverse=True)
+        column = column.reshape(top.shape)
+        coef = np.zeros((top.shape[0], 2 * used.size))
+        rows = np.repeat(np.arange(top.shape[0]), top.shape[1])
+        coef[rows, 2 * column.ravel()] = (self.amp_ * np.cos(self.phase_)).ravel()
+        coef[rows, 2 * column.ravel() + 1] = (-self.amp_ * np.sin(self.phase_)).ravel()
+        self.basis_periods_s_ = np.asarray(periods_s, float)[used]
+        self._coef = coef
+
     def _rate_at(self, t: np.ndarray) -> np.ndarray:
-        rate = np.repeat(self.mean_rate_[:, None], t.size, axis=1)
-        for k in range(self.omega_.shape[1]):
-            arg = self.omega_[:, k:k + 1] * t[None, :] + self.phase_[:, k:k + 1]
-            rate += self.amp_[:, k:k + 1] * np.cos(arg)
-        return np.maximum(rate, 0.0) * self.scale_[:, None]
+        basis = np.empty((2 * self.basis_periods_s_.size, t.size))
+        for k, period in enumerate(self.basis_periods_s_):
+            phase = 2 * np.pi * (np.mod(t, period) / period)  # reduced first: t is ~1e9 s
+            basis[2 * k], basis[2 * k + 1] = np.cos(phase), np.sin(phase)
+        rate = self._coef @ basis
+        rate += self.mean_rate_[:, None]
+        np.maximum(rate, 0.0, out=rate)
+        rate *= self.scale_[:, None]
+        return rate
 
     def params_per_cell(self) -> int:
         return 2 + 3 * int(self.components)  # mean, scale; period, amplitude, phase each

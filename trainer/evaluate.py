@@ -352,13 +352,17 @@ def _score_grid(cell_m, bin_s, points, folds, train, test, test_points, whyte_mo
     mean = Mean(cell_m, bin_s, options.tz).fit_series(series, train.domain.bounds)
     methods["mean"]["fit_s"] += time.perf_counter() - start
     start = time.perf_counter()
-    h, hist_cv = _select(folds, series.keys, cell_m, bin_s, options, "hist")
-    hist = Hist(h, cell_m, bin_s, options.tz).fit_series(series, train.domain.bounds)
-    methods["hist"]["fit_s"] += time.perf_counter() - start
+    fold_series = [tuple(cell_series(p.t, p.x, p.y, p.w, p.spans, cell_m, bin_s, cells=series.keys)
+                         for p in pair) for pair in folds]
+    shared_s = time.perf_counter() - start  # the fold histograms serve both searches
     start = time.perf_counter()
-    f, fremen_cv = _select(folds, series.keys, cell_m, bin_s, options, "fremen")
+    h, hist_cv = _select(fold_series, cell_m, bin_s, options, "hist")
+    hist = Hist(h, cell_m, bin_s, options.tz).fit_series(series, train.domain.bounds)
+    methods["hist"]["fit_s"] += time.perf_counter() - start + shared_s / 2
+    start = time.perf_counter()
+    f, fremen_cv = _select(fold_series, cell_m, bin_s, options, "fremen")
     fremen = FreMEn(f, cell_m, bin_s, options.tz).fit_series(series, train.domain.bounds)
-    methods["fremen"]["fit_s"] += time.perf_counter() - start
+    methods["fremen"]["fit_s"] += time.perf_counter() - start + shared_s / 2
     chosen["hist"].append({"cell_m": cell_m, "bin_min": bin_s / 60.0, "h": h, "cv": hist_cv,
                            "model": hist})
     chosen["fremen"].append({"cell_m": cell_m, "bin_min": bin_s / 60.0, "f": f,
@@ -369,15 +373,12 @@ def _score_grid(cell_m, bin_s, points, folds, train, test, test_points, whyte_mo
                         {"hist": {"h": h}, "fremen": {"f": f}})
 
 
-def _select(folds, keys, cell_m, bin_s, options, method) -> tuple[int, dict]:
+def _select(fold_series, cell_m, bin_s, options, method) -> tuple[int, dict]:
     """The parameter with the lowest held-out RMSD summed over the folds."""
     candidates = HIST_INTERVALS if method == "hist" else FREMEN_COMPONENTS
     sse = dict.fromkeys(candidates, 0.0)
     boxes = 0
-    for fit_part, held in folds:
-        a = cell_series(fit_part.t, fit_part.x, fit_part.y, fit_part.w, fit_part.spans,
-                        cell_m, bin_s, cells=keys)
-        b = cell_series(held.t, held.x, held.y, held.w, held.spans, cell_m, bin_s, cells=keys)
+    for a, b in fold_series:
         boxes += b.counts.size
         if a.exposure_s.size == 0 or b.exposure_s.size == 0:
             continue
