@@ -21,6 +21,7 @@ Only numpy, msgpack and zenoh are needed here (robots run this module).
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
@@ -80,11 +81,14 @@ class QueryPeer:
     ``session_or_config`` is an open ``zenoh.Session`` (borrowed: not closed
     by the peer), a ``zenoh.Config``, or whyte settings (a mapping with the
     ``bus.*`` settings); with the last two the peer opens and closes its own
-    session. Use it as a context manager, or call ``close()``.
+    session. Use it as a context manager, or call ``close()``. With
+    ``status_id`` the peer also answers ``keys.status(site, "query", status_id)``
+    with its counters and held version as JSON (what a fleet operator asks).
     """
 
     def __init__(self, session_or_config: zenoh.Session | zenoh.Config | Mapping[str, Any] | None,
                  site: str, area: str = "main", *, query_timeout_s: float = 5.0,
+                 status_id: str | None = None,
                  decode: Callable[[bytes], Any] = _decode) -> None:
         self.site = site
         self.area = area
@@ -97,6 +101,8 @@ class QueryPeer:
         self._session: zenoh.Session | None = None
         self._own_session = False
         self._subscriber: zenoh.Subscriber | None = None
+        self._status: zenoh.Queryable | None = None
+        self.status_key = None if status_id is None else keys.status(site, "query", status_id)
         if session_or_config is not None:
             self._start(session_or_config, query_timeout_s)
 
@@ -126,6 +132,9 @@ class QueryPeer:
             self._own_session = True
         try:
             self._subscriber = self._session.declare_subscriber(self.key, self._on_sample)
+            if self.status_key is not None:
+                self._status = self._session.declare_queryable(self.status_key,
+                                                               self._on_status_query)
             self._session.get(self.key, self._on_reply,
                               consolidation=zenoh.ConsolidationMode.NONE,
                               timeout=query_timeout_s)
@@ -149,6 +158,16 @@ class QueryPeer:
                 text = reply.err.payload.to_string()
                 if text != "Timeout":
                     log.warning("latest-snapshot query on %s failed: %s", self.key, text)
+        except Exception as exc:
+            self._callback_error(exc)
+
+    def _on_status_query(self, query: zenoh.Query) -> None:
+        try:
+            status = {"process": "query", "key": self.key, **self.stats()}
+            held = self.held
+            status["held_since"] = None if held is None else held.received_at
+            query.reply(self.status_key, json.dumps(status),
+                        encoding=zenoh.Encoding.APPLICATION_JSON)
         except Exception as exc:
             self._callback_error(exc)
 
@@ -265,12 +284,13 @@ class QueryPeer:
     # -- lifetime -------------------------------------------------------------
     def close(self) -> None:
         """Undeclare the subscriber; close the session if the peer opened it. Idempotent."""
-        subscriber, self._subscriber = self._subscriber, None
-        if subscriber is not None:
-            try:
-                subscriber.undeclare()
-            except zenoh.ZError as exc:
-                log.debug("undeclaring the subscriber of %s: %s", self.key, exc)
+        for entity in (self._subscriber, self._status):
+            if entity is not None:
+                try:
+                    entity.undeclare()
+                except zenoh.ZError as exc:
+                    log.debug("undeclaring an entity of %s: %s", self.key, exc)
+        self._subscriber = self._status = None
         session, self._session = self._session, None
         if session is not None and self._own_session:
             session.close()

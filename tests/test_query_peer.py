@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import random
 import threading
@@ -9,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
 from query_helpers import (
     client_config,
     corrupt,
@@ -136,7 +138,8 @@ def router():
 def test_peer_follows_the_bus_and_a_late_peer_gets_the_latest_at_once(router, snapshots):
     key = keys.model(SITE, AREA)
     order = ["v1", "v2", "corrupt", "incompatible", "v1"]
-    with QueryPeer(client_config(router), SITE, AREA) as peer:
+    with (QueryPeer(client_config(router), SITE, AREA, status_id="robot7") as peer,
+          zenoh.open(client_config(router)) as status_session):
         publisher = start_publisher(router, key, [snapshots[n] for n in order],
                                     serve=snapshots["v2"])
         try:
@@ -150,6 +153,13 @@ def test_peer_follows_the_bus_and_a_late_peer_gets_the_latest_at_once(router, sn
             model, t = other_model(), np.linspace(1.7e9, 1.7e9 + 86400, 50)
             np.testing.assert_array_equal(peer.model.density(-4.5, 0.0, t),
                                           model.density(-4.5, 0.0, t))
+
+            # the peer's status queryable says what it holds
+            replies = [r.ok for r in status_session.get(keys.all_status(SITE), timeout=5.0)
+                       if r.ok is not None]
+            assert [str(r.key_expr) for r in replies] == [keys.status(SITE, "query", "robot7")]
+            status = json.loads(replies[0].payload.to_string())
+            assert (status["version"], status["refused"], status["key"]) == (2, 2, key)
 
             # the publisher has stopped publishing: a new peer gets v2 from its queryable
             started = time.monotonic()
