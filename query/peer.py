@@ -32,7 +32,7 @@ from typing import Any
 
 import zenoh
 
-from query import answers, keys
+from query import answers, keys, snapshot
 from query.bus import open_session, zenoh_config
 
 __all__ = ["HeldSnapshot", "NoModelError", "QueryPeer"]
@@ -56,15 +56,7 @@ class HeldSnapshot:
 
 
 def _decode(data: bytes) -> Any:
-    from query import snapshot  # the model helper's module: numpy + msgpack only
-
     return snapshot.loads(data)
-
-
-def _snapshot_errors() -> tuple[type[BaseException], ...]:
-    from query import snapshot
-
-    return (snapshot.SnapshotError,)
 
 
 def version_of(model: Any) -> int:
@@ -185,7 +177,7 @@ class QueryPeer:
         try:
             model = self._decode(data)
             version = version_of(model)
-        except (*_snapshot_errors(), ValueError, KeyError, TypeError) as exc:
+        except (snapshot.SnapshotError, ValueError, KeyError, TypeError) as exc:
             return self._refuse(f"{type(exc).__name__}: {exc}", len(data), source)
         candidate = HeldSnapshot(model, version, len(data), time.time(), source)
         with self._changed:
