@@ -15,6 +15,7 @@ import argparse
 import csv
 import json
 import math
+import shutil
 import sys
 from collections.abc import Callable, Sequence
 from datetime import datetime, tzinfo
@@ -304,6 +305,9 @@ def run_map(ctx: Context) -> dict[str, Any]:
     if not (math.isfinite(cell) and cell > 0):
         raise UsageError(f"--cell must be a positive number of metres, got {cell:g}")
     bounds = answers.model_bounds(ctx.model, ctx.config["site.bounds"])
+    terminal = not (ctx.json or ctx.args.csv or ctx.args.png)
+    if terminal and ctx.args.cell is None:
+        cell = _cell_fitting_terminal(cell, bounds[1] - bounds[0])
     try:
         grid = answers.presence_map(ctx.model, t, cell, bounds)
     except ValueError as exc:
@@ -328,6 +332,19 @@ def run_map(ctx: Context) -> dict[str, Any]:
                  f"(model version {ctx.held.version}, {cell:g} m cells)")
         print(render.heat_map(grid, title))
     return result
+
+
+NICE_CELLS_M = (0.1, 0.2, 0.25, 0.5, 1.0, 2.0, 2.5, 5.0, 10.0, 20.0, 25.0, 50.0, 100.0)
+
+
+def _cell_fitting_terminal(cell: float, width_m: float) -> float:
+    """The default cell, or the next round size whose heat map fits the terminal width."""
+    columns = shutil.get_terminal_size((100, 40)).columns
+    max_cells = max(10, (columns - 10) // 2)  # 2 characters per cell, 10 for the y labels
+    if width_m / cell <= max_cells:
+        return cell
+    return next((c for c in NICE_CELLS_M if c >= cell and width_m / c <= max_cells),
+                width_m / max_cells)
 
 
 def _write(path: str, write: Callable[[Any], None], what: str) -> str:

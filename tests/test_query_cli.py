@@ -136,6 +136,16 @@ def test_map_terminal_heat_map(capsys, snap):
                 assert -2.0 <= BOUNDS[0] + i + 0.5 <= 2.0
 
 
+@pytest.mark.parametrize(("columns", "cells"), [(200, 36), (60, 18), (30, 9)])
+def test_map_default_cell_fits_the_terminal(capsys, snap, monkeypatch, columns, cells):
+    monkeypatch.setenv("COLUMNS", str(columns))
+    code, out, err = run(capsys, "--snapshot", str(snap), "map", "--at", f"{DAY}T08:45Z")
+    assert code == 0, err
+    rows = [line for line in out.splitlines() if line.count("│") == 2]
+    assert {len(row.split("│")[1]) for row in rows} == {2 * cells}
+    assert max(len(line) for line in rows) <= max(columns, 30)
+
+
 def test_map_json_shape_and_peak(capsys, snap, fitted):
     result = run_json(capsys, snap, "map", "--at", f"{DAY}T08:45")
     assert result["shape"] == [36, 34]  # 0.5 m cells over 18 m x 17 m
