@@ -98,3 +98,17 @@ def test_bad_times_raise_a_clear_value_error(text):
 def test_unknown_zone():
     with pytest.raises(ValueError, match="time zone"):
         parse_time("now", "Mars/Olympus")
+
+
+@given(st.datetimes(min_value=datetime(1990, 1, 1), max_value=datetime(2090, 1, 1),
+                    timezones=st.sampled_from([PRAGUE, ZoneInfo("America/New_York"), UTC])))
+def test_iso_output_parses_back_to_the_same_instant(moment):
+    text = moment.isoformat()
+    assert parse_time(text, "Asia/Tokyo").timestamp() == moment.timestamp()
+
+
+@given(st.integers(min_value=1, max_value=10 * 86400), st.sampled_from(["+", "-"]))
+def test_offsets_are_elapsed_seconds(seconds, sign):
+    shifted = parse_time(f"now {sign} {format_duration(seconds)}", PRAGUE, now=NOW)
+    delta = shifted.timestamp() - NOW.timestamp()
+    assert delta == (seconds if sign == "+" else -seconds)
