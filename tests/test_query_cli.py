@@ -6,7 +6,7 @@ import csv
 import json
 import subprocess
 import sys
-from datetime import datetime, timedelta
+from datetime import datetime, time, timedelta
 from zoneinfo import ZoneInfo
 
 import numpy as np
@@ -247,10 +247,11 @@ def test_relative_times_use_the_site_zone_from_the_environment(capsys, snap, mon
                          "--between", "tomorrow 06:00", "tomorrow 20:00", "--duration", "30m",
                          "--json")
     assert code == 0, err
-    start = local(json.loads(out)["best"][0]["start"])
-    assert start.date() == (datetime.now(ZONE) + timedelta(days=1)).date()
-    assert datetime.fromisoformat(json.loads(out)["between"][0]).utcoffset() == \
-        datetime.now(ZONE).replace(hour=6).utcoffset()
+    tomorrow = (datetime.now(ZONE) + timedelta(days=1)).date()
+    assert local(json.loads(out)["best"][0]["start"]).date() == tomorrow
+    window_start = datetime.fromisoformat(json.loads(out)["between"][0])
+    assert window_start == datetime.combine(tomorrow, time(6, 0), tzinfo=ZONE)
+    assert window_start.utcoffset() == datetime.combine(tomorrow, time(6, 0), ZONE).utcoffset()
 
 
 # -- bad input: one line on stderr, exit code 2 --------------------------------------
