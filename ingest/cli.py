@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import sys
 import threading
 import time
@@ -116,6 +117,12 @@ def publish(args: argparse.Namespace, stop: threading.Event) -> int:
     finally:
         spool.close()
     plog("done" if code == 0 else f"failed (exit {code})")
+    if args.json:
+        c = publisher.counters
+        print(json.dumps({"robot": robot, "exit": code, "messages_sent": c.published,
+                          "detections_sent": c.detections, "acked": c.acked,
+                          "retransmitted": c.retransmitted, "backlog": len(spool.pending),
+                          "next_seq": spool.next_seq}), flush=True)
     return code
 
 
@@ -196,6 +203,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="event time runs SPEED x faster than wall time; 0 = as fast as possible")
     p.add_argument("--no-wait", action="store_true",
                    help="exit after the last message without waiting for acks")
+    p.add_argument("--json", action="store_true",
+                   help="print a summary as one JSON line on stdout at the end")
     p.add_argument("--timeout", type=float, default=None,
                    help="seconds to wait for acks after the last message (default: setting "
                         "ingest.ack_timeout_s; negative = forever)")

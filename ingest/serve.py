@@ -53,7 +53,9 @@ class IngestCounters:
     forwarded: int = 0
     forwarded_detections: int = 0
     rejected: int = 0
+    rejected_detections: int = 0  # detections in rejected batches that could be decoded
     duplicates: int = 0
+    duplicate_detections: int = 0
     misses: int = 0  # samples zenoh reported as lost for good (the spool resends them)
     callback_errors: int = 0
     internal_errors: int = 0  # exceptions while handling a message (dead-lettered)
@@ -123,11 +125,16 @@ class IngestCore:
                 raise Rejected(f"a {type(msg).__name__} sent on the {leaf} key", msg.robot,
                                msg.seq)
         except Rejected as rejected:
+            parsed = self._parse(payload)
+            if isinstance(parsed, wire.DetectionBatch):
+                c.rejected_detections += len(parsed)
             self.reject(key, payload, rejected)
-            return self.tombstone(robot, payload, rejected)
+            return self.tombstone(robot, parsed, rejected)
         ident = (msg.robot, msg.seq, tag)
         if self.dedup.seen(ident):
             c.duplicates += 1
+            if isinstance(msg, wire.DetectionBatch):
+                c.duplicate_detections += len(msg)
             return None
         self.dedup.remember(ident)
         c.forwarded += 1
@@ -135,16 +142,20 @@ class IngestCore:
             c.forwarded_detections += len(msg)
         return leaf, msg.robot, payload
 
-    def tombstone(self, robot: str | None, payload: bytes,
+    def _parse(self, payload: bytes) -> wire.Message | None:
+        """The message if the bytes are well-formed (only on the rejection path)."""
+        try:
+            return wire.decode(payload, max_bytes=self.limits.max_bytes)
+        except wire.WireError:
+            return None
+
+    def tombstone(self, robot: str | None, msg: wire.Message | None,
                   rejected: Rejected) -> tuple[str, str, bytes] | None:
         """A rejection notice for the store, only for well-formed messages of the key's robot."""
         if robot is None or rejected.seq is None or rejected.robot != robot:
             return None
-        try:
-            msg = wire.decode(payload, max_bytes=self.limits.max_bytes)
-        except wire.WireError:
-            return None
-        if isinstance(msg, wire.Ack) or msg.robot != robot or msg.seq != rejected.seq:
+        if msg is None or isinstance(msg, wire.Ack) or msg.robot != robot or (
+                msg.seq != rejected.seq):
             return None
         self.counters.tombstones += 1
         return "rejected", robot, tombstone.encode(robot, msg.seq, rejected.reason)

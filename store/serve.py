@@ -109,7 +109,8 @@ class StoreService:
         self.queue: queue.Queue = queue.Queue(maxsize=max(1, int(config["store.queue"])))
         self.stop = threading.Event()
         self.counters = dict.fromkeys(
-            ("received", "stored", "stored_detections", "duplicates", "tombstones", "invalid",
+            ("received", "stored", "stored_detections", "duplicates", "duplicate_detections",
+             "tombstones", "invalid",
              "acks_published", "days_closed_published", "callback_errors",
              "dropped_at_shutdown", "queries"), 0)
         self._touched: set[str] = set()
@@ -169,6 +170,7 @@ class StoreService:
         status: dict[str, Any] = dict(self.counters)
         status.update(process="store", ident=self.ident, queue=self.queue.qsize(),
                       days=len(days), bytes=sum(d.bytes for d in days),
+                      closed_days=[d.day for d in days if d.closed],
                       detections=sum(d.detections for d in days), peak_rss=peak_rss_bytes(),
                       shard=dict(self.shards.counters))
         return status
@@ -200,6 +202,8 @@ class StoreService:
                     c["stored_detections"] += len(msg)
             else:
                 c["duplicates"] += 1
+                if isinstance(msg, wire.DetectionBatch):
+                    c["duplicate_detections"] += len(msg)
             self._touched.add(msg.robot)
         except (wire.WireError, StoreError) as exc:  # ingest validated it: should not happen
             c["invalid"] += 1
