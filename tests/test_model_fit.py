@@ -167,15 +167,15 @@ def test_weights_act_like_repeated_detections():
 
 
 # -- seeds ----------------------------------------------------------------------
-def test_results_are_stable_across_seeds(weekday_fit):
-    _, det, domain, base = weekday_fit
+@pytest.mark.parametrize("periods", [(DAY_S,), (DAY_S, WEEK_S)])
+def test_results_are_stable_across_seeds(weekday_fit, periods):
+    _, det, domain, _ = weekday_fit
     rmsds = []
-    for seed in range(1, 5):
+    for seed in range(4):
         model = fit(det.t, det.x, det.y, domain=domain,
-                    options=FitOptions(seed=seed, periods_s=tuple(base.periods_s)))
+                    options=FitOptions(seed=seed, periods_s=periods))
         rmsds.append(model.metadata["rmsd"][-1])
-    rmsds.append(base.metadata["rmsd"][1])
-    assert (max(rmsds) - min(rmsds)) / min(rmsds) < 0.02
+    assert (max(rmsds) - min(rmsds)) / min(rmsds) < 0.01
 
 
 def test_same_seed_same_model():

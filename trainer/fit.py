@@ -23,6 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from query.model import WhyteModel, project_time
 from store.expansion import DEFAULT_POINTS, disc_covariance, disc_stencil
@@ -47,7 +48,7 @@ class FitOptions:
     disc_diameter_m: float = 0.5
     stencil_points: int = DEFAULT_POINTS
     init: str = "poisson"
-    n_init: int = 3
+    n_init: int = 1  # restarts, best log-likelihood wins (measured: more starts, worse RMSD)
     cell_m: float = 0.5
     bin_s: float = 1800.0
     seed: int = 0
@@ -111,7 +112,13 @@ def fit(t, x, y, weights=None, domain: Domain | None = None,
     `domain` says where and when was observed (default: estimated from the
     data). `progress`, if given, receives one line of text per step.
     """
-    opt = options or FitOptions()
+    # The EM's matrix products are n × d by d × d with d <= 10: BLAS threads
+    # only fight (measured 3.5x slower with two threads on two busy cores).
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _fit(t, x, y, weights, domain, options or FitOptions(), progress)
+
+
+def _fit(t, x, y, weights, domain, opt: FitOptions, progress: Progress) -> WhyteModel:
     started = time.perf_counter()
     t, x, y, w = validate_detections(t, x, y, weights)
     if domain is None:
