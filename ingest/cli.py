@@ -119,7 +119,7 @@ def publish(args: argparse.Namespace, stop: threading.Event) -> int:
     plog("done" if code == 0 else f"failed (exit {code})")
     if args.json:
         c = publisher.counters
-        print(json.dumps({"robot": robot, "exit": code, "messages_sent": c.published,
+        print(json.dumps({"robot": robot, "exit": code, "messages": c.published,
                           "detections_sent": c.detections, "acked": c.acked,
                           "retransmitted": c.retransmitted, "backlog": len(spool.pending),
                           "next_seq": spool.next_seq}), flush=True)

@@ -187,6 +187,7 @@ class IngestService:
         self.stop = threading.Event()
         self._publishers: dict[tuple[str, str], zenoh.Publisher] = {}
         self._lock = threading.Lock()  # counters are read by the status queryable
+        self._last_state: tuple | None = None  # counters at the last progress line
 
     # -- callbacks: only enqueue or count -------------------------------------------
     def on_sample(self, sample: zenoh.Sample) -> None:
@@ -219,7 +220,8 @@ class IngestService:
             with self._lock:
                 status = self.core.counters.as_dict()
             status.update(process="ingest", ident=self.ident, queue=self.queue.qsize())
-            query.reply(query.key_expr, json.dumps(status).encode(),
+            key = keys.status(self.core.site, "ingest", self.ident)  # the query may be a wildcard
+            query.reply(key, json.dumps(status).encode(),
                         encoding=zenoh.Encoding.APPLICATION_JSON)
         except Exception as exc:
             self.core.counters.callback_errors += 1
@@ -285,10 +287,14 @@ class IngestService:
                 pass
             for pub in self._publishers.values():
                 pub.undeclare()
-            self.progress()
+            self.progress(force=True)
 
-    def progress(self) -> None:
+    def progress(self, force: bool = False) -> None:
         c = self.core.counters
+        state = (c.received, c.forwarded, c.rejected, c.duplicates, c.misses)
+        if state == self._last_state and not force:
+            return  # quiet while idle
+        self._last_state = state
         log(f"received {c.received}, forwarded {c.forwarded} ({c.forwarded_detections} "
             f"detections), rejected {c.rejected}, duplicates {c.duplicates}, misses {c.misses}")
 

@@ -118,6 +118,7 @@ class StoreService:
         self._last_flushes = 0
         self._last_ack = 0.0
         self._last_repeat = 0.0
+        self._last_state: tuple | None = None  # counters at the last progress line
 
     # -- callbacks: only enqueue, answer queries, count ---------------------------------
     def on_sample(self, sample: zenoh.Sample) -> None:
@@ -159,7 +160,8 @@ class StoreService:
 
     def on_status(self, query: zenoh.Query) -> None:
         try:
-            query.reply(query.key_expr, json.dumps(self.status()).encode(),
+            key = keys.status(self.site, "store", self.ident)  # the query may be a wildcard
+            query.reply(key, json.dumps(self.status()).encode(),
                         encoding=zenoh.Encoding.APPLICATION_JSON)
         except Exception as exc:
             self.counters["callback_errors"] += 1
@@ -290,10 +292,14 @@ class StoreService:
             self.publish_acks(sorted(self.shards.acks()))
             for entity in (shards_q, status_q, *self._ack_pubs.values()):
                 entity.undeclare()
-            self.progress()
+            self.progress(force=True)
 
-    def progress(self) -> None:
+    def progress(self, force: bool = False) -> None:
         c = self.counters
+        state = (c["received"], c["stored"], c["duplicates"], c["tombstones"], c["invalid"])
+        if state == self._last_state and not force:
+            return  # quiet while idle
+        self._last_state = state
         log(f"received {c['received']}, stored {c['stored']} ({c['stored_detections']} "
             f"detections), duplicates {c['duplicates']}, tombstones {c['tombstones']}, "
             f"invalid {c['invalid']}, queue {self.queue.qsize()}, "
