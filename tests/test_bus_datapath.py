@@ -123,3 +123,19 @@ def test_bad_configuration_exits_2_with_one_line(stack):
         assert proc.wait(30) == 2, proc.log()
         lines = [line for line in proc.log().splitlines() if line.strip()]
         assert len(lines) == 1 and "error" in lines[0], lines
+
+
+def test_publisher_exits_1_when_acks_never_come_and_resends_later(stack):
+    stack.router()
+    stack.ingest()  # no store: nothing is ever acknowledged
+    pub = stack.publisher("robot1", "--timeout", "1.5", robots=1, per_day=500.0)
+    assert pub.wait(30) == 1, pub.log()
+    errors = [line for line in pub.log().splitlines() if "error:" in line]
+    assert len(errors) == 1 and "stay in the spool" in errors[0], pub.log()
+    stack.store()
+    again = stack.publisher("robot1", robots=1, per_day=500.0)  # the restart delivers them
+    assert again.wait(30) == 0, again.log()
+    assert "resending" in again.log()
+    _stop_all(stack)
+    assert_exactly_once(expected_detections(["robot1"], n_robots=1, per_day=500.0),
+                        stored_detections(stack.root / "data"))
