@@ -81,6 +81,24 @@ def fit_mixture(z: np.ndarray, w: np.ndarray, k: int, *, init: str = "poisson",
     return Mixture(pi, centre + mu * scale, cov * np.outer(scale, scale), ll, it, ok)
 
 
+def refine(z: np.ndarray, w: np.ndarray, start: Mixture, *, extra_cov=None, floor=None,
+           max_iter: int = 50, tol: float = 1e-5, reg_covar: float = 1e-6) -> Mixture:
+    """Continue EM on all points from a fitted mixture (same scaling as `fit_mixture`)."""
+    z = np.asarray(z, dtype=float)
+    w = np.asarray(w, dtype=float)
+    d = z.shape[1]
+    centre, scale = _weighted_moments(z, w)
+    zs = (z - centre) / scale
+    ds = np.zeros((d, d)) if extra_cov is None else np.asarray(extra_cov) / np.outer(scale, scale)
+    reg = reg_covar + (np.zeros(d) if floor is None else np.asarray(floor, float) / scale**2)
+    params = (start.weights, (start.means - centre) / scale,
+              start.covariances / np.outer(scale, scale))
+    params, ll, it, ok = _em(zs, w, params, ds, reg, max_iter, tol)
+    pi, mu, cov = params
+    return Mixture(pi, centre + mu * scale, cov * np.outer(scale, scale), ll,
+                   start.n_iter + it, ok)
+
+
 def posteriors(z: np.ndarray, mix: Mixture, extra_cov: np.ndarray | None = None) -> np.ndarray:
     """Responsibilities (n, c) of each component for each point (same E-step as the fit)."""
     d = z.shape[1]

@@ -28,7 +28,7 @@ from threadpoolctl import threadpool_limits
 from query.model import WhyteModel, project_time
 from store.expansion import DEFAULT_POINTS, disc_covariance, disc_stencil
 from trainer.domain import DAY_S, Domain, _near_mask, merge_spans
-from trainer.em import INITS, fit_mixture, posteriors
+from trainer.em import INITS, fit_mixture, posteriors, refine
 from trainer.periods import candidate_periods, shortlist, strongest_period
 
 Progress = Callable[[str], None] | None
@@ -48,7 +48,7 @@ class FitOptions:
     disc_diameter_m: float = 0.5
     stencil_points: int = DEFAULT_POINTS
     init: str = "poisson"
-    n_init: int = 1  # restarts, best log-likelihood wins (measured: more starts, worse RMSD)
+    n_init: int = 3  # starts per step; the lowest training RMSD wins
     cell_m: float = 0.5
     bin_s: float = 1800.0
     seed: int = 0
@@ -234,19 +234,35 @@ def fit_periods(data: _Data, periods: tuple[float, ...], k: int,
                 opt: FitOptions, quick: bool = False) -> tuple[WhyteModel, float, np.ndarray]:
     """One clustering step: mixture in space-hypertime, weights over the domain.
 
-    Returns the model, its RMSD over the observed bins (eq. 6, root of the
-    mean square) and the residual model − data per time bin. `quick` fits
-    the mixture on the subsample only, once (for screening candidates).
+    Each of `n_init` starts converges on the subsample; the start whose
+    model has the lowest RMSD (the algorithm's own criterion, eq. 6) is
+    refined on all detections. Returns the model, its RMSD over the observed
+    bins (root of the mean square) and the residual model − data per time
+    bin. `quick` stops before the refinement (for screening candidates).
     """
     z = np.column_stack([data.x, data.y, project_time(data.t, periods)])
     d = z.shape[1]
     extra = np.zeros((d, d))
     extra[0, 0] = extra[1, 1] = disc_covariance(opt.disc_diameter_m)
-    mix = fit_mixture(z, data.w, k, init=opt.init, seed=opt.seed,
-                      n_init=1 if quick else opt.n_init, extra_cov=extra,
-                      floor=hypertime_floor(periods, opt.bin_s), max_iter=opt.max_iter,
-                      tol=opt.tol, reg_covar=opt.reg_covar, subsample=opt.subsample,
-                      refine_iter=0 if quick else 50)
+    floor = hypertime_floor(periods, opt.bin_s)
+    best = None
+    for start in range(1 if quick else opt.n_init):
+        mix = fit_mixture(z, data.w, k, init=opt.init, seed=opt.seed + 7919 * start, n_init=1,
+                          extra_cov=extra, floor=floor, max_iter=opt.max_iter, tol=opt.tol,
+                          reg_covar=opt.reg_covar, subsample=opt.subsample, refine_iter=0)
+        scored = (*_assemble(data, z, mix, periods, extra, opt), mix)
+        if best is None or scored[1] < best[1]:
+            best = scored
+    if quick or opt.subsample is None or data.w.size <= opt.subsample:
+        return best[:3]
+    mix = refine(z, data.w, best[3], extra_cov=extra, floor=floor, max_iter=50, tol=opt.tol,
+                 reg_covar=opt.reg_covar)
+    return _assemble(data, z, mix, periods, extra, opt)
+
+
+def _assemble(data: _Data, z, mix, periods, extra, opt: FitOptions):
+    """Weights α_j = m_j / v_j over the observed domain, then RMSD and residual."""
+    k = mix.means.shape[0]
     mass = data.w @ posteriors(z, mix, extra)  # m_j (eq. 7)
     unit = WhyteModel(periods, mix.means, mix.covariances, np.ones(k), opt.cell_m, opt.bin_s)
     volume = np.zeros(k)
