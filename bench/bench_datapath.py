@@ -150,6 +150,7 @@ class Children:
     def __init__(self, workdir: Path) -> None:
         self.workdir = workdir
         self.procs: list[subprocess.Popen] = []
+        self.names: dict[int, str] = {}
         self.env = {**os.environ, "PYTHONPATH": str(REPO)}
 
     def start(self, name: str, *argv: str) -> subprocess.Popen:
@@ -157,7 +158,20 @@ class Children:
         proc = subprocess.Popen([sys.executable, *argv], cwd=REPO, env=self.env,
                                 stdout=log, stderr=log, stdin=subprocess.DEVNULL)
         self.procs.append(proc)
+        self.names[proc.pid] = name
         return proc
+
+    def cpu(self) -> dict[str, float]:
+        """CPU seconds (user + system) used so far by each live child, by name."""
+        ticks = os.sysconf("SC_CLK_TCK")
+        out = {}
+        for proc in self.procs:
+            try:
+                fields = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            out[self.names[proc.pid]] = (int(fields[11]) + int(fields[12])) / ticks
+        return out
 
     def close(self) -> None:
         for proc in self.procs:
@@ -293,10 +307,12 @@ progress_s = 1000.0
         for out in outs:
             wait_file(Path(str(out) + ".ready"), 120)
         time.sleep(1.0)  # let ingest's subscriptions see the publishers
+        cpu_before = children.cpu()
         for out in outs:
             Path(str(out) + ".go").write_text("1")
         for out in outs:
             wait_file(out, 300)
+        cpu_after = children.cpu()
         results = [json.loads(out.read_text()) for out in outs]
         status = store_status(endpoint)
     finally:
@@ -318,6 +334,11 @@ progress_s = 1000.0
     print(f"robots: retransmitted {sum(r['retransmitted'] for r in results)}, "
           f"spool-full waits {sum(r['spool_full_waits'] for r in results)}, exit codes "
           f"{[r['code'] for r in results]}")
+    millions = max(acked, 1) / 1e6
+    used = {name: cpu_after.get(name, 0.0) - cpu_before.get(name, 0.0)
+            for name in cpu_after if name in cpu_before}
+    print("CPU seconds per million durable detections: " + ", ".join(
+        f"{name} {seconds / millions:.2f}" for name, seconds in sorted(used.items())))
     if args.keep:
         print(f"work directory: {workdir}")
     else:
