@@ -108,6 +108,19 @@ class IngestCore:
         self.dead_letters = dead_letters
         self.dedup = Deduplicator(dedup_size)
         self.counters = IngestCounters()
+        self._log_second = 0
+        self._log_lines = 0
+
+    def _log_budget(self, per_second: int = 50) -> bool:
+        """At most `per_second` rejection lines per second (a flood is summarised)."""
+        second = int(time.monotonic())
+        if second != self._log_second:
+            if self._log_lines > per_second:
+                log(f"... {self._log_lines - per_second} more rejections in that second "
+                    "(counted and dead-lettered, not logged)")
+            self._log_second, self._log_lines = second, 0
+        self._log_lines += 1
+        return self._log_lines <= per_second
 
     def handle(self, key: str, payload: bytes, tag: bytes,
                now: float) -> tuple[str, str, bytes] | None:
@@ -166,7 +179,9 @@ class IngestCore:
         reason = rejected.reason.split(":")[0][:60]
         if len(c.reasons) < 64 or reason in c.reasons:
             c.reasons[reason] = c.reasons.get(reason, 0) + 1
-        log(f"rejected {key[:120]} robot={rejected.robot} seq={rejected.seq}: {rejected.reason}")
+        if self._log_budget():
+            log(f"rejected {key[:120]} robot={rejected.robot} seq={rejected.seq}: "
+                f"{rejected.reason}")
         try:
             self.dead_letters.record(payload, rejected, key)
         except OSError as exc:
