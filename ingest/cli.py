@@ -80,8 +80,6 @@ def parse_start(text: str, tz: str) -> float | None:
 # -- publish -------------------------------------------------------------------------
 
 def publish(args: argparse.Namespace, stop: threading.Event) -> int:
-    from ingest import publisher as pub
-
     config = load_config(args.config, parse_overrides(args.set))
     site = keys.check_segment(config["site.id"], "site")
     robot = keys.check_segment(args.robot or config["ingest.robot"], "robot")
@@ -93,6 +91,16 @@ def publish(args: argparse.Namespace, stop: threading.Event) -> int:
                   max_bytes=config["ingest.spool_max_bytes"],
                   segment_bytes=config["ingest.spool_segment_bytes"],
                   fsync=config["ingest.spool_fsync"])
+    try:
+        return _publish(args, config, site, robot, spool, stop)
+    finally:
+        spool.close()
+
+
+def _publish(args: argparse.Namespace, config: Any, site: str, robot: str, spool: Spool,
+             stop: threading.Event) -> int:
+    from ingest import publisher as pub
+
     source, first_seq = _source(args, config, robot, spool)
     planned = pub.plan(source, config["ingest.batch_size"], config["ingest.batch_age_s"],
                        config["ingest.coverage_interval_s"])
@@ -102,20 +110,14 @@ def publish(args: argparse.Namespace, stop: threading.Event) -> int:
                                      window_bytes=config["ingest.window_bytes"],
                                      cache_samples=config["ingest.cache_samples"],
                                      progress_s=config["ingest.progress_s"])
-    name = f"whyte-ingest publish {robot}"
-    plog = pub.stderr_log(name)
+    plog = pub.stderr_log(f"whyte-ingest publish {robot}")
     plog(f"{len(source)} detections, {len(source.spans)} watched spans; seq {first_seq}.., "
          f"spool next seq {spool.next_seq}, {len(spool.pending)} unacknowledged"
          + (f", cut a torn tail of {spool.torn_bytes} bytes" if spool.torn_bytes else ""))
-    timeout = None if args.timeout is not None and args.timeout < 0 else (
-        args.timeout if args.timeout is not None else config["ingest.ack_timeout_s"])
-    try:
-        with open_session(zenoh_config(config)) as session, \
-                pub.Publisher(session, site, robot, spool, settings, plog) as publisher:
-            code = publisher.run(messages, args.speed, stop, wait=not args.no_wait,
-                                 timeout_s=timeout)
-    finally:
-        spool.close()
+    with open_session(zenoh_config(config)) as session, \
+            pub.Publisher(session, site, robot, spool, settings, plog) as publisher:
+        code = publisher.run(messages, args.speed, stop, wait=not args.no_wait,
+                             timeout_s=_ack_timeout(args, config))
     plog("done" if code == 0 else f"failed (exit {code})")
     if args.json:
         c = publisher.counters
@@ -124,6 +126,12 @@ def publish(args: argparse.Namespace, stop: threading.Event) -> int:
                           "retransmitted": c.retransmitted, "backlog": len(spool.pending),
                           "next_seq": spool.next_seq}), flush=True)
     return code
+
+
+def _ack_timeout(args: argparse.Namespace, config: Any) -> float | None:
+    """--timeout, else ingest.ack_timeout_s; negative = wait forever (None)."""
+    timeout = config["ingest.ack_timeout_s"] if args.timeout is None else args.timeout
+    return None if timeout < 0 else float(timeout)
 
 
 def _check_positive(config: Any, *names: str) -> None:
