@@ -26,6 +26,8 @@ from query.settings import ConfigError, load, register
 NAME = "whyte-router"
 
 register("router.listen", ["tcp/127.0.0.1:7447"], "Endpoints the local router listens on.")
+register("router.zenoh_config", "",
+         "Path of a zenoh JSON5 config the router loads first (e.g. deploy/router.json5).")
 register("router.keep_models", True,
          "The router keeps the latest model snapshot per key and answers queries for it.")
 
@@ -123,7 +125,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         config = load_all(args.config)
         listen = args.listen or config["router.listen"]
-        zconf = args.zenoh_config if args.zenoh_config is not None else config["bus.zenoh_config"]
+        zconf = args.zenoh_config if args.zenoh_config is not None else \
+            config["router.zenoh_config"]
         return run(listen, zconf, config["router.keep_models"] and not args.no_models, stop)
     except ConfigError as exc:
         log(f"error: {exc}")
