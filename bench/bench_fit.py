@@ -97,7 +97,7 @@ def bench_maps(model) -> tuple[float, float]:
 def bench_stability(det, domain, periods, seeds: int, n_init: int) -> None:
     opt = FitOptions(clusters=3)
     data = prepare(det.t, det.x, det.y, np.ones(len(det)), domain, opt)
-    hours = [round(p / 3600, 2) for p in periods]
+    hours = [round(float(p) / 3600, 2) for p in periods]
     print(f"stability over {seeds} seeds, periods {hours} h, n_init {n_init}:")
     for init in ("poisson", "kmeans++"):
         lls, rmsds, times = [], [], []
@@ -143,6 +143,9 @@ def main(argv=None) -> int:
               f"{plain:.1f} s for the mixture steps alone; ratio plain/whyte {plain / wall:.1f}x; "
               f"peak RSS now {peak_rss_mib():.0f} MiB")
     if args.stability:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(limits=1, user_api="blas")  # as fit() does
         masked = fit_domain(model, domain, det)
         bench_stability(det, masked, tuple(model.periods_s), args.seeds, FitOptions().n_init)
         for n_init in (1, 3):
