@@ -112,13 +112,17 @@ class StoreService:
             ("received", "stored", "stored_detections", "duplicates", "duplicate_detections",
              "tombstones", "invalid",
              "acks_published", "days_closed_published", "callback_errors",
-             "dropped_at_shutdown", "queries"), 0)
+             "dropped_at_shutdown", "queries", "store_errors"), 0)
         self._touched: set[str] = set()
         self._ack_pubs: dict[str, zenoh.Publisher] = {}
         self._last_flushes = 0
         self._last_ack = 0.0
         self._last_repeat = 0.0
         self._last_state: tuple | None = None  # counters at the last progress line
+        self._failing_since: float | None = None  # first store error since the last good flush
+        self._last_error_log = 0.0
+        self._flushes_ok = 0
+        self.fatal = ""  # set when the disk keeps failing: the process exits 1
 
     # -- callbacks: only enqueue, answer queries, count ---------------------------------
     def on_sample(self, sample: zenoh.Sample) -> None:
@@ -207,9 +211,11 @@ class StoreService:
                 if isinstance(msg, wire.DetectionBatch):
                     c["duplicate_detections"] += len(msg)
             self._touched.add(msg.robot)
-        except (wire.WireError, StoreError) as exc:  # ingest validated it: should not happen
+        except wire.WireError as exc:  # ingest validated it: should not happen
             c["invalid"] += 1
             log(f"dropped an unreadable message on {key[:120]}: {exc}")
+        except StoreError as exc:  # not taken, not acknowledged: the robot resends it
+            self.store_error(exc)
 
     def publish_acks(self, robots: set[str] | list[str]) -> None:
         acks = self.shards.acks()
@@ -226,8 +232,30 @@ class StoreService:
             pub.put(wire.encode(ack))
             self.counters["acks_published"] += 1
 
+    def store_error(self, exc: StoreError) -> None:
+        """Count and log (once a second) a failing disk; give up after `store.error_exit_s`."""
+        now = time.monotonic()
+        self.counters["store_errors"] += 1
+        if self._failing_since is None:
+            self._failing_since = now
+        if now - self._last_error_log >= 1.0:
+            log(f"store error (nothing unflushed is acknowledged; robots resend): {exc}")
+            self._last_error_log = now
+        if now - self._failing_since >= float(self.config["store.error_exit_s"]):
+            self.fatal = f"writes failing for {now - self._failing_since:.0f} s: {exc}"
+
     def after_work(self, now: float) -> None:
         """Flush when due, then ack what became durable; close days; repeat acks."""
+        try:
+            self._after_work(now)
+        except StoreError as exc:
+            self.store_error(exc)
+            return
+        if self.shards.counters["flushes"] != self._flushes_ok:
+            self._flushes_ok = self.shards.counters["flushes"]
+            self._failing_since = None
+
+    def _after_work(self, now: float) -> None:
         self.shards.flush_if_due()
         flushes = self.shards.counters["flushes"]
         if self._touched and (flushes != self._last_flushes
@@ -265,7 +293,8 @@ class StoreService:
             except queue.Empty:
                 return done
 
-    def run(self, stop: threading.Event) -> None:
+    def run(self, stop: threading.Event) -> int:
+        """Serve until `stop`; 0, or 1 when the disk kept failing (`fatal`)."""
         sub = self.session.declare_subscriber(keys.all_valid(self.site), self.on_sample)
         shards_q = self.session.declare_queryable(keys.shards(self.site) + "/**", self.on_shards,
                                                   complete=True)
@@ -275,7 +304,7 @@ class StoreService:
         progress_s = float(self.config["store.progress_s"])
         last = time.monotonic()
         try:
-            while not stop.is_set():
+            while not stop.is_set() and not self.fatal:
                 self.work(0.05)
                 now = time.monotonic()
                 self.after_work(now)
@@ -285,14 +314,19 @@ class StoreService:
         finally:
             self.stop.set()
             sub.undeclare()
-            while self.work(0.0):  # store what was already received
+            while not self.fatal and self.work(0.0):  # store what was already received
                 pass
-            self.shards.flush()
             self.after_work(time.monotonic())
-            self.publish_acks(sorted(self.shards.acks()))
+            with contextlib.suppress(StoreError):
+                self.shards.flush()
+                self.publish_acks(sorted(self.shards.acks()))
             for entity in (shards_q, status_q, *self._ack_pubs.values()):
                 entity.undeclare()
             self.progress(force=True)
+        if self.fatal:
+            log(f"error: {self.fatal}; exiting so that a restart recovers the shards")
+            return 1
+        return 0
 
     def progress(self, force: bool = False) -> None:
         c = self.counters
@@ -320,9 +354,10 @@ def run(config: Any, stop: threading.Event) -> int:
         log(f"recovered {len(shards.days())} days; torn bytes cut "
             f"{shards.counters['torn_bytes_truncated']}")
         with open_session(zenoh_config(config)) as session:
-            StoreService(session, config, shards, ident).run(stop)
+            code = StoreService(session, config, shards, ident).run(stop)
     finally:
-        shards.close()
+        with contextlib.suppress(StoreError):
+            shards.close()
     log("stopped")
-    return 0
+    return code
 

@@ -27,4 +27,6 @@ register("store.queue", 512,
 register("store.ack_repeat_s", 2.0,
          "Serve: every robot's ack is republished this often (restarted robots learn their state).")
 register("store.progress_s", 5.0, "Serve: seconds between progress lines on stderr.")
+register("store.error_exit_s", 30.0,
+         "Serve: exit 1 when shard writes keep failing this long (a restart recovers).")
 register("store.ident", "", "Store process id in its status key; empty = <host>-<pid>.")

@@ -1,0 +1,52 @@
+"""The store service's pure parts: day payloads, and what it does when the disk fails."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ingest import wire
+from ingest.cli import load_config
+from store.serve import StoreService, day_payload, read_day_payload
+from store.shard import ShardStore, StoreError
+
+START_T = 1772409600.0
+
+
+def _store(tmp_path) -> ShardStore:
+    return ShardStore(tmp_path, "site1", "UTC")
+
+
+def test_day_payload_round_trip(tmp_path):
+    shards = _store(tmp_path)
+    t = START_T + 36_000 + np.arange(5.0)
+    shards.append(wire.DetectionBatch("site1", "r1", "map", 0, t, np.arange(5.0), -np.ones(5)))
+    shards.append(wire.CoverageReport("site1", "r1", 1, START_T + 3.6e4, START_T + 3.7e4,
+                                      (-8, 10, -2, 15)))
+    data = shards.read_day("2026-03-02")
+    doc = read_day_payload(day_payload(data))
+    shards.close()
+    assert doc["n"] == 5 and doc["robots"] == ["r1"]
+    assert np.array_equal(doc["t"], t) and np.array_equal(doc["y"], -np.ones(5))
+    assert np.isnan(doc["confidence"]).all()
+    assert doc["coverage"]["area"].shape == (1, 4) and doc["coverage"]["t0"][0] == START_T + 3.6e4
+
+
+class FailingShards:
+    def __init__(self) -> None:
+        self.site = "site1"
+        self.counters = {"flushes": 0}
+
+    def flush_if_due(self) -> bool:
+        raise StoreError("cannot write shards: No space left on device")
+
+
+def test_a_failing_disk_is_counted_then_fatal(tmp_path):
+    config = load_config(None, {"store.error_exit_s": "0.2"})
+    service = StoreService(None, config, FailingShards(), "test")  # no bus needed here
+    service.after_work(0.0)
+    assert service.counters["store_errors"] == 1 and not service.fatal
+    time.sleep(0.25)
+    service.after_work(0.0)
+    assert service.fatal.startswith("writes failing")
