@@ -993,23 +993,27 @@ class ShardStore:
         """Close (and compact) every day whose local end + grace is <= `event_time`.
 
         `event_time` defaults to the latest event time appended. Days closed
-        earlier that received late records are compacted again and listed too.
+        earlier that received late records are compacted again whenever another
+        day closes (so a straggler costs one rewrite, not one per late batch);
+        only the newly closed days are returned.
         """
         with self._lock:
             if event_time is None:
                 event_time = self.event_time_max
             if event_time is None:
                 return []
-            due = [day for day, state in sorted(self._states.items())
-                   if self.days_of.end(day) + self.grace_s <= event_time
-                   and (not state.closed or state.late_records)]
-            if due:
-                self.flush()
-            for day in due:
-                first_close = not self._states[day].closed
+            ended = [day for day, state in sorted(self._states.items())
+                     if self.days_of.end(day) + self.grace_s <= event_time]
+            closing = [day for day in ended if not self._states[day].closed]
+            if not closing:  # late records wait for the next close (one rewrite, not one each)
+                return []
+            late = [day for day in ended if self._states[day].closed
+                    and self._states[day].late_records]
+            self.flush()
+            for day in sorted(closing + late):
                 self._compact(day)
-                self.counters["days_closed"] += first_close
-            return [day.isoformat() for day in due]
+            self.counters["days_closed"] += len(closing)
+            return [day.isoformat() for day in closing]
 
     def _compact(self, day: date) -> None:
         """Rewrite a day sorted and de-duplicated, with a closed header; atomic rename."""

@@ -316,8 +316,10 @@ def test_late_data_after_closing_is_kept(tmp_path):
         assert s.days()[0].late_records == 1
         assert len(s.read_day("2026-03-04")) == 100
         assert not s.append(batch(1, start=T0 + 100))
-        assert s.close_days_before(T0 + 2 * 86_400) == ["2026-03-04"]  # folded in again
-        assert s.days()[0].late_records == 0 and len(s.read_day("2026-03-04")) == 100
+        assert s.close_days_before(T0 + 2 * 86_400) == []  # late data waits for the next close
+        assert s.append(batch(2, start=T0 + 86_400 + 100))
+        assert s.close_days_before(T0 + 3 * 86_400) == ["2026-03-05"]
+        assert s.days()[0].late_records == 0 and len(s.read_day("2026-03-04")) == 100  # folded
 
 
 def test_read_day_errors_and_reader_without_data(tmp_path):
@@ -401,8 +403,9 @@ def test_oracle_every_message_stored_once_whatever_the_order(tmp_path_factory, t
     try:
         for robot, seq, offset_s, n, reopen in plan:
             key = (f"r{robot}", seq)
-            msg = messages.get(key) or batch(seq, n=n, start=T0 + offset_s, span_s=7200,
-                                             robot=f"r{robot}", seed=robot * 100 + seq)
+            msg = messages[key] if key in messages else batch(  # (an empty batch is falsy)
+                seq, n=n, start=T0 + offset_s, span_s=7200, robot=f"r{robot}",
+                seed=robot * 100 + seq)
             assert s.append(msg) == (key not in messages)
             messages[key] = msg
             if reopen:
