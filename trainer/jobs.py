@@ -14,7 +14,7 @@ import numpy as np
 
 from query import snapshot
 from query.model import WhyteModel
-from trainer.domain import Domain
+from trainer.domain import Domain, merge_spans
 from trainer.fit import FitOptions, fit
 
 SCORE_CELL_M = 0.5
@@ -103,8 +103,10 @@ def holdout_rmsd(model: WhyteModel, day: TrainingDay, bounds) -> float:
     x_edges = np.arange(bounds[0], bounds[1] + SCORE_CELL_M / 2, SCORE_CELL_M)
     y_edges = np.arange(bounds[2], bounds[3] + SCORE_CELL_M / 2, SCORE_CELL_M)
     squares, bins = 0.0, 0
-    for t0, t1 in day.coverage:
-        t_edges = np.arange(t0, t1 + SCORE_BIN_S / 2, SCORE_BIN_S)
+    for t0, t1 in merge_spans(day.coverage):  # robots report coverage in short pieces
+        t_edges = np.append(np.arange(t0, t1, SCORE_BIN_S), t1)
+        if t_edges[-1] - t_edges[-2] < 1.0:  # drop a sliver of a last bin
+            t_edges = np.delete(t_edges, -2)
         if t_edges.size < 2:
             continue
         predicted = model.grid_counts(x_edges, y_edges, t_edges)
