@@ -21,13 +21,18 @@ DAY_S = 86_400.0
 
 
 def candidate_periods(min_period_s: float, max_period_s: float, span_s: float | None = None,
-                      prior_s: tuple[float, ...] = (DAY_S,)) -> np.ndarray:
+                      prior_s: tuple[float, ...] = (DAY_S,),
+                      min_cycles: float = 1.5) -> np.ndarray:
     """T_max / τ for τ = 1 … ⌊T_max / T_min⌋, longest first.
 
-    With `span_s` (the training time line's length), periods longer than it
-    are dropped — a period needs at least one whole cycle of data to be told
-    from a trend — except the `prior_s` ones (the day: human presence keeps
-    it even when the training data are a single working day).
+    With `span_s` (the training time line's length), a candidate needs
+    `min_cycles` whole cycles of it — fewer cannot tell a period from a
+    trend, and a period seen once pairs with the others' phases in one way
+    only, so the next day lands where the model has no data (seen on one
+    Lincoln day: 24 h + 7.15 h predicted 7 detections for a day of 22,449).
+    The `prior_s` periods (the day) and their divisors (12 h, 8 h, …, which
+    repeat daily) stay candidates whatever the span: human presence keeps
+    the day even when the training data are a single working day.
     """
     if not (0 < min_period_s <= max_period_s):
         raise ValueError(f"need 0 < min_period_s <= max_period_s, got {min_period_s}, "
@@ -35,9 +40,10 @@ def candidate_periods(min_period_s: float, max_period_s: float, span_s: float | 
     tau = np.arange(1, int(np.floor(max_period_s / min_period_s + 1e-9)) + 1)
     periods = max_period_s / tau
     if span_s is not None:
-        keep = periods <= span_s * (1 + 1e-9)
+        keep = periods * min_cycles <= span_s * (1 + 1e-9)
         for prior in prior_s:
-            keep |= np.isclose(periods, prior, rtol=1e-9)
+            ratio = prior / periods
+            keep |= (ratio > 1 - 1e-9) & np.isclose(ratio, np.round(ratio), rtol=0, atol=1e-9)
         periods = periods[keep]
     return periods
 
