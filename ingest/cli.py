@@ -11,7 +11,6 @@ unacknowledged), 1 failure (e.g. acks never came), 2 bad configuration.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import sys
 import threading
@@ -34,22 +33,7 @@ def log(message: str) -> None:
     print(f"whyte-ingest: {message}", file=sys.stderr, flush=True)
 
 
-SETTINGS_MODULES = ("ingest.settings", "store.settings", "query.settings_query",
-                    "query.router", "trainer.settings_serve")
-
-
-def register_all_settings() -> None:
-    """Register every installed package's settings, so that one TOML file with every
-    section (deploy/whyte.toml) is accepted by every process."""
-    import importlib
-
-    for name in SETTINGS_MODULES:
-        with contextlib.suppress(ImportError):
-            importlib.import_module(name)
-
-
 def load_config(path: str | None, overrides: dict[str, str]):
-    register_all_settings()
     return load(path, overrides=overrides)
 
 

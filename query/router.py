@@ -11,7 +11,6 @@ trainer exited still gets the latest snapshot.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import sys
 import threading
@@ -19,7 +18,7 @@ from collections.abc import Sequence
 
 import zenoh
 
-from query import keys
+from query import keys, snapshot
 from query.bus import open_session, stop_event_on_signals
 from query.settings import ConfigError, load, register
 
@@ -49,21 +48,37 @@ def router_config(listen: Sequence[str], zenoh_config: str = "") -> zenoh.Config
 
 
 class LatestModels:
-    """Latest sample per model key; callbacks only touch a dict under a lock."""
+    """The highest valid snapshot version per model key; callbacks only touch a dict.
+
+    A corrupted snapshot, or an older version replayed after a newer one, is
+    not cached: a late joiner must get the best model there is.
+    """
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._latest: dict[str, tuple[bytes, zenoh.Encoding]] = {}
+        self._latest: dict[str, tuple[int, bytes, zenoh.Encoding]] = {}
         self.errors = 0
+        self.refused = 0
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         try:
             key = str(sample.key_expr)
-            with self._lock:
-                if sample.kind == zenoh.SampleKind.DELETE:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                with self._lock:
                     self._latest.pop(key, None)
-                else:
-                    self._latest[key] = (sample.payload.to_bytes(), sample.encoding)
+                return
+            payload = sample.payload.to_bytes()
+            try:
+                snapshot.loads(payload)
+                version = snapshot.snapshot_version(payload)
+            except snapshot.SnapshotError as exc:
+                self.refused += 1
+                log(f"not caching an invalid snapshot on {key}: {exc}")
+                return
+            with self._lock:
+                held = self._latest.get(key)
+                if held is None or version > held[0]:
+                    self._latest[key] = (version, payload, sample.encoding)
         except Exception as exc:  # callbacks must not raise into zenoh
             self.errors += 1
             log(f"model cache error: {exc!r}")
@@ -72,7 +87,7 @@ class LatestModels:
         try:
             with self._lock:
                 items = list(self._latest.items())
-            for key, (payload, enc) in items:
+            for key, (_version, payload, enc) in items:
                 if zenoh.KeyExpr(key).intersects(query.key_expr):
                     query.reply(key, payload, encoding=enc)
         except Exception as exc:
@@ -101,17 +116,6 @@ def run(listen: Sequence[str], zenoh_config: str, keep_models: bool,
     return 0
 
 
-def load_all(path: str | None):
-    """Settings with every installed package's registered (one TOML for the whole stack)."""
-    import importlib
-
-    for name in ("ingest.settings", "store.settings", "query.settings_query",
-                 "trainer.settings_serve"):  # query must not import ingest: soft imports
-        with contextlib.suppress(ImportError):
-            importlib.import_module(name)
-    return load(path)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m query.router",
                                      description=__doc__.split("\n")[0])
@@ -123,7 +127,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     stop = stop_event_on_signals()
     try:
-        config = load_all(args.config)
+        config = load(args.config)
         listen = args.listen or config["router.listen"]
         zconf = args.zenoh_config if args.zenoh_config is not None else \
             config["router.zenoh_config"]

@@ -36,14 +36,12 @@ import zenoh
 
 import store.settings  # noqa: F401  (registers the store.* settings)
 from ingest import tombstone, wire
-from ingest.cli import register_all_settings
 from ingest.errors import DataError
 from query import keys
 from query.bus import encoding, open_session, zenoh_config
 from query.settings import ConfigError
 from store.shard import DayData, ShardStore, StoreError, SyncPolicy
 
-register_all_settings()  # one whyte.toml for the whole stack is accepted here too
 NAME = "whyte-store serve"
 DAY_SCHEMA = "whyte/day/1"
 DAYS_SCHEMA = "whyte/days/1"

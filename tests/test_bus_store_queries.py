@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 import zenoh
 from bus_stack import SITE, Stack, wait_until
+from query_helpers import corrupt, handmade_model
 
-from query import keys
+from query import keys, snapshot
 from store.serve import read_day_payload
 from store.shard import ShardReader
 
@@ -71,16 +72,17 @@ def test_days_close_and_shards_are_served_over_the_bus(stack):
     assert len(remote["coverage"]["t0"]) == len(local.coverage.t0) > 0
 
 
-def test_router_keeps_the_latest_model_for_late_joiners(stack):
+def test_router_keeps_the_highest_valid_model_for_late_joiners(stack):
     stack.router()
     key = keys.model(SITE, "main")
-    with zenoh.open(_client(stack)) as trainer:
-        for version in (1, 2, 3):
-            trainer.put(key, json.dumps({"version": version}).encode(),
-                        congestion_control=zenoh.CongestionControl.BLOCK)
+    model = handmade_model()
+    v = {n: snapshot.dumps(model, n) for n in (1, 2, 3)}
+    with zenoh.open(_client(stack)) as trainer:  # v3, then a corrupted one and a stale v1
+        for payload in (v[1], v[2], v[3], corrupt(v[3]), v[1]):
+            trainer.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
     with zenoh.open(_client(stack)) as late:  # the trainer is gone
         def latest():
             got = [r.ok for r in late.get(keys.all_models(SITE), timeout=2.0) if r.ok]
-            return got and json.loads(got[0].payload.to_bytes())["version"] == 3
+            return got and snapshot.snapshot_version(got[0].payload.to_bytes()) == 3
         wait_until(latest, 10, "the router to answer with version 3")
     assert stack.procs["router"].terminate(10) == 0
