@@ -287,3 +287,25 @@ def test_lincoln_whyte_beats_mean_and_the_json_has_the_documented_shape(capsys):
     assert sizes["0.1"] < result["methods"]["mean"]["model_bytes"]["0.1"]
     domain = [g for g in result["grids"] if g["scoring"] == "domain"]
     assert all(g["ratio"]["whyte"] > 0 for g in domain)
+
+
+def test_weighted_files_train_on_their_weights(tmp_path, monkeypatch, capsys):
+    seen = {}
+
+    def recording_fit(train, options, say):
+        seen["weight"] = float(train.w.sum())
+        return _stand_in_fit(train, options, say)
+
+    monkeypatch.setattr(ev, "_default_whyte_fit", recording_fit)
+    d = _sim_days(0, 1, seed=1)
+    train = tmp_path / "train.txt"
+    train.write_text("".join(f"{t:.3f} {x:.4f} {y:.4f} 2.5\n" for t, x, y in zip(d.t, d.x, d.y,
+                                                                                   strict=True)))
+    e = _sim_days(1, 1, seed=2)
+    test = tmp_path / "test.txt"
+    test.write_text("".join(f"{t:.3f} {x:.4f} {y:.4f} 1\n" for t, x, y in zip(e.t, e.x, e.y,
+                                                                                strict=True)))
+    assert main(["evaluate", "--train", str(train), "--test", str(test), "--weighted",
+                 "--cells", "1", "--bins", "60", "--json"]) == 0
+    json.loads(capsys.readouterr().out)
+    assert seen["weight"] == pytest.approx(2.5 * len(d))

@@ -38,7 +38,8 @@ from trainer.textdata import TextData
 
 __all__ = [
     "DEFAULT_BINS_MIN", "DEFAULT_CELLS_M", "METHODS", "EvalOptions", "EvaluationError",
-    "Sample", "evaluate", "format_report", "parse_bins", "parse_cells", "sample_of",
+    "Sample", "check_options", "check_samples", "evaluate", "format_report", "parse_bins",
+    "parse_cells", "sample_of",
 ]
 
 DAY_S = 86_400.0
@@ -49,7 +50,6 @@ HIST_INTERVALS = (1, 2, 3, 4, 6, 8, 12, 24)
 FREMEN_COMPONENTS = (1, 2, 3, 4, 5)
 METHODS = ("whyte", "mean", "hist", "fremen")
 SCORINGS = ("domain", "watched")
-DEFAULT_CLUSTERS = None  # leave FitOptions' own default (the paper's 3 for a T junction)
 
 Progress = Callable[[str], None]
 
@@ -289,14 +289,17 @@ def _default_whyte_fit(train: Sample, options: EvalOptions, say: Progress):
     from trainer.fit import FitOptions, fit
 
     kwargs: dict = {"disc_diameter_m": options.disc_m}
-    if options.clusters != DEFAULT_CLUSTERS:
+    if options.clusters is not None:  # None keeps FitOptions' default
         kwargs["clusters"] = None if options.clusters == "auto" else options.clusters
     try:
         fit_options = FitOptions(**kwargs)
     except ValueError as exc:
         raise EvaluationError(f"whyte options: {exc}") from None
-    model = fit(train.t, train.x, train.y, weights=train.w, domain=train.domain,
-                options=fit_options, progress=lambda m: say(f"whyte: {m}"))
+    try:
+        model = fit(train.t, train.x, train.y, weights=train.w, domain=train.domain,
+                    options=fit_options, progress=lambda m: say(f"whyte: {m}"))
+    except ValueError as exc:  # the model's own input checks (e.g. all weights zero)
+        raise EvaluationError(f"whyte cannot be fitted: {exc}") from None
     info = {"clusters": model.n_clusters,
             "periods_h": [round(float(p) / 3600.0, 3) for p in model.periods_s],
             "bytes": len(dumps(model, 0))}
