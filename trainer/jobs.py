@@ -37,8 +37,10 @@ class TrainingDay:
 
 @dataclass(frozen=True)
 class Job:
+    """Validate on `holdout` with a fit on `train`; publish a fit on the last `days` days."""
+
     train: Sequence[TrainingDay]
-    holdout: TrainingDay | None  # the most recent day the new model does not train on
+    holdout: TrainingDay | None  # the most recent closed day: scores new against current
     bounds: tuple[float, float, float, float]
     closed_hours: str
     tz: str
@@ -47,6 +49,13 @@ class Job:
     current: bytes | None = None  # the published snapshot to beat
     policy: str = "not-worse"  # or "always"
     tolerance: float = 0.0  # relative slack on the holdout RMSD
+    days: int = 14  # the published model trains on this many most recent days
+
+    @property
+    def final_days(self) -> list[TrainingDay]:
+        """What the published model trains on: the holdout day is included once it has voted."""
+        days = [*self.train, self.holdout] if self.holdout is not None else list(self.train)
+        return days[-self.days:]
 
 
 @dataclass
@@ -55,33 +64,42 @@ class Outcome:
     reason: str
     snapshot: bytes | None
     metrics: dict = field(default_factory=dict)
+    model: WhyteModel | None = None  # the in-memory model the snapshot was made from
 
 
 def run(job: Job, progress: Callable[[str], None] | None = None) -> Outcome:
-    """Fit, score on the holdout day, and say whether the result should be published."""
+    """Score a fit on the training days against the current model on the holdout day; if
+    it is not worse (or there is nothing to beat), fit the final model and snapshot it."""
     started = time.perf_counter()
-    t, x, y, spans = _concatenate(job.train)
-    if t.size == 0:
-        return Outcome(False, "no detections in the training days", None)
-    domain = Domain.from_coverage(spans, job.bounds, job.closed_hours or None, job.tz)
-    model = fit(t, x, y, domain=domain, options=job.options, progress=progress)
-    metrics = {
-        "train_days": [d.day for d in job.train],
-        "train_detections": int(t.size),
-        "fit_s": round(time.perf_counter() - started, 3),
-    }
+    metrics: dict = {}
     current = _load_current(job.current)
-    if job.holdout is not None and len(job.holdout):
-        metrics["holdout_day"] = job.holdout.day
-        metrics["holdout_rmsd"] = holdout_rmsd(model, job.holdout, job.bounds)
-        if current is not None:
-            metrics["current_holdout_rmsd"] = holdout_rmsd(current, job.holdout, job.bounds)
+    if job.holdout is not None and len(job.holdout) and current is not None:
+        candidate = fit_days(job.train, job, progress)
+        metrics.update(holdout_day=job.holdout.day,
+                       holdout_rmsd=holdout_rmsd(candidate, job.holdout, job.bounds),
+                       current_holdout_rmsd=holdout_rmsd(current, job.holdout, job.bounds))
     publish, reason = decide(metrics, current is not None, job.policy, job.tolerance)
+    if not publish:
+        return Outcome(False, reason, None, metrics)
+    days = job.final_days
+    model = fit_days(days, job, progress)
+    t, _, _, spans = _concatenate(days)
+    metrics.update(train_days=[d.day for d in days], train_detections=int(t.size),
+                   fit_s=round(time.perf_counter() - started, 3))
     data = snapshot.dumps(model, job.version, training_span=[float(t.min()), float(t.max())],
-                          coverage_s=float(np.sum(spans[:, 1] - spans[:, 0])),
+                          coverage_s=float(np.sum(np.diff(merge_spans(spans), axis=1))),
                           holdout=metrics.get("holdout_day"),
                           holdout_rmsd=metrics.get("holdout_rmsd"))
-    return Outcome(publish, reason, data, metrics)
+    return Outcome(True, reason, data, metrics, model)
+
+
+def fit_days(days: Sequence[TrainingDay], job: Job, progress=None) -> WhyteModel:
+    """The model of these days, with their coverage as the observed domain."""
+    t, x, y, spans = _concatenate(days)
+    if t.size == 0:
+        raise ValueError(f"no detections in {', '.join(d.day for d in days) or 'no days'}")
+    domain = Domain.from_coverage(spans, job.bounds, job.closed_hours or None, job.tz)
+    return fit(t, x, y, domain=domain, options=job.options, progress=progress)
 
 
 def decide(metrics: dict, has_current: bool, policy: str, tolerance: float) -> tuple[bool, str]:

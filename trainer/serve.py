@@ -113,6 +113,7 @@ class Trainer:
         self.history: list[dict] = []
         self._lock = threading.Lock()
         self._last_hour_run: str | None = None
+        self.status_key: str | None = None  # keys.status(site, "trainer", ident), set by serve
 
     # -- requests ---------------------------------------------------------------
     def on_day_closed(self, sample: zenoh.Sample) -> None:
@@ -148,6 +149,7 @@ class Trainer:
             current=self.latest[1] if self.latest else None,
             policy=self.config["trainer.publish_if"],
             tolerance=float(self.config["trainer.tolerance"]),
+            days=int(self.config["trainer.days"]),
         )
         log(f"fitting v{job.version} on {len(train)} day(s) {train[0]}..{train[-1]}"
             + (f", holding out {holdout}" if holdout else ""))
@@ -203,13 +205,25 @@ class Trainer:
     def status(self) -> dict:
         with self._lock:
             version = self.latest[0] if self.latest else None
-        return {"process": "trainer", "latest_version": version,
+        saved = self.archive.directory / f"v{version:06d}.whyte" if version else None
+        return {"process": "trainer", "ident": self.status_key.rsplit("/", 1)[-1]
+                if self.status_key else None, "latest_version": version,
+                "latest_at": saved.stat().st_mtime if saved and saved.exists() else None,
                 "fitting": self.pending is not None, "trained_through": self.trained_through,
-                **self.counters, "history": self.history[-50:]}
+                **self.counters, "peak_rss": _peak_rss_bytes(), "history": self.history[-50:]}
 
     def answer_status(self, query: zenoh.Query) -> None:
-        query.reply(query.key_expr, json.dumps(self.status()).encode(),
-                    encoding=zenoh.Encoding.APPLICATION_JSON)
+        try:  # reply on our own key: the query may be a wildcard (whyte-query status)
+            query.reply(self.status_key or query.key_expr, json.dumps(self.status()).encode(),
+                        encoding=zenoh.Encoding.APPLICATION_JSON)
+        except Exception as exc:  # callbacks must not raise into zenoh
+            log(f"status query error: {exc!r}")
+
+
+def _peak_rss_bytes() -> int:
+    import resource
+
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024  # Linux: KiB
 
 
 def _hours(periods_s) -> str:
@@ -229,6 +243,7 @@ def serve(config: Config, source: DaySource | None, stop: threading.Event, ident
     archive = SnapshotArchive(Path(config["trainer.snapshot_dir"]), area)
     with spawn_pool() as pool, open_session(zenoh_config(config)) as session:
         trainer = Trainer(config, source or _source(config, session), archive, pool)
+        trainer.status_key = keys.status(site, "trainer", ident)
         publisher = session.declare_publisher(
             keys.model(site, area), encoding=encoding(SNAPSHOT_SCHEMA),
             congestion_control=zenoh.CongestionControl.BLOCK)
@@ -331,11 +346,10 @@ def run_once(args) -> int:
                   version=(latest[0] if latest else 0) + 1,
                   current=latest[1] if latest else None,
                   policy=config["trainer.publish_if"],
-                  tolerance=float(config["trainer.tolerance"]))
+                  tolerance=float(config["trainer.tolerance"]),
+                  days=int(config["trainer.days"]))
         outcome = run(job, progress=lambda line: print(f"  {line}", file=sys.stderr, flush=True))
-        if outcome.snapshot is None:
-            raise ConfigError(outcome.reason)
-        if args.out:
+        if args.out and outcome.snapshot is not None:
             Path(args.out).write_bytes(outcome.snapshot)
         if args.publish and outcome.publish:
             archive.save(job.version, outcome.snapshot)

@@ -1,0 +1,68 @@
+"""`whyte-stack`: the demo's summary adds up; `up` starts everything and Ctrl-C stops it."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+
+import pytest
+import zenoh
+from bus_stack import REPO, Stack, wait_until
+
+from query import keys
+
+pytestmark = pytest.mark.bus
+
+
+def test_a_shortened_demo_accounts_for_every_published_detection(tmp_path):
+    done = subprocess.run(
+        [sys.executable, "-m", "trainer.stack", "demo", "--days", "2.6", "--speed", "40000",
+         "--robots", "2", "--json", "--quiet", "--dir", str(tmp_path)],
+        capture_output=True, text=True, timeout=240, cwd=REPO)
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads(done.stdout)
+    assert summary["published"] == summary["stored"] + summary["rejected"] + summary["duplicates"]
+    assert summary["adds_up"]
+    robots_sent = sum(r["detections_sent"] for r in summary["robots"].values())
+    assert summary["stored"] == robots_sent + summary["visitor"]["valid"]
+    assert summary["rejected"] >= summary["visitor"]["invalid"]
+    assert summary["duplicates"] >= summary["visitor"]["duplicate"]
+    versions = [s["version"] for s in summary["snapshots"]]
+    assert versions and versions == sorted(versions)
+    assert all(s["periods_s"] is not None for s in summary["snapshots"])
+    assert set(summary["maps"]) == {"morning", "afternoon"}
+    assert summary["maps"]["morning"]["correlation"] > 0.5  # the model knows where people walk
+
+
+def test_up_starts_every_process_and_ctrl_c_stops_them_cleanly(tmp_path):
+    stack = Stack(tmp_path, trainer={"snapshot_dir": str(tmp_path / "snapshots")})
+    with stack.config.open("a") as config:
+        config.write(f'[router]\nlisten = ["{stack.endpoint}"]\n')
+    up = subprocess.Popen([sys.executable, "-m", "trainer.stack", "up", "--config",
+                           str(stack.config)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          text=True, cwd=REPO)
+    try:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps("client"))
+        conf.insert_json5("connect/endpoints", json.dumps([stack.endpoint]))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+
+        def answering() -> set[str]:
+            try:
+                with zenoh.open(conf) as session:
+                    return {json.loads(r.ok.payload.to_bytes()).get("process")
+                            for r in session.get(keys.all_status("site1"), timeout=1.0) if r.ok}
+            except zenoh.ZError:
+                return set()
+        wait_until(lambda: {"store", "ingest", "trainer"} <= answering(), 60,
+                   "store, ingest and trainer to answer status queries")
+        up.send_signal(signal.SIGINT)
+        _, err = up.communicate(timeout=60)
+        assert up.returncode == 0, err[-3000:]
+        assert "stopped: trainer 0, ingest 0, store 0, router 0" in err
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait()

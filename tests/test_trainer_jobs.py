@@ -1,0 +1,102 @@
+"""The trainer's decisions without zenoh: which days, whether to publish, the archive."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ingest.sim import BOUNDS, Simulator
+from query import snapshot
+from trainer.fit import FitOptions
+from trainer.jobs import Job, TrainingDay, decide, holdout_rmsd, run
+from trainer.serve import SnapshotArchive, plan
+
+MONDAY = 1772409600.0  # 2026-03-02 00:00 UTC
+OPTIONS = FitOptions(clusters=3, max_periods=1, seed=0)
+
+
+class FakeSource:
+    def __init__(self, days: list[str]) -> None:
+        self.days = days
+
+    def closed_days(self) -> list[str]:
+        return self.days
+
+
+def simulated_days(n: int, seed: int = 3) -> list[TrainingDay]:
+    detections = Simulator(seed=seed, detections_per_day=4000).sample(MONDAY, n)
+    days = []
+    for i in range(n):
+        lo, hi = MONDAY + i * 86400, MONDAY + (i + 1) * 86400
+        keep = (detections.t >= lo) & (detections.t < hi)
+        spans = np.array([s for s in detections.coverage if lo <= s[0] < hi])
+        days.append(TrainingDay(f"2026-03-0{2 + i}", detections.t[keep], detections.x[keep],
+                                detections.y[keep], spans))
+    return days
+
+
+def job(train, holdout=None, current=None, version=1, **extra) -> Job:
+    return Job(train=train, holdout=holdout, bounds=BOUNDS, closed_hours="", tz="UTC",
+               options=OPTIONS, version=version, current=current, **extra)
+
+
+def test_plan_holds_out_the_latest_closed_day_and_skips_what_was_trained():
+    days = [f"2026-03-{d:02d}" for d in range(2, 9)]
+    assert plan(FakeSource([]), 14, None) == ([], None)
+    assert plan(FakeSource(days[:1]), 14, None) == (days[:1], None)
+    assert plan(FakeSource(days), 3, None) == (days[-4:-1], days[-1])
+    assert plan(FakeSource(days), 3, days[-1]) == ([], None)
+
+
+def test_decide_publishes_the_first_model_and_only_not_worse_ones():
+    assert decide({}, False, "not-worse", 0.0)[0]
+    assert decide({"holdout_rmsd": 1.0, "current_holdout_rmsd": 1.0}, True, "not-worse", 0.0)[0]
+    assert not decide({"holdout_rmsd": 1.2, "current_holdout_rmsd": 1.0}, True,
+                      "not-worse", 0.1)[0]
+    assert decide({"holdout_rmsd": 1.05, "current_holdout_rmsd": 1.0}, True,
+                  "not-worse", 0.1)[0]
+    assert decide({"holdout_rmsd": 9.0, "current_holdout_rmsd": 1.0}, True, "always", 0.0)[0]
+
+
+def test_the_published_model_trains_on_the_holdout_day_too_once_it_has_voted():
+    days = simulated_days(3)
+    first = run(job(days[:1]))
+    assert first.publish and first.metrics["train_days"] == [days[0].day]
+    second = run(job(days[1:2], holdout=days[2], current=first.snapshot, version=2, days=2))
+    assert second.publish, second.reason
+    assert second.metrics["holdout_day"] == days[2].day
+    assert second.metrics["train_days"] == [days[1].day, days[2].day]  # the last `days` days
+    assert snapshot.snapshot_version(second.snapshot) == 2
+
+
+def test_a_model_worse_on_the_holdout_day_is_not_published():
+    days = simulated_days(3)
+    oracle = run(job(days[2:3]))  # fitted on the holdout day itself: hard to beat
+    thin = TrainingDay(days[0].day, days[0].t[::50], days[0].x[::50], days[0].y[::50],
+                       days[0].coverage)
+    outcome = run(job([thin], holdout=days[2], current=oracle.snapshot, version=2))
+    assert outcome.metrics["holdout_rmsd"] > outcome.metrics["current_holdout_rmsd"]
+    assert not outcome.publish and outcome.snapshot is None
+
+
+def test_holdout_rmsd_is_lower_for_a_model_of_the_same_rhythm_than_for_an_empty_guess():
+    days = simulated_days(2)
+    model = run(job(days[:1])).model
+    score = holdout_rmsd(model, days[1], BOUNDS)
+    assert np.isfinite(score) and score > 0
+    silent = run(job([TrainingDay(days[0].day, days[0].t[:5], days[0].x[:5], days[0].y[:5],
+                                  days[0].coverage)])).model
+    assert holdout_rmsd(silent, days[1], BOUNDS) > score
+
+
+def test_archive_keeps_every_version_and_skips_a_corrupt_latest(tmp_path):
+    days = simulated_days(1)
+    data = run(job(days)).snapshot
+    archive = SnapshotArchive(tmp_path, "main")
+    archive.save(1, data)
+    archive.save(2, data[:-7] + b"garbage")
+    assert archive.versions() == [1, 2]
+    version, latest = archive.latest()
+    assert version == 1 and latest == data
+    with pytest.raises(ValueError):
+        SnapshotArchive(tmp_path, "bad/area")

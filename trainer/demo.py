@@ -1,0 +1,291 @@
+"""`whyte-stack demo`: the whole stack on simulated robots, then a summary that adds up.
+
+A temporary site ("demo") gets a local router, store, ingest and trainer; N
+simulated robots replay `--days` days from a Monday two weeks ago at
+`--speed`; a visitor injects a few invalid and duplicated batches so the
+summary shows rejection and de-duplication at work. The trainer retrains
+after each simulated day closes. At the end the summary accounts for every
+detection put on the bus (stored + rejected + duplicates), lists the model
+versions with their periods, and shows the latest model's predicted map for
+the coming morning and afternoon beside the simulator's truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from datetime import datetime, timedelta
+from pathlib import Path
+from zoneinfo import ZoneInfo
+
+import numpy as np
+import zenoh
+
+from ingest import sim, wire
+from query import keys
+from query.answers import PresenceMap, presence_map
+from query.bus import encoding, open_session, zenoh_config
+from query.peer import QueryPeer
+from query.render import heat_map
+from query.settings import load
+from trainer.supervise import Supervisor, free_port, python_module, wait_until
+
+SITE = "demo"
+TZ = "Europe/London"
+MAP_CELL_M = 1.0
+
+
+def log(message: str) -> None:
+    print(f"[demo] {message}", file=sys.stderr, flush=True)
+
+
+def replay_start(now: float, tz: str = TZ) -> float:
+    """Monday 00:00 (local) of the week two weeks before `now`: the replay stays in the past."""
+    local = datetime.fromtimestamp(now, ZoneInfo(tz)) - timedelta(days=14)
+    monday = (local - timedelta(days=local.weekday())).replace(hour=0, minute=0, second=0,
+                                                                 microsecond=0)
+    return monday.timestamp()
+
+
+def write_config(directory: Path, port: int) -> Path:
+    x0, x1, y0, y1 = sim.BOUNDS
+    endpoint = f"tcp/127.0.0.1:{port}"
+    text = f"""# whyte-stack demo: a temporary site on one machine
+[site]
+id = "{SITE}"
+tz = "{TZ}"
+bounds = [{x0}, {x1}, {y0}, {y1}]
+
+[bus]
+mode = "client"
+connect = ["{endpoint}"]
+
+[router]
+listen = ["{endpoint}"]
+
+[store]
+data_dir = "{directory / 'shards'}"
+
+[ingest]
+spool_dir = "{directory / 'spool'}"
+dead_letter_dir = "{directory / 'dead-letters'}"
+retransmit_s = 30.0
+batch_age_s = 60.0
+
+[trainer]
+snapshot_dir = "{directory / 'snapshots'}"
+days = 14
+"""
+    path = directory / "whyte.toml"
+    path.write_text(text)
+    return path
+
+
+def statuses(session: zenoh.Session) -> dict[str, dict]:
+    """The latest status of each process, by process name."""
+    found: dict[str, dict] = {}
+    for reply in session.get(keys.all_status(SITE), timeout=2.0):
+        if reply.ok is not None:
+            doc = json.loads(reply.ok.payload.to_bytes())
+            found[doc.get("process", str(reply.ok.key_expr))] = doc
+    return found
+
+
+def inject_visitor(session: zenoh.Session, start: float, seed: int) -> dict[str, int]:
+    """A visiting robot: valid batches, two re-sent duplicates and three invalid messages."""
+    rng = np.random.default_rng(seed)
+    robot, t0 = "visitor", start + 10.5 * 3600.0
+    key = keys.detections(SITE, robot)
+
+    def batch(seq: int, n: int, x_shift: float = 0.0, nan: bool = False) -> bytes:
+        t = np.sort(t0 + seq * 60.0 + rng.uniform(0, 60.0, n))
+        x = rng.normal(-4.5, 1.0, n) + x_shift
+        y = rng.normal(0.0, 0.5, n).clip(-1.9, 1.9)
+        if nan:
+            x[0] = np.nan
+        return wire.encode(wire.DetectionBatch(site=SITE, robot=robot, frame="map", seq=seq,
+                                               t=t, x=x, y=y))
+
+    good = [batch(seq, 100) for seq in range(4)]
+    bad = [batch(4, 100, nan=True), batch(5, 100, x_shift=500.0)]
+    sent = {"detections": 0, "valid": 0, "duplicate": 0, "invalid": 0}
+    for payload in [*good, good[1], good[3], *bad]:
+        session.put(key, payload, encoding=encoding(wire.DETECTIONS_SCHEMA),
+                    congestion_control=zenoh.CongestionControl.BLOCK)
+        sent["detections"] += 100
+    sent.update(valid=400, duplicate=200, invalid=200)
+    session.put(key, rng.bytes(64), congestion_control=zenoh.CongestionControl.BLOCK)
+    sent["garbage_messages"] = 1
+    return sent
+
+
+def run_demo(directory: Path, args: argparse.Namespace, stop: threading.Event) -> int:
+    started = time.monotonic()
+    directory.mkdir(parents=True, exist_ok=True)
+    port = free_port()
+    config_path = write_config(directory, port)
+    config = load(config_path)
+    start = replay_start(time.time())
+    log(f"site {SITE} in {directory}; replaying {args.days:g} days from "
+        f"{datetime.fromtimestamp(start, ZoneInfo(TZ)):%a %Y-%m-%d} at {args.speed:g}x "
+        f"with {args.robots} robots")
+    from trainer.stack import start_services
+
+    with Supervisor(quiet=args.quiet) as supervisor:
+        start_services(supervisor, config_path, port)
+        with open_session(zenoh_config(config)) as session:
+            wait_until(lambda: {"store", "ingest", "trainer"} <= set(statuses(session)), 60.0,
+                       "store, ingest and trainer to answer their status queries")
+            robots = _start_robots(supervisor, config_path, args, start)
+            visitor = inject_visitor(session, start, args.seed)
+            _wait_for_robots(supervisor, robots, stop)
+            status = _wait_for_training(session, stop)
+            summary = _summary(session, supervisor, robots, visitor, status, args, start)
+        supervisor.stop_all()
+    summary["wall_s"] = round(time.monotonic() - started, 1)
+    if args.json:
+        print(json.dumps(summary, indent=None))
+    else:
+        print(_report(summary))
+    return 0 if summary["adds_up"] and summary["snapshots"] else 1
+
+
+def _start_robots(supervisor: Supervisor, config_path: Path, args, start: float) -> list:
+    iso = datetime.fromtimestamp(start, ZoneInfo(TZ)).isoformat()
+    robots = []
+    for i in range(args.robots):
+        name = f"robot{i + 1}"
+        argv = python_module("ingest", "publish", "--config", str(config_path), "--robot", name,
+                             "--sim", "--robots", str(args.robots), "--days", str(args.days),
+                             "--seed", str(args.seed), "--per-day", str(args.per_day),
+                             "--start", iso, "--speed", str(args.speed), "--json")
+        robots.append(supervisor.start(name, argv))
+    return robots
+
+
+def _wait_for_robots(supervisor: Supervisor, robots: list, stop: threading.Event) -> None:
+    while not stop.is_set() and any(r.process.poll() is None for r in robots):
+        for child in supervisor.exited():
+            if child not in robots:
+                raise RuntimeError(f"{child.name} exited with code {child.process.returncode}")
+        time.sleep(0.2)
+    failed = [r.name for r in robots if r.process.returncode not in (0, None)]
+    if stop.is_set():
+        raise RuntimeError("interrupted")
+    if failed:
+        raise RuntimeError(f"robot publisher(s) failed: {', '.join(failed)}")
+
+
+def _wait_for_training(session: zenoh.Session, stop: threading.Event,
+                       timeout_s: float = 120.0) -> dict[str, dict]:
+    """Wait until the trainer has handled the last closed day (and is not fitting)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not stop.is_set():
+        status = statuses(session)
+        store, trainer = status.get("store", {}), status.get("trainer", {})
+        closed = sorted(store.get("closed_days", []))
+        if closed and trainer.get("trained_through") == closed[-1] and not trainer.get("fitting"):
+            return status
+        time.sleep(0.3)
+    raise TimeoutError("the trainer did not finish retraining on the last closed day")
+
+
+def _robot_counts(robots: list) -> dict[str, dict]:
+    counts = {}
+    for robot in robots:
+        for line in reversed(robot.lines):
+            if line.startswith("{"):
+                counts[robot.name] = json.loads(line)
+                break
+        else:
+            raise RuntimeError(f"{robot.name} printed no summary")
+    return counts
+
+
+def _summary(session, supervisor, robots, visitor, status, args, start) -> dict:
+    per_robot = _robot_counts(robots)
+    ingest, store, trainer = status["ingest"], status["store"], status["trainer"]
+    published = sum(c["detections_sent"] for c in per_robot.values()) + visitor["detections"]
+    stored = int(store["stored_detections"])
+    rejected = int(ingest["rejected_detections"])
+    duplicates = int(ingest["duplicate_detections"]) + int(store["duplicate_detections"])
+    snapshots = [{k: h[k] for k in ("version", "periods_s", "clusters", "bytes", "train_days",
+                                     "holdout_rmsd") if k in h}
+                 for h in trainer["history"] if h.get("published")]
+    maps = _maps(session, args, start)
+    return {
+        "published": published, "stored": stored, "rejected": rejected,
+        "duplicates": duplicates, "adds_up": stored + rejected + duplicates == published,
+        "robots": per_robot, "visitor": visitor,
+        "retrains": trainer["fits"], "snapshots": snapshots, "maps": maps,
+    }
+
+
+def _maps(session: zenoh.Session, args, start: float) -> dict:
+    """Predicted and true presence for the coming Tuesday morning and afternoon."""
+    with QueryPeer(session, SITE) as peer:
+        model = peer.wait_for_model(timeout=10.0)
+    simulator = sim.Simulator(seed=args.seed, detections_per_day=args.per_day, tz=TZ)
+    day = datetime.fromtimestamp(start, ZoneInfo(TZ)) + timedelta(days=8)  # Tuesday, week 2
+    out = {}
+    for label, hour, minute in (("morning", 8, 45), ("afternoon", 17, 0)):
+        t = day.replace(hour=hour, minute=minute).timestamp()
+        predicted = presence_map(model, t, MAP_CELL_M, bounds=sim.BOUNDS)
+        xc, yc = predicted.centres()
+        gx, gy = np.meshgrid(xc, yc, indexing="ij")
+        truth = PresenceMap(t, predicted.x_edges, predicted.y_edges,
+                            simulator.intensity(gx, gy, np.full(gx.shape, t)))
+        out[label] = {
+            "time": datetime.fromtimestamp(t, ZoneInfo(TZ)).isoformat(),
+            "predicted_per_hour": float(predicted.per_cell_hour.sum()),
+            "true_per_hour": float(truth.per_cell_hour.sum()),
+            "correlation": float(np.corrcoef(predicted.rate.ravel(), truth.rate.ravel())[0, 1]),
+            "text": _side_by_side(heat_map(predicted, "predicted (whyte)"),
+                                  heat_map(truth, "simulator truth")),
+        }
+    return out
+
+
+def _side_by_side(left: str, right: str, gap: int = 4) -> str:
+    a, b = left.splitlines(), right.splitlines()
+    width = max(len(line) for line in a[:-1])  # the legend line may be long
+    rows = []
+    for i in range(max(len(a), len(b)) - 1):
+        la = a[i] if i < len(a) - 1 else ""
+        lb = b[i] if i < len(b) - 1 else ""
+        rows.append(la.ljust(width + gap) + lb)
+    rows += [f"left:  {a[-1]}", f"right: {b[-1]}"]
+    return "\n".join(rows)
+
+
+def _report(summary: dict) -> str:
+    lines = ["", "whyte demo summary", "=================="]
+    lines.append(f"detections published {summary['published']:,}: stored {summary['stored']:,}"
+                 f" + rejected {summary['rejected']:,} + duplicates {summary['duplicates']:,}"
+                 f" -> {'adds up' if summary['adds_up'] else 'DOES NOT ADD UP'}")
+    for name, c in summary["robots"].items():
+        lines.append(f"  {name}: {c['detections_sent']:,} detections in {c['messages']:,} "
+                     f"messages, {c.get('retransmitted', 0)} retransmitted")
+    v = summary["visitor"]
+    lines.append(f"  visitor: {v['valid']} valid, {v['duplicate']} re-sent, {v['invalid']} "
+                 f"invalid detections, {v['garbage_messages']} garbage message")
+    lines.append(f"retrains: {summary['retrains']}; model versions published:")
+    for s in summary["snapshots"]:
+        periods = ", ".join(_period(p) for p in s.get("periods_s", [])) or "none"
+        days = s.get("train_days", [])
+        span = f"{days[0]}..{days[-1]}" if days else "?"
+        lines.append(f"  v{s['version']}: periods {periods}; {s.get('clusters')} clusters; "
+                     f"{s.get('bytes')} B; trained on {span}")
+    for label, m in summary["maps"].items():
+        lines += ["", f"{label}: {m['time']}  predicted {m['predicted_per_hour']:.0f} vs true "
+                  f"{m['true_per_hour']:.0f} detections/hour over the site, spatial "
+                  f"correlation {m['correlation']:.2f}", m["text"]]
+    lines.append(f"\nwall time {summary.get('wall_s', 0):.0f} s")
+    return "\n".join(lines)
+
+
+def _period(seconds: float) -> str:
+    return f"{seconds / 86400:.2f} d" if seconds >= 86400 else f"{seconds / 3600:.2f} h"
