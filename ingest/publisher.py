@@ -254,6 +254,8 @@ class Publisher:
         self._last_ack_progress = float("-inf")  # when an ack last freed spooled messages
         self._highest_acked = -1
         self._boot = os.urandom(4).hex()  # distinguishes this process's sends from a restart's
+        self.last_detection_t: float | None = None  # event time of the newest batch published
+        self.last_publish_at: float | None = None  # wall time (Unix s) it was published
 
     # -- lifecycle ---------------------------------------------------------------
     def __enter__(self) -> Publisher:
@@ -270,6 +272,8 @@ class Publisher:
             keys.ack(self.site, self.robot), self._on_ack))
         self._entities.append(self.session.liveliness().declare_token(
             keys.alive(self.site, self.robot)))
+        self._entities.append(self.session.declare_queryable(
+            keys.status(self.site, "robot", self.robot), self._on_status))
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -279,6 +283,23 @@ class Publisher:
             pub.undeclare()
         self._entities.clear()
         self._publishers.clear()
+
+    def status(self) -> dict[str, object]:
+        """Counters, spool backlog and the last detection time (``whyte-query fleet``)."""
+        spool = self.spool
+        return {"process": "robot", "ident": self.robot, "site": self.site, "pid": os.getpid(),
+                **self.counters.as_dict(), "backlog": len(spool.pending),
+                "backlog_bytes": spool.pending_bytes, "in_flight_bytes": spool.in_flight_bytes,
+                "next_seq": spool.next_seq, "last_detection_t": self.last_detection_t,
+                "last_publish_at": self.last_publish_at, "peak_rss": _peak_rss_bytes()}
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(keys.status(self.site, "robot", self.robot),
+                        json.dumps(self.status()).encode(),
+                        encoding=zenoh.Encoding.APPLICATION_JSON)
+        except Exception:  # never raise into zenoh
+            self.counters.ack_errors += 1
 
     def _on_ack(self, sample: zenoh.Sample) -> None:
         try:
@@ -390,6 +411,8 @@ class Publisher:
             self.pump()
             self.counters.published += 1
             self.counters.detections += count
+            if count:
+                self.last_detection_t, self.last_publish_at = ready_t, time.time()
             if self._acks.event.is_set() or self.counters.published % 64 == 0:
                 self.housekeeping()
         return self._finish(stop, wait, timeout_s)
@@ -442,6 +465,12 @@ def encoded(source: Source, planned: Iterable[Planned], site: str, robot: str, f
         msg = build(item, source, site, robot, frame, seq)
         count = item.hi - item.lo if item.leaf == "detections" else 0
         yield seq, item.ready_t, item.leaf, wire.encode(msg), count
+
+
+def _peak_rss_bytes() -> int:
+    import resource
+
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024  # Linux: KiB
 
 
 def stderr_log(name: str) -> Callable[[str], None]:

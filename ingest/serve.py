@@ -234,7 +234,8 @@ class IngestService:
         try:
             with self._lock:
                 status = self.core.counters.as_dict()
-            status.update(process="ingest", ident=self.ident, queue=self.queue.qsize())
+            status.update(process="ingest", ident=self.ident, queue=self.queue.qsize(),
+                          peak_rss=_peak_rss_bytes())
             key = keys.status(self.core.site, "ingest", self.ident)  # the query may be a wildcard
             query.reply(key, json.dumps(status).encode(),
                         encoding=zenoh.Encoding.APPLICATION_JSON)
@@ -312,6 +313,12 @@ class IngestService:
         self._last_state = state
         log(f"received {c.received}, forwarded {c.forwarded} ({c.forwarded_detections} "
             f"detections), rejected {c.rejected}, duplicates {c.duplicates}, misses {c.misses}")
+
+
+def _peak_rss_bytes() -> int:
+    import resource
+
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024  # Linux: KiB
 
 
 def run(config: Any, stop: threading.Event) -> int:

@@ -24,7 +24,7 @@ from typing import Any, NoReturn
 import numpy as np
 
 import query.settings_query  # noqa: F401  (registers query.* settings)
-from query import answers, keys, render
+from query import answers, keys, ops, render
 from query.peer import HeldSnapshot, NoModelError, QueryPeer
 from query.settings import ConfigError, load
 from query.snapshot import SnapshotError
@@ -95,6 +95,11 @@ def build_parser() -> argparse.ArgumentParser:
         add(child)
         _common(child)
         child.set_defaults(run=run)
+    for name, (add, run, help_text) in ops.COMMANDS.items():  # no model needed
+        child = sub.add_parser(name, help=help_text, description=help_text)
+        add(child)
+        _common(child)
+        child.set_defaults(run=run, ops=True)
     return parser
 
 
@@ -469,6 +474,8 @@ def _jsonable(value: Any) -> Any:
 def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
+        if getattr(args, "ops", False):  # status, fleet: the bus, not a model
+            return args.run(args)
         ctx = Context(args)
         result = args.run(ctx)
         if ctx.json:

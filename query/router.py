@@ -5,15 +5,21 @@ opens a session in router mode and relays pub/sub, queries and liveliness
 between the clients of the site until SIGINT/SIGTERM. With ``router.keep_models``
 it also keeps the latest sample of every ``whyte/*/models/*`` key and answers
 queries for them (``complete=True``), so a query peer that joins after the
-trainer exited still gets the latest snapshot.
+trainer exited still gets the latest snapshot. ``--connect ENDPOINT`` links it
+to another site's router (the fleet's router mesh); it answers its health on
+``keys.status(site, "router", ident)``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import resource
+import socket
 import sys
 import threading
+import time
 from collections.abc import Sequence
 
 import zenoh
@@ -35,13 +41,17 @@ def log(message: str) -> None:
     print(f"{NAME}: {message}", file=sys.stderr, flush=True)
 
 
-def router_config(listen: Sequence[str], zenoh_config: str = "") -> zenoh.Config:
-    """A router-mode zenoh config listening on `listen`, multicast scouting off."""
+def router_config(listen: Sequence[str], zenoh_config: str = "",
+                  connect: Sequence[str] = ()) -> zenoh.Config:
+    """A router-mode zenoh config listening on `listen` (and linked to the routers of
+    `connect`, retried forever), multicast scouting off."""
     try:
         conf = zenoh.Config.from_file(zenoh_config) if zenoh_config else zenoh.Config()
         conf.insert_json5("mode", json.dumps("router"))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(False))
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        if connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     except zenoh.ZError as exc:
         raise ConfigError(f"bad zenoh router configuration: {exc}") from None
     return conf
@@ -95,17 +105,52 @@ class LatestModels:
             log(f"model query error: {exc!r}")
 
 
+class RouterStatus:
+    """The router's health queryable: links, cached models, memory."""
+
+    def __init__(self, session: zenoh.Session, key: str, cache: LatestModels | None,
+                 listen: Sequence[str], connect: Sequence[str]) -> None:
+        self.session, self.key, self.cache = session, key, cache
+        self.listen, self.connect = list(listen), list(connect)
+        self.started = time.time()
+
+    def status(self) -> dict:
+        info = self.session.info
+        cache = self.cache
+        return {"process": "router", "ident": self.key.rsplit("/", 1)[-1],
+                "zid": str(self.session.zid()), "pid": os.getpid(), "listen": self.listen,
+                "connect": self.connect, "routers": len(list(info.routers_zid())),
+                "peers": len(list(info.peers_zid())), "up_s": round(time.time() - self.started),
+                "models": 0 if cache is None else len(cache._latest),
+                "model_errors": 0 if cache is None else cache.errors + cache.refused,
+                "peak_rss": int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024}
+
+    def on_query(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(self.key, json.dumps(self.status()).encode(),
+                        encoding=zenoh.Encoding.APPLICATION_JSON)
+        except Exception as exc:  # callbacks must not raise into zenoh
+            log(f"status query error: {exc!r}")
+
+
 def run(listen: Sequence[str], zenoh_config: str, keep_models: bool,
-        stop: threading.Event) -> int:
-    conf = router_config(listen, zenoh_config)
+        stop: threading.Event, connect: Sequence[str] = (), site: str = "",
+        ident: str = "") -> int:
+    conf = router_config(listen, zenoh_config, connect)
     with open_session(conf) as session:
         entities = []
+        cache = None
         if keep_models:
             cache = LatestModels()
             entities.append(session.declare_subscriber(keys.all_models("*"), cache.on_sample))
             entities.append(session.declare_queryable(keys.all_models("*"), cache.on_query,
                                                       complete=True))
-        log(f"listening on {', '.join(listen)} (zid {session.zid()})")
+        if site:
+            status = RouterStatus(session, keys.status(site, "router", ident), cache, listen,
+                                  connect)
+            entities.append(session.declare_queryable(status.key, status.on_query))
+        log(f"listening on {', '.join(listen)} (zid {session.zid()})"
+            + (f", linked to {', '.join(connect)}" if connect else ""))
         try:
             while not stop.wait(0.5):
                 pass
@@ -124,6 +169,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
     parser.add_argument("--zenoh-config", help="zenoh JSON5 file loaded first")
     parser.add_argument("--no-models", action="store_true", help="do not keep model snapshots")
+    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                        help="another site's router to link to, e.g. tcp/10.0.2.1:7447 "
+                             "(repeatable; retried until it answers)")
+    parser.add_argument("--ident", help="id in the status key (default <host>-<pid>)")
     args = parser.parse_args(argv)
     stop = stop_event_on_signals()
     try:
@@ -131,8 +180,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         listen = args.listen or config["router.listen"]
         zconf = args.zenoh_config if args.zenoh_config is not None else \
             config["router.zenoh_config"]
-        return run(listen, zconf, config["router.keep_models"] and not args.no_models, stop)
-    except ConfigError as exc:
+        site = keys.check_segment(config["site.id"], "site")
+        ident = keys.check_segment(args.ident or f"{socket.gethostname()}-{os.getpid()}",
+                                   "--ident")
+        return run(listen, zconf, config["router.keep_models"] and not args.no_models, stop,
+                   connect=args.connect, site=site, ident=ident)
+    except (ConfigError, ValueError) as exc:
         log(f"error: {exc}")
         return 2
 

@@ -120,6 +120,7 @@ class StoreService:
         self._failing_since: float | None = None  # first store error since the last good flush
         self._last_error_log = 0.0
         self._flushes_ok = 0
+        self.last_error = ""  # the latest store error (kept after recovery, for status)
         self.fatal = ""  # set when the disk keeps failing: the process exits 1
 
     # -- callbacks: only enqueue, answer queries, count ---------------------------------
@@ -176,7 +177,9 @@ class StoreService:
                       days=len(days), bytes=sum(d.bytes for d in days),
                       closed_days=[d.day for d in days if d.closed],
                       detections=sum(d.detections for d in days), peak_rss=peak_rss_bytes(),
-                      shard=dict(self.shards.counters))
+                      shard=dict(self.shards.counters), last_error=self.last_error,
+                      failing_s=None if self._failing_since is None
+                      else round(time.monotonic() - self._failing_since, 1))
         return status
 
     # -- the writer ----------------------------------------------------------------------
@@ -234,8 +237,10 @@ class StoreService:
         """Count and log (once a second) a failing disk; give up after `store.error_exit_s`."""
         now = time.monotonic()
         self.counters["store_errors"] += 1
+        self.last_error = str(exc)[:300]
         if self._failing_since is None:
             self._failing_since = now
+            log(f"error: the store refuses data, writes fail: {exc}")
         if now - self._last_error_log >= 1.0:
             log(f"store error (nothing unflushed is acknowledged; robots resend): {exc}")
             self._last_error_log = now
@@ -251,6 +256,8 @@ class StoreService:
             return
         if self.shards.counters["flushes"] != self._flushes_ok:
             self._flushes_ok = self.shards.counters["flushes"]
+            if self._failing_since is not None:
+                log(f"writes succeed again after {now - self._failing_since:.1f} s of errors")
             self._failing_since = None
 
     def _after_work(self, now: float) -> None:

@@ -1,0 +1,136 @@
+"""`whyte-query status` and `whyte-query fleet`: pure rows and text, then real processes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+from bus_stack import REPO, SITE, Stack, wait_until
+
+from query import keys, ops
+
+NOW = 1_800_000_000.0
+
+
+def test_status_rows_cover_every_process_kind_and_the_failing_store():
+    replies = {
+        keys.status(SITE, "store", "s1"): {"process": "store", "received": 10, "stored": 9,
+                                           "stored_detections": 9000, "duplicates": 1,
+                                           "store_errors": 4, "queue": 0, "peak_rss": 80_000_000,
+                                           "failing_s": 3.2, "last_error": "No space left"},
+        keys.status(SITE, "robot", "r1"): {"process": "robot", "published": 12, "acked": 9,
+                                           "detections": 12000, "backlog": 3},
+        keys.status(SITE, "ingest", "i1"): {"process": "ingest", "received": 12, "rejected": 2,
+                                            "duplicates": 0, "forwarded_detections": 10000},
+        keys.status(SITE, "trainer", "t1"): {"process": "trainer", "latest_version": 4,
+                                             "latest_at": NOW - 30, "failed": 0},
+    }
+    rows = ops.status_rows(replies, now=NOW)
+    assert [r["process"] for r in rows] == ["ingest", "store", "trainer", "robot"]
+    store = rows[1]
+    assert (store["stored"], store["errors"], store["peak_rss_mb"]) == (9, 4, 80)
+    assert store["note"].startswith("FAILING 3 s")
+    robot = rows[3]
+    assert (robot["received"], robot["stored"], robot["backlog"]) == (12, 9, 3)
+    assert rows[2]["snapshot"] == "v4 (30 s ago)"
+    text = ops.render_status(rows, "whyte/site1/status/**")
+    assert "FAILING" in text and "4 processes answered" in text
+    assert ops.verdict(replies) == (1, f"store writes failing: {keys.status(SITE, 'store', 's1')}")
+    assert ops.verdict({})[0] == 1
+
+
+def test_fleet_rows_join_liveliness_and_robot_status():
+    statuses = {keys.status("a", "robot", "r1"): {"backlog": 2, "last_detection_t": NOW - 5,
+                                                  "last_publish_at": NOW - 1, "published": 7}}
+    rows = ops.fleet_rows({("a", "r1"), ("b", "r9")}, statuses, now=NOW)
+    assert [(r["site"], r["robot"], r["backlog"], r["answered"]) for r in rows] == [
+        ("a", "r1", 2, True), ("b", "r9", None, False)]
+    assert rows[0]["last_publish"] == "1 s ago"
+    text = ops.render_fleet(rows, "whyte/*/robots/*/alive")
+    assert "2 robots alive (a: 1, b: 1); no status from r9" in text
+
+
+def test_key_parsing():
+    assert ops.parse_status_key("whyte/s/status/store/x") == ("s", "store", "x")
+    assert ops.parse_status_key("whyte/s/models/main") is None
+    assert ops.parse_alive_key("whyte/s/robots/r1/alive") == ("s", "r1")
+    assert ops.status_selector(None) == "whyte/*/status/**"
+
+
+# -- real processes --------------------------------------------------------------------
+
+def query(stack: Stack, *argv: str) -> tuple[int, str, str]:
+    done = subprocess.run([sys.executable, "-m", "query.cli", *argv, "--config",
+                           str(stack.config), "--timeout", "3"], cwd=REPO, env=stack.env,
+                          capture_output=True, text=True, timeout=30)
+    return done.returncode, done.stdout, done.stderr
+
+
+def query_json(stack: Stack, *argv: str) -> dict:
+    code, out, err = query(stack, *argv, "--json")
+    assert out.strip(), f"exit {code}: {err}\n{stack.logs()}"
+    return json.loads(out)
+
+
+@pytest.fixture
+def stack(tmp_path):
+    s = Stack(tmp_path, trainer={"snapshot_dir": str(tmp_path / "snapshots")})
+    yield s
+    s.close()
+
+
+@pytest.mark.bus
+def test_status_and_fleet_with_real_processes(stack):
+    stack.router()
+    stack.store()
+    stack.ingest()
+    trainer = stack.start("trainer", "-m", "trainer", "serve", "--config", str(stack.config))
+    wait_until(lambda: "serving site" in trainer.log() or not trainer.alive(), 30,
+               "the trainer to serve", trainer.log)
+    for robot in ("robot1", "robot2"):  # ~9 h of watched event time in ~18 s
+        stack.publisher(robot, "--speed", "1800")
+
+    def everyone() -> dict | None:
+        doc = query_json(stack, "status")
+        kinds = sorted(r["process"] for r in doc["rows"])
+        robots_sent = all(r["received"] for r in doc["rows"] if r["process"] == "robot")
+        stored = any(r["process"] == "store" and r["stored"] for r in doc["rows"])
+        full = kinds == ["ingest", "robot", "robot", "router", "store", "trainer"]
+        return doc if full and robots_sent and stored else None
+
+    doc = wait_until(everyone, 40, "every process to answer with counters", stack.logs)
+    assert doc["ok"] and doc["selector"] == f"whyte/{SITE}/status/**"
+    store = next(s for s in doc["status"].values() if s["process"] == "store")
+    assert store["store_errors"] == 0 and store["failing_s"] is None and store["peak_rss"] > 0
+    ingest_status = doc["status"][keys.status(SITE, "ingest", "ingest")]
+    assert ingest_status["received"] >= 1 and ingest_status["rejected"] == 0
+    code, text, _ = query(stack, "status")
+    assert code == 0 and "6 processes answered" in text and "robot1" in text
+
+    fleet = query_json(stack, "fleet")
+    assert fleet["sites"] == {SITE: 2}, fleet
+    for row in fleet["robots"]:
+        assert row["answered"] and row["last_detection_t"] > 1.7e9
+        assert isinstance(row["backlog"], int)
+    code, text, _ = query(stack, "fleet", "--all")
+    assert code == 0 and "2 robots alive (site1: 2)" in text
+
+    stack.procs["pub-robot2"].kill9()  # liveliness DELETE arrives at once on a kill
+    fleet = wait_until(lambda: (d := query_json(stack, "fleet"))["sites"] == {SITE: 1} and d,
+                       15, "robot2 to leave the fleet", stack.logs)
+    assert [r["robot"] for r in fleet["robots"]] == ["robot1"]
+
+
+@pytest.mark.bus
+def test_status_says_so_when_nothing_answers(stack):
+    stack.router()
+    code, out, _ = query(stack, "status")
+    assert code == 0 and "1 processes answered" in out  # the router itself
+    code, out, _ = query(stack, "status", "--site", "elsewhere")
+    assert code == 1 and "no process answered on whyte/elsewhere/status/**" in out
+    code, out, _ = query(stack, "fleet", "--window", "0.3")
+    assert code == 1 and "no robot alive" in out
+    code, _, err = query(stack, "fleet", "--window", "-1")
+    assert code == 2 and err.count("\n") == 1 and "--window" in err
