@@ -39,7 +39,7 @@ REGISTRY: dict[str, Setting] = {}
 # Sections of the one config file, each owned by the package that registers its
 # settings. A process checks the sections it has registered strictly and skips
 # the others (their owner checks them), so every process can read the same file.
-SECTIONS = ("site", "bus", "router", "ingest", "store", "trainer", "query")
+SECTIONS = ("site", "bus", "router", "ingest", "store", "trainer", "model", "query")
 
 
 def register(name: str, default: Any, help: str, parse: Callable[[Any], Any] | None = None) -> None:
