@@ -19,17 +19,18 @@ from query_helpers import corrupt
 from query import keys, snapshot
 from query.peer import QueryPeer
 from trainer.jobs import Job, run
-from trainer.serve import SNAPSHOT_SCHEMA, SnapshotArchive, fit_options
+from trainer.serve import SNAPSHOT_SCHEMA, SnapshotArchive
+from trainer.settings import fit_options
 from trainer.source import LocalSource
 
 pytestmark = pytest.mark.bus
 
-TRAINER = {"snapshot_dir": None, "days": 14, "clusters": 3, "max_periods": 2, "seed": 0}
+MODEL = {"clusters": 3, "max_periods": 2, "seed": 0}
 
 
 @pytest.fixture
 def stack(tmp_path):
-    s = Stack(tmp_path, trainer={**TRAINER, "snapshot_dir": str(tmp_path / "snapshots")})
+    s = Stack(tmp_path, trainer={"snapshot_dir": str(tmp_path / "snapshots")}, model=MODEL)
     yield s
     s.close()
 
@@ -127,7 +128,7 @@ def test_a_late_peer_gets_the_latest_after_the_trainer_exited_and_refuses_corrup
 
 
 def _config(stack: Stack):
-    import trainer.settings_serve  # noqa: F401
+    import trainer.settings  # noqa: F401
     from query.settings import load
 
     return load(stack.config)

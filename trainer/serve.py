@@ -28,8 +28,8 @@ import trainer.settings_serve  # noqa: F401  (registers the trainer.* settings)
 from query import keys, snapshot
 from query.bus import encoding, open_session, zenoh_config
 from query.settings import Config, ConfigError, load
-from trainer.fit import FitOptions
 from trainer.jobs import Job, Outcome, run
+from trainer.settings import fit_options
 from trainer.source import DaySource
 
 SNAPSHOT_SCHEMA = "whyte/snapshot/1"
@@ -77,12 +77,6 @@ class SnapshotArchive:
                 continue
             return version, data
         return None
-
-
-def fit_options(config: Config) -> FitOptions:
-    clusters = int(config["trainer.clusters"])
-    return FitOptions(clusters=clusters or None, max_periods=int(config["trainer.max_periods"]),
-                      seed=int(config["trainer.seed"]))
 
 
 def plan(source: DaySource, days: int, trained_through: str | None) -> tuple[list[str], str | None]:

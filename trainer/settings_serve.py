@@ -19,6 +19,3 @@ register("trainer.snapshot_dir", "var/whyte/snapshots",
 register("trainer.source", "bus",
          "Where the daily shards come from: `bus` (the store's queryable, any machine) or `local` "
          "(read the shard files under `store.data_dir`).")
-register("trainer.clusters", 3, "Number of clusters; 0 = choose automatically on held-out days.")
-register("trainer.max_periods", 4, "Most periodicities the search may add.")
-register("trainer.seed", 0, "Random seed of the fit (initialisation, subsampling).")
