@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import importlib
+import io
 import shlex
 import shutil
 import subprocess
@@ -49,23 +52,21 @@ def scripts() -> dict[str, str]:
 
 
 def help_text(argv: list[str]) -> str:
-    """`--help` of the command an ExecStart runs, through this interpreter."""
+    """`--help` of the command an ExecStart runs (its parser, called in this process)."""
     program = Path(argv[0]).name
     if program == "python":
         assert argv[1] == "-m", argv
-        module, rest = argv[2], argv[3:]
-        call = [sys.executable, "-m", module]
+        module, func, rest = argv[2], "main", argv[3:]
     else:
-        target = scripts()[program]  # e.g. "store.cli:main"
-        module, func = target.split(":")
-        call = [sys.executable, "-c", f"import sys; from {module} import {func} as m; "
-                f"sys.argv[0] = {program!r}; sys.exit(m(sys.argv[1:]))"]
+        module, func = scripts()[program].split(":")  # e.g. "store.cli:main"
         rest = argv[1:]
+    main = getattr(importlib.import_module(module), func)
     sub = [w for w in rest[:1] if not w.startswith("-")]
-    done = subprocess.run([*call, *sub, "--help"], cwd=REPO, capture_output=True, text=True,
-                          timeout=60)
-    assert done.returncode == 0, done.stderr
-    return done.stdout
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.suppress(SystemExit):
+        code = main([*sub, "--help"])
+        assert code in (0, None), f"{argv[:3]} --help exited {code}"
+    return out.getvalue()
 
 
 @pytest.mark.parametrize("name", SERVICES)
