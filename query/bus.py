@@ -46,7 +46,13 @@ def zenoh_config(config: Mapping[str, Any], mode: str | None = None,
 
 
 def open_session(conf: zenoh.Config) -> zenoh.Session:
-    """Open a session, turning zenoh's error into a one-line ConfigError."""
+    """Open a session, turning zenoh's error into a one-line ConfigError.
+
+    With ``RUST_LOG`` set, zenoh's own log goes to stdout first: e.g.
+    ``RUST_LOG=zenoh::net::routing::interceptor::access_control=trace`` on a
+    router prints every access-control refusal ("... is unauthorized to Put").
+    """
+    zenoh.try_init_log_from_env()
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:

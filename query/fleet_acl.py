@@ -1,0 +1,270 @@
+"""Fleet security as data: access-control rules and zenoh configs from an inventory (pure).
+
+Nothing here touches the disk, zenoh or openssl: `query.fleet_security` feeds
+the PEM texts and passwords in and writes what comes out. Everything is
+default-deny; a grant is a *capability* (what an identity may do) on a list
+of key expressions, expanded into zenoh ACL rules (message types × flows):
+
+======== ======================================== ========================================
+capability ingress (from the identity)            egress (to the identity)
+======== ======================================== ========================================
+publish  put, delete                              —
+subscribe declare_subscriber                      put, delete
+serve    declare_queryable, reply                 query
+query    query                                    reply
+token    liveliness_token                         —
+watch    declare_liveliness_subscriber,           liveliness_token, reply
+         liveliness_query
+export   declare_subscriber, query                put, delete, reply, declare_queryable
+import   put, delete, reply, declare_queryable    declare_subscriber, query
+======== ======================================== ========================================
+
+``export``/``import`` are for router links: a router *exports* a key to a
+neighbour router when samples of it flow out over that link (the neighbour
+subscribes and queries like a client) and *imports* it when they flow in.
+Zenoh's ACL has no templating: the rules are written out per identity.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Any
+
+from query.inventory import Inventory, Site, detections_read, models_read
+
+ROOT = "whyte"
+
+CAPABILITIES: dict[str, dict[str, tuple[str, ...]]] = {
+    "publish": {"ingress": ("put", "delete")},
+    "subscribe": {"ingress": ("declare_subscriber",), "egress": ("put", "delete")},
+    "serve": {"ingress": ("declare_queryable", "reply"), "egress": ("query",)},
+    "query": {"ingress": ("query",), "egress": ("reply",)},
+    "token": {"ingress": ("liveliness_token",)},
+    "watch": {"ingress": ("declare_liveliness_subscriber", "liveliness_query"),
+              "egress": ("liveliness_token", "reply")},
+    "export": {"ingress": ("declare_subscriber", "query"),
+               "egress": ("put", "delete", "reply", "declare_queryable")},
+    "import": {"ingress": ("put", "delete", "reply", "declare_queryable"),
+               "egress": ("declare_subscriber", "query")},
+}
+
+
+@dataclass(frozen=True)
+class Grant:
+    capability: str
+    key_exprs: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Identity:
+    """Who connects to a site router: a robot, a service or a neighbour router."""
+    name: str  # certificate CN and zenoh user name
+    kind: str  # "robot", a service role, or "router"
+    grants: tuple[Grant, ...]
+
+
+# -- key expressions of a site (mirrors query/keys.py, with ACL wildcards) --------------
+
+def _site(site: str) -> str:
+    return f"{ROOT}/{site}"
+
+
+def model_keys(site: str) -> tuple[str, ...]:
+    return (f"{_site(site)}/models/*",)
+
+
+def raw_keys(site: str, robot: str = "*") -> tuple[str, ...]:
+    """A robot's own key space; `@adv` segments are the advanced publisher's cache and tokens
+    (``**`` never matches a segment starting with ``@``)."""
+    base = f"{_site(site)}/robots/{robot}"
+    return (f"{base}/detections", f"{base}/coverage",
+            f"{base}/detections/@adv/**", f"{base}/coverage/@adv/**")
+
+
+def shared_keys(site: str) -> tuple[str, ...]:
+    """What a site shares when it shares detections: validated data, day notices, shards."""
+    return (f"{_site(site)}/valid/**", f"{_site(site)}/days/**", f"{_site(site)}/shards/**")
+
+
+def _models_of(sites: tuple[str, ...]) -> tuple[str, ...]:
+    return tuple(k for s in sites for k in model_keys(s))
+
+
+# -- grants per role ---------------------------------------------------------------------
+
+def robot_grants(inv: Inventory, site: Site, robot: str) -> tuple[Grant, ...]:
+    s = site.id
+    own = (*raw_keys(s, robot), f"{_site(s)}/robots/{robot}/alive")
+    models = _models_of(models_read(inv, site))
+    return (
+        Grant("publish", own), Grant("serve", raw_keys(s, robot)), Grant("token", own),
+        Grant("watch", raw_keys(s, robot)),
+        Grant("subscribe", (f"{_site(s)}/acks/{robot}", *models)), Grant("query", models),
+        Grant("serve", (f"{_site(s)}/status/robot/{robot}", f"{_site(s)}/status/query/{robot}")),
+    )
+
+
+def service_grants(inv: Inventory, site: Site, name: str, role: str) -> tuple[Grant, ...]:
+    s = site.id
+    status = Grant("serve", (f"{_site(s)}/status/{role}/*",))
+    shared = detections_read(inv, site)
+    if role == "ingest":
+        return (Grant("subscribe", raw_keys(s)), Grant("query", raw_keys(s)),
+                Grant("watch", raw_keys(s)), Grant("token", raw_keys(s)),
+                Grant("publish", (f"{_site(s)}/valid/**",)), status)
+    if role == "store":
+        readable = tuple(f"{_site(m)}/valid/**" for m in (s, *shared))
+        return (Grant("subscribe", readable),
+                Grant("publish", (f"{_site(s)}/acks/*", f"{_site(s)}/days/**")),
+                Grant("serve", (f"{_site(s)}/shards/**",)),
+                Grant("query", tuple(f"{_site(m)}/shards/**" for m in shared)) if shared
+                else None, status)
+    if role == "trainer":
+        sources = (s, *shared)
+        return (Grant("publish", model_keys(s)), Grant("serve", model_keys(s)),
+                Grant("subscribe", tuple(f"{_site(m)}/days/**" for m in sources)),
+                Grant("query", tuple(f"{_site(m)}/shards/**" for m in sources)), status)
+    if role == "query":
+        models = _models_of(models_read(inv, site))
+        return (Grant("subscribe", models), Grant("query", (*models, f"{_site(s)}/status/**")),
+                Grant("watch", (f"{_site(s)}/robots/*/alive",)),
+                Grant("serve", (f"{_site(s)}/status/query/{name}",)))
+    raise ValueError(f"unknown role {role!r}")
+
+
+def link_grants(inv: Inventory) -> dict[tuple[str, str], list[Grant]]:
+    """(router site, neighbour site) → export/import grants, from the flows the inventory asks.
+
+    A flow is models of M read at Y, or the shared data of M read at Y; it
+    crosses every link of the path from M to Y (direct, or through the hub).
+    Anything not asked for is not routed: the neighbour router is refused it.
+    """
+    out: dict[tuple[str, str], list[Grant]] = {}
+    for reader in inv.sites:
+        flows = [(m, model_keys(m)) for m in models_read(inv, reader) if m != reader.id]
+        flows += [(m, shared_keys(m)) for m in detections_read(inv, reader)]
+        for source, key_exprs in flows:
+            path = inv.path(source, reader.id)
+            for a, b in itertools.pairwise(path):
+                out.setdefault((a, b), []).append(Grant("export", key_exprs))
+                out.setdefault((b, a), []).append(Grant("import", key_exprs))
+    return out
+
+
+def identities(inv: Inventory, site: Site) -> tuple[Identity, ...]:
+    """Everything a site's router lets in, with what each may do."""
+    out = [Identity(r, "robot", robot_grants(inv, site, r)) for r in site.robots]
+    out += [Identity(sv.name, sv.role,
+                     tuple(g for g in service_grants(inv, site, sv.name, sv.role) if g))
+            for sv in site.services]
+    links = link_grants(inv)
+    for peer in inv.neighbours(site.id):
+        grants = tuple(_merge(links.get((site.id, peer), [])))
+        out.append(Identity(inv.site(peer).router_name, "router", grants))
+    return tuple(out)
+
+
+def _merge(grants: list[Grant]) -> list[Grant]:
+    by_cap: dict[str, list[str]] = {}
+    for g in grants:
+        by_cap.setdefault(g.capability, []).extend(g.key_exprs)
+    return [Grant(c, tuple(dict.fromkeys(k))) for c, k in by_cap.items()]
+
+
+# -- zenoh access_control section ---------------------------------------------------------
+
+def access_control(idents: tuple[Identity, ...]) -> dict[str, Any]:
+    """The router's ``access_control`` section: default deny, one subject per identity.
+
+    A subject is the conjunction of certificate CN *and* user name: a stolen
+    password without the key (or the reverse) matches nothing.
+    """
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for ident in idents:
+        subjects.append({"id": ident.name, "cert_common_names": [ident.name],
+                         "usernames": [ident.name]})
+        ids = []
+        for n, grant in enumerate(ident.grants):
+            for flow, messages in CAPABILITIES[grant.capability].items():
+                rule_id = f"{ident.name}-{n}-{grant.capability}-{flow}"
+                rules.append({"id": rule_id, "messages": list(messages), "flows": [flow],
+                              "permission": "allow", "key_exprs": list(grant.key_exprs)})
+                ids.append(rule_id)
+        if ids:
+            policies.append({"id": ident.name, "rules": ids, "subjects": [ident.name]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+def acl_table(idents: tuple[Identity, ...]) -> list[tuple[str, str, str, str]]:
+    """(identity, kind, capability, key expressions) rows, for the generated summary."""
+    return [(i.name, i.kind, g.capability, ", ".join(g.key_exprs))
+            for i in idents for g in i.grants]
+
+
+# -- zenoh configs --------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Credentials:
+    """One identity's secrets as text: base64 of PEM files, and its password."""
+    user: str
+    password: str
+    cert_b64: str
+    key_b64: str
+    ca_b64: str
+
+
+def endpoint(host: str, port: int) -> str:
+    return f"tls/[{host}]:{port}" if ":" in host else f"tls/{host}:{port}"
+
+
+def client_config(site: Site, cred: Credentials) -> dict[str, Any]:
+    """A robot's or a service's zenoh config: a TLS (mTLS) client of its site router."""
+    return {
+        "mode": "client",
+        "connect": {"endpoints": [endpoint(site.host, site.port)]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {
+            "auth": {"usrpwd": {"user": cred.user, "password": cred.password}},
+            "link": {
+                "tls": {"root_ca_certificate_base64": cred.ca_b64, "enable_mtls": True,
+                        "connect_certificate_base64": cred.cert_b64,
+                        "connect_private_key_base64": cred.key_b64},
+                # detections are published with BLOCK: 10 s before a slow link is closed
+                "tx": {"queue": {"congestion_control": {"block": {"wait_before_close":
+                                                                  10_000_000}}}},
+            },
+        },
+    }
+
+
+def router_config(inv: Inventory, site: Site, cred: Credentials,
+                  dictionary_file: str) -> dict[str, Any]:
+    """A site router: TLS listener with mTLS, user/password dictionary, ACL, router links."""
+    connect = [endpoint(inv.site(b).host, inv.site(b).port)
+               for a, b in inv.links() if a == site.id]
+    tls = {"listen_certificate_base64": cred.cert_b64, "listen_private_key_base64": cred.key_b64,
+           "root_ca_certificate_base64": cred.ca_b64, "enable_mtls": True,
+           "connect_certificate_base64": cred.cert_b64,
+           "connect_private_key_base64": cred.key_b64}
+    return {
+        "mode": "router",
+        "listen": {"endpoints": [endpoint(site.listen_host, site.port)]},
+        "connect": {"endpoints": connect},
+        "scouting": {"multicast": {"enabled": False}},
+        "timestamping": {"enabled": {"router": True}},
+        "transport": {
+            "auth": {"usrpwd": {"dictionary_file": dictionary_file, "user": cred.user,
+                                "password": cred.password}},
+            "link": {"tls": tls},
+        },
+        "access_control": access_control(identities(inv, site)),
+    }
+
+
+def dictionary(passwords: dict[str, str], names: list[str]) -> str:
+    """The router's ``user:password`` lines for the identities it accepts."""
+    return "".join(f"{n}:{passwords[n]}\n" for n in names)

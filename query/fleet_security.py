@@ -1,0 +1,294 @@
+"""``whyte-fleet``: certificates, passwords, router and client zenoh configs from one inventory.
+
+    whyte-fleet generate --inventory deploy/fleet.example.toml --out fleet/ [--prefix /etc/whyte]
+    whyte-fleet check --inventory deploy/fleet.example.toml
+
+`generate` writes (see docs/fleet-security.md)::
+
+    OUT/README.md                      what was generated, links, the ACL table
+    OUT/ca/ca.crt, ca.key              the fleet CA (keep ca.key off the fleet)
+    OUT/<site>/router/                 router.json5, users.txt, whyte.toml, cert.pem, key.pem
+    OUT/<site>/robots/<robot>/         zenoh.json5, whyte.toml, cert.pem, key.pem, password
+    OUT/<site>/services/<name>/        the same, for store/ingest/trainer/query identities
+
+A client ``zenoh.json5`` is self-contained (CA, certificate and key inline as
+base64, user and password): it is a secret, written 0600 like every key and
+password. Paths written into configs (``users.txt``, ``zenoh.json5``) are under
+``--prefix`` (default: OUT itself), i.e. where OUT is copied on the machines.
+Running `generate` again keeps the CA, keys and passwords already in OUT
+(adding a robot re-issues nothing); delete a bundle to re-issue it.
+Certificates are made with the ``openssl`` command (a subprocess).
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import ipaddress
+import json
+import os
+import secrets
+import shutil
+import subprocess
+import sys
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from query import fleet_acl
+from query.fleet_acl import Credentials
+from query.inventory import Inventory, InventoryError, Site, load
+
+NAME = "whyte-fleet"
+PRIVATE = 0o600
+
+
+class FleetError(RuntimeError):
+    """openssl failed or an output file cannot be written."""
+
+
+@dataclass(frozen=True)
+class Bundle:
+    """One identity's directory: where it lives in OUT and on the target machine."""
+    site: Site
+    name: str
+    kind: str  # "router", "robot" or a service role
+    rel: Path  # relative to OUT (and to --prefix)
+
+    @property
+    def is_router(self) -> bool:
+        return self.kind == "router"
+
+
+def bundles(inv: Inventory) -> list[Bundle]:
+    out = []
+    for site in inv.sites:
+        out.append(Bundle(site, site.router_name, "router", Path(site.id) / "router"))
+        out += [Bundle(site, r, "robot", Path(site.id) / "robots" / r) for r in site.robots]
+        out += [Bundle(site, s.name, s.role, Path(site.id) / "services" / s.name)
+                for s in site.services]
+    return out
+
+
+# -- openssl ------------------------------------------------------------------------------
+
+def _openssl(*args: str) -> None:
+    exe = shutil.which("openssl")
+    if exe is None:
+        raise FleetError("the openssl command is needed to make certificates (not found)")
+    done = subprocess.run([exe, *args], capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        last = (done.stderr.strip().splitlines() or ["no output"])[-1]
+        raise FleetError(f"openssl {args[0]} failed: {last}")
+
+
+_EC = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes")
+
+
+def make_ca(ca_dir: Path, common_name: str, days: int) -> None:
+    _openssl("req", "-x509", *_EC, "-keyout", str(ca_dir / "ca.key"), "-out",
+             str(ca_dir / "ca.crt"), "-days", str(days), "-subj", f"/CN={common_name}",
+             "-addext", "basicConstraints=critical,CA:TRUE",
+             "-addext", "keyUsage=critical,keyCertSign,cRLSign")
+    os.chmod(ca_dir / "ca.key", PRIVATE)
+
+
+def san_of(hosts: Sequence[str]) -> str:
+    """subjectAltName entries for a router's addresses (IP or DNS)."""
+    entries = []
+    for host in dict.fromkeys(hosts):
+        try:
+            entries.append(f"IP:{ipaddress.ip_address(host)}")
+        except ValueError:
+            entries.append(f"DNS:{host}")
+    return ",".join(entries)
+
+
+def make_leaf(directory: Path, ca_dir: Path, name: str, server_hosts: Sequence[str],
+              days: int) -> None:
+    """cert.pem/key.pem with CN = name; routers also get serverAuth and their addresses."""
+    eku = "serverAuth,clientAuth" if server_hosts else "clientAuth"
+    ext = ["basicConstraints=critical,CA:FALSE", "keyUsage=critical,digitalSignature",
+           f"extendedKeyUsage={eku}"]
+    if server_hosts:
+        ext.append(f"subjectAltName={san_of(server_hosts)}")
+    with tempfile.TemporaryDirectory(dir=directory) as tmp:
+        csr, extfile = Path(tmp) / "req.csr", Path(tmp) / "ext.cnf"
+        extfile.write_text("\n".join(ext) + "\n")
+        _openssl("req", *_EC, "-keyout", str(directory / "key.pem"), "-out", str(csr),
+                 "-subj", f"/CN={name}")
+        os.chmod(directory / "key.pem", PRIVATE)
+        _openssl("x509", "-req", "-in", str(csr), "-CA", str(ca_dir / "ca.crt"),
+                 "-CAkey", str(ca_dir / "ca.key"), "-set_serial", f"0x{secrets.token_hex(16)}",
+                 "-days", str(days), "-out", str(directory / "cert.pem"), "-extfile", str(extfile))
+
+
+def router_hosts(site: Site) -> list[str]:
+    hosts = [site.host]
+    if site.listen_host not in ("0.0.0.0", "::", site.host):
+        hosts.append(site.listen_host)
+    return hosts
+
+
+# -- files ----------------------------------------------------------------------------------
+
+def write_private(path: Path, text: str) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, PRIVATE)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.chmod(path, PRIVATE)
+
+
+def _b64(path: Path) -> str:
+    return base64.b64encode(path.read_bytes()).decode("ascii")
+
+
+def ensure_identity(out: Path, bundle: Bundle, days: int, fresh_ca: bool) -> Credentials:
+    """Create (or keep) the bundle's key, certificate and password; return them as text."""
+    directory = out / bundle.rel
+    directory.mkdir(parents=True, exist_ok=True)
+    os.chmod(directory, 0o700)
+    if fresh_ca or not ((directory / "cert.pem").exists() and (directory / "key.pem").exists()):
+        make_leaf(directory, out / "ca", bundle.name,
+                  router_hosts(bundle.site) if bundle.is_router else [], days)
+    password_file = directory / "password"
+    if not password_file.exists():
+        write_private(password_file, secrets.token_urlsafe(24) + "\n")
+    return Credentials(user=bundle.name, password=password_file.read_text().strip(),
+                       cert_b64=_b64(directory / "cert.pem"), key_b64=_b64(directory / "key.pem"),
+                       ca_b64=_b64(out / "ca" / "ca.crt"))
+
+
+def _toml(value: object) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    return repr(value)
+
+
+def whyte_toml(inv: Inventory, bundle: Bundle, prefix: Path) -> str:
+    """The whyte settings this identity needs (merge with the site's own deploy/whyte.toml)."""
+    site = bundle.site
+    own = prefix / bundle.rel
+    sections: dict[str, dict[str, object]] = {
+        "site": {"id": site.id, "tz": site.tz, "bounds": list(site.bounds)},
+        "bus": {"connect": [fleet_acl.endpoint(site.host, site.port)], "multicast": False,
+                "zenoh_config": str(own / "zenoh.json5")},
+    }
+    if bundle.is_router:
+        sections["bus"].pop("zenoh_config")
+        sections["router"] = {"listen": [fleet_acl.endpoint(site.listen_host, site.port)],
+                              "zenoh_config": str(own / "router.json5")}
+    elif bundle.kind == "robot":
+        sections["ingest"] = {"robot": bundle.name}
+    elif bundle.kind in ("store", "ingest"):
+        sections[bundle.kind] = {"ident": bundle.name}
+    lines = [f"# generated by {NAME} for {bundle.kind} {bundle.name} of site {site.id} "
+             f"(fleet {inv.name})"]
+    for section, values in sections.items():
+        lines.append(f"\n[{section}]")
+        lines += [f"{k} = {_toml(v)}" for k, v in values.items()]
+    return "\n".join(lines) + "\n"
+
+
+def generate(inv: Inventory, out: Path, prefix: Path | None = None) -> list[Path]:
+    """Write every artefact of the fleet into `out`; returns the files written."""
+    out = out.resolve()
+    prefix = prefix or out
+    (out / "ca").mkdir(parents=True, exist_ok=True)
+    os.chmod(out / "ca", 0o700)
+    fresh_ca = not (out / "ca" / "ca.key").exists()
+    if fresh_ca:
+        make_ca(out / "ca", f"{inv.name}-ca", inv.cert_days)
+    creds = {b.name: ensure_identity(out, b, inv.cert_days, fresh_ca) for b in bundles(inv)}
+    passwords = {name: c.password for name, c in creds.items()}
+    written: list[Path] = []
+    for b in bundles(inv):
+        directory = out / b.rel
+        if b.is_router:
+            accepted = [i.name for i in fleet_acl.identities(inv, b.site)]
+            write_private(directory / "users.txt", fleet_acl.dictionary(passwords, accepted))
+            config = fleet_acl.router_config(inv, b.site, creds[b.name],
+                                             str(prefix / b.rel / "users.txt"))
+            target = directory / "router.json5"
+            written.append(directory / "users.txt")
+        else:
+            config = fleet_acl.client_config(b.site, creds[b.name])
+            target = directory / "zenoh.json5"
+        write_private(target, _json5_header(b) + json.dumps(config, indent=2) + "\n")
+        (directory / "whyte.toml").write_text(whyte_toml(inv, b, prefix))
+        written += [target, directory / "whyte.toml"]
+    summary = out / "README.md"
+    summary.write_text(summary_text(inv, prefix))
+    written.append(summary)
+    return written
+
+
+def _json5_header(b: Bundle) -> str:
+    return (f"// zenoh config of {b.kind} {b.name}, site {b.site.id}: generated by {NAME}.\n"
+            "// SECRET: holds the private key and the password. Do not edit; regenerate.\n")
+
+
+# -- the summary -----------------------------------------------------------------------------
+
+def summary_text(inv: Inventory, prefix: Path) -> str:
+    lines = [f"# Fleet {inv.name}: generated security artefacts", "",
+             f"Generated by `{NAME} generate`; paths inside configs are under `{prefix}`.",
+             f"Topology: {inv.topology}" + (f" (hub {inv.hub})" if inv.topology == "hub" else ""),
+             "", "## Router links (connecting site → listening site)", ""]
+    links = inv.links()
+    lines += [f"- {a} → {b} ({fleet_acl.endpoint(inv.site(b).host, inv.site(b).port)})"
+              for a, b in links] or ["- none (one site)"]
+    for site in inv.sites:
+        lines += ["", f"## Site {site.id}", "",
+                  f"Router: `{fleet_acl.endpoint(site.host, site.port)}` "
+                  f"(listens on `{fleet_acl.endpoint(site.listen_host, site.port)}`), "
+                  f"run `python -m query.router --config {prefix / site.id}/router/whyte.toml`.",
+                  "", "| identity | kind | may | key expressions |", "|---|---|---|---|"]
+        lines += [f"| {n} | {k} | {c} | `{ks}` |"
+                  for n, k, c, ks in fleet_acl.acl_table(fleet_acl.identities(inv, site))]
+    lines += ["", "Everything else is denied (default_permission deny).",
+              "`ca/ca.key` signs every identity: keep it off the fleet machines.", ""]
+    return "\n".join(lines)
+
+
+# -- CLI ---------------------------------------------------------------------------------------
+
+def log(message: str) -> None:
+    print(f"{NAME}: {message}", file=sys.stderr, flush=True)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog=NAME, description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    gen = sub.add_parser("generate", help="write certificates, passwords, configs and ACLs")
+    gen.add_argument("--inventory", required=True, help="fleet inventory TOML")
+    gen.add_argument("--out", required=True, help="output directory (created)")
+    gen.add_argument("--prefix", help="where OUT is installed on the machines (default: OUT)")
+    chk = sub.add_parser("check", help="parse the inventory and print its links and identities")
+    chk.add_argument("--inventory", required=True, help="fleet inventory TOML")
+    args = parser.parse_args(argv)
+    try:
+        inv = load(args.inventory)
+        if args.command == "check":
+            print(summary_text(inv, Path("PREFIX")))
+            return 0
+        written = generate(inv, Path(args.out), Path(args.prefix) if args.prefix else None)
+    except InventoryError as exc:
+        log(f"error: {exc}")
+        return 2
+    except (FleetError, OSError) as exc:
+        log(f"error: {exc}")
+        return 1
+    n_ids = len(bundles(inv))
+    log(f"wrote {len(written)} files for {n_ids} identities of {len(inv.sites)} sites "
+        f"into {args.out} (summary: {Path(args.out) / 'README.md'})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
