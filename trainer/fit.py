@@ -56,6 +56,7 @@ class FitOptions:
     tol: float = 1e-5
     reg_covar: float = 1e-6
     subsample: int | None = 20_000
+    refine_iter: int = 50  # EM iterations on all detections after the subsample
     space: str = "data"  # "data": cells near detections; "bounds": the whole rectangle
     extra: dict = field(default_factory=dict)
 
@@ -255,8 +256,8 @@ def fit_periods(data: _Data, periods: tuple[float, ...], k: int,
             best = scored
     if quick or opt.subsample is None or data.w.size <= opt.subsample:
         return best[:3]
-    mix = refine(z, data.w, best[3], extra_cov=extra, floor=floor, max_iter=50, tol=opt.tol,
-                 reg_covar=opt.reg_covar)
+    mix = refine(z, data.w, best[3], extra_cov=extra, floor=floor, max_iter=opt.refine_iter,
+                 tol=opt.tol, reg_covar=opt.reg_covar)
     return _assemble(data, z, mix, periods, extra, opt)
 
 
