@@ -182,7 +182,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override a setting (repeatable)")
     p.add_argument("--robot", help="robot name (default: setting ingest.robot)")
-    p.add_argument("--file", help="Lincoln-format file: t x y ... (optional 3-line header)")
+    p.add_argument("--file", help="Lincoln-format file: t x y ... (optional 3-line header), "
+                                   "or a .npy n x 3 array of t, x, y")
     p.add_argument("--sim", action="store_true", help="replay the seeded T-junction simulator")
     p.add_argument("--robots", type=int, default=1, help="simulated robots robot1..N (--sim)")
     p.add_argument("--days", type=float, default=1.0, help="simulated days (--sim)")

@@ -60,8 +60,18 @@ class Source:
 
 def read_lincoln(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray,
                                                tuple[float, ...] | None]:
-    """Columns t, x, y of a Lincoln file and its optional header (t0 t1 xmin xmax ymin ymax)."""
+    """Columns t, x, y of a Lincoln file and its optional header (t0 t1 xmin xmax ymin ymax).
+
+    A ``.npy`` file (an n x 3 float array t, x, y; no header) loads at once: large
+    replays such as ``bench/soak_fleet.py``.
+    """
     path = Path(path)
+    if path.suffix == ".npy":
+        rows = np.load(path, allow_pickle=False)
+        if rows.ndim != 2 or rows.shape[1] < 3:
+            raise ValueError(f"{path}: expected an n x 3 array (t, x, y), got {rows.shape}")
+        rows = rows[np.argsort(rows[:, 0], kind="stable")].astype(np.float64)
+        return rows[:, 0].copy(), rows[:, 1].copy(), rows[:, 2].copy(), None
     with path.open() as handle:
         head = [handle.readline().split() for _ in range(3)]
     header = None

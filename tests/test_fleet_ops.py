@@ -89,6 +89,13 @@ def test_status_and_fleet_with_real_processes(stack):
     trainer = stack.start("trainer", "-m", "trainer", "serve", "--config", str(stack.config))
     wait_until(lambda: "serving site" in trainer.log() or not trainer.alive(), 30,
                "the trainer to serve", trainer.log)
+    try:
+        check_status_and_fleet(stack)
+    finally:
+        trainer.terminate(20)  # SIGTERM: the trainer also stops its fit worker
+
+
+def check_status_and_fleet(stack: Stack) -> None:
     for robot in ("robot1", "robot2"):  # ~9 h of watched event time in ~18 s
         stack.publisher(robot, "--speed", "1800")
 
