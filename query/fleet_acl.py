@@ -8,21 +8,38 @@ of key expressions, expanded into zenoh ACL rules (message types × flows):
 ======== ======================================== ========================================
 capability ingress (from the identity)            egress (to the identity)
 ======== ======================================== ========================================
-publish  put, delete                              —
+publish  put, delete                              declare_subscriber
 subscribe declare_subscriber                      put, delete
 serve    declare_queryable, reply                 query
-query    query                                    reply
+query    query                                    reply, declare_queryable
+notice   —                                        declare_subscriber, declare_queryable,
+                                                  liveliness_token, query
 token    liveliness_token                         —
 watch    declare_liveliness_subscriber,           liveliness_token, reply
          liveliness_query
 export   declare_subscriber, query                put, delete, reply, declare_queryable
 import   put, delete, reply, declare_queryable    declare_subscriber, query
+declare  declare_subscriber, declare_queryable    declare_subscriber, declare_queryable
 ======== ======================================== ========================================
 
 ``export``/``import`` are for router links: a router *exports* a key to a
 neighbour router when samples of it flow out over that link (the neighbour
 subscribes and queries like a client) and *imports* it when they flow in.
+``declare`` lets declarations (no data) cross a link: the routers' model
+caches subscribe to ``whyte/*/models/*``, and a declaration is allowed only
+if the grant *includes* its whole key expression; the samples themselves are
+still checked one concrete key at a time against export/import.
 Zenoh's ACL has no templating: the rules are written out per identity.
+
+Declarations are checked by *inclusion*: a subscriber on ``whyte/s/robots/*/detections``
+is let through only by a rule whose key expression includes that whole
+wildcard. A publisher must *see* its matching subscribers (zenoh drops a
+put locally when it knows of none), hence ``publish`` lets subscriber
+declarations out, and ``notice`` lets declarations (no data) of the other
+side's wildcards reach a robot or the trainer: ingest subscribes to every
+robot's detections at once, the routers' caches to ``whyte/*/models/*``.
+``notice`` also lets wildcard history queries reach a robot's cache; its
+replies are still checked on its own keys.
 """
 
 from __future__ import annotations
@@ -36,10 +53,12 @@ from query.inventory import Inventory, Site, detections_read, models_read
 ROOT = "whyte"
 
 CAPABILITIES: dict[str, dict[str, tuple[str, ...]]] = {
-    "publish": {"ingress": ("put", "delete")},
+    "publish": {"ingress": ("put", "delete"), "egress": ("declare_subscriber",)},
     "subscribe": {"ingress": ("declare_subscriber",), "egress": ("put", "delete")},
     "serve": {"ingress": ("declare_queryable", "reply"), "egress": ("query",)},
-    "query": {"ingress": ("query",), "egress": ("reply",)},
+    "query": {"ingress": ("query",), "egress": ("reply", "declare_queryable")},
+    "notice": {"egress": ("declare_subscriber", "declare_queryable", "liveliness_token",
+                          "query")},
     "token": {"ingress": ("liveliness_token",)},
     "watch": {"ingress": ("declare_liveliness_subscriber", "liveliness_query"),
               "egress": ("liveliness_token", "reply")},
@@ -47,6 +66,8 @@ CAPABILITIES: dict[str, dict[str, tuple[str, ...]]] = {
                "egress": ("put", "delete", "reply", "declare_queryable")},
     "import": {"ingress": ("put", "delete", "reply", "declare_queryable"),
                "egress": ("declare_subscriber", "query")},
+    "declare": {"ingress": ("declare_subscriber", "declare_queryable"),
+                "egress": ("declare_subscriber", "declare_queryable")},
 }
 
 
@@ -87,6 +108,9 @@ def shared_keys(site: str) -> tuple[str, ...]:
     return (f"{_site(site)}/valid/**", f"{_site(site)}/days/**", f"{_site(site)}/shards/**")
 
 
+ALL_MODELS = (f"{ROOT}/*/models/*",)  # what every site router's model cache subscribes to
+
+
 def _models_of(sites: tuple[str, ...]) -> tuple[str, ...]:
     return tuple(k for s in sites for k in model_keys(s))
 
@@ -99,7 +123,7 @@ def robot_grants(inv: Inventory, site: Site, robot: str) -> tuple[Grant, ...]:
     models = _models_of(models_read(inv, site))
     return (
         Grant("publish", own), Grant("serve", raw_keys(s, robot)), Grant("token", own),
-        Grant("watch", raw_keys(s, robot)),
+        Grant("watch", raw_keys(s, robot)), Grant("notice", raw_keys(s)),
         Grant("subscribe", (f"{_site(s)}/acks/{robot}", *models)), Grant("query", models),
         Grant("serve", (f"{_site(s)}/status/robot/{robot}", f"{_site(s)}/status/query/{robot}")),
     )
@@ -123,6 +147,7 @@ def service_grants(inv: Inventory, site: Site, name: str, role: str) -> tuple[Gr
     if role == "trainer":
         sources = (s, *shared)
         return (Grant("publish", model_keys(s)), Grant("serve", model_keys(s)),
+                Grant("notice", ALL_MODELS),
                 Grant("subscribe", tuple(f"{_site(m)}/days/**" for m in sources)),
                 Grant("query", tuple(f"{_site(m)}/shards/**" for m in sources)), status)
     if role == "query":
@@ -142,13 +167,16 @@ def link_grants(inv: Inventory) -> dict[tuple[str, str], list[Grant]]:
     """
     out: dict[tuple[str, str], list[Grant]] = {}
     for reader in inv.sites:
-        flows = [(m, model_keys(m)) for m in models_read(inv, reader) if m != reader.id]
-        flows += [(m, shared_keys(m)) for m in detections_read(inv, reader)]
-        for source, key_exprs in flows:
+        flows = [(m, model_keys(m), True) for m in models_read(inv, reader) if m != reader.id]
+        flows += [(m, shared_keys(m), False) for m in detections_read(inv, reader)]
+        for source, key_exprs, is_model in flows:
             path = inv.path(source, reader.id)
             for a, b in itertools.pairwise(path):
-                out.setdefault((a, b), []).append(Grant("export", key_exprs))
-                out.setdefault((b, a), []).append(Grant("import", key_exprs))
+                for here, there, cap in ((a, b, "export"), (b, a, "import")):
+                    grants = out.setdefault((here, there), [])
+                    grants.append(Grant(cap, key_exprs))
+                    if is_model:
+                        grants.append(Grant("declare", ALL_MODELS))
     return out
 
 
@@ -178,14 +206,19 @@ def access_control(idents: tuple[Identity, ...]) -> dict[str, Any]:
     """The router's ``access_control`` section: default deny, one subject per identity.
 
     A subject is the conjunction of certificate CN *and* user name: a stolen
-    password without the key (or the reverse) matches nothing.
+    password without the key (or the reverse) matches nothing. A neighbour
+    router is matched by its certificate CN alone: on the link it dialled
+    itself a router sees the other's server certificate but no user name
+    (user/password authenticates the dialling side only).
     """
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     for ident in idents:
-        subjects.append({"id": ident.name, "cert_common_names": [ident.name],
-                         "usernames": [ident.name]})
+        subject: dict[str, Any] = {"id": ident.name, "cert_common_names": [ident.name]}
+        if ident.kind != "router":
+            subject["usernames"] = [ident.name]
+        subjects.append(subject)
         ids = []
         for n, grant in enumerate(ident.grants):
             for flow, messages in CAPABILITIES[grant.capability].items():

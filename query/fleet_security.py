@@ -2,6 +2,7 @@
 
     whyte-fleet generate --inventory deploy/fleet.example.toml --out fleet/ [--prefix /etc/whyte]
     whyte-fleet check --inventory deploy/fleet.example.toml
+    whyte-fleet refusals --log router.out      (a router run with RUST_LOG=...access_control=trace)
 
 `generate` writes (see docs/fleet-security.md)::
 
@@ -27,6 +28,7 @@ import base64
 import ipaddress
 import json
 import os
+import re
 import secrets
 import shutil
 import subprocess
@@ -256,6 +258,40 @@ def summary_text(inv: Inventory, prefix: Path) -> str:
     return "\n".join(lines)
 
 
+# -- reading a router's access-control log -------------------------------------------------------
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+_DECISION = re.compile(r"on (?P<who>\S+) is (?P<verdict>unauthorized|authorized) to "
+                       r"(?P<what>.+?) \((?P<flow>ingress|egress)\) on (?P<key>\S+)")
+_WHO = re.compile(r"CertCommonName\((?P<cn>[^)]*)\)(?:\+Username\((?P<user>[^)]*)\))?")
+
+
+def acl_decisions(lines: Sequence[str], verdict: str = "unauthorized") -> list[str]:
+    """``identity: <what> (<flow>) on <key>`` for each access-control decision in a router log.
+
+    Input: the router's stdout with ``RUST_LOG=zenoh::net::routing::interceptor::
+    access_control=trace``. zenoh lists every message type when it first sees a
+    key prefix ("caching permissions for ..."): those listings are skipped, what
+    remains are decisions on actual messages and declarations.
+    """
+    out, skip = [], 0
+    for raw in lines:
+        line = _ANSI.sub("", raw)
+        if "caching permissions" in line:
+            skip = 9  # zenoh then lists the nine message types for that prefix
+            continue
+        if skip:
+            skip -= 1
+            continue
+        m = _DECISION.search(line)
+        if m is None or m["verdict"] != verdict:
+            continue
+        who = _WHO.search(m["who"])
+        name = (who["cn"] if who else "") or "?"
+        out.append(f"{name}: {m['what']} ({m['flow']}) on {m['key']}")
+    return out
+
+
 # -- CLI ---------------------------------------------------------------------------------------
 
 def log(message: str) -> None:
@@ -271,7 +307,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     gen.add_argument("--prefix", help="where OUT is installed on the machines (default: OUT)")
     chk = sub.add_parser("check", help="parse the inventory and print its links and identities")
     chk.add_argument("--inventory", required=True, help="fleet inventory TOML")
+    ref = sub.add_parser("refusals", help="list the ACL refusals in a router log (RUST_LOG trace)")
+    ref.add_argument("--log", required=True, help="router output file")
     args = parser.parse_args(argv)
+    if args.command == "refusals":
+        return _print_refusals(Path(args.log))
     try:
         inv = load(args.inventory)
         if args.command == "check":
@@ -287,6 +327,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     n_ids = len(bundles(inv))
     log(f"wrote {len(written)} files for {n_ids} identities of {len(inv.sites)} sites "
         f"into {args.out} (summary: {Path(args.out) / 'README.md'})")
+    return 0
+
+
+def _print_refusals(path: Path) -> int:
+    try:
+        lines = path.read_text(errors="replace").splitlines()
+    except OSError as exc:
+        log(f"error: cannot read {path}: {exc.strerror}")
+        return 2
+    counts: dict[str, int] = {}
+    for refusal in acl_decisions(lines):
+        counts[refusal] = counts.get(refusal, 0) + 1
+    for refusal, n in sorted(counts.items()):
+        print(f"{n:6d}  {refusal}")
     return 0
 
 
