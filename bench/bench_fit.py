@@ -20,6 +20,7 @@ Targets: fit ≤ 10 s and ≤ 2 GiB peak RSS; one map ≤ 5 ms; 24 maps ≤ 100 
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import statistics
 import sys
@@ -54,10 +55,12 @@ def median_ms(fn, repeats: int) -> float:
 
 
 def bench_fit(det, domain):
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     model = fit(det.t, det.x, det.y, domain=domain, options=FitOptions(clusters=3),
                 progress=lambda line: print("  " + line))
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    print(f"  (CPU {cpu:.2f} s; 1-minute load average {os.getloadavg()[0]:.1f} on "
+          f"{os.cpu_count()} cores)")
     return model, wall
 
 
