@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -58,7 +58,6 @@ class FitOptions:
     subsample: int | None = 20_000
     refine_iter: int = 50  # EM iterations on all detections after the subsample
     space: str = "data"  # "data": cells near detections; "bounds": the whole rectangle
-    extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.clusters is not None and (isinstance(self.clusters, bool)
