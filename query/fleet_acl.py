@@ -126,35 +126,44 @@ def robot_grants(inv: Inventory, site: Site, robot: str) -> tuple[Grant, ...]:
         Grant("watch", raw_keys(s, robot)), Grant("notice", raw_keys(s)),
         Grant("subscribe", (f"{_site(s)}/acks/{robot}", *models)), Grant("query", models),
         Grant("serve", (f"{_site(s)}/status/robot/{robot}", f"{_site(s)}/status/query/{robot}")),
+        _status_queries(s),
     )
+
+
+def _status_queries(site: str) -> Grant:
+    """``whyte-query status`` asks ``whyte/<site>/status/**`` at once: a process that answers
+    for its own status key must be let see that wildcard query (its reply stays checked)."""
+    return Grant("notice", (f"{_site(site)}/status/**",))
 
 
 def service_grants(inv: Inventory, site: Site, name: str, role: str) -> tuple[Grant, ...]:
     s = site.id
     status = Grant("serve", (f"{_site(s)}/status/{role}/*",))
+    status_queries = _status_queries(s)
     shared = detections_read(inv, site)
     if role == "ingest":
         return (Grant("subscribe", raw_keys(s)), Grant("query", raw_keys(s)),
                 Grant("watch", raw_keys(s)), Grant("token", raw_keys(s)),
-                Grant("publish", (f"{_site(s)}/valid/**",)), status)
+                Grant("publish", (f"{_site(s)}/valid/**",)), status, status_queries)
     if role == "store":
         readable = tuple(f"{_site(m)}/valid/**" for m in (s, *shared))
         return (Grant("subscribe", readable),
                 Grant("publish", (f"{_site(s)}/acks/*", f"{_site(s)}/days/**")),
                 Grant("serve", (f"{_site(s)}/shards/**",)),
                 Grant("query", tuple(f"{_site(m)}/shards/**" for m in shared)) if shared
-                else None, status)
+                else None, status, status_queries)
     if role == "trainer":
         sources = (s, *shared)
         return (Grant("publish", model_keys(s)), Grant("serve", model_keys(s)),
                 Grant("notice", ALL_MODELS),
                 Grant("subscribe", tuple(f"{_site(m)}/days/**" for m in sources)),
-                Grant("query", tuple(f"{_site(m)}/shards/**" for m in sources)), status)
+                Grant("query", tuple(f"{_site(m)}/shards/**" for m in sources)), status,
+                status_queries)
     if role == "query":
         models = _models_of(models_read(inv, site))
         return (Grant("subscribe", models), Grant("query", (*models, f"{_site(s)}/status/**")),
                 Grant("watch", (f"{_site(s)}/robots/*/alive",)),
-                Grant("serve", (f"{_site(s)}/status/query/{name}",)))
+                Grant("serve", (f"{_site(s)}/status/query/{name}",)), status_queries)
     raise ValueError(f"unknown role {role!r}")
 
 

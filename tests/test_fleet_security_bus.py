@@ -299,6 +299,13 @@ def test_site1_models_are_read_at_site2_through_the_router_link(fleet, tmp_path)
     # a robot of site2 reads site1's models too (read_models_of = ["*"])
     rc, text = fleet.probe(fleet.config("site2", "s2-r1"), "get", "whyte/site1/models/*")
     assert rc == 0 and "reply whyte/site1/models/main" in text, text
+    # and so does whyte-query with the user's generated whyte.toml
+    done = subprocess.run([sys.executable, "-m", "query", "--config",
+                           str(fleet.bundle("site2", "s2-user") / "whyte.toml"), "--site", "site1",
+                           "--json", "info"], cwd=REPO, env=fleet.env, capture_output=True,
+                          text=True, timeout=30, check=False)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert json.loads(done.stdout)["version"] == 2
     user.terminate()
 
 
@@ -345,12 +352,28 @@ def test_robot_ingest_store_under_tls_and_acl_store_exactly_once(fleet, tmp_path
         wait_until(lambda p=proc: "serving site" in p.log() or not p.alive(), 20,
                    f"{proc.name} to serve", proc.log)
         assert proc.alive(), proc.log()
+    # paced (one simulated day in about 8 s) so that the robots are alive a while
     pubs = [whyte(f"pub-{r}", "site1", r, "ingest", "publish", "--robot", r, "--sim",
                   "--robots", "2", "--days", "1", "--seed", "7", "--per-day", "9000",
-                  "--start", START, "--speed", "0", "--set", f"ingest.spool_dir={tmp_path / r}",
+                  "--start", START, "--speed", "10800", "--set",
+                  f"ingest.spool_dir={tmp_path / r}",
                   "--set", "ingest.spool_fsync=false", "--set", "ingest.batch_age_s=60.0",
                   "--set", "ingest.retransmit_s=1.0", "--timeout", "40")
             for r in ("robot1", "robot2")]
+    user = str(fleet.bundle("site1", "s1-user") / "whyte.toml")
+
+    def query(*argv: str) -> dict:
+        done = subprocess.run([sys.executable, "-m", "query", "--config", user, "--json", *argv],
+                              cwd=REPO, env=fleet.env, capture_output=True, text=True,
+                              timeout=30, check=False)
+        return json.loads(done.stdout) if done.returncode == 0 else {"error": done.stderr}
+
+    # an operator (query role) sees the robots alive and every process's counters
+    fleet_view = wait_until(lambda: (lambda v: v if len(v.get("robots", [])) == 2 else None)(
+        query("fleet")), 20, "whyte-query fleet to list both robots")
+    assert {r["robot"] for r in fleet_view["robots"]} == {"robot1", "robot2"}
+    status = query("status")
+    assert {"router", "ingest", "store", "robot"} <= {r["process"] for r in status["rows"]}, status
     for pub in pubs:
         assert pub.wait(60) == 0, pub.log()[-3000:]
     store.terminate()
