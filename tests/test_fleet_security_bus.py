@@ -16,6 +16,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from query import snapshot
@@ -24,9 +25,9 @@ from query.fleet_security import main as fleet_main
 from tests.bus_stack import (
     REPO,
     START,
+    START_T,
     Proc,
     assert_exactly_once,
-    expected_detections,
     free_port,
     stored_detections,
     wait_until,
@@ -151,6 +152,17 @@ def snapshot_file(root: Path, version: int, **meta: str) -> Path:
     path = root / f"model-v{version}.snapshot"
     path.write_bytes(snapshot.dumps(handmade_model(), version, **meta))
     return path
+
+
+def expected_two_days(robots: list[str]) -> dict[str, np.ndarray]:
+    """What the publishers below send: two simulated days of 2 robots (seed 7)."""
+    from ingest.publisher import sim_source
+
+    out = {}
+    for robot in robots:
+        src = sim_source(robot, len(robots), 2.0, 7, 9000.0, START_T, "UTC")
+        out[robot] = np.column_stack([src.t, src.x, src.y])
+    return out
 
 
 def refusals(fleet: Fleet, site: str) -> list[str]:
@@ -335,13 +347,11 @@ def test_detections_stay_at_their_site_unless_shared(fleet):
 
 # -- the whole stack under the generated configs ------------------------------------------
 
-def test_robot_ingest_store_under_tls_and_acl_store_exactly_once(fleet, tmp_path):
+def test_robot_ingest_store_trainer_under_tls_and_acl(fleet, tmp_path):
     data = tmp_path / "data"
-    common = ["--set", "site.tz=UTC"]
-
-    def whyte(name: str, site: str, ident: str, *argv: str) -> Proc:
+    def whyte(name: str, site: str, ident: str, *argv: str, **env: str) -> Proc:
         config = str(fleet.bundle(site, ident) / "whyte.toml")
-        return fleet.start(name, ["-m", *argv, "--config", config, *common])
+        return fleet.start(name, ["-m", *argv, "--config", config], {**fleet.env, **env})
 
     store = whyte("store", "site1", "s1-store", "store", "serve", "--set",
                   f"store.data_dir={data}", "--set", "store.fsync=false",
@@ -354,8 +364,8 @@ def test_robot_ingest_store_under_tls_and_acl_store_exactly_once(fleet, tmp_path
         assert proc.alive(), proc.log()
     # paced (one simulated day in about 8 s) so that the robots are alive a while
     pubs = [whyte(f"pub-{r}", "site1", r, "ingest", "publish", "--robot", r, "--sim",
-                  "--robots", "2", "--days", "1", "--seed", "7", "--per-day", "9000",
-                  "--start", START, "--speed", "10800", "--set",
+                  "--robots", "2", "--days", "2", "--seed", "7", "--per-day", "9000",
+                  "--start", START, "--speed", "21600", "--set",
                   f"ingest.spool_dir={tmp_path / r}",
                   "--set", "ingest.spool_fsync=false", "--set", "ingest.batch_age_s=60.0",
                   "--set", "ingest.retransmit_s=1.0", "--timeout", "40")
@@ -376,10 +386,22 @@ def test_robot_ingest_store_under_tls_and_acl_store_exactly_once(fleet, tmp_path
     assert {"router", "ingest", "store", "robot"} <= {r["process"] for r in status["rows"]}, status
     for pub in pubs:
         assert pub.wait(60) == 0, pub.log()[-3000:]
+    # the trainer (its own identity) reads the closed day from the store over the bus and
+    # publishes a model, received at site2 through the router link
+    remote, out = fleet.listen(fleet.config("site2", "s2-user"), "whyte/site1/models/*")
+    trainer = whyte("trainer", "site1", "s1-trainer", "trainer", "run-once", "--publish",
+                    WHYTE_TRAINER_SNAPSHOT_DIR=str(tmp_path / "snapshots"))
+    assert trainer.wait(120) == 0, trainer.log()[-3000:]
+    assert '"published": true' in trainer.log(), trainer.log()[-3000:]
+    published = [p for p in (tmp_path / "snapshots").rglob("*") if p.is_file()]
+    assert published, trainer.log()[-3000:]
+    sizes = {str(p.stat().st_size) for p in published}
+    wait_until(lambda: any(line.split()[2] in sizes for line in out.read_text().splitlines()),
+               15, "the trainer's snapshot at site2")
+    remote.terminate()
     store.terminate()
     ingest.terminate()
-    assert_exactly_once(expected_detections(["robot1", "robot2"], n_robots=2),
-                        stored_detections(data))
+    assert_exactly_once(expected_two_days(["robot1", "robot2"]), stored_detections(data))
     # the real processes needed nothing the ACL refuses (robot1 is also the spoofer above)
     refused = [r for r in refusals(fleet, "site1")
                if r.split(":")[0] in ("s1-store", "s1-ingest", "robot2")]
