@@ -257,3 +257,21 @@ def test_lincoln_whyte_beats_mean_on_the_next_day():
     rmsd_whyte = np.sqrt(np.mean((model.grid_counts(xe, ye, test_edges) - truth) ** 2))
     rmsd_mean = np.sqrt(np.mean((mean[None] - truth) ** 2))
     assert rmsd_whyte < 0.97 * rmsd_mean, (rmsd_whyte, rmsd_mean)
+
+
+def test_screening_picks_among_shortlisted_periods_by_rmsd():
+    _, det = sim_sample(14)
+    model = fit(det.t, det.x, det.y, domain=Domain.from_coverage(det.coverage, BOUNDS),
+                options=FitOptions(screen=2, max_periods=1))
+    assert model.periods_s.tolist() == [DAY_S]  # 24 h beats the window's 4 h comb on RMSD
+
+
+def test_settings_map_to_fit_options():
+    from query.settings import load
+    from trainer.settings import fit_options
+
+    config = load(environ={"WHYTE_MODEL_CLUSTERS": "0", "WHYTE_MODEL_INIT": "kmeans++",
+                           "WHYTE_MODEL_BIN_S": "600"})
+    options = fit_options(config)
+    assert options.clusters is None and options.init == "kmeans++" and options.bin_s == 600.0
+    assert fit_options(load(environ={})) == FitOptions()
