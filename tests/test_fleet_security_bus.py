@@ -76,10 +76,10 @@ service = [{{name = "s3-ingest", role = "ingest"}}]
 class Fleet:
     """Generated configs in `root/out`, site routers as processes, probes on demand."""
 
-    def __init__(self, root: Path) -> None:
+    def __init__(self, root: Path, make_inventory=None) -> None:
         self.root = root
         self.ports = {s: free_port() for s in ("site1", "site2", "site3")}
-        (root / "fleet.toml").write_text(inventory(self.ports))
+        (root / "fleet.toml").write_text((make_inventory or inventory)(self.ports))
         self.out = root / "out"
         assert fleet_main(["generate", "--inventory", str(root / "fleet.toml"),
                            "--out", str(self.out)]) == 0
@@ -437,3 +437,36 @@ def test_a_site_router_without_acl_still_gets_no_detections_of_another_site(flee
     refused = refusals(fleet, "site1")
     assert "router-site2: Declare Subscriber (ingress) on whyte/site1/valid/**" in refused
     user2.terminate()
+
+
+# -- a hub: spoke to spoke through the hub router ------------------------------------------
+
+def hub_inventory(ports: dict[str, int]) -> str:
+    def site(name: str, extra: str = "") -> str:
+        n = name[-1]
+        return (f'[[site]]\nid = "{name}"\nrouter = "127.0.0.1:{ports[name]}"\n'
+                f'robots = ["h{n}-r1"]\n{extra}'
+                f'service = [{{name = "h{n}-ingest", role = "ingest"}}, '
+                f'{{name = "h{n}-store", role = "store"}}, {{name = "h{n}-trainer", '
+                f'role = "trainer"}}, {{name = "h{n}-user", role = "query"}}]\n\n')
+    return ('[fleet]\nname = "hub"\ntopology = "hub"\nhub = "site1"\n\n' + site("site1")
+            + site("site2") + site("site3", 'share_detections_with = ["site2"]\n'))
+
+
+def test_hub_topology_carries_models_and_shared_data_through_the_hub(tmp_path):
+    hub = Fleet(tmp_path, hub_inventory)
+    hub.bundle = lambda site, name: hub.out / site / ("robots" if "-r" in name
+                                                       else "services") / name
+    try:
+        hub.routers = {s: hub.router(s) for s in ("site1", "site2", "site3")}
+        # site3 reads site2's models (two hops), site2's store gets site3's shared data
+        user3, out3 = hub.listen(hub.config("site3", "h3-user"), "whyte/site2/models/*")
+        store2, out2 = hub.listen(hub.config("site2", "h2-store"), "whyte/site3/valid/**")
+        put_until_received(hub, hub.config("site2", "h2-trainer"), "whyte/site2/models/main",
+                           out3, "--file", str(snapshot_file(tmp_path, 1)), timeout=20)
+        put_until_received(hub, hub.config("site3", "h3-ingest"),
+                           "whyte/site3/valid/h3-r1/detections", out2, timeout=20)
+        for proc in (user3, store2):
+            proc.terminate()
+    finally:
+        hub.close()
