@@ -62,7 +62,7 @@ def replay_until_first_model(stack: Stack):
     with zenoh.open(client(stack)) as session:
         def retrained_on_tuesday() -> bool:
             status = trainer_status(session)
-            return status.get("trained_through") == "2026-03-03" and not status["fitting"]
+            return status.get("handled_through") == "2026-03-03" and not status["fitting"]
         wait_until(retrained_on_tuesday, 120, "the trainer to retrain after Tuesday closed",
                    stack.logs)
     archive = SnapshotArchive(stack.root / "snapshots", "main")

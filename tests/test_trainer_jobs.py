@@ -58,14 +58,17 @@ def test_decide_publishes_the_first_model_and_only_not_worse_ones():
     assert decide({"holdout_rmsd": 9.0, "current_holdout_rmsd": 1.0}, True, "always", 0.0)[0]
 
 
-def test_the_published_model_trains_on_the_holdout_day_too_once_it_has_voted():
+def test_new_and_current_models_are_scored_on_a_day_neither_saw():
     days = simulated_days(3)
     first = run(job(days[:1]))
     assert first.publish and first.metrics["train_days"] == [days[0].day]
-    second = run(job(days[1:2], holdout=days[2], current=first.snapshot, version=2, days=2))
-    assert second.publish, second.reason
+    assert snapshot.loads(first.snapshot).metadata["trained_through"] == days[0].day
+    second = run(job(days[:2], holdout=days[2], current=first.snapshot, version=2))
+    assert second.metrics["train_days"] == [days[0].day, days[1].day]
     assert second.metrics["holdout_day"] == days[2].day
-    assert second.metrics["train_days"] == [days[1].day, days[2].day]  # the last `days` days
+    assert second.metrics["holdout_rmsd"] > 0 and second.metrics["current_holdout_rmsd"] > 0
+    assert second.publish == (second.metrics["holdout_rmsd"]
+                              <= second.metrics["current_holdout_rmsd"])
     assert snapshot.snapshot_version(second.snapshot) == 2
 
 
@@ -76,7 +79,7 @@ def test_a_model_worse_on_the_holdout_day_is_not_published():
                        days[0].coverage)
     outcome = run(job([thin], holdout=days[2], current=oracle.snapshot, version=2))
     assert outcome.metrics["holdout_rmsd"] > outcome.metrics["current_holdout_rmsd"]
-    assert not outcome.publish and outcome.snapshot is None
+    assert not outcome.publish
 
 
 def test_holdout_rmsd_is_lower_for_a_model_of_the_same_rhythm_than_for_an_empty_guess():

@@ -187,7 +187,7 @@ def _wait_for_training(session: zenoh.Session, stop: threading.Event,
         status = statuses(session)
         store, trainer = status.get("store", {}), status.get("trainer", {})
         closed = sorted(store.get("closed_days", []))
-        if closed and trainer.get("trained_through") == closed[-1] and not trainer.get("fitting"):
+        if closed and trainer.get("handled_through") == closed[-1] and not trainer.get("fitting"):
             return status
         time.sleep(0.3)
     raise TimeoutError("the trainer did not finish retraining on the last closed day")

@@ -37,10 +37,10 @@ class TrainingDay:
 
 @dataclass(frozen=True)
 class Job:
-    """Validate on `holdout` with a fit on `train`; publish a fit on the last `days` days."""
+    """Fit on `train`; score it and the current model on `holdout`, which neither saw."""
 
     train: Sequence[TrainingDay]
-    holdout: TrainingDay | None  # the most recent closed day: scores new against current
+    holdout: TrainingDay | None  # the most recent closed day
     bounds: tuple[float, float, float, float]
     closed_hours: str
     tz: str
@@ -49,13 +49,6 @@ class Job:
     current: bytes | None = None  # the published snapshot to beat
     policy: str = "not-worse"  # or "always"
     tolerance: float = 0.0  # relative slack on the holdout RMSD
-    days: int = 14  # the published model trains on this many most recent days
-
-    @property
-    def final_days(self) -> list[TrainingDay]:
-        """What the published model trains on: the holdout day is included once it has voted."""
-        days = [*self.train, self.holdout] if self.holdout is not None else list(self.train)
-        return days[-self.days:]
 
 
 @dataclass
@@ -68,29 +61,31 @@ class Outcome:
 
 
 def run(job: Job, progress: Callable[[str], None] | None = None) -> Outcome:
-    """Score a fit on the training days against the current model on the holdout day; if
-    it is not worse (or there is nothing to beat), fit the final model and snapshot it."""
+    """Fit on the training days, score new and current on the holdout day, decide.
+
+    The holdout day is the most recent closed day: the current model was
+    trained before it closed and the new one is trained without it, so both
+    are scored on a day neither saw (the published model lags one day; that
+    is the price of an honest comparison).
+    """
     started = time.perf_counter()
-    metrics: dict = {}
+    model = fit_days(job.train, job, progress)
+    t, _, _, spans = _concatenate(job.train)
+    metrics: dict = {"train_days": [d.day for d in job.train], "train_detections": int(t.size),
+                     "fit_s": round(time.perf_counter() - started, 3)}
     current = _load_current(job.current)
-    if job.holdout is not None and len(job.holdout) and current is not None:
-        candidate = fit_days(job.train, job, progress)
+    if job.holdout is not None and len(job.holdout):
         metrics.update(holdout_day=job.holdout.day,
-                       holdout_rmsd=holdout_rmsd(candidate, job.holdout, job.bounds),
-                       current_holdout_rmsd=holdout_rmsd(current, job.holdout, job.bounds))
+                       holdout_rmsd=holdout_rmsd(model, job.holdout, job.bounds))
+        if current is not None:
+            metrics["current_holdout_rmsd"] = holdout_rmsd(current, job.holdout, job.bounds)
     publish, reason = decide(metrics, current is not None, job.policy, job.tolerance)
-    if not publish:
-        return Outcome(False, reason, None, metrics)
-    days = job.final_days
-    model = fit_days(days, job, progress)
-    t, _, _, spans = _concatenate(days)
-    metrics.update(train_days=[d.day for d in days], train_detections=int(t.size),
-                   fit_s=round(time.perf_counter() - started, 3))
     data = snapshot.dumps(model, job.version, training_span=[float(t.min()), float(t.max())],
                           coverage_s=float(np.sum(np.diff(merge_spans(spans), axis=1))),
+                          trained_through=job.train[-1].day,
                           holdout=metrics.get("holdout_day"),
                           holdout_rmsd=metrics.get("holdout_rmsd"))
-    return Outcome(True, reason, data, metrics, model)
+    return Outcome(publish, reason, data, metrics, model)
 
 
 def fit_days(days: Sequence[TrainingDay], job: Job, progress=None) -> WhyteModel:

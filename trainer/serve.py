@@ -17,7 +17,6 @@ import socket
 import sys
 import threading
 import time
-from concurrent.futures import Future, ProcessPoolExecutor
 from datetime import datetime
 from pathlib import Path
 from zoneinfo import ZoneInfo
@@ -79,10 +78,10 @@ class SnapshotArchive:
         return None
 
 
-def plan(source: DaySource, days: int, trained_through: str | None) -> tuple[list[str], str | None]:
+def plan(source: DaySource, days: int, handled_through: str | None) -> tuple[list[str], str | None]:
     """Which days to train on and which to hold out, or ([], None) if nothing is new."""
     closed = source.closed_days()
-    if not closed or closed[-1] == trained_through:
+    if not closed or closed[-1] == handled_through:
         return [], None
     if len(closed) == 1:
         return closed, None
@@ -92,16 +91,14 @@ def plan(source: DaySource, days: int, trained_through: str | None) -> tuple[lis
 class Trainer:
     """Decides when to retrain, runs fits in a worker, publishes and archives snapshots."""
 
-    def __init__(self, config: Config, source: DaySource, archive: SnapshotArchive,
-                 pool: ProcessPoolExecutor) -> None:
+    def __init__(self, config: Config, source: DaySource, archive: SnapshotArchive) -> None:
         self.config = config
         self.source = source
         self.archive = archive
-        self.pool = pool
         self.requests: queue.Queue[str] = queue.Queue()
         self.latest = archive.latest()
-        self.trained_through: str | None = None
-        self.pending: Future | None = None
+        self.handled_through: str | None = None  # the last closed day considered
+        self.pending: FitRun | None = None
         self.pending_days: tuple[list[str], str | None] = ([], None)
         self.counters = {"fits": 0, "published": 0, "not_published": 0, "failed": 0}
         self.history: list[dict] = []
@@ -124,13 +121,22 @@ class Trainer:
             return True
         return False
 
+    def model_trained_through(self) -> str | None:
+        """The last day the published model trained on (from its snapshot)."""
+        with self._lock:
+            latest = self.latest
+        return snapshot.loads(latest[1]).metadata.get("trained_through") if latest else None
+
     # -- fitting ----------------------------------------------------------------
     def maybe_start(self) -> bool:
         """Start a fit if one is wanted and none is running; True if one started."""
         if self.pending is not None:
             return False
-        train, holdout = plan(self.source, int(self.config["trainer.days"]), self.trained_through)
+        train, holdout = plan(self.source, int(self.config["trainer.days"]), self.handled_through)
         if not train:
+            return False
+        if train[-1] == self.model_trained_through():  # e.g. a restart: nothing new to learn
+            self.handled_through = holdout or train[-1]
             return False
         job = Job(
             train=[self.source.read(day) for day in train],
@@ -143,11 +149,10 @@ class Trainer:
             current=self.latest[1] if self.latest else None,
             policy=self.config["trainer.publish_if"],
             tolerance=float(self.config["trainer.tolerance"]),
-            days=int(self.config["trainer.days"]),
         )
         log(f"fitting v{job.version} on {len(train)} day(s) {train[0]}..{train[-1]}"
             + (f", holding out {holdout}" if holdout else ""))
-        self.pending = self.pool.submit(run, job)
+        self.pending = FitRun(job)
         self.pending_days = (train, holdout)
         return True
 
@@ -157,11 +162,11 @@ class Trainer:
             return None
         if not self.pending.done():
             return None
-        future, self.pending = self.pending, None
+        fit_run, self.pending = self.pending, None
         train, holdout = self.pending_days
-        self.trained_through = holdout or train[-1]
+        self.handled_through = holdout or train[-1]
         try:
-            outcome = future.result()
+            outcome = fit_run.result()
         except Exception as exc:  # a failed fit must not stop the trainer
             self.counters["failed"] += 1
             log(f"fit failed: {type(exc).__name__}: {exc}")
@@ -203,7 +208,8 @@ class Trainer:
         return {"process": "trainer", "ident": self.status_key.rsplit("/", 1)[-1]
                 if self.status_key else None, "latest_version": version,
                 "latest_at": saved.stat().st_mtime if saved and saved.exists() else None,
-                "fitting": self.pending is not None, "trained_through": self.trained_through,
+                "fitting": self.pending is not None, "handled_through": self.handled_through,
+                "trained_through": self.model_trained_through(),
                 **self.counters, "peak_rss": _peak_rss_bytes(), "history": self.history[-50:]}
 
     def answer_status(self, query: zenoh.Query) -> None:
@@ -224,19 +230,59 @@ def _hours(periods_s) -> str:
     return ", ".join(f"{p / 3600:.1f} h" for p in periods_s) or "none"
 
 
-def spawn_pool() -> ProcessPoolExecutor:
-    """A one-worker pool started with spawn, warmed up before any zenoh session opens."""
-    pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
-    pool.submit(int, 0).result()
-    return pool
+class FitRun:
+    """One fit in its own process, started with spawn (never fork once a session exists).
+
+    A process per fit (not a pool) can be terminated when the trainer stops
+    mid-fit, and returns its memory when done.
+    """
+
+    _context = multiprocessing.get_context("spawn")
+
+    def __init__(self, job: Job) -> None:
+        self._results, sender = self._context.Pipe(duplex=False)
+        self._process = self._context.Process(target=_fit_in_worker, args=(job, sender),
+                                              daemon=True, name="whyte-fit")
+        self._process.start()
+        sender.close()
+
+    def done(self) -> bool:
+        return self._results.poll() or not self._process.is_alive()
+
+    def result(self) -> Outcome:
+        try:
+            kind, value = self._results.recv()
+        except EOFError:
+            self._process.join(5)
+            raise RuntimeError(f"fit worker died (exit code {self._process.exitcode})") from None
+        finally:
+            self._results.close()
+        self._process.join(5)
+        if kind == "error":
+            raise RuntimeError(value)
+        return value
+
+    def stop(self) -> None:
+        if self._process.is_alive():
+            self._process.terminate()
+        self._process.join(5)
+
+
+def _fit_in_worker(job: Job, sender) -> None:
+    try:
+        sender.send(("ok", run(job)))
+    except Exception as exc:  # reported to the trainer, which logs and carries on
+        sender.send(("error", f"{type(exc).__name__}: {exc}"))
+    finally:
+        sender.close()
 
 
 def serve(config: Config, source: DaySource | None, stop: threading.Event, ident: str) -> int:
     """Serve until `stop`; `source` None reads the shards over this process's session."""
     site, area = config["site.id"], config["trainer.area"]
     archive = SnapshotArchive(Path(config["trainer.snapshot_dir"]), area)
-    with spawn_pool() as pool, open_session(zenoh_config(config)) as session:
-        trainer = Trainer(config, source or _source(config, session), archive, pool)
+    with open_session(zenoh_config(config)) as session:
+        trainer = Trainer(config, source or _source(config, session), archive)
         trainer.status_key = keys.status(site, "trainer", ident)
         publisher = session.declare_publisher(
             keys.model(site, area), encoding=encoding(SNAPSHOT_SCHEMA),
@@ -255,6 +301,9 @@ def serve(config: Config, source: DaySource | None, stop: threading.Event, ident
         try:
             _loop(trainer, publisher, stop)
         finally:
+            if trainer.pending is not None:
+                log("stopping: the running fit is abandoned")
+                trainer.pending.stop()
             for entity in entities:
                 entity.undeclare()
             publisher.undeclare()
@@ -262,7 +311,7 @@ def serve(config: Config, source: DaySource | None, stop: threading.Event, ident
 
 
 def _loop(trainer: Trainer, publisher: zenoh.Publisher, stop: threading.Event) -> None:
-    wanted = False
+    wanted = True  # days may have closed while the trainer was not running
     while not stop.is_set():
         try:
             day = trainer.requests.get(timeout=0.1)
@@ -340,8 +389,7 @@ def run_once(args) -> int:
                   version=(latest[0] if latest else 0) + 1,
                   current=latest[1] if latest else None,
                   policy=config["trainer.publish_if"],
-                  tolerance=float(config["trainer.tolerance"]),
-                  days=int(config["trainer.days"]))
+                  tolerance=float(config["trainer.tolerance"]))
         outcome = run(job, progress=lambda line: print(f"  {line}", file=sys.stderr, flush=True))
         if args.out and outcome.snapshot is not None:
             Path(args.out).write_bytes(outcome.snapshot)
