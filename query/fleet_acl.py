@@ -270,6 +270,9 @@ def client_config(site: Site, cred: Credentials) -> dict[str, Any]:
         "connect": {"endpoints": [endpoint(site.host, site.port)]},
         "scouting": {"multicast": {"enabled": False}},
         "transport": {
+            # every byte over the authenticated TLS link: no shared-memory shortcut between
+            # processes of one host (zenoh would otherwise pass large payloads through /dev/shm)
+            "shared_memory": {"enabled": False},
             "auth": {"usrpwd": {"user": cred.user, "password": cred.password}},
             "link": {
                 "tls": {"root_ca_certificate_base64": cred.ca_b64, "enable_mtls": True,
@@ -299,6 +302,7 @@ def router_config(inv: Inventory, site: Site, cred: Credentials,
         "scouting": {"multicast": {"enabled": False}},
         "timestamping": {"enabled": {"router": True}},
         "transport": {
+            "shared_memory": {"enabled": False},
             "auth": {"usrpwd": {"dictionary_file": dictionary_file, "user": cred.user,
                                 "password": cred.password}},
             "link": {"tls": tls},
