@@ -326,6 +326,9 @@ class Fleet:
         self.tmpfs: Path | None = None
         self.relay: LinkRelay | None = None
         self.observer: Observer | None = None
+        self.restarts: list[dict[str, Any]] = []  # by the supervisor (exit != 0)
+        self.cli: dict[str, Any] = {}  # whyte-query fleet/status seen at 90 % of the load
+        self._exited: dict[str, float] = {}
 
     # -- set-up ---------------------------------------------------------------------------
     def config(self, site: str) -> Path:
@@ -454,6 +457,33 @@ snapshot_dir = "{base / 'snapshots'}"
         else:
             self.procs[fault.target].start()
 
+    def supervise(self, at: float, down: set[str]) -> None:
+        """systemd's Restart=on-failure, RestartSec=2: restart what exited non-zero.
+
+        (A process restarted while its router is down exits 2 at once: zenoh clients
+        fail in open(); the supervisor starts it again.)
+        """
+        for name, proc in self.procs.items():
+            code = proc.popen.poll()
+            if name in down or code in (None, 0):
+                self._exited.pop(name, None)
+                continue
+            first = self._exited.setdefault(name, time.monotonic())
+            if time.monotonic() - first >= 2.0:
+                self.restarts.append({"process": name, "exit": code, "at_s": round(at, 1)})
+                self._exited.pop(name)
+                proc.start()
+
+    def snapshot_cli(self) -> None:
+        """``whyte-query fleet --all`` and ``status --all`` through the north router."""
+        for command in ("fleet", "status"):
+            done = subprocess.run([sys.executable, "-m", "query.cli", command, "--all", "--json",
+                                   "--config", str(self.config("north"))], cwd=REPO, env=self.env,
+                                  capture_output=True, text=True, timeout=60)
+            with contextlib.suppress(ValueError):
+                self.cli[command] = json.loads(done.stdout)
+            (self.root / f"{command}.txt").write_text(done.stdout + done.stderr)
+
     def annotate(self, fault: Fault) -> None:
         """What the restarted process said about its recovery."""
         if fault.kind == "robot":
@@ -497,12 +527,15 @@ snapshot_dir = "{base / 'snapshots'}"
         active: list[tuple[Fault, dict[str, int]]] = []
         restored: list[tuple[Fault, dict[str, int]]] = []
         done_at: dict[str, float] = {}
-        deadline = t0 + self.seconds * 4 + 240
+        deadline = t0 + self.seconds * 2 + 120
+        cli = threading.Thread(target=self.snapshot_cli, daemon=True)
         while True:
             now = time.monotonic()
             self.observer.poll()
             for proc in self.procs.values():
                 proc.sample_memory()
+            if not cli.is_alive() and not self.cli and now - t0 >= 0.9 * self.seconds:
+                cli.start()
             while pending and now - t0 >= pending[0].at:
                 fault = pending.pop(0)
                 baseline = {s: self.observer.stored(s) for s in SITES}
@@ -520,9 +553,9 @@ snapshot_dir = "{base / 'snapshots'}"
                     item[0].recovered = time.monotonic()
                     restored.remove(item)
                     self.annotate(item[0])
+            self.supervise(now - t0, {f.target for f, _ in active})
             for robot, proc in zip(self.names, robots, strict=True):
-                if robot not in done_at and not proc.alive() and not any(
-                        f.target == proc.name and f.recovered is None for f in self.faults):
+                if robot not in done_at and proc.popen.poll() == 0:
                     done_at[robot] = now - t0
             if len(done_at) == len(robots) and not pending and not active and not restored:
                 break
@@ -614,11 +647,23 @@ def report(args: argparse.Namespace, fleet: Fleet, load: dict[str, Any],
         "robot_exit_codes": sorted(set(load["codes"].values()), key=str),
         "elapsed_s": round(load["elapsed"], 1),
         "faults": [f.row() for f in fleet.faults],
+        "supervisor_restarts": fleet.restarts,
+        "fleet_seen_from_north": fleet.cli.get("fleet", {}).get("sites"),
+        "status_seen_from_north": _kinds(fleet.cli.get("status", {})),
         "peak_rss_mb": {k: v for k, v in memory.items() if not k.startswith("robot-")}
         | {"robot (max of all)": max(robot_mem, default=0),
            "robot (median)": float(np.median(robot_mem or [0]))},
         "per_robot": check,
     }
+
+
+def _kinds(status: dict[str, Any]) -> dict[str, int]:
+    """Processes per site and kind in a ``whyte-query status --json`` document."""
+    out: dict[str, int] = {}
+    for row in status.get("rows", []):
+        key = f"{row['site']}/{row['process']}"
+        out[key] = out.get(key, 0) + 1
+    return out
 
 
 def print_table(doc: dict[str, Any]) -> None:
@@ -638,11 +683,15 @@ def print_table(doc: dict[str, Any]) -> None:
     print(f"| per robot, load start to last ack: min / median / max | {p['min']:,.0f} / "
           f"{p['median']:,.0f} / {p['max']:,.0f} detections/s |")
     print(f"| robot exit codes | {doc['robot_exit_codes']} |")
+    print(f"| `whyte-query fleet --all` via north at 90 % | {doc['fleet_seen_from_north']} |")
+    print(f"| `whyte-query status --all` via north at 90 % | {doc['status_seen_from_north']} |")
     print("\n| fault | target | at (s) | down (s) | recovered after (s) | detail |")
     print("|---|---|---|---|---|---|")
     for f in doc["faults"]:
         print(f"| {f['fault']} | {f['target']} | {f['at_s']} | {f['down_s']} | "
               f"{f['recover_s']} | {f['detail']} |")
+    for r in doc["supervisor_restarts"]:
+        print(f"supervisor restarted {r['process']} (exit {r['exit']}) at {r['at_s']} s")
     print("\n| process | peak RSS (MB) |\n|---|---|")
     for name, mb in doc["peak_rss_mb"].items():
         print(f"| {name} | {mb} |")
