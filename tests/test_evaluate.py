@@ -233,6 +233,8 @@ def test_the_human_report_is_the_default(files, monkeypatch, capsys):
     (["--tz", "Mars/Olympus"], "--tz: unknown time zone"),
     (["--disc", "-1"], "--disc:"),
     (["--clusters", "0"], "--clusters"),
+    (["--periods", "24x"], "--periods: bad duration"),
+    (["--periods", ","], "--periods: expected periods"),
 ])
 def test_bad_options_are_one_line_and_exit_2(files, extra, message, capsys):
     code = main(["evaluate", "--train", str(files[0]), "--test", str(files[2]), *extra])
@@ -285,8 +287,8 @@ def test_lincoln_whyte_beats_mean_and_the_json_has_the_documented_shape(capsys):
     sizes = result["methods"]["whyte"]["model_bytes"]
     assert len(set(sizes.values())) == 1  # one continuous model for every resolution
     assert sizes["0.1"] < result["methods"]["mean"]["model_bytes"]["0.1"]
-    domain = [g for g in result["grids"] if g["scoring"] == "domain"]
-    assert all(g["ratio"]["whyte"] > 0 for g in domain)
+    for grid in result["grids"]:  # both scorings, every grid
+        assert grid["ratio"]["whyte"] > 0, grid
 
 
 def test_weighted_files_train_on_their_weights(tmp_path, monkeypatch, capsys):
@@ -309,3 +311,13 @@ def test_weighted_files_train_on_their_weights(tmp_path, monkeypatch, capsys):
                  "--cells", "1", "--bins", "60", "--json"]) == 0
     json.loads(capsys.readouterr().out)
     assert seen["weight"] == pytest.approx(2.5 * len(d))
+
+
+def test_the_real_whyte_fit_takes_fixed_periods_and_clusters():
+    train = _sample(_sim_days(0, 2, seed=1), name="train")
+    test = _sample(_sim_days(2, 1, seed=2), name="test")
+    options = EvalOptions(cells_m=(1.0,), bins_min=(60.0,), clusters=2, periods_s=(DAY,))
+    out = evaluate(train, test, options)
+    assert out["methods"]["whyte"]["params"] == {"clusters": 2, "periods_h": [24.0]}
+    watched = next(g for g in out["grids"] if g["scoring"] == "watched")
+    assert watched["ratio"]["whyte"] > 0.2  # the daily rhythm carries to the next day

@@ -13,6 +13,7 @@ import sys
 from collections.abc import Callable
 
 from query.settings import ConfigError
+from query.timeparse import parse_duration
 from trainer import serve
 from trainer.evaluate import (
     EvalOptions,
@@ -54,6 +55,16 @@ def _clusters(text: str) -> int | str:
     return value
 
 
+def _periods(text: str) -> tuple[float, ...]:
+    parts = [part for part in text.split(",") if part.strip()]
+    if not parts:
+        raise argparse.ArgumentTypeError("expected periods such as 24h,12h")
+    try:
+        return tuple(parse_duration(part) for part in parts)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 # -- evaluate -----------------------------------------------------------------------
 def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train", nargs="+", required=True, metavar="FILE",
@@ -78,6 +89,8 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clusters", type=_clusters, default=None, metavar="N|auto",
                         help="whyte's number of clusters, or 'auto' to choose it on held-out "
                              "training days (default: the model's default, 3)")
+    parser.add_argument("--periods", type=_periods, default=None, metavar="T,...",
+                        help="whyte's periods, fixed (no search), e.g. 24h,12h or 1d,7d")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the baselines' parameter search (default: %(default)s)")
 
@@ -88,7 +101,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
     options = EvalOptions(cells_m=parse_cells(args.cells), bins_min=parse_bins(args.bins),
                           tz=args.tz, closed=args.closed, disc_m=args.disc,
-                          clusters=args.clusters, seed=args.seed)
+                          clusters=args.clusters, seed=args.seed, periods_s=args.periods)
     check_options(options)
     train = sample_of([read_text(p, args.weighted) for p in args.train], options, "--train")
     test = sample_of([read_text(p, args.weighted) for p in args.test], options, "--test")

@@ -67,6 +67,7 @@ class EvalOptions:
     disc_m: float = 0.5  # expansion diameter for every method's training data; 0 = off
     clusters: int | str | None = None  # whyte's clusters; None: FitOptions' default; "auto"
     seed: int = 0  # parameter-search randomness (Poisson thinning)
+    periods_s: tuple[float, ...] | None = None  # whyte's fixed periods (no search); None = search
 
 
 @dataclass(frozen=True)
@@ -289,6 +290,8 @@ def _default_whyte_fit(train: Sample, options: EvalOptions, say: Progress):
     from trainer.fit import FitOptions, fit
 
     kwargs: dict = {"disc_diameter_m": options.disc_m}
+    if options.periods_s is not None:
+        kwargs["periods_s"] = tuple(options.periods_s)
     if options.clusters is not None:  # None keeps FitOptions' default
         kwargs["clusters"] = None if options.clusters == "auto" else options.clusters
     try:
