@@ -2,7 +2,7 @@
 
     python tests/fleet_probe.py CONFIG open
     python tests/fleet_probe.py CONFIG listen --out FILE KEY...     (until SIGTERM)
-    python tests/fleet_probe.py CONFIG put KEY... [--file F] [--count N]
+    python tests/fleet_probe.py CONFIG put KEY... [--file F] [--count N] [--wait-matching]
     python tests/fleet_probe.py CONFIG get KEY [--timeout S]
 
 ``CONFIG`` is a zenoh JSON5 file (a generated client config) or ``none:ENDPOINT``
@@ -35,6 +35,29 @@ def config(spec: str) -> zenoh.Config:
     return conf
 
 
+def put_when_matched(session: zenoh.Session, keys: list[str], payload: bytes, count: int) -> int:
+    """Declared publishers (as whyte's processes use): zenoh sends only once they match."""
+    pubs = [session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
+            for k in keys]
+    try:
+        deadline = time.monotonic() + 10
+        while not all(p.matching_status.matching for p in pubs):
+            if time.monotonic() > deadline:
+                print("no matching subscriber", flush=True)
+                return 4
+            time.sleep(0.02)
+        print("matched", flush=True)
+        for _ in range(count):
+            for pub in pubs:
+                pub.put(payload)
+        time.sleep(0.3)
+        print(f"put {count * len(pubs)}", flush=True)
+        return 0
+    finally:
+        for pub in pubs:
+            pub.undeclare()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("config")
@@ -47,6 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     put.add_argument("keys", nargs="+", help="put on each, in order")
     put.add_argument("--file")
     put.add_argument("--count", type=int, default=1)
+    put.add_argument("--wait-matching", action="store_true",
+                     help="declare a publisher per key and wait (10 s) until it sees a matching "
+                          "subscriber; exit 4 if it never does")
     get = sub.add_parser("get")
     get.add_argument("key")
     get.add_argument("--timeout", type=float, default=3.0)
@@ -75,6 +101,8 @@ def main(argv: list[str] | None = None) -> int:
             out.close()
         elif args.command == "put":
             payload = Path(args.file).read_bytes() if args.file else b"probe"
+            if args.wait_matching:
+                return put_when_matched(session, args.keys, payload, args.count)
             for _ in range(args.count):
                 for key in args.keys:
                     session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)

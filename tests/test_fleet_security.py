@@ -207,3 +207,20 @@ def test_generate_again_keeps_the_ca_keys_and_passwords(tmp_path):
                                             robot / "password")]
     assert main(["generate", "--inventory", str(EXAMPLE), "--out", str(out)]) == 0
     assert all(p.read_bytes() == data for p, data in before)
+
+
+def test_check_prints_links_and_the_acl_table(capsys):
+    assert main(["check", "--inventory", str(EXAMPLE)]) == 0
+    out = capsys.readouterr().out
+    assert "brayford → lincoln" in out and "| lincoln-r1 | robot | publish |" in out
+
+
+def test_refusals_counts_each_refusal_of_a_router_log(tmp_path, capsys):
+    log = tmp_path / "router.out"
+    line = ("TRACE x: z on Interface(lo)+CertCommonName(r1)+Username(r1)+Transport(Tls)+z "
+            "is unauthorized to Put (ingress) on whyte/a/models/main\n")
+    log.write_text(line * 2)
+    assert main(["refusals", "--log", str(log)]) == 0
+    assert capsys.readouterr().out.split() == ["2", "r1:", "Put", "(ingress)", "on",
+                                               "whyte/a/models/main"]
+    assert main(["refusals", "--log", str(tmp_path / "missing")]) == 2

@@ -221,10 +221,15 @@ def test_robot_cannot_publish_a_model_only_the_trainer_can(fleet, tmp_path):
     assert rc == 0, text
     assert f"reply whyte/site1/models/main {good.stat().st_size}" in text, text
     assert str(forged.stat().st_size) not in text
+    # a declared publisher of the trainer matches the routers' model caches alone (no client
+    # subscribes): it sees their wildcard subscriber through its `notice` grant
+    user.terminate()
+    rc, text = fleet.probe(fleet.config("site1", "s1-trainer"), "put", "whyte/site1/models/main",
+                           "--file", str(good), "--wait-matching")
+    assert rc == 0 and "matched" in text, text
     refused = refusals(fleet, "site1")
     assert "robot1: Put (ingress) on whyte/site1/models/main" in refused
     assert "s1-user: Put (ingress) on whyte/site1/models/main" in refused
-    user.terminate()
 
 
 def _edit(config: str, target: Path, change) -> str:
