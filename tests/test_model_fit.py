@@ -67,7 +67,8 @@ def test_predictions_summed_over_the_observed_training_bins_equal_the_training_w
     model = fit(det.t, det.x, det.y, weights=w, domain=domain, options=opt)
     # the same bins as fit(): it adds the cell mask estimated from the data
     data = prepare(det.t, det.x, det.y, w, _masked(domain, det), opt)
-    assert predicted_histogram(model, data).sum() == pytest.approx(w.sum(), rel=1e-6)
+    # exact up to the float32 precision the model holds its parameters at
+    assert predicted_histogram(model, data).sum() == pytest.approx(w.sum(), rel=1e-5)
 
 
 def _masked(domain, det):
@@ -275,3 +276,14 @@ def test_settings_map_to_fit_options():
     options = fit_options(config)
     assert options.clusters is None and options.init == "kmeans++" and options.bin_s == 600.0
     assert fit_options(load(environ={})) == FitOptions()
+
+
+def test_poisson_refinement_fits_the_observed_window_and_keeps_the_mass():
+    _, det = sim_sample(14)
+    domain = Domain.from_coverage(det.coverage, BOUNDS)
+    base = fit(det.t, det.x, det.y, domain=domain, options=FitOptions(periods_s=(DAY_S,)))
+    opt = FitOptions(periods_s=(DAY_S,), poisson_iter=5)
+    refined = fit(det.t, det.x, det.y, domain=domain, options=opt)
+    assert refined.metadata["rmsd"][0] < 0.97 * base.metadata["rmsd"][0]
+    data = prepare(det.t, det.x, det.y, np.ones(len(det)), _masked(domain, det), opt)
+    assert predicted_histogram(refined, data).sum() == pytest.approx(len(det), rel=1e-5)

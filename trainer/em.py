@@ -201,3 +201,152 @@ def _weighted_moments(z, w):
     var = (w @ (z - centre) ** 2) / wsum
     scale = np.sqrt(np.maximum(var, 1e-12))
     return centre, scale
+
+
+# -- Poisson-process refinement over the observed domain -----------------------
+def poisson_refine(z: np.ndarray, w: np.ndarray, zb: np.ndarray, fb: np.ndarray,
+                   means: np.ndarray, covariances: np.ndarray, alpha: np.ndarray, *,
+                   extra_cov: np.ndarray | None = None, iters: int = 10,
+                   tol: float = 1e-7) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Refit the kernels to the inhomogeneous-Poisson likelihood on the observed domain.
+
+    ρ(z) = Σ_j α_j u_j(z) with u_j the unnormalised Gaussian kernel;
+    L = Σ_i w_i log ρ(z_i) − Σ_β f_β ρ(z_β) over the observed bin centres z_β
+    (covered fractions f_β). EM: posteriors r_ij = α_j u_j(z_i) / ρ(z_i); for
+    each kernel a damped Newton step on its M-step objective
+    Σ_i w_i r_ij log u_j(z_i) − m_j log v_j, concave in the natural parameters
+    (b = Σ⁻¹μ, Σ⁻¹) — its optimum matches the data's moments with the
+    kernel's moments *over the observed bins*, which the mixture likelihood
+    cannot see — kept only if L rises and the kernel stays anchored
+    (`_plausible`); then α_j = m_j / v_j. The circle
+    identity cos² + sin² = 1 makes one direction per period irrelevant; it is
+    projected out. Returns (means, covariances, alpha, L).
+    """
+    c, d = means.shape
+    extra = np.zeros((d, d)) if extra_cov is None else np.asarray(extra_cov, float)
+    shift = np.zeros(d)
+    shift[:2] = (w @ z[:, :2]) / w.sum()  # centring keeps the quadratic statistics small
+    z, zb = z - shift, zb - shift
+    mu, cov, alpha = means - shift, covariances.copy(), np.asarray(alpha, float).copy()
+    ti, iu = _quad_stats(z)
+    tb, _ = _quad_stats(zb)
+    factor = np.where(iu[0] == iu[1], 1.0, 2.0)
+    dq = np.concatenate([np.zeros(d), -0.5 * extra[iu] * factor])
+    proj = _null_projector(d, iu)
+    lo, hi = zb[:, :2].min(axis=0), zb[:, :2].max(axis=0)
+    lui = np.empty((z.shape[0], c))
+    lub = np.empty((zb.shape[0], c))
+    for j in range(c):
+        lui[:, j], lub[:, j] = _log_kernel(z, zb, mu[j], cov[j], extra)
+    v = fb @ np.exp(lub)
+    ll, r = _poisson_ll(lui, alpha, v, w)
+    for _ in range(iters):
+        start = ll
+        m = w @ r
+        for j in range(c):
+            new = _newton_kernel(ti, tb, fb, w * r[:, j] / m[j], dq, proj, mu[j], cov[j], iu)
+            if new is None:
+                continue
+            mu_j, cov_j = new
+            if not _plausible(mu_j, lo, hi):
+                continue
+            col_i, col_b = _log_kernel(z, zb, mu_j, cov_j, extra)
+            v_j = float(fb @ np.exp(col_b))
+            if not (v_j > 1e-300 and m[j] < 1e30 * v_j):
+                continue
+            trial_i, trial_v, trial_a = lui.copy(), v.copy(), alpha.copy()
+            trial_i[:, j], trial_v[j], trial_a[j] = col_i, v_j, m[j] / v_j
+            trial_ll, trial_r = _poisson_ll(trial_i, trial_a, trial_v, w)
+            if np.isfinite(trial_ll) and trial_ll >= ll:
+                mu[j], cov[j], alpha = mu_j, cov_j, trial_a
+                lui, v, ll, r = trial_i, trial_v, trial_ll, trial_r
+                lub[:, j] = col_b
+        alpha = (w @ r) / v
+        ll, r = _poisson_ll(lui, alpha, v, w)
+        if ll - start <= tol * max(1.0, abs(start)):
+            break
+    return mu + shift, cov, alpha, float(ll)
+
+
+def _plausible(mu: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+    """A kernel stays anchored: its centre inside the domain's extent and the unit discs.
+
+    Outside the observed domain the likelihood says nothing, and an
+    unanchored kernel (centre far off, only its tail on the data) turns
+    into a log-linear ramp that extrapolates without bound.
+    """
+    inside = bool(np.all(mu[:2] >= lo) and np.all(mu[:2] <= hi))
+    hyper = mu[2:].reshape(-1, 2)
+    return inside and bool(np.all(np.hypot(hyper[:, 0], hyper[:, 1]) <= 1.0))
+
+
+def _quad_stats(z: np.ndarray):
+    """Sufficient statistics (z, −½ z_k z_l for k <= l, off-diagonal doubled)."""
+    d = z.shape[1]
+    iu = np.triu_indices(d)
+    factor = np.where(iu[0] == iu[1], 1.0, 2.0)
+    return np.concatenate([z, -0.5 * z[:, iu[0]] * z[:, iu[1]] * factor], axis=1), iu
+
+
+def _null_projector(d: int, iu) -> np.ndarray:
+    """Projector removing, per period, the direction P_cc + P_ss (constant on the circle)."""
+    p = d + iu[0].size
+    proj = np.eye(p)
+    diag = {int(a): d + i for i, (a, b) in enumerate(zip(iu[0], iu[1], strict=True)) if a == b}
+    for k in range((d - 2) // 2):
+        n = np.zeros(p)
+        n[diag[2 + 2 * k]] = n[diag[3 + 2 * k]] = np.sqrt(0.5)
+        proj -= np.outer(n, n)
+    return proj
+
+
+def _log_kernel(z, zb, mu, cov, extra):
+    prec = np.linalg.inv(cov)
+    di, db = z - mu, zb - mu
+    log_i = -0.5 * np.einsum("nd,de,ne->n", di, prec, di) - 0.5 * np.sum(prec * extra)
+    log_b = -0.5 * np.einsum("nd,de,ne->n", db, prec, db)
+    return log_i, log_b
+
+
+def _poisson_ll(lui, alpha, v, w):
+    la = np.log(np.maximum(alpha, 1e-300)) + lui
+    top = la.max(axis=1, keepdims=True)
+    lr = top[:, 0] + np.log(np.exp(la - top).sum(axis=1))
+    return float(w @ lr - alpha @ v), np.exp(la - lr[:, None])
+
+
+def _newton_kernel(ti, tb, fb, a, dq, proj, mu, cov, iu):
+    """One damped Newton step on a kernel's M-step objective; None if no ascent."""
+    d = mu.size
+    data_mean = a @ ti + dq
+    prec = np.linalg.inv(cov)
+    theta = np.concatenate([prec @ mu, prec[iu]])
+
+    def objective(th):
+        s = tb @ th
+        top = s.max()
+        return float(th @ data_mean - (top + np.log(fb @ np.exp(s - top)))), s
+
+    g0, s = objective(theta)
+    q = fb * np.exp(s - s.max())
+    q /= q.sum()
+    model_mean = q @ tb
+    hess = (tb * q[:, None]).T @ tb - np.outer(model_mean, model_mean)
+    hess = proj @ hess @ proj + (np.eye(hess.shape[0]) - proj)
+    hess += 1e-10 * np.trace(hess) * np.eye(hess.shape[0])
+    try:
+        step = np.linalg.solve(hess, proj @ (data_mean - model_mean))
+    except np.linalg.LinAlgError:
+        return None
+    t = 1.0
+    for _ in range(25):
+        th = theta + t * step
+        p = np.zeros((d, d))
+        p[iu] = th[d:]
+        p = p + p.T - np.diag(np.diag(p))
+        if np.all(np.linalg.eigvalsh(p) > 0) and objective(th)[0] > g0:
+            cov_new = np.linalg.inv(p)
+            cov_new = 0.5 * (cov_new + cov_new.T)
+            return cov_new @ th[:d], cov_new
+        t *= 0.5
+    return None

@@ -28,7 +28,7 @@ from threadpoolctl import threadpool_limits
 from query.model import WhyteModel, project_time
 from store.expansion import DEFAULT_POINTS, disc_covariance, disc_stencil
 from trainer.domain import DAY_S, Domain, _near_mask, merge_spans
-from trainer.em import INITS, fit_mixture, posteriors, refine
+from trainer.em import INITS, fit_mixture, poisson_refine, posteriors, refine
 from trainer.periods import candidate_periods, shortlist, strongest_period
 
 Progress = Callable[[str], None] | None
@@ -57,6 +57,7 @@ class FitOptions:
     reg_covar: float = 1e-6
     subsample: int | None = 20_000
     refine_iter: int = 50  # EM iterations on all detections after the subsample
+    poisson_iter: int = 0  # Poisson-likelihood iterations over the observed domain (em.py)
     space: str = "data"  # "data": cells near detections; "bounds": the whole rectangle
 
     def __post_init__(self) -> None:
@@ -253,25 +254,51 @@ def fit_periods(data: _Data, periods: tuple[float, ...], k: int,
         scored = (*_assemble(data, z, mix, periods, extra, opt), mix)
         if best is None or scored[1] < best[1]:
             best = scored
-    if quick or opt.subsample is None or data.w.size <= opt.subsample:
+    if quick:
         return best[:3]
-    mix = refine(z, data.w, best[3], extra_cov=extra, floor=floor, max_iter=opt.refine_iter,
-                 tol=opt.tol, reg_covar=opt.reg_covar)
-    return _assemble(data, z, mix, periods, extra, opt)
+    mix = best[3]
+    if opt.subsample is not None and data.w.size > opt.subsample:
+        mix = refine(z, data.w, mix, extra_cov=extra, floor=floor, max_iter=opt.refine_iter,
+                     tol=opt.tol, reg_covar=opt.reg_covar)
+    model, rmsd, residual = _assemble(data, z, mix, periods, extra, opt)
+    if opt.poisson_iter <= 0:
+        return model, rmsd, residual
+    zb, fb = _domain_points(data, periods)
+    means, covs, alpha, _ = poisson_refine(z, data.w, zb, fb, model.means, model.covariances,
+                                           model.alpha, extra_cov=extra, iters=opt.poisson_iter)
+    return _assemble(data, z, mix, periods, extra, opt, (means, covs, alpha))
 
 
-def _assemble(data: _Data, z, mix, periods, extra, opt: FitOptions):
-    """Weights α_j = m_j / v_j over the observed domain, then RMSD and residual."""
-    k = mix.means.shape[0]
-    mass = data.w @ posteriors(z, mix, extra)  # m_j (eq. 7)
-    unit = WhyteModel(periods, mix.means, mix.covariances, np.ones(k), opt.cell_m, opt.bin_s)
-    volume = np.zeros(k)
-    for sl in _time_chunks(data):
-        u = unit.component_grid(data.xc, data.yc, data.tc[sl])
-        volume += np.einsum("cknm,k,nm->c", u, data.frac[sl], data.inside)  # v_j (eq. 8)
-    alpha = np.where(volume > 0, mass / np.maximum(volume, 1e-300), 0.0)
-    model = WhyteModel(periods, mix.means, mix.covariances, alpha, opt.cell_m, opt.bin_s,
-                       {"loglik": round(float(mix.loglik), 6)})
+def _domain_points(data: _Data, periods) -> tuple[np.ndarray, np.ndarray]:
+    """Space-hypertime centres of the observed bins and their covered fractions."""
+    gx, gy = np.meshgrid(data.xc, data.yc, indexing="ij")
+    xs, ys = gx[data.inside], gy[data.inside]
+    k = data.tc.size
+    zb = np.column_stack([np.tile(xs, k), np.tile(ys, k),
+                          project_time(np.repeat(data.tc, xs.size), periods)])
+    return zb, np.repeat(data.frac, xs.size)
+
+
+def _assemble(data: _Data, z, mix, periods, extra, opt: FitOptions, given=None):
+    """Weights α_j = m_j / v_j over the observed domain, then RMSD and residual.
+
+    `given` = (means, covariances, alpha) from the Poisson refinement, whose
+    α already are m_j / v_j with the intensity's own posteriors.
+    """
+    meta = {"loglik": round(float(mix.loglik), 6)}
+    if given is not None:
+        model = WhyteModel(periods, *given, opt.cell_m, opt.bin_s, meta)
+    else:
+        k = mix.means.shape[0]
+        mass = data.w @ posteriors(z, mix, extra)  # m_j (eq. 7)
+        unit = WhyteModel(periods, mix.means, mix.covariances, np.ones(k), opt.cell_m, opt.bin_s)
+        volume = np.zeros(k)
+        for sl in _time_chunks(data):
+            u = unit.component_grid(data.xc, data.yc, data.tc[sl])
+            volume += np.einsum("cknm,k,nm->c", u, data.frac[sl], data.inside)  # v_j (eq. 8)
+        alpha = np.where(volume > 0, mass / np.maximum(volume, 1e-300), 0.0)
+        model = WhyteModel(periods, mix.means, mix.covariances, alpha, opt.cell_m, opt.bin_s,
+                           meta)
     sq, residual = 0.0, np.empty(data.tc.size)
     for sl in _time_chunks(data):
         pred = model.grid_density(data.xc, data.yc, data.tc[sl]) * data.frac[sl, None, None]
