@@ -5,22 +5,22 @@ the PEM texts and passwords in and writes what comes out. Everything is
 default-deny; a grant is a *capability* (what an identity may do) on a list
 of key expressions, expanded into zenoh ACL rules (message types × flows):
 
-======== ======================================== ========================================
-capability ingress (from the identity)            egress (to the identity)
-======== ======================================== ========================================
-publish  put, delete                              declare_subscriber
-subscribe declare_subscriber                      put, delete
-serve    declare_queryable, reply                 query
-query    query                                    reply, declare_queryable
-notice   —                                        declare_subscriber, declare_queryable,
-                                                  liveliness_token, query
-token    liveliness_token                         —
-watch    declare_liveliness_subscriber,           liveliness_token, reply
-         liveliness_query
-export   declare_subscriber, query                put, delete, reply, declare_queryable
-import   put, delete, reply, declare_queryable    declare_subscriber, query
-declare  declare_subscriber, declare_queryable    declare_subscriber, declare_queryable
-======== ======================================== ========================================
+========== ======================================== ========================================
+capability ingress (from the identity)              egress (to the identity)
+========== ======================================== ========================================
+publish    put, delete                              declare_subscriber
+subscribe  declare_subscriber                       put, delete
+serve      declare_queryable, reply                 query
+query      query                                    reply, declare_queryable
+notice     —                                        declare_subscriber, declare_queryable,
+                                                    liveliness_token, query
+token      liveliness_token                         —
+watch      declare_liveliness_subscriber,           liveliness_token, reply
+           liveliness_query
+export     declare_subscriber, query                put, delete, reply, declare_queryable
+import     put, delete, reply, declare_queryable    declare_subscriber, query
+declare    declare_subscriber, declare_queryable    declare_subscriber, declare_queryable
+========== ======================================== ========================================
 
 ``export``/``import`` are for router links: a router *exports* a key to a
 neighbour router when samples of it flow out over that link (the neighbour
