@@ -147,11 +147,12 @@ def service_grants(inv: Inventory, site: Site, name: str, role: str) -> tuple[Gr
                 Grant("publish", (f"{_site(s)}/valid/**",)), status, status_queries)
     if role == "store":
         readable = tuple(f"{_site(m)}/valid/**" for m in (s, *shared))
-        return (Grant("subscribe", readable),
-                Grant("publish", (f"{_site(s)}/acks/*", f"{_site(s)}/days/**")),
-                Grant("serve", (f"{_site(s)}/shards/**",)),
-                Grant("query", tuple(f"{_site(m)}/shards/**" for m in shared)) if shared
-                else None, status, status_queries)
+        grants = [Grant("subscribe", readable),
+                  Grant("publish", (f"{_site(s)}/acks/*", f"{_site(s)}/days/**")),
+                  Grant("serve", (f"{_site(s)}/shards/**",)), status, status_queries]
+        if shared:
+            grants.append(Grant("query", tuple(f"{_site(m)}/shards/**" for m in shared)))
+        return tuple(grants)
     if role == "trainer":
         sources = (s, *shared)
         return (Grant("publish", model_keys(s)), Grant("serve", model_keys(s)),
@@ -192,8 +193,7 @@ def link_grants(inv: Inventory) -> dict[tuple[str, str], list[Grant]]:
 def identities(inv: Inventory, site: Site) -> tuple[Identity, ...]:
     """Everything a site's router lets in, with what each may do."""
     out = [Identity(r, "robot", robot_grants(inv, site, r)) for r in site.robots]
-    out += [Identity(sv.name, sv.role,
-                     tuple(g for g in service_grants(inv, site, sv.name, sv.role) if g))
+    out += [Identity(sv.name, sv.role, service_grants(inv, site, sv.name, sv.role))
             for sv in site.services]
     links = link_grants(inv)
     for peer in inv.neighbours(site.id):
