@@ -170,3 +170,26 @@ def test_bad_use_raises_clear_errors():
         Mean().fit([], [], [], domain=domain)
     with pytest.raises(ValueError, match="cell_m must be a positive"):
         Mean(cell_m=0.0).fit([1.0], [0.2], [0.2], domain=domain)
+
+
+@pytest.mark.parametrize("make", [lambda: Mean(cell_m=0.5, bin_s=1800.0),
+                                  lambda: Hist(8, cell_m=0.5, bin_s=1800.0),
+                                  lambda: FreMEn(4, cell_m=0.5, bin_s=1800.0)])
+def test_every_baseline_keeps_the_shared_contract(two_weeks, make):
+    _, d, domain = two_weeks
+    t, x, y = d.t.copy(), d.x.copy(), d.y.copy()
+    model = make()
+    assert model.fit(t, x, y, domain=domain) is model  # fit returns self
+    np.testing.assert_array_equal(t, d.t)  # inputs untouched
+    np.testing.assert_array_equal(x, d.x)
+    xe, ye = np.arange(-8.0, 10.01, 0.5), np.arange(-2.0, 15.01, 0.5)
+    edges = MONDAY + 16 * DAY + 1800.0 * np.arange(49)
+    grid = model.grid_counts(xe, ye, edges)
+    assert grid.shape == (48, xe.size - 1, ye.size - 1)
+    assert grid.min() >= 0.0
+    again = make().fit(t, x, y, domain=domain).grid_counts(xe, ye, edges)
+    np.testing.assert_array_equal(grid, again)  # deterministic
+    # Cells no detection ever reached (outside the T's corridors) predict nothing.
+    xc, yc = 0.5 * (xe[:-1] + xe[1:]), 0.5 * (ye[:-1] + ye[1:])
+    far = (np.abs(xc)[:, None] > 3.0) & (yc[None, :] > 4.0)
+    assert grid[:, far].max() == 0.0
