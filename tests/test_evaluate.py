@@ -321,3 +321,17 @@ def test_the_real_whyte_fit_takes_fixed_periods_and_clusters():
     assert out["methods"]["whyte"]["params"] == {"clusters": 2, "periods_h": [24.0]}
     watched = next(g for g in out["grids"] if g["scoring"] == "watched")
     assert watched["ratio"]["whyte"] > 0.2  # the daily rhythm carries to the next day
+
+
+def test_inputs_the_model_refuses_are_one_line_and_exit_2(tmp_path, capsys):
+    d, e = _sim_days(0, 1, seed=1), _sim_days(1, 1, seed=2)
+    train, test = tmp_path / "zero.txt", tmp_path / "test.txt"
+    train.write_text("".join(f"{t:.3f} {x:.4f} {y:.4f} 0\n" for t, x, y in zip(d.t, d.x, d.y,
+                                                                                 strict=True)))
+    test.write_text("".join(f"{t:.3f} {x:.4f} {y:.4f} 1\n" for t, x, y in zip(e.t, e.x, e.y,
+                                                                                strict=True)))
+    code = main(["evaluate", "--train", str(train), "--test", str(test), "--weighted"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert err[-1].startswith("whyte-trainer evaluate: error: whyte cannot be fitted:")
+    assert not any("Traceback" in line for line in err)
