@@ -5,7 +5,7 @@
 Two simulated weeks at the paper's scale (about 32,000 detections a
 weekday, watched 09:00-18:00) are written into closed shards; then a local
 router, store, ingest and trainer run as processes and a QueryPeer listens
-in this process. Each round a robot replays one more day (and the next
+in this process (the trainer publishes every retrain: `publish_if = "always"`). Each round a robot replays one more day (and the next
 morning, so the store closes it): the time from the store's `day_closed`
 event to the peer holding the new version is the figure (it includes the
 trainer fetching 14 days over the bus, a validation fit scored against the
@@ -85,6 +85,7 @@ max_past_s = 100000000.0
 [trainer]
 snapshot_dir = "{root / 'snapshots'}"
 days = 14
+publish_if = "always"
 """)
     return path
 
