@@ -291,15 +291,19 @@ class Fault:
     injected: float | None = None  # monotonic
     ended: float | None = None  # restart / restore moment (monotonic)
     recovered: float | None = None
+    caught_up: float | None = None  # the robots' spool backlog back to its level before
+    backlog0: int | None = None  # that level (messages), for data-path faults
     detail: str = ""
 
     def row(self) -> dict[str, Any]:
+        def since_end(t: float | None) -> float | None:
+            return None if self.ended is None or t is None else round(t - self.ended, 1)
+
         down = None if self.injected is None or self.ended is None else self.ended - self.injected
-        rec = None if self.ended is None or self.recovered is None else (
-            self.recovered - self.ended)
         return {"fault": self.kind, "target": self.target, "at_s": round(self.at, 1),
                 "down_s": None if down is None else round(down, 1),
-                "recover_s": None if rec is None else round(rec, 1), "detail": self.detail}
+                "recover_s": since_end(self.recovered), "caught_up_s": since_end(self.caught_up),
+                "backlog_before": self.backlog0, "detail": self.detail}
 
 
 @dataclass
@@ -428,7 +432,21 @@ snapshot_dir = "{base / 'snapshots'}"
                 target = "trainer"
             self.faults.append(Fault(kind, target, at))
 
+    def backlog(self, fault: Fault) -> int | None:
+        """Spooled, unacknowledged messages of the robots a data-path fault touches."""
+        if fault.kind in ("link", "trainer"):
+            return None
+        if fault.kind == "robot":
+            robot = fault.target.removeprefix("robot-")
+            site, robots = self.site_of[robot], {robot}
+        else:
+            site = "south" if fault.kind == "disk" else fault.target.split("-")[-1]
+            robots = {r for r in self.names if self.site_of[r] == site}
+        return sum(int(s.get("backlog", 0)) for s in self.observer.latest[site].values()
+                   if s.get("process") == "robot" and s.get("ident") in robots)
+
     def inject(self, fault: Fault) -> None:
+        fault.backlog0 = self.backlog(fault)
         fault.injected = time.monotonic()
         if fault.kind == "link":
             self.relay.cut()
@@ -553,6 +571,12 @@ snapshot_dir = "{base / 'snapshots'}"
                     item[0].recovered = time.monotonic()
                     restored.remove(item)
                     self.annotate(item[0])
+            for fault in self.faults:  # caught up: backlog at most its level before + 2/robot
+                if fault.recovered is not None and fault.caught_up is None:
+                    now_backlog = self.backlog(fault)
+                    slack = 2 if fault.kind == "robot" else 2 * (self.robots // 2)
+                    if now_backlog is None or now_backlog <= (fault.backlog0 or 0) + slack:
+                        fault.caught_up = time.monotonic()
             self.supervise(now - t0, {f.target for f, _ in active})
             for robot, proc in zip(self.names, robots, strict=True):
                 if robot not in done_at and proc.popen.poll() == 0:
@@ -685,11 +709,14 @@ def print_table(doc: dict[str, Any]) -> None:
     print(f"| robot exit codes | {doc['robot_exit_codes']} |")
     print(f"| `whyte-query fleet --all` via north at 90 % | {doc['fleet_seen_from_north']} |")
     print(f"| `whyte-query status --all` via north at 90 % | {doc['status_seen_from_north']} |")
-    print("\n| fault | target | at (s) | down (s) | recovered after (s) | detail |")
-    print("|---|---|---|---|---|---|")
+    print("\n| fault | target | at (s) | down (s) | flowing after (s) | caught up after (s) "
+          "| detail |")
+    print("|---|---|---|---|---|---|---|")
     for f in doc["faults"]:
+        caught = "-" if f["backlog_before"] is None else \
+            f"{f['caught_up_s']} (backlog {f['backlog_before']} before)"
         print(f"| {f['fault']} | {f['target']} | {f['at_s']} | {f['down_s']} | "
-              f"{f['recover_s']} | {f['detail']} |")
+              f"{f['recover_s']} | {caught} | {f['detail']} |")
     for r in doc["supervisor_restarts"]:
         print(f"supervisor restarted {r['process']} (exit {r['exit']}) at {r['at_s']} s")
     print("\n| process | peak RSS (MB) |\n|---|---|")
