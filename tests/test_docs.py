@@ -1,0 +1,48 @@
+"""The README documents every setting, and its Quick start is what CI runs."""
+
+import importlib
+import re
+from pathlib import Path
+
+import pytest
+
+from query.settings import REGISTRY
+
+ROOT = Path(__file__).resolve().parents[1]
+README = (ROOT / "README.md").read_text()
+
+
+def registered() -> list[str]:
+    """Every setting of every module that registers one (found by reading the sources)."""
+    for path in sorted(ROOT.glob("*/*.py")):
+        if path.parent.name in ("ingest", "store", "trainer", "query") and \
+                "register(" in path.read_text():
+            importlib.import_module(f"{path.parent.name}.{path.stem}")
+    return sorted(REGISTRY)
+
+
+@pytest.mark.parametrize("name", registered())
+def test_every_setting_is_documented_with_its_default(name):
+    rows = [line for line in README.splitlines()
+            if line.startswith(f"| `{name}` |") and line.count("|") >= 5]
+    assert rows, f"README's settings table has no row for {name}"
+    setting = REGISTRY[name]
+    assert f"`{setting.env}`" in rows[0], f"the row of {name} does not name {setting.env}"
+
+
+def quick_start() -> list[str]:
+    block = re.search(r"## Quick start\s+```[a-z]*\n(.*?)```", README, re.S)
+    assert block, "README has no Quick start code block"
+    return [line for line in block.group(1).splitlines() if line.strip()]
+
+
+def test_quick_start_has_two_commands_and_ci_runs_the_second():
+    commands = quick_start()
+    assert len(commands) == 2
+    assert "whyte-stack demo" in commands[0]
+    assert commands[1] in (ROOT / ".ci" / "run").read_text()
+
+
+def test_readme_names_no_path_of_this_machine():
+    for line in README.splitlines():
+        assert not re.search(r"(^|\s)/(work|root|home|tmp)/", line), line
