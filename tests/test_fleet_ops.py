@@ -141,3 +141,38 @@ def test_status_says_so_when_nothing_answers(stack):
     assert code == 1 and "no robot alive" in out
     code, _, err = query(stack, "fleet", "--window", "-1")
     assert code == 2 and err.count("\n") == 1 and "--window" in err
+
+
+@pytest.mark.bus
+def test_two_linked_site_routers_show_the_whole_fleet(stack, tmp_path):
+    """A second site's router linked with --connect: its robots and router are listed through
+    the first site's router (`fleet --all`, `status --all`)."""
+    from bus_stack import free_port
+
+    stack.router()
+    port = free_port()
+    other = tmp_path / "other.toml"
+    other.write_text(stack.config.read_text().replace(stack.endpoint,
+                                                      f"tcp/127.0.0.1:{port}")
+                     .replace('id = "site1"', 'id = "site2"'))
+    router2 = stack.start("router2", "-m", "query.router", "--listen", f"tcp/127.0.0.1:{port}",
+                          "--config", str(other), "--connect", stack.endpoint, "--ident", "r2")
+    wait_until(lambda: "linked to" in router2.log() or not router2.alive(), 20,
+               "the second router", router2.log)
+    robot = stack.start("pub-far", "-m", "ingest", "publish", "--config", str(other), "--robot",
+                        "robot1", "--sim", "--robots", "1", "--start", "2026-03-02", "--speed",
+                        "600", "--per-day", "3000")
+
+    def both() -> dict | None:
+        assert robot.alive(), robot.log()
+        doc = query_json(stack, "fleet", "--all")
+        return doc if doc["sites"] == {"site2": 1} else None
+
+    fleet = wait_until(both, 30, "the far robot through the router link", stack.logs)
+    assert fleet["robots"][0]["robot"] == "robot1" and fleet["robots"][0]["answered"]
+    doc = query_json(stack, "status", "--all")
+    kinds = sorted((r["site"], r["process"]) for r in doc["rows"])
+    assert kinds == [("site1", "router"), ("site2", "robot"), ("site2", "router")], kinds
+    far = doc["status"][keys.status("site2", "router", "r2")]
+    assert far["connect"] == [stack.endpoint] and far["routers"] == 1
+    robot.kill9()
