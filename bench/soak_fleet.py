@@ -52,6 +52,7 @@ SITES = ("north", "south")
 DAY_T = 1772409600.0  # 2026-03-02 00:00 UTC: inside the validation window
 EVENT_T0 = DAY_T + 9 * 3600.0  # replays start at 09:00
 EVENT_SPAN_S = 9 * 3600.0  # and cover 9 hours of event time
+STEADY = 4  # spooled messages per robot at the paced rate: 1-3 in steady state (acks every 0.2 s)
 FAULTS = ("ingest", "store", "trainer", "router", "robot", "link", "disk")
 
 
@@ -291,8 +292,9 @@ class Fault:
     injected: float | None = None  # monotonic
     ended: float | None = None  # restart / restore moment (monotonic)
     recovered: float | None = None
-    caught_up: float | None = None  # the robots' spool backlog back to its level before
-    backlog0: int | None = None  # that level (messages), for data-path faults
+    caught_up: float | None = None  # the robots' spool backlog back to the steady level
+    backlog0: int | None = None  # their backlog (messages) when the fault was injected
+    backlog_peak: int = 0  # the most seen from then until caught up
     detail: str = ""
 
     def row(self) -> dict[str, Any]:
@@ -303,7 +305,8 @@ class Fault:
         return {"fault": self.kind, "target": self.target, "at_s": round(self.at, 1),
                 "down_s": None if down is None else round(down, 1),
                 "recover_s": since_end(self.recovered), "caught_up_s": since_end(self.caught_up),
-                "backlog_before": self.backlog0, "detail": self.detail}
+                "backlog_before": self.backlog0, "backlog_peak": self.backlog_peak,
+                "detail": self.detail}
 
 
 @dataclass
@@ -571,11 +574,13 @@ snapshot_dir = "{base / 'snapshots'}"
                     item[0].recovered = time.monotonic()
                     restored.remove(item)
                     self.annotate(item[0])
-            for fault in self.faults:  # caught up: backlog at most its level before + 2/robot
-                if fault.recovered is not None and fault.caught_up is None:
+            for fault in self.faults:  # caught up: at most STEADY spooled messages per robot
+                if fault.injected is not None and fault.caught_up is None:
                     now_backlog = self.backlog(fault)
-                    slack = 2 if fault.kind == "robot" else 2 * (self.robots // 2)
-                    if now_backlog is None or now_backlog <= (fault.backlog0 or 0) + slack:
+                    fault.backlog_peak = max(fault.backlog_peak, now_backlog or 0)
+                    n_robots = 1 if fault.kind == "robot" else self.robots // 2
+                    if fault.recovered is not None and (
+                            now_backlog is None or now_backlog <= STEADY * n_robots):
                         fault.caught_up = time.monotonic()
             self.supervise(now - t0, {f.target for f, _ in active})
             for robot, proc in zip(self.names, robots, strict=True):
@@ -713,8 +718,8 @@ def print_table(doc: dict[str, Any]) -> None:
           "| detail |")
     print("|---|---|---|---|---|---|---|")
     for f in doc["faults"]:
-        caught = "-" if f["backlog_before"] is None else \
-            f"{f['caught_up_s']} (backlog {f['backlog_before']} before)"
+        caught = "-" if f["backlog_before"] is None else (
+            f"{f['caught_up_s']} (backlog {f['backlog_before']} → peak {f['backlog_peak']})")
         print(f"| {f['fault']} | {f['target']} | {f['at_s']} | {f['down_s']} | "
               f"{f['recover_s']} | {caught} | {f['detail']} |")
     for r in doc["supervisor_restarts"]:
