@@ -335,3 +335,13 @@ def test_inputs_the_model_refuses_are_one_line_and_exit_2(tmp_path, capsys):
     assert code == 2
     assert err[-1].startswith("whyte-trainer evaluate: error: whyte cannot be fitted:")
     assert not any("Traceback" in line for line in err)
+
+
+def test_days_are_left_out_even_when_closed_hours_join_them():
+    # Closed 17:00-10:00 overlaps the 09:00-18:00 watch: the counted time is one span.
+    options = EvalOptions(cells_m=(1.0,), bins_min=(60.0,), closed="17:00-10:00")
+    train = _sample(_sim_days(0, 2, seed=1), options, name="train")
+    assert train.domain.counted.shape[0] == 1
+    test = _sample(_sim_days(2, 1, seed=2), options, name="test")
+    out = evaluate(train, test, options, whyte_fit=_stand_in_fit)
+    assert out["methods"]["hist"]["params"]["selection"] == "leave-one-day-out"

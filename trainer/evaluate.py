@@ -25,6 +25,7 @@ import numpy as np
 
 from store.expansion import expand
 from trainer.baselines import (
+    CellSeries,
     FreMEn,
     Hist,
     Mean,
@@ -250,14 +251,14 @@ def evaluate(train: Sample, test: Sample, options: EvalOptions = EvalOptions(),
     points = _expanded(train, options.disc_m)
     test_points = _expanded(test, options.disc_m)
     folds = _folds(train, options)
-    say(f"baselines: parameters by {folds[0]}; {len(folds[1])} folds")
+    say(f"baselines: parameters by {folds.method}; {len(folds)} folds")
     grids, chosen = [], {"hist": [], "fremen": []}
     for cell_m in options.cells_m:
         for bin_min in options.bins_min:
             say(f"grid {cell_m:g} m x {bin_min:g} min")
-            grids.extend(_score_grid(cell_m, bin_min * 60.0, points, folds[1], train, test,
+            grids.extend(_score_grid(cell_m, bin_min * 60.0, points, folds, train, test,
                                      test_points, whyte_model, options, methods, chosen))
-    _finish_methods(methods, chosen, train, whyte_info, folds[0])
+    _finish_methods(methods, chosen, train, whyte_info, folds.method)
     return {"methods": methods, "grids": grids}
 
 
@@ -317,30 +318,66 @@ def _expanded(sample: Sample, disc_m: float) -> _Points:
     return _Points(sample.t, sample.x, sample.y, sample.w, spans)
 
 
-def _folds(train: Sample, options: EvalOptions) -> tuple[str, list[tuple[_Points, _Points]]]:
+@dataclass(frozen=True)
+class _Folds:
+    """How the baselines' parameters are chosen on the training data."""
+
+    method: str  # "leave-one-day-out" or "poisson-thinning"
+    days: np.ndarray  # local midnights of the days held out in turn (leave one day out)
+    halves: list[tuple[_Points, _Points]]  # (fit, held-out) points (Poisson thinning)
+
+    def __len__(self) -> int:
+        return int(self.days.size) if self.method == "leave-one-day-out" else len(self.halves)
+
+
+def _folds(train: Sample, options: EvalOptions) -> _Folds:
     """Training-only folds for the baselines' parameters.
 
-    Two or more training days: leave one day out. One day: Poisson thinning
-    (each detection to one of two halves at random; each half is a Poisson
-    process at half the rate, so a model fitted on one half predicts the
-    other), both ways round.
+    Two or more days with counted (observed or closed) time: leave one day
+    out. One day: Poisson thinning (each detection to one of two halves at
+    random; each half is a Poisson process at half the rate, so a model
+    fitted on one half predicts the other), both ways round.
     """
     counted = train.domain.counted
-    day_of_span = _day_starts(counted[:, 0], options.tz)
-    days = np.unique(day_of_span)
+    days = _counted_days(counted, options.tz)
     if days.size >= 2:
-        folds = []
-        detection_day = _day_starts(train.t, options.tz)
-        for d in days:
-            held = detection_day == d
-            folds.append((_subset(train, ~held, counted[day_of_span != d], options.disc_m),
-                          _subset(train, held, counted[day_of_span == d], options.disc_m)))
-        return "leave-one-day-out", folds
+        return _Folds("leave-one-day-out", days, [])
     rng = np.random.default_rng(options.seed)
     half = rng.random(len(train)) < 0.5
     a = _subset(train, half, counted, options.disc_m)
     b = _subset(train, ~half, counted, options.disc_m)
-    return "poisson-thinning", [(a, b), (b, a)]
+    return _Folds("poisson-thinning", np.empty(0), [(a, b), (b, a)])
+
+
+def _counted_days(counted: np.ndarray, tz: str) -> np.ndarray:
+    """Local midnights of the days that hold counted time."""
+    days = []
+    day = float(_day_starts(counted[:1, 0], tz)[0])
+    while day < counted[-1, 1]:
+        after = _next_midnight(day, tz)
+        overlap = np.minimum(counted[:, 1], after) - np.maximum(counted[:, 0], day)
+        if np.clip(overlap, 0.0, None).sum() > 0:
+            days.append(day)
+        day = after
+    return np.array(days)
+
+
+def _fold_series(series: CellSeries, folds: _Folds, tz: str) -> list[tuple[CellSeries, CellSeries]]:
+    """(fit, held-out) training histograms of each fold, on the cells of `series`.
+
+    Leaving a day out only drops that day's bins (a bin belongs to the day of
+    its centre), so the full histogram is sliced instead of rebuilt.
+    """
+    if folds.method == "leave-one-day-out":
+        day = _day_starts(series.starts + 0.5 * series.bin_s, tz)
+        return [(_bins(series, day != d), _bins(series, day == d)) for d in folds.days]
+    return [tuple(cell_series(p.t, p.x, p.y, p.w, p.spans, series.cell_m, series.bin_s,
+                              cells=series.keys) for p in pair) for pair in folds.halves]
+
+
+def _bins(series: CellSeries, keep: np.ndarray) -> CellSeries:
+    return CellSeries(series.cell_m, series.bin_s, series.ix, series.iy, series.starts[keep],
+                      series.exposure_s[keep], series.counts[:, keep])
 
 
 def _subset(sample: Sample, keep: np.ndarray, spans: np.ndarray, disc_m: float) -> _Points:
@@ -358,8 +395,7 @@ def _score_grid(cell_m, bin_s, points, folds, train, test, test_points, whyte_mo
     mean = Mean(cell_m, bin_s, options.tz).fit_series(series, train.domain.bounds)
     methods["mean"]["fit_s"] += time.perf_counter() - start
     start = time.perf_counter()
-    fold_series = [tuple(cell_series(p.t, p.x, p.y, p.w, p.spans, cell_m, bin_s, cells=series.keys)
-                         for p in pair) for pair in folds]
+    fold_series = _fold_series(series, folds, options.tz)
     shared_s = time.perf_counter() - start  # the fold histograms serve both searches
     start = time.perf_counter()
     h, hist_cv = _select(fold_series, cell_m, bin_s, options, "hist")
