@@ -26,7 +26,7 @@ from ingest.errors import DataError
 from ingest.spool import Spool, SpoolError
 from query import keys
 from query.bus import open_session, stop_event_on_signals, zenoh_config
-from query.settings import ConfigError, load
+from query.settings import ConfigError, load, parse_overrides
 
 
 def log(message: str) -> None:
@@ -35,16 +35,6 @@ def log(message: str) -> None:
 
 def load_config(path: str | None, overrides: dict[str, str]):
     return load(path, overrides=overrides)
-
-
-def parse_overrides(items: Sequence[str] | None) -> dict[str, str]:
-    overrides = {}
-    for item in items or ():
-        name, sep, value = item.partition("=")
-        if not sep:
-            raise ConfigError(f"--set expects section.key=value, got {item!r}")
-        overrides[name.strip()] = value
-    return overrides
 
 
 def parse_start(text: str, tz: str) -> float | None:

@@ -34,7 +34,7 @@ from ingest import tombstone, wire
 from ingest.errors import Rejected
 from ingest.validate import DeadLetters, Limits, validate
 from query import keys
-from query.bus import encoding, open_session, zenoh_config
+from query.bus import encoding, enqueue_until_stopped, open_session, zenoh_config
 from query.settings import ConfigError
 
 NAME = "whyte-ingest serve"
@@ -209,15 +209,8 @@ class IngestService:
         try:
             tag = sample.attachment.to_bytes() if sample.attachment is not None else b""
             item = (str(sample.key_expr), sample.payload.to_bytes(), tag)
-            while True:
-                if self.stop.is_set():
-                    self.core.counters.dropped_at_shutdown += 1
-                    return
-                try:
-                    self.queue.put(item, timeout=0.2)
-                    return
-                except queue.Full:
-                    continue
+            if not enqueue_until_stopped(self.queue, item, self.stop):
+                self.core.counters.dropped_at_shutdown += 1
         except Exception as exc:
             self.core.counters.callback_errors += 1
             log(f"callback error: {exc!r}")

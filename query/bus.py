@@ -9,6 +9,7 @@ waits on, so the ``with`` block is left and the session closed.
 from __future__ import annotations
 
 import json
+import queue
 import signal
 import threading
 from collections.abc import Mapping
@@ -69,3 +70,16 @@ def stop_event_on_signals() -> threading.Event:
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     return stop
+
+
+def enqueue_until_stopped(items: queue.Queue, item: object, stop: threading.Event,
+                          poll_s: float = 0.2) -> bool:
+    """Put into a bounded queue from a zenoh callback: block while it is full
+    (back-pressure, never a drop); False if `stop` was set first."""
+    while not stop.is_set():
+        try:
+            items.put(item, timeout=poll_s)
+            return True
+        except queue.Full:
+            continue
+    return False

@@ -138,6 +138,17 @@ def _parse(name: str, raw: Any, origin: str) -> Any:
         raise ConfigError(f"{origin}: setting {name}: {exc}") from None
 
 
+def parse_overrides(items: list[str] | tuple[str, ...] | None) -> dict[str, str]:
+    """`--set section.key=value` flags as overrides for `load`."""
+    overrides = {}
+    for item in items or ():
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--set expects section.key=value, got {item!r}")
+        overrides[name.strip()] = value
+    return overrides
+
+
 def load(path: str | Path | None = None, environ: Mapping[str, str] | None = None,
          overrides: Mapping[str, Any] | None = None) -> Config:
     """Defaults, then the TOML file at `path`, then WHYTE_* variables, then overrides."""

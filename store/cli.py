@@ -27,22 +27,12 @@ import numpy as np
 import store.settings  # noqa: F401  (registers the store.* settings)
 from ingest.errors import DataError
 from query.keys import check_segment
-from query.settings import ConfigError, load
+from query.settings import ConfigError, load, parse_overrides
 from store.shard import DayData, LocalDays, ShardReader, StoreError, parse_day
 
 
 def log(message: str) -> None:
     print(f"whyte-store: {message}", file=sys.stderr, flush=True)
-
-
-def parse_overrides(items: Sequence[str] | None) -> dict[str, str]:
-    overrides = {}
-    for item in items or ():
-        name, sep, value = item.partition("=")
-        if not sep:
-            raise ConfigError(f"--set expects section.key=value, got {item!r}")
-        overrides[name.strip()] = value
-    return overrides
 
 
 def resolve(args: argparse.Namespace) -> Any:

@@ -38,7 +38,7 @@ import store.settings  # noqa: F401  (registers the store.* settings)
 from ingest import tombstone, wire
 from ingest.errors import DataError
 from query import keys
-from query.bus import encoding, open_session, zenoh_config
+from query.bus import encoding, enqueue_until_stopped, open_session, zenoh_config
 from query.settings import ConfigError
 from store.shard import DayData, ShardStore, StoreError, SyncPolicy
 
@@ -127,15 +127,8 @@ class StoreService:
     def on_sample(self, sample: zenoh.Sample) -> None:
         try:
             item = (str(sample.key_expr), sample.payload.to_bytes())
-            while True:
-                if self.stop.is_set():
-                    self.counters["dropped_at_shutdown"] += 1
-                    return
-                try:
-                    self.queue.put(item, timeout=0.2)
-                    return
-                except queue.Full:
-                    continue
+            if not enqueue_until_stopped(self.queue, item, self.stop):
+                self.counters["dropped_at_shutdown"] += 1
         except Exception as exc:
             self.counters["callback_errors"] += 1
             log(f"callback error: {exc!r}")
