@@ -230,6 +230,13 @@ def _hours(periods_s) -> str:
     return ", ".join(f"{p / 3600:.1f} h" for p in periods_s) or "none"
 
 
+def _exit_with_parent(parent: int) -> None:
+    """A fit worker whose trainer died (even by SIGKILL) stops instead of running on."""
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(1)
+
+
 class FitRun:
     """One fit in its own process, started with spawn (never fork once a session exists).
 
@@ -269,6 +276,7 @@ class FitRun:
 
 
 def _fit_in_worker(job: Job, sender) -> None:
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
     try:
         sender.send(("ok", run(job)))
     except Exception as exc:  # reported to the trainer, which logs and carries on
