@@ -9,6 +9,7 @@ query peer joining late gets it at once (the router keeps a copy too).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing
 import os
@@ -138,18 +139,7 @@ class Trainer:
         if train[-1] == self.model_trained_through():  # e.g. a restart: nothing new to learn
             self.handled_through = holdout or train[-1]
             return False
-        job = Job(
-            train=[self.source.read(day) for day in train],
-            holdout=self.source.read(holdout) if holdout else None,
-            bounds=tuple(self.config["site.bounds"]),
-            closed_hours=self.config["site.closed"],
-            tz=self.config["site.tz"],
-            options=fit_options(self.config),
-            version=(self.latest[0] if self.latest else 0) + 1,
-            current=self.latest[1] if self.latest else None,
-            policy=self.config["trainer.publish_if"],
-            tolerance=float(self.config["trainer.tolerance"]),
-        )
+        job = build_job(self.config, self.source, train, holdout, self.latest)
         log(f"fitting v{job.version} on {len(train)} day(s) {train[0]}..{train[-1]}"
             + (f", holding out {holdout}" if holdout else ""))
         self.pending = FitRun(job)
@@ -382,22 +372,15 @@ def run_once(args) -> int:
     config = _load_config(args)
     site, area = config["site.id"], config["trainer.area"]
     archive = SnapshotArchive(Path(config["trainer.snapshot_dir"]), area)
-    with open_session(zenoh_config(config)) as session:
+    needs_bus = args.publish or config["trainer.source"] == "bus"
+    with (open_session(zenoh_config(config)) if needs_bus else contextlib.nullcontext()) as session:
         source = _source(config, session)
         train, holdout = plan(source, int(config["trainer.days"]), None)
         if not train:
             raise ConfigError("no closed days to train on")
-        latest = archive.latest()
         print(f"training on {len(train)} day(s) {train[0]}..{train[-1]}"
               + (f", holding out {holdout}" if holdout else ""), file=sys.stderr, flush=True)
-        job = Job(train=[source.read(d) for d in train],
-                  holdout=source.read(holdout) if holdout else None,
-                  bounds=tuple(config["site.bounds"]), closed_hours=config["site.closed"],
-                  tz=config["site.tz"], options=fit_options(config),
-                  version=(latest[0] if latest else 0) + 1,
-                  current=latest[1] if latest else None,
-                  policy=config["trainer.publish_if"],
-                  tolerance=float(config["trainer.tolerance"]))
+        job = build_job(config, source, train, holdout, archive.latest())
         outcome = run(job, progress=lambda line: print(f"  {line}", file=sys.stderr, flush=True))
         if args.out and outcome.snapshot is not None:
             Path(args.out).write_bytes(outcome.snapshot)
@@ -409,3 +392,16 @@ def run_once(args) -> int:
     print(json.dumps({"version": job.version, "published": bool(args.publish and outcome.publish),
                       "reason": outcome.reason, **outcome.metrics}))
     return 0
+
+
+def build_job(config: Config, source: DaySource, train: list[str], holdout: str | None,
+              latest: tuple[int, bytes] | None) -> Job:
+    """The retraining job for these days, to beat the latest published snapshot."""
+    return Job(train=[source.read(day) for day in train],
+               holdout=source.read(holdout) if holdout else None,
+               bounds=tuple(config["site.bounds"]), closed_hours=config["site.closed"],
+               tz=config["site.tz"], options=fit_options(config),
+               version=(latest[0] if latest else 0) + 1,
+               current=latest[1] if latest else None,
+               policy=config["trainer.publish_if"],
+               tolerance=float(config["trainer.tolerance"]))
