@@ -303,7 +303,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     gen = sub.add_parser("generate", help="write certificates, passwords, configs and ACLs")
     gen.add_argument("--inventory", required=True, help="fleet inventory TOML")
-    gen.add_argument("--out", required=True, help="output directory (created)")
+    gen.add_argument("--out", default="deploy/fleet",
+                     help="output directory, created (default: %(default)s, ignored by git)")
     gen.add_argument("--prefix", help="where OUT is installed on the machines (default: OUT)")
     chk = sub.add_parser("check", help="parse the inventory and print its links and identities")
     chk.add_argument("--inventory", required=True, help="fleet inventory TOML")
