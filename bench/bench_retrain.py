@@ -5,11 +5,12 @@
 Two simulated weeks at the paper's scale (about 32,000 detections a
 weekday, watched 09:00-18:00) are written into closed shards; then a local
 router, store, ingest and trainer run as processes and a QueryPeer listens
-in this process (the trainer publishes every retrain: `publish_if = "always"`). Each round a robot replays one more day (and the next
-morning, so the store closes it): the time from the store's `day_closed`
-event to the peer holding the new version is the figure (it includes the
-trainer fetching 14 days over the bus, a validation fit scored against the
-current model, the final fit, publishing and the peer decoding). The
+in this process (the trainer publishes every retrain: `publish_if = "always"`).
+Each round a robot replays one more day (and the next morning, so the
+store closes it): the time from the store's `day_closed` event to the peer
+holding the new version is the figure. It includes the trainer fetching 14
+days over the bus, the fit in a spawned worker, scoring the new and the
+current model on the held-out day, publishing and the peer decoding; the
 trainer's own fit time is printed beside it as the baseline.
 """
 
@@ -32,6 +33,7 @@ from ingest import wire
 from ingest.sim import BOUNDS, Simulator
 from query import keys
 from query.bus import open_session, zenoh_config
+from query.ops import by_process
 from query.peer import QueryPeer
 from query.settings import load
 from store.shard import ShardStore
@@ -115,8 +117,8 @@ def main() -> int:
                     with lock:
                         closed.setdefault(str(sample.key_expr).split("/")[-2], time.perf_counter())
                 sub = session.declare_subscriber(keys.all_days_closed(SITE), on_closed)
-                wait_until(lambda: {"store", "ingest", "trainer"} <= _processes(session), 60,
-                           "store, ingest and trainer to answer their status queries")
+                wait_until(lambda: {"store", "ingest", "trainer"} <= set(by_process(session, SITE)),
+                           60, "store, ingest and trainer to answer their status queries")
                 peer.wait_for_model(timeout=300)  # the trainer catches up on the history first
                 for k in range(args.rounds):
                     day = MONDAY + (14 + k) * DAY
@@ -133,7 +135,7 @@ def main() -> int:
                                "the peer to get the new model")
                     latency = time.perf_counter() - closed[label]
                     robot.process.wait(60)
-                    status = _trainer_status(session)
+                    status = by_process(session, SITE)["trainer"]
                     fit_s = status["history"][-1].get("fit_s", float("nan"))
                     latencies.append(latency)
                     fits.append(fit_s)
@@ -148,20 +150,6 @@ def main() -> int:
               "rounds": len(latencies)}
     print(json.dumps(result))
     return 0
-
-
-def _processes(session: zenoh.Session) -> set[str]:
-    return {json.loads(r.ok.payload.to_bytes()).get("process")
-            for r in session.get(keys.all_status(SITE), timeout=2.0) if r.ok is not None}
-
-
-def _trainer_status(session: zenoh.Session) -> dict:
-    for reply in session.get(keys.all_status(SITE), timeout=2.0):
-        if reply.ok is not None:
-            doc = json.loads(reply.ok.payload.to_bytes())
-            if doc.get("process") == "trainer":
-                return doc
-    return {}
 
 
 if __name__ == "__main__":

@@ -230,6 +230,13 @@ def gather_status(session: zenoh.Session, selector: str, timeout_s: float) -> di
     return replies
 
 
+def by_process(session: zenoh.Session, site: str, timeout_s: float = 2.0) -> dict[str, Status]:
+    """One status per process kind of a site (`store`, `trainer`, ...): for tools and tests
+    that run one process of each kind."""
+    return {status.get("process", "?"): status
+            for status in gather_status(session, status_selector(site), timeout_s).values()}
+
+
 class _Alive:
     """Robots whose liveliness token is declared (PUT) and not yet gone (DELETE)."""
 

@@ -11,7 +11,7 @@ import pytest
 import zenoh
 from bus_stack import REPO, Stack, wait_until
 
-from query import keys
+from query.ops import by_process
 
 pytestmark = pytest.mark.bus
 
@@ -52,8 +52,7 @@ def test_up_starts_every_process_and_ctrl_c_stops_them_cleanly(tmp_path):
         def answering() -> set[str]:
             try:
                 with zenoh.open(conf) as session:
-                    return {json.loads(r.ok.payload.to_bytes()).get("process")
-                            for r in session.get(keys.all_status("site1"), timeout=1.0) if r.ok}
+                    return set(by_process(session, "site1", timeout_s=1.0))
             except zenoh.ZError:
                 return set()
         wait_until(lambda: {"store", "ingest", "trainer"} <= answering(), 60,

@@ -17,6 +17,7 @@ from bus_stack import SITE, Stack, wait_until
 from query_helpers import corrupt
 
 from query import keys, snapshot
+from query.ops import by_process
 from query.peer import QueryPeer
 from trainer.jobs import Job, run
 from trainer.serve import SNAPSHOT_SCHEMA, SnapshotArchive
@@ -71,12 +72,7 @@ def replay_until_first_model(stack: Stack):
 
 
 def trainer_status(session: zenoh.Session) -> dict:
-    for reply in session.get(keys.all_status(SITE), timeout=2.0):
-        if reply.ok is not None:
-            doc = json.loads(reply.ok.payload.to_bytes())
-            if doc.get("process") == "trainer":
-                return doc
-    return {}
+    return by_process(session, SITE).get("trainer", {})
 
 
 def test_a_replay_yields_a_snapshot_that_a_separate_peer_evaluates_like_the_trainer(stack):

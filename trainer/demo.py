@@ -28,6 +28,7 @@ from ingest import sim, wire
 from query import keys
 from query.answers import PresenceMap, presence_map
 from query.bus import encoding, open_session, zenoh_config
+from query.ops import by_process
 from query.peer import QueryPeer
 from query.render import heat_map
 from query.settings import load
@@ -85,13 +86,7 @@ days = 14
 
 
 def statuses(session: zenoh.Session) -> dict[str, dict]:
-    """The latest status of each process, by process name."""
-    found: dict[str, dict] = {}
-    for reply in session.get(keys.all_status(SITE), timeout=2.0):
-        if reply.ok is not None:
-            doc = json.loads(reply.ok.payload.to_bytes())
-            found[doc.get("process", str(reply.ok.key_expr))] = doc
-    return found
+    return by_process(session, SITE)
 
 
 def inject_visitor(session: zenoh.Session, start: float, seed: int) -> dict[str, int]:
