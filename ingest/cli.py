@@ -33,10 +33,6 @@ def log(message: str) -> None:
     print(f"whyte-ingest: {message}", file=sys.stderr, flush=True)
 
 
-def load_config(path: str | None, overrides: dict[str, str]):
-    return load(path, overrides=overrides)
-
-
 def parse_start(text: str, tz: str) -> float | None:
     """`now` -> None; an ISO date or date-time (naive = site time zone) -> Unix s."""
     if text == "now":
@@ -54,7 +50,7 @@ def parse_start(text: str, tz: str) -> float | None:
 # -- publish -------------------------------------------------------------------------
 
 def publish(args: argparse.Namespace, stop: threading.Event) -> int:
-    config = load_config(args.config, parse_overrides(args.set))
+    config = load(args.config, overrides=parse_overrides(args.set))
     site = keys.check_segment(config["site.id"], "site")
     robot = keys.check_segment(args.robot or config["ingest.robot"], "robot")
     _check_positive(config, "ingest.batch_size", "ingest.batch_age_s", "ingest.window_bytes",
@@ -157,7 +153,7 @@ def _signature(*parts: object) -> str:
 def serve(args: argparse.Namespace, stop: threading.Event) -> int:
     from ingest.serve import run
 
-    config = load_config(args.config, parse_overrides(args.set))
+    config = load(args.config, overrides=parse_overrides(args.set))
     return run(config, stop)
 
 

@@ -69,7 +69,7 @@ def all_days_closed(site: str) -> str:
 
 
 def shards(site: str) -> str:
-    """Queryable of the store: the list of shards (``.../shards``) or one day (``.../shards/<day>``)."""
+    """The store's queryable: the shard list (``.../shards``) or one day (``.../shards/<day>``)."""
     return f"{ROOT}/{check_segment(site, 'site')}/shards"
 
 
