@@ -7,7 +7,7 @@ import time
 import numpy as np
 
 from ingest import wire
-from ingest.cli import load_config
+from query.settings import load
 from store.serve import StoreService, day_payload, read_day_payload
 from store.shard import ShardStore, StoreError
 
@@ -43,7 +43,7 @@ class FailingShards:
 
 
 def test_a_failing_disk_is_counted_then_fatal(tmp_path):
-    config = load_config(None, {"store.error_exit_s": "0.2"})
+    config = load(None, overrides={"store.error_exit_s": "0.2"})
     service = StoreService(None, config, FailingShards(), "test")  # no bus needed here
     service.after_work(0.0)
     assert service.counters["store_errors"] == 1 and not service.fatal
