@@ -29,6 +29,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import numpy as np
 import zenoh
 
 from query import keys, snapshot
@@ -132,9 +133,19 @@ def over_zenoh(data: bytes, repeat: int) -> dict[str, dict[str, float]]:
                 replies = [r.ok for r in reader.get(key, timeout=2.0) if r.ok is not None]
                 return replies[0].payload.to_bytes()
 
+            xe = np.linspace(-8.0, 10.0, 201)
+            ye = np.linspace(-2.0, 15.0, 201)
+
+            def fresh_at() -> float:  # a client with no model yet: fetch, decode, answer
+                return float(snapshot.loads(get_bytes()).box_counts(
+                    -5.5, -3.5, -1.0, 1.0, T_MORNING, T_MORNING + 3600.0))
+
             results = {"get_latest_round_trip": timed(get_bytes, repeat),
                        "get_latest_and_decode": timed(lambda: snapshot.loads(get_bytes()),
-                                                      repeat)}
+                                                      repeat),
+                       "at_fetched_over_zenoh": timed(fresh_at, repeat),
+                       "map_200x200_fetched_over_zenoh": timed(
+                           lambda: snapshot.loads(get_bytes()).map(xe, ye, T_MORNING), repeat)}
             results["put_to_peer_holding"] = _put_to_peer(trainer, reader, key, data,
                                                           max(20, repeat // 4))
             return results
