@@ -21,7 +21,8 @@ def test_bench_query_reports_in_process_and_zenoh_figures(tmp_path, capsys):
     assert set(result["in_process"]) == {"at_1h_2m_square", "map_200x200", "map_36x34_terminal",
                                          "best_time_55_windows", "decode_snapshot"}
     assert set(result["over_zenoh"]) == {"get_latest_round_trip", "get_latest_and_decode",
-                                         "put_to_peer_holding"}
+                                         "at_fetched_over_zenoh",
+                                         "map_200x200_fetched_over_zenoh", "put_to_peer_holding"}
     for section in ("in_process", "over_zenoh"):
         for figures in result[section].values():
             assert 0 < figures["median_ms"] <= figures["p90_ms"] < 5000
