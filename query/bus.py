@@ -12,7 +12,7 @@ import json
 import queue
 import signal
 import threading
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import zenoh
@@ -30,17 +30,23 @@ def encoding(schema: str) -> zenoh.Encoding:
 def zenoh_config(config: Mapping[str, Any], mode: str | None = None,
                  listen: list[str] | None = None, connect: list[str] | None = None) -> zenoh.Config:
     """A zenoh config from whyte settings (``bus.*``); arguments override them."""
-    path = config["bus.zenoh_config"]
+    return build_config(config["bus.zenoh_config"], mode or config["bus.mode"],
+                        config["bus.listen"] if listen is None else listen,
+                        config["bus.connect"] if connect is None else connect,
+                        bool(config["bus.multicast"]))
+
+
+def build_config(path: str, mode: str, listen: Sequence[str], connect: Sequence[str],
+                 multicast: bool = False) -> zenoh.Config:
+    """The JSON5 file at `path` (if any) with mode, scouting and endpoints laid over it."""
     try:
         conf = zenoh.Config.from_file(path) if path else zenoh.Config()
-        conf.insert_json5("mode", json.dumps(mode or config["bus.mode"]))
-        conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(config["bus.multicast"])))
-        endpoints_connect = config["bus.connect"] if connect is None else connect
-        endpoints_listen = config["bus.listen"] if listen is None else listen
-        if endpoints_connect:
-            conf.insert_json5("connect/endpoints", json.dumps(list(endpoints_connect)))
-        if endpoints_listen:
-            conf.insert_json5("listen/endpoints", json.dumps(list(endpoints_listen)))
+        conf.insert_json5("mode", json.dumps(mode))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
+        if connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     except zenoh.ZError as exc:
         raise ConfigError(f"bad zenoh configuration: {exc}") from None
     return conf

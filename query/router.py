@@ -25,7 +25,7 @@ from collections.abc import Sequence
 import zenoh
 
 from query import keys, snapshot
-from query.bus import open_session, stop_event_on_signals
+from query.bus import build_config, open_session, stop_event_on_signals
 from query.settings import ConfigError, load, register
 
 NAME = "whyte-router"
@@ -45,16 +45,7 @@ def router_config(listen: Sequence[str], zenoh_config: str = "",
                   connect: Sequence[str] = ()) -> zenoh.Config:
     """A router-mode zenoh config listening on `listen` (and linked to the routers of
     `connect`, retried forever), multicast scouting off."""
-    try:
-        conf = zenoh.Config.from_file(zenoh_config) if zenoh_config else zenoh.Config()
-        conf.insert_json5("mode", json.dumps("router"))
-        conf.insert_json5("scouting/multicast/enabled", json.dumps(False))
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-        if connect:
-            conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    except zenoh.ZError as exc:
-        raise ConfigError(f"bad zenoh router configuration: {exc}") from None
-    return conf
+    return build_config(zenoh_config, "router", listen, connect)
 
 
 class LatestModels:
