@@ -103,3 +103,19 @@ def test_archive_keeps_every_version_and_skips_a_corrupt_latest(tmp_path):
     assert version == 1 and latest == data
     with pytest.raises(ValueError):
         SnapshotArchive(tmp_path, "bad/area")
+
+
+def test_the_overnight_retrain_fires_once_per_night_at_the_local_hour(tmp_path):
+    from query.settings import load
+    from trainer.serve import Trainer
+
+    config = load(None, environ={}, overrides={"trainer.retrain_hour": "3",
+                                                "site.tz": "Europe/London"})
+    trainer = Trainer(config, FakeSource([]), SnapshotArchive(tmp_path, "main"))
+    july_3am = 1783131000.0  # 2026-07-04 02:10 UTC = 03:10 BST
+    assert trainer.due_by_clock(july_3am)
+    assert not trainer.due_by_clock(july_3am + 1200)  # same night: once
+    assert not trainer.due_by_clock(july_3am + 3600)  # 04:10
+    assert trainer.due_by_clock(july_3am + 86400)  # the next night
+    off = Trainer(load(None, environ={}), FakeSource([]), SnapshotArchive(tmp_path, "main"))
+    assert not off.due_by_clock(july_3am)
