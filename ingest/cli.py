@@ -93,7 +93,9 @@ def _publish(args: argparse.Namespace, config: Any, site: str, robot: str, spool
         c = publisher.counters
         print(json.dumps({"robot": robot, "exit": code, "messages": c.published,
                           "detections_sent": c.detections, "acked": c.acked,
-                          "retransmitted": c.retransmitted, "backlog": len(spool.pending),
+                          "retransmitted": c.retransmitted,
+                          "retransmitted_detections": c.retransmitted_detections,
+                          "backlog": len(spool.pending),
                           "next_seq": spool.next_seq}), flush=True)
     return code
 

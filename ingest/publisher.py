@@ -212,6 +212,7 @@ class Counters:
     published: int = 0  # messages sent for the first time
     detections: int = 0  # detections in those messages
     retransmitted: int = 0
+    retransmitted_detections: int = 0  # detections in those resends (they reach the store twice)
     acked: int = 0
     spool_full_waits: int = 0
     ack_errors: int = 0
@@ -373,6 +374,8 @@ class Publisher:
                                        below=None if stalled else self._highest_acked):
             if item.attempts:
                 self.counters.retransmitted += 1
+                if item.leaf == "detections":
+                    self.counters.retransmitted_detections += len(wire.decode(item.payload))
             self.send(item)
 
     def housekeeping(self, force_progress: bool = False) -> None:

@@ -203,7 +203,8 @@ def _robot_counts(robots: list) -> dict[str, dict]:
 def _summary(session, supervisor, robots, visitor, status, args, start) -> dict:
     per_robot = _robot_counts(robots)
     ingest, store, trainer = status["ingest"], status["store"], status["trainer"]
-    published = sum(c["detections_sent"] for c in per_robot.values()) + visitor["detections"]
+    published = visitor["detections"] + sum(  # every detection put on the bus, resends too
+        c["detections_sent"] + c["retransmitted_detections"] for c in per_robot.values())
     stored = int(store["stored_detections"])
     rejected = int(ingest["rejected_detections"])
     duplicates = int(ingest["duplicate_detections"]) + int(store["duplicate_detections"])
