@@ -19,10 +19,7 @@ from query_helpers import corrupt
 from query import keys, snapshot
 from query.ops import by_process
 from query.peer import QueryPeer
-from trainer.jobs import Job, run
 from trainer.serve import SNAPSHOT_SCHEMA, SnapshotArchive
-from trainer.settings import fit_options
-from trainer.source import LocalSource
 
 pytestmark = pytest.mark.bus
 
@@ -78,28 +75,21 @@ def trainer_status(session: zenoh.Session) -> dict:
 def test_a_replay_yields_a_snapshot_that_a_separate_peer_evaluates_like_the_trainer(stack):
     _, archive = replay_until_first_model(stack)
     version, data = archive.latest()
-    held = snapshot.loads(data)
     with zenoh.open(client(stack)) as session, QueryPeer(session, SITE) as peer:
         model = peer.wait_for_model(timeout=10.0)
         assert peer.version == version
         history = trainer_status(session)["history"]
-    trained_on = next(h["train_days"] for h in history if h.get("version") == version)
-    # the trainer's in-memory model, refitted here from the same shards and settings
-    source = LocalSource(stack.root / "data", SITE, "UTC")
-    job = Job(train=[source.read(d) for d in trained_on], holdout=None,
-              bounds=(-8.0, 10.0, -2.0, 15.0), closed_hours="", tz="UTC",
-              options=fit_options(_config(stack)), version=version)
-    outcome = run(job)
-    memory = outcome.model
-    assert memory.periods_s == pytest.approx(held.periods_s)
+    entry = next(h for h in history if h.get("version") == version)
+    # the trainer compared its in-memory model with the snapshot before publishing it
+    assert entry["snapshot_check_max_diff"] == 0.0
+    archived = snapshot.loads(data)
     rng = np.random.default_rng(1)
     x, y = rng.uniform(-8, 10, 500), rng.uniform(-2, 15, 500)
-    watched = job.train[0].coverage
-    t = rng.uniform(watched[:, 0].min(), watched[:, 1].max(), 500)
-    expected = memory.density(x, y, t)
+    t = rng.uniform(*archived.metadata["training_span"], 500)
+    expected = archived.density(x, y, t)
     assert np.max(expected) > 0
-    np.testing.assert_allclose(model.density(x, y, t), expected, rtol=1e-4,
-                               atol=1e-6 * np.max(expected))
+    np.testing.assert_array_equal(model.density(x, y, t), expected)
+    assert entry["train_days"] == ["2026-03-02"] and len(archived.periods_s) >= 1
     # and from a terminal: whyte-query against the router
     info = subprocess.run([sys.executable, "-m", "query", "--connect", stack.endpoint,
                            "--site", SITE, "info", "--json"], capture_output=True, text=True,
@@ -121,10 +111,3 @@ def test_a_late_peer_gets_the_latest_after_the_trainer_exited_and_refuses_corrup
             congestion_control=zenoh.CongestionControl.BLOCK)
         wait_until(lambda: peer.stats()["refused"] >= 1, 10, "the peer to refuse the snapshot")
         assert peer.version == version
-
-
-def _config(stack: Stack):
-    import trainer.settings  # noqa: F401
-    from query.settings import load
-
-    return load(stack.config)

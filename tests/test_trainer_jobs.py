@@ -119,3 +119,14 @@ def test_the_overnight_retrain_fires_once_per_night_at_the_local_hour(tmp_path):
     assert trainer.due_by_clock(july_3am + 86400)  # the next night
     off = Trainer(load(None, environ={}), FakeSource([]), SnapshotArchive(tmp_path, "main"))
     assert not off.due_by_clock(july_3am)
+
+
+def test_the_snapshot_check_compares_the_in_memory_model_with_its_bytes():
+    from trainer.jobs import snapshot_difference
+
+    days = simulated_days(2)
+    first, second = run(job(days[:1])), run(job(days[1:2]))
+    span = (float(days[0].t.min()), float(days[0].t.max()))
+    assert first.metrics["snapshot_check_max_diff"] == 0.0
+    assert snapshot_difference(first.model, first.snapshot, BOUNDS, span) == 0.0
+    assert snapshot_difference(first.model, second.snapshot, BOUNDS, span) > 0.01

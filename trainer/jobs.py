@@ -85,7 +85,25 @@ def run(job: Job, progress: Callable[[str], None] | None = None) -> Outcome:
                           trained_through=job.train[-1].day,
                           holdout=metrics.get("holdout_day"),
                           holdout_rmsd=metrics.get("holdout_rmsd"))
+    metrics["snapshot_check_max_diff"] = snapshot_difference(model, data, job.bounds,
+                                                             (float(t.min()), float(t.max())))
+    if metrics["snapshot_check_max_diff"] > 0.0:  # never publish what robots would misread
+        return Outcome(False, f"snapshot does not reproduce the fitted model "
+                              f"(max relative difference {metrics['snapshot_check_max_diff']:.3g})",
+                       None, metrics, model)
     return Outcome(publish, reason, data, metrics, model)
+
+
+def snapshot_difference(model: WhyteModel, data: bytes, bounds, span) -> float:
+    """Largest relative difference between the in-memory model and its snapshot, on probe
+    points over the area and the training span (0.0: the snapshot predicts identically)."""
+    loaded = snapshot.loads(data)
+    t = np.linspace(span[0], span[1], 7)
+    x, y, t = np.meshgrid(np.linspace(bounds[0], bounds[1], 16),
+                          np.linspace(bounds[2], bounds[3], 16), t, indexing="ij")
+    expected, got = model.density(x, y, t), loaded.density(x, y, t)
+    scale = max(float(np.max(np.abs(expected))), np.finfo(float).tiny)
+    return float(np.max(np.abs(got - expected)) / scale)
 
 
 def fit_days(days: Sequence[TrainingDay], job: Job, progress=None) -> WhyteModel:
