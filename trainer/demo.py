@@ -227,7 +227,8 @@ def _maps(session: zenoh.Session, args, start: float) -> dict:
     simulator = sim.Simulator(seed=args.seed, detections_per_day=args.per_day, tz=TZ)
     day = datetime.fromtimestamp(start, ZoneInfo(TZ)) + timedelta(days=8)  # Tuesday, week 2
     out = {}
-    for label, hour, minute in (("morning", 8, 45), ("afternoon", 17, 0)):
+    # inside the robots' watch (09:00-18:00): never-watched hours are not extrapolated
+    for label, hour, minute in (("morning", 9, 30), ("afternoon", 17, 0)):
         t = day.replace(hour=hour, minute=minute).timestamp()
         predicted = presence_map(model, t, MAP_CELL_M, bounds=sim.BOUNDS)
         xc, yc = predicted.centres()
