@@ -46,3 +46,16 @@ def test_quick_start_has_two_commands_and_ci_runs_the_second():
 def test_readme_names_no_path_of_this_machine():
     for line in README.splitlines():
         assert not re.search(r"(^|\s)/(work|root|home|tmp)/", line), line
+
+
+def test_the_example_config_names_every_setting_and_loads():
+    import tomllib
+
+    from query.settings import load
+
+    names = registered()
+    example = ROOT / "deploy" / "whyte.toml"
+    document = tomllib.loads(example.read_text())
+    written = {f"{section}.{key}" for section, table in document.items() for key in table}
+    assert written == set(names), f"missing {set(names) - written}, unknown {written - set(names)}"
+    load(example, environ={})  # every value parses
