@@ -795,7 +795,10 @@ class ShardStore:
             rt = self._wall_clock() if receive_time is None else float(receive_time)
             record = {"k": "r", "rt": rt, "robot": robot, "seq": int(seq),
                       "why": str(reason)[:512]}
-            self._buffer(self.days_of.day_of(rt), record)
+            # a rejected message has no trusted event time: file it with the stream's latest
+            # day (a replay of the past must not open a shard for today)
+            when = self.event_time_max if self.event_time_max is not None else rt
+            self._buffer(self.days_of.day_of(when), record)
             seen.add(seq)
             self._pending.append((robot, seq))
             self.counters["tombstones"] += 1

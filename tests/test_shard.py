@@ -508,3 +508,12 @@ def test_sync_policy_from_config():
 
     config = load(environ={"WHYTE_STORE_SYNC_EVERY_RECORDS": "7", "WHYTE_STORE_FSYNC": "off"})
     assert SyncPolicy.from_config(config) == SyncPolicy(7, 16 * 1024 * 1024, 0.2, False)
+
+
+def test_a_tombstone_goes_to_the_streams_latest_day_not_todays(tmp_path):
+    with store(tmp_path) as s:
+        s.append(batch(0))
+        assert s.append_rejected("r1", 1, "out of bounds")
+        s.flush()
+        assert [d.day for d in s.days()] == ["2026-03-04"]
+        assert s.days()[0].rejected == 1 and s.acks()["r1"].stored_through == 1
