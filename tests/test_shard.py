@@ -511,7 +511,8 @@ def test_sync_policy_from_config():
 
 
 def test_a_tombstone_goes_to_the_streams_latest_day_not_todays(tmp_path):
-    with store(tmp_path) as s:
+    a_month_later = T0 + 30 * 86_400  # the wall clock while a past day is replayed
+    with ShardStore(tmp_path, "s1", "UTC", MANUAL, wall_clock=lambda: a_month_later) as s:
         s.append(batch(0))
         assert s.append_rejected("r1", 1, "out of bounds")
         s.flush()
