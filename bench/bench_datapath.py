@@ -60,13 +60,9 @@ def batches(robot: str, count: int, size: int) -> list[bytes]:
 
 
 def client_config(endpoint: str):
-    import zenoh
+    from query.bus import build_config
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("client"))
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
+    return build_config("", "client", [], [endpoint])
 
 
 # -- roles run as subprocesses ---------------------------------------------------------

@@ -42,12 +42,10 @@ def free_port() -> int:
 
 
 def client_config(config: str, endpoint: str):
-    import zenoh
 
-    conf = zenoh.Config.from_file(config) if config else zenoh.Config()
-    conf.insert_json5("mode", json.dumps("client"))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    from query.bus import build_config
+
+    conf = build_config(config or "", "client", [], [endpoint])
     conf.insert_json5("transport/shared_memory/enabled", "false")  # measure the link itself
     return conf
 

@@ -33,6 +33,7 @@ import numpy as np
 import zenoh
 
 from query import keys, snapshot
+from query.bus import build_config
 from query.peer import QueryPeer
 
 REPO = Path(__file__).resolve().parents[1]
@@ -89,11 +90,7 @@ def _free_port() -> int:
 
 
 def _client(port: int) -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("client"))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    return conf
+    return build_config("", "client", [], [f"tcp/127.0.0.1:{port}"])
 
 
 def _wait(predicate: Callable[[], bool], timeout: float, what: str) -> None:

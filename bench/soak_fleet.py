@@ -239,14 +239,12 @@ class Observer:
     def __init__(self, endpoints: dict[str, str]) -> None:
         import zenoh
 
+        from query.bus import build_config
+
         self.zenoh = zenoh
         self.sessions = {}
         for site, endpoint in endpoints.items():
-            conf = zenoh.Config()
-            conf.insert_json5("mode", json.dumps("client"))
-            conf.insert_json5("scouting/multicast/enabled", "false")
-            conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-            self.sessions[site] = zenoh.open(conf)
+            self.sessions[site] = zenoh.open(build_config("", "client", [], [endpoint]))
         self.timeline: list[tuple[float, dict[str, int]]] = []  # (t, site -> stored detections)
         self.latest: dict[str, dict[str, dict]] = {s: {} for s in endpoints}
 

@@ -180,6 +180,13 @@ class Stack:
                           "--days", str(days), "--seed", str(seed), "--per-day", str(per_day),
                           "--start", START, "--speed", str(speed), *extra)
 
+    def client_config(self):
+        """A zenoh client config for the test itself, from the stack's whyte.toml."""
+        from query.bus import zenoh_config
+        from query.settings import load
+
+        return zenoh_config(load(self.config, environ={}))
+
     def logs(self) -> str:
         return "\n".join(f"--- {p.name} ---\n{p.log()[-2500:]}" for p in self.procs.values())
 

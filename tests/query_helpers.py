@@ -98,16 +98,9 @@ def _close_pipes(process: subprocess.Popen) -> None:
 
 
 def client_config(port: int):
-    """A zenoh client config for the router on 127.0.0.1:port, multicast off."""
-    import json
+    from query.bus import build_config
 
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("client"))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    return conf
+    return build_config("", "client", [], [f"tcp/127.0.0.1:{port}"])
 
 
 def corrupt(data: bytes) -> bytes:

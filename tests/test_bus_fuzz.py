@@ -110,11 +110,7 @@ def test_fuzzing_over_the_bus(stack):
     pub = stack.publisher("robot1", "--speed", "6000")
     bad = bad_messages()
     good = _first_good_message()
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("client"))
-    conf.insert_json5("connect/endpoints", json.dumps([stack.endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    with zenoh.open(conf) as session:
+    with zenoh.open(stack.client_config()) as session:
         wait_until(lambda: " acked 0," not in (pub.log().splitlines() or [" acked 0,"])[-1]
                    and "acked" in pub.log(), 20, "robot1 to get acks", stack.logs)
         block = zenoh.CongestionControl.BLOCK

@@ -3,8 +3,6 @@ the router's latest-model cache for late joiners."""
 
 from __future__ import annotations
 
-import json
-
 import msgpack
 import numpy as np
 import pytest
@@ -26,20 +24,12 @@ def stack(tmp_path):
     s.close()
 
 
-def _client(stack: Stack) -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("client"))
-    conf.insert_json5("connect/endpoints", json.dumps([stack.endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
-
-
 def test_days_close_and_shards_are_served_over_the_bus(stack):
     stack.router()
     stack.store()
     stack.ingest()
     closed: list[str] = []
-    with zenoh.open(_client(stack)) as session:
+    with zenoh.open(stack.client_config()) as session:
         sub = session.declare_subscriber(keys.all_days_closed(SITE),
                                          lambda s: closed.append(str(s.key_expr)))
         alive: list[tuple[str, str]] = []
@@ -77,10 +67,10 @@ def test_router_keeps_the_highest_valid_model_for_late_joiners(stack):
     key = keys.model(SITE, "main")
     model = handmade_model()
     v = {n: snapshot.dumps(model, n) for n in (1, 2, 3)}
-    with zenoh.open(_client(stack)) as trainer:  # v3, then a corrupted one and a stale v1
+    with zenoh.open(stack.client_config()) as trainer:  # v3, then a corrupted one and a stale v1
         for payload in (v[1], v[2], v[3], corrupt(v[3]), v[1]):
             trainer.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
-    with zenoh.open(_client(stack)) as late:  # the trainer is gone
+    with zenoh.open(stack.client_config()) as late:  # the trainer is gone
         def latest():
             got = [r.ok for r in late.get(keys.all_models(SITE), timeout=2.0) if r.ok]
             return got and snapshot.snapshot_version(got[0].payload.to_bytes()) == 3

@@ -44,10 +44,7 @@ def test_up_starts_every_process_and_ctrl_c_stops_them_cleanly(tmp_path):
                            str(stack.config)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                           text=True, cwd=REPO)
     try:
-        conf = zenoh.Config()
-        conf.insert_json5("mode", json.dumps("client"))
-        conf.insert_json5("connect/endpoints", json.dumps([stack.endpoint]))
-        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf = stack.client_config()
 
         def answering() -> set[str]:
             try:

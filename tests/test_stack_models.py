@@ -41,14 +41,6 @@ def start_trainer(stack: Stack):
     return proc
 
 
-def client(stack: Stack) -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("client"))
-    conf.insert_json5("connect/endpoints", json.dumps([stack.endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
-
-
 def replay_until_first_model(stack: Stack):
     """Monday to Wednesday noon: Monday and Tuesday close; the trainer publishes v1 (maybe v2)."""
     stack.router()
@@ -57,7 +49,7 @@ def replay_until_first_model(stack: Stack):
     trainer = start_trainer(stack)
     publisher = stack.publisher("robot1", robots=1, days=2.5)
     assert publisher.wait(120) == 0, stack.logs()
-    with zenoh.open(client(stack)) as session:
+    with zenoh.open(stack.client_config()) as session:
         def retrained_on_tuesday() -> bool:
             status = trainer_status(session)
             return status.get("handled_through") == "2026-03-03" and not status["fitting"]
@@ -75,7 +67,7 @@ def trainer_status(session: zenoh.Session) -> dict:
 def test_a_replay_yields_a_snapshot_that_a_separate_peer_evaluates_like_the_trainer(stack):
     _, archive = replay_until_first_model(stack)
     version, data = archive.latest()
-    with zenoh.open(client(stack)) as session, QueryPeer(session, SITE) as peer:
+    with zenoh.open(stack.client_config()) as session, QueryPeer(session, SITE) as peer:
         model = peer.wait_for_model(timeout=10.0)
         assert peer.version == version
         history = trainer_status(session)["history"]
@@ -102,7 +94,7 @@ def test_a_late_peer_gets_the_latest_after_the_trainer_exited_and_refuses_corrup
     trainer, archive = replay_until_first_model(stack)
     version, data = archive.latest()
     assert trainer.terminate(20) == 0, trainer.log()
-    with zenoh.open(client(stack)) as session, QueryPeer(session, SITE) as peer:
+    with zenoh.open(stack.client_config()) as session, QueryPeer(session, SITE) as peer:
         peer.wait_for_model(timeout=10.0)  # from the router's cache: the trainer is gone
         assert peer.version == version
         bad = corrupt(snapshot.dumps(snapshot.loads(data), version + 1))
