@@ -124,6 +124,7 @@ class Stack:
                        "progress_s": 1.0, "ack_timeout_s": 60.0},
             "store": {"data_dir": str(self.root / "data"), "fsync": False,
                       "ack_repeat_s": 0.5, "progress_s": 1.0, "close_grace_s": 60.0},
+            "trainer": {"snapshot_dir": str(self.root / "snapshots")},
         }
         for section, values in settings.items():
             sections.setdefault(section, {}).update(values)

@@ -10,20 +10,13 @@ import os
 import time
 
 import pytest
-from bus_stack import Stack, assert_exactly_once, expected_detections, stored_detections
+from bus_stack import assert_exactly_once, expected_detections, stored_detections
 
 pytestmark = [pytest.mark.bus,
               pytest.mark.skipif(not os.environ.get("WHYTE_CHAOS"),
                                  reason="opt-in: set WHYTE_CHAOS=1 (about 20 s)")]
 
 ROBOTS = ["robot1", "robot2", "robot3"]
-
-
-@pytest.fixture
-def stack(tmp_path):
-    s = Stack(tmp_path)
-    yield s
-    s.close()
 
 
 def test_kill_everything_in_turn(stack):

@@ -25,13 +25,6 @@ pytestmark = pytest.mark.bus
 ROBOTS = ["robot1", "robot2", "robot3"]
 
 
-@pytest.fixture
-def stack(tmp_path):
-    s = Stack(tmp_path)
-    yield s
-    s.close()
-
-
 def _wait_publishers(stack: Stack, timeout: float = 60.0) -> None:
     for robot in ROBOTS:
         proc = stack.procs[f"pub-{robot}"]

@@ -20,7 +20,6 @@ import zenoh
 from bus_stack import (
     SITE,
     START_T,
-    Stack,
     assert_exactly_once,
     expected_detections,
     stored_detections,
@@ -94,13 +93,6 @@ def _status(session: zenoh.Session, process: str, ident: str) -> dict:
         if reply.ok is not None:
             return json.loads(reply.ok.payload.to_bytes())
     raise AssertionError(f"no status from {process}/{ident}")
-
-
-@pytest.fixture
-def stack(tmp_path):
-    s = Stack(tmp_path)
-    yield s
-    s.close()
 
 
 def test_fuzzing_over_the_bus(stack):

@@ -7,18 +7,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bus_stack import Stack, sorted_rows, stored_detections
+from bus_stack import sorted_rows, stored_detections
 
 pytestmark = [pytest.mark.bus, pytest.mark.lincoln]
 
 LINCOLN = Path(__file__).resolve().parents[2] / "shared" / "data" / "lincoln" / "2017-05-25.txt"
 
 
-@pytest.fixture
-def stack(tmp_path):
-    s = Stack(tmp_path, site={"bounds": [-8.0, 12.0, -4.0, 17.0]})
-    yield s
-    s.close()
+STACK_SETTINGS = {"site": {"bounds": [-8.0, 12.0, -4.0, 17.0]}}
 
 
 def test_lincoln_file_replayed_exactly_once(stack):

@@ -7,7 +7,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from bus_stack import SITE, Stack, wait_until
+from bus_stack import SITE, wait_until
 from query_helpers import corrupt, handmade_model
 
 from query import keys, snapshot
@@ -15,13 +15,6 @@ from store.serve import read_day_payload
 from store.shard import ShardReader
 
 pytestmark = pytest.mark.bus
-
-
-@pytest.fixture
-def stack(tmp_path):
-    s = Stack(tmp_path)
-    yield s
-    s.close()
 
 
 def test_days_close_and_shards_are_served_over_the_bus(stack):

@@ -74,13 +74,6 @@ def query_json(stack: Stack, *argv: str) -> dict:
     return json.loads(out)
 
 
-@pytest.fixture
-def stack(tmp_path):
-    s = Stack(tmp_path, trainer={"snapshot_dir": str(tmp_path / "snapshots")})
-    yield s
-    s.close()
-
-
 @pytest.mark.bus
 def test_status_and_fleet_with_real_processes(stack):
     stack.router()

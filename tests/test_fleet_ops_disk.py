@@ -80,11 +80,7 @@ def of(doc: dict, process: str, ident: str | None = None) -> dict:
                 if s.get("process") == process and ident in (None, s.get("ident")))
 
 
-@pytest.fixture
-def stack(tmp_path):
-    s = Stack(tmp_path, store={"error_exit_s": 6.0, "fsync": True})
-    yield s
-    s.close()
+STACK_SETTINGS = {"store": {"error_exit_s": 6.0, "fsync": True}}
 
 
 def test_full_disk_refuses_loudly_gives_up_then_a_restart_stores_everything_once(stack):

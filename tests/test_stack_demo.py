@@ -37,7 +37,7 @@ def test_a_shortened_demo_accounts_for_every_published_detection(tmp_path):
 
 
 def test_up_starts_every_process_and_ctrl_c_stops_them_cleanly(tmp_path):
-    stack = Stack(tmp_path, trainer={"snapshot_dir": str(tmp_path / "snapshots")})
+    stack = Stack(tmp_path)
     with stack.config.open("a") as config:
         config.write(f'[router]\nlisten = ["{stack.endpoint}"]\n')
     up = subprocess.Popen([sys.executable, "-m", "trainer.stack", "up", "--config",

@@ -26,11 +26,7 @@ pytestmark = pytest.mark.bus
 MODEL = {"clusters": 3, "max_periods": 2, "seed": 0}
 
 
-@pytest.fixture
-def stack(tmp_path):
-    s = Stack(tmp_path, trainer={"snapshot_dir": str(tmp_path / "snapshots")}, model=MODEL)
-    yield s
-    s.close()
+STACK_SETTINGS = {"model": MODEL}
 
 
 def start_trainer(stack: Stack):
