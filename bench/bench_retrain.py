@@ -35,6 +35,7 @@ from query import keys
 from query.bus import open_session, zenoh_config
 from query.ops import by_process
 from query.peer import QueryPeer
+from query.settings import dumps as dump_toml
 from query.settings import load
 from store.shard import ShardStore
 from trainer.stack import start_services
@@ -67,28 +68,18 @@ def write_history(data_dir: Path, per_day: float, days: int = 14) -> None:
 
 def write_config(root: Path, port: int) -> Path:
     endpoint = f"tcp/127.0.0.1:{port}"
+    sections = {
+        "site": {"id": SITE, "bounds": list(BOUNDS)},
+        "bus": {"connect": [endpoint]},
+        "router": {"listen": [endpoint]},
+        "store": {"data_dir": str(root / "shards"), "close_grace_s": 0.0},
+        "ingest": {"spool_dir": str(root / "spool"), "dead_letter_dir": str(root / "dead"),
+                   "batch_age_s": 300.0, "spool_fsync": False, "max_past_s": 1e8},
+        "trainer": {"snapshot_dir": str(root / "snapshots"), "days": 14,
+                    "publish_if": "always"},
+    }
     path = root / "whyte.toml"
-    path.write_text(f"""[site]
-id = "{SITE}"
-bounds = {list(BOUNDS)}
-[bus]
-connect = ["{endpoint}"]
-[router]
-listen = ["{endpoint}"]
-[store]
-data_dir = "{root / 'shards'}"
-close_grace_s = 0.0
-[ingest]
-spool_dir = "{root / 'spool'}"
-dead_letter_dir = "{root / 'dead'}"
-batch_age_s = 300.0
-spool_fsync = false
-max_past_s = 100000000.0
-[trainer]
-snapshot_dir = "{root / 'snapshots'}"
-days = 14
-publish_if = "always"
-""")
+    path.write_text(dump_toml(sections))
     return path
 
 

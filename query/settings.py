@@ -164,6 +164,28 @@ def load(path: str | Path | None = None, environ: Mapping[str, str] | None = Non
     return Config(values, source).with_overrides(overrides or {})
 
 
+def dumps(sections: Mapping[str, Mapping[str, Any]], header: str = "") -> str:
+    """A whyte TOML file of `sections` (strings, numbers, booleans and lists), for tools
+    that write configs; `load` reads it back."""
+    lines = [f"# {line}" for line in header.splitlines()]
+    for section, values in sections.items():
+        lines.append(f"\n[{section}]" if lines else f"[{section}]")
+        lines += [f"{key} = {_toml_value(value)}" for key, value in values.items()]
+    return "\n".join(lines) + "\n"
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)  # a TOML basic string is a JSON string
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, int | float):
+        return repr(value)
+    raise TypeError(f"cannot write {type(value).__name__} to TOML")
+
+
 def _read_toml(path: Path) -> dict[str, Any]:
     try:
         document = tomllib.loads(path.read_text())

@@ -8,7 +8,6 @@ whatever is left in `close()`. Waiting is always a poll with a deadline.
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import socket
@@ -20,6 +19,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from query.settings import dumps as dump_toml
 
 REPO = Path(__file__).resolve().parents[1]
 SITE = "site1"
@@ -44,16 +45,6 @@ def wait_until(predicate: Callable[[], Any], timeout: float, what: str,
             extra = on_timeout() if on_timeout else ""
             raise AssertionError(f"timed out after {timeout} s waiting for {what}\n{extra}")
         time.sleep(0.05)
-
-
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return json.dumps(value)
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    return repr(value)
 
 
 class Proc:
@@ -128,12 +119,8 @@ class Stack:
         }
         for section, values in settings.items():
             sections.setdefault(section, {}).update(values)
-        lines = []
-        for section, values in sections.items():
-            lines.append(f"[{section}]")
-            lines.extend(f"{k} = {_toml_value(v)}" for k, v in values.items())
         self.config = self.root / "whyte.toml"
-        self.config.write_text("\n".join(lines) + "\n")
+        self.config.write_text(dump_toml(sections))
         self.env = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1"}
         self.env = {k: v for k, v in self.env.items() if not k.startswith("WHYTE_")}
         self.procs: dict[str, Proc] = {}

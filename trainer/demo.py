@@ -31,6 +31,7 @@ from query.bus import encoding, open_session, zenoh_config
 from query.ops import by_process
 from query.peer import QueryPeer
 from query.render import heat_map
+from query.settings import dumps as dump_toml
 from query.settings import load
 from trainer.supervise import Supervisor, free_port, python_module, wait_until
 
@@ -52,36 +53,19 @@ def replay_start(now: float, tz: str = TZ) -> float:
 
 
 def write_config(directory: Path, port: int) -> Path:
-    x0, x1, y0, y1 = sim.BOUNDS
     endpoint = f"tcp/127.0.0.1:{port}"
-    text = f"""# whyte-stack demo: a temporary site on one machine
-[site]
-id = "{SITE}"
-tz = "{TZ}"
-bounds = [{x0}, {x1}, {y0}, {y1}]
-
-[bus]
-mode = "client"
-connect = ["{endpoint}"]
-
-[router]
-listen = ["{endpoint}"]
-
-[store]
-data_dir = "{directory / 'shards'}"
-
-[ingest]
-spool_dir = "{directory / 'spool'}"
-dead_letter_dir = "{directory / 'dead-letters'}"
-retransmit_s = 30.0
-batch_age_s = 60.0
-
-[trainer]
-snapshot_dir = "{directory / 'snapshots'}"
-days = 14
-"""
+    sections = {
+        "site": {"id": SITE, "tz": TZ, "bounds": list(sim.BOUNDS)},
+        "bus": {"mode": "client", "connect": [endpoint]},
+        "router": {"listen": [endpoint]},
+        "store": {"data_dir": str(directory / "shards")},
+        "ingest": {"spool_dir": str(directory / "spool"),
+                   "dead_letter_dir": str(directory / "dead-letters"),
+                   "retransmit_s": 30.0, "batch_age_s": 60.0},
+        "trainer": {"snapshot_dir": str(directory / "snapshots"), "days": 14},
+    }
     path = directory / "whyte.toml"
-    path.write_text(text)
+    path.write_text(dump_toml(sections, "whyte-stack demo: a temporary site on one machine"))
     return path
 
 
