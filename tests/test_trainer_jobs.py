@@ -130,3 +130,16 @@ def test_the_snapshot_check_compares_the_in_memory_model_with_its_bytes():
     assert first.metrics["snapshot_check_max_diff"] == 0.0
     assert snapshot_difference(first.model, first.snapshot, BOUNDS, span) == 0.0
     assert snapshot_difference(first.model, second.snapshot, BOUNDS, span) > 0.01
+
+
+def test_a_restarted_trainer_refits_only_when_a_day_closed_that_its_model_has_not_seen(tmp_path):
+    from query.settings import load
+    from trainer.serve import Trainer
+
+    days = simulated_days(2)
+    archive = SnapshotArchive(tmp_path, "main")
+    archive.save(1, run(job(days[:1])).snapshot)  # trained through 2026-03-02
+    trainer = Trainer(load(None, environ={}), FakeSource([days[0].day]), archive)
+    assert trainer.latest_trained_through == days[0].day
+    assert not trainer.maybe_start() and trainer.pending is None  # nothing new since
+    assert trainer.handled_through == days[0].day

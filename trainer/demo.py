@@ -122,7 +122,7 @@ def run_demo(directory: Path, args: argparse.Namespace, stop: threading.Event) -
             visitor = inject_visitor(session, start, args.seed)
             _wait_for_robots(supervisor, robots, stop)
             status = _wait_for_training(session, stop)
-            summary = _summary(session, supervisor, robots, visitor, status, args, start)
+            summary = _summary(session, robots, visitor, status, args, start)
         supervisor.stop_all()
     summary["wall_s"] = round(time.monotonic() - started, 1)
     if args.json:
@@ -184,7 +184,7 @@ def _robot_counts(robots: list) -> dict[str, dict]:
     return counts
 
 
-def _summary(session, supervisor, robots, visitor, status, args, start) -> dict:
+def _summary(session, robots, visitor, status, args, start) -> dict:
     per_robot = _robot_counts(robots)
     ingest, store, trainer = status["ingest"], status["store"], status["trainer"]
     published = visitor["detections"] + sum(  # every detection put on the bus, resends too

@@ -98,6 +98,7 @@ class Trainer:
         self.archive = archive
         self.requests: queue.Queue[str] = queue.Queue()
         self.latest = archive.latest()
+        self.latest_trained_through = _trained_through(self.latest)  # decoded once per version
         self.handled_through: str | None = None  # the last closed day considered
         self.pending: FitRun | None = None
         self.pending_days: tuple[list[str], str | None] = ([], None)
@@ -122,12 +123,6 @@ class Trainer:
             return True
         return False
 
-    def model_trained_through(self) -> str | None:
-        """The last day the published model trained on (from its snapshot)."""
-        with self._lock:
-            latest = self.latest
-        return snapshot.loads(latest[1]).metadata.get("trained_through") if latest else None
-
     # -- fitting ----------------------------------------------------------------
     def maybe_start(self) -> bool:
         """Start a fit if one is wanted and none is running; True if one started."""
@@ -136,7 +131,7 @@ class Trainer:
         train, holdout = plan(self.source, int(self.config["trainer.days"]), self.handled_through)
         if not train:
             return False
-        if train[-1] == self.model_trained_through():  # e.g. a restart: nothing new to learn
+        if train[-1] == self.latest_trained_through:  # e.g. a restart: nothing new to learn
             self.handled_through = holdout or train[-1]
             return False
         job = build_job(self.config, self.source, train, holdout, self.latest)
@@ -168,11 +163,12 @@ class Trainer:
     def _record(self, outcome: Outcome, publisher: zenoh.Publisher) -> None:
         entry = {"published": outcome.publish, "reason": outcome.reason, **outcome.metrics}
         if outcome.publish and outcome.snapshot is not None:
-            model = snapshot.loads(outcome.snapshot)
+            model = outcome.model  # the snapshot reproduces it exactly (checked in the job)
             version = snapshot.snapshot_version(outcome.snapshot)
             self.archive.save(version, outcome.snapshot)
             with self._lock:
                 self.latest = (version, outcome.snapshot)
+                self.latest_trained_through = outcome.metrics["train_days"][-1]
             publisher.put(outcome.snapshot)
             self.counters["published"] += 1
             entry.update(version=version, periods_s=[float(p) for p in model.periods_s],
@@ -199,7 +195,7 @@ class Trainer:
                 if self.status_key else None, "latest_version": version,
                 "latest_at": saved.stat().st_mtime if saved and saved.exists() else None,
                 "fitting": self.pending is not None, "handled_through": self.handled_through,
-                "trained_through": self.model_trained_through(),
+                "trained_through": self.latest_trained_through,
                 **self.counters, "peak_rss": _peak_rss_bytes(), "history": self.history[-50:]}
 
     def answer_status(self, query: zenoh.Query) -> None:
@@ -225,6 +221,11 @@ def _exit_with_parent(parent: int) -> None:
     while os.getppid() == parent:
         time.sleep(1.0)
     os._exit(1)
+
+
+def _trained_through(latest: tuple[int, bytes] | None) -> str | None:
+    """The last day a published snapshot trained on."""
+    return snapshot.loads(latest[1]).metadata.get("trained_through") if latest else None
 
 
 class FitRun:
