@@ -48,29 +48,31 @@ def free_port() -> int:
 def batches(robot: str, count: int, size: int) -> list[bytes]:
     """`count` encoded batches of `size` detections with increasing event times."""
     import numpy as np
-
-    from ingest import wire
+    from whyte.ingest import wire
 
     rng = np.random.default_rng(1)
     x, y = rng.uniform(-7, 9, size), rng.uniform(-1.5, 1.5, size)
     offsets = np.sort(rng.uniform(0, 1.0, size))
-    return [wire.encode(wire.DetectionBatch(SITE, robot, "map", seq,
-                                            START_T + 3600 * 9 + seq + offsets, x, y))
-            for seq in range(count)]
+    return [
+        wire.encode(
+            wire.DetectionBatch(SITE, robot, "map", seq, START_T + 3600 * 9 + seq + offsets, x, y)
+        )
+        for seq in range(count)
+    ]
 
 
 def client_config(endpoint: str):
-    from query.bus import build_config
+    from whyte.query.core.bus import build_config
 
     return build_config("", "client", [], [endpoint])
 
 
 # -- roles run as subprocesses ---------------------------------------------------------
 
+
 def role_raw_sub(endpoint: str, expect: int, out: str, decode: bool) -> int:
     import zenoh
-
-    from ingest import wire
+    from whyte.ingest import wire
 
     got = {"n": 0, "bytes": 0, "first": 0.0, "last": 0.0}
     done = threading.Event()
@@ -102,8 +104,9 @@ def role_raw_pub(endpoint: str, count: int, size: int) -> int:
 
     payloads = batches("raw", count, size)
     with zenoh.open(client_config(endpoint)) as session:
-        pub = session.declare_publisher(f"whyte/{SITE}/raw/batches",
-                                        congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = session.declare_publisher(
+            f"whyte/{SITE}/raw/batches", congestion_control=zenoh.CongestionControl.BLOCK
+        )
         time.sleep(0.5)
         for payload in payloads:
             pub.put(payload)
@@ -112,12 +115,12 @@ def role_raw_pub(endpoint: str, count: int, size: int) -> int:
     return 0
 
 
-def role_robot(endpoint: str, robot: str, count: int, size: int, spool: str, out: str,
-               spool_fsync: bool) -> int:
+def role_robot(
+    endpoint: str, robot: str, count: int, size: int, spool: str, out: str, spool_fsync: bool
+) -> int:
     import zenoh
-
-    from ingest.publisher import Publisher, PublisherSettings
-    from ingest.spool import Spool
+    from whyte.ingest.publisher import Publisher, PublisherSettings
+    from whyte.ingest.spool import Spool
 
     payloads = batches(robot, count, size)
     messages = ((seq, 0.0, "detections", payload, size) for seq, payload in enumerate(payloads))
@@ -125,8 +128,10 @@ def role_robot(endpoint: str, robot: str, count: int, size: int, spool: str, out
     settings = PublisherSettings(retransmit_s=10.0, progress_s=1e9)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
-    with zenoh.open(client_config(endpoint)) as session, \
-            Publisher(session, SITE, robot, sp, settings, lambda m: None) as publisher:
+    with (
+        zenoh.open(client_config(endpoint)) as session,
+        Publisher(session, SITE, robot, sp, settings, lambda m: None) as publisher,
+    ):
         Path(out + ".ready").write_text("1")
         while not Path(out + ".go").exists():
             time.sleep(0.01)
@@ -135,12 +140,14 @@ def role_robot(endpoint: str, robot: str, count: int, size: int, spool: str, out
         finished = time.perf_counter()
         counters = publisher.counters.as_dict()
     sp.close()
-    Path(out).write_text(json.dumps({"code": code, "started": started, "finished": finished,
-                                     **counters}))
+    Path(out).write_text(
+        json.dumps({"code": code, "started": started, "finished": finished, **counters})
+    )
     return 0
 
 
 # -- orchestration --------------------------------------------------------------------
+
 
 class Children:
     def __init__(self, workdir: Path) -> None:
@@ -151,8 +158,14 @@ class Children:
 
     def start(self, name: str, *argv: str) -> subprocess.Popen:
         log = (self.workdir / f"{name}.log").open("wb")
-        proc = subprocess.Popen([sys.executable, *argv], cwd=REPO, env=self.env,
-                                stdout=log, stderr=log, stdin=subprocess.DEVNULL)
+        proc = subprocess.Popen(
+            [sys.executable, *argv],
+            cwd=REPO,
+            env=self.env,
+            stdout=log,
+            stderr=log,
+            stdin=subprocess.DEVNULL,
+        )
         self.procs.append(proc)
         self.names[proc.pid] = name
         return proc
@@ -199,8 +212,7 @@ def wait_log(path: Path, text: str, timeout: float) -> None:
 
 def store_status(endpoint: str) -> dict:
     import zenoh
-
-    from query import keys
+    from whyte.query.core import keys
 
     with zenoh.open(client_config(endpoint)) as session:
         for reply in session.get(keys.status(SITE, "store", "bench"), timeout=5.0):
@@ -211,11 +223,32 @@ def store_status(endpoint: str) -> dict:
 
 def run_raw(children: Children, endpoint: str, count: int, size: int, decode: bool) -> float:
     out = children.workdir / f"raw-{decode}.json"
-    children.start("raw-sub", __file__, "--role", "raw-sub", "--endpoint", endpoint,
-                   "--count", str(count), "--out", str(out), *(["--decode"] if decode else []))
+    children.start(
+        "raw-sub",
+        __file__,
+        "--role",
+        "raw-sub",
+        "--endpoint",
+        endpoint,
+        "--count",
+        str(count),
+        "--out",
+        str(out),
+        *(["--decode"] if decode else []),
+    )
     wait_file(Path(str(out) + ".ready"), 30)
-    pub = children.start("raw-pub", __file__, "--role", "raw-pub", "--endpoint", endpoint,
-                         "--count", str(count), "--batch", str(size))
+    pub = children.start(
+        "raw-pub",
+        __file__,
+        "--role",
+        "raw-pub",
+        "--endpoint",
+        endpoint,
+        "--count",
+        str(count),
+        "--batch",
+        str(size),
+    )
     pub.wait(180)
     wait_file(out, 60)
     got = json.loads(out.read_text())
@@ -225,15 +258,27 @@ def run_raw(children: Children, endpoint: str, count: int, size: int, decode: bo
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--seconds", type=float, default=8.0,
-                        help="approximate length of the product run at 1 M detections/s")
+    parser.add_argument(
+        "--seconds",
+        type=float,
+        default=8.0,
+        help="approximate length of the product run at 1 M detections/s",
+    )
     parser.add_argument("--robots", type=int, default=2)
     parser.add_argument("--batch", type=int, default=1000)
-    parser.add_argument("--fsync", choices=("on", "off"), default="on",
-                        help="store fsync after each flush (default on)")
-    parser.add_argument("--spool-fsync", choices=("on", "off"), default="off",
-                        help="robot spool fsync after each message (default off here; the "
-                             "product default ingest.spool_fsync is on)")
+    parser.add_argument(
+        "--fsync",
+        choices=("on", "off"),
+        default="on",
+        help="store fsync after each flush (default on)",
+    )
+    parser.add_argument(
+        "--spool-fsync",
+        choices=("on", "off"),
+        default="off",
+        help="robot spool fsync after each message (default off here; the "
+        "product default ingest.spool_fsync is on)",
+    )
     parser.add_argument("--keep", action="store_true", help="keep the work directory")
     parser.add_argument("--role", help=argparse.SUPPRESS)
     parser.add_argument("--endpoint", help=argparse.SUPPRESS)
@@ -248,8 +293,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.role == "raw-pub":
         return role_raw_pub(args.endpoint, args.count, args.batch)
     if args.role == "robot":
-        return role_robot(args.endpoint, args.robot, args.count, args.batch, args.spool,
-                          args.out, args.spool_fsync == "on")
+        return role_robot(
+            args.endpoint,
+            args.robot,
+            args.count,
+            args.batch,
+            args.spool,
+            args.out,
+            args.spool_fsync == "on",
+        )
     return orchestrate(args)
 
 
@@ -266,12 +318,12 @@ tz = "UTC"
 [bus]
 connect = ["{endpoint}"]
 [ingest]
-dead_letter_dir = "{workdir / 'dead'}"
+dead_letter_dir = "{workdir / "dead"}"
 ident = "bench"
 queue = 1024
 progress_s = 1000.0
 [store]
-data_dir = "{workdir / 'data'}"
+data_dir = "{workdir / "data"}"
 ident = "bench"
 fsync = {"true" if args.fsync == "on" else "false"}
 queue = 1024
@@ -279,26 +331,45 @@ progress_s = 1000.0
 """)
     children = Children(workdir)
     try:
-        children.start("router", "-m", "query.router", "--listen", endpoint, "--no-models")
+        children.start("router", "-m", "whyte.query.router", "--listen", endpoint, "--no-models")
         wait_log(workdir / "router.log", "listening", 30)
         raw = run_raw(children, endpoint, per_robot * args.robots, args.batch, decode=False)
-        print(f"raw zenoh publish->receive (via the router, BLOCK): {raw:,.0f} detections/s "
-              f"({raw / args.batch:,.0f} batches/s of {args.batch})", flush=True)
-        raw_decoded = run_raw(children, endpoint, per_robot * args.robots, args.batch,
-                              decode=True)
-        print(f"raw zenoh publish->receive + wire.decode: {raw_decoded:,.0f} detections/s",
-              flush=True)
-        children.start("store", "-m", "store", "serve", "--config", str(config))
-        children.start("ingest", "-m", "ingest", "serve", "--config", str(config))
+        print(
+            f"raw zenoh publish->receive (via the router, BLOCK): {raw:,.0f} detections/s "
+            f"({raw / args.batch:,.0f} batches/s of {args.batch})",
+            flush=True,
+        )
+        raw_decoded = run_raw(children, endpoint, per_robot * args.robots, args.batch, decode=True)
+        print(
+            f"raw zenoh publish->receive + wire.decode: {raw_decoded:,.0f} detections/s", flush=True
+        )
+        children.start("store", "-m", "whyte.store", "serve", "--config", str(config))
+        children.start("ingest", "-m", "whyte.ingest", "serve", "--config", str(config))
         wait_log(workdir / "store.log", "serving site", 30)
         wait_log(workdir / "ingest.log", "serving site", 30)
         outs = []
         for i in range(args.robots):
             out = workdir / f"robot{i + 1}.json"
-            children.start(f"robot{i + 1}", __file__, "--role", "robot", "--endpoint",
-                           endpoint, "--robot", f"robot{i + 1}", "--count", str(per_robot),
-                           "--batch", str(args.batch), "--spool", str(workdir / "spool"),
-                           "--out", str(out), "--spool-fsync", args.spool_fsync)
+            children.start(
+                f"robot{i + 1}",
+                __file__,
+                "--role",
+                "robot",
+                "--endpoint",
+                endpoint,
+                "--robot",
+                f"robot{i + 1}",
+                "--count",
+                str(per_robot),
+                "--batch",
+                str(args.batch),
+                "--spool",
+                str(workdir / "spool"),
+                "--out",
+                str(out),
+                "--spool-fsync",
+                args.spool_fsync,
+            )
             outs.append(out)
         for out in outs:
             wait_file(Path(str(out) + ".ready"), 120)
@@ -319,22 +390,37 @@ progress_s = 1000.0
     durable = acked / (last - first)
     shard_bytes = sum(p.stat().st_size for p in (workdir / "data" / SITE).glob("*.shard"))
     stored = status.get("stored_detections", 0)
-    print(f"robot -> ingest -> store, durable: {durable:,.0f} detections/s "
-          f"({acked:,} detections acked in {last - first:.2f} s, {args.robots} robots, "
-          f"store fsync {args.fsync}, robot spool fsync {args.spool_fsync})")
-    print(f"ratio durable / raw: {durable / raw:.2f}; durable / raw+decode: "
-          f"{durable / raw_decoded:.2f}" if raw and raw_decoded else "ratio: n/a")
-    print(f"store: stored {stored:,} detections, duplicates {status.get('duplicates')}, "
-          f"peak RSS {status.get('peak_rss', 0) / 1e6:.0f} MB")
+    print(
+        f"robot -> ingest -> store, durable: {durable:,.0f} detections/s "
+        f"({acked:,} detections acked in {last - first:.2f} s, {args.robots} robots, "
+        f"store fsync {args.fsync}, robot spool fsync {args.spool_fsync})"
+    )
+    print(
+        f"ratio durable / raw: {durable / raw:.2f}; durable / raw+decode: "
+        f"{durable / raw_decoded:.2f}"
+        if raw and raw_decoded
+        else "ratio: n/a"
+    )
+    print(
+        f"store: stored {stored:,} detections, duplicates {status.get('duplicates')}, "
+        f"peak RSS {status.get('peak_rss', 0) / 1e6:.0f} MB"
+    )
     print(f"shards: {shard_bytes / max(stored, 1) * 1e6 / 1e6:.1f} MB per million detections")
-    print(f"robots: retransmitted {sum(r['retransmitted'] for r in results)}, "
-          f"spool-full waits {sum(r['spool_full_waits'] for r in results)}, exit codes "
-          f"{[r['code'] for r in results]}")
+    print(
+        f"robots: retransmitted {sum(r['retransmitted'] for r in results)}, "
+        f"spool-full waits {sum(r['spool_full_waits'] for r in results)}, exit codes "
+        f"{[r['code'] for r in results]}"
+    )
     millions = max(acked, 1) / 1e6
-    used = {name: cpu_after.get(name, 0.0) - cpu_before.get(name, 0.0)
-            for name in cpu_after if name in cpu_before}
-    print("CPU seconds per million durable detections: " + ", ".join(
-        f"{name} {seconds / millions:.2f}" for name, seconds in sorted(used.items())))
+    used = {
+        name: cpu_after.get(name, 0.0) - cpu_before.get(name, 0.0)
+        for name in cpu_after
+        if name in cpu_before
+    }
+    print(
+        "CPU seconds per million durable detections: "
+        + ", ".join(f"{name} {seconds / millions:.2f}" for name, seconds in sorted(used.items()))
+    )
     if args.keep:
         print(f"work directory: {workdir}")
     else:

@@ -31,11 +31,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from ingest.sim import BOUNDS, Simulator
-from query.model import project_time
-from store.expansion import expand
-from trainer.domain import Domain
-from trainer.fit import FitOptions, fit, fit_periods, prepare
+from whyte.ingest.sim import BOUNDS, Simulator
+from whyte.query.model import project_time
+from whyte.store.expansion import expand
+from whyte.trainer.domain import Domain
+from whyte.trainer.fit import FitOptions, fit, fit_periods, prepare
 
 MONDAY = 1_700_438_400.0  # 2023-11-20 00:00 UTC
 
@@ -56,11 +56,19 @@ def median_ms(fn, repeats: int) -> float:
 
 def bench_fit(det, domain):
     t0, c0 = time.perf_counter(), time.process_time()
-    model = fit(det.t, det.x, det.y, domain=domain, options=FitOptions(clusters=3),
-                progress=lambda line: print("  " + line))
+    model = fit(
+        det.t,
+        det.x,
+        det.y,
+        domain=domain,
+        options=FitOptions(clusters=3),
+        progress=lambda line: print("  " + line),
+    )
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    print(f"  (CPU {cpu:.2f} s; 1-minute load average {os.getloadavg()[0]:.1f} on "
-          f"{os.cpu_count()} cores)")
+    print(
+        f"  (CPU {cpu:.2f} s; 1-minute load average {os.getloadavg()[0]:.1f} on "
+        f"{os.cpu_count()} cores)"
+    )
     return model, wall
 
 
@@ -72,7 +80,7 @@ def bench_plain(det, model, points: int) -> float:
     steps = [()]
     tried = model.metadata["tried_s"]
     for k in range(len(tried)):
-        steps.append(tuple(tried[:k + 1]))
+        steps.append(tuple(tried[: k + 1]))
     total = 0.0
     for periods in steps:
         z = np.column_stack([x, y, project_time(t, periods)])
@@ -81,8 +89,10 @@ def bench_plain(det, model, points: int) -> float:
         gmm.predict_proba(z)  # the m_j of eq. 7
         step = time.perf_counter() - t0
         total += step
-        print(f"  plain step {len(periods)} period(s), {z.shape[0]:,} points × {z.shape[1]} dims: "
-              f"{step:.1f} s ({gmm.n_iter_} iterations)")
+        print(
+            f"  plain step {len(periods)} period(s), {z.shape[0]:,} points × {z.shape[1]} dims: "
+            f"{step:.1f} s ({gmm.n_iter_} iterations)"
+        )
         del z, gmm
     return total
 
@@ -106,15 +116,18 @@ def bench_stability(det, domain, periods, seeds: int, n_init: int) -> None:
         lls, rmsds, times = [], [], []
         for seed in range(seeds):
             t0 = time.perf_counter()
-            model, rmsd, _ = fit_periods(data, periods, 3,
-                                         FitOptions(init=init, seed=seed, n_init=n_init))
+            model, rmsd, _ = fit_periods(
+                data, periods, 3, FitOptions(init=init, seed=seed, n_init=n_init)
+            )
             times.append(time.perf_counter() - t0)
             lls.append(model.metadata["loglik"])
             rmsds.append(rmsd)
-        print(f"  {init:9s}: loglik mean {np.mean(lls):.4f} sd {np.std(lls):.2e} "
-              f"range {np.ptp(lls):.2e}; RMSD mean {np.mean(rmsds):.4f} sd {np.std(rmsds):.2e} "
-              f"range {np.ptp(rmsds):.2e} (max/min {max(rmsds) / min(rmsds):.4f}); "
-              f"{np.median(times):.2f} s/fit")
+        print(
+            f"  {init:9s}: loglik mean {np.mean(lls):.4f} sd {np.std(lls):.2e} "
+            f"range {np.ptp(lls):.2e}; RMSD mean {np.mean(rmsds):.4f} sd {np.std(rmsds):.2e} "
+            f"range {np.ptp(rmsds):.2e} (max/min {max(rmsds) / min(rmsds):.4f}); "
+            f"{np.median(times):.2f} s/fit"
+        )
 
 
 def main(argv=None) -> int:
@@ -129,22 +142,30 @@ def main(argv=None) -> int:
     sim = Simulator(seed=7, detections_per_day=32_000.0)
     det = sim.sample(MONDAY, args.days)  # weekdays 09:00-18:00: nights and weekends unobserved
     domain = Domain.from_coverage(det.coverage, BOUNDS)
-    print(f"data: {len(det):,} detections over {args.days} days "
-          f"({len(det.coverage)} watched days, 09:00-18:00)")
+    print(
+        f"data: {len(det):,} detections over {args.days} days "
+        f"({len(det.coverage)} watched days, 09:00-18:00)"
+    )
 
     model, wall = bench_fit(det, domain)
     rss = peak_rss_mib()
-    print(f"whyte fit: {wall:.2f} s wall, peak RSS {rss:.0f} MiB; {model}; "
-          f"RMSD {model.metadata['rmsd']}")
+    print(
+        f"whyte fit: {wall:.2f} s wall, peak RSS {rss:.0f} MiB; {model}; "
+        f"RMSD {model.metadata['rmsd']}"
+    )
     one, day = bench_maps(model)
-    print(f"map 200x200 at one time: {one:.2f} ms (median of 50); "
-          f"24 hourly maps: {day:.1f} ms (median of 10)")
+    print(
+        f"map 200x200 at one time: {one:.2f} ms (median of 50); "
+        f"24 hourly maps: {day:.1f} ms (median of 10)"
+    )
     ok = wall <= 10.0 and rss <= 2048 and one <= 5.0 and day <= 100.0
     if not args.skip_plain:
         plain = bench_plain(det, model, args.plain_points)
-        print(f"plain way (sklearn GaussianMixture on {args.plain_points}-point discs): "
-              f"{plain:.1f} s for the mixture steps alone; ratio plain/whyte {plain / wall:.1f}x; "
-              f"peak RSS now {peak_rss_mib():.0f} MiB")
+        print(
+            f"plain way (sklearn GaussianMixture on {args.plain_points}-point discs): "
+            f"{plain:.1f} s for the mixture steps alone; ratio plain/whyte {plain / wall:.1f}x; "
+            f"peak RSS now {peak_rss_mib():.0f} MiB"
+        )
     if args.stability:
         from threadpoolctl import threadpool_limits
 
@@ -153,14 +174,17 @@ def main(argv=None) -> int:
         bench_stability(det, masked, tuple(model.periods_s), args.seeds, FitOptions().n_init)
         for n_init in (1, 3):
             bench_stability(det, masked, (86_400.0, 604_800.0), args.seeds, n_init)
-    print("targets (fit <= 10 s, RSS <= 2 GiB, map <= 5 ms, 24 maps <= 100 ms):",
-          "met" if ok else "NOT met")
+    print(
+        "targets (fit <= 10 s, RSS <= 2 GiB, map <= 5 ms, 24 maps <= 100 ms):",
+        "met" if ok else "NOT met",
+    )
     return 0
 
 
 def fit_domain(model, domain, det):
     """The domain fit() used (it adds the cell mask near detections)."""
-    from trainer.fit import _with_space
+    from whyte.trainer.fit import _with_space
+
     return _with_space(domain, det.x, det.y, FitOptions())
 
 

@@ -43,7 +43,7 @@ def free_port() -> int:
 
 def client_config(config: str, endpoint: str):
 
-    from query.bus import build_config
+    from whyte.query.core.bus import build_config
 
     conf = build_config(config or "", "client", [], [endpoint])
     conf.insert_json5("transport/shared_memory/enabled", "false")  # measure the link itself
@@ -67,16 +67,18 @@ def role_sub(config: str, endpoint: str, expect: int, out: str) -> int:
         Path(out + ".ready").touch()
         done.wait(120)
         sub.undeclare()
-    Path(out).write_text(json.dumps({"n": len(times), "first": times[0] if times else 0,
-                                     "last": times[-1] if times else 0}))
+    Path(out).write_text(
+        json.dumps(
+            {"n": len(times), "first": times[0] if times else 0, "last": times[-1] if times else 0}
+        )
+    )
     return 0
 
 
 def role_pub(config: str, endpoint: str, count: int, size: int) -> int:
     import numpy as np
     import zenoh
-
-    from ingest import wire
+    from whyte.ingest import wire
 
     rng = np.random.default_rng(1)
     x, y = rng.uniform(-7, 9, size), rng.uniform(-1.5, 1.5, size)
@@ -99,27 +101,64 @@ def run_mode(mode: str, port: int, fleet: Path, work: Path, count: int, size: in
     me = [sys.executable, __file__]
     if mode == "tls":
         endpoint = f"tls/127.0.0.1:{port}"
-        router = [sys.executable, "-m", "query.router", "--config",
-                  str(fleet / SITE / "router" / "whyte.toml")]
+        router = [
+            sys.executable,
+            "-m",
+            "whyte.query.router",
+            "--config",
+            str(fleet / SITE / "router" / "whyte.toml"),
+        ]
         sub_conf = str(fleet / SITE / "services" / "bench-ingest" / "zenoh.json5")
         pub_conf = str(fleet / SITE / "robots" / "robot1" / "zenoh.json5")
     else:
         endpoint = f"tcp/127.0.0.1:{port}"
-        router = [sys.executable, "-m", "query.router", "--listen", endpoint]
+        router = [sys.executable, "-m", "whyte.query.router", "--listen", endpoint]
         sub_conf = pub_conf = ""
     out = str(work / f"{mode}.json")
-    procs = [subprocess.Popen(router, cwd=REPO, stderr=subprocess.DEVNULL,
-                              stdout=subprocess.DEVNULL)]
+    procs = [
+        subprocess.Popen(router, cwd=REPO, stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+    ]
     try:
         time.sleep(1.5)
-        procs.append(subprocess.Popen([*me, "--role", "sub", "--config", sub_conf, "--endpoint",
-                                       endpoint, "--count", str(count), "--out", out], cwd=REPO))
+        procs.append(
+            subprocess.Popen(
+                [
+                    *me,
+                    "--role",
+                    "sub",
+                    "--config",
+                    sub_conf,
+                    "--endpoint",
+                    endpoint,
+                    "--count",
+                    str(count),
+                    "--out",
+                    out,
+                ],
+                cwd=REPO,
+            )
+        )
         deadline = time.monotonic() + 20
         while not Path(out + ".ready").exists() and time.monotonic() < deadline:
             time.sleep(0.05)
-        subprocess.run([*me, "--role", "pub", "--config", pub_conf, "--endpoint", endpoint,
-                        "--count", str(count), "--batch", str(size)], cwd=REPO, timeout=180,
-                       check=True)
+        subprocess.run(
+            [
+                *me,
+                "--role",
+                "pub",
+                "--config",
+                pub_conf,
+                "--endpoint",
+                endpoint,
+                "--count",
+                str(count),
+                "--batch",
+                str(size),
+            ],
+            cwd=REPO,
+            timeout=180,
+            check=True,
+        )
         procs[1].wait(120)
         got = json.loads(Path(out).read_text())
     finally:
@@ -128,8 +167,12 @@ def run_mode(mode: str, port: int, fleet: Path, work: Path, count: int, size: in
                 p.kill()
                 p.wait(10)
     span = max(got["last"] - got["first"], 1e-9)
-    return {"mode": mode, "received": got["n"], "batches_s": got["n"] / span,
-            "detections_s": got["n"] * size / span}
+    return {
+        "mode": mode,
+        "received": got["n"],
+        "batches_s": got["n"] / span,
+        "detections_s": got["n"] * size / span,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -145,21 +188,30 @@ def main(argv: list[str] | None = None) -> int:
         return role_sub(args.config, args.endpoint, args.count, args.out)
     if args.role == "pub":
         return role_pub(args.config, args.endpoint, args.count, args.batch)
-    from query.fleet_security import main as fleet_main
+    from whyte.query.fleet.cli import main as fleet_main
 
     work = Path(tempfile.mkdtemp(prefix="whyte-bench-tls-"))
     try:
         port = free_port()
         (work / "fleet.toml").write_text(
             f'[[site]]\nid = "{SITE}"\nrouter = "127.0.0.1:{port}"\nrobots = ["robot1"]\n'
-            'service = [{name = "bench-ingest", role = "ingest"}]\n')
-        assert fleet_main(["generate", "--inventory", str(work / "fleet.toml"),
-                           "--out", str(work / "fleet")]) == 0
-        results = [run_mode(mode, p, work / "fleet", work, args.count, args.batch)
-                   for mode, p in (("tcp", free_port()), ("tls", port))]
+            'service = [{name = "bench-ingest", role = "ingest"}]\n'
+        )
+        assert (
+            fleet_main(
+                ["generate", "--inventory", str(work / "fleet.toml"), "--out", str(work / "fleet")]
+            )
+            == 0
+        )
+        results = [
+            run_mode(mode, p, work / "fleet", work, args.count, args.batch)
+            for mode, p in (("tcp", free_port()), ("tls", port))
+        ]
         for r in results:
-            print(f"{r['mode']}: {r['received']} batches, {r['batches_s']:.0f} batches/s, "
-                  f"{r['detections_s'] / 1e6:.2f} M detections/s")
+            print(
+                f"{r['mode']}: {r['received']} batches, {r['batches_s']:.0f} batches/s, "
+                f"{r['detections_s'] / 1e6:.2f} M detections/s"
+            )
         print(f"tls/tcp ratio: {results[1]['detections_s'] / results[0]['detections_s']:.2f}")
     finally:
         shutil.rmtree(work, ignore_errors=True)

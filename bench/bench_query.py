@@ -31,10 +31,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np
 import zenoh
-
-from query import keys, snapshot
-from query.bus import build_config
-from query.peer import QueryPeer
+from whyte.query import snapshot
+from whyte.query.core import keys
+from whyte.query.core.bus import build_config
+from whyte.query.peer import QueryPeer
 
 REPO = Path(__file__).resolve().parents[1]
 T_MORNING = 1_765_785_600.0 + 8 * 3600  # Tuesday 2025-12-16 08:00 UTC
@@ -42,14 +42,19 @@ SITE, AREA = "bench", "main"
 
 
 def fitted_snapshot() -> bytes:
-    from ingest.sim import BOUNDS, Simulator
-    from trainer.domain import Domain
-    from trainer.fit import FitOptions, fit
+    from whyte.ingest.sim import BOUNDS, Simulator
+    from whyte.trainer.domain import Domain
+    from whyte.trainer.fit import FitOptions, fit
 
     start = T_MORNING - 8 * 3600 - 15 * 86400.0
     data = Simulator(seed=0, detections_per_day=32_000.0).sample(start, 14, watch=(6.0, 21.0))
-    model = fit(data.t, data.x, data.y, domain=Domain.from_coverage(data.coverage, BOUNDS),
-                options=FitOptions(clusters=3, periods_s=(86_400.0, 604_800.0)))
+    model = fit(
+        data.t,
+        data.x,
+        data.y,
+        domain=Domain.from_coverage(data.coverage, BOUNDS),
+        options=FitOptions(clusters=3, periods_s=(86_400.0, 604_800.0)),
+    )
     return snapshot.dumps(model, 1)
 
 
@@ -61,8 +66,11 @@ def timed(fn: Callable[[], object], repeat: int) -> dict[str, float]:
         fn()
         samples.append(time.perf_counter() - started)
     samples.sort()
-    return {"median_ms": 1e3 * statistics.median(samples),
-            "p90_ms": 1e3 * samples[int(0.9 * (len(samples) - 1))], "n": repeat}
+    return {
+        "median_ms": 1e3 * statistics.median(samples),
+        "p90_ms": 1e3 * samples[int(0.9 * (len(samples) - 1))],
+        "n": repeat,
+    }
 
 
 def in_process(data: bytes, repeat: int) -> dict[str, dict[str, float]]:
@@ -72,13 +80,19 @@ def in_process(data: bytes, repeat: int) -> dict[str, dict[str, float]]:
     grid = peer.presence_map(T_MORNING, 0.1, bounds)
     assert grid.rate.shape == (200, 200), grid.rate.shape
     return {
-        "at_1h_2m_square": timed(lambda: peer.expected_near(-4.5, 0.0, T_MORNING,
-                                                            T_MORNING + 3600, 1.0), repeat),
+        "at_1h_2m_square": timed(
+            lambda: peer.expected_near(-4.5, 0.0, T_MORNING, T_MORNING + 3600, 1.0), repeat
+        ),
         "map_200x200": timed(lambda: peer.presence_map(T_MORNING, 0.1, bounds), repeat),
-        "map_36x34_terminal": timed(lambda: peer.presence_map(T_MORNING, 0.5,
-                                                              (-8.0, 10.0, -2.0, 15.0)), repeat),
-        "best_time_55_windows": timed(lambda: peer.best_times(
-            -4.5, 0.0, T_MORNING - 2 * 3600, T_MORNING + 12 * 3600, 1800, 900), repeat),
+        "map_36x34_terminal": timed(
+            lambda: peer.presence_map(T_MORNING, 0.5, (-8.0, 10.0, -2.0, 15.0)), repeat
+        ),
+        "best_time_55_windows": timed(
+            lambda: peer.best_times(
+                -4.5, 0.0, T_MORNING - 2 * 3600, T_MORNING + 12 * 3600, 1800, 900
+            ),
+            repeat,
+        ),
         "decode_snapshot": timed(lambda: snapshot.loads(data), repeat),
     }
 
@@ -103,10 +117,13 @@ def _wait(predicate: Callable[[], bool], timeout: float, what: str) -> None:
 
 def over_zenoh(data: bytes, repeat: int) -> dict[str, dict[str, float]]:
     port = _free_port()
-    router = subprocess.Popen([sys.executable, "-m", "query.router", "--listen",
-                               f"tcp/127.0.0.1:{port}"], cwd=REPO,
-                              env={**os.environ, "PYTHONPATH": str(REPO)},
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    router = subprocess.Popen(
+        [sys.executable, "-m", "whyte.query.router", "--listen", f"tcp/127.0.0.1:{port}"],
+        cwd=REPO,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     key = keys.model(SITE, AREA)
     try:
         deadline = time.monotonic() + 20
@@ -119,6 +136,7 @@ def over_zenoh(data: bytes, repeat: int) -> dict[str, dict[str, float]]:
                     raise
                 time.sleep(0.05)
         with trainer, zenoh.open(_client(port)) as reader:
+
             def cached() -> bool:  # re-put until the router's subscription reached us
                 trainer.put(key, data)
                 time.sleep(0.01)
@@ -134,25 +152,32 @@ def over_zenoh(data: bytes, repeat: int) -> dict[str, dict[str, float]]:
             ye = np.linspace(-2.0, 15.0, 201)
 
             def fresh_at() -> float:  # a client with no model yet: fetch, decode, answer
-                return float(snapshot.loads(get_bytes()).box_counts(
-                    -5.5, -3.5, -1.0, 1.0, T_MORNING, T_MORNING + 3600.0))
+                return float(
+                    snapshot.loads(get_bytes()).box_counts(
+                        -5.5, -3.5, -1.0, 1.0, T_MORNING, T_MORNING + 3600.0
+                    )
+                )
 
-            results = {"get_latest_round_trip": timed(get_bytes, repeat),
-                       "get_latest_and_decode": timed(lambda: snapshot.loads(get_bytes()),
-                                                      repeat),
-                       "at_fetched_over_zenoh": timed(fresh_at, repeat),
-                       "map_200x200_fetched_over_zenoh": timed(
-                           lambda: snapshot.loads(get_bytes()).map(xe, ye, T_MORNING), repeat)}
-            results["put_to_peer_holding"] = _put_to_peer(trainer, reader, key, data,
-                                                          max(20, repeat // 4))
+            results = {
+                "get_latest_round_trip": timed(get_bytes, repeat),
+                "get_latest_and_decode": timed(lambda: snapshot.loads(get_bytes()), repeat),
+                "at_fetched_over_zenoh": timed(fresh_at, repeat),
+                "map_200x200_fetched_over_zenoh": timed(
+                    lambda: snapshot.loads(get_bytes()).map(xe, ye, T_MORNING), repeat
+                ),
+            }
+            results["put_to_peer_holding"] = _put_to_peer(
+                trainer, reader, key, data, max(20, repeat // 4)
+            )
             return results
     finally:
         router.terminate()
         router.wait(10)
 
 
-def _put_to_peer(trainer: zenoh.Session, reader: zenoh.Session, key: str, data: bytes,
-                 repeat: int) -> dict[str, float]:
+def _put_to_peer(
+    trainer: zenoh.Session, reader: zenoh.Session, key: str, data: bytes, repeat: int
+) -> dict[str, float]:
     """From a trainer's put of version v to the QueryPeer holding version v."""
     model = snapshot.loads(data)
     blobs = [snapshot.dumps(model, v) for v in range(2, repeat + 3)]
@@ -165,8 +190,11 @@ def _put_to_peer(trainer: zenoh.Session, reader: zenoh.Session, key: str, data: 
             peer.wait_for_model(5.0, newer_than=version - 1)
             samples.append(time.perf_counter() - started)
     samples = sorted(samples[1:])  # the first one warms up the route
-    return {"median_ms": 1e3 * statistics.median(samples),
-            "p90_ms": 1e3 * samples[int(0.9 * (len(samples) - 1))], "n": len(samples)}
+    return {
+        "median_ms": 1e3 * statistics.median(samples),
+        "p90_ms": 1e3 * samples[int(0.9 * (len(samples) - 1))],
+        "n": len(samples),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -178,20 +206,27 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     data = Path(args.snapshot).read_bytes() if args.snapshot else fitted_snapshot()
     model = snapshot.loads(data)
-    result = {"snapshot_bytes": len(data), "clusters": model.n_clusters,
-              "periods_h": [p / 3600 for p in model.periods_s],
-              "in_process": in_process(data, args.repeat)}
+    result = {
+        "snapshot_bytes": len(data),
+        "clusters": model.n_clusters,
+        "periods_h": [p / 3600 for p in model.periods_s],
+        "in_process": in_process(data, args.repeat),
+    }
     if not args.no_zenoh:
         result["over_zenoh"] = over_zenoh(data, args.repeat)
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"snapshot {result['snapshot_bytes']} bytes, {result['clusters']} clusters, "
-          f"periods {', '.join(f'{p:g} h' for p in result['periods_h'])}")
+    print(
+        f"snapshot {result['snapshot_bytes']} bytes, {result['clusters']} clusters, "
+        f"periods {', '.join(f'{p:g} h' for p in result['periods_h'])}"
+    )
     for section in ("in_process", "over_zenoh"):
         for name, figures in result.get(section, {}).items():
-            print(f"{section:11s} {name:24s} median {figures['median_ms']:8.3f} ms   "
-                  f"p90 {figures['p90_ms']:8.3f} ms   (n={figures['n']})")
+            print(
+                f"{section:11s} {name:24s} median {figures['median_ms']:8.3f} ms   "
+                f"p90 {figures['p90_ms']:8.3f} ms   (n={figures['n']})"
+            )
     return 0
 
 

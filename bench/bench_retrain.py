@@ -28,18 +28,17 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import zenoh
-
-from ingest import wire
-from ingest.sim import BOUNDS, Simulator
-from query import keys
-from query.bus import open_session, zenoh_config
-from query.ops import by_process
-from query.peer import QueryPeer
-from query.settings import dumps as dump_toml
-from query.settings import load
-from store.shard import ShardStore
-from trainer.stack import start_services
-from trainer.supervise import Supervisor, free_port, python_module, wait_until
+from whyte.ingest import wire
+from whyte.ingest.sim import BOUNDS, Simulator
+from whyte.query.core import keys
+from whyte.query.core.bus import open_session, zenoh_config
+from whyte.query.core.settings import dumps as dump_toml
+from whyte.query.core.settings import load
+from whyte.query.peer import QueryPeer
+from whyte.query.status import by_process
+from whyte.store.shard import ShardStore
+from whyte.trainer.stack import start_services
+from whyte.trainer.supervise import Supervisor, free_port, python_module, wait_until
 
 SITE = "bench"
 MONDAY = 1_764_547_200.0  # 2025-12-01 00:00 UTC
@@ -54,12 +53,22 @@ def write_history(data_dir: Path, per_day: float, days: int = 14) -> None:
     for t0, t1 in sample.coverage:
         keep = (sample.t >= t0) & (sample.t < t1)
         for lo in range(0, int(keep.sum()), 1000):
-            idx = keep.nonzero()[0][lo:lo + 1000]
-            shards.append(wire.DetectionBatch(site=SITE, robot="history", frame="map", seq=seq,
-                                              t=sample.t[idx], x=sample.x[idx], y=sample.y[idx]))
+            idx = keep.nonzero()[0][lo : lo + 1000]
+            shards.append(
+                wire.DetectionBatch(
+                    site=SITE,
+                    robot="history",
+                    frame="map",
+                    seq=seq,
+                    t=sample.t[idx],
+                    x=sample.x[idx],
+                    y=sample.y[idx],
+                )
+            )
             seq += 1
-        shards.append(wire.CoverageReport(site=SITE, robot="history", seq=seq, t0=t0, t1=t1,
-                                          area=BOUNDS))
+        shards.append(
+            wire.CoverageReport(site=SITE, robot="history", seq=seq, t0=t0, t1=t1, area=BOUNDS)
+        )
         seq += 1
     shards.flush()
     shards.close_days_before(MONDAY + days * DAY)
@@ -73,10 +82,14 @@ def write_config(root: Path, port: int) -> Path:
         "bus": {"connect": [endpoint]},
         "router": {"listen": [endpoint]},
         "store": {"data_dir": str(root / "shards"), "close_grace_s": 0.0},
-        "ingest": {"spool_dir": str(root / "spool"), "dead_letter_dir": str(root / "dead"),
-                   "batch_age_s": 300.0, "spool_fsync": False, "max_past_s": 1e8},
-        "trainer": {"snapshot_dir": str(root / "snapshots"), "days": 14,
-                    "publish_if": "always"},
+        "ingest": {
+            "spool_dir": str(root / "spool"),
+            "dead_letter_dir": str(root / "dead"),
+            "batch_age_s": 300.0,
+            "spool_fsync": False,
+            "max_past_s": 1e8,
+        },
+        "trainer": {"snapshot_dir": str(root / "snapshots"), "days": 14, "publish_if": "always"},
     }
     path = root / "whyte.toml"
     path.write_text(dump_toml(sections))
@@ -107,38 +120,67 @@ def main() -> int:
                 def on_closed(sample: zenoh.Sample) -> None:
                     with lock:
                         closed.setdefault(str(sample.key_expr).split("/")[-2], time.perf_counter())
+
                 sub = session.declare_subscriber(keys.all_days_closed(SITE), on_closed)
-                wait_until(lambda: {"store", "ingest", "trainer"} <= set(by_process(session, SITE)),
-                           60, "store, ingest and trainer to answer their status queries")
+                wait_until(
+                    lambda: {"store", "ingest", "trainer"} <= set(by_process(session, SITE)),
+                    60,
+                    "store, ingest and trainer to answer their status queries",
+                )
                 peer.wait_for_model(timeout=300)  # the trainer catches up on the history first
                 for k in range(args.rounds):
                     day = MONDAY + (14 + k) * DAY
                     version = peer.version or 0
                     name = f"robot{k + 1}"  # one robot per round: a fresh spool and seq space
                     start = time.strftime("%Y-%m-%dT%H:%M:%S+00:00", time.gmtime(day))
-                    robot = supervisor.start(name, python_module(
-                        "ingest", "publish", "--config", str(config_path), "--robot", name,
-                        "--sim", "--robots", str(args.rounds), "--days", "1.5", "--per-day",
-                        str(args.per_day), "--start", start, "--speed", "0"))
+                    robot = supervisor.start(
+                        name,
+                        python_module(
+                            "ingest",
+                            "publish",
+                            "--config",
+                            str(config_path),
+                            "--robot",
+                            name,
+                            "--sim",
+                            "--robots",
+                            str(args.rounds),
+                            "--days",
+                            "1.5",
+                            "--per-day",
+                            str(args.per_day),
+                            "--start",
+                            start,
+                            "--speed",
+                            "0",
+                        ),
+                    )
                     label = time.strftime("%Y-%m-%d", time.gmtime(day))
                     wait_until(lambda label=label: label in closed, 120, f"{label} to close")
-                    wait_until(lambda v=version: (peer.version or 0) > v, 300,
-                               "the peer to get the new model")
+                    wait_until(
+                        lambda v=version: (peer.version or 0) > v,
+                        300,
+                        "the peer to get the new model",
+                    )
                     latency = time.perf_counter() - closed[label]
                     robot.process.wait(60)
                     status = by_process(session, SITE)["trainer"]
                     fit_s = status["history"][-1].get("fit_s", float("nan"))
                     latencies.append(latency)
                     fits.append(fit_s)
-                    print(f"round {k + 1}: {label} closed -> v{peer.version} at the peer in "
-                          f"{latency:.2f} s (trainer fit {fit_s:.2f} s, "
-                          f"{status['history'][-1].get('train_detections')} detections)",
-                          file=sys.stderr)
+                    print(
+                        f"round {k + 1}: {label} closed -> v{peer.version} at the peer in "
+                        f"{latency:.2f} s (trainer fit {fit_s:.2f} s, "
+                        f"{status['history'][-1].get('train_detections')} detections)",
+                        file=sys.stderr,
+                    )
                 sub.undeclare()
-    result = {"closing_to_peer_s_median": statistics.median(latencies),
-              "trainer_fit_s_median": statistics.median(fits),
-              "overhead_ratio": statistics.median(latencies) / statistics.median(fits),
-              "rounds": len(latencies)}
+    result = {
+        "closing_to_peer_s_median": statistics.median(latencies),
+        "trainer_fit_s_median": statistics.median(fits),
+        "overhead_ratio": statistics.median(latencies) / statistics.median(fits),
+        "rounds": len(latencies),
+    }
     print(json.dumps(result))
     return 0
 

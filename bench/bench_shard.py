@@ -24,8 +24,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from ingest.wire import DetectionBatch
-from store.shard import ShardStore, SyncPolicy
+from whyte.ingest.wire import DetectionBatch
+from whyte.store.shard import ShardStore, SyncPolicy
 
 DAY0 = 1_772_582_400.0  # 2026-03-04 00:00 UTC
 
@@ -36,8 +36,17 @@ def make_batches(count: int, size: int, robots: int, seed: int = 0) -> list[Dete
     out = []
     for i in range(count):
         t = DAY0 + 3600.0 + np.sort(rng.uniform(0, 60, size)) + 60.0 * i
-        out.append(DetectionBatch("bench", f"robot{i % robots + 1}", "map", 0, t,
-                                  rng.uniform(-8, 10, size), rng.uniform(-2, 15, size)))
+        out.append(
+            DetectionBatch(
+                "bench",
+                f"robot{i % robots + 1}",
+                "map",
+                0,
+                t,
+                rng.uniform(-8, 10, size),
+                rng.uniform(-2, 15, size),
+            )
+        )
     return out
 
 
@@ -58,8 +67,9 @@ def run(directory: Path, detections: int, size: int, robots: int, fsync: bool) -
             seq = seqs[tpl.robot]
             seqs[tpl.robot] = seq + 1
             shift = 0.001 * (i // len(templates))  # distinct times, same local day
-            store.append(DetectionBatch("bench", tpl.robot, "map", seq, tpl.t + shift, tpl.x,
-                                        tpl.y))
+            store.append(
+                DetectionBatch("bench", tpl.robot, "map", seq, tpl.t + shift, tpl.x, tpl.y)
+            )
         store.flush()
         elapsed_s = time.perf_counter() - start
         acks = store.acks()
@@ -76,16 +86,22 @@ def run(directory: Path, detections: int, size: int, robots: int, fsync: bool) -
         compacted_bytes = sum(d.bytes for d in store.days())
     stored = total_batches * size
     return {
-        "detections": stored, "batch": size, "robots": robots, "fsync": fsync,
+        "detections": stored,
+        "batch": size,
+        "robots": robots,
+        "fsync": fsync,
         "append_s": round(elapsed_s, 3),
         "detections_per_s": round(stored / elapsed_s),
         "batches_per_s": round(total_batches / elapsed_s),
-        "flushes": counters["flushes"], "fsyncs": counters["fsyncs"],
+        "flushes": counters["flushes"],
+        "fsyncs": counters["fsyncs"],
         "shard_bytes_per_million": round(shard_bytes / stored * 1e6),
         "compacted_bytes_per_million": round(compacted_bytes / stored * 1e6),
-        "reopen_s": round(reopen_s, 3), "compact_s": round(compact_s, 3),
+        "reopen_s": round(reopen_s, 3),
+        "compact_s": round(compact_s, 3),
         "days_closed": closed,
-        "peak_rss_mb": round(peak_rss_mb(), 1), "rss_before_mb": round(rss_before, 1),
+        "peak_rss_mb": round(peak_rss_mb(), 1),
+        "rss_before_mb": round(rss_before, 1),
     }
 
 
@@ -109,8 +125,10 @@ def main(argv: list[str] | None = None) -> int:
     else:
         for key, value in result.items():
             print(f"{key:>28}: {value}")
-        print(f"{'verdict':>28}: {'OK' if result['detections_per_s'] > 1e6 else 'BELOW'} "
-              f"(target > 1 M detections/s durable)")
+        print(
+            f"{'verdict':>28}: {'OK' if result['detections_per_s'] > 1e6 else 'BELOW'} "
+            f"(target > 1 M detections/s durable)"
+        )
     return 0
 
 

@@ -76,9 +76,15 @@ class Proc:
     def start(self) -> None:
         self.starts += 1
         log = (self.logdir / f"{self.name}.{self.starts}.log").open("ab")
-        self.popen = subprocess.Popen([sys.executable, *self.argv], cwd=REPO, env=self.env,
-                                      stdin=subprocess.DEVNULL, stdout=log, stderr=log,
-                                      start_new_session=True)  # its own group, like a cgroup
+        self.popen = subprocess.Popen(
+            [sys.executable, *self.argv],
+            cwd=REPO,
+            env=self.env,
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=log,
+            start_new_session=True,
+        )  # its own group, like a cgroup
         log.close()
 
     def alive(self) -> bool:
@@ -193,18 +199,20 @@ def robot_files(directory: Path, robots: list[str], per_robot: int, seed: int) -
         while t.size < per_robot:  # float collisions are astronomically rare; stay exact
             t = np.unique(np.concatenate([t, EVENT_T0 + rng.uniform(0, EVENT_SPAN_S, 8)]))
         t = t[:per_robot]
-        rows = np.column_stack([t, rng.uniform(-7.5, 9.5, per_robot),
-                                rng.uniform(-1.5, 14.5, per_robot)])
+        rows = np.column_stack(
+            [t, rng.uniform(-7.5, 9.5, per_robot), rng.uniform(-1.5, 14.5, per_robot)]
+        )
         path = directory / f"{robot}.npy"
         np.save(path, rows)
         files[robot] = path
     return files
 
 
-def compare(files: dict[str, Path], site_of: dict[str, str], data_dirs: dict[str, Path]
-            ) -> dict[str, dict[str, int]]:
+def compare(
+    files: dict[str, Path], site_of: dict[str, str], data_dirs: dict[str, Path]
+) -> dict[str, dict[str, int]]:
     """Per robot: published, stored, lost, duplicated, altered (compared with the files)."""
-    from store.shard import ShardReader
+    from whyte.store.shard import ShardReader
 
     stored: dict[str, list[np.ndarray]] = {}
     for site, directory in data_dirs.items():
@@ -214,7 +222,8 @@ def compare(files: dict[str, Path], site_of: dict[str, str], data_dirs: dict[str
             for code, robot in enumerate(day.robots):
                 keep = day.robot == code
                 stored.setdefault(robot, []).append(
-                    np.column_stack([day.t[keep], day.x[keep], day.y[keep]]))
+                    np.column_stack([day.t[keep], day.x[keep], day.y[keep]])
+                )
     out = {}
     for robot, path in files.items():
         want = np.load(path)
@@ -225,10 +234,15 @@ def compare(files: dict[str, Path], site_of: dict[str, str], data_dirs: dict[str
         extra = int(np.setdiff1d(unique_t, want[:, 0]).size)
         matched = have[first][np.isin(unique_t, want[:, 0])]
         altered = int((~np.all(matched == want[np.isin(want[:, 0], unique_t)], axis=1)).sum())
-        out[robot] = {"site": site_of[robot], "published": int(want.shape[0]),
-                      "stored": int(have.shape[0]), "lost": lost,
-                      "duplicated": int(have.shape[0] - unique_t.size), "foreign": extra,
-                      "altered": altered}
+        out[robot] = {
+            "site": site_of[robot],
+            "published": int(want.shape[0]),
+            "stored": int(have.shape[0]),
+            "lost": lost,
+            "duplicated": int(have.shape[0] - unique_t.size),
+            "foreign": extra,
+            "altered": altered,
+        }
     return out
 
 
@@ -238,8 +252,7 @@ class Observer:
 
     def __init__(self, endpoints: dict[str, str]) -> None:
         import zenoh
-
-        from query.bus import build_config
+        from whyte.query.core.bus import build_config
 
         self.zenoh = zenoh
         self.sessions = {}
@@ -248,8 +261,9 @@ class Observer:
         self.timeline: list[tuple[float, dict[str, int]]] = []  # (t, site -> stored detections)
         self.latest: dict[str, dict[str, dict]] = {s: {} for s in endpoints}
 
-    def status(self, via: str, site: str, what: str = "**", timeout: float = 1.0
-               ) -> dict[str, dict]:
+    def status(
+        self, via: str, site: str, what: str = "**", timeout: float = 1.0
+    ) -> dict[str, dict]:
         replies = {}
         try:
             for reply in self.sessions[via].get(f"whyte/{site}/status/{what}", timeout=timeout):
@@ -300,11 +314,17 @@ class Fault:
             return None if self.ended is None or t is None else round(t - self.ended, 1)
 
         down = None if self.injected is None or self.ended is None else self.ended - self.injected
-        return {"fault": self.kind, "target": self.target, "at_s": round(self.at, 1),
-                "down_s": None if down is None else round(down, 1),
-                "recover_s": since_end(self.recovered), "caught_up_s": since_end(self.caught_up),
-                "backlog_before": self.backlog0, "backlog_peak": self.backlog_peak,
-                "detail": self.detail}
+        return {
+            "fault": self.kind,
+            "target": self.target,
+            "at_s": round(self.at, 1),
+            "down_s": None if down is None else round(down, 1),
+            "recover_s": since_end(self.recovered),
+            "caught_up_s": since_end(self.caught_up),
+            "backlog_before": self.backlog0,
+            "backlog_peak": self.backlog_peak,
+            "detail": self.detail,
+        }
 
 
 @dataclass
@@ -350,8 +370,8 @@ multicast = false
 [router]
 listen = ["tcp/127.0.0.1:{self.ports[site]}"]
 [ingest]
-spool_dir = "{base / 'spool'}"
-dead_letter_dir = "{base / 'dead'}"
+spool_dir = "{base / "spool"}"
+dead_letter_dir = "{base / "dead"}"
 batch_size = 1000
 batch_age_s = 600.0
 spool_fsync = false
@@ -362,7 +382,7 @@ data_dir = "{self.data[site]}"
 close_grace_s = 86400.0
 progress_s = 5.0
 [trainer]
-snapshot_dir = "{base / 'snapshots'}"
+snapshot_dir = "{base / "snapshots"}"
 """)
         return path
 
@@ -384,8 +404,11 @@ snapshot_dir = "{base / 'snapshots'}"
         directory.mkdir(parents=True, exist_ok=True)
         if os.geteuid() != 0 or shutil.which("mount") is None:
             return False
-        done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_mb}m", "tmpfs",
-                               str(directory)], capture_output=True, timeout=30)
+        done = subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={size_mb}m", "tmpfs", str(directory)],
+            capture_output=True,
+            timeout=30,
+        )
         if done.returncode == 0:
             self.tmpfs = directory
         return self.tmpfs is not None
@@ -394,26 +417,70 @@ snapshot_dir = "{base / 'snapshots'}"
         north, south = SITES
         self.relay = LinkRelay(self.relay_port, self.ports[north])
         for site in SITES:
-            argv = ["-m", "query.router", "--config", str(self.config(site)), "--ident", "router"]
+            argv = [
+                "-m",
+                "whyte.query.router",
+                "--config",
+                str(self.config(site)),
+                "--ident",
+                "router",
+            ]
             if site == south:
                 argv += ["--connect", f"tcp/127.0.0.1:{self.relay_port}"]
             self.wait_log(self.start(f"router-{site}", *argv), "listening on")
         for site in SITES:
-            self.wait_log(self.start(f"store-{site}", "-m", "store", "serve", "--config",
-                                     str(self.config(site)), "--set", "store.ident=store"),
-                          "serving site")
-            self.wait_log(self.start(f"ingest-{site}", "-m", "ingest", "serve", "--config",
-                                     str(self.config(site)), "--set", "ingest.ident=ingest"),
-                          "serving site")
-        self.wait_log(self.start("trainer", "-m", "trainer", "serve", "--config",
-                                 str(self.config(north))), "serving site", 60)
+            self.wait_log(
+                self.start(
+                    f"store-{site}",
+                    "-m",
+                    "whyte.store",
+                    "serve",
+                    "--config",
+                    str(self.config(site)),
+                    "--set",
+                    "store.ident=store",
+                ),
+                "serving site",
+            )
+            self.wait_log(
+                self.start(
+                    f"ingest-{site}",
+                    "-m",
+                    "whyte.ingest",
+                    "serve",
+                    "--config",
+                    str(self.config(site)),
+                    "--set",
+                    "ingest.ident=ingest",
+                ),
+                "serving site",
+            )
+        self.wait_log(
+            self.start(
+                "trainer", "-m", "whyte.trainer", "serve", "--config", str(self.config(north))
+            ),
+            "serving site",
+            60,
+        )
         self.observer = Observer({s: f"tcp/127.0.0.1:{self.ports[s]}" for s in SITES})
         speed = EVENT_SPAN_S / self.seconds
         for robot in self.names:
-            self.start(f"robot-{robot}", "-m", "ingest", "publish", "--config",
-                       str(self.config(self.site_of[robot])), "--robot", robot,
-                       "--file", str(files[robot]), "--start", "2026-03-02",
-                       "--speed", f"{speed:.3f}")
+            self.start(
+                f"robot-{robot}",
+                "-m",
+                "whyte.ingest",
+                "publish",
+                "--config",
+                str(self.config(self.site_of[robot])),
+                "--robot",
+                robot,
+                "--file",
+                str(files[robot]),
+                "--start",
+                "2026-03-02",
+                "--speed",
+                f"{speed:.3f}",
+            )
 
     # -- faults -----------------------------------------------------------------------------
     def plan_faults(self, kinds: list[str], rng: random.Random) -> None:
@@ -443,8 +510,11 @@ snapshot_dir = "{base / 'snapshots'}"
         else:
             site = "south" if fault.kind == "disk" else fault.target.split("-")[-1]
             robots = {r for r in self.names if self.site_of[r] == site}
-        return sum(int(s.get("backlog", 0)) for s in self.observer.latest[site].values()
-                   if s.get("process") == "robot" and s.get("ident") in robots)
+        return sum(
+            int(s.get("backlog", 0))
+            for s in self.observer.latest[site].values()
+            if s.get("process") == "robot" and s.get("ident") in robots
+        )
 
     def inject(self, fault: Fault) -> None:
         fault.backlog0 = self.backlog(fault)
@@ -471,8 +541,10 @@ snapshot_dir = "{base / 'snapshots'}"
             said = [s for s in self.observer.status("south", "south", "store/*").values()]
             (self.tmpfs / "filler").unlink(missing_ok=True)
             if said:
-                fault.detail += (f"; status said failing {said[0].get('failing_s')} s, "
-                                 f"{said[0].get('store_errors')} store errors")
+                fault.detail += (
+                    f"; status said failing {said[0].get('failing_s')} s, "
+                    f"{said[0].get('store_errors')} store errors"
+                )
         else:
             self.procs[fault.target].start()
 
@@ -496,9 +568,23 @@ snapshot_dir = "{base / 'snapshots'}"
     def snapshot_cli(self) -> None:
         """``whyte-query fleet --all`` and ``status --all`` through the north router."""
         for command in ("fleet", "status"):
-            done = subprocess.run([sys.executable, "-m", "query.cli", command, "--all", "--json",
-                                   "--config", str(self.config("north"))], cwd=REPO, env=self.env,
-                                  capture_output=True, text=True, timeout=60)
+            done = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "whyte.query.cli",
+                    command,
+                    "--all",
+                    "--json",
+                    "--config",
+                    str(self.config("north")),
+                ],
+                cwd=REPO,
+                env=self.env,
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
             with contextlib.suppress(ValueError):
                 self.cli[command] = json.loads(done.stdout)
             (self.root / f"{command}.txt").write_text(done.stdout + done.stderr)
@@ -578,7 +664,8 @@ snapshot_dir = "{base / 'snapshots'}"
                     fault.backlog_peak = max(fault.backlog_peak, now_backlog or 0)
                     n_robots = 1 if fault.kind == "robot" else self.robots // 2
                     if fault.recovered is not None and (
-                            now_backlog is None or now_backlog <= STEADY * n_robots):
+                        now_backlog is None or now_backlog <= STEADY * n_robots
+                    ):
                         fault.caught_up = time.monotonic()
             self.supervise(now - t0, {f.target for f, _ in active})
             for robot, proc in zip(self.names, robots, strict=True):
@@ -589,8 +676,12 @@ snapshot_dir = "{base / 'snapshots'}"
             if now > deadline:
                 break
             time.sleep(0.25)
-        return {"t0": t0, "done_at": done_at, "elapsed": time.monotonic() - t0,
-                "codes": {r: p.popen.returncode for r, p in zip(self.names, robots, strict=True)}}
+        return {
+            "t0": t0,
+            "done_at": done_at,
+            "elapsed": time.monotonic() - t0,
+            "codes": {r: p.popen.returncode for r, p in zip(self.names, robots, strict=True)},
+        }
 
     def close(self) -> dict[str, int | None]:
         codes = {}
@@ -634,8 +725,11 @@ def rates(timeline: list[tuple[float, dict[str, int]]], t0: float) -> dict[str, 
     points = [(t - t0, {s: max(c.get(s, -1), 0) for s in SITES}) for t, c in timeline]
     for key in (*SITES, "total"):
         series = [(t, sum(c.values()) if key == "total" else c[key]) for t, c in points]
-        series = [(t, n) for i, (t, n) in enumerate(series)
-                  if n >= max((m for _, m in series[:i]), default=0)]  # a restarting store
+        series = [
+            (t, n)
+            for i, (t, n) in enumerate(series)
+            if n >= max((m for _, m in series[:i]), default=0)
+        ]  # a restarting store
         moving = [(t, n) for t, n in series if n > 0]
         if len(moving) < 2:
             out[key] = {"mean": 0.0, "best_5s": 0.0}
@@ -648,29 +742,44 @@ def rates(timeline: list[tuple[float, dict[str, int]]], t0: float) -> dict[str, 
                 u, m = later[0]
                 best = max(best, (m - n) / (u - t))
         span = max(last[0] - first[0], 1e-9)
-        out[key] = {"mean": (last[1] - first[1]) / span, "best_5s": best,
-                    "from_s": round(first[0], 1), "to_s": round(last[0], 1)}
+        out[key] = {
+            "mean": (last[1] - first[1]) / span,
+            "best_5s": best,
+            "from_s": round(first[0], 1),
+            "to_s": round(last[0], 1),
+        }
     return out
 
 
-def report(args: argparse.Namespace, fleet: Fleet, load: dict[str, Any],
-           check: dict[str, dict[str, int]], per_robot_n: int,
-           timeline: list[tuple[float, dict[str, int]]]) -> dict[str, Any]:
+def report(
+    args: argparse.Namespace,
+    fleet: Fleet,
+    load: dict[str, Any],
+    check: dict[str, dict[str, int]],
+    per_robot_n: int,
+    timeline: list[tuple[float, dict[str, int]]],
+) -> dict[str, Any]:
     stored_rates = rates(timeline, load["t0"])
     total_pub = sum(c["published"] for c in check.values())
     per_robot_rates = {r: per_robot_n / t for r, t in load["done_at"].items() if t > 0}
     memory = {name: round(p.hwm_kb / 1024) for name, p in fleet.procs.items()}
     robot_mem = [v for k, v in memory.items() if k.startswith("robot-")]
     return {
-        "robots": args.robots, "sites": len(SITES), "seconds": args.seconds, "seed": args.seed,
-        "offered_rate": args.rate, "detections": total_pub,
+        "robots": args.robots,
+        "sites": len(SITES),
+        "seconds": args.seconds,
+        "seed": args.seed,
+        "offered_rate": args.rate,
+        "detections": total_pub,
         "lost": sum(c["lost"] for c in check.values()),
         "duplicated": sum(c["duplicated"] for c in check.values()),
         "altered": sum(c["altered"] + c["foreign"] for c in check.values()),
         "stored_rate": stored_rates,
-        "per_robot_rate": {"min": min(per_robot_rates.values(), default=0.0),
-                           "median": float(np.median(list(per_robot_rates.values()) or [0])),
-                           "max": max(per_robot_rates.values(), default=0.0)},
+        "per_robot_rate": {
+            "min": min(per_robot_rates.values(), default=0.0),
+            "median": float(np.median(list(per_robot_rates.values()) or [0])),
+            "max": max(per_robot_rates.values(), default=0.0),
+        },
         "robot_exit_codes": sorted(set(load["codes"].values()), key=str),
         "elapsed_s": round(load["elapsed"], 1),
         "faults": [f.row() for f in fleet.faults],
@@ -678,8 +787,10 @@ def report(args: argparse.Namespace, fleet: Fleet, load: dict[str, Any],
         "fleet_seen_from_north": fleet.cli.get("fleet", {}).get("sites"),
         "status_seen_from_north": _kinds(fleet.cli.get("status", {})),
         "peak_rss_mb": {k: v for k, v in memory.items() if not k.startswith("robot-")}
-        | {"robot (max of all)": max(robot_mem, default=0),
-           "robot (median)": float(np.median(robot_mem or [0]))},
+        | {
+            "robot (max of all)": max(robot_mem, default=0),
+            "robot (median)": float(np.median(robot_mem or [0])),
+        },
         "per_robot": check,
     }
 
@@ -695,31 +806,44 @@ def _kinds(status: dict[str, Any]) -> dict[str, int]:
 
 def print_table(doc: dict[str, Any]) -> None:
     r = doc["stored_rate"]
-    print(f"\nfleet soak: {doc['robots']} robots over {doc['sites']} sites, seed {doc['seed']}, "
-          f"{doc['detections']:,} detections offered at {doc['offered_rate']:,.0f}/s for "
-          f"{doc['seconds']:g} s; finished in {doc['elapsed_s']} s")
+    print(
+        f"\nfleet soak: {doc['robots']} robots over {doc['sites']} sites, seed {doc['seed']}, "
+        f"{doc['detections']:,} detections offered at {doc['offered_rate']:,.0f}/s for "
+        f"{doc['seconds']:g} s; finished in {doc['elapsed_s']} s"
+    )
     print("\n| measure | value |\n|---|---|")
     print(f"| detections published | {doc['detections']:,} |")
     print(f"| detections lost | {doc['lost']} |")
     print(f"| detections duplicated in the shards | {doc['duplicated']} |")
     print(f"| detections altered or foreign | {doc['altered']} |")
     for key in (*SITES, "total"):
-        print(f"| stored rate {key}: mean / best 5 s | {r[key]['mean']:,.0f} / "
-              f"{r[key]['best_5s']:,.0f} detections/s |")
+        print(
+            f"| stored rate {key}: mean / best 5 s | {r[key]['mean']:,.0f} / "
+            f"{r[key]['best_5s']:,.0f} detections/s |"
+        )
     p = doc["per_robot_rate"]
-    print(f"| per robot, load start to last ack: min / median / max | {p['min']:,.0f} / "
-          f"{p['median']:,.0f} / {p['max']:,.0f} detections/s |")
+    print(
+        f"| per robot, load start to last ack: min / median / max | {p['min']:,.0f} / "
+        f"{p['median']:,.0f} / {p['max']:,.0f} detections/s |"
+    )
     print(f"| robot exit codes | {doc['robot_exit_codes']} |")
     print(f"| `whyte-query fleet --all` via north at 90 % | {doc['fleet_seen_from_north']} |")
     print(f"| `whyte-query status --all` via north at 90 % | {doc['status_seen_from_north']} |")
-    print("\n| fault | target | at (s) | down (s) | flowing after (s) | caught up after (s) "
-          "| detail |")
+    print(
+        "\n| fault | target | at (s) | down (s) | flowing after (s) | caught up after (s) "
+        "| detail |"
+    )
     print("|---|---|---|---|---|---|---|")
     for f in doc["faults"]:
-        caught = "-" if f["backlog_before"] is None else (
-            f"{f['caught_up_s']} (backlog {f['backlog_before']} → peak {f['backlog_peak']})")
-        print(f"| {f['fault']} | {f['target']} | {f['at_s']} | {f['down_s']} | "
-              f"{f['recover_s']} | {caught} | {f['detail']} |")
+        caught = (
+            "-"
+            if f["backlog_before"] is None
+            else (f"{f['caught_up_s']} (backlog {f['backlog_before']} → peak {f['backlog_peak']})")
+        )
+        print(
+            f"| {f['fault']} | {f['target']} | {f['at_s']} | {f['down_s']} | "
+            f"{f['recover_s']} | {caught} | {f['detail']} |"
+        )
     for r in doc["supervisor_restarts"]:
         print(f"supervisor restarted {r['process']} (exit {r['exit']}) at {r['at_s']} s")
     print("\n| process | peak RSS (MB) |\n|---|---|")
@@ -744,12 +868,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="soak_fleet.py", description=__doc__.split("\n")[0])
     parser.add_argument("--robots", type=int, default=20)
     parser.add_argument("--seconds", type=float, default=40.0, help="load window, s")
-    parser.add_argument("--rate", type=float, default=250_000.0,
-                        help="detections/s offered by all robots together")
+    parser.add_argument(
+        "--rate", type=float, default=250_000.0, help="detections/s offered by all robots together"
+    )
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--faults", default="all", help=f"all, none or some of {FAULTS}")
-    parser.add_argument("--down", type=float, default=1.0,
-                        help="seconds a killed process stays down")
+    parser.add_argument(
+        "--down", type=float, default=1.0, help="seconds a killed process stays down"
+    )
     parser.add_argument("--json", help="also write the results as JSON to this file")
     parser.add_argument("--keep", help="keep data and logs in this directory")
     args = parser.parse_args(argv)
@@ -770,8 +896,11 @@ def main(argv: list[str] | None = None) -> int:
         if "disk" in kinds:
             fleet.mount_disk(south_mb)
         fleet.plan_faults(kinds, random.Random(args.seed))
-        print(f"soak: {args.robots} robots x {per_robot:,} detections, {args.seconds:g} s at "
-              f"{args.rate:,.0f}/s offered; faults {kinds}; data in {root}", file=sys.stderr)
+        print(
+            f"soak: {args.robots} robots x {per_robot:,} detections, {args.seconds:g} s at "
+            f"{args.rate:,.0f}/s offered; faults {kinds}; data in {root}",
+            file=sys.stderr,
+        )
         fleet.up(files)
         load = fleet.run_load()
         timeline = fleet.observer.timeline

@@ -1,3 +1,3 @@
-from ingest.cli import main
+from whyte.ingest.cli import main
 
 raise SystemExit(main())

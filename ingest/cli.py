@@ -21,12 +21,12 @@ from pathlib import Path
 from typing import Any
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
-import ingest.settings  # noqa: F401  (registers the ingest.* settings)
-from ingest.errors import DataError
-from ingest.spool import Spool, SpoolError
-from query import keys
-from query.bus import open_session, stop_event_on_signals, zenoh_config
-from query.settings import ConfigError, load, parse_overrides
+import whyte.ingest.settings  # noqa: F401  (registers the ingest.* settings)
+from whyte.ingest.spool import Spool, SpoolError
+from whyte.query.core import keys
+from whyte.query.core.bus import open_session, stop_event_on_signals, zenoh_config
+from whyte.query.core.errors import DataError
+from whyte.query.core.settings import ConfigError, load, parse_overrides
 
 
 def log(message: str) -> None:
@@ -42,61 +42,99 @@ def parse_start(text: str, tz: str) -> float | None:
         if moment.tzinfo is None:
             moment = moment.replace(tzinfo=ZoneInfo(tz))
     except (ValueError, ZoneInfoNotFoundError) as exc:
-        raise ConfigError(f"--start expects 'now' or an ISO date/time, got {text!r}: {exc}") \
-            from None
+        raise ConfigError(
+            f"--start expects 'now' or an ISO date/time, got {text!r}: {exc}"
+        ) from None
     return moment.timestamp()
 
 
 # -- publish -------------------------------------------------------------------------
 
+
 def publish(args: argparse.Namespace, stop: threading.Event) -> int:
     config = load(args.config, overrides=parse_overrides(args.set))
     site = keys.check_segment(config["site.id"], "site")
     robot = keys.check_segment(args.robot or config["ingest.robot"], "robot")
-    _check_positive(config, "ingest.batch_size", "ingest.batch_age_s", "ingest.window_bytes",
-                    "ingest.coverage_interval_s", "ingest.retransmit_s")
+    _check_positive(
+        config,
+        "ingest.batch_size",
+        "ingest.batch_age_s",
+        "ingest.window_bytes",
+        "ingest.coverage_interval_s",
+        "ingest.retransmit_s",
+    )
     if args.speed < 0:
         raise ConfigError(f"--speed must be >= 0, got {args.speed}")
-    spool = Spool(Path(config["ingest.spool_dir"]) / site / robot,
-                  max_bytes=config["ingest.spool_max_bytes"],
-                  segment_bytes=config["ingest.spool_segment_bytes"],
-                  fsync=config["ingest.spool_fsync"])
+    spool = Spool(
+        Path(config["ingest.spool_dir"]) / site / robot,
+        max_bytes=config["ingest.spool_max_bytes"],
+        segment_bytes=config["ingest.spool_segment_bytes"],
+        fsync=config["ingest.spool_fsync"],
+    )
     try:
         return _publish(args, config, site, robot, spool, stop)
     finally:
         spool.close()
 
 
-def _publish(args: argparse.Namespace, config: Any, site: str, robot: str, spool: Spool,
-             stop: threading.Event) -> int:
-    from ingest import publisher as pub
+def _publish(
+    args: argparse.Namespace,
+    config: Any,
+    site: str,
+    robot: str,
+    spool: Spool,
+    stop: threading.Event,
+) -> int:
+    from whyte.ingest import publisher as pub
 
     source, first_seq = _source(args, config, robot, spool)
-    planned = pub.plan(source, config["ingest.batch_size"], config["ingest.batch_age_s"],
-                       config["ingest.coverage_interval_s"])
-    messages = pub.encoded(source, planned, site, robot, config["ingest.frame"], first_seq,
-                           skip_below=spool.next_seq)
-    settings = pub.PublisherSettings(retransmit_s=config["ingest.retransmit_s"],
-                                     window_bytes=config["ingest.window_bytes"],
-                                     cache_samples=config["ingest.cache_samples"],
-                                     progress_s=config["ingest.progress_s"])
+    planned = pub.plan(
+        source,
+        config["ingest.batch_size"],
+        config["ingest.batch_age_s"],
+        config["ingest.coverage_interval_s"],
+    )
+    messages = pub.encoded(
+        source, planned, site, robot, config["ingest.frame"], first_seq, skip_below=spool.next_seq
+    )
+    settings = pub.PublisherSettings(
+        retransmit_s=config["ingest.retransmit_s"],
+        window_bytes=config["ingest.window_bytes"],
+        cache_samples=config["ingest.cache_samples"],
+        progress_s=config["ingest.progress_s"],
+    )
     plog = pub.stderr_log(f"whyte-ingest publish {robot}")
-    plog(f"{len(source)} detections, {len(source.spans)} watched spans; seq {first_seq}.., "
-         f"spool next seq {spool.next_seq}, {len(spool.pending)} unacknowledged"
-         + (f", cut a torn tail of {spool.torn_bytes} bytes" if spool.torn_bytes else ""))
-    with open_session(zenoh_config(config)) as session, \
-            pub.Publisher(session, site, robot, spool, settings, plog) as publisher:
-        code = publisher.run(messages, args.speed, stop, wait=not args.no_wait,
-                             timeout_s=_ack_timeout(args, config))
+    plog(
+        f"{len(source)} detections, {len(source.spans)} watched spans; seq {first_seq}.., "
+        f"spool next seq {spool.next_seq}, {len(spool.pending)} unacknowledged"
+        + (f", cut a torn tail of {spool.torn_bytes} bytes" if spool.torn_bytes else "")
+    )
+    with (
+        open_session(zenoh_config(config)) as session,
+        pub.Publisher(session, site, robot, spool, settings, plog) as publisher,
+    ):
+        code = publisher.run(
+            messages, args.speed, stop, wait=not args.no_wait, timeout_s=_ack_timeout(args, config)
+        )
     plog("done" if code == 0 else f"failed (exit {code})")
     if args.json:
         c = publisher.counters
-        print(json.dumps({"robot": robot, "exit": code, "messages": c.published,
-                          "detections_sent": c.detections, "acked": c.acked,
-                          "retransmitted": c.retransmitted,
-                          "retransmitted_detections": c.retransmitted_detections,
-                          "backlog": len(spool.pending),
-                          "next_seq": spool.next_seq}), flush=True)
+        print(
+            json.dumps(
+                {
+                    "robot": robot,
+                    "exit": code,
+                    "messages": c.published,
+                    "detections_sent": c.detections,
+                    "acked": c.acked,
+                    "retransmitted": c.retransmitted,
+                    "retransmitted_detections": c.retransmitted_detections,
+                    "backlog": len(spool.pending),
+                    "next_seq": spool.next_seq,
+                }
+            ),
+            flush=True,
+        )
     return code
 
 
@@ -114,33 +152,40 @@ def _check_positive(config: Any, *names: str) -> None:
 
 def _source(args: argparse.Namespace, config: Any, robot: str, spool: Spool):
     """The replayed source, attached to the spool (a restart reuses the recorded start)."""
-    from ingest import publisher as pub
+    from whyte.ingest import publisher as pub
 
     tz = config["site.tz"]
     start = parse_start(args.start, tz)
-    batching = (config["ingest.batch_size"], config["ingest.batch_age_s"],
-                config["ingest.coverage_interval_s"])
+    batching = (
+        config["ingest.batch_size"],
+        config["ingest.batch_age_s"],
+        config["ingest.coverage_interval_s"],
+    )
     if args.sim == bool(args.file):
         raise ConfigError("give exactly one of --sim or --file FILE")
     if args.sim:
         if args.robots < 1 or args.days <= 0:
             raise ConfigError("--robots must be >= 1 and --days > 0")
-        signature = _signature("sim", robot, args.robots, args.days, args.seed, args.per_day,
-                               tz, args.start, batching)
+        signature = _signature(
+            "sim", robot, args.robots, args.days, args.seed, args.per_day, tz, args.start, batching
+        )
     else:
         path = Path(args.file)
         if not path.is_file():
             raise ConfigError(f"--file {path}: no such file")
-        signature = _signature("lincoln", str(path.resolve()), path.stat().st_size, tz,
-                               args.start, batching)
+        signature = _signature(
+            "lincoln", str(path.resolve()), path.stat().st_size, tz, args.start, batching
+        )
     first_seq, start_used = spool.begin_source(signature, time.time() if start is None else start)
     try:
         if args.sim:
-            source = pub.sim_source(robot, args.robots, args.days, args.seed, args.per_day,
-                                    start_used, tz)
+            source = pub.sim_source(
+                robot, args.robots, args.days, args.seed, args.per_day, start_used, tz
+            )
         else:
-            source = pub.lincoln_source(path, start_used, tz, tuple(config["site.bounds"]),
-                                        align_midnight=start is not None)
+            source = pub.lincoln_source(
+                path, start_used, tz, tuple(config["site.bounds"]), align_midnight=start is not None
+            )
     except (OSError, ValueError) as exc:
         raise ConfigError(str(exc)) from None
     return source, first_seq
@@ -152,8 +197,9 @@ def _signature(*parts: object) -> str:
 
 # -- serve ---------------------------------------------------------------------------
 
+
 def serve(args: argparse.Namespace, stop: threading.Event) -> int:
-    from ingest.serve import run
+    from whyte.ingest.serve import run
 
     config = load(args.config, overrides=parse_overrides(args.set))
     return run(config, stop)
@@ -161,40 +207,71 @@ def serve(args: argparse.Namespace, stop: threading.Event) -> int:
 
 # -- entry point ---------------------------------------------------------------------
 
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="whyte-ingest", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("publish", help="replay detections as a robot, through a disk spool")
     p.add_argument("--config", help="whyte TOML config")
-    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
-                   help="override a setting (repeatable)")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="SECTION.KEY=VALUE",
+        help="override a setting (repeatable)",
+    )
     p.add_argument("--robot", help="robot name (default: setting ingest.robot)")
-    p.add_argument("--file", help="Lincoln-format file: t x y ... (optional 3-line header), "
-                                   "or a .npy n x 3 array of t, x, y")
+    p.add_argument(
+        "--file",
+        help="Lincoln-format file: t x y ... (optional 3-line header), "
+        "or a .npy n x 3 array of t, x, y",
+    )
     p.add_argument("--sim", action="store_true", help="replay the seeded T-junction simulator")
     p.add_argument("--robots", type=int, default=1, help="simulated robots robot1..N (--sim)")
     p.add_argument("--days", type=float, default=1.0, help="simulated days (--sim)")
     p.add_argument("--seed", type=int, default=0, help="simulator seed (--sim)")
-    p.add_argument("--per-day", type=float, default=32_000.0,
-                   help="expected detections of all robots on a Wednesday (--sim)")
-    p.add_argument("--start", default="now",
-                   help="event time of the replay: 'now' or ISO date/time (naive = site tz)")
-    p.add_argument("--speed", type=float, default=1.0,
-                   help="event time runs SPEED x faster than wall time; 0 = as fast as possible")
-    p.add_argument("--no-wait", action="store_true",
-                   help="exit after the last message without waiting for acks")
-    p.add_argument("--json", action="store_true",
-                   help="print a summary as one JSON line on stdout at the end")
-    p.add_argument("--timeout", type=float, default=None,
-                   help="seconds to wait for acks after the last message (default: setting "
-                        "ingest.ack_timeout_s; negative = forever)")
+    p.add_argument(
+        "--per-day",
+        type=float,
+        default=32_000.0,
+        help="expected detections of all robots on a Wednesday (--sim)",
+    )
+    p.add_argument(
+        "--start",
+        default="now",
+        help="event time of the replay: 'now' or ISO date/time (naive = site tz)",
+    )
+    p.add_argument(
+        "--speed",
+        type=float,
+        default=1.0,
+        help="event time runs SPEED x faster than wall time; 0 = as fast as possible",
+    )
+    p.add_argument(
+        "--no-wait",
+        action="store_true",
+        help="exit after the last message without waiting for acks",
+    )
+    p.add_argument(
+        "--json", action="store_true", help="print a summary as one JSON line on stdout at the end"
+    )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=None,
+        help="seconds to wait for acks after the last message (default: setting "
+        "ingest.ack_timeout_s; negative = forever)",
+    )
     p.set_defaults(func=publish)
 
     s = sub.add_parser("serve", help="validate every robot's messages and forward them")
     s.add_argument("--config", help="whyte TOML config")
-    s.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
-                   help="override a setting (repeatable)")
+    s.add_argument(
+        "--set",
+        action="append",
+        metavar="SECTION.KEY=VALUE",
+        help="override a setting (repeatable)",
+    )
     s.set_defaults(func=serve)
     return parser
 

@@ -32,16 +32,16 @@ from zoneinfo import ZoneInfo
 import numpy as np
 import zenoh
 import zenoh.ext
-
-from ingest import wire
-from ingest.spool import Pending, Spool
-from query import keys
-from query.bus import encoding
+from whyte.ingest import wire
+from whyte.ingest.spool import Pending, Spool
+from whyte.query.core import keys
+from whyte.query.core.bus import encoding
 
 LEAF_SCHEMA = {"detections": wire.DETECTIONS_SCHEMA, "coverage": wire.COVERAGE_SCHEMA}
 
 
 # -- sources ---------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class Source:
@@ -58,8 +58,9 @@ class Source:
         return int(self.t.size)
 
 
-def read_lincoln(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray,
-                                               tuple[float, ...] | None]:
+def read_lincoln(
+    path: str | Path,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, ...] | None]:
     """Columns t, x, y of a Lincoln file and its optional header (t0 t1 xmin xmax ymin ymax).
 
     A ``.npy`` file (an n x 3 float array t, x, y; no header) loads at once: large
@@ -93,9 +94,13 @@ def local_midnight(t: float, tz: str) -> float:
     return day.replace(hour=0, minute=0, second=0, microsecond=0).timestamp()
 
 
-def lincoln_source(path: str | Path, start: float, tz: str,
-                   bounds: tuple[float, float, float, float],
-                   align_midnight: bool = True) -> Source:
+def lincoln_source(
+    path: str | Path,
+    start: float,
+    tz: str,
+    bounds: tuple[float, float, float, float],
+    align_midnight: bool = True,
+) -> Source:
     """A Lincoln file re-timed to `start`.
 
     With `align_midnight` the local midnight of the file's first day moves to
@@ -109,29 +114,41 @@ def lincoln_source(path: str | Path, start: float, tz: str,
     t1 = header[1] if header else float(t[-1])
     area = (header[2], header[3], header[4], header[5]) if header else tuple(bounds)
     offset = start - (local_midnight(t0, tz) if align_midnight else t0)
-    signature = json.dumps({"kind": "lincoln", "path": str(Path(path).resolve()),
-                            "rows": int(t.size)})
-    return Source(t + offset, x, y, ((t0 + offset, max(t1, t0) + offset),),
-                  area, signature)  # type: ignore[arg-type]
+    signature = json.dumps(
+        {"kind": "lincoln", "path": str(Path(path).resolve()), "rows": int(t.size)}
+    )
+    return Source(t + offset, x, y, ((t0 + offset, max(t1, t0) + offset),), area, signature)  # type: ignore[arg-type]
 
 
-def sim_source(robot: str, robots: int, days: float, seed: int, per_day: float, start: float,
-               tz: str) -> Source:
+def sim_source(
+    robot: str, robots: int, days: float, seed: int, per_day: float, start: float, tz: str
+) -> Source:
     """One robot's share of the seeded T-junction simulator, sampled from `start`."""
-    from ingest.sim import BOUNDS, Simulator
+    from whyte.ingest.sim import BOUNDS, Simulator
 
     names = tuple(f"robot{i + 1}" for i in range(robots))
     if robot not in names:
-        raise ValueError(f"--robot must be one of {', '.join(names)} with --robots {robots}, "
-                         f"got {robot!r}")
+        raise ValueError(
+            f"--robot must be one of {', '.join(names)} with --robots {robots}, got {robot!r}"
+        )
     sample = Simulator(seed=seed, detections_per_day=per_day, tz=tz, robots=names)
     mine = sample.sample(start, days).for_robot(robot)
-    signature = json.dumps({"kind": "sim", "robot": robot, "robots": robots, "days": days,
-                            "seed": seed, "per_day": per_day, "tz": tz})
+    signature = json.dumps(
+        {
+            "kind": "sim",
+            "robot": robot,
+            "robots": robots,
+            "days": days,
+            "seed": seed,
+            "per_day": per_day,
+            "tz": tz,
+        }
+    )
     return Source(mine.t, mine.x, mine.y, tuple(mine.coverage), BOUNDS, signature)
 
 
 # -- the plan (pure) ---------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class Planned:
@@ -153,8 +170,9 @@ def plan_batches(t: np.ndarray, size: int, age_s: float, end_t: float) -> Iterat
         hi = min(lo + size, int(np.searchsorted(t, t[lo] + age_s, side="left")))
         hi = max(hi, lo + 1)
         full = hi - lo == size
-        ready = float(t[hi - 1]) if full else min(float(t[lo]) + age_s,
-                                                  max(end_t, float(t[hi - 1])))
+        ready = (
+            float(t[hi - 1]) if full else min(float(t[lo]) + age_s, max(end_t, float(t[hi - 1])))
+        )
         yield Planned(ready, "detections", lo=lo, hi=hi)
         lo = hi
 
@@ -169,32 +187,46 @@ def plan_coverage(spans: Iterable[tuple[float, float]], interval_s: float) -> It
             cut = nxt
 
 
-def plan(source: Source, batch_size: int, batch_age_s: float,
-         coverage_interval_s: float) -> Iterator[Planned]:
+def plan(
+    source: Source, batch_size: int, batch_age_s: float, coverage_interval_s: float
+) -> Iterator[Planned]:
     """The whole message stream of a source, ordered by ready time (batches first on ties)."""
     end_t = max([b for _, b in source.spans] + ([float(source.t[-1])] if len(source) else []))
-    batches = ((p.ready_t, 0, i, p) for i, p in
-               enumerate(plan_batches(source.t, batch_size, batch_age_s, end_t)))
-    cover = ((p.ready_t, 1, i, p) for i, p in
-             enumerate(plan_coverage(source.spans, coverage_interval_s)))
+    batches = (
+        (p.ready_t, 0, i, p)
+        for i, p in enumerate(plan_batches(source.t, batch_size, batch_age_s, end_t))
+    )
+    cover = (
+        (p.ready_t, 1, i, p) for i, p in enumerate(plan_coverage(source.spans, coverage_interval_s))
+    )
     for _, _, _, item in heapq.merge(batches, cover):
         yield item
 
 
-def build(item: Planned, source: Source, site: str, robot: str, frame: str,
-          seq: int) -> wire.DetectionBatch | wire.CoverageReport:
+def build(
+    item: Planned, source: Source, site: str, robot: str, frame: str, seq: int
+) -> wire.DetectionBatch | wire.CoverageReport:
     if item.leaf == "detections":
         sl = slice(item.lo, item.hi)
-        return wire.DetectionBatch(site=site, robot=robot, frame=frame, seq=seq,
-                                   t=source.t[sl], x=source.x[sl], y=source.y[sl])
-    return wire.CoverageReport(site=site, robot=robot, seq=seq, t0=item.t0, t1=item.t1,
-                               area=source.area)
+        return wire.DetectionBatch(
+            site=site,
+            robot=robot,
+            frame=frame,
+            seq=seq,
+            t=source.t[sl],
+            x=source.x[sl],
+            y=source.y[sl],
+        )
+    return wire.CoverageReport(
+        site=site, robot=robot, seq=seq, t0=item.t0, t1=item.t1, area=source.area
+    )
 
 
 Outgoing = tuple[int, float, str, bytes, int]  # seq, ready_t, leaf, payload, detections
 
 
 # -- the bus side ------------------------------------------------------------------
+
 
 @dataclass
 class PublisherSettings:
@@ -246,8 +278,15 @@ class _AckBox:
 class Publisher:
     """Publishes one robot's messages through its spool; see the module docstring."""
 
-    def __init__(self, session: zenoh.Session, site: str, robot: str, spool: Spool,
-                 settings: PublisherSettings, log: Callable[[str], None]) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        site: str,
+        robot: str,
+        spool: Spool,
+        settings: PublisherSettings,
+        log: Callable[[str], None],
+    ) -> None:
         self.session = session
         self.site = site
         self.robot = robot
@@ -271,20 +310,30 @@ class Publisher:
     # -- lifecycle ---------------------------------------------------------------
     def __enter__(self) -> Publisher:
         s = self.settings
-        for leaf, key in (("detections", keys.detections(self.site, self.robot)),
-                          ("coverage", keys.coverage(self.site, self.robot))):
+        for leaf, key in (
+            ("detections", keys.detections(self.site, self.robot)),
+            ("coverage", keys.coverage(self.site, self.robot)),
+        ):
             self._publishers[leaf] = zenoh.ext.declare_advanced_publisher(
-                self.session, key, encoding=encoding(LEAF_SCHEMA[leaf]),
+                self.session,
+                key,
+                encoding=encoding(LEAF_SCHEMA[leaf]),
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 cache=zenoh.ext.CacheConfig(max_samples=s.cache_samples),
                 sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=s.heartbeat_s),
-                publisher_detection=True)
-        self._entities.append(self.session.declare_subscriber(
-            keys.ack(self.site, self.robot), self._on_ack))
-        self._entities.append(self.session.liveliness().declare_token(
-            keys.alive(self.site, self.robot)))
-        self._entities.append(self.session.declare_queryable(
-            keys.status(self.site, "robot", self.robot), self._on_status))
+                publisher_detection=True,
+            )
+        self._entities.append(
+            self.session.declare_subscriber(keys.ack(self.site, self.robot), self._on_ack)
+        )
+        self._entities.append(
+            self.session.liveliness().declare_token(keys.alive(self.site, self.robot))
+        )
+        self._entities.append(
+            self.session.declare_queryable(
+                keys.status(self.site, "robot", self.robot), self._on_status
+            )
+        )
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -298,17 +347,28 @@ class Publisher:
     def status(self) -> dict[str, object]:
         """Counters, spool backlog and the last detection time (``whyte-query fleet``)."""
         spool = self.spool
-        return {"process": "robot", "ident": self.robot, "site": self.site, "pid": os.getpid(),
-                **self.counters.as_dict(), "backlog": len(spool.pending),
-                "backlog_bytes": spool.pending_bytes, "in_flight_bytes": spool.in_flight_bytes,
-                "next_seq": spool.next_seq, "last_detection_t": self.last_detection_t,
-                "last_publish_at": self.last_publish_at, "peak_rss": _peak_rss_bytes()}
+        return {
+            "process": "robot",
+            "ident": self.robot,
+            "site": self.site,
+            "pid": os.getpid(),
+            **self.counters.as_dict(),
+            "backlog": len(spool.pending),
+            "backlog_bytes": spool.pending_bytes,
+            "in_flight_bytes": spool.in_flight_bytes,
+            "next_seq": spool.next_seq,
+            "last_detection_t": self.last_detection_t,
+            "last_publish_at": self.last_publish_at,
+            "peak_rss": _peak_rss_bytes(),
+        }
 
     def _on_status(self, query: zenoh.Query) -> None:
         try:
-            query.reply(keys.status(self.site, "robot", self.robot),
-                        json.dumps(self.status()).encode(),
-                        encoding=zenoh.Encoding.APPLICATION_JSON)
+            query.reply(
+                keys.status(self.site, "robot", self.robot),
+                json.dumps(self.status()).encode(),
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+            )
         except Exception:  # never raise into zenoh
             self.counters.ack_errors += 1
 
@@ -332,8 +392,9 @@ class Publisher:
         (BLOCK waits at most `wait_before_close`) and lose what was in them.
         """
         unsent, spool = self._unsent, self.spool
-        while unsent and (spool.in_flight_bytes < self.settings.window_bytes
-                          or not spool.in_flight_bytes):
+        while unsent and (
+            spool.in_flight_bytes < self.settings.window_bytes or not spool.in_flight_bytes
+        ):
             item = unsent.popleft()
             if item.seq in spool.pending and not item.attempts:
                 self.send(item)
@@ -353,8 +414,9 @@ class Publisher:
             return
         freed = self.spool.ack(ack.stored_through, ack.stored)
         self.counters.acked += freed
-        self._highest_acked = max(self._highest_acked, ack.stored_through,
-                                  max(ack.stored, default=-1))
+        self._highest_acked = max(
+            self._highest_acked, ack.stored_through, max(ack.stored, default=-1)
+        )
         if freed:
             self._last_ack_progress = time.monotonic()
 
@@ -370,8 +432,13 @@ class Publisher:
         now = time.monotonic()
         s = self.settings
         stalled = now - self._last_ack_progress >= s.retransmit_s
-        for item in self.spool.overdue(now, s.retransmit_s, s.retransmit_limit, backoff=stalled,
-                                       below=None if stalled else self._highest_acked):
+        for item in self.spool.overdue(
+            now,
+            s.retransmit_s,
+            s.retransmit_limit,
+            backoff=stalled,
+            below=None if stalled else self._highest_acked,
+        ):
             if item.attempts:
                 self.counters.retransmitted += 1
                 if item.leaf == "detections":
@@ -393,15 +460,23 @@ class Publisher:
         c = self.counters
         dt = max(now - self._last_progress, 1e-9)
         rate = (c.detections - self._last_progress_detections) / dt
-        self.log(f"published {c.published} msgs ({c.detections} detections), acked {c.acked}, "
-                 f"backlog {len(self.spool.pending)}, retransmitted {c.retransmitted}, "
-                 f"{rate:,.0f} detections/s")
+        self.log(
+            f"published {c.published} msgs ({c.detections} detections), acked {c.acked}, "
+            f"backlog {len(self.spool.pending)}, retransmitted {c.retransmitted}, "
+            f"{rate:,.0f} detections/s"
+        )
         self._last_progress = now
         self._last_progress_detections = c.detections
 
     # -- the loop --------------------------------------------------------------------
-    def run(self, messages: Iterable[Outgoing], speed: float, stop: threading.Event,
-            wait: bool, timeout_s: float | None) -> int:
+    def run(
+        self,
+        messages: Iterable[Outgoing],
+        speed: float,
+        stop: threading.Event,
+        wait: bool,
+        timeout_s: float | None,
+    ) -> int:
         """Publish `messages` ((seq, ready_t, leaf, payload, detections), see `encoded`).
 
         Returns 0 when done (everything acked unless `wait` is False) or stopped
@@ -430,8 +505,15 @@ class Publisher:
                 self.housekeeping()
         return self._finish(stop, wait, timeout_s)
 
-    def _wait_until(self, wall0: float, event0: float, ready_t: float, speed: float,
-                    stop: threading.Event, incoming: int) -> bool:
+    def _wait_until(
+        self,
+        wall0: float,
+        event0: float,
+        ready_t: float,
+        speed: float,
+        stop: threading.Event,
+        incoming: int,
+    ) -> bool:
         """Sleep until the message is due and the spool has room; False if stopped."""
         while True:
             if stop.is_set():
@@ -451,8 +533,10 @@ class Publisher:
         while wait and self.spool.pending and not stop.is_set():
             if deadline is not None and time.monotonic() > deadline:
                 self.housekeeping(force_progress=True)
-                self.log(f"error: {len(self.spool.pending)} messages still unacknowledged after "
-                         f"{timeout_s:g} s; they stay in the spool and are resent on restart")
+                self.log(
+                    f"error: {len(self.spool.pending)} messages still unacknowledged after "
+                    f"{timeout_s:g} s; they stay in the spool and are resent on restart"
+                )
                 return 1
             self._acks.event.wait(0.1)
             self.housekeeping()
@@ -463,13 +547,22 @@ class Publisher:
 
     def _stopped(self) -> int:
         self.housekeeping(force_progress=True)
-        self.log(f"stopped by a signal; {len(self.spool.pending)} unacknowledged messages stay "
-                 "in the spool (resent on restart)")
+        self.log(
+            f"stopped by a signal; {len(self.spool.pending)} unacknowledged messages stay "
+            "in the spool (resent on restart)"
+        )
         return 0
 
 
-def encoded(source: Source, planned: Iterable[Planned], site: str, robot: str, frame: str,
-            first_seq: int, skip_below: int = 0) -> Iterator[Outgoing]:
+def encoded(
+    source: Source,
+    planned: Iterable[Planned],
+    site: str,
+    robot: str,
+    frame: str,
+    first_seq: int,
+    skip_below: int = 0,
+) -> Iterator[Outgoing]:
     """Encode the plan lazily; message i gets seq first_seq + i; seqs < skip_below are skipped."""
     for i, item in enumerate(planned):
         seq = first_seq + i
@@ -489,4 +582,5 @@ def _peak_rss_bytes() -> int:
 def stderr_log(name: str) -> Callable[[str], None]:
     def log(message: str) -> None:
         print(f"{name}: {message}", file=sys.stderr, flush=True)
+
     return log

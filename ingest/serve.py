@@ -26,21 +26,23 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import whyte.ingest.settings  # noqa: F401  (registers the ingest.* settings)
 import zenoh
 import zenoh.ext
-
-import ingest.settings  # noqa: F401  (registers the ingest.* settings)
-from ingest import tombstone, wire
-from ingest.errors import Rejected
-from ingest.validate import DeadLetters, Limits, validate
-from query import keys
-from query.bus import encoding, enqueue_until_stopped, open_session, zenoh_config
-from query.settings import ConfigError
+from whyte.ingest import tombstone, wire
+from whyte.ingest.validate import DeadLetters, Limits, validate
+from whyte.query.core import keys
+from whyte.query.core.bus import encoding, enqueue_until_stopped, open_session, zenoh_config
+from whyte.query.core.errors import Rejected
+from whyte.query.core.settings import ConfigError
 
 NAME = "whyte-ingest serve"
 LEAVES = ("detections", "coverage")
-SCHEMA = {"detections": wire.DETECTIONS_SCHEMA, "coverage": wire.COVERAGE_SCHEMA,
-          "rejected": tombstone.SCHEMA}
+SCHEMA = {
+    "detections": wire.DETECTIONS_SCHEMA,
+    "coverage": wire.COVERAGE_SCHEMA,
+    "rejected": tombstone.SCHEMA,
+}
 
 
 def log(message: str) -> None:
@@ -101,8 +103,9 @@ def robot_and_leaf(key: str) -> tuple[str | None, str | None]:
 class IngestCore:
     """Validation, de-duplication and counting; `handle` says what to forward."""
 
-    def __init__(self, site: str, limits: Limits, dead_letters: DeadLetters,
-                 dedup_size: int) -> None:
+    def __init__(
+        self, site: str, limits: Limits, dead_letters: DeadLetters, dedup_size: int
+    ) -> None:
         self.site = site
         self.limits = limits
         self.dead_letters = dead_letters
@@ -116,14 +119,17 @@ class IngestCore:
         second = int(time.monotonic())
         if second != self._log_second:
             if self._log_lines > per_second:
-                log(f"... {self._log_lines - per_second} more rejections in that second "
-                    "(counted and dead-lettered, not logged)")
+                log(
+                    f"... {self._log_lines - per_second} more rejections in that second "
+                    "(counted and dead-lettered, not logged)"
+                )
             self._log_second, self._log_lines = second, 0
         self._log_lines += 1
         return self._log_lines <= per_second
 
-    def handle(self, key: str, payload: bytes, tag: bytes,
-               now: float) -> tuple[str, str, bytes] | None:
+    def handle(
+        self, key: str, payload: bytes, tag: bytes, now: float
+    ) -> tuple[str, str, bytes] | None:
         """What to send on: (leaf, robot, payload) with leaf detections, coverage or
         rejected (a tombstone notice), or None (an undecodable rejection or a replay)."""
         c = self.counters
@@ -135,8 +141,7 @@ class IngestCore:
             msg = validate(payload, self.site, self.limits, now, robot=robot)
             expected = wire.DetectionBatch if leaf == "detections" else wire.CoverageReport
             if not isinstance(msg, expected):
-                raise Rejected(f"a {type(msg).__name__} sent on the {leaf} key", msg.robot,
-                               msg.seq)
+                raise Rejected(f"a {type(msg).__name__} sent on the {leaf} key", msg.robot, msg.seq)
         except Rejected as rejected:
             parsed = self._parse(payload)
             if isinstance(parsed, wire.DetectionBatch):
@@ -162,13 +167,18 @@ class IngestCore:
         except wire.WireError:
             return None
 
-    def tombstone(self, robot: str | None, msg: wire.Message | None,
-                  rejected: Rejected) -> tuple[str, str, bytes] | None:
+    def tombstone(
+        self, robot: str | None, msg: wire.Message | None, rejected: Rejected
+    ) -> tuple[str, str, bytes] | None:
         """A rejection notice for the store, only for well-formed messages of the key's robot."""
         if robot is None or rejected.seq is None or rejected.robot != robot:
             return None
-        if msg is None or isinstance(msg, wire.Ack) or msg.robot != robot or (
-                msg.seq != rejected.seq):
+        if (
+            msg is None
+            or isinstance(msg, wire.Ack)
+            or msg.robot != robot
+            or (msg.seq != rejected.seq)
+        ):
             return None
         self.counters.tombstones += 1
         return "rejected", robot, tombstone.encode(robot, msg.seq, rejected.reason)
@@ -180,8 +190,9 @@ class IngestCore:
         if len(c.reasons) < 64 or reason in c.reasons:
             c.reasons[reason] = c.reasons.get(reason, 0) + 1
         if self._log_budget():
-            log(f"rejected {key[:120]} robot={rejected.robot} seq={rejected.seq}: "
-                f"{rejected.reason}")
+            log(
+                f"rejected {key[:120]} robot={rejected.robot} seq={rejected.seq}: {rejected.reason}"
+            )
         try:
             self.dead_letters.record(payload, rejected, key)
         except OSError as exc:
@@ -218,8 +229,10 @@ class IngestService:
     def on_miss(self, miss: zenoh.ext.Miss) -> None:
         try:
             self.core.counters.misses += int(miss.nb)
-            log(f"zenoh reports {miss.nb} missed samples from {miss.source} "
-                "(the robot's spool resends them)")
+            log(
+                f"zenoh reports {miss.nb} missed samples from {miss.source} "
+                "(the robot's spool resends them)"
+            )
         except Exception:
             self.core.counters.callback_errors += 1
 
@@ -227,11 +240,14 @@ class IngestService:
         try:
             with self._lock:
                 status = self.core.counters.as_dict()
-            status.update(process="ingest", ident=self.ident, queue=self.queue.qsize(),
-                          peak_rss=_peak_rss_bytes())
+            status.update(
+                process="ingest",
+                ident=self.ident,
+                queue=self.queue.qsize(),
+                peak_rss=_peak_rss_bytes(),
+            )
             key = keys.status(self.core.site, "ingest", self.ident)  # the query may be a wildcard
-            query.reply(key, json.dumps(status).encode(),
-                        encoding=zenoh.Encoding.APPLICATION_JSON)
+            query.reply(key, json.dumps(status).encode(), encoding=zenoh.Encoding.APPLICATION_JSON)
         except Exception as exc:
             self.core.counters.callback_errors += 1
             log(f"status query error: {exc!r}")
@@ -241,8 +257,10 @@ class IngestService:
         pub = self._publishers.get((robot, leaf))
         if pub is None:
             pub = self.session.declare_publisher(
-                keys.valid(self.core.site, robot, leaf), encoding=encoding(SCHEMA[leaf]),
-                congestion_control=zenoh.CongestionControl.BLOCK)
+                keys.valid(self.core.site, robot, leaf),
+                encoding=encoding(SCHEMA[leaf]),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
             self._publishers[(robot, leaf)] = pub
         pub.put(payload)
 
@@ -257,8 +275,9 @@ class IngestService:
             except Exception as exc:  # a bug must not stop the data path: count and dead-letter
                 robot, _ = robot_and_leaf(key)
                 self.core.counters.internal_errors += 1
-                self.core.reject(key, payload, Rejected(f"internal error: {exc!r}"[:300], robot,
-                                                        None))
+                self.core.reject(
+                    key, payload, Rejected(f"internal error: {exc!r}"[:300], robot, None)
+                )
                 return True
         if target is not None:
             leaf, robot, data = target
@@ -267,18 +286,25 @@ class IngestService:
 
     def run(self, stop: threading.Event) -> None:
         site = self.core.site
-        hist = zenoh.ext.HistoryConfig(detect_late_publishers=True,
-                                       max_samples=int(self.config["ingest.history_samples"]))
+        hist = zenoh.ext.HistoryConfig(
+            detect_late_publishers=True, max_samples=int(self.config["ingest.history_samples"])
+        )
         subs = []
         listeners = []
         for leaf in LEAVES:
             sub = zenoh.ext.declare_advanced_subscriber(
-                self.session, keys.all_robots(site, leaf), self.on_sample, history=hist,
-                recovery=zenoh.ext.RecoveryConfig(heartbeat=True), subscriber_detection=True)
+                self.session,
+                keys.all_robots(site, leaf),
+                self.on_sample,
+                history=hist,
+                recovery=zenoh.ext.RecoveryConfig(heartbeat=True),
+                subscriber_detection=True,
+            )
             listeners.append(sub.sample_miss_listener(self.on_miss))
             subs.append(sub)
-        status = self.session.declare_queryable(keys.status(site, "ingest", self.ident),
-                                                self.on_status)
+        status = self.session.declare_queryable(
+            keys.status(site, "ingest", self.ident), self.on_status
+        )
         log(f"serving site {site} as {self.ident}")
         progress_s = float(self.config["ingest.progress_s"])
         last = time.monotonic()
@@ -304,8 +330,10 @@ class IngestService:
         if state == self._last_state and not force:
             return  # quiet while idle
         self._last_state = state
-        log(f"received {c.received}, forwarded {c.forwarded} ({c.forwarded_detections} "
-            f"detections), rejected {c.rejected}, duplicates {c.duplicates}, misses {c.misses}")
+        log(
+            f"received {c.received}, forwarded {c.forwarded} ({c.forwarded_detections} "
+            f"detections), rejected {c.rejected}, duplicates {c.duplicates}, misses {c.misses}"
+        )
 
 
 def _peak_rss_bytes() -> int:
@@ -323,9 +351,12 @@ def run(config: Any, stop: threading.Event) -> int:
         raise ConfigError(f"bad validation limits: {exc}") from None
     ident = config["ingest.ident"] or f"{socket.gethostname()}-{os.getpid()}"
     keys.check_segment(ident, "ingest.ident")
-    dead = DeadLetters(Path(config["ingest.dead_letter_dir"]),
-                       max_raw_bytes=config["ingest.dead_letter_max_raw_bytes"],
-                       max_total_bytes=config["ingest.dead_letter_max_total_bytes"], ident=ident)
+    dead = DeadLetters(
+        Path(config["ingest.dead_letter_dir"]),
+        max_raw_bytes=config["ingest.dead_letter_max_raw_bytes"],
+        max_total_bytes=config["ingest.dead_letter_max_total_bytes"],
+        ident=ident,
+    )
     core = IngestCore(site, limits, dead, config["ingest.dedup_size"])
     with open_session(zenoh_config(config)) as session:
         IngestService(session, config, core, ident).run(stop)

@@ -68,8 +68,9 @@ class Detections:
 
     def for_robot(self, name: str) -> Detections:
         keep = self.robot == self.robots.index(name)
-        return Detections(self.t[keep], self.x[keep], self.y[keep], self.robot[keep],
-                          self.robots, self.coverage)
+        return Detections(
+            self.t[keep], self.x[keep], self.y[keep], self.robot[keep], self.robots, self.coverage
+        )
 
 
 @dataclass(frozen=True)
@@ -93,7 +94,7 @@ class Simulator:
         local = t + offset
         days = np.floor(local / DAY_S)
         hour = (local - days * DAY_S) / 3600.0
-        weekday = ((days.astype(np.int64) + 3) % 7)  # 1970-01-01 was a Thursday
+        weekday = (days.astype(np.int64) + 3) % 7  # 1970-01-01 was a Thursday
         return hour, weekday
 
     def temporal_rate(self, t: np.ndarray) -> np.ndarray:
@@ -109,8 +110,9 @@ class Simulator:
 
     def intensity(self, x: np.ndarray, y: np.ndarray, t: np.ndarray) -> np.ndarray:
         """True expected detections per m² per hour at (x, y, t); broadcasts."""
-        x, y, t = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float),
-                                      np.asarray(t, float))
+        x, y, t = np.broadcast_arrays(
+            np.asarray(x, float), np.asarray(y, float), np.asarray(t, float)
+        )
         rates = self.temporal_rate(t.ravel()).reshape((len(FLOWS), *t.shape))
         total = np.zeros(t.shape)
         for k, flow in enumerate(FLOWS):
@@ -125,8 +127,13 @@ class Simulator:
         return float(self.temporal_rate(mids).sum() * (t1 - t0) / n / 3600.0)
 
     # -- sampling -------------------------------------------------------------
-    def sample(self, start: float, days: float, watch: tuple[float, float] | None = (9.0, 18.0),
-               weekdays_only: bool = True) -> Detections:
+    def sample(
+        self,
+        start: float,
+        days: float,
+        watch: tuple[float, float] | None = (9.0, 18.0),
+        weekdays_only: bool = True,
+    ) -> Detections:
         """Draw detections from `start` (Unix s) for `days` days.
 
         Only times the robots watch are sampled: local hours `watch` (None =
@@ -154,13 +161,15 @@ class Simulator:
         robot = _robot_of(x, y, len(self.robots))
         return Detections(t, x, y, robot, self.robots, coverage)
 
-    def watched_spans(self, start: float, days: float, watch: tuple[float, float] | None,
-                      weekdays_only: bool) -> tuple[tuple[float, float], ...]:
+    def watched_spans(
+        self, start: float, days: float, watch: tuple[float, float] | None, weekdays_only: bool
+    ) -> tuple[tuple[float, float], ...]:
         """The [t0, t1) spans the robots observe, in Unix seconds."""
         zone = ZoneInfo(self.tz)
         end = start + days * DAY_S
-        first = datetime.fromtimestamp(start, zone).replace(hour=0, minute=0, second=0,
-                                                            microsecond=0)
+        first = datetime.fromtimestamp(start, zone).replace(
+            hour=0, minute=0, second=0, microsecond=0
+        )
         spans = []
         day = first
         while day.timestamp() < end:
@@ -180,8 +189,9 @@ class Simulator:
         zone = ZoneInfo(self.tz)
         hours = np.floor(t / 3600.0)
         unique, inverse = np.unique(hours, return_inverse=True)
-        offsets = np.array([datetime.fromtimestamp(h * 3600.0, zone).utcoffset().total_seconds()
-                            for h in unique])
+        offsets = np.array(
+            [datetime.fromtimestamp(h * 3600.0, zone).utcoffset().total_seconds() for h in unique]
+        )
         return offsets[inverse].reshape(t.shape)
 
 
@@ -219,8 +229,13 @@ def _draw_positions(flow: Flow, n: int, rng: np.random.Generator) -> tuple[np.nd
 
 def _flow_density(flow: Flow, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Spatial density (per m²) of a flow: its Gaussian truncated to the corridors."""
-    g = np.exp(-0.5 * (((x - flow.centre[0]) / flow.sigma[0]) ** 2
-                       + ((y - flow.centre[1]) / flow.sigma[1]) ** 2))
+    g = np.exp(
+        -0.5
+        * (
+            ((x - flow.centre[0]) / flow.sigma[0]) ** 2
+            + ((y - flow.centre[1]) / flow.sigma[1]) ** 2
+        )
+    )
     g /= 2 * np.pi * flow.sigma[0] * flow.sigma[1]
     return np.where(_in_corridors(x, y), g / _corridor_mass(flow), 0.0)
 
@@ -233,8 +248,13 @@ def _corridor_mass(flow: Flow) -> float:
     if flow.name not in _MASS_CACHE:
         x0, x1, y0, y1 = BOUNDS
         gx, gy = np.meshgrid(np.arange(x0, x1, 0.02) + 0.01, np.arange(y0, y1, 0.02) + 0.01)
-        g = np.exp(-0.5 * (((gx - flow.centre[0]) / flow.sigma[0]) ** 2
-                           + ((gy - flow.centre[1]) / flow.sigma[1]) ** 2))
+        g = np.exp(
+            -0.5
+            * (
+                ((gx - flow.centre[0]) / flow.sigma[0]) ** 2
+                + ((gy - flow.centre[1]) / flow.sigma[1]) ** 2
+            )
+        )
         g /= 2 * np.pi * flow.sigma[0] * flow.sigma[1]
         _MASS_CACHE[flow.name] = float((g * _in_corridors(gx, gy)).sum() * 0.02 * 0.02)
     return _MASS_CACHE[flow.name]

@@ -65,8 +65,13 @@ class _Segment:
 class Spool:
     """Append-only, acknowledged, bounded message spool of one robot."""
 
-    def __init__(self, directory: str | Path, max_bytes: int = 64 << 20,
-                 segment_bytes: int = 4 << 20, fsync: bool = True) -> None:
+    def __init__(
+        self,
+        directory: str | Path,
+        max_bytes: int = 64 << 20,
+        segment_bytes: int = 4 << 20,
+        fsync: bool = True,
+    ) -> None:
         self.directory = Path(directory)
         self.max_bytes = int(max_bytes)
         self.segment_bytes = int(segment_bytes)
@@ -97,8 +102,7 @@ class Spool:
             except OSError:
                 os.close(self._lock_fd)
                 self._lock_fd = -1
-                raise SpoolError(f"spool {self.directory} is in use by another publisher") \
-                    from None
+                raise SpoolError(f"spool {self.directory} is in use by another publisher") from None
             self._load_state()
             for path in sorted(self.directory.glob("seg-*.log")):
                 self._load_segment(path)
@@ -132,7 +136,7 @@ class Spool:
             end = offset + HEADER.size + length
             if magic != MAGIC or length > MAX_RECORD or end > len(data):
                 break
-            body = data[offset + HEADER.size:end]
+            body = data[offset + HEADER.size : end]
             if zlib.crc32(body) != crc or body[:1] not in LEAVES:
                 break
             offset = end
@@ -256,9 +260,14 @@ class Spool:
         self._segments = keep
 
     def write_state(self) -> None:
-        state = {"acked_through": self.acked_through, "next_seq": self.next_seq,
-                 "source": self.source, "seq_base": self.seq_base, "start": self.start,
-                 "written": time.time()}
+        state = {
+            "acked_through": self.acked_through,
+            "next_seq": self.next_seq,
+            "source": self.source,
+            "seq_base": self.seq_base,
+            "start": self.start,
+            "written": time.time(),
+        }
         path = self.directory / "state.json"
         tmp = path.with_suffix(".tmp")
         try:
@@ -285,8 +294,14 @@ class Spool:
             os.close(fd)
 
     # -- retransmission -------------------------------------------------------
-    def overdue(self, now: float, timeout_s: float, limit: int, backoff: bool = True,
-                below: int | None = None) -> list[Pending]:
+    def overdue(
+        self,
+        now: float,
+        timeout_s: float,
+        limit: int,
+        backoff: bool = True,
+        below: int | None = None,
+    ) -> list[Pending]:
         """Sent messages unacknowledged past their timeout (never-sent ones are not due).
 
         With `backoff` the timeout doubles with every attempt (up to 16x). With

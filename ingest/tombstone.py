@@ -18,8 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import msgpack
-
-from ingest.errors import WireError
+from whyte.query.core.errors import WireError
 
 SCHEMA = "whyte/rejected/1"
 MAX_REASON = 512
@@ -33,20 +32,35 @@ class Tombstone:
 
 
 def encode(robot: str, seq: int, reason: str) -> bytes:
-    return msgpack.packb({"schema": SCHEMA, "robot": robot, "seq": int(seq),
-                          "reason": reason[:MAX_REASON]}, use_bin_type=True)
+    return msgpack.packb(
+        {"schema": SCHEMA, "robot": robot, "seq": int(seq), "reason": reason[:MAX_REASON]},
+        use_bin_type=True,
+    )
 
 
 def decode(data: bytes) -> Tombstone:
     try:
-        doc = msgpack.unpackb(data, raw=False, strict_map_key=True, max_str_len=4096,
-                              max_bin_len=0, max_array_len=0, max_map_len=8, max_ext_len=0)
+        doc = msgpack.unpackb(
+            data,
+            raw=False,
+            strict_map_key=True,
+            max_str_len=4096,
+            max_bin_len=0,
+            max_array_len=0,
+            max_map_len=8,
+            max_ext_len=0,
+        )
     except (ValueError, TypeError, msgpack.UnpackException) as exc:
         raise WireError(f"rejection notice is not msgpack: {exc}"[:200]) from None
     if not isinstance(doc, dict) or doc.get("schema") != SCHEMA:
         raise WireError("not a rejection notice")
     robot, seq, reason = doc.get("robot"), doc.get("seq"), doc.get("reason")
-    if not (isinstance(robot, str) and isinstance(seq, int) and not isinstance(seq, bool)
-            and seq >= 0 and isinstance(reason, str)):
+    if not (
+        isinstance(robot, str)
+        and isinstance(seq, int)
+        and not isinstance(seq, bool)
+        and seq >= 0
+        and isinstance(reason, str)
+    ):
         raise WireError("rejection notice needs robot (str), seq (int >= 0), reason (str)")
     return Tombstone(robot, seq, reason)

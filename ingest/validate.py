@@ -18,10 +18,9 @@ from typing import Any
 
 import msgpack
 import numpy as np
-
-from ingest.errors import Rejected, WireError
-from ingest.wire import DEFAULT_MAX_BYTES, Ack, CoverageReport, DetectionBatch, decode
-from query.keys import check_segment
+from whyte.ingest.wire import DEFAULT_MAX_BYTES, Ack, CoverageReport, DetectionBatch, decode
+from whyte.query.core.errors import Rejected, WireError
+from whyte.query.core.keys import check_segment
 
 __all__ = ["DeadLetters", "Limits", "Rejected", "read_dead_letters", "validate"]
 
@@ -40,18 +39,21 @@ class Limits:
     @classmethod
     def from_config(cls, config: Mapping[str, Any]) -> Limits:
         """Limits from resolved settings (`site.bounds`, `ingest.*`)."""
-        import ingest.settings  # noqa: F401  (registers the ingest.* settings)
+        import whyte.ingest.settings  # noqa: F401  (registers the ingest.* settings)
 
-        return cls(bounds=tuple(config["site.bounds"]),  # type: ignore[arg-type]
-                   max_future_s=float(config["ingest.max_future_s"]),
-                   max_past_s=float(config["ingest.max_past_s"]),
-                   max_batch=int(config["ingest.max_batch"]),
-                   max_bytes=min(int(config["ingest.max_bytes"]), DEFAULT_MAX_BYTES),
-                   max_span_s=float(config["ingest.max_span_s"]))
+        return cls(
+            bounds=tuple(config["site.bounds"]),  # type: ignore[arg-type]
+            max_future_s=float(config["ingest.max_future_s"]),
+            max_past_s=float(config["ingest.max_past_s"]),
+            max_batch=int(config["ingest.max_batch"]),
+            max_bytes=min(int(config["ingest.max_bytes"]), DEFAULT_MAX_BYTES),
+            max_span_s=float(config["ingest.max_span_s"]),
+        )
 
 
-def validate(data: bytes, site: str, limits: Limits, now: float,
-             robot: str | None = None) -> DetectionBatch | CoverageReport:
+def validate(
+    data: bytes, site: str, limits: Limits, now: float, robot: str | None = None
+) -> DetectionBatch | CoverageReport:
     """Decode and check one message; raises `Rejected` (only) naming robot and seq.
 
     `robot`, if given, is the robot named by the key expression the message
@@ -79,8 +81,9 @@ def _check_identity(msg: DetectionBatch | CoverageReport, site: str, robot: str 
     except ValueError as exc:
         raise Rejected(str(exc)[:120], None, msg.seq) from None
     if robot is not None and msg.robot != robot:
-        raise Rejected(f"payload robot {msg.robot!r} differs from key robot {robot!r}",
-                       msg.robot, msg.seq)
+        raise Rejected(
+            f"payload robot {msg.robot!r} differs from key robot {robot!r}", msg.robot, msg.seq
+        )
 
 
 def _fail(msg: DetectionBatch | CoverageReport, reason: str) -> Rejected:
@@ -98,8 +101,14 @@ def _check_detections(msg: DetectionBatch, limits: Limits, now: float) -> None:
     x_lo, x_hi = float(msg.x.min()), float(msg.x.max())
     y_lo, y_hi = float(msg.y.min()), float(msg.y.max())
     xmin, xmax, ymin, ymax = limits.bounds
-    if not (xmin <= x_lo and x_hi <= xmax and ymin <= y_lo and y_hi <= ymax
-            and np.isfinite(t_lo) and np.isfinite(t_hi)):
+    if not (
+        xmin <= x_lo
+        and x_hi <= xmax
+        and ymin <= y_lo
+        and y_hi <= ymax
+        and np.isfinite(t_lo)
+        and np.isfinite(t_hi)
+    ):
         _explain_detections(msg, limits)
     if msg.confidence is not None:
         c_lo, c_hi = float(msg.confidence.min()), float(msg.confidence.max())
@@ -119,8 +128,11 @@ def _explain_detections(msg: DetectionBatch, limits: Limits) -> None:
     xmin, xmax, ymin, ymax = limits.bounds
     outside = (msg.x < xmin) | (msg.x > xmax) | (msg.y < ymin) | (msg.y > ymax)
     i = int(np.flatnonzero(outside)[0])
-    raise _fail(msg, f"detection {i} at ({msg.x[i]:.3f}, {msg.y[i]:.3f}) m is outside "
-                     f"the site bounds {list(limits.bounds)}")
+    raise _fail(
+        msg,
+        f"detection {i} at ({msg.x[i]:.3f}, {msg.y[i]:.3f}) m is outside "
+        f"the site bounds {list(limits.bounds)}",
+    )
 
 
 def _check_coverage(msg: CoverageReport, limits: Limits, now: float) -> None:
@@ -140,17 +152,25 @@ def _check_coverage(msg: CoverageReport, limits: Limits, now: float) -> None:
     _check_times(msg, msg.t0, msg.t1, limits, now)
 
 
-def _check_times(msg: DetectionBatch | CoverageReport, first: float, last: float,
-                 limits: Limits, now: float) -> None:
+def _check_times(
+    msg: DetectionBatch | CoverageReport, first: float, last: float, limits: Limits, now: float
+) -> None:
     if last > now + limits.max_future_s:
-        raise _fail(msg, f"time {last:.3f} is {last - now:.0f} s in the future "
-                         f"(limit {limits.max_future_s:.0f} s)")
+        raise _fail(
+            msg,
+            f"time {last:.3f} is {last - now:.0f} s in the future "
+            f"(limit {limits.max_future_s:.0f} s)",
+        )
     if first < now - limits.max_past_s:
-        raise _fail(msg, f"time {first:.3f} is {now - first:.0f} s in the past "
-                         f"(limit {limits.max_past_s:.0f} s)")
+        raise _fail(
+            msg,
+            f"time {first:.3f} is {now - first:.0f} s in the past "
+            f"(limit {limits.max_past_s:.0f} s)",
+        )
 
 
 # -- dead letters ---------------------------------------------------------------
+
 
 class DeadLetters:
     """Append-only dead-letter files: one msgpack map per rejected message.
@@ -163,8 +183,13 @@ class DeadLetters:
     Each record is written with one ``write`` and flushed (not fsynced).
     """
 
-    def __init__(self, directory: Path, max_raw_bytes: int = 65_536,
-                 max_total_bytes: int = 256 * 1024 * 1024, ident: str | None = None) -> None:
+    def __init__(
+        self,
+        directory: Path,
+        max_raw_bytes: int = 65_536,
+        max_total_bytes: int = 256 * 1024 * 1024,
+        ident: str | None = None,
+    ) -> None:
         self.directory = Path(directory)
         self.max_raw_bytes = int(max_raw_bytes)
         self.max_total_bytes = int(max_total_bytes)
@@ -177,9 +202,15 @@ class DeadLetters:
         """Write one dead letter (or count it in `dropped` when the byte budget is spent)."""
         now = time.time() if now is None else float(now)
         raw = bytes(raw)
-        letter = {"time": now, "key": str(key)[:512], "reason": rejected.reason[:1024],
-                  "robot": rejected.robot, "seq": rejected.seq, "raw_len": len(raw),
-                  "raw": raw[:self.max_raw_bytes]}
+        letter = {
+            "time": now,
+            "key": str(key)[:512],
+            "reason": rejected.reason[:1024],
+            "robot": rejected.robot,
+            "seq": rejected.seq,
+            "raw_len": len(raw),
+            "raw": raw[: self.max_raw_bytes],
+        }
         packed = msgpack.packb(letter, use_bin_type=True)
         if self.bytes_written + len(packed) > self.max_total_bytes:
             self.dropped += 1
@@ -196,8 +227,9 @@ class DeadLetters:
 def read_dead_letters(directory: Path) -> Iterator[dict[str, Any]]:
     """Every dead letter under `directory`, file by file (a torn last record is skipped)."""
     for path in sorted(Path(directory).glob("*.deadletters")):
-        unpacker = msgpack.Unpacker(raw=False, strict_map_key=True,
-                                    max_buffer_size=DEFAULT_MAX_BYTES)
+        unpacker = msgpack.Unpacker(
+            raw=False, strict_map_key=True, max_buffer_size=DEFAULT_MAX_BYTES
+        )
         with open(path, "rb") as handle:
             while chunk := handle.read(1 << 20):
                 unpacker.feed(chunk)

@@ -23,12 +23,20 @@ from typing import Any
 
 import msgpack
 import numpy as np
-
-from ingest.errors import WireError
+from whyte.query.core.errors import WireError
 
 __all__ = [
-    "ACK_SCHEMA", "COVERAGE_SCHEMA", "DEFAULT_MAX_BYTES", "DETECTIONS_SCHEMA",
-    "Ack", "CoverageReport", "DetectionBatch", "WireError", "decode", "encode", "schema_of",
+    "ACK_SCHEMA",
+    "COVERAGE_SCHEMA",
+    "DEFAULT_MAX_BYTES",
+    "DETECTIONS_SCHEMA",
+    "Ack",
+    "CoverageReport",
+    "DetectionBatch",
+    "WireError",
+    "decode",
+    "encode",
+    "schema_of",
 ]
 
 VERSION = 1
@@ -66,8 +74,7 @@ class DetectionBatch:
         for name in ("t", "x", "y"):
             object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=np.float64))
         if self.confidence is not None:
-            object.__setattr__(self, "confidence",
-                               np.asarray(self.confidence, dtype=np.float64))
+            object.__setattr__(self, "confidence", np.asarray(self.confidence, dtype=np.float64))
 
     def __len__(self) -> int:
         return int(self.t.size)
@@ -76,13 +83,19 @@ class DetectionBatch:
         if not isinstance(other, DetectionBatch):
             return NotImplemented
         same_conf = (self.confidence is None and other.confidence is None) or (
-            self.confidence is not None and other.confidence is not None
-            and np.array_equal(self.confidence, other.confidence, equal_nan=True))
-        return ((self.site, self.robot, self.frame, self.seq, self.version)
-                == (other.site, other.robot, other.frame, other.seq, other.version)
-                and same_conf
-                and all(np.array_equal(getattr(self, c), getattr(other, c), equal_nan=True)
-                        for c in ("t", "x", "y")))
+            self.confidence is not None
+            and other.confidence is not None
+            and np.array_equal(self.confidence, other.confidence, equal_nan=True)
+        )
+        return (
+            (self.site, self.robot, self.frame, self.seq, self.version)
+            == (other.site, other.robot, other.frame, other.seq, other.version)
+            and same_conf
+            and all(
+                np.array_equal(getattr(self, c), getattr(other, c), equal_nan=True)
+                for c in ("t", "x", "y")
+            )
+        )
 
     __hash__ = None  # type: ignore[assignment]
 
@@ -131,6 +144,7 @@ Message = DetectionBatch | CoverageReport | Ack
 
 # -- encoding -----------------------------------------------------------------
 
+
 def schema_of(msg: Message) -> str:
     """The schema string of a message, e.g. ``whyte/detections/1``."""
     name = {DetectionBatch: DETECTIONS, CoverageReport: COVERAGE, Ack: ACK}.get(type(msg))
@@ -168,8 +182,9 @@ def _detections_body(msg: DetectionBatch) -> dict[str, Any]:
     body: dict[str, Any] = {"frame": msg.frame, "n": int(n)}
     for name, column in columns.items():
         if column.ndim != 1 or column.size != n:
-            raise WireError(f"column {name} has shape {column.shape}, expected ({n},)",
-                            msg.robot, msg.seq)
+            raise WireError(
+                f"column {name} has shape {column.shape}, expected ({n},)", msg.robot, msg.seq
+            )
         body[name] = np.ascontiguousarray(column, dtype=_F64).tobytes()
     if "c" not in body:
         body["c"] = None
@@ -177,6 +192,7 @@ def _detections_body(msg: DetectionBatch) -> dict[str, Any]:
 
 
 # -- decoding -----------------------------------------------------------------
+
 
 def decode(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> Message:
     """Parse message bytes; raises WireError (only) on anything malformed."""
@@ -199,10 +215,17 @@ def decode(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> Message:
 
 def _unpack_map(data: bytes, max_bytes: int) -> dict[str, Any]:
     try:
-        head = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True,
-                               max_bin_len=max_bytes, max_str_len=64 * 1024,
-                               max_array_len=MAX_ACK_EXTRA + 16, max_map_len=32,
-                               max_ext_len=0)
+        head = msgpack.unpackb(
+            data,
+            raw=False,
+            strict_map_key=True,
+            use_list=True,
+            max_bin_len=max_bytes,
+            max_str_len=64 * 1024,
+            max_array_len=MAX_ACK_EXTRA + 16,
+            max_map_len=32,
+            max_ext_len=0,
+        )
     except (ValueError, TypeError, OverflowError, msgpack.UnpackException) as exc:
         raise WireError(f"not valid msgpack: {type(exc).__name__}: {exc}"[:200]) from None
     if not isinstance(head, dict):
@@ -237,9 +260,15 @@ def _decode_detections(head: dict[str, Any], version: int) -> DetectionBatch:
     n = _integer(head, "n", 0, MAX_SEQ)
     columns = {name: _column(head, name, n) for name in ("t", "x", "y")}
     confidence = None if head.get("c") is None else _column(head, "c", n)
-    return DetectionBatch(site=_name(head, "site"), robot=_name(head, "robot"),
-                          frame=_name(head, "frame"), seq=_integer(head, "seq", 0, MAX_SEQ),
-                          confidence=confidence, version=version, **columns)
+    return DetectionBatch(
+        site=_name(head, "site"),
+        robot=_name(head, "robot"),
+        frame=_name(head, "frame"),
+        seq=_integer(head, "seq", 0, MAX_SEQ),
+        confidence=confidence,
+        version=version,
+        **columns,
+    )
 
 
 def _decode_coverage(head: dict[str, Any], version: int) -> CoverageReport:
@@ -247,11 +276,15 @@ def _decode_coverage(head: dict[str, Any], version: int) -> CoverageReport:
     area = head.get("area")
     if not isinstance(area, list) or len(area) != 4:
         raise WireError("area must be a list [xmin, xmax, ymin, ymax]")
-    return CoverageReport(site=_name(head, "site"), robot=_name(head, "robot"),
-                          seq=_integer(head, "seq", 0, MAX_SEQ), t0=_number(head, "t0"),
-                          t1=_number(head, "t1"),
-                          area=tuple(_as_number(v, "area") for v in area),  # type: ignore[arg-type]
-                          version=version)
+    return CoverageReport(
+        site=_name(head, "site"),
+        robot=_name(head, "robot"),
+        seq=_integer(head, "seq", 0, MAX_SEQ),
+        t0=_number(head, "t0"),
+        t1=_number(head, "t1"),
+        area=tuple(_as_number(v, "area") for v in area),  # type: ignore[arg-type]
+        version=version,
+    )
 
 
 def _decode_ack(head: dict[str, Any], version: int) -> Ack:
@@ -260,9 +293,13 @@ def _decode_ack(head: dict[str, Any], version: int) -> Ack:
     if not isinstance(stored, list) or len(stored) > MAX_ACK_EXTRA:
         raise WireError(f"stored must be a list of at most {MAX_ACK_EXTRA} seqs")
     seqs = [_as_integer(s, "stored", 0, MAX_SEQ) for s in stored]
-    return Ack(site=_name(head, "site"), robot=_name(head, "robot"),
-               stored_through=_integer(head, "through", -1, MAX_SEQ), stored=seqs,
-               version=version)
+    return Ack(
+        site=_name(head, "site"),
+        robot=_name(head, "robot"),
+        stored_through=_integer(head, "through", -1, MAX_SEQ),
+        stored=seqs,
+        version=version,
+    )
 
 
 def _only_keys(head: dict[str, Any], allowed: set[str]) -> None:

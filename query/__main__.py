@@ -1,3 +1,3 @@
-from query.cli import main
+from whyte.query.cli import main
 
 raise SystemExit(main())

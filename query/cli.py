@@ -22,17 +22,19 @@ from datetime import datetime, tzinfo
 from typing import Any, NoReturn
 
 import numpy as np
-
-import query.settings_query  # noqa: F401  (registers query.* settings)
-from query import answers, keys, ops, render
-from query.peer import HeldSnapshot, NoModelError, QueryPeer
-from query.settings import ConfigError, load
-from query.snapshot import SnapshotError
-from query.timeparse import format_duration, parse_duration, parse_time, site_zone
+import whyte.query.settings  # noqa: F401  (registers query.* settings)
+from whyte.query import questions, render, status
+from whyte.query.core import keys
+from whyte.query.core.settings import ConfigError, load
+from whyte.query.peer import HeldSnapshot, NoModelError, QueryPeer
+from whyte.query.snapshot import SnapshotError
+from whyte.query.timeparse import format_duration, parse_duration, parse_time, site_zone
 
 PROG = "whyte-query"
-DESCRIPTION = ("Ask a warped-hypertime model where and when people will be: from the latest\n"
-               "snapshot on the bus (--connect/--config) or from a snapshot file (--snapshot).")
+DESCRIPTION = (
+    "Ask a warped-hypertime model where and when people will be: from the latest\n"
+    "snapshot on the bus (--connect/--config) or from a snapshot file (--snapshot)."
+)
 EPILOG = """\
 times: ISO 8601 with a zone (2026-12-15T09:00+01:00), or in the site's zone:
   now, now+2h, today 14:00, tomorrow 09:00, monday 08:30 (the next Monday),
@@ -66,36 +68,64 @@ def _common(parser: argparse.ArgumentParser) -> None:
     """Options accepted before or after the subcommand (absent unless given)."""
     s = argparse.SUPPRESS
     group = parser.add_argument_group("model source")
-    group.add_argument("--snapshot", metavar="FILE", default=s,
-                       help="read the model from a snapshot file (offline, no zenoh)")
-    group.add_argument("--connect", metavar="ENDPOINT", action="append", default=s,
-                       help="zenoh endpoint of a router, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    group.add_argument("--config", metavar="FILE", default=s,
-                       help="whyte TOML config (site.*, bus.*, query.*)")
+    group.add_argument(
+        "--snapshot",
+        metavar="FILE",
+        default=s,
+        help="read the model from a snapshot file (offline, no zenoh)",
+    )
+    group.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        action="append",
+        default=s,
+        help="zenoh endpoint of a router, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    group.add_argument(
+        "--config", metavar="FILE", default=s, help="whyte TOML config (site.*, bus.*, query.*)"
+    )
     group.add_argument("--site", default=s, help="site name (default: setting site.id)")
     group.add_argument("--area", default=s, help="area of the site (default: query.area)")
-    group.add_argument("--timeout", type=float, metavar="SECONDS", default=s,
-                       help="how long to wait for a snapshot (default: query.timeout)")
-    group.add_argument("--tz", default=s,
-                       help="IANA zone for relative times and output (default: the model's "
-                            "zone if it records one, else setting site.tz)")
-    parser.add_argument("--json", action="store_true", default=s,
-                        help="print one JSON object instead of text")
+    group.add_argument(
+        "--timeout",
+        type=float,
+        metavar="SECONDS",
+        default=s,
+        help="how long to wait for a snapshot (default: query.timeout)",
+    )
+    group.add_argument(
+        "--tz",
+        default=s,
+        help="IANA zone for relative times and output (default: the model's "
+        "zone if it records one, else setting site.tz)",
+    )
+    parser.add_argument(
+        "--json", action="store_true", default=s, help="print one JSON object instead of text"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog=PROG, description=DESCRIPTION,
-                     epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = _Parser(
+        prog=PROG,
+        description=DESCRIPTION,
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     _common(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
     for name, (add, run, help_text) in COMMANDS.items():
-        child = sub.add_parser(name, help=help_text, description=help_text, epilog=EPILOG,
-                               formatter_class=argparse.RawDescriptionHelpFormatter)
+        child = sub.add_parser(
+            name,
+            help=help_text,
+            description=help_text,
+            epilog=EPILOG,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
         add(child)
         _common(child)
         child.set_defaults(run=run)
-    for name, (add, run, help_text) in ops.COMMANDS.items():  # no model needed
+    for name, (add, run, help_text) in status.COMMANDS.items():  # no model needed
         child = sub.add_parser(name, help=help_text, description=help_text)
         add(child)
         _common(child)
@@ -112,14 +142,19 @@ def _add_at(p: argparse.ArgumentParser) -> None:
     p.add_argument("y", type=float, help="y of the place, metres")
     p.add_argument("--from", dest="t_from", required=True, metavar="T1", help="interval start")
     p.add_argument("--to", dest="t_to", required=True, metavar="T2", help="interval end (> T1)")
-    p.add_argument("--radius", type=float, metavar="R",
-                   help="half-side of the square around (X, Y), metres (default query.radius_m)")
+    p.add_argument(
+        "--radius",
+        type=float,
+        metavar="R",
+        help="half-side of the square around (X, Y), metres (default query.radius_m)",
+    )
 
 
 def _add_map(p: argparse.ArgumentParser) -> None:
     p.add_argument("--at", dest="t_at", required=True, metavar="TIME", help="time of the map")
-    p.add_argument("--cell", type=float, metavar="M",
-                   help="cell size, metres (default query.cell_m)")
+    p.add_argument(
+        "--cell", type=float, metavar="M", help="cell size, metres (default query.cell_m)"
+    )
     out = p.add_mutually_exclusive_group()
     out.add_argument("--csv", metavar="FILE", help="write the grid as CSV (x_m, y_m, rates)")
     out.add_argument("--png", metavar="FILE", help="write a PNG image (needs whyte[png])")
@@ -128,13 +163,22 @@ def _add_map(p: argparse.ArgumentParser) -> None:
 def _add_best_time(p: argparse.ArgumentParser) -> None:
     p.add_argument("x", type=float, help="x of the service, metres")
     p.add_argument("y", type=float, help="y of the service, metres")
-    p.add_argument("--between", nargs=2, required=True, metavar=("T1", "T2"),
-                   help="the window the service must fit in")
+    p.add_argument(
+        "--between",
+        nargs=2,
+        required=True,
+        metavar=("T1", "T2"),
+        help="the window the service must fit in",
+    )
     p.add_argument("--duration", required=True, metavar="D", help="service duration, e.g. 30m")
     p.add_argument("--least", action="store_true", help="find when the FEWEST people are met")
     p.add_argument("--step", metavar="S", help="step between candidate starts (default query.step)")
-    p.add_argument("--radius", type=float, metavar="R",
-                   help="half-side of the square around (X, Y), metres (default query.radius_m)")
+    p.add_argument(
+        "--radius",
+        type=float,
+        metavar="R",
+        help="half-side of the square around (X, Y), metres (default query.radius_m)",
+    )
     p.add_argument("--top", type=int, default=3, metavar="N", help="print the N best starts")
 
 
@@ -158,8 +202,9 @@ class Context:
             raise UsageError(str(exc)) from None
         self.held = self._held()
         self.model = self.held.model
-        zone_name = getattr(args, "tz", None) or self.model.metadata.get("tz") \
-            or self.config["site.tz"]
+        zone_name = (
+            getattr(args, "tz", None) or self.model.metadata.get("tz") or self.config["site.tz"]
+        )
         try:
             self.zone: tzinfo = site_zone(zone_name)
         except ValueError as exc:
@@ -175,7 +220,7 @@ class Context:
         if not (timeout > 0 and math.isfinite(timeout)):
             raise UsageError(f"--timeout must be a positive number of seconds, got {timeout:g}")
         connect = getattr(self.args, "connect", None)
-        from query.bus import zenoh_config
+        from whyte.query.core.bus import zenoh_config
 
         try:
             conf = zenoh_config(self.config, connect=connect)
@@ -185,8 +230,10 @@ class Context:
         except ConfigError as exc:
             raise UsageError(str(exc)) from None
         except NoModelError as exc:
-            raise UsageError(f"{exc}; is a trainer or router with the model reachable "
-                             f"(--connect, --site, --area)?") from None
+            raise UsageError(
+                f"{exc}; is a trainer or router with the model reachable "
+                f"(--connect, --site, --area)?"
+            ) from None
 
     def time(self, text: str, what: str) -> float:
         try:
@@ -221,18 +268,28 @@ def run_info(ctx: Context) -> dict[str, Any]:
     clusters = []
     for j in range(model.n_clusters):
         sd = np.sqrt(np.diag(model.covariances[j])[:2])
-        clusters.append({"x_m": float(model.means[j, 0]), "y_m": float(model.means[j, 1]),
-                         "sd_x_m": float(sd[0]), "sd_y_m": float(sd[1]),
-                         "weight": float(model.alpha[j])})
+        clusters.append(
+            {
+                "x_m": float(model.means[j, 0]),
+                "y_m": float(model.means[j, 1]),
+                "sd_x_m": float(sd[0]),
+                "sd_y_m": float(sd[1]),
+                "weight": float(model.alpha[j]),
+            }
+        )
     span = _training_span(meta)
     result = {
         "key": keys.model(ctx.site, ctx.area),
         "source": ctx.held.source,
         "version": ctx.held.version,
         "size_bytes": ctx.held.size_bytes,
-        "training_span": None if span is None else {"start": ctx.iso(span[0]),
-                                                    "end": ctx.iso(span[1]),
-                                                    "days": (span[1] - span[0]) / 86400.0},
+        "training_span": None
+        if span is None
+        else {
+            "start": ctx.iso(span[0]),
+            "end": ctx.iso(span[1]),
+            "days": (span[1] - span[0]) / 86400.0,
+        },
         "periods_s": [float(p) for p in model.periods_s],
         "clusters": clusters,
         "cell_m": model.cell_m,
@@ -246,8 +303,21 @@ def run_info(ctx: Context) -> dict[str, Any]:
     return result
 
 
-FIT_KEYS = ("rmsd", "holdout", "holdout_rmsd", "current_holdout_rmsd", "score", "loglik", "n",
-            "train_detections", "coverage_s", "dropped", "fit_s", "clusters", "tried_s")
+FIT_KEYS = (
+    "rmsd",
+    "holdout",
+    "holdout_rmsd",
+    "current_holdout_rmsd",
+    "score",
+    "loglik",
+    "n",
+    "train_detections",
+    "coverage_s",
+    "dropped",
+    "fit_s",
+    "clusters",
+    "tried_s",
+)
 
 
 def _fit_metrics(meta: dict[str, Any]) -> dict[str, Any]:
@@ -285,15 +355,28 @@ def run_at(ctx: Context) -> dict[str, Any]:
         raise UsageError(f"--to ({ctx.show(t1)}) must be after --from ({ctx.show(t0)})")
     radius = _radius(ctx)
     x, y = _point(ctx)
-    expected = answers.expected_near(ctx.model, x, y, t0, t1, radius)
-    result = {"x_m": x, "y_m": y, "region": "square", "radius_m": radius,
-              "side_m": 2 * radius, "from": ctx.iso(t0), "to": ctx.iso(t1),
-              "duration_s": t1 - t0, "expected": expected, "version": ctx.held.version}
+    expected = questions.expected_near(ctx.model, x, y, t0, t1, radius)
+    result = {
+        "x_m": x,
+        "y_m": y,
+        "region": "square",
+        "radius_m": radius,
+        "side_m": 2 * radius,
+        "from": ctx.iso(t0),
+        "to": ctx.iso(t1),
+        "duration_s": t1 - t0,
+        "expected": expected,
+        "version": ctx.held.version,
+    }
     if not ctx.json:
-        print(f"expected {_count(expected)} people detections in the {2 * radius:g} m x "
-              f"{2 * radius:g} m square centred on ({x:g}, {y:g})")
-        print(f"from {ctx.show(t0)} to {ctx.show(t1)} {ctx.zone_name} "
-              f"({format_duration(t1 - t0)}); model version {ctx.held.version}")
+        print(
+            f"expected {_count(expected)} people detections in the {2 * radius:g} m x "
+            f"{2 * radius:g} m square centred on ({x:g}, {y:g})"
+        )
+        print(
+            f"from {ctx.show(t0)} to {ctx.show(t1)} {ctx.zone_name} "
+            f"({format_duration(t1 - t0)}); model version {ctx.held.version}"
+        )
     return result
 
 
@@ -309,12 +392,12 @@ def run_map(ctx: Context) -> dict[str, Any]:
     cell = ctx.args.cell if ctx.args.cell is not None else ctx.config["query.cell_m"]
     if not (math.isfinite(cell) and cell > 0):
         raise UsageError(f"--cell must be a positive number of metres, got {cell:g}")
-    bounds = answers.model_bounds(ctx.model, ctx.config["site.bounds"])
+    bounds = questions.model_bounds(ctx.model, ctx.config["site.bounds"])
     terminal = not (ctx.json or ctx.args.csv or ctx.args.png)
     if terminal and ctx.args.cell is None:
         cell = _cell_fitting_terminal(cell, bounds[1] - bounds[0])
     try:
-        grid = answers.presence_map(ctx.model, t, cell, bounds)
+        grid = questions.presence_map(ctx.model, t, cell, bounds)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     written = None
@@ -322,19 +405,29 @@ def run_map(ctx: Context) -> dict[str, Any]:
         written = _write(ctx.args.csv, lambda f: _write_csv(grid, f), "CSV")
     elif ctx.args.png:
         written = _write_png(ctx, grid, ctx.args.png)
-    result = {"at": ctx.iso(t), "cell_m": float(cell), "bounds_m": list(bounds),
-              "shape": [int(grid.rate.shape[0]), int(grid.rate.shape[1])],
-              "x_edges": grid.x_edges.tolist(), "y_edges": grid.y_edges.tolist(),
-              "max_rate_per_m2_h": float(grid.rate.max()),
-              "version": ctx.held.version, "file": written}
+    result = {
+        "at": ctx.iso(t),
+        "cell_m": float(cell),
+        "bounds_m": list(bounds),
+        "shape": [int(grid.rate.shape[0]), int(grid.rate.shape[1])],
+        "x_edges": grid.x_edges.tolist(),
+        "y_edges": grid.y_edges.tolist(),
+        "max_rate_per_m2_h": float(grid.rate.max()),
+        "version": ctx.held.version,
+        "file": written,
+    }
     if ctx.json:
         result["rate_per_m2_h"] = grid.rate.tolist()
     elif written:
-        print(f"wrote {written}: {grid.rate.shape[0]} x {grid.rate.shape[1]} cells of {cell:g} m "
-              f"at {ctx.show(t)} {ctx.zone_name}")
+        print(
+            f"wrote {written}: {grid.rate.shape[0]} x {grid.rate.shape[1]} cells of {cell:g} m "
+            f"at {ctx.show(t)} {ctx.zone_name}"
+        )
     else:
-        title = (f"predicted presence at {ctx.show(t)} {ctx.zone_name} "
-                 f"(model version {ctx.held.version}, {cell:g} m cells)")
+        title = (
+            f"predicted presence at {ctx.show(t)} {ctx.zone_name} "
+            f"(model version {ctx.held.version}, {cell:g} m cells)"
+        )
         print(render.heat_map(grid, title))
     return result
 
@@ -348,8 +441,9 @@ def _cell_fitting_terminal(cell: float, width_m: float) -> float:
     max_cells = max(10, (columns - 10) // 2)  # 2 characters per cell, 10 for the y labels
     if width_m / cell <= max_cells:
         return cell
-    return next((c for c in NICE_CELLS_M if c >= cell and width_m / c <= max_cells),
-                width_m / max_cells)
+    return next(
+        (c for c in NICE_CELLS_M if c >= cell and width_m / c <= max_cells), width_m / max_cells
+    )
 
 
 def _write(path: str, write: Callable[[Any], None], what: str) -> str:
@@ -361,32 +455,37 @@ def _write(path: str, write: Callable[[Any], None], what: str) -> str:
     return path
 
 
-def _write_csv(grid: answers.PresenceMap, handle: Any) -> None:
+def _write_csv(grid: questions.PresenceMap, handle: Any) -> None:
     xc, yc = grid.centres()
     per_cell = grid.per_cell_hour
     writer = csv.writer(handle)
     writer.writerow(["x_m", "y_m", "rate_per_m2_h", "expected_per_cell_h"])
     for i, x in enumerate(xc):
         for j, y in enumerate(yc):
-            writer.writerow([f"{x:.6g}", f"{y:.6g}", f"{grid.rate[i, j]:.6g}",
-                             f"{per_cell[i, j]:.6g}"])
+            writer.writerow(
+                [f"{x:.6g}", f"{y:.6g}", f"{grid.rate[i, j]:.6g}", f"{per_cell[i, j]:.6g}"]
+            )
 
 
-def _write_png(ctx: Context, grid: answers.PresenceMap, path: str) -> str:
+def _write_png(ctx: Context, grid: questions.PresenceMap, path: str) -> str:
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise UsageError("--png needs matplotlib: pip install 'whyte[png]' "
-                         "(or use --csv)") from None
+        raise UsageError(
+            "--png needs matplotlib: pip install 'whyte[png]' (or use --csv)"
+        ) from None
     fig, ax = plt.subplots(figsize=(7, 6.5))
     extent = (grid.x_edges[0], grid.x_edges[-1], grid.y_edges[0], grid.y_edges[-1])
     image = ax.imshow(grid.rate.T, origin="lower", extent=extent, cmap="magma", aspect="equal")
     fig.colorbar(image, ax=ax, label="detections per m² per hour")
-    ax.set(xlabel="x (m)", ylabel="y (m)",
-           title=f"{ctx.show(grid.t)} {ctx.zone_name} — model v{ctx.held.version}")
+    ax.set(
+        xlabel="x (m)",
+        ylabel="y (m)",
+        title=f"{ctx.show(grid.t)} {ctx.zone_name} — model v{ctx.held.version}",
+    )
     try:
         fig.savefig(path, dpi=100)
     except OSError as exc:
@@ -407,27 +506,45 @@ def run_best_time(ctx: Context) -> dict[str, Any]:
     radius = _radius(ctx)
     x, y = _point(ctx)
     try:
-        ranking = answers.best_times(ctx.model, x, y, start, end, duration, step, radius,
-                                     ctx.args.least)
+        ranking = questions.best_times(
+            ctx.model, x, y, start, end, duration, step, radius, ctx.args.least
+        )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    best = [{"start": ctx.iso(s), "end": ctx.iso(s + duration), "start_unix": s,
-             "expected": e} for s, e in ranking.ranked(ctx.args.top)]
-    result = {"x_m": x, "y_m": y, "region": "square", "radius_m": radius,
-              "duration_s": duration, "step_s": step, "least": bool(ctx.args.least),
-              "between": [ctx.iso(start), ctx.iso(end)], "candidates": int(ranking.starts.size),
-              "best": best, "version": ctx.held.version}
+    best = [
+        {"start": ctx.iso(s), "end": ctx.iso(s + duration), "start_unix": s, "expected": e}
+        for s, e in ranking.ranked(ctx.args.top)
+    ]
+    result = {
+        "x_m": x,
+        "y_m": y,
+        "region": "square",
+        "radius_m": radius,
+        "duration_s": duration,
+        "step_s": step,
+        "least": bool(ctx.args.least),
+        "between": [ctx.iso(start), ctx.iso(end)],
+        "candidates": int(ranking.starts.size),
+        "best": best,
+        "version": ctx.held.version,
+    }
     if not ctx.json:
         which = "fewest" if ctx.args.least else "most"
-        print(f"a {format_duration(duration)} service at ({x:g}, {y:g}) "
-              f"({2 * radius:g} m square) meets the {which} people starting at:")
+        print(
+            f"a {format_duration(duration)} service at ({x:g}, {y:g}) "
+            f"({2 * radius:g} m square) meets the {which} people starting at:"
+        )
         for rank, item in enumerate(ranking.ranked(ctx.args.top), start=1):
             s, e = item
-            print(f"  {rank}. {ctx.show(s)} → {ctx.show(s + duration)[-5:]}  "
-                  f"expected {_count(e)} detections")
-        print(f"({ranking.starts.size} starts every {format_duration(step)} between "
-              f"{ctx.show(start)} and {ctx.show(end)} {ctx.zone_name}; "
-              f"model version {ctx.held.version})")
+            print(
+                f"  {rank}. {ctx.show(s)} → {ctx.show(s + duration)[-5:]}  "
+                f"expected {_count(e)} detections"
+            )
+        print(
+            f"({ranking.starts.size} starts every {format_duration(step)} between "
+            f"{ctx.show(start)} and {ctx.show(end)} {ctx.zone_name}; "
+            f"model version {ctx.held.version})"
+        )
     return result
 
 
@@ -447,15 +564,25 @@ def _duration(text: str, what: str) -> float:
         raise UsageError(f"{what}: {exc}") from None
 
 
-COMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None],
-                          Callable[[Context], dict[str, Any]], str]] = {
-    "info": (_add_info, run_info,
-             "the model: version, training span, periods, clusters, size, fit metrics"),
+COMMANDS: dict[
+    str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[Context], dict[str, Any]], str]
+] = {
+    "info": (
+        _add_info,
+        run_info,
+        "the model: version, training span, periods, clusters, size, fit metrics",
+    ),
     "at": (_add_at, run_at, "expected people detections near (X, Y) between two times"),
-    "map": (_add_map, run_map,
-            "predicted presence over the area at one time: terminal heat map, CSV or PNG"),
-    "best-time": (_add_best_time, run_best_time,
-                  "when a service of given duration at (X, Y) meets the most (or fewest) people"),
+    "map": (
+        _add_map,
+        run_map,
+        "predicted presence over the area at one time: terminal heat map, CSV or PNG",
+    ),
+    "best-time": (
+        _add_best_time,
+        run_best_time,
+        "when a service of given duration at (X, Y) meets the most (or fewest) people",
+    ),
 }
 
 

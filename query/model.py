@@ -44,8 +44,16 @@ class WhyteModel:
     metadata : plain msgpack-able values (periods tried, RMSDs, coverage …).
     """
 
-    def __init__(self, periods_s, means, covariances, alpha, cell_m: float, bin_s: float,
-                 metadata: Mapping[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        periods_s,
+        means,
+        covariances,
+        alpha,
+        cell_m: float,
+        bin_s: float,
+        metadata: Mapping[str, Any] | None = None,
+    ) -> None:
         periods = _frozen(periods_s, 1, "periods_s")
         # Means, covariances and weights are held at float32 precision (as
         # float64 values): far below the model's statistical error, it halves
@@ -55,8 +63,10 @@ class WhyteModel:
         alpha = _frozen(alpha, 1, "alpha", single=True)
         c, d = means.shape
         if d != 2 + 2 * periods.size:
-            raise ValueError(f"means must have 2 + 2 × {periods.size} = {2 + 2 * periods.size} "
-                             f"columns for {periods.size} periods, got {d}")
+            raise ValueError(
+                f"means must have 2 + 2 × {periods.size} = {2 + 2 * periods.size} "
+                f"columns for {periods.size} periods, got {d}"
+            )
         if covs.shape != (c, d, d):
             raise ValueError(f"covariances must have shape {(c, d, d)}, got {covs.shape}")
         if alpha.shape != (c,):
@@ -94,8 +104,10 @@ class WhyteModel:
 
     def __repr__(self) -> str:
         hours = ", ".join(f"{p / 3600:g} h" for p in self.periods_s)
-        return (f"WhyteModel(clusters={self.n_clusters}, periods=[{hours}], "
-                f"cell_m={self.cell_m:g}, bin_s={self.bin_s:g})")
+        return (
+            f"WhyteModel(clusters={self.n_clusters}, periods=[{hours}], "
+            f"cell_m={self.cell_m:g}, bin_s={self.bin_s:g})"
+        )
 
     # -- projection -----------------------------------------------------------
     def project_time(self, t) -> np.ndarray:
@@ -116,8 +128,8 @@ class WhyteModel:
         out = np.empty(x.size)
         step = max(1, _CHUNK // (4 * self.means.shape[1]))
         for lo in range(0, x.size, step):
-            part = [a[lo:lo + step] for a in flat]
-            out[lo:lo + step] = self._density_flat(*part)
+            part = [a[lo : lo + step] for a in flat]
+            out[lo : lo + step] = self._density_flat(*part)
         return out.reshape(x.shape)
 
     def rate(self, x, y, t) -> np.ndarray:
@@ -141,7 +153,7 @@ class WhyteModel:
         out = np.empty((tc.size, xc.size, yc.size))
         step = max(1, _CHUNK // max(1, xc.size * yc.size))
         for lo in range(0, tc.size, step):
-            out[lo:lo + step] = self._grid_density_chunk(xc, yc, tc[lo:lo + step])
+            out[lo : lo + step] = self._grid_density_chunk(xc, yc, tc[lo : lo + step])
         return out
 
     def component_grid(self, xc, yc, tc) -> np.ndarray:
@@ -195,8 +207,10 @@ class WhyteModel:
         Integrates the density / b with Gauss–Legendre nodes in each cell and
         interval (more nodes where cells are large against the kernels' widths).
         """
-        xe, ye, te = (_edges(e, n) for e, n in ((x_edges, "x_edges"), (y_edges, "y_edges"),
-                                                 (t_edges, "t_edges")))
+        xe, ye, te = (
+            _edges(e, n)
+            for e, n in ((x_edges, "x_edges"), (y_edges, "y_edges"), (t_edges, "t_edges"))
+        )
         qx, qy = (self._space_nodes(np.max(np.diff(e))) for e in (xe, ye))
         qt = self._time_nodes(np.max(np.diff(te)))
         xn, wx = _gauss_nodes(xe, qx)
@@ -206,19 +220,25 @@ class WhyteModel:
         per_bin = qt * xn.size * yn.size
         step = max(1, _CHUNK // per_bin)
         for lo in range(0, te.size - 1, step):
-            sub = te[lo:min(te.size, lo + step + 1)]
+            sub = te[lo : min(te.size, lo + step + 1)]
             tn, wt = _gauss_nodes(sub, qt)
             dens = self.grid_density(xn, yn, tn)  # (nt*qt, nx*qx, ny*qy)
             dens = dens.reshape(sub.size - 1, qt, nx, qx, ny, qy)
-            out[lo:lo + sub.size - 1] = np.einsum(
-                "aibjck,ai,bj,ck->abc", dens, wt.reshape(-1, qt), wx.reshape(nx, qx),
-                wy.reshape(ny, qy), optimize=True)
+            out[lo : lo + sub.size - 1] = np.einsum(
+                "aibjck,ai,bj,ck->abc",
+                dens,
+                wt.reshape(-1, qt),
+                wx.reshape(nx, qx),
+                wy.reshape(ny, qy),
+                optimize=True,
+            )
         return out / self.basic_volume_m2_s
 
     def box_counts(self, x0, x1, y0, y1, t0, t1) -> np.ndarray:
         """Expected detections in boxes [x0, x1] × [y0, y1] × [t0, t1); broadcasts."""
-        arrays = np.broadcast_arrays(*(np.asarray(a, dtype=float)
-                                       for a in (x0, x1, y0, y1, t0, t1)))
+        arrays = np.broadcast_arrays(
+            *(np.asarray(a, dtype=float) for a in (x0, x1, y0, y1, t0, t1))
+        )
         _check_finite(*arrays)
         shape = arrays[0].shape
         bx0, bx1, by0, by1, bt0, bt1 = (a.ravel() for a in arrays)
@@ -273,8 +293,9 @@ class WhyteModel:
             sigma_h = np.sqrt(np.min(np.linalg.eigvalsh(s_hh), axis=1))
             sigma_s = np.sqrt(np.min(np.linalg.eigvalsh(cond_var), axis=1))
             gain = np.linalg.norm(self._gain, ord=2, axis=(1, 2))
-            self._sigma_hyper_min = float(np.min(np.minimum(
-                sigma_h, sigma_s / np.maximum(gain, 1e-12))))
+            self._sigma_hyper_min = float(
+                np.min(np.minimum(sigma_h, sigma_s / np.maximum(gain, 1e-12)))
+            )
         for name in ("periods_s", "means", "covariances", "alpha"):
             getattr(self, name).flags.writeable = False
 

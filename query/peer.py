@@ -31,9 +31,9 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-
-from query import answers, keys, snapshot
-from query.bus import open_session, zenoh_config
+from whyte.query import questions, snapshot
+from whyte.query.core import keys
+from whyte.query.core.bus import open_session, zenoh_config
 
 __all__ = ["HeldSnapshot", "NoModelError", "QueryPeer"]
 
@@ -78,10 +78,16 @@ class QueryPeer:
     with its counters and held version as JSON (what a fleet operator asks).
     """
 
-    def __init__(self, session_or_config: zenoh.Session | zenoh.Config | Mapping[str, Any] | None,
-                 site: str, area: str = "main", *, query_timeout_s: float = 5.0,
-                 status_id: str | None = None,
-                 decode: Callable[[bytes], Any] = _decode) -> None:
+    def __init__(
+        self,
+        session_or_config: zenoh.Session | zenoh.Config | Mapping[str, Any] | None,
+        site: str,
+        area: str = "main",
+        *,
+        query_timeout_s: float = 5.0,
+        status_id: str | None = None,
+        decode: Callable[[bytes], Any] = _decode,
+    ) -> None:
         self.site = site
         self.area = area
         self.key = keys.model(site, area)
@@ -100,8 +106,13 @@ class QueryPeer:
 
     # -- construction -------------------------------------------------------
     @classmethod
-    def from_file(cls, path: str | Path, site: str = "offline", area: str = "main",
-                  decode: Callable[[bytes], Any] = _decode) -> QueryPeer:
+    def from_file(
+        cls,
+        path: str | Path,
+        site: str = "offline",
+        area: str = "main",
+        decode: Callable[[bytes], Any] = _decode,
+    ) -> QueryPeer:
         """A peer answering from a snapshot file, without zenoh.
 
         Raises ``FileNotFoundError``/``OSError`` if the file cannot be read and
@@ -114,8 +125,9 @@ class QueryPeer:
         peer._counts.update(received=1, accepted=1)
         return peer
 
-    def _start(self, source: zenoh.Session | zenoh.Config | Mapping[str, Any],
-               query_timeout_s: float) -> None:
+    def _start(
+        self, source: zenoh.Session | zenoh.Config | Mapping[str, Any], query_timeout_s: float
+    ) -> None:
         if isinstance(source, zenoh.Session):
             self._session = source
         else:
@@ -125,11 +137,15 @@ class QueryPeer:
         try:
             self._subscriber = self._session.declare_subscriber(self.key, self._on_sample)
             if self.status_key is not None:
-                self._status = self._session.declare_queryable(self.status_key,
-                                                               self._on_status_query)
-            self._session.get(self.key, self._on_reply,
-                              consolidation=zenoh.ConsolidationMode.NONE,
-                              timeout=query_timeout_s)
+                self._status = self._session.declare_queryable(
+                    self.status_key, self._on_status_query
+                )
+            self._session.get(
+                self.key,
+                self._on_reply,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=query_timeout_s,
+            )
         except BaseException:
             self.close()
             raise
@@ -158,8 +174,9 @@ class QueryPeer:
             status = {"process": "query", "key": self.key, **self.stats()}
             held = self.held
             status["held_since"] = None if held is None else held.received_at
-            query.reply(self.status_key, json.dumps(status),
-                        encoding=zenoh.Encoding.APPLICATION_JSON)
+            query.reply(
+                self.status_key, json.dumps(status), encoding=zenoh.Encoding.APPLICATION_JSON
+            )
         except Exception as exc:
             self._callback_error(exc)
 
@@ -185,14 +202,24 @@ class QueryPeer:
             held = self._held
             if held is not None and version <= held.version:
                 self._counts["stale"] += 1
-                log.info("ignored snapshot version %d from %s on %s: holding version %d",
-                         version, source, self.key, held.version)
+                log.info(
+                    "ignored snapshot version %d from %s on %s: holding version %d",
+                    version,
+                    source,
+                    self.key,
+                    held.version,
+                )
                 return False
             self._held = candidate
             self._counts["accepted"] += 1
             self._changed.notify_all()
-        log.info("holding snapshot version %d (%d bytes, from %s) for %s",
-                 version, len(data), source, self.key)
+        log.info(
+            "holding snapshot version %d (%d bytes, from %s) for %s",
+            version,
+            len(data),
+            source,
+            self.key,
+        )
         return True
 
     def _refuse(self, reason: str, size: int, source: str) -> bool:
@@ -202,8 +229,14 @@ class QueryPeer:
             self.last_refusal = reason
             held = self._held
         kept = f"keeping version {held.version}" if held else "no model held yet"
-        log.warning("refused snapshot from %s on %s (%d bytes): %s; %s",
-                    source, self.key, size, reason, kept)
+        log.warning(
+            "refused snapshot from %s on %s (%d bytes): %s; %s",
+            source,
+            self.key,
+            size,
+            reason,
+            kept,
+        )
         return False
 
     # -- state ----------------------------------------------------------------
@@ -245,8 +278,9 @@ class QueryPeer:
                 remaining = None if deadline is None else deadline - time.monotonic()
                 if remaining is not None and remaining <= 0:
                     wanted = "a model" if newer_than is None else f"a version > {newer_than}"
-                    raise NoModelError(f"no snapshot with {wanted} received on {self.key} "
-                                       f"within {timeout:g} s")
+                    raise NoModelError(
+                        f"no snapshot with {wanted} received on {self.key} within {timeout:g} s"
+                    )
                 self._changed.wait(remaining)
             return self._held.model  # type: ignore[union-attr]
 
@@ -255,23 +289,33 @@ class QueryPeer:
         return held is not None and (newer_than is None or held.version > newer_than)
 
     # -- answers (in-process, from the held model) ----------------------------
-    def expected_near(self, x: float, y: float, t0: float, t1: float,
-                      radius_m: float = 1.0) -> float:
+    def expected_near(
+        self, x: float, y: float, t0: float, t1: float, radius_m: float = 1.0
+    ) -> float:
         """Expected detections in the square of half-side `radius_m` around (x, y) in [t0, t1)."""
-        return answers.expected_near(self.model, x, y, t0, t1, radius_m)
+        return questions.expected_near(self.model, x, y, t0, t1, radius_m)
 
-    def presence_map(self, t: float, cell_m: float = 0.5,
-                     bounds: tuple[float, float, float, float] | None = None
-                     ) -> answers.PresenceMap:
+    def presence_map(
+        self, t: float, cell_m: float = 0.5, bounds: tuple[float, float, float, float] | None = None
+    ) -> questions.PresenceMap:
         """Predicted presence over the model's area (or `bounds`) at time t."""
-        return answers.presence_map(self.model, t, cell_m, bounds)
+        return questions.presence_map(self.model, t, cell_m, bounds)
 
-    def best_times(self, x: float, y: float, start: float, end: float, duration_s: float,
-                   step_s: float = 900.0, radius_m: float = 1.0,
-                   least: bool = False) -> answers.BestTimes:
+    def best_times(
+        self,
+        x: float,
+        y: float,
+        start: float,
+        end: float,
+        duration_s: float,
+        step_s: float = 900.0,
+        radius_m: float = 1.0,
+        least: bool = False,
+    ) -> questions.BestTimes:
         """Start times in [start, end - duration] ranked by expected detections near (x, y)."""
-        return answers.best_times(self.model, x, y, start, end, duration_s, step_s, radius_m,
-                                  least)
+        return questions.best_times(
+            self.model, x, y, start, end, duration_s, step_s, radius_m, least
+        )
 
     # -- lifetime -------------------------------------------------------------
     def close(self) -> None:

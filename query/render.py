@@ -5,9 +5,8 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-
-from query.answers import PresenceMap
-from query.timeparse import format_duration
+from whyte.query.questions import PresenceMap
+from whyte.query.timeparse import format_duration
 
 SHADES = (" ", "░", "▒", "▓", "█")  # empty, then four levels of the scale
 
@@ -22,8 +21,10 @@ def period_text(period_s: float) -> str:
 
 
 def info_text(info: dict[str, Any]) -> str:
-    lines = [f"model      {info['key']}  version {info['version']}",
-             f"size       {info['size_bytes']} bytes  (from {info['source']})"]
+    lines = [
+        f"model      {info['key']}  version {info['version']}",
+        f"size       {info['size_bytes']} bytes  (from {info['source']})",
+    ]
     span = info.get("training_span")
     if span:
         lines.append(f"trained on {span['start']} → {span['end']}  ({span['days']:.1f} days)")
@@ -31,19 +32,26 @@ def info_text(info: dict[str, Any]) -> str:
         lines.append("trained on (span not recorded in the snapshot)")
     periods = ", ".join(period_text(p) for p in info["periods_s"]) or "none (static model)"
     lines.append(f"periods    {periods}")
-    lines.append(f"basic vol. {info['cell_m']:g} m x {info['cell_m']:g} m x "
-                 f"{format_duration(info['bin_s'])}  (weights are detections per basic volume)")
+    lines.append(
+        f"basic vol. {info['cell_m']:g} m x {info['cell_m']:g} m x "
+        f"{format_duration(info['bin_s'])}  (weights are detections per basic volume)"
+    )
     lines.append(f"clusters   {len(info['clusters'])}")
     lines.append("           #   x (m)   y (m)  sd x (m)  sd y (m)    weight")
     for j, c in enumerate(info["clusters"], start=1):
-        lines.append(f"           {j:<2} {c['x_m']:7.2f} {c['y_m']:7.2f} {c['sd_x_m']:9.2f} "
-                     f"{c['sd_y_m']:9.2f} {c['weight']:9.4g}")
+        lines.append(
+            f"           {j:<2} {c['x_m']:7.2f} {c['y_m']:7.2f} {c['sd_x_m']:9.2f} "
+            f"{c['sd_y_m']:9.2f} {c['weight']:9.4g}"
+        )
     fit = info.get("fit") or {}
-    lines.append("fit        " + ("  ".join(f"{k} {_short(v, 40)}" for k, v in fit.items())
-                                  or "(no metrics recorded)"))
+    lines.append(
+        "fit        "
+        + ("  ".join(f"{k} {_short(v, 40)}" for k, v in fit.items()) or "(no metrics recorded)")
+    )
     shown = {"metrics", "training_span", "periods_s", "tz"}  # printed above already
-    meta = {k: v for k, v in (info.get("metadata") or {}).items()
-            if k not in fit and k not in shown}
+    meta = {
+        k: v for k, v in (info.get("metadata") or {}).items() if k not in fit and k not in shown
+    }
     if meta:
         lines.append("metadata")
         for name in sorted(meta):
@@ -92,7 +100,8 @@ def heat_map(grid: PresenceMap, title: str) -> str:
     lines.append(" " * 8 + left + " " * max(1, 2 * nx - len(left) - len(right) + 1) + right)
     bounds = scale(float(grid.rate.max()))
     parts = [f"{SHADES[k + 1]} ≥ {bounds[k]:.3g}" for k in range(4)]
-    lines.append("legend: " + "   ".join(parts) + "   detections per m² per hour"
-                 f" (max {grid.rate.max():.3g}; y in m, north up)")
+    lines.append(
+        "legend: " + "   ".join(parts) + "   detections per m² per hour"
+        f" (max {grid.rate.max():.3g}; y in m, north up)"
+    )
     return "\n".join(lines)
-

@@ -1,6 +1,6 @@
 """The local zenoh router of a whyte stack (the Python package ships no zenohd).
 
-``python -m query.router --listen tcp/127.0.0.1:7447 [--config whyte.toml]``
+``python -m whyte.query.router --listen tcp/127.0.0.1:7447 [--config whyte.toml]``
 opens a session in router mode and relays pub/sub, queries and liveliness
 between the clients of the site until SIGINT/SIGTERM. With ``router.keep_models``
 it also keeps the latest sample of every ``whyte/*/models/*`` key and answers
@@ -23,26 +23,33 @@ import time
 from collections.abc import Sequence
 
 import zenoh
-
-from query import keys, snapshot
-from query.bus import build_config, open_session, stop_event_on_signals
-from query.settings import ConfigError, load, register
+from whyte.query import snapshot
+from whyte.query.core import keys
+from whyte.query.core.bus import build_config, open_session, stop_event_on_signals
+from whyte.query.core.settings import ConfigError, load, register
 
 NAME = "whyte-router"
 
 register("router.listen", ["tcp/127.0.0.1:7447"], "Endpoints the local router listens on.")
-register("router.zenoh_config", "",
-         "Path of a zenoh JSON5 config the router loads first (e.g. deploy/router.json5).")
-register("router.keep_models", True,
-         "The router keeps the latest model snapshot per key and answers queries for it.")
+register(
+    "router.zenoh_config",
+    "",
+    "Path of a zenoh JSON5 config the router loads first (e.g. deploy/router.json5).",
+)
+register(
+    "router.keep_models",
+    True,
+    "The router keeps the latest model snapshot per key and answers queries for it.",
+)
 
 
 def log(message: str) -> None:
     print(f"{NAME}: {message}", file=sys.stderr, flush=True)
 
 
-def router_config(listen: Sequence[str], zenoh_config: str = "",
-                  connect: Sequence[str] = ()) -> zenoh.Config:
+def router_config(
+    listen: Sequence[str], zenoh_config: str = "", connect: Sequence[str] = ()
+) -> zenoh.Config:
     """A router-mode zenoh config listening on `listen` (and linked to the routers of
     `connect`, retried forever), multicast scouting off."""
     return build_config(zenoh_config, "router", listen, connect)
@@ -99,8 +106,14 @@ class LatestModels:
 class RouterStatus:
     """The router's health queryable: links, cached models, memory."""
 
-    def __init__(self, session: zenoh.Session, key: str, cache: LatestModels | None,
-                 listen: Sequence[str], connect: Sequence[str]) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        cache: LatestModels | None,
+        listen: Sequence[str],
+        connect: Sequence[str],
+    ) -> None:
         self.session, self.key, self.cache = session, key, cache
         self.listen, self.connect = list(listen), list(connect)
         self.started = time.time()
@@ -108,25 +121,41 @@ class RouterStatus:
     def status(self) -> dict:
         info = self.session.info
         cache = self.cache
-        return {"process": "router", "ident": self.key.rsplit("/", 1)[-1],
-                "zid": str(self.session.zid()), "pid": os.getpid(), "listen": self.listen,
-                "connect": self.connect, "routers": len(list(info.routers_zid())),
-                "peers": len(list(info.peers_zid())), "up_s": round(time.time() - self.started),
-                "models": 0 if cache is None else len(cache._latest),
-                "model_errors": 0 if cache is None else cache.errors + cache.refused,
-                "peak_rss": int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024}
+        return {
+            "process": "router",
+            "ident": self.key.rsplit("/", 1)[-1],
+            "zid": str(self.session.zid()),
+            "pid": os.getpid(),
+            "listen": self.listen,
+            "connect": self.connect,
+            "routers": len(list(info.routers_zid())),
+            "peers": len(list(info.peers_zid())),
+            "up_s": round(time.time() - self.started),
+            "models": 0 if cache is None else len(cache._latest),
+            "model_errors": 0 if cache is None else cache.errors + cache.refused,
+            "peak_rss": int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024,
+        }
 
     def on_query(self, query: zenoh.Query) -> None:
         try:
-            query.reply(self.key, json.dumps(self.status()).encode(),
-                        encoding=zenoh.Encoding.APPLICATION_JSON)
+            query.reply(
+                self.key,
+                json.dumps(self.status()).encode(),
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+            )
         except Exception as exc:  # callbacks must not raise into zenoh
             log(f"status query error: {exc!r}")
 
 
-def run(listen: Sequence[str], zenoh_config: str, keep_models: bool,
-        stop: threading.Event, connect: Sequence[str] = (), site: str = "",
-        ident: str = "") -> int:
+def run(
+    listen: Sequence[str],
+    zenoh_config: str,
+    keep_models: bool,
+    stop: threading.Event,
+    connect: Sequence[str] = (),
+    site: str = "",
+    ident: str = "",
+) -> int:
     conf = router_config(listen, zenoh_config, connect)
     with open_session(conf) as session:
         entities = []
@@ -134,14 +163,18 @@ def run(listen: Sequence[str], zenoh_config: str, keep_models: bool,
         if keep_models:
             cache = LatestModels()
             entities.append(session.declare_subscriber(keys.all_models("*"), cache.on_sample))
-            entities.append(session.declare_queryable(keys.all_models("*"), cache.on_query,
-                                                      complete=True))
+            entities.append(
+                session.declare_queryable(keys.all_models("*"), cache.on_query, complete=True)
+            )
         if site:
-            status = RouterStatus(session, keys.status(site, "router", ident), cache, listen,
-                                  connect)
+            status = RouterStatus(
+                session, keys.status(site, "router", ident), cache, listen, connect
+            )
             entities.append(session.declare_queryable(status.key, status.on_query))
-        log(f"listening on {', '.join(listen)} (zid {session.zid()})"
-            + (f", linked to {', '.join(connect)}" if connect else ""))
+        log(
+            f"listening on {', '.join(listen)} (zid {session.zid()})"
+            + (f", linked to {', '.join(connect)}" if connect else "")
+        )
         try:
             while not stop.wait(0.5):
                 pass
@@ -153,29 +186,45 @@ def run(listen: Sequence[str], zenoh_config: str, keep_models: bool,
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m query.router",
-                                     description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m whyte.query.router", description=__doc__.split("\n")[0]
+    )
     parser.add_argument("--config", help="whyte TOML config (router.*, bus.zenoh_config)")
-    parser.add_argument("--listen", action="append",
-                        help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    parser.add_argument(
+        "--listen",
+        action="append",
+        help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
     parser.add_argument("--zenoh-config", help="zenoh JSON5 file loaded first")
     parser.add_argument("--no-models", action="store_true", help="do not keep model snapshots")
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                        help="another site's router to link to, e.g. tcp/10.0.2.1:7447 "
-                             "(repeatable; retried until it answers)")
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="another site's router to link to, e.g. tcp/10.0.2.1:7447 "
+        "(repeatable; retried until it answers)",
+    )
     parser.add_argument("--ident", help="id in the status key (default <host>-<pid>)")
     args = parser.parse_args(argv)
     stop = stop_event_on_signals()
     try:
         config = load(args.config)
         listen = args.listen or config["router.listen"]
-        zconf = args.zenoh_config if args.zenoh_config is not None else \
-            config["router.zenoh_config"]
+        zconf = (
+            args.zenoh_config if args.zenoh_config is not None else config["router.zenoh_config"]
+        )
         site = keys.check_segment(config["site.id"], "site")
-        ident = keys.check_segment(args.ident or f"{socket.gethostname()}-{os.getpid()}",
-                                   "--ident")
-        return run(listen, zconf, config["router.keep_models"] and not args.no_models, stop,
-                   connect=args.connect, site=site, ident=ident)
+        ident = keys.check_segment(args.ident or f"{socket.gethostname()}-{os.getpid()}", "--ident")
+        return run(
+            listen,
+            zconf,
+            config["router.keep_models"] and not args.no_models,
+            stop,
+            connect=args.connect,
+            site=site,
+            ident=ident,
+        )
     except (ConfigError, ValueError) as exc:
         log(f"error: {exc}")
         return 2

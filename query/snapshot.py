@@ -25,8 +25,7 @@ from typing import Any
 
 import msgpack
 import numpy as np
-
-from query.model import WhyteModel
+from whyte.query.model import WhyteModel
 
 FORMAT_VERSION = 1
 MAX_SNAPSHOT_BYTES = 1 << 20  # unpack bound: a model is a few KiB
@@ -62,8 +61,10 @@ def dumps(model: WhyteModel, version: int, **meta: Any) -> bytes:
         body_bytes = msgpack.packb(body, use_bin_type=True)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"snapshot metadata must be plain msgpack values: {exc}") from None
-    return msgpack.packb({"whyte": FORMAT_VERSION, "body": body_bytes,
-                          "crc32": zlib.crc32(body_bytes)}, use_bin_type=True)
+    return msgpack.packb(
+        {"whyte": FORMAT_VERSION, "body": body_bytes, "crc32": zlib.crc32(body_bytes)},
+        use_bin_type=True,
+    )
 
 
 def loads(data: bytes) -> WhyteModel:
@@ -76,8 +77,10 @@ def loads(data: bytes) -> WhyteModel:
     if not isinstance(outer, dict) or "whyte" not in outer:
         raise SnapshotError("not a whyte snapshot (no 'whyte' format field)")
     if outer["whyte"] != FORMAT_VERSION:
-        raise SnapshotError(f"snapshot format version {outer['whyte']!r} is not supported "
-                            f"(this build reads version {FORMAT_VERSION})")
+        raise SnapshotError(
+            f"snapshot format version {outer['whyte']!r} is not supported "
+            f"(this build reads version {FORMAT_VERSION})"
+        )
     body_bytes, crc = outer.get("body"), outer.get("crc32")
     if not isinstance(body_bytes, bytes) or not isinstance(crc, int):
         raise SnapshotError("snapshot lacks its body or checksum")
@@ -108,20 +111,31 @@ def _model(body: dict) -> WhyteModel:
     covs[:, iu[1], iu[0]] = tri
     meta = dict(body.get("meta") or {})
     meta["version"] = int(body["v"])
-    return WhyteModel(periods, means, covs, _array(body["a"], "a", "<f4"), float(body["cell"]),
-                      float(body["bin"]), meta)
+    return WhyteModel(
+        periods,
+        means,
+        covs,
+        _array(body["a"], "a", "<f4"),
+        float(body["cell"]),
+        float(body["bin"]),
+        meta,
+    )
 
 
 def _unpack(data: bytes, what: str) -> Any:
-    unpacker = msgpack.Unpacker(raw=False, strict_map_key=True,
-                                max_buffer_size=MAX_SNAPSHOT_BYTES)
+    unpacker = msgpack.Unpacker(raw=False, strict_map_key=True, max_buffer_size=MAX_SNAPSHOT_BYTES)
     try:
         unpacker.feed(data)
         value = unpacker.unpack()
     except msgpack.OutOfData:
         raise SnapshotError(f"{what} is not valid msgpack: truncated") from None
-    except (msgpack.FormatError, msgpack.StackError, msgpack.BufferFull, ValueError,
-            TypeError) as exc:
+    except (
+        msgpack.FormatError,
+        msgpack.StackError,
+        msgpack.BufferFull,
+        ValueError,
+        TypeError,
+    ) as exc:
         raise SnapshotError(f"{what} is not valid msgpack: {exc}") from None
     try:
         unpacker.unpack()

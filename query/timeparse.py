@@ -31,14 +31,18 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 __all__ = ["format_duration", "parse_duration", "parse_time", "site_zone"]
 
 _UNITS_S = {"w": 604_800.0, "d": 86_400.0, "h": 3_600.0, "m": 60.0, "s": 1.0}
-_DURATION = re.compile(r"^(?:(\d+(?:\.\d+)?)w)?(?:(\d+(?:\.\d+)?)d)?(?:(\d+(?:\.\d+)?)h)?"
-                       r"(?:(\d+(?:\.\d+)?)m)?(?:(\d+(?:\.\d+)?)s)?$")
+_DURATION = re.compile(
+    r"^(?:(\d+(?:\.\d+)?)w)?(?:(\d+(?:\.\d+)?)d)?(?:(\d+(?:\.\d+)?)h)?"
+    r"(?:(\d+(?:\.\d+)?)m)?(?:(\d+(?:\.\d+)?)s)?$"
+)
 _OFFSET = re.compile(r"^(?P<base>.*?)\s*(?P<sign>[+-])\s*(?P<dur>[0-9][0-9.wdhms]*)$")
 _CLOCK = re.compile(r"^(\d{1,2}):(\d{2})(?::(\d{2}))?$")
 _WEEKDAYS = ("monday", "tuesday", "wednesday", "thursday", "friday", "saturday", "sunday")
 _DAY_WORDS = {"yesterday": -1, "today": 0, "tomorrow": 1}
-_HELP = ("expected ISO 8601 with a zone (2026-12-15T09:00+01:00), 'now', 'now+2h', "
-         "'today 14:00', 'tomorrow 09:00' or 'monday 08:30'")
+_HELP = (
+    "expected ISO 8601 with a zone (2026-12-15T09:00+01:00), 'now', 'now+2h', "
+    "'today 14:00', 'tomorrow 09:00' or 'monday 08:30'"
+)
 
 
 def site_zone(name: str | tzinfo) -> tzinfo:
@@ -48,8 +52,9 @@ def site_zone(name: str | tzinfo) -> tzinfo:
     try:
         return ZoneInfo(name)
     except (ZoneInfoNotFoundError, ValueError):
-        raise ValueError(f"unknown time zone {name!r}: expected an IANA name such as "
-                         f"'Europe/London' or 'UTC'") from None
+        raise ValueError(
+            f"unknown time zone {name!r}: expected an IANA name such as 'Europe/London' or 'UTC'"
+        ) from None
 
 
 def parse_duration(text: str) -> float:
@@ -57,10 +62,15 @@ def parse_duration(text: str) -> float:
     compact = re.sub(r"\s+", "", str(text).strip().lower())
     match = _DURATION.match(compact)
     if not compact or match is None or not any(match.groups()):
-        raise ValueError(f"bad duration {text!r}: expected a number with units w, d, h, m, s "
-                         f"such as '30m', '1h30m', '2h' or '1d'")
-    seconds = sum(float(value) * _UNITS_S[unit]
-                  for value, unit in zip(match.groups(), "wdhms", strict=True) if value)
+        raise ValueError(
+            f"bad duration {text!r}: expected a number with units w, d, h, m, s "
+            f"such as '30m', '1h30m', '2h' or '1d'"
+        )
+    seconds = sum(
+        float(value) * _UNITS_S[unit]
+        for value, unit in zip(match.groups(), "wdhms", strict=True)
+        if value
+    )
     if seconds <= 0:
         raise ValueError(f"bad duration {text!r}: must be longer than zero")
     return seconds
@@ -71,13 +81,17 @@ def format_duration(seconds: float) -> str:
     days, rest = divmod(round(float(seconds)), 86_400)
     hours, rest = divmod(rest, 3600)
     minutes, secs = divmod(rest, 60)
-    parts = [f"{value}{unit}" for value, unit in zip((days, hours, minutes, secs), "dhms",
-                                                     strict=True) if value]
+    parts = [
+        f"{value}{unit}"
+        for value, unit in zip((days, hours, minutes, secs), "dhms", strict=True)
+        if value
+    ]
     return "".join(parts) or "0s"
 
 
-def parse_time(text: str, tz: str | tzinfo = "UTC", now: datetime | float | None = None
-               ) -> datetime:
+def parse_time(
+    text: str, tz: str | tzinfo = "UTC", now: datetime | float | None = None
+) -> datetime:
     """An aware datetime from `text` (see the module docstring), in zone `tz` unless explicit.
 
     `now` (an aware datetime or Unix seconds) makes relative forms reproducible.
@@ -175,6 +189,7 @@ def _iso(text: str, zone: tzinfo) -> datetime | None:
     try:
         value = datetime.fromisoformat(candidate.replace(" ", "T", 1))
     except ValueError:
-        raise ValueError(f"bad ISO 8601 time {text!r}: expected e.g. 2026-12-15T09:00+01:00"
-                         ) from None
+        raise ValueError(
+            f"bad ISO 8601 time {text!r}: expected e.g. 2026-12-15T09:00+01:00"
+        ) from None
     return value.replace(tzinfo=zone) if value.tzinfo is None else value

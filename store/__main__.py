@@ -1,3 +1,3 @@
-from store.cli import main
+from whyte.store.cli import main
 
 raise SystemExit(main())

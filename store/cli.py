@@ -23,12 +23,11 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
-
-import store.settings  # noqa: F401  (registers the store.* settings)
-from ingest.errors import DataError
-from query.keys import check_segment
-from query.settings import ConfigError, load, parse_overrides
-from store.shard import DayData, LocalDays, ShardReader, StoreError, parse_day
+import whyte.store.settings  # noqa: F401  (registers the store.* settings)
+from whyte.query.core.errors import DataError
+from whyte.query.core.keys import check_segment
+from whyte.query.core.settings import ConfigError, load, parse_overrides
+from whyte.store.shard import DayData, LocalDays, ShardReader, StoreError, parse_day
 
 
 def log(message: str) -> None:
@@ -55,6 +54,7 @@ def reader(config: Any) -> ShardReader:
 
 # -- ls ----------------------------------------------------------------------------------
 
+
 def cmd_ls(args: argparse.Namespace, out: TextIO) -> int:
     days = reader(resolve(args)).days()
     if args.json:
@@ -64,23 +64,29 @@ def cmd_ls(args: argparse.Namespace, out: TextIO) -> int:
     if not days:
         out.write("no shards\n")
         return 0
-    out.write(f"{'day':<10}  {'detections':>10}  {'robots':>6}  {'coverage h':>10}  "
-              f"{'closed':<6}  {'late':>4}  {'size MB':>8}\n")
+    out.write(
+        f"{'day':<10}  {'detections':>10}  {'robots':>6}  {'coverage h':>10}  "
+        f"{'closed':<6}  {'late':>4}  {'size MB':>8}\n"
+    )
     for d in days:
-        out.write(f"{d.day:<10}  {d.detections:>10}  {len(d.robots):>6}  "
-                  f"{d.coverage_s / 3600:>10.2f}  {'yes' if d.closed else 'no':<6}  "
-                  f"{d.late_records:>4}  {d.bytes / 1e6:>8.2f}\n")
+        out.write(
+            f"{d.day:<10}  {d.detections:>10}  {len(d.robots):>6}  "
+            f"{d.coverage_s / 3600:>10.2f}  {'yes' if d.closed else 'no':<6}  "
+            f"{d.late_records:>4}  {d.bytes / 1e6:>8.2f}\n"
+        )
     return 0
 
 
 # -- verify --------------------------------------------------------------------------------
 
+
 def cmd_verify(args: argparse.Namespace, out: TextIO) -> int:
     reports = reader(resolve(args)).verify()
     bad = [r for r in reports if not r.ok]
     if args.json:
-        json.dump({"ok": not bad, "shards": [{**asdict(r), "ok": r.ok} for r in reports]},
-                  out, indent=1)
+        json.dump(
+            {"ok": not bad, "shards": [{**asdict(r), "ok": r.ok} for r in reports]}, out, indent=1
+        )
         out.write("\n")
         return 1 if bad else 0
     for r in reports:
@@ -97,6 +103,7 @@ def cmd_verify(args: argparse.Namespace, out: TextIO) -> int:
 
 
 # -- export ----------------------------------------------------------------------------------
+
 
 def cmd_export(args: argparse.Namespace, out: TextIO) -> int:
     config = resolve(args)
@@ -143,11 +150,19 @@ def _export_csv(data: DayData, out: TextIO) -> None:
 
 def _export_json(data: DayData, domain: tuple[float, ...], out: TextIO) -> None:
     doc: dict[str, Any] = {
-        "day": data.day, "domain": list(domain), "robots": list(data.robots),
-        "t": data.t.tolist(), "x": data.x.tolist(), "y": data.y.tolist(),
+        "day": data.day,
+        "domain": list(domain),
+        "robots": list(data.robots),
+        "t": data.t.tolist(),
+        "x": data.x.tolist(),
+        "y": data.y.tolist(),
         "robot": data.robot.tolist(),
-        "coverage": {"robot": data.coverage.robot.tolist(), "t0": data.coverage.t0.tolist(),
-                     "t1": data.coverage.t1.tolist(), "area": data.coverage.area.tolist()},
+        "coverage": {
+            "robot": data.coverage.robot.tolist(),
+            "t0": data.coverage.t0.tolist(),
+            "t1": data.coverage.t1.tolist(),
+            "area": data.coverage.area.tolist(),
+        },
     }
     if data.expanded is not None:
         doc["expanded"] = dict(zip("txyw", (a.tolist() for a in data.expanded), strict=True))
@@ -165,9 +180,10 @@ def _savetxt(out: TextIO, table: np.ndarray, fmt: str) -> None:
 
 # -- serve (the bus process, store/serve.py) -------------------------------------------------
 
+
 def cmd_serve(args: argparse.Namespace, out: TextIO) -> int:
-    from query.bus import stop_event_on_signals
-    from store.serve import run
+    from whyte.query.core.bus import stop_event_on_signals
+    from whyte.store.serve import run
 
     stop: threading.Event = stop_event_on_signals()
     return run(resolve(args), stop)
@@ -175,12 +191,17 @@ def cmd_serve(args: argparse.Namespace, out: TextIO) -> int:
 
 # -- entry point --------------------------------------------------------------------------------
 
+
 def _common(parser: argparse.ArgumentParser, json_flag: bool = True) -> None:
     parser.add_argument("--config", help="whyte TOML config")
     parser.add_argument("--data-dir", help="data directory (default: setting store.data_dir)")
     parser.add_argument("--site", help="site id (default: setting site.id)")
-    parser.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
-                        help="override a setting (repeatable)")
+    parser.add_argument(
+        "--set",
+        action="append",
+        metavar="SECTION.KEY=VALUE",
+        help="override a setting (repeatable)",
+    )
     if json_flag:
         parser.add_argument("--json", action="store_true", help="machine-readable output")
 
@@ -200,11 +221,20 @@ def add_verify(sub: Any) -> None:
 def add_export(sub: Any) -> None:
     p = sub.add_parser("export", help="print one day's detections as `t x y` rows")
     p.add_argument("day", help="local day YYYY-MM-DD")
-    p.add_argument("--format", choices=("txt", "csv"), default="txt",
-                   help="txt: Lincoln-compatible with the 3-line range header (default); csv")
-    p.add_argument("--expand", type=float, metavar="M", default=None,
-                   help="neighbourhood expansion: each detection as a disc of diameter M metres "
-                        "(adds a weight column)")
+    p.add_argument(
+        "--format",
+        choices=("txt", "csv"),
+        default="txt",
+        help="txt: Lincoln-compatible with the 3-line range header (default); csv",
+    )
+    p.add_argument(
+        "--expand",
+        type=float,
+        metavar="M",
+        default=None,
+        help="neighbourhood expansion: each detection as a disc of diameter M metres "
+        "(adds a weight column)",
+    )
     _common(p)
     p.set_defaults(func=cmd_export)
 

@@ -76,8 +76,12 @@ def expand(t, x, y, weights=None, diameter_m: float = 0.5, points: int = DEFAULT
         raise ValueError(f"weights must have the length of t ({t.size}), got {w.size}")
     dx, dy = disc_stencil(diameter_m, points)
     p = dx.size
-    return (np.repeat(t, p), (x[:, None] + dx).ravel(), (y[:, None] + dy).ravel(),
-            np.repeat(w / p, p))
+    return (
+        np.repeat(t, p),
+        (x[:, None] + dx).ravel(),
+        (y[:, None] + dy).ravel(),
+        np.repeat(w / p, p),
+    )
 
 
 def _ring_sizes(points: int) -> list[int]:

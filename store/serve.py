@@ -32,15 +32,14 @@ from typing import Any
 
 import msgpack
 import numpy as np
+import whyte.store.settings  # noqa: F401  (registers the store.* settings)
 import zenoh
-
-import store.settings  # noqa: F401  (registers the store.* settings)
-from ingest import tombstone, wire
-from ingest.errors import DataError
-from query import keys
-from query.bus import encoding, enqueue_until_stopped, open_session, zenoh_config
-from query.settings import ConfigError
-from store.shard import DayData, ShardStore, StoreError, SyncPolicy
+from whyte.ingest import tombstone, wire
+from whyte.query.core import keys
+from whyte.query.core.bus import encoding, enqueue_until_stopped, open_session, zenoh_config
+from whyte.query.core.errors import DataError
+from whyte.query.core.settings import ConfigError
+from whyte.store.shard import DayData, ShardStore, StoreError, SyncPolicy
 
 NAME = "whyte-store serve"
 DAY_SCHEMA = "whyte/day/1"
@@ -67,13 +66,24 @@ def day_payload(data: DayData) -> bytes:
     "area" (n x 4 row-major)}, "rejected"}``
     """
     cov = data.coverage
-    doc = {"schema": DAY_SCHEMA, "day": data.day, "n": len(data), "t": _f64(data.t),
-           "x": _f64(data.x), "y": _f64(data.y), "confidence": _f64(data.confidence),
-           "robot": np.ascontiguousarray(data.robot, dtype="<i4").tobytes(),
-           "robots": list(data.robots),
-           "coverage": {"robot": np.ascontiguousarray(cov.robot, dtype="<i4").tobytes(),
-                        "t0": _f64(cov.t0), "t1": _f64(cov.t1), "area": _f64(cov.area)},
-           "rejected": int(data.rejected)}
+    doc = {
+        "schema": DAY_SCHEMA,
+        "day": data.day,
+        "n": len(data),
+        "t": _f64(data.t),
+        "x": _f64(data.x),
+        "y": _f64(data.y),
+        "confidence": _f64(data.confidence),
+        "robot": np.ascontiguousarray(data.robot, dtype="<i4").tobytes(),
+        "robots": list(data.robots),
+        "coverage": {
+            "robot": np.ascontiguousarray(cov.robot, dtype="<i4").tobytes(),
+            "t0": _f64(cov.t0),
+            "t1": _f64(cov.t1),
+            "area": _f64(cov.area),
+        },
+        "rejected": int(data.rejected),
+    }
     return msgpack.packb(doc, use_bin_type=True)
 
 
@@ -87,18 +97,19 @@ def read_day_payload(payload: bytes) -> dict[str, Any]:
         out[name] = np.frombuffer(doc[name], dtype="<f8")
     out["robot"] = np.frombuffer(doc["robot"], dtype="<i4")
     cov = doc["coverage"]
-    out["coverage"] = {"robot": np.frombuffer(cov["robot"], dtype="<i4"),
-                       "t0": np.frombuffer(cov["t0"], dtype="<f8"),
-                       "t1": np.frombuffer(cov["t1"], dtype="<f8"),
-                       "area": np.frombuffer(cov["area"], dtype="<f8").reshape(-1, 4)}
+    out["coverage"] = {
+        "robot": np.frombuffer(cov["robot"], dtype="<i4"),
+        "t0": np.frombuffer(cov["t0"], dtype="<f8"),
+        "t1": np.frombuffer(cov["t1"], dtype="<f8"),
+        "area": np.frombuffer(cov["area"], dtype="<f8").reshape(-1, 4),
+    }
     return out
 
 
 class StoreService:
     """The bus adapter around `ShardStore`."""
 
-    def __init__(self, session: zenoh.Session, config: Any, shards: ShardStore,
-                 ident: str) -> None:
+    def __init__(self, session: zenoh.Session, config: Any, shards: ShardStore, ident: str) -> None:
         self.session = session
         self.config = config
         self.shards = shards
@@ -107,10 +118,23 @@ class StoreService:
         self.queue: queue.Queue = queue.Queue(maxsize=max(1, int(config["store.queue"])))
         self.stop = threading.Event()
         self.counters = dict.fromkeys(
-            ("received", "stored", "stored_detections", "duplicates", "duplicate_detections",
-             "tombstones", "invalid",
-             "acks_published", "days_closed_published", "callback_errors",
-             "dropped_at_shutdown", "queries", "store_errors"), 0)
+            (
+                "received",
+                "stored",
+                "stored_detections",
+                "duplicates",
+                "duplicate_detections",
+                "tombstones",
+                "invalid",
+                "acks_published",
+                "days_closed_published",
+                "callback_errors",
+                "dropped_at_shutdown",
+                "queries",
+                "store_errors",
+            ),
+            0,
+        )
         self._touched: set[str] = set()
         self._ack_pubs: dict[str, zenoh.Publisher] = {}
         self._last_flushes = 0
@@ -140,14 +164,19 @@ class StoreService:
             days = self.shards.days()
             if query.key_expr.intersects(zenoh.KeyExpr(root)):
                 listing = [dataclasses.asdict(d) for d in days]
-                query.reply(root, msgpack.packb({"schema": DAYS_SCHEMA, "days": listing},
-                                                use_bin_type=True),
-                            encoding=encoding(DAYS_SCHEMA))
+                query.reply(
+                    root,
+                    msgpack.packb({"schema": DAYS_SCHEMA, "days": listing}, use_bin_type=True),
+                    encoding=encoding(DAYS_SCHEMA),
+                )
             for info in days:
                 key = f"{root}/{info.day}"
                 if query.key_expr.intersects(zenoh.KeyExpr(key)):
-                    query.reply(key, day_payload(self.shards.read_day(info.day)),
-                                encoding=encoding(DAY_SCHEMA))
+                    query.reply(
+                        key,
+                        day_payload(self.shards.read_day(info.day)),
+                        encoding=encoding(DAY_SCHEMA),
+                    )
         except Exception as exc:
             self.counters["callback_errors"] += 1
             log(f"shards query error: {exc!r}")
@@ -157,8 +186,9 @@ class StoreService:
     def on_status(self, query: zenoh.Query) -> None:
         try:
             key = keys.status(self.site, "store", self.ident)  # the query may be a wildcard
-            query.reply(key, json.dumps(self.status()).encode(),
-                        encoding=zenoh.Encoding.APPLICATION_JSON)
+            query.reply(
+                key, json.dumps(self.status()).encode(), encoding=zenoh.Encoding.APPLICATION_JSON
+            )
         except Exception as exc:
             self.counters["callback_errors"] += 1
             log(f"status query error: {exc!r}")
@@ -166,13 +196,21 @@ class StoreService:
     def status(self) -> dict[str, Any]:
         days = self.shards.days()
         status: dict[str, Any] = dict(self.counters)
-        status.update(process="store", ident=self.ident, queue=self.queue.qsize(),
-                      days=len(days), bytes=sum(d.bytes for d in days),
-                      closed_days=[d.day for d in days if d.closed],
-                      detections=sum(d.detections for d in days), peak_rss=peak_rss_bytes(),
-                      shard=dict(self.shards.counters), last_error=self.last_error,
-                      failing_s=None if self._failing_since is None
-                      else round(time.monotonic() - self._failing_since, 1))
+        status.update(
+            process="store",
+            ident=self.ident,
+            queue=self.queue.qsize(),
+            days=len(days),
+            bytes=sum(d.bytes for d in days),
+            closed_days=[d.day for d in days if d.closed],
+            detections=sum(d.detections for d in days),
+            peak_rss=peak_rss_bytes(),
+            shard=dict(self.shards.counters),
+            last_error=self.last_error,
+            failing_s=None
+            if self._failing_since is None
+            else round(time.monotonic() - self._failing_since, 1),
+        )
         return status
 
     # -- the writer ----------------------------------------------------------------------
@@ -194,7 +232,8 @@ class StoreService:
                 return
             msg = wire.decode(payload)
             if not isinstance(msg, wire.DetectionBatch | wire.CoverageReport) or (
-                    msg.robot != key_robot):
+                msg.robot != key_robot
+            ):
                 raise wire.WireError(f"{type(msg).__name__} of robot {msg.robot!r} on {key}")
             if self.shards.append(msg):
                 c["stored"] += 1
@@ -220,8 +259,10 @@ class StoreService:
             pub = self._ack_pubs.get(robot)
             if pub is None:
                 pub = self.session.declare_publisher(
-                    keys.ack(self.site, robot), encoding=encoding(wire.ACK_SCHEMA),
-                    congestion_control=zenoh.CongestionControl.BLOCK)
+                    keys.ack(self.site, robot),
+                    encoding=encoding(wire.ACK_SCHEMA),
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                )
                 self._ack_pubs[robot] = pub
             pub.put(wire.encode(ack))
             self.counters["acks_published"] += 1
@@ -256,8 +297,9 @@ class StoreService:
     def _after_work(self, now: float) -> None:
         self.shards.flush_if_due()
         flushes = self.shards.counters["flushes"]
-        if self._touched and (flushes != self._last_flushes
-                              or now - self._last_ack >= self.shards.sync.every_s):
+        if self._touched and (
+            flushes != self._last_flushes or now - self._last_ack >= self.shards.sync.every_s
+        ):
             self.shards.flush()  # everything appended so far is durable: ack it all
             self.publish_acks(sorted(self._touched))
             self._touched.clear()
@@ -268,10 +310,12 @@ class StoreService:
             self.publish_acks(sorted(self.shards.acks()))
             self._last_repeat = now
         for day in self.shards.close_days_before():
-            self.session.put(keys.day_closed(self.site, day),
-                             json.dumps({"site": self.site, "day": day}).encode(),
-                             encoding=zenoh.Encoding.APPLICATION_JSON,
-                             congestion_control=zenoh.CongestionControl.BLOCK)
+            self.session.put(
+                keys.day_closed(self.site, day),
+                json.dumps({"site": self.site, "day": day}).encode(),
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
             self.counters["days_closed_published"] += 1
             log(f"closed day {day}")
 
@@ -294,10 +338,12 @@ class StoreService:
     def run(self, stop: threading.Event) -> int:
         """Serve until `stop`; 0, or 1 when the disk kept failing (`fatal`)."""
         sub = self.session.declare_subscriber(keys.all_valid(self.site), self.on_sample)
-        shards_q = self.session.declare_queryable(keys.shards(self.site) + "/**", self.on_shards,
-                                                  complete=True)
-        status_q = self.session.declare_queryable(keys.status(self.site, "store", self.ident),
-                                                  self.on_status)
+        shards_q = self.session.declare_queryable(
+            keys.shards(self.site) + "/**", self.on_shards, complete=True
+        )
+        status_q = self.session.declare_queryable(
+            keys.status(self.site, "store", self.ident), self.on_status
+        )
         log(f"serving site {self.site} as {self.ident} into {self.shards.directory}")
         progress_s = float(self.config["store.progress_s"])
         last = time.monotonic()
@@ -332,10 +378,12 @@ class StoreService:
         if state == self._last_state and not force:
             return  # quiet while idle
         self._last_state = state
-        log(f"received {c['received']}, stored {c['stored']} ({c['stored_detections']} "
+        log(
+            f"received {c['received']}, stored {c['stored']} ({c['stored_detections']} "
             f"detections), duplicates {c['duplicates']}, tombstones {c['tombstones']}, "
             f"invalid {c['invalid']}, queue {self.queue.qsize()}, "
-            f"peak RSS {peak_rss_bytes() / 1e6:.0f} MB")
+            f"peak RSS {peak_rss_bytes() / 1e6:.0f} MB"
+        )
 
 
 def run(config: Any, stop: threading.Event) -> int:
@@ -344,13 +392,20 @@ def run(config: Any, stop: threading.Event) -> int:
     keys.check_segment(ident, "store.ident")
     try:
         policy = SyncPolicy.from_config(config)
-        shards = ShardStore(Path(config["store.data_dir"]), site, config["site.tz"], policy,
-                            grace_s=float(config["store.close_grace_s"]))
+        shards = ShardStore(
+            Path(config["store.data_dir"]),
+            site,
+            config["site.tz"],
+            policy,
+            grace_s=float(config["store.close_grace_s"]),
+        )
     except (StoreError, ValueError) as exc:
         raise ConfigError(str(exc)) from None
     try:
-        log(f"recovered {len(shards.days())} days; torn bytes cut "
-            f"{shards.counters['torn_bytes_truncated']}")
+        log(
+            f"recovered {len(shards.days())} days; torn bytes cut "
+            f"{shards.counters['torn_bytes_truncated']}"
+        )
         with open_session(zenoh_config(config)) as session:
             code = StoreService(session, config, shards, ident).run(stop)
     finally:
@@ -358,4 +413,3 @@ def run(config: Any, stop: threading.Event) -> int:
             shards.close()
     log("stopped")
     return code
-

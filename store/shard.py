@@ -39,9 +39,7 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import msgpack
 import numpy as np
-
-from ingest.errors import DataError
-from ingest.wire import (
+from whyte.ingest.wire import (
     MAX_ACK_EXTRA,
     Ack,
     CoverageReport,
@@ -50,10 +48,19 @@ from ingest.wire import (
     decode,
     encode,
 )
+from whyte.query.core.errors import DataError
 
 __all__ = [
-    "CorruptShard", "CoverageSpans", "DayData", "DayInfo", "SeqIndex", "ShardReader",
-    "ShardStore", "StoreError", "SyncPolicy", "VerifyReport",
+    "CorruptShard",
+    "CoverageSpans",
+    "DayData",
+    "DayInfo",
+    "SeqIndex",
+    "ShardReader",
+    "ShardStore",
+    "StoreError",
+    "SyncPolicy",
+    "VerifyReport",
 ]
 
 MAGIC = b"WHR1"
@@ -86,14 +93,18 @@ class SyncPolicy:
 
     @classmethod
     def from_config(cls, config: Any) -> SyncPolicy:
-        import store.settings  # noqa: F401  (registers store.*)
+        import whyte.store.settings  # noqa: F401  (registers store.*)
 
-        return cls(every_records=int(config["store.sync_every_records"]),
-                   every_bytes=int(config["store.sync_every_bytes"]),
-                   every_s=float(config["store.sync_every_s"]), fsync=bool(config["store.fsync"]))
+        return cls(
+            every_records=int(config["store.sync_every_records"]),
+            every_bytes=int(config["store.sync_every_bytes"]),
+            every_s=float(config["store.sync_every_s"]),
+            fsync=bool(config["store.fsync"]),
+        )
 
 
 # -- the (robot, seq) index -----------------------------------------------------
+
 
 class SeqIndex:
     """A set of non-negative seqs as a contiguous prefix [0, through] plus sparse runs.
@@ -163,6 +174,7 @@ class SeqIndex:
 
 # -- local days -----------------------------------------------------------------
 
+
 class LocalDays:
     """Local calendar days of a time zone: day names and their [start, end) in Unix s."""
 
@@ -204,6 +216,7 @@ def parse_day(text: str) -> date:
 
 # -- framing ----------------------------------------------------------------------
 
+
 def frame(payload: bytes) -> bytes:
     """One framed record: magic | length | crc32 | payload."""
     if len(payload) > MAX_RECORD_BYTES:
@@ -217,9 +230,16 @@ def _pack(record: dict[str, Any]) -> bytes:
 
 def _unpack(payload: bytes | memoryview) -> dict[str, Any]:
     try:
-        record = msgpack.unpackb(payload, raw=False, strict_map_key=True,
-                                 max_bin_len=MAX_RECORD_BYTES, max_str_len=1 << 16,
-                                 max_array_len=64, max_map_len=32, max_ext_len=0)
+        record = msgpack.unpackb(
+            payload,
+            raw=False,
+            strict_map_key=True,
+            max_bin_len=MAX_RECORD_BYTES,
+            max_str_len=1 << 16,
+            max_array_len=64,
+            max_map_len=32,
+            max_ext_len=0,
+        )
     except (ValueError, TypeError, msgpack.UnpackException) as exc:
         raise CorruptShard(f"record is not msgpack: {exc}") from None
     if not isinstance(record, dict) or not isinstance(record.get("k"), str):
@@ -293,6 +313,7 @@ def _resync(fd: int, pos: int, size: int, chunk: int = 1 << 20) -> int | None:
 
 
 # -- per-day summaries and read-back --------------------------------------------------
+
 
 @dataclass(frozen=True)
 class DayInfo:
@@ -395,10 +416,21 @@ class _DayState:
 
     def info(self) -> DayInfo:
         finite = self.t_min <= self.t_max
-        return DayInfo(self.day.isoformat(), self.detections, self.records, self.coverage_spans,
-                       self.coverage_s, tuple(sorted(self.robots)), self.closed, self.bytes,
-                       self.late_records, self.rejected, self.t_min if finite else None,
-                       self.t_max if finite else None, str(self.path))
+        return DayInfo(
+            self.day.isoformat(),
+            self.detections,
+            self.records,
+            self.coverage_spans,
+            self.coverage_s,
+            tuple(sorted(self.robots)),
+            self.closed,
+            self.bytes,
+            self.late_records,
+            self.rejected,
+            self.t_min if finite else None,
+            self.t_max if finite else None,
+            str(self.path),
+        )
 
 
 def _check_data_record(record: dict[str, Any]) -> None:
@@ -407,11 +439,13 @@ def _check_data_record(record: dict[str, Any]) -> None:
         raise CorruptShard(f"unknown record kind {kind!r}")
     if not isinstance(record.get("robot"), str) or not isinstance(record.get("seq"), int):
         raise CorruptShard("record without robot/seq")
-    if kind != "r" and not (isinstance(record.get("w"), bytes)
-                            and isinstance(record.get("p"), int)
-                            and isinstance(record.get("np"), int)
-                            and isinstance(record.get("t0"), int | float)
-                            and isinstance(record.get("t1"), int | float)):
+    if kind != "r" and not (
+        isinstance(record.get("w"), bytes)
+        and isinstance(record.get("p"), int)
+        and isinstance(record.get("np"), int)
+        and isinstance(record.get("t0"), int | float)
+        and isinstance(record.get("t1"), int | float)
+    ):
         raise CorruptShard("data record without wire bytes, part or span")
     if kind == "d" and not isinstance(record.get("n"), int):
         raise CorruptShard("detection record without n")
@@ -455,12 +489,14 @@ class _ShardFile:
         if index != 0:
             raise CorruptShard("a second header record")
         if record.get("v") != FORMAT_VERSION:
-            raise CorruptShard(f"shard format version {record.get('v')!r}, "
-                               f"expected {FORMAT_VERSION}")
+            raise CorruptShard(
+                f"shard format version {record.get('v')!r}, expected {FORMAT_VERSION}"
+            )
         self.header = record
 
 
 # -- the read-only view -------------------------------------------------------------------
+
 
 class ShardReader:
     """Read-only view of a site's shards (what `whyte-store ls|verify|export` use)."""
@@ -500,8 +536,16 @@ class ShardReader:
                     problems.extend(_header_mismatch(shard.header, path, self.site))
             finally:
                 shard.close()
-            reports.append(VerifyReport(str(path), path.stem, count, list(shard.scan.bad),
-                                        shard.scan.torn_bytes, problems))
+            reports.append(
+                VerifyReport(
+                    str(path),
+                    path.stem,
+                    count,
+                    list(shard.scan.bad),
+                    shard.scan.torn_bytes,
+                    problems,
+                )
+            )
         return reports
 
     def read_day(self, day: str | date, expand_m: float | None = None) -> DayData:
@@ -583,30 +627,54 @@ def _add_columns(columns: dict[str, list[np.ndarray]], msg: DetectionBatch, code
     columns["r"].append(np.full(n, code, dtype=np.int32))
 
 
-def _day_data(day: str, columns: dict[str, list[np.ndarray]], robots: dict[str, int],
-              spans: list[tuple[int, float, float, tuple[float, ...]]], rejected: int,
-              expand_m: float | None, tz: str) -> DayData:
-    empty = {"t": np.empty(0), "x": np.empty(0), "y": np.empty(0), "c": np.empty(0),
-             "r": np.empty(0, np.int32)}
+def _day_data(
+    day: str,
+    columns: dict[str, list[np.ndarray]],
+    robots: dict[str, int],
+    spans: list[tuple[int, float, float, tuple[float, ...]]],
+    rejected: int,
+    expand_m: float | None,
+    tz: str,
+) -> DayData:
+    empty = {
+        "t": np.empty(0),
+        "x": np.empty(0),
+        "y": np.empty(0),
+        "c": np.empty(0),
+        "r": np.empty(0, np.int32),
+    }
     arrays = {k: np.concatenate(v) if v else empty[k] for k, v in columns.items()}
     order = np.argsort(arrays["t"], kind="stable")
     arrays = {k: v[order] for k, v in arrays.items()}
     spans.sort(key=lambda s: (s[1], s[0]))
-    coverage = CoverageSpans(np.array([s[0] for s in spans], dtype=np.int32),
-                             np.array([s[1] for s in spans], dtype=float),
-                             np.array([s[2] for s in spans], dtype=float),
-                             np.array([s[3] for s in spans], dtype=float).reshape(-1, 4))
+    coverage = CoverageSpans(
+        np.array([s[0] for s in spans], dtype=np.int32),
+        np.array([s[1] for s in spans], dtype=float),
+        np.array([s[2] for s in spans], dtype=float),
+        np.array([s[3] for s in spans], dtype=float).reshape(-1, 4),
+    )
     expanded = None
     if expand_m is not None:
         expanded = _expand(arrays["t"], arrays["x"], arrays["y"], float(expand_m))
-    return DayData(day, arrays["t"], arrays["x"], arrays["y"], arrays["c"], arrays["r"],
-                   tuple(robots), coverage, rejected, expanded,
-                   None if expand_m is None else float(expand_m), tz)
+    return DayData(
+        day,
+        arrays["t"],
+        arrays["x"],
+        arrays["y"],
+        arrays["c"],
+        arrays["r"],
+        tuple(robots),
+        coverage,
+        rejected,
+        expanded,
+        None if expand_m is None else float(expand_m),
+        tz,
+    )
 
 
 def _expand(t: np.ndarray, x: np.ndarray, y: np.ndarray, diameter_m: float):
     try:
-        from store.expansion import expand
+        from whyte.store.expansion import expand
     except ImportError as exc:
         raise StoreError(f"neighbourhood expansion is not available: {exc}") from None
     try:
@@ -617,6 +685,7 @@ def _expand(t: np.ndarray, x: np.ndarray, y: np.ndarray, diameter_m: float):
 
 # -- the engine ---------------------------------------------------------------------------
 
+
 class ShardStore:
     """Append-only daily shards with de-duplication by (robot, seq), acks and day closing.
 
@@ -625,9 +694,16 @@ class ShardStore:
     or call `close()`, which flushes.
     """
 
-    def __init__(self, directory: Path, site: str, tz: str, sync: SyncPolicy | None = None,
-                 grace_s: float = 3600.0, clock: Callable[[], float] = time.monotonic,
-                 wall_clock: Callable[[], float] = time.time) -> None:
+    def __init__(
+        self,
+        directory: Path,
+        site: str,
+        tz: str,
+        sync: SyncPolicy | None = None,
+        grace_s: float = 3600.0,
+        clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
+    ) -> None:
         self.root = Path(directory)
         self.site = site
         self.directory = self.root / site
@@ -653,10 +729,25 @@ class ShardStore:
         self._failed = ""  # set by an fsync error: the store must be restarted
         self.event_time_max: float | None = None
         self.counters: dict[str, int] = dict.fromkeys(
-            ("appended", "appended_detections", "duplicates", "records", "flushes", "fsyncs",
-             "late_records", "tombstones", "torn_bytes_truncated", "corrupt_regions",
-             "unreadable_records", "days_closed", "compactions", "headers_repaired",
-             "flush_errors"), 0)
+            (
+                "appended",
+                "appended_detections",
+                "duplicates",
+                "records",
+                "flushes",
+                "fsyncs",
+                "late_records",
+                "tombstones",
+                "torn_bytes_truncated",
+                "corrupt_regions",
+                "unreadable_records",
+                "days_closed",
+                "compactions",
+                "headers_repaired",
+                "flush_errors",
+            ),
+            0,
+        )
         self.last_error = ""
         self._lock_fd = self._take_lock()
         try:
@@ -702,8 +793,14 @@ class ShardStore:
             for offset, length, record in shard.records():
                 state.count(record, FRAME.size + length)
                 spans.append((offset, length))
-                indexed.append((record["robot"], record["seq"], int(record.get("p", 0)),
-                                int(record.get("np", 1))))
+                indexed.append(
+                    (
+                        record["robot"],
+                        record["seq"],
+                        int(record.get("p", 0)),
+                        int(record.get("np", 1)),
+                    )
+                )
             bad_regions, unreadable = len(shard.scan.bad), len(shard.problems)
             if shard.header is None:  # header lost to corruption: write a fresh one
                 header = self._header(state.day, closed=False, compacted=-1)
@@ -737,8 +834,10 @@ class ShardStore:
             raise CorruptShard(f"{path}: no valid shard header")
         problems = _header_mismatch(shard.header, path, self.site)
         if shard.header.get("tz") != self.tz:
-            problems.append(f"written with time zone {shard.header.get('tz')!r}, "
-                            f"the store is configured with {self.tz!r}")
+            problems.append(
+                f"written with time zone {shard.header.get('tz')!r}, "
+                f"the store is configured with {self.tz!r}"
+            )
         if problems:
             raise StoreError(f"{path}: " + "; ".join(problems))
 
@@ -754,8 +853,9 @@ class ShardStore:
         self._durable.setdefault(robot, SeqIndex()).add(seq)
 
     # -- appending ------------------------------------------------------------------------
-    def append(self, msg: DetectionBatch | CoverageReport, receive_time: float | None = None
-               ) -> bool:
+    def append(
+        self, msg: DetectionBatch | CoverageReport, receive_time: float | None = None
+    ) -> bool:
         """Buffer one message; False (and counted) if its (robot, seq) is already stored.
 
         A message spanning local midnight is split into one part per day; all
@@ -783,8 +883,9 @@ class ShardStore:
             self._flush_after_append()
             return True
 
-    def append_rejected(self, robot: str, seq: int, reason: str,
-                        receive_time: float | None = None) -> bool:
+    def append_rejected(
+        self, robot: str, seq: int, reason: str, receive_time: float | None = None
+    ) -> bool:
         """Store a tombstone for a seq that ingest rejected, so acks can move past it."""
         with self._lock:
             seen = self._seen.setdefault(robot, SeqIndex())
@@ -793,8 +894,7 @@ class ShardStore:
                 return False
             self._make_room()
             rt = self._wall_clock() if receive_time is None else float(receive_time)
-            record = {"k": "r", "rt": rt, "robot": robot, "seq": int(seq),
-                      "why": str(reason)[:512]}
+            record = {"k": "r", "rt": rt, "robot": robot, "seq": int(seq), "why": str(reason)[:512]}
             # a rejected message has no trusted event time: file it with the stream's latest
             # day (a replay of the past must not open a shard for today)
             when = self.event_time_max if self.event_time_max is not None else rt
@@ -822,8 +922,9 @@ class ShardStore:
             if self._failed:
                 raise
 
-    def _split(self, msg: DetectionBatch | CoverageReport, rt: float
-               ) -> list[tuple[date, DetectionBatch | CoverageReport]]:
+    def _split(
+        self, msg: DetectionBatch | CoverageReport, rt: float
+    ) -> list[tuple[date, DetectionBatch | CoverageReport]]:
         if isinstance(msg, CoverageReport):
             return self._split_span(msg)
         if len(msg) == 0:
@@ -842,8 +943,21 @@ class ShardStore:
             keep = which == k
             if keep.any():
                 conf = None if msg.confidence is None else msg.confidence[keep]
-                parts.append((day, DetectionBatch(msg.site, msg.robot, msg.frame, msg.seq,
-                                                  msg.t[keep], msg.x[keep], msg.y[keep], conf)))
+                parts.append(
+                    (
+                        day,
+                        DetectionBatch(
+                            msg.site,
+                            msg.robot,
+                            msg.frame,
+                            msg.seq,
+                            msg.t[keep],
+                            msg.x[keep],
+                            msg.y[keep],
+                            conf,
+                        ),
+                    )
+                )
         return parts
 
     def _split_span(self, msg: CoverageReport) -> list[tuple[date, CoverageReport]]:
@@ -859,8 +973,12 @@ class ShardStore:
                 return parts
             day, t0 = day + timedelta(days=1), end
 
-    def _write_parts(self, msg: DetectionBatch | CoverageReport,
-                     parts: list[tuple[date, DetectionBatch | CoverageReport]], rt: float) -> None:
+    def _write_parts(
+        self,
+        msg: DetectionBatch | CoverageReport,
+        parts: list[tuple[date, DetectionBatch | CoverageReport]],
+        rt: float,
+    ) -> None:
         key = (msg.robot, msg.seq)
         have = self._partial.pop(key, (len(parts), set()))[1]
         kind = "d" if isinstance(msg, DetectionBatch) else "c"
@@ -872,12 +990,23 @@ class ShardStore:
                 t0, t1 = (float(part.t.min()), float(part.t.max())) if n else (rt, rt)
             else:
                 n, t0, t1 = 0, part.t0, part.t1
-            record = {"k": kind, "rt": rt, "robot": msg.robot, "seq": int(msg.seq), "p": i,
-                      "np": len(parts), "n": n, "t0": t0, "t1": t1, "w": encode(part)}
+            record = {
+                "k": kind,
+                "rt": rt,
+                "robot": msg.robot,
+                "seq": int(msg.seq),
+                "p": i,
+                "np": len(parts),
+                "n": n,
+                "t0": t0,
+                "t1": t1,
+                "w": encode(part),
+            }
             self._buffer(day, record)
             if n or kind == "c":
-                self.event_time_max = t1 if self.event_time_max is None else max(
-                    self.event_time_max, t1)
+                self.event_time_max = (
+                    t1 if self.event_time_max is None else max(self.event_time_max, t1)
+                )
 
     def _buffer(self, day: date, record: dict[str, Any]) -> None:
         state = self._states.get(day)
@@ -904,16 +1033,27 @@ class ShardStore:
         return state
 
     def _header(self, day: date, closed: bool, compacted: int) -> dict[str, Any]:
-        return {"k": "h", "v": FORMAT_VERSION, "site": self.site, "day": day.isoformat(),
-                "tz": self.tz, "closed": closed, "compacted": compacted,
-                "written": self._wall_clock()}
+        return {
+            "k": "h",
+            "v": FORMAT_VERSION,
+            "site": self.site,
+            "day": day.isoformat(),
+            "tz": self.tz,
+            "closed": closed,
+            "compacted": compacted,
+            "written": self._wall_clock(),
+        }
 
     # -- flushing and acks -------------------------------------------------------------------
     def _flush_if_due(self) -> None:
-        if self._buffered_records >= self.sync.every_records or (
-                self._buffered_bytes >= self.sync.every_bytes) or (
+        if (
+            self._buffered_records >= self.sync.every_records
+            or (self._buffered_bytes >= self.sync.every_bytes)
+            or (
                 self._first_buffered_at is not None
-                and self._clock() - self._first_buffered_at >= self.sync.every_s):
+                and self._clock() - self._first_buffered_at >= self.sync.every_s
+            )
+        ):
             self.flush()
 
     def flush_if_due(self) -> bool:
@@ -983,8 +1123,10 @@ class ShardStore:
     def acks(self) -> dict[str, Ack]:
         """Per robot, what is durably stored (flushed data only)."""
         with self._lock:
-            return {robot: Ack(self.site, robot, index.through, index.extra())
-                    for robot, index in sorted(self._durable.items())}
+            return {
+                robot: Ack(self.site, robot, index.through, index.extra())
+                for robot, index in sorted(self._durable.items())
+            }
 
     def ack(self, robot: str) -> Ack:
         with self._lock:
@@ -1005,13 +1147,17 @@ class ShardStore:
                 event_time = self.event_time_max
             if event_time is None:
                 return []
-            ended = [day for day, state in sorted(self._states.items())
-                     if self.days_of.end(day) + self.grace_s <= event_time]
+            ended = [
+                day
+                for day, state in sorted(self._states.items())
+                if self.days_of.end(day) + self.grace_s <= event_time
+            ]
             closing = [day for day in ended if not self._states[day].closed]
             if not closing:  # late records wait for the next close (one rewrite, not one each)
                 return []
-            late = [day for day in ended if self._states[day].closed
-                    and self._states[day].late_records]
+            late = [
+                day for day in ended if self._states[day].closed and self._states[day].late_records
+            ]
             self.flush()
             for day in sorted(closing + late):
                 self._compact(day)
@@ -1054,12 +1200,6 @@ class ShardStore:
             shard = _ShardFile(path)  # opened under the lock: a compaction cannot swap it now
         return _read_shard(shard, expand_m)
 
-    @property
-    def index_gaps(self) -> int:
-        """Runs held by the de-duplication index over all robots (its memory, roughly)."""
-        with self._lock:
-            return sum(index.gaps for index in self._seen.values()) + len(self._partial)
-
     # -- shutdown -------------------------------------------------------------------------------
     def close(self) -> None:
         with self._lock:
@@ -1095,8 +1235,9 @@ def _compaction_order(shard: _ShardFile) -> list[tuple[tuple, int, int, dict[str
     return sorted(unique.values(), key=lambda item: item[0])
 
 
-def _rewrite(path: Path, shard: _ShardFile, header: dict[str, Any],
-             records: list[tuple[int, int]]) -> None:
+def _rewrite(
+    path: Path, shard: _ShardFile, header: dict[str, Any], records: list[tuple[int, int]]
+) -> None:
     """Atomically replace `path` by `header` + the given records of `shard` (fsynced)."""
     tmp = path.with_name(path.name + ".tmp")
     try:

@@ -19,8 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from query.settings import dumps as dump_toml
+from whyte.query.core.settings import dumps as dump_toml
 
 REPO = Path(__file__).resolve().parents[1]
 SITE = "site1"
@@ -34,8 +33,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_until(predicate: Callable[[], Any], timeout: float, what: str,
-               on_timeout: Callable[[], str] | None = None) -> Any:
+def wait_until(
+    predicate: Callable[[], Any],
+    timeout: float,
+    what: str,
+    on_timeout: Callable[[], str] | None = None,
+) -> Any:
     deadline = time.monotonic() + timeout
     while True:
         value = predicate()
@@ -55,8 +58,9 @@ class Proc:
         self.argv = argv
         self.log_path = log_path
         self._log = log_path.open("ab")
-        self.popen = subprocess.Popen(argv, cwd=REPO, env=env, stdin=subprocess.DEVNULL,
-                                      stdout=self._log, stderr=self._log)
+        self.popen = subprocess.Popen(
+            argv, cwd=REPO, env=env, stdin=subprocess.DEVNULL, stdout=self._log, stderr=self._log
+        )
 
     @property
     def pid(self) -> int:
@@ -82,15 +86,17 @@ class Proc:
         except subprocess.TimeoutExpired:
             self.popen.kill()
             self.popen.wait(10)
-            raise AssertionError(f"{self.name} did not exit within {timeout} s of SIGTERM\n"
-                                 f"{self.log()[-3000:]}") from None
+            raise AssertionError(
+                f"{self.name} did not exit within {timeout} s of SIGTERM\n{self.log()[-3000:]}"
+            ) from None
 
     def wait(self, timeout: float) -> int:
         try:
             return self.popen.wait(timeout)
         except subprocess.TimeoutExpired:
-            raise AssertionError(f"{self.name} still running after {timeout} s\n"
-                                 f"{self.log()[-3000:]}") from None
+            raise AssertionError(
+                f"{self.name} still running after {timeout} s\n{self.log()[-3000:]}"
+            ) from None
 
     def close(self) -> None:
         if self.alive():
@@ -109,12 +115,22 @@ class Stack:
         sections: dict[str, dict[str, Any]] = {
             "site": {"id": SITE, "tz": "UTC"},
             "bus": {"connect": [self.endpoint], "multicast": False},
-            "ingest": {"spool_dir": str(self.root / "spool"),
-                       "dead_letter_dir": str(self.root / "dead"),
-                       "batch_age_s": 60.0, "spool_fsync": False, "retransmit_s": 1.0,
-                       "progress_s": 1.0, "ack_timeout_s": 60.0},
-            "store": {"data_dir": str(self.root / "data"), "fsync": False,
-                      "ack_repeat_s": 0.5, "progress_s": 1.0, "close_grace_s": 60.0},
+            "ingest": {
+                "spool_dir": str(self.root / "spool"),
+                "dead_letter_dir": str(self.root / "dead"),
+                "batch_age_s": 60.0,
+                "spool_fsync": False,
+                "retransmit_s": 1.0,
+                "progress_s": 1.0,
+                "ack_timeout_s": 60.0,
+            },
+            "store": {
+                "data_dir": str(self.root / "data"),
+                "fsync": False,
+                "ack_repeat_s": 0.5,
+                "progress_s": 1.0,
+                "close_grace_s": 60.0,
+            },
             "trainer": {"snapshot_dir": str(self.root / "snapshots")},
         }
         for section, values in settings.items():
@@ -138,40 +154,103 @@ class Stack:
         return proc
 
     def router(self) -> Proc:
-        proc = self.start("router", "-m", "query.router", "--listen", self.endpoint,
-                          "--config", str(self.config))
-        wait_until(lambda: "listening on" in proc.log() or not proc.alive(), 20,
-                   "the router to listen", proc.log)
+        proc = self.start(
+            "router",
+            "-m",
+            "whyte.query.router",
+            "--listen",
+            self.endpoint,
+            "--config",
+            str(self.config),
+        )
+        wait_until(
+            lambda: "listening on" in proc.log() or not proc.alive(),
+            20,
+            "the router to listen",
+            proc.log,
+        )
         assert proc.alive(), proc.log()
         return proc
 
     def ingest(self, name: str = "ingest") -> Proc:
-        proc = self.start(name, "-m", "ingest", "serve", "--config", str(self.config),
-                          "--set", f"ingest.ident={name}")
-        wait_until(lambda: "serving site" in proc.log() or not proc.alive(), 20,
-                   f"{name} to serve", proc.log)
+        proc = self.start(
+            name,
+            "-m",
+            "whyte.ingest",
+            "serve",
+            "--config",
+            str(self.config),
+            "--set",
+            f"ingest.ident={name}",
+        )
+        wait_until(
+            lambda: "serving site" in proc.log() or not proc.alive(),
+            20,
+            f"{name} to serve",
+            proc.log,
+        )
         assert proc.alive(), proc.log()
         return proc
 
     def store(self) -> Proc:
-        proc = self.start("store", "-m", "store", "serve", "--config", str(self.config),
-                          "--set", "store.ident=store")
-        wait_until(lambda: "serving site" in proc.log() or not proc.alive(), 20,
-                   "the store to serve", proc.log)
+        proc = self.start(
+            "store",
+            "-m",
+            "whyte.store",
+            "serve",
+            "--config",
+            str(self.config),
+            "--set",
+            "store.ident=store",
+        )
+        wait_until(
+            lambda: "serving site" in proc.log() or not proc.alive(),
+            20,
+            "the store to serve",
+            proc.log,
+        )
         assert proc.alive(), proc.log()
         return proc
 
-    def publisher(self, robot: str, *extra: str, robots: int = 3, per_day: float = 9000.0,
-                  speed: float = 0.0, seed: int = 7, days: float = 1.0) -> Proc:
-        return self.start(f"pub-{robot}", "-m", "ingest", "publish", "--config",
-                          str(self.config), "--robot", robot, "--sim", "--robots", str(robots),
-                          "--days", str(days), "--seed", str(seed), "--per-day", str(per_day),
-                          "--start", START, "--speed", str(speed), *extra)
+    def publisher(
+        self,
+        robot: str,
+        *extra: str,
+        robots: int = 3,
+        per_day: float = 9000.0,
+        speed: float = 0.0,
+        seed: int = 7,
+        days: float = 1.0,
+    ) -> Proc:
+        return self.start(
+            f"pub-{robot}",
+            "-m",
+            "whyte.ingest",
+            "publish",
+            "--config",
+            str(self.config),
+            "--robot",
+            robot,
+            "--sim",
+            "--robots",
+            str(robots),
+            "--days",
+            str(days),
+            "--seed",
+            str(seed),
+            "--per-day",
+            str(per_day),
+            "--start",
+            START,
+            "--speed",
+            str(speed),
+            *extra,
+        )
 
     def client_config(self):
         """A zenoh client config for the test itself, from the stack's whyte.toml."""
-        from query.bus import zenoh_config
-        from query.settings import load
+        from whyte.query.core.bus import zenoh_config
+        from whyte.query.core.settings import load
 
         return zenoh_config(load(self.config, environ={}))
 
@@ -185,10 +264,12 @@ class Stack:
 
 # -- expected and stored contents -------------------------------------------------------
 
-def expected_detections(robots: list[str], n_robots: int = 3, per_day: float = 9000.0,
-                        seed: int = 7) -> dict[str, np.ndarray]:
+
+def expected_detections(
+    robots: list[str], n_robots: int = 3, per_day: float = 9000.0, seed: int = 7
+) -> dict[str, np.ndarray]:
     """Per robot, the (t, x, y) rows the simulator gives it (what the publisher sends)."""
-    from ingest.publisher import sim_source
+    from whyte.ingest.publisher import sim_source
 
     out = {}
     for robot in robots:
@@ -199,7 +280,7 @@ def expected_detections(robots: list[str], n_robots: int = 3, per_day: float = 9
 
 def stored_detections(data_dir: Path) -> dict[str, np.ndarray]:
     """Per robot, the (t, x, y) rows held by the shards (read-only view)."""
-    from store.shard import ShardReader
+    from whyte.store.shard import ShardReader
 
     reader = ShardReader(data_dir, SITE)
     rows: dict[str, list[np.ndarray]] = {}
@@ -207,8 +288,9 @@ def stored_detections(data_dir: Path) -> dict[str, np.ndarray]:
         day = reader.read_day(info.day)
         for code, robot in enumerate(day.robots):
             keep = day.robot == code
-            rows.setdefault(robot, []).append(np.column_stack([day.t[keep], day.x[keep],
-                                                               day.y[keep]]))
+            rows.setdefault(robot, []).append(
+                np.column_stack([day.t[keep], day.x[keep], day.y[keep]])
+            )
     return {robot: np.concatenate(parts) for robot, parts in rows.items()}
 
 
@@ -220,5 +302,6 @@ def assert_exactly_once(expected: dict[str, np.ndarray], stored: dict[str, np.nd
     for robot, want in expected.items():
         have = stored.get(robot, np.empty((0, 3)))
         assert have.shape == want.shape, (
-            f"{robot}: {len(have)} detections stored, {len(want)} published")
+            f"{robot}: {len(have)} detections stored, {len(want)} published"
+        )
         assert np.array_equal(sorted_rows(have), sorted_rows(want)), f"{robot}: contents differ"

@@ -20,8 +20,7 @@ import time
 from pathlib import Path
 
 import zenoh
-
-from query.bus import stop_event_on_signals
+from whyte.query.core.bus import stop_event_on_signals
 
 
 def config(spec: str) -> zenoh.Config:
@@ -37,8 +36,9 @@ def config(spec: str) -> zenoh.Config:
 
 def put_when_matched(session: zenoh.Session, keys: list[str], payload: bytes, count: int) -> int:
     """Declared publishers (as whyte's processes use): zenoh sends only once they match."""
-    pubs = [session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
-            for k in keys]
+    pubs = [
+        session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK) for k in keys
+    ]
     try:
         deadline = time.monotonic() + 10
         while not all(p.matching_status.matching for p in pubs):
@@ -70,9 +70,12 @@ def main(argv: list[str] | None = None) -> int:
     put.add_argument("keys", nargs="+", help="put on each, in order")
     put.add_argument("--file")
     put.add_argument("--count", type=int, default=1)
-    put.add_argument("--wait-matching", action="store_true",
-                     help="declare a publisher per key and wait (10 s) until it sees a matching "
-                          "subscriber; exit 4 if it never does")
+    put.add_argument(
+        "--wait-matching",
+        action="store_true",
+        help="declare a publisher per key and wait (10 s) until it sees a matching "
+        "subscriber; exit 4 if it never does",
+    )
     get = sub.add_parser("get")
     get.add_argument("key")
     get.add_argument("--timeout", type=float, default=3.0)
@@ -111,8 +114,9 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "get":
             for reply in session.get(args.key, timeout=args.timeout):
                 if reply.ok is not None:
-                    print(f"reply {reply.ok.key_expr} {len(reply.ok.payload.to_bytes())}",
-                          flush=True)
+                    print(
+                        f"reply {reply.ok.key_expr} {len(reply.ok.payload.to_bytes())}", flush=True
+                    )
                 else:
                     print(f"error {reply.err.payload.to_string()}", flush=True)
     return 0

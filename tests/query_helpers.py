@@ -12,14 +12,16 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-
-from query.model import WhyteModel
+from whyte.query.model import WhyteModel
 
 REPO = Path(__file__).resolve().parents[1]
 DAY_S = 86_400.0
 # (x, y, sd_x, sd_y, peak local hour, width h, weight) like ingest.sim's three flows
-FLOWS = ((-4.5, 0.0, 2.0, 0.7, 8.75, 0.9, 8.0), (0.0, 8.0, 0.7, 3.0, 12.5, 0.8, 6.0),
-         (5.5, 0.0, 2.2, 0.7, 17.0, 1.0, 7.0))
+FLOWS = (
+    (-4.5, 0.0, 2.0, 0.7, 8.75, 0.9, 8.0),
+    (0.0, 8.0, 0.7, 3.0, 12.5, 0.8, 6.0),
+    (5.5, 0.0, 2.2, 0.7, 17.0, 1.0, 7.0),
+)
 
 
 def handmade_model(utc_offset_h: float = 0.0, tz: str = "UTC") -> WhyteModel:
@@ -31,8 +33,15 @@ def handmade_model(utc_offset_h: float = 0.0, tz: str = "UTC") -> WhyteModel:
         means.append([x, y, np.cos(phase), np.sin(phase)])
         covs.append(np.diag([sx**2, sy**2, angle_sd**2, angle_sd**2]))
         alpha.append(weight)
-    return WhyteModel([DAY_S], means, covs, alpha, cell_m=0.5, bin_s=600.0,
-                      metadata={"tz": tz, "bounds": [-8.0, 10.0, -2.0, 15.0]})
+    return WhyteModel(
+        [DAY_S],
+        means,
+        covs,
+        alpha,
+        cell_m=0.5,
+        bin_s=600.0,
+        metadata={"tz": tz, "bounds": [-8.0, 10.0, -2.0, 15.0]},
+    )
 
 
 def free_port() -> int:
@@ -43,10 +52,13 @@ def free_port() -> int:
 
 def start_router(port: int, *extra: str) -> subprocess.Popen:
     """The project's router process on tcp/127.0.0.1:port (multicast off)."""
-    return subprocess.Popen([sys.executable, "-m", "query.router", "--listen",
-                             f"tcp/127.0.0.1:{port}", *extra], cwd=REPO,
-                            env={**os.environ, "PYTHONPATH": str(REPO)},
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return subprocess.Popen(
+        [sys.executable, "-m", "whyte.query.router", "--listen", f"tcp/127.0.0.1:{port}", *extra],
+        cwd=REPO,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
 
 
 def wait_port(port: int, timeout: float = 15.0) -> None:
@@ -98,7 +110,7 @@ def _close_pipes(process: subprocess.Popen) -> None:
 
 
 def client_config(port: int):
-    from query.bus import build_config
+    from whyte.query.core.bus import build_config
 
     return build_config("", "client", [], [f"tcp/127.0.0.1:{port}"])
 
@@ -106,7 +118,7 @@ def client_config(port: int):
 def corrupt(data: bytes) -> bytes:
     """The same snapshot with one byte of its body flipped (the checksum must catch it)."""
     middle = len(data) // 2
-    return data[:middle] + bytes([data[middle] ^ 0xFF]) + data[middle + 1:]
+    return data[:middle] + bytes([data[middle] ^ 0xFF]) + data[middle + 1 :]
 
 
 def incompatible(data: bytes) -> bytes:
@@ -118,12 +130,27 @@ def incompatible(data: bytes) -> bytes:
     return msgpack.packb(outer, use_bin_type=True)
 
 
-def start_publisher(port: int, key: str, files: list[Path], serve: Path | None = None,
-                    subscribers: int = 1) -> subprocess.Popen:
-    command = [sys.executable, str(REPO / "tests" / "query_publisher.py"), "--connect",
-               f"tcp/127.0.0.1:{port}", "--key", key, "--subscribers", str(subscribers)]
+def start_publisher(
+    port: int, key: str, files: list[Path], serve: Path | None = None, subscribers: int = 1
+) -> subprocess.Popen:
+    command = [
+        sys.executable,
+        str(REPO / "tests" / "query_publisher.py"),
+        "--connect",
+        f"tcp/127.0.0.1:{port}",
+        "--key",
+        key,
+        "--subscribers",
+        str(subscribers),
+    ]
     if serve is not None:
         command += ["--serve", str(serve)]
-    return subprocess.Popen(command + [str(f) for f in files], cwd=REPO,
-                            env={**os.environ, "PYTHONPATH": str(REPO)}, stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        command + [str(f) for f in files],
+        cwd=REPO,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )

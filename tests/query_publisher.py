@@ -20,8 +20,7 @@ import time
 from pathlib import Path
 
 import zenoh
-
-from query.bus import encoding, stop_event_on_signals
+from whyte.query.core.bus import encoding, stop_event_on_signals
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -29,8 +28,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--connect", required=True)
     parser.add_argument("--key", required=True)
     parser.add_argument("--serve", help="snapshot file the queryable answers with")
-    parser.add_argument("--subscribers", type=int, default=1,
-                        help="wait for a matching subscriber before publishing (0: do not)")
+    parser.add_argument(
+        "--subscribers",
+        type=int,
+        default=1,
+        help="wait for a matching subscriber before publishing (0: do not)",
+    )
     parser.add_argument("files", nargs="*")
     args = parser.parse_args(argv)
     stop = stop_event_on_signals()
@@ -48,8 +51,9 @@ def main(argv: list[str] | None = None) -> int:
 
     with zenoh.open(conf) as session:
         queryable = session.declare_queryable(args.key, on_query, complete=True)
-        publisher = session.declare_publisher(args.key, encoding=enc,
-                                              congestion_control=zenoh.CongestionControl.BLOCK)
+        publisher = session.declare_publisher(
+            args.key, encoding=enc, congestion_control=zenoh.CongestionControl.BLOCK
+        )
         deadline = time.monotonic() + 15
         while args.subscribers and not publisher.matching_status.matching:
             if time.monotonic() > deadline or stop.is_set():

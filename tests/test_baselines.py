@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from ingest.sim import Simulator
-from trainer.baselines import (
+from whyte.ingest.sim import Simulator
+from whyte.trainer.baselines import (
     FreMEn,
     Hist,
     Mean,
@@ -15,7 +14,7 @@ from trainer.baselines import (
     fremen_periods,
     fremen_spectrum,
 )
-from trainer.domain import Domain
+from whyte.trainer.domain import Domain
 
 DAY = 86_400.0
 MONDAY = 1_700_438_400.0  # 2023-11-20 00:00 UTC, a Monday
@@ -60,10 +59,15 @@ def test_weights_count_as_detections():
     np.testing.assert_allclose(one.rate_, four.rate_)
 
 
-@pytest.mark.parametrize("make", [lambda: Mean(cell_m=1.0, bin_s=1800.0),
-                                  lambda: Hist(24, cell_m=1.0, bin_s=1800.0),
-                                  lambda: Hist(5, cell_m=1.0, bin_s=1800.0),
-                                  lambda: FreMEn(3, cell_m=1.0, bin_s=1800.0)])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: Mean(cell_m=1.0, bin_s=1800.0),
+        lambda: Hist(24, cell_m=1.0, bin_s=1800.0),
+        lambda: Hist(5, cell_m=1.0, bin_s=1800.0),
+        lambda: FreMEn(3, cell_m=1.0, bin_s=1800.0),
+    ],
+)
 def test_predictions_over_the_observed_training_time_sum_to_the_count(two_weeks, make):
     _, d, domain = two_weeks
     model = make().fit(d.t, d.x, d.y, domain=domain)
@@ -87,9 +91,20 @@ def test_hist_recovers_the_daily_profile(two_weeks):
     edges = wednesday + 3600.0 * np.arange(25)
     predicted = hist.grid_counts(X_EDGES, Y_EDGES, edges).sum(axis=(1, 2))
     # Truth: the hourly count averaged over the training weekdays.
-    truth = np.array([np.mean([sim.expected_count(MONDAY + k * DAY + h * 3600.0,
-                                                  MONDAY + k * DAY + (h + 1) * 3600.0)
-                               for k in range(14) if k % 7 < 5]) for h in range(24)])
+    truth = np.array(
+        [
+            np.mean(
+                [
+                    sim.expected_count(
+                        MONDAY + k * DAY + h * 3600.0, MONDAY + k * DAY + (h + 1) * 3600.0
+                    )
+                    for k in range(14)
+                    if k % 7 < 5
+                ]
+            )
+            for h in range(24)
+        ]
+    )
     busy = np.arange(7, 20)
     np.testing.assert_allclose(predicted[busy], truth[busy], rtol=0.12, atol=15.0)
     assert predicted[[8, 12, 16]].min() > 5 * predicted[[10, 14]].min()  # the bumps are kept
@@ -100,8 +115,9 @@ def test_hist_falls_back_to_the_mean_in_never_observed_hours(two_weeks):
     hist = Hist(24, cell_m=1.0, bin_s=3600.0).fit(d.t, d.x, d.y, domain=domain)
     mean = Mean(cell_m=1.0, bin_s=3600.0).fit(d.t, d.x, d.y, domain=domain)
     night = MONDAY + 16 * DAY + 3600.0 * np.array([2.0, 3.0])
-    np.testing.assert_allclose(hist.grid_counts(X_EDGES, Y_EDGES, night),
-                               mean.grid_counts(X_EDGES, Y_EDGES, night))
+    np.testing.assert_allclose(
+        hist.grid_counts(X_EDGES, Y_EDGES, night), mean.grid_counts(X_EDGES, Y_EDGES, night)
+    )
 
 
 def test_fremen_finds_the_24_hour_component():
@@ -124,8 +140,11 @@ def test_fremen_candidate_periods_are_a_week_over_n_down_to_two_hours():
 def test_fremen_predictions_are_never_negative(two_weeks):
     _, d, domain = two_weeks
     model = FreMEn(5, cell_m=0.5, bin_s=600.0).fit(d.t, d.x, d.y, domain=domain)
-    grid = model.grid_counts(np.arange(-8, 10.01, 0.5), np.arange(-2, 15.01, 0.5),
-                             MONDAY + 21 * DAY + 600.0 * np.arange(145))
+    grid = model.grid_counts(
+        np.arange(-8, 10.01, 0.5),
+        np.arange(-2, 15.01, 0.5),
+        MONDAY + 21 * DAY + 600.0 * np.arange(145),
+    )
     assert grid.min() >= 0.0
 
 
@@ -136,8 +155,9 @@ def test_fremen_from_a_shared_spectrum_equals_a_direct_fit(two_weeks):
     a = fremen_from_spectrum(series, spectrum, 2)
     b = FreMEn(2, cell_m=1.0, bin_s=1800.0).fit_series(series)
     edges = MONDAY + 15 * DAY + 1800.0 * np.arange(49)
-    np.testing.assert_allclose(a.grid_counts(X_EDGES, Y_EDGES, edges),
-                               b.grid_counts(X_EDGES, Y_EDGES, edges))
+    np.testing.assert_allclose(
+        a.grid_counts(X_EDGES, Y_EDGES, edges), b.grid_counts(X_EDGES, Y_EDGES, edges)
+    )
 
 
 def test_coarser_lattice_grids_aggregate_cells():
@@ -172,9 +192,14 @@ def test_bad_use_raises_clear_errors():
         Mean(cell_m=0.0).fit([1.0], [0.2], [0.2], domain=domain)
 
 
-@pytest.mark.parametrize("make", [lambda: Mean(cell_m=0.5, bin_s=1800.0),
-                                  lambda: Hist(8, cell_m=0.5, bin_s=1800.0),
-                                  lambda: FreMEn(4, cell_m=0.5, bin_s=1800.0)])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: Mean(cell_m=0.5, bin_s=1800.0),
+        lambda: Hist(8, cell_m=0.5, bin_s=1800.0),
+        lambda: FreMEn(4, cell_m=0.5, bin_s=1800.0),
+    ],
+)
 def test_every_baseline_keeps_the_shared_contract(two_weeks, make):
     _, d, domain = two_weeks
     t, x, y = d.t.copy(), d.x.copy(), d.y.copy()

@@ -12,9 +12,12 @@ import time
 import pytest
 from bus_stack import assert_exactly_once, expected_detections, stored_detections
 
-pytestmark = [pytest.mark.bus,
-              pytest.mark.skipif(not os.environ.get("WHYTE_CHAOS"),
-                                 reason="opt-in: set WHYTE_CHAOS=1 (about 20 s)")]
+pytestmark = [
+    pytest.mark.bus,
+    pytest.mark.skipif(
+        not os.environ.get("WHYTE_CHAOS"), reason="opt-in: set WHYTE_CHAOS=1 (about 20 s)"
+    ),
+]
 
 ROBOTS = ["robot1", "robot2", "robot3"]
 

@@ -1,6 +1,6 @@
 """End to end over a loopback router: robots -> ingest -> store, exactly once.
 
-Real processes (`python -m query.router`, `whyte-ingest serve`, `whyte-store
+Real processes (`python -m whyte.query.router`, `whyte-ingest serve`, `whyte-store
 serve`, three `whyte-ingest publish --sim`), multicast off, a free port per
 test. The shards must hold exactly the simulated detections of each robot,
 once each, also when one process is killed with SIGKILL mid-stream and
@@ -65,8 +65,7 @@ def test_three_robots_two_ingests_end_to_end_exactly_once(stack):
     assert duplicates >= stored * 0.9, last
 
 
-@pytest.mark.parametrize("victim", ["publisher", "publisher-sigterm", "ingest", "store",
-                                    "router"])
+@pytest.mark.parametrize("victim", ["publisher", "publisher-sigterm", "ingest", "store", "router"])
 def test_kill9_and_restart_mid_stream_keeps_exactly_once(stack, victim):
     stack.router()
     stack.store()
@@ -77,9 +76,15 @@ def test_kill9_and_restart_mid_stream_keeps_exactly_once(stack, victim):
     victim_name = "pub-robot2" if victim.startswith("publisher") else victim
     proc = stack.procs[victim_name]
     # mid-stream: some messages of robot2 are acknowledged, the stream is not over
-    wait_until(lambda: "acked" in stack.procs["pub-robot2"].log()
-               and " acked 0," not in stack.procs["pub-robot2"].log().splitlines()[-1],
-               20, "robot2 to get acks", stack.logs)
+    wait_until(
+        lambda: (
+            "acked" in stack.procs["pub-robot2"].log()
+            and " acked 0," not in stack.procs["pub-robot2"].log().splitlines()[-1]
+        ),
+        20,
+        "robot2 to get acks",
+        stack.logs,
+    )
     time.sleep(0.5)
     assert stack.procs["pub-robot2"].alive(), "the stream ended before the kill"
     if victim == "publisher-sigterm":  # a clean stop: exit 0, the spool keeps the rest
@@ -106,12 +111,22 @@ def test_kill9_and_restart_mid_stream_keeps_exactly_once(stack, victim):
 def test_bad_configuration_exits_2_with_one_line(stack):
     bad = stack.root / "bad.toml"
     bad.write_text("[site]\nbounds = [1, 0, 0, 1]\n")
-    for argv in (["-m", "ingest", "serve", "--config", str(bad)],
-                 ["-m", "store", "serve", "--config", str(bad)],
-                 ["-m", "ingest", "publish", "--config", str(bad), "--sim"],
-                 ["-m", "ingest", "publish", "--config", str(stack.config), "--sim",
-                  "--file", "x.txt"],
-                 ["-m", "query.router", "--config", str(stack.root / "missing.toml")]):
+    for argv in (
+        ["-m", "whyte.ingest", "serve", "--config", str(bad)],
+        ["-m", "whyte.store", "serve", "--config", str(bad)],
+        ["-m", "whyte.ingest", "publish", "--config", str(bad), "--sim"],
+        [
+            "-m",
+            "whyte.ingest",
+            "publish",
+            "--config",
+            str(stack.config),
+            "--sim",
+            "--file",
+            "x.txt",
+        ],
+        ["-m", "whyte.query.router", "--config", str(stack.root / "missing.toml")],
+    ):
         proc = stack.start("bad", *argv)
         assert proc.wait(30) == 2, proc.log()
         lines = [line for line in proc.log().splitlines() if line.strip()]
@@ -130,5 +145,7 @@ def test_publisher_exits_1_when_acks_never_come_and_resends_later(stack):
     assert again.wait(30) == 0, again.log()
     assert "resending" in again.log()
     _stop_all(stack)
-    assert_exactly_once(expected_detections(["robot1"], n_robots=1, per_day=500.0),
-                        stored_detections(stack.root / "data"))
+    assert_exactly_once(
+        expected_detections(["robot1"], n_robots=1, per_day=500.0),
+        stored_detections(stack.root / "data"),
+    )

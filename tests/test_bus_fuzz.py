@@ -25,10 +25,9 @@ from bus_stack import (
     stored_detections,
     wait_until,
 )
-
-from ingest import wire
-from ingest.validate import read_dead_letters
-from query import keys
+from whyte.ingest import wire
+from whyte.ingest.validate import read_dead_letters
+from whyte.query.core import keys
 
 pytestmark = pytest.mark.bus
 
@@ -37,8 +36,11 @@ BASE = 10**6  # seqs of the well-formed bad messages: far above robot1's own
 
 def _batch(seq: int, n: int = 5, **columns: np.ndarray) -> wire.DetectionBatch:
     rng = np.random.default_rng(seq)
-    cols = {"t": START_T + 40_000 + rng.uniform(0, 60, n), "x": rng.uniform(-3, 3, n),
-            "y": rng.uniform(-1, 1, n)}
+    cols = {
+        "t": START_T + 40_000 + rng.uniform(0, 60, n),
+        "x": rng.uniform(-3, 3, n),
+        "y": rng.uniform(-1, 1, n),
+    }
     cols.update(columns)
     return wire.DetectionBatch(SITE, "robot1", "map", seq, **cols)
 
@@ -50,9 +52,15 @@ def bad_messages() -> list[tuple[str, bytes]]:
     for size in (0, 1, 7, 64, 300, 2000):  # random bytes
         bad.append(("detections", rng.bytes(size)))
     good = msgpack.unpackb(wire.encode(_batch(BASE)), raw=False)
-    for change in ({"schema": "whyte/detections/9"}, {"schema": "whyte/detects/1"},
-                   {"seq": "7"}, {"t": [1.0, 2.0, 3.0, 4.0, 5.0]}, {"site": 5},
-                   {"n": 6}, {"extra": 1}):
+    for change in (
+        {"schema": "whyte/detections/9"},
+        {"schema": "whyte/detects/1"},
+        {"seq": "7"},
+        {"t": [1.0, 2.0, 3.0, 4.0, 5.0]},
+        {"site": 5},
+        {"n": 6},
+        {"extra": 1},
+    ):
         bad.append(("detections", msgpack.packb({**good, **change}, use_bin_type=True)))
     bad.append(("detections", msgpack.packb([1, 2, 3])))
     bad.append(("detections", wire.encode(_batch(BASE + 1, x=np.array([0, np.nan, 1, 2, 3.0])))))
@@ -60,26 +68,69 @@ def bad_messages() -> list[tuple[str, bytes]]:
     bad.append(("detections", wire.encode(_batch(BASE + 3, x=np.full(5, 1000.0)))))
     bad.append(("detections", wire.encode(_batch(BASE + 4, t=np.full(5, time.time() + 864_000)))))
     huge = 150_000  # more than ingest.max_batch (100 000), less than ingest.max_bytes
-    bad.append(("detections", wire.encode(_batch(BASE + 5, n=huge, t=np.full(huge, START_T + 1e4),
-                                                 x=np.zeros(huge), y=np.zeros(huge)))))
-    bad.append(("detections", msgpack.packb({**good, "t": b"\0" * (5 << 20)},
-                                            use_bin_type=True)))  # over ingest.max_bytes
-    bad.append(("coverage", wire.encode(wire.CoverageReport(
-        SITE, "robot1", BASE + 6, START_T + 9e4, START_T + 8e4, (-8, 10, -2, 15)))))
-    bad.append(("detections", wire.encode(wire.CoverageReport(
-        SITE, "robot1", BASE + 7, START_T + 8e4, START_T + 9e4, (-8, 10, -2, 15)))))
+    bad.append(
+        (
+            "detections",
+            wire.encode(
+                _batch(
+                    BASE + 5,
+                    n=huge,
+                    t=np.full(huge, START_T + 1e4),
+                    x=np.zeros(huge),
+                    y=np.zeros(huge),
+                )
+            ),
+        )
+    )
+    bad.append(
+        ("detections", msgpack.packb({**good, "t": b"\0" * (5 << 20)}, use_bin_type=True))
+    )  # over ingest.max_bytes
+    bad.append(
+        (
+            "coverage",
+            wire.encode(
+                wire.CoverageReport(
+                    SITE, "robot1", BASE + 6, START_T + 9e4, START_T + 8e4, (-8, 10, -2, 15)
+                )
+            ),
+        )
+    )
+    bad.append(
+        (
+            "detections",
+            wire.encode(
+                wire.CoverageReport(
+                    SITE, "robot1", BASE + 7, START_T + 8e4, START_T + 9e4, (-8, 10, -2, 15)
+                )
+            ),
+        )
+    )
     bad.append(("detections", wire.encode(wire.Ack(SITE, "robot1", 3))))
     other = _batch(BASE + 8)
-    bad.append(("detections", wire.encode(wire.DetectionBatch(
-        SITE, "robot2", "map", BASE + 8, other.t, other.x, other.y))))
-    bad.append(("detections", wire.encode(wire.DetectionBatch(
-        "elsewhere", "robot1", "map", BASE + 9, other.t, other.x, other.y))))
+    bad.append(
+        (
+            "detections",
+            wire.encode(
+                wire.DetectionBatch(SITE, "robot2", "map", BASE + 8, other.t, other.x, other.y)
+            ),
+        )
+    )
+    bad.append(
+        (
+            "detections",
+            wire.encode(
+                wire.DetectionBatch(
+                    "elsewhere", "robot1", "map", BASE + 9, other.t, other.x, other.y
+                )
+            ),
+        )
+    )
     return bad
 
 
 def _first_good_message() -> bytes:
     """robot1's seq-0 message exactly as its publisher encodes it (the plan is deterministic)."""
-    from ingest import publisher as pub
+    from whyte.ingest import publisher as pub
 
     source = pub.sim_source("robot1", 3, 1.0, 7, 9000.0, START_T, "UTC")
     planned = pub.plan(source, 1000, 60.0, 300.0)
@@ -103,20 +154,33 @@ def test_fuzzing_over_the_bus(stack):
     bad = bad_messages()
     good = _first_good_message()
     with zenoh.open(stack.client_config()) as session:
-        wait_until(lambda: " acked 0," not in (pub.log().splitlines() or [" acked 0,"])[-1]
-                   and "acked" in pub.log(), 20, "robot1 to get acks", stack.logs)
+        wait_until(
+            lambda: (
+                " acked 0," not in (pub.log().splitlines() or [" acked 0,"])[-1]
+                and "acked" in pub.log()
+            ),
+            20,
+            "robot1 to get acks",
+            stack.logs,
+        )
         block = zenoh.CongestionControl.BLOCK
         for i, (leaf, payload) in enumerate(bad):
-            key = keys.detections(SITE, "robot1") if leaf == "detections" else \
-                keys.coverage(SITE, "robot1")
+            key = (
+                keys.detections(SITE, "robot1")
+                if leaf == "detections"
+                else keys.coverage(SITE, "robot1")
+            )
             session.put(key, payload, congestion_control=block)
             if i % 3 == 0:
                 session.put(keys.detections(SITE, "robot1"), good, congestion_control=block)
             time.sleep(0.02)  # interleaved with robot1's own batches
         assert pub.wait(60) == 0, stack.logs()
-        ingest = wait_until(lambda: (s := _status(session, "ingest", "ingest"))["rejected"]
-                            >= len(bad) and s, 20, "ingest to count every bad message",
-                            stack.logs)
+        ingest = wait_until(
+            lambda: (s := _status(session, "ingest", "ingest"))["rejected"] >= len(bad) and s,
+            20,
+            "ingest to count every bad message",
+            stack.logs,
+        )
         store = _status(session, "store", "store")
     assert ingest["rejected"] == len(bad), ingest
     assert ingest["duplicates"] >= 1, ingest  # the replayed good batch (same tag) was dropped

@@ -27,14 +27,28 @@ def test_lincoln_file_replayed_exactly_once(stack):
     stack.router()
     stack.store()
     stack.ingest()
-    pub = stack.start("pub-lincoln", "-m", "ingest", "publish", "--config", str(stack.config),
-                      "--robot", "lincoln1", "--file", str(part), "--start", "2026-03-05",
-                      "--speed", "0")
+    pub = stack.start(
+        "pub-lincoln",
+        "-m",
+        "whyte.ingest",
+        "publish",
+        "--config",
+        str(stack.config),
+        "--robot",
+        "lincoln1",
+        "--file",
+        str(part),
+        "--start",
+        "2026-03-05",
+        "--speed",
+        "0",
+    )
     assert pub.wait(60) == 0, stack.logs()
     for name in ("ingest", "store", "router"):
         assert stack.procs[name].terminate(10) == 0
-    first_day = datetime.fromtimestamp(raw[0, 0], UTC).replace(hour=0, minute=0,
-                                                                        second=0, microsecond=0)
+    first_day = datetime.fromtimestamp(raw[0, 0], UTC).replace(
+        hour=0, minute=0, second=0, microsecond=0
+    )
     offset = datetime(2026, 3, 5, tzinfo=UTC).timestamp() - first_day.timestamp()
     want = raw + np.array([offset, 0.0, 0.0])
     have = stored_detections(stack.root / "data")["lincoln1"]

@@ -9,10 +9,10 @@ import pytest
 import zenoh
 from bus_stack import SITE, wait_until
 from query_helpers import corrupt, handmade_model
-
-from query import keys, snapshot
-from store.serve import read_day_payload
-from store.shard import ShardReader
+from whyte.query import snapshot
+from whyte.query.core import keys
+from whyte.store.serve import read_day_payload
+from whyte.store.shard import ShardReader
 
 pytestmark = pytest.mark.bus
 
@@ -23,12 +23,15 @@ def test_days_close_and_shards_are_served_over_the_bus(stack):
     stack.ingest()
     closed: list[str] = []
     with zenoh.open(stack.client_config()) as session:
-        sub = session.declare_subscriber(keys.all_days_closed(SITE),
-                                         lambda s: closed.append(str(s.key_expr)))
+        sub = session.declare_subscriber(
+            keys.all_days_closed(SITE), lambda s: closed.append(str(s.key_expr))
+        )
         alive: list[tuple[str, str]] = []
         token_sub = session.liveliness().declare_subscriber(
-            keys.all_robots(SITE, "alive"), lambda s: alive.append((str(s.key_expr),
-                                                                     str(s.kind))), history=True)
+            keys.all_robots(SITE, "alive"),
+            lambda s: alive.append((str(s.key_expr), str(s.kind))),
+            history=True,
+        )
         pub = stack.publisher("robot1", robots=1, per_day=3000.0, days=2.0)
         assert pub.wait(60) == 0, stack.logs()  # Tuesday's detections close Monday
         wait_until(lambda: len(alive) >= 2, 10, "the robot's token to come and go")
@@ -43,8 +46,9 @@ def test_days_close_and_shards_are_served_over_the_bus(stack):
         days = msgpack.unpackb(listing[0].payload.to_bytes(), raw=False)["days"]
         assert [d["day"] for d in days] == ["2026-03-02", "2026-03-03"]
         assert days[0]["closed"] and not days[1]["closed"]
-        replies = [r.ok for r in session.get(keys.shards(SITE) + "/2026-03-02", timeout=10.0)
-                   if r.ok]
+        replies = [
+            r.ok for r in session.get(keys.shards(SITE) + "/2026-03-02", timeout=10.0) if r.ok
+        ]
         assert len(replies) == 1
         remote = read_day_payload(replies[0].payload.to_bytes())
         sub.undeclare()
@@ -64,8 +68,10 @@ def test_router_keeps_the_highest_valid_model_for_late_joiners(stack):
         for payload in (v[1], v[2], v[3], corrupt(v[3]), v[1]):
             trainer.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
     with zenoh.open(stack.client_config()) as late:  # the trainer is gone
+
         def latest():
             got = [r.ok for r in late.get(keys.all_models(SITE), timeout=2.0) if r.ok]
             return got and snapshot.snapshot_version(got[0].payload.to_bytes()) == 3
+
         wait_until(latest, 10, "the router to answer with version 3")
     assert stack.procs["router"].terminate(10) == 0

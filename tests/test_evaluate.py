@@ -7,13 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-import trainer.evaluate as ev
-from ingest.sim import Simulator
-from trainer.baselines import Hist
-from trainer.cli import main
-from trainer.evaluate import EvalOptions, EvaluationError, evaluate, format_report, sample_of
-from trainer.textdata import TextData, TextDataError, parse_lines, read_text
+import whyte.trainer.evaluate as ev
+from whyte.ingest.readers import TextData, TextDataError, parse_lines, read_text
+from whyte.ingest.sim import Simulator
+from whyte.trainer.baselines import Hist
+from whyte.trainer.cli import main
+from whyte.trainer.evaluate import EvalOptions, EvaluationError, evaluate, format_report, sample_of
 
 DAY = 86_400.0
 MONDAY = 1_700_438_400.0  # 2023-11-20 00:00 UTC
@@ -23,8 +22,14 @@ FAST = EvalOptions(cells_m=(0.5, 1.0), bins_min=(30.0, 60.0))
 
 # -- text files ---------------------------------------------------------------------
 def test_reads_the_first_three_columns_and_ignores_the_rest():
-    data = parse_lines(["1495706022.77 2.5404 -0.8932 7.9005 1.1034 WP4\n",
-                        "\n", "# comment\n", "1495706023.31 -0.3481 5.1655 11.5 -4.5 WP11\n"])
+    data = parse_lines(
+        [
+            "1495706022.77 2.5404 -0.8932 7.9005 1.1034 WP4\n",
+            "\n",
+            "# comment\n",
+            "1495706023.31 -0.3481 5.1655 11.5 -4.5 WP11\n",
+        ]
+    )
     np.testing.assert_allclose(data.t, [1495706022.77, 1495706023.31])
     np.testing.assert_allclose(data.x, [2.5404, -0.3481])
     np.testing.assert_allclose(data.w, [1.0, 1.0])
@@ -32,24 +37,32 @@ def test_reads_the_first_three_columns_and_ignores_the_rest():
 
 
 def test_a_range_header_is_the_domain_and_weights_are_the_fourth_column():
-    data = parse_lines(["100 200\n", "-1 1\n", "0 5\n", "150 0.5 1.0 3\n", "160 0 2 1\n"],
-                       weighted=True)
+    data = parse_lines(
+        ["100 200\n", "-1 1\n", "0 5\n", "150 0.5 1.0 3\n", "160 0 2 1\n"], weighted=True
+    )
     assert data.span == (100.0, 200.0)
     assert data.bounds == (-1.0, 1.0, 0.0, 5.0)
     np.testing.assert_allclose(data.w, [3.0, 1.0])
 
 
-@pytest.mark.parametrize(("lines", "weighted", "message"), [
-    (["1 2 3\n", "4 five 6\n"], False, r"x\.txt:2: not a number: 'five'"),
-    (["1 2 3\n", "4 nan 6\n"], False, r"x\.txt:2: value must be finite"),
-    (["1 2 inf\n"], False, r"x\.txt:1: value must be finite"),
-    (["1 2\n", "3 4\n"], False, r"range header has 2 of its 3 lines"),
-    (["1 2 3\n", "4 5\n"], False, r"x\.txt:2: expected at least 3 columns"),
-    (["1 2 3\n"], True, r"x\.txt:1: expected at least 4 columns \(t x y weight\)"),
-    (["1 2 3 -1\n"], True, r"x\.txt:1: weight must be >= 0"),
-    (["5 1\n", "0 1\n", "0 1\n"], False, r"x\.txt:1: range header 't0 t1' needs min < max"),
-    (["0 10\n", "0 1\n", "0 1\n", "5 0.5 2\n"], False, r"x\.txt:4: .* outside the range header"),
-])
+@pytest.mark.parametrize(
+    ("lines", "weighted", "message"),
+    [
+        (["1 2 3\n", "4 five 6\n"], False, r"x\.txt:2: not a number: 'five'"),
+        (["1 2 3\n", "4 nan 6\n"], False, r"x\.txt:2: value must be finite"),
+        (["1 2 inf\n"], False, r"x\.txt:1: value must be finite"),
+        (["1 2\n", "3 4\n"], False, r"range header has 2 of its 3 lines"),
+        (["1 2 3\n", "4 5\n"], False, r"x\.txt:2: expected at least 3 columns"),
+        (["1 2 3\n"], True, r"x\.txt:1: expected at least 4 columns \(t x y weight\)"),
+        (["1 2 3 -1\n"], True, r"x\.txt:1: weight must be >= 0"),
+        (["5 1\n", "0 1\n", "0 1\n"], False, r"x\.txt:1: range header 't0 t1' needs min < max"),
+        (
+            ["0 10\n", "0 1\n", "0 1\n", "5 0.5 2\n"],
+            False,
+            r"x\.txt:4: .* outside the range header",
+        ),
+    ],
+)
 def test_malformed_lines_name_the_file_and_line(lines, weighted, message):
     with pytest.raises(TextDataError, match=message):
         parse_lines(lines, "x.txt", weighted)
@@ -63,8 +76,9 @@ def test_missing_files_are_a_clear_error(tmp_path):
 # -- samples and domains ------------------------------------------------------------
 def _text(t, x, y, name="f", span=None, bounds=None) -> TextData:
     t = np.asarray(t, float)
-    return TextData(t, np.asarray(x, float), np.asarray(y, float), np.ones(t.size), span,
-                    bounds, name)
+    return TextData(
+        t, np.asarray(x, float), np.asarray(y, float), np.ones(t.size), span, bounds, name
+    )
 
 
 def test_without_header_the_domain_is_whole_days_and_each_days_watch():
@@ -81,8 +95,9 @@ def test_closed_hours_count_as_observed_over_the_whole_days():
     options = EvalOptions(closed="19:00-07:00")
     sample = sample_of([_text(t, [0, 1], [0, 1])], options, "train")
     closed = sample.domain.closed
-    np.testing.assert_allclose(closed, [[MONDAY, MONDAY + 7 * 3600],
-                                        [MONDAY + 19 * 3600, MONDAY + DAY]])
+    np.testing.assert_allclose(
+        closed, [[MONDAY, MONDAY + 7 * 3600], [MONDAY + 19 * 3600, MONDAY + DAY]]
+    )
 
 
 def test_a_header_span_is_observed_whole():
@@ -114,8 +129,9 @@ class _StandIn:
 
 def _stand_in_fit(train, options, say):
     points = ev._expanded(train, options.disc_m)
-    hist = Hist(12, cell_m=0.5, bin_s=1800.0).fit(points.t, points.x, points.y, points.w,
-                                                  train.domain)
+    hist = Hist(12, cell_m=0.5, bin_s=1800.0).fit(
+        points.t, points.x, points.y, points.w, train.domain
+    )
     return _StandIn(hist), {"clusters": 0, "periods_h": [24.0], "bytes": 123}
 
 
@@ -140,7 +156,8 @@ def test_the_result_has_the_documented_shape(result):
         assert set(grid["rmsd"]) == set(grid["ratio"]) == {"whyte", "mean", "hist", "fremen"}
         assert grid["ratio"]["mean"] == 0.0
         assert grid["ratio"]["hist"] == pytest.approx(
-            1 - grid["rmsd"]["hist"] / grid["rmsd"]["mean"])
+            1 - grid["rmsd"]["hist"] / grid["rmsd"]["mean"]
+        )
     json.dumps(result)  # plain values only
 
 
@@ -158,8 +175,15 @@ def test_the_baselines_beat_mean_on_rhythmic_data(result):
 
 def test_parameters_are_chosen_on_training_data_only():
     train = _sample(_sim_days(0, 2, seed=1), name="train")
-    runs = [evaluate(train, _sample(_sim_days(first, 1, seed=seed), name="test"), FAST,
-                     whyte_fit=_stand_in_fit) for first, seed in ((2, 2), (3, 9))]
+    runs = [
+        evaluate(
+            train,
+            _sample(_sim_days(first, 1, seed=seed), name="test"),
+            FAST,
+            whyte_fit=_stand_in_fit,
+        )
+        for first, seed in ((2, 2), (3, 9))
+    ]
     for method in ("hist", "fremen"):
         a, b = (r["methods"][method]["params"] for r in runs)
         assert a == b
@@ -171,8 +195,9 @@ def test_parameters_are_chosen_on_training_data_only():
 def test_one_training_day_selects_by_poisson_thinning():
     train = _sample(_sim_days(0, 1, seed=1), name="train")
     test = _sample(_sim_days(1, 1, seed=2), name="test")
-    out = evaluate(train, test, EvalOptions(cells_m=(1.0,), bins_min=(60.0,)),
-                   whyte_fit=_stand_in_fit)
+    out = evaluate(
+        train, test, EvalOptions(cells_m=(1.0,), bins_min=(60.0,)), whyte_fit=_stand_in_fit
+    )
     assert out["methods"]["hist"]["params"]["selection"] == "poisson-thinning"
 
 
@@ -185,30 +210,52 @@ def test_test_before_train_is_refused():
 
 def test_the_report_shows_every_table(result):
     text = format_report(result)
-    for needle in ("scoring 'domain'", "scoring 'watched'", "Model size (Table I",
-                   "Fit time:", "whyte: 0 clusters, periods 24 h", "hist: h chosen by"):
+    for needle in (
+        "scoring 'domain'",
+        "scoring 'watched'",
+        "Model size (Table I",
+        "Fit time:",
+        "whyte: 0 clusters, periods 24 h",
+        "hist: h chosen by",
+    ):
         assert needle in text
 
 
 # -- the command line --------------------------------------------------------------------
 def _write(path: Path, d) -> Path:
-    path.write_text("".join(f"{t:.3f} {x:.4f} {y:.4f} WP1\n" for t, x, y in zip(d.t, d.x, d.y,
-                                                                                strict=True)))
+    path.write_text(
+        "".join(f"{t:.3f} {x:.4f} {y:.4f} WP1\n" for t, x, y in zip(d.t, d.x, d.y, strict=True))
+    )
     return path
 
 
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     root = tmp_path_factory.mktemp("eval")
-    return (_write(root / "mon.txt", _sim_days(0, 1, seed=1)),
-            _write(root / "tue.txt", _sim_days(1, 1, seed=3)),
-            _write(root / "wed.txt", _sim_days(2, 1, seed=2)))
+    return (
+        _write(root / "mon.txt", _sim_days(0, 1, seed=1)),
+        _write(root / "tue.txt", _sim_days(1, 1, seed=3)),
+        _write(root / "wed.txt", _sim_days(2, 1, seed=2)),
+    )
 
 
 def test_json_prints_exactly_one_object(files, monkeypatch, capsys):
     monkeypatch.setattr(ev, "_default_whyte_fit", _stand_in_fit)
-    code = main(["evaluate", "--train", str(files[0]), str(files[1]), "--test", str(files[2]),
-                 "--cells", "1", "--bins", "60", "--json"])
+    code = main(
+        [
+            "evaluate",
+            "--train",
+            str(files[0]),
+            str(files[1]),
+            "--test",
+            str(files[2]),
+            "--cells",
+            "1",
+            "--bins",
+            "60",
+            "--json",
+        ]
+    )
     out = capsys.readouterr()
     assert code == 0
     result = json.loads(out.out)
@@ -218,24 +265,41 @@ def test_json_prints_exactly_one_object(files, monkeypatch, capsys):
 
 def test_the_human_report_is_the_default(files, monkeypatch, capsys):
     monkeypatch.setattr(ev, "_default_whyte_fit", _stand_in_fit)
-    assert main(["evaluate", "--train", str(files[0]), "--test", str(files[2]),
-                 "--cells", "1", "--bins", "60"]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                "--train",
+                str(files[0]),
+                "--test",
+                str(files[2]),
+                "--cells",
+                "1",
+                "--bins",
+                "60",
+            ]
+        )
+        == 0
+    )
     assert "Model size (Table I" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize(("extra", "message"), [
-    (["--cells", "0.1,x"], "--cells: expected"),
-    (["--cells", "0,1"], "--cells: expected positive"),
-    (["--bins", "-5"], "--bins: expected positive"),
-    (["--bins", "2000"], "longer than a day"),
-    (["--closed", "25:00-07:00"], "--closed:"),
-    (["--closed", "evening"], "--closed:"),
-    (["--tz", "Mars/Olympus"], "--tz: unknown time zone"),
-    (["--disc", "-1"], "--disc:"),
-    (["--clusters", "0"], "--clusters"),
-    (["--periods", "24x"], "--periods: bad duration"),
-    (["--periods", ","], "--periods: expected periods"),
-])
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--cells", "0.1,x"], "--cells: expected"),
+        (["--cells", "0,1"], "--cells: expected positive"),
+        (["--bins", "-5"], "--bins: expected positive"),
+        (["--bins", "2000"], "longer than a day"),
+        (["--closed", "25:00-07:00"], "--closed:"),
+        (["--closed", "evening"], "--closed:"),
+        (["--tz", "Mars/Olympus"], "--tz: unknown time zone"),
+        (["--disc", "-1"], "--disc:"),
+        (["--clusters", "0"], "--clusters"),
+        (["--periods", "24x"], "--periods: bad duration"),
+        (["--periods", ","], "--periods: expected periods"),
+    ],
+)
 def test_bad_options_are_one_line_and_exit_2(files, extra, message, capsys):
     code = main(["evaluate", "--train", str(files[0]), "--test", str(files[2]), *extra])
     err = capsys.readouterr().err
@@ -277,9 +341,20 @@ def test_missing_arguments_exit_2(capsys):
 def test_lincoln_whyte_beats_mean_and_the_json_has_the_documented_shape(capsys):
     if not LINCOLN.is_dir():
         pytest.skip(f"Lincoln sample data set not found at {LINCOLN}")
-    code = main(["evaluate", "--train", str(LINCOLN / "2017-05-25.txt"),
-                 "--test", str(LINCOLN / "2017-05-26.txt"), "--cells", "0.5,1",
-                 "--bins", "30,60", "--json"])
+    code = main(
+        [
+            "evaluate",
+            "--train",
+            str(LINCOLN / "2017-05-25.txt"),
+            "--test",
+            str(LINCOLN / "2017-05-26.txt"),
+            "--cells",
+            "0.5,1",
+            "--bins",
+            "30,60",
+            "--json",
+        ]
+    )
     assert code == 0
     result = json.loads(capsys.readouterr().out)
     assert set(result["methods"]) == {"whyte", "mean", "hist", "fremen"}
@@ -301,14 +376,32 @@ def test_weighted_files_train_on_their_weights(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(ev, "_default_whyte_fit", recording_fit)
     d = _sim_days(0, 1, seed=1)
     train = tmp_path / "train.txt"
-    train.write_text("".join(f"{t:.3f} {x:.4f} {y:.4f} 2.5\n" for t, x, y in zip(d.t, d.x, d.y,
-                                                                                   strict=True)))
+    train.write_text(
+        "".join(f"{t:.3f} {x:.4f} {y:.4f} 2.5\n" for t, x, y in zip(d.t, d.x, d.y, strict=True))
+    )
     e = _sim_days(1, 1, seed=2)
     test = tmp_path / "test.txt"
-    test.write_text("".join(f"{t:.3f} {x:.4f} {y:.4f} 1\n" for t, x, y in zip(e.t, e.x, e.y,
-                                                                                strict=True)))
-    assert main(["evaluate", "--train", str(train), "--test", str(test), "--weighted",
-                 "--cells", "1", "--bins", "60", "--json"]) == 0
+    test.write_text(
+        "".join(f"{t:.3f} {x:.4f} {y:.4f} 1\n" for t, x, y in zip(e.t, e.x, e.y, strict=True))
+    )
+    assert (
+        main(
+            [
+                "evaluate",
+                "--train",
+                str(train),
+                "--test",
+                str(test),
+                "--weighted",
+                "--cells",
+                "1",
+                "--bins",
+                "60",
+                "--json",
+            ]
+        )
+        == 0
+    )
     json.loads(capsys.readouterr().out)
     assert seen["weight"] == pytest.approx(2.5 * len(d))
 
@@ -326,10 +419,12 @@ def test_the_real_whyte_fit_takes_fixed_periods_and_clusters():
 def test_inputs_the_model_refuses_are_one_line_and_exit_2(tmp_path, capsys):
     d, e = _sim_days(0, 1, seed=1), _sim_days(1, 1, seed=2)
     train, test = tmp_path / "zero.txt", tmp_path / "test.txt"
-    train.write_text("".join(f"{t:.3f} {x:.4f} {y:.4f} 0\n" for t, x, y in zip(d.t, d.x, d.y,
-                                                                                 strict=True)))
-    test.write_text("".join(f"{t:.3f} {x:.4f} {y:.4f} 1\n" for t, x, y in zip(e.t, e.x, e.y,
-                                                                                strict=True)))
+    train.write_text(
+        "".join(f"{t:.3f} {x:.4f} {y:.4f} 0\n" for t, x, y in zip(d.t, d.x, d.y, strict=True))
+    )
+    test.write_text(
+        "".join(f"{t:.3f} {x:.4f} {y:.4f} 1\n" for t, x, y in zip(e.t, e.x, e.y, strict=True))
+    )
     code = main(["evaluate", "--train", str(train), "--test", str(test), "--weighted"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2

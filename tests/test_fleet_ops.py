@@ -8,26 +8,48 @@ import sys
 
 import pytest
 from bus_stack import REPO, SITE, Stack, wait_until
-
-from query import keys, ops
+from whyte.query import status
+from whyte.query.core import keys
 
 NOW = 1_800_000_000.0
 
 
 def test_status_rows_cover_every_process_kind_and_the_failing_store():
     replies = {
-        keys.status(SITE, "store", "s1"): {"process": "store", "received": 10, "stored": 9,
-                                           "stored_detections": 9000, "duplicates": 1,
-                                           "store_errors": 4, "queue": 0, "peak_rss": 80_000_000,
-                                           "failing_s": 3.2, "last_error": "No space left"},
-        keys.status(SITE, "robot", "r1"): {"process": "robot", "published": 12, "acked": 9,
-                                           "detections": 12000, "backlog": 3},
-        keys.status(SITE, "ingest", "i1"): {"process": "ingest", "received": 12, "rejected": 2,
-                                            "duplicates": 0, "forwarded_detections": 10000},
-        keys.status(SITE, "trainer", "t1"): {"process": "trainer", "latest_version": 4,
-                                             "latest_at": NOW - 30, "failed": 0},
+        keys.status(SITE, "store", "s1"): {
+            "process": "store",
+            "received": 10,
+            "stored": 9,
+            "stored_detections": 9000,
+            "duplicates": 1,
+            "store_errors": 4,
+            "queue": 0,
+            "peak_rss": 80_000_000,
+            "failing_s": 3.2,
+            "last_error": "No space left",
+        },
+        keys.status(SITE, "robot", "r1"): {
+            "process": "robot",
+            "published": 12,
+            "acked": 9,
+            "detections": 12000,
+            "backlog": 3,
+        },
+        keys.status(SITE, "ingest", "i1"): {
+            "process": "ingest",
+            "received": 12,
+            "rejected": 2,
+            "duplicates": 0,
+            "forwarded_detections": 10000,
+        },
+        keys.status(SITE, "trainer", "t1"): {
+            "process": "trainer",
+            "latest_version": 4,
+            "latest_at": NOW - 30,
+            "failed": 0,
+        },
     }
-    rows = ops.status_rows(replies, now=NOW)
+    rows = status.status_rows(replies, now=NOW)
     assert [r["process"] for r in rows] == ["ingest", "store", "trainer", "robot"]
     store = rows[1]
     assert (store["stored"], store["errors"], store["peak_rss_mb"]) == (9, 4, 80)
@@ -35,36 +57,62 @@ def test_status_rows_cover_every_process_kind_and_the_failing_store():
     robot = rows[3]
     assert (robot["received"], robot["stored"], robot["backlog"]) == (12, 9, 3)
     assert rows[2]["snapshot"] == "v4 (30 s ago)"
-    text = ops.render_status(rows, "whyte/site1/status/**")
+    text = status.render_status(rows, "whyte/site1/status/**")
     assert "FAILING" in text and "4 processes answered" in text
-    assert ops.verdict(replies) == (1, f"store writes failing: {keys.status(SITE, 'store', 's1')}")
-    assert ops.verdict({})[0] == 1
+    assert status.verdict(replies) == (
+        1,
+        f"store writes failing: {keys.status(SITE, 'store', 's1')}",
+    )
+    assert status.verdict({})[0] == 1
 
 
 def test_fleet_rows_join_liveliness_and_robot_status():
-    statuses = {keys.status("a", "robot", "r1"): {"backlog": 2, "last_detection_t": NOW - 5,
-                                                  "last_publish_at": NOW - 1, "published": 7}}
-    rows = ops.fleet_rows({("a", "r1"), ("b", "r9")}, statuses, now=NOW)
+    statuses = {
+        keys.status("a", "robot", "r1"): {
+            "backlog": 2,
+            "last_detection_t": NOW - 5,
+            "last_publish_at": NOW - 1,
+            "published": 7,
+        }
+    }
+    rows = status.fleet_rows({("a", "r1"), ("b", "r9")}, statuses, now=NOW)
     assert [(r["site"], r["robot"], r["backlog"], r["answered"]) for r in rows] == [
-        ("a", "r1", 2, True), ("b", "r9", None, False)]
+        ("a", "r1", 2, True),
+        ("b", "r9", None, False),
+    ]
     assert rows[0]["last_publish"] == "1 s ago"
-    text = ops.render_fleet(rows, "whyte/*/robots/*/alive")
+    text = status.render_fleet(rows, "whyte/*/robots/*/alive")
     assert "2 robots alive (a: 1, b: 1); no status from r9" in text
 
 
 def test_key_parsing():
-    assert ops.parse_status_key("whyte/s/status/store/x") == ("s", "store", "x")
-    assert ops.parse_status_key("whyte/s/models/main") is None
-    assert ops.parse_alive_key("whyte/s/robots/r1/alive") == ("s", "r1")
-    assert ops.status_selector(None) == "whyte/*/status/**"
+    assert status.parse_status_key("whyte/s/status/store/x") == ("s", "store", "x")
+    assert status.parse_status_key("whyte/s/models/main") is None
+    assert status.parse_alive_key("whyte/s/robots/r1/alive") == ("s", "r1")
+    assert status.status_selector(None) == "whyte/*/status/**"
 
 
 # -- real processes --------------------------------------------------------------------
 
+
 def query(stack: Stack, *argv: str) -> tuple[int, str, str]:
-    done = subprocess.run([sys.executable, "-m", "query.cli", *argv, "--config",
-                           str(stack.config), "--timeout", "3"], cwd=REPO, env=stack.env,
-                          capture_output=True, text=True, timeout=30)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "whyte.query.cli",
+            *argv,
+            "--config",
+            str(stack.config),
+            "--timeout",
+            "3",
+        ],
+        cwd=REPO,
+        env=stack.env,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     return done.returncode, done.stdout, done.stderr
 
 
@@ -79,9 +127,13 @@ def test_status_and_fleet_with_real_processes(stack):
     stack.router()
     stack.store()
     stack.ingest()
-    trainer = stack.start("trainer", "-m", "trainer", "serve", "--config", str(stack.config))
-    wait_until(lambda: "serving site" in trainer.log() or not trainer.alive(), 30,
-               "the trainer to serve", trainer.log)
+    trainer = stack.start("trainer", "-m", "whyte.trainer", "serve", "--config", str(stack.config))
+    wait_until(
+        lambda: "serving site" in trainer.log() or not trainer.alive(),
+        30,
+        "the trainer to serve",
+        trainer.log,
+    )
     try:
         check_status_and_fleet(stack)
     finally:
@@ -118,8 +170,12 @@ def check_status_and_fleet(stack: Stack) -> None:
     assert code == 0 and "2 robots alive (site1: 2)" in text
 
     stack.procs["pub-robot2"].kill9()  # liveliness DELETE arrives at once on a kill
-    fleet = wait_until(lambda: (d := query_json(stack, "fleet"))["sites"] == {SITE: 1} and d,
-                       15, "robot2 to leave the fleet", stack.logs)
+    fleet = wait_until(
+        lambda: (d := query_json(stack, "fleet"))["sites"] == {SITE: 1} and d,
+        15,
+        "robot2 to leave the fleet",
+        stack.logs,
+    )
     assert [r["robot"] for r in fleet["robots"]] == ["robot1"]
 
 
@@ -145,16 +201,49 @@ def test_two_linked_site_routers_show_the_whole_fleet(stack, tmp_path):
     stack.router()
     port = free_port()
     other = tmp_path / "other.toml"
-    other.write_text(stack.config.read_text().replace(stack.endpoint,
-                                                      f"tcp/127.0.0.1:{port}")
-                     .replace('id = "site1"', 'id = "site2"'))
-    router2 = stack.start("router2", "-m", "query.router", "--listen", f"tcp/127.0.0.1:{port}",
-                          "--config", str(other), "--connect", stack.endpoint, "--ident", "r2")
-    wait_until(lambda: "linked to" in router2.log() or not router2.alive(), 20,
-               "the second router", router2.log)
-    robot = stack.start("pub-far", "-m", "ingest", "publish", "--config", str(other), "--robot",
-                        "robot1", "--sim", "--robots", "1", "--start", "2026-03-02", "--speed",
-                        "600", "--per-day", "3000")
+    other.write_text(
+        stack.config.read_text()
+        .replace(stack.endpoint, f"tcp/127.0.0.1:{port}")
+        .replace('id = "site1"', 'id = "site2"')
+    )
+    router2 = stack.start(
+        "router2",
+        "-m",
+        "whyte.query.router",
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+        "--config",
+        str(other),
+        "--connect",
+        stack.endpoint,
+        "--ident",
+        "r2",
+    )
+    wait_until(
+        lambda: "linked to" in router2.log() or not router2.alive(),
+        20,
+        "the second router",
+        router2.log,
+    )
+    robot = stack.start(
+        "pub-far",
+        "-m",
+        "whyte.ingest",
+        "publish",
+        "--config",
+        str(other),
+        "--robot",
+        "robot1",
+        "--sim",
+        "--robots",
+        "1",
+        "--start",
+        "2026-03-02",
+        "--speed",
+        "600",
+        "--per-day",
+        "3000",
+    )
 
     def both() -> dict | None:
         assert robot.alive(), robot.log()

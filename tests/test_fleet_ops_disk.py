@@ -69,15 +69,33 @@ def fill(directory: Path) -> Path:
 
 
 def status(stack: Stack) -> tuple[int, dict]:
-    done = subprocess.run([sys.executable, "-m", "query.cli", "status", "--json", "--config",
-                           str(stack.config), "--timeout", "3"], cwd=REPO, env=stack.env,
-                          capture_output=True, text=True, timeout=30)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "whyte.query.cli",
+            "status",
+            "--json",
+            "--config",
+            str(stack.config),
+            "--timeout",
+            "3",
+        ],
+        cwd=REPO,
+        env=stack.env,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     return done.returncode, json.loads(done.stdout)
 
 
 def of(doc: dict, process: str, ident: str | None = None) -> dict:
-    return next(s for s in doc["status"].values()
-                if s.get("process") == process and ident in (None, s.get("ident")))
+    return next(
+        s
+        for s in doc["status"].values()
+        if s.get("process") == process and ident in (None, s.get("ident"))
+    )
 
 
 STACK_SETTINGS = {"store": {"error_exit_s": 6.0, "fsync": True}}
@@ -90,21 +108,38 @@ def test_full_disk_refuses_loudly_gives_up_then_a_restart_stores_everything_once
         stack.ingest()
         for robot in ROBOTS:  # ~9 h of watched event time in ~14 s
             stack.publisher(robot, "--speed", "2400", robots=2)
-        wait_until(lambda: of(status(stack)[1], "store")["stored"] > 4, 20,
-                   "the store to store", stack.logs)
+        wait_until(
+            lambda: of(status(stack)[1], "store")["stored"] > 4,
+            20,
+            "the store to store",
+            stack.logs,
+        )
 
         filler = fill(data)  # the disk is full
-        code, doc = wait_until(lambda: (r := status(stack))[0] == 1 and r, 15,
-                               "status to report the failing store", stack.logs)
+        code, doc = wait_until(
+            lambda: (r := status(stack))[0] == 1 and r,
+            15,
+            "status to report the failing store",
+            stack.logs,
+        )
         store = of(doc, "store")
         assert store["store_errors"] > 0 and "No space left" in store["last_error"]
-        text = subprocess.run([sys.executable, "-m", "query.cli", "status", "--config",
-                               str(stack.config)], cwd=REPO, env=stack.env, capture_output=True,
-                              text=True, timeout=30).stdout
+        text = subprocess.run(
+            [sys.executable, "-m", "whyte.query.cli", "status", "--config", str(stack.config)],
+            cwd=REPO,
+            env=stack.env,
+            capture_output=True,
+            text=True,
+            timeout=30,
+        ).stdout
         assert "not healthy: store writes failing" in text and "FAILING" in text
         assert "the store refuses data, writes fail" in stack.procs["store"].log()
-        wait_until(lambda: sum(of(status(stack)[1], "robot", r)["backlog"] for r in ROBOTS) > 4,
-                   15, "robots to keep spooling", stack.logs)
+        wait_until(
+            lambda: sum(of(status(stack)[1], "robot", r)["backlog"] for r in ROBOTS) > 4,
+            15,
+            "robots to keep spooling",
+            stack.logs,
+        )
         acked = {r: of(status(stack)[1], "robot", r)["acked"] for r in ROBOTS}
 
         # after store.error_exit_s of failing writes the store exits 1 (systemd restarts it)
@@ -128,7 +163,7 @@ def test_an_unwritable_data_directory_stops_the_store_with_one_line(stack):
     with tmpfs(stack.root / "data", size="1m") as data:
         assert _mount("-o", "remount,ro", str(data)).returncode == 0
         stack.router()
-        proc = stack.start("store", "-m", "store", "serve", "--config", str(stack.config))
+        proc = stack.start("store", "-m", "whyte.store", "serve", "--config", str(stack.config))
         assert proc.wait(30) == 2
         lines = [line for line in proc.log().splitlines() if "error" in line]
         assert len(lines) == 1 and "Read-only file system" in lines[0], proc.log()

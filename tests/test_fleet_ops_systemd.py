@@ -114,10 +114,18 @@ def test_systemd_analyze_verify_accepts_every_instance(tmp_path):
         instance = tmp_path / path.name.replace("@.", "@site1.")
         instance.symlink_to(path.name)
         instances.append(str(instance))
-    done = subprocess.run(["systemd-analyze", "verify", *sorted(instances)], capture_output=True,
-                          text=True, timeout=60, env={"SYSTEMD_UNIT_PATH": f"{tmp_path}:",
-                                                      "PATH": "/usr/bin:/bin"})
+    done = subprocess.run(
+        ["systemd-analyze", "verify", *sorted(instances)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={"SYSTEMD_UNIT_PATH": f"{tmp_path}:", "PATH": "/usr/bin:/bin"},
+    )
     assert done.returncode == 0 and not done.stderr.strip(), done.stderr + done.stdout
-    calendar = subprocess.run(["systemd-analyze", "calendar", "*-*-* 03:30:00"],
-                              capture_output=True, text=True, timeout=30)
+    calendar = subprocess.run(
+        ["systemd-analyze", "calendar", "*-*-* 03:30:00"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert calendar.returncode == 0, calendar.stderr

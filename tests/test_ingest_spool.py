@@ -6,10 +6,9 @@ import itertools
 
 import numpy as np
 import pytest
-
-from ingest import publisher as pub
-from ingest import wire
-from ingest.spool import Spool, SpoolError
+from whyte.ingest import publisher as pub
+from whyte.ingest import wire
+from whyte.ingest.spool import Spool, SpoolError
 
 START_T = 1772409600.0  # 2026-03-02 00:00 UTC
 
@@ -110,8 +109,14 @@ def test_bounded_and_overdue_with_backoff(tmp_path):
 def _source(n: int = 2000) -> pub.Source:
     rng = np.random.default_rng(0)
     t = np.sort(START_T + 32_400 + rng.uniform(0, 3600, n))
-    return pub.Source(t, rng.uniform(-5, 5, n), rng.uniform(-1, 1, n),
-                      ((START_T + 32_400, START_T + 36_000),), (-8, 10, -2, 15), "test")
+    return pub.Source(
+        t,
+        rng.uniform(-5, 5, n),
+        rng.uniform(-1, 1, n),
+        ((START_T + 32_400, START_T + 36_000),),
+        (-8, 10, -2, 15),
+        "test",
+    )
 
 
 def test_plan_covers_every_detection_once_in_ready_order():
@@ -134,8 +139,9 @@ def test_plan_covers_every_detection_once_in_ready_order():
 def test_plan_is_deterministic_so_restarts_regenerate_the_same_messages():
     source = _source()
     first = list(pub.encoded(source, pub.plan(source, 100, 30.0, 300.0), "s", "r", "map", 7))
-    again = list(pub.encoded(source, pub.plan(source, 100, 30.0, 300.0), "s", "r", "map", 7,
-                             skip_below=20))
+    again = list(
+        pub.encoded(source, pub.plan(source, 100, 30.0, 300.0), "s", "r", "map", 7, skip_below=20)
+    )
     assert [m[0] for m in first] == list(range(7, 7 + len(first)))
     assert again == first[13:]
     msg = wire.decode(first[0][3])
@@ -152,8 +158,9 @@ def test_sim_source_splits_the_simulator_between_robots():
 
 def test_lincoln_reader_accepts_the_header_and_extra_columns(tmp_path):
     plain = tmp_path / "plain.txt"
-    plain.write_text("1495706022.77 2.5404 -0.8932 7.9005 1.1034 WP4\n"
-                     "1495706020.00 1.0 2.0 3.0 4.0 WP1\n")
+    plain.write_text(
+        "1495706022.77 2.5404 -0.8932 7.9005 1.1034 WP4\n1495706020.00 1.0 2.0 3.0 4.0 WP1\n"
+    )
     t, x, y, header = pub.read_lincoln(plain)
     assert header is None and list(t) == [1495706020.0, 1495706022.77] and x[1] == 2.5404
     headed = tmp_path / "headed.txt"

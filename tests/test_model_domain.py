@@ -2,8 +2,7 @@
 
 import numpy as np
 import pytest
-
-from trainer.domain import (
+from whyte.trainer.domain import (
     Domain,
     closed_spans,
     in_spans,
@@ -21,8 +20,13 @@ def test_span_arithmetic():
     assert merge_spans([(3, 4), (0, 1), (0.5, 2), (2, 2)]).tolist() == [[0, 2], [3, 4]]
     assert subtract_spans([(0, 10)], [(2, 3), (5, 6)]).tolist() == [[0, 2], [3, 5], [6, 10]]
     assert intersect_spans([(0, 5), (7, 9)], [(4, 8)]).tolist() == [[4, 5], [7, 8]]
-    assert in_spans([0, 1.99, 2, 3.5, 9], [(0, 2), (3, 4)]).tolist() == [True, True, False,
-                                                                        True, False]
+    assert in_spans([0, 1.99, 2, 3.5, 9], [(0, 2), (3, 4)]).tolist() == [
+        True,
+        True,
+        False,
+        True,
+        False,
+    ]
 
 
 def test_closed_hours_cover_each_local_night_and_never_the_observed_time():

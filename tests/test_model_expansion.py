@@ -2,8 +2,7 @@
 
 import numpy as np
 import pytest
-
-from store.expansion import disc_covariance, disc_stencil, expand
+from whyte.store.expansion import disc_covariance, disc_stencil, expand
 
 
 @pytest.mark.parametrize("points", [3, 4, 7, 8, 19, 20, 37])
@@ -39,12 +38,15 @@ def test_zero_diameter_or_one_point_is_no_expansion():
     assert disc_stencil(0.5, 1)[0].tolist() == [0.0]
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"diameter_m": -1.0}, "diameter_m"),
-    ({"diameter_m": float("nan")}, "diameter_m"),
-    ({"diameter_m": 0.5, "points": 2}, "points"),
-    ({"diameter_m": 0.5, "points": 0}, "points"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"diameter_m": -1.0}, "diameter_m"),
+        ({"diameter_m": float("nan")}, "diameter_m"),
+        ({"diameter_m": 0.5, "points": 2}, "points"),
+        ({"diameter_m": 0.5, "points": 0}, "points"),
+    ],
+)
 def test_bad_stencil_arguments_raise_clear_errors(kwargs, message):
     with pytest.raises(ValueError, match=message):
         disc_stencil(**kwargs)

@@ -3,11 +3,10 @@
 import numpy as np
 import pytest
 from model_helpers import BOUNDS, DAY_S, LINCOLN, MONDAY, lincoln_day, sim_sample
-
-from trainer.domain import Domain
-from trainer.em import fit_mixture
-from trainer.fit import FitOptions, fit, fit_periods, predicted_histogram, prepare
-from trainer.periods import amplitude_spectrum, candidate_periods, fremen_spectrum
+from whyte.trainer.domain import Domain
+from whyte.trainer.em import fit_mixture
+from whyte.trainer.fit import FitOptions, fit, fit_periods, predicted_histogram, prepare
+from whyte.trainer.periods import amplitude_spectrum, candidate_periods, fremen_spectrum
 
 H = 3600.0
 WEEK_S = 7 * DAY_S
@@ -49,8 +48,13 @@ def test_the_plain_transform_aliases_where_the_least_squares_one_does_not(weekda
 
 def test_both_periods_are_kept_when_whole_weeks_are_watched():
     _, det = sim_sample(21, per_day=2000.0, weekdays_only=False)
-    model = fit(det.t, det.x, det.y, domain=Domain.from_coverage(det.coverage, BOUNDS),
-                options=FitOptions(max_periods=2))
+    model = fit(
+        det.t,
+        det.x,
+        det.y,
+        domain=Domain.from_coverage(det.coverage, BOUNDS),
+        options=FitOptions(max_periods=2),
+    )
     found = sorted(model.periods_s)
     assert len(found) == 2
     assert abs(found[0] / DAY_S - 1) < 0.01 and abs(found[1] / WEEK_S - 1) < 0.01
@@ -72,7 +76,8 @@ def test_predictions_summed_over_the_observed_training_bins_equal_the_training_w
 
 
 def _masked(domain, det):
-    from trainer.fit import _with_space
+    from whyte.trainer.fit import _with_space
+
     return _with_space(domain, det.x, det.y, FitOptions())
 
 
@@ -101,8 +106,9 @@ def test_unobserved_afternoons_are_not_learned_as_empty(short_afternoons):
     honest = fit(t, x, y, domain=Domain.from_coverage(spans, BOUNDS), options=opt)
     naive = fit(t, x, y, domain=Domain.from_coverage(full, BOUNDS), options=opt)
     tuesday, monday = MONDAY + 7 * DAY_S + DAY_S, MONDAY + 7 * DAY_S
-    truth = np.mean([sim.expected_count(d + 16 * H, d + 17 * H) for d in (monday, tuesday,
-                                                                           tuesday + DAY_S)])
+    truth = np.mean(
+        [sim.expected_count(d + 16 * H, d + 17 * H) for d in (monday, tuesday, tuesday + DAY_S)]
+    )
     # a 16:00 hour, never observed on three days a week: the honest model knows its size
     assert _hour_count(honest, tuesday + 16 * H) == pytest.approx(truth, rel=0.2)
     # claiming those afternoons were watched teaches "fewer people" (3 of 5 empty)
@@ -117,8 +123,9 @@ def test_closed_hours_make_nights_empty_and_leave_days_alone():
     wednesday = MONDAY + 9 * DAY_S
     day = _hour_count(model, wednesday + 12 * H)
     assert _hour_count(model, wednesday + 2 * H) < 0.01 * day
-    assert day == pytest.approx(sim.expected_count(wednesday + 12 * H, wednesday + 13 * H),
-                                rel=0.25)
+    assert day == pytest.approx(
+        sim.expected_count(wednesday + 12 * H, wednesday + 13 * H), rel=0.25
+    )
 
 
 def test_without_coverage_the_domain_is_estimated_from_the_data():
@@ -134,9 +141,8 @@ def test_without_coverage_the_domain_is_estimated_from_the_data():
 # -- the disc fast path ---------------------------------------------------------
 def test_fast_disc_path_matches_the_plain_mixture_on_materialised_points():
     from sklearn.mixture import GaussianMixture
-
-    from query.model import project_time
-    from store.expansion import disc_covariance, expand
+    from whyte.query.model import project_time
+    from whyte.store.expansion import disc_covariance, expand
 
     _, det = sim_sample(7, per_day=600.0)
     t, x, y = det.t, det.x, det.y
@@ -146,12 +152,12 @@ def test_fast_disc_path_matches_the_plain_mixture_on_materialised_points():
     fast = fit_mixture(z, np.ones(t.size), 3, extra_cov=extra, subsample=None, n_init=3)
     te, xe, ye, _ = expand(t, x, y, diameter_m=0.5, points=19)
     ze = np.column_stack([xe, ye, project_time(te, [DAY_S])])
-    plain = GaussianMixture(3, covariance_type="full", n_init=3, random_state=0,
-                            reg_covar=1e-6, tol=1e-5).fit(ze)
+    plain = GaussianMixture(
+        3, covariance_type="full", n_init=3, random_state=0, reg_covar=1e-6, tol=1e-5
+    ).fit(ze)
     order_f, order_p = np.argsort(fast.means[:, 0]), np.argsort(plain.means_[:, 0])
     assert np.allclose(fast.means[order_f], plain.means_[order_p], atol=0.03)
-    assert np.allclose(fast.covariances[order_f], plain.covariances_[order_p], atol=0.02,
-                       rtol=0.03)
+    assert np.allclose(fast.covariances[order_f], plain.covariances_[order_p], atol=0.02, rtol=0.03)
     assert np.allclose(fast.weights[order_f], plain.weights_[order_p], atol=0.01)
 
 
@@ -159,8 +165,7 @@ def test_weights_act_like_repeated_detections():
     _, det = sim_sample(7, per_day=800.0)
     opt = FitOptions(periods_s=(DAY_S,), subsample=None)
     domain = Domain.from_coverage(det.coverage, BOUNDS)
-    weighted = fit(det.t, det.x, det.y, weights=np.full(len(det), 2.0), domain=domain,
-                   options=opt)
+    weighted = fit(det.t, det.x, det.y, weights=np.full(len(det), 2.0), domain=domain, options=opt)
     rep = [np.repeat(a, 2) for a in (det.t, det.x, det.y)]
     repeated = fit(*rep, domain=domain, options=opt)
     assert np.allclose(weighted.means, repeated.means, atol=1e-4)
@@ -173,8 +178,9 @@ def test_results_are_stable_across_seeds(weekday_fit, periods):
     _, det, domain, _ = weekday_fit
     rmsds = []
     for seed in range(4):
-        model = fit(det.t, det.x, det.y, domain=domain,
-                    options=FitOptions(seed=seed, periods_s=periods))
+        model = fit(
+            det.t, det.x, det.y, domain=domain, options=FitOptions(seed=seed, periods_s=periods)
+        )
         rmsds.append(model.metadata["rmsd"][-1])
     assert (max(rmsds) - min(rmsds)) / min(rmsds) < 0.01
 
@@ -190,8 +196,13 @@ def test_same_seed_same_model():
 # -- cluster count --------------------------------------------------------------
 def test_cluster_count_is_chosen_on_held_out_days():
     _, det = sim_sample(10, per_day=1500.0)
-    model = fit(det.t, det.x, det.y, domain=Domain.from_coverage(det.coverage, BOUNDS),
-                options=FitOptions(clusters=None, cluster_range=(1, 4), max_periods=1))
+    model = fit(
+        det.t,
+        det.x,
+        det.y,
+        domain=Domain.from_coverage(det.coverage, BOUNDS),
+        options=FitOptions(clusters=None, cluster_range=(1, 4), max_periods=1),
+    )
     scores = model.metadata["k_scores"]
     assert set(scores) == {"1", "2", "3", "4"}
     assert model.n_clusters >= 3  # three flows
@@ -200,23 +211,27 @@ def test_cluster_count_is_chosen_on_held_out_days():
 
 def test_one_day_falls_back_to_poisson_thinning():
     _, det = sim_sample(1, per_day=3000.0)
-    model = fit(det.t, det.x, det.y, options=FitOptions(clusters=None, cluster_range=(1, 3),
-                                                        max_periods=1))
+    model = fit(
+        det.t, det.x, det.y, options=FitOptions(clusters=None, cluster_range=(1, 3), max_periods=1)
+    )
     assert set(model.metadata["k_scores"]) == {"1", "2", "3"}
     assert model.n_clusters >= 2
 
 
 # -- bad input ------------------------------------------------------------------
-@pytest.mark.parametrize("args, kwargs, message", [
-    (([1.0, np.nan], [0, 1], [0, 1]), {}, "non-finite"),
-    (([], [], []), {}, "no detections"),
-    (([1.0, 2.0], [0.0], [0, 1]), {}, "same length"),
-    (([1.0, 2.0], [0, 1], [0, 1]), {"weights": [1.0, -1.0]}, "weights must be >= 0"),
-    (([1.0, 2.0], [0, 1], [0, 1]), {"weights": [0.0, 0.0]}, "sum to zero"),
-    (([1.0, 2.0], [0, 1], [0, 1]), {"weights": [1.0]}, "shape"),
-    (([[1.0, 2.0]], [0, 1], [0, 1]), {}, "1-dimensional"),
-    ((["a", "b"], [0, 1], [0, 1]), {}, "numeric"),
-])
+@pytest.mark.parametrize(
+    "args, kwargs, message",
+    [
+        (([1.0, np.nan], [0, 1], [0, 1]), {}, "non-finite"),
+        (([], [], []), {}, "no detections"),
+        (([1.0, 2.0], [0.0], [0, 1]), {}, "same length"),
+        (([1.0, 2.0], [0, 1], [0, 1]), {"weights": [1.0, -1.0]}, "weights must be >= 0"),
+        (([1.0, 2.0], [0, 1], [0, 1]), {"weights": [0.0, 0.0]}, "sum to zero"),
+        (([1.0, 2.0], [0, 1], [0, 1]), {"weights": [1.0]}, "shape"),
+        (([[1.0, 2.0]], [0, 1], [0, 1]), {}, "1-dimensional"),
+        ((["a", "b"], [0, 1], [0, 1]), {}, "numeric"),
+    ],
+)
 def test_bad_inputs_raise_clear_value_errors(args, kwargs, message):
     with pytest.raises(ValueError, match=message):
         fit(*args, **kwargs)
@@ -228,9 +243,17 @@ def test_detections_outside_the_domain_are_an_error_when_none_is_left():
         fit([100.0, 200.0], [0.0, 1.0], [0.0, 1.0], domain=domain)
 
 
-@pytest.mark.parametrize("kwargs", [{"clusters": 0}, {"init": "random"}, {"cell_m": 0},
-                                    {"min_period_s": 10.0, "max_period_s": 1.0},
-                                    {"space": "sky"}, {"periods_s": (0.0,)}])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"clusters": 0},
+        {"init": "random"},
+        {"cell_m": 0},
+        {"min_period_s": 10.0, "max_period_s": 1.0},
+        {"space": "sky"},
+        {"periods_s": (0.0,)},
+    ],
+)
 def test_bad_options_are_rejected(kwargs):
     with pytest.raises(ValueError):
         FitOptions(**kwargs)
@@ -262,17 +285,27 @@ def test_lincoln_whyte_beats_mean_on_the_next_day():
 
 def test_screening_picks_among_shortlisted_periods_by_rmsd():
     _, det = sim_sample(14)
-    model = fit(det.t, det.x, det.y, domain=Domain.from_coverage(det.coverage, BOUNDS),
-                options=FitOptions(screen=2, max_periods=1))
+    model = fit(
+        det.t,
+        det.x,
+        det.y,
+        domain=Domain.from_coverage(det.coverage, BOUNDS),
+        options=FitOptions(screen=2, max_periods=1),
+    )
     assert model.periods_s.tolist() == [DAY_S]  # 24 h beats the window's 4 h comb on RMSD
 
 
 def test_settings_map_to_fit_options():
-    from query.settings import load
-    from trainer.settings import fit_options
+    from whyte.query.core.settings import load
+    from whyte.trainer.settings import fit_options
 
-    config = load(environ={"WHYTE_MODEL_CLUSTERS": "0", "WHYTE_MODEL_INIT": "kmeans++",
-                           "WHYTE_MODEL_BIN_S": "600"})
+    config = load(
+        environ={
+            "WHYTE_MODEL_CLUSTERS": "0",
+            "WHYTE_MODEL_INIT": "kmeans++",
+            "WHYTE_MODEL_BIN_S": "600",
+        }
+    )
     options = fit_options(config)
     assert options.clusters is None and options.init == "kmeans++" and options.bin_s == 600.0
     assert fit_options(load(environ={})) == FitOptions()

@@ -10,8 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from model_helpers import random_model
-
-from query.model import WhyteModel, project_time
+from whyte.query.model import WhyteModel, project_time
 
 REPO = Path(__file__).resolve().parents[1]
 PERIODS = [86_400.0, 604_800.0, 12 * 3600.0, 4.8 * 3600.0]
@@ -23,7 +22,7 @@ def test_t_and_t_plus_a_period_project_to_the_same_hypertime_point(t, k, cycles)
     period = PERIODS[k]
     a = project_time(t, PERIODS)
     b = project_time(t + cycles * period, PERIODS)
-    assert np.allclose(a[2 * k:2 * k + 2], b[2 * k:2 * k + 2], atol=1e-6)
+    assert np.allclose(a[2 * k : 2 * k + 2], b[2 * k : 2 * k + 2], atol=1e-6)
     assert np.allclose(np.hypot(a[0::2], a[1::2]), 1.0)
 
 
@@ -40,8 +39,10 @@ def model():
 def test_density_is_the_sum_of_weighted_unnormalised_kernels(model):
     x, y, t = 0.3, -1.2, 1.7e9
     z = model.project(x, y, t)
-    expect = sum(a * np.exp(-0.5 * (z - mu) @ np.linalg.inv(cov) @ (z - mu))
-                 for a, mu, cov in zip(model.alpha, model.means, model.covariances, strict=True))
+    expect = sum(
+        a * np.exp(-0.5 * (z - mu) @ np.linalg.inv(cov) @ (z - mu))
+        for a, mu, cov in zip(model.alpha, model.means, model.covariances, strict=True)
+    )
     assert model.density(x, y, t) == pytest.approx(expect, rel=1e-12)
     assert model.rate(x, y, t) == pytest.approx(expect / (0.25 * 0.5), rel=1e-12)
 
@@ -68,20 +69,21 @@ def test_grid_counts_and_box_counts_integrate_the_density(model):
     ft = np.linspace(te[1], te[2], 121)
     mid = lambda e: 0.5 * (e[1:] + e[:-1])  # noqa: E731
     dens = model.density(mid(fx)[:, None, None], mid(fy)[None, :, None], mid(ft)[None, None, :])
-    brute = dens.mean() * (xe[2] - xe[1]) * (ye[1] - ye[0]) * (te[2] - te[1]) \
-        / model.basic_volume_m2_s
+    brute = (
+        dens.mean() * (xe[2] - xe[1]) * (ye[1] - ye[0]) * (te[2] - te[1]) / model.basic_volume_m2_s
+    )
     assert counts[1, 1, 0] == pytest.approx(brute, rel=2e-3)
     boxes = model.box_counts(xe[1], xe[2], ye[0], ye[1], te[1], te[2])
     assert boxes == pytest.approx(brute, rel=2e-3)
-    many = model.box_counts(xe[:-1, None], xe[1:, None], ye[None, :-1], ye[None, 1:],
-                            te[0], te[1])
+    many = model.box_counts(xe[:-1, None], xe[1:, None], ye[None, :-1], ye[None, 1:], te[0], te[1])
     assert np.allclose(many, counts[0], rtol=2e-3)
 
 
 def test_counts_are_additive_over_splits(model):
     whole = model.box_counts(-4, 4, -3, 3, 1.7e9, 1.7e9 + 3 * 3600)
-    parts = model.grid_counts(np.linspace(-4, 4, 9), np.linspace(-3, 3, 7),
-                              1.7e9 + np.arange(0, 3 * 3600 + 1, 900.0)).sum()
+    parts = model.grid_counts(
+        np.linspace(-4, 4, 9), np.linspace(-3, 3, 7), 1.7e9 + np.arange(0, 3 * 3600 + 1, 900.0)
+    ).sum()
     assert parts == pytest.approx(float(whole), rel=5e-3)
 
 
@@ -99,10 +101,18 @@ def test_model_arrays_are_read_only_and_shapes_are_checked(model):
 
 
 def test_query_model_and_snapshot_import_only_numpy_and_msgpack():
-    code = ("import sys, json; import query.model, query.snapshot; "
-            "print(json.dumps(sorted({m.split('.')[0] for m in sys.modules})))")
-    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True,
-                          text=True, timeout=60, check=True)
+    code = (
+        "import sys, json; import query.model, query.snapshot; "
+        "print(json.dumps(sorted({m.split('.')[0] for m in sys.modules})))"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
     loaded = set(json.loads(done.stdout))
     assert not loaded & {"sklearn", "scipy", "trainer", "store", "ingest"}
     assert {"numpy", "msgpack"} <= loaded

@@ -8,15 +8,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from model_helpers import BOUNDS, random_model, sim_sample
-
-from query.snapshot import FORMAT_VERSION, SnapshotError, dumps, loads
-from trainer.domain import Domain
-from trainer.fit import FitOptions, fit
+from whyte.query.snapshot import FORMAT_VERSION, SnapshotError, dumps, loads
+from whyte.trainer.domain import Domain
+from whyte.trainer.fit import FitOptions, fit
 
 
 @settings(max_examples=40, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), clusters=st.integers(1, 5), periods=st.integers(0, 3),
-       version=st.integers(0, 2**40))
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    clusters=st.integers(1, 5),
+    periods=st.integers(0, 3),
+    version=st.integers(0, 2**40),
+)
 def test_a_round_trip_predicts_exactly_the_same(seed, clusters, periods, version):
     rng = np.random.default_rng(seed)
     model = random_model(rng, clusters, periods)
@@ -34,8 +37,9 @@ def test_a_round_trip_predicts_exactly_the_same(seed, clusters, periods, version
 def fitted():
     _, det = sim_sample(14)
     domain = Domain.from_coverage(det.coverage, BOUNDS)
-    return fit(det.t, det.x, det.y, domain=domain,
-               options=FitOptions(periods_s=(86_400.0, 604_800.0)))
+    return fit(
+        det.t, det.x, det.y, domain=domain, options=FitOptions(periods_s=(86_400.0, 604_800.0))
+    )
 
 
 def test_three_clusters_two_periods_fit_in_one_kib_with_metadata(fitted):

@@ -5,8 +5,7 @@ import json
 
 import pytest
 from query_helpers import REPO, handmade_model
-
-from query import snapshot
+from whyte.query import snapshot
 
 
 @pytest.mark.bus
@@ -18,11 +17,20 @@ def test_bench_query_reports_in_process_and_zenoh_figures(tmp_path, capsys):
     path.write_bytes(snapshot.dumps(handmade_model(), 1))
     assert bench.main(["--snapshot", str(path), "--repeat", "5", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
-    assert set(result["in_process"]) == {"at_1h_2m_square", "map_200x200", "map_36x34_terminal",
-                                         "best_time_55_windows", "decode_snapshot"}
-    assert set(result["over_zenoh"]) == {"get_latest_round_trip", "get_latest_and_decode",
-                                         "at_fetched_over_zenoh",
-                                         "map_200x200_fetched_over_zenoh", "put_to_peer_holding"}
+    assert set(result["in_process"]) == {
+        "at_1h_2m_square",
+        "map_200x200",
+        "map_36x34_terminal",
+        "best_time_55_windows",
+        "decode_snapshot",
+    }
+    assert set(result["over_zenoh"]) == {
+        "get_latest_round_trip",
+        "get_latest_and_decode",
+        "at_fetched_over_zenoh",
+        "map_200x200_fetched_over_zenoh",
+        "put_to_peer_holding",
+    }
     for section in ("in_process", "over_zenoh"):
         for figures in result[section].values():
             assert 0 < figures["median_ms"] <= figures["p90_ms"] < 5000

@@ -21,12 +21,12 @@ from query_helpers import (
     stop,
     wait_port,
 )
-
-from ingest.sim import BOUNDS, Simulator
-from query import keys, snapshot
-from query.cli import main
-from trainer.domain import Domain
-from trainer.fit import FitOptions, fit
+from whyte.ingest.sim import BOUNDS, Simulator
+from whyte.query import snapshot
+from whyte.query.cli import main
+from whyte.query.core import keys
+from whyte.trainer.domain import Domain
+from whyte.trainer.fit import FitOptions, fit
 
 TZ = "Europe/Prague"
 ZONE = ZoneInfo(TZ)
@@ -48,8 +48,11 @@ def fitted():
 def snap(fitted, tmp_path_factory):
     path = tmp_path_factory.mktemp("cli") / "model.snap"
     span = [START.timestamp() + 6.5 * 3600, START.timestamp() + 11 * 86400 + 20 * 3600]
-    path.write_bytes(snapshot.dumps(fitted, 7, trainer="test", training_span=span,
-                                    holdout="2026-12-11", holdout_rmsd=0.25))
+    path.write_bytes(
+        snapshot.dumps(
+            fitted, 7, trainer="test", training_span=span, holdout="2026-12-11", holdout_rmsd=0.25
+        )
+    )
     return path
 
 
@@ -87,7 +90,8 @@ def test_info_json(capsys, snap, fitted):
     assert info["size_bytes"] == snap.stat().st_size
     assert len(info["clusters"]) == 3
     assert sorted(round(c["x_m"]) for c in info["clusters"]) == sorted(
-        round(x) for x in fitted.means[:, 0])
+        round(x) for x in fitted.means[:, 0]
+    )
     assert info["fit"]["rmsd"] == fitted.metadata["rmsd"]
     assert info["fit"]["holdout_rmsd"] == 0.25 and info["fit"]["holdout"] == "2026-12-11"
     assert local(info["training_span"]["start"]) == START.replace(hour=6, minute=30)
@@ -97,21 +101,53 @@ def test_info_json(capsys, snap, fitted):
 
 # -- at -----------------------------------------------------------------------------
 def test_at_matches_the_model(capsys, snap, fitted):
-    result = run_json(capsys, snap, "at", "-4.5", "0", "--from", f"{DAY}T08:00",
-                      "--to", f"{DAY}T09:30", "--radius", "1.5")
+    result = run_json(
+        capsys,
+        snap,
+        "at",
+        "-4.5",
+        "0",
+        "--from",
+        f"{DAY}T08:00",
+        "--to",
+        f"{DAY}T09:30",
+        "--radius",
+        "1.5",
+    )
     t0 = datetime.fromisoformat(f"{DAY}T08:00").replace(tzinfo=ZONE).timestamp()
     expected = fitted.box_counts(-6.0, -3.0, -1.5, 1.5, t0, t0 + 5400)
     assert result["expected"] == pytest.approx(float(expected), rel=1e-12)
     assert result["region"] == "square" and result["side_m"] == 3.0
     assert result["duration_s"] == 5400
-    night = run_json(capsys, snap, "at", "-4.5", "0", "--from", f"{DAY}T02:00",
-                     "--to", f"{DAY}T03:30", "--radius", "1.5")
+    night = run_json(
+        capsys,
+        snap,
+        "at",
+        "-4.5",
+        "0",
+        "--from",
+        f"{DAY}T02:00",
+        "--to",
+        f"{DAY}T03:30",
+        "--radius",
+        "1.5",
+    )
     assert night["expected"] < 0.05 * result["expected"]
 
 
 def test_at_text_says_which_region(capsys, snap):
-    code, out, err = run(capsys, "--snapshot", str(snap), "at", "0", "8", "--from",
-                         f"{DAY}T12:00+01:00", "--to", f"{DAY}T13:00+01:00")
+    code, out, err = run(
+        capsys,
+        "--snapshot",
+        str(snap),
+        "at",
+        "0",
+        "8",
+        "--from",
+        f"{DAY}T12:00+01:00",
+        "--to",
+        f"{DAY}T13:00+01:00",
+    )
     assert code == 0, err
     assert "2 m x 2 m square centred on (0, 8)" in out
     assert "expected" in out and "version 7" in out
@@ -119,8 +155,9 @@ def test_at_text_says_which_region(capsys, snap):
 
 # -- map ----------------------------------------------------------------------------
 def test_map_terminal_heat_map(capsys, snap):
-    code, out, err = run(capsys, "--snapshot", str(snap), "--tz", TZ, "map", "--at",
-                         f"{DAY}T12:30", "--cell", "1")
+    code, out, err = run(
+        capsys, "--snapshot", str(snap), "--tz", TZ, "map", "--at", f"{DAY}T12:30", "--cell", "1"
+    )
     assert code == 0, err
     lines = out.splitlines()
     rows = [line for line in lines if line.count("│") == 2]
@@ -160,8 +197,18 @@ def test_map_json_shape_and_peak(capsys, snap, fitted):
 
 def test_map_csv(capsys, snap, tmp_path):
     out_file = tmp_path / "map.csv"
-    code, out, err = run(capsys, "--snapshot", str(snap), "--tz", TZ, "map", "--at",
-                         f"{DAY}T17:00", "--csv", str(out_file))
+    code, out, err = run(
+        capsys,
+        "--snapshot",
+        str(snap),
+        "--tz",
+        TZ,
+        "map",
+        "--at",
+        f"{DAY}T17:00",
+        "--csv",
+        str(out_file),
+    )
     assert code == 0, err
     assert f"wrote {out_file}" in out
     with out_file.open() as handle:
@@ -171,71 +218,146 @@ def test_map_csv(capsys, snap, tmp_path):
     top = max(rows, key=lambda r: float(r["rate_per_m2_h"]))
     assert float(top["x_m"]) > 1.5  # evening: the east arm
     assert float(top["expected_per_cell_h"]) == pytest.approx(
-        float(top["rate_per_m2_h"]) * 0.25, rel=1e-5)
+        float(top["rate_per_m2_h"]) * 0.25, rel=1e-5
+    )
 
 
 def test_map_png(capsys, snap, tmp_path):
     pytest.importorskip("matplotlib")
     out_file = tmp_path / "map.png"
-    code, _, err = run(capsys, "--snapshot", str(snap), "map", "--at", f"{DAY}T08:45+01:00",
-                       "--png", str(out_file))
+    code, _, err = run(
+        capsys, "--snapshot", str(snap), "map", "--at", f"{DAY}T08:45+01:00", "--png", str(out_file)
+    )
     assert code == 0, err
     assert out_file.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_map_png_without_matplotlib_says_how_to_get_it(capsys, snap, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # import fails
-    code, _, err = run(capsys, "--snapshot", str(snap), "map", "--at", f"{DAY}T08:45Z",
-                         "--png", str(tmp_path / "m.png"))
+    code, _, err = run(
+        capsys,
+        "--snapshot",
+        str(snap),
+        "map",
+        "--at",
+        f"{DAY}T08:45Z",
+        "--png",
+        str(tmp_path / "m.png"),
+    )
     assert code == 2
-    assert err.strip() == ("whyte-query: error: --png needs matplotlib: pip install "
-                           "'whyte[png]' (or use --csv)")
+    assert err.strip() == (
+        "whyte-query: error: --png needs matplotlib: pip install 'whyte[png]' (or use --csv)"
+    )
 
 
 # -- best-time ----------------------------------------------------------------------
 def test_best_time_finds_the_morning_peak_of_the_west_arm(capsys, snap):
-    result = run_json(capsys, snap, "best-time", "-4.5", "0", "--between", f"{DAY}T06:00",
-                      f"{DAY}T20:00", "--duration", "30m")
+    result = run_json(
+        capsys,
+        snap,
+        "best-time",
+        "-4.5",
+        "0",
+        "--between",
+        f"{DAY}T06:00",
+        f"{DAY}T20:00",
+        "--duration",
+        "30m",
+    )
     best = result["best"][0]
     middle = local(best["start"]) + timedelta(minutes=15)
     peak = datetime.fromisoformat(f"{DAY}T08:45").replace(tzinfo=ZONE)
     assert abs(middle - peak) <= timedelta(minutes=30), best
     assert result["candidates"] == 55  # 06:00 .. 19:30 every 15 minutes
     assert [b["expected"] for b in result["best"]] == sorted(
-        (b["expected"] for b in result["best"]), reverse=True)
+        (b["expected"] for b in result["best"]), reverse=True
+    )
 
 
 def test_best_time_with_the_periods_the_trainer_searched(capsys, tmp_path):
     """The same scheduling answer when the trainer also finds the periods itself."""
     sim = Simulator(seed=5, detections_per_day=3000.0, tz=TZ)
     data = sim.sample(START.timestamp(), 14, watch=(6.0, 21.0))
-    model = fit(data.t, data.x, data.y, domain=Domain.from_coverage(data.coverage, BOUNDS),
-                options=FitOptions(clusters=3, seed=0))
+    model = fit(
+        data.t,
+        data.x,
+        data.y,
+        domain=Domain.from_coverage(data.coverage, BOUNDS),
+        options=FitOptions(clusters=3, seed=0),
+    )
     assert any(abs(p - 86_400.0) < 600 for p in model.periods_s), model.periods_s
     path = tmp_path / "searched.snap"
     path.write_bytes(snapshot.dumps(model, 1))
-    result = run_json(capsys, path, "best-time", "-4.5", "0", "--between", f"{DAY}T06:00",
-                      f"{DAY}T20:00", "--duration", "30m")
+    result = run_json(
+        capsys,
+        path,
+        "best-time",
+        "-4.5",
+        "0",
+        "--between",
+        f"{DAY}T06:00",
+        f"{DAY}T20:00",
+        "--duration",
+        "30m",
+    )
     middle = local(result["best"][0]["start"]) + timedelta(minutes=15)
     peak = datetime.fromisoformat(f"{DAY}T08:45").replace(tzinfo=ZONE)
     assert abs(middle - peak) <= timedelta(minutes=30), result["best"][0]
 
 
 def test_best_time_at_the_east_arm_is_the_evening_and_least_avoids_it(capsys, snap):
-    most = run_json(capsys, snap, "best-time", "5.5", "0", "--between", f"{DAY}T06:00",
-                    f"{DAY}T20:00", "--duration", "1h", "--step", "10m", "--top", "1")
+    most = run_json(
+        capsys,
+        snap,
+        "best-time",
+        "5.5",
+        "0",
+        "--between",
+        f"{DAY}T06:00",
+        f"{DAY}T20:00",
+        "--duration",
+        "1h",
+        "--step",
+        "10m",
+        "--top",
+        "1",
+    )
     start = local(most["best"][0]["start"])
     assert 15 <= start.hour + start.minute / 60 <= 17.5
-    least = run_json(capsys, snap, "best-time", "5.5", "0", "--between", f"{DAY}T06:00",
-                     f"{DAY}T20:00", "--duration", "1h", "--least")
+    least = run_json(
+        capsys,
+        snap,
+        "best-time",
+        "5.5",
+        "0",
+        "--between",
+        f"{DAY}T06:00",
+        f"{DAY}T20:00",
+        "--duration",
+        "1h",
+        "--least",
+    )
     assert least["least"] is True
     assert least["best"][0]["expected"] < 0.05 * most["best"][0]["expected"]
     assert len(least["best"]) == 3
 
 
 def test_best_time_text(capsys, snap):
-    code, out, err = run(capsys, "--snapshot", str(snap), "--tz", TZ, "best-time", "0", "8",
-                         "--between", f"{DAY}T06:00", f"{DAY}T20:00", "--duration", "45m")
+    code, out, err = run(
+        capsys,
+        "--snapshot",
+        str(snap),
+        "--tz",
+        TZ,
+        "best-time",
+        "0",
+        "8",
+        "--between",
+        f"{DAY}T06:00",
+        f"{DAY}T20:00",
+        "--duration",
+        "45m",
+    )
     assert code == 0, err
     assert "meets the most people starting at:" in out
     assert out.count("expected") == 3 and "  1. Tue 2026-12-15 1" in out
@@ -243,9 +365,20 @@ def test_best_time_text(capsys, snap):
 
 def test_relative_times_use_the_site_zone_from_the_environment(capsys, snap, monkeypatch):
     monkeypatch.setenv("WHYTE_SITE_TZ", TZ)
-    code, out, err = run(capsys, "--snapshot", str(snap), "best-time", "-4.5", "0",
-                         "--between", "tomorrow 06:00", "tomorrow 20:00", "--duration", "30m",
-                         "--json")
+    code, out, err = run(
+        capsys,
+        "--snapshot",
+        str(snap),
+        "best-time",
+        "-4.5",
+        "0",
+        "--between",
+        "tomorrow 06:00",
+        "tomorrow 20:00",
+        "--duration",
+        "30m",
+        "--json",
+    )
     assert code == 0, err
     tomorrow = (datetime.now(ZONE) + timedelta(days=1)).date()
     assert local(json.loads(out)["best"][0]["start"]).date() == tomorrow
@@ -260,15 +393,49 @@ BAD = {
     "no subcommand": [],
     "unparsable time": ["at", "0", "0", "--from", "soonish", "--to", "now+1h"],
     "T2 before T1": ["at", "0", "0", "--from", "now+2h", "--to", "now+1h"],
-    "T2 equals T1": ["best-time", "0", "0", "--between", f"{DAY}T09:00Z", f"{DAY}T09:00Z",
-                     "--duration", "30m"],
-    "negative duration": ["best-time", "0", "0", "--between", "now", "now+1d",
-                          "--duration", "-30m"],
+    "T2 equals T1": [
+        "best-time",
+        "0",
+        "0",
+        "--between",
+        f"{DAY}T09:00Z",
+        f"{DAY}T09:00Z",
+        "--duration",
+        "30m",
+    ],
+    "negative duration": [
+        "best-time",
+        "0",
+        "0",
+        "--between",
+        "now",
+        "now+1d",
+        "--duration",
+        "-30m",
+    ],
     "bad duration": ["best-time", "0", "0", "--between", "now", "now+1d", "--duration", "30"],
-    "duration longer than the window": ["best-time", "0", "0", "--between", "now", "now+1h",
-                                        "--duration", "2h"],
-    "bad step": ["best-time", "0", "0", "--between", "now", "now+1d", "--duration", "1h",
-                 "--step", "0m"],
+    "duration longer than the window": [
+        "best-time",
+        "0",
+        "0",
+        "--between",
+        "now",
+        "now+1h",
+        "--duration",
+        "2h",
+    ],
+    "bad step": [
+        "best-time",
+        "0",
+        "0",
+        "--between",
+        "now",
+        "now+1d",
+        "--duration",
+        "1h",
+        "--step",
+        "0m",
+    ],
     "negative radius": ["at", "0", "0", "--from", "now", "--to", "now+1h", "--radius", "-1"],
     "bad number": ["at", "zero", "0", "--from", "now", "--to", "now+1h"],
     "missing option": ["at", "0", "0", "--from", "now"],
@@ -288,8 +455,10 @@ def test_bad_arguments_exit_2_with_one_line(capsys, snap, case):
 
 def test_missing_and_corrupt_snapshot_files(capsys, snap, tmp_path):
     code, _, err = run(capsys, "--snapshot", str(tmp_path / "nope.snap"), "info")
-    assert (code, err) == (2, f"whyte-query: error: snapshot file not found: "
-                              f"{tmp_path / 'nope.snap'}\n")
+    assert (code, err) == (
+        2,
+        f"whyte-query: error: snapshot file not found: {tmp_path / 'nope.snap'}\n",
+    )
     bad = tmp_path / "bad.snap"
     bad.write_bytes(corrupt(snap.read_bytes()))
     code, _, err = run(capsys, "--snapshot", str(bad), "info")
@@ -308,9 +477,26 @@ def test_help_explains_times_and_exits_0(capsys):
 
 
 def test_console_entry_point_runs(snap):
-    done = subprocess.run([sys.executable, "-m", "query", "--snapshot", str(snap), "at", "0",
-                           "0", "--from", "now", "--to", "now-1h"], cwd=REPO,
-                          capture_output=True, text=True, timeout=60)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "whyte.query",
+            "--snapshot",
+            str(snap),
+            "at",
+            "0",
+            "0",
+            "--from",
+            "now",
+            "--to",
+            "now-1h",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert done.returncode == 2
     assert done.stderr.startswith("whyte-query: error: --to") and "Traceback" not in done.stderr
 
@@ -322,8 +508,16 @@ def test_cli_over_the_bus(capsys, snap, tmp_path):
     router = start_router(port, "--no-models")
     try:
         wait_port(port)
-        connect = ["--connect", f"tcp/127.0.0.1:{port}", "--site", "testsite",
-                   "--area", "hall", "--timeout", "5"]
+        connect = [
+            "--connect",
+            f"tcp/127.0.0.1:{port}",
+            "--site",
+            "testsite",
+            "--area",
+            "hall",
+            "--timeout",
+            "5",
+        ]
         code, _, err = run(capsys, *connect[:-1], "0.5", "info")
         assert code == 2
         assert "no snapshot with a model received on whyte/testsite/models/hall" in err
@@ -346,5 +540,4 @@ def test_unreachable_router_is_one_line(capsys):
     port = free_port()  # nothing listens there
     code, _, err = run(capsys, "--connect", f"tcp/127.0.0.1:{port}", "--timeout", "1", "info")
     assert code == 2
-    assert err.startswith("whyte-query: error: cannot open zenoh session") and \
-        err.count("\n") == 1
+    assert err.startswith("whyte-query: error: cannot open zenoh session") and err.count("\n") == 1

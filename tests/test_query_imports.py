@@ -6,14 +6,24 @@ import sys
 
 from query_helpers import REPO
 
-FORBIDDEN = ("sklearn", "scipy", "trainer", "store", "ingest", "matplotlib")
+FORBIDDEN = ("sklearn", "scipy", "whyte.trainer", "whyte.store", "whyte.ingest", "matplotlib")
 
 
 def test_query_peer_and_cli_import_only_numpy_msgpack_zenoh():
-    code = ("import sys, json; import query.peer, query.cli, query.answers, query.render, "
-            "query.timeparse; print(json.dumps(sorted(m.split('.')[0] for m in sys.modules)))")
-    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True,
-                          text=True, timeout=60, check=True)
+    code = (
+        "import sys, json; import whyte.query.peer, whyte.query.cli, whyte.query.questions, "
+        "whyte.query.render, whyte.query.timeparse; "
+        "print(json.dumps(sorted({'.'.join(m.split('.')[:2]) for m in sys.modules} "
+        "| {m.split('.')[0] for m in sys.modules})))"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
     loaded = set(json.loads(done.stdout))
     assert not loaded & set(FORBIDDEN), loaded & set(FORBIDDEN)
     assert {"numpy", "msgpack", "zenoh"} <= loaded

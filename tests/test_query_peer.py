@@ -24,19 +24,26 @@ from query_helpers import (
     wait_port,
     wait_until,
 )
-
-from query import keys, snapshot
-from query.model import WhyteModel
-from query.peer import NoModelError, QueryPeer
-from query.settings import load
+from whyte.query import snapshot
+from whyte.query.core import keys
+from whyte.query.core.settings import load
+from whyte.query.model import WhyteModel
+from whyte.query.peer import NoModelError, QueryPeer
 
 SITE, AREA = "testsite", "hall"
 
 
 def other_model() -> WhyteModel:
     base = handmade_model()
-    return WhyteModel(base.periods_s, base.means, base.covariances, base.alpha * 2.0,
-                      base.cell_m, base.bin_s, base.metadata)
+    return WhyteModel(
+        base.periods_s,
+        base.means,
+        base.covariances,
+        base.alpha * 2.0,
+        base.cell_m,
+        base.bin_s,
+        base.metadata,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -44,8 +51,12 @@ def snapshots(tmp_path_factory):
     folder = tmp_path_factory.mktemp("snapshots")
     v1 = snapshot.dumps(handmade_model(), 1)
     v2 = snapshot.dumps(other_model(), 2)
-    files = {"v1": v1, "v2": v2, "corrupt": corrupt(snapshot.dumps(handmade_model(), 3)),
-             "incompatible": incompatible(snapshot.dumps(handmade_model(), 4))}
+    files = {
+        "v1": v1,
+        "v2": v2,
+        "corrupt": corrupt(snapshot.dumps(handmade_model(), 3)),
+        "incompatible": incompatible(snapshot.dumps(handmade_model(), 4)),
+    }
     paths = {}
     for name, data in files.items():
         paths[name] = folder / f"{name}.snap"
@@ -61,7 +72,8 @@ def test_from_file_answers_like_the_model(snapshots):
     assert peer.held.size_bytes == snapshots["v2"].stat().st_size
     t0 = 1_765_785_600.0 + 8 * 3600  # a morning
     assert peer.expected_near(-4.5, 0.0, t0, t0 + 3600, 1.0) == float(
-        model.box_counts(-5.5, -3.5, -1.0, 1.0, t0, t0 + 3600))
+        model.box_counts(-5.5, -3.5, -1.0, 1.0, t0, t0 + 3600)
+    )
     grid = peer.presence_map(t0, 0.5)
     np.testing.assert_array_equal(grid.rate, model.map(grid.x_edges, grid.y_edges, t0))
     assert grid.rate.shape == (36, 34)
@@ -87,8 +99,15 @@ def test_offer_keeps_versions_monotonic_and_refuses_bad_snapshots(snapshots, cap
         assert peer.offer(data["incompatible"]) is False
         assert peer.offer(b"\x00garbage") is False
     assert peer.version == 2
-    assert peer.stats() == {"received": 6, "accepted": 1, "stale": 2, "refused": 3,
-                            "errors": 0, "version": 2, "last_refusal": peer.last_refusal}
+    assert peer.stats() == {
+        "received": 6,
+        "accepted": 1,
+        "stale": 2,
+        "refused": 3,
+        "errors": 0,
+        "version": 2,
+        "last_refusal": peer.last_refusal,
+    }
     assert "not valid msgpack" in peer.last_refusal
     messages = [r.getMessage() for r in caplog.records]
     assert any("format version 99" in m and "keeping version 2" in m for m in messages)
@@ -107,8 +126,10 @@ def test_concurrent_offers_end_with_the_highest_version():
             if peer.version is not None:
                 seen.append(peer.version)
 
-    threads = [threading.Thread(target=lambda part=blobs[i::4]: [peer.offer(b) for b in part])
-               for i in range(4)]
+    threads = [
+        threading.Thread(target=lambda part=blobs[i::4]: [peer.offer(b) for b in part])
+        for i in range(4)
+    ]
     watcher = threading.Thread(target=reader)
     watcher.start()
     for t in threads:
@@ -138,25 +159,36 @@ def router():
 def test_peer_follows_the_bus_and_a_late_peer_gets_the_latest_at_once(router, snapshots):
     key = keys.model(SITE, AREA)
     order = ["v1", "v2", "corrupt", "incompatible", "v1"]
-    with (QueryPeer(client_config(router), SITE, AREA, status_id="robot7") as peer,
-          zenoh.open(client_config(router)) as status_session):
-        publisher = start_publisher(router, key, [snapshots[n] for n in order],
-                                    serve=snapshots["v2"])
+    with (
+        QueryPeer(client_config(router), SITE, AREA, status_id="robot7") as peer,
+        zenoh.open(client_config(router)) as status_session,
+    ):
+        publisher = start_publisher(
+            router, key, [snapshots[n] for n in order], serve=snapshots["v2"]
+        )
         try:
             assert publisher.stdout.readline().strip() == "published 5"
             wait_until(lambda: peer.stats()["received"] == 5, 15, "5 snapshots at the peer")
             stats = peer.stats()
-            assert (stats["version"], stats["accepted"], stats["refused"], stats["stale"]) == \
-                (2, 2, 2, 1)
+            assert (stats["version"], stats["accepted"], stats["refused"], stats["stale"]) == (
+                2,
+                2,
+                2,
+                1,
+            )
             assert "format version 99" in stats["last_refusal"]
             # predictions equal the in-memory model's
             model, t = other_model(), np.linspace(1.7e9, 1.7e9 + 86400, 50)
-            np.testing.assert_array_equal(peer.model.density(-4.5, 0.0, t),
-                                          model.density(-4.5, 0.0, t))
+            np.testing.assert_array_equal(
+                peer.model.density(-4.5, 0.0, t), model.density(-4.5, 0.0, t)
+            )
 
             # the peer's status queryable says what it holds
-            replies = [r.ok for r in status_session.get(keys.all_status(SITE), timeout=5.0)
-                       if r.ok is not None]
+            replies = [
+                r.ok
+                for r in status_session.get(keys.all_status(SITE), timeout=5.0)
+                if r.ok is not None
+            ]
             assert [str(r.key_expr) for r in replies] == [keys.status(SITE, "query", "robot7")]
             status = json.loads(replies[0].payload.to_string())
             assert (status["version"], status["refused"], status["key"]) == (2, 2, key)
@@ -195,7 +227,9 @@ def test_late_peer_gets_the_snapshot_from_the_router_after_the_trainer_exited(sn
 @pytest.mark.bus
 def test_no_model_on_the_bus_times_out(router):
     settings = load(environ={}, overrides={"bus.connect": [f"tcp/127.0.0.1:{router}"]})
-    with (QueryPeer(settings, SITE, "empty") as peer,  # whyte settings: the peer's own session
-          pytest.raises(NoModelError, match="whyte/testsite/models/empty")):
+    with (
+        QueryPeer(settings, SITE, "empty") as peer,  # whyte settings: the peer's own session
+        pytest.raises(NoModelError, match="whyte/testsite/models/empty"),
+    ):
         peer.wait_for_model(0.3)
     assert peer.stats()["received"] == 0

@@ -6,8 +6,7 @@ from zoneinfo import ZoneInfo
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-
-from query.timeparse import format_duration, parse_duration, parse_time
+from whyte.query.timeparse import format_duration, parse_duration, parse_time
 
 PRAGUE = ZoneInfo("Europe/Prague")
 # Monday 14 December 2026, 10:15 in Prague (UTC+1)
@@ -18,10 +17,21 @@ def at(text: str, tz: str = "Europe/Prague") -> datetime:
     return parse_time(text, tz, now=NOW)
 
 
-@pytest.mark.parametrize(("text", "seconds"), [
-    ("30m", 1800), ("1h30m", 5400), ("2h", 7200), ("1d", 86400), ("1w", 604800),
-    ("90s", 90), ("1.5h", 5400), (" 1h 30m ", 5400), ("1D", 86400), ("2d12h", 216000),
-])
+@pytest.mark.parametrize(
+    ("text", "seconds"),
+    [
+        ("30m", 1800),
+        ("1h30m", 5400),
+        ("2h", 7200),
+        ("1d", 86400),
+        ("1w", 604800),
+        ("90s", 90),
+        ("1.5h", 5400),
+        (" 1h 30m ", 5400),
+        ("1D", 86400),
+        ("2d12h", 216000),
+    ],
+)
 def test_durations(text, seconds):
     assert parse_duration(text) == seconds
 
@@ -84,10 +94,22 @@ def test_duration_arithmetic_is_elapsed_across_dst():
     assert after.hour == 11  # wall clock moved back one hour
 
 
-@pytest.mark.parametrize("text", [
-    "", "soon", "today 25:00", "today 9", "tomorrow at 9", "2026-13-01T09:00+01:00",
-    "now+", "now+2", "mo 09:00", "now 14:00", "12:61",
-])
+@pytest.mark.parametrize(
+    "text",
+    [
+        "",
+        "soon",
+        "today 25:00",
+        "today 9",
+        "tomorrow at 9",
+        "2026-13-01T09:00+01:00",
+        "now+",
+        "now+2",
+        "mo 09:00",
+        "now 14:00",
+        "12:61",
+    ],
+)
 def test_bad_times_raise_a_clear_value_error(text):
     with pytest.raises(ValueError) as info:
         at(text)
@@ -100,8 +122,13 @@ def test_unknown_zone():
         parse_time("now", "Mars/Olympus")
 
 
-@given(st.datetimes(min_value=datetime(1990, 1, 1), max_value=datetime(2090, 1, 1),
-                    timezones=st.sampled_from([PRAGUE, ZoneInfo("America/New_York"), UTC])))
+@given(
+    st.datetimes(
+        min_value=datetime(1990, 1, 1),
+        max_value=datetime(2090, 1, 1),
+        timezones=st.sampled_from([PRAGUE, ZoneInfo("America/New_York"), UTC]),
+    )
+)
 def test_iso_output_parses_back_to_the_same_instant(moment):
     text = moment.isoformat()
     assert parse_time(text, "Asia/Tokyo").timestamp() == moment.timestamp()

@@ -1,19 +1,23 @@
 """The settings loader: file, environment, overrides, and the writer tools use."""
 
 import pytest
-
-import ingest.settings  # noqa: F401  (registers ingest.*)
-from query.settings import ConfigError, dumps, load
+import whyte.ingest.settings  # noqa: F401  (registers ingest.*)
+from whyte.query.core.settings import ConfigError, dumps, load
 
 
 def test_a_written_config_loads_back_with_environment_and_overrides_on_top(tmp_path):
     path = tmp_path / "whyte.toml"
-    path.write_text(dumps({"site": {"id": "lab", "bounds": [0.0, 5.0, 0.0, 4.0]},
-                           "bus": {"connect": ['tcp/127.0.0.1:7447'], "multicast": False},
-                           "ingest": {"batch_size": 50, "spool_dir": 'a "quoted" dir'}},
-                          header="a test config"))
-    config = load(path, environ={"WHYTE_INGEST_BATCH_SIZE": "70"},
-                  overrides={"site.id": "lab2"})
+    path.write_text(
+        dumps(
+            {
+                "site": {"id": "lab", "bounds": [0.0, 5.0, 0.0, 4.0]},
+                "bus": {"connect": ["tcp/127.0.0.1:7447"], "multicast": False},
+                "ingest": {"batch_size": 50, "spool_dir": 'a "quoted" dir'},
+            },
+            header="a test config",
+        )
+    )
+    config = load(path, environ={"WHYTE_INGEST_BATCH_SIZE": "70"}, overrides={"site.id": "lab2"})
     assert config["site.bounds"] == (0.0, 5.0, 0.0, 4.0)
     assert config["bus.connect"] == ["tcp/127.0.0.1:7447"]
     assert config["ingest.spool_dir"] == 'a "quoted" dir'

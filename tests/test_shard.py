@@ -11,9 +11,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from ingest.wire import CoverageReport, DetectionBatch
-from store.shard import (
+from whyte.ingest.wire import CoverageReport, DetectionBatch
+from whyte.store.shard import (
     FRAME,
     SeqIndex,
     ShardReader,
@@ -35,11 +34,24 @@ class Clock:
         return self.now
 
 
-def batch(seq: int, n: int = 50, start: float = T0, span_s: float = 60.0, robot: str = "r1",
-          seed: int | None = None) -> DetectionBatch:
+def batch(
+    seq: int,
+    n: int = 50,
+    start: float = T0,
+    span_s: float = 60.0,
+    robot: str = "r1",
+    seed: int | None = None,
+) -> DetectionBatch:
     rng = np.random.default_rng(seq if seed is None else seed)
-    return DetectionBatch("s1", robot, "map", seq, start + np.sort(rng.uniform(0, span_s, n)),
-                          rng.uniform(-8, 10, n), rng.uniform(-2, 15, n))
+    return DetectionBatch(
+        "s1",
+        robot,
+        "map",
+        seq,
+        start + np.sort(rng.uniform(0, span_s, n)),
+        rng.uniform(-8, 10, n),
+        rng.uniform(-2, 15, n),
+    )
 
 
 def store(path: Path, tz: str = "UTC", sync: SyncPolicy = MANUAL, **kw) -> ShardStore:
@@ -58,6 +70,7 @@ def batch_rows(*batches: DetectionBatch) -> set[tuple[float, float, float]]:
 
 
 # -- the index --------------------------------------------------------------------------
+
 
 @settings(max_examples=200)
 @given(st.lists(st.integers(0, 300), max_size=300))
@@ -80,13 +93,14 @@ def test_index_memory_stays_small_for_reordered_arrivals():
     rng = np.random.default_rng(1)
     seqs = np.arange(100_000)
     for lo in range(0, seqs.size, 64):  # shuffled within windows of 64
-        for seq in rng.permutation(seqs[lo:lo + 64]):
+        for seq in rng.permutation(seqs[lo : lo + 64]):
             index.add(int(seq))
         assert index.gaps <= 32
     assert index.through == 99_999 and index.gaps == 0
 
 
 # -- appending, acks, duplicates ------------------------------------------------------------
+
 
 def test_acks_only_cover_flushed_data(tmp_path):
     with store(tmp_path) as s:
@@ -158,6 +172,7 @@ def test_one_store_per_directory_and_site_checks(tmp_path):
 
 # -- torn tails and corruption -------------------------------------------------------------
 
+
 def write_records(path: Path, count: int) -> Path:
     with store(path) as s:
         for seq in range(count):
@@ -179,7 +194,8 @@ def test_torn_tail_recovers_to_the_last_whole_record(tmp_path):
         assert s.append(batch(4))  # a replay restores it
     assert ShardReader(tmp_path, "s1").verify()[0].ok
     assert rows(ShardReader(tmp_path, "s1").read_day("2026-03-04")) == batch_rows(
-        *(batch(i) for i in range(5)))
+        *(batch(i) for i in range(5))
+    )
 
 
 @settings(max_examples=25, deadline=None)
@@ -223,6 +239,7 @@ def test_interrupted_compaction_leaves_the_original(tmp_path):
 
 # -- day routing ------------------------------------------------------------------------------
 
+
 def test_day_routing_in_a_non_utc_zone(tmp_path):
     zone = ZoneInfo("America/New_York")
     midnight = datetime(2026, 3, 5, 0, 0, tzinfo=zone).timestamp()  # 05:00 UTC
@@ -237,7 +254,8 @@ def test_day_routing_in_a_non_utc_zone(tmp_path):
         after = s.read_day("2026-03-05")
         assert (before.t < midnight).all() and (after.t >= midnight).all()
         assert len(before) + len(after) == 200 and rows(before) | rows(after) == batch_rows(
-            spanning)
+            spanning
+        )
         assert before.coverage.t1.tolist() == [midnight]
         assert after.coverage.t0.tolist() == [midnight]
         assert days["2026-03-04"].coverage_s == 3600 and days["2026-03-05"].coverage_s == 1800
@@ -255,8 +273,7 @@ def test_dst_day_is_23_hours_long(tmp_path):
         s.append(batch(0, n=2, start=end - 1, span_s=0.5))
         s.append(batch(1, n=2, start=end, span_s=0.5))
         s.flush()
-        assert [(d.day, d.detections) for d in s.days()] == [("2026-03-29", 2),
-                                                            ("2026-03-30", 2)]
+        assert [(d.day, d.detections) for d in s.days()] == [("2026-03-29", 2), ("2026-03-30", 2)]
 
 
 def test_a_split_batch_interrupted_between_its_parts_is_completed_by_a_replay(tmp_path):
@@ -279,6 +296,7 @@ def test_a_split_batch_interrupted_between_its_parts_is_completed_by_a_replay(tm
 
 # -- closing, compaction, late data -------------------------------------------------------------
 
+
 def test_close_and_compaction_keep_every_record_once(tmp_path):
     rng = np.random.default_rng(5)
     batches = [batch(seq, start=T0 + float(rng.uniform(0, 40_000))) for seq in range(40)]
@@ -287,8 +305,9 @@ def test_close_and_compaction_keep_every_record_once(tmp_path):
             s.append(b)
         assert s.close_days_before(T0 + 14 * 3600 + 300) == []  # not past the end + grace
         assert s.close_days_before() == []  # default: the latest event time
-        closed = s.close_days_before(datetime(2026, 3, 5, 0, 10, tzinfo=ZoneInfo("UTC"))
-                                     .timestamp())
+        closed = s.close_days_before(
+            datetime(2026, 3, 5, 0, 10, tzinfo=ZoneInfo("UTC")).timestamp()
+        )
         assert closed == ["2026-03-04"]
         info = s.days()[0]
         assert info.closed and info.records == 40 and info.detections == 2000
@@ -333,15 +352,18 @@ def test_read_day_errors_and_reader_without_data(tmp_path):
 
 
 def test_read_day_with_neighbourhood_expansion(tmp_path):
-    expansion = pytest.importorskip("store.expansion")
+    from whyte.store import expansion
+
     with store(tmp_path) as s:
         s.append(batch(0, n=10))
         data = s.read_day("2026-03-04", expand_m=0.5)
     t, x, _, w = data.expanded
     assert len(data) == 10  # raw detections are always there
     assert t.size == 10 * expansion.DEFAULT_POINTS and np.isclose(w.sum(), 10.0)
-    assert np.allclose(np.repeat(data.x, expansion.DEFAULT_POINTS).reshape(10, -1).mean(1),
-                       x.reshape(10, -1).mean(1))
+    assert np.allclose(
+        np.repeat(data.x, expansion.DEFAULT_POINTS).reshape(10, -1).mean(1),
+        x.reshape(10, -1).mean(1),
+    )
 
 
 def test_a_lost_header_is_rewritten_on_open(tmp_path):
@@ -372,7 +394,7 @@ def test_random_damage_never_raises_anything_but_store_errors(tmp_path_factory, 
         elif what == "cut":
             del raw[at:]
         else:
-            raw[at:at + 64] = bytes(len(raw[at:at + 64]))
+            raw[at : at + 64] = bytes(len(raw[at : at + 64]))
         if not raw:
             raw = bytearray(b"\x00")
     shard.write_bytes(bytes(raw))
@@ -384,17 +406,30 @@ def test_random_damage_never_raises_anything_but_store_errors(tmp_path_factory, 
     with s:
         kept = len(s.read_day("2026-03-04")) if s.days() else 0
         assert kept <= 200 and kept % 50 == 0
-        assert all(s.append(batch(seq)) == (seq not in s.ack("r1").stored
-                                             and seq > s.ack("r1").stored_through)
-                   for seq in range(4))
+        assert all(
+            s.append(batch(seq))
+            == (seq not in s.ack("r1").stored and seq > s.ack("r1").stored_through)
+            for seq in range(4)
+        )
     report = ShardReader(root, "s1").verify()
     assert all(r.torn_bytes == 0 for r in report)  # the store cut any torn tail
 
 
 @settings(max_examples=20, deadline=None)
-@given(st.sampled_from(["UTC", "Europe/London", "America/New_York", "Asia/Kolkata"]),
-       st.lists(st.tuples(st.integers(0, 2), st.integers(0, 15), st.floats(0, 3 * 86_400),
-                          st.integers(0, 30), st.booleans()), min_size=1, max_size=25))
+@given(
+    st.sampled_from(["UTC", "Europe/London", "America/New_York", "Asia/Kolkata"]),
+    st.lists(
+        st.tuples(
+            st.integers(0, 2),
+            st.integers(0, 15),
+            st.floats(0, 3 * 86_400),
+            st.integers(0, 30),
+            st.booleans(),
+        ),
+        min_size=1,
+        max_size=25,
+    ),
+)
 def test_oracle_every_message_stored_once_whatever_the_order(tmp_path_factory, tz, plan):
     """Appends (with replays, reopens and closes) == the set of distinct messages."""
     root = tmp_path_factory.mktemp("oracle")
@@ -403,9 +438,18 @@ def test_oracle_every_message_stored_once_whatever_the_order(tmp_path_factory, t
     try:
         for robot, seq, offset_s, n, reopen in plan:
             key = (f"r{robot}", seq)
-            msg = messages[key] if key in messages else batch(  # (an empty batch is falsy)
-                seq, n=n, start=T0 + offset_s, span_s=7200, robot=f"r{robot}",
-                seed=robot * 100 + seq)
+            msg = (
+                messages[key]
+                if key in messages
+                else batch(  # (an empty batch is falsy)
+                    seq,
+                    n=n,
+                    start=T0 + offset_s,
+                    span_s=7200,
+                    robot=f"r{robot}",
+                    seed=robot * 100 + seq,
+                )
+            )
             assert s.append(msg) == (key not in messages)
             messages[key] = msg
             if reopen:
@@ -426,7 +470,7 @@ def test_oracle_every_message_stored_once_whatever_the_order(tmp_path_factory, t
 
 
 def test_a_failed_write_resumes_where_it_stopped(tmp_path, monkeypatch):
-    import store.shard as shard_module
+    import whyte.store.shard as shard_module
 
     real_write = os.write
     calls = {"n": 0}
@@ -454,7 +498,7 @@ def test_a_failed_write_resumes_where_it_stopped(tmp_path, monkeypatch):
 
 
 def test_an_fsync_error_is_final(tmp_path, monkeypatch):
-    import store.shard as shard_module
+    import whyte.store.shard as shard_module
 
     def broken_fsync(fd):
         raise OSError(5, "Input/output error")
@@ -475,7 +519,7 @@ def test_an_fsync_error_is_final(tmp_path, monkeypatch):
 
 
 def test_disk_full_during_appends_back_pressures_then_recovers(tmp_path, monkeypatch):
-    import store.shard as shard_module
+    import whyte.store.shard as shard_module
 
     real_write = os.write
     full = {"on": True}
@@ -503,8 +547,8 @@ def test_disk_full_during_appends_back_pressures_then_recovers(tmp_path, monkeyp
 
 
 def test_sync_policy_from_config():
-    import store.settings  # noqa: F401  (registers store.*)
-    from query.settings import load
+    import whyte.store.settings  # noqa: F401  (registers store.*)
+    from whyte.query.core.settings import load
 
     config = load(environ={"WHYTE_STORE_SYNC_EVERY_RECORDS": "7", "WHYTE_STORE_FSYNC": "off"})
     assert SyncPolicy.from_config(config) == SyncPolicy(7, 16 * 1024 * 1024, 0.2, False)

@@ -10,17 +10,34 @@ import sys
 import pytest
 import zenoh
 from bus_stack import REPO, Stack, wait_until
-
-from query.ops import by_process
+from whyte.query.status import by_process
 
 pytestmark = pytest.mark.bus
 
 
 def test_a_shortened_demo_accounts_for_every_published_detection(tmp_path):
     done = subprocess.run(
-        [sys.executable, "-m", "trainer.stack", "demo", "--days", "2.6", "--speed", "40000",
-         "--robots", "2", "--json", "--quiet", "--dir", str(tmp_path)],
-        capture_output=True, text=True, timeout=240, cwd=REPO)
+        [
+            sys.executable,
+            "-m",
+            "whyte.trainer.stack",
+            "demo",
+            "--days",
+            "2.6",
+            "--speed",
+            "40000",
+            "--robots",
+            "2",
+            "--json",
+            "--quiet",
+            "--dir",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        cwd=REPO,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     summary = json.loads(done.stdout)
     assert summary["published"] == summary["stored"] + summary["rejected"] + summary["duplicates"]
@@ -40,9 +57,13 @@ def test_up_starts_every_process_and_ctrl_c_stops_them_cleanly(tmp_path):
     stack = Stack(tmp_path)
     with stack.config.open("a") as config:
         config.write(f'[router]\nlisten = ["{stack.endpoint}"]\n')
-    up = subprocess.Popen([sys.executable, "-m", "trainer.stack", "up", "--config",
-                           str(stack.config)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                          text=True, cwd=REPO)
+    up = subprocess.Popen(
+        [sys.executable, "-m", "whyte.trainer.stack", "up", "--config", str(stack.config)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+    )
     try:
         conf = stack.client_config()
 
@@ -52,8 +73,12 @@ def test_up_starts_every_process_and_ctrl_c_stops_them_cleanly(tmp_path):
                     return set(by_process(session, "site1", timeout_s=1.0))
             except zenoh.ZError:
                 return set()
-        wait_until(lambda: {"store", "ingest", "trainer"} <= answering(), 60,
-                   "store, ingest and trainer to answer status queries")
+
+        wait_until(
+            lambda: {"store", "ingest", "trainer"} <= answering(),
+            60,
+            "store, ingest and trainer to answer status queries",
+        )
         up.send_signal(signal.SIGINT)
         _, err = up.communicate(timeout=60)
         assert up.returncode == 0, err[-3000:]

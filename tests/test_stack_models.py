@@ -15,11 +15,11 @@ import pytest
 import zenoh
 from bus_stack import SITE, Stack, wait_until
 from query_helpers import corrupt
-
-from query import keys, snapshot
-from query.ops import by_process
-from query.peer import QueryPeer
-from trainer.serve import SNAPSHOT_SCHEMA, SnapshotArchive
+from whyte.query import snapshot
+from whyte.query.core import keys
+from whyte.query.peer import QueryPeer
+from whyte.query.status import by_process
+from whyte.trainer.serve import SNAPSHOT_SCHEMA, SnapshotArchive
 
 pytestmark = pytest.mark.bus
 
@@ -30,9 +30,13 @@ STACK_SETTINGS = {"model": MODEL}
 
 
 def start_trainer(stack: Stack):
-    proc = stack.start("trainer", "-m", "trainer", "serve", "--config", str(stack.config))
-    wait_until(lambda: "serving site" in proc.log() or not proc.alive(), 30,
-               "the trainer to serve", proc.log)
+    proc = stack.start("trainer", "-m", "whyte.trainer", "serve", "--config", str(stack.config))
+    wait_until(
+        lambda: "serving site" in proc.log() or not proc.alive(),
+        30,
+        "the trainer to serve",
+        proc.log,
+    )
     assert proc.alive(), proc.log()
     return proc
 
@@ -46,11 +50,14 @@ def replay_until_first_model(stack: Stack):
     publisher = stack.publisher("robot1", robots=1, days=2.5)
     assert publisher.wait(120) == 0, stack.logs()
     with zenoh.open(stack.client_config()) as session:
+
         def retrained_on_tuesday() -> bool:
             status = trainer_status(session)
             return status.get("handled_through") == "2026-03-03" and not status["fitting"]
-        wait_until(retrained_on_tuesday, 120, "the trainer to retrain after Tuesday closed",
-                   stack.logs)
+
+        wait_until(
+            retrained_on_tuesday, 120, "the trainer to retrain after Tuesday closed", stack.logs
+        )
     archive = SnapshotArchive(stack.root / "snapshots", "main")
     assert archive.versions(), trainer.log()
     return trainer, archive
@@ -79,9 +86,23 @@ def test_a_replay_yields_a_snapshot_that_a_separate_peer_evaluates_like_the_trai
     np.testing.assert_array_equal(model.density(x, y, t), expected)
     assert entry["train_days"] == ["2026-03-02"] and len(archived.periods_s) >= 1
     # and from a terminal: whyte-query against the router
-    info = subprocess.run([sys.executable, "-m", "query", "--connect", stack.endpoint,
-                           "--site", SITE, "info", "--json"], capture_output=True, text=True,
-                          timeout=60, env=stack.env)
+    info = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "whyte.query",
+            "--connect",
+            stack.endpoint,
+            "--site",
+            SITE,
+            "info",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=stack.env,
+    )
     assert info.returncode == 0, info.stderr
     assert json.loads(info.stdout)["version"] == version
 
@@ -94,8 +115,11 @@ def test_a_late_peer_gets_the_latest_after_the_trainer_exited_and_refuses_corrup
         peer.wait_for_model(timeout=10.0)  # from the router's cache: the trainer is gone
         assert peer.version == version
         bad = corrupt(snapshot.dumps(snapshot.loads(data), version + 1))
-        session.put(keys.model(SITE, "main"), bad, encoding=zenoh.Encoding(
-            "application/msgpack").with_schema(SNAPSHOT_SCHEMA),
-            congestion_control=zenoh.CongestionControl.BLOCK)
+        session.put(
+            keys.model(SITE, "main"),
+            bad,
+            encoding=zenoh.Encoding("application/msgpack").with_schema(SNAPSHOT_SCHEMA),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
         wait_until(lambda: peer.stats()["refused"] >= 1, 10, "the peer to refuse the snapshot")
         assert peer.version == version

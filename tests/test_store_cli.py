@@ -13,10 +13,9 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 import pytest
-
-from ingest.wire import CoverageReport, DetectionBatch
-from store.cli import main
-from store.shard import FRAME, ShardStore, scan_file
+from whyte.ingest.wire import CoverageReport, DetectionBatch
+from whyte.store.cli import main
+from whyte.store.shard import FRAME, ShardStore, scan_file
 
 TZ = "Europe/Paris"
 T0 = datetime(2026, 3, 4, 9, 0, tzinfo=ZoneInfo(TZ)).timestamp()
@@ -29,9 +28,17 @@ def data_dir(tmp_path: Path) -> Path:
     with ShardStore(tmp_path, "s1", TZ) as s:
         for seq in range(4):
             n = 25
-            s.append(DetectionBatch("s1", f"r{seq % 2}", "map", seq // 2,
-                                    T0 + seq * 86_400 // 2 + np.sort(rng.uniform(0, 60, n)),
-                                    rng.uniform(-8, 10, n), rng.uniform(-2, 15, n)))
+            s.append(
+                DetectionBatch(
+                    "s1",
+                    f"r{seq % 2}",
+                    "map",
+                    seq // 2,
+                    T0 + seq * 86_400 // 2 + np.sort(rng.uniform(0, 60, n)),
+                    rng.uniform(-8, 10, n),
+                    rng.uniform(-2, 15, n),
+                )
+            )
         s.append(CoverageReport("s1", "r0", 2, T0, T0 + 7200, (-8, 10, -2, 15)))
     return tmp_path
 
@@ -98,21 +105,23 @@ def test_export_csv_json_and_expand(data_dir):
     code, text = run("export", "2026-03-04", "--json", *common(data_dir))
     doc = json.loads(text)
     assert code == 0 and len(doc["t"]) == 50 and doc["coverage"]["t1"] == [T0 + 7200]
-    pytest.importorskip("store.expansion")
     code, text = run("export", "2026-03-04", "--expand", "0.5", *common(data_dir))
     table = np.loadtxt(io.StringIO(text), skiprows=3)
     assert code == 0 and table.shape[1] == 4 and np.isclose(table[:, 3].sum(), 50, rtol=1e-4)
 
 
-@pytest.mark.parametrize("argv, words", [
-    (["ls", "--data-dir", "/nonexistent/whyte"], "does not exist"),
-    (["export", "2026-13-01"], "bad day"),
-    (["export", "2026-01-01"], "no shard"),
-    (["export", "2026-03-04", "--expand", "-1"], "--expand"),
-    (["ls", "--config", "/nonexistent/whyte.toml"], "config file not found"),
-    (["ls", "--site", "../etc"], "site must be"),
-    (["ls", "--set", "nonsense"], "--set expects"),
-])
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["ls", "--data-dir", "/nonexistent/whyte"], "does not exist"),
+        (["export", "2026-13-01"], "bad day"),
+        (["export", "2026-01-01"], "no shard"),
+        (["export", "2026-03-04", "--expand", "-1"], "--expand"),
+        (["ls", "--config", "/nonexistent/whyte.toml"], "config file not found"),
+        (["ls", "--site", "../etc"], "site must be"),
+        (["ls", "--set", "nonsense"], "--set expects"),
+    ],
+)
 def test_user_errors_exit_2_with_one_line(data_dir, capsys, argv, words):
     extra = [] if "--data-dir" in argv else ["--data-dir", str(data_dir)]
     code, _ = run(*argv, *extra)
@@ -123,24 +132,37 @@ def test_user_errors_exit_2_with_one_line(data_dir, capsys, argv, words):
 
 def test_console_script_process(data_dir):
     env = {**os.environ, "WHYTE_STORE_DATA_DIR": str(data_dir), "WHYTE_SITE_ID": "s1"}
-    done = subprocess.run([sys.executable, "-m", "store", "export", "2026-03-99"], cwd=REPO,
-                          env=env, capture_output=True, text=True, timeout=60)
+    done = subprocess.run(
+        [sys.executable, "-m", "whyte.store", "export", "2026-03-99"],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert done.returncode == 2 and done.stderr.startswith("whyte-store: error: bad day")
-    done = subprocess.run([sys.executable, "-m", "store", "ls", "--json"], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=60)
+    done = subprocess.run(
+        [sys.executable, "-m", "whyte.store", "ls", "--json"],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert done.returncode == 0 and len(json.loads(done.stdout)) == 2
 
 
 def test_export_reads_back_with_the_trainer_text_reader(data_dir):
-    textdata = pytest.importorskip("trainer.textdata")
+    from whyte.ingest import readers
+
     code, text = run("export", "2026-03-04", *common(data_dir))
-    parsed = textdata.parse_lines(text.splitlines(), "export")
+    parsed = readers.parse_lines(text.splitlines(), "export")
     start = datetime(2026, 3, 4, tzinfo=ZoneInfo(TZ)).timestamp()
     assert code == 0 and parsed.t.size == 50 and parsed.span == (start, start + 86_400)
     code, text = run("export", "2026-03-04", "--expand", "0.5", *common(data_dir))
-    if code == 0:
-        weighted = textdata.parse_lines(text.splitlines(), "export", weighted=True)
-        assert np.isclose(weighted.w.sum(), 50.0, rtol=1e-4)
+    assert code == 0
+    weighted = readers.parse_lines(text.splitlines(), "export", weighted=True)
+    assert np.isclose(weighted.w.sum(), 50.0, rtol=1e-4)
 
 
 LINCOLN = REPO.parent / "shared" / "data" / "lincoln" / "2017-05-25.txt"
@@ -153,11 +175,20 @@ def test_lincoln_day_round_trips_through_a_shard(tmp_path):
     table = np.loadtxt(LINCOLN, usecols=(0, 1, 2))
     with ShardStore(tmp_path, "lincoln", "Europe/London") as s:
         for seq, lo in enumerate(range(0, len(table), 1000)):
-            part = table[lo:lo + 1000]
-            s.append(DetectionBatch("lincoln", "robot1", "map", seq, part[:, 0], part[:, 1],
-                                    part[:, 2]))
-    code, text = run("export", "2017-05-25", "--data-dir", str(tmp_path), "--site", "lincoln",
-                     "--set", "site.tz=Europe/London")
+            part = table[lo : lo + 1000]
+            s.append(
+                DetectionBatch("lincoln", "robot1", "map", seq, part[:, 0], part[:, 1], part[:, 2])
+            )
+    code, text = run(
+        "export",
+        "2017-05-25",
+        "--data-dir",
+        str(tmp_path),
+        "--site",
+        "lincoln",
+        "--set",
+        "site.tz=Europe/London",
+    )
     exported = np.loadtxt(io.StringIO(text), skiprows=3)
     assert code == 0 and exported.shape == (len(table), 3)
     order = np.lexsort((table[:, 2], table[:, 1], table[:, 0]))

@@ -5,11 +5,10 @@ from __future__ import annotations
 import time
 
 import numpy as np
-
-from ingest import wire
-from query.settings import load
-from store.serve import StoreService, day_payload, read_day_payload
-from store.shard import ShardStore, StoreError
+from whyte.ingest import wire
+from whyte.query.core.settings import load
+from whyte.store.serve import StoreService, day_payload, read_day_payload
+from whyte.store.shard import ShardStore, StoreError
 
 START_T = 1772409600.0
 
@@ -22,8 +21,9 @@ def test_day_payload_round_trip(tmp_path):
     shards = _store(tmp_path)
     t = START_T + 36_000 + np.arange(5.0)
     shards.append(wire.DetectionBatch("site1", "r1", "map", 0, t, np.arange(5.0), -np.ones(5)))
-    shards.append(wire.CoverageReport("site1", "r1", 1, START_T + 3.6e4, START_T + 3.7e4,
-                                      (-8, 10, -2, 15)))
+    shards.append(
+        wire.CoverageReport("site1", "r1", 1, START_T + 3.6e4, START_T + 3.7e4, (-8, 10, -2, 15))
+    )
     data = shards.read_day("2026-03-02")
     doc = read_day_payload(day_payload(data))
     shards.close()

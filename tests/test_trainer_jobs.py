@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from ingest.sim import BOUNDS, Simulator
-from query import snapshot
-from trainer.fit import FitOptions
-from trainer.jobs import Job, TrainingDay, decide, holdout_rmsd, run
-from trainer.serve import SnapshotArchive, plan
+from whyte.ingest.sim import BOUNDS, Simulator
+from whyte.query import snapshot
+from whyte.trainer.fit import FitOptions
+from whyte.trainer.jobs import Job, TrainingDay, decide, holdout_rmsd, run
+from whyte.trainer.serve import SnapshotArchive, plan
 
 MONDAY = 1772409600.0  # 2026-03-02 00:00 UTC
 OPTIONS = FitOptions(clusters=3, max_periods=1, seed=0)
@@ -30,14 +29,30 @@ def simulated_days(n: int, seed: int = 3) -> list[TrainingDay]:
         lo, hi = MONDAY + i * 86400, MONDAY + (i + 1) * 86400
         keep = (detections.t >= lo) & (detections.t < hi)
         spans = np.array([s for s in detections.coverage if lo <= s[0] < hi])
-        days.append(TrainingDay(f"2026-03-0{2 + i}", detections.t[keep], detections.x[keep],
-                                detections.y[keep], spans))
+        days.append(
+            TrainingDay(
+                f"2026-03-0{2 + i}",
+                detections.t[keep],
+                detections.x[keep],
+                detections.y[keep],
+                spans,
+            )
+        )
     return days
 
 
 def job(train, holdout=None, current=None, version=1, **extra) -> Job:
-    return Job(train=train, holdout=holdout, bounds=BOUNDS, closed_hours="", tz="UTC",
-               options=OPTIONS, version=version, current=current, **extra)
+    return Job(
+        train=train,
+        holdout=holdout,
+        bounds=BOUNDS,
+        closed_hours="",
+        tz="UTC",
+        options=OPTIONS,
+        version=version,
+        current=current,
+        **extra,
+    )
 
 
 def test_plan_holds_out_the_latest_closed_day_and_skips_what_was_trained():
@@ -51,10 +66,8 @@ def test_plan_holds_out_the_latest_closed_day_and_skips_what_was_trained():
 def test_decide_publishes_the_first_model_and_only_not_worse_ones():
     assert decide({}, False, "not-worse", 0.0)[0]
     assert decide({"holdout_rmsd": 1.0, "current_holdout_rmsd": 1.0}, True, "not-worse", 0.0)[0]
-    assert not decide({"holdout_rmsd": 1.2, "current_holdout_rmsd": 1.0}, True,
-                      "not-worse", 0.1)[0]
-    assert decide({"holdout_rmsd": 1.05, "current_holdout_rmsd": 1.0}, True,
-                  "not-worse", 0.1)[0]
+    assert not decide({"holdout_rmsd": 1.2, "current_holdout_rmsd": 1.0}, True, "not-worse", 0.1)[0]
+    assert decide({"holdout_rmsd": 1.05, "current_holdout_rmsd": 1.0}, True, "not-worse", 0.1)[0]
     assert decide({"holdout_rmsd": 9.0, "current_holdout_rmsd": 1.0}, True, "always", 0.0)[0]
 
 
@@ -67,16 +80,18 @@ def test_new_and_current_models_are_scored_on_a_day_neither_saw():
     assert second.metrics["train_days"] == [days[0].day, days[1].day]
     assert second.metrics["holdout_day"] == days[2].day
     assert second.metrics["holdout_rmsd"] > 0 and second.metrics["current_holdout_rmsd"] > 0
-    assert second.publish == (second.metrics["holdout_rmsd"]
-                              <= second.metrics["current_holdout_rmsd"])
+    assert second.publish == (
+        second.metrics["holdout_rmsd"] <= second.metrics["current_holdout_rmsd"]
+    )
     assert snapshot.snapshot_version(second.snapshot) == 2
 
 
 def test_a_model_worse_on_the_holdout_day_is_not_published():
     days = simulated_days(3)
     oracle = run(job(days[2:3]))  # fitted on the holdout day itself: hard to beat
-    thin = TrainingDay(days[0].day, days[0].t[::50], days[0].x[::50], days[0].y[::50],
-                       days[0].coverage)
+    thin = TrainingDay(
+        days[0].day, days[0].t[::50], days[0].x[::50], days[0].y[::50], days[0].coverage
+    )
     outcome = run(job([thin], holdout=days[2], current=oracle.snapshot, version=2))
     assert outcome.metrics["holdout_rmsd"] > outcome.metrics["current_holdout_rmsd"]
     assert not outcome.publish
@@ -87,8 +102,15 @@ def test_holdout_rmsd_is_lower_for_a_model_of_the_same_rhythm_than_for_an_empty_
     model = run(job(days[:1])).model
     score = holdout_rmsd(model, days[1], BOUNDS)
     assert np.isfinite(score) and score > 0
-    silent = run(job([TrainingDay(days[0].day, days[0].t[:5], days[0].x[:5], days[0].y[:5],
-                                  days[0].coverage)])).model
+    silent = run(
+        job(
+            [
+                TrainingDay(
+                    days[0].day, days[0].t[:5], days[0].x[:5], days[0].y[:5], days[0].coverage
+                )
+            ]
+        )
+    ).model
     assert holdout_rmsd(silent, days[1], BOUNDS) > score
 
 
@@ -106,11 +128,12 @@ def test_archive_keeps_every_version_and_skips_a_corrupt_latest(tmp_path):
 
 
 def test_the_overnight_retrain_fires_once_per_night_at_the_local_hour(tmp_path):
-    from query.settings import load
-    from trainer.serve import Trainer
+    from whyte.query.core.settings import load
+    from whyte.trainer.serve import Trainer
 
-    config = load(None, environ={}, overrides={"trainer.retrain_hour": "3",
-                                                "site.tz": "Europe/London"})
+    config = load(
+        None, environ={}, overrides={"trainer.retrain_hour": "3", "site.tz": "Europe/London"}
+    )
     trainer = Trainer(config, FakeSource([]), SnapshotArchive(tmp_path, "main"))
     july_3am = 1783131000.0  # 2026-07-04 02:10 UTC = 03:10 BST
     assert trainer.due_by_clock(july_3am)
@@ -122,7 +145,7 @@ def test_the_overnight_retrain_fires_once_per_night_at_the_local_hour(tmp_path):
 
 
 def test_the_snapshot_check_compares_the_in_memory_model_with_its_bytes():
-    from trainer.jobs import snapshot_difference
+    from whyte.trainer.jobs import snapshot_difference
 
     days = simulated_days(2)
     first, second = run(job(days[:1])), run(job(days[1:2]))
@@ -133,8 +156,8 @@ def test_the_snapshot_check_compares_the_in_memory_model_with_its_bytes():
 
 
 def test_a_restarted_trainer_refits_only_when_a_day_closed_that_its_model_has_not_seen(tmp_path):
-    from query.settings import load
-    from trainer.serve import Trainer
+    from whyte.query.core.settings import load
+    from whyte.trainer.serve import Trainer
 
     days = simulated_days(2)
     archive = SnapshotArchive(tmp_path, "main")

@@ -7,10 +7,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-from ingest import wire
-from ingest.sim import BOUNDS, Simulator
-from query import snapshot
-from store.shard import ShardStore
+from whyte.ingest import wire
+from whyte.ingest.sim import BOUNDS, Simulator
+from whyte.query import snapshot
+from whyte.store.shard import ShardStore
 
 REPO = Path(__file__).resolve().parents[1]
 MONDAY = 1772409600.0  # 2026-03-02 00:00 UTC
@@ -21,25 +21,44 @@ def closed_shards(data_dir: Path, days: int) -> None:
     shards = ShardStore(data_dir, "site1", "UTC", grace_s=0.0)
     for seq, (t0, t1) in enumerate(sample.coverage):
         keep = (sample.t >= t0) & (sample.t < t1)
-        shards.append(wire.DetectionBatch(site="site1", robot="r1", frame="map", seq=2 * seq,
-                                          t=sample.t[keep], x=sample.x[keep], y=sample.y[keep]))
-        shards.append(wire.CoverageReport(site="site1", robot="r1", seq=2 * seq + 1, t0=t0,
-                                          t1=t1, area=BOUNDS))
+        shards.append(
+            wire.DetectionBatch(
+                site="site1",
+                robot="r1",
+                frame="map",
+                seq=2 * seq,
+                t=sample.t[keep],
+                x=sample.x[keep],
+                y=sample.y[keep],
+            )
+        )
+        shards.append(
+            wire.CoverageReport(
+                site="site1", robot="r1", seq=2 * seq + 1, t0=t0, t1=t1, area=BOUNDS
+            )
+        )
     shards.flush()
     shards.close_days_before(MONDAY + days * 86400.0)
     shards.close()
 
 
 def run_once(config: Path, *extra: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "trainer", "run-once", "--config", str(config),
-                           *extra], capture_output=True, text=True, timeout=120, cwd=REPO)
+    return subprocess.run(
+        [sys.executable, "-m", "whyte.trainer", "run-once", "--config", str(config), *extra],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+    )
 
 
 def write_config(tmp_path: Path) -> Path:
     config = tmp_path / "whyte.toml"
-    config.write_text(f'[store]\ndata_dir = "{tmp_path / "data"}"\n'
-                      f'[trainer]\nsource = "local"\nsnapshot_dir = "{tmp_path / "snap"}"\n'
-                      '[model]\nmax_periods = 1\n')
+    config.write_text(
+        f'[store]\ndata_dir = "{tmp_path / "data"}"\n'
+        f'[trainer]\nsource = "local"\nsnapshot_dir = "{tmp_path / "snap"}"\n'
+        "[model]\nmax_periods = 1\n"
+    )
     return config
 
 
@@ -61,4 +80,5 @@ def test_run_once_without_closed_days_says_so_in_one_line(tmp_path):
     done = run_once(write_config(tmp_path))
     assert done.returncode == 2
     assert done.stderr.strip().splitlines() == [
-        "whyte-trainer run-once: error: no closed days to train on"]
+        "whyte-trainer run-once: error: no closed days to train on"
+    ]

@@ -7,26 +7,41 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from ingest.validate import DeadLetters, Limits, Rejected, read_dead_letters, validate
-from ingest.wire import Ack, CoverageReport, DetectionBatch, encode
+from whyte.ingest.validate import DeadLetters, Limits, Rejected, read_dead_letters, validate
+from whyte.ingest.wire import Ack, CoverageReport, DetectionBatch, encode
 
 NOW = 1.8e9
-LIMITS = Limits(bounds=(-8.0, 10.0, -2.0, 15.0), max_future_s=60.0, max_past_s=86_400.0,
-                max_batch=5000, max_bytes=1 << 20, max_span_s=3600.0)
+LIMITS = Limits(
+    bounds=(-8.0, 10.0, -2.0, 15.0),
+    max_future_s=60.0,
+    max_past_s=86_400.0,
+    max_batch=5000,
+    max_bytes=1 << 20,
+    max_span_s=3600.0,
+)
 
 
 def batch(n=100, seq=3, robot="robot1", site="site1", **columns) -> DetectionBatch:
     rng = np.random.default_rng(seq)
-    values = {"t": NOW - rng.uniform(0, 100, n), "x": rng.uniform(-8, 10, n),
-              "y": rng.uniform(-2, 15, n), "confidence": None}
+    values = {
+        "t": NOW - rng.uniform(0, 100, n),
+        "x": rng.uniform(-8, 10, n),
+        "y": rng.uniform(-2, 15, n),
+        "confidence": None,
+    }
     values.update(columns)
     return DetectionBatch(site, robot, "map", seq, **values)
 
 
 def coverage(**fields) -> CoverageReport:
-    values = {"site": "site1", "robot": "robot1", "seq": 4, "t0": NOW - 60, "t1": NOW,
-              "area": (-8.0, 10.0, -2.0, 15.0)}
+    values = {
+        "site": "site1",
+        "robot": "robot1",
+        "seq": 4,
+        "t0": NOW - 60,
+        "t1": NOW,
+        "area": (-8.0, 10.0, -2.0, 15.0),
+    }
     values.update(fields)
     return CoverageReport(**values)
 
@@ -133,8 +148,8 @@ def test_dead_letters(tmp_path):
 
 
 def test_limits_from_config():
-    import ingest.settings  # noqa: F401
-    from query.settings import load
+    import whyte.ingest.settings  # noqa: F401
+    from whyte.query.core.settings import load
 
     config = load(environ={"WHYTE_INGEST_MAX_BATCH": "12"})
     limits = Limits.from_config(config)

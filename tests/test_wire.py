@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from ingest.wire import (
+from whyte.ingest.wire import (
     ACK_SCHEMA,
     COVERAGE_SCHEMA,
     DETECTIONS_SCHEMA,
@@ -31,13 +30,26 @@ seqs = st.integers(0, 2**63 - 1)
 
 def batch(n: int = 1000, seed: int = 0, confidence: bool = False) -> DetectionBatch:
     rng = np.random.default_rng(seed)
-    return DetectionBatch("site1", "robot1", "map", 7, 1.7e9 + np.sort(rng.uniform(0, 60, n)),
-                          rng.uniform(-8, 10, n), rng.uniform(-2, 15, n),
-                          rng.uniform(0, 1, n) if confidence else None)
+    return DetectionBatch(
+        "site1",
+        "robot1",
+        "map",
+        7,
+        1.7e9 + np.sort(rng.uniform(0, 60, n)),
+        rng.uniform(-8, 10, n),
+        rng.uniform(-2, 15, n),
+        rng.uniform(0, 1, n) if confidence else None,
+    )
 
 
-@given(names, names, names, seqs, st.lists(st.tuples(floats, floats, floats), max_size=50),
-       st.booleans())
+@given(
+    names,
+    names,
+    names,
+    seqs,
+    st.lists(st.tuples(floats, floats, floats), max_size=50),
+    st.booleans(),
+)
 def test_detections_round_trip(site, robot, frame, seq, rows, with_confidence):
     t, x, y = (np.array([r[i] for r in rows], dtype=float) for i in range(3))
     msg = DetectionBatch(site, robot, frame, seq, t, x, y, t * 0.5 if with_confidence else None)
@@ -92,11 +104,17 @@ def test_random_bytes_raise_only_wire_error(data):
 
 
 json_like = st.recursive(
-    st.none() | st.booleans() | st.integers(-2**64, 2**64 - 1) | floats | st.text(max_size=8)
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**64), 2**64 - 1)
+    | floats
+    | st.text(max_size=8)
     | st.binary(max_size=64),
-    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner,
-                                                                 max_size=4),
-    max_leaves=12)
+    lambda inner: (
+        st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=4)
+    ),
+    max_leaves=12,
+)
 
 
 def _packable(value):
@@ -107,11 +125,42 @@ def _packable(value):
 
 
 @settings(max_examples=200)
-@given(st.sampled_from([DETECTIONS_SCHEMA, COVERAGE_SCHEMA, ACK_SCHEMA, "whyte/detections/2",
-                        "whyte/x/1", "whyte/detections/²", "nope"]),
-       st.dictionaries(st.sampled_from(["site", "robot", "frame", "seq", "n", "t", "x", "y", "c",
-                                        "t0", "t1", "area", "through", "stored", "zzz"]),
-                       json_like, max_size=10))
+@given(
+    st.sampled_from(
+        [
+            DETECTIONS_SCHEMA,
+            COVERAGE_SCHEMA,
+            ACK_SCHEMA,
+            "whyte/detections/2",
+            "whyte/x/1",
+            "whyte/detections/²",
+            "nope",
+        ]
+    ),
+    st.dictionaries(
+        st.sampled_from(
+            [
+                "site",
+                "robot",
+                "frame",
+                "seq",
+                "n",
+                "t",
+                "x",
+                "y",
+                "c",
+                "t0",
+                "t1",
+                "area",
+                "through",
+                "stored",
+                "zzz",
+            ]
+        ),
+        json_like,
+        max_size=10,
+    ),
+)
 def test_structured_garbage_raises_only_wire_error(schema, fields):
     data = _packable({"schema": schema, **fields})
     if data is None:
@@ -126,19 +175,22 @@ def mutate(msg_bytes: bytes, **changes) -> bytes:
     return msgpack.packb({k: v for k, v in head.items() if v is not ...}, use_bin_type=True)
 
 
-@pytest.mark.parametrize("changes, words", [
-    ({"schema": "whyte/detections/2"}, "unsupported version"),
-    ({"schema": "whyte/other/1"}, "unknown schema"),
-    ({"schema": ...}, "missing schema"),
-    ({"n": 999}, "expected"),
-    ({"t": [1.0, 2.0]}, "must be bin"),
-    ({"seq": -1}, "seq"),
-    ({"seq": True}, "seq"),
-    ({"seq": 1.5}, "seq"),
-    ({"robot": 5}, "robot"),
-    ({"site": ""}, "site"),
-    ({"extra": 1}, "unexpected fields"),
-])
+@pytest.mark.parametrize(
+    "changes, words",
+    [
+        ({"schema": "whyte/detections/2"}, "unsupported version"),
+        ({"schema": "whyte/other/1"}, "unknown schema"),
+        ({"schema": ...}, "missing schema"),
+        ({"n": 999}, "expected"),
+        ({"t": [1.0, 2.0]}, "must be bin"),
+        ({"seq": -1}, "seq"),
+        ({"seq": True}, "seq"),
+        ({"seq": 1.5}, "seq"),
+        ({"robot": 5}, "robot"),
+        ({"site": ""}, "site"),
+        ({"extra": 1}, "unexpected fields"),
+    ],
+)
 def test_malformed_detections(changes, words):
     with pytest.raises(WireError, match=words) as info:
         decode(mutate(encode(batch(10)), **changes))

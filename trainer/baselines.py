@@ -35,8 +35,7 @@ from datetime import datetime
 from zoneinfo import ZoneInfo
 
 import numpy as np
-
-from trainer.domain import Domain
+from whyte.trainer.domain import Domain
 
 __all__ = ["CellSeries", "FreMEn", "Hist", "Mean", "cell_series", "fremen_periods"]
 
@@ -70,8 +69,17 @@ class CellSeries:
         return _cell_keys(self.ix, self.iy)
 
 
-def cell_series(t, x, y, w, observed: Sequence[Span], cell_m: float, bin_s: float,
-                origin_s: float | None = None, cells: np.ndarray | None = None) -> CellSeries:
+def cell_series(
+    t,
+    x,
+    y,
+    w,
+    observed: Sequence[Span],
+    cell_m: float,
+    bin_s: float,
+    origin_s: float | None = None,
+    cells: np.ndarray | None = None,
+) -> CellSeries:
     """Histogram detections into lattice cells x time bins over the observed spans.
 
     Bins are aligned to ``origin_s`` (default: the epoch, as the whyte model's);
@@ -96,9 +104,11 @@ def cell_series(t, x, y, w, observed: Sequence[Span], cell_m: float, bin_s: floa
     row = np.minimum(row, max(cells.size - 1, 0))
     known = cells.size > 0
     keep = (cells[row] == keys) if known else np.zeros(keys.size, bool)
-    counts = np.bincount(row[keep] * starts.size + slot[inside][keep],
-                         weights=w[inside][keep],
-                         minlength=cells.size * starts.size).reshape(cells.size, starts.size)
+    counts = np.bincount(
+        row[keep] * starts.size + slot[inside][keep],
+        weights=w[inside][keep],
+        minlength=cells.size * starts.size,
+    ).reshape(cells.size, starts.size)
     cx, cy = _split_keys(cells)
     return CellSeries(float(cell_m), float(bin_s), cx, cy, starts, exposure, counts)
 
@@ -130,8 +140,9 @@ class _CellModel:
         series = cell_series(t, x, y, weights, spans, self.cell_m, self.bin_s)
         return self.fit_series(series, domain.bounds)
 
-    def fit_series(self, series: CellSeries,
-                   bounds: tuple[float, float, float, float] | None = None):
+    def fit_series(
+        self, series: CellSeries, bounds: tuple[float, float, float, float] | None = None
+    ):
         """Fit from a prebuilt training histogram (the parameter search reuses one)."""
         if series.exposure_s.size == 0:
             raise ValueError(f"{self.name}: the observed training time is empty")
@@ -213,15 +224,20 @@ class _CellModel:
         lengths = np.diff(t_edges)
         if np.allclose(lengths, lengths[0]):
             return self.bin_counts(t_edges[:-1], float(lengths[0]))[keep]
-        cols = [self.bin_counts(t_edges[k:k + 1], float(lengths[k]))[keep]
-                for k in range(lengths.size)]
+        cols = [
+            self.bin_counts(t_edges[k : k + 1], float(lengths[k]))[keep]
+            for k in range(lengths.size)
+        ]
         return np.concatenate(cols, axis=1)
 
     def _lattice_edges(self, edges, axis: str) -> np.ndarray:
         edges = np.asarray(edges, float).ravel()
         idx = np.rint(edges / self.cell_m)
-        if edges.size < 2 or np.any(np.abs(edges / self.cell_m - idx) > 1e-6) or np.any(
-                np.diff(idx) <= 0):
+        if (
+            edges.size < 2
+            or np.any(np.abs(edges / self.cell_m - idx) > 1e-6)
+            or np.any(np.diff(idx) <= 0)
+        ):
             raise ValueError(f"{axis}_edges must be increasing multiples of cell_m={self.cell_m}")
         return idx.astype(np.int64)
 
@@ -253,8 +269,9 @@ class Hist(_CellModel):
 
     name = "hist"
 
-    def __init__(self, intervals: int = 24, cell_m: float = 0.5, bin_s: float = 600.0,
-                 tz: str = "UTC") -> None:
+    def __init__(
+        self, intervals: int = 24, cell_m: float = 0.5, bin_s: float = 600.0, tz: str = "UTC"
+    ) -> None:
         super().__init__(cell_m, bin_s, tz)
         self.intervals = intervals
 
@@ -299,8 +316,14 @@ class FreMEn(_CellModel):
 
     name = "fremen"
 
-    def __init__(self, components: int = 2, cell_m: float = 0.5, bin_s: float = 600.0,
-                 tz: str = "UTC", min_period_s: float = 7200.0) -> None:
+    def __init__(
+        self,
+        components: int = 2,
+        cell_m: float = 0.5,
+        bin_s: float = 600.0,
+        tz: str = "UTC",
+        min_period_s: float = 7200.0,
+    ) -> None:
         super().__init__(cell_m, bin_s, tz)
         self.components = components
         self.min_period_s = min_period_s
@@ -312,8 +335,9 @@ class FreMEn(_CellModel):
     def _fit_from_spectrum(self, series: CellSeries, spectrum: FremenSpectrum) -> FreMEn:
         f = int(self.components)
         if not 0 <= f <= spectrum.gamma.shape[1]:
-            raise ValueError(f"fremen: components must be in 0..{spectrum.gamma.shape[1]}, "
-                             f"got {self.components}")
+            raise ValueError(
+                f"fremen: components must be in 0..{spectrum.gamma.shape[1]}, got {self.components}"
+            )
         amp = np.abs(spectrum.gamma)
         top = np.argsort(-amp, axis=1, kind="stable")[:, :f]
         rows = np.arange(amp.shape[0])[:, None]
@@ -396,8 +420,9 @@ def fremen_spectrum(series: CellSeries, periods_s: np.ndarray) -> FremenSpectrum
     return FremenSpectrum(np.asarray(periods_s, float), mean_rate, gamma)
 
 
-def fremen_from_spectrum(series: CellSeries, spectrum: FremenSpectrum, components: int,
-                         tz: str = "UTC") -> FreMEn:
+def fremen_from_spectrum(
+    series: CellSeries, spectrum: FremenSpectrum, components: int, tz: str = "UTC"
+) -> FreMEn:
     """A fitted FreMEn reusing a spectrum (the parameter search varies only f)."""
     model = FreMEn(components, series.cell_m, series.bin_s, tz)
     model.ix_, model.iy_ = series.ix, series.iy
@@ -413,7 +438,8 @@ _KEY_SHIFT = np.int64(1 << 30)
 def _cell_keys(ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
     """One sortable int64 per lattice cell (ix, iy each within +-2^30)."""
     return (np.asarray(ix, np.int64) + _KEY_SHIFT) * (2 * _KEY_SHIFT) + (
-        np.asarray(iy, np.int64) + _KEY_SHIFT)
+        np.asarray(iy, np.int64) + _KEY_SHIFT
+    )
 
 
 def _split_keys(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -434,8 +460,12 @@ def _bounds_of(series: CellSeries) -> tuple[float, float, float, float]:
     if series.ix.size == 0:
         return (0.0, series.cell_m, 0.0, series.cell_m)
     c = series.cell_m
-    return (float(series.ix.min() * c), float((series.ix.max() + 1) * c - 1e-9),
-            float(series.iy.min() * c), float((series.iy.max() + 1) * c - 1e-9))
+    return (
+        float(series.ix.min() * c),
+        float((series.ix.max() + 1) * c - 1e-9),
+        float(series.iy.min() * c),
+        float((series.iy.max() + 1) * c - 1e-9),
+    )
 
 
 def _clean_spans(spans: Sequence[Span]) -> list[Span]:
@@ -487,8 +517,9 @@ def _utc_offsets(t: np.ndarray, tz: str) -> np.ndarray:
         return np.zeros_like(t)
     zone = ZoneInfo(tz)
     hours, inverse = np.unique(np.floor(t / 3600.0), return_inverse=True)
-    offsets = np.array([datetime.fromtimestamp(h * 3600.0, zone).utcoffset().total_seconds()
-                        for h in hours])
+    offsets = np.array(
+        [datetime.fromtimestamp(h * 3600.0, zone).utcoffset().total_seconds() for h in hours]
+    )
     return offsets[inverse].reshape(t.shape)
 
 

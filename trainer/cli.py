@@ -12,10 +12,12 @@ import json
 import sys
 from collections.abc import Callable
 
-from query.settings import ConfigError
-from query.timeparse import parse_duration
-from trainer import serve
-from trainer.evaluate import (
+from whyte.ingest.readers import TextDataError, read_text
+from whyte.query.core.settings import ConfigError
+from whyte.query.timeparse import parse_duration
+from whyte.trainer import serve
+from whyte.trainer.day_source import SourceError
+from whyte.trainer.evaluate import (
     EvalOptions,
     EvaluationError,
     check_options,
@@ -26,8 +28,6 @@ from trainer.evaluate import (
     parse_cells,
     sample_of,
 )
-from trainer.source import SourceError
-from trainer.textdata import TextDataError, read_text
 
 USAGE_ERROR = 2
 
@@ -49,7 +49,8 @@ def _clusters(text: str) -> int | str:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"expected a positive integer or 'auto', got {text!r}") from None
+            f"expected a positive integer or 'auto', got {text!r}"
+        ) from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer or 'auto', got {text!r}")
     return value
@@ -67,41 +68,94 @@ def _periods(text: str) -> tuple[float, ...]:
 
 # -- evaluate -----------------------------------------------------------------------
 def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--train", nargs="+", required=True, metavar="FILE",
-                        help="training files (t x y [...] per line, optional range header)")
-    parser.add_argument("--test", nargs="+", required=True, metavar="FILE",
-                        help="test files, later than the training files")
-    parser.add_argument("--json", action="store_true",
-                        help="print one JSON object on stdout instead of tables")
-    parser.add_argument("--cells", default="0.1,0.2,0.5,1.0", metavar="M,...",
-                        help="grid cell sizes in metres (default: %(default)s)")
-    parser.add_argument("--bins", default="10,20,30,60", metavar="MIN,...",
-                        help="grid time bins in minutes (default: %(default)s)")
-    parser.add_argument("--weighted", action="store_true",
-                        help="the 4th column is a weight (an aggregated count)")
-    parser.add_argument("--closed", default=None, metavar="HH:MM-HH:MM",
-                        help="closed hours (local, --tz): observed and empty, e.g. 19:00-07:00")
-    parser.add_argument("--tz", default="UTC", metavar="ZONE",
-                        help="IANA time zone of days and closed hours (default: %(default)s)")
-    parser.add_argument("--disc", type=float, default=0.5, metavar="M",
-                        help="disc diameter each detection stands for; 0 = off "
-                             "(default: %(default)s)")
-    parser.add_argument("--clusters", type=_clusters, default=None, metavar="N|auto",
-                        help="whyte's number of clusters, or 'auto' to choose it on held-out "
-                             "training days (default: the model's default, 3)")
-    parser.add_argument("--periods", type=_periods, default=None, metavar="T,...",
-                        help="whyte's periods, fixed (no search), e.g. 24h,12h or 1d,7d")
-    parser.add_argument("--seed", type=int, default=0,
-                        help="seed of the baselines' parameter search (default: %(default)s)")
+    parser.add_argument(
+        "--train",
+        nargs="+",
+        required=True,
+        metavar="FILE",
+        help="training files (t x y [...] per line, optional range header)",
+    )
+    parser.add_argument(
+        "--test",
+        nargs="+",
+        required=True,
+        metavar="FILE",
+        help="test files, later than the training files",
+    )
+    parser.add_argument(
+        "--json", action="store_true", help="print one JSON object on stdout instead of tables"
+    )
+    parser.add_argument(
+        "--cells",
+        default="0.1,0.2,0.5,1.0",
+        metavar="M,...",
+        help="grid cell sizes in metres (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--bins",
+        default="10,20,30,60",
+        metavar="MIN,...",
+        help="grid time bins in minutes (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--weighted", action="store_true", help="the 4th column is a weight (an aggregated count)"
+    )
+    parser.add_argument(
+        "--closed",
+        default=None,
+        metavar="HH:MM-HH:MM",
+        help="closed hours (local, --tz): observed and empty, e.g. 19:00-07:00",
+    )
+    parser.add_argument(
+        "--tz",
+        default="UTC",
+        metavar="ZONE",
+        help="IANA time zone of days and closed hours (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--disc",
+        type=float,
+        default=0.5,
+        metavar="M",
+        help="disc diameter each detection stands for; 0 = off (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--clusters",
+        type=_clusters,
+        default=None,
+        metavar="N|auto",
+        help="whyte's number of clusters, or 'auto' to choose it on held-out "
+        "training days (default: the model's default, 3)",
+    )
+    parser.add_argument(
+        "--periods",
+        type=_periods,
+        default=None,
+        metavar="T,...",
+        help="whyte's periods, fixed (no search), e.g. 24h,12h or 1d,7d",
+    )
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of the baselines' parameter search (default: %(default)s)",
+    )
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
     def progress(message: str) -> None:
         print(f"evaluate: {message}", file=sys.stderr, flush=True)
 
-    options = EvalOptions(cells_m=parse_cells(args.cells), bins_min=parse_bins(args.bins),
-                          tz=args.tz, closed=args.closed, disc_m=args.disc,
-                          clusters=args.clusters, seed=args.seed, periods_s=args.periods)
+    options = EvalOptions(
+        cells_m=parse_cells(args.cells),
+        bins_min=parse_bins(args.bins),
+        tz=args.tz,
+        closed=args.closed,
+        disc_m=args.disc,
+        clusters=args.clusters,
+        seed=args.seed,
+        periods_s=args.periods,
+    )
     check_options(options)
     train = sample_of([read_text(p, args.weighted) for p in args.train], options, "--train")
     test = sample_of([read_text(p, args.weighted) for p in args.test], options, "--test")
@@ -116,19 +170,29 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
 
 SUBCOMMANDS: dict[str, tuple[str, AddArguments, Run]] = {
-    "evaluate": ("fit every method on training files and score it on test files (Fig. 3, "
-                 "Table I)", add_evaluate_arguments, run_evaluate),
-    "serve": ("retrain when the store closes a day (and/or overnight) and publish snapshots",
-              serve.add_serve_arguments, serve.run_serve),
-    "run-once": ("retrain now from the closed days, with progress; optionally publish",
-                 serve.add_run_once_arguments, serve.run_once),
+    "evaluate": (
+        "fit every method on training files and score it on test files (Fig. 3, Table I)",
+        add_evaluate_arguments,
+        run_evaluate,
+    ),
+    "serve": (
+        "retrain when the store closes a day (and/or overnight) and publish snapshots",
+        serve.add_serve_arguments,
+        serve.run_serve,
+    ),
+    "run-once": (
+        "retrain now from the closed days, with progress; optionally publish",
+        serve.add_run_once_arguments,
+        serve.run_once,
+    ),
 }
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="whyte-trainer", description="Fit and evaluate whyte models.")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
-                                parser_class=_Parser)
+    sub = parser.add_subparsers(
+        dest="command", required=True, metavar="COMMAND", parser_class=_Parser
+    )
     for name, (help_text, add_arguments, run) in SUBCOMMANDS.items():
         child = sub.add_parser(name, help=help_text, description=help_text)
         add_arguments(child)

@@ -23,17 +23,16 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 import zenoh
-
-from ingest import sim, wire
-from query import keys
-from query.answers import PresenceMap, presence_map
-from query.bus import encoding, open_session, zenoh_config
-from query.ops import by_process
-from query.peer import QueryPeer
-from query.render import heat_map
-from query.settings import dumps as dump_toml
-from query.settings import load
-from trainer.supervise import Supervisor, free_port, python_module, wait_until
+from whyte.ingest import sim, wire
+from whyte.query.core import keys
+from whyte.query.core.bus import encoding, open_session, zenoh_config
+from whyte.query.core.settings import dumps as dump_toml
+from whyte.query.core.settings import load
+from whyte.query.peer import QueryPeer
+from whyte.query.questions import PresenceMap, presence_map
+from whyte.query.render import heat_map
+from whyte.query.status import by_process
+from whyte.trainer.supervise import Supervisor, free_port, python_module, wait_until
 
 SITE = "demo"
 TZ = "Europe/London"
@@ -47,8 +46,9 @@ def log(message: str) -> None:
 def replay_start(now: float, tz: str = TZ) -> float:
     """Monday 00:00 (local) of the week two weeks before `now`: the replay stays in the past."""
     local = datetime.fromtimestamp(now, ZoneInfo(tz)) - timedelta(days=14)
-    monday = (local - timedelta(days=local.weekday())).replace(hour=0, minute=0, second=0,
-                                                                 microsecond=0)
+    monday = (local - timedelta(days=local.weekday())).replace(
+        hour=0, minute=0, second=0, microsecond=0
+    )
     return monday.timestamp()
 
 
@@ -59,9 +59,12 @@ def write_config(directory: Path, port: int) -> Path:
         "bus": {"mode": "client", "connect": [endpoint]},
         "router": {"listen": [endpoint]},
         "store": {"data_dir": str(directory / "shards")},
-        "ingest": {"spool_dir": str(directory / "spool"),
-                   "dead_letter_dir": str(directory / "dead-letters"),
-                   "retransmit_s": 30.0, "batch_age_s": 60.0},
+        "ingest": {
+            "spool_dir": str(directory / "spool"),
+            "dead_letter_dir": str(directory / "dead-letters"),
+            "retransmit_s": 30.0,
+            "batch_age_s": 60.0,
+        },
         "trainer": {"snapshot_dir": str(directory / "snapshots"), "days": 14},
     }
     path = directory / "whyte.toml"
@@ -85,15 +88,20 @@ def inject_visitor(session: zenoh.Session, start: float, seed: int) -> dict[str,
         y = rng.normal(0.0, 0.5, n).clip(-1.9, 1.9)
         if nan:
             x[0] = np.nan
-        return wire.encode(wire.DetectionBatch(site=SITE, robot=robot, frame="map", seq=seq,
-                                               t=t, x=x, y=y))
+        return wire.encode(
+            wire.DetectionBatch(site=SITE, robot=robot, frame="map", seq=seq, t=t, x=x, y=y)
+        )
 
     good = [batch(seq, 100) for seq in range(4)]
     bad = [batch(4, 100, nan=True), batch(5, 100, x_shift=500.0)]
     sent = {"detections": 0, "valid": 0, "duplicate": 0, "invalid": 0}
     for payload in [*good, good[1], good[3], *bad]:
-        session.put(key, payload, encoding=encoding(wire.DETECTIONS_SCHEMA),
-                    congestion_control=zenoh.CongestionControl.BLOCK)
+        session.put(
+            key,
+            payload,
+            encoding=encoding(wire.DETECTIONS_SCHEMA),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
         sent["detections"] += 100
     sent.update(valid=400, duplicate=200, invalid=200)
     session.put(key, rng.bytes(64), congestion_control=zenoh.CongestionControl.BLOCK)
@@ -108,16 +116,21 @@ def run_demo(directory: Path, args: argparse.Namespace, stop: threading.Event) -
     config_path = write_config(directory, port)
     config = load(config_path)
     start = replay_start(time.time())
-    log(f"site {SITE} in {directory}; replaying {args.days:g} days from "
+    log(
+        f"site {SITE} in {directory}; replaying {args.days:g} days from "
         f"{datetime.fromtimestamp(start, ZoneInfo(TZ)):%a %Y-%m-%d} at {args.speed:g}x "
-        f"with {args.robots} robots")
-    from trainer.stack import start_services
+        f"with {args.robots} robots"
+    )
+    from whyte.trainer.stack import start_services
 
     with Supervisor(quiet=args.quiet) as supervisor:
         start_services(supervisor, config_path, port)
         with open_session(zenoh_config(config)) as session:
-            wait_until(lambda: {"store", "ingest", "trainer"} <= set(statuses(session)), 60.0,
-                       "store, ingest and trainer to answer their status queries")
+            wait_until(
+                lambda: {"store", "ingest", "trainer"} <= set(statuses(session)),
+                60.0,
+                "store, ingest and trainer to answer their status queries",
+            )
             robots = _start_robots(supervisor, config_path, args, start)
             visitor = inject_visitor(session, start, args.seed)
             _wait_for_robots(supervisor, robots, stop)
@@ -137,10 +150,28 @@ def _start_robots(supervisor: Supervisor, config_path: Path, args, start: float)
     robots = []
     for i in range(args.robots):
         name = f"robot{i + 1}"
-        argv = python_module("ingest", "publish", "--config", str(config_path), "--robot", name,
-                             "--sim", "--robots", str(args.robots), "--days", str(args.days),
-                             "--seed", str(args.seed), "--per-day", str(args.per_day),
-                             "--start", iso, "--speed", str(args.speed), "--json")
+        argv = python_module(
+            "whyte.ingest",
+            "publish",
+            "--config",
+            str(config_path),
+            "--robot",
+            name,
+            "--sim",
+            "--robots",
+            str(args.robots),
+            "--days",
+            str(args.days),
+            "--seed",
+            str(args.seed),
+            "--per-day",
+            str(args.per_day),
+            "--start",
+            iso,
+            "--speed",
+            str(args.speed),
+            "--json",
+        )
         robots.append(supervisor.start(name, argv))
     return robots
 
@@ -158,8 +189,9 @@ def _wait_for_robots(supervisor: Supervisor, robots: list, stop: threading.Event
         raise RuntimeError(f"robot publisher(s) failed: {', '.join(failed)}")
 
 
-def _wait_for_training(session: zenoh.Session, stop: threading.Event,
-                       timeout_s: float = 120.0) -> dict[str, dict]:
+def _wait_for_training(
+    session: zenoh.Session, stop: threading.Event, timeout_s: float = 120.0
+) -> dict[str, dict]:
     """Wait until the trainer has handled the last closed day (and is not fitting)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and not stop.is_set():
@@ -188,19 +220,32 @@ def _summary(session, robots, visitor, status, args, start) -> dict:
     per_robot = _robot_counts(robots)
     ingest, store, trainer = status["ingest"], status["store"], status["trainer"]
     published = visitor["detections"] + sum(  # every detection put on the bus, resends too
-        c["detections_sent"] + c["retransmitted_detections"] for c in per_robot.values())
+        c["detections_sent"] + c["retransmitted_detections"] for c in per_robot.values()
+    )
     stored = int(store["stored_detections"])
     rejected = int(ingest["rejected_detections"])
     duplicates = int(ingest["duplicate_detections"]) + int(store["duplicate_detections"])
-    snapshots = [{k: h[k] for k in ("version", "periods_s", "clusters", "bytes", "train_days",
-                                     "holdout_rmsd") if k in h}
-                 for h in trainer["history"] if h.get("published")]
+    snapshots = [
+        {
+            k: h[k]
+            for k in ("version", "periods_s", "clusters", "bytes", "train_days", "holdout_rmsd")
+            if k in h
+        }
+        for h in trainer["history"]
+        if h.get("published")
+    ]
     maps = _maps(session, args, start)
     return {
-        "published": published, "stored": stored, "rejected": rejected,
-        "duplicates": duplicates, "adds_up": stored + rejected + duplicates == published,
-        "robots": per_robot, "visitor": visitor,
-        "retrains": trainer["fits"], "snapshots": snapshots, "maps": maps,
+        "published": published,
+        "stored": stored,
+        "rejected": rejected,
+        "duplicates": duplicates,
+        "adds_up": stored + rejected + duplicates == published,
+        "robots": per_robot,
+        "visitor": visitor,
+        "retrains": trainer["fits"],
+        "snapshots": snapshots,
+        "maps": maps,
     }
 
 
@@ -217,15 +262,20 @@ def _maps(session: zenoh.Session, args, start: float) -> dict:
         predicted = presence_map(model, t, MAP_CELL_M, bounds=sim.BOUNDS)
         xc, yc = predicted.centres()
         gx, gy = np.meshgrid(xc, yc, indexing="ij")
-        truth = PresenceMap(t, predicted.x_edges, predicted.y_edges,
-                            simulator.intensity(gx, gy, np.full(gx.shape, t)))
+        truth = PresenceMap(
+            t,
+            predicted.x_edges,
+            predicted.y_edges,
+            simulator.intensity(gx, gy, np.full(gx.shape, t)),
+        )
         out[label] = {
             "time": datetime.fromtimestamp(t, ZoneInfo(TZ)).isoformat(),
             "predicted_per_hour": float(predicted.per_cell_hour.sum()),
             "true_per_hour": float(truth.per_cell_hour.sum()),
             "correlation": float(np.corrcoef(predicted.rate.ravel(), truth.rate.ravel())[0, 1]),
-            "text": _side_by_side(heat_map(predicted, "predicted (whyte)"),
-                                  heat_map(truth, "simulator truth")),
+            "text": _side_by_side(
+                heat_map(predicted, "predicted (whyte)"), heat_map(truth, "simulator truth")
+            ),
         }
     return out
 
@@ -244,26 +294,38 @@ def _side_by_side(left: str, right: str, gap: int = 4) -> str:
 
 def _report(summary: dict) -> str:
     lines = ["", "whyte demo summary", "=================="]
-    lines.append(f"detections published {summary['published']:,}: stored {summary['stored']:,}"
-                 f" + rejected {summary['rejected']:,} + duplicates {summary['duplicates']:,}"
-                 f" -> {'adds up' if summary['adds_up'] else 'DOES NOT ADD UP'}")
+    lines.append(
+        f"detections published {summary['published']:,}: stored {summary['stored']:,}"
+        f" + rejected {summary['rejected']:,} + duplicates {summary['duplicates']:,}"
+        f" -> {'adds up' if summary['adds_up'] else 'DOES NOT ADD UP'}"
+    )
     for name, c in summary["robots"].items():
-        lines.append(f"  {name}: {c['detections_sent']:,} detections in {c['messages']:,} "
-                     f"messages, {c.get('retransmitted', 0)} retransmitted")
+        lines.append(
+            f"  {name}: {c['detections_sent']:,} detections in {c['messages']:,} "
+            f"messages, {c.get('retransmitted', 0)} retransmitted"
+        )
     v = summary["visitor"]
-    lines.append(f"  visitor: {v['valid']} valid, {v['duplicate']} re-sent, {v['invalid']} "
-                 f"invalid detections, {v['garbage_messages']} garbage message")
+    lines.append(
+        f"  visitor: {v['valid']} valid, {v['duplicate']} re-sent, {v['invalid']} "
+        f"invalid detections, {v['garbage_messages']} garbage message"
+    )
     lines.append(f"retrains: {summary['retrains']}; model versions published:")
     for s in summary["snapshots"]:
         periods = ", ".join(_period(p) for p in s.get("periods_s", [])) or "none"
         days = s.get("train_days", [])
         span = f"{days[0]}..{days[-1]}" if days else "?"
-        lines.append(f"  v{s['version']}: periods {periods}; {s.get('clusters')} clusters; "
-                     f"{s.get('bytes')} B; trained on {span}")
+        lines.append(
+            f"  v{s['version']}: periods {periods}; {s.get('clusters')} clusters; "
+            f"{s.get('bytes')} B; trained on {span}"
+        )
     for label, m in summary["maps"].items():
-        lines += ["", f"{label}: {m['time']}  predicted {m['predicted_per_hour']:.0f} vs true "
-                  f"{m['true_per_hour']:.0f} detections/hour over the site, spatial "
-                  f"correlation {m['correlation']:.2f}", m["text"]]
+        lines += [
+            "",
+            f"{label}: {m['time']}  predicted {m['predicted_per_hour']:.0f} vs true "
+            f"{m['true_per_hour']:.0f} detections/hour over the site, spatial "
+            f"correlation {m['correlation']:.2f}",
+            m["text"],
+        ]
     lines.append(f"\nwall time {summary.get('wall_s', 0):.0f} s")
     return "\n".join(lines)
 

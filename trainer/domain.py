@@ -39,10 +39,14 @@ class Domain:
 
     def __post_init__(self) -> None:
         bounds = tuple(float(b) for b in self.bounds)
-        if len(bounds) != 4 or not all(np.isfinite(bounds)) or not (
-                bounds[0] < bounds[1] and bounds[2] < bounds[3]):
-            raise ValueError(f"bounds must be (xmin, xmax, ymin, ymax) with min < max, "
-                             f"got {self.bounds!r}")
+        if (
+            len(bounds) != 4
+            or not all(np.isfinite(bounds))
+            or not (bounds[0] < bounds[1] and bounds[2] < bounds[3])
+        ):
+            raise ValueError(
+                f"bounds must be (xmin, xmax, ymin, ymax) with min < max, got {self.bounds!r}"
+            )
         observed = merge_spans(self.observed)
         closed = subtract_spans(merge_spans(self.closed), observed)
         if observed.shape[0] == 0 and closed.shape[0] == 0:
@@ -58,8 +62,15 @@ class Domain:
 
     # -- constructors ---------------------------------------------------------
     @classmethod
-    def from_coverage(cls, spans, bounds, closed_hours=None, tz: str = "UTC",
-                      space_mask=None, mask_cell_m: float = 0.0) -> Domain:
+    def from_coverage(
+        cls,
+        spans,
+        bounds,
+        closed_hours=None,
+        tz: str = "UTC",
+        space_mask=None,
+        mask_cell_m: float = 0.0,
+    ) -> Domain:
         """Explicit coverage: `spans` [(t0, t1), …] watched; closed hours declared empty.
 
         `closed_hours` is "HH:MM-HH:MM" (local, may wrap midnight) or a pair of
@@ -72,9 +83,18 @@ class Domain:
         return cls(tuple(bounds), observed, closed, space_mask, mask_cell_m)
 
     @classmethod
-    def from_data(cls, t, x, y, bounds=None, neighbourhood_s: float = 900.0,
-                  neighbourhood_m: float = 1.0, mask_cell_m: float = 0.25, closed_hours=None,
-                  tz: str = "UTC") -> Domain:
+    def from_data(
+        cls,
+        t,
+        x,
+        y,
+        bounds=None,
+        neighbourhood_s: float = 900.0,
+        neighbourhood_m: float = 1.0,
+        mask_cell_m: float = 0.25,
+        closed_hours=None,
+        tz: str = "UTC",
+    ) -> Domain:
         """Estimate the domain as the union of neighbourhoods of the detections (the paper).
 
         Time: the union of [t_i − neighbourhood_s, t_i + neighbourhood_s];
@@ -134,8 +154,13 @@ class Domain:
     def within(self, spans) -> Domain:
         """The domain restricted to `spans` (e.g. training days)."""
         spans = merge_spans(_spans_array(spans, "spans"))
-        return Domain(self.bounds, intersect_spans(self.observed, spans),
-                      intersect_spans(self.closed, spans), self.space_mask, self.mask_cell_m)
+        return Domain(
+            self.bounds,
+            intersect_spans(self.observed, spans),
+            intersect_spans(self.closed, spans),
+            self.space_mask,
+            self.mask_cell_m,
+        )
 
     # -- space ----------------------------------------------------------------
     def cells(self, cell_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -167,9 +192,13 @@ class Domain:
     def summary(self) -> dict:
         """Plain values for snapshot metadata."""
         t0, t1 = self.span
-        return {"t0": t0, "t1": t1, "obs_s": float(np.sum(np.diff(self.observed, axis=1))),
-                "closed_s": float(np.sum(np.diff(self.closed, axis=1))),
-                "bounds": [round(b, 3) for b in self.bounds]}
+        return {
+            "t0": t0,
+            "t1": t1,
+            "obs_s": float(np.sum(np.diff(self.observed, axis=1))),
+            "closed_s": float(np.sum(np.diff(self.closed, axis=1))),
+            "bounds": [round(b, 3) for b in self.bounds],
+        }
 
 
 # -- interval arithmetic ------------------------------------------------------
@@ -191,8 +220,7 @@ def merge_spans(spans) -> np.ndarray:
 
 def intersect_spans(a, b) -> np.ndarray:
     a, b = merge_spans(a), merge_spans(b)
-    out = [(max(x0, y0), min(x1, y1)) for x0, x1 in a for y0, y1 in b
-           if min(x1, y1) > max(x0, y0)]
+    out = [(max(x0, y0), min(x1, y1)) for x0, x1 in a for y0, y1 in b if min(x1, y1) > max(x0, y0)]
     return merge_spans(out) if out else np.empty((0, 2))
 
 
@@ -230,8 +258,9 @@ def closed_spans(closed_hours, t0: float, t1: float, tz: str = "UTC") -> np.ndar
     except (ZoneInfoNotFoundError, ValueError):
         raise ValueError(f"unknown time zone {tz!r}") from None
     first = datetime.fromtimestamp(t0, zone).replace(hour=0, minute=0, second=0, microsecond=0)
-    last = datetime.fromtimestamp(t1 - 1e-6, zone).replace(hour=0, minute=0, second=0,
-                                                           microsecond=0)
+    last = datetime.fromtimestamp(t1 - 1e-6, zone).replace(
+        hour=0, minute=0, second=0, microsecond=0
+    )
     day, spans = first - timedelta(days=1), []
     while day <= last:
         a = _local(day, start_h, zone)
@@ -254,8 +283,9 @@ def parse_closed_hours(value) -> tuple[float, float]:
         try:
             hours = tuple(float(v) for v in value)
         except (TypeError, ValueError):
-            raise ValueError(f"closed hours must be 'HH:MM-HH:MM' or (start_h, end_h), "
-                             f"got {value!r}") from None
+            raise ValueError(
+                f"closed hours must be 'HH:MM-HH:MM' or (start_h, end_h), got {value!r}"
+            ) from None
         if len(hours) != 2:
             raise ValueError(f"closed hours need a start and an end, got {value!r}")
     start, end = hours

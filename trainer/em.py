@@ -35,11 +35,22 @@ class Mixture:
     converged: bool
 
 
-def fit_mixture(z: np.ndarray, w: np.ndarray, k: int, *, init: str = "poisson",
-                seed: int = 0, n_init: int = 1, extra_cov: np.ndarray | None = None,
-                floor: np.ndarray | None = None, max_iter: int = 200, tol: float = 1e-5,
-                reg_covar: float = 1e-6, subsample: int | None = 20_000,
-                refine_iter: int = 50) -> Mixture:
+def fit_mixture(
+    z: np.ndarray,
+    w: np.ndarray,
+    k: int,
+    *,
+    init: str = "poisson",
+    seed: int = 0,
+    n_init: int = 1,
+    extra_cov: np.ndarray | None = None,
+    floor: np.ndarray | None = None,
+    max_iter: int = 200,
+    tol: float = 1e-5,
+    reg_covar: float = 1e-6,
+    subsample: int | None = 20_000,
+    refine_iter: int = 50,
+) -> Mixture:
     """Fit a k-component mixture to points z (n, d) with weights w (n,).
 
     With `subsample`, each start first runs to convergence on a weighted
@@ -81,8 +92,17 @@ def fit_mixture(z: np.ndarray, w: np.ndarray, k: int, *, init: str = "poisson",
     return Mixture(pi, centre + mu * scale, cov * np.outer(scale, scale), ll, it, ok)
 
 
-def refine(z: np.ndarray, w: np.ndarray, start: Mixture, *, extra_cov=None, floor=None,
-           max_iter: int = 50, tol: float = 1e-5, reg_covar: float = 1e-6) -> Mixture:
+def refine(
+    z: np.ndarray,
+    w: np.ndarray,
+    start: Mixture,
+    *,
+    extra_cov=None,
+    floor=None,
+    max_iter: int = 50,
+    tol: float = 1e-5,
+    reg_covar: float = 1e-6,
+) -> Mixture:
     """Continue EM on all points from a fitted mixture (same scaling as `fit_mixture`)."""
     z = np.asarray(z, dtype=float)
     w = np.asarray(w, dtype=float)
@@ -91,12 +111,14 @@ def refine(z: np.ndarray, w: np.ndarray, start: Mixture, *, extra_cov=None, floo
     zs = (z - centre) / scale
     ds = np.zeros((d, d)) if extra_cov is None else np.asarray(extra_cov) / np.outer(scale, scale)
     reg = reg_covar + (np.zeros(d) if floor is None else np.asarray(floor, float) / scale**2)
-    params = (start.weights, (start.means - centre) / scale,
-              start.covariances / np.outer(scale, scale))
+    params = (
+        start.weights,
+        (start.means - centre) / scale,
+        start.covariances / np.outer(scale, scale),
+    )
     params, ll, it, ok = _em(zs, w, params, ds, reg, max_iter, tol)
     pi, mu, cov = params
-    return Mixture(pi, centre + mu * scale, cov * np.outer(scale, scale), ll,
-                   start.n_iter + it, ok)
+    return Mixture(pi, centre + mu * scale, cov * np.outer(scale, scale), ll, start.n_iter + it, ok)
 
 
 def posteriors(z: np.ndarray, mix: Mixture, extra_cov: np.ndarray | None = None) -> np.ndarray:
@@ -107,8 +129,9 @@ def posteriors(z: np.ndarray, mix: Mixture, extra_cov: np.ndarray | None = None)
     return np.exp(log_r)
 
 
-def seed_means(z: np.ndarray, w: np.ndarray, k: int, init: str,
-               rng: np.random.Generator) -> np.ndarray:
+def seed_means(
+    z: np.ndarray, w: np.ndarray, k: int, init: str, rng: np.random.Generator
+) -> np.ndarray:
     """Initial centres: k-means++ (scikit-learn) or the paper's Algorithm 1."""
     if init == "kmeans++":
         state = int(rng.integers(2**31 - 1))
@@ -117,8 +140,9 @@ def seed_means(z: np.ndarray, w: np.ndarray, k: int, init: str,
     return poisson_seeds(z, w, k, rng)
 
 
-def poisson_seeds(z: np.ndarray, w: np.ndarray, k: int, rng: np.random.Generator,
-                  lam: int = 10) -> np.ndarray:
+def poisson_seeds(
+    z: np.ndarray, w: np.ndarray, k: int, rng: np.random.Generator, lam: int = 10
+) -> np.ndarray:
     """Algorithm 1 of the paper: draw λk points, drop (λ−1)k redundant ones.
 
     Repeatedly find the closest pair and drop the one of the two whose summed
@@ -167,8 +191,9 @@ def _e_step(z, params, ds):
         maha = np.einsum("nd,nd->n", y, y)
         log_det = np.sum(np.log(np.diag(prec_chol)))
         kernel = 0.5 * np.sum((prec_chol @ prec_chol.T) * ds)  # ½ tr(Σ⁻¹ D)
-        log_p[:, j] = np.log(max(pi[j], 1e-300)) - 0.5 * (d * np.log(2 * np.pi) + maha) \
-            + log_det - kernel
+        log_p[:, j] = (
+            np.log(max(pi[j], 1e-300)) - 0.5 * (d * np.log(2 * np.pi) + maha) + log_det - kernel
+        )
     top = log_p.max(axis=1, keepdims=True)
     log_norm = top[:, 0] + np.log(np.exp(log_p - top).sum(axis=1))
     return log_p - log_norm[:, None], log_norm
@@ -204,10 +229,19 @@ def _weighted_moments(z, w):
 
 
 # -- Poisson-process refinement over the observed domain -----------------------
-def poisson_refine(z: np.ndarray, w: np.ndarray, zb: np.ndarray, fb: np.ndarray,
-                   means: np.ndarray, covariances: np.ndarray, alpha: np.ndarray, *,
-                   extra_cov: np.ndarray | None = None, iters: int = 10,
-                   tol: float = 1e-7) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+def poisson_refine(
+    z: np.ndarray,
+    w: np.ndarray,
+    zb: np.ndarray,
+    fb: np.ndarray,
+    means: np.ndarray,
+    covariances: np.ndarray,
+    alpha: np.ndarray,
+    *,
+    extra_cov: np.ndarray | None = None,
+    iters: int = 10,
+    tol: float = 1e-7,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """Refit the kernels to the inhomogeneous-Poisson likelihood on the observed domain.
 
     ρ(z) = Σ_j α_j u_j(z) with u_j the unnormalised Gaussian kernel;

@@ -22,9 +22,9 @@ from datetime import datetime, timedelta
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
-
-from store.expansion import expand
-from trainer.baselines import (
+from whyte.ingest.readers import TextData
+from whyte.store.expansion import expand
+from whyte.trainer.baselines import (
     CellSeries,
     FreMEn,
     Hist,
@@ -34,13 +34,22 @@ from trainer.baselines import (
     fremen_periods,
     fremen_spectrum,
 )
-from trainer.domain import Domain, merge_spans, parse_closed_hours
-from trainer.textdata import TextData
+from whyte.trainer.domain import Domain, merge_spans, parse_closed_hours
 
 __all__ = [
-    "DEFAULT_BINS_MIN", "DEFAULT_CELLS_M", "METHODS", "EvalOptions", "EvaluationError",
-    "Sample", "check_options", "check_samples", "evaluate", "format_report", "parse_bins",
-    "parse_cells", "sample_of",
+    "DEFAULT_BINS_MIN",
+    "DEFAULT_CELLS_M",
+    "METHODS",
+    "EvalOptions",
+    "EvaluationError",
+    "Sample",
+    "check_options",
+    "check_samples",
+    "evaluate",
+    "format_report",
+    "parse_bins",
+    "parse_cells",
+    "sample_of",
 ]
 
 DAY_S = 86_400.0
@@ -117,8 +126,9 @@ def check_options(options: EvalOptions) -> None:
     try:
         ZoneInfo(options.tz)
     except (ZoneInfoNotFoundError, ValueError):
-        raise EvaluationError(f"--tz: unknown time zone {options.tz!r} "
-                              f"(expected an IANA name such as Europe/London)") from None
+        raise EvaluationError(
+            f"--tz: unknown time zone {options.tz!r} (expected an IANA name such as Europe/London)"
+        ) from None
     if options.closed:
         try:
             parse_closed_hours(options.closed)
@@ -127,9 +137,11 @@ def check_options(options: EvalOptions) -> None:
     if not (np.isfinite(options.disc_m) and options.disc_m >= 0):
         raise EvaluationError(f"--disc: expected a diameter in metres >= 0, got {options.disc_m}")
     if options.clusters not in (None, "auto") and not (
-            isinstance(options.clusters, int) and options.clusters >= 1):
-        raise EvaluationError(f"--clusters: expected a positive integer or 'auto', "
-                              f"got {options.clusters!r}")
+        isinstance(options.clusters, int) and options.clusters >= 1
+    ):
+        raise EvaluationError(
+            f"--clusters: expected a positive integer or 'auto', got {options.clusters!r}"
+        )
     for minutes in options.bins_min:
         if minutes * 60.0 > DAY_S:
             raise EvaluationError(f"--bins: a bin of {minutes:g} min is longer than a day")
@@ -160,19 +172,27 @@ def sample_of(files: Sequence[TextData], options: EvalOptions, name: str) -> Sam
             spans.append(_whole_days(data.t, options.tz))
             observed.append(day_watch)
             pad = 0.5 * options.disc_m
-            boxes.append((data.x.min() - pad, data.x.max() + pad,
-                          data.y.min() - pad, data.y.max() + pad))
+            boxes.append(
+                (data.x.min() - pad, data.x.max() + pad, data.y.min() - pad, data.y.max() + pad)
+            )
     t = np.concatenate([d.t for d in files])
     if t.size == 0:
         raise EvaluationError(f"{name}: the files hold no detections")
     order = np.argsort(t, kind="stable")
     bounds = _union_box(boxes, options.disc_m)
-    domain = Domain.from_coverage(merge_spans(np.concatenate(observed)), bounds,
-                                  options.closed or None, options.tz)
-    return Sample(t[order], np.concatenate([d.x for d in files])[order],
-                  np.concatenate([d.y for d in files])[order],
-                  np.concatenate([d.w for d in files])[order], domain,
-                  merge_spans(np.concatenate(spans)), merge_spans(np.concatenate(watched)), name)
+    domain = Domain.from_coverage(
+        merge_spans(np.concatenate(observed)), bounds, options.closed or None, options.tz
+    )
+    return Sample(
+        t[order],
+        np.concatenate([d.x for d in files])[order],
+        np.concatenate([d.y for d in files])[order],
+        np.concatenate([d.w for d in files])[order],
+        domain,
+        merge_spans(np.concatenate(spans)),
+        merge_spans(np.concatenate(watched)),
+        name,
+    )
 
 
 def _union_box(boxes, disc_m: float) -> tuple[float, float, float, float]:
@@ -236,8 +256,13 @@ class _Points:
     spans: list[tuple[float, float]]
 
 
-def evaluate(train: Sample, test: Sample, options: EvalOptions = EvalOptions(),
-             progress: Progress | None = None, whyte_fit=None) -> dict:
+def evaluate(
+    train: Sample,
+    test: Sample,
+    options: EvalOptions = EvalOptions(),
+    progress: Progress | None = None,
+    whyte_fit=None,
+) -> dict:
     """Fit every method on `train` only; score each on `test`'s grids.
 
     ``whyte_fit(sample, options, progress) -> (model, info)`` replaces the
@@ -256,8 +281,21 @@ def evaluate(train: Sample, test: Sample, options: EvalOptions = EvalOptions(),
     for cell_m in options.cells_m:
         for bin_min in options.bins_min:
             say(f"grid {cell_m:g} m x {bin_min:g} min")
-            grids.extend(_score_grid(cell_m, bin_min * 60.0, points, folds, train, test,
-                                     test_points, whyte_model, options, methods, chosen))
+            grids.extend(
+                _score_grid(
+                    cell_m,
+                    bin_min * 60.0,
+                    points,
+                    folds,
+                    train,
+                    test,
+                    test_points,
+                    whyte_model,
+                    options,
+                    methods,
+                    chosen,
+                )
+            )
     _finish_methods(methods, chosen, train, whyte_info, folds.method)
     return {"methods": methods, "grids": grids}
 
@@ -269,7 +307,8 @@ def check_samples(train: Sample, test: Sample) -> None:
     if test.spans[0, 0] < train.spans[-1, 1] - 1e-6:
         raise EvaluationError(
             f"the test data must come after the training data: test starts "
-            f"{_iso(test.spans[0, 0])}, training ends {_iso(train.spans[-1, 1])}")
+            f"{_iso(test.spans[0, 0])}, training ends {_iso(train.spans[-1, 1])}"
+        )
 
 
 def _iso(t: float) -> str:
@@ -287,8 +326,8 @@ def _fit_whyte(train: Sample, options: EvalOptions, say: Progress, whyte_fit, me
 
 def _default_whyte_fit(train: Sample, options: EvalOptions, say: Progress):
     """The real model (trainer.fit), expansion handled as its known kernel."""
-    from query.snapshot import dumps
-    from trainer.fit import FitOptions, fit
+    from whyte.query.snapshot import dumps
+    from whyte.trainer.fit import FitOptions, fit
 
     kwargs: dict = {"disc_diameter_m": options.disc_m}
     if options.periods_s is not None:
@@ -300,13 +339,22 @@ def _default_whyte_fit(train: Sample, options: EvalOptions, say: Progress):
     except ValueError as exc:
         raise EvaluationError(f"whyte options: {exc}") from None
     try:
-        model = fit(train.t, train.x, train.y, weights=train.w, domain=train.domain,
-                    options=fit_options, progress=lambda m: say(f"whyte: {m}"))
+        model = fit(
+            train.t,
+            train.x,
+            train.y,
+            weights=train.w,
+            domain=train.domain,
+            options=fit_options,
+            progress=lambda m: say(f"whyte: {m}"),
+        )
     except ValueError as exc:  # the model's own input checks (e.g. all weights zero)
         raise EvaluationError(f"whyte cannot be fitted: {exc}") from None
-    info = {"clusters": model.n_clusters,
-            "periods_h": [round(float(p) / 3600.0, 3) for p in model.periods_s],
-            "bytes": len(dumps(model, 0))}
+    info = {
+        "clusters": model.n_clusters,
+        "periods_h": [round(float(p) / 3600.0, 3) for p in model.periods_s],
+        "bytes": len(dumps(model, 0)),
+    }
     return model, info
 
 
@@ -371,13 +419,25 @@ def _fold_series(series: CellSeries, folds: _Folds, tz: str) -> list[tuple[CellS
     if folds.method == "leave-one-day-out":
         day = _day_starts(series.starts + 0.5 * series.bin_s, tz)
         return [(_bins(series, day != d), _bins(series, day == d)) for d in folds.days]
-    return [tuple(cell_series(p.t, p.x, p.y, p.w, p.spans, series.cell_m, series.bin_s,
-                              cells=series.keys) for p in pair) for pair in folds.halves]
+    return [
+        tuple(
+            cell_series(p.t, p.x, p.y, p.w, p.spans, series.cell_m, series.bin_s, cells=series.keys)
+            for p in pair
+        )
+        for pair in folds.halves
+    ]
 
 
 def _bins(series: CellSeries, keep: np.ndarray) -> CellSeries:
-    return CellSeries(series.cell_m, series.bin_s, series.ix, series.iy, series.starts[keep],
-                      series.exposure_s[keep], series.counts[:, keep])
+    return CellSeries(
+        series.cell_m,
+        series.bin_s,
+        series.ix,
+        series.iy,
+        series.starts[keep],
+        series.exposure_s[keep],
+        series.counts[:, keep],
+    )
 
 
 def _subset(sample: Sample, keep: np.ndarray, spans: np.ndarray, disc_m: float) -> _Points:
@@ -387,8 +447,9 @@ def _subset(sample: Sample, keep: np.ndarray, spans: np.ndarray, disc_m: float) 
     return _Points(t, x, y, w, [tuple(s) for s in spans])
 
 
-def _score_grid(cell_m, bin_s, points, folds, train, test, test_points, whyte_model,
-                options, methods, chosen) -> list[dict]:
+def _score_grid(
+    cell_m, bin_s, points, folds, train, test, test_points, whyte_model, options, methods, chosen
+) -> list[dict]:
     """Select h and f on the folds, fit on all training data, score on the test grids."""
     start = time.perf_counter()
     series = cell_series(points.t, points.x, points.y, points.w, points.spans, cell_m, bin_s)
@@ -405,14 +466,23 @@ def _score_grid(cell_m, bin_s, points, folds, train, test, test_points, whyte_mo
     f, fremen_cv = _select(fold_series, cell_m, bin_s, options, "fremen")
     fremen = FreMEn(f, cell_m, bin_s, options.tz).fit_series(series, train.domain.bounds)
     methods["fremen"]["fit_s"] += time.perf_counter() - start + shared_s / 2
-    chosen["hist"].append({"cell_m": cell_m, "bin_min": bin_s / 60.0, "h": h, "cv": hist_cv,
-                           "model": hist})
-    chosen["fremen"].append({"cell_m": cell_m, "bin_min": bin_s / 60.0, "f": f,
-                             "cv": fremen_cv, "model": fremen,
-                             "periods_h": fremen.periods_found()})
+    chosen["hist"].append(
+        {"cell_m": cell_m, "bin_min": bin_s / 60.0, "h": h, "cv": hist_cv, "model": hist}
+    )
+    chosen["fremen"].append(
+        {
+            "cell_m": cell_m,
+            "bin_min": bin_s / 60.0,
+            "f": f,
+            "cv": fremen_cv,
+            "model": fremen,
+            "periods_h": fremen.periods_found(),
+        }
+    )
     models = {"whyte": whyte_model, "mean": mean, "hist": hist, "fremen": fremen}
-    return _grid_scores(cell_m, bin_s, models, test, test_points,
-                        {"hist": {"h": h}, "fremen": {"f": f}})
+    return _grid_scores(
+        cell_m, bin_s, models, test, test_points, {"hist": {"h": h}, "fremen": {"f": f}}
+    )
 
 
 def _select(fold_series, cell_m, bin_s, options, method) -> tuple[int, dict]:
@@ -436,19 +506,21 @@ def _select(fold_series, cell_m, bin_s, options, method) -> tuple[int, dict]:
     return int(best), cv
 
 
-def _grid_scores(cell_m, bin_s, models, test: Sample, test_points: _Points,
-                 params) -> list[dict]:
-    x_edges, y_edges = (_lattice(lo, hi, cell_m) for lo, hi in
-                        ((test.domain.bounds[0], test.domain.bounds[1]),
-                         (test.domain.bounds[2], test.domain.bounds[3])))
+def _grid_scores(cell_m, bin_s, models, test: Sample, test_points: _Points, params) -> list[dict]:
+    x_edges, y_edges = (
+        _lattice(lo, hi, cell_m)
+        for lo, hi in (
+            (test.domain.bounds[0], test.domain.bounds[1]),
+            (test.domain.bounds[2], test.domain.bounds[3]),
+        )
+    )
     sq = {name: {s: 0.0 for s in SCORINGS} for name in models}
     boxes = dict.fromkeys(SCORINGS, 0)
     for t0, t1 in test.spans:
         t_edges = _time_edges(t0, t1, bin_s)
         counts = _histogram(test_points, x_edges, y_edges, t_edges)
         centres = 0.5 * (t_edges[:-1] + t_edges[1:])
-        masks = {"domain": np.ones(centres.size, bool),
-                 "watched": _in_any(centres, test.watched)}
+        masks = {"domain": np.ones(centres.size, bool), "watched": _in_any(centres, test.watched)}
         for s, mask in masks.items():
             boxes[s] += int(mask.sum()) * counts.shape[1] * counts.shape[2]
         for name, model in models.items():
@@ -461,8 +533,17 @@ def _grid_scores(cell_m, bin_s, models, test: Sample, test_points: _Points,
         rmsd = {name: float(np.sqrt(sq[name][s] / max(boxes[s], 1))) for name in models}
         base = rmsd["mean"]
         ratio = {name: (1.0 - r / base) if base > 0 else 0.0 for name, r in rmsd.items()}
-        out.append({"cell_m": float(cell_m), "bin_min": bin_s / 60.0, "scoring": s,
-                    "rmsd": rmsd, "ratio": ratio, "boxes": boxes[s], "params": params})
+        out.append(
+            {
+                "cell_m": float(cell_m),
+                "bin_min": bin_s / 60.0,
+                "scoring": s,
+                "rmsd": rmsd,
+                "ratio": ratio,
+                "boxes": boxes[s],
+                "params": params,
+            }
+        )
     return out
 
 
@@ -509,15 +590,25 @@ def _finish_methods(methods, chosen, train: Sample, whyte_info: dict, selection:
         methods["hist"]["model_bytes"][key] = hist_h * _cells(train, cell) * 8
         methods["fremen"]["model_bytes"][key] = (2 + 3 * fremen_f) * _cells(train, cell) * 8
     methods["mean"]["params"] = {}
-    methods["hist"]["params"] = {"selection": selection, "h_for_size": hist_h,
-                                 "by_grid": [_public(c, "h") for c in chosen["hist"]]}
-    methods["fremen"]["params"] = {"selection": selection, "f_for_size": fremen_f,
-                                   "by_grid": [_public(c, "f") for c in chosen["fremen"]]}
+    methods["hist"]["params"] = {
+        "selection": selection,
+        "h_for_size": hist_h,
+        "by_grid": [_public(c, "h") for c in chosen["hist"]],
+    }
+    methods["fremen"]["params"] = {
+        "selection": selection,
+        "f_for_size": fremen_f,
+        "by_grid": [_public(c, "f") for c in chosen["fremen"]],
+    }
 
 
 def _public(choice: dict, key: str) -> dict:
-    out = {"cell_m": choice["cell_m"], "bin_min": choice["bin_min"], key: choice[key],
-           "cv_rmsd": choice["cv"]}
+    out = {
+        "cell_m": choice["cell_m"],
+        "bin_min": choice["bin_min"],
+        key: choice[key],
+        "cv_rmsd": choice["cv"],
+    }
     if "periods_h" in choice:
         top = list(choice["periods_h"].items())[:3]
         out["strongest_periods_h"] = {f"{p:g}": round(share, 3) for p, share in top}
@@ -536,8 +627,9 @@ def format_report(result: dict) -> str:
     lines = []
     for scoring in SCORINGS:
         lines.append(f"RMSD per box and ratio = 1 - RMSD/RMSD_Mean, scoring '{scoring}'")
-        lines.append(f"{'cell':>6} {'bin':>7}  " + "  ".join(f"{m:>17}" for m in METHODS)
-                     + "  whyte best")
+        lines.append(
+            f"{'cell':>6} {'bin':>7}  " + "  ".join(f"{m:>17}" for m in METHODS) + "  whyte best"
+        )
         wins = total = 0
         for g in (g for g in result["grids"] if g["scoring"] == scoring):
             cells = []
@@ -547,27 +639,39 @@ def format_report(result: dict) -> str:
             best = g["ratio"]["whyte"] > max(g["ratio"]["hist"], g["ratio"]["fremen"])
             wins += best
             total += 1
-            lines.append(f"{g['cell_m']:>5g}m {g['bin_min']:>4g}min  " + "  ".join(cells)
-                         + ("  yes" if best else "  no"))
+            lines.append(
+                f"{g['cell_m']:>5g}m {g['bin_min']:>4g}min  "
+                + "  ".join(cells)
+                + ("  yes" if best else "  no")
+            )
         lines.append(f"whyte's ratio above Hist's and FreMEn's in {wins} of {total} grids")
         lines.append("")
     methods = result["methods"]
     lines.append("Model size (Table I; baselines: float64 parameters in every cell of the area)")
     hist_h = methods["hist"]["params"].get("h_for_size")
     fremen_f = methods["fremen"]["params"].get("f_for_size")
-    names = {"whyte": "whyte", "mean": "mean", "hist": f"hist h={hist_h}",
-             "fremen": f"fremen f={fremen_f}"}
+    names = {
+        "whyte": "whyte",
+        "mean": "mean",
+        "hist": f"hist h={hist_h}",
+        "fremen": f"fremen f={fremen_f}",
+    }
     lines.append(f"{'cell':>6}  " + "  ".join(f"{names[m]:>12}" for m in METHODS))
     for cell in TABLE_CELLS_M:
         key = f"{cell:g}"
         row = [_size(methods[m]["model_bytes"][key]).rjust(12) for m in METHODS]
         lines.append(f"{cell:>5g}m  " + "  ".join(row))
     lines.append("")
-    lines.append("Fit time: " + ", ".join(f"{m} {methods[m]['fit_s']:.2f} s" for m in METHODS)
-                 + " (baselines: every grid, parameter search included)")
+    lines.append(
+        "Fit time: "
+        + ", ".join(f"{m} {methods[m]['fit_s']:.2f} s" for m in METHODS)
+        + " (baselines: every grid, parameter search included)"
+    )
     whyte = methods["whyte"]["params"]
-    lines.append(f"whyte: {whyte.get('clusters')} clusters, periods "
-                 f"{', '.join(f'{p:g} h' for p in whyte.get('periods_h', [])) or 'none'}")
+    lines.append(
+        f"whyte: {whyte.get('clusters')} clusters, periods "
+        f"{', '.join(f'{p:g} h' for p in whyte.get('periods_h', [])) or 'none'}"
+    )
     lines.append(_choices_line(methods["hist"]["params"], "hist", "h"))
     lines.append(_choices_line(methods["fremen"]["params"], "fremen", "f"))
     top = _fremen_periods_line(methods["fremen"]["params"])
@@ -590,7 +694,8 @@ def _fremen_periods_line(params: dict) -> str:
         return ""
     top = sorted(shares.items(), key=lambda kv: -kv[1])[:3]
     return "fremen: strongest per-cell period (share of detections): " + ", ".join(
-        f"{p} h {s:.0%}" for p, s in top)
+        f"{p} h {s:.0%}" for p, s in top
+    )
 
 
 def _size(n: int) -> str:

@@ -24,12 +24,11 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from threadpoolctl import threadpool_limits
-
-from query.model import WhyteModel, project_time
-from store.expansion import DEFAULT_POINTS, disc_covariance, disc_stencil
-from trainer.domain import DAY_S, Domain, _near_mask, merge_spans
-from trainer.em import INITS, fit_mixture, poisson_refine, posteriors, refine
-from trainer.periods import candidate_periods, shortlist, strongest_period
+from whyte.query.model import WhyteModel, project_time
+from whyte.store.expansion import DEFAULT_POINTS, disc_covariance, disc_stencil
+from whyte.trainer.domain import DAY_S, Domain, _near_mask, merge_spans
+from whyte.trainer.em import INITS, fit_mixture, poisson_refine, posteriors, refine
+from whyte.trainer.periods import candidate_periods, shortlist, strongest_period
 
 Progress = Callable[[str], None] | None
 
@@ -61,14 +60,17 @@ class FitOptions:
     space: str = "data"  # "data": cells near detections; "bounds": the whole rectangle
 
     def __post_init__(self) -> None:
-        if self.clusters is not None and (isinstance(self.clusters, bool)
-                                          or int(self.clusters) != self.clusters
-                                          or self.clusters < 1):
+        if self.clusters is not None and (
+            isinstance(self.clusters, bool)
+            or int(self.clusters) != self.clusters
+            or self.clusters < 1
+        ):
             raise ValueError(f"clusters must be a positive integer or None, got {self.clusters!r}")
         lo, hi = self.cluster_range
         if not 1 <= lo <= hi:
-            raise ValueError(f"cluster_range must be (lo, hi) with 1 <= lo <= hi, got "
-                             f"{self.cluster_range!r}")
+            raise ValueError(
+                f"cluster_range must be (lo, hi) with 1 <= lo <= hi, got {self.cluster_range!r}"
+            )
         if not 0 < self.min_period_s <= self.max_period_s:
             raise ValueError("need 0 < min_period_s <= max_period_s")
         if self.screen < 0:
@@ -106,8 +108,15 @@ class _Data:
     dropped: float  # weight outside the domain
 
 
-def fit(t, x, y, weights=None, domain: Domain | None = None,
-        options: FitOptions | None = None, progress: Progress = None) -> WhyteModel:
+def fit(
+    t,
+    x,
+    y,
+    weights=None,
+    domain: Domain | None = None,
+    options: FitOptions | None = None,
+    progress: Progress = None,
+) -> WhyteModel:
     """Fit a warped-hypertime model to detections (t Unix s, x, y m, optional weights).
 
     `domain` says where and when was observed (default: estimated from the
@@ -135,8 +144,15 @@ def _fit(t, x, y, weights, domain, opt: FitOptions, progress: Progress) -> Whyte
     meta["fit_s"] = round(time.perf_counter() - started, 3)
     if selection is not None:
         meta["k_scores"] = selection
-    return WhyteModel(model.periods_s, model.means, model.covariances, model.alpha,
-                      model.cell_m, model.bin_s, meta)
+    return WhyteModel(
+        model.periods_s,
+        model.means,
+        model.covariances,
+        model.alpha,
+        model.cell_m,
+        model.bin_s,
+        meta,
+    )
 
 
 def validate_detections(t, x, y, weights=None):
@@ -158,8 +174,10 @@ def validate_detections(t, x, y, weights=None):
     for name, arr in (("t", t), ("x", x), ("y", y)):
         bad = ~np.isfinite(arr)
         if bad.any():
-            raise ValueError(f"{name} has {int(bad.sum())} non-finite values (NaN or inf), "
-                             f"first at index {int(np.argmax(bad))}")
+            raise ValueError(
+                f"{name} has {int(bad.sum())} non-finite values (NaN or inf), "
+                f"first at index {int(np.argmax(bad))}"
+            )
     if weights is None:
         w = np.ones(t.size)
     else:
@@ -185,8 +203,20 @@ def prepare(t, x, y, w, domain: Domain, opt: FitOptions) -> _Data:
     tc, frac = domain.time_bins(opt.bin_s)
     xe, ye, inside = domain.cells(opt.cell_m)
     hist = _histogram(t, x, y, w, tc, xe, ye, opt)
-    return _Data(t, x, y, w, domain, tc, frac, 0.5 * (xe[:-1] + xe[1:]),
-                 0.5 * (ye[:-1] + ye[1:]), inside, hist, dropped)
+    return _Data(
+        t,
+        x,
+        y,
+        w,
+        domain,
+        tc,
+        frac,
+        0.5 * (xe[:-1] + xe[1:]),
+        0.5 * (ye[:-1] + ye[1:]),
+        inside,
+        hist,
+        dropped,
+    )
 
 
 def search(data: _Data, k: int, opt: FitOptions, progress: Progress = None) -> WhyteModel:
@@ -210,8 +240,10 @@ def search(data: _Data, k: int, opt: FitOptions, progress: Progress = None) -> W
         tried.append(period)
         rmsds.append(rmsd)
         better = rmsd < best_rmsd
-        say(f"period {period / 3600:.4g} h: RMSD {rmsd:.4g} "
-            f"({'kept' if better else 'rejected, stop'})")
+        say(
+            f"period {period / 3600:.4g} h: RMSD {rmsd:.4g} "
+            f"({'kept' if better else 'rejected, stop'})"
+        )
         if not better:
             break
         periods.append(period)
@@ -231,8 +263,9 @@ def _next_period(data, residual, candidates, periods, k, opt, say) -> float | No
     return min(scores, key=scores.get)
 
 
-def fit_periods(data: _Data, periods: tuple[float, ...], k: int,
-                opt: FitOptions, quick: bool = False) -> tuple[WhyteModel, float, np.ndarray]:
+def fit_periods(
+    data: _Data, periods: tuple[float, ...], k: int, opt: FitOptions, quick: bool = False
+) -> tuple[WhyteModel, float, np.ndarray]:
     """One clustering step: mixture in space-hypertime, weights over the domain.
 
     Each of `n_init` starts converges on the subsample; the start whose
@@ -248,9 +281,21 @@ def fit_periods(data: _Data, periods: tuple[float, ...], k: int,
     floor = hypertime_floor(periods, opt.bin_s)
     best = None
     for start in range(1 if quick else opt.n_init):
-        mix = fit_mixture(z, data.w, k, init=opt.init, seed=opt.seed + 7919 * start, n_init=1,
-                          extra_cov=extra, floor=floor, max_iter=opt.max_iter, tol=opt.tol,
-                          reg_covar=opt.reg_covar, subsample=opt.subsample, refine_iter=0)
+        mix = fit_mixture(
+            z,
+            data.w,
+            k,
+            init=opt.init,
+            seed=opt.seed + 7919 * start,
+            n_init=1,
+            extra_cov=extra,
+            floor=floor,
+            max_iter=opt.max_iter,
+            tol=opt.tol,
+            reg_covar=opt.reg_covar,
+            subsample=opt.subsample,
+            refine_iter=0,
+        )
         scored = (*_assemble(data, z, mix, periods, extra, opt), mix)
         if best is None or scored[1] < best[1]:
             best = scored
@@ -258,14 +303,31 @@ def fit_periods(data: _Data, periods: tuple[float, ...], k: int,
         return best[:3]
     mix = best[3]
     if opt.subsample is not None and data.w.size > opt.subsample:
-        mix = refine(z, data.w, mix, extra_cov=extra, floor=floor, max_iter=opt.refine_iter,
-                     tol=opt.tol, reg_covar=opt.reg_covar)
+        mix = refine(
+            z,
+            data.w,
+            mix,
+            extra_cov=extra,
+            floor=floor,
+            max_iter=opt.refine_iter,
+            tol=opt.tol,
+            reg_covar=opt.reg_covar,
+        )
     model, rmsd, residual = _assemble(data, z, mix, periods, extra, opt)
     if opt.poisson_iter <= 0:
         return model, rmsd, residual
     zb, fb = _domain_points(data, periods)
-    means, covs, alpha, _ = poisson_refine(z, data.w, zb, fb, model.means, model.covariances,
-                                           model.alpha, extra_cov=extra, iters=opt.poisson_iter)
+    means, covs, alpha, _ = poisson_refine(
+        z,
+        data.w,
+        zb,
+        fb,
+        model.means,
+        model.covariances,
+        model.alpha,
+        extra_cov=extra,
+        iters=opt.poisson_iter,
+    )
     return _assemble(data, z, mix, periods, extra, opt, (means, covs, alpha))
 
 
@@ -274,8 +336,9 @@ def _domain_points(data: _Data, periods) -> tuple[np.ndarray, np.ndarray]:
     gx, gy = np.meshgrid(data.xc, data.yc, indexing="ij")
     xs, ys = gx[data.inside], gy[data.inside]
     k = data.tc.size
-    zb = np.column_stack([np.tile(xs, k), np.tile(ys, k),
-                          project_time(np.repeat(data.tc, xs.size), periods)])
+    zb = np.column_stack(
+        [np.tile(xs, k), np.tile(ys, k), project_time(np.repeat(data.tc, xs.size), periods)]
+    )
     return zb, np.repeat(data.frac, xs.size)
 
 
@@ -297,8 +360,7 @@ def _assemble(data: _Data, z, mix, periods, extra, opt: FitOptions, given=None):
             u = unit.component_grid(data.xc, data.yc, data.tc[sl])
             volume += np.einsum("cknm,k,nm->c", u, data.frac[sl], data.inside)  # v_j (eq. 8)
         alpha = np.where(volume > 0, mass / np.maximum(volume, 1e-300), 0.0)
-        model = WhyteModel(periods, mix.means, mix.covariances, alpha, opt.cell_m, opt.bin_s,
-                           meta)
+        model = WhyteModel(periods, mix.means, mix.covariances, alpha, opt.cell_m, opt.bin_s, meta)
     sq, residual = 0.0, np.empty(data.tc.size)
     for sl in _time_chunks(data):
         pred = model.grid_density(data.xc, data.yc, data.tc[sl]) * data.frac[sl, None, None]
@@ -334,8 +396,9 @@ def holdout_rmsd(model: WhyteModel, data: _Data) -> float:
     return float(np.sqrt(np.sum(diff * diff) / max(1, data.tc.size * int(data.inside.sum()))))
 
 
-def choose_clusters(t, x, y, w, domain: Domain, opt: FitOptions,
-                    progress: Progress = None) -> tuple[int, dict]:
+def choose_clusters(
+    t, x, y, w, domain: Domain, opt: FitOptions, progress: Progress = None
+) -> tuple[int, dict]:
     """Pick the cluster count with the lowest RMSD on held-out data.
 
     With two or more observed days, every fourth day (at least one) is held
@@ -424,12 +487,20 @@ def _annotate(model, data, k, opt, tried, rmsds, periods) -> WhyteModel:
         "disc_m": opt.disc_diameter_m,
         "coverage": data.domain.summary(),
     }
-    return WhyteModel(model.periods_s, model.means, model.covariances, model.alpha,
-                      model.cell_m, model.bin_s, meta)
+    return WhyteModel(
+        model.periods_s,
+        model.means,
+        model.covariances,
+        model.alpha,
+        model.cell_m,
+        model.bin_s,
+        meta,
+    )
 
 
 def _complement(spans, span) -> np.ndarray:
-    from trainer.domain import subtract_spans
+    from whyte.trainer.domain import subtract_spans
+
     return subtract_spans([span], merge_spans(spans))
 
 

@@ -11,11 +11,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from query import snapshot
-from query.model import WhyteModel
-from trainer.domain import Domain, merge_spans
-from trainer.fit import FitOptions, fit
+from whyte.query import snapshot
+from whyte.query.model import WhyteModel
+from whyte.trainer.domain import Domain, merge_spans
+from whyte.trainer.fit import FitOptions, fit
 
 SCORE_CELL_M = 0.5
 SCORE_BIN_S = 1800.0
@@ -71,26 +70,40 @@ def run(job: Job, progress: Callable[[str], None] | None = None) -> Outcome:
     started = time.perf_counter()
     model = fit_days(job.train, job, progress)
     t, _, _, spans = _concatenate(job.train)
-    metrics: dict = {"train_days": [d.day for d in job.train], "train_detections": int(t.size),
-                     "fit_s": round(time.perf_counter() - started, 3)}
+    metrics: dict = {
+        "train_days": [d.day for d in job.train],
+        "train_detections": int(t.size),
+        "fit_s": round(time.perf_counter() - started, 3),
+    }
     current = _load_current(job.current)
     if job.holdout is not None and len(job.holdout):
-        metrics.update(holdout_day=job.holdout.day,
-                       holdout_rmsd=holdout_rmsd(model, job.holdout, job.bounds))
+        metrics.update(
+            holdout_day=job.holdout.day, holdout_rmsd=holdout_rmsd(model, job.holdout, job.bounds)
+        )
         if current is not None:
             metrics["current_holdout_rmsd"] = holdout_rmsd(current, job.holdout, job.bounds)
     publish, reason = decide(metrics, current is not None, job.policy, job.tolerance)
-    data = snapshot.dumps(model, job.version, training_span=[float(t.min()), float(t.max())],
-                          coverage_s=float(np.sum(np.diff(merge_spans(spans), axis=1))),
-                          trained_through=job.train[-1].day,
-                          holdout=metrics.get("holdout_day"),
-                          holdout_rmsd=metrics.get("holdout_rmsd"))
-    metrics["snapshot_check_max_diff"] = snapshot_difference(model, data, job.bounds,
-                                                             (float(t.min()), float(t.max())))
+    data = snapshot.dumps(
+        model,
+        job.version,
+        training_span=[float(t.min()), float(t.max())],
+        coverage_s=float(np.sum(np.diff(merge_spans(spans), axis=1))),
+        trained_through=job.train[-1].day,
+        holdout=metrics.get("holdout_day"),
+        holdout_rmsd=metrics.get("holdout_rmsd"),
+    )
+    metrics["snapshot_check_max_diff"] = snapshot_difference(
+        model, data, job.bounds, (float(t.min()), float(t.max()))
+    )
     if metrics["snapshot_check_max_diff"] > 0.0:  # never publish what robots would misread
-        return Outcome(False, f"snapshot does not reproduce the fitted model "
-                              f"(max relative difference {metrics['snapshot_check_max_diff']:.3g})",
-                       None, metrics, model)
+        return Outcome(
+            False,
+            f"snapshot does not reproduce the fitted model "
+            f"(max relative difference {metrics['snapshot_check_max_diff']:.3g})",
+            None,
+            metrics,
+            model,
+        )
     return Outcome(publish, reason, data, metrics, model)
 
 
@@ -99,8 +112,12 @@ def snapshot_difference(model: WhyteModel, data: bytes, bounds, span) -> float:
     points over the area and the training span (0.0: the snapshot predicts identically)."""
     loaded = snapshot.loads(data)
     t = np.linspace(span[0], span[1], 7)
-    x, y, t = np.meshgrid(np.linspace(bounds[0], bounds[1], 16),
-                          np.linspace(bounds[2], bounds[3], 16), t, indexing="ij")
+    x, y, t = np.meshgrid(
+        np.linspace(bounds[0], bounds[1], 16),
+        np.linspace(bounds[2], bounds[3], 16),
+        t,
+        indexing="ij",
+    )
     expected, got = model.density(x, y, t), loaded.density(x, y, t)
     scale = max(float(np.max(np.abs(expected))), np.finfo(float).tiny)
     return float(np.max(np.abs(got - expected)) / scale)
@@ -141,8 +158,9 @@ def holdout_rmsd(model: WhyteModel, day: TrainingDay, bounds) -> float:
         if t_edges.size < 2:
             continue
         predicted = model.grid_counts(x_edges, y_edges, t_edges)
-        observed, _ = np.histogramdd(np.column_stack([day.t, day.x, day.y]),
-                                     bins=(t_edges, x_edges, y_edges))
+        observed, _ = np.histogramdd(
+            np.column_stack([day.t, day.x, day.y]), bins=(t_edges, x_edges, y_edges)
+        )
         squares += float(np.sum((predicted - observed) ** 2))
         bins += observed.size
     return float(np.sqrt(squares / bins)) if bins else float("nan")

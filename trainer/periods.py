@@ -20,9 +20,13 @@ import numpy as np
 DAY_S = 86_400.0
 
 
-def candidate_periods(min_period_s: float, max_period_s: float, span_s: float | None = None,
-                      prior_s: tuple[float, ...] = (DAY_S,),
-                      min_cycles: float = 1.5) -> np.ndarray:
+def candidate_periods(
+    min_period_s: float,
+    max_period_s: float,
+    span_s: float | None = None,
+    prior_s: tuple[float, ...] = (DAY_S,),
+    min_cycles: float = 1.5,
+) -> np.ndarray:
     """T_max / τ for τ = 1 … ⌊T_max / T_min⌋, longest first.
 
     With `span_s` (the training time line's length), a candidate needs
@@ -35,8 +39,9 @@ def candidate_periods(min_period_s: float, max_period_s: float, span_s: float | 
     the day even when the training data are a single working day.
     """
     if not (0 < min_period_s <= max_period_s):
-        raise ValueError(f"need 0 < min_period_s <= max_period_s, got {min_period_s}, "
-                         f"{max_period_s}")
+        raise ValueError(
+            f"need 0 < min_period_s <= max_period_s, got {min_period_s}, {max_period_s}"
+        )
     tau = np.arange(1, int(np.floor(max_period_s / min_period_s + 1e-9)) + 1)
     periods = max_period_s / tau
     if span_s is not None:
@@ -48,14 +53,24 @@ def candidate_periods(min_period_s: float, max_period_s: float, span_s: float | 
     return periods
 
 
-def amplitude_spectrum(t: np.ndarray, residual: np.ndarray, weight: np.ndarray,
-                       periods_s: np.ndarray, ridge: float = 1e-9) -> np.ndarray:
+def amplitude_spectrum(
+    t: np.ndarray,
+    residual: np.ndarray,
+    weight: np.ndarray,
+    periods_s: np.ndarray,
+    ridge: float = 1e-9,
+) -> np.ndarray:
     """Least-squares sinusoid amplitude of `residual` at each period (weighted bins)."""
     return _least_squares(t, residual, weight, periods_s, ridge)[0]
 
 
-def power_spectrum(t: np.ndarray, residual: np.ndarray, weight: np.ndarray,
-                   periods_s: np.ndarray, ridge: float = 1e-9) -> np.ndarray:
+def power_spectrum(
+    t: np.ndarray,
+    residual: np.ndarray,
+    weight: np.ndarray,
+    periods_s: np.ndarray,
+    ridge: float = 1e-9,
+) -> np.ndarray:
     """Share of the residual's weighted variance a sinusoid of each period explains (0..1).
 
     This is what the search ranks by: unlike the amplitude it cannot be
@@ -103,8 +118,9 @@ def fremen_spectrum(t: np.ndarray, residual: np.ndarray, periods_s: np.ndarray) 
     return np.abs((np.cos(phase) @ r - 1j * (np.sin(phase) @ r)) / max(r.size, 1))
 
 
-def strongest_period(t, residual, weight, candidates_s, used_s=(), rel_tol: float = 1e-3,
-                     tie: float = 0.05):
+def strongest_period(
+    t, residual, weight, candidates_s, used_s=(), rel_tol: float = 1e-3, tie: float = 0.05
+):
     """The unused candidate of largest amplitude; (period, amplitudes).
 
     Candidates within `tie` of the largest amplitude are near-ties, settled
@@ -114,8 +130,10 @@ def strongest_period(t, residual, weight, candidates_s, used_s=(), rel_tol: floa
     """
     amps, power = _least_squares(t, residual, weight, candidates_s, 1e-9)
     used = np.asarray(list(used_s), float)
-    free = np.array([used.size == 0 or bool(np.all(np.abs(p - used) > rel_tol * used))
-                     for p in candidates_s], dtype=bool)
+    free = np.array(
+        [used.size == 0 or bool(np.all(np.abs(p - used) > rel_tol * used)) for p in candidates_s],
+        dtype=bool,
+    )
     if not free.any():
         return None, amps
     best = np.max(amps[free])
@@ -124,8 +142,9 @@ def strongest_period(t, residual, weight, candidates_s, used_s=(), rel_tol: floa
     return float(candidates_s[i]), amps
 
 
-def shortlist(t, residual, weight, candidates_s, used_s=(), per_ranking: int = 2,
-              rel_tol: float = 1e-3) -> list[float]:
+def shortlist(
+    t, residual, weight, candidates_s, used_s=(), per_ranking: int = 2, rel_tol: float = 1e-3
+) -> list[float]:
     """The top unused candidates by amplitude, then by explained variance (no repeats).
 
     The two rankings disagree on gappy data in telling ways: inside a 9-hour

@@ -23,14 +23,13 @@ from pathlib import Path
 from zoneinfo import ZoneInfo
 
 import zenoh
-
-import trainer.settings_serve  # noqa: F401  (registers the trainer.* settings)
-from query import keys, snapshot
-from query.bus import encoding, open_session, zenoh_config
-from query.settings import Config, ConfigError, load
-from trainer.jobs import Job, Outcome, run
-from trainer.settings import fit_options
-from trainer.source import DaySource
+from whyte.query import snapshot
+from whyte.query.core import keys
+from whyte.query.core.bus import encoding, open_session, zenoh_config
+from whyte.query.core.settings import Config, ConfigError, load
+from whyte.trainer.day_source import DaySource
+from whyte.trainer.jobs import Job, Outcome, run
+from whyte.trainer.settings import fit_options
 
 SNAPSHOT_SCHEMA = "whyte/snapshot/1"
 NAME = "whyte-trainer"
@@ -86,7 +85,7 @@ def plan(source: DaySource, days: int, handled_through: str | None) -> tuple[lis
         return [], None
     if len(closed) == 1:
         return closed, None
-    return closed[-(days + 1):-1], closed[-1]
+    return closed[-(days + 1) : -1], closed[-1]
 
 
 class Trainer:
@@ -135,8 +134,10 @@ class Trainer:
             self.handled_through = holdout or train[-1]
             return False
         job = build_job(self.config, self.source, train, holdout, self.latest)
-        log(f"fitting v{job.version} on {len(train)} day(s) {train[0]}..{train[-1]}"
-            + (f", holding out {holdout}" if holdout else ""))
+        log(
+            f"fitting v{job.version} on {len(train)} day(s) {train[0]}..{train[-1]}"
+            + (f", holding out {holdout}" if holdout else "")
+        )
         self.pending = FitRun(job)
         self.pending_days = (train, holdout)
         return True
@@ -171,10 +172,16 @@ class Trainer:
                 self.latest_trained_through = outcome.metrics["train_days"][-1]
             publisher.put(outcome.snapshot)
             self.counters["published"] += 1
-            entry.update(version=version, periods_s=[float(p) for p in model.periods_s],
-                         clusters=model.n_clusters, bytes=len(outcome.snapshot))
-            log(f"published v{version}: periods {_hours(model.periods_s)}, "
-                f"{model.n_clusters} clusters, {len(outcome.snapshot)} B ({outcome.reason})")
+            entry.update(
+                version=version,
+                periods_s=[float(p) for p in model.periods_s],
+                clusters=model.n_clusters,
+                bytes=len(outcome.snapshot),
+            )
+            log(
+                f"published v{version}: periods {_hours(model.periods_s)}, "
+                f"{model.n_clusters} clusters, {len(outcome.snapshot)} B ({outcome.reason})"
+            )
         else:
             self.counters["not_published"] += 1
             log(f"not published: {outcome.reason}")
@@ -191,17 +198,26 @@ class Trainer:
         with self._lock:
             version = self.latest[0] if self.latest else None
         saved = self.archive.directory / f"v{version:06d}.whyte" if version else None
-        return {"process": "trainer", "ident": self.status_key.rsplit("/", 1)[-1]
-                if self.status_key else None, "latest_version": version,
-                "latest_at": saved.stat().st_mtime if saved and saved.exists() else None,
-                "fitting": self.pending is not None, "handled_through": self.handled_through,
-                "trained_through": self.latest_trained_through,
-                **self.counters, "peak_rss": _peak_rss_bytes(), "history": self.history[-50:]}
+        return {
+            "process": "trainer",
+            "ident": self.status_key.rsplit("/", 1)[-1] if self.status_key else None,
+            "latest_version": version,
+            "latest_at": saved.stat().st_mtime if saved and saved.exists() else None,
+            "fitting": self.pending is not None,
+            "handled_through": self.handled_through,
+            "trained_through": self.latest_trained_through,
+            **self.counters,
+            "peak_rss": _peak_rss_bytes(),
+            "history": self.history[-50:],
+        }
 
     def answer_status(self, query: zenoh.Query) -> None:
         try:  # reply on our own key: the query may be a wildcard (whyte-query status)
-            query.reply(self.status_key or query.key_expr, json.dumps(self.status()).encode(),
-                        encoding=zenoh.Encoding.APPLICATION_JSON)
+            query.reply(
+                self.status_key or query.key_expr,
+                json.dumps(self.status()).encode(),
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+            )
         except Exception as exc:  # callbacks must not raise into zenoh
             log(f"status query error: {exc!r}")
 
@@ -239,8 +255,9 @@ class FitRun:
 
     def __init__(self, job: Job) -> None:
         self._results, sender = self._context.Pipe(duplex=False)
-        self._process = self._context.Process(target=_fit_in_worker, args=(job, sender),
-                                              daemon=True, name="whyte-fit")
+        self._process = self._context.Process(
+            target=_fit_in_worker, args=(job, sender), daemon=True, name="whyte-fit"
+        )
         self._process.start()
         sender.close()
 
@@ -284,15 +301,18 @@ def serve(config: Config, source: DaySource | None, stop: threading.Event, ident
         trainer = Trainer(config, source or _source(config, session), archive)
         trainer.status_key = keys.status(site, "trainer", ident)
         publisher = session.declare_publisher(
-            keys.model(site, area), encoding=encoding(SNAPSHOT_SCHEMA),
-            congestion_control=zenoh.CongestionControl.BLOCK)
+            keys.model(site, area),
+            encoding=encoding(SNAPSHOT_SCHEMA),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
         entities = [
             session.declare_queryable(keys.model(site, area), trainer.answer_latest, complete=True),
             session.declare_queryable(keys.status(site, "trainer", ident), trainer.answer_status),
         ]
         if config["trainer.on_day_closed"]:
-            entities.append(session.declare_subscriber(keys.all_days_closed(site),
-                                                       trainer.on_day_closed))
+            entities.append(
+                session.declare_subscriber(keys.all_days_closed(site), trainer.on_day_closed)
+            )
         if trainer.latest is not None:
             publisher.put(trainer.latest[1])
             log(f"republished v{trainer.latest[0]} from {archive.directory}")
@@ -327,38 +347,43 @@ def _loop(trainer: Trainer, publisher: zenoh.Publisher, stop: threading.Event) -
 
 # -- command line (registered in trainer.cli) -------------------------------------------
 
+
 def add_serve_arguments(parser) -> None:
     parser.add_argument("--config", help="whyte TOML config (see deploy/whyte.toml)")
 
 
 def add_run_once_arguments(parser) -> None:
     add_serve_arguments(parser)
-    parser.add_argument("--publish", action="store_true",
-                        help="publish the new snapshot on the bus (and archive it) if it "
-                             "qualifies under trainer.publish_if")
+    parser.add_argument(
+        "--publish",
+        action="store_true",
+        help="publish the new snapshot on the bus (and archive it) if it "
+        "qualifies under trainer.publish_if",
+    )
     parser.add_argument("--out", help="also write the snapshot to this file")
 
 
 def _source(config: Config, session: zenoh.Session | None) -> DaySource:
-    from trainer.source import BusSource, LocalSource
+    from whyte.trainer.day_source import BusSource, LocalSource
 
     if config["trainer.source"] == "local":
         return LocalSource(Path(config["store.data_dir"]), config["site.id"], config["site.tz"])
     if config["trainer.source"] != "bus":
-        raise ConfigError(f"trainer.source must be 'bus' or 'local', got "
-                          f"{config['trainer.source']!r}")
+        raise ConfigError(
+            f"trainer.source must be 'bus' or 'local', got {config['trainer.source']!r}"
+        )
     assert session is not None
     return BusSource(session, config["site.id"])
 
 
 def _load_config(args) -> Config:
-    import store.settings  # noqa: F401  (store.data_dir, for trainer.source = local)
+    import whyte.store.settings  # noqa: F401  (store.data_dir, for trainer.source = local)
 
     return load(args.config)
 
 
 def run_serve(args) -> int:
-    from query.bus import stop_event_on_signals
+    from whyte.query.core.bus import stop_event_on_signals
 
     config = _load_config(args)
     stop = stop_event_on_signals()
@@ -374,35 +399,59 @@ def run_once(args) -> int:
     site, area = config["site.id"], config["trainer.area"]
     archive = SnapshotArchive(Path(config["trainer.snapshot_dir"]), area)
     needs_bus = args.publish or config["trainer.source"] == "bus"
-    with (open_session(zenoh_config(config)) if needs_bus else contextlib.nullcontext()) as session:
+    with open_session(zenoh_config(config)) if needs_bus else contextlib.nullcontext() as session:
         source = _source(config, session)
         train, holdout = plan(source, int(config["trainer.days"]), None)
         if not train:
             raise ConfigError("no closed days to train on")
-        print(f"training on {len(train)} day(s) {train[0]}..{train[-1]}"
-              + (f", holding out {holdout}" if holdout else ""), file=sys.stderr, flush=True)
+        print(
+            f"training on {len(train)} day(s) {train[0]}..{train[-1]}"
+            + (f", holding out {holdout}" if holdout else ""),
+            file=sys.stderr,
+            flush=True,
+        )
         job = build_job(config, source, train, holdout, archive.latest())
         outcome = run(job, progress=lambda line: print(f"  {line}", file=sys.stderr, flush=True))
         if args.out and outcome.snapshot is not None:
             Path(args.out).write_bytes(outcome.snapshot)
         if args.publish and outcome.publish:
             archive.save(job.version, outcome.snapshot)
-            session.put(keys.model(site, area), outcome.snapshot,
-                        encoding=encoding(SNAPSHOT_SCHEMA),
-                        congestion_control=zenoh.CongestionControl.BLOCK)
-    print(json.dumps({"version": job.version, "published": bool(args.publish and outcome.publish),
-                      "reason": outcome.reason, **outcome.metrics}))
+            session.put(
+                keys.model(site, area),
+                outcome.snapshot,
+                encoding=encoding(SNAPSHOT_SCHEMA),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
+    print(
+        json.dumps(
+            {
+                "version": job.version,
+                "published": bool(args.publish and outcome.publish),
+                "reason": outcome.reason,
+                **outcome.metrics,
+            }
+        )
+    )
     return 0
 
 
-def build_job(config: Config, source: DaySource, train: list[str], holdout: str | None,
-              latest: tuple[int, bytes] | None) -> Job:
+def build_job(
+    config: Config,
+    source: DaySource,
+    train: list[str],
+    holdout: str | None,
+    latest: tuple[int, bytes] | None,
+) -> Job:
     """The retraining job for these days, to beat the latest published snapshot."""
-    return Job(train=[source.read(day) for day in train],
-               holdout=source.read(holdout) if holdout else None,
-               bounds=tuple(config["site.bounds"]), closed_hours=config["site.closed"],
-               tz=config["site.tz"], options=fit_options(config),
-               version=(latest[0] if latest else 0) + 1,
-               current=latest[1] if latest else None,
-               policy=config["trainer.publish_if"],
-               tolerance=float(config["trainer.tolerance"]))
+    return Job(
+        train=[source.read(day) for day in train],
+        holdout=source.read(holdout) if holdout else None,
+        bounds=tuple(config["site.bounds"]),
+        closed_hours=config["site.closed"],
+        tz=config["site.tz"],
+        options=fit_options(config),
+        version=(latest[0] if latest else 0) + 1,
+        current=latest[1] if latest else None,
+        policy=config["trainer.publish_if"],
+        tolerance=float(config["trainer.tolerance"]),
+    )

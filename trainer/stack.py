@@ -19,13 +19,13 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-import query.router  # noqa: F401  (registers the router.* settings the stack reads)
-from query.bus import stop_event_on_signals
-from query.settings import ConfigError, load
-from trainer.supervise import Supervisor, port_open, python_module, wait_until
+import whyte.query.router  # noqa: F401  (registers the router.* settings the stack reads)
+from whyte.query.core.bus import stop_event_on_signals
+from whyte.query.core.settings import ConfigError, load
+from whyte.trainer.supervise import Supervisor, port_open, python_module, wait_until
 
 SERVICES = (
-    ("router", "query.router", ()),
+    ("router", "whyte.query.router", ()),
     ("store", "store", ("serve",)),
     ("ingest", "ingest", ("serve",)),
     ("trainer", "trainer", ("serve",)),
@@ -47,8 +47,9 @@ def router_port(config) -> int:
         raise ConfigError(f"router.listen: cannot read a port from {endpoints[0]!r}") from None
 
 
-def start_services(supervisor: Supervisor, config_path: Path, port: int,
-                   timeout_s: float = 30.0) -> None:
+def start_services(
+    supervisor: Supervisor, config_path: Path, port: int, timeout_s: float = 30.0
+) -> None:
     """Start router, then store, ingest and trainer; return when the router accepts links."""
     for name, module, args in SERVICES:
         supervisor.start(name, python_module(module, *args, "--config", str(config_path)))
@@ -81,31 +82,45 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
 
 
 def demo(args: argparse.Namespace, stop: threading.Event) -> int:
-    from trainer.demo import run_demo
+    from whyte.trainer.demo import run_demo
 
     with tempfile.TemporaryDirectory(prefix="whyte-demo-") as directory:
         return run_demo(Path(args.dir or directory), args, stop)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="whyte-stack", description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog=__doc__.split("\n", 2)[2])
+    parser = argparse.ArgumentParser(
+        prog="whyte-stack",
+        description=__doc__.split("\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n", 2)[2],
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("up", help="run router, store, ingest and trainer from one config")
     p.add_argument("--config", required=True, help="whyte TOML config (see deploy/whyte.toml)")
     p.set_defaults(func=up)
     d = sub.add_parser("demo", help="the stack with simulated robots replaying a week")
-    d.add_argument("--days", type=float, default=7.5,
-                   help="simulated days, starting on a Monday (default 7.5: Monday to the next "
-                        "Monday noon, so that every weekday closes)")
+    d.add_argument(
+        "--days",
+        type=float,
+        default=7.5,
+        help="simulated days, starting on a Monday (default 7.5: Monday to the next "
+        "Monday noon, so that every weekday closes)",
+    )
     d.add_argument("--robots", type=int, default=3, help="simulated robots (default 3)")
-    d.add_argument("--speed", type=float, default=7200.0,
-                   help="event time runs SPEED x faster than wall time (default 7200: a day "
-                        "in 12 s)")
+    d.add_argument(
+        "--speed",
+        type=float,
+        default=7200.0,
+        help="event time runs SPEED x faster than wall time (default 7200: a day in 12 s)",
+    )
     d.add_argument("--seed", type=int, default=7, help="simulator seed")
-    d.add_argument("--per-day", type=float, default=32_000.0,
-                   help="expected detections on a Wednesday, all robots (default 32000)")
+    d.add_argument(
+        "--per-day",
+        type=float,
+        default=32_000.0,
+        help="expected detections on a Wednesday, all robots (default 32000)",
+    )
     d.add_argument("--dir", help="keep the demo's data in DIR instead of a temporary directory")
     d.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     d.add_argument("--quiet", action="store_true", help="do not relay the processes' logs")

@@ -16,8 +16,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import zenoh
-
-from query.settings import ConfigError
+from whyte.query.core.settings import ConfigError
 
 MSGPACK = "application/msgpack"
 
@@ -27,17 +26,25 @@ def encoding(schema: str) -> zenoh.Encoding:
     return zenoh.Encoding(MSGPACK).with_schema(schema)
 
 
-def zenoh_config(config: Mapping[str, Any], mode: str | None = None,
-                 listen: list[str] | None = None, connect: list[str] | None = None) -> zenoh.Config:
+def zenoh_config(
+    config: Mapping[str, Any],
+    mode: str | None = None,
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+) -> zenoh.Config:
     """A zenoh config from whyte settings (``bus.*``); arguments override them."""
-    return build_config(config["bus.zenoh_config"], mode or config["bus.mode"],
-                        config["bus.listen"] if listen is None else listen,
-                        config["bus.connect"] if connect is None else connect,
-                        bool(config["bus.multicast"]))
+    return build_config(
+        config["bus.zenoh_config"],
+        mode or config["bus.mode"],
+        config["bus.listen"] if listen is None else listen,
+        config["bus.connect"] if connect is None else connect,
+        bool(config["bus.multicast"]),
+    )
 
 
-def build_config(path: str, mode: str, listen: Sequence[str], connect: Sequence[str],
-                 multicast: bool = False) -> zenoh.Config:
+def build_config(
+    path: str, mode: str, listen: Sequence[str], connect: Sequence[str], multicast: bool = False
+) -> zenoh.Config:
     """The JSON5 file at `path` (if any) with mode, scouting and endpoints laid over it."""
     try:
         conf = zenoh.Config.from_file(path) if path else zenoh.Config()
@@ -78,8 +85,9 @@ def stop_event_on_signals() -> threading.Event:
     return stop
 
 
-def enqueue_until_stopped(items: queue.Queue, item: object, stop: threading.Event,
-                          poll_s: float = 0.2) -> bool:
+def enqueue_until_stopped(
+    items: queue.Queue, item: object, stop: threading.Event, poll_s: float = 0.2
+) -> bool:
     """Put into a bounded queue from a zenoh callback: block while it is full
     (back-pressure, never a drop); False if `stop` was set first."""
     while not stop.is_set():

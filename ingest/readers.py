@@ -78,13 +78,21 @@ def parse_lines(lines: Iterable[str], name: str = "<data>", weighted: bool = Fal
         rows.append(_data_line(fields, name, number, need))
         numbers.append(number)
     if header and len(header) < 3:
-        raise TextDataError(f"{name}: range header has {len(header)} of its 3 lines "
-                            f"('t0 t1', 'xmin xmax', 'ymin ymax')")
+        raise TextDataError(
+            f"{name}: range header has {len(header)} of its 3 lines "
+            f"('t0 t1', 'xmin xmax', 'ymin ymax')"
+        )
     values = np.array(rows, dtype=float).reshape(-1, need)
     w = values[:, 3] if weighted else np.ones(len(values))
-    data = TextData(values[:, 0].copy(), values[:, 1].copy(), values[:, 2].copy(), w.copy(),
-                    header[0] if header else None,
-                    (*header[1], *header[2]) if header else None, name)
+    data = TextData(
+        values[:, 0].copy(),
+        values[:, 1].copy(),
+        values[:, 2].copy(),
+        w.copy(),
+        header[0] if header else None,
+        (*header[1], *header[2]) if header else None,
+        name,
+    )
     if header:
         _check_inside(data, numbers)
     return data
@@ -99,11 +107,25 @@ def concat(parts: list[TextData], name: str) -> TextData:
     spans = [p.span for p in parts if p.span is not None]
     bounds = [p.bounds for p in parts if p.bounds is not None]
     span = (min(s[0] for s in spans), max(s[1] for s in spans)) if spans else None
-    box = (min(b[0] for b in bounds), max(b[1] for b in bounds),
-           min(b[2] for b in bounds), max(b[3] for b in bounds)) if bounds else None
-    return TextData(t[order], np.concatenate([p.x for p in parts])[order],
-                    np.concatenate([p.y for p in parts])[order],
-                    np.concatenate([p.w for p in parts])[order], span, box, name)
+    box = (
+        (
+            min(b[0] for b in bounds),
+            max(b[1] for b in bounds),
+            min(b[2] for b in bounds),
+            max(b[3] for b in bounds),
+        )
+        if bounds
+        else None
+    )
+    return TextData(
+        t[order],
+        np.concatenate([p.x for p in parts])[order],
+        np.concatenate([p.y for p in parts])[order],
+        np.concatenate([p.w for p in parts])[order],
+        span,
+        box,
+        name,
+    )
 
 
 _HEADER_NAMES = ("'t0 t1'", "'xmin xmax'", "'ymin ymax'")
@@ -112,20 +134,24 @@ _HEADER_NAMES = ("'t0 t1'", "'xmin xmax'", "'ymin ymax'")
 def _header_line(fields: list[str], name: str, number: int, index: int) -> tuple[float, float]:
     what = _HEADER_NAMES[index]
     if len(fields) != 2:
-        raise TextDataError(f"{name}:{number}: range header line {index + 1} must be {what}, "
-                            f"got {len(fields)} fields")
+        raise TextDataError(
+            f"{name}:{number}: range header line {index + 1} must be {what}, "
+            f"got {len(fields)} fields"
+        )
     lo, hi = (_number(f, name, number) for f in fields)
     if not lo < hi:
-        raise TextDataError(f"{name}:{number}: range header {what} needs min < max, "
-                            f"got {fields[0]} {fields[1]}")
+        raise TextDataError(
+            f"{name}:{number}: range header {what} needs min < max, got {fields[0]} {fields[1]}"
+        )
     return lo, hi
 
 
 def _data_line(fields: list[str], name: str, number: int, need: int) -> tuple[float, ...]:
     if len(fields) < need:
         cols = "t x y weight" if need == 4 else "t x y"
-        raise TextDataError(f"{name}:{number}: expected at least {need} columns ({cols}), "
-                            f"got {len(fields)}")
+        raise TextDataError(
+            f"{name}:{number}: expected at least {need} columns ({cols}), got {len(fields)}"
+        )
     values = tuple(_number(f, name, number) for f in fields[:need])
     if need == 4 and values[3] < 0:
         raise TextDataError(f"{name}:{number}: weight must be >= 0, got {fields[3]}")
@@ -146,10 +172,18 @@ def _check_inside(data: TextData, numbers: list[int]) -> None:
     """Detections must lie inside the domain their header declares."""
     t0, t1 = data.span  # type: ignore[misc]
     x0, x1, y0, y1 = data.bounds  # type: ignore[misc]
-    outside = ((data.t < t0) | (data.t > t1) | (data.x < x0) | (data.x > x1)
-               | (data.y < y0) | (data.y > y1))
+    outside = (
+        (data.t < t0)
+        | (data.t > t1)
+        | (data.x < x0)
+        | (data.x > x1)
+        | (data.y < y0)
+        | (data.y > y1)
+    )
     if outside.any():
         k = int(np.argmax(outside))
-        raise TextDataError(f"{data.name}:{numbers[k]}: detection (t={data.t[k]:.3f}, "
-                            f"x={data.x[k]:.3f}, y={data.y[k]:.3f}) lies outside the range "
-                            f"header's domain")
+        raise TextDataError(
+            f"{data.name}:{numbers[k]}: detection (t={data.t[k]:.3f}, "
+            f"x={data.x[k]:.3f}, y={data.y[k]:.3f}) lies outside the range "
+            f"header's domain"
+        )

@@ -48,7 +48,7 @@ import itertools
 from dataclasses import dataclass
 from typing import Any
 
-from query.inventory import Inventory, Site, detections_read, models_read
+from whyte.query.fleet.inventory import Inventory, Site, detections_read, models_read
 
 ROOT = "whyte"
 
@@ -57,17 +57,24 @@ CAPABILITIES: dict[str, dict[str, tuple[str, ...]]] = {
     "subscribe": {"ingress": ("declare_subscriber",), "egress": ("put", "delete")},
     "serve": {"ingress": ("declare_queryable", "reply"), "egress": ("query",)},
     "query": {"ingress": ("query",), "egress": ("reply", "declare_queryable")},
-    "notice": {"egress": ("declare_subscriber", "declare_queryable", "liveliness_token",
-                          "query")},
+    "notice": {"egress": ("declare_subscriber", "declare_queryable", "liveliness_token", "query")},
     "token": {"ingress": ("liveliness_token",)},
-    "watch": {"ingress": ("declare_liveliness_subscriber", "liveliness_query"),
-              "egress": ("liveliness_token", "reply")},
-    "export": {"ingress": ("declare_subscriber", "query"),
-               "egress": ("put", "delete", "reply", "declare_queryable")},
-    "import": {"ingress": ("put", "delete", "reply", "declare_queryable"),
-               "egress": ("declare_subscriber", "query")},
-    "declare": {"ingress": ("declare_subscriber", "declare_queryable"),
-                "egress": ("declare_subscriber", "declare_queryable")},
+    "watch": {
+        "ingress": ("declare_liveliness_subscriber", "liveliness_query"),
+        "egress": ("liveliness_token", "reply"),
+    },
+    "export": {
+        "ingress": ("declare_subscriber", "query"),
+        "egress": ("put", "delete", "reply", "declare_queryable"),
+    },
+    "import": {
+        "ingress": ("put", "delete", "reply", "declare_queryable"),
+        "egress": ("declare_subscriber", "query"),
+    },
+    "declare": {
+        "ingress": ("declare_subscriber", "declare_queryable"),
+        "egress": ("declare_subscriber", "declare_queryable"),
+    },
 }
 
 
@@ -80,12 +87,14 @@ class Grant:
 @dataclass(frozen=True)
 class Identity:
     """Who connects to a site router: a robot, a service or a neighbour router."""
+
     name: str  # certificate CN and zenoh user name
     kind: str  # "robot", a service role, or "router"
     grants: tuple[Grant, ...]
 
 
-# -- key expressions of a site (mirrors query/keys.py, with ACL wildcards) --------------
+# -- key expressions of a site (mirrors query/core/keys.py, with ACL wildcards) --------------
+
 
 def _site(site: str) -> str:
     return f"{ROOT}/{site}"
@@ -99,8 +108,12 @@ def raw_keys(site: str, robot: str = "*") -> tuple[str, ...]:
     """A robot's own key space; `@adv` segments are the advanced publisher's cache and tokens
     (``**`` never matches a segment starting with ``@``)."""
     base = f"{_site(site)}/robots/{robot}"
-    return (f"{base}/detections", f"{base}/coverage",
-            f"{base}/detections/@adv/**", f"{base}/coverage/@adv/**")
+    return (
+        f"{base}/detections",
+        f"{base}/coverage",
+        f"{base}/detections/@adv/**",
+        f"{base}/coverage/@adv/**",
+    )
 
 
 def shared_keys(site: str) -> tuple[str, ...]:
@@ -117,14 +130,19 @@ def _models_of(sites: tuple[str, ...]) -> tuple[str, ...]:
 
 # -- grants per role ---------------------------------------------------------------------
 
+
 def robot_grants(inv: Inventory, site: Site, robot: str) -> tuple[Grant, ...]:
     s = site.id
     own = (*raw_keys(s, robot), f"{_site(s)}/robots/{robot}/alive")
     models = _models_of(models_read(inv, site))
     return (
-        Grant("publish", own), Grant("serve", raw_keys(s, robot)), Grant("token", own),
-        Grant("watch", raw_keys(s, robot)), Grant("notice", raw_keys(s)),
-        Grant("subscribe", (f"{_site(s)}/acks/{robot}", *models)), Grant("query", models),
+        Grant("publish", own),
+        Grant("serve", raw_keys(s, robot)),
+        Grant("token", own),
+        Grant("watch", raw_keys(s, robot)),
+        Grant("notice", raw_keys(s)),
+        Grant("subscribe", (f"{_site(s)}/acks/{robot}", *models)),
+        Grant("query", models),
         Grant("serve", (f"{_site(s)}/status/robot/{robot}", f"{_site(s)}/status/query/{robot}")),
         _status_queries(s),
     )
@@ -142,29 +160,47 @@ def service_grants(inv: Inventory, site: Site, name: str, role: str) -> tuple[Gr
     status_queries = _status_queries(s)
     shared = detections_read(inv, site)
     if role == "ingest":
-        return (Grant("subscribe", raw_keys(s)), Grant("query", raw_keys(s)),
-                Grant("watch", raw_keys(s)), Grant("token", raw_keys(s)),
-                Grant("publish", (f"{_site(s)}/valid/**",)), status, status_queries)
+        return (
+            Grant("subscribe", raw_keys(s)),
+            Grant("query", raw_keys(s)),
+            Grant("watch", raw_keys(s)),
+            Grant("token", raw_keys(s)),
+            Grant("publish", (f"{_site(s)}/valid/**",)),
+            status,
+            status_queries,
+        )
     if role == "store":
         readable = tuple(f"{_site(m)}/valid/**" for m in (s, *shared))
-        grants = [Grant("subscribe", readable),
-                  Grant("publish", (f"{_site(s)}/acks/*", f"{_site(s)}/days/**")),
-                  Grant("serve", (f"{_site(s)}/shards/**",)), status, status_queries]
+        grants = [
+            Grant("subscribe", readable),
+            Grant("publish", (f"{_site(s)}/acks/*", f"{_site(s)}/days/**")),
+            Grant("serve", (f"{_site(s)}/shards/**",)),
+            status,
+            status_queries,
+        ]
         if shared:
             grants.append(Grant("query", tuple(f"{_site(m)}/shards/**" for m in shared)))
         return tuple(grants)
     if role == "trainer":
         sources = (s, *shared)
-        return (Grant("publish", model_keys(s)), Grant("serve", model_keys(s)),
-                Grant("notice", ALL_MODELS),
-                Grant("subscribe", tuple(f"{_site(m)}/days/**" for m in sources)),
-                Grant("query", tuple(f"{_site(m)}/shards/**" for m in sources)), status,
-                status_queries)
+        return (
+            Grant("publish", model_keys(s)),
+            Grant("serve", model_keys(s)),
+            Grant("notice", ALL_MODELS),
+            Grant("subscribe", tuple(f"{_site(m)}/days/**" for m in sources)),
+            Grant("query", tuple(f"{_site(m)}/shards/**" for m in sources)),
+            status,
+            status_queries,
+        )
     if role == "query":
         models = _models_of(models_read(inv, site))
-        return (Grant("subscribe", models), Grant("query", (*models, f"{_site(s)}/status/**")),
-                Grant("watch", (f"{_site(s)}/robots/*/alive",)),
-                Grant("serve", (f"{_site(s)}/status/query/{name}",)), status_queries)
+        return (
+            Grant("subscribe", models),
+            Grant("query", (*models, f"{_site(s)}/status/**")),
+            Grant("watch", (f"{_site(s)}/robots/*/alive",)),
+            Grant("serve", (f"{_site(s)}/status/query/{name}",)),
+            status_queries,
+        )
     raise ValueError(f"unknown role {role!r}")
 
 
@@ -193,8 +229,10 @@ def link_grants(inv: Inventory) -> dict[tuple[str, str], list[Grant]]:
 def identities(inv: Inventory, site: Site) -> tuple[Identity, ...]:
     """Everything a site's router lets in, with what each may do."""
     out = [Identity(r, "robot", robot_grants(inv, site, r)) for r in site.robots]
-    out += [Identity(sv.name, sv.role, service_grants(inv, site, sv.name, sv.role))
-            for sv in site.services]
+    out += [
+        Identity(sv.name, sv.role, service_grants(inv, site, sv.name, sv.role))
+        for sv in site.services
+    ]
     links = link_grants(inv)
     for peer in inv.neighbours(site.id):
         grants = tuple(_merge(links.get((site.id, peer), [])))
@@ -210,6 +248,7 @@ def _merge(grants: list[Grant]) -> list[Grant]:
 
 
 # -- zenoh access_control section ---------------------------------------------------------
+
 
 def access_control(idents: tuple[Identity, ...]) -> dict[str, Any]:
     """The router's ``access_control`` section: default deny, one subject per identity.
@@ -232,26 +271,41 @@ def access_control(idents: tuple[Identity, ...]) -> dict[str, Any]:
         for n, grant in enumerate(ident.grants):
             for flow, messages in CAPABILITIES[grant.capability].items():
                 rule_id = f"{ident.name}-{n}-{grant.capability}-{flow}"
-                rules.append({"id": rule_id, "messages": list(messages), "flows": [flow],
-                              "permission": "allow", "key_exprs": list(grant.key_exprs)})
+                rules.append(
+                    {
+                        "id": rule_id,
+                        "messages": list(messages),
+                        "flows": [flow],
+                        "permission": "allow",
+                        "key_exprs": list(grant.key_exprs),
+                    }
+                )
                 ids.append(rule_id)
         if ids:
             policies.append({"id": ident.name, "rules": ids, "subjects": [ident.name]})
-    return {"enabled": True, "default_permission": "deny", "rules": rules,
-            "subjects": subjects, "policies": policies}
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
 
 
 def acl_table(idents: tuple[Identity, ...]) -> list[tuple[str, str, str, str]]:
     """(identity, kind, capability, key expressions) rows, for the generated summary."""
-    return [(i.name, i.kind, g.capability, ", ".join(g.key_exprs))
-            for i in idents for g in i.grants]
+    return [
+        (i.name, i.kind, g.capability, ", ".join(g.key_exprs)) for i in idents for g in i.grants
+    ]
 
 
 # -- zenoh configs --------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class Credentials:
     """One identity's secrets as text: base64 of PEM files, and its password."""
+
     user: str
     password: str
     cert_b64: str
@@ -275,26 +329,34 @@ def client_config(site: Site, cred: Credentials) -> dict[str, Any]:
             "shared_memory": {"enabled": False},
             "auth": {"usrpwd": {"user": cred.user, "password": cred.password}},
             "link": {
-                "tls": {"root_ca_certificate_base64": cred.ca_b64, "enable_mtls": True,
-                        "connect_certificate_base64": cred.cert_b64,
-                        "connect_private_key_base64": cred.key_b64},
+                "tls": {
+                    "root_ca_certificate_base64": cred.ca_b64,
+                    "enable_mtls": True,
+                    "connect_certificate_base64": cred.cert_b64,
+                    "connect_private_key_base64": cred.key_b64,
+                },
                 # detections are published with BLOCK: 10 s before a slow link is closed
-                "tx": {"queue": {"congestion_control": {"block": {"wait_before_close":
-                                                                  10_000_000}}}},
+                "tx": {
+                    "queue": {"congestion_control": {"block": {"wait_before_close": 10_000_000}}}
+                },
             },
         },
     }
 
 
-def router_config(inv: Inventory, site: Site, cred: Credentials,
-                  dictionary_file: str) -> dict[str, Any]:
+def router_config(
+    inv: Inventory, site: Site, cred: Credentials, dictionary_file: str
+) -> dict[str, Any]:
     """A site router: TLS listener with mTLS, user/password dictionary, ACL, router links."""
-    connect = [endpoint(inv.site(b).host, inv.site(b).port)
-               for a, b in inv.links() if a == site.id]
-    tls = {"listen_certificate_base64": cred.cert_b64, "listen_private_key_base64": cred.key_b64,
-           "root_ca_certificate_base64": cred.ca_b64, "enable_mtls": True,
-           "connect_certificate_base64": cred.cert_b64,
-           "connect_private_key_base64": cred.key_b64}
+    connect = [endpoint(inv.site(b).host, inv.site(b).port) for a, b in inv.links() if a == site.id]
+    tls = {
+        "listen_certificate_base64": cred.cert_b64,
+        "listen_private_key_base64": cred.key_b64,
+        "root_ca_certificate_base64": cred.ca_b64,
+        "enable_mtls": True,
+        "connect_certificate_base64": cred.cert_b64,
+        "connect_private_key_base64": cred.key_b64,
+    }
     return {
         "mode": "router",
         "listen": {"endpoints": [endpoint(site.listen_host, site.port)]},
@@ -303,8 +365,13 @@ def router_config(inv: Inventory, site: Site, cred: Credentials,
         "timestamping": {"enabled": {"router": True}},
         "transport": {
             "shared_memory": {"enabled": False},
-            "auth": {"usrpwd": {"dictionary_file": dictionary_file, "user": cred.user,
-                                "password": cred.password}},
+            "auth": {
+                "usrpwd": {
+                    "dictionary_file": dictionary_file,
+                    "user": cred.user,
+                    "password": cred.password,
+                }
+            },
             "link": {"tls": tls},
         },
         "access_control": access_control(identities(inv, site)),

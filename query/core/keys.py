@@ -84,8 +84,10 @@ def all_models(site: str = "*") -> str:
 
 def status(site: str, process: str, ident: str) -> str:
     """Health and counters queryable of one process."""
-    return (f"{ROOT}/{check_segment(site, 'site')}/status/{check_segment(process, 'process')}/"
-            f"{check_segment(ident, 'process id')}")
+    return (
+        f"{ROOT}/{check_segment(site, 'site')}/status/{check_segment(process, 'process')}/"
+        f"{check_segment(ident, 'process id')}"
+    )
 
 
 def all_status(site: str) -> str:

@@ -18,8 +18,14 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["BestTimes", "PresenceMap", "best_times", "expected_near", "model_bounds",
-           "presence_map"]
+__all__ = [
+    "BestTimes",
+    "PresenceMap",
+    "best_times",
+    "expected_near",
+    "model_bounds",
+    "presence_map",
+]
 
 
 def _check_radius(radius_m: float) -> float:
@@ -36,16 +42,18 @@ def _check_interval(t0: float, t1: float, what: str = "interval") -> None:
         raise ValueError(f"{what} must end after it starts (got {t1 - t0:g} s)")
 
 
-def expected_near(model: Any, x: float, y: float, t0: float, t1: float,
-                  radius_m: float = 1.0) -> float:
+def expected_near(
+    model: Any, x: float, y: float, t0: float, t1: float, radius_m: float = 1.0
+) -> float:
     """Expected detections in [x ± r] x [y ± r] during [t0, t1) (Unix seconds)."""
     r = _check_radius(radius_m)
     _check_interval(t0, t1)
     return float(model.box_counts(x - r, x + r, y - r, y + r, t0, t1))
 
 
-def model_bounds(model: Any, fallback: tuple[float, float, float, float]
-                 ) -> tuple[float, float, float, float]:
+def model_bounds(
+    model: Any, fallback: tuple[float, float, float, float]
+) -> tuple[float, float, float, float]:
     """The area (xmin, xmax, ymin, ymax) a model covers: its metadata, else `fallback`.
 
     Looks at ``metadata["bounds"]`` then the trainer's ``metadata["coverage"]["bounds"]``.
@@ -80,8 +88,9 @@ class PresenceMap:
         return self.rate * dx * dy
 
     def centres(self) -> tuple[np.ndarray, np.ndarray]:
-        return 0.5 * (self.x_edges[:-1] + self.x_edges[1:]), 0.5 * (self.y_edges[:-1]
-                                                                    + self.y_edges[1:])
+        return 0.5 * (self.x_edges[:-1] + self.x_edges[1:]), 0.5 * (
+            self.y_edges[:-1] + self.y_edges[1:]
+        )
 
 
 def grid_edges(lo: float, hi: float, cell_m: float) -> np.ndarray:
@@ -90,10 +99,14 @@ def grid_edges(lo: float, hi: float, cell_m: float) -> np.ndarray:
     return lo + cell_m * np.arange(n + 1)
 
 
-def presence_map(model: Any, t: float, cell_m: float = 0.5,
-                 bounds: tuple[float, float, float, float] | None = None,
-                 fallback_bounds: tuple[float, float, float, float] = (-8.0, 10.0, -2.0, 15.0),
-                 max_cells: int = 4_000_000) -> PresenceMap:
+def presence_map(
+    model: Any,
+    t: float,
+    cell_m: float = 0.5,
+    bounds: tuple[float, float, float, float] | None = None,
+    fallback_bounds: tuple[float, float, float, float] = (-8.0, 10.0, -2.0, 15.0),
+    max_cells: int = 4_000_000,
+) -> PresenceMap:
     """The model's predicted rate on a grid of `cell_m` cells over `bounds` at time t."""
     cell = float(cell_m)
     if not (np.isfinite(cell) and cell > 0):
@@ -101,8 +114,10 @@ def presence_map(model: Any, t: float, cell_m: float = 0.5,
     x0, x1, y0, y1 = bounds if bounds is not None else model_bounds(model, fallback_bounds)
     xe, ye = grid_edges(x0, x1, cell), grid_edges(y0, y1, cell)
     if (xe.size - 1) * (ye.size - 1) > max_cells:
-        raise ValueError(f"a {cell:g} m cell gives {(xe.size - 1) * (ye.size - 1)} cells over "
-                         f"{x1 - x0:g} m x {y1 - y0:g} m; use a larger cell")
+        raise ValueError(
+            f"a {cell:g} m cell gives {(xe.size - 1) * (ye.size - 1)} cells over "
+            f"{x1 - x0:g} m x {y1 - y0:g} m; use a larger cell"
+        )
     return PresenceMap(float(t), xe, ye, np.asarray(model.map(xe, ye, float(t))))
 
 
@@ -128,9 +143,18 @@ class BestTimes:
         return self.ranked(1)[0]
 
 
-def best_times(model: Any, x: float, y: float, start: float, end: float, duration_s: float,
-               step_s: float = 900.0, radius_m: float = 1.0, least: bool = False,
-               max_candidates: int = 200_000) -> BestTimes:
+def best_times(
+    model: Any,
+    x: float,
+    y: float,
+    start: float,
+    end: float,
+    duration_s: float,
+    step_s: float = 900.0,
+    radius_m: float = 1.0,
+    least: bool = False,
+    max_candidates: int = 200_000,
+) -> BestTimes:
     """Rank start times s in [start, end - duration] (every `step_s`) by the count near (x, y)."""
     r = _check_radius(radius_m)
     _check_interval(start, end, "the window")

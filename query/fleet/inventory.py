@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from query.keys import check_segment
+from whyte.query.core.keys import check_segment
 
 ROLES = ("store", "ingest", "trainer", "query")
 TOPOLOGIES = ("mesh", "hub")
@@ -52,9 +52,6 @@ class Site:
     def router_name(self) -> str:
         """The router's identity (certificate CN and user name on router links)."""
         return f"router-{self.id}"
-
-    def services_with(self, role: str) -> tuple[Service, ...]:
-        return tuple(s for s in self.services if s.role == role)
 
 
 @dataclass(frozen=True)
@@ -115,31 +112,57 @@ def parse(data: dict[str, Any]) -> Inventory:
         topology=_choice(fleet.get("topology", "mesh"), TOPOLOGIES, "fleet.topology"),
         hub=str(fleet.get("hub", "")),
         cert_days=_int(fleet.get("cert_days", 825), "fleet.cert_days", 1, 36500),
-        sites=sites, site_index={s.id: s for s in sites})
+        sites=sites,
+        site_index={s.id: s for s in sites},
+    )
     _check_fleet(inventory)
     return inventory
 
 
 def _site(raw: dict[str, Any], index: int) -> Site:
     where = f"site #{index + 1}"
-    _known(raw, {"id", "router", "listen", "tz", "bounds", "robots", "service",
-                 "share_detections_with", "read_models_of"}, where)
+    _known(
+        raw,
+        {
+            "id",
+            "router",
+            "listen",
+            "tz",
+            "bounds",
+            "robots",
+            "service",
+            "share_detections_with",
+            "read_models_of",
+        },
+        where,
+    )
     site_id = _name(raw.get("id"), f"{where} id")
     where = f"site {site_id}"
     host, port = _endpoint(raw.get("router"), f"{where} router")
     listen_host = _endpoint(raw["listen"], f"{where} listen")[0] if "listen" in raw else host
-    services = tuple(_service(_table(s, f"{where} [[site.service]]"), where)
-                     for s in _list(raw.get("service", []), f"{where} service"))
+    services = tuple(
+        _service(_table(s, f"{where} [[site.service]]"), where)
+        for s in _list(raw.get("service", []), f"{where} service")
+    )
     return Site(
-        id=site_id, host=host, port=port, listen_host=listen_host,
-        tz=str(raw.get("tz", "UTC")), bounds=_bounds(raw.get("bounds"), where),
-        robots=tuple(_name(r, f"{where} robot") for r in _list(raw.get("robots", []),
-                                                               f"{where} robots")),
+        id=site_id,
+        host=host,
+        port=port,
+        listen_host=listen_host,
+        tz=str(raw.get("tz", "UTC")),
+        bounds=_bounds(raw.get("bounds"), where),
+        robots=tuple(
+            _name(r, f"{where} robot") for r in _list(raw.get("robots", []), f"{where} robots")
+        ),
         services=services,
-        share_detections_with=tuple(str(s) for s in _list(raw.get("share_detections_with", []),
-                                                          f"{where} share_detections_with")),
-        read_models_of=tuple(str(s) for s in _list(raw.get("read_models_of", [ALL]),
-                                                   f"{where} read_models_of")))
+        share_detections_with=tuple(
+            str(s)
+            for s in _list(raw.get("share_detections_with", []), f"{where} share_detections_with")
+        ),
+        read_models_of=tuple(
+            str(s) for s in _list(raw.get("read_models_of", [ALL]), f"{where} read_models_of")
+        ),
+    )
 
 
 def _service(raw: dict[str, Any], where: str) -> Service:
@@ -147,8 +170,9 @@ def _service(raw: dict[str, Any], where: str) -> Service:
     name = _name(raw.get("name"), f"{where} service name")
     role = raw.get("role")
     if role not in ROLES:
-        raise InventoryError(f"{where} service {name}: unknown role {role!r} "
-                             f"(expected one of {', '.join(ROLES)})")
+        raise InventoryError(
+            f"{where} service {name}: unknown role {role!r} (expected one of {', '.join(ROLES)})"
+        )
     return Service(name, role)
 
 
@@ -174,13 +198,15 @@ def _check_fleet(inv: Inventory) -> None:
     if inv.topology == "hub" and inv.hub not in inv.site_index:
         raise InventoryError(f"fleet.hub {inv.hub!r} is not a site (topology hub needs one)")
     if inv.topology == "mesh" and inv.hub:
-        raise InventoryError("fleet.hub is only for topology = \"hub\"")
+        raise InventoryError('fleet.hub is only for topology = "hub"')
 
 
 def _claim(identities: dict[str, str], name: str, what: str) -> None:
     if name in identities:
-        raise InventoryError(f"duplicate name {name!r}: {what} and {identities[name]} "
-                             "(names are certificate identities, unique in the fleet)")
+        raise InventoryError(
+            f"duplicate name {name!r}: {what} and {identities[name]} "
+            "(names are certificate identities, unique in the fleet)"
+        )
     identities[name] = what
 
 
@@ -204,6 +230,7 @@ def detections_read(inv: Inventory, site: Site) -> tuple[str, ...]:
 
 
 # -- small checked accessors ------------------------------------------------------------
+
 
 def _table(value: Any, where: str) -> dict[str, Any]:
     if not isinstance(value, dict):
@@ -247,20 +274,27 @@ def _int(value: Any, where: str, low: int, high: int) -> int:
 
 def _endpoint(value: Any, where: str) -> tuple[str, int]:
     if not isinstance(value, str) or ":" not in value:
-        raise InventoryError(f"{where} must be \"host:port\", got {value!r}")
+        raise InventoryError(f'{where} must be "host:port", got {value!r}')
     host, _, port = value.rpartition(":")
     host = host.strip("[]")
-    if not host or any(c.isspace() or c in "/,;" for c in host) or not port.isdigit() \
-            or not 0 < int(port) < 65536:
-        raise InventoryError(f"{where} must be \"host:port\", got {value!r}")
+    if (
+        not host
+        or any(c.isspace() or c in "/,;" for c in host)
+        or not port.isdigit()
+        or not 0 < int(port) < 65536
+    ):
+        raise InventoryError(f'{where} must be "host:port", got {value!r}')
     return host, int(port)
 
 
 def _bounds(value: Any, where: str) -> tuple[float, float, float, float]:
     if value is None:
         return (-8.0, 10.0, -2.0, 15.0)
-    if not isinstance(value, list) or len(value) != 4 or \
-            not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+    if (
+        not isinstance(value, list)
+        or len(value) != 4
+        or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
+    ):
         raise InventoryError(f"{where} bounds must be [xmin, xmax, ymin, ymax], got {value!r}")
     xmin, xmax, ymin, ymax = (float(v) for v in value)
     if not (xmin < xmax and ymin < ymax):

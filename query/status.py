@@ -23,8 +23,7 @@ from datetime import UTC, datetime
 from typing import Any
 
 import zenoh
-
-from query import keys
+from whyte.query.core import keys
 
 Status = dict[str, Any]
 ORDER = ("router", "ingest", "store", "trainer", "query", "robot")
@@ -55,8 +54,7 @@ def parse_status_key(key: str) -> tuple[str, str, str] | None:
 def parse_alive_key(key: str) -> tuple[str, str] | None:
     """``whyte/<site>/robots/<robot>/alive`` -> (site, robot)."""
     parts = key.split("/")
-    if len(parts) == 5 and parts[0] == keys.ROOT and parts[2] == "robots" and (
-            parts[4] == "alive"):
+    if len(parts) == 5 and parts[0] == keys.ROOT and parts[2] == "robots" and (parts[4] == "alive"):
         return parts[1], parts[3]
     return None
 
@@ -72,8 +70,11 @@ def _when(t: Any, now: float) -> str:
     if not isinstance(t, int | float):
         return "-"
     age = now - float(t)
-    return f"{age:.0f} s ago" if age < 3600 else \
-        datetime.fromtimestamp(float(t), UTC).strftime("%Y-%m-%d %H:%M UTC")
+    return (
+        f"{age:.0f} s ago"
+        if age < 3600
+        else datetime.fromtimestamp(float(t), UTC).strftime("%Y-%m-%d %H:%M UTC")
+    )
 
 
 def _event_time(t: Any) -> str:
@@ -122,22 +123,37 @@ def status_rows(replies: Mapping[str, Status], now: float | None = None) -> list
         parsed = parse_status_key(key)
         site, process, ident = parsed if parsed else ("?", str(status.get("process", "?")), key)
         robot = process == "robot"
-        rows.append({
-            "site": site, "process": process, "ident": ident,
-            "received": _n(status, "published") if robot else _n(status, "received"),
-            "stored": _n(status, "acked") if robot else _n(status, "stored"),
-            "detections": _n(status, "detections") if robot else _n(
-                status, "stored_detections", "forwarded_detections"),
-            "rejected": _n(status, "rejected"),
-            "duplicates": _n(status, "duplicates"),
-            "backlog": _n(status, "backlog") if robot else _n(status, "queue"),
-            "errors": _n(status, "store_errors", "callback_errors", "internal_errors",
-                         "invalid", "ack_errors", "errors", "failed", "model_errors"),
-            "snapshot": _snapshot(status, now),
-            "peak_rss_mb": None if not isinstance(status.get("peak_rss"), int)
-            else round(status["peak_rss"] / 1e6),
-            "note": _note(status),
-        })
+        rows.append(
+            {
+                "site": site,
+                "process": process,
+                "ident": ident,
+                "received": _n(status, "published") if robot else _n(status, "received"),
+                "stored": _n(status, "acked") if robot else _n(status, "stored"),
+                "detections": _n(status, "detections")
+                if robot
+                else _n(status, "stored_detections", "forwarded_detections"),
+                "rejected": _n(status, "rejected"),
+                "duplicates": _n(status, "duplicates"),
+                "backlog": _n(status, "backlog") if robot else _n(status, "queue"),
+                "errors": _n(
+                    status,
+                    "store_errors",
+                    "callback_errors",
+                    "internal_errors",
+                    "invalid",
+                    "ack_errors",
+                    "errors",
+                    "failed",
+                    "model_errors",
+                ),
+                "snapshot": _snapshot(status, now),
+                "peak_rss_mb": None
+                if not isinstance(status.get("peak_rss"), int)
+                else round(status["peak_rss"] / 1e6),
+                "note": _note(status),
+            }
+        )
     rank = {p: i for i, p in enumerate(ORDER)}
     rows.sort(key=lambda r: (r["site"], rank.get(r["process"], len(ORDER)), r["ident"]))
     return rows
@@ -148,16 +164,27 @@ def _table(rows: list[dict[str, Any]], columns: list[tuple[str, str]]) -> str:
     heads = [h for _, h in columns]
     widths = [max([len(h)] + [len(c[i]) for c in cells]) for i, h in enumerate(heads)]
     lines = ["  ".join(h.ljust(w) for h, w in zip(heads, widths, strict=True)).rstrip()]
-    lines += ["  ".join(c.ljust(w) for c, w in zip(cell, widths, strict=True)).rstrip()
-              for cell in cells]
+    lines += [
+        "  ".join(c.ljust(w) for c, w in zip(cell, widths, strict=True)).rstrip() for cell in cells
+    ]
     return "\n".join(lines)
 
 
-STATUS_COLUMNS = [("site", "SITE"), ("process", "PROCESS"), ("ident", "IDENT"),
-                  ("received", "RECEIVED"), ("stored", "STORED"), ("detections", "DETECTIONS"),
-                  ("rejected", "REJECTED"), ("duplicates", "DUPS"), ("backlog", "BACKLOG"),
-                  ("errors", "ERRORS"), ("snapshot", "SNAPSHOT"), ("peak_rss_mb", "RSS_MB"),
-                  ("note", "NOTE")]
+STATUS_COLUMNS = [
+    ("site", "SITE"),
+    ("process", "PROCESS"),
+    ("ident", "IDENT"),
+    ("received", "RECEIVED"),
+    ("stored", "STORED"),
+    ("detections", "DETECTIONS"),
+    ("rejected", "REJECTED"),
+    ("duplicates", "DUPS"),
+    ("backlog", "BACKLOG"),
+    ("errors", "ERRORS"),
+    ("snapshot", "SNAPSHOT"),
+    ("peak_rss_mb", "RSS_MB"),
+    ("note", "NOTE"),
+]
 
 
 def render_status(rows: list[dict[str, Any]], selector: str) -> str:
@@ -170,35 +197,52 @@ def verdict(replies: Mapping[str, Status]) -> tuple[int, str]:
     """Exit code and reason: 1 when nothing answered or a store's writes are failing."""
     if not replies:
         return 1, "no process answered"
-    failing = [k for k, s in replies.items()
-               if s.get("process") == "store" and s.get("failing_s") is not None]
+    failing = [
+        k
+        for k, s in replies.items()
+        if s.get("process") == "store" and s.get("failing_s") is not None
+    ]
     if failing:
         return 1, f"store writes failing: {', '.join(failing)}"
     return 0, "ok"
 
 
-def fleet_rows(alive: Iterable[tuple[str, str]], robot_status: Mapping[str, Status],
-               now: float | None = None) -> list[dict[str, Any]]:
+def fleet_rows(
+    alive: Iterable[tuple[str, str]], robot_status: Mapping[str, Status], now: float | None = None
+) -> list[dict[str, Any]]:
     """One row per live robot (site, robot), with what its status queryable said."""
     now = time.time() if now is None else now
     rows = []
     for site, robot in sorted(set(alive)):
         status = robot_status.get(keys.status(site, "robot", robot), {})
-        rows.append({"site": site, "robot": robot, "alive": True,
-                     "last_detection": _event_time(status.get("last_detection_t")),
-                     "last_detection_t": status.get("last_detection_t"),
-                     "last_publish": _when(status.get("last_publish_at"), now),
-                     "last_publish_at": status.get("last_publish_at"),
-                     "backlog": status.get("backlog"),
-                     "backlog_bytes": status.get("backlog_bytes"),
-                     "published": status.get("published"), "acked": status.get("acked"),
-                     "answered": bool(status)})
+        rows.append(
+            {
+                "site": site,
+                "robot": robot,
+                "alive": True,
+                "last_detection": _event_time(status.get("last_detection_t")),
+                "last_detection_t": status.get("last_detection_t"),
+                "last_publish": _when(status.get("last_publish_at"), now),
+                "last_publish_at": status.get("last_publish_at"),
+                "backlog": status.get("backlog"),
+                "backlog_bytes": status.get("backlog_bytes"),
+                "published": status.get("published"),
+                "acked": status.get("acked"),
+                "answered": bool(status),
+            }
+        )
     return rows
 
 
-FLEET_COLUMNS = [("site", "SITE"), ("robot", "ROBOT"), ("last_detection", "LAST DETECTION"),
-                 ("last_publish", "PUBLISHED"), ("backlog", "BACKLOG"),
-                 ("published", "SENT"), ("acked", "ACKED")]
+FLEET_COLUMNS = [
+    ("site", "SITE"),
+    ("robot", "ROBOT"),
+    ("last_detection", "LAST DETECTION"),
+    ("last_publish", "PUBLISHED"),
+    ("backlog", "BACKLOG"),
+    ("published", "SENT"),
+    ("acked", "ACKED"),
+]
 
 
 def render_fleet(rows: list[dict[str, Any]], selector: str) -> str:
@@ -217,8 +261,9 @@ def render_fleet(rows: list[dict[str, Any]], selector: str) -> str:
 def gather_status(session: zenoh.Session, selector: str, timeout_s: float) -> dict[str, Status]:
     """Every reply to one status query (key -> decoded JSON); undecodable ones are noted."""
     replies: dict[str, Status] = {}
-    for reply in session.get(selector, timeout=timeout_s,
-                             consolidation=zenoh.ConsolidationMode.NONE):
+    for reply in session.get(
+        selector, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE
+    ):
         if reply.ok is None:
             continue
         key = str(reply.ok.key_expr)
@@ -233,8 +278,10 @@ def gather_status(session: zenoh.Session, selector: str, timeout_s: float) -> di
 def by_process(session: zenoh.Session, site: str, timeout_s: float = 2.0) -> dict[str, Status]:
     """One status per process kind of a site (`store`, `trainer`, ...): for tools and tests
     that run one process of each kind."""
-    return {status.get("process", "?"): status
-            for status in gather_status(session, status_selector(site), timeout_s).values()}
+    return {
+        status.get("process", "?"): status
+        for status in gather_status(session, status_selector(site), timeout_s).values()
+    }
 
 
 class _Alive:
@@ -258,11 +305,13 @@ class _Alive:
             pass
 
 
-def gather_fleet(session: zenoh.Session, site: str | None, window_s: float,
-                 timeout_s: float) -> tuple[set[tuple[str, str]], dict[str, Status]]:
+def gather_fleet(
+    session: zenoh.Session, site: str | None, window_s: float, timeout_s: float
+) -> tuple[set[tuple[str, str]], dict[str, Status]]:
     alive = _Alive()
-    sub = session.liveliness().declare_subscriber(alive_selector(site), alive.on_sample,
-                                                  history=True)
+    sub = session.liveliness().declare_subscriber(
+        alive_selector(site), alive.on_sample, history=True
+    )
     try:
         time.sleep(window_s)  # history arrives at once; the window catches slow links
         statuses = gather_status(session, robot_status_selector(site), timeout_s)
@@ -282,18 +331,24 @@ def add_status_arguments(parser: Any) -> None:
 
 def add_fleet_arguments(parser: Any) -> None:
     add_status_arguments(parser)
-    parser.add_argument("--window", type=float, default=1.0, metavar="SECONDS",
-                        help="how long to collect liveliness tokens (default 1 s)")
+    parser.add_argument(
+        "--window",
+        type=float,
+        default=1.0,
+        metavar="SECONDS",
+        help="how long to collect liveliness tokens (default 1 s)",
+    )
 
 
 def _session_and_site(args: Any) -> tuple[zenoh.Config, str | None, float]:
     """zenoh config, site (None = every site) and timeout from the common options."""
-    from query.bus import zenoh_config
-    from query.settings import load
+    from whyte.query.core.bus import zenoh_config
+    from whyte.query.core.settings import load
 
     config = load(getattr(args, "config", None))
-    site = None if getattr(args, "all", False) else (getattr(args, "site", None)
-                                                     or config["site.id"])
+    site = (
+        None if getattr(args, "all", False) else (getattr(args, "site", None) or config["site.id"])
+    )
     if site is not None:
         keys.check_segment(site, "site")
     timeout = getattr(args, "timeout", None)
@@ -312,8 +367,8 @@ def _fail(message: str) -> int:
 
 def run_status(args: Any) -> int:
     """Print the status table (or JSON); exit 1 when nothing answers or a store is failing."""
-    from query.bus import open_session
-    from query.settings import ConfigError
+    from whyte.query.core.bus import open_session
+    from whyte.query.core.settings import ConfigError
 
     try:
         conf, site, timeout = _session_and_site(args)
@@ -324,8 +379,17 @@ def run_status(args: Any) -> int:
     code, reason = verdict(replies)
     rows = status_rows(replies)
     if getattr(args, "json", False):
-        print(json.dumps({"selector": status_selector(site), "ok": code == 0, "reason": reason,
-                          "rows": rows, "status": replies}))
+        print(
+            json.dumps(
+                {
+                    "selector": status_selector(site),
+                    "ok": code == 0,
+                    "reason": reason,
+                    "rows": rows,
+                    "status": replies,
+                }
+            )
+        )
     else:
         print(render_status(rows, status_selector(site)))
         if code:
@@ -335,8 +399,8 @@ def run_status(args: Any) -> int:
 
 def run_fleet(args: Any) -> int:
     """Print the robots alive per site; exit 1 when none is."""
-    from query.bus import open_session
-    from query.settings import ConfigError
+    from whyte.query.core.bus import open_session
+    from whyte.query.core.settings import ConfigError
 
     window = float(args.window)
     if not 0 < window <= 60:
@@ -359,9 +423,15 @@ def run_fleet(args: Any) -> int:
 
 
 COMMANDS = {
-    "status": (add_status_arguments, run_status,
-               "health and counters of every process of the site (ingest, store, trainer, "
-               "routers, query peers, robots)"),
-    "fleet": (add_fleet_arguments, run_fleet,
-              "robots alive per site, with their last detection and spool backlog"),
+    "status": (
+        add_status_arguments,
+        run_status,
+        "health and counters of every process of the site (ingest, store, trainer, "
+        "routers, query peers, robots)",
+    ),
+    "fleet": (
+        add_fleet_arguments,
+        run_fleet,
+        "robots alive per site, with their last detection and spool backlog",
+    ),
 }

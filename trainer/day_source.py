@@ -8,11 +8,10 @@ from typing import Protocol
 import msgpack
 import numpy as np
 import zenoh
-
-from query import keys
-from store.serve import read_day_payload
-from store.shard import DayData, ShardReader
-from trainer.jobs import TrainingDay
+from whyte.query.core import keys
+from whyte.store.serve import read_day_payload
+from whyte.store.shard import DayData, ShardReader
+from whyte.trainer.jobs import TrainingDay
 
 
 class DaySource(Protocol):
@@ -54,8 +53,10 @@ class BusSource:
         for reply in self._session.get(key, timeout=self._timeout_s):
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
-            raise SourceError(f"store answered {key} with an error: "
-                              f"{reply.err.payload.to_bytes()[:200].decode(errors='replace')}")
+            raise SourceError(
+                f"store answered {key} with an error: "
+                f"{reply.err.payload.to_bytes()[:200].decode(errors='replace')}"
+            )
         raise SourceError(f"no store answered {key} (is whyte-store serve running?)")
 
     def closed_days(self) -> list[str]:

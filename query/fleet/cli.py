@@ -38,10 +38,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from query import fleet_acl
-from query.fleet_acl import Credentials
-from query.inventory import Inventory, InventoryError, Site, load
-from query.settings import dumps as dump_toml
+from whyte.query.core.settings import dumps as dump_toml
+from whyte.query.fleet import acl
+from whyte.query.fleet.acl import Credentials
+from whyte.query.fleet.inventory import Inventory, InventoryError, Site, load
 
 NAME = "whyte-fleet"
 PRIVATE = 0o600
@@ -54,6 +54,7 @@ class FleetError(RuntimeError):
 @dataclass(frozen=True)
 class Bundle:
     """One identity's directory: where it lives in OUT and on the target machine."""
+
     site: Site
     name: str
     kind: str  # "router", "robot" or a service role
@@ -69,12 +70,14 @@ def bundles(inv: Inventory) -> list[Bundle]:
     for site in inv.sites:
         out.append(Bundle(site, site.router_name, "router", Path(site.id) / "router"))
         out += [Bundle(site, r, "robot", Path(site.id) / "robots" / r) for r in site.robots]
-        out += [Bundle(site, s.name, s.role, Path(site.id) / "services" / s.name)
-                for s in site.services]
+        out += [
+            Bundle(site, s.name, s.role, Path(site.id) / "services" / s.name) for s in site.services
+        ]
     return out
 
 
 # -- openssl ------------------------------------------------------------------------------
+
 
 def _openssl(*args: str) -> None:
     exe = shutil.which("openssl")
@@ -90,10 +93,23 @@ _EC = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes")
 
 
 def make_ca(ca_dir: Path, common_name: str, days: int) -> None:
-    _openssl("req", "-x509", *_EC, "-keyout", str(ca_dir / "ca.key"), "-out",
-             str(ca_dir / "ca.crt"), "-days", str(days), "-subj", f"/CN={common_name}",
-             "-addext", "basicConstraints=critical,CA:TRUE",
-             "-addext", "keyUsage=critical,keyCertSign,cRLSign")
+    _openssl(
+        "req",
+        "-x509",
+        *_EC,
+        "-keyout",
+        str(ca_dir / "ca.key"),
+        "-out",
+        str(ca_dir / "ca.crt"),
+        "-days",
+        str(days),
+        "-subj",
+        f"/CN={common_name}",
+        "-addext",
+        "basicConstraints=critical,CA:TRUE",
+        "-addext",
+        "keyUsage=critical,keyCertSign,cRLSign",
+    )
     os.chmod(ca_dir / "ca.key", PRIVATE)
 
 
@@ -108,23 +124,50 @@ def san_of(hosts: Sequence[str]) -> str:
     return ",".join(entries)
 
 
-def make_leaf(directory: Path, ca_dir: Path, name: str, server_hosts: Sequence[str],
-              days: int) -> None:
+def make_leaf(
+    directory: Path, ca_dir: Path, name: str, server_hosts: Sequence[str], days: int
+) -> None:
     """cert.pem/key.pem with CN = name; routers also get serverAuth and their addresses."""
     eku = "serverAuth,clientAuth" if server_hosts else "clientAuth"
-    ext = ["basicConstraints=critical,CA:FALSE", "keyUsage=critical,digitalSignature",
-           f"extendedKeyUsage={eku}"]
+    ext = [
+        "basicConstraints=critical,CA:FALSE",
+        "keyUsage=critical,digitalSignature",
+        f"extendedKeyUsage={eku}",
+    ]
     if server_hosts:
         ext.append(f"subjectAltName={san_of(server_hosts)}")
     with tempfile.TemporaryDirectory(dir=directory) as tmp:
         csr, extfile = Path(tmp) / "req.csr", Path(tmp) / "ext.cnf"
         extfile.write_text("\n".join(ext) + "\n")
-        _openssl("req", *_EC, "-keyout", str(directory / "key.pem"), "-out", str(csr),
-                 "-subj", f"/CN={name}")
+        _openssl(
+            "req",
+            *_EC,
+            "-keyout",
+            str(directory / "key.pem"),
+            "-out",
+            str(csr),
+            "-subj",
+            f"/CN={name}",
+        )
         os.chmod(directory / "key.pem", PRIVATE)
-        _openssl("x509", "-req", "-in", str(csr), "-CA", str(ca_dir / "ca.crt"),
-                 "-CAkey", str(ca_dir / "ca.key"), "-set_serial", f"0x{secrets.token_hex(16)}",
-                 "-days", str(days), "-out", str(directory / "cert.pem"), "-extfile", str(extfile))
+        _openssl(
+            "x509",
+            "-req",
+            "-in",
+            str(csr),
+            "-CA",
+            str(ca_dir / "ca.crt"),
+            "-CAkey",
+            str(ca_dir / "ca.key"),
+            "-set_serial",
+            f"0x{secrets.token_hex(16)}",
+            "-days",
+            str(days),
+            "-out",
+            str(directory / "cert.pem"),
+            "-extfile",
+            str(extfile),
+        )
 
 
 def router_hosts(site: Site) -> list[str]:
@@ -135,6 +178,7 @@ def router_hosts(site: Site) -> list[str]:
 
 
 # -- files ----------------------------------------------------------------------------------
+
 
 def write_private(path: Path, text: str) -> None:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, PRIVATE)
@@ -153,14 +197,23 @@ def ensure_identity(out: Path, bundle: Bundle, days: int, fresh_ca: bool) -> Cre
     directory.mkdir(parents=True, exist_ok=True)
     os.chmod(directory, 0o700)
     if fresh_ca or not ((directory / "cert.pem").exists() and (directory / "key.pem").exists()):
-        make_leaf(directory, out / "ca", bundle.name,
-                  router_hosts(bundle.site) if bundle.is_router else [], days)
+        make_leaf(
+            directory,
+            out / "ca",
+            bundle.name,
+            router_hosts(bundle.site) if bundle.is_router else [],
+            days,
+        )
     password_file = directory / "password"
     if not password_file.exists():
         write_private(password_file, secrets.token_urlsafe(24) + "\n")
-    return Credentials(user=bundle.name, password=password_file.read_text().strip(),
-                       cert_b64=_b64(directory / "cert.pem"), key_b64=_b64(directory / "key.pem"),
-                       ca_b64=_b64(out / "ca" / "ca.crt"))
+    return Credentials(
+        user=bundle.name,
+        password=password_file.read_text().strip(),
+        cert_b64=_b64(directory / "cert.pem"),
+        key_b64=_b64(directory / "key.pem"),
+        ca_b64=_b64(out / "ca" / "ca.crt"),
+    )
 
 
 def whyte_toml(inv: Inventory, bundle: Bundle, prefix: Path) -> str:
@@ -169,19 +222,26 @@ def whyte_toml(inv: Inventory, bundle: Bundle, prefix: Path) -> str:
     own = prefix / bundle.rel
     sections: dict[str, dict[str, object]] = {
         "site": {"id": site.id, "tz": site.tz, "bounds": list(site.bounds)},
-        "bus": {"connect": [fleet_acl.endpoint(site.host, site.port)], "multicast": False,
-                "zenoh_config": str(own / "zenoh.json5")},
+        "bus": {
+            "connect": [acl.endpoint(site.host, site.port)],
+            "multicast": False,
+            "zenoh_config": str(own / "zenoh.json5"),
+        },
     }
     if bundle.is_router:
         sections["bus"].pop("zenoh_config")
-        sections["router"] = {"listen": [fleet_acl.endpoint(site.listen_host, site.port)],
-                              "zenoh_config": str(own / "router.json5")}
+        sections["router"] = {
+            "listen": [acl.endpoint(site.listen_host, site.port)],
+            "zenoh_config": str(own / "router.json5"),
+        }
     elif bundle.kind == "robot":
         sections["ingest"] = {"robot": bundle.name}
     elif bundle.kind in ("store", "ingest"):
         sections[bundle.kind] = {"ident": bundle.name}
-    return dump_toml(sections, f"generated by {NAME} for {bundle.kind} {bundle.name} of "
-                                    f"site {site.id} (fleet {inv.name})")
+    return dump_toml(
+        sections,
+        f"generated by {NAME} for {bundle.kind} {bundle.name} of site {site.id} (fleet {inv.name})",
+    )
 
 
 def generate(inv: Inventory, out: Path, prefix: Path | None = None) -> list[Path]:
@@ -199,14 +259,15 @@ def generate(inv: Inventory, out: Path, prefix: Path | None = None) -> list[Path
     for b in bundles(inv):
         directory = out / b.rel
         if b.is_router:
-            accepted = [i.name for i in fleet_acl.identities(inv, b.site)]
-            write_private(directory / "users.txt", fleet_acl.dictionary(passwords, accepted))
-            config = fleet_acl.router_config(inv, b.site, creds[b.name],
-                                             str(prefix / b.rel / "users.txt"))
+            accepted = [i.name for i in acl.identities(inv, b.site)]
+            write_private(directory / "users.txt", acl.dictionary(passwords, accepted))
+            config = acl.router_config(
+                inv, b.site, creds[b.name], str(prefix / b.rel / "users.txt")
+            )
             target = directory / "router.json5"
             written.append(directory / "users.txt")
         else:
-            config = fleet_acl.client_config(b.site, creds[b.name])
+            config = acl.client_config(b.site, creds[b.name])
             target = directory / "zenoh.json5"
         write_private(target, _json5_header(b) + json.dumps(config, indent=2) + "\n")
         (directory / "whyte.toml").write_text(whyte_toml(inv, b, prefix))
@@ -218,38 +279,61 @@ def generate(inv: Inventory, out: Path, prefix: Path | None = None) -> list[Path
 
 
 def _json5_header(b: Bundle) -> str:
-    return (f"// zenoh config of {b.kind} {b.name}, site {b.site.id}: generated by {NAME}.\n"
-            "// SECRET: holds the private key and the password. Do not edit; regenerate.\n")
+    return (
+        f"// zenoh config of {b.kind} {b.name}, site {b.site.id}: generated by {NAME}.\n"
+        "// SECRET: holds the private key and the password. Do not edit; regenerate.\n"
+    )
 
 
 # -- the summary -----------------------------------------------------------------------------
 
+
 def summary_text(inv: Inventory, prefix: Path) -> str:
-    lines = [f"# Fleet {inv.name}: generated security artefacts", "",
-             f"Generated by `{NAME} generate`; paths inside configs are under `{prefix}`.",
-             f"Topology: {inv.topology}" + (f" (hub {inv.hub})" if inv.topology == "hub" else ""),
-             "", "## Router links (connecting site → listening site)", ""]
+    lines = [
+        f"# Fleet {inv.name}: generated security artefacts",
+        "",
+        f"Generated by `{NAME} generate`; paths inside configs are under `{prefix}`.",
+        f"Topology: {inv.topology}" + (f" (hub {inv.hub})" if inv.topology == "hub" else ""),
+        "",
+        "## Router links (connecting site → listening site)",
+        "",
+    ]
     links = inv.links()
-    lines += [f"- {a} → {b} ({fleet_acl.endpoint(inv.site(b).host, inv.site(b).port)})"
-              for a, b in links] or ["- none (one site)"]
+    lines += [
+        f"- {a} → {b} ({acl.endpoint(inv.site(b).host, inv.site(b).port)})" for a, b in links
+    ] or ["- none (one site)"]
     for site in inv.sites:
-        lines += ["", f"## Site {site.id}", "",
-                  f"Router: `{fleet_acl.endpoint(site.host, site.port)}` "
-                  f"(listens on `{fleet_acl.endpoint(site.listen_host, site.port)}`), "
-                  f"run `python -m query.router --config {prefix / site.id}/router/whyte.toml`.",
-                  "", "| identity | kind | may | key expressions |", "|---|---|---|---|"]
-        lines += [f"| {n} | {k} | {c} | `{ks}` |"
-                  for n, k, c, ks in fleet_acl.acl_table(fleet_acl.identities(inv, site))]
-    lines += ["", "Everything else is denied (default_permission deny).",
-              "`ca/ca.key` signs every identity: keep it off the fleet machines.", ""]
+        lines += [
+            "",
+            f"## Site {site.id}",
+            "",
+            f"Router: `{acl.endpoint(site.host, site.port)}` "
+            f"(listens on `{acl.endpoint(site.listen_host, site.port)}`), "
+            f"run `python -m whyte.query.router --config {prefix / site.id}/router/whyte.toml`.",
+            "",
+            "| identity | kind | may | key expressions |",
+            "|---|---|---|---|",
+        ]
+        lines += [
+            f"| {n} | {k} | {c} | `{ks}` |"
+            for n, k, c, ks in acl.acl_table(acl.identities(inv, site))
+        ]
+    lines += [
+        "",
+        "Everything else is denied (default_permission deny).",
+        "`ca/ca.key` signs every identity: keep it off the fleet machines.",
+        "",
+    ]
     return "\n".join(lines)
 
 
 # -- reading a router's access-control log -------------------------------------------------------
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
-_DECISION = re.compile(r"on (?P<who>\S+) is (?P<verdict>unauthorized|authorized) to "
-                       r"(?P<what>.+?) \((?P<flow>ingress|egress)\) on (?P<key>\S+)")
+_DECISION = re.compile(
+    r"on (?P<who>\S+) is (?P<verdict>unauthorized|authorized) to "
+    r"(?P<what>.+?) \((?P<flow>ingress|egress)\) on (?P<key>\S+)"
+)
 _WHO = re.compile(r"CertCommonName\((?P<cn>[^)]*)\)(?:\+Username\((?P<user>[^)]*)\))?")
 
 
@@ -281,6 +365,7 @@ def acl_decisions(lines: Sequence[str], verdict: str = "unauthorized") -> list[s
 
 # -- CLI ---------------------------------------------------------------------------------------
 
+
 def log(message: str) -> None:
     print(f"{NAME}: {message}", file=sys.stderr, flush=True)
 
@@ -290,8 +375,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     gen = sub.add_parser("generate", help="write certificates, passwords, configs and ACLs")
     gen.add_argument("--inventory", required=True, help="fleet inventory TOML")
-    gen.add_argument("--out", default="deploy/fleet",
-                     help="output directory, created (default: %(default)s, ignored by git)")
+    gen.add_argument(
+        "--out",
+        default="deploy/fleet",
+        help="output directory, created (default: %(default)s, ignored by git)",
+    )
     gen.add_argument("--prefix", help="where OUT is installed on the machines (default: OUT)")
     chk = sub.add_parser("check", help="parse the inventory and print its links and identities")
     chk.add_argument("--inventory", required=True, help="fleet inventory TOML")
@@ -313,8 +401,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         log(f"error: {exc}")
         return 1
     n_ids = len(bundles(inv))
-    log(f"wrote {len(written)} files for {n_ids} identities of {len(inv.sites)} sites "
-        f"into {args.out} (summary: {Path(args.out) / 'README.md'})")
+    log(
+        f"wrote {len(written)} files for {n_ids} identities of {len(inv.sites)} sites "
+        f"into {args.out} (summary: {Path(args.out) / 'README.md'})"
+    )
     return 0
 
 
