@@ -48,6 +48,7 @@ def free_port() -> int:
 def batches(robot: str, count: int, size: int) -> list[bytes]:
     """`count` encoded batches of `size` detections with increasing event times."""
     import numpy as np
+
     from whyte.ingest import wire
 
     rng = np.random.default_rng(1)
@@ -72,6 +73,7 @@ def client_config(endpoint: str):
 
 def role_raw_sub(endpoint: str, expect: int, out: str, decode: bool) -> int:
     import zenoh
+
     from whyte.ingest import wire
 
     got = {"n": 0, "bytes": 0, "first": 0.0, "last": 0.0}
@@ -119,6 +121,7 @@ def role_robot(
     endpoint: str, robot: str, count: int, size: int, spool: str, out: str, spool_fsync: bool
 ) -> int:
     import zenoh
+
     from whyte.ingest.publisher import Publisher, PublisherSettings
     from whyte.ingest.spool import Spool
 
@@ -212,6 +215,7 @@ def wait_log(path: Path, text: str, timeout: float) -> None:
 
 def store_status(endpoint: str) -> dict:
     import zenoh
+
     from whyte.query.core import keys
 
     with zenoh.open(client_config(endpoint)) as session:

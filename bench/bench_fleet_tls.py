@@ -78,6 +78,7 @@ def role_sub(config: str, endpoint: str, expect: int, out: str) -> int:
 def role_pub(config: str, endpoint: str, count: int, size: int) -> int:
     import numpy as np
     import zenoh
+
     from whyte.ingest import wire
 
     rng = np.random.default_rng(1)

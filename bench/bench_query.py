@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np
 import zenoh
+
 from whyte.query import snapshot
 from whyte.query.core import keys
 from whyte.query.core.bus import build_config

@@ -28,6 +28,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import zenoh
+
 from whyte.ingest import wire
 from whyte.ingest.sim import BOUNDS, Simulator
 from whyte.query.core import keys

@@ -252,6 +252,7 @@ class Observer:
 
     def __init__(self, endpoints: dict[str, str]) -> None:
         import zenoh
+
         from whyte.query.core.bus import build_config
 
         self.zenoh = zenoh

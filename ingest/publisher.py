@@ -32,6 +32,7 @@ from zoneinfo import ZoneInfo
 import numpy as np
 import zenoh
 import zenoh.ext
+
 from whyte.ingest import wire
 from whyte.ingest.spool import Pending, Spool
 from whyte.query.core import keys

@@ -26,9 +26,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import whyte.ingest.settings  # noqa: F401  (registers the ingest.* settings)
 import zenoh
 import zenoh.ext
+
+import whyte.ingest.settings  # noqa: F401  (registers the ingest.* settings)
 from whyte.ingest import tombstone, wire
 from whyte.ingest.validate import DeadLetters, Limits, validate
 from whyte.query.core import keys

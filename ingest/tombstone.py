@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import msgpack
+
 from whyte.query.core.errors import WireError
 
 SCHEMA = "whyte/rejected/1"

@@ -18,6 +18,7 @@ from typing import Any
 
 import msgpack
 import numpy as np
+
 from whyte.ingest.wire import DEFAULT_MAX_BYTES, Ack, CoverageReport, DetectionBatch, decode
 from whyte.query.core.errors import Rejected, WireError
 from whyte.query.core.keys import check_segment

@@ -23,6 +23,7 @@ from typing import Any
 
 import msgpack
 import numpy as np
+
 from whyte.query.core.errors import WireError
 
 __all__ = [

@@ -22,6 +22,7 @@ from datetime import datetime, tzinfo
 from typing import Any, NoReturn
 
 import numpy as np
+
 import whyte.query.settings  # noqa: F401  (registers query.* settings)
 from whyte.query import questions, render, status
 from whyte.query.core import keys

@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
+
 from whyte.query import questions, snapshot
 from whyte.query.core import keys
 from whyte.query.core.bus import open_session, zenoh_config

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+
 from whyte.query.questions import PresenceMap
 from whyte.query.timeparse import format_duration
 

@@ -23,6 +23,7 @@ import time
 from collections.abc import Sequence
 
 import zenoh
+
 from whyte.query import snapshot
 from whyte.query.core import keys
 from whyte.query.core.bus import build_config, open_session, stop_event_on_signals

@@ -25,9 +25,11 @@ from typing import Any
 
 import msgpack
 import numpy as np
+
 from whyte.query.model import WhyteModel
 
 FORMAT_VERSION = 1
+SNAPSHOT_SCHEMA = "whyte/snapshot/1"  # the zenoh encoding schema of a published snapshot
 MAX_SNAPSHOT_BYTES = 1 << 20  # unpack bound: a model is a few KiB
 
 

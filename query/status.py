@@ -23,6 +23,7 @@ from datetime import UTC, datetime
 from typing import Any
 
 import zenoh
+
 from whyte.query.core import keys
 
 Status = dict[str, Any]

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
+
 import whyte.store.settings  # noqa: F401  (registers the store.* settings)
 from whyte.query.core.errors import DataError
 from whyte.query.core.keys import check_segment

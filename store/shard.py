@@ -39,6 +39,7 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import msgpack
 import numpy as np
+
 from whyte.ingest.wire import (
     MAX_ACK_EXTRA,
     Ack,

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from whyte.query.core.settings import dumps as dump_toml
 
 REPO = Path(__file__).resolve().parents[1]

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import zenoh
+
 from whyte.query.core.bus import stop_event_on_signals
 
 

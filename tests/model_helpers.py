@@ -6,6 +6,7 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+
 from whyte.ingest.sim import BOUNDS, DAY_S, Simulator
 from whyte.query.model import WhyteModel
 

@@ -12,6 +12,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+
 from whyte.query.model import WhyteModel
 
 REPO = Path(__file__).resolve().parents[1]

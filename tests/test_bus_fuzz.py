@@ -25,6 +25,7 @@ from bus_stack import (
     stored_detections,
     wait_until,
 )
+
 from whyte.ingest import wire
 from whyte.ingest.validate import read_dead_letters
 from whyte.query.core import keys

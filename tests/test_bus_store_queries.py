@@ -9,10 +9,11 @@ import pytest
 import zenoh
 from bus_stack import SITE, wait_until
 from query_helpers import corrupt, handmade_model
+
 from whyte.query import snapshot
 from whyte.query.core import keys
-from whyte.store.serve import read_day_payload
 from whyte.store.shard import ShardReader
+from whyte.store.wire import read_day_payload
 
 pytestmark = pytest.mark.bus
 

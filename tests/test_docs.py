@@ -6,6 +6,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+
 from whyte.query.core.settings import REGISTRY
 
 ROOT = Path(__file__).resolve().parents[1]

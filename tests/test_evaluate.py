@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 import whyte.trainer.evaluate as ev
 from whyte.ingest.readers import TextData, TextDataError, parse_lines, read_text
 from whyte.ingest.sim import Simulator

@@ -8,6 +8,7 @@ import sys
 
 import pytest
 from bus_stack import REPO, SITE, Stack, wait_until
+
 from whyte.query import status
 from whyte.query.core import keys
 

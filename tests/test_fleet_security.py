@@ -9,6 +9,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+
 from whyte.query.fleet import acl
 from whyte.query.fleet.cli import acl_decisions, main
 from whyte.query.fleet.inventory import InventoryError, load, parse

@@ -18,9 +18,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from whyte.query import snapshot
-from whyte.query.fleet.cli import acl_decisions
-from whyte.query.fleet.cli import main as fleet_main
 
 from tests.bus_stack import (
     REPO,
@@ -33,6 +30,9 @@ from tests.bus_stack import (
     wait_until,
 )
 from tests.query_helpers import handmade_model
+from whyte.query import snapshot
+from whyte.query.fleet.cli import acl_decisions
+from whyte.query.fleet.cli import main as fleet_main
 
 pytestmark = pytest.mark.bus
 

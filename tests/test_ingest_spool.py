@@ -6,6 +6,7 @@ import itertools
 
 import numpy as np
 import pytest
+
 from whyte.ingest import publisher as pub
 from whyte.ingest import wire
 from whyte.ingest.spool import Spool, SpoolError

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from whyte.trainer.domain import (
     Domain,
     closed_spans,

@@ -2,7 +2,9 @@
 
 import numpy as np
 import pytest
-from whyte.store.expansion import disc_covariance, disc_stencil, expand
+
+from whyte.query.disc import disc_covariance, disc_stencil
+from whyte.store.expansion import expand
 
 
 @pytest.mark.parametrize("points", [3, 4, 7, 8, 19, 20, 37])

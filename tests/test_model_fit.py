@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 from model_helpers import BOUNDS, DAY_S, LINCOLN, MONDAY, lincoln_day, sim_sample
+
 from whyte.trainer.domain import Domain
 from whyte.trainer.em import fit_mixture
 from whyte.trainer.fit import FitOptions, fit, fit_periods, predicted_histogram, prepare
@@ -141,8 +142,10 @@ def test_without_coverage_the_domain_is_estimated_from_the_data():
 # -- the disc fast path ---------------------------------------------------------
 def test_fast_disc_path_matches_the_plain_mixture_on_materialised_points():
     from sklearn.mixture import GaussianMixture
+
+    from whyte.query.disc import disc_covariance
     from whyte.query.model import project_time
-    from whyte.store.expansion import disc_covariance, expand
+    from whyte.store.expansion import expand
 
     _, det = sim_sample(7, per_day=600.0)
     t, x, y = det.t, det.x, det.y

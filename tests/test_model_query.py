@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from model_helpers import random_model
+
 from whyte.query.model import WhyteModel, project_time
 
 REPO = Path(__file__).resolve().parents[1]

@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from model_helpers import BOUNDS, random_model, sim_sample
+
 from whyte.query.snapshot import FORMAT_VERSION, SnapshotError, dumps, loads
 from whyte.trainer.domain import Domain
 from whyte.trainer.fit import FitOptions, fit

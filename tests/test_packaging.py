@@ -1,16 +1,21 @@
 """whyte installs as one `whyte` package: nothing else at the top of site-packages."""
 
+import shutil
 import subprocess
 import sys
 import zipfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+IGNORED = (".git", ".venv", "build", "*.egg-info", "__pycache__", "var", ".*_cache", "deploy")
 
 
 def build_wheel(out: Path) -> Path:
+    # Built from a copy: setuptools leaves a build/ folder beside the sources it builds.
+    source = out.parent / "source"
+    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(*IGNORED))
     subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(out), str(ROOT)],
+        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(out), str(source)],
         check=True,
         capture_output=True,
         timeout=300,

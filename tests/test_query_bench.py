@@ -5,6 +5,7 @@ import json
 
 import pytest
 from query_helpers import REPO, handmade_model
+
 from whyte.query import snapshot
 
 

@@ -21,6 +21,7 @@ from query_helpers import (
     stop,
     wait_port,
 )
+
 from whyte.ingest.sim import BOUNDS, Simulator
 from whyte.query import snapshot
 from whyte.query.cli import main

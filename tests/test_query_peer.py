@@ -24,6 +24,7 @@ from query_helpers import (
     wait_port,
     wait_until,
 )
+
 from whyte.query import snapshot
 from whyte.query.core import keys
 from whyte.query.core.settings import load

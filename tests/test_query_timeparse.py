@@ -6,6 +6,7 @@ from zoneinfo import ZoneInfo
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+
 from whyte.query.timeparse import format_duration, parse_duration, parse_time
 
 PRAGUE = ZoneInfo("Europe/Prague")

@@ -1,6 +1,7 @@
 """The settings loader: file, environment, overrides, and the writer tools use."""
 
 import pytest
+
 import whyte.ingest.settings  # noqa: F401  (registers ingest.*)
 from whyte.query.core.settings import ConfigError, dumps, load
 

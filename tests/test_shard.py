@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from whyte.ingest.wire import CoverageReport, DetectionBatch
 from whyte.store.shard import (
     FRAME,

@@ -10,6 +10,7 @@ import sys
 import pytest
 import zenoh
 from bus_stack import REPO, Stack, wait_until
+
 from whyte.query.status import by_process
 
 pytestmark = pytest.mark.bus

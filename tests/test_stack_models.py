@@ -15,11 +15,13 @@ import pytest
 import zenoh
 from bus_stack import SITE, Stack, wait_until
 from query_helpers import corrupt
+
 from whyte.query import snapshot
 from whyte.query.core import keys
 from whyte.query.peer import QueryPeer
+from whyte.query.snapshot import SNAPSHOT_SCHEMA
 from whyte.query.status import by_process
-from whyte.trainer.serve import SNAPSHOT_SCHEMA, SnapshotArchive
+from whyte.trainer.serve import SnapshotArchive
 
 pytestmark = pytest.mark.bus
 

@@ -13,6 +13,7 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 import pytest
+
 from whyte.ingest.wire import CoverageReport, DetectionBatch
 from whyte.store.cli import main
 from whyte.store.shard import FRAME, ShardStore, scan_file

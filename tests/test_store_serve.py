@@ -5,10 +5,12 @@ from __future__ import annotations
 import time
 
 import numpy as np
+
 from whyte.ingest import wire
 from whyte.query.core.settings import load
-from whyte.store.serve import StoreService, day_payload, read_day_payload
+from whyte.store.serve import StoreService
 from whyte.store.shard import ShardStore, StoreError
+from whyte.store.wire import day_payload, read_day_payload
 
 START_T = 1772409600.0
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from whyte.ingest.sim import BOUNDS, Simulator
 from whyte.query import snapshot
 from whyte.trainer.fit import FitOptions

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from whyte.ingest.validate import DeadLetters, Limits, Rejected, read_dead_letters, validate
 from whyte.ingest.wire import Ack, CoverageReport, DetectionBatch, encode
 

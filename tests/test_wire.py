@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from whyte.ingest.wire import (
     ACK_SCHEMA,
     COVERAGE_SCHEMA,

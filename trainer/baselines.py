@@ -35,6 +35,7 @@ from datetime import datetime
 from zoneinfo import ZoneInfo
 
 import numpy as np
+
 from whyte.trainer.domain import Domain
 
 __all__ = ["CellSeries", "FreMEn", "Hist", "Mean", "cell_series", "fremen_periods"]

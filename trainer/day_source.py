@@ -8,9 +8,10 @@ from typing import Protocol
 import msgpack
 import numpy as np
 import zenoh
+
 from whyte.query.core import keys
-from whyte.store.serve import read_day_payload
 from whyte.store.shard import DayData, ShardReader
+from whyte.store.wire import read_day_payload
 from whyte.trainer.jobs import TrainingDay
 
 

@@ -23,6 +23,7 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 import zenoh
+
 from whyte.ingest import sim, wire
 from whyte.query.core import keys
 from whyte.query.core.bus import encoding, open_session, zenoh_config

@@ -22,6 +22,7 @@ from datetime import datetime, timedelta
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
+
 from whyte.ingest.readers import TextData
 from whyte.store.expansion import expand
 from whyte.trainer.baselines import (

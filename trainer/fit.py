@@ -24,8 +24,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from threadpoolctl import threadpool_limits
+
+from whyte.query.disc import DEFAULT_POINTS, disc_covariance, disc_stencil
 from whyte.query.model import WhyteModel, project_time
-from whyte.store.expansion import DEFAULT_POINTS, disc_covariance, disc_stencil
 from whyte.trainer.domain import DAY_S, Domain, _near_mask, merge_spans
 from whyte.trainer.em import INITS, fit_mixture, poisson_refine, posteriors, refine
 from whyte.trainer.periods import candidate_periods, shortlist, strongest_period

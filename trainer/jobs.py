@@ -11,6 +11,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from whyte.query import snapshot
 from whyte.query.model import WhyteModel
 from whyte.trainer.domain import Domain, merge_spans

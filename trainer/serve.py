@@ -23,6 +23,7 @@ from pathlib import Path
 from zoneinfo import ZoneInfo
 
 import zenoh
+
 from whyte.query import snapshot
 from whyte.query.core import keys
 from whyte.query.core.bus import encoding, open_session, zenoh_config
@@ -31,7 +32,6 @@ from whyte.trainer.day_source import DaySource
 from whyte.trainer.jobs import Job, Outcome, run
 from whyte.trainer.settings import fit_options
 
-SNAPSHOT_SCHEMA = "whyte/snapshot/1"
 NAME = "whyte-trainer"
 
 
@@ -192,7 +192,7 @@ class Trainer:
         with self._lock:
             latest = self.latest
         if latest is not None:
-            query.reply(query.key_expr, latest[1], encoding=encoding(SNAPSHOT_SCHEMA))
+            query.reply(query.key_expr, latest[1], encoding=encoding(snapshot.SNAPSHOT_SCHEMA))
 
     def status(self) -> dict:
         with self._lock:
@@ -302,7 +302,7 @@ def serve(config: Config, source: DaySource | None, stop: threading.Event, ident
         trainer.status_key = keys.status(site, "trainer", ident)
         publisher = session.declare_publisher(
             keys.model(site, area),
-            encoding=encoding(SNAPSHOT_SCHEMA),
+            encoding=encoding(snapshot.SNAPSHOT_SCHEMA),
             congestion_control=zenoh.CongestionControl.BLOCK,
         )
         entities = [
@@ -419,7 +419,7 @@ def run_once(args) -> int:
             session.put(
                 keys.model(site, area),
                 outcome.snapshot,
-                encoding=encoding(SNAPSHOT_SCHEMA),
+                encoding=encoding(snapshot.SNAPSHOT_SCHEMA),
                 congestion_control=zenoh.CongestionControl.BLOCK,
             )
     print(

@@ -16,6 +16,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import zenoh
+
 from whyte.query.core.settings import ConfigError
 
 MSGPACK = "application/msgpack"
