@@ -28,7 +28,7 @@ import re
 from datetime import UTC, date, datetime, time, timedelta, tzinfo
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
-__all__ = ["format_duration", "parse_duration", "parse_time", "site_zone"]
+__all__ = ["format_duration", "parse_closed_hours", "parse_duration", "parse_time", "site_zone"]
 
 _UNITS_S = {"w": 604_800.0, "d": 86_400.0, "h": 3_600.0, "m": 60.0, "s": 1.0}
 _DURATION = re.compile(
@@ -74,6 +74,29 @@ def parse_duration(text: str) -> float:
     if seconds <= 0:
         raise ValueError(f"bad duration {text!r}: must be longer than zero")
     return seconds
+
+
+def parse_closed_hours(value) -> tuple[float, float]:
+    """'19:00-07:00' or (19, 7) → (19.0, 7.0) local hours; start == end is rejected."""
+    if isinstance(value, str):
+        try:
+            a, b = value.replace(" ", "").split("-")
+            hours = tuple(int(p.split(":")[0]) + int(p.split(":")[1]) / 60.0 for p in (a, b))
+        except (ValueError, IndexError):
+            raise ValueError(f"closed hours must look like HH:MM-HH:MM, got {value!r}") from None
+    else:
+        try:
+            hours = tuple(float(v) for v in value)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"closed hours must be 'HH:MM-HH:MM' or (start_h, end_h), got {value!r}"
+            ) from None
+        if len(hours) != 2:
+            raise ValueError(f"closed hours need a start and an end, got {value!r}")
+    start, end = hours
+    if not (0 <= start <= 24 and 0 <= end <= 24) or start == end:
+        raise ValueError(f"closed hours must be two different times of day, got {value!r}")
+    return start, end
 
 
 def format_duration(seconds: float) -> str:

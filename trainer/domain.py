@@ -24,6 +24,8 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
 
+from whyte.query.timeparse import parse_closed_hours
+
 DAY_S = 86_400.0
 
 
@@ -269,29 +271,6 @@ def closed_spans(closed_hours, t0: float, t1: float, tz: str = "UTC") -> np.ndar
         day = (day + timedelta(days=1, hours=3)).replace(hour=0)
     end = _local((last + timedelta(days=1, hours=3)).replace(hour=0), 0.0, zone)
     return intersect_spans(spans, [(_local(first, 0.0, zone), end)])
-
-
-def parse_closed_hours(value) -> tuple[float, float]:
-    """'19:00-07:00' or (19, 7) → (19.0, 7.0) local hours; start == end is rejected."""
-    if isinstance(value, str):
-        try:
-            a, b = value.replace(" ", "").split("-")
-            hours = tuple(int(p.split(":")[0]) + int(p.split(":")[1]) / 60.0 for p in (a, b))
-        except (ValueError, IndexError):
-            raise ValueError(f"closed hours must look like HH:MM-HH:MM, got {value!r}") from None
-    else:
-        try:
-            hours = tuple(float(v) for v in value)
-        except (TypeError, ValueError):
-            raise ValueError(
-                f"closed hours must be 'HH:MM-HH:MM' or (start_h, end_h), got {value!r}"
-            ) from None
-        if len(hours) != 2:
-            raise ValueError(f"closed hours need a start and an end, got {value!r}")
-    start, end = hours
-    if not (0 <= start <= 24 and 0 <= end <= 24) or start == end:
-        raise ValueError(f"closed hours must be two different times of day, got {value!r}")
-    return start, end
 
 
 def _local(day: datetime, hour: float, zone: ZoneInfo) -> float:
