@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
-import whyte.ingest.settings  # noqa: F401  (registers the ingest.* settings)
 from whyte.ingest.spool import Spool, SpoolError
 from whyte.query.core import keys
 from whyte.query.core.bus import open_session, stop_event_on_signals, zenoh_config
@@ -55,14 +54,6 @@ def publish(args: argparse.Namespace, stop: threading.Event) -> int:
     config = load(args.config, overrides=parse_overrides(args.set))
     site = keys.check_segment(config["site.id"], "site")
     robot = keys.check_segment(args.robot or config["ingest.robot"], "robot")
-    _check_positive(
-        config,
-        "ingest.batch_size",
-        "ingest.batch_age_s",
-        "ingest.window_bytes",
-        "ingest.coverage_interval_s",
-        "ingest.retransmit_s",
-    )
     if args.speed < 0:
         raise ConfigError(f"--speed must be >= 0, got {args.speed}")
     spool = Spool(
@@ -142,12 +133,6 @@ def _ack_timeout(args: argparse.Namespace, config: Any) -> float | None:
     """--timeout, else ingest.ack_timeout_s; negative = wait forever (None)."""
     timeout = config["ingest.ack_timeout_s"] if args.timeout is None else args.timeout
     return None if timeout < 0 else float(timeout)
-
-
-def _check_positive(config: Any, *names: str) -> None:
-    for name in names:
-        if not config[name] > 0:
-            raise ConfigError(f"setting {name} must be > 0, got {config[name]!r}")
 
 
 def _source(args: argparse.Namespace, config: Any, robot: str, spool: Spool):

@@ -29,7 +29,6 @@ from typing import Any
 import zenoh
 import zenoh.ext
 
-import whyte.ingest.settings  # noqa: F401  (registers the ingest.* settings)
 from whyte.ingest import tombstone, wire
 from whyte.ingest.validate import DeadLetters, Limits, validate
 from whyte.query.core import keys

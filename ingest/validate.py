@@ -40,8 +40,6 @@ class Limits:
     @classmethod
     def from_config(cls, config: Mapping[str, Any]) -> Limits:
         """Limits from resolved settings (`site.bounds`, `ingest.*`)."""
-        import whyte.ingest.settings  # noqa: F401  (registers the ingest.* settings)
-
         return cls(
             bounds=tuple(config["site.bounds"]),  # type: ignore[arg-type]
             max_future_s=float(config["ingest.max_future_s"]),

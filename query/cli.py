@@ -23,7 +23,6 @@ from typing import Any, NoReturn
 
 import numpy as np
 
-import whyte.query.settings  # noqa: F401  (registers query.* settings)
 from whyte.query import questions, render, status
 from whyte.query.core import keys
 from whyte.query.core.settings import ConfigError, load

@@ -27,21 +27,9 @@ import zenoh
 from whyte.query import snapshot
 from whyte.query.core import keys
 from whyte.query.core.bus import build_config, open_session, stop_event_on_signals
-from whyte.query.core.settings import ConfigError, load, register
+from whyte.query.core.settings import ConfigError, load
 
 NAME = "whyte-router"
-
-register("router.listen", ["tcp/127.0.0.1:7447"], "Endpoints the local router listens on.")
-register(
-    "router.zenoh_config",
-    "",
-    "Path of a zenoh JSON5 config the router loads first (e.g. deploy/router.json5).",
-)
-register(
-    "router.keep_models",
-    True,
-    "The router keeps the latest model snapshot per key and answers queries for it.",
-)
 
 
 def log(message: str) -> None:

@@ -24,7 +24,6 @@ from typing import Any, TextIO
 
 import numpy as np
 
-import whyte.store.settings  # noqa: F401  (registers the store.* settings)
 from whyte.query.core.errors import DataError
 from whyte.query.core.keys import check_segment
 from whyte.query.core.settings import ConfigError, load, parse_overrides
@@ -41,7 +40,7 @@ def resolve(args: argparse.Namespace) -> Any:
     if getattr(args, "data_dir", None):
         overrides["store.data_dir"] = args.data_dir
     if getattr(args, "site", None):
-        overrides["site.id"] = args.site
+        overrides["site.id"] = check_segment(args.site, "--site")
     return load(args.config, overrides=overrides)
 
 

@@ -33,7 +33,6 @@ from typing import Any
 import msgpack
 import zenoh
 
-import whyte.store.settings  # noqa: F401  (registers the store.* settings)
 from whyte.ingest import tombstone, wire
 from whyte.query.core import keys
 from whyte.query.core.bus import encoding, enqueue_until_stopped, open_session, zenoh_config

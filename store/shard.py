@@ -94,8 +94,6 @@ class SyncPolicy:
 
     @classmethod
     def from_config(cls, config: Any) -> SyncPolicy:
-        import whyte.store.settings  # noqa: F401  (registers store.*)
-
         return cls(
             every_records=int(config["store.sync_every_records"]),
             every_bytes=int(config["store.sync_every_bytes"]),

@@ -1,39 +1,29 @@
 """The README documents every setting, and its Quick start is what CI runs."""
 
-import importlib
 import re
 import subprocess
 from pathlib import Path
 
-import pytest
-
-from whyte.query.core.settings import REGISTRY
+from whyte.query.core.settings import SETTINGS, markdown_table
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 
 
-def registered() -> list[str]:
-    """Every setting of every module that registers one (found by reading the sources)."""
-    for path in sorted(ROOT.glob("*/*.py")):
-        if (
-            path.parent.name in ("ingest", "store", "trainer", "query")
-            and "register(" in path.read_text()
-        ):
-            importlib.import_module(f"{path.parent.name}.{path.stem}")
-    return sorted(REGISTRY)
+def test_the_readme_settings_table_is_the_settings_table():
+    """Every setting with its default, variable and help, in the table's order."""
+    start = README.index("| setting | default | valid | environment | meaning |")
+    written = README[start:].split("\n\n", 1)[0].strip()
+    assert written == markdown_table(), (
+        "README's settings table differs from the settings table; paste the output of "
+        "python -c 'from whyte.query.core.settings import markdown_table; print(markdown_table())'"
+    )
 
 
-@pytest.mark.parametrize("name", registered())
-def test_every_setting_is_documented_with_its_default(name):
-    rows = [
-        line
-        for line in README.splitlines()
-        if line.startswith(f"| `{name}` |") and line.count("|") >= 5
-    ]
-    assert rows, f"README's settings table has no row for {name}"
-    setting = REGISTRY[name]
-    assert f"`{setting.env}`" in rows[0], f"the row of {name} does not name {setting.env}"
+def test_every_setting_has_help_and_a_default_its_own_check_accepts():
+    for name, setting in SETTINGS.items():
+        assert setting.help.strip().endswith("."), name
+        assert setting.value(setting.default, "default") == setting.default, name
 
 
 def quick_start() -> list[str]:
@@ -71,7 +61,7 @@ def test_the_example_config_names_every_setting_and_loads():
 
     from whyte.query.core.settings import load
 
-    names = registered()
+    names = list(SETTINGS)
     example = ROOT / "deploy" / "whyte.toml"
     document = tomllib.loads(example.read_text())
     written = {f"{section}.{key}" for section, table in document.items() for key in table}

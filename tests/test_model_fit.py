@@ -314,6 +314,17 @@ def test_settings_map_to_fit_options():
     assert fit_options(load(environ={})) == FitOptions()
 
 
+def test_the_model_section_defaults_are_fit_options_defaults():
+    from dataclasses import fields
+
+    from whyte.query.core.settings import SETTINGS, ModelSettings
+    from whyte.trainer.em import INITS
+
+    for f in fields(ModelSettings):
+        assert getattr(ModelSettings(), f.name) == getattr(FitOptions(), f.name), f.name
+    assert SETTINGS["model.init"].check.rule == " or ".join(f"`{i}`" for i in INITS)
+
+
 def test_poisson_refinement_fits_the_observed_window_and_keeps_the_mass():
     _, det = sim_sample(14)
     domain = Domain.from_coverage(det.coverage, BOUNDS)

@@ -548,7 +548,6 @@ def test_disk_full_during_appends_back_pressures_then_recovers(tmp_path, monkeyp
 
 
 def test_sync_policy_from_config():
-    import whyte.store.settings  # noqa: F401  (registers store.*)
     from whyte.query.core.settings import load
 
     config = load(environ={"WHYTE_STORE_SYNC_EVERY_RECORDS": "7", "WHYTE_STORE_FSYNC": "off"})

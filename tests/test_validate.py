@@ -149,7 +149,6 @@ def test_dead_letters(tmp_path):
 
 
 def test_limits_from_config():
-    import whyte.ingest.settings  # noqa: F401
     from whyte.query.core.settings import load
 
     config = load(environ={"WHYTE_INGEST_MAX_BATCH": "12"})

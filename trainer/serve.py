@@ -368,24 +368,14 @@ def _source(config: Config, session: zenoh.Session | None) -> DaySource:
 
     if config["trainer.source"] == "local":
         return LocalSource(Path(config["store.data_dir"]), config["site.id"], config["site.tz"])
-    if config["trainer.source"] != "bus":
-        raise ConfigError(
-            f"trainer.source must be 'bus' or 'local', got {config['trainer.source']!r}"
-        )
-    assert session is not None
+    assert session is not None  # trainer.source is "bus" (the settings allow no other)
     return BusSource(session, config["site.id"])
-
-
-def _load_config(args) -> Config:
-    import whyte.store.settings  # noqa: F401  (store.data_dir, for trainer.source = local)
-
-    return load(args.config)
 
 
 def run_serve(args) -> int:
     from whyte.query.core.bus import stop_event_on_signals
 
-    config = _load_config(args)
+    config = load(args.config)
     stop = stop_event_on_signals()
     ident = f"{socket.gethostname()}-{os.getpid()}"
     if config["trainer.source"] == "local":
@@ -395,7 +385,7 @@ def run_serve(args) -> int:
 
 
 def run_once(args) -> int:
-    config = _load_config(args)
+    config = load(args.config)
     site, area = config["site.id"], config["trainer.area"]
     archive = SnapshotArchive(Path(config["trainer.snapshot_dir"]), area)
     needs_bus = args.publish or config["trainer.source"] == "bus"

@@ -19,7 +19,6 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-import whyte.query.router  # noqa: F401  (registers the router.* settings the stack reads)
 from whyte.query.core.bus import stop_event_on_signals
 from whyte.query.core.settings import ConfigError, load
 from whyte.trainer.supervise import Supervisor, port_open, python_module, wait_until

@@ -14,10 +14,19 @@ ROOT = "whyte"
 _SEGMENT = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 
+SEGMENT_RULE = "letters, digits, '_', '-' or '.' (not '.' or '..')"
+
+
+def is_segment(value: object) -> bool:
+    """One plain key segment. Names are also directory names (``<data_dir>/<site>``,
+    ``<spool_dir>/<site>/<robot>``, ``<snapshot_dir>/<area>``): ``.`` and ``..`` are not."""
+    return isinstance(value, str) and bool(_SEGMENT.fullmatch(value)) and value not in (".", "..")
+
+
 def check_segment(value: str, what: str) -> str:
     """A site, robot or area name must be one plain key segment."""
-    if not _SEGMENT.match(value or ""):
-        raise ValueError(f"{what} must be letters, digits, '_', '-' or '.', got {value!r}")
+    if not is_segment(value):
+        raise ValueError(f"{what} must be {SEGMENT_RULE}, got {value!r}")
     return value
 
 
