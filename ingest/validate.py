@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 import socket
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,6 +22,7 @@ import numpy as np
 from whyte.ingest.wire import DEFAULT_MAX_BYTES, Ack, CoverageReport, DetectionBatch, decode
 from whyte.query.core.errors import Rejected, WireError
 from whyte.query.core.keys import check_segment
+from whyte.query.core.settings import Config
 
 __all__ = ["DeadLetters", "Limits", "Rejected", "read_dead_letters", "validate"]
 
@@ -38,15 +39,16 @@ class Limits:
     max_span_s: float = 86_400.0
 
     @classmethod
-    def from_config(cls, config: Mapping[str, Any]) -> Limits:
+    def from_config(cls, config: Config) -> Limits:
         """Limits from resolved settings (`site.bounds`, `ingest.*`)."""
+        ingest = config.section("ingest")
         return cls(
-            bounds=tuple(config["site.bounds"]),  # type: ignore[arg-type]
-            max_future_s=float(config["ingest.max_future_s"]),
-            max_past_s=float(config["ingest.max_past_s"]),
-            max_batch=int(config["ingest.max_batch"]),
-            max_bytes=min(int(config["ingest.max_bytes"]), DEFAULT_MAX_BYTES),
-            max_span_s=float(config["ingest.max_span_s"]),
+            bounds=config.section("site").bounds,
+            max_future_s=ingest.max_future_s,
+            max_past_s=ingest.max_past_s,
+            max_batch=ingest.max_batch,
+            max_bytes=min(ingest.max_bytes, DEFAULT_MAX_BYTES),
+            max_span_s=ingest.max_span_s,
         )
 
 
