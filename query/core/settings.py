@@ -258,7 +258,7 @@ class Section:
                 try:
                     check(getattr(self, f.name))
                 except ValueError as exc:
-                    raise ValueError(f"{f.name} {exc}") from None
+                    raise ValueError(f"{f.name} {_reason(exc)}") from None
         self.check()
 
     def check(self) -> None:
@@ -267,6 +267,8 @@ class Section:
 
 @dataclass(frozen=True)
 class SiteSettings(Section):
+    """`[site]`: the site's name, time zone, area and closed hours."""
+
     id: str = setting("site1", "Site name: one key segment, e.g. `lincoln`.", SEGMENT)
     tz: str = setting(
         "UTC", "IANA time zone of the site; days and closed hours are local.", TIME_ZONE
@@ -285,6 +287,8 @@ class SiteSettings(Section):
 
 @dataclass(frozen=True)
 class BusSettings(Section):
+    """`[bus]`: how whyte processes reach zenoh."""
+
     mode: str = setting(
         "client", "zenoh mode of whyte processes: `client` or `peer`.", one_of("client", "peer")
     )
@@ -300,6 +304,8 @@ class BusSettings(Section):
 
 @dataclass(frozen=True)
 class RouterSettings(Section):
+    """`[router]`: the site's router process."""
+
     listen: list[str] = setting(
         ["tcp/127.0.0.1:7447"], "Endpoints the local router listens on.", ENDPOINTS
     )
@@ -313,6 +319,8 @@ class RouterSettings(Section):
 
 @dataclass(frozen=True)
 class IngestSettings(Section):
+    """`[ingest]`: validation limits, dead letters, the ingest service, the robot-side publisher."""
+
     # validation limits and dead letters (`whyte-ingest serve`)
     max_future_s: float = setting(
         3600.0,
@@ -418,6 +426,8 @@ class IngestSettings(Section):
 
 @dataclass(frozen=True)
 class StoreSettings(Section):
+    """`[store]`: the shards on disk and the store service."""
+
     data_dir: str = setting(
         "data", "Directory of the shards (`<data_dir>/<site>/<YYYY-MM-DD>.shard`).", PATH
     )
@@ -466,6 +476,8 @@ class StoreSettings(Section):
 
 @dataclass(frozen=True)
 class TrainerSettings(Section):
+    """`[trainer]`: when the trainer refits, on which days, and what it publishes."""
+
     area: str = setting(
         "main", "Area name of the published model (`whyte/<site>/models/<area>`).", SEGMENT
     )
@@ -508,8 +520,9 @@ class TrainerSettings(Section):
 
 @dataclass(frozen=True)
 class ModelSettings(Section):
-    """The fit's options; defaults equal `whyte.trainer.fit.FitOptions`' (tested), which this
-    module cannot import (scikit-learn); `whyte.trainer.settings.fit_options` converts."""
+    """`[model]`: the fit's options. Defaults equal `whyte.trainer.fit.FitOptions`' (tested),
+    which this module cannot import (scikit-learn); `whyte.trainer.settings.fit_options`
+    converts."""
 
     clusters: int = setting(
         3, "Clusters of the mixture; 0 = choose on held-out days.", NOT_NEGATIVE
@@ -545,6 +558,8 @@ class ModelSettings(Section):
 
 @dataclass(frozen=True)
 class QuerySettings(Section):
+    """`[query]`: defaults of query peers and `whyte-query`."""
+
     area: str = setting(
         "main", "Area of the site whose model query peers follow (one key segment).", SEGMENT
     )
