@@ -9,6 +9,11 @@ data_dir = ...`` in TOML, ``WHYTE_STORE_DATA_DIR`` in the environment and
 ``--set store.data_dir=...`` on a command line. The README's settings table
 is ``markdown_table()`` (checked by ``tests/test_docs.py``).
 
+A new setting is a field of its section, ``setting(default, help, check)``
+(a new section is a dataclass and a row of ``SECTIONS``), a line in
+``deploy/whyte.toml`` and the README's table regenerated (``python -c "from
+whyte.query.core.settings import markdown_table; print(markdown_table())"``).
+
 Kept light on purpose (stdlib and ``whyte.query`` only): query peers on
 robots import it.
 """
