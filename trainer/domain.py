@@ -253,10 +253,7 @@ def in_spans(t, spans) -> np.ndarray:
 def closed_spans(closed_hours, t0: float, t1: float, tz: str = "UTC") -> np.ndarray:
     """Closed-hours spans over the local days from the one holding t0 to the one holding t1."""
     start_h, end_h = parse_closed_hours(closed_hours)
-    try:
-        zone = ZoneInfo(tz)
-    except (ZoneInfoNotFoundError, ValueError):
-        raise ValueError(f"unknown time zone {tz!r}") from None
+    zone = _zone(tz)
     first = datetime.fromtimestamp(t0, zone).replace(hour=0, minute=0, second=0, microsecond=0)
     last = datetime.fromtimestamp(t1 - 1e-6, zone).replace(
         hour=0, minute=0, second=0, microsecond=0
@@ -269,6 +266,37 @@ def closed_spans(closed_hours, t0: float, t1: float, tz: str = "UTC") -> np.ndar
         day = (day + timedelta(days=1, hours=3)).replace(hour=0)
     end = _local((last + timedelta(days=1, hours=3)).replace(hour=0), 0.0, zone)
     return intersect_spans(spans, [(_local(first, 0.0, zone), end)])
+
+
+def local_day_starts(t, tz: str = "UTC") -> np.ndarray:
+    """Local midnight (Unix s) of the day holding each time."""
+    t = np.asarray(t, dtype=float).ravel()
+    zone = _zone(tz)
+    out = np.empty(t.size)
+    hours, inverse = np.unique(np.floor(t / 3600.0), return_inverse=True)
+    starts = []
+    for h in hours:
+        local = datetime.fromtimestamp(h * 3600.0, zone)
+        starts.append(local.replace(hour=0, minute=0, second=0, microsecond=0).timestamp())
+    out[:] = np.asarray(starts)[inverse.ravel()]
+    return out
+
+
+def daily_watch(t, tz: str = "UTC") -> np.ndarray:
+    """Each local day's [first detection, last detection] span (1 ms at least).
+
+    The watch of a robot that reports no coverage: what it saw tells when it
+    looked, and a day it saw nothing is a day it was away.
+    """
+    t = np.asarray(t, dtype=float).ravel()
+    if t.size == 0:
+        return np.empty((0, 2))
+    days = local_day_starts(t, tz)
+    out = []
+    for d in np.unique(days):
+        mine = t[days == d]
+        out.append((float(mine.min()), max(float(mine.max()), float(mine.min()) + 1e-3)))
+    return merge_spans(np.array(out))
 
 
 def parse_closed_hours(value) -> tuple[float, float]:
@@ -292,6 +320,13 @@ def parse_closed_hours(value) -> tuple[float, float]:
     if not (0 <= start <= 24 and 0 <= end <= 24) or start == end:
         raise ValueError(f"closed hours must be two different times of day, got {value!r}")
     return start, end
+
+
+def _zone(tz: str) -> ZoneInfo:
+    try:
+        return ZoneInfo(tz)
+    except (ZoneInfoNotFoundError, ValueError, TypeError):
+        raise ValueError(f"unknown time zone {tz!r}") from None
 
 
 def _local(day: datetime, hour: float, zone: ZoneInfo) -> float:

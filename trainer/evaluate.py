@@ -35,7 +35,13 @@ from whyte.trainer.baselines import (
     fremen_periods,
     fremen_spectrum,
 )
-from whyte.trainer.domain import Domain, merge_spans, parse_closed_hours
+from whyte.trainer.domain import (
+    Domain,
+    daily_watch,
+    local_day_starts,
+    merge_spans,
+    parse_closed_hours,
+)
 
 __all__ = [
     "DEFAULT_BINS_MIN",
@@ -163,7 +169,7 @@ def sample_of(files: Sequence[TextData], options: EvalOptions, name: str) -> Sam
     for data in files:
         if len(data) == 0 and data.span is None:
             raise EvaluationError(f"{data.name}: no detections (and no range header)")
-        day_watch = _daily_watch(data.t, options.tz)
+        day_watch = daily_watch(data.t, options.tz)
         watched.append(day_watch)
         if data.span is not None:
             spans.append(np.array([data.span]))
@@ -209,19 +215,6 @@ def _union_box(boxes, disc_m: float) -> tuple[float, float, float, float]:
     return (float(x0), float(x1), float(y0), float(y1))
 
 
-def _day_starts(t: np.ndarray, tz: str) -> np.ndarray:
-    """Local midnight (Unix s) of the day holding each time."""
-    zone = ZoneInfo(tz)
-    out = np.empty(t.size)
-    hours, inverse = np.unique(np.floor(t / 3600.0), return_inverse=True)
-    starts = []
-    for h in hours:
-        local = datetime.fromtimestamp(h * 3600.0, zone)
-        starts.append(local.replace(hour=0, minute=0, second=0, microsecond=0).timestamp())
-    out[:] = np.asarray(starts)[inverse.ravel()]
-    return out
-
-
 def _next_midnight(start: float, tz: str) -> float:
     zone = ZoneInfo(tz)
     day = datetime.fromtimestamp(start, zone) + timedelta(days=1, hours=3)
@@ -229,20 +222,8 @@ def _next_midnight(start: float, tz: str) -> float:
 
 
 def _whole_days(t: np.ndarray, tz: str) -> np.ndarray:
-    days = np.unique(_day_starts(t, tz))
+    days = np.unique(local_day_starts(t, tz))
     return merge_spans(np.array([(d, _next_midnight(d, tz)) for d in days]))
-
-
-def _daily_watch(t: np.ndarray, tz: str) -> np.ndarray:
-    """Each local day's [first detection, last detection] span (1 ms at least)."""
-    if t.size == 0:
-        return np.empty((0, 2))
-    days = _day_starts(t, tz)
-    out = []
-    for d in np.unique(days):
-        mine = t[days == d]
-        out.append((float(mine.min()), max(float(mine.max()), float(mine.min()) + 1e-3)))
-    return merge_spans(np.array(out))
 
 
 # -- evaluation ---------------------------------------------------------------------
@@ -401,7 +382,7 @@ def _folds(train: Sample, options: EvalOptions) -> _Folds:
 def _counted_days(counted: np.ndarray, tz: str) -> np.ndarray:
     """Local midnights of the days that hold counted time."""
     days = []
-    day = float(_day_starts(counted[:1, 0], tz)[0])
+    day = float(local_day_starts(counted[:1, 0], tz)[0])
     while day < counted[-1, 1]:
         after = _next_midnight(day, tz)
         overlap = np.minimum(counted[:, 1], after) - np.maximum(counted[:, 0], day)
@@ -418,7 +399,7 @@ def _fold_series(series: CellSeries, folds: _Folds, tz: str) -> list[tuple[CellS
     its centre), so the full histogram is sliced instead of rebuilt.
     """
     if folds.method == "leave-one-day-out":
-        day = _day_starts(series.starts + 0.5 * series.bin_s, tz)
+        day = local_day_starts(series.starts + 0.5 * series.bin_s, tz)
         return [(_bins(series, day != d), _bins(series, day == d)) for d in folds.days]
     return [
         tuple(
