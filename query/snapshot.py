@@ -20,8 +20,10 @@ bit-exactly, so a loaded model predicts exactly what the trainer's did.
 
 from __future__ import annotations
 
+import os
 import zlib
-from typing import Any
+from pathlib import Path
+from typing import Any, BinaryIO
 
 import msgpack
 import numpy as np
@@ -93,6 +95,37 @@ def loads(data: bytes) -> WhyteModel:
         return _model(body)
     except (KeyError, TypeError, ValueError) as exc:
         raise SnapshotError(f"snapshot body is malformed: {exc}") from None
+
+
+def load(source: bytes | bytearray | memoryview | str | os.PathLike | BinaryIO) -> WhyteModel:
+    """A model from snapshot bytes, a snapshot file's path, or a binary file object.
+
+    Raises SnapshotError (naming the file) if the content is not a usable
+    snapshot, OSError if the file cannot be read.
+    """
+    if isinstance(source, bytes | bytearray | memoryview):
+        return loads(source)
+    if isinstance(source, str | os.PathLike):
+        path = Path(source)
+        with path.open("rb") as file:
+            return _load_file(file, str(path))
+    if hasattr(source, "read"):
+        return _load_file(source, getattr(source, "name", "file"))
+    raise TypeError(
+        f"load takes snapshot bytes, a path or a binary file, got {type(source).__name__}"
+    )
+
+
+def _load_file(file: BinaryIO, name: str) -> WhyteModel:
+    data = file.read(MAX_SNAPSHOT_BYTES + 1)  # bounded: a bigger file is refused unread
+    if not isinstance(data, bytes):
+        raise TypeError(f"{name}: open the snapshot in binary mode ('rb')")
+    if len(data) > MAX_SNAPSHOT_BYTES:
+        raise SnapshotError(f"{name}: larger than {MAX_SNAPSHOT_BYTES} bytes, not a snapshot")
+    try:
+        return loads(data)
+    except SnapshotError as exc:
+        raise SnapshotError(f"{name}: {exc}") from None
 
 
 def snapshot_version(data: bytes) -> int:
