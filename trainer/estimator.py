@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 from sklearn.exceptions import NotFittedError as _SklearnNotFittedError
 
 from whyte.query import snapshot
@@ -110,13 +111,13 @@ class WhyteEstimator:
     # -- fitting ----------------------------------------------------------------
     def fit(
         self,
-        t,
-        x=None,
-        y=None,
+        t: Any,
+        x: ArrayLike | None = None,
+        y: ArrayLike | None = None,
         *,
-        weights=None,
-        observed=None,
-        bounds=None,
+        weights: ArrayLike | None = None,
+        observed: ArrayLike | str | Domain | None = None,
+        bounds: tuple[float, float, float, float] | None = None,
         closed: str | tuple[float, float] | None = None,
         tz: str = "UTC",
     ) -> WhyteEstimator:
@@ -176,7 +177,7 @@ class WhyteEstimator:
         self.rmsd_ = float(min(model.metadata["rmsd"]))
 
     # -- predictions (the fitted WhyteModel's, unchanged) ---------------------
-    def rate(self, x, y, t) -> np.ndarray:
+    def rate(self, x: ArrayLike, y: ArrayLike, t: ArrayLike) -> np.ndarray:
         """Expected detections per m² per hour at places (x, y) (m) and times t (Unix s).
 
         The model's intensity: ``density`` over the basic volume
@@ -185,15 +186,23 @@ class WhyteEstimator:
         """
         return self._fitted().rate(x, y, t)
 
-    def density(self, x, y, t) -> np.ndarray:
+    def density(self, x: ArrayLike, y: ArrayLike, t: ArrayLike) -> np.ndarray:
         """Expected detections per basic volume ``cell_m``² × ``bin_s`` around (x, y, t)."""
         return self._fitted().density(x, y, t)
 
-    def box_counts(self, x0, x1, y0, y1, t0, t1) -> np.ndarray:
+    def box_counts(
+        self,
+        x0: ArrayLike,
+        x1: ArrayLike,
+        y0: ArrayLike,
+        y1: ArrayLike,
+        t0: ArrayLike,
+        t1: ArrayLike,
+    ) -> np.ndarray:
         """Expected detections in boxes [x0, x1] × [y0, y1] × [t0, t1); broadcasts."""
         return self._fitted().box_counts(x0, x1, y0, y1, t0, t1)
 
-    def map(self, x_edges, y_edges, t) -> np.ndarray:
+    def map(self, x_edges: ArrayLike, y_edges: ArrayLike, t: ArrayLike) -> np.ndarray:
         """``rate`` at the cell centres of a map: (nx, ny) for a scalar t, else (nt, nx, ny)."""
         return self._fitted().map(x_edges, y_edges, t)
 
@@ -215,13 +224,13 @@ class WhyteEstimator:
 
 
 def fit(
-    t,
-    x=None,
-    y=None,
+    t: Any,
+    x: ArrayLike | None = None,
+    y: ArrayLike | None = None,
     *,
-    weights=None,
-    observed=None,
-    bounds=None,
+    weights: ArrayLike | None = None,
+    observed: ArrayLike | str | Domain | None = None,
+    bounds: tuple[float, float, float, float] | None = None,
     closed: str | tuple[float, float] | None = None,
     tz: str = "UTC",
     **params: Any,
@@ -242,7 +251,7 @@ WhyteEstimator.__init__.__signature__ = inspect.Signature(  # type: ignore[attr-
 
 
 # -- input ----------------------------------------------------------------------
-def _columns(t, x, y) -> tuple[Any, Any, Any]:
+def _columns(t: Any, x: Any, y: Any) -> tuple[Any, Any, Any]:
     """(t, x, y) from three arrays or one table; ValueError naming what was expected."""
     if x is not None and y is not None:
         return _seconds(t), x, y
@@ -292,7 +301,9 @@ def _has_column(table: Any, name: str) -> bool:
     return name in list(table.columns)
 
 
-def _domain(t, x, y, observed, bounds, closed, tz: str) -> Domain:
+def _domain(
+    t: np.ndarray, x: np.ndarray, y: np.ndarray, observed: Any, bounds: Any, closed: Any, tz: str
+) -> Domain:
     """The observed domain the fit sums over (see `WhyteEstimator.fit`)."""
     if isinstance(observed, Domain):
         if bounds is not None or closed is not None:
