@@ -17,6 +17,7 @@ import json
 import math
 import shutil
 import sys
+import time
 from collections.abc import Callable, Sequence
 from datetime import datetime, tzinfo
 from typing import Any, NoReturn
@@ -155,6 +156,14 @@ def _add_map(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--cell", type=float, metavar="M", help="cell size, metres (default query.cell_m)"
     )
+    p.add_argument(
+        "--quantity",
+        choices=questions.QUANTITIES,
+        default="rate",
+        help="rate: detections per m² per hour (default); count: expected detections "
+        "per cell in one hour; p-any: probability of at least one detection per cell "
+        "in one hour",
+    )
     out = p.add_mutually_exclusive_group()
     out.add_argument("--csv", metavar="FILE", help="write the grid as CSV (x_m, y_m, rates)")
     out.add_argument("--png", metavar="FILE", help="write a PNG image (needs whyte[png])")
@@ -188,6 +197,7 @@ class Context:
 
     def __init__(self, args: argparse.Namespace) -> None:
         self.args = args
+        self.now = time.time()  # one "now" for every time of the question
         self.json = bool(getattr(args, "json", False))
         config_path = getattr(args, "config", None)
         try:
@@ -202,6 +212,10 @@ class Context:
             raise UsageError(str(exc)) from None
         self.held = self._held()
         self.model = self.held.model
+        meta = self.model.metadata
+        if getattr(args, "snapshot", None) is not None:  # offline: the model says where it is
+            self.site = getattr(args, "site", None) or meta.get("site") or self.site
+            self.area = getattr(args, "area", None) or meta.get("area") or self.area
         zone_name = (
             getattr(args, "tz", None) or self.model.metadata.get("tz") or self.config["site.tz"]
         )
@@ -237,7 +251,7 @@ class Context:
 
     def time(self, text: str, what: str) -> float:
         try:
-            return parse_time(text, self.zone).timestamp()
+            return parse_time(text, self.zone, now=self.now).timestamp()
         except ValueError as exc:
             raise UsageError(f"{what}: {exc}") from None
 
@@ -278,8 +292,13 @@ def run_info(ctx: Context) -> dict[str, Any]:
             }
         )
     span = _training_span(meta)
+    coverage = questions.coverage_of(model)
     result = {
         "key": keys.model(ctx.site, ctx.area),
+        "site": meta.get("site"),
+        "area": meta.get("area"),
+        "model_tz": meta.get("tz"),
+        "week_coverage_h": None if coverage is None else coverage.hours(),
         "source": ctx.held.source,
         "version": ctx.held.version,
         "size_bytes": ctx.held.size_bytes,
@@ -296,7 +315,7 @@ def run_info(ctx: Context) -> dict[str, Any]:
         "bin_s": model.bin_s,
         "tz": ctx.zone_name,
         "fit": _jsonable(_fit_metrics(meta)),
-        "metadata": _jsonable({k: v for k, v in meta.items() if k != "version"}),
+        "metadata": _jsonable({k: v for k, v in meta.items() if k not in ("version", "week")}),
     }
     if not ctx.json:
         print(render.info_text(result))
@@ -355,7 +374,8 @@ def run_at(ctx: Context) -> dict[str, Any]:
         raise UsageError(f"--to ({ctx.show(t1)}) must be after --from ({ctx.show(t0)})")
     radius = _radius(ctx)
     x, y = _point(ctx)
-    expected = questions.expected_near(ctx.model, x, y, t0, t1, radius)
+    answer = questions.expected_near(ctx.model, x, y, t0, t1, radius)
+    expected = answer.expected
     result = {
         "x_m": x,
         "y_m": y,
@@ -365,7 +385,7 @@ def run_at(ctx: Context) -> dict[str, Any]:
         "from": ctx.iso(t0),
         "to": ctx.iso(t1),
         "duration_s": t1 - t0,
-        "expected": expected,
+        **answer.as_dict(),
         "version": ctx.held.version,
     }
     if not ctx.json:
@@ -373,11 +393,34 @@ def run_at(ctx: Context) -> dict[str, Any]:
             f"expected {_count(expected)} people detections in the {2 * radius:g} m x "
             f"{2 * radius:g} m square centred on ({x:g}, {y:g})"
         )
+        print(f"  {_uncertainty(answer)}")
         print(
             f"from {ctx.show(t0)} to {ctx.show(t1)} {ctx.zone_name} "
             f"({format_duration(t1 - t0)}); model version {ctx.held.version}"
         )
+        warning = _coverage_warning(answer.exposure)
+        if warning:
+            print(warning)
     return result
+
+
+def _uncertainty(answer: questions.Count) -> str:
+    return (
+        f"{answer.level:.0%} Poisson interval {answer.low}–{answer.high}; "
+        f"P(at least one) {answer.p_any:.0%}"
+    )
+
+
+def _coverage_warning(exposure: questions.Exposure | None) -> str | None:
+    """One line when the time asked about was (partly) never observed, or coverage is unknown."""
+    if exposure is None:
+        return "note: this snapshot records no coverage: it cannot say which hours were observed"
+    if not exposure.any_unobserved:
+        return None
+    return (
+        f"WARNING: {exposure.unobserved:.0%} of this time falls in hours the model never "
+        f"observed: the prediction there is an extrapolation, not a measurement"
+    )
 
 
 def _point(ctx: Context) -> tuple[float, float]:
@@ -400,11 +443,12 @@ def run_map(ctx: Context) -> dict[str, Any]:
         grid = questions.presence_map(ctx.model, t, cell, bounds)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    values = grid.quantity(ctx.args.quantity)
     written = None
     if ctx.args.csv:
-        written = _write(ctx.args.csv, lambda f: _write_csv(grid, f), "CSV")
+        written = _write(ctx.args.csv, lambda f: _write_csv(grid, ctx.args.quantity, f), "CSV")
     elif ctx.args.png:
-        written = _write_png(ctx, grid, ctx.args.png)
+        written = _write_png(ctx, grid, values, ctx.args.png)
     result = {
         "at": ctx.iso(t),
         "cell_m": float(cell),
@@ -413,23 +457,39 @@ def run_map(ctx: Context) -> dict[str, Any]:
         "x_edges": grid.x_edges.tolist(),
         "y_edges": grid.y_edges.tolist(),
         "max_rate_per_m2_h": float(grid.rate.max()),
+        "quantity": ctx.args.quantity,
+        "unit": QUANTITY_UNITS[ctx.args.quantity],
+        "max": float(values.max()),
+        "coverage": None if grid.exposure is None else grid.exposure.as_dict(),
+        "unobserved": None if grid.exposure is None else grid.exposure.any_unobserved,
         "version": ctx.held.version,
         "file": written,
     }
+    warning = _coverage_warning(grid.exposure)
+    if warning and not ctx.json:  # before the map: its legend stays the last line
+        print(warning)
     if ctx.json:
         result["rate_per_m2_h"] = grid.rate.tolist()
+        result["values"] = values.tolist()
     elif written:
         print(
             f"wrote {written}: {grid.rate.shape[0]} x {grid.rate.shape[1]} cells of {cell:g} m "
-            f"at {ctx.show(t)} {ctx.zone_name}"
+            f"at {ctx.show(t)} {ctx.zone_name} ({QUANTITY_UNITS[ctx.args.quantity]})"
         )
     else:
         title = (
-            f"predicted presence at {ctx.show(t)} {ctx.zone_name} "
+            f"predicted {QUANTITY_UNITS[ctx.args.quantity]} at {ctx.show(t)} {ctx.zone_name} "
             f"(model version {ctx.held.version}, {cell:g} m cells)"
         )
-        print(render.heat_map(grid, title))
+        print(render.heat_map(grid, title, values, QUANTITY_UNITS[ctx.args.quantity]))
     return result
+
+
+QUANTITY_UNITS = {
+    "rate": "detections per m² per hour",
+    "count": "expected detections per cell in one hour",
+    "p-any": "probability of at least one detection per cell in one hour",
+}
 
 
 NICE_CELLS_M = (0.1, 0.2, 0.25, 0.5, 1.0, 2.0, 2.5, 5.0, 10.0, 20.0, 25.0, 50.0, 100.0)
@@ -455,19 +515,29 @@ def _write(path: str, write: Callable[[Any], None], what: str) -> str:
     return path
 
 
-def _write_csv(grid: questions.PresenceMap, handle: Any) -> None:
+def _write_csv(grid: questions.PresenceMap, quantity: str, handle: Any) -> None:
+    """Every quantity per cell; the one asked for is also the last column, `value`."""
     xc, yc = grid.centres()
-    per_cell = grid.per_cell_hour
+    per_cell, chance, chosen = grid.per_cell_hour, grid.quantity("p-any"), grid.quantity(quantity)
     writer = csv.writer(handle)
-    writer.writerow(["x_m", "y_m", "rate_per_m2_h", "expected_per_cell_h"])
+    writer.writerow(
+        ["x_m", "y_m", "rate_per_m2_h", "expected_per_cell_h", "p_any_per_cell_h", "value"]
+    )
     for i, x in enumerate(xc):
         for j, y in enumerate(yc):
             writer.writerow(
-                [f"{x:.6g}", f"{y:.6g}", f"{grid.rate[i, j]:.6g}", f"{per_cell[i, j]:.6g}"]
+                [
+                    f"{x:.6g}",
+                    f"{y:.6g}",
+                    f"{grid.rate[i, j]:.6g}",
+                    f"{per_cell[i, j]:.6g}",
+                    f"{chance[i, j]:.6g}",
+                    f"{chosen[i, j]:.6g}",
+                ]
             )
 
 
-def _write_png(ctx: Context, grid: questions.PresenceMap, path: str) -> str:
+def _write_png(ctx: Context, grid: questions.PresenceMap, values: np.ndarray, path: str) -> str:
     try:
         import matplotlib
 
@@ -479,8 +549,8 @@ def _write_png(ctx: Context, grid: questions.PresenceMap, path: str) -> str:
         ) from None
     fig, ax = plt.subplots(figsize=(7, 6.5))
     extent = (grid.x_edges[0], grid.x_edges[-1], grid.y_edges[0], grid.y_edges[-1])
-    image = ax.imshow(grid.rate.T, origin="lower", extent=extent, cmap="magma", aspect="equal")
-    fig.colorbar(image, ax=ax, label="detections per m² per hour")
+    image = ax.imshow(values.T, origin="lower", extent=extent, cmap="magma", aspect="equal")
+    fig.colorbar(image, ax=ax, label=QUANTITY_UNITS[ctx.args.quantity])
     ax.set(
         xlabel="x (m)",
         ylabel="y (m)",
@@ -511,10 +581,17 @@ def run_best_time(ctx: Context) -> dict[str, Any]:
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    ranked = ranking.ranked(ctx.args.top)
     best = [
-        {"start": ctx.iso(s), "end": ctx.iso(s + duration), "start_unix": s, "expected": e}
-        for s, e in ranking.ranked(ctx.args.top)
+        {
+            "start": ctx.iso(s),
+            "end": ctx.iso(s + duration),
+            "start_unix": s,
+            **ranking.count(s).as_dict(),
+        }
+        for s, _ in ranked
     ]
+    left_out = int(ranking.starts.size - np.count_nonzero(ranking.eligible))
     result = {
         "x_m": x,
         "y_m": y,
@@ -525,6 +602,8 @@ def run_best_time(ctx: Context) -> dict[str, Any]:
         "least": bool(ctx.args.least),
         "between": [ctx.iso(start), ctx.iso(end)],
         "candidates": int(ranking.starts.size),
+        "coverage_known": ranking.coverage_known,
+        "unobserved_candidates": left_out,
         "best": best,
         "version": ctx.held.version,
     }
@@ -534,17 +613,25 @@ def run_best_time(ctx: Context) -> dict[str, Any]:
             f"a {format_duration(duration)} service at ({x:g}, {y:g}) "
             f"({2 * radius:g} m square) meets the {which} people starting at:"
         )
-        for rank, item in enumerate(ranking.ranked(ctx.args.top), start=1):
-            s, e = item
+        for rank, (s, e) in enumerate(ranked, start=1):
             print(
                 f"  {rank}. {ctx.show(s)} → {ctx.show(s + duration)[-5:]}  "
-                f"expected {_count(e)} detections"
+                f"expected {_count(e)} detections ({_uncertainty(ranking.count(s))})"
             )
+        if not ranked:
+            print("  none: every start in the window overlaps hours the model never observed")
         print(
             f"({ranking.starts.size} starts every {format_duration(step)} between "
             f"{ctx.show(start)} and {ctx.show(end)} {ctx.zone_name}; "
             f"model version {ctx.held.version})"
         )
+        if not ranking.coverage_known:
+            print(_coverage_warning(None))
+        elif left_out:
+            print(
+                f"left out {left_out} of {ranking.starts.size} starts: their service would "
+                f"overlap hours the model never observed (no data, not no people)"
+            )
     return result
 
 

@@ -291,15 +291,23 @@ class QueryPeer:
 
     # -- answers (in-process, from the held model) ----------------------------
     def expected_near(
-        self, x: float, y: float, t0: float, t1: float, radius_m: float = 1.0
-    ) -> float:
-        """Expected detections in the square of half-side `radius_m` around (x, y) in [t0, t1)."""
-        return questions.expected_near(self.model, x, y, t0, t1, radius_m)
+        self,
+        x: float,
+        y: float,
+        t0: float,
+        t1: float,
+        radius_m: float = 1.0,
+        level: float = questions.DEFAULT_LEVEL,
+    ) -> questions.Count:
+        """Detections in the square of half-side `radius_m` around (x, y) in [t0, t1):
+        expected, Poisson interval, P(at least one), share of the time never observed."""
+        return questions.expected_near(self.model, x, y, t0, t1, radius_m, level)
 
     def presence_map(
         self, t: float, cell_m: float = 0.5, bounds: tuple[float, float, float, float] | None = None
     ) -> questions.PresenceMap:
-        """Predicted presence over the model's area (or `bounds`) at time t."""
+        """Predicted presence over the model's area (or `bounds`) at time t, with the
+        coverage of t (``exposure``)."""
         return questions.presence_map(self.model, t, cell_m, bounds)
 
     def best_times(
@@ -313,7 +321,8 @@ class QueryPeer:
         radius_m: float = 1.0,
         least: bool = False,
     ) -> questions.BestTimes:
-        """Start times in [start, end - duration] ranked by expected detections near (x, y)."""
+        """Start times in [start, end - duration] ranked by expected detections near (x, y);
+        starts overlapping hours the model never observed are not ranked."""
         return questions.best_times(
             self.model, x, y, start, end, duration_s, step_s, radius_m, least
         )

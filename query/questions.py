@@ -6,6 +6,22 @@
 - ``best_times``: start times of a service of given duration at a point,
   ranked by the people it would meet (the scheduling question of the paper).
 
+Every answer also says how sure it is and whether the model ever saw the
+time asked about:
+
+- *uncertainty*: a count answer (``Count``) carries a central Poisson
+  interval (90 % by default) and the probability of at least one detection,
+  1 - exp(-expected). This is the model's own variance — the spread of a
+  Poisson count whose mean is the prediction — not a posterior over the
+  model: it ignores the error of the fit itself, and detections arrive in
+  groups (people walk together), so real counts are more spread out than
+  Poisson (measured on the Lincoln days: README, "How sure the answers are");
+- *coverage*: the share of the question's time in hours the training data
+  observed, the site declared closed, or nobody ever watched
+  (``Exposure``; ``None`` when the snapshot records no coverage, format 1).
+  ``best_times`` never ranks a start whose service would overlap unobserved
+  hours; closed hours are known (empty) and can be proposed.
+
 "Near (x, y)" is always the axis-aligned square of half-side ``radius_m``
 centred on (x, y) — side 2 x radius_m — because the model integrates boxes
 exactly (``WhyteModel.box_counts``).
@@ -13,19 +29,110 @@ exactly (``WhyteModel.box_counts``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from whyte.query.coverage import Exposure, WeekCoverage
+
 __all__ = [
+    "QUANTITIES",
     "BestTimes",
+    "Count",
+    "Exposure",
     "PresenceMap",
     "best_times",
+    "coverage_of",
     "expected_near",
     "model_bounds",
+    "p_any",
+    "poisson_interval",
     "presence_map",
 ]
+
+DEFAULT_LEVEL = 0.9
+QUANTITIES = ("rate", "count", "p-any")
+
+
+def poisson_interval(mean: float, level: float = DEFAULT_LEVEL) -> tuple[int, int]:
+    """Central interval [low, high] of a Poisson count: P(N < low), P(N > high) <= (1-level)/2.
+
+    Counts are integers, so the interval holds at least `level` of the mass
+    (more for small means: a mean of 0.02 gives [0, 0], which holds 98 %).
+    """
+    lam = float(mean)
+    if not (math.isfinite(lam) and lam >= 0):
+        raise ValueError(f"a Poisson mean must be finite and >= 0, got {mean!r}")
+    if not 0 < level < 1:
+        raise ValueError(f"level must be in (0, 1), got {level!r}")
+    if lam == 0:
+        return 0, 0
+    tail = (1.0 - level) / 2.0
+    width = 12.0 * math.sqrt(lam) + 12.0  # the mass beyond 12 sd is below 1e-30
+    k = np.arange(max(0, math.floor(lam - width)), math.ceil(lam + width) + 1, dtype=float)
+    cdf = np.cumsum(np.exp(k * math.log(lam) - lam - _log_factorial(k)))
+    below = np.concatenate([[0.0], cdf[:-1]])  # P(N < k)
+    slack = 1e-12  # rounding of the summed pmf
+    low = int(k[np.nonzero(below <= tail + slack)[0][-1]])
+    high = int(k[min(k.size - 1, int(np.searchsorted(cdf, 1.0 - tail - slack)))])
+    return low, high
+
+
+def _log_factorial(k: np.ndarray) -> np.ndarray:
+    return np.array([math.lgamma(v + 1.0) for v in k])
+
+
+def p_any(mean: Any) -> Any:
+    """Probability of at least one detection for a Poisson mean (array or scalar)."""
+    return -np.expm1(-np.asarray(mean, dtype=float))
+
+
+def coverage_of(model: Any) -> WeekCoverage | None:
+    """The week coverage a model's snapshot records, or None (format 1, or not recorded)."""
+    week = (getattr(model, "metadata", {}) or {}).get("week")
+    return None if week is None else WeekCoverage.from_plain(week)
+
+
+def exposure_of(model: Any, t0: float, t1: float) -> Exposure | None:
+    coverage = coverage_of(model)
+    return None if coverage is None else coverage.exposure(t0, t1)
+
+
+@dataclass(frozen=True)
+class Count:
+    """An expected count with its Poisson interval and the coverage of the time asked."""
+
+    expected: float
+    low: int
+    high: int
+    level: float
+    p_any: float  # probability of at least one detection
+    exposure: Exposure | None  # None: the model records no coverage
+
+    @classmethod
+    def of(cls, expected: float, exposure: Exposure | None, level: float = DEFAULT_LEVEL) -> Count:
+        low, high = poisson_interval(expected, level)
+        return cls(float(expected), low, high, float(level), float(p_any(expected)), exposure)
+
+    def __float__(self) -> float:
+        return self.expected
+
+    @property
+    def unobserved(self) -> bool | None:
+        """True if part of the time was never observed; None if coverage is unknown."""
+        return None if self.exposure is None else self.exposure.any_unobserved
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "expected": self.expected,
+            "interval": [self.low, self.high],
+            "level": self.level,
+            "p_any": self.p_any,
+            "coverage": None if self.exposure is None else self.exposure.as_dict(),
+            "unobserved": self.unobserved,
+        }
 
 
 def _check_radius(radius_m: float) -> float:
@@ -43,12 +150,20 @@ def _check_interval(t0: float, t1: float, what: str = "interval") -> None:
 
 
 def expected_near(
-    model: Any, x: float, y: float, t0: float, t1: float, radius_m: float = 1.0
-) -> float:
-    """Expected detections in [x ± r] x [y ± r] during [t0, t1) (Unix seconds)."""
+    model: Any,
+    x: float,
+    y: float,
+    t0: float,
+    t1: float,
+    radius_m: float = 1.0,
+    level: float = DEFAULT_LEVEL,
+) -> Count:
+    """Detections in [x ± r] x [y ± r] during [t0, t1) (Unix seconds): expected, interval,
+    P(at least one), and the share of [t0, t1) the model observed."""
     r = _check_radius(radius_m)
     _check_interval(t0, t1)
-    return float(model.box_counts(x - r, x + r, y - r, y + r, t0, t1))
+    expected = float(model.box_counts(x - r, x + r, y - r, y + r, t0, t1))
+    return Count.of(expected, exposure_of(model, t0, t1), level)
 
 
 def model_bounds(
@@ -76,6 +191,7 @@ class PresenceMap:
     x_edges: np.ndarray
     y_edges: np.ndarray
     rate: np.ndarray  # (nx, ny) detections per m² per hour
+    exposure: Exposure | None = None  # of the instant t; None: coverage not recorded
 
     @property
     def cell_m(self) -> tuple[float, float]:
@@ -86,6 +202,17 @@ class PresenceMap:
         """Expected detections per cell per hour, (nx, ny)."""
         dx, dy = self.cell_m
         return self.rate * dx * dy
+
+    def quantity(self, name: str) -> np.ndarray:
+        """``rate`` (per m² per hour), ``count`` (expected per cell in one hour at this
+        rate) or ``p-any`` (probability of at least one detection per cell in that hour)."""
+        if name == "rate":
+            return self.rate
+        if name == "count":
+            return self.per_cell_hour
+        if name == "p-any":
+            return p_any(self.per_cell_hour)
+        raise ValueError(f"quantity must be one of {', '.join(QUANTITIES)}, got {name!r}")
 
     def centres(self) -> tuple[np.ndarray, np.ndarray]:
         return 0.5 * (self.x_edges[:-1] + self.x_edges[1:]), 0.5 * (
@@ -118,29 +245,62 @@ def presence_map(
             f"a {cell:g} m cell gives {(xe.size - 1) * (ye.size - 1)} cells over "
             f"{x1 - x0:g} m x {y1 - y0:g} m; use a larger cell"
         )
-    return PresenceMap(float(t), xe, ye, np.asarray(model.map(xe, ye, float(t))))
+    rate = np.asarray(model.map(xe, ye, float(t)))
+    return PresenceMap(float(t), xe, ye, rate, exposure_of(model, float(t), float(t)))
 
 
 @dataclass(frozen=True)
 class BestTimes:
-    """Candidate start times and the expected detections a service starting then meets."""
+    """Candidate start times and the expected detections a service starting then meets.
+
+    ``shares[i]`` are the shares of candidate i's service in observed, closed
+    and never-observed hours (None when the snapshot records no coverage).
+    Ranking leaves out every candidate that overlaps never-observed hours.
+    """
 
     starts: np.ndarray  # (n,) Unix seconds
     expected: np.ndarray  # (n,)
     duration_s: float
     least: bool
+    shares: np.ndarray | None = None  # (n, 3) observed, closed, unobserved; None: unknown
+    level: float = DEFAULT_LEVEL
+
+    @property
+    def coverage_known(self) -> bool:
+        return self.shares is not None
+
+    @property
+    def unobserved(self) -> np.ndarray | None:
+        return None if self.shares is None else self.shares[:, 2]
+
+    @property
+    def eligible(self) -> np.ndarray:
+        """Candidates inside observed (or closed) hours only."""
+        if self.shares is None:
+            return np.ones(self.starts.size, dtype=bool)
+        return self.shares[:, 2] <= 1e-9
 
     def ranked(self, top: int | None = None) -> list[tuple[float, float]]:
-        """(start, expected) from best to worst; ties keep the earlier start first."""
+        """(start, expected) of eligible starts from best to worst; ties keep the earlier first."""
         key = self.expected if self.least else -self.expected
         order = np.argsort(key, kind="stable")
+        order = order[self.eligible[order]]
         if top is not None:
             order = order[:top]
         return [(float(self.starts[i]), float(self.expected[i])) for i in order]
 
+    def count(self, start: float) -> Count:
+        """The full answer (interval, P(any), coverage) for the candidate starting at `start`."""
+        i = int(np.argmin(np.abs(self.starts - start)))
+        exposure = None if self.shares is None else Exposure(*(float(v) for v in self.shares[i]))
+        return Count.of(float(self.expected[i]), exposure, self.level)
+
     @property
     def best(self) -> tuple[float, float]:
-        return self.ranked(1)[0]
+        ranked = self.ranked(1)
+        if not ranked:
+            raise ValueError("no candidate start lies in hours the model observed")
+        return ranked[0]
 
 
 def best_times(
@@ -170,4 +330,10 @@ def best_times(
         raise ValueError(f"{count} candidate start times: use a larger step")
     starts = start + step_s * np.arange(count)
     expected = model.box_counts(x - r, x + r, y - r, y + r, starts, starts + duration_s)
-    return BestTimes(starts, np.asarray(expected, dtype=float), float(duration_s), bool(least))
+    coverage = coverage_of(model)
+    shares = None
+    if coverage is not None:
+        shares = np.column_stack(coverage.fractions(starts, starts + duration_s))
+    return BestTimes(
+        starts, np.asarray(expected, dtype=float), float(duration_s), bool(least), shares
+    )

@@ -25,7 +25,18 @@ def info_text(info: dict[str, Any]) -> str:
     lines = [
         f"model      {info['key']}  version {info['version']}",
         f"size       {info['size_bytes']} bytes  (from {info['source']})",
+        f"site       {info.get('site') or '(not recorded)'}  area "
+        f"{info.get('area') or '(not recorded)'}  zone {info.get('model_tz') or '(not recorded)'}"
+        f"  (answers in {info['tz']})",
     ]
+    week = info.get("week_coverage_h")
+    if week:
+        lines.append(
+            f"observed   {week['observed']:.1f} h of the week's 168 h, closed "
+            f"{week['closed']:.1f} h, never observed {week['unobserved']:.1f} h"
+        )
+    else:
+        lines.append("observed   (coverage not recorded: a format-1 snapshot)")
     span = info.get("training_span")
     if span:
         lines.append(f"trained on {span['start']} → {span['end']}  ({span['days']:.1f} days)")
@@ -49,7 +60,8 @@ def info_text(info: dict[str, Any]) -> str:
         "fit        "
         + ("  ".join(f"{k} {_short(v, 40)}" for k, v in fit.items()) or "(no metrics recorded)")
     )
-    shown = {"metrics", "training_span", "periods_s", "tz"}  # printed above already
+    # printed above already
+    shown = {"metrics", "training_span", "periods_s", "tz", "site", "area", "week"}
     meta = {
         k: v for k, v in (info.get("metadata") or {}).items() if k not in fit and k not in shown
     }
@@ -85,10 +97,18 @@ def shade_indices(rate: np.ndarray) -> np.ndarray:
     return np.searchsorted(scale(peak), rate, side="right")
 
 
-def heat_map(grid: PresenceMap, title: str) -> str:
-    """A unicode heat map (north up, two characters per cell), axes and a legend."""
-    levels = shade_indices(grid.rate)
-    nx, ny = grid.rate.shape
+def heat_map(
+    grid: PresenceMap,
+    title: str,
+    values: np.ndarray | None = None,
+    unit: str = "detections per m² per hour",
+) -> str:
+    """A unicode heat map (north up, two characters per cell), axes and a legend.
+
+    Shades `values` (the grid's rate unless given: any quantity per cell)."""
+    values = grid.rate if values is None else values
+    levels = shade_indices(values)
+    nx, ny = values.shape
     _, yc = grid.centres()
     label_every = max(1, ny // 8)
     lines = [title]
@@ -99,10 +119,9 @@ def heat_map(grid: PresenceMap, title: str) -> str:
     lines.append(" " * 7 + "└" + "─" * (2 * nx) + "┘")
     left, right = f"{grid.x_edges[0]:g}", f"{grid.x_edges[-1]:g} m (x)"
     lines.append(" " * 8 + left + " " * max(1, 2 * nx - len(left) - len(right) + 1) + right)
-    bounds = scale(float(grid.rate.max()))
+    bounds = scale(float(values.max()))
     parts = [f"{SHADES[k + 1]} ≥ {bounds[k]:.3g}" for k in range(4)]
     lines.append(
-        "legend: " + "   ".join(parts) + "   detections per m² per hour"
-        f" (max {grid.rate.max():.3g}; y in m, north up)"
+        "legend: " + "   ".join(parts) + f"   {unit} (max {values.max():.3g}; y in m, north up)"
     )
     return "\n".join(lines)

@@ -10,7 +10,15 @@ Layout (msgpack map, string keys)::
      "mu": means, "cov": covariance upper triangles (row-major, per cluster),
      "a": alpha (raw little-endian float32: the model holds them at float32
      precision), "c": clusters, "cell": cell_m, "bin": bin_s,
-     "meta": {…plain values…}}
+     "meta": {…plain values…},
+     # format 2: what the model covers, each optional, validated on load
+     "site": str, "area": str, "tz": IANA zone, "span": [t0, t1] of training,
+     "week": {"tz", "bin_s", "observed": <bits>, "closed": <bits>}}
+
+Format 2 adds the coverage fields; they come from, and load back into, the
+metadata keys ``site``, ``area``, ``tz``, ``training_span`` and ``week`` (the
+plain form of `whyte.query.coverage.WeekCoverage`). Format 1 snapshots (no
+coverage fields) still load: their answers say the coverage is unknown.
 
 The crc32 covers the body bytes, so any flipped bit is caught before the body
 is parsed. Only upper triangles of the covariances are stored (a 3-cluster,
@@ -24,14 +32,17 @@ import os
 import zlib
 from pathlib import Path
 from typing import Any, BinaryIO
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import msgpack
 import numpy as np
 
+from whyte.query.coverage import WeekCoverage
 from whyte.query.model import WhyteModel
 
-FORMAT_VERSION = 1
-SNAPSHOT_SCHEMA = "whyte/snapshot/1"  # the zenoh encoding schema of a published snapshot
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+SNAPSHOT_SCHEMA = "whyte/snapshot/2"  # the zenoh encoding schema of a published snapshot
 MAX_SNAPSHOT_BYTES = 1 << 20  # unpack bound: a model is a few KiB
 
 
@@ -50,6 +61,7 @@ def dumps(model: WhyteModel, version: int, **meta: Any) -> bytes:
     c, d = model.means.shape
     iu = np.triu_indices(d)
     metadata = _plain({**model.metadata, **meta})
+    fields = _coverage_fields(metadata)
     body = {
         "v": version,
         "c": c,
@@ -60,6 +72,7 @@ def dumps(model: WhyteModel, version: int, **meta: Any) -> bytes:
         "cov": _raw(model.covariances[:, iu[0], iu[1]], "<f4"),
         "a": _raw(model.alpha, "<f4"),
         "meta": metadata,
+        **fields,
     }
     try:
         body_bytes = msgpack.packb(body, use_bin_type=True)
@@ -80,10 +93,10 @@ def loads(data: bytes) -> WhyteModel:
     outer = _unpack(bytes(data), "snapshot")
     if not isinstance(outer, dict) or "whyte" not in outer:
         raise SnapshotError("not a whyte snapshot (no 'whyte' format field)")
-    if outer["whyte"] != FORMAT_VERSION:
+    if outer["whyte"] not in READABLE_VERSIONS or isinstance(outer["whyte"], bool):
         raise SnapshotError(
             f"snapshot format version {outer['whyte']!r} is not supported "
-            f"(this build reads version {FORMAT_VERSION})"
+            f"(this build reads versions {', '.join(map(str, READABLE_VERSIONS))})"
         )
     body_bytes, crc = outer.get("body"), outer.get("crc32")
     if not isinstance(body_bytes, bytes) or not isinstance(crc, int):
@@ -145,6 +158,7 @@ def _model(body: dict) -> WhyteModel:
     covs[:, iu[0], iu[1]] = tri
     covs[:, iu[1], iu[0]] = tri
     meta = dict(body.get("meta") or {})
+    meta.update(_coverage_meta(body))
     meta["version"] = int(body["v"])
     return WhyteModel(
         periods,
@@ -155,6 +169,62 @@ def _model(body: dict) -> WhyteModel:
         float(body["bin"]),
         meta,
     )
+
+
+COVERAGE_KEYS = ("site", "area", "tz", "training_span", "week")
+
+
+def _coverage_fields(metadata: dict[str, Any]) -> dict[str, Any]:
+    """Pop the coverage keys out of `metadata` into checked body fields (format 2)."""
+    fields: dict[str, Any] = {}
+    for name in ("site", "area", "tz"):
+        value = metadata.pop(name, None)
+        if value is not None:
+            if not isinstance(value, str) or not value:
+                raise ValueError(f"snapshot {name} must be a non-empty string, got {value!r}")
+            fields[name] = value
+    span = metadata.pop("training_span", None)
+    if span is not None:
+        fields["span"] = _span(span)
+    week = metadata.pop("week", None)
+    if week is not None:
+        fields["week"] = WeekCoverage.from_plain(week).to_plain()
+    if "tz" in fields:
+        _check_zone(fields["tz"])
+    return fields
+
+
+def _coverage_meta(body: dict) -> dict[str, Any]:
+    """The format-2 coverage fields as metadata; absent fields stay absent."""
+    meta: dict[str, Any] = {}
+    for name in ("site", "area", "tz"):
+        if name in body:
+            if not isinstance(body[name], str) or not body[name]:
+                raise ValueError(f"field {name!r} must be a non-empty string")
+            meta[name] = body[name]
+    if "tz" in meta:
+        _check_zone(meta["tz"])
+    if "span" in body:
+        meta["training_span"] = _span(body["span"])
+    if "week" in body:
+        meta["week"] = WeekCoverage.from_plain(body["week"]).to_plain()
+    return meta
+
+
+def _span(value: Any) -> list[float]:
+    if not isinstance(value, list | tuple) or len(value) != 2:
+        raise ValueError(f"training span must be [t0, t1], got {value!r}")
+    t0, t1 = (float(v) for v in value)
+    if not (np.isfinite(t0) and np.isfinite(t1) and t0 <= t1):
+        raise ValueError(f"training span must be finite with t0 <= t1, got {value!r}")
+    return [t0, t1]
+
+
+def _check_zone(name: str) -> None:
+    try:
+        ZoneInfo(name)
+    except (ZoneInfoNotFoundError, ValueError):
+        raise ValueError(f"unknown time zone {name!r}") from None
 
 
 def _unpack(data: bytes, what: str) -> Any:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import subprocess
 import sys
 from datetime import datetime, time, timedelta
@@ -215,8 +216,18 @@ def test_map_csv(capsys, snap, tmp_path):
     with out_file.open() as handle:
         rows = list(csv.DictReader(handle))
     assert len(rows) == 36 * 34
-    assert list(rows[0]) == ["x_m", "y_m", "rate_per_m2_h", "expected_per_cell_h"]
+    assert list(rows[0]) == [
+        "x_m",
+        "y_m",
+        "rate_per_m2_h",
+        "expected_per_cell_h",
+        "p_any_per_cell_h",
+        "value",
+    ]
     top = max(rows, key=lambda r: float(r["rate_per_m2_h"]))
+    assert float(top["value"]) == float(top["rate_per_m2_h"])  # the default quantity
+    count = float(top["expected_per_cell_h"])
+    assert float(top["p_any_per_cell_h"]) == pytest.approx(1 - math.exp(-count), rel=1e-5)
     assert float(top["x_m"]) > 1.5  # evening: the east arm
     assert float(top["expected_per_cell_h"]) == pytest.approx(
         float(top["rate_per_m2_h"]) * 0.25, rel=1e-5

@@ -72,7 +72,7 @@ def test_from_file_answers_like_the_model(snapshots):
     assert peer.version == 2
     assert peer.held.size_bytes == snapshots["v2"].stat().st_size
     t0 = 1_765_785_600.0 + 8 * 3600  # a morning
-    assert peer.expected_near(-4.5, 0.0, t0, t0 + 3600, 1.0) == float(
+    assert peer.expected_near(-4.5, 0.0, t0, t0 + 3600, 1.0).expected == float(
         model.box_counts(-5.5, -3.5, -1.0, 1.0, t0, t0 + 3600)
     )
     grid = peer.presence_map(t0, 0.5)

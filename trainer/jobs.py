@@ -13,8 +13,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from whyte.query import snapshot
+from whyte.query.coverage import WEEK_S, WeekCoverage
 from whyte.query.model import WhyteModel
-from whyte.trainer.domain import Domain, merge_spans
+from whyte.trainer.domain import Domain, closed_spans, merge_spans
 from whyte.trainer.fit import FitOptions, fit
 
 SCORE_CELL_M = 0.5
@@ -49,6 +50,8 @@ class Job:
     current: bytes | None = None  # the published snapshot to beat
     policy: str = "not-worse"  # or "always"
     tolerance: float = 0.0  # relative slack on the holdout RMSD
+    site: str = ""  # recorded in the snapshot (empty: not recorded)
+    area: str = ""
 
 
 @dataclass
@@ -87,8 +90,7 @@ def run(job: Job, progress: Callable[[str], None] | None = None) -> Outcome:
     data = snapshot.dumps(
         model,
         job.version,
-        training_span=[float(t.min()), float(t.max())],
-        coverage_s=float(np.sum(np.diff(merge_spans(spans), axis=1))),
+        **coverage_metadata(t, spans, job.tz, job.closed_hours, job.site, job.area),
         trained_through=job.train[-1].day,
         holdout=metrics.get("holdout_day"),
         holdout_rmsd=metrics.get("holdout_rmsd"),
@@ -106,6 +108,29 @@ def run(job: Job, progress: Callable[[str], None] | None = None) -> Outcome:
             model,
         )
     return Outcome(publish, reason, data, metrics, model)
+
+
+def coverage_metadata(
+    t: np.ndarray, spans: np.ndarray, tz: str, closed_hours: str, site: str = "", area: str = ""
+) -> dict:
+    """What a snapshot records of its coverage: site, area, zone, training span (detections
+    and watched spans), watched seconds, and the week bitmap of observed and closed hours."""
+    observed = merge_spans(spans)
+    closed = np.empty((0, 2))
+    if closed_hours:  # the site's closed hours hold every day: lay them over a whole week
+        start = float(observed[0, 0]) if observed.size else float(t.min())
+        closed = closed_spans(closed_hours, start, start + WEEK_S, tz)
+    ends = [float(t.min()), float(t.max())] if t.size else []
+    if observed.size:
+        ends += [float(observed[0, 0]), float(observed[-1, 1])]
+    meta: dict = {
+        "tz": tz,
+        "training_span": [min(ends), max(ends)],
+        "coverage_s": float(np.sum(np.diff(observed, axis=1))),
+        "week": WeekCoverage.from_spans(observed, tz, closed).to_plain(),
+    }
+    meta.update({k: v for k, v in (("site", site), ("area", area)) if v})
+    return meta
 
 
 def snapshot_difference(model: WhyteModel, data: bytes, bounds, span) -> float:

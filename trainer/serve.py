@@ -444,4 +444,6 @@ def build_job(
         current=latest[1] if latest else None,
         policy=config["trainer.publish_if"],
         tolerance=float(config["trainer.tolerance"]),
+        site=config["site.id"],
+        area=config["trainer.area"],
     )
