@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from whyte.ingest.sim import BOUNDS, Simulator
 from whyte.query import snapshot
+from whyte.query.coverage import WeekCoverage
 from whyte.trainer.fit import FitOptions
 from whyte.trainer.jobs import Job, TrainingDay, decide, holdout_rmsd, run
 from whyte.trainer.serve import SnapshotArchive, plan
@@ -167,3 +170,20 @@ def test_a_restarted_trainer_refits_only_when_a_day_closed_that_its_model_has_no
     assert trainer.latest_trained_through == days[0].day
     assert not trainer.maybe_start() and trainer.pending is None  # nothing new since
     assert trainer.handled_through == days[0].day
+
+
+def test_the_snapshot_records_site_area_zone_span_and_the_watched_hours():
+    days = simulated_days(1)
+    watched = job(days, site="lincoln", area="corridor")
+    outcome = run(dataclasses.replace(watched, closed_hours="22:00-06:00"))
+    meta = snapshot.loads(outcome.snapshot).metadata
+    assert (meta["site"], meta["area"], meta["tz"]) == ("lincoln", "corridor", "UTC")
+    spans = days[0].coverage
+    assert meta["training_span"][0] <= min(spans[:, 0].min(), days[0].t.min())
+    assert meta["training_span"][1] >= max(spans[:, 1].max(), days[0].t.max())
+    week = WeekCoverage.from_plain(meta["week"])
+    assert week.hours()["observed"] == pytest.approx(np.sum(np.diff(spans, axis=1)) / 3600)
+    assert week.hours()["closed"] == pytest.approx(7 * 8)  # 22:00-06:00 every day
+    monday_noon = MONDAY + 7 * 86400 + 12 * 3600
+    assert week.exposure(monday_noon, monday_noon + 3600).observed == pytest.approx(1.0)
+    assert week.exposure(monday_noon + 86400, monday_noon + 86400 + 3600).unobserved == 1.0
