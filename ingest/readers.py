@@ -1,4 +1,16 @@
-"""Reader of whitespace-separated detection files (the Lincoln data set's format).
+"""Readers of detection files: ``read_detections(path)`` picks one by the file's suffix.
+
+- text (any other suffix, the Lincoln data set's format; ``read_text``);
+- ``.csv``: a header row naming ``t``, ``x``, ``y`` (and optionally ``w``;
+  other columns such as ``robot`` are ignored), or no header and ``t,x,y``;
+- ``.npy``: an n x 3 (or wider) float array of t, x, y;
+- ``.json``: a day written by ``whyte-store export --json``.
+
+Every reader returns a ``TextData``; its ``coverage`` holds the spans the file
+says were watched (``# coverage T0 T1`` comment lines in text and CSV, the
+coverage of a JSON export), or None when the file does not say.
+
+The text format:
 
 One detection per line, ``t x y [more columns]``: t in Unix seconds, x and y in
 metres; further columns are ignored (unless ``weighted``: the 4th is then a
@@ -9,20 +21,35 @@ non-negative weight, e.g. an aggregated count). A file may start with a
     xmin xmax
     ymin ymax
 
-Blank lines and lines starting with ``#`` are skipped. Every problem is a
-``TextDataError`` naming the file and line.
+Blank lines and lines starting with ``#`` are skipped, except ``# coverage T0
+T1`` (a watched span, as ``whyte-store export`` writes them). Every problem
+is a ``TextDataError`` naming the file and line.
 """
 
 from __future__ import annotations
 
+import csv
+import json
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from datetime import datetime
 from pathlib import Path
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
 
-__all__ = ["TextData", "TextDataError", "concat", "parse_lines", "read_text"]
+__all__ = [
+    "TextData",
+    "TextDataError",
+    "concat",
+    "daily_watch",
+    "parse_lines",
+    "read_detections",
+    "read_text",
+]
+
+COVERAGE_TAG = "# coverage"
 
 
 class TextDataError(ValueError):
@@ -40,9 +67,38 @@ class TextData:
     span: tuple[float, float] | None = None  # header's [t0, t1], seconds
     bounds: tuple[float, float, float, float] | None = None  # header's xmin, xmax, ymin, ymax
     name: str = "<data>"
+    coverage: np.ndarray | None = None  # (n, 2) watched [t0, t1) spans the file declares
 
     def __len__(self) -> int:
         return int(self.t.size)
+
+
+def read_detections(path: str | Path, weighted: bool = False) -> TextData:
+    """Read one detection file of any supported kind (by suffix); TextDataError if unusable."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".npy":
+        return _read_npy(path)
+    if suffix == ".csv":
+        return _read_csv(path, weighted)
+    if suffix == ".json":
+        return _read_json(path, weighted)
+    return read_text(path, weighted)
+
+
+def daily_watch(t: np.ndarray, tz: str) -> np.ndarray:
+    """Each local day's first to last detection: the robot's watch when a file does not say."""
+    if t.size == 0:
+        return np.empty((0, 2))
+    try:
+        zone = ZoneInfo(tz)
+    except (ZoneInfoNotFoundError, ValueError):
+        raise TextDataError(f"unknown time zone {tz!r}") from None
+    ts = np.sort(np.asarray(t, dtype=float))
+    days = np.array([datetime.fromtimestamp(v, zone).toordinal() for v in ts])
+    cuts = np.flatnonzero(np.diff(days)) + 1
+    starts, ends = np.r_[0, cuts], np.r_[cuts, ts.size] - 1
+    return np.column_stack([ts[starts], ts[ends]])
 
 
 def read_text(path: str | Path, weighted: bool = False) -> TextData:
@@ -67,8 +123,12 @@ def parse_lines(lines: Iterable[str], name: str = "<data>", weighted: bool = Fal
     header: list[tuple[float, float]] = []
     rows: list[tuple[float, ...]] = []
     numbers: list[int] = []
+    coverage: list[tuple[float, float]] = []
     for number, raw in enumerate(lines, start=1):
         text = raw.strip()
+        if text.startswith(COVERAGE_TAG):
+            coverage.append(_coverage_line(text, name, number))
+            continue
         if not text or text.startswith("#"):
             continue
         fields = text.split()
@@ -92,10 +152,129 @@ def parse_lines(lines: Iterable[str], name: str = "<data>", weighted: bool = Fal
         header[0] if header else None,
         (*header[1], *header[2]) if header else None,
         name,
+        np.array(coverage, dtype=float).reshape(-1, 2) if coverage else None,
     )
     if header:
         _check_inside(data, numbers)
     return data
+
+
+def _coverage_line(text: str, name: str, number: int) -> tuple[float, float]:
+    fields = text[len(COVERAGE_TAG) :].replace(",", " ").split()
+    if len(fields) != 2:
+        raise TextDataError(f"{name}:{number}: a coverage line must be '# coverage T0 T1'")
+    lo, hi = (_number(f, name, number) for f in fields)
+    if hi < lo:
+        raise TextDataError(f"{name}:{number}: coverage span ends before it starts")
+    return lo, hi
+
+
+def _read_npy(path: Path) -> TextData:
+    try:
+        rows = np.load(path, allow_pickle=False)
+    except FileNotFoundError:
+        raise TextDataError(f"{path}: no such file") from None
+    except (OSError, ValueError) as exc:
+        raise TextDataError(f"{path}: not a readable .npy array: {exc}") from None
+    if rows.ndim != 2 or rows.shape[1] < 3 or not np.issubdtype(rows.dtype, np.number):
+        raise TextDataError(f"{path}: expected an n x 3 numeric array (t, x, y), got {rows.shape}")
+    rows = np.asarray(rows[:, :3], dtype=np.float64)
+    if not np.all(np.isfinite(rows)):
+        raise TextDataError(f"{path}: values must be finite")
+    rows = rows[np.argsort(rows[:, 0], kind="stable")]
+    return TextData(
+        rows[:, 0].copy(), rows[:, 1].copy(), rows[:, 2].copy(), np.ones(len(rows)), name=str(path)
+    )
+
+
+def _read_csv(path: Path, weighted: bool) -> TextData:
+    try:
+        with path.open("r", encoding="utf-8", errors="strict", newline="") as handle:
+            lines = handle.read().splitlines()
+    except FileNotFoundError:
+        raise TextDataError(f"{path}: no such file") from None
+    except UnicodeDecodeError:
+        raise TextDataError(f"{path}: not a text file (invalid UTF-8)") from None
+    except OSError as exc:
+        raise TextDataError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    coverage, body = [], []
+    for number, line in enumerate(lines, start=1):
+        text = line.strip()
+        if text.startswith(COVERAGE_TAG):
+            coverage.append(_coverage_line(text, str(path), number))
+        elif text and not text.startswith("#"):
+            body.append((number, line))
+    rows = list(csv.reader(line for _, line in body))
+    columns = {"t": 0, "x": 1, "y": 2, "w": 3}
+    if rows and not _numeric(rows[0][0]):  # a header row names the columns
+        names = [c.strip().lower() for c in rows[0]]
+        missing = [c for c in ("t", "x", "y") if c not in names]
+        if missing:
+            raise TextDataError(f"{path}:{body[0][0]}: CSV header lacks {', '.join(missing)}")
+        columns = {c: names.index(c) for c in ("t", "x", "y", "w") if c in names}
+        rows, body = rows[1:], body[1:]
+    if weighted and "w" not in columns:
+        raise TextDataError(f"{path}: weighted data needs a 'w' column")
+    wanted = [columns[c] for c in ("t", "x", "y", "w") if c in columns and (c != "w" or weighted)]
+    values = [
+        tuple(_number(_cell(row, i, path, number), str(path), number) for i in wanted)
+        for (number, _), row in zip(body, rows, strict=True)
+    ]
+    table = np.array(values, dtype=float).reshape(-1, len(wanted))
+    if weighted and np.any(table[:, 3] < 0):
+        raise TextDataError(f"{path}: weights must be >= 0")
+    order = np.argsort(table[:, 0], kind="stable")
+    table = table[order]
+    w = table[:, 3] if weighted else np.ones(len(table))
+    return TextData(
+        table[:, 0].copy(),
+        table[:, 1].copy(),
+        table[:, 2].copy(),
+        w.copy(),
+        name=str(path),
+        coverage=np.array(coverage, dtype=float).reshape(-1, 2) if coverage else None,
+    )
+
+
+def _numeric(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _cell(row: list[str], index: int, path: Path, number: int) -> str:
+    if index >= len(row):
+        raise TextDataError(f"{path}:{number}: expected at least {index + 1} columns")
+    return row[index]
+
+
+def _read_json(path: Path, weighted: bool) -> TextData:
+    """A day of ``whyte-store export --json``: raw columns, coverage, the day's domain."""
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise TextDataError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise TextDataError(f"{path}: not a readable JSON export: {exc}") from None
+    try:
+        source = doc["expanded"] if weighted else doc
+        cols = [np.asarray(source[c], dtype=float).ravel() for c in ("t", "x", "y")]
+        w = np.asarray(source["w"], dtype=float).ravel() if weighted else np.ones(cols[0].size)
+        cover = doc.get("coverage") or {}
+        spans = np.column_stack(
+            [np.asarray(cover.get("t0", []), float), np.asarray(cover.get("t1", []), float)]
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise TextDataError(f"{path}: not a whyte-store JSON export: {exc}") from None
+    if len({c.size for c in (*cols, w)}) != 1:
+        raise TextDataError(f"{path}: columns t, x, y have different lengths")
+    if not all(np.all(np.isfinite(c)) for c in (*cols, w, spans)):
+        raise TextDataError(f"{path}: values must be finite")
+    order = np.argsort(cols[0], kind="stable")
+    data = TextData(*(c[order] for c in cols), w[order], name=str(path))
+    return replace(data, coverage=spans) if spans.size else data
 
 
 def concat(parts: list[TextData], name: str) -> TextData:
@@ -117,6 +296,7 @@ def concat(parts: list[TextData], name: str) -> TextData:
         if bounds
         else None
     )
+    covered = [p.coverage for p in parts if p.coverage is not None]
     return TextData(
         t[order],
         np.concatenate([p.x for p in parts])[order],
@@ -125,6 +305,7 @@ def concat(parts: list[TextData], name: str) -> TextData:
         span,
         box,
         name,
+        np.concatenate(covered) if covered else None,
     )
 
 

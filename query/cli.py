@@ -27,6 +27,7 @@ import numpy as np
 from whyte.query import questions, render, status
 from whyte.query.core import keys
 from whyte.query.core.settings import ConfigError, load
+from whyte.query.coverage import WeekCoverage
 from whyte.query.peer import HeldSnapshot, NoModelError, QueryPeer
 from whyte.query.snapshot import SnapshotError
 from whyte.query.timeparse import format_duration, parse_duration, parse_time, site_zone
@@ -292,7 +293,8 @@ def run_info(ctx: Context) -> dict[str, Any]:
             }
         )
     span = _training_span(meta)
-    coverage = questions.coverage_of(model)
+    recorded = meta.get("week")  # as trained, not folded onto days
+    coverage = None if recorded is None else WeekCoverage.from_plain(recorded)
     result = {
         "key": keys.model(ctx.site, ctx.area),
         "site": meta.get("site"),

@@ -7,6 +7,10 @@ which reads as "quiet". ``WeekCoverage`` records, per bin of a local week
 (``observed``) and whether the site declares it closed (``closed``: known
 empty, e.g. nights). Everything else is *unobserved*.
 
+A model whose periods all divide a day predicts the same hour alike on every
+day; for it, an hour observed on any day counts for every day
+(``folded_to_days``, applied by ``whyte.query.questions.coverage_of``).
+
 The snapshot stores the bitmaps packed (672 bins of 15 min: 84 bytes each);
 ``fractions`` tells, for any intervals, which share of them falls in each kind
 of hour. Intervals are laid on the week in local time at their start (an
@@ -99,6 +103,17 @@ class WeekCoverage:
                 raise ValueError(f"week coverage {name!r} must be {(n + 7) // 8} bytes")
             bits.append(np.unpackbits(np.frombuffer(raw, dtype=np.uint8))[:n].astype(bool))
         return cls(str(value["tz"]), bin_s, bits[0], bits[1])
+
+    def folded_to_days(self) -> WeekCoverage:
+        """Every day as observed (closed) as any day was at that hour.
+
+        For a model whose periods all divide a day: it predicts the same at
+        12:00 on every day, so an hour observed on one day is observed for all.
+        """
+        per_day = self.n_bins // 7
+        days = self.observed.reshape(7, per_day).any(axis=0)
+        shut = self.closed.reshape(7, per_day).any(axis=0) & ~days
+        return WeekCoverage(self.tz, self.bin_s, np.tile(days, 7), np.tile(shut, 7))
 
     def to_plain(self) -> dict[str, Any]:
         return {

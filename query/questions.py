@@ -90,9 +90,23 @@ def p_any(mean: Any) -> Any:
 
 
 def coverage_of(model: Any) -> WeekCoverage | None:
-    """The week coverage a model's snapshot records, or None (format 1, or not recorded)."""
+    """The hours of the week a model's answers rest on data, or None (not recorded).
+
+    The snapshot's week bitmap; folded onto one day when every period of the
+    model divides a day (its answer at Friday 12:00 is its answer at Thursday
+    12:00, which was observed)."""
     week = (getattr(model, "metadata", {}) or {}).get("week")
-    return None if week is None else WeekCoverage.from_plain(week)
+    if week is None:
+        return None
+    coverage = WeekCoverage.from_plain(week)
+    return coverage.folded_to_days() if _daily(model) else coverage
+
+
+def _daily(model: Any) -> bool:
+    """Every period divides a day (a model with no period repeats every day too)."""
+    periods = np.asarray(getattr(model, "periods_s", []), dtype=float)
+    ratios = 86_400.0 / periods if periods.size else np.array([1.0])
+    return bool(np.all(np.abs(ratios - np.round(ratios)) < 1e-6) and np.all(ratios >= 1 - 1e-9))
 
 
 def exposure_of(model: Any, t0: float, t1: float) -> Exposure | None:

@@ -111,15 +111,52 @@ def cmd_export(args: argparse.Namespace, out: TextIO) -> int:
     if args.expand is not None and not args.expand > 0:
         raise StoreError(f"--expand must be a positive diameter in metres, got {args.expand}")
     data = reader(config).read_day(day, expand_m=args.expand)
-    local = LocalDays(data.tz or config["site.tz"])
-    domain = (local.start(day), local.end(day), *config["site.bounds"])
+    spans = watched_spans(data)
+    if spans.size:  # the header must hold every detection too (readers check it)
+        ends = [float(spans[0, 0]), float(spans[-1, 1]), *_extent(data.t)]
+        domain = (min(ends), max(ends), *config["site.bounds"])
+    else:  # nothing watched and nothing seen: the local day, as before
+        local = LocalDays(data.tz or config["site.tz"])
+        domain = (local.start(day), local.end(day), *config["site.bounds"])
     if args.json:
         _export_json(data, domain, out)
     elif args.format == "csv":
+        _write_coverage(out, spans)
         _export_csv(data, out)
     else:
-        _export_text(data, domain, out)
+        _export_text(data, domain, spans, out)
     return 0
+
+
+def _extent(t: np.ndarray) -> list[float]:
+    return [float(t.min()), float(t.max())] if t.size else []
+
+
+def watched_spans(data: DayData) -> np.ndarray:
+    """The day's watched time: the union of its coverage reports (any robot), merged.
+
+    A day stored without coverage reports falls back on its first to last
+    detection, the only watch the data shows."""
+    spans = np.column_stack([data.coverage.t0, data.coverage.t1]).astype(float)
+    if spans.size == 0:
+        if data.t.size == 0:
+            return np.empty((0, 2))
+        spans = np.array([[float(data.t.min()), float(data.t.max())]])
+    spans = spans[np.argsort(spans[:, 0], kind="stable")]
+    merged = [list(spans[0])]
+    for lo, hi in spans[1:]:
+        if lo <= merged[-1][1]:
+            merged[-1][1] = max(merged[-1][1], hi)
+        else:
+            merged.append([lo, hi])
+    return np.array(merged)
+
+
+def _write_coverage(out: TextIO, spans: np.ndarray) -> None:
+    """`# coverage T0 T1` lines: readers of whyte (ingest.readers) take them as watched spans;
+    other readers skip them as comments."""
+    for lo, hi in spans:
+        out.write(f"# coverage {lo:.6f} {hi:.6f}\n")
 
 
 def _columns(data: DayData) -> tuple[list[np.ndarray], list[str]]:
@@ -128,10 +165,12 @@ def _columns(data: DayData) -> tuple[list[np.ndarray], list[str]]:
     return [data.t, data.x, data.y], ["%.6f", "%.5f", "%.5f"]
 
 
-def _export_text(data: DayData, domain: tuple[float, ...], out: TextIO) -> None:
-    """Lincoln-compatible text: `t0 t1` / `xmin xmax` / `ymin ymax`, then `t x y [w]` rows."""
+def _export_text(data: DayData, domain: tuple[float, ...], spans: np.ndarray, out: TextIO) -> None:
+    """Lincoln-compatible text: `t0 t1` / `xmin xmax` / `ymin ymax` (first to last watched
+    instant), the watched spans as `# coverage` lines, then `t x y [w]` rows."""
     t0, t1, xmin, xmax, ymin, ymax = domain
     out.write(f"{t0:.6f} {t1:.6f}\n{xmin:g} {xmax:g}\n{ymin:g} {ymax:g}\n")
+    _write_coverage(out, spans)
     columns, formats = _columns(data)
     _savetxt(out, np.column_stack(columns), " ".join(formats))
 

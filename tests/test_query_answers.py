@@ -119,7 +119,19 @@ def test_an_hour_before_the_robot_came_is_flagged_unobserved():
     friday = questions.expected_near(
         model, -4.5, 0.0, local("2017-06-02T12:00"), local("2017-06-02T13:00")
     )
-    assert friday.unobserved  # only a Thursday was watched
+    # a daily model predicts Friday noon as Thursday noon, which was watched
+    assert friday.unobserved is False
+    weekly = WhyteModel(
+        [86_400.0, 7 * 86_400.0],
+        [[-4.5, 0.0, 1.0, 0.0, 1.0, 0.0]],
+        [np.eye(6)],
+        [1.0],
+        0.5,
+        600.0,
+        {"tz": TZ, "week": WeekCoverage.from_spans(WATCHED, TZ).to_plain()},
+    )
+    noon = (local("2017-06-02T12:00"), local("2017-06-02T13:00"))
+    assert questions.expected_near(weekly, -4.5, 0.0, *noon).unobserved  # only a Thursday
 
 
 def test_best_time_least_never_proposes_the_unwatched_morning(capsys, tmp_path):

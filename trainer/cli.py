@@ -12,10 +12,10 @@ import json
 import sys
 from collections.abc import Callable
 
-from whyte.ingest.readers import TextDataError, read_text
+from whyte.ingest.readers import TextDataError, read_detections
 from whyte.query.core.settings import ConfigError
 from whyte.query.timeparse import parse_duration
-from whyte.trainer import serve
+from whyte.trainer import offline, serve
 from whyte.trainer.day_source import SourceError
 from whyte.trainer.evaluate import (
     EvalOptions,
@@ -157,8 +157,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
         periods_s=args.periods,
     )
     check_options(options)
-    train = sample_of([read_text(p, args.weighted) for p in args.train], options, "--train")
-    test = sample_of([read_text(p, args.weighted) for p in args.test], options, "--test")
+    train = sample_of([read_detections(p, args.weighted) for p in args.train], options, "--train")
+    test = sample_of([read_detections(p, args.weighted) for p in args.test], options, "--test")
     check_samples(train, test)
     progress(f"{len(train)} training and {len(test)} test detections")
     result = evaluate(train, test, options, progress)
@@ -174,6 +174,11 @@ SUBCOMMANDS: dict[str, tuple[str, AddArguments, Run]] = {
         "fit every method on training files and score it on test files (Fig. 3, Table I)",
         add_evaluate_arguments,
         run_evaluate,
+    ),
+    "fit": (
+        "fit a snapshot from detection files (text, CSV, .npy, JSON export), no bus",
+        offline.add_fit_arguments,
+        offline.run_fit,
     ),
     "serve": (
         "retrain when the store closes a day (and/or overnight) and publish snapshots",

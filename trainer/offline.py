@@ -1,0 +1,123 @@
+"""``whyte-trainer fit``: a snapshot from detection files, without the bus or the store.
+
+    whyte-trainer fit 2017-05-25.txt --out lincoln.snap --site lincoln --tz Europe/London
+
+Files are read by ``whyte.ingest.readers.read_detections`` (text, CSV, .npy,
+a store JSON export). What was watched: the coverage a file declares
+(``# coverage`` lines, a JSON export's reports), else its range header, else
+each local day's first to last detection. The area is the union of the files'
+headers and the detections' extent (widened by the disc's radius). The model
+options are the ``[model]`` settings of ``--config``; the site, area, zone
+and the week of observed hours go into the snapshot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+
+import numpy as np
+
+from whyte.ingest.readers import TextData, TextDataError, daily_watch, read_detections
+from whyte.query.core.keys import check_segment
+from whyte.query.core.settings import ConfigError, load
+
+
+def add_fit_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("files", nargs="+", metavar="FILE", help="detection files (any reader)")
+    parser.add_argument("--out", required=True, metavar="FILE", help="snapshot file to write")
+    parser.add_argument("--config", help="whyte TOML config ([model], site.* defaults)")
+    parser.add_argument("--site", help="site recorded in the snapshot (default: site.id)")
+    parser.add_argument("--area", help="area recorded in the snapshot (default: trainer.area)")
+    parser.add_argument("--tz", metavar="ZONE", help="IANA zone of the site (default: site.tz)")
+    parser.add_argument(
+        "--closed",
+        metavar="HH:MM-HH:MM",
+        help="closed hours, local: observed and empty (default: site.closed)",
+    )
+    parser.add_argument("--version", type=int, default=1, help="model version (default: 1)")
+    parser.add_argument(
+        "--weighted", action="store_true", help="the 4th column is a weight (an aggregated count)"
+    )
+
+
+def run_fit(args: argparse.Namespace) -> int:
+    import whyte.trainer.settings  # noqa: F401  (registers model.* and trainer.*)
+
+    config = load(args.config)
+    tz = args.tz or config["site.tz"]
+    try:
+        site = check_segment(args.site or config["site.id"], "site")
+        area = check_segment(args.area or config["trainer.area"], "area")
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    try:
+        ZoneInfo(tz)
+    except (ValueError, ZoneInfoNotFoundError):
+        raise ConfigError(f"--tz: unknown time zone {tz!r}") from None
+    closed = config["site.closed"] if args.closed is None else args.closed
+    if args.version < 0:
+        raise ConfigError(f"--version must be >= 0, got {args.version}")
+    files = [read_detections(path, args.weighted) for path in args.files]
+    data = fit_files(files, tz, closed, args.version, site, area, config)
+    try:
+        Path(args.out).write_bytes(data)
+    except OSError as exc:
+        raise ConfigError(f"cannot write {args.out}: {exc.strerror or exc}") from None
+    print(json.dumps({"out": args.out, "bytes": len(data), "site": site, "area": area, "tz": tz}))
+    return 0
+
+
+def fit_files(
+    files: list[TextData], tz: str, closed: str, version: int, site: str, area: str, config
+) -> bytes:
+    """The snapshot of a model fitted on `files` (see the module docstring)."""
+    from whyte.query import snapshot
+    from whyte.trainer.domain import Domain
+    from whyte.trainer.fit import fit
+    from whyte.trainer.jobs import coverage_metadata
+    from whyte.trainer.settings import fit_options
+
+    options = fit_options(config)
+    t = np.concatenate([f.t for f in files])
+    if t.size == 0:
+        raise TextDataError("the files hold no detections")
+    x, y, w = (np.concatenate([getattr(f, c) for f in files]) for c in ("x", "y", "w"))
+    spans = np.concatenate([watched(f, tz) for f in files])
+    bounds = _bounds(files, 0.5 * options.disc_diameter_m)
+    try:
+        domain = Domain.from_coverage(spans, bounds, closed or None, tz)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+    def progress(line: str) -> None:
+        print(f"fit: {line}", file=sys.stderr, flush=True)
+
+    model = fit(t, x, y, weights=w, domain=domain, options=options, progress=progress)
+    meta = coverage_metadata(t, spans, tz, closed, site, area)
+    return snapshot.dumps(model, version, bounds=list(bounds), **meta)
+
+
+def watched(data: TextData, tz: str) -> np.ndarray:
+    """What one file says was watched (coverage, else its header, else its daily watch)."""
+    if data.coverage is not None and data.coverage.size:
+        return data.coverage
+    if data.span is not None:
+        return np.array([data.span], dtype=float)
+    return daily_watch(data.t, tz)
+
+
+def _bounds(files: list[TextData], pad: float) -> tuple[float, float, float, float]:
+    boxes = [f.bounds for f in files if f.bounds is not None]
+    for f in files:
+        if len(f):
+            boxes.append((f.x.min() - pad, f.x.max() + pad, f.y.min() - pad, f.y.max() + pad))
+    return (
+        float(min(b[0] for b in boxes)),
+        float(max(b[1] for b in boxes)),
+        float(min(b[2] for b in boxes)),
+        float(max(b[3] for b in boxes)),
+    )
