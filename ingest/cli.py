@@ -16,7 +16,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from datetime import datetime
+from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
@@ -27,24 +27,35 @@ from whyte.query.core.bus import open_session, stop_event_on_signals, zenoh_conf
 from whyte.query.core.errors import DataError
 from whyte.query.core.settings import ConfigError, load, parse_overrides
 
+DEFAULT_SPEED = 1440.0  # a day of event time in a minute of wall time
+
 
 def log(message: str) -> None:
     print(f"whyte-ingest: {message}", file=sys.stderr, flush=True)
 
 
-def parse_start(text: str, tz: str) -> float | None:
-    """`now` -> None; an ISO date or date-time (naive = site time zone) -> Unix s."""
-    if text == "now":
-        return None
+def parse_start(text: str, tz: str, now: float | None = None) -> float:
+    """The local midnight a replay's first day moves to: today (`now`, `today`), `yesterday`,
+    or an ISO date.
+
+    Replays shift by whole days, so every detection keeps its time of day; a
+    date-time is accepted and its local date used.
+    """
+    back = {"now": 0, "today": 0, "yesterday": 1}
     try:
-        moment = datetime.fromisoformat(text)
-        if moment.tzinfo is None:
-            moment = moment.replace(tzinfo=ZoneInfo(tz))
+        zone = ZoneInfo(tz)
+        if text in back:
+            current = time.time() if now is None else now
+            moment = datetime.fromtimestamp(current, zone) - timedelta(days=back[text])
+        else:
+            moment = datetime.fromisoformat(text)
+            moment = moment.replace(tzinfo=zone) if moment.tzinfo is None else moment
     except (ValueError, ZoneInfoNotFoundError) as exc:
         raise ConfigError(
-            f"--start expects 'now' or an ISO date/time, got {text!r}: {exc}"
+            f"--start expects 'now', 'yesterday' or an ISO date (YYYY-MM-DD), got {text!r}: {exc}"
         ) from None
-    return moment.timestamp()
+    local = moment.astimezone(zone)
+    return datetime(local.year, local.month, local.day, tzinfo=zone).timestamp()
 
 
 # -- publish -------------------------------------------------------------------------
@@ -161,7 +172,7 @@ def _source(args: argparse.Namespace, config: Any, robot: str, spool: Spool):
         signature = _signature(
             "lincoln", str(path.resolve()), path.stat().st_size, tz, args.start, batching
         )
-    first_seq, start_used = spool.begin_source(signature, time.time() if start is None else start)
+    first_seq, start_used = spool.begin_source(signature, start)
     try:
         if args.sim:
             source = pub.sim_source(
@@ -169,7 +180,7 @@ def _source(args: argparse.Namespace, config: Any, robot: str, spool: Spool):
             )
         else:
             source = pub.lincoln_source(
-                path, start_used, tz, tuple(config["site.bounds"]), align_midnight=start is not None
+                path, start_used, tz, tuple(config["site.bounds"]), align_midnight=True
             )
     except (OSError, ValueError) as exc:
         raise ConfigError(str(exc)) from None
@@ -224,13 +235,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--start",
         default="now",
-        help="event time of the replay: 'now' or ISO date/time (naive = site tz)",
+        help="the day the replay's first day moves to: 'now' (today), 'yesterday' or an "
+        "ISO date (site tz); whole days, so times of day are kept; ingest refuses "
+        "detections more than ingest.max_future_s ahead (default: %(default)s)",
     )
     p.add_argument(
         "--speed",
         type=float,
-        default=1.0,
-        help="event time runs SPEED x faster than wall time; 0 = as fast as possible",
+        default=DEFAULT_SPEED,
+        help="event time runs SPEED x faster than wall time; 0 = as fast as possible "
+        "(default: %(default)g, a day in a minute; 1 = real time)",
     )
     p.add_argument(
         "--no-wait",

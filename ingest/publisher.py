@@ -34,6 +34,7 @@ import zenoh
 import zenoh.ext
 
 from whyte.ingest import wire
+from whyte.ingest.readers import read_detections, watched_spans
 from whyte.ingest.spool import Pending, Spool
 from whyte.query.core import keys
 from whyte.query.core.bus import encoding
@@ -62,32 +63,14 @@ class Source:
 def read_lincoln(
     path: str | Path,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, ...] | None]:
-    """Columns t, x, y of a Lincoln file and its optional header (t0 t1 xmin xmax ymin ymax).
-
-    A ``.npy`` file (an n x 3 float array t, x, y; no header) loads at once: large
-    replays such as ``bench/soak_fleet.py``.
-    """
-    path = Path(path)
-    if path.suffix == ".npy":
-        rows = np.load(path, allow_pickle=False)
-        if rows.ndim != 2 or rows.shape[1] < 3:
-            raise ValueError(f"{path}: expected an n x 3 array (t, x, y), got {rows.shape}")
-        rows = rows[np.argsort(rows[:, 0], kind="stable")].astype(np.float64)
-        return rows[:, 0].copy(), rows[:, 1].copy(), rows[:, 2].copy(), None
-    with path.open() as handle:
-        head = [handle.readline().split() for _ in range(3)]
+    """Columns t, x, y of a detection file (any ``ingest.readers`` kind: text, CSV, .npy,
+    JSON export) and its optional header (t0 t1 xmin xmax ymin ymax)."""
+    data = read_detections(path)
     header = None
-    skip = 0
-    if all(len(line) == 2 for line in head):
-        try:
-            header = tuple(float(v) for line in head for v in line)
-            skip = 3
-        except ValueError:
-            header = None
-    rows = np.loadtxt(path, usecols=(0, 1, 2), skiprows=skip, ndmin=2, dtype=np.float64)
-    order = np.argsort(rows[:, 0], kind="stable")
-    rows = rows[order]
-    return rows[:, 0].copy(), rows[:, 1].copy(), rows[:, 2].copy(), header
+    if data.span is not None and data.bounds is not None:
+        header = (*data.span, *data.bounds)
+    order = np.argsort(data.t, kind="stable")
+    return data.t[order], data.x[order], data.y[order], header
 
 
 def local_midnight(t: float, tz: str) -> float:
@@ -105,20 +88,25 @@ def lincoln_source(
     """A Lincoln file re-timed to `start`.
 
     With `align_midnight` the local midnight of the file's first day moves to
-    `start` (times of day are kept when `start` is a midnight); without, the
-    file's first instant moves to `start` (``--start now``).
+    `start` (times of day are kept when `start` is a midnight, as
+    ``whyte-ingest publish --start`` gives); without, the file's first instant
+    moves to `start`. The watched spans are those the file declares, else
+    each local day's first to last detection.
     """
-    t, x, y, header = read_lincoln(path)
-    if t.size == 0 and header is None:
+    data = read_detections(path)
+    order = np.argsort(data.t, kind="stable")
+    t, x, y = data.t[order], data.x[order], data.y[order]
+    if t.size == 0 and data.span is None and data.coverage is None:
         raise ValueError(f"{path}: no detections and no header")
-    t0 = header[0] if header else float(t[0])
-    t1 = header[1] if header else float(t[-1])
-    area = (header[2], header[3], header[4], header[5]) if header else tuple(bounds)
+    area = tuple(data.bounds) if data.bounds is not None else tuple(bounds)
+    watched = watched_spans(data, tz)  # declared, else each day's first to last detection
+    t0 = min(float(watched[0, 0]), float(t[0]) if t.size else np.inf)
     offset = start - (local_midnight(t0, tz) if align_midnight else t0)
     signature = json.dumps(
         {"kind": "lincoln", "path": str(Path(path).resolve()), "rows": int(t.size)}
     )
-    return Source(t + offset, x, y, ((t0 + offset, max(t1, t0) + offset),), area, signature)  # type: ignore[arg-type]
+    spans = tuple((float(lo) + offset, float(max(hi, lo)) + offset) for lo, hi in watched)
+    return Source(t + offset, x, y, spans, area, signature)  # type: ignore[arg-type]
 
 
 def sim_source(

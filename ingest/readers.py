@@ -47,6 +47,7 @@ __all__ = [
     "parse_lines",
     "read_detections",
     "read_text",
+    "watched_spans",
 ]
 
 COVERAGE_TAG = "# coverage"
@@ -84,6 +85,16 @@ def read_detections(path: str | Path, weighted: bool = False) -> TextData:
     if suffix == ".json":
         return _read_json(path, weighted)
     return read_text(path, weighted)
+
+
+def watched_spans(data: TextData, tz: str) -> np.ndarray:
+    """What a file says was watched: its coverage, else its range header, else each local
+    day's first to last detection (the robot's watch, as far as the data shows)."""
+    if data.coverage is not None and data.coverage.size:
+        return np.asarray(data.coverage, dtype=float).reshape(-1, 2)
+    if data.span is not None:
+        return np.array([data.span], dtype=float)
+    return daily_watch(data.t, tz)
 
 
 def daily_watch(t: np.ndarray, tz: str) -> np.ndarray:

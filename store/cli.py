@@ -3,6 +3,7 @@
     whyte-store ls --config whyte.toml [--json]
     whyte-store verify --data-dir data --site lincoln [--json]
     whyte-store export 2026-03-04 --config whyte.toml [--format txt|csv] [--expand 0.5]
+    whyte-store import 2017-05-25.txt --config whyte.toml
     whyte-store serve --config whyte.toml
 
 Exit codes: 0 fine, 1 `verify` found corruption or a torn tail, 2 bad input
@@ -17,6 +18,7 @@ import json
 import os
 import sys
 import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -217,6 +219,38 @@ def _savetxt(out: TextIO, table: np.ndarray, fmt: str) -> None:
         out.write(buffer.getvalue())
 
 
+# -- import ----------------------------------------------------------------------------------
+
+
+def cmd_import(args: argparse.Namespace, out: TextIO) -> int:
+    from whyte.store.importer import import_files
+    from whyte.store.shard import ShardStore
+
+    config = resolve(args)
+    site = check_segment(config["site.id"], "site")
+    data_dir = Path(config["store.data_dir"])
+    if not data_dir.is_dir():
+        raise StoreError(f"data directory {data_dir} does not exist")
+    with ShardStore(data_dir, site, config["site.tz"]) as store:
+        results = import_files(args.files, store, config["site.tz"], tuple(config["site.bounds"]))
+        closed = [] if args.keep_open else store.close_days_before(time.time())
+    if args.json:
+        json.dump({"files": [asdict(r) for r in results], "closed_days": closed}, out)
+        out.write("\n")
+        return 0
+    for r in results:
+        out.write(
+            f"{r.path}: robot {r.robot}: stored {r.stored_detections} of {r.detections} "
+            f"detections ({r.stored_messages} messages new, {r.duplicate_messages} already "
+            f"stored)\n"
+        )
+        if r.outside:
+            out.write(f"  left out {r.outside} detections outside site.bounds\n")
+    if closed:
+        out.write(f"closed {len(closed)} day(s): {', '.join(closed)}\n")
+    return 0
+
+
 # -- serve (the bus process, store/serve.py) -------------------------------------------------
 
 
@@ -278,13 +312,38 @@ def add_export(sub: Any) -> None:
     p.set_defaults(func=cmd_export)
 
 
+def add_import(sub: Any) -> None:
+    p = sub.add_parser(
+        "import",
+        help="store detection files (text, CSV, .npy, JSON export) into shards, exactly once",
+        description="Store detection files into the daily shards, exactly once: a file's "
+        "detections become messages of robot import-<digest of the data>, so importing the "
+        "same data again stores nothing new. Needs the store service stopped (it holds the "
+        "data directory).",
+    )
+    p.add_argument("files", nargs="+", metavar="FILE", help="detection files")
+    p.add_argument(
+        "--keep-open",
+        action="store_true",
+        help="leave the days open (default: close the days that ended, as the store would)",
+    )
+    _common(p)
+    p.set_defaults(func=cmd_import)
+
+
 def add_serve(sub: Any) -> None:
     p = sub.add_parser("serve", help="persist validated messages into shards and ack them")
     _common(p, json_flag=False)
     p.set_defaults(func=cmd_serve)
 
 
-SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (add_ls, add_verify, add_export, add_serve)
+SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (
+    add_ls,
+    add_verify,
+    add_export,
+    add_import,
+    add_serve,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

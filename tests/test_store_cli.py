@@ -90,24 +90,28 @@ def test_export_text_is_lincoln_compatible(data_dir):
     code, text = run("export", "2026-03-04", *common(data_dir))
     assert code == 0
     lines = text.splitlines()
-    start = datetime(2026, 3, 4, tzinfo=ZoneInfo(TZ)).timestamp()
-    assert [float(v) for v in lines[0].split()] == [start, start + 86_400]
+    # the header spans what was watched (the coverage report, 09:00-11:00) and every
+    # detection (a second robot's batch at 21:00 without coverage), not the whole day
+    assert lines[3] == f"# coverage {T0:.6f} {T0 + 7200:.6f}"
     assert lines[1].split() == ["-8", "10"] and lines[2].split() == ["-2", "15"]
-    table = np.loadtxt(io.StringIO("\n".join(lines[3:])))
+    table = np.loadtxt(io.StringIO("\n".join(lines[4:])))
     assert table.shape == (50, 3) and np.all(np.diff(table[:, 0]) >= 0)
-    assert (table[:, 0] >= start).all() and (table[:, 0] < start + 86_400).all()
+    assert [float(v) for v in lines[0].split()] == pytest.approx(
+        [T0, max(T0 + 7200, table[-1, 0])], abs=1e-6
+    )
 
 
 def test_export_csv_json_and_expand(data_dir):
     code, text = run("export", "2026-03-04", "--format", "csv", *common(data_dir))
     lines = text.splitlines()
-    assert code == 0 and lines[0] == "t,x,y,robot,confidence" and len(lines) == 51
-    assert {line.split(",")[3] for line in lines[1:]} == {"r0", "r1"}
+    assert code == 0 and lines[0] == f"# coverage {T0:.6f} {T0 + 7200:.6f}"
+    assert lines[1] == "t,x,y,robot,confidence" and len(lines) == 52
+    assert {line.split(",")[3] for line in lines[2:]} == {"r0", "r1"}
     code, text = run("export", "2026-03-04", "--json", *common(data_dir))
     doc = json.loads(text)
     assert code == 0 and len(doc["t"]) == 50 and doc["coverage"]["t1"] == [T0 + 7200]
     code, text = run("export", "2026-03-04", "--expand", "0.5", *common(data_dir))
-    table = np.loadtxt(io.StringIO(text), skiprows=3)
+    table = np.loadtxt(io.StringIO(text), skiprows=3)  # loadtxt skips '# coverage' lines
     assert code == 0 and table.shape[1] == 4 and np.isclose(table[:, 3].sum(), 50, rtol=1e-4)
 
 
@@ -158,8 +162,8 @@ def test_export_reads_back_with_the_trainer_text_reader(data_dir):
 
     code, text = run("export", "2026-03-04", *common(data_dir))
     parsed = readers.parse_lines(text.splitlines(), "export")
-    start = datetime(2026, 3, 4, tzinfo=ZoneInfo(TZ)).timestamp()
-    assert code == 0 and parsed.t.size == 50 and parsed.span == (start, start + 86_400)
+    assert code == 0 and parsed.t.size == 50 and parsed.span[0] == pytest.approx(T0)
+    assert parsed.coverage.tolist() == [[T0, T0 + 7200]]
     code, text = run("export", "2026-03-04", "--expand", "0.5", *common(data_dir))
     assert code == 0
     weighted = readers.parse_lines(text.splitlines(), "export", weighted=True)

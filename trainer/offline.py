@@ -21,7 +21,7 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
 
-from whyte.ingest.readers import TextData, TextDataError, daily_watch, read_detections
+from whyte.ingest.readers import TextData, TextDataError, read_detections, watched_spans
 from whyte.query.core.keys import check_segment
 from whyte.query.core.settings import ConfigError, load
 
@@ -86,7 +86,7 @@ def fit_files(
     if t.size == 0:
         raise TextDataError("the files hold no detections")
     x, y, w = (np.concatenate([getattr(f, c) for f in files]) for c in ("x", "y", "w"))
-    spans = np.concatenate([watched(f, tz) for f in files])
+    spans = np.concatenate([watched_spans(f, tz) for f in files])
     bounds = _bounds(files, 0.5 * options.disc_diameter_m)
     try:
         domain = Domain.from_coverage(spans, bounds, closed or None, tz)
@@ -99,15 +99,6 @@ def fit_files(
     model = fit(t, x, y, weights=w, domain=domain, options=options, progress=progress)
     meta = coverage_metadata(t, spans, tz, closed, site, area)
     return snapshot.dumps(model, version, bounds=list(bounds), **meta)
-
-
-def watched(data: TextData, tz: str) -> np.ndarray:
-    """What one file says was watched (coverage, else its header, else its daily watch)."""
-    if data.coverage is not None and data.coverage.size:
-        return data.coverage
-    if data.span is not None:
-        return np.array([data.span], dtype=float)
-    return daily_watch(data.t, tz)
 
 
 def _bounds(files: list[TextData], pad: float) -> tuple[float, float, float, float]:
