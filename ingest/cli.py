@@ -22,7 +22,7 @@ from typing import Any
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 from whyte.ingest.spool import Spool, SpoolError
-from whyte.query.core import keys
+from whyte.query.core import helptext, keys
 from whyte.query.core.bus import open_session, stop_event_on_signals, zenoh_config
 from whyte.query.core.errors import DataError
 from whyte.query.core.settings import ConfigError, load, parse_overrides
@@ -205,7 +205,7 @@ def serve(args: argparse.Namespace, stop: threading.Event) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="whyte-ingest", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="whyte-ingest", description=helptext.summary(__doc__))
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("publish", help="replay detections as a robot, through a disk spool")

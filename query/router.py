@@ -25,7 +25,7 @@ from collections.abc import Sequence
 import zenoh
 
 from whyte.query import snapshot
-from whyte.query.core import keys
+from whyte.query.core import helptext, keys
 from whyte.query.core.bus import build_config, open_session, stop_event_on_signals
 from whyte.query.core.settings import ConfigError, load
 
@@ -176,7 +176,7 @@ def run(
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m whyte.query.router", description=__doc__.split("\n")[0]
+        prog="python -m whyte.query.router", description=helptext.summary(__doc__)
     )
     parser.add_argument("--config", help="whyte TOML config (router.*, bus.zenoh_config)")
     parser.add_argument(

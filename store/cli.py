@@ -26,6 +26,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from whyte.query.core import helptext
 from whyte.query.core.errors import DataError
 from whyte.query.core.keys import check_segment
 from whyte.query.core.settings import ConfigError, load, parse_overrides
@@ -292,7 +293,7 @@ def add_verify(sub: Any) -> None:
 
 
 def add_export(sub: Any) -> None:
-    p = sub.add_parser("export", help="print one day's detections as `t x y` rows")
+    p = sub.add_parser("export", help="print one day's detections (t x y rows) and watched spans")
     p.add_argument("day", help="local day YYYY-MM-DD")
     p.add_argument(
         "--format",
@@ -347,7 +348,7 @@ SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="whyte-store", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="whyte-store", description=helptext.summary(__doc__))
     sub = parser.add_subparsers(dest="command", required=True)
     for add in SUBCOMMANDS:
         add(sub)

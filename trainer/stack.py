@@ -19,6 +19,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from whyte.query.core import helptext
 from whyte.query.core.bus import stop_event_on_signals
 from whyte.query.core.settings import ConfigError, load
 from whyte.trainer.supervise import Supervisor, port_open, python_module, wait_until
@@ -90,9 +91,9 @@ def demo(args: argparse.Namespace, stop: threading.Event) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="whyte-stack",
-        description=__doc__.split("\n")[0],
+        description=helptext.summary(__doc__),
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=__doc__.split("\n", 2)[2],
+        epilog=helptext.body(__doc__),
     )
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("up", help="run router, store, ingest and trainer from one config")

@@ -38,6 +38,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from whyte.query.core import helptext
 from whyte.query.core.settings import dumps as dump_toml
 from whyte.query.fleet import acl
 from whyte.query.fleet.acl import Credentials
@@ -370,8 +371,8 @@ def log(message: str) -> None:
     print(f"{NAME}: {message}", file=sys.stderr, flush=True)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog=NAME, description=__doc__.split("\n")[0])
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=NAME, description=helptext.summary(__doc__))
     sub = parser.add_subparsers(dest="command", required=True)
     gen = sub.add_parser("generate", help="write certificates, passwords, configs and ACLs")
     gen.add_argument("--inventory", required=True, help="fleet inventory TOML")
@@ -385,7 +386,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     chk.add_argument("--inventory", required=True, help="fleet inventory TOML")
     ref = sub.add_parser("refusals", help="list the ACL refusals in a router log (RUST_LOG trace)")
     ref.add_argument("--log", required=True, help="router output file")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     if args.command == "refusals":
         return _print_refusals(Path(args.log))
     try:
