@@ -49,6 +49,7 @@ __all__ = [
     "model_bounds",
     "p_any",
     "poisson_interval",
+    "poisson_intervals",
     "presence_map",
 ]
 
@@ -78,6 +79,34 @@ def poisson_interval(mean: float, level: float = DEFAULT_LEVEL) -> tuple[int, in
     low = int(k[np.nonzero(below <= tail + slack)[0][-1]])
     high = int(k[min(k.size - 1, int(np.searchsorted(cdf, 1.0 - tail - slack)))])
     return low, high
+
+
+def poisson_intervals(means: Any, level: float = DEFAULT_LEVEL) -> tuple[np.ndarray, np.ndarray]:
+    """``poisson_interval`` for an array of means (the same bounds, vectorised)."""
+    lam = np.asarray(means, dtype=float)
+    if not (np.all(np.isfinite(lam)) and np.all(lam >= 0)):
+        raise ValueError("Poisson means must be finite and >= 0")
+    if not 0 < level < 1:
+        raise ValueError(f"level must be in (0, 1), got {level!r}")
+    flat = lam.ravel()
+    low, high = np.zeros(flat.size, dtype=int), np.zeros(flat.size, dtype=int)
+    tail, slack = (1.0 - level) / 2.0, 1e-12
+    top = int(np.ceil(flat.max() + 12 * np.sqrt(flat.max()) + 12)) if flat.size else 0
+    k = np.arange(top + 1, dtype=float)
+    log_k_factorial = _log_factorial(k)
+    step = max(1, 4_000_000 // (top + 1))
+    for lo in range(0, flat.size, step):
+        part = flat[lo : lo + step]
+        positive = part > 0
+        safe = np.where(positive, part, 1.0)
+        log_pmf = k[None, :] * np.log(safe)[:, None] - safe[:, None] - log_k_factorial[None, :]
+        cdf = np.cumsum(np.exp(log_pmf), axis=1)
+        below = np.concatenate([np.zeros((part.size, 1)), cdf[:, :-1]], axis=1)
+        low_part = np.sum(below <= tail + slack, axis=1) - 1  # the largest k with P(N<k) <= tail
+        high_part = np.argmax(cdf >= 1.0 - tail - slack, axis=1)
+        low[lo : lo + step] = np.where(positive, low_part, 0)
+        high[lo : lo + step] = np.where(positive, high_part, 0)
+    return low.reshape(lam.shape), high.reshape(lam.shape)
 
 
 def _log_factorial(k: np.ndarray) -> np.ndarray:

@@ -283,3 +283,15 @@ def test_week_time_is_local_and_wraps():
     assert week.exposure(later + 7 * 60, later + 67 * 60).observed == pytest.approx(1.0)
     whole = week.exposure(0.0, WEEK_S)
     assert whole.observed == pytest.approx(7.25 / 168)
+
+
+def test_the_vectorised_intervals_are_the_scalar_ones():
+    means = np.concatenate(
+        [[0.0, 1e-4, 0.02, 0.3, 1.0, 2.5, 7.0, 30.0, 150.0, 900.0],
+         np.random.default_rng(1).exponential(5.0, 200)]
+    )  # fmt: skip
+    low, high = questions.poisson_intervals(means.reshape(15, 14), 0.9)
+    expected = np.array([questions.poisson_interval(m, 0.9) for m in means])
+    assert low.shape == (15, 14)
+    assert np.array_equal(low.ravel(), expected[:, 0])
+    assert np.array_equal(high.ravel(), expected[:, 1])
