@@ -301,6 +301,7 @@ def run_info(ctx: Context) -> dict[str, Any]:
         "area": meta.get("area"),
         "model_tz": meta.get("tz"),
         "week_coverage_h": None if coverage is None else coverage.hours(),
+        "answer_coverage_h": None if coverage is None else questions.coverage_of(model).hours(),
         "source": ctx.held.source,
         "version": ctx.held.version,
         "size_bytes": ctx.held.size_bytes,
@@ -409,8 +410,17 @@ def run_at(ctx: Context) -> dict[str, Any]:
 def _uncertainty(answer: questions.Count) -> str:
     return (
         f"{answer.level:.0%} Poisson interval {answer.low}–{answer.high}; "
-        f"P(at least one) {answer.p_any:.0%}"
+        f"P(at least one) {_percent(answer.p_any)}"
     )
+
+
+def _percent(p: float) -> str:
+    """62%, and "< 1%" / "> 99%" rather than a rounded 0% or 100%."""
+    if 0 < p < 0.01:
+        return "< 1%"
+    if 0.99 < p < 1:
+        return "> 99%"
+    return f"{p:.0%}"
 
 
 def _coverage_warning(exposure: questions.Exposure | None) -> str | None:

@@ -35,6 +35,12 @@ def info_text(info: dict[str, Any]) -> str:
             f"observed   {week['observed']:.1f} h of the week's 168 h, closed "
             f"{week['closed']:.1f} h, never observed {week['unobserved']:.1f} h"
         )
+        used = info.get("answer_coverage_h") or week
+        if used["observed"] != week["observed"]:
+            lines.append(
+                f"           (periods divide a day: those hours count on every day, "
+                f"{used['observed']:.1f} h a week)"
+            )
     else:
         lines.append("observed   (coverage not recorded: a format-1 snapshot)")
     span = info.get("training_span")
