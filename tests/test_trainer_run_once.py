@@ -10,6 +10,7 @@ from pathlib import Path
 from whyte.ingest import wire
 from whyte.ingest.sim import BOUNDS, Simulator
 from whyte.query import snapshot
+from whyte.query.coverage import WeekCoverage
 from whyte.store.shard import ShardStore
 
 REPO = Path(__file__).resolve().parents[1]
@@ -73,6 +74,10 @@ def test_run_once_fits_the_closed_days_and_writes_a_snapshot(tmp_path):
     assert "training on 2 day(s)" in done.stderr and "period" in done.stderr  # progress lines
     model = snapshot.loads((tmp_path / "model.whyte").read_bytes())
     assert model.metadata["trained_through"] == "2026-03-03"
+    # the config's site, area and zone, and the hours the two days were watched
+    meta = model.metadata
+    assert (meta["site"], meta["area"], meta["tz"]) == ("site1", "main", "UTC")
+    assert WeekCoverage.from_plain(meta["week"]).hours()["observed"] > 0
 
 
 def test_run_once_without_closed_days_says_so_in_one_line(tmp_path):
