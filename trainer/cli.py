@@ -73,7 +73,8 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
         nargs="+",
         required=True,
         metavar="FILE",
-        help="training files (t x y [...] per line, optional range header)",
+        help="training files: text (t x y [...] per line, optional range header), CSV, "
+        ".npy or a whyte-store JSON export",
     )
     parser.add_argument(
         "--test",
