@@ -63,7 +63,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--level", type=float, default=0.9)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
-    import whyte.trainer.settings  # noqa: F401
     from whyte.query import snapshot
     from whyte.query.core.settings import load
     from whyte.trainer.offline import fit_files

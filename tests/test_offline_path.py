@@ -200,3 +200,16 @@ def test_publish_start_is_a_whole_day_and_the_default_speed_replays_a_day_in_a_m
         parse_start("next week", TZ)
     args = build_parser().parse_args(["publish", "--sim"])
     assert args.speed == DEFAULT_SPEED and 86_400 / args.speed == pytest.approx(60.0)
+
+
+def test_the_python_api_snapshot_records_the_zone_and_the_watched_hours(day):
+    import whyte
+
+    t, x, y, coverage = day
+    model = whyte.fit(t, x, y, observed=coverage, tz=TZ)
+    back = snapshot.loads(model.to_bytes(1))
+    assert back.metadata["tz"] == TZ
+    assert back.metadata["training_span"] == [coverage[0, 0], coverage[-1, 1]]
+    from whyte.query.coverage import WeekCoverage
+
+    assert WeekCoverage.from_plain(back.metadata["week"]).hours()["observed"] == 9.0

@@ -38,6 +38,7 @@ from numpy.typing import ArrayLike
 from sklearn.exceptions import NotFittedError as _SklearnNotFittedError
 
 from whyte.query import snapshot
+from whyte.query.coverage import WeekCoverage
 from whyte.query.model import WhyteModel
 from whyte.trainer.domain import Domain, daily_watch
 from whyte.trainer.fit import FitOptions, validate_detections
@@ -161,6 +162,7 @@ class WhyteEstimator:
                 stacklevel=2,
             )
         self._set_fitted(model, domain)
+        self.tz_ = tz
         return self
 
     def _options(self) -> FitOptions:
@@ -209,7 +211,17 @@ class WhyteEstimator:
     # -- persistence ------------------------------------------------------------
     def to_bytes(self, version: int = 0) -> bytes:
         """The model as a snapshot (``version``: its sequence number; the trainer counts from 1)."""
-        return snapshot.dumps(self._fitted(), version)
+        return snapshot.dumps(self._fitted(), version, **self._coverage())
+
+    def _coverage(self) -> dict[str, Any]:
+        """The zone, training span and week of watched (and closed) hours the snapshot keeps."""
+        domain, tz = self.domain_, self.tz_
+        spans = np.concatenate([domain.observed, domain.closed])
+        return {
+            "tz": tz,
+            "training_span": [float(spans[:, 0].min()), float(spans[:, 1].max())],
+            "week": WeekCoverage.from_spans(domain.observed, tz, domain.closed).to_plain(),
+        }
 
     def save(self, path: str | os.PathLike, version: int = 0) -> None:
         """Write the snapshot to ``path`` (atomically: a reader never sees half a file)."""

@@ -45,7 +45,6 @@ def add_fit_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_fit(args: argparse.Namespace) -> int:
-    import whyte.trainer.settings  # noqa: F401  (registers model.* and trainer.*)
 
     config = load(args.config)
     tz = args.tz or config["site.tz"]
