@@ -295,3 +295,29 @@ def test_the_vectorised_intervals_are_the_scalar_ones():
     assert low.shape == (15, 14)
     assert np.array_equal(low.ravel(), expected[:, 0])
     assert np.array_equal(high.ravel(), expected[:, 1])
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("week", {"tz": TZ, "bin_s": 900.0, "observed": b"\x00", "closed": b"\x00"}),
+        ("week", {"tz": "Nowhere/X", "bin_s": 900.0, "observed": b"\0" * 84, "closed": b"\0" * 84}),
+        ("week", {"tz": TZ, "bin_s": 0.0, "observed": b"", "closed": b""}),
+        ("week", [1, 2]),
+        ("tz", "../../etc/passwd"),
+        ("site", 7),
+        ("span", [5.0, 1.0]),
+    ],
+)
+def test_a_snapshot_with_bad_coverage_fields_is_refused(field, value):
+    import zlib
+
+    import msgpack
+
+    outer = msgpack.unpackb(snapshot.dumps(covered_model(), 3), raw=False)
+    body = msgpack.unpackb(outer["body"], raw=False)
+    body[field] = value
+    outer["body"] = msgpack.packb(body, use_bin_type=True)
+    outer["crc32"] = zlib.crc32(outer["body"])
+    with pytest.raises(snapshot.SnapshotError, match="malformed"):
+        snapshot.loads(msgpack.packb(outer, use_bin_type=True))
