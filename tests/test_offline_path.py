@@ -213,3 +213,20 @@ def test_the_python_api_snapshot_records_the_zone_and_the_watched_hours(day):
     from whyte.query.coverage import WeekCoverage
 
     assert WeekCoverage.from_plain(back.metadata["week"]).hours()["observed"] == 9.0
+
+
+def test_csv_without_header_and_weighted_exports_read_back(tmp_path, stored, day):
+    plain = tmp_path / "plain.csv"
+    plain.write_text("# coverage 100 200\n150,1.5,2.5\n120,0.5,-1\n")
+    data = read_detections(plain)
+    assert data.t.tolist() == [120.0, 150.0] and data.x.tolist() == [0.5, 1.5]
+    assert data.coverage.tolist() == [[100.0, 200.0]]
+    for flags, suffix in ((["--format", "csv"], "csv"), (["--json"], "json"), ([], "txt")):
+        code, text = run_store("export", DAY, "--expand", "0.5", *store_args(stored, *flags))
+        path = tmp_path / f"expanded.{suffix}"
+        path.write_text(text)
+        weighted = read_detections(path, weighted=True)
+        # each detection is a disc of points whose weights sum to one
+        assert code == 0 and weighted.w.sum() == pytest.approx(day[0].size, rel=1e-4)
+        watched = float(np.sum(np.diff(weighted.coverage, axis=1)))
+        assert watched == pytest.approx(9 * 3600, abs=1e-3)  # the JSON keeps both reports
