@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import math
 import os
 import sys
 import threading
@@ -117,7 +118,7 @@ def cmd_export(args: argparse.Namespace, out: TextIO) -> int:
     spans = watched_spans(data)
     if spans.size:  # the header must hold every detection too (readers check it)
         ends = [float(spans[0, 0]), float(spans[-1, 1]), *_extent(data.t)]
-        domain = (min(ends), max(ends), *config["site.bounds"])
+        domain = (min(ends), max(ends), *_area(data, config["site.bounds"]))
     else:  # nothing watched and nothing seen: the local day, as before
         local = LocalDays(data.tz or config["site.tz"])
         domain = (local.start(day), local.end(day), *config["site.bounds"])
@@ -133,6 +134,21 @@ def cmd_export(args: argparse.Namespace, out: TextIO) -> int:
 
 def _extent(t: np.ndarray) -> list[float]:
     return [float(t.min()), float(t.max())] if t.size else []
+
+
+def _area(data: DayData, bounds: Sequence[float]) -> tuple[float, float, float, float]:
+    """The site's bounds, widened to hold every row (expanded discs reach past the edge:
+    readers check that rows lie inside the header)."""
+    columns, _ = _columns(data)
+    xs, ys = [bounds[0], bounds[1], *_extent(columns[1])], [bounds[2], bounds[3]]
+    ys += _extent(columns[2])
+    # outward to the millimetre: the header's %g and the rows' %.5f must still nest
+    return (
+        math.floor(min(xs) * 1000) / 1000,
+        math.ceil(max(xs) * 1000) / 1000,
+        math.floor(min(ys) * 1000) / 1000,
+        math.ceil(max(ys) * 1000) / 1000,
+    )
 
 
 def watched_spans(data: DayData) -> np.ndarray:
@@ -172,7 +188,7 @@ def _export_text(data: DayData, domain: tuple[float, ...], spans: np.ndarray, ou
     """Lincoln-compatible text: `t0 t1` / `xmin xmax` / `ymin ymax` (first to last watched
     instant), the watched spans as `# coverage` lines, then `t x y [w]` rows."""
     t0, t1, xmin, xmax, ymin, ymax = domain
-    out.write(f"{t0:.6f} {t1:.6f}\n{xmin:g} {xmax:g}\n{ymin:g} {ymax:g}\n")
+    out.write(f"{t0:.6f} {t1:.6f}\n{xmin:.10g} {xmax:.10g}\n{ymin:.10g} {ymax:.10g}\n")
     _write_coverage(out, spans)
     columns, formats = _columns(data)
     _savetxt(out, np.column_stack(columns), " ".join(formats))
