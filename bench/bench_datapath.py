@@ -24,7 +24,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -35,14 +34,10 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from whyte.query.core.processes import free_port, start_logged, stop, wait_until  # noqa: E402
+
 SITE = "bench"
 START_T = 1772409600.0  # 2026-03-02 00:00 UTC: inside the validation window
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def batches(robot: str, count: int, size: int) -> list[bytes]:
@@ -136,8 +131,7 @@ def role_robot(
         Publisher(session, SITE, robot, sp, settings, lambda m: None) as publisher,
     ):
         Path(out + ".ready").write_text("1")
-        while not Path(out + ".go").exists():
-            time.sleep(0.01)
+        wait_until(Path(out + ".go").exists, 600, "the go signal", interval_s=0.01)
         started = time.perf_counter()
         code = publisher.run(messages, 0.0, stop, wait=True, timeout_s=120.0)
         finished = time.perf_counter()
@@ -160,15 +154,7 @@ class Children:
         self.env = {**os.environ, "PYTHONPATH": str(REPO)}
 
     def start(self, name: str, *argv: str) -> subprocess.Popen:
-        log = (self.workdir / f"{name}.log").open("wb")
-        proc = subprocess.Popen(
-            [sys.executable, *argv],
-            cwd=REPO,
-            env=self.env,
-            stdout=log,
-            stderr=log,
-            stdin=subprocess.DEVNULL,
-        )
+        proc = start_logged([sys.executable, *argv], self.workdir / f"{name}.log", self.env, REPO)
         self.procs.append(proc)
         self.names[proc.pid] = name
         return proc
@@ -186,31 +172,19 @@ class Children:
         return out
 
     def close(self) -> None:
-        for proc in self.procs:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        for proc in self.procs:
-            try:
-                proc.wait(15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5)
+        for proc in reversed(self.procs):
+            stop(proc, 15, signal.SIGTERM)
 
 
 def wait_file(path: Path, timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while not path.exists():
-        if time.monotonic() > deadline:
-            raise SystemExit(f"bench: timed out waiting for {path}")
-        time.sleep(0.02)
+    wait_until(path.exists, timeout, str(path), interval_s=0.02)
 
 
 def wait_log(path: Path, text: str, timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while text not in (path.read_text(errors="replace") if path.exists() else ""):
-        if time.monotonic() > deadline:
-            raise SystemExit(f"bench: timed out waiting for {text!r} in {path}")
-        time.sleep(0.05)
+    def said() -> bool:
+        return text in (path.read_text(errors="replace") if path.exists() else "")
+
+    wait_until(said, timeout, f"{text!r} in {path}")
 
 
 def store_status(endpoint: str) -> dict:

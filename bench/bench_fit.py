@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import resource
 import statistics
 import sys
 import time
@@ -32,6 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from whyte.ingest.sim import BOUNDS, Simulator
+from whyte.query.core.processes import peak_rss_bytes
 from whyte.query.model import project_time
 from whyte.store.expansion import expand
 from whyte.trainer.domain import Domain
@@ -41,7 +41,7 @@ MONDAY = 1_700_438_400.0  # 2023-11-20 00:00 UTC
 
 
 def peak_rss_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+    return peak_rss_bytes() / 2**20
 
 
 def median_ms(fn, repeats: int) -> float:

@@ -19,9 +19,9 @@ Prints batches/s and detections/s received per mode and the ratio. Exits 0.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -31,14 +31,10 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from whyte.query.core.processes import free_port, port_open, wait_until  # noqa: E402
+
 SITE = "bench"
 KEY = f"whyte/{SITE}/robots/robot1/detections"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def client_config(config: str, endpoint: str):
@@ -87,9 +83,8 @@ def role_pub(config: str, endpoint: str, count: int, size: int) -> int:
     payload = wire.encode(wire.DetectionBatch(SITE, "robot1", "map", 0, t, x, y))
     with zenoh.open(client_config(config, endpoint)) as session:
         pub = session.declare_publisher(KEY, congestion_control=zenoh.CongestionControl.BLOCK)
-        deadline = time.monotonic() + 15
-        while not pub.matching_status.matching and time.monotonic() < deadline:
-            time.sleep(0.02)
+        with contextlib.suppress(TimeoutError):  # unmatched: put anyway, the count will say
+            wait_until(lambda: pub.matching_status.matching, 15, "a subscriber", interval_s=0.02)
         for _ in range(count):
             pub.put(payload)
         time.sleep(0.5)
@@ -120,7 +115,7 @@ def run_mode(mode: str, port: int, fleet: Path, work: Path, count: int, size: in
         subprocess.Popen(router, cwd=REPO, stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
     ]
     try:
-        time.sleep(1.5)
+        wait_until(lambda: port_open(port), 15, f"the router on port {port}")
         procs.append(
             subprocess.Popen(
                 [
@@ -139,9 +134,8 @@ def run_mode(mode: str, port: int, fleet: Path, work: Path, count: int, size: in
                 cwd=REPO,
             )
         )
-        deadline = time.monotonic() + 20
-        while not Path(out + ".ready").exists() and time.monotonic() < deadline:
-            time.sleep(0.05)
+        with contextlib.suppress(TimeoutError):  # not ready: run anyway, the count will say
+            wait_until(Path(out + ".ready").exists, 20, "the subscriber")
         subprocess.run(
             [
                 *me,

@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
+import signal
 import statistics
 import subprocess
 import sys
@@ -35,6 +35,7 @@ import zenoh
 from whyte.query import snapshot
 from whyte.query.core import keys
 from whyte.query.core.bus import build_config
+from whyte.query.core.processes import free_port, stop, wait_until
 from whyte.query.peer import QueryPeer
 
 REPO = Path(__file__).resolve().parents[1]
@@ -98,26 +99,20 @@ def in_process(data: bytes, repeat: int) -> dict[str, dict[str, float]]:
     }
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _client(port: int) -> zenoh.Config:
     return build_config("", "client", [], [f"tcp/127.0.0.1:{port}"])
 
 
-def _wait(predicate: Callable[[], bool], timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"timed out waiting for {what}")
-        time.sleep(0.001)
+def _open(port: int) -> zenoh.Session | None:
+    """A client session, or None while the router is not up yet."""
+    try:
+        return zenoh.open(_client(port))
+    except zenoh.ZError:
+        return None
 
 
 def over_zenoh(data: bytes, repeat: int) -> dict[str, dict[str, float]]:
-    port = _free_port()
+    port = free_port()
     router = subprocess.Popen(
         [sys.executable, "-m", "whyte.query.router", "--listen", f"tcp/127.0.0.1:{port}"],
         cwd=REPO,
@@ -127,15 +122,7 @@ def over_zenoh(data: bytes, repeat: int) -> dict[str, dict[str, float]]:
     )
     key = keys.model(SITE, AREA)
     try:
-        deadline = time.monotonic() + 20
-        while True:
-            try:
-                trainer = zenoh.open(_client(port))
-                break
-            except zenoh.ZError:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.05)
+        trainer = wait_until(lambda: _open(port), 20, "a session with the router")
         with trainer, zenoh.open(_client(port)) as reader:
 
             def cached() -> bool:  # re-put until the router's subscription reached us
@@ -143,7 +130,7 @@ def over_zenoh(data: bytes, repeat: int) -> dict[str, dict[str, float]]:
                 time.sleep(0.01)
                 return any(r.ok is not None for r in reader.get(key, timeout=1.0))
 
-            _wait(cached, 10, "the router to cache the snapshot")
+            wait_until(cached, 10, "the router to cache the snapshot", interval_s=0.001)
 
             def get_bytes() -> bytes:
                 replies = [r.ok for r in reader.get(key, timeout=2.0) if r.ok is not None]
@@ -172,8 +159,7 @@ def over_zenoh(data: bytes, repeat: int) -> dict[str, dict[str, float]]:
             )
             return results
     finally:
-        router.terminate()
-        router.wait(10)
+        stop(router, 10, signal.SIGTERM)
 
 
 def _put_to_peer(

@@ -33,13 +33,13 @@ from whyte.ingest import wire
 from whyte.ingest.sim import BOUNDS, Simulator
 from whyte.query.core import keys
 from whyte.query.core.bus import open_session, zenoh_config
+from whyte.query.core.processes import Supervisor, free_port, wait_until
 from whyte.query.core.settings import dumps as dump_toml
 from whyte.query.core.settings import load
 from whyte.query.peer import QueryPeer
 from whyte.query.status import by_process
 from whyte.store.shard import ShardStore
-from whyte.trainer.stack import start_services
-from whyte.trainer.supervise import Supervisor, free_port, python_module, wait_until
+from whyte.trainer.launch import sim_robot, start_services
 
 SITE = "bench"
 MONDAY = 1_764_547_200.0  # 2025-12-01 00:00 UTC
@@ -136,25 +136,7 @@ def main() -> int:
                     start = time.strftime("%Y-%m-%dT%H:%M:%S+00:00", time.gmtime(day))
                     robot = supervisor.start(
                         name,
-                        python_module(
-                            "ingest",
-                            "publish",
-                            "--config",
-                            str(config_path),
-                            "--robot",
-                            name,
-                            "--sim",
-                            "--robots",
-                            str(args.rounds),
-                            "--days",
-                            "1.5",
-                            "--per-day",
-                            str(args.per_day),
-                            "--start",
-                            start,
-                            "--speed",
-                            "0",
-                        ),
+                        sim_robot(config_path, name, args.rounds, 1.5, args.per_day, start, 0),
                     )
                     label = time.strftime("%Y-%m-%d", time.gmtime(day))
                     wait_until(lambda label=label: label in closed, 120, f"{label} to close")

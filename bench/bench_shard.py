@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import shutil
 import sys
 import tempfile
@@ -25,6 +24,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from whyte.ingest.wire import DetectionBatch
+from whyte.query.core.processes import peak_rss_bytes
 from whyte.store.shard import ShardStore, SyncPolicy
 
 DAY0 = 1_772_582_400.0  # 2026-03-04 00:00 UTC
@@ -51,7 +51,7 @@ def make_batches(count: int, size: int, robots: int, seed: int = 0) -> list[Dete
 
 
 def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return peak_rss_bytes() / 2**20
 
 
 def run(directory: Path, detections: int, size: int, robots: int, fsync: bool) -> dict:

@@ -48,6 +48,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from whyte.query.core.processes import free_port, start_logged, wait_until  # noqa: E402
+
 SITES = ("north", "south")
 DAY_T = 1772409600.0  # 2026-03-02 00:00 UTC: inside the validation window
 EVENT_T0 = DAY_T + 9 * 3600.0  # replays start at 09:00
@@ -57,12 +59,6 @@ FAULTS = ("ingest", "store", "trainer", "router", "robot", "link", "disk")
 
 
 # -- processes ------------------------------------------------------------------------
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class Proc:
     """A child process (``python -m ...``) logging to a file; restartable with its argv."""
 
@@ -75,17 +71,13 @@ class Proc:
 
     def start(self) -> None:
         self.starts += 1
-        log = (self.logdir / f"{self.name}.{self.starts}.log").open("ab")
-        self.popen = subprocess.Popen(
+        self.popen = start_logged(
             [sys.executable, *self.argv],
-            cwd=REPO,
-            env=self.env,
-            stdin=subprocess.DEVNULL,
-            stdout=log,
-            stderr=log,
-            start_new_session=True,
-        )  # its own group, like a cgroup
-        log.close()
+            self.logdir / f"{self.name}.{self.starts}.log",
+            self.env,
+            REPO,
+            new_session=True,  # its own group, like a cgroup
+        )
 
     def alive(self) -> bool:
         return self.popen is not None and self.popen.poll() is None
@@ -393,11 +385,15 @@ snapshot_dir = "{base / "snapshots"}"
         return proc
 
     def wait_log(self, proc: Proc, text: str, timeout: float = 30.0) -> None:
-        deadline = time.monotonic() + timeout
-        while text not in proc.log_tail(100_000):
-            if not proc.alive() or time.monotonic() > deadline:
-                raise RuntimeError(f"{proc.name} did not say {text!r}:\n{proc.log_tail()}")
-            time.sleep(0.1)
+        with contextlib.suppress(TimeoutError):
+            wait_until(
+                lambda: text in proc.log_tail(100_000) or not proc.alive(),
+                timeout,
+                f"{proc.name} to say {text!r}",
+                interval_s=0.1,
+            )
+        if text not in proc.log_tail(100_000):
+            raise RuntimeError(f"{proc.name} did not say {text!r}:\n{proc.log_tail()}")
 
     def mount_disk(self, size_mb: int) -> bool:
         """The south store's data directory on a tmpfs (for the disk-full fault)."""

@@ -37,6 +37,7 @@ from whyte.ingest import wire
 from whyte.ingest.spool import Pending, Spool
 from whyte.query.core import keys
 from whyte.query.core.bus import encoding
+from whyte.query.core.processes import peak_rss_bytes
 
 LEAF_SCHEMA = {"detections": wire.DETECTIONS_SCHEMA, "coverage": wire.COVERAGE_SCHEMA}
 
@@ -360,7 +361,7 @@ class Publisher:
             "next_seq": spool.next_seq,
             "last_detection_t": self.last_detection_t,
             "last_publish_at": self.last_publish_at,
-            "peak_rss": _peak_rss_bytes(),
+            "peak_rss": peak_rss_bytes(),
         }
 
     def _on_status(self, query: zenoh.Query) -> None:
@@ -572,12 +573,6 @@ def encoded(
         msg = build(item, source, site, robot, frame, seq)
         count = item.hi - item.lo if item.leaf == "detections" else 0
         yield seq, item.ready_t, item.leaf, wire.encode(msg), count
-
-
-def _peak_rss_bytes() -> int:
-    import resource
-
-    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024  # Linux: KiB
 
 
 def stderr_log(name: str) -> Callable[[str], None]:

@@ -34,6 +34,7 @@ from whyte.ingest.validate import DeadLetters, Limits, validate
 from whyte.query.core import keys
 from whyte.query.core.bus import encoding, enqueue_until_stopped, open_session, zenoh_config
 from whyte.query.core.errors import Rejected
+from whyte.query.core.processes import peak_rss_bytes
 from whyte.query.core.settings import ConfigError
 
 NAME = "whyte-ingest serve"
@@ -244,7 +245,7 @@ class IngestService:
                 process="ingest",
                 ident=self.ident,
                 queue=self.queue.qsize(),
-                peak_rss=_peak_rss_bytes(),
+                peak_rss=peak_rss_bytes(),
             )
             key = keys.status(self.core.site, "ingest", self.ident)  # the query may be a wildcard
             query.reply(key, json.dumps(status).encode(), encoding=zenoh.Encoding.APPLICATION_JSON)
@@ -334,12 +335,6 @@ class IngestService:
             f"received {c.received}, forwarded {c.forwarded} ({c.forwarded_detections} "
             f"detections), rejected {c.rejected}, duplicates {c.duplicates}, misses {c.misses}"
         )
-
-
-def _peak_rss_bytes() -> int:
-    import resource
-
-    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024  # Linux: KiB
 
 
 def run(config: Any, stop: threading.Event) -> int:

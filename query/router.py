@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import socket
 import sys
 import threading
@@ -27,6 +26,7 @@ import zenoh
 from whyte.query import snapshot
 from whyte.query.core import keys
 from whyte.query.core.bus import build_config, open_session, stop_event_on_signals
+from whyte.query.core.processes import peak_rss_bytes
 from whyte.query.core.settings import ConfigError, load
 
 NAME = "whyte-router"
@@ -122,7 +122,7 @@ class RouterStatus:
             "up_s": round(time.time() - self.started),
             "models": 0 if cache is None else len(cache._latest),
             "model_errors": 0 if cache is None else cache.errors + cache.refused,
-            "peak_rss": int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024,
+            "peak_rss": peak_rss_bytes(),
         }
 
     def on_query(self, query: zenoh.Query) -> None:

@@ -22,7 +22,6 @@ import dataclasses
 import json
 import os
 import queue
-import resource
 import socket
 import sys
 import threading
@@ -36,6 +35,7 @@ import zenoh
 from whyte.ingest import tombstone, wire
 from whyte.query.core import keys
 from whyte.query.core.bus import encoding, enqueue_until_stopped, open_session, zenoh_config
+from whyte.query.core.processes import peak_rss_bytes
 from whyte.query.core.settings import ConfigError
 from whyte.store.shard import ShardStore, StoreError, SyncPolicy
 from whyte.store.wire import DAY_SCHEMA, DAYS_SCHEMA, day_payload
@@ -45,10 +45,6 @@ NAME = "whyte-store serve"
 
 def log(message: str) -> None:
     print(f"{NAME}: {message}", file=sys.stderr, flush=True)
-
-
-def peak_rss_bytes() -> int:
-    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024  # Linux: KiB
 
 
 class StoreService:

@@ -10,45 +10,20 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from whyte.query.core.processes import free_port, start_logged, stop, wait_until
 from whyte.query.core.settings import dumps as dump_toml
 
 REPO = Path(__file__).resolve().parents[1]
 SITE = "site1"
 START = "2026-03-02"  # a Monday, in the past (validation rejects the future)
 START_T = 1772409600.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(
-    predicate: Callable[[], Any],
-    timeout: float,
-    what: str,
-    on_timeout: Callable[[], str] | None = None,
-) -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            extra = on_timeout() if on_timeout else ""
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}\n{extra}")
-        time.sleep(0.05)
 
 
 class Proc:
@@ -58,10 +33,7 @@ class Proc:
         self.name = name
         self.argv = argv
         self.log_path = log_path
-        self._log = log_path.open("ab")
-        self.popen = subprocess.Popen(
-            argv, cwd=REPO, env=env, stdin=subprocess.DEVNULL, stdout=self._log, stderr=self._log
-        )
+        self.popen = start_logged(argv, log_path, env=env, cwd=REPO)
 
     @property
     def pid(self) -> int:
@@ -80,16 +52,12 @@ class Proc:
 
     def terminate(self, timeout: float = 10.0) -> int:
         """SIGTERM and wait; AssertionError (after a SIGKILL) if it hangs."""
-        if self.alive():
-            self.popen.send_signal(signal.SIGTERM)
-        try:
-            return self.popen.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.popen.kill()
-            self.popen.wait(10)
+        code, killed = stop(self.popen, timeout, signal.SIGTERM)
+        if killed:
             raise AssertionError(
                 f"{self.name} did not exit within {timeout} s of SIGTERM\n{self.log()[-3000:]}"
-            ) from None
+            )
+        return code
 
     def wait(self, timeout: float) -> int:
         try:
@@ -103,7 +71,6 @@ class Proc:
         if self.alive():
             self.popen.kill()
             self.popen.wait(10)
-        self._log.close()
 
 
 class Stack:

@@ -22,6 +22,7 @@ from pathlib import Path
 import zenoh
 
 from whyte.query.core.bus import stop_event_on_signals
+from whyte.query.core.processes import wait_until
 
 
 def config(spec: str) -> zenoh.Config:
@@ -41,12 +42,16 @@ def put_when_matched(session: zenoh.Session, keys: list[str], payload: bytes, co
         session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK) for k in keys
     ]
     try:
-        deadline = time.monotonic() + 10
-        while not all(p.matching_status.matching for p in pubs):
-            if time.monotonic() > deadline:
-                print("no matching subscriber", flush=True)
-                return 4
-            time.sleep(0.02)
+        try:
+            wait_until(
+                lambda: all(p.matching_status.matching for p in pubs),
+                10,
+                "matching subscribers",
+                interval_s=0.02,
+            )
+        except TimeoutError:
+            print("no matching subscriber", flush=True)
+            return 4
         print("matched", flush=True)
         for _ in range(count):
             for pub in pubs:

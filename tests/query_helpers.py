@@ -4,16 +4,18 @@ from __future__ import annotations
 
 import contextlib
 import os
-import socket
+import signal
 import subprocess
 import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
+from whyte.query.core.processes import free_port, port_open, wait_until
+from whyte.query.core.processes import stop as stop_process
 from whyte.query.model import WhyteModel
+
+__all__ = ["free_port", "wait_until"]  # the harness's, for the query tests
 
 REPO = Path(__file__).resolve().parents[1]
 DAY_S = 86_400.0
@@ -45,12 +47,6 @@ def handmade_model(utc_offset_h: float = 0.0, tz: str = "UTC") -> WhyteModel:
     )
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def start_router(port: int, *extra: str) -> subprocess.Popen:
     """The project's router process on tcp/127.0.0.1:port (multicast off)."""
     return subprocess.Popen(
@@ -63,32 +59,12 @@ def start_router(port: int, *extra: str) -> subprocess.Popen:
 
 
 def wait_port(port: int, timeout: float = 15.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise TimeoutError(f"nothing listens on 127.0.0.1:{port} after {timeout} s")
-
-
-def wait_until(predicate: Callable[[], bool], timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.02)
+    wait_until(lambda: port_open(port), timeout, f"something to listen on 127.0.0.1:{port}")
 
 
 def stop(process: subprocess.Popen, timeout: float = 10.0) -> None:
     """SIGTERM (then SIGKILL after `timeout`), and close the pipes."""
-    if process.poll() is None:
-        process.terminate()
-        try:
-            process.wait(timeout)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(timeout)
+    stop_process(process, timeout, signal.SIGTERM)
     _close_pipes(process)
 
 

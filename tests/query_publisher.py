@@ -16,12 +16,26 @@ import argparse
 import json
 import sys
 import threading
-import time
 from pathlib import Path
 
 import zenoh
 
 from whyte.query.core.bus import encoding, stop_event_on_signals
+from whyte.query.core.processes import wait_until
+
+
+def matched(publisher: zenoh.Publisher, stop: threading.Event, timeout_s: float = 15.0) -> bool:
+    """Whether a subscriber matches the key within `timeout_s` (and before a stop)."""
+    try:
+        wait_until(
+            lambda: publisher.matching_status.matching or stop.is_set(),
+            timeout_s,
+            "a matching subscriber",
+            interval_s=0.02,
+        )
+    except TimeoutError:
+        return False
+    return not stop.is_set()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -55,12 +69,9 @@ def main(argv: list[str] | None = None) -> int:
         publisher = session.declare_publisher(
             args.key, encoding=enc, congestion_control=zenoh.CongestionControl.BLOCK
         )
-        deadline = time.monotonic() + 15
-        while args.subscribers and not publisher.matching_status.matching:
-            if time.monotonic() > deadline or stop.is_set():
-                print("no subscriber matched", flush=True)
-                return 1
-            time.sleep(0.02)
+        if args.subscribers and not matched(publisher, stop):
+            print("no subscriber matched", flush=True)
+            return 1
         for name in args.files:
             publisher.put(Path(name).read_bytes())
         print(f"published {len(args.files)}", flush=True)

@@ -27,13 +27,14 @@ import zenoh
 from whyte.ingest import sim, wire
 from whyte.query.core import keys
 from whyte.query.core.bus import encoding, open_session, zenoh_config
+from whyte.query.core.processes import Supervisor, free_port, wait_until
 from whyte.query.core.settings import dumps as dump_toml
 from whyte.query.core.settings import load
 from whyte.query.peer import QueryPeer
 from whyte.query.questions import PresenceMap, presence_map
 from whyte.query.render import heat_map
 from whyte.query.status import by_process
-from whyte.trainer.supervise import Supervisor, free_port, python_module, wait_until
+from whyte.trainer.launch import sim_robot, start_services
 
 SITE = "demo"
 TZ = "Europe/London"
@@ -122,8 +123,6 @@ def run_demo(directory: Path, args: argparse.Namespace, stop: threading.Event) -
         f"{datetime.fromtimestamp(start, ZoneInfo(TZ)):%a %Y-%m-%d} at {args.speed:g}x "
         f"with {args.robots} robots"
     )
-    from whyte.trainer.stack import start_services
-
     with Supervisor(quiet=args.quiet) as supervisor:
         start_services(supervisor, config_path, port)
         with open_session(zenoh_config(config)) as session:
@@ -151,27 +150,15 @@ def _start_robots(supervisor: Supervisor, config_path: Path, args, start: float)
     robots = []
     for i in range(args.robots):
         name = f"robot{i + 1}"
-        argv = python_module(
-            "whyte.ingest",
-            "publish",
-            "--config",
-            str(config_path),
-            "--robot",
+        argv = sim_robot(
+            config_path,
             name,
-            "--sim",
-            "--robots",
-            str(args.robots),
-            "--days",
-            str(args.days),
-            "--seed",
-            str(args.seed),
-            "--per-day",
-            str(args.per_day),
-            "--start",
+            args.robots,
+            args.days,
+            args.per_day,
             iso,
-            "--speed",
-            str(args.speed),
-            "--json",
+            args.speed,
+            *("--seed", str(args.seed), "--json"),
         )
         robots.append(supervisor.start(name, argv))
     return robots

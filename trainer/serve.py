@@ -27,6 +27,7 @@ import zenoh
 from whyte.query import snapshot
 from whyte.query.core import keys
 from whyte.query.core.bus import encoding, open_session, zenoh_config
+from whyte.query.core.processes import peak_rss_bytes
 from whyte.query.core.settings import Config, ConfigError, load
 from whyte.trainer.day_source import DaySource
 from whyte.trainer.jobs import Job, Outcome, run
@@ -207,7 +208,7 @@ class Trainer:
             "handled_through": self.handled_through,
             "trained_through": self.latest_trained_through,
             **self.counters,
-            "peak_rss": _peak_rss_bytes(),
+            "peak_rss": peak_rss_bytes(),
             "history": self.history[-50:],
         }
 
@@ -220,12 +221,6 @@ class Trainer:
             )
         except Exception as exc:  # callbacks must not raise into zenoh
             log(f"status query error: {exc!r}")
-
-
-def _peak_rss_bytes() -> int:
-    import resource
-
-    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024  # Linux: KiB
 
 
 def _hours(periods_s) -> str:

@@ -20,15 +20,10 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from whyte.query.core.bus import stop_event_on_signals
+from whyte.query.core.processes import Supervisor
 from whyte.query.core.settings import ConfigError, load
-from whyte.trainer.supervise import Supervisor, port_open, python_module, wait_until
-
-SERVICES = (
-    ("router", "whyte.query.router", ()),
-    ("store", "store", ("serve",)),
-    ("ingest", "ingest", ("serve",)),
-    ("trainer", "trainer", ("serve",)),
-)
+from whyte.trainer.demo import run_demo
+from whyte.trainer.launch import start_services
 
 
 def log(message: str) -> None:
@@ -44,19 +39,6 @@ def router_port(config) -> int:
         return int(endpoints[0].rsplit(":", 1)[1].split("#")[0])
     except (IndexError, ValueError):
         raise ConfigError(f"router.listen: cannot read a port from {endpoints[0]!r}") from None
-
-
-def start_services(
-    supervisor: Supervisor, config_path: Path, port: int, timeout_s: float = 30.0
-) -> None:
-    """Start router, then store, ingest and trainer; return when the router accepts links."""
-    for name, module, args in SERVICES:
-        supervisor.start(name, python_module(module, *args, "--config", str(config_path)))
-        if name == "router":
-            wait_until(lambda: port_open(port), timeout_s, f"the router on port {port}")
-    crashed = supervisor.exited()
-    if crashed:
-        raise RuntimeError(f"{crashed[0].name} exited with code {crashed[0].process.returncode}")
 
 
 def watch(supervisor: Supervisor, stop: threading.Event) -> int:
@@ -81,8 +63,6 @@ def up(args: argparse.Namespace, stop: threading.Event) -> int:
 
 
 def demo(args: argparse.Namespace, stop: threading.Event) -> int:
-    from whyte.trainer.demo import run_demo
-
     with tempfile.TemporaryDirectory(prefix="whyte-demo-") as directory:
         return run_demo(Path(args.dir or directory), args, stop)
 
