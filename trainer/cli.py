@@ -2,7 +2,8 @@
 
 Subcommands register themselves in ``SUBCOMMANDS`` (name -> (add_arguments,
 run)); ``run(args) -> int`` does the work. User errors print one line on
-stderr and exit with code 2, never a traceback.
+stderr and exit with code 2, never a traceback. The runners import the
+fitting code themselves, so that ``--help`` does not load scikit-learn.
 """
 
 from __future__ import annotations
@@ -15,19 +16,6 @@ from collections.abc import Callable
 from whyte.ingest.readers import TextDataError, read_text
 from whyte.query.core.settings import ConfigError
 from whyte.query.timeparse import parse_duration
-from whyte.trainer import serve
-from whyte.trainer.day_source import SourceError
-from whyte.trainer.evaluate import (
-    EvalOptions,
-    EvaluationError,
-    check_options,
-    check_samples,
-    evaluate,
-    format_report,
-    parse_bins,
-    parse_cells,
-    sample_of,
-)
 
 USAGE_ERROR = 2
 
@@ -143,6 +131,17 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
+    from whyte.trainer.evaluate import (
+        EvalOptions,
+        check_options,
+        check_samples,
+        evaluate,
+        format_report,
+        parse_bins,
+        parse_cells,
+        sample_of,
+    )
+
     def progress(message: str) -> None:
         print(f"evaluate: {message}", file=sys.stderr, flush=True)
 
@@ -169,6 +168,42 @@ def run_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- serve, run-once ----------------------------------------------------------------
+def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", help="whyte TOML config (see deploy/whyte.toml)")
+
+
+def add_run_once_arguments(parser: argparse.ArgumentParser) -> None:
+    add_serve_arguments(parser)
+    parser.add_argument(
+        "--publish",
+        action="store_true",
+        help="publish the new snapshot on the bus (and archive it) if it "
+        "qualifies under trainer.publish_if",
+    )
+    parser.add_argument("--out", help="also write the snapshot to this file")
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    from whyte.trainer import serve
+
+    return serve.run_serve(args)
+
+
+def run_once(args: argparse.Namespace) -> int:
+    from whyte.trainer import serve
+
+    return serve.run_once(args)
+
+
+def _user_errors() -> tuple[type[Exception], ...]:
+    """The errors that are the user's, not bugs (imported only once a runner has failed)."""
+    from whyte.trainer.day_source import SourceError
+    from whyte.trainer.evaluate import EvaluationError
+
+    return (TextDataError, EvaluationError, ConfigError, SourceError)
+
+
 SUBCOMMANDS: dict[str, tuple[str, AddArguments, Run]] = {
     "evaluate": (
         "fit every method on training files and score it on test files (Fig. 3, Table I)",
@@ -177,13 +212,13 @@ SUBCOMMANDS: dict[str, tuple[str, AddArguments, Run]] = {
     ),
     "serve": (
         "retrain when the store closes a day (and/or overnight) and publish snapshots",
-        serve.add_serve_arguments,
-        serve.run_serve,
+        add_serve_arguments,
+        run_serve,
     ),
     "run-once": (
         "retrain now from the closed days, with progress; optionally publish",
-        serve.add_run_once_arguments,
-        serve.run_once,
+        add_run_once_arguments,
+        run_once,
     ),
 }
 
@@ -207,12 +242,14 @@ def main(argv: list[str] | None = None) -> int:
         return int(exit_.code or 0)
     try:
         return args.run(args)
-    except (TextDataError, EvaluationError, ConfigError, SourceError) as exc:
-        print(f"whyte-trainer {args.command}: error: {exc}", file=sys.stderr)
-        return USAGE_ERROR
     except KeyboardInterrupt:
         print(f"whyte-trainer {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        if not isinstance(exc, _user_errors()):
+            raise
+        print(f"whyte-trainer {args.command}: error: {exc}", file=sys.stderr)
+        return USAGE_ERROR
 
 
 if __name__ == "__main__":

@@ -340,22 +340,7 @@ def _loop(trainer: Trainer, publisher: zenoh.Publisher, stop: threading.Event) -
             wanted = False
 
 
-# -- command line (registered in trainer.cli) -------------------------------------------
-
-
-def add_serve_arguments(parser) -> None:
-    parser.add_argument("--config", help="whyte TOML config (see deploy/whyte.toml)")
-
-
-def add_run_once_arguments(parser) -> None:
-    add_serve_arguments(parser)
-    parser.add_argument(
-        "--publish",
-        action="store_true",
-        help="publish the new snapshot on the bus (and archive it) if it "
-        "qualifies under trainer.publish_if",
-    )
-    parser.add_argument("--out", help="also write the snapshot to this file")
+# -- command line (the arguments are declared in trainer.cli) ----------------------------
 
 
 def _source(config: Config, session: zenoh.Session | None) -> DaySource:
