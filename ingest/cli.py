@@ -102,7 +102,9 @@ def _publish(
     )
     with (
         open_session(zenoh_config(config)) as session,
-        pub.Publisher(session, site, robot, spool, settings, plog) as publisher,
+        pub.Publisher(
+            session, site, robot, spool, settings, plog, config["site.tz"], source.spans
+        ) as publisher,
     ):
         code = publisher.run(
             messages, args.speed, stop, wait=not args.no_wait, timeout_s=_ack_timeout(args, config)

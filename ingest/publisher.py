@@ -23,7 +23,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -288,7 +288,10 @@ class Publisher:
         spool: Spool,
         settings: PublisherSettings,
         log: Callable[[str], None],
+        tz: str = "UTC",
+        watched: Sequence[tuple[float, float]] = (),
     ) -> None:
+        """`tz` and `watched` (the source's watched spans) only word the progress lines."""
         self.session = session
         self.site = site
         self.robot = robot
@@ -308,6 +311,10 @@ class Publisher:
         self._boot = os.urandom(4).hex()  # distinguishes this process's sends from a restart's
         self.last_detection_t: float | None = None  # event time of the newest batch published
         self.last_publish_at: float | None = None  # wall time (Unix s) it was published
+        self.tz = tz
+        self.watched = sorted(watched)
+        self._clock: tuple[float, float, float] | None = None  # wall0, event0, speed of run()
+        self._next_t: float | None = None  # event time of the message being published
 
     # -- lifecycle ---------------------------------------------------------------
     def __enter__(self) -> Publisher:
@@ -465,10 +472,20 @@ class Publisher:
         self.log(
             f"published {c.published} msgs ({c.detections} detections), acked {c.acked}, "
             f"backlog {len(self.spool.pending)}, retransmitted {c.retransmitted}, "
-            f"{rate:,.0f} detections/s"
+            f"{rate:,.0f} detections/s" + self._replay_position(now)
         )
         self._last_progress = now
         self._last_progress_detections = c.detections
+
+    def _replay_position(self, now: float) -> str:
+        """`replay_position` of the event time the replay has reached, if it has started."""
+        if self._next_t is None:
+            return ""
+        t = self._next_t
+        if self._clock is not None and self._clock[2] > 0:  # the clock, unless publishing lags
+            wall0, event0, speed = self._clock
+            t = min(t, event0 + (now - wall0) * speed)
+        return "; " + replay_position(t, self.tz, self.watched)
 
     # -- the loop --------------------------------------------------------------------
     def run(
@@ -495,6 +512,8 @@ class Publisher:
                 continue
             if wall0 is None:
                 wall0, event0 = time.monotonic(), ready_t
+                self._clock = (wall0, event0, speed)
+            self._next_t = ready_t
             if not self._wait_until(wall0, event0, ready_t, speed, stop, len(payload)):
                 return self._stopped()
             self._unsent.append(spool.append(seq, leaf, payload))
@@ -573,6 +592,20 @@ def encoded(
         msg = build(item, source, site, robot, frame, seq)
         count = item.hi - item.lo if item.leaf == "detections" else 0
         yield seq, item.ready_t, item.leaf, wire.encode(msg), count
+
+
+def replay_position(t: float, tz: str, watched: Sequence[tuple[float, float]] = ()) -> str:
+    """Event time `t` as a local weekday, date and time, and whether the robot watched then.
+
+    A replay at high speed spends most wall time in nights and weekends, when
+    nothing is sent: progress lines say so instead of looking stalled.
+    """
+    text = f"replaying {datetime.fromtimestamp(t, ZoneInfo(tz)):%a %Y-%m-%d %H:%M %Z}"
+    if not watched:
+        return text
+    if any(a <= t < b for a, b in watched):
+        return text + ", watched"
+    return text + ", unobserved (the robot is not watching)"
 
 
 def stderr_log(name: str) -> Callable[[str], None]:

@@ -64,16 +64,21 @@ class _Parser(argparse.ArgumentParser):
 
 
 # -- arguments ----------------------------------------------------------------
-def _common(parser: argparse.ArgumentParser) -> None:
-    """Options accepted before or after the subcommand (absent unless given)."""
+def _common(parser: argparse.ArgumentParser, model: bool = True) -> None:
+    """Options accepted before or after the subcommand (absent unless given).
+
+    `model` False (status, fleet: they read the bus, not a model) leaves out
+    ``--snapshot``.
+    """
     s = argparse.SUPPRESS
-    group = parser.add_argument_group("model source")
-    group.add_argument(
-        "--snapshot",
-        metavar="FILE",
-        default=s,
-        help="read the model from a snapshot file (offline, no zenoh)",
-    )
+    group = parser.add_argument_group("model source" if model else "bus")
+    if model:
+        group.add_argument(
+            "--snapshot",
+            metavar="FILE",
+            default=s,
+            help="read the model from a snapshot file (offline, no zenoh)",
+        )
     group.add_argument(
         "--connect",
         metavar="ENDPOINT",
@@ -91,7 +96,9 @@ def _common(parser: argparse.ArgumentParser) -> None:
         type=float,
         metavar="SECONDS",
         default=s,
-        help="how long to wait for a snapshot (default: query.timeout)",
+        help="how long to wait for a snapshot (default: query.timeout)"
+        if model
+        else "how long to collect replies (default 3 s)",
     )
     group.add_argument(
         "--tz",
@@ -128,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name, (add, run, help_text) in status.COMMANDS.items():  # no model needed
         child = sub.add_parser(name, help=help_text, description=help_text)
         add(child)
-        _common(child)
+        _common(child, model=False)
         child.set_defaults(run=run, ops=True)
     return parser
 
@@ -602,6 +609,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         if getattr(args, "ops", False):  # status, fleet: the bus, not a model
+            if getattr(args, "snapshot", None) is not None:
+                raise UsageError(f"{args.command} reads the bus: --snapshot does not apply")
             return args.run(args)
         ctx = Context(args)
         result = args.run(ctx)

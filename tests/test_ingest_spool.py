@@ -173,3 +173,28 @@ def test_lincoln_reader_accepts_the_header_and_extra_columns(tmp_path):
     assert source.area == (-7.0, 11.0, -3.0, 16.0)
     now = pub.lincoln_source(headed, 5000.0, "UTC", (-8, 10, -2, 15), align_midnight=False)
     assert now.t[0] == 5050.0
+
+
+def test_progress_names_the_replayed_local_day_and_whether_the_robot_watched():
+    monday = 1_764_547_200.0  # 2025-12-01 00:00 UTC
+    watched = [(monday + 9 * 3600, monday + 18 * 3600)]
+    night = pub.replay_position(monday + 3 * 3600, "Europe/London", watched)
+    assert night == "replaying Mon 2025-12-01 03:00 GMT, unobserved (the robot is not watching)"
+    day = pub.replay_position(monday + 10.5 * 3600, "America/New_York", watched)
+    assert day == "replaying Mon 2025-12-01 05:30 EST, watched"
+    assert pub.replay_position(monday, "UTC") == "replaying Mon 2025-12-01 00:00 UTC"
+
+
+def test_progress_lines_carry_the_replay_position(tmp_path):
+    lines: list[str] = []
+    spool = Spool(tmp_path / "r1")
+    publisher = pub.Publisher(None, "site1", "r1", spool, pub.PublisherSettings(), lines.append)
+    publisher.progress(0.0)
+    assert "replaying" not in lines[-1]  # nothing replayed yet
+    publisher.tz, publisher.watched = "UTC", [(0.0, 3600.0)]
+    publisher._next_t = 7200.0
+    publisher.progress(1.0)
+    assert lines[-1].endswith(
+        "0 detections/s; replaying Thu 1970-01-01 02:00 UTC, unobserved (the robot is not watching)"
+    )
+    spool.close()
