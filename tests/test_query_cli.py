@@ -477,6 +477,20 @@ def test_help_explains_times_and_exits_0(capsys):
     assert "tomorrow 09:00" in out and "--least" in out and "--duration" in out
 
 
+@pytest.mark.parametrize("command", ["status", "fleet"])
+def test_status_and_fleet_read_the_bus_and_offer_no_snapshot_option(capsys, command):
+    code, out, _ = run(capsys, command, "--help")
+    assert code == 0 and "--connect" in out and "--timeout" in out
+    assert "--snapshot" not in out and "snapshot" not in out  # nor "wait for a snapshot"
+    code, out, _ = run(capsys, "info", "--help")
+    assert code == 0 and "--snapshot FILE" in out  # the model commands keep it
+    code, _, err = run(capsys, "--snapshot", "model.snap", command)
+    assert code == 2
+    assert err == f"whyte-query: error: {command} reads the bus: --snapshot does not apply\n"
+    code, _, err = run(capsys, command, "--snapshot", "model.snap")
+    assert code == 2 and "unrecognized arguments: --snapshot" in err
+
+
 def test_console_entry_point_runs(snap):
     done = subprocess.run(
         [
