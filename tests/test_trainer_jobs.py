@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -156,7 +158,9 @@ def test_the_snapshot_check_compares_the_in_memory_model_with_its_bytes():
     assert snapshot_difference(first.model, second.snapshot, BOUNDS, span) > 0.01
 
 
-def test_a_restarted_trainer_refits_only_when_a_day_closed_that_its_model_has_not_seen(tmp_path):
+def test_a_restarted_trainer_refits_only_when_a_day_closed_that_its_model_has_not_seen(
+    tmp_path, capsys
+):
     from whyte.query.core.settings import load
     from whyte.trainer.serve import Trainer
 
@@ -167,3 +171,64 @@ def test_a_restarted_trainer_refits_only_when_a_day_closed_that_its_model_has_no
     assert trainer.latest_trained_through == days[0].day
     assert not trainer.maybe_start() and trainer.pending is None  # nothing new since
     assert trainer.handled_through == days[0].day
+    assert "not retraining: v1 already trained through 2026-03-02" in capsys.readouterr().err
+
+
+class DoneFit:
+    """A finished fit run, as `FitRun` looks once its worker has answered."""
+
+    def __init__(self, outcome) -> None:
+        self.outcome = outcome
+
+    def done(self) -> bool:
+        return True
+
+    def result(self):
+        return self.outcome
+
+
+class StatusOnPut:
+    """A model publisher that asks the trainer for its status when a snapshot goes out."""
+
+    def __init__(self, trainer) -> None:
+        self.trainer, self.seen = trainer, []
+
+    def put(self, data: bytes) -> None:
+        self.seen.append(self.trainer.status())
+
+
+def test_status_shows_the_fit_running_until_its_publication_is_recorded(tmp_path, capsys):
+    from whyte.query.core.settings import load
+    from whyte.trainer.serve import Trainer
+
+    days = simulated_days(2)
+    trainer = Trainer(load(None, environ={}), FakeSource([]), SnapshotArchive(tmp_path, "main"))
+    trainer.pending = DoneFit(run(job(days[:1])))
+    trainer.pending_days = ([days[0].day], days[1].day)
+    publisher = StatusOnPut(trainer)
+    assert trainer.collect(publisher) is not None
+    (during,) = publisher.seen  # a status query answered while the snapshot was being put
+    assert during["fitting"] and during["handled_through"] is None
+    assert (during["fits"], during["published"], during["history"]) == (0, 0, [])
+    after = trainer.status()
+    assert not after["fitting"] and after["handled_through"] == days[1].day
+    assert (after["fits"], after["published"], after["latest_version"]) == (1, 1, 1)
+    assert [h["version"] for h in after["history"]] == [1]
+    assert "published v1:" in capsys.readouterr().err
+
+
+def test_a_refused_snapshot_is_logged_with_the_reason_and_the_version_that_stays(tmp_path, capsys):
+    from whyte.query.core.settings import load
+    from whyte.trainer.serve import Trainer
+
+    days = simulated_days(2)
+    archive = SnapshotArchive(tmp_path, "main")
+    archive.save(1, run(job(days[:1])).snapshot)
+    trainer = Trainer(load(None, environ={}), FakeSource([]), archive)
+    refused = replace(run(job(days[:1])), publish=False, reason="holdout RMSD 3 worse than 2")
+    trainer.pending, trainer.pending_days = DoneFit(refused), ([days[0].day], days[1].day)
+    trainer.collect(StatusOnPut(trainer))
+    status = trainer.status()
+    assert (status["fits"], status["published"], status["not_published"]) == (1, 0, 1)
+    assert status["history"][-1]["published"] is False
+    assert "not published (v1 stays): holdout RMSD 3 worse than 2" in capsys.readouterr().err

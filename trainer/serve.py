@@ -125,68 +125,90 @@ class Trainer:
 
     # -- fitting ----------------------------------------------------------------
     def maybe_start(self) -> bool:
-        """Start a fit if one is wanted and none is running; True if one started."""
+        """Start a fit if one is wanted and none is running; True if one started.
+
+        A retrain that would learn nothing new is skipped, and the reason logged.
+        """
         if self.pending is not None:
             return False
         train, holdout = plan(self.source, int(self.config["trainer.days"]), self.handled_through)
         if not train:
+            since = f" since {self.handled_through}" if self.handled_through else " yet"
+            log(f"not retraining: no newly closed day{since}")
             return False
         if train[-1] == self.latest_trained_through:  # e.g. a restart: nothing new to learn
-            self.handled_through = holdout or train[-1]
+            with self._lock:
+                self.handled_through = holdout or train[-1]
+            version = self.latest[0] if self.latest else None
+            log(
+                f"not retraining: v{version} already trained through {train[-1]}"
+                + (f"; {holdout} is held out to score the next fit" if holdout else "")
+            )
             return False
         job = build_job(self.config, self.source, train, holdout, self.latest)
         log(
             f"fitting v{job.version} on {len(train)} day(s) {train[0]}..{train[-1]}"
             + (f", holding out {holdout}" if holdout else "")
         )
-        self.pending = FitRun(job)
-        self.pending_days = (train, holdout)
+        fit_run = FitRun(job)
+        with self._lock:
+            self.pending, self.pending_days = fit_run, (train, holdout)
         return True
 
     def collect(self, publisher: zenoh.Publisher) -> Outcome | None:
-        """Handle a finished fit: archive and publish it when it qualifies."""
-        if self.pending is None:
+        """Handle a finished fit: archive and publish it when it qualifies.
+
+        Status replies see the fit as running until it is published (or
+        refused) and recorded: whoever waits for "handled, not fitting" (the
+        demo's summary) then finds the last publication in the history.
+        """
+        fit_run = self.pending
+        if fit_run is None or not fit_run.done():
             return None
-        if not self.pending.done():
-            return None
-        fit_run, self.pending = self.pending, None
         train, holdout = self.pending_days
-        self.handled_through = holdout or train[-1]
         try:
-            outcome = fit_run.result()
+            outcome: Outcome | None = fit_run.result()
         except Exception as exc:  # a failed fit must not stop the trainer
-            self.counters["failed"] += 1
             log(f"fit failed: {type(exc).__name__}: {exc}")
-            return None
-        self.counters["fits"] += 1
-        self._record(outcome, publisher)
+            outcome = None
+        entry = None if outcome is None else self._record(outcome, publisher)
+        with self._lock:
+            if entry is None:
+                self.counters["failed"] += 1
+            else:
+                self.counters["fits"] += 1
+                self.counters["published" if entry["published"] else "not_published"] += 1
+                self.history.append(entry)
+            self.handled_through = holdout or train[-1]
+            self.pending = None
         return outcome
 
-    def _record(self, outcome: Outcome, publisher: zenoh.Publisher) -> None:
+    def _record(self, outcome: Outcome, publisher: zenoh.Publisher) -> dict:
+        """Archive and publish a qualifying snapshot, log the decision; the history entry."""
         entry = {"published": outcome.publish, "reason": outcome.reason, **outcome.metrics}
-        if outcome.publish and outcome.snapshot is not None:
-            model = outcome.model  # the snapshot reproduces it exactly (checked in the job)
-            version = snapshot.snapshot_version(outcome.snapshot)
-            self.archive.save(version, outcome.snapshot)
-            with self._lock:
-                self.latest = (version, outcome.snapshot)
-                self.latest_trained_through = outcome.metrics["train_days"][-1]
-            publisher.put(outcome.snapshot)
-            self.counters["published"] += 1
-            entry.update(
-                version=version,
-                periods_s=[float(p) for p in model.periods_s],
-                clusters=model.n_clusters,
-                bytes=len(outcome.snapshot),
-            )
-            log(
-                f"published v{version}: periods {_hours(model.periods_s)}, "
-                f"{model.n_clusters} clusters, {len(outcome.snapshot)} B ({outcome.reason})"
-            )
-        else:
-            self.counters["not_published"] += 1
-            log(f"not published: {outcome.reason}")
-        self.history.append(entry)
+        if not (outcome.publish and outcome.snapshot is not None):
+            entry["published"] = False
+            kept = f"v{self.latest[0]} stays" if self.latest else "nothing published yet"
+            log(f"not published ({kept}): {outcome.reason}")
+            return entry
+        model = outcome.model  # the snapshot reproduces it exactly (checked in the job)
+        version = snapshot.snapshot_version(outcome.snapshot)
+        self.archive.save(version, outcome.snapshot)
+        with self._lock:
+            self.latest = (version, outcome.snapshot)
+            self.latest_trained_through = outcome.metrics["train_days"][-1]
+        publisher.put(outcome.snapshot)
+        entry.update(
+            version=version,
+            periods_s=[float(p) for p in model.periods_s],
+            clusters=model.n_clusters,
+            bytes=len(outcome.snapshot),
+        )
+        log(
+            f"published v{version}: periods {_hours(model.periods_s)}, "
+            f"{model.n_clusters} clusters, {len(outcome.snapshot)} B ({outcome.reason})"
+        )
+        return entry
 
     # -- queryables -------------------------------------------------------------
     def answer_latest(self, query: zenoh.Query) -> None:
@@ -196,20 +218,23 @@ class Trainer:
             query.reply(query.key_expr, latest[1], encoding=encoding(snapshot.SNAPSHOT_SCHEMA))
 
     def status(self) -> dict:
-        with self._lock:
+        with self._lock:  # one consistent view: a fit and its record change together
             version = self.latest[0] if self.latest else None
+            state = {
+                "fitting": self.pending is not None,
+                "handled_through": self.handled_through,
+                "trained_through": self.latest_trained_through,
+                **self.counters,
+                "history": self.history[-50:],
+            }
         saved = self.archive.directory / f"v{version:06d}.whyte" if version else None
         return {
             "process": "trainer",
             "ident": self.status_key.rsplit("/", 1)[-1] if self.status_key else None,
             "latest_version": version,
             "latest_at": saved.stat().st_mtime if saved and saved.exists() else None,
-            "fitting": self.pending is not None,
-            "handled_through": self.handled_through,
-            "trained_through": self.latest_trained_through,
-            **self.counters,
+            **state,
             "peak_rss": peak_rss_bytes(),
-            "history": self.history[-50:],
         }
 
     def answer_status(self, query: zenoh.Query) -> None:
