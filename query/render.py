@@ -77,17 +77,36 @@ def scale(maximum: float) -> np.ndarray:
     return maximum * np.array([0.05, 0.25, 0.5, 0.75])
 
 
-def shade_indices(rate: np.ndarray) -> np.ndarray:
-    """0 (blank) .. 4 (full block) per cell, linear in rate relative to the map's maximum."""
-    peak = float(np.max(rate)) if rate.size else 0.0
+def shade_indices(rate: np.ndarray, peak: float | None = None) -> np.ndarray:
+    """0 (blank) .. 4 (full block) per cell, linear in rate up to `peak` (default: the map's max).
+
+    A shared `peak` draws several maps on one scale, so one shade means one value.
+    """
+    if peak is None:
+        peak = float(np.max(rate)) if rate.size else 0.0
     if peak <= 0:
         return np.zeros(rate.shape, dtype=int)
     return np.searchsorted(scale(peak), rate, side="right")
 
 
-def heat_map(grid: PresenceMap, title: str) -> str:
-    """A unicode heat map (north up, two characters per cell), axes and a legend."""
-    levels = shade_indices(grid.rate)
+def legend(peak: float, note: str = "") -> str:
+    """The shade levels of a scale up to `peak`, in detections per m² per hour."""
+    bounds = scale(peak)
+    parts = [f"{SHADES[k + 1]} ≥ {bounds[k]:.3g}" for k in range(4)]
+    return (
+        "legend: " + "   ".join(parts) + "   detections per m² per hour"
+        f" (max {note or f'{peak:.3g}'}; y in m, north up)"
+    )
+
+
+def heat_map(grid: PresenceMap, title: str, peak: float | None = None) -> str:
+    """A unicode heat map (north up, two characters per cell), axes and a legend.
+
+    `peak` fixes the top of the scale (maps meant to be compared share one);
+    by default it is this map's maximum.
+    """
+    own = float(grid.rate.max())
+    levels = shade_indices(grid.rate, own if peak is None else peak)
     nx, ny = grid.rate.shape
     _, yc = grid.centres()
     label_every = max(1, ny // 8)
@@ -99,10 +118,8 @@ def heat_map(grid: PresenceMap, title: str) -> str:
     lines.append(" " * 7 + "└" + "─" * (2 * nx) + "┘")
     left, right = f"{grid.x_edges[0]:g}", f"{grid.x_edges[-1]:g} m (x)"
     lines.append(" " * 8 + left + " " * max(1, 2 * nx - len(left) - len(right) + 1) + right)
-    bounds = scale(float(grid.rate.max()))
-    parts = [f"{SHADES[k + 1]} ≥ {bounds[k]:.3g}" for k in range(4)]
-    lines.append(
-        "legend: " + "   ".join(parts) + "   detections per m² per hour"
-        f" (max {grid.rate.max():.3g}; y in m, north up)"
-    )
+    if peak is None or peak == own:
+        lines.append(legend(own))
+    else:
+        lines.append(legend(peak, f"of the scale {peak:.3g}, of this map {own:.3g}"))
     return "\n".join(lines)

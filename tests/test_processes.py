@@ -81,6 +81,7 @@ def test_supervisor_keeps_stdout_relays_stderr_and_stops_in_reverse_order(tmp_pa
         started = time.monotonic()
         codes = supervisor.stop_all(grace_s=0.5)
     assert list(codes) == ["second", "first"]
+    assert not any(relay.is_alive() for relay in first.relays)  # every line was relayed
     assert codes == {"second": -signal.SIGINT, "first": -signal.SIGKILL}
     assert time.monotonic() - started < 30
     assert "[stack] first did not stop within 0 s: killed" in log_path.read_text()

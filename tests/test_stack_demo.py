@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -30,7 +31,6 @@ def test_a_shortened_demo_accounts_for_every_published_detection(tmp_path):
             "--robots",
             "2",
             "--json",
-            "--quiet",
             "--dir",
             str(tmp_path),
         ],
@@ -52,6 +52,17 @@ def test_a_shortened_demo_accounts_for_every_published_detection(tmp_path):
     assert all(s["periods_s"] is not None for s in summary["snapshots"])
     assert set(summary["maps"]) == {"morning", "afternoon"}
     assert summary["maps"]["morning"]["correlation"] > 0.5  # the model knows where people walk
+    # the summary waited for the last publication: versions and retrains match the log
+    log = done.stderr
+    announced = [int(v) for v in re.findall(r"^\[trainer\] \S+: published v(\d+):", log, re.M)]
+    refused = re.findall(r"^\[trainer\] \S+: not published", log, re.M)
+    assert versions == announced, log[-3000:]
+    assert summary["retrains"] == len(announced) + len(refused)
+    # progress lines name the replayed local day; the maps share one scale
+    assert re.search(r"^\[robot1\] .*; replaying (Mon|Tue|Wed) 20\d\d-\d\d-\d\d ", log, re.M)
+    for m in summary["maps"].values():
+        assert "both maps on one scale, legend: " in m["text"]
+        assert f"(max {m['scale_max']:.3g}: predicted " in m["text"]
 
 
 def test_up_starts_every_process_and_ctrl_c_stops_them_cleanly(tmp_path):

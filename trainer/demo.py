@@ -32,7 +32,7 @@ from whyte.query.core.settings import dumps as dump_toml
 from whyte.query.core.settings import load
 from whyte.query.peer import QueryPeer
 from whyte.query.questions import PresenceMap, presence_map
-from whyte.query.render import heat_map
+from whyte.query.render import heat_map, legend
 from whyte.query.status import by_process
 from whyte.trainer.launch import sim_robot, start_services
 
@@ -180,16 +180,24 @@ def _wait_for_robots(supervisor: Supervisor, robots: list, stop: threading.Event
 def _wait_for_training(
     session: zenoh.Session, stop: threading.Event, timeout_s: float = 120.0
 ) -> dict[str, dict]:
-    """Wait until the trainer has handled the last closed day (and is not fitting)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and not stop.is_set():
+    """The statuses once the trainer has handled the last closed day and is not fitting.
+
+    The trainer reports a fit as running until its publication is recorded,
+    so the history then holds every version the log announced.
+    """
+
+    def trained() -> dict[str, dict] | None:
+        if stop.is_set():
+            raise RuntimeError("interrupted")
         status = statuses(session)
         store, trainer = status.get("store", {}), status.get("trainer", {})
         closed = sorted(store.get("closed_days", []))
-        if closed and trainer.get("handled_through") == closed[-1] and not trainer.get("fitting"):
-            return status
-        time.sleep(0.3)
-    raise TimeoutError("the trainer did not finish retraining on the last closed day")
+        done = closed and trainer.get("handled_through") == closed[-1]
+        return status if done and not trainer.get("fitting") else None
+
+    return wait_until(
+        trained, timeout_s, "the trainer to retrain on the last closed day", None, 0.3
+    )
 
 
 def _robot_counts(robots: list) -> dict[str, dict]:
@@ -222,7 +230,7 @@ def _summary(session, robots, visitor, status, args, start) -> dict:
         for h in trainer["history"]
         if h.get("published")
     ]
-    maps = _maps(session, args, start)
+    maps = _maps(session, args, start, trainer.get("latest_version") or 1)
     return {
         "published": published,
         "stored": stored,
@@ -237,10 +245,10 @@ def _summary(session, robots, visitor, status, args, start) -> dict:
     }
 
 
-def _maps(session: zenoh.Session, args, start: float) -> dict:
-    """Predicted and true presence for the coming Tuesday morning and afternoon."""
+def _maps(session: zenoh.Session, args, start: float, version: int) -> dict:
+    """Predicted (by model `version`) and true presence for the coming Tuesday."""
     with QueryPeer(session, SITE) as peer:
-        model = peer.wait_for_model(timeout=10.0)
+        model = peer.wait_for_model(timeout=10.0, newer_than=version - 1)
     simulator = sim.Simulator(seed=args.seed, detections_per_day=args.per_day, tz=TZ)
     day = datetime.fromtimestamp(start, ZoneInfo(TZ)) + timedelta(days=8)  # Tuesday, week 2
     out = {}
@@ -261,22 +269,31 @@ def _maps(session: zenoh.Session, args, start: float) -> dict:
             "predicted_per_hour": float(predicted.per_cell_hour.sum()),
             "true_per_hour": float(truth.per_cell_hour.sum()),
             "correlation": float(np.corrcoef(predicted.rate.ravel(), truth.rate.ravel())[0, 1]),
-            "text": _side_by_side(
-                heat_map(predicted, "predicted (whyte)"), heat_map(truth, "simulator truth")
-            ),
+            **_one_scale(predicted, truth),
         }
     return out
 
 
-def _side_by_side(left: str, right: str, gap: int = 4) -> str:
-    a, b = left.splitlines(), right.splitlines()
-    width = max(len(line) for line in a[:-1])  # the legend line may be long
+def _one_scale(predicted: PresenceMap, truth: PresenceMap) -> dict:
+    """Both maps drawn side by side on one scale (the larger maximum), so a shade is a value."""
+    highs = float(predicted.rate.max()), float(truth.rate.max())
+    peak = max(highs)
+    left = heat_map(predicted, "predicted (whyte)", peak).splitlines()[:-1]  # without legends
+    right = heat_map(truth, "simulator truth", peak).splitlines()[:-1]
+    note = f"{peak:.3g}: predicted {highs[0]:.3g}, truth {highs[1]:.3g}"
+    return {
+        "scale_max": peak,
+        "text": _side_by_side(left, right) + "\nboth maps on one scale, " + legend(peak, note),
+    }
+
+
+def _side_by_side(left: list[str], right: list[str], gap: int = 4) -> str:
+    width = max(len(line) for line in left)
     rows = []
-    for i in range(max(len(a), len(b)) - 1):
-        la = a[i] if i < len(a) - 1 else ""
-        lb = b[i] if i < len(b) - 1 else ""
+    for i in range(max(len(left), len(right))):
+        la = left[i] if i < len(left) else ""
+        lb = right[i] if i < len(right) else ""
         rows.append(la.ljust(width + gap) + lb)
-    rows += [f"left:  {a[-1]}", f"right: {b[-1]}"]
     return "\n".join(rows)
 
 

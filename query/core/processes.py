@@ -119,6 +119,7 @@ class Child:
     name: str
     process: subprocess.Popen
     lines: list[str] = field(default_factory=list)  # stdout lines (kept for the caller)
+    relays: list[threading.Thread] = field(default_factory=list)  # readers of its pipes
 
 
 class Supervisor:
@@ -145,7 +146,9 @@ class Supervisor:
         child = Child(name, process)
         self.children.append(child)
         for stream, is_log in ((process.stderr, True), (process.stdout, False)):
-            threading.Thread(target=self._relay, args=(child, stream, is_log), daemon=True).start()
+            relay = threading.Thread(target=self._relay, args=(child, stream, is_log), daemon=True)
+            relay.start()
+            child.relays.append(relay)
         return child
 
     def _relay(self, child: Child, stream: TextIO, is_log: bool) -> None:
@@ -162,9 +165,12 @@ class Supervisor:
         return [c for c in self.children if c.process.poll() is not None]
 
     def stop(self, child: Child, grace_s: float = 10.0) -> int:
+        """Stop `child`; return once its last lines are relayed (or a pipe stays open 2 s)."""
         code, killed = stop(child.process, grace_s)
         if killed:
             self._say(f"{child.name} did not stop within {grace_s:.0f} s: killed")
+        for relay in child.relays:
+            relay.join(2.0)  # a grandchild may still hold the pipe open
         return code
 
     def stop_all(self, grace_s: float = 10.0) -> dict[str, int]:
