@@ -19,6 +19,7 @@ import numpy as np
 
 from whyte.query.core.processes import free_port, start_logged, stop, wait_until
 from whyte.query.core.settings import dumps as dump_toml
+from whyte.trainer.launch import sim_robot
 
 REPO = Path(__file__).resolve().parents[1]
 SITE = "site1"
@@ -190,30 +191,10 @@ class Stack:
         seed: int = 7,
         days: float = 1.0,
     ) -> Proc:
-        return self.start(
-            f"pub-{robot}",
-            "-m",
-            "whyte.ingest",
-            "publish",
-            "--config",
-            str(self.config),
-            "--robot",
-            robot,
-            "--sim",
-            "--robots",
-            str(robots),
-            "--days",
-            str(days),
-            "--seed",
-            str(seed),
-            "--per-day",
-            str(per_day),
-            "--start",
-            START,
-            "--speed",
-            str(speed),
-            *extra,
+        argv = sim_robot(
+            self.config, robot, robots, days, per_day, START, speed, "--seed", str(seed), *extra
         )
+        return self.start(f"pub-{robot}", *argv[1:])  # start adds the interpreter
 
     def client_config(self):
         """A zenoh client config for the test itself, from the stack's whyte.toml."""
