@@ -23,7 +23,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -38,6 +38,7 @@ from whyte.ingest.readers import read_detections, watched_spans
 from whyte.ingest.spool import Pending, Spool
 from whyte.query.core import keys
 from whyte.query.core.bus import encoding
+from whyte.query.core.processes import peak_rss_bytes
 
 LEAF_SCHEMA = {"detections": wire.DETECTIONS_SCHEMA, "coverage": wire.COVERAGE_SCHEMA}
 
@@ -275,7 +276,10 @@ class Publisher:
         spool: Spool,
         settings: PublisherSettings,
         log: Callable[[str], None],
+        tz: str = "UTC",
+        watched: Sequence[tuple[float, float]] = (),
     ) -> None:
+        """`tz` and `watched` (the source's watched spans) only word the progress lines."""
         self.session = session
         self.site = site
         self.robot = robot
@@ -295,6 +299,10 @@ class Publisher:
         self._boot = os.urandom(4).hex()  # distinguishes this process's sends from a restart's
         self.last_detection_t: float | None = None  # event time of the newest batch published
         self.last_publish_at: float | None = None  # wall time (Unix s) it was published
+        self.tz = tz
+        self.watched = sorted(watched)
+        self._clock: tuple[float, float, float] | None = None  # wall0, event0, speed of run()
+        self._next_t: float | None = None  # event time of the message being published
 
     # -- lifecycle ---------------------------------------------------------------
     def __enter__(self) -> Publisher:
@@ -348,7 +356,7 @@ class Publisher:
             "next_seq": spool.next_seq,
             "last_detection_t": self.last_detection_t,
             "last_publish_at": self.last_publish_at,
-            "peak_rss": _peak_rss_bytes(),
+            "peak_rss": peak_rss_bytes(),
         }
 
     def _on_status(self, query: zenoh.Query) -> None:
@@ -452,10 +460,20 @@ class Publisher:
         self.log(
             f"published {c.published} msgs ({c.detections} detections), acked {c.acked}, "
             f"backlog {len(self.spool.pending)}, retransmitted {c.retransmitted}, "
-            f"{rate:,.0f} detections/s"
+            f"{rate:,.0f} detections/s" + self._replay_position(now)
         )
         self._last_progress = now
         self._last_progress_detections = c.detections
+
+    def _replay_position(self, now: float) -> str:
+        """`replay_position` of the event time the replay has reached, if it has started."""
+        if self._next_t is None:
+            return ""
+        t = self._next_t
+        if self._clock is not None and self._clock[2] > 0:  # the clock, unless publishing lags
+            wall0, event0, speed = self._clock
+            t = min(t, event0 + (now - wall0) * speed)
+        return "; " + replay_position(t, self.tz, self.watched)
 
     # -- the loop --------------------------------------------------------------------
     def run(
@@ -482,6 +500,8 @@ class Publisher:
                 continue
             if wall0 is None:
                 wall0, event0 = time.monotonic(), ready_t
+                self._clock = (wall0, event0, speed)
+            self._next_t = ready_t
             if not self._wait_until(wall0, event0, ready_t, speed, stop, len(payload)):
                 return self._stopped()
             self._unsent.append(spool.append(seq, leaf, payload))
@@ -562,10 +582,18 @@ def encoded(
         yield seq, item.ready_t, item.leaf, wire.encode(msg), count
 
 
-def _peak_rss_bytes() -> int:
-    import resource
+def replay_position(t: float, tz: str, watched: Sequence[tuple[float, float]] = ()) -> str:
+    """Event time `t` as a local weekday, date and time, and whether the robot watched then.
 
-    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024  # Linux: KiB
+    A replay at high speed spends most wall time in nights and weekends, when
+    nothing is sent: progress lines say so instead of looking stalled.
+    """
+    text = f"replaying {datetime.fromtimestamp(t, ZoneInfo(tz)):%a %Y-%m-%d %H:%M %Z}"
+    if not watched:
+        return text
+    if any(a <= t < b for a, b in watched):
+        return text + ", watched"
+    return text + ", unobserved (the robot is not watching)"
 
 
 def stderr_log(name: str) -> Callable[[str], None]:
