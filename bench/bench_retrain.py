@@ -38,7 +38,7 @@ from whyte.query.core.settings import dumps as dump_toml
 from whyte.query.core.settings import load
 from whyte.query.peer import QueryPeer
 from whyte.query.status import by_process
-from whyte.store.shard import ShardStore
+from whyte.store.engine import ShardStore
 from whyte.trainer.launch import sim_robot, start_services
 
 SITE = "bench"

@@ -25,7 +25,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from whyte.ingest.wire import DetectionBatch
 from whyte.query.core.processes import peak_rss_bytes
-from whyte.store.shard import ShardStore, SyncPolicy
+from whyte.store.engine import ShardStore
+from whyte.store.sync import SyncPolicy
 
 DAY0 = 1_772_582_400.0  # 2026-03-04 00:00 UTC
 

@@ -204,7 +204,7 @@ def compare(
     files: dict[str, Path], site_of: dict[str, str], data_dirs: dict[str, Path]
 ) -> dict[str, dict[str, int]]:
     """Per robot: published, stored, lost, duplicated, altered (compared with the files)."""
-    from whyte.store.shard import ShardReader
+    from whyte.store.reader import ShardReader
 
     stored: dict[str, list[np.ndarray]] = {}
     for site, directory in data_dirs.items():

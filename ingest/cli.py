@@ -19,12 +19,12 @@ from collections.abc import Sequence
 from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
-from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 from whyte.ingest.spool import Spool, SpoolError
 from whyte.query.core import helptext, keys
 from whyte.query.core.bus import open_session, stop_event_on_signals, zenoh_config
 from whyte.query.core.errors import DataError
+from whyte.query.core.local_days import LocalDays
 from whyte.query.core.settings import ConfigError, load, parse_overrides
 
 DEFAULT_SPEED = 1440.0  # a day of event time in a minute of wall time
@@ -43,19 +43,17 @@ def parse_start(text: str, tz: str, now: float | None = None) -> float:
     """
     back = {"now": 0, "today": 0, "yesterday": 1}
     try:
-        zone = ZoneInfo(tz)
+        days = LocalDays(tz)
         if text in back:
             current = time.time() if now is None else now
-            moment = datetime.fromtimestamp(current, zone) - timedelta(days=back[text])
-        else:
-            moment = datetime.fromisoformat(text)
-            moment = moment.replace(tzinfo=zone) if moment.tzinfo is None else moment
-    except (ValueError, ZoneInfoNotFoundError) as exc:
+            return days.start(days.day_of(current) - timedelta(days=back[text]))
+        moment = datetime.fromisoformat(text)
+        moment = moment.replace(tzinfo=days.zone) if moment.tzinfo is None else moment
+    except ValueError as exc:
         raise ConfigError(
             f"--start expects 'now', 'yesterday' or an ISO date (YYYY-MM-DD), got {text!r}: {exc}"
         ) from None
-    local = moment.astimezone(zone)
-    return datetime(local.year, local.month, local.day, tzinfo=zone).timestamp()
+    return days.start(moment.astimezone(days.zone).date())
 
 
 # -- publish -------------------------------------------------------------------------

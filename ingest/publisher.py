@@ -38,6 +38,7 @@ from whyte.ingest.readers import read_detections, watched_spans
 from whyte.ingest.spool import Pending, Spool
 from whyte.query.core import keys
 from whyte.query.core.bus import encoding
+from whyte.query.core.local_days import LocalDays
 from whyte.query.core.processes import peak_rss_bytes
 
 LEAF_SCHEMA = {"detections": wire.DETECTIONS_SCHEMA, "coverage": wire.COVERAGE_SCHEMA}
@@ -74,11 +75,6 @@ def read_lincoln(
     return data.t[order], data.x[order], data.y[order], header
 
 
-def local_midnight(t: float, tz: str) -> float:
-    day = datetime.fromtimestamp(t, ZoneInfo(tz))
-    return day.replace(hour=0, minute=0, second=0, microsecond=0).timestamp()
-
-
 def lincoln_source(
     path: str | Path,
     start: float,
@@ -102,7 +98,7 @@ def lincoln_source(
     area = tuple(data.bounds) if data.bounds is not None else tuple(bounds)
     watched = watched_spans(data, tz)  # declared, else each day's first to last detection
     t0 = min(float(watched[0, 0]), float(t[0]) if t.size else np.inf)
-    offset = start - (local_midnight(t0, tz) if align_midnight else t0)
+    offset = start - (LocalDays(tz).midnight(t0) if align_midnight else t0)
     signature = json.dumps(
         {"kind": "lincoln", "path": str(Path(path).resolve()), "rows": int(t.size)}
     )

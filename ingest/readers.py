@@ -33,11 +33,11 @@ import json
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, replace
-from datetime import datetime
 from pathlib import Path
-from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
+
+from whyte.query.core.local_days import LocalDays
 
 __all__ = [
     "TextData",
@@ -102,12 +102,13 @@ def daily_watch(t: np.ndarray, tz: str) -> np.ndarray:
     if t.size == 0:
         return np.empty((0, 2))
     try:
-        zone = ZoneInfo(tz)
-    except (ZoneInfoNotFoundError, ValueError):
+        local = LocalDays(tz)
+    except ValueError:
         raise TextDataError(f"unknown time zone {tz!r}") from None
     ts = np.sort(np.asarray(t, dtype=float))
-    days = np.array([datetime.fromtimestamp(v, zone).toordinal() for v in ts])
-    cuts = np.flatnonzero(np.diff(days)) + 1
+    first, last = local.day_of(float(ts[0])), local.day_of(float(ts[-1]))
+    starts = np.array([local.start(day) for day in local.days(first, last)])
+    cuts = np.flatnonzero(np.diff(np.searchsorted(starts, ts, side="right"))) + 1
     starts, ends = np.r_[0, cuts], np.r_[cuts, ts.size] - 1
     return np.column_stack([ts[starts], ts[ends]])
 

@@ -21,6 +21,8 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 
+from whyte.query.core.local_days import LocalDays
+
 DAY_S = 86_400.0
 WEEK_S = 7 * DAY_S
 STEP_S = 300.0  # the intensity is integrated in 5-minute steps
@@ -165,22 +167,17 @@ class Simulator:
         self, start: float, days: float, watch: tuple[float, float] | None, weekdays_only: bool
     ) -> tuple[tuple[float, float], ...]:
         """The [t0, t1) spans the robots observe, in Unix seconds."""
-        zone = ZoneInfo(self.tz)
+        local = LocalDays(self.tz)
         end = start + days * DAY_S
-        first = datetime.fromtimestamp(start, zone).replace(
-            hour=0, minute=0, second=0, microsecond=0
-        )
         spans = []
-        day = first
-        while day.timestamp() < end:
+        day = local.day_of(start)
+        while local.start(day) < end:
             if not (weekdays_only and day.weekday() >= 5):
                 lo, hi = (0.0, 24.0) if watch is None else watch
-                t0 = _local_time(day, lo, zone)
-                t1 = _local_time(day, hi, zone)
-                t0, t1 = max(t0, start), min(t1, end)
+                t0, t1 = max(local.at(day, lo), start), min(local.at(day, hi), end)
                 if t1 > t0:
                     spans.append((t0, t1))
-            day = (day + timedelta(days=1, hours=3)).replace(hour=0)
+            day += timedelta(days=1)
         return tuple(spans)
 
     def _utc_offsets(self, t: np.ndarray) -> np.ndarray:
@@ -193,11 +190,6 @@ class Simulator:
             [datetime.fromtimestamp(h * 3600.0, zone).utcoffset().total_seconds() for h in unique]
         )
         return offsets[inverse].reshape(t.shape)
-
-
-def _local_time(day: datetime, hour: float, zone: ZoneInfo) -> float:
-    midnight = day.replace(hour=0, minute=0, second=0, microsecond=0, tzinfo=zone)
-    return midnight.timestamp() + hour * 3600.0
 
 
 def _steps_within(coverage: tuple[tuple[float, float], ...]) -> np.ndarray:

@@ -30,8 +30,12 @@ import numpy as np
 from whyte.query.core import helptext
 from whyte.query.core.errors import DataError
 from whyte.query.core.keys import check_segment
+from whyte.query.core.local_days import LocalDays
 from whyte.query.core.settings import ConfigError, load, parse_overrides
-from whyte.store.shard import DayData, LocalDays, ShardReader, StoreError, parse_day
+from whyte.store.day_data import DayData
+from whyte.store.errors import StoreError
+from whyte.store.reader import ShardReader
+from whyte.store.shard_file import parse_day
 
 
 def log(message: str) -> None:
@@ -240,8 +244,8 @@ def _savetxt(out: TextIO, table: np.ndarray, fmt: str) -> None:
 
 
 def cmd_import(args: argparse.Namespace, out: TextIO) -> int:
+    from whyte.store.engine import ShardStore
     from whyte.store.importer import import_files
-    from whyte.store.shard import ShardStore
 
     config = resolve(args)
     site = check_segment(config["site.id"], "site")

@@ -22,7 +22,7 @@ import numpy as np
 
 from whyte.ingest.readers import TextData, read_detections, watched_spans
 from whyte.ingest.wire import CoverageReport, DetectionBatch
-from whyte.store.shard import ShardStore
+from whyte.store.engine import ShardStore
 
 BATCH = 1000  # detections per message, as a robot's publisher sends them
 FRAME = "map"

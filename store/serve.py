@@ -37,7 +37,9 @@ from whyte.query.core import keys
 from whyte.query.core.bus import encoding, enqueue_until_stopped, open_session, zenoh_config
 from whyte.query.core.processes import peak_rss_bytes
 from whyte.query.core.settings import ConfigError
-from whyte.store.shard import ShardStore, StoreError, SyncPolicy
+from whyte.store.engine import ShardStore
+from whyte.store.errors import StoreError
+from whyte.store.sync import SyncPolicy
 from whyte.store.wire import DAY_SCHEMA, DAYS_SCHEMA, day_payload
 
 NAME = "whyte-store serve"

@@ -13,7 +13,7 @@ import msgpack
 import numpy as np
 
 from whyte.query.core.errors import DataError
-from whyte.store.shard import DayData
+from whyte.store.day_data import DayData
 
 DAY_SCHEMA = "whyte/day/1"
 DAYS_SCHEMA = "whyte/days/1"

@@ -229,7 +229,7 @@ def expected_detections(
 
 def stored_detections(data_dir: Path) -> dict[str, np.ndarray]:
     """Per robot, the (t, x, y) rows held by the shards (read-only view)."""
-    from whyte.store.shard import ShardReader
+    from whyte.store.reader import ShardReader
 
     reader = ShardReader(data_dir, SITE)
     rows: dict[str, list[np.ndarray]] = {}

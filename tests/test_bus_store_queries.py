@@ -12,7 +12,7 @@ from query_helpers import corrupt, handmade_model
 
 from whyte.query import snapshot
 from whyte.query.core import keys
-from whyte.store.shard import ShardReader
+from whyte.store.reader import ShardReader
 from whyte.store.wire import read_day_payload
 
 pytestmark = pytest.mark.bus

@@ -19,7 +19,8 @@ from whyte.ingest.wire import CoverageReport, DetectionBatch
 from whyte.query import snapshot
 from whyte.query.core.settings import ConfigError
 from whyte.store.cli import main as store_main
-from whyte.store.shard import ShardReader, ShardStore
+from whyte.store.engine import ShardStore
+from whyte.store.reader import ShardReader
 from whyte.trainer.cli import main as trainer_main
 
 TZ = "Europe/London"

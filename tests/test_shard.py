@@ -13,15 +13,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from whyte.ingest.wire import CoverageReport, DetectionBatch
-from whyte.store.shard import (
-    FRAME,
-    SeqIndex,
-    ShardReader,
-    ShardStore,
-    StoreError,
-    SyncPolicy,
-    scan_file,
-)
+from whyte.store.engine import ShardStore
+from whyte.store.errors import StoreError
+from whyte.store.framing import FRAME, scan_file
+from whyte.store.reader import ShardReader
+from whyte.store.seq_index import SeqIndex
+from whyte.store.sync import SyncPolicy
 
 T0 = datetime(2026, 3, 4, 10, 0, tzinfo=ZoneInfo("UTC")).timestamp()  # a Wednesday
 MANUAL = SyncPolicy(every_records=10**9, every_bytes=10**12, every_s=1e9, fsync=True)
@@ -471,7 +468,7 @@ def test_oracle_every_message_stored_once_whatever_the_order(tmp_path_factory, t
 
 
 def test_a_failed_write_resumes_where_it_stopped(tmp_path, monkeypatch):
-    import whyte.store.shard as shard_module
+    import whyte.store.disk as disk_module
 
     real_write = os.write
     calls = {"n": 0}
@@ -487,7 +484,7 @@ def test_a_failed_write_resumes_where_it_stopped(tmp_path, monkeypatch):
     with store(tmp_path) as s:
         for seq in range(3):
             s.append(batch(seq))
-        monkeypatch.setattr(shard_module.os, "write", disk_full_once)
+        monkeypatch.setattr(disk_module.os, "write", disk_full_once)
         with pytest.raises(StoreError, match="No space left"):
             s.flush()
         assert s.acks() == {}  # nothing acknowledged that is not durable
@@ -499,14 +496,14 @@ def test_a_failed_write_resumes_where_it_stopped(tmp_path, monkeypatch):
 
 
 def test_an_fsync_error_is_final(tmp_path, monkeypatch):
-    import whyte.store.shard as shard_module
+    import whyte.store.disk as disk_module
 
     def broken_fsync(fd):
         raise OSError(5, "Input/output error")
 
     s = store(tmp_path)
     s.append(batch(0))
-    monkeypatch.setattr(shard_module.os, "fsync", broken_fsync)
+    monkeypatch.setattr(disk_module.os, "fsync", broken_fsync)
     with pytest.raises(StoreError, match="fsync failed"):
         s.flush()
     monkeypatch.undo()
@@ -520,7 +517,7 @@ def test_an_fsync_error_is_final(tmp_path, monkeypatch):
 
 
 def test_disk_full_during_appends_back_pressures_then_recovers(tmp_path, monkeypatch):
-    import whyte.store.shard as shard_module
+    import whyte.store.disk as disk_module
 
     real_write = os.write
     full = {"on": True}
@@ -531,7 +528,7 @@ def test_disk_full_during_appends_back_pressures_then_recovers(tmp_path, monkeyp
         return real_write(fd, data)
 
     policy = SyncPolicy(every_records=1, every_bytes=5_000, every_s=1e9, fsync=False)
-    monkeypatch.setattr(shard_module.os, "write", write)
+    monkeypatch.setattr(disk_module.os, "write", write)
     with ShardStore(tmp_path, "s1", "UTC", policy) as s:
         accepted = 0
         with pytest.raises(StoreError, match="No space left"):

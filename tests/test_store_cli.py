@@ -16,7 +16,8 @@ import pytest
 
 from whyte.ingest.wire import CoverageReport, DetectionBatch
 from whyte.store.cli import main
-from whyte.store.shard import FRAME, ShardStore, scan_file
+from whyte.store.engine import ShardStore
+from whyte.store.framing import FRAME, scan_file
 
 TZ = "Europe/Paris"
 T0 = datetime(2026, 3, 4, 9, 0, tzinfo=ZoneInfo(TZ)).timestamp()

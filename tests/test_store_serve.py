@@ -8,8 +8,9 @@ import numpy as np
 
 from whyte.ingest import wire
 from whyte.query.core.settings import load
+from whyte.store.engine import ShardStore
+from whyte.store.errors import StoreError
 from whyte.store.serve import StoreService
-from whyte.store.shard import ShardStore, StoreError
 from whyte.store.wire import day_payload, read_day_payload
 
 START_T = 1772409600.0

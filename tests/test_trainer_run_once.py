@@ -11,7 +11,7 @@ from whyte.ingest import wire
 from whyte.ingest.sim import BOUNDS, Simulator
 from whyte.query import snapshot
 from whyte.query.coverage import WeekCoverage
-from whyte.store.shard import ShardStore
+from whyte.store.engine import ShardStore
 
 REPO = Path(__file__).resolve().parents[1]
 MONDAY = 1772409600.0  # 2026-03-02 00:00 UTC

@@ -10,7 +10,8 @@ import numpy as np
 import zenoh
 
 from whyte.query.core import keys
-from whyte.store.shard import DayData, ShardReader
+from whyte.store.day_data import DayData
+from whyte.store.reader import ShardReader
 from whyte.store.wire import read_day_payload
 from whyte.trainer.jobs import TrainingDay
 

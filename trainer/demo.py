@@ -27,6 +27,7 @@ import zenoh
 from whyte.ingest import sim, wire
 from whyte.query.core import keys
 from whyte.query.core.bus import encoding, open_session, zenoh_config
+from whyte.query.core.local_days import LocalDays
 from whyte.query.core.processes import Supervisor, free_port, wait_until
 from whyte.query.core.settings import dumps as dump_toml
 from whyte.query.core.settings import load
@@ -47,11 +48,9 @@ def log(message: str) -> None:
 
 def replay_start(now: float, tz: str = TZ) -> float:
     """Monday 00:00 (local) of the week two weeks before `now`: the replay stays in the past."""
-    local = datetime.fromtimestamp(now, ZoneInfo(tz)) - timedelta(days=14)
-    monday = (local - timedelta(days=local.weekday())).replace(
-        hour=0, minute=0, second=0, microsecond=0
-    )
-    return monday.timestamp()
+    days = LocalDays(tz)
+    day = days.day_of(now) - timedelta(days=14)
+    return days.start(day - timedelta(days=day.weekday()))
 
 
 def write_config(directory: Path, port: int) -> Path:

@@ -19,11 +19,11 @@ domain; a time bin partly covered counts with its covered fraction.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from datetime import datetime, timedelta
-from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+from datetime import timedelta
 
 import numpy as np
 
+from whyte.query.core.local_days import LocalDays
 from whyte.query.timeparse import parse_closed_hours
 
 DAY_S = 86_400.0
@@ -255,33 +255,24 @@ def in_spans(t, spans) -> np.ndarray:
 def closed_spans(closed_hours, t0: float, t1: float, tz: str = "UTC") -> np.ndarray:
     """Closed-hours spans over the local days from the one holding t0 to the one holding t1."""
     start_h, end_h = parse_closed_hours(closed_hours)
-    zone = _zone(tz)
-    first = datetime.fromtimestamp(t0, zone).replace(hour=0, minute=0, second=0, microsecond=0)
-    last = datetime.fromtimestamp(t1 - 1e-6, zone).replace(
-        hour=0, minute=0, second=0, microsecond=0
-    )
-    day, spans = first - timedelta(days=1), []
-    while day <= last:
-        a = _local(day, start_h, zone)
-        b = _local(day, end_h if end_h > start_h else end_h + 24.0, zone)
-        spans.append((a, b))
-        day = (day + timedelta(days=1, hours=3)).replace(hour=0)
-    end = _local((last + timedelta(days=1, hours=3)).replace(hour=0), 0.0, zone)
-    return intersect_spans(spans, [(_local(first, 0.0, zone), end)])
+    days = _local_days(tz)
+    first, last = days.day_of(t0), days.day_of(t1 - 1e-6)
+    spans = [
+        (days.at(day, start_h), days.at(day, end_h if end_h > start_h else end_h + 24.0))
+        for day in days.days(first - timedelta(days=1), last)
+    ]
+    return intersect_spans(spans, [(days.start(first), days.end(last))])
 
 
 def local_day_starts(t, tz: str = "UTC") -> np.ndarray:
     """Local midnight (Unix s) of the day holding each time."""
     t = np.asarray(t, dtype=float).ravel()
-    zone = _zone(tz)
-    out = np.empty(t.size)
-    hours, inverse = np.unique(np.floor(t / 3600.0), return_inverse=True)
-    starts = []
-    for h in hours:
-        local = datetime.fromtimestamp(h * 3600.0, zone)
-        starts.append(local.replace(hour=0, minute=0, second=0, microsecond=0).timestamp())
-    out[:] = np.asarray(starts)[inverse.ravel()]
-    return out
+    days = _local_days(tz)
+    if t.size == 0:
+        return np.empty(0)
+    first, last = days.day_of(float(t.min())), days.day_of(float(t.max()))
+    starts = np.array([days.start(day) for day in days.days(first, last)])
+    return starts[np.searchsorted(starts, t, side="right") - 1]
 
 
 def daily_watch(t, tz: str = "UTC") -> np.ndarray:
@@ -301,15 +292,11 @@ def daily_watch(t, tz: str = "UTC") -> np.ndarray:
     return merge_spans(np.array(out))
 
 
-def _zone(tz: str) -> ZoneInfo:
+def _local_days(tz: str) -> LocalDays:
     try:
-        return ZoneInfo(tz)
-    except (ZoneInfoNotFoundError, ValueError, TypeError):
+        return LocalDays(tz)
+    except ValueError:
         raise ValueError(f"unknown time zone {tz!r}") from None
-
-
-def _local(day: datetime, hour: float, zone: ZoneInfo) -> float:
-    return day.replace(tzinfo=zone).timestamp() + hour * 3600.0
 
 
 def _spans_array(spans, name: str) -> np.ndarray:

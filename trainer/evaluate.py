@@ -18,12 +18,13 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from datetime import datetime, timedelta
+from datetime import datetime
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
 
 from whyte.ingest.readers import TextData
+from whyte.query.core.local_days import LocalDays
 from whyte.store.expansion import expand
 from whyte.trainer.baselines import (
     CellSeries,
@@ -216,9 +217,8 @@ def _union_box(boxes, disc_m: float) -> tuple[float, float, float, float]:
 
 
 def _next_midnight(start: float, tz: str) -> float:
-    zone = ZoneInfo(tz)
-    day = datetime.fromtimestamp(start, zone) + timedelta(days=1, hours=3)
-    return day.replace(hour=0, minute=0, second=0, microsecond=0).timestamp()
+    days = LocalDays(tz)
+    return days.end(days.day_of(start))
 
 
 def _whole_days(t: np.ndarray, tz: str) -> np.ndarray:

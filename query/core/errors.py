@@ -5,7 +5,7 @@
     DataError (ValueError)          anything wrong with data entering or stored by whyte
      ├── WireError                  bytes that are not a well-formed whyte message
      ├── Rejected                   a well-formed message that ingest refuses (bounds, times, site…)
-     └── StoreError                 (store/shard.py) a shard or data directory problem
+     └── StoreError                 (store/errors.py) a shard or data directory problem
           └── CorruptShard           framing or checksum failure inside a shard file
 
 Every error carries a short human ``reason``; CLIs print it on one line.

@@ -1,0 +1,584 @@
+"""The store's engine (``whyte-store serve``, no zenoh here).
+
+`ShardStore` recovers on open (truncates a torn tail, rebuilds the (robot,
+seq) index), de-duplicates, buffers and syncs by a `SyncPolicy`, reports acks
+of what is durable, closes and compacts days. One shard per site and local
+day (the site's time zone): ``<directory>/<site>/<YYYY-MM-DD>.shard``.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import threading
+import time
+from collections.abc import Callable
+from datetime import date, timedelta
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from whyte.ingest.wire import Ack, CoverageReport, DetectionBatch, encode
+from whyte.query.core.local_days import LocalDays
+from whyte.store.day_data import DayData, read_shard
+from whyte.store.day_summary import DayInfo, DayState
+from whyte.store.disk import fsync_dir, rewrite_shard, write_all
+from whyte.store.errors import CorruptShard, StoreError
+from whyte.store.framing import FRAME, frame, pack_record
+from whyte.store.seq_index import SeqIndex
+from whyte.store.shard_file import FORMAT_VERSION, SUFFIX, ShardFile, header_mismatch, parse_day
+from whyte.store.sync import SyncPolicy
+
+__all__ = ["ShardStore"]
+
+
+class ShardStore:
+    """Append-only daily shards with de-duplication by (robot, seq), acks and day closing.
+
+    Thread-safe (one lock). Only one ShardStore may hold a data directory at a
+    time (an flock on ``<directory>/<site>/.lock``). Use as a context manager
+    or call `close()`, which flushes.
+    """
+
+    def __init__(
+        self,
+        directory: Path,
+        site: str,
+        tz: str,
+        sync: SyncPolicy | None = None,
+        grace_s: float = 3600.0,
+        clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.root = Path(directory)
+        self.site = site
+        self.directory = self.root / site
+        self.days_of = LocalDays(tz, StoreError)
+        self.tz = tz
+        self.sync = sync or SyncPolicy()
+        self.grace_s = float(grace_s)
+        self._clock = clock
+        self._wall_clock = wall_clock
+        self._lock = threading.RLock()
+        self._seen: dict[str, SeqIndex] = {}  # appended (flushed or not): de-duplication
+        self._durable: dict[str, SeqIndex] = {}  # flushed: acks
+        self._partial: dict[tuple[str, int], tuple[int, set[int]]] = {}  # (robot, seq) -> parts
+        self._pending: list[tuple[str, int]] = []
+        self._buffers: dict[date, bytearray] = {}
+        self._buffered_records = 0
+        self._buffered_bytes = 0
+        self._first_buffered_at: float | None = None
+        self._fds: dict[date, int] = {}
+        self._states: dict[date, DayState] = {}
+        self._new_files = False
+        self._unsynced: set[date] = set()  # days written since the last fsync
+        self._failed = ""  # set by an fsync error: the store must be restarted
+        self.event_time_max: float | None = None
+        self.counters: dict[str, int] = dict.fromkeys(
+            (
+                "appended",
+                "appended_detections",
+                "duplicates",
+                "records",
+                "flushes",
+                "fsyncs",
+                "late_records",
+                "tombstones",
+                "torn_bytes_truncated",
+                "corrupt_regions",
+                "unreadable_records",
+                "days_closed",
+                "compactions",
+                "headers_repaired",
+                "flush_errors",
+            ),
+            0,
+        )
+        self.last_error = ""
+        self._lock_fd = self._take_lock()
+        try:
+            self._recover()
+        except BaseException:
+            os.close(self._lock_fd)
+            raise
+
+    # -- opening and recovery -----------------------------------------------------------
+    def _take_lock(self) -> int:
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.directory / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise StoreError(f"cannot use data directory {self.directory}: {exc}") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            busy = f"data directory {self.directory} is in use by another store"
+            raise StoreError(busy) from None
+        return fd
+
+    def _recover(self) -> None:
+        for stale in self.directory.glob(f"*{SUFFIX}.tmp"):
+            stale.unlink()  # an interrupted compaction: the original is intact
+        for path in sorted(p for p in self.directory.iterdir() if p.suffix == SUFFIX):
+            self._recover_file(path)
+        ends = [state.t_max for state in self._states.values() if state.t_max > float("-inf")]
+        self.event_time_max = max(ends) if ends else None
+
+    def _recover_file(self, path: Path) -> None:
+        state = DayState(parse_day(path.stem), path)
+        shard = ShardFile(path)
+        if not shard.scan.records:  # torn before its header was whole: nothing to keep
+            shard.close()
+            self.counters["torn_bytes_truncated"] += shard.scan.size
+            path.unlink()
+            return
+        try:
+            indexed: list[tuple[str, int, int, int]] = []
+            spans: list[tuple[int, int]] = []
+            for offset, length, record in shard.records():
+                state.count(record, FRAME.size + length)
+                spans.append((offset, length))
+                indexed.append(
+                    (
+                        record["robot"],
+                        record["seq"],
+                        int(record.get("p", 0)),
+                        int(record.get("np", 1)),
+                    )
+                )
+            bad_regions, unreadable = len(shard.scan.bad), len(shard.problems)
+            if shard.header is None:  # header lost to corruption: write a fresh one
+                header = self._header(state.day, closed=False, compacted=-1)
+                rewrite_shard(path, shard, header, spans)
+                self.counters["headers_repaired"] += 1
+                shard.close()
+                shard = ShardFile(path)
+                list(shard.records())
+            self._check_header(shard, path)
+            for ident in indexed:
+                self._index(*ident)
+        finally:
+            shard.close()
+        self.counters["corrupt_regions"] += bad_regions
+        self.counters["unreadable_records"] += unreadable
+        if shard.scan.torn_bytes:
+            with open(path, "r+b") as handle:
+                handle.truncate(shard.scan.valid_end)
+                os.fsync(handle.fileno())
+            self.counters["torn_bytes_truncated"] += shard.scan.torn_bytes
+        with open(path, "rb") as handle:
+            os.fsync(handle.fileno())  # what survived a kill is made durable before acking it
+        assert shard.header is not None
+        state.closed = bool(shard.header.get("closed"))
+        state.compacted = int(shard.header.get("compacted", -1))
+        state.bytes = shard.scan.valid_end
+        self._states[state.day] = state
+
+    def _check_header(self, shard: ShardFile, path: Path) -> None:
+        if shard.header is None:
+            raise CorruptShard(f"{path}: no valid shard header")
+        problems = header_mismatch(shard.header, path, self.site)
+        if shard.header.get("tz") != self.tz:
+            problems.append(
+                f"written with time zone {shard.header.get('tz')!r}, "
+                f"the store is configured with {self.tz!r}"
+            )
+        if problems:
+            raise StoreError(f"{path}: " + "; ".join(problems))
+
+    def _index(self, robot: str, seq: int, part: int, parts: int) -> None:
+        if parts > 1:
+            key = (robot, seq)
+            _, have = self._partial.setdefault(key, (parts, set()))
+            have.add(part)
+            if len(have) < parts:
+                return
+            del self._partial[key]
+        self._seen.setdefault(robot, SeqIndex()).add(seq)
+        self._durable.setdefault(robot, SeqIndex()).add(seq)
+
+    # -- appending ------------------------------------------------------------------------
+    def append(
+        self, msg: DetectionBatch | CoverageReport, receive_time: float | None = None
+    ) -> bool:
+        """Buffer one message; False (and counted) if its (robot, seq) is already stored.
+
+        A message spanning local midnight is split into one part per day; all
+        parts share (robot, seq). A detection batch with no detections goes
+        to the day of its receive time.
+        """
+        if not isinstance(msg, DetectionBatch | CoverageReport):
+            raise StoreError(f"cannot store a {type(msg).__name__}")
+        if msg.site != self.site:
+            raise StoreError(f"message of site {msg.site!r} given to the store of {self.site!r}")
+        with self._lock:
+            seen = self._seen.setdefault(msg.robot, SeqIndex())
+            if msg.seq in seen:
+                self.counters["duplicates"] += 1
+                return False
+            self._make_room()
+            rt = self._wall_clock() if receive_time is None else float(receive_time)
+            parts = self._split(msg, rt)
+            self._write_parts(msg, parts, rt)
+            seen.add(msg.seq)
+            self._pending.append((msg.robot, msg.seq))
+            self.counters["appended"] += 1
+            if isinstance(msg, DetectionBatch):
+                self.counters["appended_detections"] += len(msg)
+            self._flush_after_append()
+            return True
+
+    def append_rejected(
+        self, robot: str, seq: int, reason: str, receive_time: float | None = None
+    ) -> bool:
+        """Store a tombstone for a seq that ingest rejected, so acks can move past it."""
+        with self._lock:
+            seen = self._seen.setdefault(robot, SeqIndex())
+            if seq in seen:
+                self.counters["duplicates"] += 1
+                return False
+            self._make_room()
+            rt = self._wall_clock() if receive_time is None else float(receive_time)
+            record = {"k": "r", "rt": rt, "robot": robot, "seq": int(seq), "why": str(reason)[:512]}
+            # a rejected message has no trusted event time: file it with the stream's latest
+            # day (a replay of the past must not open a shard for today)
+            when = self.event_time_max if self.event_time_max is not None else rt
+            self._buffer(self.days_of.day_of(when), record)
+            seen.add(seq)
+            self._pending.append((robot, seq))
+            self.counters["tombstones"] += 1
+            self._flush_after_append()
+            return True
+
+    def _make_room(self) -> None:
+        """Refuse (StoreError) a new message while writes fail and the buffers are full."""
+        if self._failed:
+            raise StoreError(self._failed)
+        if self._buffered_bytes >= 4 * self.sync.every_bytes:
+            self.flush()  # raises while the disk is still full: the message is not taken
+
+    def _flush_after_append(self) -> None:
+        """The message is buffered either way; a failing flush is retried later."""
+        try:
+            self._flush_if_due()
+        except StoreError as exc:
+            self.counters["flush_errors"] += 1
+            self.last_error = exc.reason
+            if self._failed:
+                raise
+
+    def _split(
+        self, msg: DetectionBatch | CoverageReport, rt: float
+    ) -> list[tuple[date, DetectionBatch | CoverageReport]]:
+        if isinstance(msg, CoverageReport):
+            return self._split_span(msg)
+        if len(msg) == 0:
+            return [(self.days_of.day_of(rt), msg)]
+        t_lo, t_hi = float(msg.t.min()), float(msg.t.max())
+        first = self.days_of.day_of(t_lo)
+        if t_hi < self.days_of.end(first):
+            return [(first, msg)]
+        days = [first]
+        while self.days_of.end(days[-1]) <= t_hi:
+            days.append(days[-1] + timedelta(days=1))
+        starts = np.array([self.days_of.start(d) for d in days[1:]])
+        which = np.searchsorted(starts, msg.t, side="right")
+        parts = []
+        for k, day in enumerate(days):
+            keep = which == k
+            if keep.any():
+                conf = None if msg.confidence is None else msg.confidence[keep]
+                parts.append(
+                    (
+                        day,
+                        DetectionBatch(
+                            msg.site,
+                            msg.robot,
+                            msg.frame,
+                            msg.seq,
+                            msg.t[keep],
+                            msg.x[keep],
+                            msg.y[keep],
+                            conf,
+                        ),
+                    )
+                )
+        return parts
+
+    def _split_span(self, msg: CoverageReport) -> list[tuple[date, CoverageReport]]:
+        day = self.days_of.day_of(msg.t0)
+        parts = []
+        t0 = msg.t0
+        while True:
+            end = self.days_of.end(day)
+            t1 = min(msg.t1, end)
+            if t1 > t0 or not parts:
+                parts.append((day, CoverageReport(msg.site, msg.robot, msg.seq, t0, t1, msg.area)))
+            if msg.t1 <= end:
+                return parts
+            day, t0 = day + timedelta(days=1), end
+
+    def _write_parts(
+        self,
+        msg: DetectionBatch | CoverageReport,
+        parts: list[tuple[date, DetectionBatch | CoverageReport]],
+        rt: float,
+    ) -> None:
+        key = (msg.robot, msg.seq)
+        have = self._partial.pop(key, (len(parts), set()))[1]
+        kind = "d" if isinstance(msg, DetectionBatch) else "c"
+        for i, (day, part) in enumerate(parts):
+            if i in have:
+                continue  # written before a crash; the replay completes the message
+            if isinstance(part, DetectionBatch):
+                n = len(part)
+                t0, t1 = (float(part.t.min()), float(part.t.max())) if n else (rt, rt)
+            else:
+                n, t0, t1 = 0, part.t0, part.t1
+            record = {
+                "k": kind,
+                "rt": rt,
+                "robot": msg.robot,
+                "seq": int(msg.seq),
+                "p": i,
+                "np": len(parts),
+                "n": n,
+                "t0": t0,
+                "t1": t1,
+                "w": encode(part),
+            }
+            self._buffer(day, record)
+            if n or kind == "c":
+                self.event_time_max = (
+                    t1 if self.event_time_max is None else max(self.event_time_max, t1)
+                )
+
+    def _buffer(self, day: date, record: dict[str, Any]) -> None:
+        state = self._states.get(day)
+        if state is None:
+            state = self._new_day(day)
+        if state.closed:
+            self.counters["late_records"] += 1
+        data = frame(pack_record(record))
+        self._buffers.setdefault(day, bytearray()).extend(data)
+        state.count(record, len(data))
+        self._buffered_records += 1
+        self._buffered_bytes += len(data)
+        self.counters["records"] += 1
+        if self._first_buffered_at is None:
+            self._first_buffered_at = self._clock()
+
+    def _new_day(self, day: date) -> DayState:
+        path = self.directory / f"{day.isoformat()}{SUFFIX}"
+        state = DayState(day, path)
+        header = frame(pack_record(self._header(day, closed=False, compacted=-1)))
+        self._buffers.setdefault(day, bytearray()).extend(header)
+        state.bytes = len(header)
+        self._states[day] = state
+        return state
+
+    def _header(self, day: date, closed: bool, compacted: int) -> dict[str, Any]:
+        return {
+            "k": "h",
+            "v": FORMAT_VERSION,
+            "site": self.site,
+            "day": day.isoformat(),
+            "tz": self.tz,
+            "closed": closed,
+            "compacted": compacted,
+            "written": self._wall_clock(),
+        }
+
+    # -- flushing and acks -------------------------------------------------------------------
+    def _flush_if_due(self) -> None:
+        if (
+            self._buffered_records >= self.sync.every_records
+            or (self._buffered_bytes >= self.sync.every_bytes)
+            or (
+                self._first_buffered_at is not None
+                and self._clock() - self._first_buffered_at >= self.sync.every_s
+            )
+        ):
+            self.flush()
+
+    def flush_if_due(self) -> bool:
+        """Flush if the sync policy says so (call this from a timer); True if flushed."""
+        with self._lock:
+            before = self.counters["flushes"]
+            if self._buffers:
+                self._flush_if_due()
+            return self.counters["flushes"] != before
+
+    def flush(self) -> None:
+        """Write every buffered record and fsync (per policy); then acks cover them.
+
+        A write error (disk full) raises StoreError and keeps what was not
+        written for the next flush, which continues exactly where the write
+        stopped. An fsync error is final: the page cache can no longer be
+        trusted, every later flush raises, and the process should restart
+        (recovery then reads what really is on disk).
+        """
+        with self._lock:
+            if self._failed:
+                raise StoreError(self._failed)
+            if not (self._buffers or self._pending or self._unsynced):
+                return
+            try:
+                for day in list(self._buffers):
+                    write_all(self._fd(day), self._buffers[day])
+                    del self._buffers[day]
+                    self._unsynced.add(day)
+            except OSError as exc:
+                self._buffered_bytes = sum(len(b) for b in self._buffers.values())
+                raise StoreError(f"cannot write shards in {self.directory}: {exc}") from None
+            if self.sync.fsync:
+                self._sync_written()
+            self._unsynced.clear()
+            self._buffered_records = self._buffered_bytes = 0
+            self._first_buffered_at = None
+            for robot, seq in self._pending:
+                self._durable.setdefault(robot, SeqIndex()).add(seq)
+            self._pending.clear()
+            self.counters["flushes"] += 1
+
+    def _sync_written(self) -> None:
+        try:
+            for day in sorted(self._unsynced):
+                os.fsync(self._fds[day])
+                self.counters["fsyncs"] += 1
+            if self._new_files:
+                fsync_dir(self.directory)
+                self._new_files = False
+        except OSError as exc:
+            self._failed = f"fsync failed in {self.directory} ({exc}); restart the store"
+            raise StoreError(self._failed) from None
+
+    def _fd(self, day: date) -> int:
+        fd = self._fds.get(day)
+        if fd is None:
+            path = self._states[day].path
+            self._new_files |= not path.exists()
+            try:
+                fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+            except OSError as exc:
+                raise StoreError(f"cannot open shard {path}: {exc}") from None
+            self._fds[day] = fd
+        return fd
+
+    def acks(self) -> dict[str, Ack]:
+        """Per robot, what is durably stored (flushed data only)."""
+        with self._lock:
+            return {
+                robot: Ack(self.site, robot, index.through, index.extra())
+                for robot, index in sorted(self._durable.items())
+            }
+
+    def ack(self, robot: str) -> Ack:
+        with self._lock:
+            index = self._durable.get(robot) or SeqIndex()
+            return Ack(self.site, robot, index.through, index.extra())
+
+    # -- closing and compaction ------------------------------------------------------------
+    def close_days_before(self, event_time: float | None = None) -> list[str]:
+        """Close (and compact) every day whose local end + grace is <= `event_time`.
+
+        `event_time` defaults to the latest event time appended. Days closed
+        earlier that received late records are compacted again whenever another
+        day closes (so a straggler costs one rewrite, not one per late batch);
+        only the newly closed days are returned.
+        """
+        with self._lock:
+            if event_time is None:
+                event_time = self.event_time_max
+            if event_time is None:
+                return []
+            ended = [
+                day
+                for day, state in sorted(self._states.items())
+                if self.days_of.end(day) + self.grace_s <= event_time
+            ]
+            closing = [day for day in ended if not self._states[day].closed]
+            if not closing:  # late records wait for the next close (one rewrite, not one each)
+                return []
+            late = [
+                day for day in ended if self._states[day].closed and self._states[day].late_records
+            ]
+            self.flush()
+            for day in sorted(closing + late):
+                self._compact(day)
+            self.counters["days_closed"] += len(closing)
+            return [day.isoformat() for day in closing]
+
+    def _compact(self, day: date) -> None:
+        """Rewrite a day sorted and de-duplicated, with a closed header; atomic rename."""
+        state = self._states[day]
+        fd = self._fds.pop(day, None)
+        if fd is not None:
+            os.close(fd)
+        shard = ShardFile(state.path)
+        try:
+            kept = _compaction_order(shard)
+            header = self._header(day, closed=True, compacted=len(kept))
+            rewrite_shard(
+                state.path, shard, header, [(offset, length) for _, offset, length, _ in kept]
+            )
+        finally:
+            shard.close()
+        new_state = DayState(day, state.path, closed=True, compacted=len(kept))
+        for _key, _offset, length, record in kept:
+            new_state.count(record, FRAME.size + length)
+        new_state.bytes = state.path.stat().st_size
+        self._states[day] = new_state
+        self.counters["compactions"] += 1
+
+    # -- reading ------------------------------------------------------------------------------
+    def days(self) -> list[DayInfo]:
+        with self._lock:
+            return [state.info() for _, state in sorted(self._states.items())]
+
+    def read_day(self, day: str | date, expand_m: float | None = None) -> DayData:
+        """One day's detections and coverage (flushes first so that nothing is missing)."""
+        day = parse_day(day) if isinstance(day, str) else day
+        with self._lock:
+            if day not in self._states:
+                raise StoreError(f"no shard for day {day.isoformat()}")
+            self.flush()
+            path = self._states[day].path
+            shard = ShardFile(path)  # opened under the lock: a compaction cannot swap it now
+        return read_shard(shard, expand_m)
+
+    # -- shutdown -------------------------------------------------------------------------------
+    def close(self) -> None:
+        with self._lock:
+            if self._lock_fd < 0:
+                return
+            try:
+                self.flush()
+            finally:
+                for fd in self._fds.values():
+                    os.close(fd)
+                self._fds.clear()
+                os.close(self._lock_fd)
+                self._lock_fd = -1
+
+    def __enter__(self) -> ShardStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _compaction_order(shard: ShardFile) -> list[tuple[tuple, int, int, dict[str, Any]]]:
+    """Records sorted by (first event time, robot, seq, part), each (robot, seq, part) once."""
+    unique: dict[tuple, tuple[tuple, int, int, dict[str, Any]]] = {}
+    for offset, length, record in shard.records():
+        ident = (record["robot"], record["seq"], record.get("p", 0))
+        if ident in unique:
+            continue
+        t_first = float(record.get("t0", record.get("rt", 0.0)))
+        sort_key = (t_first, record["robot"], record["seq"], record.get("p", 0))
+        record = {k: v for k, v in record.items() if k != "w"}  # keep memory per record small
+        unique[ident] = (sort_key, offset, length, record)
+    return sorted(unique.values(), key=lambda item: item[0])

@@ -1,0 +1,131 @@
+"""Record framing of a shard file and the scan that finds its whole, valid records.
+
+record  = magic "WHR1" (4 bytes) | length u32 LE | crc32(payload) u32 LE | payload
+payload = msgpack map (see docs/datapath-formats.md)
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+
+from whyte.store.errors import CorruptShard, StoreError
+
+__all__ = [
+    "FRAME",
+    "MAGIC",
+    "MAX_RECORD_BYTES",
+    "Scan",
+    "frame",
+    "pack_record",
+    "scan_file",
+    "unpack_record",
+]
+
+MAGIC = b"WHR1"
+FRAME = struct.Struct("<4sII")  # magic, payload length, crc32 of payload
+MAX_RECORD_BYTES = 64 * 1024 * 1024
+
+
+# -- framing ----------------------------------------------------------------------
+
+
+def frame(payload: bytes) -> bytes:
+    """One framed record: magic | length | crc32 | payload."""
+    if len(payload) > MAX_RECORD_BYTES:
+        raise StoreError(f"record of {len(payload)} bytes exceeds {MAX_RECORD_BYTES}")
+    return FRAME.pack(MAGIC, len(payload), zlib.crc32(payload)) + payload
+
+
+def pack_record(record: dict[str, Any]) -> bytes:
+    return msgpack.packb(record, use_bin_type=True)
+
+
+def unpack_record(payload: bytes | memoryview) -> dict[str, Any]:
+    try:
+        record = msgpack.unpackb(
+            payload,
+            raw=False,
+            strict_map_key=True,
+            max_bin_len=MAX_RECORD_BYTES,
+            max_str_len=1 << 16,
+            max_array_len=64,
+            max_map_len=32,
+            max_ext_len=0,
+        )
+    except (ValueError, TypeError, msgpack.UnpackException) as exc:
+        raise CorruptShard(f"record is not msgpack: {exc}") from None
+    if not isinstance(record, dict) or not isinstance(record.get("k"), str):
+        raise CorruptShard("record is not a whyte shard record")
+    return record
+
+
+@dataclass
+class Scan:
+    """The outcome of reading one shard file's framing."""
+
+    path: Path
+    size: int
+    records: list[tuple[int, int]] = field(default_factory=list)  # (offset, payload length)
+    valid_end: int = 0  # end of the last whole, valid record
+    bad: list[str] = field(default_factory=list)  # mid-file corruption found (skipped)
+
+    @property
+    def torn_bytes(self) -> int:
+        return self.size - self.valid_end
+
+
+def _valid_at(fd: int, pos: int, size: int) -> int | None:
+    """Payload length of a whole valid record at `pos`, else None."""
+    if pos + FRAME.size > size:
+        return None
+    magic, length, crc = FRAME.unpack(os.pread(fd, FRAME.size, pos))
+    if magic != MAGIC or length > MAX_RECORD_BYTES or pos + FRAME.size + length > size:
+        return None
+    if zlib.crc32(os.pread(fd, length, pos + FRAME.size)) != crc:
+        return None
+    return length
+
+
+def scan_file(path: Path) -> tuple[Scan, int]:
+    """Walk the framing of a shard; corrupt regions are skipped by resynchronising on MAGIC.
+
+    Returns the scan and an open read-only descriptor (the caller closes it).
+    Reads with pread, no mmap: memory stays small whatever the file size.
+    """
+    fd = os.open(path, os.O_RDONLY)
+    size = os.fstat(fd).st_size
+    scan = Scan(path, size)
+    pos = 0
+    while pos < size:
+        length = _valid_at(fd, pos, size)
+        if length is not None:
+            scan.records.append((pos, length))
+            pos += FRAME.size + length
+            scan.valid_end = pos
+            continue
+        nxt = _resync(fd, pos + 1, size)
+        if nxt is None:
+            break  # nothing valid after pos: a torn (or garbage) tail
+        scan.bad.append(f"bytes {pos}..{nxt} are not a valid record (skipped)")
+        pos = nxt
+    return scan, fd
+
+
+def _resync(fd: int, pos: int, size: int, chunk: int = 1 << 20) -> int | None:
+    """The next offset >= pos holding a whole valid record, or None."""
+    while pos < size:
+        block = os.pread(fd, chunk + len(MAGIC) - 1, pos)
+        at = block.find(MAGIC)
+        while at >= 0:
+            if _valid_at(fd, pos + at, size) is not None:
+                return pos + at
+            at = block.find(MAGIC, at + 1)
+        pos += chunk
+    return None

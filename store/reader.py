@@ -1,0 +1,77 @@
+"""The read-only view of a site's shards: never truncates, takes no lock."""
+
+from __future__ import annotations
+
+from datetime import date
+from pathlib import Path
+
+from whyte.store.day_data import DayData, read_day_file
+from whyte.store.day_summary import DayInfo, VerifyReport
+from whyte.store.errors import StoreError
+from whyte.store.shard_file import (
+    SUFFIX,
+    ShardFile,
+    check_wire,
+    header_mismatch,
+    load_state,
+    parse_day,
+)
+
+__all__ = ["ShardReader"]
+
+
+class ShardReader:
+    """Read-only view of a site's shards (what `whyte-store ls|verify|export` use)."""
+
+    def __init__(self, directory: Path, site: str, tz: str | None = None) -> None:
+        self.root = Path(directory)
+        self.site = site
+        self.directory = self.root / site
+        self.tz = tz
+
+    def paths(self) -> list[Path]:
+        if not self.directory.is_dir():
+            return []
+        return sorted(p for p in self.directory.iterdir() if p.suffix == SUFFIX)
+
+    def _path(self, day: str | date) -> Path:
+        day = parse_day(day) if isinstance(day, str) else day
+        return self.directory / f"{day.isoformat()}{SUFFIX}"
+
+    def days(self) -> list[DayInfo]:
+        return [load_state(path)[0].info() for path in self.paths()]
+
+    def verify(self) -> list[VerifyReport]:
+        reports = []
+        for path in self.paths():
+            shard = ShardFile(path)
+            try:
+                count = 0
+                wire_problems: list[str] = []
+                for offset, _, record in shard.records():
+                    count += 1
+                    wire_problems.extend(check_wire(record, offset))
+                problems = list(shard.problems) + wire_problems
+                if shard.header is None:
+                    problems.append("missing shard header")
+                else:
+                    problems.extend(header_mismatch(shard.header, path, self.site))
+            finally:
+                shard.close()
+            reports.append(
+                VerifyReport(
+                    str(path),
+                    path.stem,
+                    count,
+                    list(shard.scan.bad),
+                    shard.scan.torn_bytes,
+                    problems,
+                )
+            )
+        return reports
+
+    def read_day(self, day: str | date, expand_m: float | None = None) -> DayData:
+        path = self._path(day)
+        if not path.exists():
+            raise StoreError(f"no shard for day {path.stem} in {self.directory}")
+        return read_day_file(path, expand_m)

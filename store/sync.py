@@ -1,0 +1,31 @@
+"""When the store writes and fsyncs what it appended (the `[store] sync_*` settings)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["SyncPolicy"]
+
+
+@dataclass(frozen=True)
+class SyncPolicy:
+    """When appended records are written and fsynced: whichever limit is reached first.
+
+    Acks only ever cover flushed (and, with `fsync`, fsynced) data; the store
+    process also flushes before it publishes acks and on shutdown.
+    """
+
+    every_records: int = 500
+    every_bytes: int = 16 * 1024 * 1024
+    every_s: float = 0.2
+    fsync: bool = True
+
+    @classmethod
+    def from_config(cls, config: Any) -> SyncPolicy:
+        return cls(
+            every_records=int(config["store.sync_every_records"]),
+            every_bytes=int(config["store.sync_every_bytes"]),
+            every_s=float(config["store.sync_every_s"]),
+            fsync=bool(config["store.fsync"]),
+        )
