@@ -4,10 +4,13 @@
     whyte-store verify --data-dir data --site lincoln [--json]
     whyte-store export 2026-03-04 --config whyte.toml [--format txt|csv] [--expand 0.5]
     whyte-store import 2017-05-25.txt --config whyte.toml
+    whyte-store repair --config whyte.toml [--day 2026-03-04] [--json]
     whyte-store serve --config whyte.toml
 
-Exit codes: 0 fine, 1 `verify` found corruption or a torn tail, 2 bad input
-(configuration, missing data directory, bad or unknown day), 130 interrupted.
+Exit codes: 0 fine, 1 damage: `verify` found corruption or a torn tail, `ls`
+or `verify` found a damaged shard or a quarantined one not yet repaired; 2 bad
+input (configuration, missing data directory, bad or unknown day, a store
+holds the directory), 130 interrupted.
 """
 
 from __future__ import annotations
@@ -33,8 +36,11 @@ from whyte.query.core.keys import check_segment
 from whyte.query.core.local_days import LocalDays
 from whyte.query.core.settings import ConfigError, load, parse_overrides
 from whyte.store.day_data import DayData
+from whyte.store.day_summary import DayInfo
 from whyte.store.errors import StoreError
+from whyte.store.quarantine import QuarantinedShard
 from whyte.store.reader import ShardReader
+from whyte.store.repair import repair
 from whyte.store.shard_file import parse_day
 
 
@@ -64,14 +70,32 @@ def reader(config: Any) -> ShardReader:
 
 
 def cmd_ls(args: argparse.Namespace, out: TextIO) -> int:
-    days = reader(resolve(args)).days()
+    view = reader(resolve(args))
+    days, damage = view.survey()
+    quarantined = view.quarantined()
     if args.json:
         json.dump([asdict(d) for d in days], out, indent=1)
         out.write("\n")
-        return 0
-    if not days:
+    elif not days:
         out.write("no shards\n")
-        return 0
+    else:
+        _ls_table(days, out)
+    return _report_damage(damage, quarantined)
+
+
+def _report_damage(damage: dict[str, list[str]], quarantined: list[QuarantinedShard]) -> int:
+    """One stderr line per damaged or quarantined shard; 1 if there is any (operator: repair)."""
+    for day, findings in damage.items():
+        log(f"DAMAGED {day}: {'; '.join(findings)[:400]} (the store quarantines it on start)")
+    for entry in quarantined:
+        log(
+            f"QUARANTINED {entry.day}: {entry.path}: {'; '.join(entry.findings)[:400]} "
+            "(run `whyte-store repair`)"
+        )
+    return 1 if damage or quarantined else 0
+
+
+def _ls_table(days: list[DayInfo], out: TextIO) -> None:
     out.write(
         f"{'day':<10}  {'detections':>10}  {'robots':>6}  {'coverage h':>10}  "
         f"{'closed':<6}  {'late':>4}  {'size MB':>8}\n"
@@ -82,21 +106,28 @@ def cmd_ls(args: argparse.Namespace, out: TextIO) -> int:
             f"{d.coverage_s / 3600:>10.2f}  {'yes' if d.closed else 'no':<6}  "
             f"{d.late_records:>4}  {d.bytes / 1e6:>8.2f}\n"
         )
-    return 0
 
 
 # -- verify --------------------------------------------------------------------------------
 
 
 def cmd_verify(args: argparse.Namespace, out: TextIO) -> int:
-    reports = reader(resolve(args)).verify()
+    view = reader(resolve(args))
+    reports = view.verify()
+    quarantined = view.quarantined()
     bad = [r for r in reports if not r.ok]
     if args.json:
         json.dump(
-            {"ok": not bad, "shards": [{**asdict(r), "ok": r.ok} for r in reports]}, out, indent=1
+            {
+                "ok": not (bad or quarantined),
+                "shards": [{**asdict(r), "ok": r.ok} for r in reports],
+                "quarantined": [q.as_dict() for q in quarantined],
+            },
+            out,
+            indent=1,
         )
         out.write("\n")
-        return 1 if bad else 0
+        return 1 if bad or quarantined else 0
     for r in reports:
         if r.ok:
             out.write(f"{r.day}: ok, {r.records} records\n")
@@ -106,8 +137,38 @@ def cmd_verify(args: argparse.Namespace, out: TextIO) -> int:
             out.write(f"  torn tail: {r.torn_bytes} bytes after the last whole record\n")
         for line in [*r.bad_regions, *r.problems]:
             out.write(f"  {line}\n")
-    out.write(f"{len(reports)} shards, {len(bad)} with problems\n")
-    return 1 if bad else 0
+    for q in quarantined:
+        out.write(f"{q.day}: QUARANTINED, {q.path} (run `whyte-store repair`)\n")
+        for line in q.findings:
+            out.write(f"  {line}\n")
+    out.write(f"{len(reports)} shards, {len(bad)} with problems, {len(quarantined)} quarantined\n")
+    return 1 if bad or quarantined else 0
+
+
+# -- repair -----------------------------------------------------------------------------------
+
+
+def cmd_repair(args: argparse.Namespace, out: TextIO) -> int:
+    config = resolve(args)
+    site = check_segment(config["site.id"], "site")
+    data_dir = Path(config["store.data_dir"])
+    reports = repair(data_dir, site, config["site.tz"], time.time(), day=args.day)
+    if args.json:
+        json.dump([r.as_dict() for r in reports], out, indent=1)
+        out.write("\n")
+        return 0
+    if not reports:
+        out.write("nothing in quarantine\n")
+    for r in reports:
+        out.write(
+            f"{r.day}: rebuilt {r.shard}: kept {r.kept_records} records "
+            f"({r.kept_detections} detections) of the quarantined copy, merged "
+            f"{r.live_records} of the live shard ({r.duplicates} in both, kept once); "
+            f"copy kept as {r.copy}\n"
+        )
+        for line in r.unreadable:
+            out.write(f"  could not read: {line}\n")
+    return 0
 
 
 # -- export ----------------------------------------------------------------------------------
@@ -312,6 +373,17 @@ def add_verify(sub: Any) -> None:
     p.set_defaults(func=cmd_verify)
 
 
+def add_repair(sub: Any) -> None:
+    p = sub.add_parser(
+        "repair",
+        help="rebuild quarantined days from their copies, keeping every readable record "
+        "(stop the store first)",
+    )
+    p.add_argument("--day", help="only this local day YYYY-MM-DD (default: every copy)")
+    _common(p)
+    p.set_defaults(func=cmd_repair)
+
+
 def add_export(sub: Any) -> None:
     p = sub.add_parser("export", help="print one day's detections (t x y rows) and watched spans")
     p.add_argument("day", help="local day YYYY-MM-DD")
@@ -361,6 +433,7 @@ def add_serve(sub: Any) -> None:
 SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (
     add_ls,
     add_verify,
+    add_repair,
     add_export,
     add_import,
     add_serve,

@@ -56,6 +56,7 @@ class DayState:
     t_min: float = float("inf")
     t_max: float = float("-inf")
     bytes: int = 0
+    last_record_at: float = 0.0  # wall time of the latest record appended (the idle rule)
 
     @property
     def late_records(self) -> int:

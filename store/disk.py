@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -10,26 +11,31 @@ from whyte.store.errors import StoreError
 from whyte.store.framing import frame, pack_record
 from whyte.store.shard_file import ShardFile
 
-__all__ = ["fsync_dir", "rewrite_shard", "write_all"]
+__all__ = ["fsync_dir", "rewrite_shard", "write_all", "write_shard"]
 
 
 def rewrite_shard(
     path: Path, shard: ShardFile, header: dict[str, Any], records: list[tuple[int, int]]
 ) -> None:
     """Atomically replace `path` by `header` + the given records of `shard` (fsynced)."""
+    write_shard(path, header, (shard.payload(offset, length) for offset, length in records))
+
+
+def write_shard(path: Path, header: dict[str, Any], payloads: Iterable[bytes]) -> None:
+    """Atomically create or replace `path`: `header`, then each payload framed (fsynced)."""
     tmp = path.with_name(path.name + ".tmp")
     try:
         with open(tmp, "wb") as out:
             out.write(frame(pack_record(header)))
-            for offset, length in records:
-                out.write(frame(shard.payload(offset, length)))
+            for payload in payloads:
+                out.write(frame(payload))
             out.flush()
             os.fsync(out.fileno())
         os.replace(tmp, path)
         fsync_dir(path.parent)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
-        raise StoreError(f"cannot rewrite {path}: {exc}") from None
+        raise StoreError(f"cannot write {path}: {exc}") from None
 
 
 def write_all(fd: int, data: bytearray) -> None:

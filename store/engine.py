@@ -8,7 +8,6 @@ day (the site's time zone): ``<directory>/<site>/<YYYY-MM-DD>.shard``.
 
 from __future__ import annotations
 
-import fcntl
 import os
 import threading
 import time
@@ -23,12 +22,15 @@ from whyte.ingest.wire import Ack, CoverageReport, DetectionBatch, encode
 from whyte.query.core.local_days import LocalDays
 from whyte.store.day_data import DayData, read_shard
 from whyte.store.day_summary import DayInfo, DayState
+from whyte.store.dir_lock import DirectoryLock
 from whyte.store.disk import fsync_dir, rewrite_shard, write_all
 from whyte.store.errors import CorruptShard, StoreError
 from whyte.store.framing import FRAME, frame, pack_record
+from whyte.store.quarantine import Quarantine, QuarantinedShard
 from whyte.store.seq_index import SeqIndex
 from whyte.store.shard_file import FORMAT_VERSION, SUFFIX, ShardFile, header_mismatch, parse_day
 from whyte.store.sync import SyncPolicy
+from whyte.store.watermarks import Watermarks
 
 __all__ = ["ShardStore"]
 
@@ -37,8 +39,10 @@ class ShardStore:
     """Append-only daily shards with de-duplication by (robot, seq), acks and day closing.
 
     Thread-safe (one lock). Only one ShardStore may hold a data directory at a
-    time (an flock on ``<directory>/<site>/.lock``). Use as a context manager
-    or call `close()`, which flushes.
+    time (`DirectoryLock`: an flock on the site directory). A shard with
+    unreadable records is moved whole into the quarantine folder on open (its
+    readable records still count as stored); `quarantined` lists them. Use as
+    a context manager or call `close()`, which flushes.
     """
 
     def __init__(
@@ -50,6 +54,8 @@ class ShardStore:
         grace_s: float = 3600.0,
         clock: Callable[[], float] = time.monotonic,
         wall_clock: Callable[[], float] = time.time,
+        quorum: float = 0.5,
+        idle_s: float = 3600.0,
     ) -> None:
         self.root = Path(directory)
         self.site = site
@@ -58,6 +64,10 @@ class ShardStore:
         self.tz = tz
         self.sync = sync or SyncPolicy()
         self.grace_s = float(grace_s)
+        self.idle_s = float(idle_s)  # a past day with no record for this long closes by wall time
+        self.watermarks = Watermarks(quorum)
+        self.quarantine = Quarantine(self.directory)
+        self.quarantined: list[QuarantinedShard] = []  # not yet repaired (this run and earlier)
         self._clock = clock
         self._wall_clock = wall_clock
         self._lock = threading.RLock()
@@ -90,79 +100,54 @@ class ShardStore:
                 "unreadable_records",
                 "days_closed",
                 "compactions",
-                "headers_repaired",
+                "quarantined",
+                "days_closed_idle",
                 "flush_errors",
             ),
             0,
         )
         self.last_error = ""
-        self._lock_fd = self._take_lock()
+        self._dir_lock = DirectoryLock(self.directory)
         try:
             self._recover()
         except BaseException:
-            os.close(self._lock_fd)
+            self._dir_lock.release()
             raise
 
     # -- opening and recovery -----------------------------------------------------------
-    def _take_lock(self) -> int:
-        try:
-            self.directory.mkdir(parents=True, exist_ok=True)
-            fd = os.open(self.directory / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as exc:
-            raise StoreError(f"cannot use data directory {self.directory}: {exc}") from None
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(fd)
-            busy = f"data directory {self.directory} is in use by another store"
-            raise StoreError(busy) from None
-        return fd
-
     def _recover(self) -> None:
         for stale in self.directory.glob(f"*{SUFFIX}.tmp"):
             stale.unlink()  # an interrupted compaction: the original is intact
+        self.quarantined = self.quarantine.entries()
         for path in sorted(p for p in self.directory.iterdir() if p.suffix == SUFFIX):
             self._recover_file(path)
+        for entry in self.quarantined:  # what is readable there is stored: not taken twice
+            self._index_quarantined(Path(entry.path))
         ends = [state.t_max for state in self._states.values() if state.t_max > float("-inf")]
         self.event_time_max = max(ends) if ends else None
 
     def _recover_file(self, path: Path) -> None:
         state = DayState(parse_day(path.stem), path)
         shard = ShardFile(path)
-        if not shard.scan.records:  # torn before its header was whole: nothing to keep
+        if not shard.scan.records and shard.scan.tail_torn:
+            # a crash while the file was created: its only bytes are a record cut short
             shard.close()
             self.counters["torn_bytes_truncated"] += shard.scan.size
             path.unlink()
             return
         try:
-            indexed: list[tuple[str, int, int, int]] = []
-            spans: list[tuple[int, int]] = []
-            for offset, length, record in shard.records():
-                state.count(record, FRAME.size + length)
-                spans.append((offset, length))
-                indexed.append(
-                    (
-                        record["robot"],
-                        record["seq"],
-                        int(record.get("p", 0)),
-                        int(record.get("np", 1)),
-                    )
-                )
-            bad_regions, unreadable = len(shard.scan.bad), len(shard.problems)
-            if shard.header is None:  # header lost to corruption: write a fresh one
-                header = self._header(state.day, closed=False, compacted=-1)
-                rewrite_shard(path, shard, header, spans)
-                self.counters["headers_repaired"] += 1
-                shard.close()
-                shard = ShardFile(path)
-                list(shard.records())
-            self._check_header(shard, path)
-            for ident in indexed:
-                self._index(*ident)
+            indexed = [(record, length) for _, length, record in shard.records()]
+            damage = shard.damage()
+            if not damage:
+                self._check_header(shard, path)
         finally:
             shard.close()
-        self.counters["corrupt_regions"] += bad_regions
-        self.counters["unreadable_records"] += unreadable
+        if damage:
+            self._quarantine(path, shard, damage)
+            return
+        for record, length in indexed:
+            state.count(record, FRAME.size + length)
+            self._index_record(record)
         if shard.scan.torn_bytes:
             with open(path, "r+b") as handle:
                 handle.truncate(shard.scan.valid_end)
@@ -174,6 +159,7 @@ class ShardStore:
         state.closed = bool(shard.header.get("closed"))
         state.compacted = int(shard.header.get("compacted", -1))
         state.bytes = shard.scan.valid_end
+        state.last_record_at = self._wall_clock()  # idle time counts from the restart
         self._states[state.day] = state
 
     def _check_header(self, shard: ShardFile, path: Path) -> None:
@@ -187,6 +173,29 @@ class ShardStore:
             )
         if problems:
             raise StoreError(f"{path}: " + "; ".join(problems))
+
+    def _quarantine(self, path: Path, shard: ShardFile, damage: list[str]) -> None:
+        """Move a damaged shard aside whole; the store keeps running without it."""
+        entry = self.quarantine.move_aside(path, damage, self._wall_clock())
+        self.quarantined.append(entry)
+        self.counters["quarantined"] += 1
+        self.counters["corrupt_regions"] += len(shard.scan.bad) + bool(shard.scan.corrupt_tail)
+        self.counters["unreadable_records"] += len(shard.problems)
+
+    def _index_quarantined(self, path: Path) -> None:
+        shard = ShardFile(path)
+        try:
+            for _, _, record in shard.records():
+                self._index_record(record)
+        finally:
+            shard.close()
+
+    def _index_record(self, record: dict[str, Any]) -> None:
+        parts = int(record.get("np", 1))
+        self._index(record["robot"], record["seq"], int(record.get("p", 0)), parts)
+        last_part = int(record.get("p", 0)) == parts - 1
+        if last_part and (record["k"] == "c" or (record["k"] == "d" and record.get("n"))):
+            self.watermarks.note(record["robot"], float(record["t1"]))
 
     def _index(self, robot: str, seq: int, part: int, parts: int) -> None:
         if parts > 1:
@@ -222,6 +231,10 @@ class ShardStore:
             rt = self._wall_clock() if receive_time is None else float(receive_time)
             parts = self._split(msg, rt)
             self._write_parts(msg, parts, rt)
+            if isinstance(msg, CoverageReport):
+                self.watermarks.note(msg.robot, msg.t1)
+            elif len(msg):
+                self.watermarks.note(msg.robot, float(msg.t.max()))
             seen.add(msg.seq)
             self._pending.append((msg.robot, msg.seq))
             self.counters["appended"] += 1
@@ -364,6 +377,7 @@ class ShardStore:
         data = frame(pack_record(record))
         self._buffers.setdefault(day, bytearray()).extend(data)
         state.count(record, len(data))
+        state.last_record_at = self._wall_clock()
         self._buffered_records += 1
         self._buffered_bytes += len(data)
         self.counters["records"] += 1
@@ -484,35 +498,64 @@ class ShardStore:
     def close_days_before(self, event_time: float | None = None) -> list[str]:
         """Close (and compact) every day whose local end + grace is <= `event_time`.
 
-        `event_time` defaults to the latest event time appended. Days closed
-        earlier that received late records are compacted again whenever another
-        day closes (so a straggler costs one rewrite, not one per late batch);
-        only the newly closed days are returned.
+        `event_time` defaults to the site's watermark (`Watermarks`: reached by
+        a quorum of robots, never moved by one batch). Days closed earlier that
+        received late records are compacted again whenever another day closes
+        (so a straggler costs one rewrite, not one per late batch); only the
+        newly closed days are returned.
         """
         with self._lock:
             if event_time is None:
-                event_time = self.event_time_max
+                event_time = self.watermarks.site()
             if event_time is None:
                 return []
-            ended = [
-                day
-                for day, state in sorted(self._states.items())
-                if self.days_of.end(day) + self.grace_s <= event_time
-            ]
-            closing = [day for day in ended if not self._states[day].closed]
-            if not closing:  # late records wait for the next close (one rewrite, not one each)
-                return []
-            late = [
-                day for day in ended if self._states[day].closed and self._states[day].late_records
-            ]
-            self.flush()
-            for day in sorted(closing + late):
-                self._compact(day)
-            self.counters["days_closed"] += len(closing)
-            return [day.isoformat() for day in closing]
+            return self._close(
+                [d for d in self._states if self.days_of.end(d) + self.grace_s <= event_time]
+            )
 
-    def _compact(self, day: date) -> None:
-        """Rewrite a day sorted and de-duplicated, with a closed header; atomic rename."""
+    def close_due(self) -> list[str]:
+        """Close the days the watermark has passed, and past days idle for `idle_s` (wall time).
+
+        The wall-time rule closes the last day of a replay and the days of a
+        site whose robots are gone: the day ended more than the grace ago and
+        no record for it arrived during the last `idle_s` seconds.
+        """
+        with self._lock:
+            closed = self.close_days_before()
+            now = self._wall_clock()
+            idle = [
+                day
+                for day, state in self._states.items()
+                if not state.closed
+                and self.days_of.end(day) + self.grace_s <= now
+                and now - state.last_record_at >= self.idle_s
+            ]
+            if not idle:
+                return closed
+            by_idle = self._close(idle)
+            self.counters["days_closed_idle"] += len(by_idle)
+            return closed + by_idle
+
+    def _close(self, ended: list[date]) -> list[str]:
+        ended = sorted(ended)
+        closing = [day for day in ended if not self._states[day].closed]
+        if not closing:  # late records wait for the next close (one rewrite, not one each)
+            return []
+        late = [d for d in ended if self._states[d].closed and self._states[d].late_records]
+        self.flush()
+        closed = []
+        for day in sorted(closing + late):
+            if self._compact(day) and day in closing:
+                closed.append(day)
+        self.counters["days_closed"] += len(closed)
+        return [day.isoformat() for day in closed]
+
+    def _compact(self, day: date) -> bool:
+        """Rewrite a day sorted and de-duplicated, with a closed header; atomic rename.
+
+        A shard found damaged here (the disk failed under a running store) is
+        quarantined instead of rewritten without its unreadable records; False.
+        """
         state = self._states[day]
         fd = self._fds.pop(day, None)
         if fd is not None:
@@ -520,18 +563,25 @@ class ShardStore:
         shard = ShardFile(state.path)
         try:
             kept = _compaction_order(shard)
-            header = self._header(day, closed=True, compacted=len(kept))
-            rewrite_shard(
-                state.path, shard, header, [(offset, length) for _, offset, length, _ in kept]
-            )
+            damage = shard.damage()
+            if not damage:
+                header = self._header(day, closed=True, compacted=len(kept))
+                spans = [(offset, length) for _, offset, length, _ in kept]
+                rewrite_shard(state.path, shard, header, spans)
         finally:
             shard.close()
+        if damage:
+            self._quarantine(state.path, shard, damage)
+            del self._states[day]
+            return False
         new_state = DayState(day, state.path, closed=True, compacted=len(kept))
         for _key, _offset, length, record in kept:
             new_state.count(record, FRAME.size + length)
         new_state.bytes = state.path.stat().st_size
+        new_state.last_record_at = state.last_record_at
         self._states[day] = new_state
         self.counters["compactions"] += 1
+        return True
 
     # -- reading ------------------------------------------------------------------------------
     def days(self) -> list[DayInfo]:
@@ -552,7 +602,7 @@ class ShardStore:
     # -- shutdown -------------------------------------------------------------------------------
     def close(self) -> None:
         with self._lock:
-            if self._lock_fd < 0:
+            if not self._dir_lock.held:
                 return
             try:
                 self.flush()
@@ -560,8 +610,7 @@ class ShardStore:
                 for fd in self._fds.values():
                     os.close(fd)
                 self._fds.clear()
-                os.close(self._lock_fd)
-                self._lock_fd = -1
+                self._dir_lock.release()
 
     def __enter__(self) -> ShardStore:
         return self

@@ -75,10 +75,19 @@ class Scan:
     records: list[tuple[int, int]] = field(default_factory=list)  # (offset, payload length)
     valid_end: int = 0  # end of the last whole, valid record
     bad: list[str] = field(default_factory=list)  # mid-file corruption found (skipped)
+    tail_torn: bool = True  # what follows valid_end (if anything) is a record cut short
 
     @property
     def torn_bytes(self) -> int:
-        return self.size - self.valid_end
+        """Bytes of a torn last record (a crash mid-write); 0 when the tail is damage."""
+        return self.size - self.valid_end if self.tail_torn else 0
+
+    @property
+    def corrupt_tail(self) -> str:
+        """Why the bytes after the last whole record are damage, not a torn write; else ''."""
+        if self.tail_torn or self.valid_end >= self.size:
+            return ""
+        return f"bytes {self.valid_end}..{self.size} at the end are not a record cut short"
 
 
 def _valid_at(fd: int, pos: int, size: int) -> int | None:
@@ -111,11 +120,28 @@ def scan_file(path: Path) -> tuple[Scan, int]:
             scan.valid_end = pos
             continue
         nxt = _resync(fd, pos + 1, size)
-        if nxt is None:
-            break  # nothing valid after pos: a torn (or garbage) tail
+        if nxt is None:  # nothing valid after pos: a torn tail, or damage at the end
+            scan.tail_torn = _cut_short(fd, pos, size)
+            break
         scan.bad.append(f"bytes {pos}..{nxt} are not a valid record (skipped)")
         pos = nxt
     return scan, fd
+
+
+def _cut_short(fd: int, pos: int, size: int) -> bool:
+    """Whether the bytes from `pos` to the end are the start of a record a crash cut short.
+
+    Records are appended whole, so a crash leaves a prefix of one: the magic
+    (or part of it), then a length that runs past the end of the file. Any
+    other tail (zeros, a complete frame with a bad checksum) is damage.
+    """
+    tail = os.pread(fd, FRAME.size, pos)
+    if not MAGIC.startswith(tail[: len(MAGIC)]):
+        return False
+    if len(tail) < FRAME.size:
+        return True
+    _, length, _ = FRAME.unpack(tail)
+    return length <= MAX_RECORD_BYTES and pos + FRAME.size + length > size
 
 
 def _resync(fd: int, pos: int, size: int, chunk: int = 1 << 20) -> int | None:

@@ -8,6 +8,7 @@ from pathlib import Path
 from whyte.store.day_data import DayData, read_day_file
 from whyte.store.day_summary import DayInfo, VerifyReport
 from whyte.store.errors import StoreError
+from whyte.store.quarantine import Quarantine, QuarantinedShard
 from whyte.store.shard_file import (
     SUFFIX,
     ShardFile,
@@ -39,7 +40,25 @@ class ShardReader:
         return self.directory / f"{day.isoformat()}{SUFFIX}"
 
     def days(self) -> list[DayInfo]:
-        return [load_state(path)[0].info() for path in self.paths()]
+        return self.survey()[0]
+
+    def survey(self) -> tuple[list[DayInfo], dict[str, list[str]]]:
+        """Every day's summary, and per damaged shard what could not be read.
+
+        A torn last record is not damage (the store cuts it on open); anything
+        else unreadable is, and the store will quarantine that shard.
+        """
+        days, damage = [], {}
+        for path in self.paths():
+            state, shard = load_state(path)
+            days.append(state.info())
+            if shard.damage():
+                damage[path.stem] = shard.damage()
+        return days, damage
+
+    def quarantined(self) -> list[QuarantinedShard]:
+        """Quarantined copies that no repair has dealt with yet."""
+        return Quarantine(self.directory).entries()
 
     def verify(self) -> list[VerifyReport]:
         reports = []
@@ -63,7 +82,7 @@ class ShardReader:
                     str(path),
                     path.stem,
                     count,
-                    list(shard.scan.bad),
+                    [*shard.scan.bad, *filter(None, [shard.scan.corrupt_tail])],
                     shard.scan.torn_bytes,
                     problems,
                 )

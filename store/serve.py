@@ -10,9 +10,14 @@ repeats every robot's ack every ``store.ack_repeat_s`` (restarted robots
 learn their state). When event time passes a day's end plus the grace, the
 day is closed and compacted and ``keys.day_closed(site, day)`` is published.
 
+Defence in depth: every message is validated again with ingest's own
+`validate` (same limits, wall clock now), so a put straight on
+``valid/<robot>/*`` that skipped ingest is refused, counted and dead-lettered
+(``store.dead_letter_dir``), never stored and never acknowledged.
+
 Queryables: ``keys.shards(site)`` (list of days, msgpack), ``keys.shards(site)
 + "/<day>"`` (one day as msgpack columns, see `day_payload`) and
-``keys.status(site, "store", ident)`` (JSON counters).
+``keys.status(site, "store", ident)`` (JSON counters, quarantined shards).
 """
 
 from __future__ import annotations
@@ -33,8 +38,10 @@ import msgpack
 import zenoh
 
 from whyte.ingest import tombstone, wire
+from whyte.ingest.validate import DeadLetters, Limits, validate
 from whyte.query.core import keys
 from whyte.query.core.bus import encoding, enqueue_until_stopped, open_session, zenoh_config
+from whyte.query.core.errors import Rejected
 from whyte.query.core.processes import peak_rss_bytes
 from whyte.query.core.settings import ConfigError
 from whyte.store.engine import ShardStore
@@ -52,12 +59,21 @@ def log(message: str) -> None:
 class StoreService:
     """The bus adapter around `ShardStore`."""
 
-    def __init__(self, session: zenoh.Session, config: Any, shards: ShardStore, ident: str) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        config: Any,
+        shards: ShardStore,
+        ident: str,
+        dead_letters: DeadLetters | None = None,
+    ) -> None:
         self.session = session
         self.config = config
         self.shards = shards
         self.site = shards.site
         self.ident = ident
+        self.limits = store_limits(config)
+        self.dead_letters = dead_letters or DeadLetters(Path(config["store.dead_letter_dir"]))
         self.queue: queue.Queue = queue.Queue(maxsize=max(1, int(config["store.queue"])))
         self.stop = threading.Event()
         self.counters = dict.fromkeys(
@@ -69,6 +85,9 @@ class StoreService:
                 "duplicate_detections",
                 "tombstones",
                 "invalid",
+                "refused",
+                "refused_detections",
+                "dead_letters",
                 "acks_published",
                 "days_closed_published",
                 "callback_errors",
@@ -88,6 +107,7 @@ class StoreService:
         self._last_error_log = 0.0
         self._flushes_ok = 0
         self.last_error = ""  # the latest store error (kept after recovery, for status)
+        self.last_refusal = ""  # the latest message refused by re-validation
         self.fatal = ""  # set when the disk keeps failing: the process exits 1
 
     # -- callbacks: only enqueue, answer queries, count ---------------------------------
@@ -149,6 +169,9 @@ class StoreService:
             detections=sum(d.detections for d in days),
             peak_rss=peak_rss_bytes(),
             shard=dict(self.shards.counters),
+            quarantined=[q.as_dict() for q in self.shards.quarantined],
+            watermark=self.shards.watermarks.site(),
+            last_refusal=self.last_refusal,
             last_error=self.last_error,
             failing_s=None
             if self._failing_since is None
@@ -173,11 +196,7 @@ class StoreService:
                     c["duplicates"] += 1
                 self._touched.add(notice.robot)
                 return
-            msg = wire.decode(payload)
-            if not isinstance(msg, wire.DetectionBatch | wire.CoverageReport) or (
-                msg.robot != key_robot
-            ):
-                raise wire.WireError(f"{type(msg).__name__} of robot {msg.robot!r} on {key}")
+            msg = validate(payload, self.site, self.limits, time.time(), robot=key_robot)
             if self.shards.append(msg):
                 c["stored"] += 1
                 if isinstance(msg, wire.DetectionBatch):
@@ -187,11 +206,31 @@ class StoreService:
                 if isinstance(msg, wire.DetectionBatch):
                     c["duplicate_detections"] += len(msg)
             self._touched.add(msg.robot)
-        except wire.WireError as exc:  # ingest validated it: should not happen
+        except Rejected as exc:  # did not come through ingest, or ingest is wrong: not stored
+            self.refuse(key, payload, exc)
+        except wire.WireError as exc:  # an unreadable rejection notice
             c["invalid"] += 1
             log(f"dropped an unreadable message on {key[:120]}: {exc}")
         except StoreError as exc:  # not taken, not acknowledged: the robot resends it
             self.store_error(exc)
+
+    def refuse(self, key: str, payload: bytes, exc: Rejected) -> None:
+        """Count, dead-letter and log (the first ones, then every 100th) a refused message."""
+        c = self.counters
+        c["refused"] += 1
+        with contextlib.suppress(Exception):
+            c["refused_detections"] += len(wire.decode(payload))
+        self.last_refusal = f"{key[:120]}: {exc.reason[:200]}"
+        try:
+            self.dead_letters.record(payload, exc, key)
+        except OSError as err:
+            log(f"cannot write a dead letter: {err}")
+        c["dead_letters"] = self.dead_letters.recorded
+        if c["refused"] <= 10 or c["refused"] % 100 == 0:
+            log(
+                f"refused message {c['refused']} (robot {exc.robot}, seq {exc.seq}) "
+                f"on {key[:120]}: {exc.reason[:200]}; not stored, dead-lettered"
+            )
 
     def publish_acks(self, robots: set[str] | list[str]) -> None:
         acks = self.shards.acks()
@@ -252,7 +291,7 @@ class StoreService:
         if now - self._last_repeat >= float(self.config["store.ack_repeat_s"]):
             self.publish_acks(sorted(self.shards.acks()))
             self._last_repeat = now
-        for day in self.shards.close_days_before():
+        for day in self.shards.close_due():
             self.session.put(
                 keys.day_closed(self.site, day),
                 json.dumps({"site": self.site, "day": day}).encode(),
@@ -329,6 +368,26 @@ class StoreService:
         )
 
 
+def store_limits(config: Any) -> Limits:
+    """Ingest's limits, with one day more of past: what ingest just passed is not refused here
+    because the store sees it a little later (a robot's spool replayed after a long outage)."""
+    limits = Limits.from_config(config)
+    return dataclasses.replace(limits, max_past_s=limits.max_past_s + 86_400.0)
+
+
+def log_quarantine(shards: ShardStore) -> None:
+    """Loudly, every unrepaired quarantined shard and each range that could not be read."""
+    for entry in shards.quarantined:
+        log(f"ERROR: shard of {entry.day} is damaged and quarantined as {entry.path}")
+        for finding in entry.findings:
+            log(f"ERROR:   {entry.day}: {finding}")
+    if shards.quarantined:
+        log(
+            f"ERROR: {len(shards.quarantined)} quarantined shard(s): their readable records "
+            "count as stored; stop the store and run `whyte-store repair`"
+        )
+
+
 def run(config: Any, stop: threading.Event) -> int:
     site = keys.check_segment(config["site.id"], "site")
     ident = config["store.ident"] or f"{socket.gethostname()}-{os.getpid()}"
@@ -341,6 +400,8 @@ def run(config: Any, stop: threading.Event) -> int:
             config["site.tz"],
             policy,
             grace_s=float(config["store.close_grace_s"]),
+            quorum=float(config["store.close_quorum"]),
+            idle_s=float(config["store.close_idle_s"]),
         )
     except (StoreError, ValueError) as exc:
         raise ConfigError(str(exc)) from None
@@ -349,6 +410,7 @@ def run(config: Any, stop: threading.Event) -> int:
             f"recovered {len(shards.days())} days; torn bytes cut "
             f"{shards.counters['torn_bytes_truncated']}"
         )
+        log_quarantine(shards)
         with open_session(zenoh_config(config)) as session:
             code = StoreService(session, config, shards, ident).run(stop)
     finally:

@@ -95,6 +95,19 @@ class ShardFile:
                 self.problems.append("the first record is not a shard header")
             yield offset, length, record
 
+    def damage(self) -> list[str]:
+        """What of this shard could not be read (call after `records()`); [] if healthy.
+
+        A torn last record is not damage: it is what a crash leaves behind.
+        """
+        found = list(self.scan.bad)
+        if self.scan.corrupt_tail:
+            found.append(self.scan.corrupt_tail)
+        found.extend(self.problems)
+        if self.header is None and self.scan.records:
+            found.append("no readable shard header")
+        return found
+
     def _take_header(self, record: dict[str, Any], index: int, offset: int) -> None:
         if index != 0:
             raise CorruptShard("a second header record")

@@ -99,6 +99,7 @@ class Stack:
                 "ack_repeat_s": 0.5,
                 "progress_s": 1.0,
                 "close_grace_s": 60.0,
+                "dead_letter_dir": str(self.root / "store-dead"),
             },
             "trainer": {"snapshot_dir": str(self.root / "snapshots")},
         }

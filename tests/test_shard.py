@@ -364,16 +364,19 @@ def test_read_day_with_neighbourhood_expansion(tmp_path):
     )
 
 
-def test_a_lost_header_is_rewritten_on_open(tmp_path):
+def test_a_lost_header_quarantines_the_shard_and_keeps_its_records_stored(tmp_path):
     shard = write_records(tmp_path, 3)
     raw = bytearray(shard.read_bytes())
     raw[FRAME.size + 2] ^= 0xFF  # inside the header's payload
     shard.write_bytes(bytes(raw))
     assert not ShardReader(tmp_path, "s1").verify()[0].ok
     with store(tmp_path) as s:
-        assert s.counters["headers_repaired"] == 1
-        assert s.acks()["r1"].stored_through == 2
-    assert ShardReader(tmp_path, "s1").verify()[0].ok
+        assert s.counters["quarantined"] == 1 and len(s.quarantined) == 1
+        assert s.acks()["r1"].stored_through == 2  # the readable records still count
+        assert not s.append(batch(1))  # and are not taken twice
+    assert not shard.exists()  # moved aside whole, not rewritten
+    (copy,) = ShardReader(tmp_path, "s1").quarantined()
+    assert Path(copy.path).read_bytes() == bytes(raw)
 
 
 @settings(max_examples=40, deadline=None)

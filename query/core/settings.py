@@ -219,6 +219,11 @@ def _closed_hours(value: str) -> None:
         parse_closed_hours(value)
 
 
+def _fraction_below_one(value: float) -> None:
+    if not 0.0 <= value < 1.0:
+        raise ValueError(f"must be a fraction in [0, 1), got {value!r}")
+
+
 def _hour_or_off(value: int) -> None:
     if not (value == -1 or 0 <= value <= 23):
         raise ValueError(f"must be an hour 0-23 or -1 (off), got {value!r}")
@@ -235,6 +240,7 @@ TIME_ZONE = Check("IANA zone", site_zone)  # raises "unknown time zone ..."
 CLOSED_HOURS = Check("`HH:MM-HH:MM` or empty", _closed_hours)
 DURATION = Check("duration (`30m`, `1h`)", parse_duration)
 HOUR_OR_OFF = Check("0-23 or -1", _hour_or_off)
+FRACTION_BELOW_ONE = Check("[0, 1)", _fraction_below_one)
 
 
 # -- the table ---------------------------------------------------------------------------------
@@ -454,7 +460,20 @@ class StoreSettings(Section):
     )
     close_grace_s: float = setting(
         3600.0,
-        "A day closes when event time passes its local end by this many seconds.",
+        "A day closes when the site's watermark (see store.close_quorum) passes its local end "
+        "by this many seconds.",
+        NOT_NEGATIVE,
+    )
+    close_quorum: float = setting(
+        0.5,
+        "A day closes on event time only when more than this fraction of the robots have moved "
+        "past it (each robot's watermark ignores its single latest message).",
+        FRACTION_BELOW_ONE,
+    )
+    close_idle_s: float = setting(
+        3600.0,
+        "A day whose end + grace is past in wall time also closes when no record for it "
+        "arrived for this many seconds (the last day of a replay, robots gone).",
         NOT_NEGATIVE,
     )
     # `whyte-store serve` on the bus (docs/datapath-bus.md)
@@ -476,6 +495,11 @@ class StoreSettings(Section):
         30.0,
         "Serve: exit 1 when shard writes keep failing this long (a restart recovers).",
         POSITIVE,
+    )
+    dead_letter_dir: str = setting(
+        "store-dead-letters",
+        "Serve: dead-letter files of messages the store's re-validation refused.",
+        PATH,
     )
 
 
