@@ -193,9 +193,8 @@ class ShardStore:
     def _index_record(self, record: dict[str, Any]) -> None:
         parts = int(record.get("np", 1))
         self._index(record["robot"], record["seq"], int(record.get("p", 0)), parts)
-        last_part = int(record.get("p", 0)) == parts - 1
-        if last_part and (record["k"] == "c" or (record["k"] == "d" and record.get("n"))):
-            self.watermarks.note(record["robot"], float(record["t1"]))
+        timed = record["k"] == "c" or (record["k"] == "d" and record.get("n"))
+        self.watermarks.note(record["robot"], record["seq"], float(record["t1"]) if timed else None)
 
     def _index(self, robot: str, seq: int, part: int, parts: int) -> None:
         if parts > 1:
@@ -232,9 +231,9 @@ class ShardStore:
             parts = self._split(msg, rt)
             self._write_parts(msg, parts, rt)
             if isinstance(msg, CoverageReport):
-                self.watermarks.note(msg.robot, msg.t1)
-            elif len(msg):
-                self.watermarks.note(msg.robot, float(msg.t.max()))
+                self.watermarks.note(msg.robot, msg.seq, msg.t1)
+            else:
+                self.watermarks.note(msg.robot, msg.seq, float(msg.t.max()) if len(msg) else None)
             seen.add(msg.seq)
             self._pending.append((msg.robot, msg.seq))
             self.counters["appended"] += 1
@@ -261,6 +260,7 @@ class ShardStore:
             self._buffer(self.days_of.day_of(when), record)
             seen.add(seq)
             self._pending.append((robot, seq))
+            self.watermarks.note(robot, seq, None)  # a rejected seq closes its robot's gap
             self.counters["tombstones"] += 1
             self._flush_after_append()
             return True
@@ -512,6 +512,14 @@ class ShardStore:
             return self._close(
                 [d for d in self._states if self.days_of.end(d) + self.grace_s <= event_time]
             )
+
+    def robot_alive(self, robot: str, joined: bool) -> None:
+        """A robot connected (counts in the closing quorum before its first message) or left."""
+        with self._lock:
+            if joined:
+                self.watermarks.expect(robot)
+            else:
+                self.watermarks.forget_if_silent(robot)
 
     def close_due(self) -> list[str]:
         """Close the days the watermark has passed, and past days idle for `idle_s` (wall time).

@@ -75,6 +75,7 @@ class StoreService:
         self.limits = store_limits(config)
         self.dead_letters = dead_letters or DeadLetters(Path(config["store.dead_letter_dir"]))
         self.queue: queue.Queue = queue.Queue(maxsize=max(1, int(config["store.queue"])))
+        self.alive: queue.Queue = queue.Queue(maxsize=4096)  # (robot, joined) from liveliness
         self.stop = threading.Event()
         self.counters = dict.fromkeys(
             (
@@ -91,6 +92,7 @@ class StoreService:
                 "acks_published",
                 "days_closed_published",
                 "callback_errors",
+                "alive_events_dropped",
                 "dropped_at_shutdown",
                 "queries",
                 "store_errors",
@@ -119,6 +121,17 @@ class StoreService:
         except Exception as exc:
             self.counters["callback_errors"] += 1
             log(f"callback error: {exc!r}")
+
+    def on_alive(self, sample: zenoh.Sample) -> None:
+        """A robot's liveliness token came or went (it counts in the day-closing quorum)."""
+        try:
+            robot = str(sample.key_expr).split("/")[-2]
+            self.alive.put_nowait((robot, sample.kind == zenoh.SampleKind.PUT))
+        except queue.Full:
+            self.counters["alive_events_dropped"] += 1
+        except Exception as exc:
+            self.counters["callback_errors"] += 1
+            log(f"liveliness callback error: {exc!r}")
 
     def on_shards(self, query: zenoh.Query) -> None:
         try:
@@ -277,6 +290,7 @@ class StoreService:
             self._failing_since = None
 
     def _after_work(self, now: float) -> None:
+        self._note_alive()
         self.shards.flush_if_due()
         flushes = self.shards.counters["flushes"]
         if self._touched and (
@@ -300,6 +314,18 @@ class StoreService:
             )
             self.counters["days_closed_published"] += 1
             log(f"closed day {day}")
+
+    def _note_alive(self) -> None:
+        while True:
+            try:
+                robot, joined = self.alive.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                keys.check_segment(robot, "robot")
+            except ValueError:
+                continue
+            self.shards.robot_alive(robot, joined)
 
     def work(self, timeout: float, limit: int = 256) -> int:
         done = 0
@@ -326,6 +352,9 @@ class StoreService:
         status_q = self.session.declare_queryable(
             keys.status(self.site, "store", self.ident), self.on_status
         )
+        alive_sub = self.session.liveliness().declare_subscriber(
+            keys.all_robots(self.site, "alive"), self.on_alive, history=True
+        )
         log(f"serving site {self.site} as {self.ident} into {self.shards.directory}")
         progress_s = float(self.config["store.progress_s"])
         last = time.monotonic()
@@ -346,7 +375,7 @@ class StoreService:
             with contextlib.suppress(StoreError):
                 self.shards.flush()
                 self.publish_acks(sorted(self.shards.acks()))
-            for entity in (shards_q, status_q, *self._ack_pubs.values()):
+            for entity in (shards_q, status_q, alive_sub, *self._ack_pubs.values()):
                 entity.undeclare()
             self.progress(force=True)
         if self.fatal:

@@ -155,16 +155,21 @@ def test_deleting_the_lock_file_does_not_let_a_second_store_in(tmp_path):
 def test_one_stray_batch_does_not_move_the_watermark():
     marks = Watermarks(0.5)
     assert marks.site() is None
-    for t in (10.0, 20.0, 30.0):
-        marks.note("a", t)
-        marks.note("b", t + 1)
+    for seq, t in enumerate((10.0, 20.0, 30.0)):
+        marks.note("a", seq, t)
+        marks.note("b", seq, t + 1)
     assert marks.site() == 20.0  # both robots: the lower of their second-latest times
-    marks.note("a", 1e9)  # one batch stamped far ahead
+    marks.note("a", 3, 1e9)  # one batch stamped far ahead
     assert marks.robot("a") == 30.0 and marks.site() == 21.0
-    marks.note("c", 1e9)  # a third robot with one batch: its watermark is not set
-    assert marks.robot("c") == float("-inf") and marks.site() == 21.0
-    marks.note("c", 1e9)  # its second: now two of three robots are past 30
-    assert marks.site() == 30.0
+    marks.note("b", 10**6, 1e9)  # "now" with a seq of its own: beyond a gap, not counted
+    marks.note("b", 10**6 + 1, 1e9)
+    assert marks.robot("b") == 21.0 and marks.site() == 21.0
+    marks.note("b", 4, 40.0)  # out of order: waits for seq 3
+    assert marks.robot("b") == 21.0
+    marks.note("b", 3, None)  # a rejected seq (no event time) closes the gap
+    assert marks.robot("b") == 31.0 and marks.site() == 30.0
+    marks.note("c", 0, 1e9)  # a third robot with one message: no watermark yet
+    assert marks.robot("c") == float("-inf") and marks.site() == 30.0
     with pytest.raises(ValueError, match="quorum"):
         Watermarks(1.0)
 
@@ -177,14 +182,14 @@ def test_days_close_on_the_quorum_watermark_and_by_wall_time_when_idle(tmp_path)
         for seq in range(3):
             s.append(batch(seq, robot="r1"))
             s.append(batch(seq, robot="r2"))
-        s.append(batch(9, robot="r1", start=T0 + 2 * 86_400))  # one batch two days on
+        s.append(batch(3, robot="r1", start=T0 + 2 * 86_400))  # one batch two days on
         assert s.close_due() == []  # the day holding T0 stays open
-        for seq in (10, 11):
+        for seq in (3, 4):
             s.append(batch(seq, robot="r2", start=T0 + 86_400))
-            s.append(batch(seq, robot="r1", start=T0 + 86_400 + 120))
+            s.append(batch(seq + 1, robot="r1", start=T0 + 86_400 + 120))
         assert s.close_due() == [DAY]  # both robots are past it
         wall["now"] = T0 + 3 * 86_400  # later: past days close by wall time once idle
-        s.append(batch(12, robot="r2", start=T0 + 2 * 86_400))  # 03-06 just got a record
+        s.append(batch(5, robot="r2", start=T0 + 2 * 86_400))  # 03-06 just got a record
         assert s.close_due() == ["2026-03-05"]
         wall["now"] += 300.0
         assert s.close_due() == ["2026-03-06"]
