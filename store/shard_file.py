@@ -104,7 +104,7 @@ class ShardFile:
         if self.scan.corrupt_tail:
             found.append(self.scan.corrupt_tail)
         found.extend(self.problems)
-        if self.header is None and self.scan.records:
+        if self.header is None and self.scan.records and not any("header" in p for p in found):
             found.append("no readable shard header")
         return found
 
