@@ -23,7 +23,7 @@ from whyte.query.core.local_days import LocalDays
 from whyte.store.day_data import DayData, read_shard
 from whyte.store.day_summary import DayInfo, DayState
 from whyte.store.dir_lock import DirectoryLock
-from whyte.store.disk import fsync_dir, rewrite_shard, write_all
+from whyte.store.disk import rewrite_shard
 from whyte.store.errors import CorruptShard, StoreError
 from whyte.store.framing import FRAME, frame, pack_record
 from whyte.store.quarantine import Quarantine, QuarantinedShard
@@ -31,6 +31,7 @@ from whyte.store.seq_index import SeqIndex
 from whyte.store.shard_file import FORMAT_VERSION, SUFFIX, ShardFile, header_mismatch, parse_day
 from whyte.store.sync import SyncPolicy
 from whyte.store.watermarks import Watermarks
+from whyte.store.writer import DayWriter
 
 __all__ = ["ShardStore"]
 
@@ -68,22 +69,14 @@ class ShardStore:
         self.watermarks = Watermarks(quorum)
         self.quarantine = Quarantine(self.directory)
         self.quarantined: list[QuarantinedShard] = []  # not yet repaired (this run and earlier)
-        self._clock = clock
         self._wall_clock = wall_clock
         self._lock = threading.RLock()
         self._seen: dict[str, SeqIndex] = {}  # appended (flushed or not): de-duplication
         self._durable: dict[str, SeqIndex] = {}  # flushed: acks
         self._partial: dict[tuple[str, int], tuple[int, set[int]]] = {}  # (robot, seq) -> parts
         self._pending: list[tuple[str, int]] = []
-        self._buffers: dict[date, bytearray] = {}
-        self._buffered_records = 0
-        self._buffered_bytes = 0
-        self._first_buffered_at: float | None = None
-        self._fds: dict[date, int] = {}
+        self._writer = DayWriter(self.directory, self.sync, clock)
         self._states: dict[date, DayState] = {}
-        self._new_files = False
-        self._unsynced: set[date] = set()  # days written since the last fsync
-        self._failed = ""  # set by an fsync error: the store must be restarted
         self.event_time_max: float | None = None
         self.counters: dict[str, int] = dict.fromkeys(
             (
@@ -267,9 +260,8 @@ class ShardStore:
 
     def _make_room(self) -> None:
         """Refuse (StoreError) a new message while writes fail and the buffers are full."""
-        if self._failed:
-            raise StoreError(self._failed)
-        if self._buffered_bytes >= 4 * self.sync.every_bytes:
+        self._writer.check()
+        if self._writer.full():
             self.flush()  # raises while the disk is still full: the message is not taken
 
     def _flush_after_append(self) -> None:
@@ -279,7 +271,7 @@ class ShardStore:
         except StoreError as exc:
             self.counters["flush_errors"] += 1
             self.last_error = exc.reason
-            if self._failed:
+            if self._writer.failed:
                 raise
 
     def _split(
@@ -375,20 +367,16 @@ class ShardStore:
         if state.closed:
             self.counters["late_records"] += 1
         data = frame(pack_record(record))
-        self._buffers.setdefault(day, bytearray()).extend(data)
+        self._writer.add(day, state.path, data)
         state.count(record, len(data))
         state.last_record_at = self._wall_clock()
-        self._buffered_records += 1
-        self._buffered_bytes += len(data)
         self.counters["records"] += 1
-        if self._first_buffered_at is None:
-            self._first_buffered_at = self._clock()
 
     def _new_day(self, day: date) -> DayState:
         path = self.directory / f"{day.isoformat()}{SUFFIX}"
         state = DayState(day, path)
         header = frame(pack_record(self._header(day, closed=False, compacted=-1)))
-        self._buffers.setdefault(day, bytearray()).extend(header)
+        self._writer.add(day, path, header, counted=False)
         state.bytes = len(header)
         self._states[day] = state
         return state
@@ -407,21 +395,14 @@ class ShardStore:
 
     # -- flushing and acks -------------------------------------------------------------------
     def _flush_if_due(self) -> None:
-        if (
-            self._buffered_records >= self.sync.every_records
-            or (self._buffered_bytes >= self.sync.every_bytes)
-            or (
-                self._first_buffered_at is not None
-                and self._clock() - self._first_buffered_at >= self.sync.every_s
-            )
-        ):
+        if self._writer.due():
             self.flush()
 
     def flush_if_due(self) -> bool:
         """Flush if the sync policy says so (call this from a timer); True if flushed."""
         with self._lock:
             before = self.counters["flushes"]
-            if self._buffers:
+            if self._writer.buffered:
                 self._flush_if_due()
             return self.counters["flushes"] != before
 
@@ -435,51 +416,17 @@ class ShardStore:
         (recovery then reads what really is on disk).
         """
         with self._lock:
-            if self._failed:
-                raise StoreError(self._failed)
-            if not (self._buffers or self._pending or self._unsynced):
+            self._writer.check()
+            if not (self._writer.dirty or self._pending):
                 return
             try:
-                for day in list(self._buffers):
-                    write_all(self._fd(day), self._buffers[day])
-                    del self._buffers[day]
-                    self._unsynced.add(day)
-            except OSError as exc:
-                self._buffered_bytes = sum(len(b) for b in self._buffers.values())
-                raise StoreError(f"cannot write shards in {self.directory}: {exc}") from None
-            if self.sync.fsync:
-                self._sync_written()
-            self._unsynced.clear()
-            self._buffered_records = self._buffered_bytes = 0
-            self._first_buffered_at = None
+                self._writer.write()
+            finally:
+                self.counters["fsyncs"] = self._writer.fsyncs
             for robot, seq in self._pending:
                 self._durable.setdefault(robot, SeqIndex()).add(seq)
             self._pending.clear()
             self.counters["flushes"] += 1
-
-    def _sync_written(self) -> None:
-        try:
-            for day in sorted(self._unsynced):
-                os.fsync(self._fds[day])
-                self.counters["fsyncs"] += 1
-            if self._new_files:
-                fsync_dir(self.directory)
-                self._new_files = False
-        except OSError as exc:
-            self._failed = f"fsync failed in {self.directory} ({exc}); restart the store"
-            raise StoreError(self._failed) from None
-
-    def _fd(self, day: date) -> int:
-        fd = self._fds.get(day)
-        if fd is None:
-            path = self._states[day].path
-            self._new_files |= not path.exists()
-            try:
-                fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-            except OSError as exc:
-                raise StoreError(f"cannot open shard {path}: {exc}") from None
-            self._fds[day] = fd
-        return fd
 
     def acks(self) -> dict[str, Ack]:
         """Per robot, what is durably stored (flushed data only)."""
@@ -565,9 +512,7 @@ class ShardStore:
         quarantined instead of rewritten without its unreadable records; False.
         """
         state = self._states[day]
-        fd = self._fds.pop(day, None)
-        if fd is not None:
-            os.close(fd)
+        self._writer.close_day(day)
         shard = ShardFile(state.path)
         try:
             kept = _compaction_order(shard)
@@ -615,9 +560,7 @@ class ShardStore:
             try:
                 self.flush()
             finally:
-                for fd in self._fds.values():
-                    os.close(fd)
-                self._fds.clear()
+                self._writer.close()
                 self._dir_lock.release()
 
     def __enter__(self) -> ShardStore:
