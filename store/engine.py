@@ -129,7 +129,10 @@ class ShardStore:
             path.unlink()
             return
         try:
-            indexed = [(record, length) for _, length, record in shard.records()]
+            indexed = [  # without the wire bytes: memory stays small whatever the shard size
+                ({k: v for k, v in record.items() if k != "w"}, length)
+                for _, length, record in shard.records()
+            ]
             damage = shard.damage()
             if not damage:
                 self._check_header(shard, path)

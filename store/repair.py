@@ -12,6 +12,7 @@ kept and what could not be read. Nothing is deleted.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,10 +42,11 @@ class RepairReport:
 
 
 class _Merge:
-    """Records of a rebuilt day, each (robot, seq, part) once."""
+    """Records of a rebuilt day, each (robot, seq, part) once: where they are, not their bytes
+    (the shards stay open until the new one is written, so memory stays small)."""
 
     def __init__(self) -> None:
-        self.payloads: list[bytes] = []
+        self.sources: list[tuple[ShardFile, int, int]] = []  # (shard, offset, length)
         self.seen: set[tuple[str, int, int]] = set()
         self.duplicates = 0
         self.detections = 0
@@ -61,10 +63,14 @@ class _Merge:
                 self.duplicates += 1
                 continue
             self.seen.add(ident)
-            self.payloads.append(shard.payload(offset, length))
+            self.sources.append((shard, offset, length))
             self.detections += int(record.get("n", 0)) if record["k"] == "d" else 0
             added += 1
         return added
+
+    def payloads(self) -> Iterator[bytes]:
+        for shard, offset, length in self.sources:
+            yield shard.payload(offset, length)
 
 
 def repair(
@@ -93,36 +99,24 @@ def _repair_one(
     day = parse_day(entry.day).isoformat()
     live_path = site_dir / f"{day}{SUFFIX}"
     merge, unreadable = _Merge(), []
-    copy = ShardFile(Path(entry.path))
+    opened = [ShardFile(Path(entry.path))]
     try:
-        kept = merge.add(copy, unreadable)
+        kept = merge.add(opened[0], unreadable)
         kept_detections = merge.detections
-        unreadable = copy.damage() + unreadable
-    finally:
-        copy.close()
-    live_records = 0
-    if live_path.exists():
-        live = ShardFile(live_path)
-        try:
-            live_records = merge.add(live, [])
-            if live.damage():
+        unreadable = opened[0].damage() + unreadable
+        live_records = 0
+        if live_path.exists():
+            opened.append(ShardFile(live_path))
+            live_records = merge.add(opened[1], [])
+            if opened[1].damage():
                 raise StoreError(
                     f"{live_path} is damaged too: start the store once (it quarantines it), "
                     "then repair again"
                 )
-        finally:
-            live.close()
-    header = {
-        "k": "h",
-        "v": FORMAT_VERSION,
-        "site": site,
-        "day": day,
-        "tz": tz,
-        "closed": False,  # the store closes and compacts it again (and announces it)
-        "compacted": -1,
-        "written": now,
-    }
-    write_shard(live_path, header, merge.payloads)
+        _write_day(live_path, site, day, tz, now, merge)
+    finally:
+        for shard in opened:
+            shard.close()
     report = RepairReport(
         day,
         entry.path,
@@ -135,3 +129,17 @@ def _repair_one(
     )
     moved = quarantine.mark_repaired(entry, report.as_dict())
     return RepairReport(**{**report.__dict__, "copy": str(moved)})
+
+
+def _write_day(path: Path, site: str, day: str, tz: str, now: float, merge: _Merge) -> None:
+    header = {
+        "k": "h",
+        "v": FORMAT_VERSION,
+        "site": site,
+        "day": day,
+        "tz": tz,
+        "closed": False,  # the store closes and compacts it again (and announces it)
+        "compacted": -1,
+        "written": now,
+    }
+    write_shard(path, header, merge.payloads())
