@@ -101,6 +101,9 @@ def _note(status: Status) -> str:
     process = status.get("process")
     if process == "store" and status.get("failing_s") is not None:
         return f"FAILING {status['failing_s']:.0f} s: {status.get('last_error', '')}"[:90]
+    if process == "store" and status.get("quarantined"):
+        days = ", ".join(q.get("day", "?") for q in status["quarantined"])
+        return f"QUARANTINED {days} (whyte-store repair)"[:90]
     if process == "ingest" and status.get("misses"):
         return f"{status['misses']} zenoh misses (resent)"
     if process == "router":
@@ -195,7 +198,8 @@ def render_status(rows: list[dict[str, Any]], selector: str) -> str:
 
 
 def verdict(replies: Mapping[str, Status]) -> tuple[int, str]:
-    """Exit code and reason: 1 when nothing answered or a store's writes are failing."""
+    """Exit code and reason: 1 when nothing answered, a store's writes are failing, or a store
+    holds quarantined shards (damage waits for an operator: `whyte-store repair`)."""
     if not replies:
         return 1, "no process answered"
     failing = [
@@ -205,6 +209,11 @@ def verdict(replies: Mapping[str, Status]) -> tuple[int, str]:
     ]
     if failing:
         return 1, f"store writes failing: {', '.join(failing)}"
+    damaged = [
+        k for k, s in replies.items() if s.get("process") == "store" and s.get("quarantined")
+    ]
+    if damaged:
+        return 1, f"store has quarantined shards (run whyte-store repair): {', '.join(damaged)}"
     return 0, "ok"
 
 

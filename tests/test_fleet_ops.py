@@ -67,6 +67,17 @@ def test_status_rows_cover_every_process_kind_and_the_failing_store():
     assert status.verdict({})[0] == 1
 
 
+def test_a_store_with_quarantined_shards_is_not_healthy():
+    key = keys.status(SITE, "store", "s1")
+    damaged = {"process": "store", "stored": 3, "failing_s": None}
+    damaged["quarantined"] = [{"day": "2026-03-04", "path": "q", "findings": ["bytes 0..4096"]}]
+    (row,) = status.status_rows({key: damaged}, now=NOW)
+    assert row["note"] == "QUARANTINED 2026-03-04 (whyte-store repair)"
+    code, reason = status.verdict({key: damaged})
+    assert code == 1 and "quarantined shards" in reason and key in reason
+    assert status.verdict({key: {**damaged, "quarantined": []}}) == (0, "ok")
+
+
 def test_fleet_rows_join_liveliness_and_robot_status():
     statuses = {
         keys.status("a", "robot", "r1"): {
