@@ -1,9 +1,10 @@
 """The store's engine (``whyte-store serve``, no zenoh here).
 
-`ShardStore` recovers on open (truncates a torn tail, rebuilds the (robot,
-seq) index), de-duplicates, buffers and syncs by a `SyncPolicy`, reports acks
-of what is durable, closes and compacts days. One shard per site and local
-day (the site's time zone): ``<directory>/<site>/<YYYY-MM-DD>.shard``.
+`ShardStore` recovers on open (truncates a torn tail, quarantines a damaged
+shard, rebuilds the (robot, seq) index), de-duplicates, buffers and syncs by
+a `SyncPolicy` (`DayWriter`), reports acks of what is durable, closes days on
+the robots' watermark (`Watermarks`) and compacts them. One shard per site
+and local day (the site's time zone): ``<directory>/<site>/<YYYY-MM-DD>.shard``.
 """
 
 from __future__ import annotations

@@ -175,6 +175,7 @@ def service_grants(inv: Inventory, site: Site, name: str, role: str) -> tuple[Gr
             Grant("subscribe", readable),
             Grant("publish", (f"{_site(s)}/acks/*", f"{_site(s)}/days/**")),
             Grant("serve", (f"{_site(s)}/shards/**",)),
+            Grant("watch", (f"{_site(s)}/robots/*/alive",)),  # connected robots hold days open
             status,
             status_queries,
         ]
