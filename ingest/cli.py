@@ -26,6 +26,7 @@ from whyte.query.core.bus import open_session, stop_event_on_signals, zenoh_conf
 from whyte.query.core.errors import DataError
 from whyte.query.core.local_days import LocalDays
 from whyte.query.core.settings import ConfigError, load, parse_overrides
+from whyte.query.core.signing import Verifier
 
 DEFAULT_SPEED = 1440.0  # a day of event time in a minute of wall time
 
@@ -112,7 +113,15 @@ def _publish(
     with (
         open_session(zenoh_config(config)) as session,
         pub.Publisher(
-            session, site, robot, spool, settings, plog, config["site.tz"], source.spans
+            session,
+            site,
+            robot,
+            spool,
+            settings,
+            plog,
+            Verifier.from_config(config, "store"),
+            config["site.tz"],
+            source.spans,
         ) as publisher,
     ):
         code = publisher.run(

@@ -40,6 +40,7 @@ from whyte.query.core import keys
 from whyte.query.core.bus import encoding
 from whyte.query.core.local_days import LocalDays
 from whyte.query.core.processes import peak_rss_bytes
+from whyte.query.core.signing import SignatureError, Verifier, attachment_bytes
 
 LEAF_SCHEMA = {"detections": wire.DETECTIONS_SCHEMA, "coverage": wire.COVERAGE_SCHEMA}
 
@@ -234,6 +235,8 @@ class Counters:
     acked: int = 0
     spool_full_waits: int = 0
     ack_errors: int = 0
+    acks_forged: int = 0  # acks refused: unsigned, or not signed by the site's store key
+    acks_beyond_sent: int = 0  # acks that claimed seqs this robot never sent (clamped)
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -244,17 +247,17 @@ class _AckBox:
     """Latest ack payload from the bus (acks are cumulative: keeping the latest loses nothing)."""
 
     lock: threading.Lock = field(default_factory=threading.Lock)
-    payload: bytes | None = None
+    payload: tuple[bytes, bytes | None] | None = None  # (ack bytes, signature attachment)
     event: threading.Event = field(default_factory=threading.Event)
     received: int = 0
 
-    def put(self, payload: bytes) -> None:
+    def put(self, payload: tuple[bytes, bytes | None]) -> None:
         with self.lock:
             self.payload = payload
             self.received += 1
         self.event.set()
 
-    def take(self) -> bytes | None:
+    def take(self) -> tuple[bytes, bytes | None] | None:
         with self.lock:
             payload, self.payload = self.payload, None
             self.event.clear()
@@ -272,11 +275,17 @@ class Publisher:
         spool: Spool,
         settings: PublisherSettings,
         log: Callable[[str], None],
+        verifier: Verifier,
         tz: str = "UTC",
         watched: Sequence[tuple[float, float]] = (),
     ) -> None:
         """`tz` and `watched` (the source's watched spans) only word the progress lines."""
         self.session = session
+        # Acks delete spooled data: only those signed by the site's store key count.
+        self.verifier = verifier
+        self._ack_key = keys.ack(site, robot)
+        self._last_forged_log = float("-inf")
+        self._highest_sent = -1  # acks never trim beyond what was put on the bus
         self.site = site
         self.robot = robot
         self.spool = spool
@@ -367,13 +376,14 @@ class Publisher:
 
     def _on_ack(self, sample: zenoh.Sample) -> None:
         try:
-            self._acks.put(sample.payload.to_bytes())
+            self._acks.put((sample.payload.to_bytes(), attachment_bytes(sample)))
         except Exception:  # never raise into zenoh
             self.counters.ack_errors += 1
 
     # -- sending -------------------------------------------------------------------
     def send(self, item: Pending) -> None:
         self.spool.mark_sent(item, time.monotonic())
+        self._highest_sent = max(self._highest_sent, item.seq)
         tag = f"{self._boot}.{item.attempts}".encode()  # lets ingest drop zenoh-level replays only
         self._publishers[item.leaf].put(item.payload, attachment=tag)
 
@@ -393,8 +403,21 @@ class Publisher:
                 self.send(item)
 
     def handle_acks(self) -> None:
-        payload = self._acks.take()
-        if payload is None:
+        taken = self._acks.take()
+        if taken is None:
+            return
+        payload, signature = taken
+        try:
+            self.verifier.check(self._ack_key, payload, signature)
+        except SignatureError as exc:
+            self.counters.acks_forged += 1
+            now = time.monotonic()
+            if now - self._last_forged_log >= 5.0:  # a flood of forgeries: one line per 5 s
+                self._last_forged_log = now
+                self.log(
+                    f"refused an ack on {self._ack_key}: {exc} "
+                    f"({self.counters.acks_forged} refused so far); nothing trimmed"
+                )
             return
         try:
             ack = wire.decode(payload)
@@ -405,13 +428,21 @@ class Publisher:
         if not isinstance(ack, wire.Ack) or ack.robot != self.robot:
             self.counters.ack_errors += 1
             return
-        freed = self.spool.ack(ack.stored_through, ack.stored)
+        through, stored = self._within_sent(ack.stored_through, ack.stored)
+        freed = self.spool.ack(through, stored)
         self.counters.acked += freed
-        self._highest_acked = max(
-            self._highest_acked, ack.stored_through, max(ack.stored, default=-1)
-        )
+        self._highest_acked = max(self._highest_acked, through, max(stored, default=-1))
         if freed:
             self._last_ack_progress = time.monotonic()
+
+    def _within_sent(self, through: int, stored: Iterable[int]) -> tuple[int, list[int]]:
+        """An ack cut down to the seqs this robot has put on the bus (even a genuine store
+        cannot have stored what was never sent; a claim beyond it is counted)."""
+        sent = self._highest_sent
+        kept = [seq for seq in stored if seq <= sent]
+        if through > sent or len(kept) != len(stored):
+            self.counters.acks_beyond_sent += 1
+        return min(through, sent), kept
 
     def retransmit(self) -> None:
         """Resend what looks lost.
@@ -486,6 +517,8 @@ class Publisher:
         by a signal (what is unacknowledged stays in the spool), 1 on an ack timeout.
         """
         spool = self.spool
+        # spooled before a restart = possibly on the bus already: acks may cover it
+        self._highest_sent = max(self._highest_sent, spool.next_seq - 1)
         self._unsent.extend(spool.pending.values())  # a restart: resend what was never acked
         if spool.pending:
             self.log(f"resending {len(spool.pending)} unacknowledged messages from the spool")

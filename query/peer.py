@@ -7,6 +7,10 @@ latest-value queryable). It always holds the latest *valid* snapshot:
 
 - versions are monotonic: a snapshot whose version is older than or equal to
   the held one is ignored (counted as ``stale``);
+- a snapshot that is unsigned, or not signed by a trainer key of the site
+  (``query.core.signing``: the signature rides in the zenoh attachment), is
+  refused before it is decoded, counted as ``refused`` and ``forged``; so the
+  version, which only goes up, cannot be chosen by a stranger;
 - a snapshot that does not decode (corrupted, truncated, bad checksum,
   incompatible format version) is refused with one logged warning, counted as
   ``refused``, and the previous model is kept.
@@ -35,6 +39,8 @@ import zenoh
 from whyte.query import questions, snapshot
 from whyte.query.core import keys
 from whyte.query.core.bus import open_session, zenoh_config
+from whyte.query.core.settings import load
+from whyte.query.core.signing import SignatureError, Verifier, attachment_bytes
 
 __all__ = ["HeldSnapshot", "NoModelError", "QueryPeer"]
 
@@ -77,6 +83,9 @@ class QueryPeer:
     session. Use it as a context manager, or call ``close()``. With
     ``status_id`` the peer also answers ``keys.status(site, "query", status_id)``
     with its counters and held version as JSON (what a fleet operator asks).
+    ``trust`` verifies the snapshots' signatures; by default it is made from
+    the ``site.keys_dir``/``site.signed`` settings (of the mapping given, else
+    of the environment).
     """
 
     def __init__(
@@ -88,14 +97,26 @@ class QueryPeer:
         query_timeout_s: float = 5.0,
         status_id: str | None = None,
         decode: Callable[[bytes], Any] = _decode,
+        trust: Verifier | None = None,
     ) -> None:
         self.site = site
         self.area = area
         self.key = keys.model(site, area)
         self._decode = decode
+        if trust is None and session_or_config is not None:
+            settings = session_or_config if isinstance(session_or_config, Mapping) else load(None)
+            trust = Verifier.from_config(settings, "trainer")
+        self.trust = trust or Verifier(None, "trainer", required=False)
         self._changed = threading.Condition()
         self._held: HeldSnapshot | None = None
-        self._counts = {"received": 0, "accepted": 0, "stale": 0, "refused": 0, "errors": 0}
+        self._counts = {
+            "received": 0,
+            "accepted": 0,
+            "stale": 0,
+            "refused": 0,
+            "forged": 0,
+            "errors": 0,
+        }
         self.last_refusal: str | None = None
         self._session: zenoh.Session | None = None
         self._own_session = False
@@ -155,14 +176,14 @@ class QueryPeer:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
             if sample.kind == zenoh.SampleKind.PUT:
-                self.offer(sample.payload.to_bytes(), "subscriber")
+                self.offer(sample.payload.to_bytes(), "subscriber", attachment_bytes(sample))
         except Exception as exc:  # zenoh would only log it: count it ourselves
             self._callback_error(exc)
 
     def _on_reply(self, reply: zenoh.Reply) -> None:
         try:
             if reply.ok is not None:
-                self.offer(reply.ok.payload.to_bytes(), "query")
+                self.offer(reply.ok.payload.to_bytes(), "query", attachment_bytes(reply.ok))
             elif reply.err is not None:
                 text = reply.err.payload.to_string()
                 if text != "Timeout":
@@ -186,12 +207,19 @@ class QueryPeer:
             self._counts["errors"] += 1
         log.error("error handling a snapshot on %s: %r", self.key, exc)
 
-    def offer(self, data: bytes, source: str = "offer") -> bool:
-        """Consider one snapshot; True if it became the held one.
+    def offer(self, data: bytes, source: str = "offer", signature: bytes | None = None) -> bool:
+        """Consider one snapshot (with its signature attachment); True if it became the held one.
 
-        Never raises for bad data: a snapshot that does not decode is refused
-        (logged and counted) and the held model kept.
+        Never raises for bad data: a snapshot that is not signed by the site's
+        trainer or does not decode is refused (logged and counted) and the held
+        model kept.
         """
+        try:
+            self.trust.check(self.key, data, signature)
+        except SignatureError as exc:
+            with self._changed:
+                self._counts["forged"] += 1
+            return self._refuse(f"signature: {exc}", len(data), source)
         try:
             model = self._decode(data)
             version = version_of(model)

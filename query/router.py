@@ -13,6 +13,7 @@ to another site's router (the fleet's router mesh); it answers its health on
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
 import os
 import socket
@@ -25,48 +26,115 @@ import zenoh
 
 from whyte.query import snapshot
 from whyte.query.core import helptext, keys
-from whyte.query.core.bus import build_config, open_session, stop_event_on_signals
+from whyte.query.core.bus import (
+    DEFAULT_MAX_MESSAGE_BYTES,
+    build_config,
+    open_session,
+    stop_event_on_signals,
+)
 from whyte.query.core.processes import peak_rss_bytes
 from whyte.query.core.settings import ConfigError, load
+from whyte.query.core.signing import SignatureError, Verifier, attachment_bytes
 
 NAME = "whyte-router"
 
 
+INSECURE = "INSECURE (--insecure: reachable beyond loopback without TLS and authentication)"
+_insecure = False  # set once by run(); then every log line says so
+
+
 def log(message: str) -> None:
-    print(f"{NAME}: {message}", file=sys.stderr, flush=True)
+    tag = f" [{INSECURE}]" if _insecure else ""
+    print(f"{NAME}: {message}{tag}", file=sys.stderr, flush=True)
 
 
 def router_config(
-    listen: Sequence[str], zenoh_config: str = "", connect: Sequence[str] = ()
+    listen: Sequence[str],
+    zenoh_config: str = "",
+    connect: Sequence[str] = (),
+    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
 ) -> zenoh.Config:
     """A router-mode zenoh config listening on `listen` (and linked to the routers of
-    `connect`, retried forever), multicast scouting off."""
-    return build_config(zenoh_config, "router", listen, connect)
+    `connect`, retried forever), multicast scouting off, messages bounded."""
+    return build_config(zenoh_config, "router", listen, connect, False, max_message_bytes)
+
+
+def is_loopback(endpoint: str) -> bool:
+    """True if a zenoh endpoint (``tcp/127.0.0.1:7447``, ``tls/[::1]:7447#…``) binds loopback."""
+    locator = endpoint.split("#", 1)[0].split("?", 1)[0]
+    _, _, address = locator.partition("/")
+    host = address.rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name may resolve to anything
+
+
+def _json(conf: zenoh.Config, key: str) -> object:
+    try:
+        return json.loads(conf.get_json(key))
+    except (zenoh.ZError, ValueError):
+        return None
+
+
+def exposure(listen: Sequence[str], conf: zenoh.Config) -> str | None:
+    """Why listening on `listen` with `conf` is unsafe, or None.
+
+    Beyond loopback a router must use TLS on every endpoint and authenticate
+    its clients (a user/password dictionary or mutual TLS): otherwise anyone who
+    can reach it may put, delete and subscribe anything of the site.
+    """
+    exposed = [e for e in listen if not is_loopback(e)]
+    if not exposed:
+        return None
+    plain = [e for e in exposed if not e.startswith(("tls/", "quic/"))]
+    if plain:
+        return f"listens on {', '.join(plain)} beyond loopback without TLS"
+    if not (
+        _json(conf, "transport/auth/usrpwd/dictionary_file")
+        or _json(conf, "transport/link/tls/enable_mtls") is True
+    ):
+        return f"listens on {', '.join(exposed)} without authentication (usrpwd or mTLS)"
+    return None
 
 
 class LatestModels:
-    """The highest valid snapshot version per model key; callbacks only touch a dict.
+    """The highest valid, signed snapshot version per model key; callbacks only touch a dict.
 
-    A corrupted snapshot, or an older version replayed after a newer one, is
-    not cached: a late joiner must get the best model there is.
+    A snapshot that is unsigned or not signed by the site's trainer key, a
+    corrupted one, or an older version replayed after a newer one is not
+    cached: a late joiner must get the best genuine model there is. A DELETE
+    on a model key is refused (counted): nobody may clear the cached model
+    without a signature, and the trainer never deletes.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, verifier: Verifier | None = None) -> None:
         self._lock = threading.Lock()
-        self._latest: dict[str, tuple[int, bytes, zenoh.Encoding]] = {}
+        self._latest: dict[str, tuple[int, bytes, zenoh.Encoding, bytes | None]] = {}
+        self.verifier = verifier or Verifier(None, "trainer", required=False)
         self.errors = 0
-        self.refused = 0
+        self.refused = 0  # invalid snapshots
+        self.forged = 0  # unsigned or badly signed snapshots
+        self.deletes_refused = 0
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         try:
             key = str(sample.key_expr)
             if sample.kind == zenoh.SampleKind.DELETE:
-                with self._lock:
-                    self._latest.pop(key, None)
+                self.deletes_refused += 1
+                log(f"refused a DELETE on {key}: the cached model is kept")
                 return
             payload = sample.payload.to_bytes()
+            attachment = attachment_bytes(sample)
             try:
-                snapshot.loads(payload)
+                self.verifier.check(key, payload, attachment)
+            except SignatureError as exc:
+                self.forged += 1
+                log(f"refused a snapshot on {key} ({len(payload)} bytes): {exc}")
+                return
+            try:
                 version = snapshot.snapshot_version(payload)
             except snapshot.SnapshotError as exc:
                 self.refused += 1
@@ -75,7 +143,7 @@ class LatestModels:
             with self._lock:
                 held = self._latest.get(key)
                 if held is None or version > held[0]:
-                    self._latest[key] = (version, payload, sample.encoding)
+                    self._latest[key] = (version, payload, sample.encoding, attachment)
         except Exception as exc:  # callbacks must not raise into zenoh
             self.errors += 1
             log(f"model cache error: {exc!r}")
@@ -84,9 +152,9 @@ class LatestModels:
         try:
             with self._lock:
                 items = list(self._latest.items())
-            for key, (_version, payload, enc) in items:
+            for key, (_version, payload, enc, attachment) in items:
                 if zenoh.KeyExpr(key).intersects(query.key_expr):
-                    query.reply(key, payload, encoding=enc)
+                    query.reply(key, payload, encoding=enc, attachment=attachment)
         except Exception as exc:
             self.errors += 1
             log(f"model query error: {exc!r}")
@@ -122,6 +190,9 @@ class RouterStatus:
             "up_s": round(time.time() - self.started),
             "models": 0 if cache is None else len(cache._latest),
             "model_errors": 0 if cache is None else cache.errors + cache.refused,
+            "models_forged": 0 if cache is None else cache.forged,
+            "model_deletes_refused": 0 if cache is None else cache.deletes_refused,
+            "insecure": _insecure,
             "peak_rss": peak_rss_bytes(),
         }
 
@@ -144,13 +215,21 @@ def run(
     connect: Sequence[str] = (),
     site: str = "",
     ident: str = "",
+    verifier: Verifier | None = None,
+    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    insecure: bool = False,
 ) -> int:
-    conf = router_config(listen, zenoh_config, connect)
+    global _insecure
+    conf = router_config(listen, zenoh_config, connect, max_message_bytes)
+    unsafe = exposure(listen, conf)
+    if unsafe and not insecure:
+        raise ConfigError(f"refusing to start: the router {unsafe}; pass --insecure to run anyway")
+    _insecure = bool(unsafe)
     with open_session(conf) as session:
         entities = []
         cache = None
         if keep_models:
-            cache = LatestModels()
+            cache = LatestModels(verifier)
             entities.append(session.declare_subscriber(keys.all_models("*"), cache.on_sample))
             entities.append(
                 session.declare_queryable(keys.all_models("*"), cache.on_query, complete=True)
@@ -195,6 +274,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "(repeatable; retried until it answers)",
     )
     parser.add_argument("--ident", help="id in the status key (default <host>-<pid>)")
+    parser.add_argument(
+        "--insecure",
+        action="store_true",
+        help="listen beyond loopback without TLS and authentication anyway (said in every "
+        "log line and in the status)",
+    )
     args = parser.parse_args(argv)
     stop = stop_event_on_signals()
     try:
@@ -213,6 +298,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             connect=args.connect,
             site=site,
             ident=ident,
+            verifier=Verifier.from_config(config, "trainer"),
+            max_message_bytes=int(config["bus.max_message_bytes"]),
+            insecure=args.insecure,
         )
     except (ConfigError, ValueError) as exc:
         log(f"error: {exc}")

@@ -44,6 +44,7 @@ FORMAT_VERSION = 2
 READABLE_VERSIONS = (1, 2)
 SNAPSHOT_SCHEMA = "whyte/snapshot/2"  # the zenoh encoding schema of a published snapshot
 MAX_SNAPSHOT_BYTES = 1 << 20  # unpack bound: a model is a few KiB
+MAX_VERSION = (1 << 53) - 1  # versions count retrains; beyond this a JSON reader loses digits
 
 
 class SnapshotError(ValueError):
@@ -56,8 +57,8 @@ def dumps(model: WhyteModel, version: int, **meta: Any) -> bytes:
     Extra keyword metadata is merged over `model.metadata`; values must be
     plain msgpack types (numbers, strings, lists, dicts).
     """
-    if isinstance(version, bool) or not isinstance(version, int) or version < 0:
-        raise ValueError(f"version must be a non-negative integer, got {version!r}")
+    if isinstance(version, bool) or not isinstance(version, int) or not 0 <= version <= MAX_VERSION:
+        raise ValueError(f"version must be an integer in 0..{MAX_VERSION}, got {version!r}")
     c, d = model.means.shape
     iu = np.triu_indices(d)
     metadata = _plain({**model.metadata, **meta})
@@ -157,9 +158,12 @@ def _model(body: dict) -> WhyteModel:
     iu = np.triu_indices(d)
     covs[:, iu[0], iu[1]] = tri
     covs[:, iu[1], iu[0]] = tri
+    version = body["v"]
+    if isinstance(version, bool) or not isinstance(version, int) or not 0 <= version <= MAX_VERSION:
+        raise ValueError(f"version must be an integer in 0..{MAX_VERSION}, got {version!r}")
     meta = dict(body.get("meta") or {})
     meta.update(_coverage_meta(body))
-    meta["version"] = int(body["v"])
+    meta["version"] = version
     return WhyteModel(
         periods,
         means,

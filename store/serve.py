@@ -44,6 +44,7 @@ from whyte.query.core.bus import encoding, enqueue_until_stopped, open_session, 
 from whyte.query.core.errors import Rejected
 from whyte.query.core.processes import peak_rss_bytes
 from whyte.query.core.settings import ConfigError
+from whyte.query.core.signing import Signer
 from whyte.store.engine import ShardStore
 from whyte.store.errors import StoreError
 from whyte.store.sync import SyncPolicy
@@ -66,6 +67,7 @@ class StoreService:
         shards: ShardStore,
         ident: str,
         dead_letters: DeadLetters | None = None,
+        signer: Signer | None = None,
     ) -> None:
         self.session = session
         self.config = config
@@ -74,6 +76,7 @@ class StoreService:
         self.ident = ident
         self.limits = store_limits(config)
         self.dead_letters = dead_letters or DeadLetters(Path(config["store.dead_letter_dir"]))
+        self.signer = signer or Signer(None, "store")  # robots trust only signed acks
         self.queue: queue.Queue = queue.Queue(maxsize=max(1, int(config["store.queue"])))
         self.alive: queue.Queue = queue.Queue(maxsize=4096)  # (robot, joined) from liveliness
         self.stop = threading.Event()
@@ -259,7 +262,8 @@ class StoreService:
                     congestion_control=zenoh.CongestionControl.BLOCK,
                 )
                 self._ack_pubs[robot] = pub
-            pub.put(wire.encode(ack))
+            payload = wire.encode(ack)
+            pub.put(payload, attachment=self.signer.attachment(keys.ack(self.site, robot), payload))
             self.counters["acks_published"] += 1
 
     def store_error(self, exc: StoreError) -> None:
@@ -440,8 +444,9 @@ def run(config: Any, stop: threading.Event) -> int:
             f"{shards.counters['torn_bytes_truncated']}"
         )
         log_quarantine(shards)
+        signer = Signer.from_config(config, "store")  # the key is made on first start
         with open_session(zenoh_config(config)) as session:
-            code = StoreService(session, config, shards, ident).run(stop)
+            code = StoreService(session, config, shards, ident, signer=signer).run(stop)
     finally:
         with contextlib.suppress(StoreError):
             shards.close()

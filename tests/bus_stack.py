@@ -82,7 +82,7 @@ class Stack:
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         sections: dict[str, dict[str, Any]] = {
-            "site": {"id": SITE, "tz": "UTC"},
+            "site": {"id": SITE, "tz": "UTC", "keys_dir": str(self.root / "keys")},
             "bus": {"connect": [self.endpoint], "multicast": False},
             "ingest": {
                 "spool_dir": str(self.root / "spool"),

@@ -31,6 +31,7 @@ from whyte.query.core.local_days import LocalDays
 from whyte.query.core.processes import Supervisor, free_port, wait_until
 from whyte.query.core.settings import dumps as dump_toml
 from whyte.query.core.settings import load
+from whyte.query.core.signing import Verifier
 from whyte.query.peer import QueryPeer
 from whyte.query.questions import PresenceMap, presence_map
 from whyte.query.render import heat_map, legend
@@ -56,7 +57,12 @@ def replay_start(now: float, tz: str = TZ) -> float:
 def write_config(directory: Path, port: int) -> Path:
     endpoint = f"tcp/127.0.0.1:{port}"
     sections = {
-        "site": {"id": SITE, "tz": TZ, "bounds": list(sim.BOUNDS)},
+        "site": {
+            "id": SITE,
+            "tz": TZ,
+            "bounds": list(sim.BOUNDS),
+            "keys_dir": str(directory / "keys"),
+        },
         "bus": {"mode": "client", "connect": [endpoint]},
         "router": {"listen": [endpoint]},
         "store": {"data_dir": str(directory / "shards")},
@@ -134,7 +140,7 @@ def run_demo(directory: Path, args: argparse.Namespace, stop: threading.Event) -
             visitor = inject_visitor(session, start, args.seed)
             _wait_for_robots(supervisor, robots, stop)
             status = _wait_for_training(session, stop)
-            summary = _summary(session, robots, visitor, status, args, start)
+            summary = _summary(session, robots, visitor, status, args, start, config)
         supervisor.stop_all()
     summary["wall_s"] = round(time.monotonic() - started, 1)
     if args.json:
@@ -211,7 +217,7 @@ def _robot_counts(robots: list) -> dict[str, dict]:
     return counts
 
 
-def _summary(session, robots, visitor, status, args, start) -> dict:
+def _summary(session, robots, visitor, status, args, start, config) -> dict:
     per_robot = _robot_counts(robots)
     ingest, store, trainer = status["ingest"], status["store"], status["trainer"]
     published = visitor["detections"] + sum(  # every detection put on the bus, resends too
@@ -229,7 +235,7 @@ def _summary(session, robots, visitor, status, args, start) -> dict:
         for h in trainer["history"]
         if h.get("published")
     ]
-    maps = _maps(session, args, start, trainer.get("latest_version") or 1)
+    maps = _maps(session, args, start, trainer.get("latest_version") or 1, config)
     return {
         "published": published,
         "stored": stored,
@@ -244,9 +250,9 @@ def _summary(session, robots, visitor, status, args, start) -> dict:
     }
 
 
-def _maps(session: zenoh.Session, args, start: float, version: int) -> dict:
+def _maps(session: zenoh.Session, args, start: float, version: int, config) -> dict:
     """Predicted (by model `version`) and true presence for the coming Tuesday."""
-    with QueryPeer(session, SITE) as peer:
+    with QueryPeer(session, SITE, trust=Verifier.from_config(config, "trainer")) as peer:
         model = peer.wait_for_model(timeout=10.0, newer_than=version - 1)
     simulator = sim.Simulator(seed=args.seed, detections_per_day=args.per_day, tz=TZ)
     day = datetime.fromtimestamp(start, ZoneInfo(TZ)) + timedelta(days=8)  # Tuesday, week 2

@@ -29,6 +29,7 @@ from whyte.query.core import keys
 from whyte.query.core.bus import encoding, open_session, zenoh_config
 from whyte.query.core.processes import peak_rss_bytes
 from whyte.query.core.settings import Config, ConfigError, load
+from whyte.query.core.signing import SignatureError, Signer, Verifier
 from whyte.trainer.day_source import DaySource
 from whyte.trainer.jobs import Job, Outcome, run
 from whyte.trainer.settings import fit_options
@@ -41,11 +42,41 @@ def log(message: str) -> None:
 
 
 class SnapshotArchive:
-    """Every published snapshot of one area: ``<dir>/<area>/v000001.whyte``, written atomically."""
+    """Every published snapshot of one area: ``<dir>/<area>/v000001.whyte``, written atomically,
+    with its signature beside it (``v000001.whyte.sig``, the zenoh attachment it was put with).
 
-    def __init__(self, directory: Path, area: str) -> None:
+    Only snapshots whose signature verifies are taken back at start: a file
+    planted in the archive is skipped, and said so.
+    """
+
+    def __init__(
+        self,
+        directory: Path,
+        area: str,
+        key_expr: str = "",
+        signer: Signer | None = None,
+        verifier: Verifier | None = None,
+    ) -> None:
         self.directory = Path(directory) / keys.check_segment(area, "area")
         self.directory.mkdir(parents=True, exist_ok=True)
+        self.key_expr = key_expr
+        self.signer = signer or Signer(None, "trainer")
+        self.verifier = verifier or Verifier(None, "trainer", required=False)
+
+    @classmethod
+    def from_config(cls, config: Config) -> SnapshotArchive:
+        site, area = config["site.id"], config["trainer.area"]
+        return cls(
+            Path(config["trainer.snapshot_dir"]),
+            area,
+            keys.model(site, area),
+            Signer.from_config(config, "trainer"),
+            Verifier.from_config(config, "trainer"),
+        )
+
+    def attachment(self, data: bytes) -> bytes | None:
+        """The signature to put `data` with (Ed25519 is deterministic: the same each time)."""
+        return self.signer.attachment(self.key_expr, data)
 
     def versions(self) -> list[int]:
         found = []
@@ -64,14 +95,27 @@ class SnapshotArchive:
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(temporary, path)
+        signature = self.attachment(data)
+        if signature is not None:
+            sig_path = path.with_name(path.name + ".sig")
+            sig_path.with_suffix(".tmp").write_bytes(signature)
+            os.replace(sig_path.with_suffix(".tmp"), sig_path)
         return path
 
     def latest(self) -> tuple[int, bytes] | None:
-        """The newest snapshot that still loads (a corrupt file is skipped, and said so)."""
+        """The newest snapshot that loads and whose signature verifies (others are skipped,
+        and said so)."""
         for version in reversed(self.versions()):
-            data = (self.directory / f"v{version:06d}.whyte").read_bytes()
+            path = self.directory / f"v{version:06d}.whyte"
+            data = path.read_bytes()
+            sig_path = path.with_name(path.name + ".sig")
+            signature = sig_path.read_bytes() if sig_path.exists() else None
             try:
+                self.verifier.check(self.key_expr, data, signature)
                 snapshot.loads(data)
+            except SignatureError as exc:
+                log(f"skipping snapshot v{version}: signature: {exc}")
+                continue
             except snapshot.SnapshotError as exc:
                 log(f"skipping corrupt snapshot v{version}: {exc}")
                 continue
@@ -197,7 +241,7 @@ class Trainer:
         with self._lock:
             self.latest = (version, outcome.snapshot)
             self.latest_trained_through = outcome.metrics["train_days"][-1]
-        publisher.put(outcome.snapshot)
+        publisher.put(outcome.snapshot, attachment=self.archive.attachment(outcome.snapshot))
         entry.update(
             version=version,
             periods_s=[float(p) for p in model.periods_s],
@@ -215,7 +259,12 @@ class Trainer:
         with self._lock:
             latest = self.latest
         if latest is not None:
-            query.reply(query.key_expr, latest[1], encoding=encoding(snapshot.SNAPSHOT_SCHEMA))
+            query.reply(
+                self.archive.key_expr or query.key_expr,
+                latest[1],
+                encoding=encoding(snapshot.SNAPSHOT_SCHEMA),
+                attachment=self.archive.attachment(latest[1]),
+            )
 
     def status(self) -> dict:
         with self._lock:  # one consistent view: a fit and its record change together
@@ -316,7 +365,7 @@ def _fit_in_worker(job: Job, sender) -> None:
 def serve(config: Config, source: DaySource | None, stop: threading.Event, ident: str) -> int:
     """Serve until `stop`; `source` None reads the shards over this process's session."""
     site, area = config["site.id"], config["trainer.area"]
-    archive = SnapshotArchive(Path(config["trainer.snapshot_dir"]), area)
+    archive = SnapshotArchive.from_config(config)
     with open_session(zenoh_config(config)) as session:
         trainer = Trainer(config, source or _source(config, session), archive)
         trainer.status_key = keys.status(site, "trainer", ident)
@@ -334,7 +383,7 @@ def serve(config: Config, source: DaySource | None, stop: threading.Event, ident
                 session.declare_subscriber(keys.all_days_closed(site), trainer.on_day_closed)
             )
         if trainer.latest is not None:
-            publisher.put(trainer.latest[1])
+            publisher.put(trainer.latest[1], attachment=archive.attachment(trainer.latest[1]))
             log(f"republished v{trainer.latest[0]} from {archive.directory}")
         log(f"serving site {site} area {area}")
         try:
@@ -392,7 +441,7 @@ def run_serve(args) -> int:
 def run_once(args) -> int:
     config = load(args.config)
     site, area = config["site.id"], config["trainer.area"]
-    archive = SnapshotArchive(Path(config["trainer.snapshot_dir"]), area)
+    archive = SnapshotArchive.from_config(config)
     needs_bus = args.publish or config["trainer.source"] == "bus"
     with open_session(zenoh_config(config)) if needs_bus else contextlib.nullcontext() as session:
         source = _source(config, session)
@@ -416,6 +465,7 @@ def run_once(args) -> int:
                 outcome.snapshot,
                 encoding=encoding(snapshot.SNAPSHOT_SCHEMA),
                 congestion_control=zenoh.CongestionControl.BLOCK,
+                attachment=archive.attachment(outcome.snapshot),
             )
     print(
         json.dumps(

@@ -40,15 +40,34 @@ def zenoh_config(
         config["bus.listen"] if listen is None else listen,
         config["bus.connect"] if connect is None else connect,
         bool(config["bus.multicast"]),
+        int(config["bus.max_message_bytes"]),
     )
 
 
+DEFAULT_MAX_MESSAGE_BYTES = 32 * 1024 * 1024  # bus.max_message_bytes
+
+
 def build_config(
-    path: str, mode: str, listen: Sequence[str], connect: Sequence[str], multicast: bool = False
+    path: str,
+    mode: str,
+    listen: Sequence[str],
+    connect: Sequence[str],
+    multicast: bool = False,
+    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
 ) -> zenoh.Config:
-    """The JSON5 file at `path` (if any) with mode, scouting and endpoints laid over it."""
+    """The JSON5 file at `path` (if any) with mode, scouting, endpoints and the
+    message size bound laid over it.
+
+    zenoh reassembles a fragmented message in a buffer of at most
+    ``transport/link/rx/max_message_size`` bytes and drops what does not fit
+    (default 1 GiB: two 900 MB puts cost a router and ingest 1.8 GB each), so
+    every session, router or client, gets `max_message_bytes` there.
+    """
+    if max_message_bytes < 65_536:
+        raise ConfigError(f"bus.max_message_bytes must be at least 65536, got {max_message_bytes}")
     try:
         conf = zenoh.Config.from_file(path) if path else zenoh.Config()
+        conf.insert_json5("transport/link/rx/max_message_size", json.dumps(max_message_bytes))
         conf.insert_json5("mode", json.dumps(mode))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
         if connect:

@@ -229,6 +229,11 @@ def _hour_or_off(value: int) -> None:
         raise ValueError(f"must be an hour 0-23 or -1 (off), got {value!r}")
 
 
+def _at_least_64k(value: int) -> None:
+    if value < 65_536:
+        raise ValueError(f"must be at least 65536, got {value!r}")
+
+
 POSITIVE = Check("> 0", _positive)
 NOT_NEGATIVE = Check("≥ 0", _not_negative)
 SEGMENT = Check("key segment", _segment)
@@ -294,6 +299,18 @@ class SiteSettings(Section):
         "Closed hours `HH:MM-HH:MM` (local) when the building is known to be empty; empty = none.",
         CLOSED_HOURS,
     )
+    keys_dir: str = setting(
+        "keys",
+        "Directory of the signing keys (`<site>.store.key`, `<site>.trainer.key`, 0600, made on "
+        "first start) and of the public keys acks and models are verified with "
+        "(`<site>.<role>.pub`).",
+        PATH,
+    )
+    signed: bool = setting(
+        True,
+        "Sign acks (store) and models (trainer) and refuse unsigned or forged ones (robots, "
+        "routers, query peers). Off only for a measurement: then anyone on the bus can forge both.",
+    )
 
 
 @dataclass(frozen=True)
@@ -311,6 +328,13 @@ class BusSettings(Section):
         "", "Path of a zenoh JSON5 config loaded first (then `bus.*` applied); empty = none."
     )
     multicast: bool = setting(False, "zenoh multicast scouting (off: endpoints are explicit).")
+    max_message_bytes: int = setting(
+        32 * 1024 * 1024,
+        "Largest zenoh message a whyte process or router assembles (zenoh's "
+        "`transport/link/rx/max_message_size`): bigger ones are dropped by zenoh before they are "
+        "reassembled. At least `ingest.max_bytes`; it also bounds a day's shard reply.",
+        Check("≥ 65536", _at_least_64k),
+    )
 
 
 @dataclass(frozen=True)
