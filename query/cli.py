@@ -243,10 +243,14 @@ class Context:
             raise UsageError(f"--timeout must be a positive number of seconds, got {timeout:g}")
         connect = getattr(self.args, "connect", None)
         from whyte.query.core.bus import zenoh_config
+        from whyte.query.core.signing import Verifier
 
         try:
             conf = zenoh_config(self.config, connect=connect)
-            with QueryPeer(conf, self.site, self.area, query_timeout_s=timeout) as peer:
+            trust = Verifier.from_config(self.config, "trainer")
+            with QueryPeer(
+                conf, self.site, self.area, query_timeout_s=timeout, trust=trust
+            ) as peer:
                 peer.wait_for_model(timeout)
                 return peer.held  # type: ignore[return-value]
         except ConfigError as exc:

@@ -204,6 +204,19 @@ class Stack:
 
         return zenoh_config(load(self.config, environ={}))
 
+    def trust(self, role: str = "trainer"):
+        """The verifier of the stack's signatures (its keys directory), as processes use it."""
+        from whyte.query.core.settings import load
+        from whyte.query.core.signing import Verifier
+
+        return Verifier.from_config(load(self.config, environ={}), role)
+
+    def signer(self, role: str = "trainer"):
+        """Signs as the stack's `role` (the key the process makes on first start, made now)."""
+        from whyte.query.core.signing import Signer, ensure_key
+
+        return Signer(ensure_key(self.root / "keys", SITE, role)[0], role)
+
     def logs(self) -> str:
         return "\n".join(f"--- {p.name} ---\n{p.log()[-2500:]}" for p in self.procs.values())
 

@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from whyte.query.core.processes import free_port, port_open, wait_until
 from whyte.query.core.processes import stop as stop_process
+from whyte.query.core.signing import ensure_key
 from whyte.query.model import WhyteModel
 
 __all__ = ["free_port", "wait_until"]  # the harness's, for the query tests
@@ -47,12 +51,27 @@ def handmade_model(utc_offset_h: float = 0.0, tz: str = "UTC") -> WhyteModel:
     )
 
 
+# One signing-key directory for the helpers' routers, publishers and peers (the trainer
+# key of every test site is made in it on first use), removed when the tests end.
+KEYS = Path(tempfile.mkdtemp(prefix="whyte-test-keys-"))
+atexit.register(shutil.rmtree, KEYS, True)
+ensure_key(KEYS, "testsite", "trainer")  # before any verifier looks (they rescan once a second)
+ENV = {**os.environ, "PYTHONPATH": str(REPO), "WHYTE_SITE_KEYS_DIR": str(KEYS)}
+
+
+def trust():
+    """The verifier the helpers' routers use: trainer keys in KEYS."""
+    from whyte.query.core.signing import Verifier
+
+    return Verifier(KEYS, "trainer")
+
+
 def start_router(port: int, *extra: str) -> subprocess.Popen:
     """The project's router process on tcp/127.0.0.1:port (multicast off)."""
     return subprocess.Popen(
         [sys.executable, "-m", "whyte.query.router", "--listen", f"tcp/127.0.0.1:{port}", *extra],
         cwd=REPO,
-        env={**os.environ, "PYTHONPATH": str(REPO)},
+        env=ENV,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
@@ -108,8 +127,15 @@ def incompatible(data: bytes) -> bytes:
 
 
 def start_publisher(
-    port: int, key: str, files: list[Path], serve: Path | None = None, subscribers: int = 1
+    port: int,
+    key: str,
+    files: list[Path],
+    serve: Path | None = None,
+    subscribers: int = 1,
+    sign: str = "",
 ) -> subprocess.Popen:
+    """tests/query_publisher.py; `sign`: "" = with the trainer key in KEYS, "none" = unsigned,
+    else the keys directory to sign with (a wrong key)."""
     command = [
         sys.executable,
         str(REPO / "tests" / "query_publisher.py"),
@@ -122,10 +148,11 @@ def start_publisher(
     ]
     if serve is not None:
         command += ["--serve", str(serve)]
+    command += ["--keys", sign or str(KEYS)]
     return subprocess.Popen(
         command + [str(f) for f in files],
         cwd=REPO,
-        env={**os.environ, "PYTHONPATH": str(REPO)},
+        env=ENV,
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

@@ -1,13 +1,15 @@
 """Test helper process: publishes snapshot files on a model key, then answers its queryable.
 
     python tests/query_publisher.py --connect tcp/127.0.0.1:PORT --key KEY
-        [--serve FILE] [--subscribers N] FILE...
+        [--serve FILE] [--subscribers N] [--keys DIR|none] FILE...
 
 Waits until N subscribers match the key (so nothing is published into the
 void), publishes each FILE in order (raw bytes, corrupted ones included),
 prints ``published <count>``, then keeps a queryable on KEY answering with
 the bytes of ``--serve`` (the latest valid snapshot, as a trainer would)
-until stdin is closed or SIGTERM.
+until stdin is closed or SIGTERM. Each snapshot is signed as the site's
+trainer with the key in ``--keys DIR`` (made there if absent), or not at all
+with ``--keys none``.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import zenoh
 
 from whyte.query.core.bus import encoding, stop_event_on_signals
 from whyte.query.core.processes import wait_until
+from whyte.query.core.signing import Signer, ensure_key, site_of
 
 
 def matched(publisher: zenoh.Publisher, stop: threading.Event, timeout_s: float = 15.0) -> bool:
@@ -49,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         default=1,
         help="wait for a matching subscriber before publishing (0: do not)",
     )
+    parser.add_argument("--keys", default="none", help="keys directory to sign with, or none")
     parser.add_argument("files", nargs="*")
     args = parser.parse_args(argv)
     stop = stop_event_on_signals()
@@ -59,10 +63,18 @@ def main(argv: list[str] | None = None) -> int:
     conf.insert_json5("connect/endpoints", json.dumps([args.connect]))
     served = Path(args.serve).read_bytes() if args.serve else None
     enc = encoding("whyte-model/1")
+    signer = Signer(
+        None
+        if args.keys == "none"
+        else ensure_key(Path(args.keys), site_of(args.key), "trainer")[0],
+        "trainer",
+    )
 
     def on_query(query: zenoh.Query) -> None:
         if served is not None:
-            query.reply(args.key, served, encoding=enc)
+            query.reply(
+                args.key, served, encoding=enc, attachment=signer.attachment(args.key, served)
+            )
 
     with zenoh.open(conf) as session:
         queryable = session.declare_queryable(args.key, on_query, complete=True)
@@ -73,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
             print("no subscriber matched", flush=True)
             return 1
         for name in args.files:
-            publisher.put(Path(name).read_bytes())
+            data = Path(name).read_bytes()
+            publisher.put(data, attachment=signer.attachment(args.key, data))
         print(f"published {len(args.files)}", flush=True)
         stop.wait()
         publisher.undeclare()

@@ -65,9 +65,15 @@ def test_router_keeps_the_highest_valid_model_for_late_joiners(stack):
     key = keys.model(SITE, "main")
     model = handmade_model()
     v = {n: snapshot.dumps(model, n) for n in (1, 2, 3)}
+    signer = stack.signer()
     with zenoh.open(stack.client_config()) as trainer:  # v3, then a corrupted one and a stale v1
         for payload in (v[1], v[2], v[3], corrupt(v[3]), v[1]):
-            trainer.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+            trainer.put(
+                key,
+                payload,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                attachment=signer.attachment(key, payload),
+            )
     with zenoh.open(stack.client_config()) as late:  # the trainer is gone
 
         def latest():

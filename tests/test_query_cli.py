@@ -13,6 +13,7 @@ from zoneinfo import ZoneInfo
 import numpy as np
 import pytest
 from query_helpers import (
+    KEYS,
     REPO,
     corrupt,
     finish,
@@ -529,7 +530,8 @@ def test_console_entry_point_runs(snap):
 
 # -- over the bus -------------------------------------------------------------------
 @pytest.mark.bus
-def test_cli_over_the_bus(capsys, snap, tmp_path):
+def test_cli_over_the_bus(capsys, snap, tmp_path, monkeypatch):
+    monkeypatch.setenv("WHYTE_SITE_KEYS_DIR", str(KEYS))  # where the publisher's trainer key is
     port = free_port()
     router = start_router(port, "--no-models")
     try:

@@ -21,6 +21,7 @@ from query_helpers import (
     start_publisher,
     start_router,
     stop,
+    trust,
     wait_port,
     wait_until,
 )
@@ -105,6 +106,7 @@ def test_offer_keeps_versions_monotonic_and_refuses_bad_snapshots(snapshots, cap
         "accepted": 1,
         "stale": 2,
         "refused": 3,
+        "forged": 0,
         "errors": 0,
         "version": 2,
         "last_refusal": peer.last_refusal,
@@ -161,7 +163,7 @@ def test_peer_follows_the_bus_and_a_late_peer_gets_the_latest_at_once(router, sn
     key = keys.model(SITE, AREA)
     order = ["v1", "v2", "corrupt", "incompatible", "v1"]
     with (
-        QueryPeer(client_config(router), SITE, AREA, status_id="robot7") as peer,
+        QueryPeer(client_config(router), SITE, AREA, status_id="robot7", trust=trust()) as peer,
         zenoh.open(client_config(router)) as status_session,
     ):
         publisher = start_publisher(
@@ -196,7 +198,7 @@ def test_peer_follows_the_bus_and_a_late_peer_gets_the_latest_at_once(router, sn
 
             # the publisher has stopped publishing: a new peer gets v2 from its queryable
             started = time.monotonic()
-            with QueryPeer(client_config(router), SITE, AREA) as late:
+            with QueryPeer(client_config(router), SITE, AREA, trust=trust()) as late:
                 late.wait_for_model(5.0)
                 waited = time.monotonic() - started
                 assert late.version == 2
@@ -218,7 +220,7 @@ def test_late_peer_gets_the_snapshot_from_the_router_after_the_trainer_exited(sn
         publisher = start_publisher(port, key, [snapshots["v1"], snapshots["v2"]])
         assert publisher.stdout.readline().strip() == "published 2"
         assert finish(publisher)[0] == 0
-        with QueryPeer(client_config(port), SITE, AREA) as late:
+        with QueryPeer(client_config(port), SITE, AREA, trust=trust()) as late:
             late.wait_for_model(5.0)
             assert late.version == 2
     finally:

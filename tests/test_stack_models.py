@@ -72,7 +72,10 @@ def trainer_status(session: zenoh.Session) -> dict:
 def test_a_replay_yields_a_snapshot_that_a_separate_peer_evaluates_like_the_trainer(stack):
     _, archive = replay_until_first_model(stack)
     version, data = archive.latest()
-    with zenoh.open(stack.client_config()) as session, QueryPeer(session, SITE) as peer:
+    with (
+        zenoh.open(stack.client_config()) as session,
+        QueryPeer(session, SITE, trust=stack.trust()) as peer,
+    ):
         model = peer.wait_for_model(timeout=10.0)
         assert peer.version == version
         history = trainer_status(session)["history"]
@@ -93,6 +96,8 @@ def test_a_replay_yields_a_snapshot_that_a_separate_peer_evaluates_like_the_trai
             sys.executable,
             "-m",
             "whyte.query",
+            "--config",
+            str(stack.config),
             "--connect",
             stack.endpoint,
             "--site",
@@ -113,7 +118,10 @@ def test_a_late_peer_gets_the_latest_after_the_trainer_exited_and_refuses_corrup
     trainer, archive = replay_until_first_model(stack)
     version, data = archive.latest()
     assert trainer.terminate(20) == 0, trainer.log()
-    with zenoh.open(stack.client_config()) as session, QueryPeer(session, SITE) as peer:
+    with (
+        zenoh.open(stack.client_config()) as session,
+        QueryPeer(session, SITE, trust=stack.trust()) as peer,
+    ):
         peer.wait_for_model(timeout=10.0)  # from the router's cache: the trainer is gone
         assert peer.version == version
         bad = corrupt(snapshot.dumps(snapshot.loads(data), version + 1))
