@@ -105,6 +105,9 @@ def _publish(
         progress_s=config["ingest.progress_s"],
     )
     plog = pub.stderr_log(f"whyte-ingest publish {robot}")
+    if not len(source) and not source.spans and not spool.pending:
+        plog("the source has no detections and no watched spans: nothing to publish")
+        return 0
     plog(
         f"{len(source)} detections, {len(source.spans)} watched spans; seq {first_seq}.., "
         f"spool next seq {spool.next_seq}, {len(spool.pending)} unacknowledged"

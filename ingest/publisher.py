@@ -177,8 +177,12 @@ def plan_coverage(spans: Iterable[tuple[float, float]], interval_s: float) -> It
 def plan(
     source: Source, batch_size: int, batch_age_s: float, coverage_interval_s: float
 ) -> Iterator[Planned]:
-    """The whole message stream of a source, ordered by ready time (batches first on ties)."""
-    end_t = max([b for _, b in source.spans] + ([float(source.t[-1])] if len(source) else []))
+    """The whole message stream of a source, ordered by ready time (batches first on ties);
+    nothing for a source that saw nobody and watched nothing (a simulated weekend)."""
+    ends = [b for _, b in source.spans] + ([float(source.t[-1])] if len(source) else [])
+    if not ends:
+        return
+    end_t = max(ends)
     batches = (
         (p.ready_t, 0, i, p)
         for i, p in enumerate(plan_batches(source.t, batch_size, batch_age_s, end_t))

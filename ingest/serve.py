@@ -344,6 +344,11 @@ def run(config: Any, stop: threading.Event) -> int:
         limits = Limits.from_config(config)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"bad validation limits: {exc}") from None
+    if limits.max_bytes > int(config["bus.max_message_bytes"]):
+        raise ConfigError(  # zenoh would drop, unseen, messages ingest is meant to accept
+            f"ingest.max_bytes ({limits.max_bytes}) exceeds bus.max_message_bytes "
+            f"({config['bus.max_message_bytes']})"
+        )
     ident = config["ingest.ident"] or f"{socket.gethostname()}-{os.getpid()}"
     keys.check_segment(ident, "ingest.ident")
     dead = DeadLetters(

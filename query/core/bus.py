@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import queue
+import re
 import signal
 import threading
 from collections.abc import Mapping, Sequence
@@ -75,8 +76,16 @@ def build_config(
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     except zenoh.ZError as exc:
-        raise ConfigError(f"bad zenoh configuration: {exc}") from None
+        raise ConfigError(f"bad zenoh configuration: {zenoh_error_text(exc)}") from None
     return conf
+
+
+_RUST_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+(:\d+)?\.?")
+
+
+def zenoh_error_text(exc: BaseException) -> str:
+    """zenoh's error message without the Rust source path it appends (`at /root/.cargo/…rs:98.`)."""
+    return _RUST_LOCATION.sub("", str(exc)).strip()
 
 
 def open_session(conf: zenoh.Config) -> zenoh.Session:
@@ -90,7 +99,7 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
-        raise ConfigError(f"cannot open zenoh session: {exc}") from None
+        raise ConfigError(f"cannot open zenoh session: {zenoh_error_text(exc)}") from None
 
 
 def stop_event_on_signals() -> threading.Event:

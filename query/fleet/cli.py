@@ -422,8 +422,12 @@ def _print_refusals(path: Path) -> int:
     counts: dict[str, int] = {}
     for refusal in acl_decisions(lines):
         counts[refusal] = counts.get(refusal, 0) + 1
-    for refusal, n in sorted(counts.items()):
-        print(f"{n:6d}  {refusal}")
+    try:
+        for refusal, n in sorted(counts.items()):
+            print(f"{n:6d}  {refusal}")
+        sys.stdout.flush()
+    except BrokenPipeError:  # `| head` closed the pipe: the reader has what it wanted
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no error at exit
     return 0
 
 

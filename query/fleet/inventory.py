@@ -96,6 +96,10 @@ def load(path: str | Path) -> Inventory:
         raise InventoryError(f"cannot read inventory {path}: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
         raise InventoryError(f"inventory {path} is not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:  # a binary file: tomllib decodes before it parses
+        raise InventoryError(
+            f"inventory {path} is not UTF-8 text (byte {exc.start}): not a TOML file"
+        ) from None
     return parse(data)
 
 
