@@ -10,8 +10,10 @@ import signal
 import subprocess
 import sys
 import tempfile
+import zlib
 from pathlib import Path
 
+import msgpack
 import numpy as np
 
 from whyte.query.core.processes import free_port, port_open, wait_until
@@ -157,4 +159,18 @@ def start_publisher(
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+    )
+
+
+def with_version(data: bytes, version: int, scale: float = 1.0) -> bytes:
+    """A well-formed snapshot (valid checksum) of any version, weights scaled."""
+    outer = msgpack.unpackb(data, raw=False)
+    body = msgpack.unpackb(outer["body"], raw=False)
+    body["v"] = version
+    if scale != 1.0:
+        alpha = np.frombuffer(body["a"], "<f4") * np.float32(scale)
+        body["a"] = alpha.astype("<f4").tobytes()
+    packed = msgpack.packb(body, use_bin_type=True)
+    return msgpack.packb(
+        {"whyte": outer["whyte"], "body": packed, "crc32": zlib.crc32(packed)}, use_bin_type=True
     )

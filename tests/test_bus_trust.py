@@ -13,9 +13,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import zlib
 
-import msgpack
 import pytest
 import zenoh
 from bus_stack import (
@@ -27,7 +25,7 @@ from bus_stack import (
     stored_detections,
     wait_until,
 )
-from query_helpers import handmade_model
+from query_helpers import handmade_model, with_version
 
 from whyte.ingest import wire
 from whyte.query import snapshot
@@ -56,22 +54,6 @@ def status(session: zenoh.Session, process: str, ident: str = "*") -> dict:
 def stranger(stack: Stack) -> Signer:
     """A trainer or store key that is not the site's (a key made elsewhere)."""
     return Signer(ensure_key(stack.root / "stranger", SITE, "trainer")[0], "trainer")
-
-
-def with_version(data: bytes, version: int, scale: float = 1.0) -> bytes:
-    """A well-formed snapshot (valid checksum) of any version, weights scaled."""
-    outer = msgpack.unpackb(data, raw=False)
-    body = msgpack.unpackb(outer["body"], raw=False)
-    body["v"] = version
-    if scale != 1.0:
-        import numpy as np
-
-        alpha = np.frombuffer(body["a"], "<f4") * np.float32(scale)
-        body["a"] = alpha.astype("<f4").tobytes()
-    packed = msgpack.packb(body, use_bin_type=True)
-    return msgpack.packb(
-        {"whyte": outer["whyte"], "body": packed, "crc32": zlib.crc32(packed)}, use_bin_type=True
-    )
 
 
 # -- acks -----------------------------------------------------------------------------------

@@ -48,6 +48,7 @@ import itertools
 from dataclasses import dataclass
 from typing import Any
 
+from whyte.query.core.bus import DEFAULT_MAX_MESSAGE_BYTES
 from whyte.query.fleet.inventory import Inventory, Site, detections_read, models_read
 
 ROOT = "whyte"
@@ -340,6 +341,7 @@ def client_config(site: Site, cred: Credentials) -> dict[str, Any]:
                 "tx": {
                     "queue": {"congestion_control": {"block": {"wait_before_close": 10_000_000}}}
                 },
+                "rx": {"max_message_size": DEFAULT_MAX_MESSAGE_BYTES},
             },
         },
     }
@@ -373,7 +375,8 @@ def router_config(
                     "password": cred.password,
                 }
             },
-            "link": {"tls": tls},
+            # a hostile 900 MB put is dropped before it is reassembled (bus.max_message_bytes)
+            "link": {"tls": tls, "rx": {"max_message_size": DEFAULT_MAX_MESSAGE_BYTES}},
         },
         "access_control": access_control(identities(inv, site)),
     }

@@ -38,7 +38,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from whyte.query.core import helptext
+from whyte.query.core import helptext, signing
+from whyte.query.core.bus import DEFAULT_MAX_MESSAGE_BYTES
 from whyte.query.core.settings import dumps as dump_toml
 from whyte.query.fleet import acl
 from whyte.query.fleet.acl import Credentials
@@ -222,11 +223,18 @@ def whyte_toml(inv: Inventory, bundle: Bundle, prefix: Path) -> str:
     site = bundle.site
     own = prefix / bundle.rel
     sections: dict[str, dict[str, object]] = {
-        "site": {"id": site.id, "tz": site.tz, "bounds": list(site.bounds)},
+        "site": {
+            "id": site.id,
+            "tz": site.tz,
+            "bounds": list(site.bounds),
+            "keys_dir": str(own / "keys"),
+            "signed": True,
+        },
         "bus": {
             "connect": [acl.endpoint(site.host, site.port)],
             "multicast": False,
             "zenoh_config": str(own / "zenoh.json5"),
+            "max_message_bytes": DEFAULT_MAX_MESSAGE_BYTES,
         },
     }
     if bundle.is_router:
@@ -245,6 +253,37 @@ def whyte_toml(inv: Inventory, bundle: Bundle, prefix: Path) -> str:
     )
 
 
+SIGNING_ROLES = {"store": "store", "trainer": "trainer"}  # bundle kind -> the key it signs with
+
+
+def ensure_signing_keys(inv: Inventory, out: Path) -> None:
+    """Every site's store and trainer signing keys in ``OUT/<site>/keys`` (kept when present)."""
+    for site in inv.sites:
+        for role in signing.ROLES:
+            signing.ensure_key(out / site.id / "keys", site.id, role)
+
+
+def install_keys(inv: Inventory, out: Path, bundle: Bundle) -> list[Path]:
+    """A bundle's ``keys/``: every site's public keys (what acks and models are verified
+    with; rotated ones too), and the private key of its own role (store, trainer) only."""
+    directory = out / bundle.rel / "keys"
+    directory.mkdir(parents=True, exist_ok=True)
+    os.chmod(directory, 0o700)
+    for stale in directory.iterdir():  # retired keys leave every bundle
+        stale.unlink()
+    written = []
+    for site in inv.sites:
+        for public in sorted((out / site.id / "keys").glob("*.pub")):
+            shutil.copyfile(public, directory / public.name)
+            written.append(directory / public.name)
+    role = SIGNING_ROLES.get(bundle.kind)
+    if role is not None:
+        private = signing.private_path(out / bundle.site.id / "keys", bundle.site.id, role)
+        write_private(directory / private.name, private.read_text())
+        written.append(directory / private.name)
+    return written
+
+
 def generate(inv: Inventory, out: Path, prefix: Path | None = None) -> list[Path]:
     """Write every artefact of the fleet into `out`; returns the files written."""
     out = out.resolve()
@@ -255,6 +294,7 @@ def generate(inv: Inventory, out: Path, prefix: Path | None = None) -> list[Path
     if fresh_ca:
         make_ca(out / "ca", f"{inv.name}-ca", inv.cert_days)
     creds = {b.name: ensure_identity(out, b, inv.cert_days, fresh_ca) for b in bundles(inv)}
+    ensure_signing_keys(inv, out)
     passwords = {name: c.password for name, c in creds.items()}
     written: list[Path] = []
     for b in bundles(inv):
@@ -272,7 +312,7 @@ def generate(inv: Inventory, out: Path, prefix: Path | None = None) -> list[Path
             target = directory / "zenoh.json5"
         write_private(target, _json5_header(b) + json.dumps(config, indent=2) + "\n")
         (directory / "whyte.toml").write_text(whyte_toml(inv, b, prefix))
-        written += [target, directory / "whyte.toml"]
+        written += [target, directory / "whyte.toml", *install_keys(inv, out, b)]
     summary = out / "README.md"
     summary.write_text(summary_text(inv, prefix))
     written.append(summary)
@@ -386,6 +426,22 @@ def build_parser() -> argparse.ArgumentParser:
     chk.add_argument("--inventory", required=True, help="fleet inventory TOML")
     ref = sub.add_parser("refusals", help="list the ACL refusals in a router log (RUST_LOG trace)")
     ref.add_argument("--log", required=True, help="router output file")
+    for verb, text in (
+        (
+            "rotate-key",
+            "a new signing key for a site's store or trainer (the old one still "
+            "verifies until retired), then generate",
+        ),
+        ("retire-key", "stop accepting a rotated-out key (by its id), then generate"),
+    ):
+        rot = sub.add_parser(verb, help=text)
+        rot.add_argument("--inventory", required=True, help="fleet inventory TOML")
+        rot.add_argument("--out", default="deploy/fleet", help="the generated directory")
+        rot.add_argument("--prefix", help="where OUT is installed on the machines (default: OUT)")
+        rot.add_argument("--site", required=True, help="site id")
+        rot.add_argument("--role", required=True, choices=signing.ROLES)
+        if verb == "retire-key":
+            rot.add_argument("--key-id", required=True, help="16 hex digits (rotate-key prints it)")
     return parser
 
 
@@ -398,6 +454,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "check":
             print(summary_text(inv, Path("PREFIX")))
             return 0
+        if args.command in ("rotate-key", "retire-key"):
+            _change_key(inv, args)
         written = generate(inv, Path(args.out), Path(args.prefix) if args.prefix else None)
     except InventoryError as exc:
         log(f"error: {exc}")
@@ -411,6 +469,29 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"into {args.out} (summary: {Path(args.out) / 'README.md'})"
     )
     return 0
+
+
+def _change_key(inv: Inventory, args: argparse.Namespace) -> None:
+    site = inv.site(args.site) if args.site in {s.id for s in inv.sites} else None
+    if site is None:
+        raise InventoryError(f"--site {args.site}: not a site of the inventory")
+    directory = Path(args.out).resolve() / site.id / "keys"
+    if args.command == "rotate-key":
+        if not signing.private_path(directory, site.id, args.role).exists():
+            raise InventoryError(
+                f"no {args.role} key of site {site.id} in {directory}: generate first"
+            )
+        old, new = signing.rotate_key(directory, site.id, args.role)
+        log(
+            f"site {site.id} {args.role}: new key {new.hex()}; the old key {old.hex()} still "
+            f"verifies until `retire-key --key-id {old.hex()}` (after every {args.role} restarted)"
+        )
+        return
+    retired = directory / f"{site.id}.{args.role}.{args.key_id.lower()}.pub"
+    if not re.fullmatch(r"[0-9a-fA-F]{16}", args.key_id) or not retired.exists():
+        raise InventoryError(f"--key-id {args.key_id}: no rotated-out {args.role} key of that id")
+    retired.unlink()
+    log(f"site {site.id} {args.role}: key {args.key_id.lower()} retired")
 
 
 def _print_refusals(path: Path) -> int:
