@@ -1,7 +1,7 @@
 """Load and faults soak of a two-site fleet on loopback: exactly once under kills and cuts.
 
     python bench/soak_fleet.py [--robots 20] [--seconds 40] [--rate 250000] [--seed 1]
-                               [--faults all|none|ingest,store,...] [--json FILE] [--keep DIR]
+                               [--faults all|none|ingest,store,...] [--unsigned] [--json FILE] [--keep DIR]
 
 Two sites (``north``, ``south``), each with its own Python zenoh router, ingest
 and store; the south router links to the north router through a TCP relay owned
@@ -347,6 +347,7 @@ class Fleet:
         self.restarts: list[dict[str, Any]] = []  # by the supervisor (exit != 0)
         self.cli: dict[str, Any] = {}  # whyte-query fleet/status seen at 90 % of the load
         self._exited: dict[str, float] = {}
+        self.signed = True  # acks and models signed and verified (--unsigned: the baseline)
 
     # -- set-up ---------------------------------------------------------------------------
     def config(self, site: str) -> Path:
@@ -357,6 +358,8 @@ class Fleet:
         path.write_text(f"""[site]
 id = "{site}"
 tz = "UTC"
+keys_dir = "{self.root / "keys"}"
+signed = {"true" if self.signed else "false"}
 [bus]
 connect = ["tcp/127.0.0.1:{self.ports[site]}"]
 multicast = false
@@ -873,6 +876,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--down", type=float, default=1.0, help="seconds a killed process stays down"
     )
+    parser.add_argument(
+        "--unsigned",
+        action="store_true",
+        help="site.signed = false: acks and models unsigned (the baseline of the signing cost)",
+    )
     parser.add_argument("--json", help="also write the results as JSON to this file")
     parser.add_argument("--keep", help="keep data and logs in this directory")
     args = parser.parse_args(argv)
@@ -887,6 +895,7 @@ def main(argv: list[str] | None = None) -> int:
     root.mkdir(parents=True, exist_ok=True)
     per_robot = round(args.rate * args.seconds / args.robots)
     fleet = Fleet(root, args.robots, args.seconds, args.rate, args.seed, args.down)
+    fleet.signed = not args.unsigned
     try:
         files = robot_files(root, fleet.names, per_robot, args.seed)
         south_mb = int(per_robot * (args.robots // 2) * 26 / 1e6 * 2) + 64

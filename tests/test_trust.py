@@ -247,3 +247,21 @@ def test_fleet_keys_are_generated_distributed_rotated_and_retired(tmp_path, caps
     with pytest.raises(SignatureError, match="unknown key"):
         Verifier(robot / "keys", "store").check(f"whyte/{site}/acks/r", b"a", old)
     assert trainer.exists()
+
+
+def test_the_trainer_takes_back_only_archived_snapshots_whose_signature_verifies(tmp_path):
+    from whyte.trainer.serve import SnapshotArchive
+
+    keys_dir = tmp_path / "keys"
+    archive = SnapshotArchive(
+        tmp_path / "snapshots", "main", KEY, signer(keys_dir), Verifier(keys_dir, "trainer")
+    )
+    v1 = snapshot.dumps(handmade_model(), 1)
+    path = archive.save(1, v1)
+    Verifier(keys_dir, "trainer").check(KEY, v1, (path.parent / "v000001.whyte.sig").read_bytes())
+    (archive.directory / "v000099.whyte").write_bytes(snapshot.dumps(handmade_model(), 99))
+    forged = snapshot.dumps(handmade_model(), 98)
+    (archive.directory / "v000098.whyte").write_bytes(forged)
+    stranger = signer(tmp_path / "stranger")
+    (archive.directory / "v000098.whyte.sig").write_bytes(stranger.attachment(KEY, forged))
+    assert archive.latest() == (1, v1)
