@@ -1,7 +1,8 @@
 """Load and faults soak of a two-site fleet on loopback: exactly once under kills and cuts.
 
     python bench/soak_fleet.py [--robots 20] [--seconds 40] [--rate 250000] [--seed 1]
-                               [--faults all|none|ingest,store,...] [--unsigned] [--json FILE] [--keep DIR]
+                               [--faults all|none|ingest,store,...] [--unsigned]
+                               [--json FILE] [--keep DIR]
 
 Two sites (``north``, ``south``), each with its own Python zenoh router, ingest
 and store; the south router links to the north router through a TCP relay owned
