@@ -20,7 +20,8 @@ are never mutated after decoding, so a caller that took ``peer.model`` keeps
 a consistent model while a newer one arrives. ``QueryPeer.from_file`` loads a
 snapshot file without zenoh.
 
-Only numpy, msgpack and zenoh are needed here (robots run this module).
+Only numpy, msgpack, zenoh and cryptography (signatures) are needed here (robots run this
+module).
 """
 
 from __future__ import annotations

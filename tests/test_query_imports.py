@@ -9,7 +9,7 @@ from query_helpers import REPO
 FORBIDDEN = ("sklearn", "scipy", "whyte.trainer", "whyte.store", "whyte.ingest", "matplotlib")
 
 
-def test_query_peer_and_cli_import_only_numpy_msgpack_zenoh():
+def test_query_peer_and_cli_import_only_numpy_msgpack_zenoh_cryptography():
     code = (
         "import sys, json; import whyte.query.peer, whyte.query.cli, whyte.query.questions, "
         "whyte.query.render, whyte.query.timeparse; "
@@ -26,4 +26,4 @@ def test_query_peer_and_cli_import_only_numpy_msgpack_zenoh():
     )
     loaded = set(json.loads(done.stdout))
     assert not loaded & set(FORBIDDEN), loaded & set(FORBIDDEN)
-    assert {"numpy", "msgpack", "zenoh"} <= loaded
+    assert {"numpy", "msgpack", "zenoh", "cryptography"} <= loaded  # signatures: cryptography
