@@ -107,9 +107,17 @@ def _note(status: Status) -> str:
     if process == "ingest" and status.get("misses"):
         return f"{status['misses']} zenoh misses (resent)"
     if process == "router":
-        return f"{status.get('routers', 0)} routers, {status.get('peers', 0)} peers linked"
+        links = f"{status.get('routers', 0)} routers, {status.get('peers', 0)} peers linked"
+        refused = _n(status, "models_forged", "model_deletes_refused")
+        if refused:
+            links += f"; {refused} forged models/deletes refused"
+        return ("INSECURE (--insecure); " if status.get("insecure") else "") + links
+    if process == "robot" and status.get("acks_forged"):
+        return f"{status['acks_forged']} forged acks refused"
     if process == "robot" and status.get("retransmitted"):
         return f"{status['retransmitted']} retransmitted"
+    if process == "query" and status.get("forged"):
+        return f"{status['forged']} forged snapshots refused"
     return ""
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import zenoh
 
+from whyte.query.core import signing
 from whyte.query.core.bus import stop_event_on_signals
 from whyte.query.core.processes import wait_until
 
@@ -36,7 +37,20 @@ def config(spec: str) -> zenoh.Config:
     return conf
 
 
-def put_when_matched(session: zenoh.Session, keys: list[str], payload: bytes, count: int) -> int:
+def signature(spec: str, key: str, payload: bytes) -> bytes | None:
+    """A model put by an identity whose bundle holds its site's trainer key is signed with it
+    (as `whyte-trainer` signs); anyone else's goes unsigned."""
+    if spec.startswith("none:") or "/models/" not in key:
+        return None
+    private = signing.private_path(Path(spec).parent / "keys", key.split("/")[1], "trainer")
+    if not private.exists():
+        return None
+    return signing.Signer(signing.load_private(private), "trainer").attachment(key, payload)
+
+
+def put_when_matched(
+    session: zenoh.Session, keys: list[str], payload: bytes, count: int, spec: str
+) -> int:
     """Declared publishers (as whyte's processes use): zenoh sends only once they match."""
     pubs = [
         session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK) for k in keys
@@ -54,8 +68,8 @@ def put_when_matched(session: zenoh.Session, keys: list[str], payload: bytes, co
             return 4
         print("matched", flush=True)
         for _ in range(count):
-            for pub in pubs:
-                pub.put(payload)
+            for key, pub in zip(keys, pubs, strict=True):
+                pub.put(payload, attachment=signature(spec, key, payload))
         time.sleep(0.3)
         print(f"put {count * len(pubs)}", flush=True)
         return 0
@@ -111,10 +125,15 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "put":
             payload = Path(args.file).read_bytes() if args.file else b"probe"
             if args.wait_matching:
-                return put_when_matched(session, args.keys, payload, args.count)
+                return put_when_matched(session, args.keys, payload, args.count, args.config)
             for _ in range(args.count):
                 for key in args.keys:
-                    session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+                    session.put(
+                        key,
+                        payload,
+                        congestion_control=zenoh.CongestionControl.BLOCK,
+                        attachment=signature(args.config, key, payload),
+                    )
             time.sleep(0.3)  # let the batch leave before the session closes
             print(f"put {args.count * len(args.keys)}", flush=True)
         elif args.command == "get":

@@ -265,3 +265,22 @@ def test_the_trainer_takes_back_only_archived_snapshots_whose_signature_verifies
     stranger = signer(tmp_path / "stranger")
     (archive.directory / "v000098.whyte.sig").write_bytes(stranger.attachment(KEY, forged))
     assert archive.latest() == (1, v1)
+
+
+def test_the_status_table_says_insecure_and_counts_forgeries():
+    from whyte.query.status import status_rows
+
+    rows = status_rows(
+        {
+            "whyte/s1/status/router/r": {
+                "process": "router",
+                "insecure": True,
+                "models_forged": 2,
+                "model_deletes_refused": 1,
+            },
+            "whyte/s1/status/robot/robot1": {"process": "robot", "acks_forged": 6},
+        }
+    )
+    notes = {row["process"]: row["note"] for row in rows}
+    assert notes["router"].startswith("INSECURE") and "3 forged" in notes["router"]
+    assert notes["robot"] == "6 forged acks refused"
