@@ -119,16 +119,20 @@ def role_robot(
 
     from whyte.ingest.publisher import Publisher, PublisherSettings
     from whyte.ingest.spool import Spool
+    from whyte.query.core.signing import Verifier
 
     payloads = batches(robot, count, size)
     messages = ((seq, 0.0, "detections", payload, size) for seq, payload in enumerate(payloads))
     sp = Spool(Path(spool) / robot, max_bytes=64 << 20, fsync=spool_fsync)
+    keys_dir = Path(spool).parent / "keys"  # the store's (site.keys_dir of the bench config)
     settings = PublisherSettings(retransmit_s=10.0, progress_s=1e9)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
     with (
         zenoh.open(client_config(endpoint)) as session,
-        Publisher(session, SITE, robot, sp, settings, lambda m: None) as publisher,
+        Publisher(
+            session, SITE, robot, sp, settings, lambda m: None, Verifier(keys_dir, "store")
+        ) as publisher,
     ):
         Path(out + ".ready").write_text("1")
         wait_until(Path(out + ".go").exists, 600, "the go signal", interval_s=0.01)
@@ -293,6 +297,7 @@ def orchestrate(args: argparse.Namespace) -> int:
     config.write_text(f"""[site]
 id = "{SITE}"
 tz = "UTC"
+keys_dir = "{workdir / "keys"}"
 [bus]
 connect = ["{endpoint}"]
 [ingest]

@@ -23,6 +23,7 @@ import signal
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -36,6 +37,7 @@ from whyte.query import snapshot
 from whyte.query.core import keys
 from whyte.query.core.bus import build_config
 from whyte.query.core.processes import free_port, stop, wait_until
+from whyte.query.core.signing import Signer, Verifier, ensure_key
 from whyte.query.peer import QueryPeer
 
 REPO = Path(__file__).resolve().parents[1]
@@ -112,11 +114,20 @@ def _open(port: int) -> zenoh.Session | None:
 
 
 def over_zenoh(data: bytes, repeat: int) -> dict[str, dict[str, float]]:
+    with tempfile.TemporaryDirectory(prefix="whyte-bench-keys-") as keys_dir:
+        signer = Signer(ensure_key(Path(keys_dir), SITE, "trainer")[0], "trainer")
+        return _over_zenoh(data, repeat, Path(keys_dir), signer)
+
+
+def _over_zenoh(
+    data: bytes, repeat: int, keys_dir: Path, signer: Signer
+) -> dict[str, dict[str, float]]:
+    """Snapshots signed as the trainer would; the router and the peer verify them."""
     port = free_port()
     router = subprocess.Popen(
         [sys.executable, "-m", "whyte.query.router", "--listen", f"tcp/127.0.0.1:{port}"],
         cwd=REPO,
-        env={**os.environ, "PYTHONPATH": str(REPO)},
+        env={**os.environ, "PYTHONPATH": str(REPO), "WHYTE_SITE_KEYS_DIR": str(keys_dir)},
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
@@ -126,7 +137,7 @@ def over_zenoh(data: bytes, repeat: int) -> dict[str, dict[str, float]]:
         with trainer, zenoh.open(_client(port)) as reader:
 
             def cached() -> bool:  # re-put until the router's subscription reached us
-                trainer.put(key, data)
+                trainer.put(key, data, attachment=signer.attachment(key, data))
                 time.sleep(0.01)
                 return any(r.ok is not None for r in reader.get(key, timeout=1.0))
 
@@ -155,7 +166,7 @@ def over_zenoh(data: bytes, repeat: int) -> dict[str, dict[str, float]]:
                 ),
             }
             results["put_to_peer_holding"] = _put_to_peer(
-                trainer, reader, key, data, max(20, repeat // 4)
+                trainer, reader, key, data, max(20, repeat // 4), signer, keys_dir
             )
             return results
     finally:
@@ -163,17 +174,23 @@ def over_zenoh(data: bytes, repeat: int) -> dict[str, dict[str, float]]:
 
 
 def _put_to_peer(
-    trainer: zenoh.Session, reader: zenoh.Session, key: str, data: bytes, repeat: int
+    trainer: zenoh.Session,
+    reader: zenoh.Session,
+    key: str,
+    data: bytes,
+    repeat: int,
+    signer: Signer,
+    keys_dir: Path,
 ) -> dict[str, float]:
     """From a trainer's put of version v to the QueryPeer holding version v."""
     model = snapshot.loads(data)
     blobs = [snapshot.dumps(model, v) for v in range(2, repeat + 3)]
     samples = []
-    with QueryPeer(reader, SITE, AREA) as peer:
+    with QueryPeer(reader, SITE, AREA, trust=Verifier(keys_dir, "trainer")) as peer:
         peer.wait_for_model(5.0)
         for version, blob in enumerate(blobs, start=2):
-            started = time.perf_counter()
-            trainer.put(key, blob)
+            started = time.perf_counter()  # signing is part of what a trainer pays
+            trainer.put(key, blob, attachment=signer.attachment(key, blob))
             peer.wait_for_model(5.0, newer_than=version - 1)
             samples.append(time.perf_counter() - started)
     samples = sorted(samples[1:])  # the first one warms up the route

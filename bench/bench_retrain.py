@@ -36,6 +36,7 @@ from whyte.query.core.bus import open_session, zenoh_config
 from whyte.query.core.processes import Supervisor, free_port, wait_until
 from whyte.query.core.settings import dumps as dump_toml
 from whyte.query.core.settings import load
+from whyte.query.core.signing import Verifier
 from whyte.query.peer import QueryPeer
 from whyte.query.status import by_process
 from whyte.store.engine import ShardStore
@@ -79,7 +80,7 @@ def write_history(data_dir: Path, per_day: float, days: int = 14) -> None:
 def write_config(root: Path, port: int) -> Path:
     endpoint = f"tcp/127.0.0.1:{port}"
     sections = {
-        "site": {"id": SITE, "bounds": list(BOUNDS)},
+        "site": {"id": SITE, "bounds": list(BOUNDS), "keys_dir": str(root / "keys")},
         "bus": {"connect": [endpoint]},
         "router": {"listen": [endpoint]},
         "store": {"data_dir": str(root / "shards"), "close_grace_s": 0.0},
@@ -114,7 +115,10 @@ def main() -> int:
         latencies, fits = [], []
         with Supervisor(quiet=not args.verbose) as supervisor:
             start_services(supervisor, config_path, port)
-            with open_session(zenoh_config(config)) as session, QueryPeer(session, SITE) as peer:
+            with (
+                open_session(zenoh_config(config)) as session,
+                QueryPeer(session, SITE, trust=Verifier.from_config(config, "trainer")) as peer,
+            ):
                 closed: dict[str, float] = {}
                 lock = threading.Lock()
 
