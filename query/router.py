@@ -84,8 +84,14 @@ def exposure(listen: Sequence[str], conf: zenoh.Config) -> str | None:
 
     Beyond loopback a router must use TLS on every endpoint and authenticate
     its clients (a user/password dictionary or mutual TLS): otherwise anyone who
-    can reach it may put, delete and subscribe anything of the site.
+    can reach it may put, delete and subscribe anything of the site. Without
+    `listen`, the endpoints are the config's (zenoh's default: every interface).
     """
+    if not listen:
+        configured = _json(conf, "listen/endpoints")
+        if isinstance(configured, dict):
+            configured = configured.get("router", [])
+        listen = [str(e) for e in configured or []]
     exposed = [e for e in listen if not is_loopback(e)]
     if not exposed:
         return None

@@ -124,6 +124,7 @@ def test_loopback_endpoints_and_what_an_exposed_router_needs():
     assert exposure(["tcp/127.0.0.1:7447"], plain) is None
     assert "without TLS" in exposure(["tcp/10.0.0.2:7447"], plain)
     assert "without authentication" in exposure(["tls/10.0.0.2:7447"], plain)
+    assert "tcp/[::]:7447" in exposure([], router_config([]))  # zenoh's default: everywhere
     plain.insert_json5("transport/link/tls/enable_mtls", "true")
     assert exposure(["tls/10.0.0.2:7447"], plain) is None
 
