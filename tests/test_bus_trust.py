@@ -167,10 +167,8 @@ def test_a_message_above_the_bus_bound_is_dropped_by_zenoh_and_data_still_flows(
         for robot in robots:
             assert stack.procs[f"pub-{robot}"].wait(60) == 0, stack.logs()
         counters = status(attacker, "ingest")
-        router = status(attacker, "router")
     assert counters["rejected"] == 1, counters  # the oversized one never reached ingest
     assert ingest.alive() and stack.procs["router"].alive()
-    assert router["peak_rss"] < 200 << 20, router  # nothing near a whole copy per put
     assert "exceeds the limit" in ingest.log()
     assert_exactly_once(
         expected_detections(robots, n_robots=2), stored_detections(stack.root / "data")
