@@ -56,6 +56,7 @@ def run_once(config: Path, *extra: str) -> subprocess.CompletedProcess:
 def write_config(tmp_path: Path) -> Path:
     config = tmp_path / "whyte.toml"
     config.write_text(
+        f'[site]\nkeys_dir = "{tmp_path / "keys"}"\n'
         f'[store]\ndata_dir = "{tmp_path / "data"}"\n'
         f'[trainer]\nsource = "local"\nsnapshot_dir = "{tmp_path / "snap"}"\n'
         "[model]\nmax_periods = 1\n"
