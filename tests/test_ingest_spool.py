@@ -10,6 +10,7 @@ import pytest
 from whyte.ingest import publisher as pub
 from whyte.ingest import wire
 from whyte.ingest.spool import Spool, SpoolError
+from whyte.query.core.signing import Verifier
 
 START_T = 1772409600.0  # 2026-03-02 00:00 UTC
 
@@ -188,7 +189,9 @@ def test_progress_names_the_replayed_local_day_and_whether_the_robot_watched():
 def test_progress_lines_carry_the_replay_position(tmp_path):
     lines: list[str] = []
     spool = Spool(tmp_path / "r1")
-    publisher = pub.Publisher(None, "site1", "r1", spool, pub.PublisherSettings(), lines.append)
+    publisher = pub.Publisher(
+        None, "site1", "r1", spool, pub.PublisherSettings(), lines.append, Verifier(None, "store")
+    )
     publisher.progress(0.0)
     assert "replaying" not in lines[-1]  # nothing replayed yet
     publisher.tz, publisher.watched = "UTC", [(0.0, 3600.0)]
