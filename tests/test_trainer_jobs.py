@@ -212,7 +212,7 @@ class StatusOnPut:
     def __init__(self, trainer) -> None:
         self.trainer, self.seen = trainer, []
 
-    def put(self, data: bytes) -> None:
+    def put(self, data: bytes, attachment: bytes | None = None) -> None:
         self.seen.append(self.trainer.status())
 
 
