@@ -1,7 +1,6 @@
 """The README documents every setting, and its Quick start is what CI runs."""
 
 import re
-import subprocess
 from pathlib import Path
 
 from whyte.query.core.settings import SETTINGS, markdown_table
@@ -37,18 +36,8 @@ def test_quick_start_has_two_commands_and_ci_runs_the_second():
     assert len(commands) == 2
     assert "whyte-stack demo" in commands[0]
     assert "ruff check" in commands[1] and "ruff format --check" in commands[1]
-    extracted = subprocess.run(
-        ["bash", "-c", _CI_EXTRACT], cwd=ROOT, capture_output=True, text=True, check=True
-    )
-    assert extracted.stdout.strip() == commands[1]
-
-
-# The line of .ci/run that finds the command, run alone: CI runs what the README says.
-_CI_EXTRACT = next(
-    line.split("=", 1)[1].strip("$()")
-    for line in (ROOT / ".ci" / "run").read_text().splitlines()
-    if line.startswith("command=")
-)
+    ci_lines = (ROOT / ".ci" / "run").read_text().splitlines()
+    assert commands[1] in ci_lines, "CI must run the README's test command as it stands"
 
 
 def test_readme_names_no_path_of_this_machine():
