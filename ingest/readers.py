@@ -4,11 +4,16 @@
 - ``.csv``: a header row naming ``t``, ``x``, ``y`` (and optionally ``w``;
   other columns such as ``robot`` are ignored), or no header and ``t,x,y``;
 - ``.npy``: an n x 3 (or wider) float array of t, x, y;
-- ``.json``: a day written by ``whyte-store export --json``.
+- ``.json``: a day written by ``whyte-store export --json``;
+- a ROS bag — a rosbag2 directory (holding ``metadata.yaml``), ``.db3``,
+  ``.mcap`` or a ROS 1 ``.bag`` — read by ``whyte.ingest.bags`` (needs the
+  ``rosbags`` library, ``whyte[ros]``) with the options of ``bag``.
 
 Every reader returns a ``TextData``; its ``coverage`` holds the spans the file
 says were watched (``# coverage T0 T1`` comment lines in text and CSV, the
-coverage of a JSON export), or None when the file does not say.
+coverage of a JSON export, a bag topic's first to last message), or None when
+the file does not say; a bag's ``origins`` also say where the rows came from
+(bag, topic, frame).
 
 The text format:
 
@@ -34,12 +39,14 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from whyte.query.core.local_days import LocalDays
 
 __all__ = [
+    "Origin",
     "TextData",
     "TextDataError",
     "concat",
@@ -58,6 +65,17 @@ class TextDataError(ValueError):
 
 
 @dataclass(frozen=True)
+class Origin:
+    """Where detections came from (a bag's topic in one frame) and the span it was watched."""
+
+    source: str  # the bag
+    topic: str
+    frame: str  # the frame the detections were recorded in
+    t0: float
+    t1: float
+
+
+@dataclass(frozen=True)
 class TextData:
     """Detections of one or more files, as float arrays of equal length."""
 
@@ -69,13 +87,23 @@ class TextData:
     bounds: tuple[float, float, float, float] | None = None  # header's xmin, xmax, ymin, ymax
     name: str = "<data>"
     coverage: np.ndarray | None = None  # (n, 2) watched [t0, t1) spans the file declares
+    origins: tuple[Origin, ...] = ()  # bags: bag, topic and frame of the rows
 
     def __len__(self) -> int:
         return int(self.t.size)
 
 
-def read_detections(path: str | Path, weighted: bool = False) -> TextData:
-    """Read one detection file of any supported kind (by suffix); TextDataError if unusable."""
+def read_detections(path: str | Path, weighted: bool = False, bag: Any = None) -> TextData:
+    """Read one detection file or ROS bag of any supported kind; TextDataError if unusable.
+
+    `bag` is a ``whyte.ingest.bags.BagOptions`` (topic, --msg-def files, time
+    source, frame, transform), used when `path` is a bag; None = its defaults.
+    Bags raise ``BagError``, a TextDataError.
+    """
+    from whyte.ingest import bags
+
+    if bags.is_bag(path):
+        return bags.read_bag(path, bag if bag is not None else bags.BagOptions())
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".npy":
@@ -318,6 +346,7 @@ def concat(parts: list[TextData], name: str) -> TextData:
         box,
         name,
         np.concatenate(covered) if covered else None,
+        tuple(o for p in parts for o in p.origins),
     )
 
 

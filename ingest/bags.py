@@ -1,0 +1,446 @@
+"""People detections from recorded ROS bags (rosbag2 sqlite3/MCAP, ROS 1 ``.bag``).
+
+Read with the ``rosbags`` library (pure Python, ``pip install 'whyte[ros]'``),
+imported only here and only when a bag is read. Each supported message type
+becomes rows (t, x, y):
+
+- ``people_msgs/msg/People``: one row per person (``position``);
+- ``people_msgs/msg/PositionMeasurementArray``: one row per measurement (``pos``);
+- ``geometry_msgs/msg/PoseArray``: one row per pose;
+- ``geometry_msgs/msg/PointStamped`` / ``PoseStamped``: one row per message.
+
+t is the message's header stamp (``time="header"``) or the bag's receive time
+(``time="receive"``). Positions must be in the map frame (``frame``); a
+detection in another frame is moved by a planar static transform, given
+(``transform``) or found on the bag's ``/tf_static``; without one the frame is
+refused with one line naming it. Type definitions come from the bag itself,
+from ``msg_defs`` files, or from the ``people_msgs`` definitions shipped in
+``whyte/ingest/msg/``. rosbag2 payloads of the People, PositionMeasurementArray
+and PoseArray types are decoded by a small CDR reader of our own (tested
+against rosbags' deserializer), the rest by rosbags.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from whyte.ingest.readers import Coverage, TextData, TextDataError
+
+__all__ = ["SUPPORTED_TYPES", "BagError", "BagOptions", "is_bag", "read_bag"]
+
+PEOPLE = "people_msgs/msg/People"
+MEASUREMENTS = "people_msgs/msg/PositionMeasurementArray"
+POSE_ARRAY = "geometry_msgs/msg/PoseArray"
+POINT = "geometry_msgs/msg/PointStamped"
+POSE = "geometry_msgs/msg/PoseStamped"
+SUPPORTED_TYPES = (PEOPLE, MEASUREMENTS, POSE_ARRAY, POINT, POSE)
+TF_STATIC = "/tf_static"
+MSG_DIR = Path(__file__).with_name("msg")  # people_msgs .msg texts (not in rosbags' stores)
+
+
+class BagError(TextDataError):
+    """A bag cannot be read as detections (one line naming the bag and the cause)."""
+
+
+@dataclass(frozen=True)
+class BagOptions:
+    """How to turn a bag's messages into detections (see the module docstring)."""
+
+    topic: str | None = None  # None: the bag's only topic of a supported type
+    msg_defs: tuple[str, ...] = ()  # "TYPE=FILE" or a FILE named like Type.msg under pkg/msg/
+    time: str = "header"  # or "receive"
+    frame: str = "map"
+    transform: tuple[float, float, float] | None = None  # x, y, yaw: message frame -> map
+
+
+def is_bag(path: str | Path) -> bool:
+    """A rosbag2 directory (metadata.yaml), a ``.db3``/``.mcap`` file or a ROS 1 ``.bag``."""
+    path = Path(path)
+    if path.is_dir():
+        return (path / "metadata.yaml").is_file()
+    return path.suffix in {".db3", ".mcap", ".bag"}
+
+
+def read_bag(path: str | Path, options: BagOptions = BagOptions()) -> TextData:
+    """Rows (t, x, y) of one topic of a bag, sorted by t, with its coverage span."""
+    path = Path(path)
+    if options.time not in ("header", "receive"):
+        raise BagError(f"--time must be 'header' or 'receive', got {options.time!r}")
+    _import_rosbags()
+    try:
+        return _read(path, options)
+    except BagError:
+        raise
+    except Exception as exc:  # rosbags raises many kinds on corrupt input
+        raise BagError(f"{path}: cannot read the bag: {_reason(exc)}") from None
+
+
+# -- opening ---------------------------------------------------------------------------
+
+
+def _import_rosbags() -> None:
+    try:
+        import rosbags.highlevel
+    except ImportError:
+        raise BagError(
+            "reading ROS bags needs the rosbags library: pip install 'whyte[ros]'"
+        ) from None
+    return rosbags
+
+
+def _reader_paths(path: Path) -> list[Path]:
+    if not path.exists():
+        raise BagError(f"{path}: no such file or directory")
+    if path.suffix in {".db3", ".mcap"} and (path.parent / "metadata.yaml").is_file():
+        return [path.parent]  # a storage file of a rosbag2 directory: read the directory
+    return [path]
+
+
+def _read(path: Path, options: BagOptions) -> TextData:
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    fallback = get_typestore(Stores.ROS2_JAZZY)
+    fallback.register(extra_types(options.msg_defs))
+    with AnyReader(_reader_paths(path), default_typestore=fallback) as reader:
+        _register_missing(reader, options.msg_defs)
+        connections = _topic(reader, path, options.topic)
+        msgtype = connections[0].msgtype
+        frames = _static_frames(reader, options)
+        t, x, y, frame_of, span = _rows(reader, connections, msgtype, options, reader.is2)
+        topic = connections[0].topic
+        if span is None:
+            raise BagError(f"{path}: no messages on topic {topic}")
+        x, y = _to_map(x, y, frame_of, frames, options, path)
+    order = np.argsort(t, kind="stable")
+    frames_seen = sorted(set(frame_of)) or [options.frame]
+    coverage = tuple(Coverage(str(path), topic, f, *span) for f in frames_seen)
+    return TextData(
+        t[order], x[order], y[order], np.ones(t.size), name=str(path), coverage=coverage
+    )
+
+
+def extra_types(msg_defs: tuple[str, ...]) -> dict[str, Any]:
+    """Type definitions of the shipped people_msgs texts and of `msg_defs` (TYPE=FILE)."""
+    from rosbags.typesys import get_types_from_msg
+
+    types: dict[str, Any] = {}
+    for file in sorted(MSG_DIR.glob("*.msg")):
+        types.update(get_types_from_msg(file.read_text(), f"people_msgs/msg/{file.stem}"))
+    for spec in msg_defs:
+        name, file = _msg_def(spec)
+        try:
+            text = Path(file).read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise BagError(f"--msg-def {spec}: cannot read {file}: {_reason(exc)}") from None
+        try:
+            types.update(get_types_from_msg(text, name))
+        except Exception as exc:
+            raise BagError(f"--msg-def {spec}: not a message definition: {_reason(exc)}") from None
+    return types
+
+
+def _msg_def(spec: str) -> tuple[str, str]:
+    if "=" in spec:
+        name, file = spec.split("=", 1)
+    else:  # .../people_msgs/msg/People.msg
+        parts = Path(spec).with_suffix("").parts
+        if len(parts) < 3 or parts[-2] != "msg":
+            raise BagError(
+                f"--msg-def {spec}: give TYPE=FILE (e.g. people_msgs/msg/People=People.msg) "
+                "or a file under PKG/msg/"
+            )
+        name, file = "/".join(parts[-3:]), spec
+    if name.count("/") != 2:
+        raise BagError(f"--msg-def {spec}: type must be pkg/msg/Name, got {name!r}")
+    return name, file
+
+
+def _register_missing(reader: Any, msg_defs: tuple[str, ...]) -> None:
+    """Types the bag uses but does not define: from the shipped texts and --msg-def."""
+    known = reader.typestore.fielddefs
+    if all(c.msgtype in known for c in reader.connections):
+        return
+    extra = extra_types(msg_defs)
+    reader.typestore.register({k: v for k, v in extra.items() if k not in known})
+
+
+def _topic(reader: Any, path: Path, topic: str | None) -> list[Any]:
+    """The connections of the wanted topic (checked: present, supported type)."""
+    topics = {c.topic: c.msgtype for c in reader.connections}
+    if topic is None:
+        usable = sorted(t for t, m in topics.items() if m in SUPPORTED_TYPES)
+        if len(usable) != 1:
+            listing = ", ".join(f"{t} ({m})" for t, m in sorted(topics.items())) or "none"
+            raise BagError(
+                f"{path}: give --topic; "
+                + ("no topic has" if not usable else "several topics have")
+                + f" a supported type; topics: {listing}"
+            )
+        topic = usable[0]
+    if topic not in topics:
+        listing = ", ".join(sorted(topics)) or "none"
+        raise BagError(f"{path}: no topic {topic} in the bag (topics: {listing})")
+    if topics[topic] not in SUPPORTED_TYPES:
+        raise BagError(
+            f"{path}: topic {topic} has type {topics[topic]}, not one of "
+            f"{', '.join(SUPPORTED_TYPES)}"
+        )
+    return [c for c in reader.connections if c.topic == topic]
+
+
+# -- frames ----------------------------------------------------------------------------
+
+
+def _static_frames(reader: Any, options: BagOptions) -> dict[str, tuple[float, float, float]]:
+    """Planar transforms child -> map frame from /tf_static (direct edges only)."""
+    found: dict[str, tuple[float, float, float]] = {}
+    conns = [c for c in reader.connections if c.topic == TF_STATIC]
+    if not conns or options.transform is not None:
+        return found
+    for conn, _, raw in reader.messages(connections=conns):
+        msg = reader.deserialize(raw, conn.msgtype)
+        for tf in msg.transforms:
+            if _bare(tf.header.frame_id) == options.frame:
+                q, p = tf.transform.rotation, tf.transform.translation
+                yaw = math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z))
+                found[_bare(tf.child_frame_id)] = (p.x, p.y, yaw)
+    return found
+
+
+def _to_map(
+    x: np.ndarray,
+    y: np.ndarray,
+    frame_of: list[str],
+    frames: dict[str, tuple[float, float, float]],
+    options: BagOptions,
+    path: Path,
+) -> tuple[np.ndarray, np.ndarray]:
+    names = np.asarray(frame_of)
+    for name in sorted(set(frame_of)):
+        if name == options.frame:
+            continue
+        tf = options.transform or frames.get(name)
+        if tf is None:
+            raise BagError(
+                f"{path}: detections in frame {name!r}, expected {options.frame!r}; give "
+                f"--frame {name}, a transform (--tf X Y YAW) or record {TF_STATIC}"
+            )
+        mask = names == name
+        c, s = math.cos(tf[2]), math.sin(tf[2])
+        xm, ym = x[mask], y[mask]
+        x[mask], y[mask] = tf[0] + c * xm - s * ym, tf[1] + s * xm + c * ym
+    return x, y
+
+
+def _bare(frame: str) -> str:
+    return frame[1:] if frame.startswith("/") else frame
+
+
+# -- messages to rows ------------------------------------------------------------------
+
+Extract = Callable[[Any], tuple[float, str, list[float], list[float]]]
+
+
+def _rows(
+    reader: Any, connections: list[Any], msgtype: str, options: BagOptions, cdr: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str], tuple[float, float] | None]:
+    """Rows of the topic, each row's frame, and the topic's time span (empty messages too)."""
+    fast = FAST_CDR.get(msgtype) if cdr else None
+    slow = EXTRACT[msgtype]
+    receive = options.time == "receive"
+    ts: list[np.ndarray] = []
+    xs: list[np.ndarray] = []
+    ys: list[np.ndarray] = []
+    frames: list[str] = []
+    lo, hi = math.inf, -math.inf
+    for conn, stamp_ns, raw in reader.messages(connections=connections):
+        if fast is not None:
+            stamp, frame, px, py = fast(raw)
+        else:
+            stamp, frame, px, py = slow(reader.deserialize(raw, conn.msgtype))
+        t = stamp_ns * 1e-9 if receive else stamp
+        lo, hi = min(lo, t), max(hi, t)
+        n = len(px)
+        if not n:
+            continue
+        ts.append(np.full(n, t))
+        xs.append(np.asarray(px, dtype=float))
+        ys.append(np.asarray(py, dtype=float))
+        frames.extend([_bare(frame)] * n)
+    span = (lo, hi) if lo <= hi else None
+    if not ts:
+        return np.empty(0), np.empty(0), np.empty(0), [], span
+    t_all, x_all, y_all = np.concatenate(ts), np.concatenate(xs), np.concatenate(ys)
+    if not (np.isfinite(x_all).all() and np.isfinite(y_all).all() and np.isfinite(t_all).all()):
+        raise BagError("a message holds a non-finite time or position")
+    return t_all, x_all, y_all, frames, span
+
+
+def _stamp(header: Any) -> float:
+    return header.stamp.sec + header.stamp.nanosec * 1e-9
+
+
+def _people(msg: Any) -> tuple[float, str, list[float], list[float]]:
+    people = msg.people
+    return (
+        _stamp(msg.header),
+        msg.header.frame_id,
+        [p.position.x for p in people],
+        [p.position.y for p in people],
+    )
+
+
+def _measurements(msg: Any) -> tuple[float, str, list[float], list[float]]:
+    people = msg.people
+    return (
+        _stamp(msg.header),
+        msg.header.frame_id,
+        [p.pos.x for p in people],
+        [p.pos.y for p in people],
+    )
+
+
+def _pose_array(msg: Any) -> tuple[float, str, list[float], list[float]]:
+    poses = msg.poses
+    return (
+        _stamp(msg.header),
+        msg.header.frame_id,
+        [p.position.x for p in poses],
+        [p.position.y for p in poses],
+    )
+
+
+def _point(msg: Any) -> tuple[float, str, list[float], list[float]]:
+    return _stamp(msg.header), msg.header.frame_id, [msg.point.x], [msg.point.y]
+
+
+def _pose(msg: Any) -> tuple[float, str, list[float], list[float]]:
+    p = msg.pose.position
+    return _stamp(msg.header), msg.header.frame_id, [p.x], [p.y]
+
+
+EXTRACT: dict[str, Extract] = {
+    PEOPLE: _people,
+    MEASUREMENTS: _measurements,
+    POSE_ARRAY: _pose_array,
+    POINT: _point,
+    POSE: _pose,
+}
+
+
+# -- a small CDR reader for the array types (rosbags' generic path is slower) ------------
+
+_U32 = struct.Struct("<I")
+_TIME = struct.Struct("<iI")
+_XY = struct.Struct("<dd")
+
+
+class CdrError(ValueError):
+    """A CDR payload is truncated or malformed."""
+
+
+def _string_end(buf: bytes | memoryview, pos: int) -> int:
+    """Position after a CDR string starting at the 4-aligned `pos`."""
+    (n,) = _U32.unpack_from(buf, pos)
+    end = pos + 4 + n
+    if n == 0 or end > len(buf):
+        raise CdrError("string runs past the end of the message")
+    return end
+
+
+def _header(buf: bytes | memoryview) -> tuple[float, str, int]:
+    """(stamp, frame_id, position after the header) of a little-endian CDR message."""
+    if len(buf) < 16 or buf[1] != 1:  # encapsulation: CDR_LE (0x0001)
+        raise CdrError("not a little-endian CDR message")
+    sec, nsec = _TIME.unpack_from(buf, 4)
+    end = _string_end(buf, 12)
+    frame = bytes(buf[16 : end - 1]).decode("utf-8", "replace")
+    return sec + nsec * 1e-9, frame, end
+
+
+def _align(pos: int, n: int) -> int:
+    """Align a buffer position; CDR alignment counts from after the 4-byte encapsulation."""
+    return 4 + ((pos - 4 + n - 1) // n) * n
+
+
+def _skip_strings(buf: bytes | memoryview, pos: int) -> int:
+    pos = _align(pos, 4)
+    (count,) = _U32.unpack_from(buf, pos)
+    pos += 4
+    for _ in range(count):
+        pos = _string_end(buf, _align(pos, 4))
+    return pos
+
+
+def cdr_people(buf: bytes | memoryview) -> tuple[float, str, list[float], list[float]]:
+    """people_msgs/msg/People: stamp, frame and each person's position x, y."""
+    stamp, frame, pos = _header(buf)
+    pos = _align(pos, 4)
+    (count,) = _U32.unpack_from(buf, pos)
+    pos += 4
+    xs, ys = [], []
+    for _ in range(count):
+        pos = _string_end(buf, _align(pos, 4))  # name
+        pos = _align(pos, 8)
+        x, y = _XY.unpack_from(buf, pos)
+        xs.append(x)
+        ys.append(y)
+        pos += 7 * 8  # position, velocity, reliability
+        pos = _skip_strings(buf, _skip_strings(buf, pos))  # tagnames, tags
+    if pos > len(buf):
+        raise CdrError("message is truncated")
+    return stamp, frame, xs, ys
+
+
+def cdr_measurements(buf: bytes | memoryview) -> tuple[float, str, list[float], list[float]]:
+    """people_msgs/msg/PositionMeasurementArray: stamp, frame and each pos x, y."""
+    stamp, frame, pos = _header(buf)
+    pos = _align(pos, 4)
+    (count,) = _U32.unpack_from(buf, pos)
+    pos += 4
+    xs, ys = [], []
+    for _ in range(count):
+        pos = _align(pos, 4) + 8  # header stamp
+        pos = _string_end(buf, pos)  # header frame_id
+        pos = _string_end(buf, _align(pos, 4))  # name
+        pos = _string_end(buf, _align(pos, 4))  # object_id
+        pos = _align(pos, 8)
+        x, y = _XY.unpack_from(buf, pos)
+        xs.append(x)
+        ys.append(y)
+        pos += 3 * 8 + 8 + 9 * 8 + 1  # pos, reliability, covariance, initialization
+    if pos > len(buf):
+        raise CdrError("message is truncated")
+    return stamp, frame, xs, ys
+
+
+def cdr_pose_array(buf: bytes | memoryview) -> tuple[float, str, np.ndarray, np.ndarray]:
+    """geometry_msgs/msg/PoseArray: stamp, frame and each pose's position x, y."""
+    stamp, frame, pos = _header(buf)
+    pos = _align(pos, 4)
+    (count,) = _U32.unpack_from(buf, pos)
+    pos = _align(pos + 4, 8)
+    if pos + count * 56 > len(buf):
+        raise CdrError("message is truncated")
+    poses = np.frombuffer(buf, dtype="<f8", count=count * 7, offset=pos).reshape(count, 7)
+    return stamp, frame, poses[:, 0].copy(), poses[:, 1].copy()
+
+
+FAST_CDR: dict[str, Callable[[Any], tuple[float, str, Any, Any]]] = {
+    PEOPLE: cdr_people,
+    MEASUREMENTS: cdr_measurements,
+    POSE_ARRAY: cdr_pose_array,
+}
+
+
+def _reason(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__

@@ -1,0 +1,3 @@
+std_msgs/Header header
+people_msgs/PositionMeasurement[] people
+float32[] cooccurrence
