@@ -263,7 +263,10 @@ def _rows(
     lo, hi = math.inf, -math.inf
     for conn, stamp_ns, raw in reader.messages(connections=connections):
         if fast is not None:
-            stamp, frame, px, py = fast(raw)
+            try:
+                stamp, frame, px, py = fast(raw)
+            except CdrError as exc:
+                raise BagError(f"a {msgtype} message on {conn.topic}: {exc}") from None
         else:
             stamp, frame, px, py = slow(reader.deserialize(raw, conn.msgtype))
         t = stamp_ns * 1e-9 if receive else stamp
@@ -427,6 +430,8 @@ def cdr_pose_array(buf: bytes | memoryview) -> tuple[float, str, np.ndarray, np.
     stamp, frame, pos = _header(buf)
     pos = _align(pos, 4)
     (count,) = _U32.unpack_from(buf, pos)
+    if count == 0:
+        return stamp, frame, np.empty(0), np.empty(0)
     pos = _align(pos + 4, 8)
     if pos + count * 56 > len(buf):
         raise CdrError("message is truncated")
@@ -434,6 +439,22 @@ def cdr_pose_array(buf: bytes | memoryview) -> tuple[float, str, np.ndarray, np.
     return stamp, frame, poses[:, 0].copy(), poses[:, 1].copy()
 
 
+def _checked(decode: Callable[[Any], Any]) -> Callable[[Any], Any]:
+    """`decode` raising CdrError (not struct.error) on a short buffer."""
+
+    def run(buf: bytes | memoryview) -> Any:
+        try:
+            return decode(buf)
+        except struct.error:
+            raise CdrError("message is truncated") from None
+
+    run.__doc__ = decode.__doc__
+    return run
+
+
+cdr_people = _checked(cdr_people)
+cdr_measurements = _checked(cdr_measurements)
+cdr_pose_array = _checked(cdr_pose_array)
 FAST_CDR: dict[str, Callable[[Any], tuple[float, str, Any, Any]]] = {
     PEOPLE: cdr_people,
     MEASUREMENTS: cdr_measurements,
@@ -444,3 +465,47 @@ FAST_CDR: dict[str, Callable[[Any], tuple[float, str, Any, Any]]] = {
 def _reason(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
     return text[0] if text else type(exc).__name__
+
+
+# -- command-line flags shared by every command that reads detection files ----------------
+
+
+def add_bag_arguments(parser: Any) -> None:
+    """The bag flags (``--topic``, ``--msg-def``, ``--time``, ``--frame``, ``--tf``)."""
+    group = parser.add_argument_group("ROS bags (rosbag2 directory, .db3, .mcap, ROS 1 .bag)")
+    group.add_argument("--topic", help="topic of the detections (default: the only supported one)")
+    group.add_argument(
+        "--msg-def",
+        action="append",
+        default=[],
+        metavar="TYPE=FILE",
+        help="a .msg definition for a type the bag does not carry (repeatable)",
+    )
+    group.add_argument(
+        "--time",
+        choices=("header", "receive"),
+        default="header",
+        help="detection time: the header stamp or the bag's receive time (default: header)",
+    )
+    group.add_argument(
+        "--frame", default="map", help="the map frame detections must be in (default: map)"
+    )
+    group.add_argument(
+        "--tf",
+        nargs=3,
+        type=float,
+        metavar=("X", "Y", "YAW"),
+        help="static transform from the detections' frame to the map frame "
+        "(default: from the bag's /tf_static)",
+    )
+
+
+def options_from_args(args: Any) -> BagOptions:
+    """BagOptions from the flags of `add_bag_arguments`."""
+    return BagOptions(
+        topic=args.topic,
+        msg_defs=tuple(args.msg_def),
+        time=args.time,
+        frame=args.frame,
+        transform=tuple(args.tf) if args.tf else None,
+    )

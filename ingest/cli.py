@@ -20,6 +20,7 @@ from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
+from whyte.ingest import bags
 from whyte.ingest.spool import Spool, SpoolError
 from whyte.query.core import helptext, keys
 from whyte.query.core.bus import open_session, stop_event_on_signals, zenoh_config
@@ -167,11 +168,12 @@ def _source(args: argparse.Namespace, config: Any, robot: str, spool: Spool):
         )
     else:
         path = Path(args.file)
-        if not path.is_file():
-            raise ConfigError(f"--file {path}: no such file")
+        if not (path.is_file() or bags.is_bag(path)):
+            raise ConfigError(f"--file {path}: no such file (or rosbag2 directory)")
+        bag = bags.options_from_args(args)
         signature = _signature(
-            "lincoln", str(path.resolve()), path.stat().st_size, tz, args.start, batching
-        )
+            "lincoln", str(path.resolve()), _size(path), tz, args.start, batching
+        ) + (_signature("", bag) if bags.is_bag(path) else "")
     first_seq, start_used = spool.begin_source(signature, start)
     try:
         if args.sim:
@@ -180,11 +182,18 @@ def _source(args: argparse.Namespace, config: Any, robot: str, spool: Spool):
             )
         else:
             source = pub.lincoln_source(
-                path, start_used, tz, tuple(config["site.bounds"]), align_midnight=True
+                path, start_used, tz, tuple(config["site.bounds"]), align_midnight=True, bag=bag
             )
     except (OSError, ValueError) as exc:
         raise ConfigError(str(exc)) from None
     return source, first_seq
+
+
+def _size(path: Path) -> int:
+    """Bytes of a file, or of every file of a bag directory."""
+    if path.is_dir():
+        return sum(p.stat().st_size for p in path.iterdir() if p.is_file())
+    return path.stat().st_size
 
 
 def _signature(*parts: object) -> str:
@@ -220,8 +229,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--file",
         help="Lincoln-format file: t x y ... (optional 3-line header), "
-        "or a .npy n x 3 array of t, x, y",
+        "a .npy n x 3 array of t, x, y, or a ROS bag (rosbag2 directory, .db3, .mcap, "
+        ".bag; needs whyte[ros])",
     )
+    bags.add_bag_arguments(p)
     p.add_argument("--sim", action="store_true", help="replay the seeded T-junction simulator")
     p.add_argument("--robots", type=int, default=1, help="simulated robots robot1..N (--sim)")
     p.add_argument("--days", type=float, default=1.0, help="simulated days (--sim)")

@@ -81,16 +81,18 @@ def lincoln_source(
     tz: str,
     bounds: tuple[float, float, float, float],
     align_midnight: bool = True,
+    bag: object = None,
 ) -> Source:
-    """A Lincoln file re-timed to `start`.
+    """A detection file or ROS bag re-timed to `start`.
 
     With `align_midnight` the local midnight of the file's first day moves to
     `start` (times of day are kept when `start` is a midnight, as
     ``whyte-ingest publish --start`` gives); without, the file's first instant
-    moves to `start`. The watched spans are those the file declares, else
-    each local day's first to last detection.
+    moves to `start`. The watched spans are those the file declares (a ROS
+    bag: its topic's first to last message), else each local day's first to
+    last detection. `bag` holds the ``BagOptions`` of a bag.
     """
-    data = read_detections(path)
+    data = read_detections(path, bag=bag)
     order = np.argsort(data.t, kind="stable")
     t, x, y = data.t[order], data.x[order], data.y[order]
     if t.size == 0 and data.span is None and data.coverage is None:

@@ -27,7 +27,7 @@ def _header(store: Any, t: float, frame: str) -> Any:
     sec = int(np.floor(t))
     Time = store.types["builtin_interfaces/msg/Time"]
     Header = store.types["std_msgs/msg/Header"]
-    stamp = Time(sec=sec, nanosec=int(round((t - sec) * 1e9)) % 1_000_000_000)
+    stamp = Time(sec=sec, nanosec=round((t - sec) * 1e9) % 1_000_000_000)
     if "seq" in Header.__dataclass_fields__:  # ROS 1
         return Header(seq=0, stamp=stamp, frame_id=frame)
     return Header(stamp=stamp, frame_id=frame)

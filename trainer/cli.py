@@ -13,6 +13,7 @@ import json
 import sys
 from collections.abc import Callable
 
+from whyte.ingest import bags
 from whyte.ingest.readers import TextDataError, read_detections
 from whyte.query.core.settings import ConfigError
 from whyte.query.timeparse import parse_duration
@@ -63,7 +64,7 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
         required=True,
         metavar="FILE",
         help="training files: text (t x y [...] per line, optional range header), CSV, "
-        ".npy or a whyte-store JSON export",
+        ".npy, a whyte-store JSON export or a ROS bag (needs whyte[ros])",
     )
     parser.add_argument(
         "--test",
@@ -130,6 +131,7 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
         default=0,
         help="seed of the baselines' parameter search (default: %(default)s)",
     )
+    bags.add_bag_arguments(parser)
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
@@ -158,8 +160,11 @@ def run_evaluate(args: argparse.Namespace) -> int:
         periods_s=args.periods,
     )
     check_options(options)
-    train = sample_of([read_detections(p, args.weighted) for p in args.train], options, "--train")
-    test = sample_of([read_detections(p, args.weighted) for p in args.test], options, "--test")
+    bag = bags.options_from_args(args)
+    train = sample_of(
+        [read_detections(p, args.weighted, bag) for p in args.train], options, "--train"
+    )
+    test = sample_of([read_detections(p, args.weighted, bag) for p in args.test], options, "--test")
     check_samples(train, test)
     progress(f"{len(train)} training and {len(test)} test detections")
     result = evaluate(train, test, options, progress)

@@ -172,17 +172,19 @@ def sample_of(files: Sequence[TextData], options: EvalOptions, name: str) -> Sam
             raise EvaluationError(f"{data.name}: no detections (and no range header)")
         day_watch = daily_watch(data.t, options.tz)
         watched.append(day_watch)
-        if data.span is not None:
+        if data.origins:  # a ROS bag: its topic's first to last message was watched
+            cover = np.asarray(data.coverage, dtype=float).reshape(-1, 2)
+            spans.append(cover)
+            observed.append(cover)
+            boxes.append(_extent(data, options.disc_m))
+        elif data.span is not None:
             spans.append(np.array([data.span]))
             observed.append(np.array([data.span]))
             boxes.append(data.bounds)
         else:
             spans.append(_whole_days(data.t, options.tz))
             observed.append(day_watch)
-            pad = 0.5 * options.disc_m
-            boxes.append(
-                (data.x.min() - pad, data.x.max() + pad, data.y.min() - pad, data.y.max() + pad)
-            )
+            boxes.append(_extent(data, options.disc_m))
     t = np.concatenate([d.t for d in files])
     if t.size == 0:
         raise EvaluationError(f"{name}: the files hold no detections")
@@ -201,6 +203,12 @@ def sample_of(files: Sequence[TextData], options: EvalOptions, name: str) -> Sam
         merge_spans(np.concatenate(watched)),
         name,
     )
+
+
+def _extent(data: TextData, disc_m: float) -> tuple[float, float, float, float]:
+    """The detections' extent widened by the disc's radius."""
+    pad = 0.5 * disc_m
+    return data.x.min() - pad, data.x.max() + pad, data.y.min() - pad, data.y.max() + pad
 
 
 def _union_box(boxes, disc_m: float) -> tuple[float, float, float, float]:
