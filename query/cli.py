@@ -175,6 +175,21 @@ def _add_map(p: argparse.ArgumentParser) -> None:
     out = p.add_mutually_exclusive_group()
     out.add_argument("--csv", metavar="FILE", help="write the grid as CSV (x_m, y_m, rates)")
     out.add_argument("--png", metavar="FILE", help="write a PNG image (needs whyte[png])")
+    p.add_argument(
+        "--format",
+        choices=("heat", "nav2"),
+        default="heat",
+        help="nav2: write PREFIX.pgm + PREFIX.yaml (map_server, mode raw) with the cost "
+        "P(a detection in the cell during --for) in percent, for a costmap filter mask",
+    )
+    p.add_argument("--out", metavar="PREFIX", help="output prefix of --format nav2")
+    p.add_argument(
+        "--for",
+        dest="span",
+        default="1h",
+        metavar="D",
+        help="--format nav2: the interval [--at, --at + D) the cost covers (default 1h)",
+    )
 
 
 def _add_best_time(p: argparse.ArgumentParser) -> None:
@@ -450,6 +465,10 @@ def _point(ctx: Context) -> tuple[float, float]:
 
 
 def run_map(ctx: Context) -> dict[str, Any]:
+    if ctx.args.format == "nav2":
+        return run_nav2_map(ctx)
+    if ctx.args.out:
+        raise UsageError("--out is the prefix of --format nav2")
     t = ctx.time(ctx.args.t_at, "--at")
     cell = ctx.args.cell if ctx.args.cell is not None else ctx.config["query.cell_m"]
     if not (math.isfinite(cell) and cell > 0):
@@ -502,6 +521,46 @@ def run_map(ctx: Context) -> dict[str, Any]:
         )
         print(render.heat_map(grid, title, values, QUANTITY_UNITS[ctx.args.quantity]))
     return result
+
+
+def run_nav2_map(ctx: Context) -> dict[str, Any]:
+    """PREFIX.pgm + PREFIX.yaml as nav2's map_server loads them (see query/nav2.py)."""
+    from whyte.query import nav2
+
+    if not ctx.args.out or ctx.args.csv or ctx.args.png:
+        raise UsageError("--format nav2 needs --out PREFIX (and no --csv/--png)")
+    t0 = ctx.time(ctx.args.t_at, "--at")
+    t1 = t0 + _duration(ctx.args.span, "--for")
+    cell = ctx.args.cell if ctx.args.cell is not None else ctx.config["query.cell_m"]
+    if not (math.isfinite(cell) and cell > 0):
+        raise UsageError(f"--cell must be a positive number of metres, got {cell:g}")
+    bounds = questions.model_bounds(ctx.model, ctx.config["site.bounds"])
+    try:
+        xe, ye, counts = questions.presence_counts(ctx.model, t0, t1, cell, bounds)
+        mask = nav2.mask_from_counts(counts, xe, ye)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        pgm, yml = nav2.write_map(ctx.args.out, mask)
+    except OSError as exc:
+        raise UsageError(f"cannot write {ctx.args.out}.pgm/.yaml: {exc.strerror or exc}") from None
+    if not ctx.json:
+        print(
+            f"wrote {pgm} + {yml}: {mask.width} x {mask.height} cells of {cell:g} m, "
+            f"{ctx.show(t0)}..{ctx.show(t1)} {ctx.zone_name}, max cost {int(mask.cost.max())}"
+        )
+    return {
+        "from": ctx.iso(t0),
+        "to": ctx.iso(t1),
+        "cell_m": float(cell),
+        "origin": [mask.origin_x, mask.origin_y, 0.0],
+        "width": mask.width,
+        "height": mask.height,
+        "max_cost": int(mask.cost.max()),
+        "pgm": str(pgm),
+        "yaml": str(yml),
+        "version": ctx.held.version,
+    }
 
 
 QUANTITY_UNITS = {

@@ -50,6 +50,7 @@ __all__ = [
     "p_any",
     "poisson_interval",
     "poisson_intervals",
+    "presence_counts",
     "presence_map",
 ]
 
@@ -278,6 +279,18 @@ def presence_map(
     max_cells: int = 4_000_000,
 ) -> PresenceMap:
     """The model's predicted rate on a grid of `cell_m` cells over `bounds` at time t."""
+    xe, ye = _grid_edges(model, cell_m, bounds, fallback_bounds, max_cells)
+    rate = np.asarray(model.map(xe, ye, float(t)))
+    return PresenceMap(float(t), xe, ye, rate, exposure_of(model, float(t), float(t)))
+
+
+def _grid_edges(
+    model: Any,
+    cell_m: float,
+    bounds: tuple[float, float, float, float] | None,
+    fallback_bounds: tuple[float, float, float, float],
+    max_cells: int,
+) -> tuple[np.ndarray, np.ndarray]:
     cell = float(cell_m)
     if not (np.isfinite(cell) and cell > 0):
         raise ValueError(f"cell size must be a positive number of metres, got {cell_m!r}")
@@ -288,8 +301,23 @@ def presence_map(
             f"a {cell:g} m cell gives {(xe.size - 1) * (ye.size - 1)} cells over "
             f"{x1 - x0:g} m x {y1 - y0:g} m; use a larger cell"
         )
-    rate = np.asarray(model.map(xe, ye, float(t)))
-    return PresenceMap(float(t), xe, ye, rate, exposure_of(model, float(t), float(t)))
+    return xe, ye
+
+
+def presence_counts(
+    model: Any,
+    t0: float,
+    t1: float,
+    cell_m: float = 0.5,
+    bounds: tuple[float, float, float, float] | None = None,
+    fallback_bounds: tuple[float, float, float, float] = (-8.0, 10.0, -2.0, 15.0),
+    max_cells: int = 4_000_000,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(x_edges, y_edges, counts[i, j]): expected detections per cell during [t0, t1)."""
+    _check_interval(t0, t1)
+    xe, ye = _grid_edges(model, cell_m, bounds, fallback_bounds, max_cells)
+    counts = model.grid_counts(xe, ye, np.array([t0, t1], dtype=float))[0]
+    return xe, ye, np.asarray(counts)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,142 @@
+"""Predicted presence as a nav2 costmap-filter mask: PGM + YAML files, or an OccupancyGrid.
+
+The cost of a cell over an interval [t0, t1) is the probability, in percent,
+of at least one people detection in that cell during the interval, from the
+model's expected count λ of the cell (Poisson): ``cost = round(100 (1 − e^−λ))``,
+0 (nobody expected) .. 100 (certain).
+
+Files follow nav2 map_server's loader (``nav2_map_server/src/map_io.cpp``):
+``PREFIX.pgm`` is a binary 8-bit greyscale image whose row 0 is the top of the
+map (the largest y) and whose column 0 is the smallest x; ``PREFIX.yaml``
+names it with ``mode: raw``, in which map_server takes each pixel value as the
+cell's occupancy value (0..100 kept, anything else unknown) — so the mask
+cell is exactly the cost, with no thresholds involved (``negate``,
+``occupied_thresh`` and ``free_thresh`` are written because the loader
+requires them; raw mode ignores them). ``origin`` is the world position of
+the lower-left corner of the lower-left cell, yaw 0.
+
+The live output is the same grid as a ``nav_msgs/msg/OccupancyGrid`` in CDR
+(hand-encoded here, numpy only; tested against rosbags' deserializer):
+``data[i + width * j]`` is cell (x index i, y index j), row-major from the
+origin, as map_server publishes it.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "OCCUPANCY_GRID",
+    "OCCUPANCY_GRID_HASH",
+    "ROS_DISTRO",
+    "Mask",
+    "mask_from_counts",
+    "occupancy_grid_cdr",
+    "write_map",
+]
+
+ROS_DISTRO = "jazzy"
+OCCUPANCY_GRID = "nav_msgs/msg/OccupancyGrid"
+# RIHS01 type hash (REP-2016) of nav_msgs/msg/OccupancyGrid in ROS 2 Jazzy, computed with
+# rosbags' Typestore.hash_rihs01 on its Jazzy store (the test recomputes it, and checks the
+# same computation gives std_msgs/msg/String the hash printed in rmw_zenoh's design.md).
+OCCUPANCY_GRID_HASH = "RIHS01_8d348150c12913a31ee0ec170fbf25089e4745d17035792a1ba94d6f0bc0cfc7"
+
+
+@dataclass(frozen=True)
+class Mask:
+    """A cost grid: ``cost[i, j]`` (0..100) for x cell i and y cell j, square cells."""
+
+    cost: np.ndarray  # (nx, ny) uint8
+    origin_x: float
+    origin_y: float
+    resolution: float
+
+    @property
+    def width(self) -> int:
+        return int(self.cost.shape[0])
+
+    @property
+    def height(self) -> int:
+        return int(self.cost.shape[1])
+
+
+def mask_from_counts(counts: np.ndarray, x_edges: np.ndarray, y_edges: np.ndarray) -> Mask:
+    """The mask of expected detections per cell (nx, ny) over an interval."""
+    counts = np.asarray(counts, dtype=float)
+    dx, dy = float(x_edges[1] - x_edges[0]), float(y_edges[1] - y_edges[0])
+    if not math.isclose(dx, dy, rel_tol=1e-9):
+        raise ValueError(f"nav2 maps need square cells, got {dx:g} x {dy:g} m")
+    if counts.shape != (x_edges.size - 1, y_edges.size - 1):
+        raise ValueError("counts do not match the grid's edges")
+    lam = np.clip(np.nan_to_num(counts, nan=0.0, posinf=1e300), 0.0, None)
+    cost = np.rint(100.0 * -np.expm1(-lam)).astype(np.uint8)
+    return Mask(cost, float(x_edges[0]), float(y_edges[0]), dx)
+
+
+def pgm_bytes(mask: Mask) -> bytes:
+    """Binary PGM (P5, maxval 255): row 0 = the largest y, column 0 = the smallest x."""
+    image = mask.cost.T[::-1]  # (height, width), top row first
+    head = f"P5\n# whyte presence mask: cost = pixel (mode raw)\n{mask.width} {mask.height}\n255\n"
+    return head.encode("ascii") + np.ascontiguousarray(image, dtype=np.uint8).tobytes()
+
+
+def yaml_text(mask: Mask, image_name: str) -> str:
+    """map_server's map YAML for `image_name` (a file beside the YAML)."""
+    return (
+        f"image: {image_name}\n"
+        "mode: raw\n"
+        f"resolution: {mask.resolution!r}\n"
+        f"origin: [{mask.origin_x!r}, {mask.origin_y!r}, 0.0]\n"
+        "negate: 0\n"
+        "occupied_thresh: 0.65\n"
+        "free_thresh: 0.25\n"
+    )
+
+
+def write_map(prefix: str | Path, mask: Mask) -> tuple[Path, Path]:
+    """Write PREFIX.pgm and PREFIX.yaml (each atomically); returns both paths."""
+    prefix = Path(prefix)
+    pgm, yml = prefix.with_name(prefix.name + ".pgm"), prefix.with_name(prefix.name + ".yaml")
+    _atomic_write(pgm, pgm_bytes(mask))
+    _atomic_write(yml, yaml_text(mask, pgm.name).encode())
+    return pgm, yml
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    """A planner reloading the mask never sees half a file."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    tmp.replace(path)
+
+
+# -- nav_msgs/msg/OccupancyGrid in CDR (little endian) ------------------------------------
+
+
+def _cdr_string(text: str, pos: int) -> tuple[bytes, int]:
+    """A CDR string at body position `pos` (4-aligned): length incl. NUL, bytes, NUL."""
+    data = text.encode("utf-8") + b"\0"
+    pad = (-pos) % 4
+    return b"\0" * pad + struct.pack("<I", len(data)) + data, pos + pad + 4 + len(data)
+
+
+def occupancy_grid_cdr(mask: Mask, stamp_s: float, frame_id: str = "map") -> bytes:
+    """The mask as a serialised ``nav_msgs/msg/OccupancyGrid`` (encapsulation CDR_LE)."""
+    sec = math.floor(stamp_s)
+    nsec = min(round((stamp_s - sec) * 1e9), 999_999_999)
+    body = bytearray(struct.pack("<iI", sec, nsec))  # header.stamp
+    frame, pos = _cdr_string(frame_id, len(body))
+    body += frame
+    pad = (-pos) % 4
+    body += b"\0" * pad + struct.pack("<iI", sec, nsec)  # info.map_load_time
+    body += struct.pack("<fII", mask.resolution, mask.width, mask.height)
+    body += b"\0" * ((-len(body)) % 8)  # origin: Pose, 8-aligned doubles
+    body += struct.pack("<7d", mask.origin_x, mask.origin_y, 0.0, 0.0, 0.0, 0.0, 1.0)
+    cells = np.ascontiguousarray(mask.cost.T, dtype=np.int8).tobytes()  # row j = y index
+    body += struct.pack("<I", len(cells)) + cells
+    return b"\x00\x01\x00\x00" + bytes(body)

@@ -1,0 +1,170 @@
+"""nav2 outputs: the PGM/YAML mask as map_server loads it, the OccupancyGrid CDR, the hash."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from rosbags.typesys import Stores, get_typestore
+
+from whyte.query import nav2, rmw, snapshot
+from whyte.query.cli import main
+from whyte.query.model import WhyteModel
+
+DAY_S = 86_400.0
+T = 1_780_000_000.0
+CORNER = (9.75, 5.75)  # inside the top-right cell of a 0.5 m grid over [0, 10] x [0, 6]
+
+
+def corner_model() -> WhyteModel:
+    """People only around CORNER, every hour of the day alike (a flat time kernel)."""
+    return WhyteModel(
+        [DAY_S],
+        [[*CORNER, 0.0, 0.0]],
+        [np.diag([0.2**2, 0.2**2, 100.0, 100.0])],
+        [0.3],
+        cell_m=0.5,
+        bin_s=600.0,
+        metadata={"tz": "UTC", "bounds": [0.0, 10.0, 0.0, 6.0]},
+    )
+
+
+def load_like_map_server(yaml_path):
+    """nav2_map_server's loadMapYaml + loadMapFromFile (map_io.cpp), for 8-bit grey PGMs."""
+    meta = {}
+    for line in yaml_path.read_text().splitlines():
+        key, _, value = line.partition(":")
+        meta[key.strip()] = value.strip()
+    for required in ("image", "resolution", "origin", "negate", "occupied_thresh", "free_thresh"):
+        assert required in meta, required
+    raw = (yaml_path.parent / meta["image"]).read_bytes()
+    fields, pos = [], 0
+    while len(fields) < 4:  # magic, width, height, maxval; '#' comments skipped
+        while raw[pos : pos + 1].isspace():
+            pos += 1
+        if raw[pos : pos + 1] == b"#":
+            pos = raw.index(b"\n", pos)
+            continue
+        end = pos
+        while not raw[end : end + 1].isspace():
+            end += 1
+        fields.append(raw[pos:end].decode())
+        pos = end
+    assert fields[0] == "P5" and fields[3] == "255"
+    width, height = int(fields[1]), int(fields[2])
+    pixels = np.frombuffer(raw[pos + 1 :], np.uint8).reshape(height, width)
+    shade = pixels / 255.0
+    negate = int(meta["negate"])
+    assert meta["mode"] == "raw"
+    occ_percent = np.round(shade * 255)  # raw mode: the pixel value is the cell value
+    cell = np.where((occ_percent >= 0) & (occ_percent <= 100), occ_percent, -1).astype(np.int8)
+    data = np.empty(width * height, np.int8)
+    for y in range(height):  # msg.data[width * (height - y - 1) + x] = cell(x, y)
+        data[width * (height - y - 1) : width * (height - y)] = cell[y]
+    origin = [float(v) for v in meta["origin"].strip("[]").split(",")]
+    return data.reshape(height, width), float(meta["resolution"]), origin, negate, pixels
+
+
+def test_nav2_mask_lights_the_corner_at_its_world_position(tmp_path, capsys):
+    snap = tmp_path / "corner.snap"
+    snap.write_bytes(snapshot.dumps(corner_model(), 3, trainer="test"))
+    prefix = tmp_path / "masks" / "people"
+    prefix.parent.mkdir()
+    argv = ["--snapshot", str(snap), "map", "--at", "2026-05-28T09:00Z", "--for", "1h"]
+    code = main([*argv, "--cell", "0.5", "--format", "nav2", "--out", str(prefix), "--json"])
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    result = json.loads(out.out)
+    data, resolution, origin, negate, pixels = load_like_map_server(prefix.with_suffix(".yaml"))
+    assert (resolution, origin, negate) == (0.5, [0.0, 0.0, 0.0], 0)
+    assert data.shape == (12, 20) and (result["width"], result["height"]) == (20, 12)
+    # the image's top-right pixel is the corner; everything far from it is 0
+    assert pixels[0, -1] == pixels.max() > 50
+    assert pixels[-1, 0] == 0 and pixels[6:, :10].max() == 0
+    # the loaded grid: row j = y index from the origin; the peak cell's centre is CORNER
+    j, i = np.unravel_index(np.argmax(data), data.shape)
+    centre = (origin[0] + (i + 0.5) * resolution, origin[1] + (j + 0.5) * resolution)
+    assert centre == CORNER
+    # cost = P(at least one detection in the cell during the hour), percent
+    counts = corner_model().grid_counts(np.arange(21) * 0.5, np.arange(13) * 0.5, [T, T + 3600])[0]
+    assert data[j, i] == round(100 * (1 - np.exp(-counts[i, j])))
+
+
+def test_nav2_format_needs_out(tmp_path, capsys):
+    snap = tmp_path / "corner.snap"
+    snap.write_bytes(snapshot.dumps(corner_model(), 3, trainer="test"))
+    code = main(["--snapshot", str(snap), "map", "--at", "2026-05-28T09:00Z", "--format", "nav2"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "--out PREFIX" in err and len(err.splitlines()) == 1
+
+
+def test_occupancy_grid_cdr_is_what_rosbags_reads_and_writes():
+    store = get_typestore(Stores.ROS2_JAZZY)
+    rng = np.random.default_rng(3)
+    for frame in ("map", "m", "site1/map", ""):
+        cost = rng.integers(0, 101, (7, 5)).astype(np.uint8)
+        mask = nav2.Mask(cost, -3.25, 1.5, 0.25)
+        raw = nav2.occupancy_grid_cdr(mask, T + 0.125, frame)
+        msg = store.deserialize_cdr(raw, nav2.OCCUPANCY_GRID)
+        assert store.serialize_cdr(msg, nav2.OCCUPANCY_GRID) == raw
+        assert (msg.header.frame_id, msg.header.stamp.sec, msg.header.stamp.nanosec) == (
+            frame,
+            int(T),
+            125_000_000,
+        )
+        info = msg.info
+        assert (info.width, info.height, info.resolution) == (7, 5, 0.25)
+        assert (info.origin.position.x, info.origin.position.y, info.origin.orientation.w) == (
+            -3.25,
+            1.5,
+            1.0,
+        )
+        assert np.array_equal(msg.data.reshape(5, 7), cost.T)  # data[i + width * j]
+
+
+def test_type_hash_constant_is_the_rep2016_hash():
+    store = get_typestore(Stores.ROS2_JAZZY)
+    # the computation reproduces the hash rmw_zenoh's docs/design.md shows for std_msgs/String
+    assert store.hash_rihs01("std_msgs/msg/String") == (
+        "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"
+    )
+    assert store.hash_rihs01(nav2.OCCUPANCY_GRID) == nav2.OCCUPANCY_GRID_HASH
+
+
+def test_rmw_zenoh_keys_and_attachment():
+    assert rmw.topic_key(0, "/people", "people_msgs/msg/People") == (
+        "0/people/people_msgs::msg::dds_::People_/*"
+    )
+    assert rmw.topic_key(3, "/ns/map/", nav2.OCCUPANCY_GRID, "RIHS01_x") == (
+        "3/ns/map/nav_msgs::msg::dds_::OccupancyGrid_/RIHS01_x"
+    )
+    assert rmw.ros_type("nav_msgs::msg::dds_::OccupancyGrid_") == nav2.OCCUPANCY_GRID
+    token = rmw.liveliness_token(
+        0, "a1b2", 7, "MP", "whyte", topic=("/people_mask", nav2.OCCUPANCY_GRID, "RIHS01_x")
+    )
+    assert token == (
+        "@ros2_lv/0/a1b2/0/7/MP/%/%/whyte/%people_mask/nav_msgs::msg::dds_::OccupancyGrid_/"
+        "RIHS01_x/::,:,:,:,,"
+    )
+    import zenoh.ext
+
+    att = rmw.Attachment(12, 1_780_000_000_123_456_789, bytes(range(16)))
+    theirs = zenoh.ext.z_serialize(
+        (
+            "sequence_number",
+            zenoh.ext.Int64(12),
+            "source_timestamp",
+            zenoh.ext.Int64(att.source_timestamp),
+            "source_gid",
+            att.source_gid,
+        )
+    ).to_bytes()
+    assert rmw.encode_attachment(att) == theirs
+    assert rmw.decode_attachment(theirs) == att
+    for bad in (theirs[:-1], theirs + b"\0", b"", theirs.replace(b"source_gid", b"source_gix")):
+        with pytest.raises(rmw.AttachmentError):
+            rmw.decode_attachment(bad)
+    for topic in ("", "/", "a//b", "a/*"):
+        with pytest.raises(ValueError):
+            rmw.topic_segment(topic)
