@@ -79,7 +79,7 @@ def read_bag(path: str | Path, options: BagOptions = BagOptions()) -> TextData:
     except BagError:
         raise
     except Exception as exc:  # rosbags raises many kinds on corrupt input
-        raise BagError(f"{path}: cannot read the bag: {_reason(exc)}") from None
+        raise BagError(f"{path}: cannot read the bag: {reason(exc)}") from None
 
 
 # -- opening ---------------------------------------------------------------------------
@@ -103,12 +103,29 @@ def _reader_paths(path: Path) -> list[Path]:
     return [path]
 
 
-def _read(path: Path, options: BagOptions) -> TextData:
-    from rosbags.highlevel import AnyReader
+def typestore(msg_defs: tuple[str, ...] = ()) -> Any:
+    """rosbags' ROS 2 Jazzy type store plus people_msgs and the `msg_defs` types."""
+    _import_rosbags()
     from rosbags.typesys import Stores, get_typestore
 
-    fallback = get_typestore(Stores.ROS2_JAZZY)
-    fallback.register(extra_types(options.msg_defs))
+    store = get_typestore(Stores.ROS2_JAZZY)
+    extra = extra_types(msg_defs)
+    store.register({k: v for k, v in extra.items() if k not in store.fielddefs})
+    return store
+
+
+def decode_cdr(raw: bytes | memoryview, msgtype: str, store: Any) -> tuple[float, str, Any, Any]:
+    """(stamp, frame, xs, ys) of one CDR message of a supported type."""
+    fast = FAST_CDR.get(msgtype)
+    if fast is not None:
+        return fast(raw)
+    return EXTRACT[msgtype](store.deserialize_cdr(raw, msgtype))
+
+
+def _read(path: Path, options: BagOptions) -> TextData:
+    from rosbags.highlevel import AnyReader
+
+    fallback = typestore(options.msg_defs)
     with AnyReader(_reader_paths(path), default_typestore=fallback) as reader:
         _register_missing(reader, options.msg_defs)
         connections = _topic(reader, path, options.topic)
@@ -139,11 +156,11 @@ def extra_types(msg_defs: tuple[str, ...]) -> dict[str, Any]:
         try:
             text = Path(file).read_text(encoding="utf-8")
         except (OSError, UnicodeDecodeError) as exc:
-            raise BagError(f"--msg-def {spec}: cannot read {file}: {_reason(exc)}") from None
+            raise BagError(f"--msg-def {spec}: cannot read {file}: {reason(exc)}") from None
         try:
             types.update(get_types_from_msg(text, name))
         except Exception as exc:
-            raise BagError(f"--msg-def {spec}: not a message definition: {_reason(exc)}") from None
+            raise BagError(f"--msg-def {spec}: not a message definition: {reason(exc)}") from None
     return types
 
 
@@ -208,10 +225,10 @@ def _static_frames(reader: Any, options: BagOptions) -> dict[str, tuple[float, f
     for conn, _, raw in reader.messages(connections=conns):
         msg = reader.deserialize(raw, conn.msgtype)
         for tf in msg.transforms:
-            if _bare(tf.header.frame_id) == options.frame:
+            if bare(tf.header.frame_id) == options.frame:
                 q, p = tf.transform.rotation, tf.transform.translation
                 yaw = math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z))
-                found[_bare(tf.child_frame_id)] = (p.x, p.y, yaw)
+                found[bare(tf.child_frame_id)] = (p.x, p.y, yaw)
     return found
 
 
@@ -240,7 +257,7 @@ def _to_map(
     return x, y
 
 
-def _bare(frame: str) -> str:
+def bare(frame: str) -> str:
     return frame[1:] if frame.startswith("/") else frame
 
 
@@ -277,7 +294,7 @@ def _rows(
         ts.append(np.full(n, t))
         xs.append(np.asarray(px, dtype=float))
         ys.append(np.asarray(py, dtype=float))
-        frames.extend([_bare(frame)] * n)
+        frames.extend([bare(frame)] * n)
     span = (lo, hi) if lo <= hi else None
     if not ts:
         return np.empty(0), np.empty(0), np.empty(0), [], span
@@ -462,7 +479,7 @@ FAST_CDR: dict[str, Callable[[Any], tuple[float, str, Any, Any]]] = {
 }
 
 
-def _reason(exc: BaseException) -> str:
+def reason(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
     return text[0] if text else type(exc).__name__
 

@@ -2,6 +2,7 @@
 
     whyte-ingest publish --config whyte.toml --robot robot1 --sim --robots 3 --days 1
     whyte-ingest publish --config whyte.toml --robot lincoln1 --file 2017-05-25.txt --speed 60
+    whyte-ingest ros2 --config whyte.toml --robot robot1 --topic /people
     whyte-ingest serve --config whyte.toml
 
 Exit codes: 0 done or stopped by SIGINT/SIGTERM (the spool keeps what is
@@ -210,6 +211,69 @@ def serve(args: argparse.Namespace, stop: threading.Event) -> int:
     return run(config, stop)
 
 
+# -- ros2 ----------------------------------------------------------------------------
+
+
+def ros2(args: argparse.Namespace, stop: threading.Event) -> int:
+    from whyte.ingest import publisher as pub
+    from whyte.ingest import ros2 as live
+
+    config = load(args.config, overrides=parse_overrides(args.set))
+    _check_positive(
+        config,
+        "ingest.batch_size",
+        "ingest.batch_age_s",
+        "ingest.window_bytes",
+        "ingest.coverage_interval_s",
+        "ingest.retransmit_s",
+        "ros2.queue",
+    )
+    robot = args.robot or config["ingest.robot"]
+    return live.run(args, config, stop, pub.stderr_log(f"whyte-ingest ros2 {robot}"))
+
+
+def _add_ros2(sub: Any) -> None:
+    r = sub.add_parser(
+        "ros2",
+        help="live detections of a ROS 2 robot from its rmw_zenoh bus, through a disk spool",
+    )
+    r.add_argument("--config", help="whyte TOML config")
+    r.add_argument(
+        "--set",
+        action="append",
+        metavar="SECTION.KEY=VALUE",
+        help="override a setting (repeatable)",
+    )
+    r.add_argument("--robot", help="robot name (default: setting ingest.robot)")
+    r.add_argument("--topic", help="ROS topic, e.g. /people (default: setting ros2.topic)")
+    r.add_argument(
+        "--type",
+        help="message type, e.g. people_msgs/msg/People (default: setting ros2.type)",
+    )
+    r.add_argument("--domain", type=int, help="ROS domain id (default: setting ros2.domain)")
+    r.add_argument("--frame", help="the map frame (default: setting ros2.frame)")
+    r.add_argument(
+        "--tf",
+        nargs=3,
+        type=float,
+        metavar=("X", "Y", "YAW"),
+        help="static transform from the detections' frame to the map frame",
+    )
+    r.add_argument(
+        "--time",
+        choices=("header", "receive"),
+        help="detection time: header stamp or receive time (default: setting ros2.time)",
+    )
+    r.add_argument(
+        "--msg-def",
+        action="append",
+        default=[],
+        metavar="TYPE=FILE",
+        help="a .msg definition for a type rosbags does not know (repeatable)",
+    )
+    r.set_defaults(func=ros2)
+
+
 # -- entry point ---------------------------------------------------------------------
 
 
@@ -273,6 +337,8 @@ def build_parser() -> argparse.ArgumentParser:
         "ingest.ack_timeout_s; negative = forever)",
     )
     p.set_defaults(func=publish)
+
+    _add_ros2(sub)
 
     s = sub.add_parser("serve", help="validate every robot's messages and forward them")
     s.add_argument("--config", help="whyte TOML config")

@@ -435,6 +435,55 @@ class IngestSettings(Section):
     )
 
 
+_ROS_TYPE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*/msg/[A-Za-z][A-Za-z0-9_]*$")
+
+
+def _ros_topic(value: str) -> None:
+    name = value.strip("/")
+    if not name or "//" in name or any(c in name for c in "*$?# "):
+        raise ValueError(f"must be a ROS topic name such as /people, got {value!r}")
+
+
+def _ros_type(value: str) -> None:
+    if not _ROS_TYPE.match(value):
+        raise ValueError(f"must be a ROS message type pkg/msg/Name, got {value!r}")
+
+
+ROS_TOPIC = Check("ROS topic", _ros_topic)
+ROS_TYPE = Check("pkg/msg/Name", _ros_type)
+
+
+@dataclass(frozen=True)
+class Ros2Settings(Section):
+    """`[ros2]`: `whyte-ingest ros2`, live detections from a ROS 2 robot's rmw_zenoh bus."""
+
+    topic: str = setting("/people", "ROS 2 ingest: topic of the people detections.", ROS_TOPIC)
+    type: str = setting(
+        "people_msgs/msg/People",
+        "ROS 2 ingest: message type expected on the topic (others are dead-lettered).",
+        ROS_TYPE,
+    )
+    domain: int = setting(
+        0, "ROS 2 ingest: ROS domain id (the first segment of rmw_zenoh keys).", NOT_NEGATIVE
+    )
+    frame: str = setting(
+        "map", "ROS 2 ingest: frame detections must be in (others dead-lettered).", NAME
+    )
+    time: str = setting(
+        "header",
+        "ROS 2 ingest: detection time, `header` stamp or `receive` time.",
+        one_of("header", "receive"),
+    )
+    queue: int = setting(
+        65_536, "ROS 2 ingest: bounded queue between the zenoh callback and decoding.", POSITIVE
+    )
+    flush_timeout_s: float = setting(
+        10.0,
+        "ROS 2 ingest: on stop, wait this long for acks of the last messages (then exit 1).",
+        NOT_NEGATIVE,
+    )
+
+
 @dataclass(frozen=True)
 class StoreSettings(Section):
     """`[store]`: the shards on disk and the store service."""
@@ -614,6 +663,7 @@ SECTIONS: dict[str, type[Section]] = {
     "bus": BusSettings,
     "router": RouterSettings,
     "ingest": IngestSettings,
+    "ros2": Ros2Settings,
     "store": StoreSettings,
     "trainer": TrainerSettings,
     "model": ModelSettings,

@@ -1,0 +1,418 @@
+"""`whyte-ingest ros2`: a ROS 2 robot's live people detections, from its own zenoh bus.
+
+ROS 2 with rmw_zenoh publishes each message as CDR on the key
+``<domain>/<topic>/<type>/<type_hash>`` with an attachment (sequence number,
+source timestamp, publisher GID; ``whyte.query.rmw``). This process subscribes
+to ``<domain>/<topic>/*/*`` on the robot's session (any type, any hash, so an
+unexpected type is seen and counted rather than silently missed), decodes
+each message (``whyte.ingest.bags.decode_cdr``: rosbags' deserializer, or the
+tested fast reader for the array types), and feeds the robot-side publisher —
+disk spool, seqs, acks, retransmission — exactly as a replay does: a ROS 2
+robot becomes a whyte robot with one command.
+
+Messages of another type, in another frame (with no transform), outside the
+site's bounds, undecodable, or with a malformed attachment are counted and
+dead-lettered (``ingest.dead_letter_dir``) like any bad input; a message
+repeated by zenoh (same GID, sequence number not above the last seen) is
+counted as a duplicate and dropped. Detections are batched by
+``ingest.batch_size`` / ``ingest.batch_age_s`` (wall time); the time this
+process was subscribed is reported as coverage every
+``ingest.coverage_interval_s``.
+
+Pure core: `Decoder` (one sample -> rows or a rejection) and `Batcher`
+(rows -> the publisher's messages); `run` is the thin bus adapter.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import queue
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from whyte.ingest import bags, wire
+from whyte.ingest.validate import DeadLetters
+from whyte.query import rmw
+from whyte.query.core.errors import Rejected
+
+Sample = tuple[str, bytes, bytes | None, float]  # key, payload, attachment, receive time
+
+
+@dataclass(frozen=True)
+class Ros2Options:
+    topic: str
+    type: str
+    domain: int = 0
+    frame: str = "map"
+    transform: tuple[float, float, float] | None = None
+    time: str = "header"  # or "receive"
+    msg_defs: tuple[str, ...] = ()
+
+
+@dataclass
+class Ros2Counters:
+    samples: int = 0  # samples taken from the bus
+    messages: int = 0  # decoded and accepted
+    positions: int = 0  # detections accepted
+    empty: int = 0  # accepted messages with nobody in them
+    duplicates: int = 0
+    rejected: int = 0  # dead-lettered (by reason below)
+    wrong_type: int = 0
+    wrong_frame: int = 0
+    undecodable: int = 0
+    outside: int = 0
+    bad_attachment: int = 0
+    queue_full: int = 0  # samples the bounded queue could not take (lost; logged)
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+class Decoder:
+    """Turns one rmw_zenoh sample into detection rows, or counts and dead-letters it."""
+
+    def __init__(
+        self,
+        options: Ros2Options,
+        bounds: tuple[float, float, float, float],
+        dead_letters: DeadLetters,
+        robot: str,
+        max_publishers: int = 4096,
+    ) -> None:
+        if options.type not in bags.SUPPORTED_TYPES:
+            raise ValueError(
+                f"--type must be one of {', '.join(bags.SUPPORTED_TYPES)}, got {options.type!r}"
+            )
+        if options.time not in ("header", "receive"):
+            raise ValueError(f"--time must be 'header' or 'receive', got {options.time!r}")
+        rmw.topic_segment(options.topic)
+        self.options = options
+        self.bounds = bounds
+        self.dead_letters = dead_letters
+        self.robot = robot
+        self.counters = Ros2Counters()
+        self.typestore = bags.typestore(options.msg_defs)
+        self.type_segment = rmw.dds_type(options.type)
+        self._last_seq: OrderedDict[bytes, int] = OrderedDict()
+        self._max_publishers = max_publishers
+
+    def handle(self, sample: Sample) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(t, x, y) of an accepted message (possibly empty), None if it was refused."""
+        key, payload, attachment, received = sample
+        c = self.counters
+        c.samples += 1
+        try:
+            rows = self._decode(key, payload, attachment, received)
+        except _Refused as refused:
+            setattr(c, refused.counter, getattr(c, refused.counter) + 1)
+            if refused.counter != "duplicates":
+                c.rejected += 1
+                self.dead_letters.record(payload, Rejected(refused.reason, self.robot), key)
+            return None
+        c.messages += 1
+        c.positions += rows[0].size
+        c.empty += rows[0].size == 0
+        return rows
+
+    def _decode(
+        self, key: str, payload: bytes, attachment: bytes | None, received: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        o = self.options
+        got_type = key.rsplit("/", 2)[-2] if key.count("/") >= 3 else ""
+        if got_type != self.type_segment:
+            raise _Refused(
+                "wrong_type", f"type {rmw.ros_type(got_type)} on {o.topic}, expected {o.type}"
+            )
+        if attachment is not None and self._duplicate(attachment):
+            raise _Refused("duplicates", "")
+        try:
+            stamp, frame, px, py = bags.decode_cdr(payload, o.type, self.typestore)
+        except Exception as exc:  # rosbags raises several kinds on bad CDR
+            raise _Refused("undecodable", f"undecodable {o.type}: {bags.reason(exc)}") from None
+        x, y = np.asarray(px, dtype=float), np.asarray(py, dtype=float)
+        x, y = self._to_map(bags.bare(frame), x, y)
+        t = np.full(x.size, received if o.time == "receive" else stamp)
+        if not (np.isfinite(t).all() and np.isfinite(x).all() and np.isfinite(y).all()):
+            raise _Refused("undecodable", "non-finite time or position")
+        x0, x1, y0, y1 = self.bounds
+        out = (x < x0) | (x > x1) | (y < y0) | (y > y1)
+        if out.any():
+            k = int(np.argmax(out))
+            raise _Refused(
+                "outside", f"detection at ({x[k]:.3f}, {y[k]:.3f}) m is outside the site bounds"
+            )
+        return t, x, y
+
+    def _to_map(self, frame: str, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        o = self.options
+        if frame == o.frame:
+            return x, y
+        if o.transform is None:
+            raise _Refused("wrong_frame", f"frame {frame!r}, expected {o.frame!r}")
+        tx, ty, yaw = o.transform
+        c, s = math.cos(yaw), math.sin(yaw)
+        return tx + c * x - s * y, ty + s * x + c * y
+
+    def _duplicate(self, attachment: bytes) -> bool:
+        """The same publisher's sequence number again (zenoh-level repeats)."""
+        try:
+            att = rmw.decode_attachment(attachment)
+        except rmw.AttachmentError as exc:
+            raise _Refused("bad_attachment", f"malformed rmw_zenoh attachment: {exc}") from None
+        last = self._last_seq.get(att.source_gid)
+        if last is not None and att.sequence_number <= last:
+            return True
+        self._last_seq[att.source_gid] = att.sequence_number
+        self._last_seq.move_to_end(att.source_gid)
+        if len(self._last_seq) > self._max_publishers:
+            self._last_seq.popitem(last=False)
+        return False
+
+
+class _Refused(Exception):
+    def __init__(self, counter: str, reason: str) -> None:
+        super().__init__(reason)
+        self.counter, self.reason = counter, reason
+
+
+# -- rows -> the publisher's messages ---------------------------------------------------
+
+
+@dataclass
+class Batcher:
+    """Collects rows into detection batches and the watched time into coverage reports."""
+
+    site: str
+    robot: str
+    frame: str
+    area: tuple[float, float, float, float]
+    next_seq: int
+    batch_size: int
+    batch_age_s: float
+    coverage_interval_s: float
+    watched_from: float  # wall time the subscription started
+    _t: list[np.ndarray] = field(default_factory=list)
+    _x: list[np.ndarray] = field(default_factory=list)
+    _y: list[np.ndarray] = field(default_factory=list)
+    _rows: int = 0
+    _oldest: float | None = None
+
+    def add(self, rows: tuple[np.ndarray, np.ndarray, np.ndarray], now: float) -> None:
+        t, x, y = rows
+        if t.size:
+            self._t.append(t)
+            self._x.append(x)
+            self._y.append(y)
+            self._rows += t.size
+            if self._oldest is None:
+                self._oldest = now
+
+    def due(self, now: float, final: bool = False) -> Iterator[tuple[int, float, str, bytes, int]]:
+        """Messages ready at wall time `now` (everything with `final`)."""
+        while self._rows >= self.batch_size:
+            yield self._batch(self.batch_size, now)
+        aged = self._oldest is not None and now - self._oldest >= self.batch_age_s
+        if self._rows and (aged or final):
+            yield self._batch(self._rows, now)
+        if now - self.watched_from >= self.coverage_interval_s or (
+            final and now > self.watched_from
+        ):
+            yield self._coverage(now)
+
+    def _batch(self, n: int, now: float) -> tuple[int, float, str, bytes, int]:
+        t, x, y = (np.concatenate(a) for a in (self._t, self._x, self._y))
+        order = np.argsort(t[:n], kind="stable")
+        seq = self._take_seq()
+        msg = wire.DetectionBatch(
+            site=self.site,
+            robot=self.robot,
+            frame=self.frame,
+            seq=seq,
+            t=t[:n][order],
+            x=x[:n][order],
+            y=y[:n][order],
+        )
+        self._t, self._x, self._y = [t[n:]], [x[n:]], [y[n:]]
+        self._rows -= n
+        self._oldest = now if self._rows else None
+        return seq, float(t[:n].max()), "detections", wire.encode(msg), n
+
+    def _coverage(self, now: float) -> tuple[int, float, str, bytes, int]:
+        seq = self._take_seq()
+        msg = wire.CoverageReport(
+            site=self.site,
+            robot=self.robot,
+            seq=seq,
+            t0=self.watched_from,
+            t1=now,
+            area=self.area,
+        )
+        self.watched_from = now
+        return seq, now, "coverage", wire.encode(msg), 0
+
+    def _take_seq(self) -> int:
+        seq, self.next_seq = self.next_seq, self.next_seq + 1
+        return seq
+
+
+def live_messages(
+    samples: queue.Queue,
+    decoder: Decoder,
+    batcher: Batcher,
+    stop: threading.Event,
+    idle: Callable[[], None],
+    poll_s: float = 0.05,
+) -> Iterator[tuple[int, float, str, bytes, int]]:
+    """The publisher's message stream from the bus; ends (flushing) when `stop` is set.
+
+    `idle` runs whenever no sample arrived for `poll_s` (the publisher's
+    housekeeping: acks, retransmissions), since the publisher only does it
+    between messages.
+    """
+    while not stop.is_set():
+        try:
+            sample = samples.get(timeout=poll_s)
+        except queue.Empty:
+            idle()
+        else:
+            rows = decoder.handle(sample)
+            if rows is not None:
+                batcher.add(rows, time.time())
+        yield from batcher.due(time.time())
+    while True:  # what arrived before the stop is spooled too
+        try:
+            rows = decoder.handle(samples.get_nowait())
+        except queue.Empty:
+            break
+        if rows is not None:
+            batcher.add(rows, time.time())
+    yield from batcher.due(time.time(), final=True)
+
+
+# -- the bus adapter --------------------------------------------------------------------
+
+
+def run(args: Any, config: Any, stop: threading.Event, log: Callable[[str], None]) -> int:
+    """Subscribe, decode, spool and publish until `stop`; see the module docstring."""
+    import zenoh
+
+    from whyte.ingest import publisher as pub
+    from whyte.ingest.spool import Spool
+    from whyte.query.core import keys
+    from whyte.query.core.bus import open_session, zenoh_config
+
+    site = keys.check_segment(config["site.id"], "site")
+    robot = keys.check_segment(args.robot or config["ingest.robot"], "robot")
+    options = options_from(args, config)
+    bounds = tuple(float(v) for v in config["site.bounds"])
+    dead = DeadLetters(
+        Path(config["ingest.dead_letter_dir"]),
+        max_raw_bytes=config["ingest.dead_letter_max_raw_bytes"],
+        max_total_bytes=config["ingest.dead_letter_max_total_bytes"],
+    )
+    decoder = Decoder(options, bounds, dead, robot)  # type: ignore[arg-type]
+    samples: queue.Queue[Sample] = queue.Queue(maxsize=config["ros2.queue"])
+    lost = Ros2Counters()
+
+    def on_sample(sample: zenoh.Sample) -> None:  # only copies into the bounded queue
+        try:
+            att = sample.attachment
+            item = (
+                str(sample.key_expr),
+                sample.payload.to_bytes(),
+                att.to_bytes() if att is not None else None,
+                time.time(),
+            )
+            samples.put_nowait(item)
+        except queue.Full:
+            lost.queue_full += 1
+        except Exception:  # never raise into zenoh
+            lost.undecodable += 1
+
+    spool = Spool(
+        Path(config["ingest.spool_dir"]) / site / robot,
+        max_bytes=config["ingest.spool_max_bytes"],
+        segment_bytes=config["ingest.spool_segment_bytes"],
+        fsync=config["ingest.spool_fsync"],
+    )
+    try:
+        first_seq, _ = spool.begin_source(f"ros2|{os.urandom(8).hex()}", time.time())
+        settings = pub.PublisherSettings(
+            retransmit_s=config["ingest.retransmit_s"],
+            window_bytes=config["ingest.window_bytes"],
+            cache_samples=config["ingest.cache_samples"],
+            progress_s=config["ingest.progress_s"],
+        )
+        key = f"{options.domain}/{rmw.topic_segment(options.topic)}/*/*"  # any type, any hash
+        with (
+            open_session(zenoh_config(config)) as session,
+            pub.Publisher(session, site, robot, spool, settings, log) as publisher,
+        ):
+            batcher = Batcher(
+                site,
+                robot,
+                config["ingest.frame"],
+                bounds,  # type: ignore[arg-type]
+                first_seq,
+                config["ingest.batch_size"],
+                config["ingest.batch_age_s"],
+                config["ingest.coverage_interval_s"],
+                time.time(),
+            )
+            subscriber = session.declare_subscriber(key, on_sample)
+            tokens = _declare_tokens(session, options, robot, decoder)
+            log(f"subscribed to {key} (rmw_zenoh), spool next seq {spool.next_seq}")
+            halt = threading.Event()  # the publisher stops only after the stream was flushed
+            try:
+                messages = live_messages(samples, decoder, batcher, stop, publisher.housekeeping)
+                code = publisher.run(
+                    messages, 0.0, halt, wait=True, timeout_s=config["ros2.flush_timeout_s"]
+                )
+            finally:
+                subscriber.undeclare()
+                for token in tokens:
+                    token.undeclare()
+        c = decoder.counters
+        c.queue_full, c.undecodable = lost.queue_full, c.undecodable + lost.undecodable
+        log("ros2: " + ", ".join(f"{k} {v}" for k, v in c.as_dict().items()))
+        if c.queue_full:
+            log(f"error: {c.queue_full} ROS messages were lost: the decode queue was full")
+        return code
+    finally:
+        spool.close()
+
+
+def _declare_tokens(session: Any, options: Ros2Options, robot: str, decoder: Decoder) -> list:
+    """rmw_zenoh liveliness tokens (node + subscription) so ROS 2 graph tools see us."""
+    zid = str(session.info.zid())
+    node = f"whyte_ingest_{robot}"
+    type_hash = decoder.typestore.hash_rihs01(options.type)
+    names = [
+        rmw.liveliness_token(options.domain, zid, 0, "NN", node),
+        rmw.liveliness_token(
+            options.domain, zid, 1, "MS", node, topic=(options.topic, options.type, type_hash)
+        ),
+    ]
+    return [session.liveliness().declare_token(name) for name in names]
+
+
+def options_from(args: Any, config: Any) -> Ros2Options:
+    """Flags first, then the ``[ros2]`` section of the config."""
+    transform = tuple(args.tf) if args.tf else None
+    return Ros2Options(
+        topic=args.topic or config["ros2.topic"],
+        type=args.type or config["ros2.type"],
+        domain=int(config["ros2.domain"] if args.domain is None else args.domain),
+        frame=args.frame or config["ros2.frame"],
+        transform=transform,  # type: ignore[arg-type]
+        time=args.time or config["ros2.time"],
+        msg_defs=tuple(args.msg_def),
+    )
