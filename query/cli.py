@@ -24,7 +24,7 @@ from typing import Any, NoReturn
 
 import numpy as np
 
-from whyte.query import questions, render, status
+from whyte.query import nav2_live, questions, render, status
 from whyte.query.core import keys
 from whyte.query.core.settings import ConfigError, load
 from whyte.query.coverage import WeekCoverage
@@ -134,7 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
         add(child)
         _common(child)
         child.set_defaults(run=run)
-    for name, (add, run, help_text) in status.COMMANDS.items():  # no model needed
+    for name, (add, run, help_text) in OPS_COMMANDS.items():  # no model fetched first
         child = sub.add_parser(name, help=help_text, description=help_text)
         add(child)
         _common(child, model=False)
@@ -761,6 +761,16 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
+
+
+OPS_COMMANDS = {
+    **status.COMMANDS,
+    "costmap": (
+        nav2_live.add_arguments,
+        nav2_live.run,
+        "publish the nav2 mask live as a ROS 2 nav_msgs/OccupancyGrid on rmw_zenoh keys",
+    ),
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -91,6 +91,7 @@ def liveliness_token(
     topic: tuple[str, str, str] | None = None,
     node_id: int = 0,
     enclave: str = "/",
+    qos: str = DEFAULT_QOS,
 ) -> str:
     """An rmw_zenoh liveliness token; `topic` = (name, ROS type, type hash) for MP/MS."""
     if kind not in {"NN", "MP", "MS", "SS", "SC"}:
@@ -108,7 +109,7 @@ def liveliness_token(
     ]
     if topic is not None:
         name, type_name, type_hash = topic
-        parts += [mangle(name), dds_type(type_name), type_hash, DEFAULT_QOS]
+        parts += [mangle(name), dds_type(type_name), type_hash, qos]
     return "/".join(parts)
 
 

@@ -168,3 +168,94 @@ def test_rmw_zenoh_keys_and_attachment():
     for topic in ("", "/", "a//b", "a/*"):
         with pytest.raises(ValueError):
             rmw.topic_segment(topic)
+
+
+@pytest.mark.bus
+def test_costmap_published_live_as_occupancy_grid(tmp_path):
+    import subprocess
+    import sys
+
+    import zenoh
+    from query_helpers import (
+        REPO,
+        client_config,
+        finish,
+        free_port,
+        start_publisher,
+        start_router,
+        stop,
+        wait_port,
+        wait_until,
+    )
+
+    from whyte.query.core import keys
+
+    snap = tmp_path / "corner.snap"
+    snap.write_bytes(snapshot.dumps(corner_model(), 3, trainer="test"))
+    port = free_port()
+    router = start_router(port, "--no-models")
+    grids, tokens = [], []
+    try:
+        wait_port(port)
+        model_source = start_publisher(
+            port, keys.model("rossite", "main"), [], serve=snap, subscribers=0
+        )
+        assert model_source.stdout.readline().strip() == "published 0"
+        with zenoh.open(client_config(port)) as session:
+            sub = session.declare_subscriber(
+                "0/whyte/mask/*/*",
+                lambda s: grids.append(
+                    (str(s.key_expr), s.payload.to_bytes(), s.attachment.to_bytes())
+                ),
+            )
+            watcher = session.liveliness().declare_subscriber(
+                "@ros2_lv/0/**", lambda s: tokens.append(str(s.key_expr)), history=True
+            )
+            costmap = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "whyte.query",
+                    "--connect",
+                    f"tcp/127.0.0.1:{port}",
+                    "--site",
+                    "rossite",
+                    "costmap",
+                    "--topic",
+                    "/whyte/mask",
+                    "--period",
+                    "1s",
+                    "--count",
+                    "2",
+                    "--cell",
+                    "0.5",
+                ],
+                cwd=REPO,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+            try:
+                code, err = costmap.wait(60), costmap.stderr.read()
+                wait_until(lambda: len(grids) >= 2, 10, f"two grids: {code} {err}")
+            finally:
+                if costmap.poll() is None:
+                    costmap.kill()
+                    costmap.wait()
+                costmap.stderr.close()
+            sub.undeclare()
+            watcher.undeclare()
+        assert finish(model_source)[0] == 0
+    finally:
+        stop(router)
+    assert code == 0, err
+    store = get_typestore(Stores.ROS2_JAZZY)
+    want_key = f"0/whyte/mask/nav_msgs::msg::dds_::OccupancyGrid_/{nav2.OCCUPANCY_GRID_HASH}"
+    for n, (key, payload, attachment) in enumerate(grids[:2], start=1):
+        assert key == want_key
+        assert rmw.decode_attachment(attachment).sequence_number == n
+        msg = store.deserialize_cdr(payload, nav2.OCCUPANCY_GRID)
+        assert (msg.info.width, msg.info.height, msg.header.frame_id) == (20, 12, "map")
+        grid = msg.data.reshape(12, 20)
+        assert grid[11, 19] == grid.max() > 50 and grid[:6, :10].max() == 0  # the corner
+    assert any("/MP/%/%/whyte_costmap/%whyte%mask/" in t for t in tokens), tokens
+    assert any("/NN/%/%/whyte_costmap" in t for t in tokens), tokens

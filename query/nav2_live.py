@@ -1,0 +1,131 @@
+"""``whyte-query costmap``: the nav2 mask published live as a ROS 2 OccupancyGrid.
+
+Every ``--period`` the latest model snapshot (held by a `QueryPeer` on the same
+session) is turned into the mask of ``whyte.query.nav2`` over
+``[now, now + --for)`` and put, as ``nav_msgs/msg/OccupancyGrid`` CDR, on the
+rmw_zenoh key of ``--topic`` (``<domain>/<topic>/nav_msgs::msg::dds_::OccupancyGrid_/
+<Jazzy type hash>``) with rmw_zenoh's attachment (sequence number, source
+timestamp, GID). The process declares the liveliness tokens a ROS 2 node and
+its publisher declare (``NN`` and ``MP``, QoS reliable + transient local, depth
+1), and keeps the last grid in an advanced-publisher cache so a subscriber that
+joins late (costmap filters subscribe transient-local) gets it at once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import math
+import sys
+import time
+from typing import Any
+
+import zenoh
+import zenoh.ext
+
+from whyte.query import nav2, questions, rmw
+from whyte.query.core import keys
+from whyte.query.core.bus import open_session, stop_event_on_signals, zenoh_config
+from whyte.query.core.settings import ConfigError, load
+from whyte.query.peer import QueryPeer
+from whyte.query.timeparse import parse_duration
+
+# reliability default (reliable), durability 1 = TRANSIENT_LOCAL, history keep-last depth 1
+COSTMAP_QOS = ":1:,1:,:,:,,"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--topic", default="/whyte/people_mask", help="ROS topic of the grid")
+    p.add_argument("--domain", type=int, default=0, help="ROS domain id (default 0)")
+    p.add_argument("--frame", default="map", help="frame_id of the grid (default map)")
+    p.add_argument("--period", default="1h", help="how often the grid is refreshed (default 1h)")
+    p.add_argument(
+        "--for", dest="span", default="1h", help="interval the cost covers from now (default 1h)"
+    )
+    p.add_argument("--cell", type=float, help="cell size, metres (default query.cell_m)")
+    p.add_argument("--node", default="whyte_costmap", help="ROS node name in the tokens")
+    p.add_argument(
+        "--count", type=int, default=0, help="stop after N grids (default 0: until a signal)"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        return _run(args)
+    except (ConfigError, ValueError, zenoh.ZError) as exc:
+        print(f"whyte-query costmap: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    config = load(getattr(args, "config", None))
+    site = getattr(args, "site", None) or config["site.id"]
+    area = getattr(args, "area", None) or config["query.area"]
+    keys.model(site, area)
+    period, span = parse_duration(args.period), parse_duration(args.span)
+    if not (period > 0 and span > 0):
+        raise ValueError("--period and --for must be positive durations")
+    cell = float(args.cell if args.cell is not None else config["query.cell_m"])
+    if not (math.isfinite(cell) and cell > 0):
+        raise ValueError(f"--cell must be a positive number of metres, got {cell:g}")
+    key = rmw.topic_key(args.domain, args.topic, nav2.OCCUPANCY_GRID, nav2.OCCUPANCY_GRID_HASH)
+    stop = stop_event_on_signals()
+    conf = zenoh_config(config, connect=getattr(args, "connect", None))
+    with open_session(conf) as session, QueryPeer(session, site, area) as peer:
+        zid = str(session.info.zid())
+        names = [
+            rmw.liveliness_token(args.domain, zid, 0, "NN", args.node),
+            rmw.liveliness_token(
+                args.domain,
+                zid,
+                1,
+                "MP",
+                args.node,
+                topic=(args.topic, nav2.OCCUPANCY_GRID, nav2.OCCUPANCY_GRID_HASH),
+                qos=COSTMAP_QOS,
+            ),
+        ]
+        tokens = [session.liveliness().declare_token(n) for n in names]
+        gid = hashlib.sha256(names[1].encode()).digest()[:16]
+        publisher = zenoh.ext.declare_advanced_publisher(
+            session,
+            key,
+            encoding=zenoh.Encoding("application/cdr"),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            cache=zenoh.ext.CacheConfig(max_samples=1),
+            sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=1.0),
+        )
+        log(f"publishing {args.topic} on {key} every {args.period}")
+        sent = 0
+        try:
+            while not stop.is_set() and (args.count <= 0 or sent < args.count):
+                if peer.held is None:
+                    stop.wait(0.2)  # no model yet
+                    continue
+                now = time.time()
+                mask = _mask(peer.model, now, span, cell, config)
+                payload = nav2.occupancy_grid_cdr(mask, now, args.frame)
+                sent += 1
+                att = rmw.Attachment(sent, time.time_ns(), gid)
+                publisher.put(payload, attachment=rmw.encode_attachment(att))
+                log(
+                    f"grid {sent}: {mask.width} x {mask.height} cells of {cell:g} m, "
+                    f"model v{peer.version}, max cost {int(mask.cost.max())}"
+                )
+                if args.count <= 0 or sent < args.count:
+                    stop.wait(period)
+        finally:
+            publisher.undeclare()
+            for token in tokens:
+                token.undeclare()
+    return 0
+
+
+def _mask(model: Any, now: float, span: float, cell: float, config: Any) -> nav2.Mask:
+    bounds = questions.model_bounds(model, config["site.bounds"])
+    xe, ye, counts = questions.presence_counts(model, now, now + span, cell, bounds)
+    return nav2.mask_from_counts(counts, xe, ye)
+
+
+def log(message: str) -> None:
+    print(f"whyte-query costmap: {message}", file=sys.stderr, flush=True)
