@@ -131,13 +131,13 @@ def _read(path: Path, options: BagOptions) -> TextData:
         connections = _topic(reader, path, options.topic)
         msgtype = connections[0].msgtype
         frames = _static_frames(reader, options)
-        t, x, y, frame_of, span = _rows(reader, connections, msgtype, options, reader.is2)
+        t, x, y, runs, span = _rows(reader, connections, msgtype, options, reader.is2)
         topic = connections[0].topic
         if span is None:
             raise BagError(f"{path}: no messages on topic {topic}")
-        x, y = _to_map(x, y, frame_of, frames, options, path)
+        x, y = _to_map(x, y, runs, frames, options, path)
     order = np.argsort(t, kind="stable")
-    frames_seen = sorted(set(frame_of)) or [options.frame]
+    frames_seen = sorted({f for f, _ in runs}) or [options.frame]
     coverage = tuple(Coverage(str(path), topic, f, *span) for f in frames_seen)
     return TextData(
         t[order], x[order], y[order], np.ones(t.size), name=str(path), coverage=coverage
@@ -235,13 +235,16 @@ def _static_frames(reader: Any, options: BagOptions) -> dict[str, tuple[float, f
 def _to_map(
     x: np.ndarray,
     y: np.ndarray,
-    frame_of: list[str],
+    runs: list[tuple[str, int]],
     frames: dict[str, tuple[float, float, float]],
     options: BagOptions,
     path: Path,
 ) -> tuple[np.ndarray, np.ndarray]:
-    names = np.asarray(frame_of)
-    for name in sorted(set(frame_of)):
+    """Rows of each run of another frame moved into the map frame (or refused)."""
+    lo = 0
+    for name, n in runs:
+        sl = slice(lo, lo + n)
+        lo += n
         if name == options.frame:
             continue
         tf = options.transform or frames.get(name)
@@ -250,10 +253,9 @@ def _to_map(
                 f"{path}: detections in frame {name!r}, expected {options.frame!r}; give "
                 f"--frame {name}, a transform (--tf X Y YAW) or record {TF_STATIC}"
             )
-        mask = names == name
         c, s = math.cos(tf[2]), math.sin(tf[2])
-        xm, ym = x[mask], y[mask]
-        x[mask], y[mask] = tf[0] + c * xm - s * ym, tf[1] + s * xm + c * ym
+        xm, ym = x[sl].copy(), y[sl].copy()
+        x[sl], y[sl] = tf[0] + c * xm - s * ym, tf[1] + s * xm + c * ym
     return x, y
 
 
@@ -268,40 +270,49 @@ Extract = Callable[[Any], tuple[float, str, list[float], list[float]]]
 
 def _rows(
     reader: Any, connections: list[Any], msgtype: str, options: BagOptions, cdr: bool
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str], tuple[float, float] | None]:
-    """Rows of the topic, each row's frame, and the topic's time span (empty messages too)."""
-    fast = FAST_CDR.get(msgtype) if cdr else None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tuple[str, int]], tuple[float, float] | None]:
+    """Rows of the topic, their frames as runs (frame, rows), and the topic's time span
+    (empty messages included)."""
+    fast = _BARE_CDR.get(msgtype) if cdr else None
     slow = EXTRACT[msgtype]
     receive = options.time == "receive"
-    ts: list[np.ndarray] = []
-    xs: list[np.ndarray] = []
-    ys: list[np.ndarray] = []
-    frames: list[str] = []
+    stamps: list[float] = []  # per message with people
+    counts: list[int] = []
+    xs: list[float] = []
+    ys: list[float] = []
+    runs: list[tuple[str, int]] = []  # (frame, rows): frames change rarely
     lo, hi = math.inf, -math.inf
     for conn, stamp_ns, raw in reader.messages(connections=connections):
         if fast is not None:
             try:
                 stamp, frame, px, py = fast(raw)
-            except CdrError as exc:
-                raise BagError(f"a {msgtype} message on {conn.topic}: {exc}") from None
+            except (CdrError, struct.error) as exc:
+                why = exc if isinstance(exc, CdrError) else "message is truncated"
+                raise BagError(f"a {msgtype} message on {conn.topic}: {why}") from None
         else:
             stamp, frame, px, py = slow(reader.deserialize(raw, conn.msgtype))
         t = stamp_ns * 1e-9 if receive else stamp
-        lo, hi = min(lo, t), max(hi, t)
+        if t < lo:
+            lo = t
+        if t > hi:
+            hi = t
         n = len(px)
         if not n:
             continue
-        ts.append(np.full(n, t))
-        xs.append(np.asarray(px, dtype=float))
-        ys.append(np.asarray(py, dtype=float))
-        frames.extend([bare(frame)] * n)
+        stamps.append(t)
+        counts.append(n)
+        xs.extend(px)
+        ys.extend(py)
+        if runs and runs[-1][0] == frame:
+            runs[-1] = (frame, runs[-1][1] + n)
+        else:
+            runs.append((frame, n))
     span = (lo, hi) if lo <= hi else None
-    if not ts:
-        return np.empty(0), np.empty(0), np.empty(0), [], span
-    t_all, x_all, y_all = np.concatenate(ts), np.concatenate(xs), np.concatenate(ys)
+    t_all = np.repeat(np.array(stamps, dtype=float), np.array(counts, dtype=np.int64))
+    x_all, y_all = np.array(xs, dtype=float), np.array(ys, dtype=float)
     if not (np.isfinite(x_all).all() and np.isfinite(y_all).all() and np.isfinite(t_all).all()):
         raise BagError("a message holds a non-finite time or position")
-    return t_all, x_all, y_all, frames, span
+    return t_all, x_all, y_all, [(bare(f), n) for f, n in runs], span
 
 
 def _stamp(header: Any) -> float:
@@ -359,7 +370,6 @@ EXTRACT: dict[str, Extract] = {
 # -- a small CDR reader for the array types (rosbags' generic path is slower) ------------
 
 _U32 = struct.Struct("<I")
-_TIME = struct.Struct("<iI")
 _XY = struct.Struct("<dd")
 
 
@@ -376,13 +386,24 @@ def _string_end(buf: bytes | memoryview, pos: int) -> int:
     return end
 
 
+_HEAD = struct.Struct("<xBxxiII")  # encapsulation, stamp sec, nanosec, frame_id length
+_FRAMES: dict[bytes, str] = {}  # decoded frame ids (few distinct ones per bag)
+
+
 def _header(buf: bytes | memoryview) -> tuple[float, str, int]:
     """(stamp, frame_id, position after the header) of a little-endian CDR message."""
-    if len(buf) < 16 or buf[1] != 1:  # encapsulation: CDR_LE (0x0001)
-        raise CdrError("not a little-endian CDR message")
-    sec, nsec = _TIME.unpack_from(buf, 4)
-    end = _string_end(buf, 12)
-    frame = bytes(buf[16 : end - 1]).decode("utf-8", "replace")
+    if len(buf) < 17:
+        raise CdrError("message is truncated")
+    kind, sec, nsec, n = _HEAD.unpack_from(buf, 0)
+    end = 16 + n
+    if kind != 1 or n == 0 or end > len(buf):  # encapsulation CDR_LE (0x0001)
+        raise CdrError("not a little-endian CDR message with a header")
+    raw = bytes(buf[16 : end - 1])
+    frame = _FRAMES.get(raw)
+    if frame is None:
+        frame = raw.decode("utf-8", "replace")
+        if len(_FRAMES) < 256:
+            _FRAMES[raw] = frame
     return sec + nsec * 1e-9, frame, end
 
 
@@ -392,29 +413,54 @@ def _align(pos: int, n: int) -> int:
 
 
 def _skip_strings(buf: bytes | memoryview, pos: int) -> int:
-    pos = _align(pos, 4)
-    (count,) = _U32.unpack_from(buf, pos)
+    """Position after a CDR string array starting at `pos` (its 4-byte count)."""
+    u32 = _U32.unpack_from
+    pos = (pos + 3) & ~3
+    (count,) = u32(buf, pos)
     pos += 4
     for _ in range(count):
-        pos = _string_end(buf, _align(pos, 4))
+        pos = (pos + 3) & ~3
+        (n,) = u32(buf, pos)
+        if n == 0:
+            raise CdrError("a string without its terminating NUL")
+        pos += 4 + n
     return pos
 
 
+_PERSON = struct.Struct("<dd40xII")  # x, y, (z, velocity, reliability), two array lengths
+
+
 def cdr_people(buf: bytes | memoryview) -> tuple[float, str, list[float], list[float]]:
-    """people_msgs/msg/People: stamp, frame and each person's position x, y."""
+    """people_msgs/msg/People: stamp, frame and each person's position x, y.
+
+    Inlined on purpose (the bag benchmark's hot loop). Per person: the name
+    string, 8-alignment, position (x, y, z), velocity, reliability, then the
+    string arrays tagnames and tags; when tagnames is empty (the usual case)
+    one unpack reads x, y and both array lengths.
+    """
     stamp, frame, pos = _header(buf)
-    pos = _align(pos, 4)
-    (count,) = _U32.unpack_from(buf, pos)
+    u32, person = _U32.unpack_from, _PERSON.unpack_from
+    pos = (pos + 3) & ~3
+    (count,) = u32(buf, pos)
     pos += 4
-    xs, ys = [], []
+    xs: list[float] = []
+    ys: list[float] = []
     for _ in range(count):
-        pos = _string_end(buf, _align(pos, 4))  # name
-        pos = _align(pos, 8)
-        x, y = _XY.unpack_from(buf, pos)
+        pos = (pos + 3) & ~3
+        pos += 4 + u32(buf, pos)[0]  # name
+        pos = ((pos + 3) & ~7) + 4  # 8-aligned, counting from after the encapsulation
+        x, y, tagnames, tags = person(buf, pos)
         xs.append(x)
         ys.append(y)
-        pos += 7 * 8  # position, velocity, reliability
-        pos = _skip_strings(buf, _skip_strings(buf, pos))  # tagnames, tags
+        pos += 60
+        if tagnames:
+            pos = _skip_strings(buf, pos - 4)
+            (tags,) = u32(buf, pos)
+            pos += 4
+        else:
+            pos += 4
+        if tags:
+            pos = _skip_strings(buf, pos - 4)
     if pos > len(buf):
         raise CdrError("message is truncated")
     return stamp, frame, xs, ys
@@ -469,6 +515,12 @@ def _checked(decode: Callable[[Any], Any]) -> Callable[[Any], Any]:
     return run
 
 
+# The hot loop calls the bare decoders and catches struct.error itself (one call less).
+_BARE_CDR: dict[str, Callable[[Any], tuple[float, str, Any, Any]]] = {
+    PEOPLE: cdr_people,
+    MEASUREMENTS: cdr_measurements,
+    POSE_ARRAY: cdr_pose_array,
+}
 cdr_people = _checked(cdr_people)
 cdr_measurements = _checked(cdr_measurements)
 cdr_pose_array = _checked(cdr_pose_array)

@@ -104,8 +104,8 @@ class Decoder:
         self._last_seq: OrderedDict[bytes, int] = OrderedDict()
         self._max_publishers = max_publishers
 
-    def handle(self, sample: Sample) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """(t, x, y) of an accepted message (possibly empty), None if it was refused."""
+    def handle(self, sample: Sample) -> tuple[float, list[float], list[float]] | None:
+        """(t, xs, ys) of an accepted message (possibly no one), None if it was refused."""
         key, payload, attachment, received = sample
         c = self.counters
         c.samples += 1
@@ -118,13 +118,16 @@ class Decoder:
                 self.dead_letters.record(payload, Rejected(refused.reason, self.robot), key)
             return None
         c.messages += 1
-        c.positions += rows[0].size
-        c.empty += rows[0].size == 0
+        n = len(rows[1])
+        c.positions += n
+        c.empty += n == 0
         return rows
 
     def _decode(
         self, key: str, payload: bytes, attachment: bytes | None, received: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ) -> tuple[float, list[float], list[float]]:
+        """Plain Python on purpose: a message holds a handful of people, and numpy's
+        per-call cost on tiny arrays would dominate (bench/bench_ros2.py)."""
         o = self.options
         got_type = key.rsplit("/", 2)[-2] if key.count("/") >= 3 else ""
         if got_type != self.type_segment:
@@ -137,29 +140,31 @@ class Decoder:
             stamp, frame, px, py = bags.decode_cdr(payload, o.type, self.typestore)
         except Exception as exc:  # rosbags raises several kinds on bad CDR
             raise _Refused("undecodable", f"undecodable {o.type}: {bags.reason(exc)}") from None
-        x, y = np.asarray(px, dtype=float), np.asarray(py, dtype=float)
-        x, y = self._to_map(bags.bare(frame), x, y)
-        t = np.full(x.size, received if o.time == "receive" else stamp)
-        if not (np.isfinite(t).all() and np.isfinite(x).all() and np.isfinite(y).all()):
-            raise _Refused("undecodable", "non-finite time or position")
+        xs, ys = [float(v) for v in px], [float(v) for v in py]
+        frame = bags.bare(frame)
+        if frame != o.frame:
+            xs, ys = self._to_map(frame, xs, ys)
+        t = received if o.time == "receive" else stamp
         x0, x1, y0, y1 = self.bounds
-        out = (x < x0) | (x > x1) | (y < y0) | (y > y1)
-        if out.any():
-            k = int(np.argmax(out))
-            raise _Refused(
-                "outside", f"detection at ({x[k]:.3f}, {y[k]:.3f}) m is outside the site bounds"
-            )
-        return t, x, y
+        for x, y in zip(xs, ys, strict=True):
+            if not (x0 <= x <= x1 and y0 <= y <= y1):  # NaN fails too
+                if not (math.isfinite(x) and math.isfinite(y)):
+                    raise _Refused("undecodable", "non-finite position")
+                raise _Refused(
+                    "outside", f"detection at ({x:.3f}, {y:.3f}) m is outside the site bounds"
+                )
+        if not math.isfinite(t):
+            raise _Refused("undecodable", "non-finite time")
+        return t, xs, ys
 
-    def _to_map(self, frame: str, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _to_map(self, frame: str, xs: list[float], ys: list[float]) -> tuple[list, list]:
         o = self.options
-        if frame == o.frame:
-            return x, y
         if o.transform is None:
             raise _Refused("wrong_frame", f"frame {frame!r}, expected {o.frame!r}")
         tx, ty, yaw = o.transform
         c, s = math.cos(yaw), math.sin(yaw)
-        return tx + c * x - s * y, ty + s * x + c * y
+        pairs = list(zip(xs, ys, strict=True))
+        return [tx + c * x - s * y for x, y in pairs], [ty + s * x + c * y for x, y in pairs]
 
     def _duplicate(self, attachment: bytes) -> bool:
         """The same publisher's sequence number again (zenoh-level repeats)."""
@@ -199,51 +204,52 @@ class Batcher:
     batch_age_s: float
     coverage_interval_s: float
     watched_from: float  # wall time the subscription started
-    _t: list[np.ndarray] = field(default_factory=list)
-    _x: list[np.ndarray] = field(default_factory=list)
-    _y: list[np.ndarray] = field(default_factory=list)
-    _rows: int = 0
+    _t: list[float] = field(default_factory=list)  # one per row
+    _x: list[float] = field(default_factory=list)
+    _y: list[float] = field(default_factory=list)
     _oldest: float | None = None
 
-    def add(self, rows: tuple[np.ndarray, np.ndarray, np.ndarray], now: float) -> None:
-        t, x, y = rows
-        if t.size:
-            self._t.append(t)
-            self._x.append(x)
-            self._y.append(y)
-            self._rows += t.size
+    @property
+    def rows(self) -> int:
+        return len(self._t)
+
+    def add(self, rows: tuple[float, list[float], list[float]], now: float) -> None:
+        t, xs, ys = rows
+        if xs:
+            self._t.extend([t] * len(xs))
+            self._x.extend(xs)
+            self._y.extend(ys)
             if self._oldest is None:
                 self._oldest = now
 
     def due(self, now: float, final: bool = False) -> Iterator[tuple[int, float, str, bytes, int]]:
         """Messages ready at wall time `now` (everything with `final`)."""
-        while self._rows >= self.batch_size:
+        while self.rows >= self.batch_size:
             yield self._batch(self.batch_size, now)
         aged = self._oldest is not None and now - self._oldest >= self.batch_age_s
-        if self._rows and (aged or final):
-            yield self._batch(self._rows, now)
+        if self.rows and (aged or final):
+            yield self._batch(self.rows, now)
         if now - self.watched_from >= self.coverage_interval_s or (
             final and now > self.watched_from
         ):
             yield self._coverage(now)
 
     def _batch(self, n: int, now: float) -> tuple[int, float, str, bytes, int]:
-        t, x, y = (np.concatenate(a) for a in (self._t, self._x, self._y))
-        order = np.argsort(t[:n], kind="stable")
+        t, x, y = (np.array(a[:n], dtype=float) for a in (self._t, self._x, self._y))
+        order = np.argsort(t, kind="stable")
         seq = self._take_seq()
         msg = wire.DetectionBatch(
             site=self.site,
             robot=self.robot,
             frame=self.frame,
             seq=seq,
-            t=t[:n][order],
-            x=x[:n][order],
-            y=y[:n][order],
+            t=t[order],
+            x=x[order],
+            y=y[order],
         )
-        self._t, self._x, self._y = [t[n:]], [x[n:]], [y[n:]]
-        self._rows -= n
-        self._oldest = now if self._rows else None
-        return seq, float(t[:n].max()), "detections", wire.encode(msg), n
+        del self._t[:n], self._x[:n], self._y[:n]
+        self._oldest = now if self._t else None
+        return seq, float(t.max()), "detections", wire.encode(msg), n
 
     def _coverage(self, now: float) -> tuple[int, float, str, bytes, int]:
         seq = self._take_seq()

@@ -178,8 +178,16 @@ class _Reader:
             raise AttachmentError(f"attachment field {got[:32]!r} where {want!r} was expected")
 
 
+_FIXED = struct.Struct("<16sq17sq11sB16s")  # the usual 77 bytes: one unpack
+_KEYS = (b"\x0fsequence_number", b"\x10source_timestamp", b"\x0asource_gid", 16)
+
+
 def decode_attachment(data: bytes) -> Attachment:
     """Parse rmw_zenoh's attachment; raises AttachmentError on anything else."""
+    if len(data) == _FIXED.size:
+        k1, seq, k2, stamp, k3, n, gid = _FIXED.unpack(data)
+        if (k1, k2, k3, n) == _KEYS:
+            return Attachment(seq, stamp, gid)
     r = _Reader(bytes(data))
     r.key(b"sequence_number")
     (seq,) = _I64.unpack(r.take(8))

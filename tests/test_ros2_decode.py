@@ -27,14 +27,17 @@ def _sample(store, t, xy, seq=1, frame="map", gid=bytes(16), received=99.0):
 def test_decoder_rows_transform_receive_time_and_duplicates(tmp_path):
     store = rh.typestore()
     dec = _decoder(tmp_path)
-    t, x, y = dec.handle(_sample(store, 5.5, [(1.0, 2.0), (3.0, -1.0)]))
-    assert t.tolist() == [5.5, 5.5] and x.tolist() == [1.0, 3.0] and y.tolist() == [2.0, -1.0]
+    assert dec.handle(_sample(store, 5.5, [(1.0, 2.0), (3.0, -1.0)])) == (
+        5.5,
+        [1.0, 3.0],
+        [2.0, -1.0],
+    )
     assert dec.handle(_sample(store, 5.5, [(1.0, 2.0)])) is None  # same gid, same seq
-    assert dec.handle(_sample(store, 6.0, [], seq=2))[0].size == 0
+    assert dec.handle(_sample(store, 6.0, [], seq=2)) == (6.0, [], [])
     assert (dec.counters.duplicates, dec.counters.empty, dec.counters.positions) == (1, 1, 2)
     moved = _decoder(tmp_path, transform=(10.0, 0.0, np.pi), time="receive")
     t, x, y = moved.handle(_sample(store, 5.5, [(1.0, 2.0)], frame="laser"))
-    assert t.tolist() == [99.0] and np.allclose([x[0], y[0]], [9.0, -2.0])
+    assert t == 99.0 and np.allclose([x[0], y[0]], [9.0, -2.0])
     assert list(read_dead_letters(tmp_path)) == []
 
 
@@ -61,13 +64,14 @@ def test_decoder_refuses_and_dead_letters(tmp_path):
 
 def test_batcher_seqs_batches_and_coverage():
     b = ros2.Batcher("s", "r", "map", (0, 1, 0, 1), 10, 3, 5.0, 60.0, 1000.0)
-    b.add((np.array([3.0, 1.0]), np.array([0.1, 0.2]), np.array([0.3, 0.4])), 1000.0)
+    b.add((3.0, [0.1, 0.2], [0.3, 0.4]), 1000.0)
     assert list(b.due(1001.0)) == []
-    b.add((np.array([2.0, 4.0]), np.array([0.5, 0.6]), np.array([0.7, 0.8])), 1001.0)
+    b.add((2.0, [0.5, 0.6], [0.7, 0.8]), 1001.0)
     (first,) = list(b.due(1001.5))
     seq, _, leaf, payload, n = first
     batch = wire.decode(payload)
-    assert (seq, leaf, n) == (10, "detections", 3) and batch.t.tolist() == [1.0, 2.0, 3.0]
+    assert (seq, leaf, n) == (10, "detections", 3) and batch.t.tolist() == [2.0, 3.0, 3.0]
+    assert batch.x.tolist() == [0.5, 0.1, 0.2]  # sorted by time, stable
     out = list(b.due(1061.0))  # the rest has aged; a minute was watched
     assert [(m[0], m[2], m[4]) for m in out] == [(11, "detections", 1), (12, "coverage", 0)]
     cover = wire.decode(out[1][3])
