@@ -445,13 +445,14 @@ def cdr_people(buf: bytes | memoryview) -> tuple[float, str, list[float], list[f
     pos += 4
     xs: list[float] = []
     ys: list[float] = []
+    add_x, add_y = xs.append, ys.append
     for _ in range(count):
         pos = (pos + 3) & ~3
         pos += 4 + u32(buf, pos)[0]  # name
         pos = ((pos + 3) & ~7) + 4  # 8-aligned, counting from after the encapsulation
         x, y, tagnames, tags = person(buf, pos)
-        xs.append(x)
-        ys.append(y)
+        add_x(x)
+        add_y(y)
         pos += 60
         if tagnames:
             pos = _skip_strings(buf, pos - 4)

@@ -140,7 +140,8 @@ class Decoder:
             stamp, frame, px, py = bags.decode_cdr(payload, o.type, self.typestore)
         except Exception as exc:  # rosbags raises several kinds on bad CDR
             raise _Refused("undecodable", f"undecodable {o.type}: {bags.reason(exc)}") from None
-        xs, ys = [float(v) for v in px], [float(v) for v in py]
+        xs = px if type(px) is list else [float(v) for v in px]
+        ys = py if type(py) is list else [float(v) for v in py]
         frame = bags.bare(frame)
         if frame != o.frame:
             xs, ys = self._to_map(frame, xs, ys)
@@ -283,6 +284,7 @@ def live_messages(
     housekeeping: acks, retransmissions), since the publisher only does it
     between messages.
     """
+    checked = time.time()
     while not stop.is_set():
         try:
             sample = samples.get(timeout=poll_s)
@@ -291,8 +293,11 @@ def live_messages(
         else:
             rows = decoder.handle(sample)
             if rows is not None:
-                batcher.add(rows, time.time())
-        yield from batcher.due(time.time())
+                batcher.add(rows, sample[3])
+        now = time.time()
+        if batcher.rows >= batcher.batch_size or now - checked >= poll_s:
+            checked = now
+            yield from batcher.due(now)
     while True:  # what arrived before the stop is spooled too
         try:
             rows = decoder.handle(samples.get_nowait())
