@@ -219,15 +219,6 @@ def ros2(args: argparse.Namespace, stop: threading.Event) -> int:
     from whyte.ingest import ros2 as live
 
     config = load(args.config, overrides=parse_overrides(args.set))
-    _check_positive(
-        config,
-        "ingest.batch_size",
-        "ingest.batch_age_s",
-        "ingest.window_bytes",
-        "ingest.coverage_interval_s",
-        "ingest.retransmit_s",
-        "ros2.queue",
-    )
     robot = args.robot or config["ingest.robot"]
     return live.run(args, config, stop, pub.stderr_log(f"whyte-ingest ros2 {robot}"))
 
