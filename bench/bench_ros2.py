@@ -68,14 +68,15 @@ def generate(path: Path, messages: int, store) -> tuple[int, float]:
     return positions, time.perf_counter() - start
 
 
-def raw_read(path: Path) -> float:
+def raw_read(path: Path) -> tuple[float, float]:
+    """(wall s, CPU s) of rosbags reading every message without decoding it."""
     from rosbags.highlevel import AnyReader
 
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     with AnyReader([path]) as reader:
         for _ in reader.messages():
             pass
-    return time.perf_counter() - start
+    return time.perf_counter() - start, time.process_time() - cpu
 
 
 def rosbags_decode(path: Path, limit: int, store) -> tuple[int, float]:
@@ -95,13 +96,14 @@ def rosbags_decode(path: Path, limit: int, store) -> tuple[int, float]:
     return positions, time.perf_counter() - start
 
 
-def whyte_read(path: Path) -> tuple[int, float]:
+def whyte_read(path: Path) -> tuple[int, float, float]:
+    """(rows, wall s, CPU s) of whyte reading the bag into detections."""
     from whyte.ingest.bags import BagOptions
     from whyte.ingest.readers import read_detections
 
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     data = read_detections(path, BagOptions(topic="/people"))
-    return len(data), time.perf_counter() - start
+    return len(data), time.perf_counter() - start, time.process_time() - cpu
 
 
 def bag_bench(args: argparse.Namespace, workdir: Path) -> None:
@@ -115,10 +117,13 @@ def bag_bench(args: argparse.Namespace, workdir: Path) -> None:
         f"generated {args.messages:,} People messages ({positions:,} positions, "
         f"{size / 1e6:.0f} MB MCAP) in {gen_s:.1f} s"
     )
-    raw = statistics.median(raw_read(path) for _ in range(args.repeat))
+    raws = [raw_read(path) for _ in range(args.repeat)]
+    raw = statistics.median(w for w, _ in raws)
+    raw_cpu = statistics.median(c for _, c in raws)
     runs = [whyte_read(path) for _ in range(args.repeat)]
-    assert all(n == positions for n, _ in runs), "whyte read a different number of rows"
-    ours = statistics.median(s for _, s in runs)
+    assert all(n == positions for n, _, _ in runs), "whyte read a different number of rows"
+    ours = statistics.median(w for _, w, _ in runs)
+    ours_cpu = statistics.median(c for _, _, c in runs)
     limit = min(args.messages, 100_000)
     dec_n, dec_s = rosbags_decode(path, limit, store)
     raw_rate, our_rate, dec_rate = positions / raw, positions / ours, dec_n / dec_s
@@ -131,6 +136,11 @@ def bag_bench(args: argparse.Namespace, workdir: Path) -> None:
         f"whyte read_detections: {our_rate:,.0f} positions/s (median of {args.repeat}); "
         f"{our_rate / raw_rate:.2f} x rosbags' raw reading, {our_rate / dec_rate:.1f} x "
         "rosbags' decoding"
+    )
+    print(
+        f"per CPU second (less sensitive to other load): whyte {positions / ours_cpu:,.0f} "
+        f"positions, rosbags' raw reading {positions / raw_cpu:,.0f}; "
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
     )
 
 
@@ -211,8 +221,10 @@ def live_bench(args: argparse.Namespace, workdir: Path) -> None:
         key = f"0/people/people_msgs::msg::dds_::People_/RIHS01_{'0' * 64}"
         gid = os.urandom(16)
         status_key = keys.status("bench", "robot", "rosbot")
+        ingest_pid = procs[-1][0].pid
         with zenoh.open(_client(endpoint)) as session:
             pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            cpu0 = _cpu_s(ingest_pid)
             start = time.perf_counter()
             for i, raw in enumerate(payloads, start=1):
                 att = rmw.encode_attachment(rmw.Attachment(i, time.time_ns(), gid))
@@ -224,6 +236,7 @@ def live_bench(args: argparse.Namespace, workdir: Path) -> None:
                 counted = _published(session, status_key)
                 if counted >= args.live - 1000:  # the last partial batch leaves on its age
                     done = time.perf_counter()
+                    cpu = _cpu_s(ingest_pid) - cpu0
                     break
                 time.sleep(0.02)
             pub.undeclare()
@@ -238,6 +251,10 @@ def live_bench(args: argparse.Namespace, workdir: Path) -> None:
             f"live rmw_zenoh decoding into the spool (and onto the bus): {rate:,.0f} positions/s "
             f"({counted:,} positions in {done - start:.2f} s)"
         )
+        print(
+            f"live, per CPU second of the ingest process: {counted / cpu:,.0f} positions "
+            f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)"
+        )
     finally:
         for proc, log in reversed(procs):
             proc.terminate()
@@ -247,6 +264,12 @@ def live_bench(args: argparse.Namespace, workdir: Path) -> None:
                 proc.kill()
                 proc.wait()
             log.close()
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _client(endpoint: str):
@@ -273,10 +296,11 @@ def main() -> int:
     parser.add_argument("--skip-live", action="store_true")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-ros2-") as tmp:
-        if not args.skip_bag:
-            bag_bench(args, Path(tmp))
+        # live first: the bag's hundreds of MB of fresh dirty pages would slow the spool's fsyncs
         if not args.skip_live:
             live_bench(args, Path(tmp))
+        if not args.skip_bag:
+            bag_bench(args, Path(tmp))
     return 0
 
 

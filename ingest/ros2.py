@@ -27,10 +27,9 @@ from __future__ import annotations
 
 import math
 import os
-import queue
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -270,8 +269,34 @@ class Batcher:
         return seq
 
 
+class SampleQueue:
+    """Bounded hand-over from the zenoh callback thread to the decoding loop.
+
+    A deque (its append and popleft are atomic in CPython) rather than
+    ``queue.Queue``: no lock or condition per sample, which measured about a
+    quarter of the live path's cost. The callback counts what does not fit.
+    """
+
+    def __init__(self, maxsize: int) -> None:
+        self.items: deque[Sample] = deque()
+        self.maxsize = int(maxsize)
+        self.full = 0
+
+    def put(self, item: Sample) -> None:
+        if len(self.items) >= self.maxsize:
+            self.full += 1
+        else:
+            self.items.append(item)
+
+    def get(self) -> Sample | None:
+        try:
+            return self.items.popleft()
+        except IndexError:
+            return None
+
+
 def live_messages(
-    samples: queue.Queue,
+    samples: SampleQueue,
     decoder: Decoder,
     batcher: Batcher,
     stop: threading.Event,
@@ -280,31 +305,31 @@ def live_messages(
 ) -> Iterator[tuple[int, float, str, bytes, int]]:
     """The publisher's message stream from the bus; ends (flushing) when `stop` is set.
 
-    `idle` runs whenever no sample arrived for `poll_s` (the publisher's
-    housekeeping: acks, retransmissions), since the publisher only does it
-    between messages.
+    Every `poll_s` it runs `idle` (the publisher's housekeeping: acks,
+    retransmissions; the publisher does it only between messages) and emits
+    aged batches and coverage; full batches leave at once; an empty queue
+    means a 1 ms nap.
     """
     checked = time.time()
     while not stop.is_set():
-        try:
-            sample = samples.get(timeout=poll_s)
-        except queue.Empty:
-            idle()
-        else:
+        sample = samples.get()
+        if sample is not None:
             rows = decoder.handle(sample)
             if rows is not None:
                 batcher.add(rows, sample[3])
         now = time.time()
-        if batcher.rows >= batcher.batch_size or now - checked >= poll_s:
+        if now - checked >= poll_s:
             checked = now
+            idle()
             yield from batcher.due(now)
-    while True:  # what arrived before the stop is spooled too
-        try:
-            rows = decoder.handle(samples.get_nowait())
-        except queue.Empty:
-            break
+        elif batcher.rows >= batcher.batch_size:
+            yield from batcher.due(now)
+        elif sample is None:
+            stop.wait(0.001)
+    while (sample := samples.get()) is not None:  # what arrived before the stop is spooled too
+        rows = decoder.handle(sample)
         if rows is not None:
-            batcher.add(rows, time.time())
+            batcher.add(rows, sample[3])
     yield from batcher.due(time.time(), final=True)
 
 
@@ -330,21 +355,20 @@ def run(args: Any, config: Any, stop: threading.Event, log: Callable[[str], None
         max_total_bytes=config["ingest.dead_letter_max_total_bytes"],
     )
     decoder = Decoder(options, bounds, dead, robot)  # type: ignore[arg-type]
-    samples: queue.Queue[Sample] = queue.Queue(maxsize=config["ros2.queue"])
+    samples = SampleQueue(config["ros2.queue"])
     lost = Ros2Counters()
 
     def on_sample(sample: zenoh.Sample) -> None:  # only copies into the bounded queue
         try:
             att = sample.attachment
-            item = (
-                str(sample.key_expr),
-                sample.payload.to_bytes(),
-                att.to_bytes() if att is not None else None,
-                time.time(),
+            samples.put(
+                (
+                    str(sample.key_expr),
+                    sample.payload.to_bytes(),
+                    att.to_bytes() if att is not None else None,
+                    time.time(),
+                )
             )
-            samples.put_nowait(item)
-        except queue.Full:
-            lost.queue_full += 1
         except Exception:  # never raise into zenoh
             lost.undecodable += 1
 
@@ -392,7 +416,7 @@ def run(args: Any, config: Any, stop: threading.Event, log: Callable[[str], None
                 for token in tokens:
                     token.undeclare()
         c = decoder.counters
-        c.queue_full, c.undecodable = lost.queue_full, c.undecodable + lost.undecodable
+        c.queue_full, c.undecodable = samples.full, c.undecodable + lost.undecodable
         log("ros2: " + ", ".join(f"{k} {v}" for k, v in c.as_dict().items()))
         if c.queue_full:
             log(f"error: {c.queue_full} ROS messages were lost: the decode queue was full")

@@ -145,6 +145,9 @@ def test_bad_bags_are_one_line_and_exit_2(tmp_path, capsys):
     other = [("/chatter", "std_msgs/msg/String", rh.T0, store.types["std_msgs/msg/String"]("hi"))]
     good = rh.write_bag2(tmp_path / "good", stream + other)
     empty = rh.write_bag2(tmp_path / "empty", other + [("/people", bags.PEOPLE, rh.T0, None)][:0])
+    silent = tmp_path / "silent"  # a People topic without a single message
+    with rh.Writer(silent, version=9) as writer:
+        writer.add_connection("/people", bags.PEOPLE, typestore=store)
     corrupt = tmp_path / "corrupt.mcap"
     corrupt.write_bytes(b"\x89MCAP0\r\n" + bytes(RNG.integers(0, 256, 300, dtype=np.uint8)))
     cases = {
@@ -152,6 +155,7 @@ def test_bad_bags_are_one_line_and_exit_2(tmp_path, capsys):
         "type std_msgs/msg/String": [str(good), "--topic", "/chatter"],
         "cannot read the bag": [str(corrupt)],
         "give --topic": [str(empty)],
+        "no messages on topic /people": [str(silent), "--topic", "/people"],
         "no such file": [str(tmp_path / "absent.bag")],
     }
     for expected, argv in cases.items():
