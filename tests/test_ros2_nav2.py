@@ -176,6 +176,7 @@ def test_costmap_published_live_as_occupancy_grid(tmp_path):
     import sys
 
     import zenoh
+    import zenoh.ext
     from query_helpers import (
         REPO,
         client_config,
@@ -234,7 +235,18 @@ def test_costmap_published_live_as_occupancy_grid(tmp_path):
                 stderr=subprocess.PIPE,
                 text=True,
             )
+            late = []
             try:
+                wait_until(lambda: len(grids) >= 1, 30, "the first grid")
+                # a subscriber joining after it (transient local) gets grid 1 from the cache
+                history = zenoh.ext.declare_advanced_subscriber(
+                    session,
+                    "0/whyte/mask/*/*",
+                    lambda s: late.append(rmw.decode_attachment(s.attachment.to_bytes())),
+                    history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
+                )
+                wait_until(lambda: late, 10, "the cached grid")
+                history.undeclare()
                 code, err = costmap.wait(60), costmap.stderr.read()
                 wait_until(lambda: len(grids) >= 2, 10, f"two grids: {code} {err}")
             finally:
@@ -248,6 +260,7 @@ def test_costmap_published_live_as_occupancy_grid(tmp_path):
     finally:
         stop(router)
     assert code == 0, err
+    assert late[0].sequence_number == 1  # published before that subscriber existed
     store = get_typestore(Stores.ROS2_JAZZY)
     want_key = f"0/whyte/mask/nav_msgs::msg::dds_::OccupancyGrid_/{nav2.OCCUPANCY_GRID_HASH}"
     for n, (key, payload, attachment) in enumerate(grids[:2], start=1):
