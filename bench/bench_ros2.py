@@ -102,7 +102,7 @@ def whyte_read(path: Path) -> tuple[int, float, float]:
     from whyte.ingest.readers import read_detections
 
     start, cpu = time.perf_counter(), time.process_time()
-    data = read_detections(path, BagOptions(topic="/people"))
+    data = read_detections(path, bag=BagOptions(topic="/people"))
     return len(data), time.perf_counter() - start, time.process_time() - cpu
 
 

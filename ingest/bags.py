@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from whyte.ingest.readers import Coverage, TextData, TextDataError
+from whyte.ingest.readers import Origin, TextData, TextDataError
 
 __all__ = ["SUPPORTED_TYPES", "BagError", "BagOptions", "is_bag", "read_bag"]
 
@@ -69,7 +69,8 @@ def is_bag(path: str | Path) -> bool:
 
 
 def read_bag(path: str | Path, options: BagOptions = BagOptions()) -> TextData:
-    """Rows (t, x, y) of one topic of a bag, sorted by t, with its coverage span."""
+    """Rows (t, x, y) of one topic of a bag, sorted by t; its coverage is the topic's
+    first to last message, its origins (bag, topic, frame) per recorded frame."""
     path = Path(path)
     if options.time not in ("header", "receive"):
         raise BagError(f"--time must be 'header' or 'receive', got {options.time!r}")
@@ -138,9 +139,14 @@ def _read(path: Path, options: BagOptions) -> TextData:
         x, y = _to_map(x, y, runs, frames, options, path)
     order = np.argsort(t, kind="stable")
     frames_seen = sorted({f for f, _ in runs}) or [options.frame]
-    coverage = tuple(Coverage(str(path), topic, f, *span) for f in frames_seen)
     return TextData(
-        t[order], x[order], y[order], np.ones(t.size), name=str(path), coverage=coverage
+        t[order],
+        x[order],
+        y[order],
+        np.ones(t.size),
+        name=str(path),
+        coverage=np.array([span], dtype=float),
+        origins=tuple(Origin(str(path), topic, f, *span) for f in frames_seen),
     )
 
 

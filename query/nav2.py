@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from whyte.query.questions import p_any
+
 __all__ = [
     "OCCUPANCY_GRID",
     "OCCUPANCY_GRID_HASH",
@@ -75,7 +77,7 @@ def mask_from_counts(counts: np.ndarray, x_edges: np.ndarray, y_edges: np.ndarra
     if counts.shape != (x_edges.size - 1, y_edges.size - 1):
         raise ValueError("counts do not match the grid's edges")
     lam = np.clip(np.nan_to_num(counts, nan=0.0, posinf=1e300), 0.0, None)
-    cost = np.rint(100.0 * -np.expm1(-lam)).astype(np.uint8)
+    cost = np.rint(100.0 * p_any(lam)).astype(np.uint8)  # whyte-query map --quantity p-any
     return Mask(cost, float(x_edges[0]), float(y_edges[0]), dx)
 
 

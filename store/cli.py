@@ -30,6 +30,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from whyte.ingest import bags
 from whyte.query.core import helptext
 from whyte.query.core.errors import DataError
 from whyte.query.core.keys import check_segment
@@ -314,7 +315,13 @@ def cmd_import(args: argparse.Namespace, out: TextIO) -> int:
     if not data_dir.is_dir():
         raise StoreError(f"data directory {data_dir} does not exist")
     with ShardStore(data_dir, site, config["site.tz"]) as store:
-        results = import_files(args.files, store, config["site.tz"], tuple(config["site.bounds"]))
+        results = import_files(
+            args.files,
+            store,
+            config["site.tz"],
+            tuple(config["site.bounds"]),
+            bag=bags.options_from_args(args),
+        )
         closed = [] if args.keep_open else store.close_days_before(time.time())
     if args.json:
         json.dump({"files": [asdict(r) for r in results], "closed_days": closed}, out)
@@ -408,7 +415,8 @@ def add_export(sub: Any) -> None:
 def add_import(sub: Any) -> None:
     p = sub.add_parser(
         "import",
-        help="store detection files (text, CSV, .npy, JSON export) into shards, exactly once",
+        help="store detection files (text, CSV, .npy, JSON export, ROS bags) into shards, "
+        "exactly once",
         description="Store detection files into the daily shards, exactly once: a file's "
         "detections become messages of robot import-<digest of the data>, so importing the "
         "same data again stores nothing new. Needs the store service stopped (it holds the "
@@ -420,6 +428,7 @@ def add_import(sub: Any) -> None:
         action="store_true",
         help="leave the days open (default: close the days that ended, as the store would)",
     )
+    bags.add_bag_arguments(p)
     _common(p)
     p.set_defaults(func=cmd_import)
 

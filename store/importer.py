@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -79,11 +80,14 @@ def import_files(
     store: ShardStore,
     tz: str,
     bounds: tuple[float, float, float, float],
+    bag: Any = None,
 ) -> list[Imported]:
-    """Read every file first (a bad one stores nothing), then append their messages."""
+    """Read every file first (a bad one stores nothing), then append their messages.
+
+    `bag`: the ``whyte.ingest.bags.BagOptions`` for files that are ROS bags."""
     planned = []
     for path in paths:
-        messages, outside = plan(read_detections(path), store.site, tz, bounds)
+        messages, outside = plan(read_detections(path, bag=bag), store.site, tz, bounds)
         planned.append((path, messages, outside))
     results = []
     for path, messages, outside in planned:

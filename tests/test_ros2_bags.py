@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import math
 from datetime import UTC, datetime
@@ -41,12 +42,13 @@ def _write(tmp_path, kind: str, stream):
 def test_people_bag_read_back_in_every_format(tmp_path, kind):
     stream, want = _people_stream(rh.typestore(kind == "ros1"))
     path = _write(tmp_path, kind, stream)
-    data = read_detections(path, bags.BagOptions(topic="/people"))
+    data = read_detections(path, bag=bags.BagOptions(topic="/people"))
     assert np.allclose(np.c_[data.t, data.x, data.y], want, rtol=0, atol=1e-6)
-    (cov,) = data.coverage
-    assert (cov.topic, cov.frame) == ("/people", "map")
-    assert cov.t0 == pytest.approx(rh.T0 + 0.25) and cov.t1 == pytest.approx(rh.T0 + 39.25)
-    receive = read_detections(path, bags.BagOptions(topic="/people", time="receive"))
+    (origin,) = data.origins
+    assert (origin.source, origin.topic, origin.frame) == (str(path), "/people", "map")
+    assert origin.t0 == pytest.approx(rh.T0 + 0.25) and origin.t1 == pytest.approx(rh.T0 + 39.25)
+    assert np.allclose(data.coverage, [[origin.t0, origin.t1]])  # the watched span
+    receive = read_detections(path, bag=bags.BagOptions(topic="/people", time="receive"))
     assert np.allclose(receive.t, want[:, 0] + 0.01, atol=1e-6)
 
 
@@ -55,7 +57,7 @@ def test_storage_file_of_a_rosbag2_directory_reads_the_directory(tmp_path):
     path = rh.write_bag2(tmp_path / "rec", stream, "mcap")
     (mcap,) = path.glob("*.mcap")
     assert bags.is_bag(mcap) and bags.is_bag(path)
-    assert len(read_detections(mcap, bags.BagOptions(topic="/people"))) == len(want)
+    assert len(read_detections(mcap, bag=bags.BagOptions(topic="/people"))) == len(want)
 
 
 @pytest.mark.parametrize("kind", ["sqlite3", "ros1"])
@@ -73,7 +75,7 @@ def test_every_supported_type(tmp_path, kind):
     )
     stream.append(("/pose", bags.POSE, rh.T0, pose))
     path = _write(tmp_path, kind, stream)
-    read = lambda topic: read_detections(path, bags.BagOptions(topic=topic))  # noqa: E731
+    read = lambda topic: read_detections(path, bag=bags.BagOptions(topic=topic))  # noqa: E731
     for topic in ("/legs", "/poses"):
         d = read(topic)
         assert np.allclose(np.c_[d.x, d.y], xy)
@@ -107,18 +109,18 @@ def test_frames_checked_and_moved_by_tf_static(tmp_path):
     stream, want = _people_stream(store, frame="base_laser")
     path = rh.write_bag2(tmp_path / "plain", stream)
     with pytest.raises(bags.BagError, match="frame 'base_laser', expected 'map'"):
-        read_detections(path, bags.BagOptions(topic="/people"))
+        read_detections(path, bag=bags.BagOptions(topic="/people"))
     yaw = math.pi / 2
     tf = rh.tf_static(store, "map", "base_laser", 10.0, 20.0, yaw)
     with_tf = rh.write_bag2(
         tmp_path / "tf", [("/tf_static", "tf2_msgs/msg/TFMessage", rh.T0, tf), *stream]
     )
-    d = read_detections(with_tf, bags.BagOptions(topic="/people"))
+    d = read_detections(with_tf, bag=bags.BagOptions(topic="/people"))
     assert np.allclose(d.x, 10.0 - want[:, 2]) and np.allclose(d.y, 20.0 + want[:, 1])
-    assert d.coverage[0].frame == "base_laser"
-    given = read_detections(path, bags.BagOptions(topic="/people", transform=(1.0, 2.0, 0.0)))
+    assert d.origins[0].frame == "base_laser"
+    given = read_detections(path, bag=bags.BagOptions(topic="/people", transform=(1.0, 2.0, 0.0)))
     assert np.allclose(given.x, want[:, 1] + 1.0) and np.allclose(given.y, want[:, 2] + 2.0)
-    same = read_detections(path, bags.BagOptions(topic="/people", frame="base_laser"))
+    same = read_detections(path, bag=bags.BagOptions(topic="/people", frame="base_laser"))
     assert np.allclose(same.x, want[:, 1])
 
 
@@ -164,14 +166,21 @@ def test_bad_bags_are_one_line_and_exit_2(tmp_path, capsys):
         assert expected in err and len(err.splitlines()) == 1, err
 
 
-def test_evaluate_takes_bags(tmp_path, capsys):
-    store = rh.typestore()
+def _two_days(store):
+    """Two days of People messages a minute apart: 3 people from hour 8 to 18 after the
+    bag's start (04:26-14:26 UTC), nobody the rest of each day."""
     stream = []
     for i in range(0, 2 * 86_400, 60):
         t = rh.T0 + i
         busy = 8 <= (i % 86_400) / 3600 < 18
         xy = [tuple(RNG.normal([2, 3], 0.5)) for _ in range(3 if busy else 0)]
         stream.append(("/people", bags.PEOPLE, t, rh.people(store, t, xy)))
+    return stream
+
+
+def test_evaluate_takes_bags(tmp_path, capsys):
+    store = rh.typestore()
+    stream = _two_days(store)
     half = len(stream) // 2
     train = rh.write_bag2(tmp_path / "train", stream[:half], "mcap")
     test = rh.write_bag1(
@@ -262,3 +271,37 @@ def test_publish_refuses_a_bad_bag_with_one_line(tmp_path, capsys):
     code = ingest_main(["publish", "--file", str(path), "--set", f"ingest.spool_dir={tmp_path}"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and "frame 'laser'" in err and len(err.splitlines()) == 1, err
+
+
+def test_fit_and_store_import_take_bags(tmp_path, capsys):
+    from whyte.query import snapshot
+    from whyte.store.cli import main as store_main
+    from whyte.store.shard import ShardReader
+
+    store = rh.typestore()
+    stream = _two_days(store)
+    rows = sum(len(m.people) for *_, m in stream)
+    bag = rh.write_bag2(tmp_path / "two-days", stream, "mcap")
+    out = tmp_path / "model.snap"
+    code = trainer_main(["fit", str(bag), "--topic", "/people", "--out", str(out), "--tz", "UTC"])
+    assert code == 0, capsys.readouterr().err
+    capsys.readouterr()  # the fit's progress lines
+    model = snapshot.loads(out.read_bytes())
+    day0 = rh.T0 - rh.T0 % 86_400
+    busy = model.box_counts(1.0, 3.0, 2.0, 4.0, day0 + 12 * 3600, day0 + 13 * 3600)
+    quiet = model.box_counts(1.0, 3.0, 2.0, 4.0, day0 + 3 * 3600, day0 + 4 * 3600)
+    assert busy > 10 * quiet  # it learnt the bag's working hours
+    data_dir = tmp_path / "data"
+    data_dir.mkdir()
+    argv = ["import", str(bag), "--topic", "/people", "--data-dir", str(data_dir), "--site", "s1"]
+    buffer = io.StringIO()
+    assert store_main([*argv, "--json"], out=buffer) == 0, capsys.readouterr().err
+    (imported,) = json.loads(buffer.getvalue())["files"]
+    assert imported["stored_detections"] == imported["detections"] == rows
+    reader = ShardReader(data_dir, "s1", "UTC")
+    stored = sum(reader.read_day(info.day).t.size for info in reader.days())
+    assert stored == rows
+    bad = ["import", str(bag), "--topic", "/nope", "--data-dir", str(data_dir), "--site", "s1"]
+    assert store_main(bad, out=io.StringIO()) == 2
+    err = capsys.readouterr().err.strip()
+    assert "no topic /nope" in err and len(err.splitlines()) == 1, err

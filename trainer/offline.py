@@ -21,6 +21,7 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
 
+from whyte.ingest import bags
 from whyte.ingest.readers import TextData, TextDataError, read_detections, watched_spans
 from whyte.query.core.keys import check_segment
 from whyte.query.core.settings import ConfigError, load
@@ -42,6 +43,7 @@ def add_fit_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--weighted", action="store_true", help="the 4th column is a weight (an aggregated count)"
     )
+    bags.add_bag_arguments(parser)
 
 
 def run_fit(args: argparse.Namespace) -> int:
@@ -60,7 +62,8 @@ def run_fit(args: argparse.Namespace) -> int:
     closed = config["site.closed"] if args.closed is None else args.closed
     if args.version < 0:
         raise ConfigError(f"--version must be >= 0, got {args.version}")
-    files = [read_detections(path, args.weighted) for path in args.files]
+    bag = bags.options_from_args(args)
+    files = [read_detections(path, args.weighted, bag) for path in args.files]
     data = fit_files(files, tz, closed, args.version, site, area, config)
     try:
         Path(args.out).write_bytes(data)
