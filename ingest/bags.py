@@ -31,9 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from whyte.ingest.readers import Origin, TextData, TextDataError
-
-__all__ = ["SUPPORTED_TYPES", "BagError", "BagOptions", "is_bag", "read_bag"]
+__all__ = ["SUPPORTED_TYPES", "BagData", "BagError", "BagOptions", "Origin", "is_bag", "read_bag"]
 
 PEOPLE = "people_msgs/msg/People"
 MEASUREMENTS = "people_msgs/msg/PositionMeasurementArray"
@@ -45,8 +43,36 @@ TF_STATIC = "/tf_static"
 MSG_DIR = Path(__file__).with_name("msg")  # people_msgs .msg texts (not in rosbags' stores)
 
 
-class BagError(TextDataError):
-    """A bag cannot be read as detections (one line naming the bag and the cause)."""
+class BagError(ValueError):
+    """A bag cannot be read as detections (one line naming the bag and the cause).
+
+    ``readers.read_detections`` turns it into its TextDataError."""
+
+
+@dataclass(frozen=True)
+class Origin:
+    """Where detections came from (a bag's topic in one frame) and the span it was watched."""
+
+    source: str  # the bag
+    topic: str
+    frame: str  # the frame the detections were recorded in
+    t0: float
+    t1: float
+
+
+@dataclass(frozen=True)
+class BagData:
+    """Rows of one topic, sorted by t, with the topic's span and where they came from."""
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    span: tuple[float, float]  # the topic's first to last message (the watched time)
+    origins: tuple[Origin, ...]
+    name: str
+
+    def __len__(self) -> int:
+        return int(self.t.size)
 
 
 @dataclass(frozen=True)
@@ -68,7 +94,7 @@ def is_bag(path: str | Path) -> bool:
     return path.suffix in {".db3", ".mcap", ".bag"}
 
 
-def read_bag(path: str | Path, options: BagOptions = BagOptions()) -> TextData:
+def read_bag(path: str | Path, options: BagOptions = BagOptions()) -> BagData:
     """Rows (t, x, y) of one topic of a bag, sorted by t; its coverage is the topic's
     first to last message, its origins (bag, topic, frame) per recorded frame."""
     path = Path(path)
@@ -123,7 +149,7 @@ def decode_cdr(raw: bytes | memoryview, msgtype: str, store: Any) -> tuple[float
     return EXTRACT[msgtype](store.deserialize_cdr(raw, msgtype))
 
 
-def _read(path: Path, options: BagOptions) -> TextData:
+def _read(path: Path, options: BagOptions) -> BagData:
     from rosbags.highlevel import AnyReader
 
     fallback = typestore(options.msg_defs)
@@ -139,14 +165,13 @@ def _read(path: Path, options: BagOptions) -> TextData:
         x, y = _to_map(x, y, runs, frames, options, path)
     order = np.argsort(t, kind="stable")
     frames_seen = sorted({f for f, _ in runs}) or [options.frame]
-    return TextData(
+    return BagData(
         t[order],
         x[order],
         y[order],
-        np.ones(t.size),
-        name=str(path),
-        coverage=np.array([span], dtype=float),
-        origins=tuple(Origin(str(path), topic, f, *span) for f in frames_seen),
+        span,
+        tuple(Origin(str(path), topic, f, *span) for f in frames_seen),
+        str(path),
     )
 
 

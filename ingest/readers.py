@@ -43,6 +43,8 @@ from typing import Any
 
 import numpy as np
 
+from whyte.ingest import bags
+from whyte.ingest.bags import Origin
 from whyte.query.core.local_days import LocalDays
 
 __all__ = [
@@ -62,17 +64,6 @@ COVERAGE_TAG = "# coverage"
 
 class TextDataError(ValueError):
     """A detection file is missing, unreadable or malformed."""
-
-
-@dataclass(frozen=True)
-class Origin:
-    """Where detections came from (a bag's topic in one frame) and the span it was watched."""
-
-    source: str  # the bag
-    topic: str
-    frame: str  # the frame the detections were recorded in
-    t0: float
-    t1: float
 
 
 @dataclass(frozen=True)
@@ -98,12 +89,9 @@ def read_detections(path: str | Path, weighted: bool = False, bag: Any = None) -
 
     `bag` is a ``whyte.ingest.bags.BagOptions`` (topic, --msg-def files, time
     source, frame, transform), used when `path` is a bag; None = its defaults.
-    Bags raise ``BagError``, a TextDataError.
     """
-    from whyte.ingest import bags
-
     if bags.is_bag(path):
-        return bags.read_bag(path, bag if bag is not None else bags.BagOptions())
+        return _read_bag(path, bag)
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".npy":
@@ -113,6 +101,22 @@ def read_detections(path: str | Path, weighted: bool = False, bag: Any = None) -
     if suffix == ".json":
         return _read_json(path, weighted)
     return read_text(path, weighted)
+
+
+def _read_bag(path: str | Path, options: Any) -> TextData:
+    try:
+        got = bags.read_bag(path, options if options is not None else bags.BagOptions())
+    except bags.BagError as exc:
+        raise TextDataError(str(exc)) from None
+    return TextData(
+        got.t,
+        got.x,
+        got.y,
+        np.ones(got.t.size),
+        name=got.name,
+        coverage=np.array([got.span], dtype=float),
+        origins=got.origins,
+    )
 
 
 def watched_spans(data: TextData, tz: str) -> np.ndarray:

@@ -14,7 +14,7 @@ from bus_stack import sorted_rows, stored_detections
 
 from whyte.ingest import bags
 from whyte.ingest.cli import main as ingest_main
-from whyte.ingest.readers import read_detections
+from whyte.ingest.readers import TextDataError, read_detections
 from whyte.trainer.cli import main as trainer_main
 
 RNG = np.random.default_rng(7)
@@ -108,7 +108,7 @@ def test_frames_checked_and_moved_by_tf_static(tmp_path):
     store = rh.typestore()
     stream, want = _people_stream(store, frame="base_laser")
     path = rh.write_bag2(tmp_path / "plain", stream)
-    with pytest.raises(bags.BagError, match="frame 'base_laser', expected 'map'"):
+    with pytest.raises(TextDataError, match="frame 'base_laser', expected 'map'"):
         read_detections(path, bag=bags.BagOptions(topic="/people"))
     yaw = math.pi / 2
     tf = rh.tf_static(store, "map", "base_laser", 10.0, 20.0, yaw)
