@@ -276,7 +276,7 @@ def test_publish_refuses_a_bad_bag_with_one_line(tmp_path, capsys):
 def test_fit_and_store_import_take_bags(tmp_path, capsys):
     from whyte.query import snapshot
     from whyte.store.cli import main as store_main
-    from whyte.store.shard import ShardReader
+    from whyte.store.reader import ShardReader
 
     store = rh.typestore()
     stream = _two_days(store)
