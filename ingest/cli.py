@@ -2,6 +2,7 @@
 
     whyte-ingest publish --config whyte.toml --robot robot1 --sim --robots 3 --days 1
     whyte-ingest publish --config whyte.toml --robot lincoln1 --file 2017-05-25.txt --speed 60
+    whyte-ingest ros2 --config whyte.toml --robot robot1 --topic /people
     whyte-ingest serve --config whyte.toml
 
 Exit codes: 0 done or stopped by SIGINT/SIGTERM (the spool keeps what is
@@ -20,6 +21,7 @@ from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
+from whyte.ingest import bags
 from whyte.ingest.spool import Spool, SpoolError
 from whyte.query.core import helptext, keys
 from whyte.query.core.bus import open_session, stop_event_on_signals, zenoh_config
@@ -179,11 +181,12 @@ def _source(args: argparse.Namespace, config: Any, robot: str, spool: Spool):
         )
     else:
         path = Path(args.file)
-        if not path.is_file():
-            raise ConfigError(f"--file {path}: no such file")
+        if not (path.is_file() or bags.is_bag(path)):
+            raise ConfigError(f"--file {path}: no such file (or rosbag2 directory)")
+        bag = bags.options_from_args(args)
         signature = _signature(
-            "lincoln", str(path.resolve()), path.stat().st_size, tz, args.start, batching
-        )
+            "lincoln", str(path.resolve()), _size(path), tz, args.start, batching
+        ) + (_signature("", bag) if bags.is_bag(path) else "")
     first_seq, start_used = spool.begin_source(signature, start)
     try:
         if args.sim:
@@ -192,11 +195,18 @@ def _source(args: argparse.Namespace, config: Any, robot: str, spool: Spool):
             )
         else:
             source = pub.lincoln_source(
-                path, start_used, tz, tuple(config["site.bounds"]), align_midnight=True
+                path, start_used, tz, tuple(config["site.bounds"]), align_midnight=True, bag=bag
             )
     except (OSError, ValueError) as exc:
         raise ConfigError(str(exc)) from None
     return source, first_seq
+
+
+def _size(path: Path) -> int:
+    """Bytes of a file, or of every file of a bag directory."""
+    if path.is_dir():
+        return sum(p.stat().st_size for p in path.iterdir() if p.is_file())
+    return path.stat().st_size
 
 
 def _signature(*parts: object) -> str:
@@ -211,6 +221,60 @@ def serve(args: argparse.Namespace, stop: threading.Event) -> int:
 
     config = load(args.config, overrides=parse_overrides(args.set))
     return run(config, stop)
+
+
+# -- ros2 ----------------------------------------------------------------------------
+
+
+def ros2(args: argparse.Namespace, stop: threading.Event) -> int:
+    from whyte.ingest import publisher as pub
+    from whyte.ingest import ros2 as live
+
+    config = load(args.config, overrides=parse_overrides(args.set))
+    robot = args.robot or config["ingest.robot"]
+    return live.run(args, config, stop, pub.stderr_log(f"whyte-ingest ros2 {robot}"))
+
+
+def _add_ros2(sub: Any) -> None:
+    r = sub.add_parser(
+        "ros2",
+        help="live detections of a ROS 2 robot from its rmw_zenoh bus, through a disk spool",
+    )
+    r.add_argument("--config", help="whyte TOML config")
+    r.add_argument(
+        "--set",
+        action="append",
+        metavar="SECTION.KEY=VALUE",
+        help="override a setting (repeatable)",
+    )
+    r.add_argument("--robot", help="robot name (default: setting ingest.robot)")
+    r.add_argument("--topic", help="ROS topic, e.g. /people (default: setting ros2.topic)")
+    r.add_argument(
+        "--type",
+        help="message type, e.g. people_msgs/msg/People (default: setting ros2.type)",
+    )
+    r.add_argument("--domain", type=int, help="ROS domain id (default: setting ros2.domain)")
+    r.add_argument("--frame", help="the map frame (default: setting ros2.frame)")
+    r.add_argument(
+        "--tf",
+        nargs=3,
+        type=float,
+        metavar=("X", "Y", "YAW"),
+        help="static transform from the detections' frame to the map frame",
+    )
+    r.add_argument(
+        "--time",
+        choices=("header", "receive"),
+        help="detection time: header stamp or receive time (default: setting ros2.time)",
+    )
+    r.add_argument(
+        "--msg-def",
+        action="append",
+        default=[],
+        metavar="TYPE=FILE",
+        help="a .msg definition for a type rosbags does not know (repeatable)",
+    )
+    r.set_defaults(func=ros2)
 
 
 # -- entry point ---------------------------------------------------------------------
@@ -232,8 +296,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--file",
         help="Lincoln-format file: t x y ... (optional 3-line header), "
-        "or a .npy n x 3 array of t, x, y",
+        "a .npy n x 3 array of t, x, y, or a ROS bag (rosbag2 directory, .db3, .mcap, "
+        ".bag; needs whyte[ros])",
     )
+    bags.add_bag_arguments(p)
     p.add_argument("--sim", action="store_true", help="replay the seeded T-junction simulator")
     p.add_argument("--robots", type=int, default=1, help="simulated robots robot1..N (--sim)")
     p.add_argument("--days", type=float, default=1.0, help="simulated days (--sim)")
@@ -274,6 +340,8 @@ def build_parser() -> argparse.ArgumentParser:
         "ingest.ack_timeout_s; negative = forever)",
     )
     p.set_defaults(func=publish)
+
+    _add_ros2(sub)
 
     s = sub.add_parser("serve", help="validate every robot's messages and forward them")
     s.add_argument("--config", help="whyte TOML config")

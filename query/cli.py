@@ -24,7 +24,7 @@ from typing import Any, NoReturn
 
 import numpy as np
 
-from whyte.query import questions, render, status
+from whyte.query import nav2_live, questions, render, status
 from whyte.query.core import keys
 from whyte.query.core.settings import ConfigError, load
 from whyte.query.coverage import WeekCoverage
@@ -134,7 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
         add(child)
         _common(child)
         child.set_defaults(run=run)
-    for name, (add, run, help_text) in status.COMMANDS.items():  # no model needed
+    for name, (add, run, help_text) in OPS_COMMANDS.items():  # no model fetched first
         child = sub.add_parser(name, help=help_text, description=help_text)
         add(child)
         _common(child, model=False)
@@ -175,6 +175,21 @@ def _add_map(p: argparse.ArgumentParser) -> None:
     out = p.add_mutually_exclusive_group()
     out.add_argument("--csv", metavar="FILE", help="write the grid as CSV (x_m, y_m, rates)")
     out.add_argument("--png", metavar="FILE", help="write a PNG image (needs whyte[png])")
+    p.add_argument(
+        "--format",
+        choices=("heat", "nav2"),
+        default="heat",
+        help="nav2: write PREFIX.pgm + PREFIX.yaml (map_server, mode raw) with the cost "
+        "P(a detection in the cell during --for) in percent, for a costmap filter mask",
+    )
+    p.add_argument("--out", metavar="PREFIX", help="output prefix of --format nav2")
+    p.add_argument(
+        "--for",
+        dest="span",
+        default="1h",
+        metavar="D",
+        help="--format nav2: the interval [--at, --at + D) the cost covers (default 1h)",
+    )
 
 
 def _add_best_time(p: argparse.ArgumentParser) -> None:
@@ -454,6 +469,10 @@ def _point(ctx: Context) -> tuple[float, float]:
 
 
 def run_map(ctx: Context) -> dict[str, Any]:
+    if ctx.args.format == "nav2":
+        return run_nav2_map(ctx)
+    if ctx.args.out:
+        raise UsageError("--out is the prefix of --format nav2")
     t = ctx.time(ctx.args.t_at, "--at")
     cell = ctx.args.cell if ctx.args.cell is not None else ctx.config["query.cell_m"]
     if not (math.isfinite(cell) and cell > 0):
@@ -506,6 +525,46 @@ def run_map(ctx: Context) -> dict[str, Any]:
         )
         print(render.heat_map(grid, title, values, QUANTITY_UNITS[ctx.args.quantity]))
     return result
+
+
+def run_nav2_map(ctx: Context) -> dict[str, Any]:
+    """PREFIX.pgm + PREFIX.yaml as nav2's map_server loads them (see query/nav2.py)."""
+    from whyte.query import nav2
+
+    if not ctx.args.out or ctx.args.csv or ctx.args.png:
+        raise UsageError("--format nav2 needs --out PREFIX (and no --csv/--png)")
+    t0 = ctx.time(ctx.args.t_at, "--at")
+    t1 = t0 + _duration(ctx.args.span, "--for")
+    cell = ctx.args.cell if ctx.args.cell is not None else ctx.config["query.cell_m"]
+    if not (math.isfinite(cell) and cell > 0):
+        raise UsageError(f"--cell must be a positive number of metres, got {cell:g}")
+    bounds = questions.model_bounds(ctx.model, ctx.config["site.bounds"])
+    try:
+        xe, ye, counts = questions.presence_counts(ctx.model, t0, t1, cell, bounds)
+        mask = nav2.mask_from_counts(counts, xe, ye)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        pgm, yml = nav2.write_map(ctx.args.out, mask)
+    except OSError as exc:
+        raise UsageError(f"cannot write {ctx.args.out}.pgm/.yaml: {exc.strerror or exc}") from None
+    if not ctx.json:
+        print(
+            f"wrote {pgm} + {yml}: {mask.width} x {mask.height} cells of {cell:g} m, "
+            f"{ctx.show(t0)}..{ctx.show(t1)} {ctx.zone_name}, max cost {int(mask.cost.max())}"
+        )
+    return {
+        "from": ctx.iso(t0),
+        "to": ctx.iso(t1),
+        "cell_m": float(cell),
+        "origin": [mask.origin_x, mask.origin_y, 0.0],
+        "width": mask.width,
+        "height": mask.height,
+        "max_cost": int(mask.cost.max()),
+        "pgm": str(pgm),
+        "yaml": str(yml),
+        "version": ctx.held.version,
+    }
 
 
 QUANTITY_UNITS = {
@@ -706,6 +765,16 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
+
+
+OPS_COMMANDS = {
+    **status.COMMANDS,
+    "costmap": (
+        nav2_live.add_arguments,
+        nav2_live.run,
+        "publish the nav2 mask live as a ROS 2 nav_msgs/OccupancyGrid on rmw_zenoh keys",
+    ),
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
