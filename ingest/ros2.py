@@ -41,6 +41,7 @@ from whyte.ingest import bags, wire
 from whyte.ingest.validate import DeadLetters
 from whyte.query import rmw
 from whyte.query.core.errors import Rejected
+from whyte.query.core.signing import Verifier
 
 Sample = tuple[str, bytes, bytes | None, float]  # key, payload, attachment, receive time
 
@@ -389,7 +390,16 @@ def run(args: Any, config: Any, stop: threading.Event, log: Callable[[str], None
         key = f"{options.domain}/{rmw.topic_segment(options.topic)}/*/*"  # any type, any hash
         with (
             open_session(zenoh_config(config)) as session,
-            pub.Publisher(session, site, robot, spool, settings, log) as publisher,
+            pub.Publisher(
+                session,
+                site,
+                robot,
+                spool,
+                settings,
+                log,
+                Verifier.from_config(config, "store"),  # only the store's signed acks trim
+                config["site.tz"],
+            ) as publisher,
         ):
             batcher = Batcher(
                 site,
