@@ -178,6 +178,8 @@ def test_costmap_published_live_as_occupancy_grid(tmp_path):
     import zenoh
     import zenoh.ext
     from query_helpers import (
+        ENV,
+        KEYS,
         REPO,
         client_config,
         finish,
@@ -190,7 +192,9 @@ def test_costmap_published_live_as_occupancy_grid(tmp_path):
     )
 
     from whyte.query.core import keys
+    from whyte.query.core.signing import ensure_key
 
+    ensure_key(KEYS, "rossite", "trainer")  # the model is signed as rossite's trainer
     snap = tmp_path / "corner.snap"
     snap.write_bytes(snapshot.dumps(corner_model(), 3, trainer="test"))
     port = free_port()
@@ -232,6 +236,7 @@ def test_costmap_published_live_as_occupancy_grid(tmp_path):
                     "0.5",
                 ],
                 cwd=REPO,
+                env=ENV,
                 stderr=subprocess.PIPE,
                 text=True,
             )
