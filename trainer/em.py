@@ -241,6 +241,9 @@ def poisson_refine(
     extra_cov: np.ndarray | None = None,
     iters: int = 10,
     tol: float = 1e-7,
+    seen_h: np.ndarray | None = None,
+    probe_h: np.ndarray | None = None,
+    peak_ratio: float = 2.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """Refit the kernels to the inhomogeneous-Poisson likelihood on the observed domain.
 
@@ -252,7 +255,12 @@ def poisson_refine(
     (b = Σ⁻¹μ, Σ⁻¹) — its optimum matches the data's moments with the
     kernel's moments *over the observed bins*, which the mixture likelihood
     cannot see — kept only if L rises and the kernel stays anchored
-    (`_plausible`); then α_j = m_j / v_j. The circle
+    (`_plausible`) and, given the hypertime points of the observed times
+    `seen_h` and of probe times over all of the week `probe_h`, its peak over
+    all times is at most `peak_ratio` times its peak over the observed times
+    (`_peak_ratio`: a narrow kernel whose tail alone touches the observed
+    bins once got α = 1.4e28 and predicted 5.5e9 detections/h at 04:00, an
+    hour never observed); then α_j = m_j / v_j. The circle
     identity cos² + sin² = 1 makes one direction per period irrelevant; it is
     projected out. Returns (means, covariances, alpha, L).
     """
@@ -284,6 +292,8 @@ def poisson_refine(
             mu_j, cov_j = new
             if not _plausible(mu_j, lo, hi):
                 continue
+            if seen_h is not None and _peak_ratio(mu_j, cov_j, seen_h, probe_h) > peak_ratio:
+                continue
             col_i, col_b = _log_kernel(z, zb, mu_j, cov_j, extra)
             v_j = float(fb @ np.exp(col_b))
             if not (v_j > 1e-300 and m[j] < 1e30 * v_j):
@@ -312,6 +322,24 @@ def _plausible(mu: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
     inside = bool(np.all(mu[:2] >= lo) and np.all(mu[:2] <= hi))
     hyper = mu[2:].reshape(-1, 2)
     return inside and bool(np.all(np.hypot(hyper[:, 0], hyper[:, 1]) <= 1.0))
+
+
+def _peak_ratio(mu: np.ndarray, cov: np.ndarray, seen_h: np.ndarray, probe_h) -> float:
+    """A kernel's peak over all probe times / its peak over the observed times.
+
+    Over space the kernel at a fixed time peaks at its time factor
+    exp(-½ (h − μ_h)ᵀ Σ_hh⁻¹ (h − μ_h)) (Σ_hh: the hypertime block), so the
+    ratio is that of the time factor's maxima, computed in logs.
+    """
+    if mu.size <= 2:
+        return 1.0
+    prec = np.linalg.inv(cov[2:, 2:])
+
+    def top(h: np.ndarray) -> float:
+        diff = h - mu[2:]
+        return float(np.max(-0.5 * np.einsum("nd,de,ne->n", diff, prec, diff)))
+
+    return float(np.exp(min(top(probe_h) - top(seen_h), 700.0)))
 
 
 def _quad_stats(z: np.ndarray):

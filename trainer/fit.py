@@ -59,6 +59,9 @@ class FitOptions:
     refine_iter: int = 50  # EM iterations on all detections after the subsample
     poisson_iter: int = 0  # Poisson-likelihood iterations over the observed domain (em.py)
     space: str = "data"  # "data": cells near detections; "bounds": the whole rectangle
+    time_floor_s: float = 0.0  # temporal smoothing floor: least spread of a kernel in time, s
+    select: bool = True  # choose the structure by forward validation (select.py)
+    select_budget_s: float = 120.0  # wall-time bound of that search
 
     def __post_init__(self) -> None:
         if self.clusters is not None and (
@@ -87,6 +90,10 @@ class FitOptions:
                 raise ValueError(f"{name} must be > 0")
         if not (np.isfinite(self.disc_diameter_m) and self.disc_diameter_m >= 0):
             raise ValueError("disc_diameter_m must be >= 0")
+        if not (np.isfinite(self.time_floor_s) and self.time_floor_s >= 0):
+            raise ValueError("time_floor_s must be >= 0")
+        if not self.select_budget_s > 0:
+            raise ValueError("select_budget_s must be > 0")
         if self.periods_s is not None and any(not p > 0 for p in self.periods_s):
             raise ValueError("periods_s must all be > 0")
 
@@ -136,7 +143,11 @@ def _fit(t, x, y, weights, domain, opt: FitOptions, progress: Progress) -> Whyte
         domain = Domain.from_data(t, x, y)
     domain = _with_space(domain, x, y, opt)
     data = prepare(t, x, y, w, domain, opt)
-    selection = None
+    selection, record = None, None
+    if opt.select:
+        from whyte.trainer.select import select_structure  # select.py builds on this module
+
+        opt, record = select_structure(t, x, y, w, domain, opt, progress)
     k = opt.clusters
     if k is None:
         k, selection = choose_clusters(t, x, y, w, domain, opt, progress)
@@ -145,6 +156,8 @@ def _fit(t, x, y, weights, domain, opt: FitOptions, progress: Progress) -> Whyte
     meta["fit_s"] = round(time.perf_counter() - started, 3)
     if selection is not None:
         meta["k_scores"] = selection
+    if record is not None:
+        meta["selection"] = record
     return WhyteModel(
         model.periods_s,
         model.means,
@@ -279,7 +292,7 @@ def fit_periods(
     d = z.shape[1]
     extra = np.zeros((d, d))
     extra[0, 0] = extra[1, 1] = disc_covariance(opt.disc_diameter_m)
-    floor = hypertime_floor(periods, opt.bin_s)
+    floor = hypertime_floor(periods, opt.bin_s, opt.time_floor_s)
     best = None
     for start in range(1 if quick else opt.n_init):
         mix = fit_mixture(
@@ -318,6 +331,8 @@ def fit_periods(
     if opt.poisson_iter <= 0:
         return model, rmsd, residual
     zb, fb = _domain_points(data, periods)
+    span = data.domain.span
+    probe = np.arange(span[0], span[1] + 14 * DAY_S, 0.5 * opt.bin_s)  # two weeks past the end
     means, covs, alpha, _ = poisson_refine(
         z,
         data.w,
@@ -328,6 +343,8 @@ def fit_periods(
         model.alpha,
         extra_cov=extra,
         iters=opt.poisson_iter,
+        seen_h=project_time(data.tc, periods),
+        probe_h=project_time(probe, periods),
     )
     return _assemble(data, z, mix, periods, extra, opt, (means, covs, alpha))
 
@@ -372,17 +389,21 @@ def _assemble(data: _Data, z, mix, periods, extra, opt: FitOptions, given=None):
     return model, rmsd, residual
 
 
-def hypertime_floor(periods, bin_s: float) -> np.ndarray:
+def hypertime_floor(periods, bin_s: float, time_floor_s: float = 0.0) -> np.ndarray:
     """Per-axis variance floor: no kernel narrower in phase than half a time bin.
 
     Hypertime points lie on circles, so a component can shrink across its
     circle without limit and the likelihood grows without bound; a phase
     resolution of half a bin (2π · bin_s / 2T per period) is all the data
     can tell anyway. Space needs no floor: the disc kernel is one.
+    `time_floor_s` (the smoothing floor of the structure selection) raises
+    it to a spread of that many seconds, 2π · time_floor_s / T in phase:
+    a crowd that comes an hour later on another day still finds a kernel.
     """
+    spread_s = max(0.5 * bin_s, time_floor_s)
     floor = [0.0, 0.0]
     for period in periods:
-        floor += [(np.pi * bin_s / period) ** 2] * 2
+        floor += [(2 * np.pi * spread_s / period) ** 2] * 2
     return np.asarray(floor)
 
 

@@ -1,0 +1,293 @@
+"""Structure selection by forward validation: clusters, periods, smoothing, Poisson refinement.
+
+The training fit cannot choose the model's structure: two days 48 h apart
+fit a 22.4 h period as well as 24 h, and a week later its phase is wrong.
+So the structure is chosen on held-out days with a rolling origin: fold i
+trains on the days before the i-th most recent day and is scored on that
+day (at most `MAX_FOLDS` folds, newest first). Stages, each starting from
+the incumbent of the last:
+
+1. periods, forward: the strongest period of the incumbent's residual on
+   the newest fold's training days (the search's ranking, span rule
+   included) and the calendar periods 24 h and 7 d whenever the training
+   days make them identifiable (24 h: always; 7 d: the fold's training days
+   span a week), whatever the span rule says; the best of them is added
+   while it wins;
+2. clusters: `CLUSTERS` besides the incumbent's;
+3. a temporal smoothing floor of `FLOOR_S` (no kernel narrower in time);
+4. Poisson refinement (`POISSON_ITER` iterations, em.py).
+
+A challenger wins when its held-out Poisson deviance (per bin, over the
+observed bins of the test days) is not higher, its held-out RMSD not higher
+by more than `RMSD_SLACK`, and the geometric mean of the two ratios lower by
+at least `MIN_GAIN` (near-ties keep the simpler model). So no choice ever
+raises the held-out deviance. With one observed day nothing can be
+validated: the defaults stand (and the period search runs as before); with
+two, one fold of one training day: 7 d cannot be validated. The record of
+what was tried and why goes into the snapshot metadata (compact).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from whyte.trainer.domain import DAY_S, Domain
+from whyte.trainer.fit import (
+    FitOptions,
+    _Data,
+    fit_periods,
+    predicted_histogram,
+    prepare,
+)
+from whyte.trainer.periods import candidate_periods, strongest_period
+
+WEEK_S = 7 * DAY_S
+CALENDAR_S = (DAY_S, WEEK_S)
+CLUSTERS = (2, 5, 8)
+FLOOR_S = 3600.0
+POISSON_ITER = 10
+MAX_FOLDS = 2
+RMSD_SLACK = 0.02
+MIN_GAIN = 0.005
+
+Progress = Callable[[str], None] | None
+
+
+@dataclass(frozen=True)
+class Structure:
+    """One candidate: what the selection varies."""
+
+    periods_s: tuple[float, ...]
+    clusters: int
+    time_floor_s: float = 0.0
+    poisson_iter: int = 0
+
+    def label(self) -> str:
+        """Compact name: ``k3 24h+168h f1h p10`` (the snapshot keeps these)."""
+        periods = "+".join(f"{p / 3600:.4g}h" for p in self.periods_s) or "static"
+        text = f"k{self.clusters} {periods}"
+        if self.time_floor_s > 0:
+            text += f" f{self.time_floor_s / 3600:.3g}h"
+        if self.poisson_iter > 0:
+            text += f" p{self.poisson_iter}"
+        return text
+
+
+@dataclass(frozen=True)
+class Score:
+    rmsd: float
+    deviance: float  # mean Poisson deviance per observed bin
+
+    def beats(self, other: Score) -> bool:
+        r = self.rmsd / max(other.rmsd, 1e-300)
+        d = self.deviance / max(other.deviance, 1e-300)
+        return d <= 1.0 and r <= 1.0 + RMSD_SLACK and math.sqrt(r * d) < 1.0 - MIN_GAIN
+
+
+@dataclass
+class _Fold:
+    train: _Data
+    test: _Data
+    test_day: float  # UTC midnight of the held-out day
+
+
+def select_structure(
+    t, x, y, w, domain: Domain, opt: FitOptions, progress: Progress = None
+) -> tuple[FitOptions, dict]:
+    """The options of the chosen structure and the record of the choice."""
+    say = progress or (lambda _line: None)
+    started = time.perf_counter()
+    deadline = started + opt.select_budget_s
+    base = Structure(tuple(opt.periods_s or ()), int(opt.clusters or 3))
+    folds = _folds(t, x, y, w, domain, opt)
+    record: dict = {"folds": len(folds)}
+    if not folds:
+        record["note"] = "one observed day: nothing validated, defaults and period search kept"
+        say("selection: one observed day, nothing to validate on")
+        return replace(opt, select=False), record
+    work = replace(opt, select=False, n_init=1, refine_iter=min(opt.refine_iter, 10))
+    tried: dict[Structure, Score] = {}
+    with ThreadPoolExecutor(max_workers=_workers()) as pool:
+
+        def score_all(cands: list[Structure]) -> None:
+            fresh = [c for c in cands if c not in tried]
+            jobs = [(c, f) for c in fresh for f in folds]
+            results = list(pool.map(lambda job: _fold_error(job[0], job[1], work), jobs))
+            for c in fresh:
+                mine = [r for (cand, _), r in zip(jobs, results, strict=True) if cand is c]
+                tried[c] = _combine(mine)
+                say(
+                    f"selection: {c.label()}: held-out RMSD {tried[c].rmsd:.4g}, "
+                    f"deviance {tried[c].deviance:.4g}"
+                )
+
+        best = base
+        score_all([best])
+        stages = []
+        if opt.periods_s is None:
+            stages.append("periods")
+            best = _period_stage(best, folds, work, tried, score_all, deadline)
+        for stage, make in (
+            ("clusters", lambda b: [replace(b, clusters=k) for k in CLUSTERS if k != b.clusters]),
+            ("floor", lambda b: [replace(b, time_floor_s=FLOOR_S)]),
+            ("poisson", lambda b: [replace(b, poisson_iter=POISSON_ITER)]),
+        ):
+            if time.perf_counter() > deadline:
+                record["budget"] = f"stopped before {stage}"
+                break
+            stages.append(stage)
+            best = _challenge(best, make(best), tried, score_all)
+    record.update(_summary(best, base, tried, folds, opt, stages))
+    record["s"] = round(time.perf_counter() - started, 2)
+    say(f"selection: chose {best.label()} ({record['why']})")
+    chosen = replace(
+        opt,
+        select=False,
+        clusters=best.clusters,
+        periods_s=best.periods_s,
+        time_floor_s=best.time_floor_s,
+        poisson_iter=best.poisson_iter,
+    )
+    return chosen, record
+
+
+def _period_stage(best, folds, work, tried, score_all, deadline) -> Structure:
+    """Add periods forward while one of the proposals wins on the held-out days."""
+    while len(best.periods_s) < work.max_periods and time.perf_counter() < deadline:
+        proposals = _proposals(best, folds[0], work)
+        if not proposals:
+            break
+        challenger = _challenge(
+            best, [replace(best, periods_s=p) for p in proposals], tried, score_all
+        )
+        if challenger is best:
+            break
+        best = challenger
+    return best
+
+
+def _proposals(best: Structure, fold: _Fold, opt: FitOptions) -> list[tuple[float, ...]]:
+    """The search's next period on the newest fold's training days, and the calendar ones."""
+    model_opt = replace(opt, time_floor_s=best.time_floor_s, poisson_iter=0)
+    _, _, residual = fit_periods(fold.train, best.periods_s, best.clusters, model_opt)
+    span = fold.train.domain.span
+    candidates = candidate_periods(opt.min_period_s, opt.max_period_s, span[1] - span[0])
+    found, _ = strongest_period(
+        fold.train.tc, residual, fold.train.frac, candidates, best.periods_s
+    )
+    offered = [] if found is None else [found]
+    for period in identifiable_calendar(fold.train):
+        if period not in offered:
+            offered.append(period)
+    used = np.asarray(best.periods_s)
+    fresh = [p for p in offered if not (used.size and np.any(np.abs(used - p) < 1e-3 * p))]
+    return [(*best.periods_s, p) for p in fresh]
+
+
+def identifiable_calendar(data: _Data) -> list[float]:
+    """Calendar periods these training days can identify: 24 h always, 7 d over a week."""
+    span = data.domain.span
+    return [p for p in CALENDAR_S if p <= DAY_S or span[1] - span[0] >= p - 1.0]
+
+
+def _challenge(best: Structure, cands: list[Structure], tried, score_all) -> Structure:
+    score_all(cands)
+    winners = [c for c in cands if tried[c].beats(tried[best])]
+    if not winners:
+        return best
+    return min(winners, key=lambda c: (tried[c].deviance, tried[c].rmsd))
+
+
+def _fold_error(cand: Structure, fold: _Fold, work: FitOptions) -> tuple[float, float, int]:
+    """(squared error, deviance, bins) of the candidate fitted on the fold, on its test day."""
+    opt = replace(work, time_floor_s=cand.time_floor_s, poisson_iter=cand.poisson_iter)
+    k = min(cand.clusters, fold.train.w.size)
+    model, _, _ = fit_periods(fold.train, cand.periods_s, k, opt)
+    pred = predicted_histogram(model, fold.test)
+    obs = fold.test.hist * fold.test.inside
+    sq = float(np.sum((pred - obs) ** 2))
+    return (
+        sq,
+        poisson_deviance(pred, obs, fold.test.inside),
+        fold.test.tc.size * int(fold.test.inside.sum()),
+    )
+
+
+def poisson_deviance(pred: np.ndarray, obs: np.ndarray, inside: np.ndarray) -> float:
+    """Σ 2 (y log(y/μ) − (y − μ)) over the bins inside the domain (μ floored at 1e-9)."""
+    mu = np.maximum(pred, 1e-9)
+    term = np.where(obs > 0, obs * np.log(np.maximum(obs, 1e-300) / mu), 0.0) - (obs - mu)
+    return float(2.0 * np.sum(term * inside))
+
+
+def _combine(results: list[tuple[float, float, int]]) -> Score:
+    sq = sum(r[0] for r in results)
+    dev = sum(r[1] for r in results)
+    bins = max(1, sum(r[2] for r in results))
+    return Score(float(np.sqrt(sq / bins)), float(dev / bins))
+
+
+def _folds(t, x, y, w, domain: Domain, opt: FitOptions) -> list[_Fold]:
+    """Rolling origin: the newest observed days held out in turn, each after the days before."""
+    days = np.unique(np.floor(t[domain.contains_time(t)] / DAY_S))
+    folds = []
+    for day in days[::-1][: min(MAX_FOLDS, days.size - 1)]:
+        test_span = np.array([[day * DAY_S, (day + 1) * DAY_S]])
+        before = np.array([[domain.span[0], day * DAY_S]])
+        train_t = t < day * DAY_S
+        test_t = (t >= day * DAY_S) & (t < (day + 1) * DAY_S)
+        train_dom = domain.within(before)
+        test_dom = domain.within(test_span)
+        try:
+            train = prepare(t[train_t], x[train_t], y[train_t], w[train_t], train_dom, opt)
+            test = prepare(t[test_t], x[test_t], y[test_t], w[test_t], test_dom, opt)
+        except ValueError:  # a day with nothing inside the domain: no fold
+            continue
+        folds.append(_Fold(train, test, float(day * DAY_S)))
+    return folds
+
+
+def _summary(best, base, tried, folds, opt, stages) -> dict:
+    """Compact record: folds, what was tried with its held-out scores, the winner, why."""
+    rows = [[c.label(), _sig(s.rmsd), _sig(s.deviance)] for c, s in tried.items()]
+    newest = folds[0].train
+    not_validated = []
+    if WEEK_S not in identifiable_calendar(newest):
+        not_validated.append("7 d (training days span under a week)")
+    if len(folds) == 1:
+        not_validated.append("one fold only (one day held out)")
+    why = (
+        "the defaults: no challenger lowered the held-out deviance"
+        if best == base
+        else f"held-out deviance {_sig(tried[best].deviance)} vs {_sig(tried[base].deviance)}, "
+        f"RMSD {_sig(tried[best].rmsd)} vs {_sig(tried[base].rmsd)} (defaults)"
+    )
+    out = {
+        "test_days": [_day(f.test_day) for f in folds],
+        "stages": stages,
+        "tried": rows,
+        "chosen": best.label(),
+        "why": why,
+    }
+    if not_validated:
+        out["not_validated"] = not_validated
+    return out
+
+
+def _workers() -> int:
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+def _sig(value: float) -> float:
+    return float(f"{value:.4g}")
+
+
+def _day(t: float) -> str:
+    return time.strftime("%Y-%m-%d", time.gmtime(t))
