@@ -22,7 +22,12 @@ def _hour_count(model, t0):
 def weekday_fit():
     sim, det = sim_sample(21)
     domain = Domain.from_coverage(det.coverage, BOUNDS)
-    return sim, det, domain, fit(det.t, det.x, det.y, domain=domain)
+    return (
+        sim,
+        det,
+        domain,
+        fit(det.t, det.x, det.y, domain=domain, options=FitOptions(select=False)),
+    )
 
 
 def test_search_finds_24_h_then_7_d_from_weekday_office_hours(weekday_fit):
@@ -37,7 +42,7 @@ def test_search_finds_24_h_then_7_d_from_weekday_office_hours(weekday_fit):
 
 def test_the_plain_transform_aliases_where_the_least_squares_one_does_not(weekday_fit):
     _, det, domain, _ = weekday_fit
-    opt = FitOptions()
+    opt = FitOptions(select=False)
     data = prepare(det.t, det.x, det.y, np.ones(len(det)), domain, opt)
     _, _, residual = fit_periods(data, (), 3, opt)
     periods = candidate_periods(2 * H, 14 * DAY_S)
@@ -54,7 +59,7 @@ def test_both_periods_are_kept_when_whole_weeks_are_watched():
         det.x,
         det.y,
         domain=Domain.from_coverage(det.coverage, BOUNDS),
-        options=FitOptions(max_periods=2),
+        options=FitOptions(select=False, max_periods=2),
     )
     found = sorted(model.periods_s)
     assert len(found) == 2
@@ -68,7 +73,7 @@ def test_predictions_summed_over_the_observed_training_bins_equal_the_training_w
     rng = np.random.default_rng(5)
     w = rng.integers(1, 4, len(det)).astype(float)
     domain = Domain.from_coverage(det.coverage, BOUNDS, closed_hours=closed)
-    opt = FitOptions(periods_s=(DAY_S,))
+    opt = FitOptions(select=False, periods_s=(DAY_S,))
     model = fit(det.t, det.x, det.y, weights=w, domain=domain, options=opt)
     # the same bins as fit(): it adds the cell mask estimated from the data
     data = prepare(det.t, det.x, det.y, w, _masked(domain, det), opt)
@@ -79,7 +84,7 @@ def test_predictions_summed_over_the_observed_training_bins_equal_the_training_w
 def _masked(domain, det):
     from whyte.trainer.fit import _with_space
 
-    return _with_space(domain, det.x, det.y, FitOptions())
+    return _with_space(domain, det.x, det.y, FitOptions(select=False))
 
 
 # -- coverage -------------------------------------------------------------------
@@ -103,7 +108,7 @@ def short_afternoons():
 
 def test_unobserved_afternoons_are_not_learned_as_empty(short_afternoons):
     sim, t, x, y, spans, full = short_afternoons
-    opt = FitOptions(periods_s=(DAY_S,))
+    opt = FitOptions(select=False, periods_s=(DAY_S,))
     honest = fit(t, x, y, domain=Domain.from_coverage(spans, BOUNDS), options=opt)
     naive = fit(t, x, y, domain=Domain.from_coverage(full, BOUNDS), options=opt)
     tuesday, monday = MONDAY + 7 * DAY_S + DAY_S, MONDAY + 7 * DAY_S
@@ -118,7 +123,7 @@ def test_unobserved_afternoons_are_not_learned_as_empty(short_afternoons):
 
 def test_closed_hours_make_nights_empty_and_leave_days_alone():
     sim, det = sim_sample(14)
-    opt = FitOptions(periods_s=(DAY_S,))
+    opt = FitOptions(select=False, periods_s=(DAY_S,))
     closed = Domain.from_coverage(det.coverage, BOUNDS, closed_hours="19:00-07:00")
     model = fit(det.t, det.x, det.y, domain=closed, options=opt)
     wednesday = MONDAY + 9 * DAY_S
@@ -131,7 +136,7 @@ def test_closed_hours_make_nights_empty_and_leave_days_alone():
 
 def test_without_coverage_the_domain_is_estimated_from_the_data():
     sim, det = sim_sample(14)
-    model = fit(det.t, det.x, det.y, options=FitOptions(periods_s=(DAY_S,)))
+    model = fit(det.t, det.x, det.y, options=FitOptions(select=False, periods_s=(DAY_S,)))
     wednesday = MONDAY + 9 * DAY_S
     for hour in (12, 16):
         truth = sim.expected_count(wednesday + hour * H, wednesday + (hour + 1) * H)
@@ -166,7 +171,7 @@ def test_fast_disc_path_matches_the_plain_mixture_on_materialised_points():
 
 def test_weights_act_like_repeated_detections():
     _, det = sim_sample(7, per_day=800.0)
-    opt = FitOptions(periods_s=(DAY_S,), subsample=None)
+    opt = FitOptions(select=False, periods_s=(DAY_S,), subsample=None)
     domain = Domain.from_coverage(det.coverage, BOUNDS)
     weighted = fit(det.t, det.x, det.y, weights=np.full(len(det), 2.0), domain=domain, options=opt)
     rep = [np.repeat(a, 2) for a in (det.t, det.x, det.y)]
@@ -182,7 +187,11 @@ def test_results_are_stable_across_seeds(weekday_fit, periods):
     rmsds = []
     for seed in range(4):
         model = fit(
-            det.t, det.x, det.y, domain=domain, options=FitOptions(seed=seed, periods_s=periods)
+            det.t,
+            det.x,
+            det.y,
+            domain=domain,
+            options=FitOptions(select=False, seed=seed, periods_s=periods),
         )
         rmsds.append(model.metadata["rmsd"][-1])
     assert (max(rmsds) - min(rmsds)) / min(rmsds) < 0.01
@@ -191,8 +200,12 @@ def test_results_are_stable_across_seeds(weekday_fit, periods):
 def test_same_seed_same_model():
     _, det = sim_sample(7)
     domain = Domain.from_coverage(det.coverage, BOUNDS)
-    a = fit(det.t, det.x, det.y, domain=domain, options=FitOptions(periods_s=(DAY_S,)))
-    b = fit(det.t, det.x, det.y, domain=domain, options=FitOptions(periods_s=(DAY_S,)))
+    a = fit(
+        det.t, det.x, det.y, domain=domain, options=FitOptions(select=False, periods_s=(DAY_S,))
+    )
+    b = fit(
+        det.t, det.x, det.y, domain=domain, options=FitOptions(select=False, periods_s=(DAY_S,))
+    )
     assert np.array_equal(a.means, b.means) and np.array_equal(a.alpha, b.alpha)
 
 
@@ -204,7 +217,7 @@ def test_cluster_count_is_chosen_on_held_out_days():
         det.x,
         det.y,
         domain=Domain.from_coverage(det.coverage, BOUNDS),
-        options=FitOptions(clusters=None, cluster_range=(1, 4), max_periods=1),
+        options=FitOptions(select=False, clusters=None, cluster_range=(1, 4), max_periods=1),
     )
     scores = model.metadata["k_scores"]
     assert set(scores) == {"1", "2", "3", "4"}
@@ -215,7 +228,10 @@ def test_cluster_count_is_chosen_on_held_out_days():
 def test_one_day_falls_back_to_poisson_thinning():
     _, det = sim_sample(1, per_day=3000.0)
     model = fit(
-        det.t, det.x, det.y, options=FitOptions(clusters=None, cluster_range=(1, 3), max_periods=1)
+        det.t,
+        det.x,
+        det.y,
+        options=FitOptions(select=False, clusters=None, cluster_range=(1, 3), max_periods=1),
     )
     assert set(model.metadata["k_scores"]) == {"1", "2", "3"}
     assert model.n_clusters >= 2
@@ -268,7 +284,7 @@ def test_lincoln_whyte_beats_mean_on_the_next_day():
     if not (LINCOLN / "2017-05-25.txt").exists():
         pytest.skip(f"Lincoln sample data set not found at {LINCOLN}")
     train, test = lincoln_day("2017-05-25.txt"), lincoln_day("2017-05-26.txt")
-    model = fit(*train)
+    model = fit(*train, options=FitOptions(select=False))
     cell, bin_s = 0.5, 1800.0
     xs, ys = np.concatenate([train[1], test[1]]), np.concatenate([train[2], test[2]])
     xe = np.arange(np.floor(xs.min()), xs.max() + cell, cell)
@@ -293,7 +309,7 @@ def test_screening_picks_among_shortlisted_periods_by_rmsd():
         det.x,
         det.y,
         domain=Domain.from_coverage(det.coverage, BOUNDS),
-        options=FitOptions(screen=2, max_periods=1),
+        options=FitOptions(select=False, screen=2, max_periods=1),
     )
     assert model.periods_s.tolist() == [DAY_S]  # 24 h beats the window's 4 h comb on RMSD
 
@@ -328,8 +344,10 @@ def test_the_model_section_defaults_are_fit_options_defaults():
 def test_poisson_refinement_fits_the_observed_window_and_keeps_the_mass():
     _, det = sim_sample(14)
     domain = Domain.from_coverage(det.coverage, BOUNDS)
-    base = fit(det.t, det.x, det.y, domain=domain, options=FitOptions(periods_s=(DAY_S,)))
-    opt = FitOptions(periods_s=(DAY_S,), poisson_iter=5)
+    base = fit(
+        det.t, det.x, det.y, domain=domain, options=FitOptions(select=False, periods_s=(DAY_S,))
+    )
+    opt = FitOptions(select=False, periods_s=(DAY_S,), poisson_iter=5)
     refined = fit(det.t, det.x, det.y, domain=domain, options=opt)
     assert refined.metadata["rmsd"][0] < 0.97 * base.metadata["rmsd"][0]
     data = prepare(det.t, det.x, det.y, np.ones(len(det)), _masked(domain, det), opt)

@@ -39,7 +39,11 @@ def fitted():
     _, det = sim_sample(14)
     domain = Domain.from_coverage(det.coverage, BOUNDS)
     return fit(
-        det.t, det.x, det.y, domain=domain, options=FitOptions(periods_s=(86_400.0, 604_800.0))
+        det.t,
+        det.x,
+        det.y,
+        domain=domain,
+        options=FitOptions(select=False, periods_s=(86_400.0, 604_800.0)),
     )
 
 

@@ -43,7 +43,7 @@ def fitted():
     sim = Simulator(seed=3, detections_per_day=3000.0, tz=TZ)
     data = sim.sample(START.timestamp(), 14, watch=(6.0, 21.0))
     domain = Domain.from_coverage(data.coverage, BOUNDS)
-    options = FitOptions(clusters=3, periods_s=(86_400.0, 604_800.0), seed=0)
+    options = FitOptions(select=False, clusters=3, periods_s=(86_400.0, 604_800.0), seed=0)
     return fit(data.t, data.x, data.y, domain=domain, options=options)
 
 
@@ -296,7 +296,7 @@ def test_best_time_with_the_periods_the_trainer_searched(capsys, tmp_path):
         data.x,
         data.y,
         domain=Domain.from_coverage(data.coverage, BOUNDS),
-        options=FitOptions(clusters=3, seed=0),
+        options=FitOptions(select=False, clusters=3, seed=0),
     )
     assert any(abs(p - 86_400.0) < 600 for p in model.periods_s), model.periods_s
     path = tmp_path / "searched.snap"

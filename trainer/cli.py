@@ -12,6 +12,7 @@ import argparse
 import json
 import sys
 from collections.abc import Callable
+from pathlib import Path
 
 from whyte.ingest import bags
 from whyte.ingest.readers import TextDataError, read_detections
@@ -61,7 +62,6 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--train",
         nargs="+",
-        required=True,
         metavar="FILE",
         help="training files: text (t x y [...] per line, optional range header), CSV, "
         ".npy, a whyte-store JSON export or a ROS bag (needs whyte[ros])",
@@ -69,9 +69,33 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--test",
         nargs="+",
-        required=True,
         metavar="FILE",
         help="test files, later than the training files",
+    )
+    parser.add_argument(
+        "--protocol",
+        choices=("lodo", "forward"),
+        default=None,
+        help="instead of --train/--test: rotations over --days files (one day each): "
+        "lodo = each day held out in turn (moved on by whole weeks if it precedes the "
+        "training), forward = train on the days before, test on the next; "
+        "prints each rotation and the median and worst ratio across them",
+    )
+    parser.add_argument(
+        "--days", nargs="+", metavar="FILE", help="the day files of --protocol (one day each)"
+    )
+    parser.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="also write result.json, whyte.snap, bins.csv and (with the plot extra) "
+        "ratios.png and series.png into DIR (a subfolder per rotation)",
+    )
+    parser.add_argument(
+        "--no-select",
+        dest="select",
+        action="store_false",
+        help="whyte without its structure selection (fixed clusters, period search)",
     )
     parser.add_argument(
         "--json", action="store_true", help="print one JSON object on stdout instead of tables"
@@ -137,14 +161,16 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
 def run_evaluate(args: argparse.Namespace) -> int:
     from whyte.trainer.evaluate import (
         EvalOptions,
+        EvaluationError,
         check_options,
         check_samples,
-        evaluate,
         format_report,
         parse_bins,
         parse_cells,
         sample_of,
     )
+    from whyte.trainer.evaluation.protocols import run_protocol
+    from whyte.trainer.evaluation.report import format_summary
 
     def progress(message: str) -> None:
         print(f"evaluate: {message}", file=sys.stderr, flush=True)
@@ -158,21 +184,62 @@ def run_evaluate(args: argparse.Namespace) -> int:
         clusters=args.clusters,
         seed=args.seed,
         periods_s=args.periods,
+        select=args.select,
     )
     check_options(options)
     bag = bags.options_from_args(args)
+    out = Path(args.out) if args.out else None
+    if args.protocol is not None:
+        if args.train or args.test or not args.days:
+            raise EvaluationError("--protocol takes --days FILE... instead of --train/--test")
+        days = [read_detections(p, args.weighted, bag) for p in args.days]
+
+        def one(rotation, prefix: str) -> dict:
+            train = sample_of(rotation.train, options, "--days")
+            test = sample_of([rotation.test], options, "--days")
+            return _evaluate_once(
+                train, test, options, lambda m: progress(prefix + m), out, rotation
+            )
+
+        result = run_protocol(days, args.protocol, options, one, progress)
+        if out is not None:
+            (out / "summary.json").write_text(json.dumps(result["summary"]) + "\n", "utf-8")
+        if args.json:
+            print(json.dumps(result, sort_keys=False))
+        else:
+            for rot in result["rotations"]:
+                print(f"== test {rot['test']} (train on the other days) ==")
+                print(format_report(rot["result"]))
+            print(format_summary(result["summary"]), end="")
+        return 0
+    if not args.train or not args.test or args.days:
+        raise EvaluationError("give --train FILE... and --test FILE... (or --protocol and --days)")
     train = sample_of(
         [read_detections(p, args.weighted, bag) for p in args.train], options, "--train"
     )
     test = sample_of([read_detections(p, args.weighted, bag) for p in args.test], options, "--test")
     check_samples(train, test)
     progress(f"{len(train)} training and {len(test)} test detections")
-    result = evaluate(train, test, options, progress)
+    result = _evaluate_once(train, test, options, progress, out, None)
     if args.json:
         print(json.dumps(result, sort_keys=False))
     else:
         print(format_report(result), end="")
     return 0
+
+
+def _evaluate_once(train, test, options, progress, out: Path | None, rotation) -> dict:
+    """One evaluation; with --out, its files (in a folder per rotation)."""
+    from whyte.trainer.evaluate import evaluate
+    from whyte.trainer.evaluation.output import write_outputs
+
+    keep: dict = {}
+    result = evaluate(train, test, options, progress, keep=keep)
+    if out is not None:
+        folder = out if rotation is None else out / rotation.label.split(" ")[0]
+        for line in write_outputs(folder, result, keep):
+            progress(f"wrote {line}")
+    return result
 
 
 # -- serve, run-once ----------------------------------------------------------------

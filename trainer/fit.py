@@ -45,6 +45,7 @@ class FitOptions:
     max_periods: int = 4
     screen: int = 0  # >0: shortlist this many per ranking and pick by RMSD (slower)
     periods_s: tuple[float, ...] | None = None  # fixed periods: no search
+    offer_periods_s: tuple[float, ...] = ()  # further periods the selection tries (e.g. shifts)
     disc_diameter_m: float = 0.5
     stencil_points: int = DEFAULT_POINTS
     init: str = "poisson"

@@ -11,8 +11,8 @@ the incumbent of the last:
    the newest fold's training days (the search's ranking, span rule
    included) and the calendar periods 24 h and 7 d whenever the training
    days make them identifiable (24 h: always; 7 d: the fold's training days
-   span a week), whatever the span rule says; the best of them is added
-   while it wins;
+   span a week), whatever the span rule says, and any `offer_periods_s`;
+   the best of them is added while it wins;
 2. clusters: `CLUSTERS` besides the incumbent's;
 3. a temporal smoothing floor of `FLOOR_S` (no kernel narrower in time);
 4. Poisson refinement (`POISSON_ITER` iterations, em.py).
@@ -30,13 +30,16 @@ what was tried and why goes into the snapshot metadata (compact).
 from __future__ import annotations
 
 import math
+import multiprocessing
 import os
+import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from whyte.trainer.domain import DAY_S, Domain
 from whyte.trainer.fit import (
@@ -56,6 +59,7 @@ POISSON_ITER = 10
 MAX_FOLDS = 2
 RMSD_SLACK = 0.02
 MIN_GAIN = 0.005
+PARALLEL_MIN = 50_000  # detections: below, two spawned workers cost more than they save
 
 Progress = Callable[[str], None] | None
 
@@ -112,14 +116,19 @@ def select_structure(
         record["note"] = "one observed day: nothing validated, defaults and period search kept"
         say("selection: one observed day, nothing to validate on")
         return replace(opt, select=False), record
-    work = replace(opt, select=False, n_init=1, refine_iter=min(opt.refine_iter, 10))
+    work = replace(opt, select=False, refine_iter=min(opt.refine_iter, 10))
     tried: dict[Structure, Score] = {}
-    with ThreadPoolExecutor(max_workers=_workers()) as pool:
+    pool = _pool(folds, work)
+    record["workers"] = 1 if pool is None else _workers()
+    try:
 
         def score_all(cands: list[Structure]) -> None:
             fresh = [c for c in cands if c not in tried]
-            jobs = [(c, f) for c in fresh for f in folds]
-            results = list(pool.map(lambda job: _fold_error(job[0], job[1], work), jobs))
+            jobs = [(c, i) for c in fresh for i in range(len(folds))]
+            if pool is None:
+                results = [_fold_error(c, folds[i], work) for c, i in jobs]
+            else:
+                results = list(pool.map(_task, *zip(*jobs, strict=True)))
             for c in fresh:
                 mine = [r for (cand, _), r in zip(jobs, results, strict=True) if cand is c]
                 tried[c] = _combine(mine)
@@ -144,6 +153,9 @@ def select_structure(
                 break
             stages.append(stage)
             best = _challenge(best, make(best), tried, score_all)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     record.update(_summary(best, base, tried, folds, opt, stages))
     record["s"] = round(time.perf_counter() - started, 2)
     say(f"selection: chose {best.label()} ({record['why']})")
@@ -183,7 +195,7 @@ def _proposals(best: Structure, fold: _Fold, opt: FitOptions) -> list[tuple[floa
         fold.train.tc, residual, fold.train.frac, candidates, best.periods_s
     )
     offered = [] if found is None else [found]
-    for period in identifiable_calendar(fold.train):
+    for period in (*identifiable_calendar(fold.train), *opt.offer_periods_s):
         if period not in offered:
             offered.append(period)
     used = np.asarray(best.periods_s)
@@ -283,6 +295,45 @@ def _summary(best, base, tried, folds, opt, stages) -> dict:
 
 def _workers() -> int:
     return max(1, min(2, os.cpu_count() or 1))
+
+
+# -- the worker pool: candidates are independent -------------------------------------
+_STATE: dict = {}
+
+
+def _pool(folds: list[_Fold], work: FitOptions) -> ProcessPoolExecutor | None:
+    """Two spawned workers holding the folds, or None (serial) for small data or one core.
+
+    Spawn, never fork: the trainer service fits in a worker it spawned after
+    its zenoh session opened, and a fork would copy that session's threads.
+    Threads measured no faster than serial here (the EM's arrays are small:
+    the GIL, not numpy, bounds them).
+    """
+    size = sum(f.train.w.size for f in folds)
+    if _workers() < 2 or size < PARALLEL_MIN:
+        return None
+    return ProcessPoolExecutor(
+        max_workers=_workers(),
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_init_worker,
+        initargs=(folds, work, os.getpid()),
+    )
+
+
+def _init_worker(folds: list[_Fold], work: FitOptions, parent: int) -> None:
+    _STATE.update(folds=folds, work=work, limits=threadpool_limits(limits=1, user_api="blas"))
+    threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
+
+
+def _exit_with_parent(parent: int) -> None:
+    """A worker whose parent was killed (a stopped trainer) ends instead of lingering."""
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(0)
+
+
+def _task(cand: Structure, fold: int) -> tuple[float, float, int]:
+    return _fold_error(cand, _STATE["folds"][fold], _STATE["work"])
 
 
 def _sig(value: float) -> float:

@@ -317,7 +317,9 @@ class FitRun:
     """One fit in its own process, started with spawn (never fork once a session exists).
 
     A process per fit (not a pool) can be terminated when the trainer stops
-    mid-fit, and returns its memory when done.
+    mid-fit, and returns its memory when done. It is not daemonic so that the
+    structure selection can start its own (spawned) workers; it ends with
+    its parent all the same (`_exit_with_parent`).
     """
 
     _context = multiprocessing.get_context("spawn")
@@ -325,7 +327,7 @@ class FitRun:
     def __init__(self, job: Job) -> None:
         self._results, sender = self._context.Pipe(duplex=False)
         self._process = self._context.Process(
-            target=_fit_in_worker, args=(job, sender), daemon=True, name="whyte-fit"
+            target=_fit_in_worker, args=(job, sender), daemon=False, name="whyte-fit"
         )
         self._process.start()
         sender.close()

@@ -24,4 +24,6 @@ def fit_options(config: Config) -> FitOptions:
         cell_m=model.cell_m,
         bin_s=model.bin_s,
         seed=model.seed,
+        select=model.select,
+        select_budget_s=model.select_budget_s,
     )

@@ -649,6 +649,12 @@ class ModelSettings(Section):
         1800.0, "Basic volume: time bin in seconds (volumes, RMSD, spectrum).", POSITIVE
     )
     seed: int = setting(0, "Random seed of the fit (subsampling, seeding).", NOT_NEGATIVE)
+    select: bool = setting(
+        True,
+        "Choose clusters, periods, smoothing floor and Poisson refinement on held-out days "
+        "(forward validation); false = the fixed clusters and the period search.",
+    )
+    select_budget_s: float = setting(120.0, "Wall-time bound of that selection, s.", POSITIVE)
 
     def check(self) -> None:
         if self.min_period_s > self.max_period_s:

@@ -1,0 +1,116 @@
+"""Structure selection by forward validation (trainer/select.py) and the Poisson guard."""
+
+import numpy as np
+import pytest
+from model_helpers import BOUNDS, DAY_S, LINCOLN, lincoln_day, sim_sample
+
+from whyte.query import snapshot
+from whyte.query.model import project_time
+from whyte.trainer.domain import Domain
+from whyte.trainer.em import _peak_ratio
+from whyte.trainer.fit import FitOptions, fit
+
+WEEK_S = 7 * DAY_S
+PLANTED_S = 37 * 3600.0  # a period the simulator does not have
+
+
+@pytest.fixture(scope="module")
+def ten_days():
+    """Ten consecutive days (Monday to the next Wednesday), daily and weekly rhythms."""
+    _, det = sim_sample(10, per_day=3000.0, weekdays_only=False)
+    return det, Domain.from_coverage(det.coverage, BOUNDS)
+
+
+def _select(det, domain, **kwargs):
+    options = FitOptions(offer_periods_s=(PLANTED_S,), **kwargs)
+    return fit(det.t, det.x, det.y, domain=domain, options=options)
+
+
+@pytest.fixture(scope="module")
+def selected(ten_days):
+    return _select(*ten_days)
+
+
+def _has(periods, period):
+    return any(abs(p / period - 1) < 1e-3 for p in periods)
+
+
+def test_selection_keeps_24_h_and_7_d_and_rejects_a_planted_period(selected):
+    record = selected.metadata["selection"]
+    assert _has(selected.periods_s, DAY_S) and _has(selected.periods_s, WEEK_S), record
+    assert not _has(selected.periods_s, PLANTED_S)
+    labels = [row[0] for row in record["tried"]]
+    assert any("37h" in label for label in labels)  # it was tried and lost on held-out days
+    assert record["folds"] == 2 and record["chosen"] in labels
+
+
+def test_the_selection_record_round_trips_in_a_snapshot_of_at_most_2_kib(selected):
+    data = snapshot.dumps(selected, 1)
+    assert len(data) <= 2048
+    assert snapshot.loads(data).metadata["selection"] == selected.metadata["selection"]
+
+
+def test_selection_is_stable_across_seeds(ten_days, selected):
+    for seed in (1, 2):
+        other = _select(*ten_days, seed=seed)
+        assert sorted(other.periods_s) == sorted(selected.periods_s)
+
+
+def test_one_day_says_nothing_was_validated():
+    _, det = sim_sample(1, per_day=3000.0)
+    model = fit(det.t, det.x, det.y, domain=Domain.from_coverage(det.coverage, BOUNDS))
+    assert model.metadata["selection"]["folds"] == 0
+    assert "nothing validated" in model.metadata["selection"]["note"]
+
+
+def _shifted(det, days_from: float, shift_s: float):
+    """The detections and coverage with every day from `days_from` on moved later by shift_s."""
+    start = np.floor(det.t.min() / DAY_S) * DAY_S + days_from * DAY_S
+    t = np.where(det.t >= start, det.t + shift_s, det.t)
+    cov = np.asarray(det.coverage, float)
+    cov = np.where(cov >= start, cov + shift_s, cov)
+    return t, cov
+
+
+@pytest.mark.parametrize("shift_h", [0.0, 2.0])
+def test_the_floor_is_chosen_when_test_days_shift_in_time_of_day(shift_h):
+    _, det = sim_sample(6, per_day=4000.0, weekdays_only=False, seed=3)
+    t, cov = _shifted(det, 4, shift_h * 3600.0)
+    model = fit(t, det.x, det.y, domain=Domain.from_coverage(cov, BOUNDS))
+    floor = "f1h" in model.metadata["selection"]["chosen"]
+    assert floor == (shift_h > 0), model.metadata["selection"]
+
+
+def test_poisson_refinement_never_predicts_twice_the_observed_peak_where_unobserved():
+    _, det = sim_sample(5, per_day=3000.0, watch=(9.0, 18.0))
+    domain = Domain.from_coverage(det.coverage, BOUNDS)
+    opt = FitOptions(select=False, periods_s=(DAY_S,), poisson_iter=10, clusters=5)
+    model = fit(det.t, det.x, det.y, domain=domain, options=opt)
+    start = np.floor(det.t.min() / DAY_S) * DAY_S
+    hours = start + 3600.0 * np.arange(14 * 24) + 1800.0
+    seen = domain.contains_time(hours)
+    totals = np.array([model.box_counts(*BOUNDS, h - 1800.0, h + 1800.0) for h in hours])
+    assert totals[~seen].max() <= 2.0 * totals[seen].max()
+    tc, _ = domain.time_bins(1800.0)
+    probe = project_time(hours, model.periods_s)
+    for j in range(model.n_clusters):
+        ratio = _peak_ratio(
+            model.means[j], model.covariances[j], project_time(tc, model.periods_s), probe
+        )
+        assert ratio <= 2.0 + 1e-6
+
+
+@pytest.mark.lincoln
+def test_poisson_refinement_on_a_lincoln_day_stays_bounded_at_night():
+    if not (LINCOLN / "2017-05-25.txt").exists():
+        pytest.skip(f"Lincoln sample data set not found at {LINCOLN}")
+    t, x, y = lincoln_day("2017-05-25.txt")
+    domain = Domain.from_coverage([(t.min(), t.max())], (x.min(), x.max(), y.min(), y.max()))
+    opt = FitOptions(select=False, periods_s=(DAY_S,), poisson_iter=10, clusters=8)
+    model = fit(t, x, y, domain=domain, options=opt)
+    night = np.floor(t.min() / DAY_S) * DAY_S + 4 * 3600.0
+    bounds = domain.bounds
+    at_four = float(model.box_counts(*bounds, night, night + 3600.0))
+    hours = np.arange(np.ceil(t.min() / 3600.0), np.floor(t.max() / 3600.0)) * 3600.0
+    busiest = max(float(model.box_counts(*bounds, h, h + 3600.0)) for h in hours)
+    assert at_four <= 2.0 * busiest

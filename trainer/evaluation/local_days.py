@@ -1,0 +1,43 @@
+"""Local days of the evaluation (the options' time zone), on the shared `LocalDays`.
+
+Midnights come from `whyte.query.core.local_days.LocalDays` (DST-correct,
+the same days as the store's shards); `local_day_starts` and `daily_watch`
+are the domain's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from whyte.query.core.local_days import LocalDays
+from whyte.trainer.domain import daily_watch, local_day_starts, merge_spans
+
+__all__ = ["counted_days", "daily_watch", "day_starts", "next_midnight", "whole_days"]
+
+day_starts = local_day_starts
+
+
+def next_midnight(start: float, tz: str) -> float:
+    """The local midnight after the day holding `start`."""
+    days = LocalDays(tz)
+    return days.end(days.day_of(float(start)))
+
+
+def whole_days(t: np.ndarray, tz: str) -> np.ndarray:
+    """The whole local days the times touch, as merged [midnight, next midnight) spans."""
+    days = LocalDays(tz)
+    dates = sorted({days.day_of(float(v)) for v in np.unique(day_starts(t, tz))})
+    return merge_spans(np.array([(days.start(d), days.end(d)) for d in dates]))
+
+
+def counted_days(counted: np.ndarray, tz: str) -> np.ndarray:
+    """Local midnights of the days that hold counted time."""
+    days = LocalDays(tz)
+    out = []
+    first, last = days.day_of(float(counted[0, 0])), days.day_of(float(counted[-1, 1]))
+    for day in days.days(first, last):
+        lo, hi = days.start(day), days.end(day)
+        overlap = np.minimum(counted[:, 1], hi) - np.maximum(counted[:, 0], lo)
+        if np.clip(overlap, 0.0, None).sum() > 0:
+            out.append(lo)
+    return np.array(out)

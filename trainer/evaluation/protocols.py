@@ -1,0 +1,136 @@
+"""Protocols over days: leave one day out (`lodo`) and `forward`, and their summary.
+
+Each file given with ``--days`` is one day. `lodo` holds each day out in
+turn and trains on the others; a test day that comes before the last
+training day is moved on by whole weeks (same weekday, same time of day) so
+that it follows the training, as a model is always asked about the future.
+`forward` trains on the days before each day and tests on that day (from
+the second day on). The summary gives, per scoring, grid and method, the
+median and the worst ratio across rotations.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from datetime import datetime
+from zoneinfo import ZoneInfo
+
+import numpy as np
+
+from whyte.ingest.readers import TextData
+from whyte.trainer.evaluation.options import METHODS, SCORINGS, EvalOptions, EvaluationError
+
+PROTOCOLS = ("lodo", "forward")
+WEEK_S = 7 * 86_400.0
+
+
+@dataclass(frozen=True)
+class Rotation:
+    train: list[TextData]
+    test: TextData
+    label: str  # the test day, and its shift if moved
+
+
+def rotations(days: Sequence[TextData], protocol: str, tz: str = "UTC") -> list[Rotation]:
+    """The (training days, test day) pairs of a protocol, days in time order."""
+    if protocol not in PROTOCOLS:
+        raise EvaluationError(
+            f"--protocol: expected one of {', '.join(PROTOCOLS)}, got {protocol!r}"
+        )
+    if len(days) < 2:
+        raise EvaluationError(f"--protocol {protocol}: needs at least two --days files")
+    days = sorted(days, key=_start)
+    if protocol == "forward":
+        return [
+            Rotation(list(days[:i]), days[i], _label(days[i], 0, tz)) for i in range(1, len(days))
+        ]
+    out = []
+    for i, test in enumerate(days):
+        train = [d for j, d in enumerate(days) if j != i]
+        end = max(_end(d) for d in train)
+        weeks = max(0, int(np.ceil((end - _start(test)) / WEEK_S)))
+        out.append(Rotation(train, shifted(test, weeks * WEEK_S), _label(test, weeks, tz)))
+    return out
+
+
+def shifted(data: TextData, shift_s: float) -> TextData:
+    """The same detections `shift_s` later (the range header too)."""
+    if shift_s == 0:
+        return data
+    span = None if data.span is None else (data.span[0] + shift_s, data.span[1] + shift_s)
+    return replace(data, t=data.t + shift_s, span=span)
+
+
+def summarise(protocol: str, results: list[tuple[str, dict]]) -> dict:
+    """Median and worst ratio per scoring, grid and method; per rotation, wins and losses."""
+    keyed: dict[tuple, list[dict]] = {}
+    for _, result in results:
+        for g in result["grids"]:
+            keyed.setdefault((g["scoring"], g["cell_m"], g["bin_min"]), []).append(g)
+    grids = []
+    for (scoring, cell_m, bin_min), rows in keyed.items():
+        ratios = {m: [r["ratio"][m] for r in rows] for m in METHODS}
+        grids.append(
+            {
+                "scoring": scoring,
+                "cell_m": cell_m,
+                "bin_min": bin_min,
+                "median": {m: float(np.median(v)) for m, v in ratios.items()},
+                "worst": {m: float(np.min(v)) for m, v in ratios.items()},
+            }
+        )
+    per_rotation = []
+    for label, result in results:
+        counts: dict[str, dict[str, int]] = {"grids": {}, "above_both": {}, "below_mean": {}}
+        for s in SCORINGS:
+            rows = [g for g in result["grids"] if g["scoring"] == s]
+            counts["grids"][s] = len(rows)
+            counts["above_both"][s] = sum(
+                g["ratio"]["whyte"] > max(g["ratio"]["hist"], g["ratio"]["fremen"]) for g in rows
+            )
+            counts["below_mean"][s] = sum(g["ratio"]["whyte"] < 0 for g in rows)
+        per_rotation.append({"test": label, **counts})
+    return {
+        "protocol": protocol,
+        "rotations": len(results),
+        "grids": grids,
+        "per_rotation": per_rotation,
+    }
+
+
+def run_protocol(
+    days: Sequence[TextData],
+    protocol: str,
+    options: EvalOptions,
+    run_one: Callable[[Rotation, str], dict],
+    say: Callable[[str], None],
+) -> dict:
+    """Every rotation through `run_one(rotation, prefix)`, then the summary."""
+    plan = rotations(days, protocol, options.tz)
+    results, started = [], time.perf_counter()
+    for i, rot in enumerate(plan):
+        eta = ""
+        if i:
+            eta = f", ETA {(time.perf_counter() - started) / i * (len(plan) - i):.0f} s"
+        say(f"rotation {i + 1}/{len(plan)}: test {rot.label}{eta}")
+        results.append((rot.label, run_one(rot, f"rotation {i + 1}/{len(plan)}: ")))
+    return {
+        "protocol": protocol,
+        "rotations": [{"test": label, "result": r} for label, r in results],
+        "summary": summarise(protocol, results),
+    }
+
+
+def _start(d: TextData) -> float:
+    return float(d.span[0]) if d.span is not None else float(d.t.min())
+
+
+def _end(d: TextData) -> float:
+    return float(d.span[1]) if d.span is not None else float(d.t.max())
+
+
+def _label(d: TextData, weeks: int, tz: str) -> str:
+    day = datetime.fromtimestamp(_start(d), ZoneInfo(tz)).strftime("%Y-%m-%d")
+    return f"{day} (+{7 * weeks} d)" if weeks else day

@@ -1,0 +1,138 @@
+"""The text report of an evaluation: Fig. 3 as numbers, Table I, fit times, what was found."""
+
+from __future__ import annotations
+
+from whyte.trainer.evaluation.options import METHODS, SCORINGS, TABLE_CELLS_M
+
+
+def format_report(result: dict) -> str:
+    """The human-readable tables (Fig. 3 as numbers, Table I, fit times, what was found)."""
+    lines = []
+    for scoring in SCORINGS:
+        lines.append(f"RMSD per box and ratio = 1 - RMSD/RMSD_Mean, scoring '{scoring}'")
+        lines.append(
+            f"{'cell':>6} {'bin':>7}  " + "  ".join(f"{m:>17}" for m in METHODS) + "  whyte best"
+        )
+        wins = total = 0
+        for g in (g for g in result["grids"] if g["scoring"] == scoring):
+            cells = []
+            for m in METHODS:
+                ratio = "" if m == "mean" else f" ({g['ratio'][m]:+.3f})"
+                cells.append(f"{g['rmsd'][m]:.5f}{ratio}".rjust(17))
+            best = g["ratio"]["whyte"] > max(g["ratio"]["hist"], g["ratio"]["fremen"])
+            wins += best
+            total += 1
+            lines.append(
+                f"{g['cell_m']:>5g}m {g['bin_min']:>4g}min  "
+                + "  ".join(cells)
+                + ("  yes" if best else "  no")
+            )
+        lines.append(f"whyte's ratio above Hist's and FreMEn's in {wins} of {total} grids")
+        lines.append("")
+    methods = result["methods"]
+    lines.append("Model size (Table I; baselines: float64 parameters in every cell of the area)")
+    hist_h = methods["hist"]["params"].get("h_for_size")
+    fremen_f = methods["fremen"]["params"].get("f_for_size")
+    names = {
+        "whyte": "whyte",
+        "mean": "mean",
+        "hist": f"hist h={hist_h}",
+        "fremen": f"fremen f={fremen_f}",
+    }
+    lines.append(f"{'cell':>6}  " + "  ".join(f"{names[m]:>12}" for m in METHODS))
+    for cell in TABLE_CELLS_M:
+        key = f"{cell:g}"
+        row = [_size(methods[m]["model_bytes"][key]).rjust(12) for m in METHODS]
+        lines.append(f"{cell:>5g}m  " + "  ".join(row))
+    lines.append("")
+    lines.append(
+        "Fit time: "
+        + ", ".join(f"{m} {methods[m]['fit_s']:.2f} s" for m in METHODS)
+        + " (baselines: every grid, parameter search included)"
+    )
+    whyte = methods["whyte"]["params"]
+    lines.append(
+        f"whyte: {whyte.get('clusters')} clusters, periods "
+        f"{', '.join(f'{p:g} h' for p in whyte.get('periods_h', [])) or 'none'}"
+    )
+    chosen = whyte.get("selection")
+    if chosen:
+        lines.append(selection_line(chosen))
+    lines.append(_choices_line(methods["hist"]["params"], "hist", "h"))
+    lines.append(_choices_line(methods["fremen"]["params"], "fremen", "f"))
+    top = _fremen_periods_line(methods["fremen"]["params"])
+    if top:
+        lines.append(top)
+    return "\n".join(lines) + "\n"
+
+
+def _choices_line(params: dict, name: str, key: str) -> str:
+    chosen = ", ".join(f"{c['cell_m']:g}m/{c['bin_min']:g}min:{c[key]}" for c in params["by_grid"])
+    return f"{name}: {key} chosen by {params['selection']}: {chosen}"
+
+
+def _fremen_periods_line(params: dict) -> str:
+    shares: dict[str, float] = {}
+    for c in params["by_grid"]:
+        for p, share in c.get("strongest_periods_h", {}).items():
+            shares[p] = shares.get(p, 0.0) + share / len(params["by_grid"])
+    if not shares:
+        return ""
+    top = sorted(shares.items(), key=lambda kv: -kv[1])[:3]
+    return "fremen: strongest per-cell period (share of detections): " + ", ".join(
+        f"{p} h {s:.0%}" for p, s in top
+    )
+
+
+def _size(n: int) -> str:
+    if n < 1024:
+        return f"{n} B"
+    if n < 1024**2:
+        return f"{n / 1024:.1f} KiB"
+    return f"{n / 1024**2:.1f} MiB"
+
+
+def selection_line(record: dict) -> str:
+    """One line on whyte's structure selection (what won, on which days, why)."""
+    if not record.get("folds"):
+        return f"whyte selection: {record.get('note', 'not run')}"
+    text = (
+        f"whyte selection: {record['chosen']} on {record['folds']} held-out day(s) "
+        f"{', '.join(record.get('test_days', []))}, {len(record.get('tried', []))} tried: "
+        f"{record['why']}"
+    )
+    if record.get("not_validated"):
+        text += "; not validated: " + "; ".join(record["not_validated"])
+    return text
+
+
+def format_summary(summary: dict) -> str:
+    """The protocol's summary: per scoring and grid, median and worst ratio of each method."""
+    lines = [
+        f"Summary over {summary['rotations']} rotations ({summary['protocol']}): "
+        "ratio 1 - RMSD/RMSD_Mean, median / worst"
+    ]
+    for scoring in SCORINGS:
+        rows = [r for r in summary["grids"] if r["scoring"] == scoring]
+        if not rows:
+            continue
+        lines.append(f"scoring '{scoring}'")
+        names = [m for m in METHODS if m != "mean"]
+        lines.append(f"{'cell':>6} {'bin':>7}  " + "  ".join(f"{m:>17}" for m in names))
+        for r in rows:
+            cells = [f"{r['median'][m]:+.3f} / {r['worst'][m]:+.3f}".rjust(17) for m in names]
+            lines.append(f"{r['cell_m']:>5g}m {r['bin_min']:>4g}min  " + "  ".join(cells))
+    lines.append("")
+    lines.append(
+        "per rotation: grids where whyte is above Hist and FreMEn, and grids where whyte "
+        "is below Mean"
+    )
+    for rot in summary["per_rotation"]:
+        parts = [
+            f"{s}: above both {rot['above_both'][s]}/{rot['grids'][s]}, "
+            f"below Mean {rot['below_mean'][s]}"
+            for s in SCORINGS
+            if s in rot["grids"]
+        ]
+        lines.append(f"  {rot['test']}: " + "; ".join(parts))
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,355 @@
+"""Fitting every method on the training sample and scoring it on the test sample's grids."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from whyte.trainer.baselines import FreMEn, Hist, Mean, _utc_offsets, cell_series
+from whyte.trainer.evaluation.baseline_params import fold_series, folds_of, select_parameter
+from whyte.trainer.evaluation.options import (
+    DAY_S,
+    METHODS,
+    SCORINGS,
+    TABLE_CELLS_M,
+    EvalOptions,
+    EvaluationError,
+    Progress,
+    check_options,
+)
+from whyte.trainer.evaluation.samples import Points, Sample, check_samples, expanded
+
+WEEK_S = 7 * DAY_S
+
+
+def evaluate(
+    train: Sample,
+    test: Sample,
+    options: EvalOptions | None = None,
+    progress: Progress | None = None,
+    whyte_fit=None,
+    keep: dict | None = None,
+) -> dict:
+    """Fit every method on `train` only; score each on `test`'s grids.
+
+    ``whyte_fit(sample, options, progress) -> (model, info)`` replaces the
+    whyte fit (tests use it); by default ``trainer.fit.fit`` is used.
+    ``keep``, if given, receives the fitted whyte model (``"model"``) and the
+    per-time-bin totals of every method and grid (``"series"``: rows for
+    the CSV and the plots of ``--out``).
+    """
+    say = progress or (lambda _msg: None)
+    options = options or EvalOptions()
+    check_options(options)
+    check_samples(train, test)
+    methods = {name: {"fit_s": 0.0, "model_bytes": {}, "params": {}} for name in METHODS}
+    whyte_model, whyte_info = _fit_whyte(train, options, say, whyte_fit, methods)
+    points = expanded(train, options.disc_m)
+    test_points = expanded(test, options.disc_m)
+    folds = folds_of(train, options)
+    say(f"baselines: parameters by {folds.method}; {len(folds)} folds")
+    grids, chosen, series = [], {"hist": [], "fremen": []}, []
+    trained = TrainedTimes(train.domain.counted, options.tz)
+    total = len(options.cells_m) * len(options.bins_min)
+    started = time.perf_counter()
+    for cell_m in options.cells_m:
+        for bin_min in options.bins_min:
+            say(
+                f"grid {len(grids) // len(SCORINGS) + 1}/{total}: {cell_m:g} m x {bin_min:g} min"
+                + _eta(started, len(grids) // len(SCORINGS), total)
+            )
+            grids.extend(
+                _score_grid(
+                    cell_m,
+                    bin_min * 60.0,
+                    points,
+                    folds,
+                    train,
+                    test,
+                    test_points,
+                    whyte_model,
+                    options,
+                    methods,
+                    chosen,
+                    trained,
+                    series,
+                )
+            )
+    _finish_methods(methods, chosen, train, whyte_info, folds.method)
+    if keep is not None:
+        keep.update(model=whyte_model, series=series)
+    return {"methods": methods, "grids": grids, "trained_cycle_h": trained.cycle_s / 3600.0}
+
+
+def _eta(started: float, done: int, total: int) -> str:
+    """', ETA 40 s' from the mean time per grid so far (nothing before the first)."""
+    if done <= 0:
+        return ""
+    left = (time.perf_counter() - started) / done * (total - done)
+    return f", ETA {left:.0f} s"
+
+
+class TrainedTimes:
+    """Times of the day (or of the week) the training observed: what `trained` scores.
+
+    The cycle is the week when the training spans a week or more, else the
+    day (shorter training cannot observe a time of the week twice, and
+    asking a model trained on Wednesday and Friday about Thursday 10:00 is
+    asking about 10:00). Resolution one minute, in the local zone.
+    """
+
+    def __init__(self, spans: np.ndarray, tz: str) -> None:
+        spans = np.asarray(spans, float).reshape(-1, 2)
+        length = float(spans[-1, 1] - spans[0, 0]) if spans.size else 0.0
+        self.cycle_s = WEEK_S if length >= WEEK_S else DAY_S
+        self.tz = tz
+        self.seen = np.zeros(int(self.cycle_s // 60), bool)
+        for a, b in spans:
+            minutes = np.arange(a, b, 60.0)
+            self.seen[self._slot(minutes)] = True
+
+    def _slot(self, t: np.ndarray) -> np.ndarray:
+        local = t + _utc_offsets(t, self.tz)
+        return (np.floor(np.mod(local, self.cycle_s) / 60.0)).astype(np.int64) % self.seen.size
+
+    def contains(self, t: np.ndarray) -> np.ndarray:
+        return self.seen[self._slot(np.asarray(t, float))]
+
+
+def _fit_whyte(train: Sample, options: EvalOptions, say: Progress, whyte_fit, methods):
+    say(f"whyte: fitting on {len(train)} training detections")
+    fit_fn = whyte_fit or _default_whyte_fit
+    start = time.perf_counter()
+    model, info = fit_fn(train, options, say)
+    methods["whyte"]["fit_s"] = time.perf_counter() - start
+    return model, info
+
+
+def _default_whyte_fit(train: Sample, options: EvalOptions, say: Progress):
+    """The real model (trainer.fit), expansion handled as its known kernel."""
+    from whyte.query.snapshot import dumps
+    from whyte.trainer.fit import FitOptions, fit
+
+    kwargs: dict = {"disc_diameter_m": options.disc_m, "select": options.select}
+    if options.periods_s is not None:
+        kwargs["periods_s"] = tuple(options.periods_s)
+    if options.clusters is not None:  # None keeps FitOptions' default
+        kwargs["clusters"] = None if options.clusters == "auto" else options.clusters
+    try:
+        fit_options = FitOptions(**kwargs)
+    except ValueError as exc:
+        raise EvaluationError(f"whyte options: {exc}") from None
+    try:
+        model = fit(
+            train.t,
+            train.x,
+            train.y,
+            weights=train.w,
+            domain=train.domain,
+            options=fit_options,
+            progress=lambda m: say(f"whyte: {m}"),
+        )
+    except ValueError as exc:  # the model's own input checks (e.g. all weights zero)
+        raise EvaluationError(f"whyte cannot be fitted: {exc}") from None
+    info = {
+        "clusters": model.n_clusters,
+        "periods_h": [round(float(p) / 3600.0, 3) for p in model.periods_s],
+        "bytes": len(dumps(model, 0)),
+    }
+    if "selection" in model.metadata:
+        info["selection"] = model.metadata["selection"]
+    return model, info
+
+
+def _score_grid(
+    cell_m,
+    bin_s,
+    points,
+    folds,
+    train,
+    test,
+    test_points,
+    whyte_model,
+    options,
+    methods,
+    chosen,
+    trained,
+    series,
+) -> list[dict]:
+    """Select h and f on the folds, fit on all training data, score on the test grids."""
+    start = time.perf_counter()
+    series = cell_series(points.t, points.x, points.y, points.w, points.spans, cell_m, bin_s)
+    mean = Mean(cell_m, bin_s, options.tz).fit_series(series, train.domain.bounds)
+    methods["mean"]["fit_s"] += time.perf_counter() - start
+    start = time.perf_counter()
+    per_fold = fold_series(series, folds, options.tz)
+    shared_s = time.perf_counter() - start  # the fold histograms serve both searches
+    start = time.perf_counter()
+    h, hist_cv = select_parameter(per_fold, cell_m, bin_s, options, "hist")
+    hist = Hist(h, cell_m, bin_s, options.tz).fit_series(series, train.domain.bounds)
+    methods["hist"]["fit_s"] += time.perf_counter() - start + shared_s / 2
+    start = time.perf_counter()
+    f, fremen_cv = select_parameter(per_fold, cell_m, bin_s, options, "fremen")
+    fremen = FreMEn(f, cell_m, bin_s, options.tz).fit_series(series, train.domain.bounds)
+    methods["fremen"]["fit_s"] += time.perf_counter() - start + shared_s / 2
+    chosen["hist"].append(
+        {"cell_m": cell_m, "bin_min": bin_s / 60.0, "h": h, "cv": hist_cv, "model": hist}
+    )
+    chosen["fremen"].append(
+        {
+            "cell_m": cell_m,
+            "bin_min": bin_s / 60.0,
+            "f": f,
+            "cv": fremen_cv,
+            "model": fremen,
+            "periods_h": fremen.periods_found(),
+        }
+    )
+    models = {"whyte": whyte_model, "mean": mean, "hist": hist, "fremen": fremen}
+    return _grid_scores(
+        cell_m,
+        bin_s,
+        models,
+        test,
+        test_points,
+        {"hist": {"h": h}, "fremen": {"f": f}},
+        trained,
+        series,
+    )
+
+
+def _grid_scores(
+    cell_m, bin_s, models, test: Sample, test_points: Points, params, trained, series
+) -> list[dict]:
+    x_edges, y_edges = (
+        lattice(lo, hi, cell_m)
+        for lo, hi in (
+            (test.domain.bounds[0], test.domain.bounds[1]),
+            (test.domain.bounds[2], test.domain.bounds[3]),
+        )
+    )
+    sq = {name: {s: 0.0 for s in SCORINGS} for name in models}
+    boxes = dict.fromkeys(SCORINGS, 0)
+    for t0, t1 in test.spans:
+        t_edges = _time_edges(t0, t1, bin_s)
+        counts = _histogram(test_points, x_edges, y_edges, t_edges)
+        centres = 0.5 * (t_edges[:-1] + t_edges[1:])
+        watched = in_any(centres, test.watched)
+        masks = {
+            "domain": np.ones(centres.size, bool),
+            "watched": watched,
+            "trained": watched & trained.contains(centres),
+        }
+        for s, mask in masks.items():
+            boxes[s] += int(mask.sum()) * counts.shape[1] * counts.shape[2]
+        totals = {"observed": counts.sum(axis=(1, 2))}
+        for name, model in models.items():
+            predicted = model.grid_counts(x_edges, y_edges, t_edges)
+            totals[name] = predicted.sum(axis=(1, 2))
+            per_bin = ((predicted - counts) ** 2).sum(axis=(1, 2))
+            for s, mask in masks.items():
+                sq[name][s] += float(per_bin[mask].sum())
+        for k in range(centres.size):
+            series.append(
+                {
+                    "cell_m": float(cell_m),
+                    "bin_min": bin_s / 60.0,
+                    "t0": float(t_edges[k]),
+                    "t1": float(t_edges[k + 1]),
+                    "watched": bool(watched[k]),
+                    "trained": bool(masks["trained"][k]),
+                    **{name: float(v[k]) for name, v in totals.items()},
+                }
+            )
+    out = []
+    for s in SCORINGS:
+        rmsd = {name: float(np.sqrt(sq[name][s] / max(boxes[s], 1))) for name in models}
+        base = rmsd["mean"]
+        ratio = {name: (1.0 - r / base) if base > 0 else 0.0 for name, r in rmsd.items()}
+        out.append(
+            {
+                "cell_m": float(cell_m),
+                "bin_min": bin_s / 60.0,
+                "scoring": s,
+                "rmsd": rmsd,
+                "ratio": ratio,
+                "boxes": boxes[s],
+                "params": params,
+            }
+        )
+    return out
+
+
+def lattice(lo: float, hi: float, cell_m: float) -> np.ndarray:
+    """Edges on multiples of cell_m covering [lo, hi] (shared by every method)."""
+    i0 = int(np.floor(lo / cell_m + 1e-9))
+    i1 = max(int(np.ceil(hi / cell_m - 1e-9)), i0 + 1)
+    return cell_m * np.arange(i0, i1 + 1)
+
+
+def _time_edges(t0: float, t1: float, bin_s: float) -> np.ndarray:
+    n = max(1, int(np.ceil((t1 - t0) / bin_s - 1e-9)))
+    edges = t0 + bin_s * np.arange(n + 1)
+    edges[-1] = min(edges[-1], t1)
+    return edges
+
+
+def in_any(t: np.ndarray, spans: np.ndarray) -> np.ndarray:
+    inside = np.zeros(t.size, bool)
+    for a, b in spans:
+        inside |= (t >= a) & (t < b)
+    return inside
+
+
+def _histogram(points: Points, x_edges, y_edges, t_edges) -> np.ndarray:
+    """Weighted counts per box (nt, nx, ny); points outside the grid are dropped."""
+    nt, nx, ny = t_edges.size - 1, x_edges.size - 1, y_edges.size - 1
+    it = np.searchsorted(t_edges, points.t, side="right") - 1
+    ix = np.searchsorted(x_edges, points.x, side="right") - 1
+    iy = np.searchsorted(y_edges, points.y, side="right") - 1
+    ok = (it >= 0) & (it < nt) & (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+    flat = (it[ok] * nx + ix[ok]) * ny + iy[ok]
+    return np.bincount(flat, weights=points.w[ok], minlength=nt * nx * ny).reshape(nt, nx, ny)
+
+
+def _finish_methods(methods, chosen, train: Sample, whyte_info: dict, selection: str) -> None:
+    methods["whyte"]["params"] = {k: v for k, v in whyte_info.items() if k != "bytes"}
+    hist_h = max(c["h"] for c in chosen["hist"])
+    fremen_f = max(c["f"] for c in chosen["fremen"])
+    for cell in TABLE_CELLS_M:
+        key = f"{cell:g}"
+        methods["whyte"]["model_bytes"][key] = int(whyte_info["bytes"])
+        methods["mean"]["model_bytes"][key] = Mean().params_per_cell() * _cells(train, cell) * 8
+        methods["hist"]["model_bytes"][key] = hist_h * _cells(train, cell) * 8
+        methods["fremen"]["model_bytes"][key] = (2 + 3 * fremen_f) * _cells(train, cell) * 8
+    methods["mean"]["params"] = {}
+    methods["hist"]["params"] = {
+        "selection": selection,
+        "h_for_size": hist_h,
+        "by_grid": [_public(c, "h") for c in chosen["hist"]],
+    }
+    methods["fremen"]["params"] = {
+        "selection": selection,
+        "f_for_size": fremen_f,
+        "by_grid": [_public(c, "f") for c in chosen["fremen"]],
+    }
+
+
+def _public(choice: dict, key: str) -> dict:
+    out = {
+        "cell_m": choice["cell_m"],
+        "bin_min": choice["bin_min"],
+        key: choice[key],
+        "cv_rmsd": choice["cv"],
+    }
+    if "periods_h" in choice:
+        top = list(choice["periods_h"].items())[:3]
+        out["strongest_periods_h"] = {f"{p:g}": round(share, 3) for p, share in top}
+    return out
+
+
+def _cells(train: Sample, cell_m: float) -> int:
+    """Cells of a dense grid at cell_m over the training area (Table I counts them all)."""
+    x0, x1, y0, y1 = train.domain.bounds
+    return (lattice(x0, x1, cell_m).size - 1) * (lattice(y0, y1, cell_m).size - 1)
