@@ -344,6 +344,7 @@ def run_info(ctx: Context) -> dict[str, Any]:
         "bin_s": model.bin_s,
         "tz": ctx.zone_name,
         "fit": _jsonable(_fit_metrics(meta)),
+        "selection": _jsonable(meta.get("selection")),
         "metadata": _jsonable({k: v for k, v in meta.items() if k not in ("version", "week")}),
     }
     if not ctx.json:

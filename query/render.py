@@ -66,8 +66,9 @@ def info_text(info: dict[str, Any]) -> str:
         "fit        "
         + ("  ".join(f"{k} {_short(v, 40)}" for k, v in fit.items()) or "(no metrics recorded)")
     )
+    lines.extend(selection_lines(info.get("selection")))
     # printed above already
-    shown = {"metrics", "training_span", "periods_s", "tz", "site", "area", "week"}
+    shown = {"metrics", "training_span", "periods_s", "tz", "site", "area", "week", "selection"}
     meta = {
         k: v for k, v in (info.get("metadata") or {}).items() if k not in fit and k not in shown
     }
@@ -76,6 +77,31 @@ def info_text(info: dict[str, Any]) -> str:
         for name in sorted(meta):
             lines.append(f"  {name}: {_short(meta[name])}")
     return "\n".join(lines)
+
+
+def selection_lines(record: Any) -> list[str]:
+    """The structure selection a snapshot records: what was tried, what won and why."""
+    if not isinstance(record, dict):
+        return ["structure  (no selection recorded: fixed by the trainer's settings)"]
+    if not record.get("folds"):
+        return [f"structure  not validated: {record.get('note', 'no held-out day')}"]
+    days = ", ".join(str(d) for d in record.get("test_days", []))
+    lines = [
+        f"structure  {record.get('chosen')}, chosen on held-out day(s) {days} "
+        f"({record.get('folds')} fold(s), {record.get('s', '?')} s)",
+        f"           why: {record.get('why')}",
+    ]
+    rows = record.get("tried")
+    if isinstance(rows, list) and rows:
+        lines.append("           tried (held-out RMSD, deviance per bin):")
+        for row in rows:
+            if isinstance(row, list) and len(row) == 3:
+                lines.append(f"             {row[0]!s:<22} {_short(row[1])}  {_short(row[2])}")
+    for note in record.get("not_validated") or []:
+        lines.append(f"           not validated: {note}")
+    if record.get("budget"):
+        lines.append(f"           time budget: {record['budget']}")
+    return lines
 
 
 def _short(value: Any, limit: int = 100) -> str:

@@ -8,12 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import whyte.trainer.evaluate as ev
+import whyte.trainer.evaluation.scoring as ev
 from whyte.ingest.readers import TextData, TextDataError, parse_lines, read_text
 from whyte.ingest.sim import Simulator
 from whyte.trainer.baselines import Hist
 from whyte.trainer.cli import main
 from whyte.trainer.evaluate import EvalOptions, EvaluationError, evaluate, format_report, sample_of
+from whyte.trainer.evaluation.samples import expanded
 
 DAY = 86_400.0
 MONDAY = 1_700_438_400.0  # 2023-11-20 00:00 UTC
@@ -129,7 +130,7 @@ class _StandIn:
 
 
 def _stand_in_fit(train, options, say):
-    points = ev._expanded(train, options.disc_m)
+    points = expanded(train, options.disc_m)
     hist = Hist(12, cell_m=0.5, bin_s=1800.0).fit(
         points.t, points.x, points.y, points.w, train.domain
     )
@@ -144,16 +145,16 @@ def result():
 
 
 def test_the_result_has_the_documented_shape(result):
-    assert set(result) == {"methods", "grids"}
+    assert set(result) == {"methods", "grids", "trained_cycle_h"}
     assert set(result["methods"]) == {"whyte", "mean", "hist", "fremen"}
     for method in result["methods"].values():
         assert isinstance(method["fit_s"], float) and method["fit_s"] >= 0
         assert set(method["model_bytes"]) == {"1", "0.5", "0.2", "0.1"}
         assert all(isinstance(v, int) and v > 0 for v in method["model_bytes"].values())
         assert isinstance(method["params"], dict)
-    assert len(result["grids"]) == 2 * 2 * 2
+    assert len(result["grids"]) == 2 * 2 * 3
     for grid in result["grids"]:
-        assert grid["scoring"] in ("domain", "watched")
+        assert grid["scoring"] in ("domain", "watched", "trained")
         assert set(grid["rmsd"]) == set(grid["ratio"]) == {"whyte", "mean", "hist", "fremen"}
         assert grid["ratio"]["mean"] == 0.0
         assert grid["ratio"]["hist"] == pytest.approx(
@@ -166,6 +167,24 @@ def test_watched_scoring_keeps_only_the_bins_of_the_robots_watch(result):
     by = {(g["cell_m"], g["bin_min"], g["scoring"]): g for g in result["grids"]}
     domain, watched = by[(1.0, 60.0, "domain")], by[(1.0, 60.0, "watched")]
     assert watched["boxes"] == pytest.approx(domain["boxes"] * 9 / 24, rel=0.01)
+
+
+def test_trained_scoring_equals_watched_when_the_test_watch_is_the_trainings(result):
+    by = {(g["cell_m"], g["bin_min"], g["scoring"]): g for g in result["grids"]}
+    assert by[(1.0, 60.0, "trained")]["boxes"] == by[(1.0, 60.0, "watched")]["boxes"]
+    assert result["trained_cycle_h"] == 24.0  # two training days: times of day
+
+
+def test_trained_scoring_drops_test_hours_the_training_never_watched():
+    sim = Simulator(seed=1, detections_per_day=2500)
+    train = _sample(sim.sample(MONDAY, 2, watch=(10.0, 16.0)), name="train")
+    test = _sample(sim.sample(MONDAY + 2 * DAY, 1, watch=(8.0, 18.0)), name="test")
+    options = EvalOptions(cells_m=(1.0,), bins_min=(60.0,))
+    out = evaluate(train, test, options, whyte_fit=_stand_in_fit)
+    by = {g["scoring"]: g for g in out["grids"]}
+    # about 08:xx-17:xx watched (10 bins); 10:00-16:00 trained (6 bins)
+    assert by["trained"]["boxes"] == pytest.approx(by["watched"]["boxes"] * 6 / 10, rel=0.12)
+    assert by["trained"]["boxes"] < by["watched"]["boxes"]
 
 
 def test_the_baselines_beat_mean_on_rhythmic_data(result):
@@ -260,7 +279,7 @@ def test_json_prints_exactly_one_object(files, monkeypatch, capsys):
     out = capsys.readouterr()
     assert code == 0
     result = json.loads(out.out)
-    assert [g["scoring"] for g in result["grids"]] == ["domain", "watched"]
+    assert [g["scoring"] for g in result["grids"]] == ["domain", "watched", "trained"]
     assert "evaluate:" in out.err  # progress goes to stderr
 
 
@@ -359,11 +378,11 @@ def test_lincoln_whyte_beats_mean_and_the_json_has_the_documented_shape(capsys):
     assert code == 0
     result = json.loads(capsys.readouterr().out)
     assert set(result["methods"]) == {"whyte", "mean", "hist", "fremen"}
-    assert len(result["grids"]) == 8
+    assert len(result["grids"]) == 12  # 2 cells x 2 bins x 3 scorings
     sizes = result["methods"]["whyte"]["model_bytes"]
     assert len(set(sizes.values())) == 1  # one continuous model for every resolution
     assert sizes["0.1"] < result["methods"]["mean"]["model_bytes"]["0.1"]
-    for grid in result["grids"]:  # both scorings, every grid
+    for grid in result["grids"]:  # every scoring, every grid
         assert grid["ratio"]["whyte"] > 0, grid
 
 

@@ -86,6 +86,35 @@ def test_info_text(capsys, snap):
     assert "rmsd" in out and "clusters   3" in out
 
 
+SELECTION = {
+    "folds": 2,
+    "test_days": ["2026-12-10", "2026-12-11"],
+    "stages": ["periods", "clusters", "floor", "poisson"],
+    "tried": [["k3 static", 0.62, 0.60], ["k3 24h", 0.36, 0.18], ["k3 24h+168h", 0.35, 0.16]],
+    "chosen": "k3 24h+168h",
+    "why": "held-out deviance 0.16 vs 0.6",
+    "s": 4.2,
+}
+
+
+def test_info_shows_the_structure_selection(capsys, fitted, tmp_path):
+    path = tmp_path / "selected.snap"
+    path.write_bytes(snapshot.dumps(fitted, 3, selection=SELECTION))
+    code, out, err = run(capsys, "--snapshot", str(path), "--tz", TZ, "info")
+    assert code == 0, err
+    assert "structure  k3 24h+168h, chosen on held-out day(s) 2026-12-10, 2026-12-11" in out
+    assert "why: held-out deviance 0.16 vs 0.6" in out
+    assert "k3 24h+168h" in out.split("tried")[1]
+    assert "selection:" not in out  # not repeated among the raw metadata
+    info = run_json(capsys, path, "info")
+    assert info["selection"] == SELECTION
+
+
+def test_info_says_when_no_selection_is_recorded(capsys, snap):
+    code, out, _ = run(capsys, "--snapshot", str(snap), "--tz", TZ, "info")
+    assert "structure  (no selection recorded" in out
+
+
 def test_info_json(capsys, snap, fitted):
     info = run_json(capsys, snap, "info")
     assert info["version"] == 7

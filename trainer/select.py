@@ -59,7 +59,8 @@ POISSON_ITER = 10
 MAX_FOLDS = 2
 RMSD_SLACK = 0.02
 MIN_GAIN = 0.005
-PARALLEL_MIN = 50_000  # detections: below, two spawned workers cost more than they save
+PARALLEL_MIN = 40_000  # detections: below, two spawned workers cost more than they save
+SAMPLE = 20_000  # training detections per fold: candidates are compared, not finished
 
 Progress = Callable[[str], None] | None
 
@@ -118,7 +119,7 @@ def select_structure(
         return replace(opt, select=False), record
     work = replace(opt, select=False, refine_iter=min(opt.refine_iter, 10))
     tried: dict[Structure, Score] = {}
-    pool = _pool(folds, work)
+    pool = _pool(folds, work, int(np.asarray(t).size))
     record["workers"] = 1 if pool is None else _workers()
     try:
 
@@ -257,13 +258,29 @@ def _folds(t, x, y, w, domain: Domain, opt: FitOptions) -> list[_Fold]:
         test_t = (t >= day * DAY_S) & (t < (day + 1) * DAY_S)
         train_dom = domain.within(before)
         test_dom = domain.within(test_span)
+        tt, tx, ty, tw = _thinned(t[train_t], x[train_t], y[train_t], w[train_t], opt.seed)
         try:
-            train = prepare(t[train_t], x[train_t], y[train_t], w[train_t], train_dom, opt)
+            train = prepare(tt, tx, ty, tw, train_dom, opt)
             test = prepare(t[test_t], x[test_t], y[test_t], w[test_t], test_dom, opt)
         except ValueError:  # a day with nothing inside the domain: no fold
             continue
         folds.append(_Fold(train, test, float(day * DAY_S)))
     return folds
+
+
+def _thinned(t, x, y, w, seed: int):
+    """At most SAMPLE detections drawn by weight, each then carrying an equal share.
+
+    Candidates only need to be ranked: a fit on a weighted random sample
+    ranks them as the full fit does (the EM fits on such a sample anyway),
+    and its cost no longer grows with the data (290,000 detections: the
+    posteriors and refinement on all of them were most of the time).
+    """
+    if t.size <= SAMPLE:
+        return t, x, y, w
+    rng = np.random.default_rng(seed + 104_729)
+    pick = np.sort(rng.choice(t.size, size=SAMPLE, replace=False, p=w / w.sum()))
+    return t[pick], x[pick], y[pick], np.full(SAMPLE, w.sum() / SAMPLE)
 
 
 def _summary(best, base, tried, folds, opt, stages) -> dict:
@@ -301,7 +318,7 @@ def _workers() -> int:
 _STATE: dict = {}
 
 
-def _pool(folds: list[_Fold], work: FitOptions) -> ProcessPoolExecutor | None:
+def _pool(folds: list[_Fold], work: FitOptions, size: int) -> ProcessPoolExecutor | None:
     """Two spawned workers holding the folds, or None (serial) for small data or one core.
 
     Spawn, never fork: the trainer service fits in a worker it spawned after
@@ -309,7 +326,6 @@ def _pool(folds: list[_Fold], work: FitOptions) -> ProcessPoolExecutor | None:
     Threads measured no faster than serial here (the EM's arrays are small:
     the GIL, not numpy, bounds them).
     """
-    size = sum(f.train.w.size for f in folds)
     if _workers() < 2 or size < PARALLEL_MIN:
         return None
     return ProcessPoolExecutor(

@@ -49,7 +49,7 @@ def evaluate(
     test_points = expanded(test, options.disc_m)
     folds = folds_of(train, options)
     say(f"baselines: parameters by {folds.method}; {len(folds)} folds")
-    grids, chosen, series = [], {"hist": [], "fremen": []}, []
+    grids, chosen, bin_rows = [], {"hist": [], "fremen": []}, []
     trained = TrainedTimes(train.domain.counted, options.tz)
     total = len(options.cells_m) * len(options.bins_min)
     started = time.perf_counter()
@@ -73,12 +73,12 @@ def evaluate(
                     methods,
                     chosen,
                     trained,
-                    series,
+                    bin_rows,
                 )
             )
     _finish_methods(methods, chosen, train, whyte_info, folds.method)
     if keep is not None:
-        keep.update(model=whyte_model, series=series)
+        keep.update(model=whyte_model, series=bin_rows)
     return {"methods": methods, "grids": grids, "trained_cycle_h": trained.cycle_s / 3600.0}
 
 
@@ -175,7 +175,7 @@ def _score_grid(
     methods,
     chosen,
     trained,
-    series,
+    bin_rows,
 ) -> list[dict]:
     """Select h and f on the folds, fit on all training data, score on the test grids."""
     start = time.perf_counter()
@@ -215,12 +215,12 @@ def _score_grid(
         test_points,
         {"hist": {"h": h}, "fremen": {"f": f}},
         trained,
-        series,
+        bin_rows,
     )
 
 
 def _grid_scores(
-    cell_m, bin_s, models, test: Sample, test_points: Points, params, trained, series
+    cell_m, bin_s, models, test: Sample, test_points: Points, params, trained, bin_rows
 ) -> list[dict]:
     x_edges, y_edges = (
         lattice(lo, hi, cell_m)
@@ -251,7 +251,7 @@ def _grid_scores(
             for s, mask in masks.items():
                 sq[name][s] += float(per_bin[mask].sum())
         for k in range(centres.size):
-            series.append(
+            bin_rows.append(
                 {
                     "cell_m": float(cell_m),
                     "bin_min": bin_s / 60.0,
