@@ -72,10 +72,10 @@ def _shifted(det, days_from: float, shift_s: float):
     return t, cov
 
 
-@pytest.mark.parametrize("shift_h", [0.0, 2.0])
+@pytest.mark.parametrize("shift_h", [0.0, 1.0])
 def test_the_floor_is_chosen_when_test_days_shift_in_time_of_day(shift_h):
-    _, det = sim_sample(6, per_day=4000.0, weekdays_only=False, seed=3)
-    t, cov = _shifted(det, 4, shift_h * 3600.0)
+    _, det = sim_sample(10, per_day=3000.0, seed=3)  # eight weekdays
+    t, cov = _shifted(det, 8, shift_h * 3600.0)  # the last two days (the held-out ones)
     model = fit(t, det.x, det.y, domain=Domain.from_coverage(cov, BOUNDS))
     floor = "f1h" in model.metadata["selection"]["chosen"]
     assert floor == (shift_h > 0), model.metadata["selection"]

@@ -112,7 +112,7 @@ def test_info_shows_the_structure_selection(capsys, fitted, tmp_path):
 
 def test_info_says_when_no_selection_is_recorded(capsys, snap):
     code, out, _ = run(capsys, "--snapshot", str(snap), "--tz", TZ, "info")
-    assert "structure  (no selection recorded" in out
+    assert code == 0 and "structure  (no selection recorded" in out
 
 
 def test_info_json(capsys, snap, fitted):

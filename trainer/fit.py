@@ -332,11 +332,12 @@ def fit_periods(
     if opt.poisson_iter <= 0:
         return model, rmsd, residual
     zb, fb = _domain_points(data, periods)
+    zp, wp = _poisson_sample(z, data.w, opt)
     span = data.domain.span
     probe = np.arange(span[0], span[1] + 14 * DAY_S, 0.5 * opt.bin_s)  # two weeks past the end
     means, covs, alpha, _ = poisson_refine(
-        z,
-        data.w,
+        zp,
+        wp,
         zb,
         fb,
         model.means,
@@ -348,6 +349,20 @@ def fit_periods(
         probe_h=project_time(probe, periods),
     )
     return _assemble(data, z, mix, periods, extra, opt, (means, covs, alpha))
+
+
+def _poisson_sample(z: np.ndarray, w: np.ndarray, opt: FitOptions):
+    """The detections the Poisson refinement sees: a weighted sample of `subsample` of them.
+
+    Its Newton steps touch every point many times (line search), which on
+    290,000 detections took a minute; the EM's subsample size carries the
+    same information for a few kernels' moments.
+    """
+    if opt.subsample is None or w.size <= opt.subsample:
+        return z, w
+    rng = np.random.default_rng(opt.seed + 15_485_863)
+    pick = rng.choice(w.size, size=opt.subsample, replace=False, p=w / w.sum())
+    return z[pick], np.full(opt.subsample, w.sum() / opt.subsample)
 
 
 def _domain_points(data: _Data, periods) -> tuple[np.ndarray, np.ndarray]:

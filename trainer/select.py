@@ -14,7 +14,10 @@ the incumbent of the last:
    span a week), whatever the span rule says, and any `offer_periods_s`;
    the best of them is added while it wins;
 2. clusters: `CLUSTERS` besides the incumbent's;
-3. a temporal smoothing floor of `FLOOR_S` (no kernel narrower in time);
+3. a temporal smoothing floor of `FLOOR_S` (no kernel narrower in time),
+   switched on (or off, if the first period came with it: the first period
+   step offers each period with and without the floor, as the floor acts
+   on periods only);
 4. Poisson refinement (`POISSON_ITER` iterations, em.py).
 
 A challenger wins when its held-out Poisson deviance (per bin, over the
@@ -146,7 +149,10 @@ def select_structure(
             best = _period_stage(best, folds, work, tried, score_all, deadline)
         for stage, make in (
             ("clusters", lambda b: [replace(b, clusters=k) for k in CLUSTERS if k != b.clusters]),
-            ("floor", lambda b: [replace(b, time_floor_s=FLOOR_S)]),
+            (
+                "floor",
+                lambda b: [replace(b, time_floor_s=FLOOR_S - b.time_floor_s)] * bool(b.periods_s),
+            ),
             ("poisson", lambda b: [replace(b, poisson_iter=POISSON_ITER)]),
         ):
             if time.perf_counter() > deadline:
@@ -177,9 +183,10 @@ def _period_stage(best, folds, work, tried, score_all, deadline) -> Structure:
         proposals = _proposals(best, folds[0], work)
         if not proposals:
             break
-        challenger = _challenge(
-            best, [replace(best, periods_s=p) for p in proposals], tried, score_all
-        )
+        cands = [replace(best, periods_s=p) for p in proposals]
+        if not best.periods_s and best.time_floor_s == 0:  # the floor only acts on periods
+            cands += [replace(c, time_floor_s=FLOOR_S) for c in cands]
+        challenger = _challenge(best, cands, tried, score_all)
         if challenger is best:
             break
         best = challenger
