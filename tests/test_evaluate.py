@@ -14,6 +14,7 @@ from whyte.ingest.sim import Simulator
 from whyte.trainer.baselines import Hist
 from whyte.trainer.cli import main
 from whyte.trainer.evaluate import EvalOptions, EvaluationError, evaluate, format_report, sample_of
+from whyte.trainer.evaluation.protocols import rotations
 from whyte.trainer.evaluation.samples import expanded
 
 DAY = 86_400.0
@@ -460,3 +461,57 @@ def test_days_are_left_out_even_when_closed_hours_join_them():
     test = _sample(_sim_days(2, 1, seed=2), options, name="test")
     out = evaluate(train, test, options, whyte_fit=_stand_in_fit)
     assert out["methods"]["hist"]["params"]["selection"] == "leave-one-day-out"
+
+
+# -- protocols and --out -------------------------------------------------------------------
+def test_lodo_moves_an_earlier_test_day_on_by_whole_weeks_and_forward_trains_on_the_past():
+    days = [_text(_sim_days(k, 1, seed=k).t, [0.0], [0.0], f"d{k}") for k in range(3)]
+    days = [_text(d.t, np.zeros(d.t.size), np.zeros(d.t.size), d.name) for d in days]
+    lodo = rotations(days, "lodo")
+    assert [r.label for r in lodo] == ["2023-11-20 (+7 d)", "2023-11-21 (+7 d)", "2023-11-22"]
+    assert lodo[0].test.t.min() == pytest.approx(days[0].t.min() + 7 * DAY)
+    assert [d.name for d in lodo[1].train] == ["d0", "d2"]
+    forward = rotations(days, "forward")
+    assert [(len(r.train), r.label) for r in forward] == [(1, "2023-11-21"), (2, "2023-11-22")]
+    with pytest.raises(EvaluationError, match="at least two"):
+        rotations(days[:1], "lodo")
+
+
+def test_protocol_summary_and_out_dir(files, monkeypatch, capsys, tmp_path):
+    monkeypatch.setattr(ev, "_default_whyte_fit", _stand_in_fit)
+    out = tmp_path / "out"
+    argv = ["evaluate", "--protocol", "forward", "--days", *map(str, files)]
+    code = main([*argv, "--cells", "1", "--bins", "60", "--json", "--out", str(out)])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    result = json.loads(captured.out)
+    assert [r["test"] for r in result["rotations"]] == ["2023-11-21", "2023-11-22"]
+    summary = result["summary"]
+    assert summary["rotations"] == 2
+    for row in summary["grids"]:
+        ratios = [
+            next(g for g in r["result"]["grids"] if g["scoring"] == row["scoring"])["ratio"]
+            for r in result["rotations"]
+        ]
+        assert row["worst"]["hist"] == min(r["hist"] for r in ratios)
+        assert row["median"]["hist"] == pytest.approx(np.median([r["hist"] for r in ratios]))
+    assert "ETA" in captured.err
+    folder = out / "2023-11-22"
+    assert json.loads((folder / "result.json").read_text())["grids"]
+    rows = (folder / "bins.csv").read_text().splitlines()
+    assert rows[0] == "cell_m,bin_min,t0,t1,watched,trained,observed,whyte,mean,hist,fremen"
+    observed = sum(float(r.split(",")[6]) for r in rows[1:])
+    assert observed == pytest.approx(len(read_text(files[2])), rel=0.02)  # the test day's count
+    assert json.loads((out / "summary.json").read_text())["rotations"] == 2
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        assert "plots skipped" in captured.err
+    else:
+        assert (folder / "ratios.png").read_bytes()[:4] == b"\x89PNG"
+        assert (folder / "series.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_protocol_and_train_test_do_not_mix(files, capsys):
+    code = main(["evaluate", "--protocol", "lodo", "--train", str(files[0])])
+    assert code == 2 and "--days" in capsys.readouterr().err
