@@ -432,7 +432,10 @@ def test_the_real_whyte_fit_takes_fixed_periods_and_clusters():
     test = _sample(_sim_days(2, 1, seed=2), name="test")
     options = EvalOptions(cells_m=(1.0,), bins_min=(60.0,), clusters=2, periods_s=(DAY,))
     out = evaluate(train, test, options)
-    assert out["methods"]["whyte"]["params"] == {"clusters": 2, "periods_h": [24.0]}
+    params = out["methods"]["whyte"]["params"]
+    assert params["clusters"] == 2 and params["periods_h"] == [24.0]
+    assert "clusters" not in params["selection"]["stages"]  # the user's choice is kept
+    assert "periods" not in params["selection"]["stages"]
     watched = next(g for g in out["grids"] if g["scoring"] == "watched")
     assert watched["ratio"]["whyte"] > 0.2  # the daily rhythm carries to the next day
 

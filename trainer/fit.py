@@ -63,6 +63,7 @@ class FitOptions:
     time_floor_s: float = 0.0  # temporal smoothing floor: least spread of a kernel in time, s
     select: bool = True  # choose the structure by forward validation (select.py)
     select_budget_s: float = 120.0  # wall-time bound of that search
+    select_stages: tuple[str, ...] = ("periods", "clusters", "floor", "poisson")  # what it varies
 
     def __post_init__(self) -> None:
         if self.clusters is not None and (
@@ -95,6 +96,9 @@ class FitOptions:
             raise ValueError("time_floor_s must be >= 0")
         if not self.select_budget_s > 0:
             raise ValueError("select_budget_s must be > 0")
+        unknown = set(self.select_stages) - {"periods", "clusters", "floor", "poisson"}
+        if unknown:
+            raise ValueError(f"select_stages: unknown stage(s) {sorted(unknown)}")
         if self.periods_s is not None and any(not p > 0 for p in self.periods_s):
             raise ValueError("periods_s must all be > 0")
 

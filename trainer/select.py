@@ -144,7 +144,7 @@ def select_structure(
         best = base
         score_all([best])
         stages = []
-        if opt.periods_s is None:
+        if opt.periods_s is None and "periods" in opt.select_stages:
             stages.append("periods")
             best = _period_stage(best, folds, work, tried, score_all, deadline)
         for stage, make in (
@@ -155,6 +155,8 @@ def select_structure(
             ),
             ("poisson", lambda b: [replace(b, poisson_iter=POISSON_ITER)]),
         ):
+            if stage not in opt.select_stages:
+                continue
             if time.perf_counter() > deadline:
                 record["budget"] = f"stopped before {stage}"
                 break

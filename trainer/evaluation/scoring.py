@@ -136,6 +136,9 @@ def _default_whyte_fit(train: Sample, options: EvalOptions, say: Progress):
         kwargs["periods_s"] = tuple(options.periods_s)
     if options.clusters is not None:  # None keeps FitOptions' default
         kwargs["clusters"] = None if options.clusters == "auto" else options.clusters
+        # clusters given by the user are kept; "auto" is the older held-out choice
+        kwargs["select_stages"] = ("periods", "floor", "poisson")
+        kwargs["select"] = options.select and options.clusters != "auto"
     try:
         fit_options = FitOptions(**kwargs)
     except ValueError as exc:
