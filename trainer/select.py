@@ -63,6 +63,7 @@ MAX_FOLDS = 2
 RMSD_SLACK = 0.02
 MIN_GAIN = 0.005
 PARALLEL_MIN = 40_000  # detections: below, two spawned workers cost more than they save
+MAX_ROWS = 10  # tried candidates kept in the record (the snapshot stays under 2 KiB)
 SAMPLE = 20_000  # training detections per fold: candidates are compared, not finished
 
 Progress = Callable[[str], None] | None
@@ -294,7 +295,9 @@ def _thinned(t, x, y, w, seed: int):
 
 def _summary(best, base, tried, folds, opt, stages) -> dict:
     """Compact record: folds, what was tried with its held-out scores, the winner, why."""
-    rows = [[c.label(), _sig(s.rmsd), _sig(s.deviance)] for c, s in tried.items()]
+    keep = sorted(tried, key=lambda c: tried[c].deviance)[: MAX_ROWS - 2]
+    shown = [c for c in tried if c in keep or c in (best, base)]  # in the order tried
+    rows = [[c.label(), _sig(tried[c].rmsd), _sig(tried[c].deviance)] for c in shown]
     newest = folds[0].train
     not_validated = []
     if WEEK_S not in identifiable_calendar(newest):
@@ -308,6 +311,7 @@ def _summary(best, base, tried, folds, opt, stages) -> dict:
         f"RMSD {_sig(tried[best].rmsd)} vs {_sig(tried[base].rmsd)} (defaults)"
     )
     out = {
+        "tried_n": len(tried),
         "test_days": [_day(f.test_day) for f in folds],
         "stages": stages,
         "tried": rows,
