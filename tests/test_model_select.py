@@ -9,6 +9,8 @@ from whyte.query.model import project_time
 from whyte.trainer.domain import Domain
 from whyte.trainer.em import _peak_ratio
 from whyte.trainer.fit import FitOptions, fit
+from whyte.trainer.jobs import coverage_metadata
+from whyte.trainer.select import PARAM_BYTES, Structure
 
 WEEK_S = 7 * DAY_S
 PLANTED_S = 37 * 3600.0  # a period the simulator does not have
@@ -21,14 +23,18 @@ def ten_days():
     return det, Domain.from_coverage(det.coverage, BOUNDS)
 
 
-def _select(det, domain, **kwargs):
+def _select(det, domain, lines=None, **kwargs):
     options = FitOptions(offer_periods_s=(PLANTED_S,), **kwargs)
-    return fit(det.t, det.x, det.y, domain=domain, options=options)
+    say = None if lines is None else lines.append
+    return fit(det.t, det.x, det.y, domain=domain, options=options, progress=say)
+
+
+PROGRESS: list[str] = []
 
 
 @pytest.fixture(scope="module")
 def selected(ten_days):
-    return _select(*ten_days)
+    return _select(*ten_days, lines=PROGRESS)
 
 
 def _has(periods, period):
@@ -39,15 +45,31 @@ def test_selection_keeps_24_h_and_7_d_and_rejects_a_planted_period(selected):
     record = selected.metadata["selection"]
     assert _has(selected.periods_s, DAY_S) and _has(selected.periods_s, WEEK_S), record
     assert not _has(selected.periods_s, PLANTED_S)
+    # it was tried, and lost on the held-out days
+    assert any("selection: k3 24h+" in line and "37h" in line for line in PROGRESS), PROGRESS
     labels = [row[0] for row in record["tried"]]
-    assert any("37h" in label for label in labels)  # it was tried and lost on held-out days
     assert record["folds"] == 2 and record["chosen"] in labels
+    assert len(labels) <= 10 and record["tried_n"] >= len(labels)
 
 
-def test_the_selection_record_round_trips_in_a_snapshot_of_at_most_2_kib(selected):
-    data = snapshot.dumps(selected, 1)
+def test_the_selection_record_round_trips_in_a_snapshot_of_at_most_2_kib(selected, ten_days):
+    det, _ = ten_days
+    meta = coverage_metadata(det.t, det.coverage, "Europe/London", "19:00-07:00", "lincoln", "main")
+    # what the trainer service publishes: the coverage fields and the holdout score too
+    data = snapshot.dumps(
+        selected, 1, **meta, trained_through="2023-11-29", holdout="2023-11-29", holdout_rmsd=0.5
+    )
     assert len(data) <= 2048
     assert snapshot.loads(data).metadata["selection"] == selected.metadata["selection"]
+
+
+def test_no_candidate_too_big_for_the_snapshot_is_tried(selected):
+    assert Structure((DAY_S, WEEK_S), 8).param_bytes() <= PARAM_BYTES
+    assert Structure((DAY_S, WEEK_S, 12 * 3600.0), 8).param_bytes() > PARAM_BYTES
+    for label, _, _ in selected.metadata["selection"]["tried"]:
+        clusters, periods = label.split()[:2]
+        count = 0 if periods == "static" else periods.count("+") + 1
+        assert Structure((DAY_S,) * count, int(clusters[1:])).param_bytes() <= PARAM_BYTES
 
 
 def test_selection_is_stable_across_seeds(ten_days, selected):

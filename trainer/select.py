@@ -20,10 +20,13 @@ the incumbent of the last:
    on periods only);
 4. Poisson refinement (`POISSON_ITER` iterations, em.py).
 
-A challenger wins when its held-out Poisson deviance (per bin, over the
-observed bins of the test days) is not higher, its held-out RMSD not higher
-by more than `RMSD_SLACK`, and the geometric mean of the two ratios lower by
-at least `MIN_GAIN` (near-ties keep the simpler model). So no choice ever
+A candidate whose parameters would take more than `PARAM_BYTES` in the
+snapshot (8 clusters with 3 periods: 1,440 B) is not tried: the snapshot
+stays under 2 KiB with its metadata. A challenger wins when its held-out
+Poisson deviance (per bin, over the observed bins of the test days) is
+not higher, its held-out RMSD not higher by more than `RMSD_SLACK`, and the
+geometric mean of the two ratios lower by at least `MIN_GAIN` (near-ties
+keep the simpler model). So no choice ever
 raises the held-out deviance. With one observed day nothing can be
 validated: the defaults stand (and the period search runs as before); with
 two, one fold of one training day: 7 d cannot be validated. The record of
@@ -63,6 +66,7 @@ MAX_FOLDS = 2
 RMSD_SLACK = 0.02
 MIN_GAIN = 0.005
 PARALLEL_MIN = 40_000  # detections: below, two spawned workers cost more than they save
+PARAM_BYTES = 1000  # a candidate's parameters at most: the snapshot stays under 2 KiB
 MAX_ROWS = 10  # tried candidates kept in the record (the snapshot stays under 2 KiB)
 SAMPLE = 20_000  # training detections per fold: candidates are compared, not finished
 
@@ -77,6 +81,11 @@ class Structure:
     clusters: int
     time_floor_s: float = 0.0
     poisson_iter: int = 0
+
+    def param_bytes(self) -> int:
+        """Snapshot bytes of the parameters: float32 means, covariance triangles, weights."""
+        d = 2 + 2 * len(self.periods_s)
+        return 4 * self.clusters * (d + d * (d + 1) // 2 + 1) + 8 * len(self.periods_s)
 
     def label(self) -> str:
         """Compact name: ``k3 24h+168h f1h p10`` (the snapshot keeps these)."""
@@ -128,7 +137,7 @@ def select_structure(
     try:
 
         def score_all(cands: list[Structure]) -> None:
-            fresh = [c for c in cands if c not in tried]
+            fresh = [c for c in cands if c not in tried and c.param_bytes() <= PARAM_BYTES]
             jobs = [(c, i) for c in fresh for i in range(len(folds))]
             if pool is None:
                 results = [_fold_error(c, folds[i], work) for c, i in jobs]
@@ -222,7 +231,7 @@ def identifiable_calendar(data: _Data) -> list[float]:
 
 def _challenge(best: Structure, cands: list[Structure], tried, score_all) -> Structure:
     score_all(cands)
-    winners = [c for c in cands if tried[c].beats(tried[best])]
+    winners = [c for c in cands if c in tried and tried[c].beats(tried[best])]
     if not winners:
         return best
     return min(winners, key=lambda c: (tried[c].deviance, tried[c].rmsd))
