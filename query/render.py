@@ -93,10 +93,9 @@ def selection_lines(record: Any) -> list[str]:
     ]
     rows = record.get("tried")
     if isinstance(rows, list) and rows:
-        lines.append("           tried (held-out RMSD, deviance per bin):")
-        for row in rows:
-            if isinstance(row, list) and len(row) == 3:
-                lines.append(f"             {row[0]!s:<22} {_short(row[1])}  {_short(row[2])}")
+        shown = f", {len(rows)} of {record['tried_n']} shown" if "tried_n" in record else ""
+        lines.append(f"           tried (held-out RMSD/deviance per bin{shown}):")
+        lines.extend(f"             {_short(row, 60)}" for row in rows)
     for note in record.get("not_validated") or []:
         lines.append(f"           not validated: {note}")
     if record.get("budget"):

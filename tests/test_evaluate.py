@@ -434,8 +434,7 @@ def test_the_real_whyte_fit_takes_fixed_periods_and_clusters():
     out = evaluate(train, test, options)
     params = out["methods"]["whyte"]["params"]
     assert params["clusters"] == 2 and params["periods_h"] == [24.0]
-    assert "clusters" not in params["selection"]["stages"]  # the user's choice is kept
-    assert "periods" not in params["selection"]["stages"]
+    assert params["selection"]["stages"] == "fp"  # the user's clusters and periods are kept
     watched = next(g for g in out["grids"] if g["scoring"] == "watched")
     assert watched["ratio"]["whyte"] > 0.2  # the daily rhythm carries to the next day
 

@@ -47,9 +47,9 @@ def test_selection_keeps_24_h_and_7_d_and_rejects_a_planted_period(selected):
     assert not _has(selected.periods_s, PLANTED_S)
     # it was tried, and lost on the held-out days
     assert any("selection: k3 24h+" in line and "37h" in line for line in PROGRESS), PROGRESS
-    labels = [row[0] for row in record["tried"]]
+    labels = [row.rsplit(" ", 1)[0] for row in record["tried"]]
     assert record["folds"] == 2 and record["chosen"] in labels
-    assert len(labels) <= 10 and record["tried_n"] >= len(labels)
+    assert len(labels) <= 6 and record["tried_n"] >= len(labels)
 
 
 def test_the_selection_record_round_trips_in_a_snapshot_of_at_most_2_kib(selected, ten_days):
@@ -66,8 +66,8 @@ def test_the_selection_record_round_trips_in_a_snapshot_of_at_most_2_kib(selecte
 def test_no_candidate_too_big_for_the_snapshot_is_tried(selected):
     assert Structure((DAY_S, WEEK_S), 8).param_bytes() <= PARAM_BYTES
     assert Structure((DAY_S, WEEK_S, 12 * 3600.0), 8).param_bytes() > PARAM_BYTES
-    for label, _, _ in selected.metadata["selection"]["tried"]:
-        clusters, periods = label.split()[:2]
+    for row in selected.metadata["selection"]["tried"]:
+        clusters, periods = row.split()[:2]
         count = 0 if periods == "static" else periods.count("+") + 1
         assert Structure((DAY_S,) * count, int(clusters[1:])).param_bytes() <= PARAM_BYTES
 

@@ -89,8 +89,9 @@ def test_info_text(capsys, snap):
 SELECTION = {
     "folds": 2,
     "test_days": ["2026-12-10", "2026-12-11"],
-    "stages": ["periods", "clusters", "floor", "poisson"],
-    "tried": [["k3 static", 0.62, 0.60], ["k3 24h", 0.36, 0.18], ["k3 24h+168h", 0.35, 0.16]],
+    "tried_n": 9,
+    "stages": "pcfp",
+    "tried": ["k3 static 0.62/0.6", "k3 24h 0.36/0.18", "k3 24h+168h 0.35/0.16"],
     "chosen": "k3 24h+168h",
     "why": "held-out deviance 0.16 vs 0.6",
     "s": 4.2,
@@ -104,7 +105,7 @@ def test_info_shows_the_structure_selection(capsys, fitted, tmp_path):
     assert code == 0, err
     assert "structure  k3 24h+168h, chosen on held-out day(s) 2026-12-10, 2026-12-11" in out
     assert "why: held-out deviance 0.16 vs 0.6" in out
-    assert "k3 24h+168h" in out.split("tried")[1]
+    assert "k3 24h+168h 0.35/0.16" in out.split("3 of 9 shown")[1]
     assert "selection:" not in out  # not repeated among the raw metadata
     info = run_json(capsys, path, "info")
     assert info["selection"] == SELECTION

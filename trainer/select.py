@@ -67,7 +67,7 @@ RMSD_SLACK = 0.02
 MIN_GAIN = 0.005
 PARALLEL_MIN = 40_000  # detections: below, two spawned workers cost more than they save
 PARAM_BYTES = 1000  # a candidate's parameters at most: the snapshot stays under 2 KiB
-MAX_ROWS = 10  # tried candidates kept in the record (the snapshot stays under 2 KiB)
+MAX_ROWS = 6  # tried candidates kept in the record (the snapshot stays under 2 KiB)
 SAMPLE = 20_000  # training detections per fold: candidates are compared, not finished
 
 Progress = Callable[[str], None] | None
@@ -133,7 +133,7 @@ def select_structure(
     work = replace(opt, select=False, refine_iter=min(opt.refine_iter, 10))
     tried: dict[Structure, Score] = {}
     pool = _pool(folds, work, int(np.asarray(t).size))
-    record["workers"] = 1 if pool is None else _workers()
+    say(f"selection: {len(folds)} fold(s), {1 if pool is None else _workers()} worker(s)")
     try:
 
         def score_all(cands: list[Structure]) -> None:
@@ -306,23 +306,22 @@ def _summary(best, base, tried, folds, opt, stages) -> dict:
     """Compact record: folds, what was tried with its held-out scores, the winner, why."""
     keep = sorted(tried, key=lambda c: tried[c].deviance)[: MAX_ROWS - 2]
     shown = [c for c in tried if c in keep or c in (best, base)]  # in the order tried
-    rows = [[c.label(), _sig(tried[c].rmsd), _sig(tried[c].deviance)] for c in shown]
+    rows = [f"{c.label()} {tried[c].rmsd:.4g}/{tried[c].deviance:.4g}" for c in shown]
     newest = folds[0].train
     not_validated = []
     if WEEK_S not in identifiable_calendar(newest):
-        not_validated.append("7 d (training days span under a week)")
+        not_validated.append("7 d: under a week")
     if len(folds) == 1:
-        not_validated.append("one fold only (one day held out)")
-    why = (
-        "the defaults: no challenger lowered the held-out deviance"
+        not_validated.append("1 fold")
+    why = (  # the defaults are the first row of `tried`
+        "no challenger lowered the held-out deviance"
         if best == base
-        else f"held-out deviance {_sig(tried[best].deviance)} vs {_sig(tried[base].deviance)}, "
-        f"RMSD {_sig(tried[best].rmsd)} vs {_sig(tried[base].rmsd)} (defaults)"
+        else f"held-out deviance {_sig(tried[best].deviance)} < {_sig(tried[base].deviance)}"
     )
     out = {
         "tried_n": len(tried),
         "test_days": [_day(f.test_day) for f in folds],
-        "stages": stages,
+        "stages": "".join(stage[0] for stage in stages),  # p(eriods) c(lusters) f(loor) p(oisson)
         "tried": rows,
         "chosen": best.label(),
         "why": why,
