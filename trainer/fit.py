@@ -30,6 +30,7 @@ from whyte.query.model import WhyteModel, project_time
 from whyte.trainer.domain import DAY_S, Domain, _near_mask, merge_spans
 from whyte.trainer.em import INITS, fit_mixture, poisson_refine, posteriors, refine
 from whyte.trainer.periods import candidate_periods, shortlist, strongest_period
+from whyte.trainer.select import Tools, select_structure
 
 Progress = Callable[[str], None] | None
 
@@ -150,9 +151,8 @@ def _fit(t, x, y, weights, domain, opt: FitOptions, progress: Progress) -> Whyte
     data = prepare(t, x, y, w, domain, opt)
     selection, record = None, None
     if opt.select:
-        from whyte.trainer.select import select_structure  # select.py builds on this module
-
-        opt, record = select_structure(t, x, y, w, domain, opt, progress)
+        tools = Tools(prepare, fit_periods, predicted_histogram)
+        opt, record = select_structure(t, x, y, w, domain, opt, tools, progress)
     k = opt.clusters
     if k is None:
         k, selection = choose_clusters(t, x, y, w, domain, opt, progress)

@@ -43,18 +43,12 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
 from whyte.trainer.domain import DAY_S, Domain
-from whyte.trainer.fit import (
-    FitOptions,
-    _Data,
-    fit_periods,
-    predicted_histogram,
-    prepare,
-)
 from whyte.trainer.periods import candidate_periods, strongest_period
 
 WEEK_S = 7 * DAY_S
@@ -71,6 +65,21 @@ MAX_ROWS = 6  # tried candidates kept in the record (the snapshot stays under 2 
 SAMPLE = 20_000  # training detections per fold: candidates are compared, not finished
 
 Progress = Callable[[str], None] | None
+FitOptions = Any  # trainer.fit's; this module cannot import it (fit imports this one)
+_Data = Any
+
+
+@dataclass(frozen=True)
+class Tools:
+    """The fit's machinery the selection runs, handed over by `trainer.fit` (which imports
+    this module, so this one cannot import it back)."""
+
+    prepare: Callable
+    fit_periods: Callable
+    predicted_histogram: Callable
+
+
+_STATE: dict = {}  # the tools (and, in a worker, the folds and options)
 
 
 @dataclass(frozen=True)
@@ -117,9 +126,10 @@ class _Fold:
 
 
 def select_structure(
-    t, x, y, w, domain: Domain, opt: FitOptions, progress: Progress = None
+    t, x, y, w, domain: Domain, opt: FitOptions, tools: Tools, progress: Progress = None
 ) -> tuple[FitOptions, dict]:
     """The options of the chosen structure and the record of the choice."""
+    _STATE["tools"] = tools
     say = progress or (lambda _line: None)
     started = time.perf_counter()
     deadline = started + opt.select_budget_s
@@ -208,7 +218,9 @@ def _period_stage(best, folds, work, tried, score_all, deadline) -> Structure:
 def _proposals(best: Structure, fold: _Fold, opt: FitOptions) -> list[tuple[float, ...]]:
     """The search's next period on the newest fold's training days, and the calendar ones."""
     model_opt = replace(opt, time_floor_s=best.time_floor_s, poisson_iter=0)
-    _, _, residual = fit_periods(fold.train, best.periods_s, best.clusters, model_opt)
+    _, _, residual = _STATE["tools"].fit_periods(
+        fold.train, best.periods_s, best.clusters, model_opt
+    )
     span = fold.train.domain.span
     candidates = candidate_periods(opt.min_period_s, opt.max_period_s, span[1] - span[0])
     found, _ = strongest_period(
@@ -241,8 +253,9 @@ def _fold_error(cand: Structure, fold: _Fold, work: FitOptions) -> tuple[float, 
     """(squared error, deviance, bins) of the candidate fitted on the fold, on its test day."""
     opt = replace(work, time_floor_s=cand.time_floor_s, poisson_iter=cand.poisson_iter)
     k = min(cand.clusters, fold.train.w.size)
-    model, _, _ = fit_periods(fold.train, cand.periods_s, k, opt)
-    pred = predicted_histogram(model, fold.test)
+    tools = _STATE["tools"]
+    model, _, _ = tools.fit_periods(fold.train, cand.periods_s, k, opt)
+    pred = tools.predicted_histogram(model, fold.test)
     obs = fold.test.hist * fold.test.inside
     sq = float(np.sum((pred - obs) ** 2))
     return (
@@ -279,8 +292,10 @@ def _folds(t, x, y, w, domain: Domain, opt: FitOptions) -> list[_Fold]:
         test_dom = domain.within(test_span)
         tt, tx, ty, tw = _thinned(t[train_t], x[train_t], y[train_t], w[train_t], opt.seed)
         try:
-            train = prepare(tt, tx, ty, tw, train_dom, opt)
-            test = prepare(t[test_t], x[test_t], y[test_t], w[test_t], test_dom, opt)
+            train = _STATE["tools"].prepare(tt, tx, ty, tw, train_dom, opt)
+            test = _STATE["tools"].prepare(
+                t[test_t], x[test_t], y[test_t], w[test_t], test_dom, opt
+            )
         except ValueError:  # a day with nothing inside the domain: no fold
             continue
         folds.append(_Fold(train, test, float(day * DAY_S)))
@@ -336,9 +351,6 @@ def _workers() -> int:
 
 
 # -- the worker pool: candidates are independent -------------------------------------
-_STATE: dict = {}
-
-
 def _pool(folds: list[_Fold], work: FitOptions, size: int) -> ProcessPoolExecutor | None:
     """Two spawned workers holding the folds, or None (serial) for small data or one core.
 
@@ -353,12 +365,13 @@ def _pool(folds: list[_Fold], work: FitOptions, size: int) -> ProcessPoolExecuto
         max_workers=_workers(),
         mp_context=multiprocessing.get_context("spawn"),
         initializer=_init_worker,
-        initargs=(folds, work, os.getpid()),
+        initargs=(folds, work, os.getpid(), _STATE["tools"]),
     )
 
 
-def _init_worker(folds: list[_Fold], work: FitOptions, parent: int) -> None:
-    _STATE.update(folds=folds, work=work, limits=threadpool_limits(limits=1, user_api="blas"))
+def _init_worker(folds: list[_Fold], work: FitOptions, parent: int, tools: Tools) -> None:
+    limits = threadpool_limits(limits=1, user_api="blas")
+    _STATE.update(folds=folds, work=work, tools=tools, limits=limits)
     threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
 
 
