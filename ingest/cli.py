@@ -63,17 +63,14 @@ def parse_start(text: str, tz: str, now: float | None = None) -> float:
 
 
 def publish(args: argparse.Namespace, stop: threading.Event) -> int:
+    from whyte.ingest import publisher as pub
+
     config = load(args.config, overrides=parse_overrides(args.set))
     site = keys.check_segment(config["site.id"], "site")
     robot = keys.check_segment(args.robot or config["ingest.robot"], "robot")
     if args.speed < 0:
         raise ConfigError(f"--speed must be >= 0, got {args.speed}")
-    spool = Spool(
-        Path(config["ingest.spool_dir"]) / site / robot,
-        max_bytes=config["ingest.spool_max_bytes"],
-        segment_bytes=config["ingest.spool_segment_bytes"],
-        fsync=config["ingest.spool_fsync"],
-    )
+    spool = pub.spool_from_config(config, site, robot)
     try:
         return _publish(args, config, site, robot, spool, stop)
     finally:
@@ -100,12 +97,7 @@ def _publish(
     messages = pub.encoded(
         source, planned, site, robot, config["ingest.frame"], first_seq, skip_below=spool.next_seq
     )
-    settings = pub.PublisherSettings(
-        retransmit_s=config["ingest.retransmit_s"],
-        window_bytes=config["ingest.window_bytes"],
-        cache_samples=config["ingest.cache_samples"],
-        progress_s=config["ingest.progress_s"],
-    )
+    settings = pub.settings_from_config(config)
     plog = pub.stderr_log(f"whyte-ingest publish {robot}")
     if not len(source) and not source.spans and not spool.pending:
         plog("the source has no detections and no watched spans: nothing to publish")

@@ -23,10 +23,11 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
+from typing import Any
 from zoneinfo import ZoneInfo
 
 import numpy as np
@@ -230,6 +231,26 @@ class PublisherSettings:
     heartbeat_s: float = 0.5
     progress_s: float = 2.0
     state_sync_s: float = 0.5
+
+
+def spool_from_config(config: Mapping[str, Any], site: str, robot: str) -> Spool:
+    """The robot's disk spool as the `[ingest]` settings say."""
+    return Spool(
+        Path(config["ingest.spool_dir"]) / site / robot,
+        max_bytes=config["ingest.spool_max_bytes"],
+        segment_bytes=config["ingest.spool_segment_bytes"],
+        fsync=config["ingest.spool_fsync"],
+    )
+
+
+def settings_from_config(config: Mapping[str, Any]) -> PublisherSettings:
+    """Publisher timing and flow control as the `[ingest]` settings say."""
+    return PublisherSettings(
+        retransmit_s=config["ingest.retransmit_s"],
+        window_bytes=config["ingest.window_bytes"],
+        cache_samples=config["ingest.cache_samples"],
+        progress_s=config["ingest.progress_s"],
+    )
 
 
 @dataclass

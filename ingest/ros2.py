@@ -342,7 +342,6 @@ def run(args: Any, config: Any, stop: threading.Event, log: Callable[[str], None
     import zenoh
 
     from whyte.ingest import publisher as pub
-    from whyte.ingest.spool import Spool
     from whyte.query.core import keys
     from whyte.query.core.bus import open_session, zenoh_config
 
@@ -373,20 +372,10 @@ def run(args: Any, config: Any, stop: threading.Event, log: Callable[[str], None
         except Exception:  # never raise into zenoh
             lost.undecodable += 1
 
-    spool = Spool(
-        Path(config["ingest.spool_dir"]) / site / robot,
-        max_bytes=config["ingest.spool_max_bytes"],
-        segment_bytes=config["ingest.spool_segment_bytes"],
-        fsync=config["ingest.spool_fsync"],
-    )
+    spool = pub.spool_from_config(config, site, robot)
     try:
         first_seq, _ = spool.begin_source(f"ros2|{os.urandom(8).hex()}", time.time())
-        settings = pub.PublisherSettings(
-            retransmit_s=config["ingest.retransmit_s"],
-            window_bytes=config["ingest.window_bytes"],
-            cache_samples=config["ingest.cache_samples"],
-            progress_s=config["ingest.progress_s"],
-        )
+        settings = pub.settings_from_config(config)
         key = f"{options.domain}/{rmw.topic_segment(options.topic)}/*/*"  # any type, any hash
         with (
             open_session(zenoh_config(config)) as session,
