@@ -285,7 +285,7 @@ SUBCOMMANDS: dict[str, tuple[str, AddArguments, Run]] = {
         run_evaluate,
     ),
     "fit": (
-        "fit a snapshot from detection files (text, CSV, .npy, JSON export), no bus",
+        "fit a snapshot from detection files (text, CSV, .npy, JSON export, ROS bags), no bus",
         offline.add_fit_arguments,
         offline.run_fit,
     ),
