@@ -1,9 +1,10 @@
 """Issue 12, point 2: the Poisson objective against today's EM, same structure, same data.
 
-    python bench/compare_poisson.py [--iters 10 100] [--repeats 1] [--per-day 8000]
+    python bench/compare_poisson.py [--iters 10 100] [--clusters 3 8] [--repeats 1]
+                                    [--per-day 8000] [--skip-lincoln] [--skip-sim]
 
-Each case fits one fixed structure (3 clusters; the periods named in the
-table) three ways with `trainer.fit.fit` (no structure selection, no period
+Each case fits one fixed structure (`--clusters`, default 3; the periods
+named in the table) three ways with `trainer.fit.fit` (no structure selection, no period
 search): EM alone (`poisson_iter=0`), EM then the selection's 10 iterations
 of the Poisson refinement (`trainer/em.py: poisson_refine`, with its peak
 guard), and EM then the refinement run to convergence (`--iters`' largest:
@@ -21,12 +22,13 @@ it stops earlier when the likelihood stops rising). Printed per fit:
 - the ratio of each to EM's in the same run.
 
 Cases: (a) the three May rotations of the Lincoln data
-(../shared/data/lincoln/2017-05-2{4,5,6}.txt: train on two, test on the
-third, a test day before the training moved on by whole weeks, as
-`whyte-trainer evaluate --protocol lodo`), skipped with a message when the
-files are absent; (b) the seeded simulator (ingest/sim.py: ten training days,
-weekends included, watched 09:00–18:00, with its daily and weekly rhythm;
-the next two days held out).
+(../shared/data/lincoln/2017-05-2{4,5,6}.txt, clipped to their common
+extent x −8…12, y −3…17 m like `bench/bench_fit.py`): train on two, test on
+the third, a test day before the training moved on by whole weeks, as
+`whyte-trainer evaluate --protocol lodo`; skipped with a message when the
+files are absent; (b) the seeded simulator (ingest/sim.py: ten training
+days, weekends included, watched 09:00–18:00, with its daily and weekly
+rhythm; the next two days held out).
 """
 
 from __future__ import annotations
@@ -35,14 +37,14 @@ import argparse
 import statistics
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from whyte.ingest.readers import read_detections, watched_spans
+from whyte.ingest.readers import TextData, read_detections, watched_spans
 from whyte.ingest.sim import BOUNDS, Simulator
 from whyte.query.model import WhyteModel
 from whyte.trainer.domain import Domain
@@ -60,6 +62,7 @@ from whyte.trainer.select import poisson_deviance
 MONDAY = 1_700_438_400.0  # 2023-11-20 00:00 UTC
 LINCOLN = Path(__file__).resolve().parents[2] / "shared" / "data" / "lincoln"
 LINCOLN_DAYS = ("2017-05-24.txt", "2017-05-25.txt", "2017-05-26.txt")
+LINCOLN_BOUNDS = (-8.0, 12.0, -3.0, 17.0)  # the two processing runs' common extent
 DAY_S = 86_400.0
 WEEK_S = 7 * DAY_S
 
@@ -81,16 +84,12 @@ def lincoln_cases() -> list[Case]:
     if missing:
         print(f"Lincoln: skipped, {', '.join(missing)} not found in {LINCOLN}")
         return []
-    days = [read_detections(LINCOLN / n) for n in LINCOLN_DAYS]
+    days = [_clipped(read_detections(LINCOLN / n)) for n in LINCOLN_DAYS]
     cases = []
     for rot in rotations(days, "lodo"):
         train_t = np.concatenate([d.t for d in rot.train])
         train_x = np.concatenate([d.x for d in rot.train])
         train_y = np.concatenate([d.y for d in rot.train])
-        every = (*rot.train, rot.test)
-        xs = np.concatenate([d.x for d in every])
-        ys = np.concatenate([d.y for d in every])
-        bounds = (xs.min() - 0.5, xs.max() + 0.5, ys.min() - 0.5, ys.max() + 0.5)
         cases.append(
             Case(
                 f"Lincoln, test {rot.label}",
@@ -98,11 +97,18 @@ def lincoln_cases() -> list[Case]:
                 (rot.test.t, rot.test.x, rot.test.y),
                 np.concatenate([watched_spans(d, "UTC") for d in rot.train]),
                 watched_spans(rot.test, "UTC"),
-                bounds,
+                LINCOLN_BOUNDS,
                 (DAY_S,),
             )
         )
     return cases
+
+
+def _clipped(data: TextData) -> TextData:
+    """The detections inside the common extent (the 24th's run saw a wider field)."""
+    x0, x1, y0, y1 = LINCOLN_BOUNDS
+    keep = (data.x >= x0) & (data.x <= x1) & (data.y >= y0) & (data.y <= y1)
+    return replace(data, t=data.t[keep], x=data.x[keep], y=data.y[keep], w=data.w[keep])
 
 
 def sim_cases(per_day: float) -> list[Case]:
@@ -135,8 +141,8 @@ def train_ipp(model: WhyteModel, data) -> float:
     return float(data.w @ np.log(np.maximum(lam, 1e-300)) - predicted_histogram(model, data).sum())
 
 
-def run_case(case: Case, iters: list[int], repeats: int) -> list[dict]:
-    base = FitOptions(clusters=3, periods_s=case.periods_s, select=False)
+def run_case(case: Case, k: int, iters: list[int], repeats: int) -> list[dict]:
+    base = FitOptions(clusters=k, periods_s=case.periods_s, select=False)
     every = np.concatenate([case.train_spans, case.test_spans])
     domain = _with_space(Domain.from_coverage(every, case.bounds), *case.train[1:], base)
     train_dom, test_dom = domain.within(case.train_spans), domain.within(case.test_spans)
@@ -145,7 +151,7 @@ def run_case(case: Case, iters: list[int], repeats: int) -> list[dict]:
     bins = test.tc.size * int(test.inside.sum())
     rows = []
     for n in iters:
-        opt = FitOptions(clusters=3, periods_s=case.periods_s, select=False, poisson_iter=n)
+        opt = FitOptions(clusters=k, periods_s=case.periods_s, select=False, poisson_iter=n)
         times, model = [], None
         for _ in range(repeats):
             started = time.perf_counter()
@@ -165,9 +171,9 @@ def run_case(case: Case, iters: list[int], repeats: int) -> list[dict]:
     return rows
 
 
-def show(case: Case, rows: list[dict], n_train: int) -> None:
+def show(case: Case, k: int, rows: list[dict]) -> None:
     hours = " + ".join(f"{p / 3600:g} h" for p in case.periods_s)
-    print(f"\n{case.name}: {n_train} training detections, 3 clusters, {hours}")
+    print(f"\n{case.name}: {case.train[0].size} training detections, {k} clusters, {hours}")
     print("  fit           train IPP    ΔIPP vs EM  dev/bin  ratio   RMSD    ratio   fit s  ratio")
     em = rows[0]
     for r in rows:
@@ -183,6 +189,7 @@ def show(case: Case, rows: list[dict], n_train: int) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--iters", type=int, nargs="+", default=[10, 100])
+    ap.add_argument("--clusters", type=int, nargs="+", default=[3])
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--per-day", type=float, default=8000.0)
     ap.add_argument("--skip-lincoln", action="store_true")
@@ -191,8 +198,9 @@ def main(argv: list[str] | None = None) -> int:
     iters = [0, *sorted(i for i in args.iters if i > 0)]
     cases = [] if args.skip_lincoln else lincoln_cases()
     cases += [] if args.skip_sim else sim_cases(args.per_day)
-    for case in cases:
-        show(case, run_case(case, iters, max(1, args.repeats)), case.train[0].size)
+    for k in args.clusters:
+        for case in cases:
+            show(case, k, run_case(case, k, iters, max(1, args.repeats)))
     return 0
 
 
