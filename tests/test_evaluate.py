@@ -14,8 +14,10 @@ from whyte.ingest.sim import Simulator
 from whyte.trainer.baselines import Hist
 from whyte.trainer.cli import main
 from whyte.trainer.evaluate import EvalOptions, EvaluationError, evaluate, format_report, sample_of
+from whyte.trainer.evaluation.baseline_params import folds_of
 from whyte.trainer.evaluation.protocols import rotations
 from whyte.trainer.evaluation.samples import expanded
+from whyte.trainer.select import Score, fold_days, winner
 
 DAY = 86_400.0
 MONDAY = 1_700_438_400.0  # 2023-11-20 00:00 UTC
@@ -208,18 +210,71 @@ def test_parameters_are_chosen_on_training_data_only():
     for method in ("hist", "fremen"):
         a, b = (r["methods"][method]["params"] for r in runs)
         assert a == b
-        assert a["selection"] == "leave-one-day-out"
+        assert a["selection"] == "forward"
+        assert a["validation"] == {
+            "folds": 1,
+            "test_days": ["2023-11-21"],
+            "not_validated": ["1 fold"],
+        }
     scores = [[g["rmsd"]["hist"] for g in r["grids"]] for r in runs]
     assert scores[0] != scores[1]  # the test sets did differ
 
 
-def test_one_training_day_selects_by_poisson_thinning():
+def test_one_training_day_keeps_the_baselines_defaults_and_says_so():
     train = _sample(_sim_days(0, 1, seed=1), name="train")
     test = _sample(_sim_days(1, 1, seed=2), name="test")
-    out = evaluate(
-        train, test, EvalOptions(cells_m=(1.0,), bins_min=(60.0,)), whyte_fit=_stand_in_fit
-    )
-    assert out["methods"]["hist"]["params"]["selection"] == "poisson-thinning"
+    out = evaluate(train, test, FAST, whyte_fit=_stand_in_fit)
+    for method, key, default in (("hist", "h", 24), ("fremen", "f", 2)):
+        params = out["methods"][method]["params"]
+        assert params["selection"] == "defaults"
+        assert params["validation"]["folds"] == 0
+        assert "nothing validated" in params["validation"]["note"]
+        assert {c[key] for c in params["by_grid"]} == {default}
+    assert "hist: h chosen by one observed day: nothing validated" in format_report(out)
+
+
+def test_the_test_day_never_reaches_the_baselines_chooser(monkeypatch):
+    train = _sample(_sim_days(0, 3, seed=1), name="train")
+    test = _sample(_sim_days(3, 1, seed=2), name="test")
+    seen = []
+
+    def spy(per_fold, *args):
+        seen.extend(per_fold)
+        return chooser(per_fold, *args)
+
+    chooser = ev.select_parameter
+    monkeypatch.setattr(ev, "select_parameter", spy)
+    out = evaluate(train, test, FAST, whyte_fit=_stand_in_fit)
+    assert len(seen) == 2 * 4 * 2  # two folds, four grids, Hist and FreMEn
+    held_days = set()
+    for fit_part, held in seen:
+        assert held.starts.max() + held.bin_s <= test.spans[0, 0]  # training days only
+        assert fit_part.starts.max() < held.starts.min()  # each fold trained on the days before
+        held_days |= {float(d) for d in np.floor(held.starts / DAY) * DAY}
+    assert held_days == {MONDAY + DAY, MONDAY + 2 * DAY}  # the newest two, rolling origin
+    validation = out["methods"]["hist"]["params"]["validation"]
+    assert validation == {"folds": 2, "test_days": ["2023-11-22", "2023-11-21"]}
+
+
+def test_the_baselines_are_validated_on_whytes_folds():
+    from whyte.trainer.fit import FitOptions, fit
+
+    train = _sample(_sim_days(0, 3, seed=1), name="train")
+    options = FitOptions(periods_s=(DAY,), select_stages=("floor",), disc_diameter_m=0.5)
+    model = fit(train.t, train.x, train.y, weights=train.w, domain=train.domain, options=options)
+    whyte = model.metadata["selection"]
+    baselines = folds_of(train)
+    assert baselines.days == tuple(fold_days(train.t, train.w, train.domain))
+    assert baselines.record()["folds"] == whyte["folds"] == 2
+    assert baselines.record()["test_days"] == whyte["test_days"]
+
+
+def test_the_baselines_parameters_follow_whytes_rule():
+    # the smallest model stands unless a larger one wins by the structure selection's rule
+    small = Score(1.0, 1.0)
+    assert winner(1, [24], {1: small, 24: Score(0.5, 1.01)}) == 1  # higher deviance loses
+    assert winner(1, [24], {1: small, 24: Score(0.998, 0.998)}) == 1  # a near-tie too
+    assert winner(1, [12, 24], {1: small, 12: Score(0.9, 0.9), 24: Score(1.01, 0.8)}) == 24
 
 
 def test_test_before_train_is_refused():
@@ -462,7 +517,8 @@ def test_days_are_left_out_even_when_closed_hours_join_them():
     assert train.domain.counted.shape[0] == 1
     test = _sample(_sim_days(2, 1, seed=2), options, name="test")
     out = evaluate(train, test, options, whyte_fit=_stand_in_fit)
-    assert out["methods"]["hist"]["params"]["selection"] == "leave-one-day-out"
+    assert out["methods"]["hist"]["params"]["selection"] == "forward"
+    assert out["methods"]["hist"]["params"]["validation"]["folds"] == 1
 
 
 # -- protocols and --out -------------------------------------------------------------------

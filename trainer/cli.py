@@ -153,7 +153,7 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
         "--seed",
         type=int,
         default=0,
-        help="seed of the baselines' parameter search (default: %(default)s)",
+        help="seed of whyte's fit and its structure selection (default: %(default)s)",
     )
     bags.add_bag_arguments(parser)
 

@@ -243,10 +243,17 @@ def identifiable_calendar(data: _Data) -> list[float]:
 
 def _challenge(best: Structure, cands: list[Structure], tried, score_all) -> Structure:
     score_all(cands)
-    winners = [c for c in cands if c in tried and tried[c].beats(tried[best])]
-    if not winners:
-        return best
-    return min(winners, key=lambda c: (tried[c].deviance, tried[c].rmsd))
+    return winner(best, cands, tried)
+
+
+def winner(incumbent, challengers: list, scores: dict):
+    """The challenger that beats the incumbent with the lowest held-out deviance, or the
+    incumbent. The rule of the structure selection, shared with the baselines' parameters
+    (trainer.evaluation.baseline_params): one protocol chooses both."""
+    wins = [c for c in challengers if c in scores and scores[c].beats(scores[incumbent])]
+    if not wins:
+        return incumbent
+    return min(wins, key=lambda c: (scores[c].deviance, scores[c].rmsd))
 
 
 def _fold_error(cand: Structure, fold: _Fold, work: FitOptions) -> tuple[float, float, int]:
@@ -279,26 +286,38 @@ def _combine(results: list[tuple[float, float, int]]) -> Score:
     return Score(float(np.sqrt(sq / bins)), float(dev / bins))
 
 
+def fold_days(t, w, domain: Domain) -> list[float]:
+    """The held-out days of the rolling origin: UTC midnights, newest first.
+
+    The newest days holding weighted detections in the domain's observed time,
+    each with such a day before it, at most `MAX_FOLDS`; fold i trains on the
+    domain before its day and is scored on that day. Empty with one observed
+    day. The baselines' parameters are chosen on the same days
+    (trainer.evaluation.baseline_params).
+    """
+    t, w = np.asarray(t, float), np.asarray(w, float)
+    days = np.unique(np.floor(t[domain.contains_time(t) & (w > 0)] / DAY_S))
+    return [float(day * DAY_S) for day in days[::-1][: min(MAX_FOLDS, days.size - 1)]]
+
+
 def _folds(t, x, y, w, domain: Domain, opt: FitOptions) -> list[_Fold]:
     """Rolling origin: the newest observed days held out in turn, each after the days before."""
-    days = np.unique(np.floor(t[domain.contains_time(t)] / DAY_S))
     folds = []
-    for day in days[::-1][: min(MAX_FOLDS, days.size - 1)]:
-        test_span = np.array([[day * DAY_S, (day + 1) * DAY_S]])
-        before = np.array([[domain.span[0], day * DAY_S]])
-        train_t = t < day * DAY_S
-        test_t = (t >= day * DAY_S) & (t < (day + 1) * DAY_S)
-        train_dom = domain.within(before)
-        test_dom = domain.within(test_span)
+    for start in fold_days(t, w, domain):
+        end = start + DAY_S
+        train_t = t < start
+        test_t = (t >= start) & (t < end)
+        train_dom = domain.within(np.array([[domain.span[0], start]]))
+        test_dom = domain.within(np.array([[start, end]]))
         tt, tx, ty, tw = _thinned(t[train_t], x[train_t], y[train_t], w[train_t], opt.seed)
         try:
             train = _STATE["tools"].prepare(tt, tx, ty, tw, train_dom, opt)
             test = _STATE["tools"].prepare(
                 t[test_t], x[test_t], y[test_t], w[test_t], test_dom, opt
             )
-        except ValueError:  # a day with nothing inside the domain: no fold
+        except ValueError:  # a day with nothing inside the domain's space: no fold
             continue
-        folds.append(_Fold(train, test, float(day * DAY_S)))
+        folds.append(_Fold(train, test, start))
     return folds
 
 

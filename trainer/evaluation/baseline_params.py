@@ -1,7 +1,12 @@
-"""Honest baselines: Hist's h and FreMEn's f chosen on the training days only.
+"""Honest baselines: Hist's h and FreMEn's f chosen as whyte's structure is, on training days only.
 
-Leave one day out with two or more days, Poisson thinning with one: never
-on the test days.
+The folds are whyte's (`trainer.select.fold_days`: the newest training days
+held out in turn, each after the days before it), the held-out error is
+whyte's (RMSD and Poisson deviance over the held-out day's observed bins)
+and so is the rule (`trainer.select.winner`: the smallest model stands
+unless a larger one lowers the held-out deviance without raising the RMSD;
+near-ties keep the smaller model). With one observed training day nothing
+can be validated: the defaults stand, as whyte's do. Never the test days.
 """
 
 from __future__ import annotations
@@ -13,67 +18,58 @@ import numpy as np
 from whyte.trainer.baselines import (
     CellSeries,
     Hist,
-    cell_series,
     fremen_from_spectrum,
     fremen_periods,
     fremen_spectrum,
 )
-from whyte.trainer.evaluation.local_days import counted_days, day_starts
+from whyte.trainer.domain import DAY_S
 from whyte.trainer.evaluation.options import EvalOptions
-from whyte.trainer.evaluation.samples import Points, Sample, subset
+from whyte.trainer.evaluation.samples import Sample
+from whyte.trainer.select import Score, fold_days, poisson_deviance, winner
 
 HIST_INTERVALS = (1, 2, 3, 4, 6, 8, 12, 24)
-
-
 FREMEN_COMPONENTS = (1, 2, 3, 4, 5)
+DEFAULTS = {"hist": 24, "fremen": 2}  # the classes' defaults: kept when nothing is validated
+NOTHING_VALIDATED = "one observed day: nothing validated, defaults kept (h = 24, f = 2)"
 
 
 @dataclass(frozen=True)
 class Folds:
     """How the baselines' parameters are chosen on the training data."""
 
-    method: str  # "leave-one-day-out" or "poisson-thinning"
-    days: np.ndarray  # local midnights of the days held out in turn (leave one day out)
-    halves: list[tuple[Points, Points]]  # (fit, held-out) points (Poisson thinning)
+    method: str  # "forward" (whyte's rolling origin) or "defaults" (no fold)
+    days: tuple[float, ...]  # UTC midnights of the held-out days, newest first
 
     def __len__(self) -> int:
-        return int(self.days.size) if self.method == "leave-one-day-out" else len(self.halves)
+        return len(self.days)
+
+    def record(self) -> dict:
+        """What the JSON says about the choice, in the words of whyte's selection record."""
+        if not self.days:
+            return {"folds": 0, "note": NOTHING_VALIDATED}
+        out: dict = {"folds": len(self.days), "test_days": [_day(d) for d in self.days]}
+        if len(self.days) == 1:
+            out["not_validated"] = ["1 fold"]
+        return out
 
 
-def folds_of(train: Sample, options: EvalOptions) -> Folds:
-    """Training-only folds for the baselines' parameters.
-
-    Two or more days with counted (observed or closed) time: leave one day
-    out. One day: Poisson thinning (each detection to one of two halves at
-    random; each half is a Poisson process at half the rate, so a model
-    fitted on one half predicts the other), both ways round.
-    """
-    counted = train.domain.counted
-    days = counted_days(counted, options.tz)
-    if days.size >= 2:
-        return Folds("leave-one-day-out", days, [])
-    rng = np.random.default_rng(options.seed)
-    half = rng.random(len(train)) < 0.5
-    a = subset(train, half, counted, options.disc_m)
-    b = subset(train, ~half, counted, options.disc_m)
-    return Folds("poisson-thinning", np.empty(0), [(a, b), (b, a)])
+def folds_of(train: Sample) -> Folds:
+    """whyte's folds for these training days (`trainer.select.fold_days`)."""
+    days = tuple(fold_days(train.t, train.w, train.domain))
+    return Folds("forward" if days else "defaults", days)
 
 
-def fold_series(series: CellSeries, folds: Folds, tz: str) -> list[tuple[CellSeries, CellSeries]]:
+def fold_series(series: CellSeries, folds: Folds) -> list[tuple[CellSeries, CellSeries]]:
     """(fit, held-out) training histograms of each fold, on the cells of `series`.
 
-    Leaving a day out only drops that day's bins (a bin belongs to the day of
-    its centre), so the full histogram is sliced instead of rebuilt.
+    Fold i fits on the bins before its day and is scored on that day's bins
+    (a bin belongs to the day of its centre), so the full histogram is
+    sliced instead of rebuilt. Its bins are the observed (and closed) ones.
     """
-    if folds.method == "leave-one-day-out":
-        day = day_starts(series.starts + 0.5 * series.bin_s, tz)
-        return [(_bins(series, day != d), _bins(series, day == d)) for d in folds.days]
+    centre = series.starts + 0.5 * series.bin_s
     return [
-        tuple(
-            cell_series(p.t, p.x, p.y, p.w, p.spans, series.cell_m, series.bin_s, cells=series.keys)
-            for p in pair
-        )
-        for pair in folds.halves
+        (_bins(series, centre < day), _bins(series, (centre >= day) & (centre < day + DAY_S)))
+        for day in folds.days
     ]
 
 
@@ -89,10 +85,16 @@ def _bins(series: CellSeries, keep: np.ndarray) -> CellSeries:
     )
 
 
-def select_parameter(fold_series, cell_m, bin_s, options, method) -> tuple[int, dict]:
-    """The parameter with the lowest held-out RMSD summed over the folds."""
+def select_parameter(fold_series, cell_m, bin_s, options: EvalOptions, method) -> tuple[int, dict]:
+    """The parameter chosen by whyte's rule on the folds, and every candidate's held-out score.
+
+    Scores sum over the folds as whyte's do: RMSD over all held-out boxes
+    and mean deviance per box. No fold: the default, with no scores.
+    """
     candidates = HIST_INTERVALS if method == "hist" else FREMEN_COMPONENTS
-    sse = dict.fromkeys(candidates, 0.0)
+    if not fold_series:
+        return DEFAULTS[method], {}
+    sq, dev = dict.fromkeys(candidates, 0.0), dict.fromkeys(candidates, 0.0)
     boxes = 0
     for a, b in fold_series:
         boxes += b.counts.size
@@ -104,7 +106,15 @@ def select_parameter(fold_series, cell_m, bin_s, options, method) -> tuple[int, 
                 model = Hist(p, cell_m, bin_s, options.tz).fit_series(a)
             else:
                 model = fremen_from_spectrum(a, spectrum, p, options.tz)
-            sse[p] += float(((model.series_counts(b) - b.counts) ** 2).sum())
-    cv = {str(p): float(np.sqrt(v / max(boxes, 1))) for p, v in sse.items()}
-    best = min(candidates, key=lambda p: (sse[p], p))  # ties: the smaller model
+            pred = model.series_counts(b)
+            sq[p] += float(((pred - b.counts) ** 2).sum())
+            dev[p] += poisson_deviance(pred, b.counts, np.ones_like(pred))
+    n = max(boxes, 1)
+    scores = {p: Score(float(np.sqrt(sq[p] / n)), dev[p] / n) for p in candidates}
+    best = winner(candidates[0], list(candidates[1:]), scores)  # the smallest model stands first
+    cv = {str(p): {"rmsd": s.rmsd, "deviance": s.deviance} for p, s in scores.items()}
     return int(best), cv
+
+
+def _day(t: float) -> str:
+    return np.datetime_as_string(np.datetime64(int(t), "s"), unit="D")

@@ -43,7 +43,7 @@ class EvalOptions:
     closed: str | None = None  # "HH:MM-HH:MM" local, counted as observed and empty
     disc_m: float = 0.5  # expansion diameter for every method's training data; 0 = off
     clusters: int | str | None = None  # whyte's clusters; None: FitOptions' default; "auto"
-    seed: int = 0  # parameter-search randomness (Poisson thinning)
+    seed: int = 0  # whyte's fit and structure selection (their random samples)
     periods_s: tuple[float, ...] | None = None  # whyte's fixed periods (no search); None = search
     select: bool = True  # whyte chooses its structure on held-out training days (select.py)
 

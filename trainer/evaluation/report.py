@@ -68,7 +68,19 @@ def format_report(result: dict) -> str:
 
 def _choices_line(params: dict, name: str, key: str) -> str:
     chosen = ", ".join(f"{c['cell_m']:g}m/{c['bin_min']:g}min:{c[key]}" for c in params["by_grid"])
-    return f"{name}: {key} chosen by {params['selection']}: {chosen}"
+    return f"{name}: {key} chosen by {_validation(params)}: {chosen}"
+
+
+def _validation(params: dict) -> str:
+    """'forward validation (1 fold, held out 2017-05-26; not validated: 1 fold)', or the note."""
+    record = params.get("validation", {})
+    if not record.get("folds"):
+        return record.get("note", params["selection"])
+    text = f"{params['selection']} validation ({record['folds']} fold(s), held out "
+    text += ", ".join(record["test_days"])
+    if record.get("not_validated"):
+        text += "; not validated: " + ", ".join(record["not_validated"])
+    return text + ")"
 
 
 def _fremen_periods_line(params: dict) -> str:

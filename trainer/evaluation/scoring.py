@@ -7,7 +7,12 @@ import time
 import numpy as np
 
 from whyte.trainer.baselines import FreMEn, Hist, Mean, _utc_offsets, cell_series
-from whyte.trainer.evaluation.baseline_params import fold_series, folds_of, select_parameter
+from whyte.trainer.evaluation.baseline_params import (
+    Folds,
+    fold_series,
+    folds_of,
+    select_parameter,
+)
 from whyte.trainer.evaluation.options import (
     DAY_S,
     METHODS,
@@ -47,8 +52,12 @@ def evaluate(
     whyte_model, whyte_info = _fit_whyte(train, options, say, whyte_fit, methods)
     points = expanded(train, options.disc_m)
     test_points = expanded(test, options.disc_m)
-    folds = folds_of(train, options)
-    say(f"baselines: parameters by {folds.method}; {len(folds)} folds")
+    folds = folds_of(train)
+    say(
+        f"baselines: parameters by {folds.method} validation, {len(folds)} fold(s)"
+        if folds.days
+        else f"baselines: {folds.record()['note']}"
+    )
     grids, chosen, bin_rows = [], {"hist": [], "fremen": []}, []
     trained = TrainedTimes(train.domain.counted, options.tz)
     total = len(options.cells_m) * len(options.bins_min)
@@ -76,7 +85,7 @@ def evaluate(
                     bin_rows,
                 )
             )
-    _finish_methods(methods, chosen, train, whyte_info, folds.method)
+    _finish_methods(methods, chosen, train, whyte_info, folds)
     if keep is not None:
         keep.update(model=whyte_model, series=bin_rows)
     return {"methods": methods, "grids": grids, "trained_cycle_h": trained.cycle_s / 3600.0}
@@ -131,7 +140,11 @@ def _default_whyte_fit(train: Sample, options: EvalOptions, say: Progress):
     from whyte.query.snapshot import dumps
     from whyte.trainer.fit import FitOptions, fit
 
-    kwargs: dict = {"disc_diameter_m": options.disc_m, "select": options.select}
+    kwargs: dict = {
+        "disc_diameter_m": options.disc_m,
+        "select": options.select,
+        "seed": options.seed,
+    }
     if options.periods_s is not None:
         kwargs["periods_s"] = tuple(options.periods_s)
     if options.clusters is not None:  # None keeps FitOptions' default
@@ -186,7 +199,7 @@ def _score_grid(
     mean = Mean(cell_m, bin_s, options.tz).fit_series(series, train.domain.bounds)
     methods["mean"]["fit_s"] += time.perf_counter() - start
     start = time.perf_counter()
-    per_fold = fold_series(series, folds, options.tz)
+    per_fold = fold_series(series, folds)
     shared_s = time.perf_counter() - start  # the fold histograms serve both searches
     start = time.perf_counter()
     h, hist_cv = select_parameter(per_fold, cell_m, bin_s, options, "hist")
@@ -316,7 +329,7 @@ def _histogram(points: Points, x_edges, y_edges, t_edges) -> np.ndarray:
     return np.bincount(flat, weights=points.w[ok], minlength=nt * nx * ny).reshape(nt, nx, ny)
 
 
-def _finish_methods(methods, chosen, train: Sample, whyte_info: dict, selection: str) -> None:
+def _finish_methods(methods, chosen, train: Sample, whyte_info: dict, folds: Folds) -> None:
     methods["whyte"]["params"] = {k: v for k, v in whyte_info.items() if k != "bytes"}
     hist_h = max(c["h"] for c in chosen["hist"])
     fremen_f = max(c["f"] for c in chosen["fremen"])
@@ -328,12 +341,14 @@ def _finish_methods(methods, chosen, train: Sample, whyte_info: dict, selection:
         methods["fremen"]["model_bytes"][key] = (2 + 3 * fremen_f) * _cells(train, cell) * 8
     methods["mean"]["params"] = {}
     methods["hist"]["params"] = {
-        "selection": selection,
+        "selection": folds.method,
+        "validation": folds.record(),
         "h_for_size": hist_h,
         "by_grid": [_public(c, "h") for c in chosen["hist"]],
     }
     methods["fremen"]["params"] = {
-        "selection": selection,
+        "selection": folds.method,
+        "validation": folds.record(),
         "f_for_size": fremen_f,
         "by_grid": [_public(c, "f") for c in chosen["fremen"]],
     }
@@ -344,7 +359,7 @@ def _public(choice: dict, key: str) -> dict:
         "cell_m": choice["cell_m"],
         "bin_min": choice["bin_min"],
         key: choice[key],
-        "cv_rmsd": choice["cv"],
+        "held_out": choice["cv"],
     }
     if "periods_h" in choice:
         top = list(choice["periods_h"].items())[:3]
