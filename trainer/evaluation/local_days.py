@@ -12,7 +12,7 @@ import numpy as np
 from whyte.query.core.local_days import LocalDays
 from whyte.trainer.domain import daily_watch, local_day_starts, merge_spans
 
-__all__ = ["counted_days", "daily_watch", "day_starts", "next_midnight", "whole_days"]
+__all__ = ["daily_watch", "day_starts", "next_midnight", "whole_days"]
 
 day_starts = local_day_starts
 
@@ -28,16 +28,3 @@ def whole_days(t: np.ndarray, tz: str) -> np.ndarray:
     days = LocalDays(tz)
     dates = sorted({days.day_of(float(v)) for v in np.unique(day_starts(t, tz))})
     return merge_spans(np.array([(days.start(d), days.end(d)) for d in dates]))
-
-
-def counted_days(counted: np.ndarray, tz: str) -> np.ndarray:
-    """Local midnights of the days that hold counted time."""
-    days = LocalDays(tz)
-    out = []
-    first, last = days.day_of(float(counted[0, 0])), days.day_of(float(counted[-1, 1]))
-    for day in days.days(first, last):
-        lo, hi = days.start(day), days.end(day)
-        overlap = np.minimum(counted[:, 1], hi) - np.maximum(counted[:, 0], lo)
-        if np.clip(overlap, 0.0, None).sum() > 0:
-            out.append(lo)
-    return np.array(out)

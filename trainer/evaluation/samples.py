@@ -133,10 +133,3 @@ def expanded(sample: Sample, disc_m: float) -> Points:
         t, x, y, w = expand(sample.t, sample.x, sample.y, sample.w, diameter_m=disc_m)
         return Points(t, x, y, w, spans)
     return Points(sample.t, sample.x, sample.y, sample.w, spans)
-
-
-def subset(sample: Sample, keep: np.ndarray, spans: np.ndarray, disc_m: float) -> Points:
-    t, x, y, w = sample.t[keep], sample.x[keep], sample.y[keep], sample.w[keep]
-    if disc_m > 0:
-        t, x, y, w = expand(t, x, y, w, diameter_m=disc_m)
-    return Points(t, x, y, w, [tuple(s) for s in spans])
