@@ -28,7 +28,6 @@ from whyte.query.core.bus import open_session, stop_event_on_signals, zenoh_conf
 from whyte.query.core.errors import DataError
 from whyte.query.core.local_days import LocalDays
 from whyte.query.core.settings import ConfigError, load, parse_overrides
-from whyte.query.core.signing import Verifier
 
 DEFAULT_SPEED = 1440.0  # a day of event time in a minute of wall time
 
@@ -97,7 +96,6 @@ def _publish(
     messages = pub.encoded(
         source, planned, site, robot, config["ingest.frame"], first_seq, skip_below=spool.next_seq
     )
-    settings = pub.settings_from_config(config)
     plog = pub.stderr_log(f"whyte-ingest publish {robot}")
     if not len(source) and not source.spans and not spool.pending:
         plog("the source has no detections and no watched spans: nothing to publish")
@@ -109,16 +107,8 @@ def _publish(
     )
     with (
         open_session(zenoh_config(config)) as session,
-        pub.Publisher(
-            session,
-            site,
-            robot,
-            spool,
-            settings,
-            plog,
-            Verifier.from_config(config, "store"),
-            config["site.tz"],
-            source.spans,
+        pub.publisher_from_config(
+            session, config, site, robot, spool, plog, source.spans
         ) as publisher,
     ):
         code = publisher.run(

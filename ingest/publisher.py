@@ -243,13 +243,36 @@ def spool_from_config(config: Mapping[str, Any], site: str, robot: str) -> Spool
     )
 
 
-def settings_from_config(config: Mapping[str, Any]) -> PublisherSettings:
+def _settings_from_config(config: Mapping[str, Any]) -> PublisherSettings:
     """Publisher timing and flow control as the `[ingest]` settings say."""
     return PublisherSettings(
         retransmit_s=config["ingest.retransmit_s"],
         window_bytes=config["ingest.window_bytes"],
         cache_samples=config["ingest.cache_samples"],
         progress_s=config["ingest.progress_s"],
+    )
+
+
+def publisher_from_config(
+    session: zenoh.Session,
+    config: Mapping[str, Any],
+    site: str,
+    robot: str,
+    spool: Spool,
+    log: Callable[[str], None],
+    watched: Sequence[tuple[float, float]] = (),
+) -> Publisher:
+    """The robot's publisher as the settings say; only the store's signed acks trim its spool."""
+    return Publisher(
+        session,
+        site,
+        robot,
+        spool,
+        _settings_from_config(config),
+        log,
+        Verifier.from_config(config, "store"),
+        config["site.tz"],
+        watched,
     )
 
 

@@ -41,7 +41,6 @@ from whyte.ingest import bags, wire
 from whyte.ingest.validate import DeadLetters
 from whyte.query import rmw
 from whyte.query.core.errors import Rejected
-from whyte.query.core.signing import Verifier
 
 Sample = tuple[str, bytes, bytes | None, float]  # key, payload, attachment, receive time
 
@@ -375,20 +374,10 @@ def run(args: Any, config: Any, stop: threading.Event, log: Callable[[str], None
     spool = pub.spool_from_config(config, site, robot)
     try:
         first_seq, _ = spool.begin_source(f"ros2|{os.urandom(8).hex()}", time.time())
-        settings = pub.settings_from_config(config)
         key = f"{options.domain}/{rmw.topic_segment(options.topic)}/*/*"  # any type, any hash
         with (
             open_session(zenoh_config(config)) as session,
-            pub.Publisher(
-                session,
-                site,
-                robot,
-                spool,
-                settings,
-                log,
-                Verifier.from_config(config, "store"),  # only the store's signed acks trim
-                config["site.tz"],
-            ) as publisher,
+            pub.publisher_from_config(session, config, site, robot, spool, log) as publisher,
         ):
             batcher = Batcher(
                 site,
