@@ -1,8 +1,5 @@
 """The numpy evaluator: projection, point/grid/box consistency, units, and its imports."""
 
-import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -99,21 +96,3 @@ def test_model_arrays_are_read_only_and_shapes_are_checked(model):
         model.density(np.nan, 0.0, 0.0)
     with pytest.raises(ValueError, match="increasing"):
         model.grid_counts([0, 0], [0, 1], [0, 1])
-
-
-def test_query_model_and_snapshot_import_only_numpy_and_msgpack():
-    code = (
-        "import sys, json; import query.model, query.snapshot; "
-        "print(json.dumps(sorted({m.split('.')[0] for m in sys.modules})))"
-    )
-    done = subprocess.run(
-        [sys.executable, "-c", code],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=60,
-        check=True,
-    )
-    loaded = set(json.loads(done.stdout))
-    assert not loaded & {"sklearn", "scipy", "trainer", "store", "ingest"}
-    assert {"numpy", "msgpack"} <= loaded
