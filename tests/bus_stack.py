@@ -123,6 +123,17 @@ class Stack:
         self.procs[name] = proc
         return proc
 
+    def whyte_query(self, *argv: str) -> subprocess.CompletedProcess:
+        """`whyte-query ARGV --config <this stack's config>`, run to completion."""
+        return subprocess.run(
+            [sys.executable, "-m", "whyte.query.cli", *argv, "--config", str(self.config)],
+            cwd=REPO,
+            env=self.env,
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+
     def router(self) -> Proc:
         proc = self.start(
             "router",

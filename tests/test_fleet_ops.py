@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
-from bus_stack import REPO, SITE, Stack, wait_until
+from bus_stack import SITE, Stack, wait_until
 
 from whyte.query import status
 from whyte.query.core import keys
@@ -108,23 +106,7 @@ def test_key_parsing():
 
 
 def query(stack: Stack, *argv: str) -> tuple[int, str, str]:
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "whyte.query.cli",
-            *argv,
-            "--config",
-            str(stack.config),
-            "--timeout",
-            "3",
-        ],
-        cwd=REPO,
-        env=stack.env,
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
+    done = stack.whyte_query(*argv, "--timeout", "3")
     return done.returncode, done.stdout, done.stderr
 
 

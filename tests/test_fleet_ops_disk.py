@@ -16,12 +16,10 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 from bus_stack import (
-    REPO,
     Stack,
     assert_exactly_once,
     expected_detections,
@@ -69,24 +67,7 @@ def fill(directory: Path) -> Path:
 
 
 def status(stack: Stack) -> tuple[int, dict]:
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "whyte.query.cli",
-            "status",
-            "--json",
-            "--config",
-            str(stack.config),
-            "--timeout",
-            "3",
-        ],
-        cwd=REPO,
-        env=stack.env,
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
+    done = stack.whyte_query("status", "--json", "--timeout", "3")
     return done.returncode, json.loads(done.stdout)
 
 
@@ -124,14 +105,7 @@ def test_full_disk_refuses_loudly_gives_up_then_a_restart_stores_everything_once
         )
         store = of(doc, "store")
         assert store["store_errors"] > 0 and "No space left" in store["last_error"]
-        text = subprocess.run(
-            [sys.executable, "-m", "whyte.query.cli", "status", "--config", str(stack.config)],
-            cwd=REPO,
-            env=stack.env,
-            capture_output=True,
-            text=True,
-            timeout=30,
-        ).stdout
+        text = stack.whyte_query("status").stdout
         assert "not healthy: store writes failing" in text and "FAILING" in text
         assert "the store refuses data, writes fail" in stack.procs["store"].log()
         wait_until(
