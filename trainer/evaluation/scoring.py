@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -58,8 +60,9 @@ def evaluate(
         if folds.days
         else f"baselines: {folds.record()['note']}"
     )
-    grids, chosen, bin_rows = [], {"hist": [], "fremen": []}, []
     trained = TrainedTimes(train.domain.counted, options.tz)
+    run = _Run(train, test, points, test_points, folds, whyte_model, options, trained, methods)
+    grids: list[dict] = []
     total = len(options.cells_m) * len(options.bins_min)
     started = time.perf_counter()
     for cell_m in options.cells_m:
@@ -68,26 +71,10 @@ def evaluate(
                 f"grid {len(grids) // len(SCORINGS) + 1}/{total}: {cell_m:g} m x {bin_min:g} min"
                 + _eta(started, len(grids) // len(SCORINGS), total)
             )
-            grids.extend(
-                _score_grid(
-                    cell_m,
-                    bin_min * 60.0,
-                    points,
-                    folds,
-                    train,
-                    test,
-                    test_points,
-                    whyte_model,
-                    options,
-                    methods,
-                    chosen,
-                    trained,
-                    bin_rows,
-                )
-            )
-    _finish_methods(methods, chosen, train, whyte_info, folds)
+            grids.extend(_score_grid(run, cell_m, bin_min * 60.0))
+    _finish_methods(methods, run.chosen, train, whyte_info, folds)
     if keep is not None:
-        keep.update(model=whyte_model, series=bin_rows)
+        keep.update(model=whyte_model, series=run.bin_rows)
     return {"methods": methods, "grids": grids, "trained_cycle_h": trained.cycle_s / 3600.0}
 
 
@@ -178,22 +165,27 @@ def _default_whyte_fit(train: Sample, options: EvalOptions, say: Progress):
     return model, info
 
 
-def _score_grid(
-    cell_m,
-    bin_s,
-    points,
-    folds,
-    train,
-    test,
-    test_points,
-    whyte_model,
-    options,
-    methods,
-    chosen,
-    trained,
-    bin_rows,
-) -> list[dict]:
+@dataclass
+class _Run:
+    """What every grid of one evaluation shares, and what the grids add up."""
+
+    train: Sample
+    test: Sample
+    points: Points
+    test_points: Points
+    folds: Any
+    whyte_model: Any
+    options: EvalOptions
+    trained: TrainedTimes
+    methods: dict
+    chosen: dict = field(default_factory=lambda: {"hist": [], "fremen": []})
+    bin_rows: list = field(default_factory=list)
+
+
+def _score_grid(run: _Run, cell_m: float, bin_s: float) -> list[dict]:
     """Select h and f on the folds, fit on all training data, score on the test grids."""
+    points, folds, train, options = run.points, run.folds, run.train, run.options
+    methods, chosen = run.methods, run.chosen
     start = time.perf_counter()
     series = cell_series(points.t, points.x, points.y, points.w, points.spans, cell_m, bin_s)
     mean = Mean(cell_m, bin_s, options.tz).fit_series(series, train.domain.bounds)
@@ -222,16 +214,16 @@ def _score_grid(
             "periods_h": fremen.periods_found(),
         }
     )
-    models = {"whyte": whyte_model, "mean": mean, "hist": hist, "fremen": fremen}
+    models = {"whyte": run.whyte_model, "mean": mean, "hist": hist, "fremen": fremen}
     return _grid_scores(
         cell_m,
         bin_s,
         models,
-        test,
-        test_points,
+        run.test,
+        run.test_points,
         {"hist": {"h": h}, "fremen": {"f": f}},
-        trained,
-        bin_rows,
+        run.trained,
+        run.bin_rows,
     )
 
 
