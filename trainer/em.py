@@ -20,9 +20,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from sklearn.cluster import kmeans_plusplus
 
 INITS = ("poisson", "kmeans++")
+CHUNK = 16_384  # points per block where one pass suffices (290,000 at once: 8x slower)
 
 
 @dataclass(frozen=True)
@@ -56,7 +56,8 @@ def fit_mixture(
     With `subsample`, each start first runs to convergence on a weighted
     random subsample of that many points, the best start is then refined on
     all points for at most `refine_iter` iterations: the full data only
-    polishes an already converged solution. `floor` (d,) is a per-axis
+    polishes an already converged solution (with `refine_iter` 0 the loglik
+    is the subsample's). `floor` (d,) is a per-axis
     variance added to every covariance (in the data's units), on top of the
     relative `reg_covar`.
     """
@@ -85,7 +86,7 @@ def fit_mixture(
         if best is None or ll > best[1]:
             best = (params, ll, it, ok)
     params, ll, it, ok = best
-    if work_z is not zs:
+    if work_z is not zs and refine_iter > 0:  # else the loglik is the subsample's
         params, ll, it2, ok = _em(_features(zs), w, params, ds, reg, refine_iter, tol)
         it += it2
     pi, mu, cov = params
@@ -129,8 +130,11 @@ def posteriors(z: np.ndarray, mix: Mixture, extra_cov: np.ndarray | None = None)
     ds = np.zeros((d, d)) if extra_cov is None else np.asarray(extra_cov)
     outer = np.outer(scale, scale)
     params = (mix.weights, (mix.means - centre) / scale, mix.covariances / outer)
-    log_r, _ = _e_step(_features((z - centre) / scale), params, ds / outer)
-    return np.exp(log_r).T
+    out = np.empty((z.shape[0], mix.means.shape[0]))
+    for lo in range(0, z.shape[0], CHUNK):  # features of a chunk stay in cache
+        part = _features((z[lo : lo + CHUNK] - centre) / scale)
+        out[lo : lo + CHUNK] = np.exp(_e_step(part, params, ds / outer)[0]).T
+    return out
 
 
 def seed_means(
@@ -138,6 +142,9 @@ def seed_means(
 ) -> np.ndarray:
     """Initial centres: k-means++ (scikit-learn) or the paper's Algorithm 1."""
     if init == "kmeans++":
+        # Imported here: scikit-learn takes 0.9 s to import, most of a selection worker's start.
+        from sklearn.cluster import kmeans_plusplus
+
         state = int(rng.integers(2**31 - 1))
         centres, _ = kmeans_plusplus(z, k, sample_weight=w, random_state=state)
         return centres
@@ -174,9 +181,14 @@ def _features(z: np.ndarray) -> np.ndarray:
     reductions run along contiguous rows (measured 2.5x faster than a loop over
     components at 20,000 points in 10 dimensions). In standardised coordinates the
     cancellation in E[zzᵀ] − μμᵀ costs about 1e-15, far below the covariance floor."""
-    iu = np.triu_indices(z.shape[1])
-    zt = np.ascontiguousarray(z.T)
-    return np.concatenate([zt, zt[iu[0]] * zt[iu[1]]], axis=0)
+    n, d = z.shape
+    out = np.empty((d + d * (d + 1) // 2, n))
+    out[:d] = z.T
+    row = d
+    for k in range(d):  # np.triu_indices order: (k, k), (k, k + 1), …, (k, d − 1)
+        np.multiply(out[k:d], out[k], out=out[row : row + d - k])
+        row += d - k
+    return out
 
 
 def _em(f, w, params, ds, reg, max_iter, tol):
@@ -367,11 +379,12 @@ def _peak_ratio(mu: np.ndarray, cov: np.ndarray, seen_h: np.ndarray, probe_h) ->
 
 
 def _quad_stats(z: np.ndarray):
-    """Sufficient statistics (z, −½ z_k z_l for k <= l, off-diagonal doubled)."""
+    """Sufficient statistics as rows (p, n): z, −½ z_k z_l for k <= l, off-diagonal doubled."""
     d = z.shape[1]
     iu = np.triu_indices(d)
-    factor = np.where(iu[0] == iu[1], 1.0, 2.0)
-    return np.concatenate([z, -0.5 * z[:, iu[0]] * z[:, iu[1]] * factor], axis=1), iu
+    stats = _features(z)
+    stats[d:] *= -0.5 * np.where(iu[0] == iu[1], 1.0, 2.0)[:, None]
+    return stats, iu
 
 
 def _null_projector(d: int, iu) -> np.ndarray:
@@ -401,23 +414,35 @@ def _poisson_ll(lui, alpha, v, w):
     return float(w @ lr - alpha @ v), np.exp(la - lr[:, None])
 
 
+def _covariance_under(tb: np.ndarray, q: np.ndarray, mean: np.ndarray) -> np.ndarray:
+    """Cov_q of the bins' statistics (`mean`: their mean under q), over the bins where q is
+    at least 1e-12 of its peak (the rest change it by less; for a narrow kernel that
+    skips most of 100,000 domain bins). Centred before the product: for a narrow
+    kernel the covariance is a tiny difference of large second moments.
+    (Estimating it from 8,192 bins drawn by q was faster still, but five refinement
+    iterations then lowered the training RMSD 2 % instead of 3 %.)"""
+    near = q >= 1e-12 * q.max()
+    centred = tb[:, near] - mean[:, None]
+    return (centred * q[near]) @ centred.T
+
+
 def _newton_kernel(ti, tb, fb, a, dq, proj, mu, cov, iu):
     """One damped Newton step on a kernel's M-step objective; None if no ascent."""
     d = mu.size
-    data_mean = a @ ti + dq
+    data_mean = ti @ a + dq
     prec = np.linalg.inv(cov)
     theta = np.concatenate([prec @ mu, prec[iu]])
 
     def objective(th):
-        s = tb @ th
+        s = th @ tb
         top = s.max()
         return float(th @ data_mean - (top + np.log(fb @ np.exp(s - top)))), s
 
     g0, s = objective(theta)
     q = fb * np.exp(s - s.max())
     q /= q.sum()
-    model_mean = q @ tb
-    hess = (tb * q[:, None]).T @ tb - np.outer(model_mean, model_mean)
+    model_mean = tb @ q
+    hess = _covariance_under(tb, q, model_mean)
     hess = proj @ hess @ proj + (np.eye(hess.shape[0]) - proj)
     hess += 1e-10 * np.trace(hess) * np.eye(hess.shape[0])
     try:

@@ -142,6 +142,7 @@ def select_structure(
         return replace(opt, select=False), record
     work = replace(opt, select=False, refine_iter=min(opt.refine_iter, 10))
     tried: dict[Structure, Score] = {}
+    residuals: dict[Structure, np.ndarray] = {}  # on the newest fold's training days
     pool = _pool(folds, work, int(np.asarray(t).size))
     say(f"selection: {len(folds)} fold(s), {1 if pool is None else _workers()} worker(s)")
     try:
@@ -156,6 +157,7 @@ def select_structure(
             for c in fresh:
                 mine = [r for (cand, _), r in zip(jobs, results, strict=True) if cand is c]
                 tried[c] = _combine(mine)
+                residuals[c] = mine[0][3]
                 say(
                     f"selection: {c.label()}: held-out RMSD {tried[c].rmsd:.4g}, "
                     f"deviance {tried[c].deviance:.4g}"
@@ -166,7 +168,7 @@ def select_structure(
         stages = []
         if opt.periods_s is None and "periods" in opt.select_stages:
             stages.append("periods")
-            best = _period_stage(best, folds, work, tried, score_all, deadline)
+            best = _period_stage(best, folds[0], work, tried, residuals, score_all, deadline)
         for stage, make in (
             ("clusters", lambda b: [replace(b, clusters=k) for k in CLUSTERS if k != b.clusters]),
             (
@@ -199,10 +201,10 @@ def select_structure(
     return chosen, record
 
 
-def _period_stage(best, folds, work, tried, score_all, deadline) -> Structure:
+def _period_stage(best, newest, work, tried, residuals, score_all, deadline) -> Structure:
     """Add periods forward while one of the proposals wins on the held-out days."""
     while len(best.periods_s) < work.max_periods and time.perf_counter() < deadline:
-        proposals = _proposals(best, folds[0], work)
+        proposals = _proposals(best, residuals[best], newest.train, work)
         if not proposals:
             break
         cands = [replace(best, periods_s=p) for p in proposals]
@@ -215,19 +217,16 @@ def _period_stage(best, folds, work, tried, score_all, deadline) -> Structure:
     return best
 
 
-def _proposals(best: Structure, fold: _Fold, opt: FitOptions) -> list[tuple[float, ...]]:
-    """The search's next period on the newest fold's training days, and the calendar ones."""
-    model_opt = replace(opt, time_floor_s=best.time_floor_s, poisson_iter=0)
-    _, _, residual = _STATE["tools"].fit_periods(
-        fold.train, best.periods_s, best.clusters, model_opt
-    )
-    span = fold.train.domain.span
+def _proposals(
+    best: Structure, residual: np.ndarray, train: _Data, opt: FitOptions
+) -> list[tuple[float, ...]]:
+    """The search's next period in the incumbent's residual on the newest fold's training
+    days (kept from its scoring), and the calendar ones."""
+    span = train.domain.span
     candidates = candidate_periods(opt.min_period_s, opt.max_period_s, span[1] - span[0])
-    found, _ = strongest_period(
-        fold.train.tc, residual, fold.train.frac, candidates, best.periods_s
-    )
+    found, _ = strongest_period(train.tc, residual, train.frac, candidates, best.periods_s)
     offered = [] if found is None else [found]
-    for period in (*identifiable_calendar(fold.train), *opt.offer_periods_s):
+    for period in (*identifiable_calendar(train), *opt.offer_periods_s):
         if period not in offered:
             offered.append(period)
     used = np.asarray(best.periods_s)
@@ -256,12 +255,13 @@ def winner(incumbent, challengers: list, scores: dict):
     return min(wins, key=lambda c: (scores[c].deviance, scores[c].rmsd))
 
 
-def _fold_error(cand: Structure, fold: _Fold, work: FitOptions) -> tuple[float, float, int]:
-    """(squared error, deviance, bins) of the candidate fitted on the fold, on its test day."""
+def _fold_error(cand: Structure, fold: _Fold, work: FitOptions) -> tuple:
+    """(squared error, deviance, bins) of the candidate fitted on the fold, on its test day,
+    and the fit's residual per training time bin (the next period is sought in it)."""
     opt = replace(work, time_floor_s=cand.time_floor_s, poisson_iter=cand.poisson_iter)
     k = min(cand.clusters, fold.train.w.size)
     tools = _STATE["tools"]
-    model, _, _ = tools.fit_periods(fold.train, cand.periods_s, k, opt)
+    model, _, residual = tools.fit_periods(fold.train, cand.periods_s, k, opt)
     pred = tools.predicted_histogram(model, fold.test)
     obs = fold.test.hist * fold.test.inside
     sq = float(np.sum((pred - obs) ** 2))
@@ -269,6 +269,7 @@ def _fold_error(cand: Structure, fold: _Fold, work: FitOptions) -> tuple[float, 
         sq,
         poisson_deviance(pred, obs, fold.test.inside),
         fold.test.tc.size * int(fold.test.inside.sum()),
+        residual,
     )
 
 
@@ -279,7 +280,7 @@ def poisson_deviance(pred: np.ndarray, obs: np.ndarray, inside: np.ndarray) -> f
     return float(2.0 * np.sum(term * inside))
 
 
-def _combine(results: list[tuple[float, float, int]]) -> Score:
+def _combine(results: list[tuple]) -> Score:
     sq = sum(r[0] for r in results)
     dev = sum(r[1] for r in results)
     bins = max(1, sum(r[2] for r in results))
@@ -401,7 +402,7 @@ def _exit_with_parent(parent: int) -> None:
     os._exit(0)
 
 
-def _task(cand: Structure, fold: int) -> tuple[float, float, int]:
+def _task(cand: Structure, fold: int) -> tuple:
     return _fold_error(cand, _STATE["folds"][fold], _STATE["work"])
 
 
