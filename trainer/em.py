@@ -63,20 +63,14 @@ def fit_mixture(
     """
     z = np.asarray(z, dtype=float)
     w = np.asarray(w, dtype=float)
-    n, d = z.shape
+    n = z.shape[0]
     if init not in INITS:
         raise ValueError(f"init must be one of {INITS}, got {init!r}")
     if not 1 <= k <= n:
         raise ValueError(f"need 1 <= clusters <= points, got clusters={k} for {n} points")
-    centre, scale = _weighted_moments(z, w)
-    zs = (z - centre) / scale
-    ds = np.zeros((d, d)) if extra_cov is None else np.asarray(extra_cov) / np.outer(scale, scale)
-    reg = reg_covar + (np.zeros(d) if floor is None else np.asarray(floor, float) / scale**2)
+    centre, scale, zs, ds, reg = _scaled(z, w, extra_cov, floor, reg_covar)
     rng = np.random.default_rng(seed)
-    work_z, work_w = zs, w
-    if subsample and n > subsample:
-        pick = rng.choice(n, size=subsample, replace=False, p=w / w.sum())
-        work_z, work_w = zs[pick], np.full(subsample, w.sum() / subsample)
+    work_z, work_w = _subsample(zs, w, subsample, rng)
     work_f = _features(work_z)
     best = None
     for _ in range(max(1, n_init)):
@@ -107,11 +101,7 @@ def refine(
     """Continue EM on all points from a fitted mixture (same scaling as `fit_mixture`)."""
     z = np.asarray(z, dtype=float)
     w = np.asarray(w, dtype=float)
-    d = z.shape[1]
-    centre, scale = _weighted_moments(z, w)
-    zs = (z - centre) / scale
-    ds = np.zeros((d, d)) if extra_cov is None else np.asarray(extra_cov) / np.outer(scale, scale)
-    reg = reg_covar + (np.zeros(d) if floor is None else np.asarray(floor, float) / scale**2)
+    centre, scale, zs, ds, reg = _scaled(z, w, extra_cov, floor, reg_covar)
     params = (
         start.weights,
         (start.means - centre) / scale,
@@ -120,6 +110,45 @@ def refine(
     params, ll, it, ok = _em(_features(zs), w, params, ds, reg, max_iter, tol)
     pi, mu, cov = params
     return Mixture(pi, centre + mu * scale, cov * np.outer(scale, scale), ll, start.n_iter + it, ok)
+
+
+def extend(
+    z: np.ndarray,
+    w: np.ndarray,
+    start: Mixture,
+    *,
+    seed: int = 0,
+    extra_cov: np.ndarray | None = None,
+    floor: np.ndarray | None = None,
+    max_iter: int = 200,
+    tol: float = 1e-5,
+    reg_covar: float = 1e-6,
+    subsample: int | None = 20_000,
+) -> Mixture:
+    """Fit from a mixture fitted on the leading dimensions of z: a warm start.
+
+    The start's responsibilities on its own dimensions give the first M-step
+    in all of z's, then EM runs to convergence (on a weighted subsample as
+    `fit_mixture`'s, whose loglik it reports). So a challenger with one more
+    period, or another floor, starts from its incumbent's solution instead of
+    from random seeds, and needs no second start.
+    """
+    z = np.asarray(z, dtype=float)
+    w = np.asarray(w, dtype=float)
+    d0 = start.means.shape[1]
+    if d0 > z.shape[1]:
+        raise ValueError(f"the start has {d0} dimensions, the points {z.shape[1]}")
+    centre, scale, zs, ds, reg = _scaled(z, w, extra_cov, floor, reg_covar)
+    pick = _subsample_index(w, subsample, np.random.default_rng(seed))
+    work_w = w if pick is None else np.full(pick.size, w.sum() / pick.size)
+    work_raw = z if pick is None else z[pick]
+    own = None if extra_cov is None else np.asarray(extra_cov)[:d0, :d0]
+    resp = posteriors(work_raw[:, :d0], start, own).T
+    work_f = _features(zs if pick is None else zs[pick])
+    params = _m_step(work_f, work_w, resp, ds, reg)
+    params, ll, it, ok = _em(work_f, work_w, params, ds, reg, max_iter, tol)
+    pi, mu, cov = params
+    return Mixture(pi, centre + mu * scale, cov * np.outer(scale, scale), ll, it, ok)
 
 
 def posteriors(z: np.ndarray, mix: Mixture, extra_cov: np.ndarray | None = None) -> np.ndarray:
@@ -254,6 +283,30 @@ def _hard_resp(z, seeds):
     resp = np.zeros((z.shape[0], seeds.shape[0]))
     resp[np.arange(z.shape[0]), np.argmin(d2, axis=1)] = 1.0
     return resp
+
+
+def _scaled(z, w, extra_cov, floor, reg_covar):
+    """(centre, scale, standardised z, standardised D, per-axis floor) of a fit."""
+    d = z.shape[1]
+    centre, scale = _weighted_moments(z, w)
+    outer = np.outer(scale, scale)
+    ds = np.zeros((d, d)) if extra_cov is None else np.asarray(extra_cov) / outer
+    reg = reg_covar + (np.zeros(d) if floor is None else np.asarray(floor, float) / scale**2)
+    return centre, scale, (z - centre) / scale, ds, reg
+
+
+def _subsample_index(w, subsample, rng) -> np.ndarray | None:
+    """A weighted random sample of `subsample` points, or None to use them all."""
+    if not subsample or w.size <= subsample:
+        return None
+    return rng.choice(w.size, size=subsample, replace=False, p=w / w.sum())
+
+
+def _subsample(zs, w, subsample, rng):
+    pick = _subsample_index(w, subsample, rng)
+    if pick is None:
+        return zs, w
+    return zs[pick], np.full(pick.size, w.sum() / pick.size)
 
 
 def _weighted_moments(z, w):

@@ -28,7 +28,15 @@ from threadpoolctl import threadpool_limits
 from whyte.query.disc import DEFAULT_POINTS, disc_covariance, disc_stencil
 from whyte.query.model import WhyteModel, project_time
 from whyte.trainer.domain import DAY_S, Domain, _near_mask, merge_spans
-from whyte.trainer.em import INITS, fit_mixture, poisson_refine, posteriors, refine
+from whyte.trainer.em import (
+    INITS,
+    Mixture,
+    extend,
+    fit_mixture,
+    poisson_refine,
+    posteriors,
+    refine,
+)
 from whyte.trainer.periods import candidate_periods, shortlist, strongest_period
 from whyte.trainer.select import Tools, select_structure
 
@@ -58,7 +66,9 @@ class FitOptions:
     tol: float = 1e-5
     reg_covar: float = 1e-6
     subsample: int | None = 20_000
-    refine_iter: int = 50  # EM iterations on all detections after the subsample
+    refine_iter: int = (
+        50  # EM iterations on all detections after the subsample (not before poisson_iter)
+    )
     poisson_iter: int = 0  # Poisson-likelihood iterations over the observed domain (em.py)
     space: str = "data"  # "data": cells near detections; "bounds": the whole rectangle
     time_floor_s: float = 0.0  # temporal smoothing floor: least spread of a kernel in time, s
@@ -149,14 +159,14 @@ def _fit(t, x, y, weights, domain, opt: FitOptions, progress: Progress) -> Whyte
         domain = Domain.from_data(t, x, y)
     domain = _with_space(domain, x, y, opt)
     data = prepare(t, x, y, w, domain, opt)
-    selection, record = None, None
+    selection, record, start = None, None, None
     if opt.select:
-        tools = Tools(prepare, fit_periods, predicted_histogram)
-        opt, record = select_structure(t, x, y, w, domain, opt, tools, progress)
+        tools = Tools(prepare, fit_from, predicted_histogram)
+        opt, record, start = select_structure(t, x, y, w, domain, opt, tools, progress)
     k = opt.clusters
     if k is None:
         k, selection = choose_clusters(t, x, y, w, domain, opt, progress)
-    model = search(data, int(k), opt, progress)
+    model = search(data, int(k), opt, progress, start)
     meta = dict(model.metadata)
     meta["fit_s"] = round(time.perf_counter() - started, 3)
     if selection is not None:
@@ -238,11 +248,17 @@ def prepare(t, x, y, w, domain: Domain, opt: FitOptions) -> _Data:
     )
 
 
-def search(data: _Data, k: int, opt: FitOptions, progress: Progress = None) -> WhyteModel:
-    """The iterative period search; returns the model with the lowest RMSD."""
+def search(
+    data: _Data, k: int, opt: FitOptions, progress: Progress = None, start: Mixture | None = None
+) -> WhyteModel:
+    """The iterative period search; returns the model with the lowest RMSD.
+
+    With fixed periods, `start` (the selection's winner on its newest fold, of
+    k components and these periods) is the EM's warm start.
+    """
     say = progress or (lambda _line: None)
     if opt.periods_s is not None:
-        model, rmsd, _ = fit_periods(data, tuple(opt.periods_s), k, opt)
+        model, rmsd, _, _ = fit_from(data, tuple(opt.periods_s), k, opt, start)
         say(f"fixed periods {_hours(opt.periods_s)}: RMSD {rmsd:.4g}")
         return _annotate(model, data, k, opt, [], [rmsd], list(opt.periods_s))
     span = data.domain.span
@@ -293,48 +309,59 @@ def fit_periods(
     bins (root of the mean square) and the residual model − data per time
     bin. `quick` stops before the refinement (for screening candidates).
     """
+    return fit_from(data, periods, k, opt, quick=quick)[:3]
+
+
+def fit_from(
+    data: _Data,
+    periods: tuple[float, ...],
+    k: int,
+    opt: FitOptions,
+    start: Mixture | None = None,
+    quick: bool = False,
+) -> tuple[WhyteModel, float, np.ndarray, Mixture]:
+    """`fit_periods`, also returning the EM mixture, and warm-started from `start` if given:
+    a mixture of k components fitted on a prefix of these periods (em.extend), in place of
+    the `n_init` seeded starts."""
     z = np.column_stack([data.x, data.y, project_time(data.t, periods)])
     d = z.shape[1]
     extra = np.zeros((d, d))
     extra[0, 0] = extra[1, 1] = disc_covariance(opt.disc_diameter_m)
     floor = hypertime_floor(periods, opt.bin_s, opt.time_floor_s)
-    best = None
-    for start in range(1 if quick else opt.n_init):
-        mix = fit_mixture(
-            z,
-            data.w,
-            k,
-            init=opt.init,
-            seed=opt.seed + 7919 * start,
-            n_init=1,
-            extra_cov=extra,
-            floor=floor,
-            max_iter=opt.max_iter,
-            tol=opt.tol,
-            reg_covar=opt.reg_covar,
-            subsample=opt.subsample,
-            refine_iter=0,
-        )
-        scored = (*_assemble(data, z, mix, periods, extra, opt), mix)
-        if best is None or scored[1] < best[1]:
-            best = scored
+    em_opt = dict(
+        extra_cov=extra, floor=floor, max_iter=opt.max_iter, tol=opt.tol, reg_covar=opt.reg_covar
+    )
+    if start is not None:
+        mix = extend(z, data.w, start, seed=opt.seed, subsample=opt.subsample, **em_opt)
+        best = (*_assemble(data, z, mix, periods, extra, opt), mix)
+    else:
+        best = None
+        for attempt in range(1 if quick else opt.n_init):
+            mix = fit_mixture(
+                z,
+                data.w,
+                k,
+                init=opt.init,
+                seed=opt.seed + 7919 * attempt,
+                n_init=1,
+                subsample=opt.subsample,
+                refine_iter=0,
+                **em_opt,
+            )
+            scored = (*_assemble(data, z, mix, periods, extra, opt), mix)
+            if best is None or scored[1] < best[1]:
+                best = scored
     if quick:
-        return best[:3]
+        return best
     mix = best[3]
-    if opt.subsample is not None and data.w.size > opt.subsample:
-        mix = refine(
-            z,
-            data.w,
-            mix,
-            extra_cov=extra,
-            floor=floor,
-            max_iter=opt.refine_iter,
-            tol=opt.tol,
-            reg_covar=opt.reg_covar,
-        )
+    # The Poisson refinement refits the kernels on its own sample of `subsample`
+    # detections: EM-polishing them on all detections first only costs time.
+    if opt.poisson_iter <= 0 and opt.subsample is not None and data.w.size > opt.subsample:
+        em_opt["max_iter"] = opt.refine_iter
+        mix = refine(z, data.w, mix, **em_opt)
     model, rmsd, residual = _assemble(data, z, mix, periods, extra, opt)
     if opt.poisson_iter <= 0:
-        return model, rmsd, residual
+        return model, rmsd, residual, mix
     zb, fb = _domain_points(data, periods)
     zp, wp = _poisson_sample(z, data.w, opt)
     span = data.domain.span
@@ -352,7 +379,7 @@ def fit_periods(
         seen_h=project_time(data.tc, periods),
         probe_h=project_time(probe, periods),
     )
-    return _assemble(data, z, mix, periods, extra, opt, (means, covs, alpha))
+    return (*_assemble(data, z, mix, periods, extra, opt, (means, covs, alpha)), mix)
 
 
 def _poisson_sample(z: np.ndarray, w: np.ndarray, opt: FitOptions):

@@ -75,7 +75,7 @@ class Tools:
     this module, so this one cannot import it back)."""
 
     prepare: Callable
-    fit_periods: Callable
+    fit_from: Callable
     predicted_histogram: Callable
 
 
@@ -127,8 +127,9 @@ class _Fold:
 
 def select_structure(
     t, x, y, w, domain: Domain, opt: FitOptions, tools: Tools, progress: Progress = None
-) -> tuple[FitOptions, dict]:
-    """The options of the chosen structure and the record of the choice."""
+) -> tuple[FitOptions, dict, Any]:
+    """The options of the chosen structure, the record of the choice, and the winner's EM
+    mixture on the newest fold (the final fit's warm start; None if nothing was fitted)."""
     _STATE["tools"] = tools
     say = progress or (lambda _line: None)
     started = time.perf_counter()
@@ -139,23 +140,30 @@ def select_structure(
     if not folds:
         record["note"] = "one observed day: nothing validated, defaults and period search kept"
         say("selection: one observed day, nothing to validate on")
-        return replace(opt, select=False), record
+        return replace(opt, select=False), record, None
     work = replace(opt, select=False, refine_iter=min(opt.refine_iter, 10))
     tried: dict[Structure, Score] = {}
     residuals: dict[Structure, np.ndarray] = {}  # on the newest fold's training days
+    mixtures: dict[tuple[Structure, int], Any] = {}  # each fold's fitted EM mixture
     pool = _pool(folds, work, int(np.asarray(t).size))
     say(f"selection: {len(folds)} fold(s), {1 if pool is None else _workers()} worker(s)")
     try:
 
-        def score_all(cands: list[Structure]) -> None:
+        def score_all(cands: list[Structure], incumbent: Structure | None = None) -> None:
             fresh = [c for c in cands if c not in tried and c.param_bytes() <= PARAM_BYTES]
-            jobs = [(c, i) for c in fresh for i in range(len(folds))]
+            jobs = [
+                (c, i, _warm_start(c, incumbent, mixtures.get((incumbent, i))))
+                for c in fresh
+                for i in range(len(folds))
+            ]
             if pool is None:
-                results = [_fold_error(c, folds[i], work) for c, i in jobs]
+                results = [_fold_error(c, folds[i], work, start) for c, i, start in jobs]
             else:
                 results = list(pool.map(_task, *zip(*jobs, strict=True)))
+            for (c, i, _), result in zip(jobs, results, strict=True):
+                mixtures[(c, i)] = result[4]
             for c in fresh:
-                mine = [r for (cand, _), r in zip(jobs, results, strict=True) if cand is c]
+                mine = [r for (cand, _, _), r in zip(jobs, results, strict=True) if cand is c]
                 tried[c] = _combine(mine)
                 residuals[c] = mine[0][3]
                 say(
@@ -198,7 +206,7 @@ def select_structure(
         time_floor_s=best.time_floor_s,
         poisson_iter=best.poisson_iter,
     )
-    return chosen, record
+    return chosen, record, mixtures.get((best, 0))
 
 
 def _period_stage(best, newest, work, tried, residuals, score_all, deadline) -> Structure:
@@ -241,8 +249,20 @@ def identifiable_calendar(data: _Data) -> list[float]:
 
 
 def _challenge(best: Structure, cands: list[Structure], tried, score_all) -> Structure:
-    score_all(cands)
+    score_all(cands, best)
     return winner(best, cands, tried)
+
+
+def _warm_start(cand: Structure, incumbent: Structure | None, mixture):
+    """The incumbent's mixture on a fold, if the candidate can start from it: the same
+    clusters and the incumbent's periods first (a period more, another floor, Poisson
+    refinement). Forward selection then compares each challenger with the solution it
+    extends, and a seeded start's luck no longer decides between them."""
+    if incumbent is None or mixture is None or cand.clusters != incumbent.clusters:
+        return None
+    if cand.periods_s[: len(incumbent.periods_s)] != incumbent.periods_s:
+        return None
+    return mixture if mixture.means.shape[0] == cand.clusters else None
 
 
 def winner(incumbent, challengers: list, scores: dict):
@@ -255,13 +275,14 @@ def winner(incumbent, challengers: list, scores: dict):
     return min(wins, key=lambda c: (scores[c].deviance, scores[c].rmsd))
 
 
-def _fold_error(cand: Structure, fold: _Fold, work: FitOptions) -> tuple:
-    """(squared error, deviance, bins) of the candidate fitted on the fold, on its test day,
-    and the fit's residual per training time bin (the next period is sought in it)."""
+def _fold_error(cand: Structure, fold: _Fold, work: FitOptions, start=None) -> tuple:
+    """(squared error, deviance, bins) of the candidate fitted on the fold (from `start`,
+    a warm start, if given), on its test day; the fit's residual per training time bin
+    (the next period is sought in it) and its EM mixture (its challengers' warm start)."""
     opt = replace(work, time_floor_s=cand.time_floor_s, poisson_iter=cand.poisson_iter)
     k = min(cand.clusters, fold.train.w.size)
     tools = _STATE["tools"]
-    model, _, residual = tools.fit_periods(fold.train, cand.periods_s, k, opt)
+    model, _, residual, mixture = tools.fit_from(fold.train, cand.periods_s, k, opt, start)
     pred = tools.predicted_histogram(model, fold.test)
     obs = fold.test.hist * fold.test.inside
     sq = float(np.sum((pred - obs) ** 2))
@@ -270,6 +291,7 @@ def _fold_error(cand: Structure, fold: _Fold, work: FitOptions) -> tuple:
         poisson_deviance(pred, obs, fold.test.inside),
         fold.test.tc.size * int(fold.test.inside.sum()),
         residual,
+        mixture,
     )
 
 
@@ -402,8 +424,8 @@ def _exit_with_parent(parent: int) -> None:
     os._exit(0)
 
 
-def _task(cand: Structure, fold: int) -> tuple:
-    return _fold_error(cand, _STATE["folds"][fold], _STATE["work"])
+def _task(cand: Structure, fold: int, start) -> tuple:
+    return _fold_error(cand, _STATE["folds"][fold], _STATE["work"], start)
 
 
 def _sig(value: float) -> float:
