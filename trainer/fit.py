@@ -41,6 +41,7 @@ from whyte.trainer.periods import candidate_periods, shortlist, strongest_period
 from whyte.trainer.select import Tools, select_structure
 
 Progress = Callable[[str], None] | None
+KEEP_MEMBERSHIPS = 1 << 24  # grid values (128 MiB) up to which one pass serves α and the RMSD
 
 
 @dataclass(frozen=True)
@@ -414,22 +415,30 @@ def _assemble(data: _Data, z, mix, periods, extra, opt: FitOptions, given=None):
     α already are m_j / v_j with the intensity's own posteriors.
     """
     meta = {"loglik": round(float(mix.loglik), 6)}
+    kept: list[np.ndarray] = []  # the memberships, when small enough to keep for the RMSD
     if given is not None:
         model = WhyteModel(periods, *given, opt.cell_m, opt.bin_s, meta)
     else:
         k = mix.means.shape[0]
         mass = data.w @ posteriors(z, mix, extra)  # m_j (eq. 7)
         unit = WhyteModel(periods, mix.means, mix.covariances, np.ones(k), opt.cell_m, opt.bin_s)
+        keep = k * data.tc.size * data.inside.size <= KEEP_MEMBERSHIPS
         volume = np.zeros(k)
         for sl in _time_chunks(data):
             u = unit.component_grid(data.xc, data.yc, data.tc[sl])
-            volume += np.einsum("cknm,k,nm->c", u, data.frac[sl], data.inside)  # v_j (eq. 8)
+            cover = (data.frac[sl, None, None] * data.inside).ravel()
+            volume += u.reshape(k, -1) @ cover  # v_j (eq. 8)
+            if keep:
+                kept.append(u)
         alpha = np.where(volume > 0, mass / np.maximum(volume, 1e-300), 0.0)
         model = WhyteModel(periods, mix.means, mix.covariances, alpha, opt.cell_m, opt.bin_s, meta)
     sq, residual = 0.0, np.empty(data.tc.size)
-    for sl in _time_chunks(data):
-        pred = model.grid_density(data.xc, data.yc, data.tc[sl]) * data.frac[sl, None, None]
-        diff = (pred - data.hist[sl]) * data.inside
+    for i, sl in enumerate(_time_chunks(data)):
+        if kept:
+            dens = np.tensordot(model.alpha, kept[i], axes=1)
+        else:
+            dens = model.grid_density(data.xc, data.yc, data.tc[sl])
+        diff = (dens * data.frac[sl, None, None] - data.hist[sl]) * data.inside
         sq += float(np.sum(diff * diff))
         residual[sl] = diff.sum(axis=(1, 2))
     rmsd = float(np.sqrt(sq / max(1, data.tc.size * int(data.inside.sum()))))
