@@ -365,17 +365,17 @@ def poisson_refine(
     dq = np.concatenate([np.zeros(d), -0.5 * extra[iu] * factor])
     proj = _null_projector(d, iu)
     lo, hi = zb[:, :2].min(axis=0), zb[:, :2].max(axis=0)
-    lui = np.empty((z.shape[0], c))
-    lub = np.empty((zb.shape[0], c))
+    lui = np.empty((c, z.shape[0]))  # log kernels at the detections, a row per kernel
+    lub = np.empty((c, zb.shape[0]))  # and at the bins
     for j in range(c):
-        lui[:, j], lub[:, j] = _log_kernel(z, zb, mu[j], cov[j], extra)
-    v = fb @ np.exp(lub)
+        lui[j], lub[j] = _log_kernel(ti, tb, mu[j], cov[j], extra, iu)
+    v = np.exp(lub) @ fb
     ll, r = _poisson_ll(lui, alpha, v, w)
     for _ in range(iters):
         start = ll
-        m = w @ r
+        m = r @ w
         for j in range(c):
-            new = _newton_kernel(ti, tb, fb, w * r[:, j] / m[j], dq, proj, mu[j], cov[j], iu)
+            new = _newton_kernel(ti, tb, fb, w * r[j] / m[j], dq, proj, mu[j], cov[j], iu)
             if new is None:
                 continue
             mu_j, cov_j = new
@@ -383,18 +383,18 @@ def poisson_refine(
                 continue
             if seen_h is not None and _peak_ratio(mu_j, cov_j, seen_h, probe_h) > peak_ratio:
                 continue
-            col_i, col_b = _log_kernel(z, zb, mu_j, cov_j, extra)
+            col_i, col_b = _log_kernel(ti, tb, mu_j, cov_j, extra, iu)
             v_j = float(fb @ np.exp(col_b))
             if not (v_j > 1e-300 and m[j] < 1e30 * v_j):
                 continue
             trial_i, trial_v, trial_a = lui.copy(), v.copy(), alpha.copy()
-            trial_i[:, j], trial_v[j], trial_a[j] = col_i, v_j, m[j] / v_j
+            trial_i[j], trial_v[j], trial_a[j] = col_i, v_j, m[j] / v_j
             trial_ll, trial_r = _poisson_ll(trial_i, trial_a, trial_v, w)
             if np.isfinite(trial_ll) and trial_ll >= ll:
                 mu[j], cov[j], alpha = mu_j, cov_j, trial_a
                 lui, v, ll, r = trial_i, trial_v, trial_ll, trial_r
-                lub[:, j] = col_b
-        alpha = (w @ r) / v
+                lub[j] = col_b
+        alpha = (r @ w) / v
         ll, r = _poisson_ll(lui, alpha, v, w)
         if ll - start <= tol * max(1.0, abs(start)):
             break
@@ -452,19 +452,23 @@ def _null_projector(d: int, iu) -> np.ndarray:
     return proj
 
 
-def _log_kernel(z, zb, mu, cov, extra):
+def _log_kernel(ti, tb, mu, cov, extra, iu):
+    """log u(z) = −½ (z − μ)ᵀ Σ⁻¹ (z − μ) at the detections (less ½ tr(Σ⁻¹ D)) and the bins,
+    from their statistics: θ · t(z) − ½ μᵀ Σ⁻¹ μ with θ = (Σ⁻¹μ, Σ⁻¹ upper triangle), one
+    matrix-vector product each."""
     prec = np.linalg.inv(cov)
-    di, db = z - mu, zb - mu
-    log_i = -0.5 * np.einsum("nd,de,ne->n", di, prec, di) - 0.5 * np.sum(prec * extra)
-    log_b = -0.5 * np.einsum("nd,de,ne->n", db, prec, db)
-    return log_i, log_b
+    b = prec @ mu
+    theta = np.concatenate([b, prec[iu]])
+    offset = 0.5 * float(b @ mu)
+    return theta @ ti - offset - 0.5 * np.sum(prec * extra), theta @ tb - offset
 
 
 def _poisson_ll(lui, alpha, v, w):
-    la = np.log(np.maximum(alpha, 1e-300)) + lui
-    top = la.max(axis=1, keepdims=True)
-    lr = top[:, 0] + np.log(np.exp(la - top).sum(axis=1))
-    return float(w @ lr - alpha @ v), np.exp(la - lr[:, None])
+    """L and the posteriors (c, n) from the log kernels (c, n) at the detections."""
+    la = np.log(np.maximum(alpha, 1e-300))[:, None] + lui
+    top = la.max(axis=0)
+    lr = top + np.log(np.exp(la - top).sum(axis=0))
+    return float(w @ lr - alpha @ v), np.exp(la - lr)
 
 
 def _covariance_under(tb: np.ndarray, q: np.ndarray, mean: np.ndarray) -> np.ndarray:
