@@ -10,7 +10,7 @@ from whyte.trainer.domain import Domain
 from whyte.trainer.em import _peak_ratio
 from whyte.trainer.fit import FitOptions, fit
 from whyte.trainer.jobs import coverage_metadata
-from whyte.trainer.select import PARAM_BYTES, Structure
+from whyte.trainer.select import PARAM_BYTES, Structure, fold_days
 
 WEEK_S = 7 * DAY_S
 PLANTED_S = 37 * 3600.0  # a period the simulator does not have
@@ -136,3 +136,18 @@ def test_poisson_refinement_on_a_lincoln_day_stays_bounded_at_night():
     hours = np.arange(np.ceil(t.min() / 3600.0), np.floor(t.max() / 3600.0)) * 3600.0
     busiest = max(float(model.box_counts(*bounds, h, h + 3600.0)) for h in hours)
     assert at_four <= 2.0 * busiest
+
+
+def test_fold_days_start_in_the_sites_night_not_at_utc_midnight():
+    # A site at UTC+9 watched 07:00-20:00 local: 22:00-11:00 UTC, across UTC midnight.
+    rng = np.random.default_rng(0)
+    monday = 1_700_438_400.0  # 00:00 UTC
+    spans = [(monday + d * DAY_S - 2 * 3600, monday + d * DAY_S + 11 * 3600) for d in range(4)]
+    t = np.concatenate([rng.uniform(lo, hi, 500) for lo, hi in spans])
+    domain = Domain.from_coverage(np.array(spans), BOUNDS)
+    starts = fold_days(t, np.ones(t.size), domain)
+    assert len(starts) == 2
+    for start, (lo, hi) in zip(starts, spans[::-1], strict=False):
+        assert start + 1 <= lo and hi <= start + DAY_S - 1  # each working day held out whole
+        assert int(((t >= start) & (t < start + DAY_S)).sum()) == 500
+    assert all((s % DAY_S) / 3600 == 16 for s in starts)  # 01:00 local, mid-gap

@@ -310,17 +310,40 @@ def _combine(results: list[tuple]) -> Score:
 
 
 def fold_days(t, w, domain: Domain) -> list[float]:
-    """The held-out days of the rolling origin: UTC midnights, newest first.
+    """The held-out days of the rolling origin: their starts (Unix s), newest first.
 
-    The newest days holding weighted detections in the domain's observed time,
-    each with such a day before it, at most `MAX_FOLDS`; fold i trains on the
-    domain before its day and is scored on that day. Empty with one observed
-    day. The baselines' parameters are chosen on the same days
-    (trainer.evaluation.baseline_params).
+    A fold day runs 24 h from `day_offset` (the site's quiet hours, not UTC
+    midnight). The newest days holding weighted detections in the domain's
+    observed time, each with such a day before it, at most `MAX_FOLDS`;
+    fold i trains on the domain before its day and is scored on that day.
+    Empty with one observed day. The baselines' parameters are chosen on the
+    same days (trainer.evaluation.baseline_params).
     """
     t, w = np.asarray(t, float), np.asarray(w, float)
-    days = np.unique(np.floor(t[domain.contains_time(t) & (w > 0)] / DAY_S))
-    return [float(day * DAY_S) for day in days[::-1][: min(MAX_FOLDS, days.size - 1)]]
+    seen = domain.contains_time(t) & (w > 0)
+    offset = day_offset(t[seen], w[seen])
+    days = np.unique(np.floor((t[seen] - offset) / DAY_S))
+    return [float(day * DAY_S + offset) for day in days[::-1][: min(MAX_FOLDS, days.size - 1)]]
+
+
+def day_offset(t: np.ndarray, w: np.ndarray) -> float:
+    """Where fold days start, in seconds after UTC midnight: in the site's quietest hours.
+
+    A UTC day would cut a working day in two far from Greenwich (UTC midnight
+    is 09:00 in Tokyo), and the data have no time zone. The detections know
+    where the night is: the middle of the longest run of hours of day (UTC,
+    around the clock) that hold the least weight, on the hour.
+    """
+    if t.size == 0:
+        return 0.0
+    load = np.bincount(((t % DAY_S) // 3600).astype(np.int64), weights=w, minlength=24)[:24]
+    quiet = np.append(load <= load.min(), load <= load.min())  # twice: runs wrap at midnight
+    best_start, best_len, run = 0, 0, 0
+    for hour, is_quiet in enumerate(quiet):
+        run = run + 1 if is_quiet else 0
+        if min(run, 24) > best_len:
+            best_start, best_len = hour - run + 1, min(run, 24)
+    return float((best_start + best_len // 2) % 24) * 3600.0
 
 
 def _folds(t, x, y, w, domain: Domain, opt: FitOptions) -> list[_Fold]:
@@ -377,7 +400,7 @@ def _summary(best, base, tried, folds, opt, stages) -> dict:
     )
     out = {
         "tried_n": len(tried),
-        "test_days": [_day(f.test_day) for f in folds],
+        "test_days": [day_name(f.test_day) for f in folds],
         "stages": "".join(stage[0] for stage in stages),  # p(eriods) c(lusters) f(loor) p(oisson)
         "tried": rows,
         "chosen": best.label(),
@@ -432,5 +455,6 @@ def _sig(value: float) -> float:
     return float(f"{value:.4g}")
 
 
-def _day(t: float) -> str:
-    return time.strftime("%Y-%m-%d", time.gmtime(t))
+def day_name(start: float) -> str:
+    """A fold day's name: the UTC date of its middle."""
+    return time.strftime("%Y-%m-%d", time.gmtime(start + DAY_S / 2))

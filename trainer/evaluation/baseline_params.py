@@ -25,7 +25,7 @@ from whyte.trainer.baselines import (
 from whyte.trainer.domain import DAY_S
 from whyte.trainer.evaluation.options import EvalOptions
 from whyte.trainer.evaluation.samples import Sample
-from whyte.trainer.select import Score, fold_days, poisson_deviance, winner
+from whyte.trainer.select import Score, day_name, fold_days, poisson_deviance, winner
 
 HIST_INTERVALS = (1, 2, 3, 4, 6, 8, 12, 24)
 FREMEN_COMPONENTS = (1, 2, 3, 4, 5)
@@ -47,7 +47,7 @@ class Folds:
         """What the JSON says about the choice, in the words of whyte's selection record."""
         if not self.days:
             return {"folds": 0, "note": NOTHING_VALIDATED}
-        out: dict = {"folds": len(self.days), "test_days": [_day(d) for d in self.days]}
+        out: dict = {"folds": len(self.days), "test_days": [day_name(d) for d in self.days]}
         if len(self.days) == 1:
             out["not_validated"] = ["1 fold"]
         return out
@@ -114,7 +114,3 @@ def select_parameter(fold_series, cell_m, bin_s, options: EvalOptions, method) -
     best = winner(candidates[0], list(candidates[1:]), scores)  # the smallest model stands first
     cv = {str(p): {"rmsd": s.rmsd, "deviance": s.deviance} for p, s in scores.items()}
     return int(best), cv
-
-
-def _day(t: float) -> str:
-    return np.datetime_as_string(np.datetime64(int(t), "s"), unit="D")
