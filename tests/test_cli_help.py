@@ -70,7 +70,7 @@ def test_help_of_every_subcommand_imports_no_heavy_library(module):
 
 
 def test_the_probe_would_see_scikit_learn():
-    code = "import whyte.trainer.fit, sys; print('sklearn' in sys.modules)"
+    code = "import whyte.trainer.estimator, sys; print('sklearn' in sys.modules)"
     done = subprocess.run(
         [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120
     )
