@@ -5,8 +5,15 @@ import pytest
 from model_helpers import BOUNDS, DAY_S, LINCOLN, MONDAY, lincoln_day, sim_sample
 
 from whyte.trainer.domain import Domain
-from whyte.trainer.em import fit_mixture
-from whyte.trainer.fit import FitOptions, fit, fit_periods, predicted_histogram, prepare
+from whyte.trainer.em import extend, fit_mixture, posteriors
+from whyte.trainer.fit import (
+    FitOptions,
+    fit,
+    fit_from,
+    fit_periods,
+    predicted_histogram,
+    prepare,
+)
 from whyte.trainer.periods import amplitude_spectrum, candidate_periods, fremen_spectrum
 
 H = 3600.0
@@ -352,3 +359,37 @@ def test_poisson_refinement_fits_the_observed_window_and_keeps_the_mass():
     assert refined.metadata["rmsd"][0] < 0.97 * base.metadata["rmsd"][0]
     data = prepare(det.t, det.x, det.y, np.ones(len(det)), _masked(domain, det), opt)
     assert predicted_histogram(refined, data).sum() == pytest.approx(len(det), rel=1e-5)
+
+
+def test_posteriors_match_the_gaussian_densities_written_out():
+    # The E-step is one product over quadratic features: check it against the formula.
+    rng = np.random.default_rng(5)
+    z = rng.normal(size=(400, 4)) * [3.0, 2.0, 0.5, 0.5] + [10.0, -4.0, 0.0, 0.0]
+    mix = fit_mixture(z, np.ones(400), 3, subsample=None, seed=2)
+    dens = []
+    for pi, mu, cov in zip(mix.weights, mix.means, mix.covariances, strict=True):
+        diff = z - mu
+        maha = np.einsum("nd,de,ne->n", diff, np.linalg.inv(cov), diff)
+        dens.append(pi * np.exp(-0.5 * maha) / np.sqrt(np.linalg.det(2 * np.pi * cov)))
+    dens = np.array(dens).T
+    assert np.allclose(posteriors(z, mix), dens / dens.sum(axis=1, keepdims=True), atol=1e-9)
+
+
+def test_a_warm_start_with_one_period_more_fits_as_well_as_seeded_starts():
+    _, det = sim_sample(6, per_day=3000.0)
+    domain = Domain.from_coverage(det.coverage, BOUNDS)
+    opt = FitOptions(clusters=3, select=False)
+    data = prepare(det.t, det.x, det.y, np.ones(det.t.size), domain, opt)
+    *_, incumbent = fit_from(data, (), 3, opt)
+    _, warm_rmsd, _, mix = fit_from(data, (DAY_S,), 3, opt, start=incumbent)
+    _, seeded_rmsd, _ = fit_periods(data, (DAY_S,), 3, opt)
+    assert mix.means.shape == (3, 4) and mix.converged
+    assert warm_rmsd <= 1.05 * seeded_rmsd  # measured: the same optimum (ratio 1.000)
+    with pytest.raises(ValueError, match="dimensions"):
+        extend(data_points(data, ()), data.w, mix)
+
+
+def data_points(data, periods):
+    from whyte.query.model import project_time
+
+    return np.column_stack([data.x, data.y, project_time(data.t, periods)])
