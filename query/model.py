@@ -23,6 +23,7 @@ factor exp(-½ (h − μ_h)ᵀ Σ_hh⁻¹ (h − μ_h)).
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Mapping
 from typing import Any
 
@@ -87,6 +88,13 @@ class WhyteModel:
         self.cell_m, self.bin_s = float(cell_m), float(bin_s)
         self.metadata = dict(metadata or {})
         self._prepare()
+
+    def with_metadata(self, metadata: Mapping[str, Any]) -> WhyteModel:
+        """The same model with other metadata: the read-only arrays and the derived
+        precisions are shared, not validated and inverted again."""
+        other = copy.copy(self)
+        other.metadata = dict(metadata)
+        return other
 
     # -- shape ----------------------------------------------------------------
     @property

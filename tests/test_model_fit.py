@@ -386,10 +386,4 @@ def test_a_warm_start_with_one_period_more_fits_as_well_as_seeded_starts():
     assert mix.means.shape == (3, 4) and mix.converged
     assert warm_rmsd <= 1.05 * seeded_rmsd  # measured: the same optimum (ratio 1.000)
     with pytest.raises(ValueError, match="dimensions"):
-        extend(data_points(data, ()), data.w, mix)
-
-
-def data_points(data, periods):
-    from whyte.query.model import project_time
-
-    return np.column_stack([data.x, data.y, project_time(data.t, periods)])
+        extend(np.column_stack([data.x, data.y]), data.w, mix)  # space only: 2 < 4

@@ -70,7 +70,8 @@ def fit_mixture(
         raise ValueError(f"need 1 <= clusters <= points, got clusters={k} for {n} points")
     centre, scale, zs, ds, reg = _scaled(z, w, extra_cov, floor, reg_covar)
     rng = np.random.default_rng(seed)
-    work_z, work_w = _subsample(zs, w, subsample, rng)
+    pick, work_w = _subsample(w, subsample, rng)
+    work_z = zs if pick is None else zs[pick]
     work_f = _features(work_z)
     best = None
     for _ in range(max(1, n_init)):
@@ -80,7 +81,7 @@ def fit_mixture(
         if best is None or ll > best[1]:
             best = (params, ll, it, ok)
     params, ll, it, ok = best
-    if work_z is not zs and refine_iter > 0:  # else the loglik is the subsample's
+    if pick is not None and refine_iter > 0:  # else the loglik is the subsample's
         params, ll, it2, ok = _em(_features(zs), w, params, ds, reg, refine_iter, tol)
         it += it2
     pi, mu, cov = params
@@ -139,8 +140,7 @@ def extend(
     if d0 > z.shape[1]:
         raise ValueError(f"the start has {d0} dimensions, the points {z.shape[1]}")
     centre, scale, zs, ds, reg = _scaled(z, w, extra_cov, floor, reg_covar)
-    pick = _subsample_index(w, subsample, np.random.default_rng(seed))
-    work_w = w if pick is None else np.full(pick.size, w.sum() / pick.size)
+    pick, work_w = _subsample(w, subsample, np.random.default_rng(seed))
     work_raw = z if pick is None else z[pick]
     own = None if extra_cov is None else np.asarray(extra_cov)[:d0, :d0]
     resp = posteriors(work_raw[:, :d0], start, own).T
@@ -295,18 +295,13 @@ def _scaled(z, w, extra_cov, floor, reg_covar):
     return centre, scale, (z - centre) / scale, ds, reg
 
 
-def _subsample_index(w, subsample, rng) -> np.ndarray | None:
-    """A weighted random sample of `subsample` points, or None to use them all."""
+def _subsample(w, subsample, rng) -> tuple[np.ndarray | None, np.ndarray]:
+    """(indices, weights) of a weighted random sample of `subsample` points, each carrying
+    an equal share of the weight, or (None, w) to use them all."""
     if not subsample or w.size <= subsample:
-        return None
-    return rng.choice(w.size, size=subsample, replace=False, p=w / w.sum())
-
-
-def _subsample(zs, w, subsample, rng):
-    pick = _subsample_index(w, subsample, rng)
-    if pick is None:
-        return zs, w
-    return zs[pick], np.full(pick.size, w.sum() / pick.size)
+        return None, w
+    pick = rng.choice(w.size, size=subsample, replace=False, p=w / w.sum())
+    return pick, np.full(subsample, w.sum() / subsample)
 
 
 def _weighted_moments(z, w):

@@ -174,15 +174,7 @@ def _fit(t, x, y, weights, domain, opt: FitOptions, progress: Progress) -> Whyte
         meta["k_scores"] = selection
     if record is not None:
         meta["selection"] = record
-    return WhyteModel(
-        model.periods_s,
-        model.means,
-        model.covariances,
-        model.alpha,
-        model.cell_m,
-        model.bin_s,
-        meta,
-    )
+    return model.with_metadata(meta)
 
 
 def validate_detections(t, x, y, weights=None):
@@ -565,15 +557,7 @@ def _annotate(model, data, k, opt, tried, rmsds, periods) -> WhyteModel:
         "disc_m": opt.disc_diameter_m,
         "coverage": data.domain.summary(),
     }
-    return WhyteModel(
-        model.periods_s,
-        model.means,
-        model.covariances,
-        model.alpha,
-        model.cell_m,
-        model.bin_s,
-        meta,
-    )
+    return model.with_metadata(meta)
 
 
 def _complement(spans, span) -> np.ndarray:
