@@ -241,22 +241,17 @@ def _e_step(f, params, ds):
     log N(z; μ, Σ) − ½ tr(Σ⁻¹ D) = zᵀΣ⁻¹μ − ½ zᵀΣ⁻¹z + const, linear in the features.
     """
     pi, mu, cov = params
-    c, d = mu.shape
+    d = mu.shape[1]
     iu = np.triu_indices(d)
-    half_diag = np.where(iu[0] == iu[1], 0.5, 1.0)
-    coef = np.empty((c, f.shape[0]))
-    const = np.empty(c)
-    for j in range(c):
-        chol = np.linalg.cholesky(cov[j])
-        inv_chol = np.linalg.solve(chol, np.eye(d))
-        prec = inv_chol.T @ inv_chol
-        b = prec @ mu[j]
-        coef[j, :d] = b
-        coef[j, d:] = -half_diag * prec[iu]
-        log_det = 2.0 * np.sum(np.log(np.diag(chol)))
-        const[j] = np.log(max(pi[j], 1e-300)) - 0.5 * (
-            d * np.log(2 * np.pi) + log_det + mu[j] @ b + np.sum(prec * ds)
-        )
+    chol = np.linalg.cholesky(cov)  # all components at once: (c, d, d)
+    inv_chol = np.linalg.inv(chol)
+    prec = np.swapaxes(inv_chol, 1, 2) @ inv_chol
+    b = np.einsum("cde,ce->cd", prec, mu)
+    coef = np.concatenate([b, -np.where(iu[0] == iu[1], 0.5, 1.0) * prec[:, iu[0], iu[1]]], axis=1)
+    log_det = 2.0 * np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(axis=1)
+    const = np.log(np.maximum(pi, 1e-300)) - 0.5 * (
+        d * np.log(2 * np.pi) + log_det + np.sum(mu * b, axis=1) + np.sum(prec * ds, axis=(1, 2))
+    )
     log_p = coef @ f + const[:, None]
     top = log_p.max(axis=0)
     log_norm = top + np.log(np.exp(log_p - top).sum(axis=0))
