@@ -5,7 +5,7 @@ import pytest
 from model_helpers import BOUNDS, DAY_S, LINCOLN, MONDAY, lincoln_day, sim_sample
 
 from whyte.trainer.domain import Domain
-from whyte.trainer.em import extend, fit_mixture, posteriors
+from whyte.trainer.em import extend, fit_mixture, posteriors, resized
 from whyte.trainer.fit import (
     FitOptions,
     fit,
@@ -387,3 +387,21 @@ def test_a_warm_start_with_one_period_more_fits_as_well_as_seeded_starts():
     assert warm_rmsd <= 1.05 * seeded_rmsd  # measured: the same optimum (ratio 1.000)
     with pytest.raises(ValueError, match="dimensions"):
         extend(np.column_stack([data.x, data.y]), data.w, mix)  # space only: 2 < 4
+
+
+def test_resized_splits_the_heaviest_keeping_its_moments_and_shrinks_to_the_heaviest():
+    rng = np.random.default_rng(3)
+    z = rng.normal(size=(600, 4)) * [3.0, 1.0, 0.5, 0.5]
+    mix = fit_mixture(z, np.ones(600), 3, subsample=None, seed=1)
+    grown = resized(mix, 4)
+    j = int(np.argmax(mix.weights))
+    pair = [i for i in range(4) if not any(np.allclose(grown.means[i], m) for m in mix.means)]
+    assert len(pair) == 2 and np.isclose(grown.weights[pair].sum(), mix.weights[j])
+    mean = grown.means[pair].mean(axis=0)
+    spread = np.cov(grown.means[pair].T, bias=True)
+    assert np.allclose(mean, mix.means[j])
+    assert np.allclose(grown.covariances[pair[0]] + spread, mix.covariances[j])
+    shrunk = resized(mix, 2)
+    heaviest = np.sort(np.argsort(mix.weights)[::-1][:2])
+    assert np.allclose(shrunk.means, mix.means[heaviest])
+    assert np.isclose(shrunk.weights.sum(), 1.0)

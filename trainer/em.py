@@ -151,6 +151,33 @@ def extend(
     return Mixture(pi, centre + mu * scale, cov * np.outer(scale, scale), ll, it, ok)
 
 
+def resized(start: Mixture, k: int) -> Mixture:
+    """A start of k components made from a fitted mixture, for `extend`.
+
+    Fewer: the k heaviest, reweighted. More: the heaviest component is split
+    in two along its widest axis, again and again: halves of its weight at
+    μ ± ½√λ v (λ, v its largest eigenpair) with Σ − ¼λvvᵀ each, which keeps
+    the pair's mean and covariance those of the component it replaces.
+    """
+    weights, means, covs = list(start.weights), list(start.means), list(start.covariances)
+    if k < len(weights):
+        keep = np.sort(np.argsort(weights)[::-1][:k])
+        weights, means, covs = ([a[i] for i in keep] for a in (weights, means, covs))
+    while len(weights) < k:
+        j = int(np.argmax(weights))
+        lam, vec = np.linalg.eigh(covs[j])
+        offset = 0.5 * np.sqrt(lam[-1]) * vec[:, -1]
+        half_cov = covs[j] - 0.25 * lam[-1] * np.outer(vec[:, -1], vec[:, -1])
+        weights[j] /= 2
+        weights.append(weights[j])
+        means.append(means[j] + offset)
+        means[j] = means[j] - offset
+        covs[j] = half_cov
+        covs.append(half_cov)
+    w = np.asarray(weights)
+    return Mixture(w / w.sum(), np.array(means), np.array(covs), start.loglik, 0, False)
+
+
 def posteriors(z: np.ndarray, mix: Mixture, extra_cov: np.ndarray | None = None) -> np.ndarray:
     """Responsibilities (n, c) of each component for each point (same E-step as the fit)."""
     z = np.asarray(z, float)

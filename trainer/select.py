@@ -49,6 +49,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from whyte.trainer.domain import DAY_S, Domain
+from whyte.trainer.em import resized
 from whyte.trainer.periods import candidate_periods, strongest_period
 
 WEEK_S = 7 * DAY_S
@@ -254,15 +255,20 @@ def _challenge(best: Structure, cands: list[Structure], tried, score_all) -> Str
 
 
 def _warm_start(cand: Structure, incumbent: Structure | None, mixture):
-    """The incumbent's mixture on a fold, if the candidate can start from it: the same
-    clusters and the incumbent's periods first (a period more, another floor, Poisson
-    refinement). Forward selection then compares each challenger with the solution it
+    """The incumbent's mixture on a fold, if the candidate can start from it: the
+    incumbent's periods first (a period more, another floor, Poisson refinement), or
+    the same periods and floor with other clusters (em.resized: the heaviest kept, or
+    split). Forward selection then compares each challenger with the solution it
     extends, and a seeded start's luck no longer decides between them."""
-    if incumbent is None or mixture is None or cand.clusters != incumbent.clusters:
+    if incumbent is None or mixture is None:
         return None
     if cand.periods_s[: len(incumbent.periods_s)] != incumbent.periods_s:
         return None
-    return mixture if mixture.means.shape[0] == cand.clusters else None
+    if cand.clusters == incumbent.clusters:
+        return mixture
+    if cand.periods_s == incumbent.periods_s and cand.time_floor_s == incumbent.time_floor_s:
+        return resized(mixture, cand.clusters)
+    return None
 
 
 def winner(incumbent, challengers: list, scores: dict):
