@@ -6,7 +6,7 @@ One run measures, through one Python zenoh router on 127.0.0.1:
 
 1. the reference: raw zenoh publish -> receive of the same encoded batches
    (a plain BLOCK publisher, a plain subscriber that only counts; then one
-   that also decodes each batch with `ingest.wire.decode`), and
+   that also decodes each batch with `formats.wire.decode`), and
 2. the product: `--robots` robot publishers (the real `ingest.publisher`
    library with its disk spool; batches pre-encoded) -> `whyte-ingest serve`
    -> `whyte-store serve` (fsync per its sync policy). Durable throughput is
@@ -34,7 +34,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from whyte.query.core.processes import free_port, start_logged, stop, wait_until  # noqa: E402
+from whyte.core.processes import free_port, start_logged, stop, wait_until  # noqa: E402
 
 SITE = "bench"
 START_T = 1772409600.0  # 2026-03-02 00:00 UTC: inside the validation window
@@ -44,7 +44,7 @@ def batches(robot: str, count: int, size: int) -> list[bytes]:
     """`count` encoded batches of `size` detections with increasing event times."""
     import numpy as np
 
-    from whyte.ingest import wire
+    from whyte.formats import wire
 
     rng = np.random.default_rng(1)
     x, y = rng.uniform(-7, 9, size), rng.uniform(-1.5, 1.5, size)
@@ -58,7 +58,7 @@ def batches(robot: str, count: int, size: int) -> list[bytes]:
 
 
 def client_config(endpoint: str):
-    from whyte.query.core.bus import build_config
+    from whyte.core.bus import build_config
 
     return build_config("", "client", [], [endpoint])
 
@@ -69,7 +69,7 @@ def client_config(endpoint: str):
 def role_raw_sub(endpoint: str, expect: int, out: str, decode: bool) -> int:
     import zenoh
 
-    from whyte.ingest import wire
+    from whyte.formats import wire
 
     got = {"n": 0, "bytes": 0, "first": 0.0, "last": 0.0}
     done = threading.Event()
@@ -117,9 +117,9 @@ def role_robot(
 ) -> int:
     import zenoh
 
+    from whyte.core.signing import Verifier
     from whyte.ingest.publisher import Publisher, PublisherSettings
     from whyte.ingest.spool import Spool
-    from whyte.query.core.signing import Verifier
 
     payloads = batches(robot, count, size)
     messages = ((seq, 0.0, "detections", payload, size) for seq, payload in enumerate(payloads))
@@ -194,7 +194,7 @@ def wait_log(path: Path, text: str, timeout: float) -> None:
 def store_status(endpoint: str) -> dict:
     import zenoh
 
-    from whyte.query.core import keys
+    from whyte.core import keys
 
     with zenoh.open(client_config(endpoint)) as session:
         for reply in session.get(keys.status(SITE, "store", "bench"), timeout=5.0):
@@ -314,7 +314,7 @@ progress_s = 1000.0
 """)
     children = Children(workdir)
     try:
-        children.start("router", "-m", "whyte.query.router", "--listen", endpoint, "--no-models")
+        children.start("router", "-m", "whyte.deploy.router", "--listen", endpoint, "--no-models")
         wait_log(workdir / "router.log", "listening", 30)
         raw = run_raw(children, endpoint, per_robot * args.robots, args.batch, decode=False)
         print(

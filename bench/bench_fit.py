@@ -36,8 +36,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from whyte.core.processes import peak_rss_bytes
 from whyte.ingest.sim import BOUNDS, Simulator
-from whyte.query.core.processes import peak_rss_bytes
 from whyte.query.model import project_time
 from whyte.store.expansion import expand
 from whyte.trainer.domain import Domain

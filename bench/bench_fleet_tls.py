@@ -31,7 +31,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from whyte.query.core.processes import free_port, port_open, wait_until  # noqa: E402
+from whyte.core.processes import free_port, port_open, wait_until  # noqa: E402
 
 SITE = "bench"
 KEY = f"whyte/{SITE}/robots/robot1/detections"
@@ -39,7 +39,7 @@ KEY = f"whyte/{SITE}/robots/robot1/detections"
 
 def client_config(config: str, endpoint: str):
 
-    from whyte.query.core.bus import build_config
+    from whyte.core.bus import build_config
 
     conf = build_config(config or "", "client", [], [endpoint])
     conf.insert_json5("transport/shared_memory/enabled", "false")  # measure the link itself
@@ -75,7 +75,7 @@ def role_pub(config: str, endpoint: str, count: int, size: int) -> int:
     import numpy as np
     import zenoh
 
-    from whyte.ingest import wire
+    from whyte.formats import wire
 
     rng = np.random.default_rng(1)
     x, y = rng.uniform(-7, 9, size), rng.uniform(-1.5, 1.5, size)
@@ -100,7 +100,7 @@ def run_mode(mode: str, port: int, fleet: Path, work: Path, count: int, size: in
         router = [
             sys.executable,
             "-m",
-            "whyte.query.router",
+            "whyte.deploy.router",
             "--config",
             str(fleet / SITE / "router" / "whyte.toml"),
         ]
@@ -108,7 +108,7 @@ def run_mode(mode: str, port: int, fleet: Path, work: Path, count: int, size: in
         pub_conf = str(fleet / SITE / "robots" / "robot1" / "zenoh.json5")
     else:
         endpoint = f"tcp/127.0.0.1:{port}"
-        router = [sys.executable, "-m", "whyte.query.router", "--listen", endpoint]
+        router = [sys.executable, "-m", "whyte.deploy.router", "--listen", endpoint]
         sub_conf = pub_conf = ""
     out = str(work / f"{mode}.json")
     procs = [
@@ -183,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         return role_sub(args.config, args.endpoint, args.count, args.out)
     if args.role == "pub":
         return role_pub(args.config, args.endpoint, args.count, args.batch)
-    from whyte.query.fleet.cli import main as fleet_main
+    from whyte.deploy.fleet.cli import main as fleet_main
 
     work = Path(tempfile.mkdtemp(prefix="whyte-bench-tls-"))
     try:

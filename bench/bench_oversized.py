@@ -2,7 +2,7 @@
 
     python bench/bench_oversized.py [--puts 20] [--mb 900] [--bound-mb 32] [--unbounded 0]
 
-Starts `python -m whyte.query.router` and `whyte-ingest serve` on a free
+Starts `python -m whyte.deploy.router` and `whyte-ingest serve` on a free
 loopback port with ``bus.max_message_bytes = --bound-mb`` and puts `--puts`
 messages of `--mb` MB on a robot's detection key from a plain client (what a
 stranger, or a robot within its ACL grant, can do). zenoh must drop each of
@@ -63,9 +63,9 @@ def ingest_status(session) -> dict:
 def run(puts: int, mb: int, bound: int, root: Path) -> dict:
     import zenoh
 
-    from whyte.ingest import wire
-    from whyte.query.core.bus import build_config
-    from whyte.query.core.settings import dumps
+    from whyte.core.bus import build_config
+    from whyte.core.settings import dumps
+    from whyte.formats import wire
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -87,7 +87,7 @@ def run(puts: int, mb: int, bound: int, root: Path) -> dict:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     logs = [open(root / f"{name}-{bound}.log", "w") for name in ("router", "ingest")]  # noqa: SIM115
     router = subprocess.Popen(
-        [sys.executable, "-m", "whyte.query.router", "--config", str(config)],
+        [sys.executable, "-m", "whyte.deploy.router", "--config", str(config)],
         env=env,
         stderr=logs[0],
     )

@@ -5,7 +5,7 @@
 In-process (a QueryPeer holding a snapshot, numpy only): median and 90th
 percentile of ``at`` (expected detections in a 2 m square over one hour),
 a 200 x 200 presence map, ``best-time`` (55 half-hour windows) and snapshot
-decoding. Over zenoh (a local ``query.router`` process keeping the latest
+decoding. Over zenoh (a local ``deploy.router`` process keeping the latest
 model, loopback TCP): the ``get`` round trip that fetches the latest
 snapshot, the same plus decoding (what a late-joining peer pays), and the time
 from a trainer's ``put`` of a new version to the peer holding it.
@@ -33,11 +33,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np
 import zenoh
 
+from whyte.core import keys
+from whyte.core.bus import build_config
+from whyte.core.processes import free_port, stop, wait_until
+from whyte.core.signing import Signer, Verifier, ensure_key
 from whyte.query import snapshot
-from whyte.query.core import keys
-from whyte.query.core.bus import build_config
-from whyte.query.core.processes import free_port, stop, wait_until
-from whyte.query.core.signing import Signer, Verifier, ensure_key
 from whyte.query.peer import QueryPeer
 
 REPO = Path(__file__).resolve().parents[1]
@@ -125,7 +125,7 @@ def _over_zenoh(
     """Snapshots signed as the trainer would; the router and the peer verify them."""
     port = free_port()
     router = subprocess.Popen(
-        [sys.executable, "-m", "whyte.query.router", "--listen", f"tcp/127.0.0.1:{port}"],
+        [sys.executable, "-m", "whyte.deploy.router", "--listen", f"tcp/127.0.0.1:{port}"],
         cwd=REPO,
         env={**os.environ, "PYTHONPATH": str(REPO), "WHYTE_SITE_KEYS_DIR": str(keys_dir)},
         stdout=subprocess.DEVNULL,

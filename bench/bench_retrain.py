@@ -29,18 +29,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import zenoh
 
-from whyte.ingest import wire
+from whyte.core import keys
+from whyte.core.bus import open_session, zenoh_config
+from whyte.core.processes import Supervisor, free_port, wait_until
+from whyte.core.settings import dumps as dump_toml
+from whyte.core.settings import load
+from whyte.core.signing import Verifier
+from whyte.deploy.launch import sim_robot, start_services
+from whyte.formats import wire
 from whyte.ingest.sim import BOUNDS, Simulator
-from whyte.query.core import keys
-from whyte.query.core.bus import open_session, zenoh_config
-from whyte.query.core.processes import Supervisor, free_port, wait_until
-from whyte.query.core.settings import dumps as dump_toml
-from whyte.query.core.settings import load
-from whyte.query.core.signing import Verifier
 from whyte.query.peer import QueryPeer
 from whyte.query.status import by_process
 from whyte.store.engine import ShardStore
-from whyte.trainer.launch import sim_robot, start_services
 
 SITE = "bench"
 MONDAY = 1_764_547_200.0  # 2025-12-01 00:00 UTC

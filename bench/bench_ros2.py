@@ -83,7 +83,7 @@ def rosbags_decode(path: Path, limit: int, store) -> tuple[int, float]:
     """rosbags' generic path on the first `limit` messages: (positions, seconds)."""
     from rosbags.highlevel import AnyReader
 
-    from whyte.ingest.bags import EXTRACT
+    from whyte.ros.bags import EXTRACT
 
     extract = EXTRACT[PEOPLE]
     positions = 0
@@ -98,8 +98,8 @@ def rosbags_decode(path: Path, limit: int, store) -> tuple[int, float]:
 
 def whyte_read(path: Path) -> tuple[int, float, float]:
     """(rows, wall s, CPU s) of whyte reading the bag into detections."""
-    from whyte.ingest.bags import BagOptions
-    from whyte.ingest.readers import read_detections
+    from whyte.formats.files import read_detections
+    from whyte.ros.bags import BagOptions
 
     start, cpu = time.perf_counter(), time.process_time()
     data = read_detections(path, bag=BagOptions(topic="/people"))
@@ -166,9 +166,9 @@ def live_bench(args: argparse.Namespace, workdir: Path) -> None:
     import ros2_helpers as rh
     import zenoh
 
-    from whyte.query import rmw
-    from whyte.query.core import keys
-    from whyte.query.core.settings import dumps
+    from whyte.core import keys
+    from whyte.core.settings import dumps
+    from whyte.ros import rmw
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -195,7 +195,7 @@ def live_bench(args: argparse.Namespace, workdir: Path) -> None:
     procs = []
     try:
         for name, argv in (
-            ("router", ["-m", "whyte.query.router", "--listen", endpoint, "--no-models"]),
+            ("router", ["-m", "whyte.deploy.router", "--listen", endpoint, "--no-models"]),
             (
                 "ros2",
                 ["-m", "whyte.ingest", "ros2", "--config", str(config), "--robot", "rosbot"],
@@ -273,7 +273,7 @@ def _cpu_s(pid: int) -> float:
 
 
 def _client(endpoint: str):
-    from whyte.query.core.bus import build_config
+    from whyte.core.bus import build_config
 
     return build_config("", "client", [], [endpoint])
 

@@ -23,8 +23,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from whyte.ingest.wire import DetectionBatch
-from whyte.query.core.processes import peak_rss_bytes
+from whyte.core.processes import peak_rss_bytes
+from whyte.formats.wire import DetectionBatch
 from whyte.store.engine import ShardStore
 from whyte.store.sync import SyncPolicy
 

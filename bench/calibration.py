@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from whyte.ingest.readers import daily_watch, read_detections
+from whyte.formats.files import daily_watch, read_detections
 from whyte.query.questions import poisson_intervals
 
 REPO = Path(__file__).resolve().parents[1]
@@ -63,8 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--level", type=float, default=0.9)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
+    from whyte.core.settings import load
     from whyte.query import snapshot
-    from whyte.query.core.settings import load
     from whyte.trainer.offline import fit_files
 
     config = load(None)

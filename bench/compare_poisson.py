@@ -44,7 +44,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from whyte.ingest.readers import TextData, read_detections, watched_spans
+from whyte.formats.files import TextData, read_detections, watched_spans
 from whyte.ingest.sim import BOUNDS, Simulator
 from whyte.query.model import WhyteModel
 from whyte.trainer.domain import Domain

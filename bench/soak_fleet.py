@@ -49,7 +49,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from whyte.query.core.processes import free_port, start_logged, wait_until  # noqa: E402
+from whyte.core.processes import free_port, start_logged, wait_until  # noqa: E402
 
 SITES = ("north", "south")
 DAY_T = 1772409600.0  # 2026-03-02 00:00 UTC: inside the validation window
@@ -246,7 +246,7 @@ class Observer:
     def __init__(self, endpoints: dict[str, str]) -> None:
         import zenoh
 
-        from whyte.query.core.bus import build_config
+        from whyte.core.bus import build_config
 
         self.zenoh = zenoh
         self.sessions = {}
@@ -420,7 +420,7 @@ snapshot_dir = "{base / "snapshots"}"
         for site in SITES:
             argv = [
                 "-m",
-                "whyte.query.router",
+                "whyte.deploy.router",
                 "--config",
                 str(self.config(site)),
                 "--ident",

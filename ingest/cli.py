@@ -21,13 +21,13 @@ from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
-from whyte.ingest import bags
+from whyte.core import helptext, keys
+from whyte.core.bus import open_session, stop_event_on_signals, zenoh_config
+from whyte.core.errors import DataError
+from whyte.core.local_days import LocalDays
+from whyte.core.settings import ConfigError, load, parse_overrides
 from whyte.ingest.spool import Spool, SpoolError
-from whyte.query.core import helptext, keys
-from whyte.query.core.bus import open_session, stop_event_on_signals, zenoh_config
-from whyte.query.core.errors import DataError
-from whyte.query.core.local_days import LocalDays
-from whyte.query.core.settings import ConfigError, load, parse_overrides
+from whyte.ros import bags
 
 DEFAULT_SPEED = 1440.0  # a day of event time in a minute of wall time
 
@@ -210,7 +210,7 @@ def serve(args: argparse.Namespace, stop: threading.Event) -> int:
 
 def ros2(args: argparse.Namespace, stop: threading.Event) -> int:
     from whyte.ingest import publisher as pub
-    from whyte.ingest import ros2 as live
+    from whyte.ros import rmw_ingest as live
 
     config = load(args.config, overrides=parse_overrides(args.set))
     robot = args.robot or config["ingest.robot"]

@@ -34,14 +34,14 @@ import numpy as np
 import zenoh
 import zenoh.ext
 
-from whyte.ingest import wire
-from whyte.ingest.readers import read_detections, watched_spans
+from whyte.core import keys
+from whyte.core.bus import encoding
+from whyte.core.local_days import LocalDays
+from whyte.core.processes import peak_rss_bytes
+from whyte.core.signing import SignatureError, Verifier, attachment_bytes
+from whyte.formats import wire
+from whyte.formats.files import read_detections, watched_spans
 from whyte.ingest.spool import Pending, Spool
-from whyte.query.core import keys
-from whyte.query.core.bus import encoding
-from whyte.query.core.local_days import LocalDays
-from whyte.query.core.processes import peak_rss_bytes
-from whyte.query.core.signing import SignatureError, Verifier, attachment_bytes
 
 LEAF_SCHEMA = {"detections": wire.DETECTIONS_SCHEMA, "coverage": wire.COVERAGE_SCHEMA}
 
@@ -67,7 +67,7 @@ class Source:
 def read_lincoln(
     path: str | Path,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, ...] | None]:
-    """Columns t, x, y of a detection file (any ``ingest.readers`` kind: text, CSV, .npy,
+    """Columns t, x, y of a detection file (any ``formats.files`` kind: text, CSV, .npy,
     JSON export) and its optional header (t0 t1 xmin xmax ymin ymax)."""
     data = read_detections(path)
     header = None

@@ -4,7 +4,7 @@ Subscribes (advanced subscriber: history for late joiners, heartbeat
 recovery, a miss listener) to ``keys.all_robots(site, "detections")`` and
 ``"coverage"``. The zenoh callback only copies the payload into a bounded
 queue (blocking when full: back-pressure, never a drop); one worker thread
-validates (`ingest.validate.validate`) and forwards the unchanged bytes to
+validates (`formats.validation.validate`) and forwards the unchanged bytes to
 ``keys.valid(site, robot, leaf)`` with BLOCK. Rejected messages are counted,
 logged (robot, seq, reason) and dead-lettered. Exact zenoh-level replays
 (same robot, seq and publisher attempt tag) seen recently are dropped and
@@ -29,13 +29,13 @@ from typing import Any
 import zenoh
 import zenoh.ext
 
-from whyte.ingest import tombstone, wire
-from whyte.ingest.validate import DeadLetters, Limits, validate
-from whyte.query.core import keys
-from whyte.query.core.bus import encoding, enqueue_until_stopped, open_session, zenoh_config
-from whyte.query.core.errors import Rejected
-from whyte.query.core.processes import peak_rss_bytes
-from whyte.query.core.settings import ConfigError
+from whyte.core import keys
+from whyte.core.bus import encoding, enqueue_until_stopped, open_session, zenoh_config
+from whyte.core.errors import Rejected
+from whyte.core.processes import peak_rss_bytes
+from whyte.core.settings import ConfigError
+from whyte.formats import tombstone, wire
+from whyte.formats.validation import DeadLetters, Limits, validate
 
 NAME = "whyte-ingest serve"
 LEAVES = ("detections", "coverage")

@@ -21,7 +21,7 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 
-from whyte.query.core.local_days import LocalDays
+from whyte.core.local_days import LocalDays
 
 DAY_S = 86_400.0
 WEEK_S = 7 * DAY_S

@@ -24,13 +24,14 @@ from typing import Any, NoReturn
 
 import numpy as np
 
-from whyte.query import nav2_live, questions, render, status
-from whyte.query.core import keys
-from whyte.query.core.settings import ConfigError, load
+from whyte.core import keys
+from whyte.core.settings import ConfigError, load
+from whyte.core.timeparse import format_duration, parse_duration, parse_time, site_zone
+from whyte.query import questions, render, status
 from whyte.query.coverage import WeekCoverage
 from whyte.query.peer import HeldSnapshot, NoModelError, QueryPeer
 from whyte.query.snapshot import SnapshotError
-from whyte.query.timeparse import format_duration, parse_duration, parse_time, site_zone
+from whyte.ros import costmap as nav2_live
 
 PROG = "whyte-query"
 DESCRIPTION = (
@@ -257,8 +258,8 @@ class Context:
         if not (timeout > 0 and math.isfinite(timeout)):
             raise UsageError(f"--timeout must be a positive number of seconds, got {timeout:g}")
         connect = getattr(self.args, "connect", None)
-        from whyte.query.core.bus import zenoh_config
-        from whyte.query.core.signing import Verifier
+        from whyte.core.bus import zenoh_config
+        from whyte.core.signing import Verifier
 
         try:
             conf = zenoh_config(self.config, connect=connect)
@@ -529,8 +530,8 @@ def run_map(ctx: Context) -> dict[str, Any]:
 
 
 def run_nav2_map(ctx: Context) -> dict[str, Any]:
-    """PREFIX.pgm + PREFIX.yaml as nav2's map_server loads them (see query/nav2.py)."""
-    from whyte.query import nav2
+    """PREFIX.pgm + PREFIX.yaml as nav2's map_server loads them (see ros/nav2.py)."""
+    from whyte.ros import nav2
 
     if not ctx.args.out or ctx.args.csv or ctx.args.png:
         raise UsageError("--format nav2 needs --out PREFIX (and no --csv/--png)")

@@ -8,7 +8,7 @@ latest-value queryable). It always holds the latest *valid* snapshot:
 - versions are monotonic: a snapshot whose version is older than or equal to
   the held one is ignored (counted as ``stale``);
 - a snapshot that is unsigned, or not signed by a trainer key of the site
-  (``query.core.signing``: the signature rides in the zenoh attachment), is
+  (``core.signing``: the signature rides in the zenoh attachment), is
   refused before it is decoded, counted as ``refused`` and ``forged``; so the
   version, which only goes up, cannot be chosen by a stranger;
 - a snapshot that does not decode (corrupted, truncated, bad checksum,
@@ -37,11 +37,11 @@ from typing import Any
 
 import zenoh
 
+from whyte.core import keys
+from whyte.core.bus import open_session, zenoh_config
+from whyte.core.settings import load
+from whyte.core.signing import SignatureError, Verifier, attachment_bytes
 from whyte.query import questions, snapshot
-from whyte.query.core import keys
-from whyte.query.core.bus import open_session, zenoh_config
-from whyte.query.core.settings import load
-from whyte.query.core.signing import SignatureError, Verifier, attachment_bytes
 
 __all__ = ["HeldSnapshot", "NoModelError", "QueryPeer"]
 

@@ -6,8 +6,8 @@ from typing import Any
 
 import numpy as np
 
+from whyte.core.timeparse import format_duration
 from whyte.query.questions import PresenceMap
-from whyte.query.timeparse import format_duration
 
 SHADES = (" ", "░", "▒", "▓", "█")  # empty, then four levels of the scale
 

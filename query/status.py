@@ -24,7 +24,7 @@ from typing import Any
 
 import zenoh
 
-from whyte.query.core import keys
+from whyte.core import keys
 
 Status = dict[str, Any]
 ORDER = ("router", "ingest", "store", "trainer", "query", "robot")
@@ -360,8 +360,8 @@ def add_fleet_arguments(parser: Any) -> None:
 
 def _session_and_site(args: Any) -> tuple[zenoh.Config, str | None, float]:
     """zenoh config, site (None = every site) and timeout from the common options."""
-    from whyte.query.core.bus import zenoh_config
-    from whyte.query.core.settings import load
+    from whyte.core.bus import zenoh_config
+    from whyte.core.settings import load
 
     config = load(getattr(args, "config", None))
     site = (
@@ -385,8 +385,8 @@ def _fail(message: str) -> int:
 
 def run_status(args: Any) -> int:
     """Print the status table (or JSON); exit 1 when nothing answers or a store is failing."""
-    from whyte.query.core.bus import open_session
-    from whyte.query.core.settings import ConfigError
+    from whyte.core.bus import open_session
+    from whyte.core.settings import ConfigError
 
     try:
         conf, site, timeout = _session_and_site(args)
@@ -417,8 +417,8 @@ def run_status(args: Any) -> int:
 
 def run_fleet(args: Any) -> int:
     """Print the robots alive per site; exit 1 when none is."""
-    from whyte.query.core.bus import open_session
-    from whyte.query.core.settings import ConfigError
+    from whyte.core.bus import open_session
+    from whyte.core.settings import ConfigError
 
     window = float(args.window)
     if not 0 < window <= 60:

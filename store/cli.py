@@ -30,13 +30,13 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from whyte.ingest import bags
-from whyte.query.core import helptext
-from whyte.query.core.errors import DataError
-from whyte.query.core.keys import check_segment
-from whyte.query.core.local_days import LocalDays
-from whyte.query.core.settings import ConfigError, load, parse_overrides
-from whyte.store.day_data import DayData
+from whyte.core import helptext
+from whyte.core.errors import DataError
+from whyte.core.keys import check_segment
+from whyte.core.local_days import LocalDays
+from whyte.core.settings import ConfigError, load, parse_overrides
+from whyte.formats.day import DayData
+from whyte.ros import bags
 from whyte.store.day_summary import DayInfo
 from whyte.store.errors import StoreError
 from whyte.store.quarantine import QuarantinedShard
@@ -238,7 +238,7 @@ def watched_spans(data: DayData) -> np.ndarray:
 
 
 def _write_coverage(out: TextIO, spans: np.ndarray) -> None:
-    """`# coverage T0 T1` lines: readers of whyte (ingest.readers) take them as watched spans;
+    """`# coverage T0 T1` lines: readers of whyte (formats.files) take them as watched spans;
     other readers skip them as comments."""
     for lo, hi in spans:
         out.write(f"# coverage {lo:.6f} {hi:.6f}\n")
@@ -344,7 +344,7 @@ def cmd_import(args: argparse.Namespace, out: TextIO) -> int:
 
 
 def cmd_serve(args: argparse.Namespace, out: TextIO) -> int:
-    from whyte.query.core.bus import stop_event_on_signals
+    from whyte.core.bus import stop_event_on_signals
     from whyte.store.serve import run
 
     stop: threading.Event = stop_event_on_signals()

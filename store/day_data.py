@@ -1,49 +1,18 @@
-"""One day read back from its shard: sorted columns of detections and coverage spans."""
+"""One day read back from its shard into a `DayData` (formats/day.py): sorted columns."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from whyte.ingest.wire import CoverageReport, DetectionBatch, WireError, decode
+from whyte.formats.day import CoverageSpans, DayData
+from whyte.formats.wire import CoverageReport, DetectionBatch, WireError, decode
 from whyte.store.errors import CorruptShard, StoreError
 from whyte.store.framing import MAX_RECORD_BYTES
 from whyte.store.shard_file import ShardFile
 
-__all__ = ["CoverageSpans", "DayData", "read_day_file", "read_shard"]
-
-
-@dataclass(frozen=True)
-class CoverageSpans:
-    """Watched spans of one day: robot codes (index into DayData.robots), t0, t1, area (n, 4)."""
-
-    robot: np.ndarray
-    t0: np.ndarray
-    t1: np.ndarray
-    area: np.ndarray
-
-
-@dataclass(frozen=True, eq=False)
-class DayData:
-    """One day read back, sorted by t. Raw detections always; `expanded` only if asked."""
-
-    day: str
-    t: np.ndarray
-    x: np.ndarray
-    y: np.ndarray
-    confidence: np.ndarray  # NaN where a batch carried none
-    robot: np.ndarray  # int32 codes into `robots`
-    robots: tuple[str, ...]
-    coverage: CoverageSpans
-    rejected: int
-    expanded: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None  # t, x, y, w
-    expand_m: float | None = None
-    tz: str = ""  # the time zone the shard was written with
-
-    def __len__(self) -> int:
-        return int(self.t.size)
+__all__ = ["read_day_file", "read_shard"]
 
 
 def read_day_file(path: Path, expand_m: float | None) -> DayData:

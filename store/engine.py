@@ -19,9 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from whyte.ingest.wire import Ack, CoverageReport, DetectionBatch, encode
-from whyte.query.core.local_days import LocalDays
-from whyte.store.day_data import DayData, read_shard
+from whyte.core.local_days import LocalDays
+from whyte.formats.day import DayData
+from whyte.formats.wire import Ack, CoverageReport, DetectionBatch, encode
+from whyte.store.day_data import read_shard
 from whyte.store.day_summary import DayInfo, DayState
 from whyte.store.dir_lock import DirectoryLock
 from whyte.store.disk import rewrite_shard

@@ -1,8 +1,8 @@
-"""The store's exceptions (their place in whyte's tree: query/core/errors.py)."""
+"""The store's exceptions (their place in whyte's tree: core/errors.py)."""
 
 from __future__ import annotations
 
-from whyte.query.core.errors import DataError
+from whyte.core.errors import DataError
 
 __all__ = ["CorruptShard", "StoreError"]
 

@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from whyte.ingest.readers import TextData, read_detections, watched_spans
-from whyte.ingest.wire import CoverageReport, DetectionBatch
+from whyte.formats.files import TextData, read_detections, watched_spans
+from whyte.formats.wire import CoverageReport, DetectionBatch
 from whyte.store.engine import ShardStore
 
 BATCH = 1000  # detections per message, as a robot's publisher sends them
@@ -84,7 +84,7 @@ def import_files(
 ) -> list[Imported]:
     """Read every file first (a bad one stores nothing), then append their messages.
 
-    `bag`: the ``whyte.ingest.bags.BagOptions`` for files that are ROS bags."""
+    `bag`: the ``whyte.ros.bags.BagOptions`` for files that are ROS bags."""
     planned = []
     for path in paths:
         messages, outside = plan(read_detections(path, bag=bag), store.site, tz, bounds)

@@ -5,7 +5,8 @@ from __future__ import annotations
 from datetime import date
 from pathlib import Path
 
-from whyte.store.day_data import DayData, read_day_file
+from whyte.formats.day import DayData
+from whyte.store.day_data import read_day_file
 from whyte.store.day_summary import DayInfo, VerifyReport
 from whyte.store.errors import StoreError
 from whyte.store.quarantine import Quarantine, QuarantinedShard

@@ -37,18 +37,18 @@ from typing import Any
 import msgpack
 import zenoh
 
-from whyte.ingest import tombstone, wire
-from whyte.ingest.validate import DeadLetters, Limits, validate
-from whyte.query.core import keys
-from whyte.query.core.bus import encoding, enqueue_until_stopped, open_session, zenoh_config
-from whyte.query.core.errors import Rejected
-from whyte.query.core.processes import peak_rss_bytes
-from whyte.query.core.settings import ConfigError
-from whyte.query.core.signing import Signer
+from whyte.core import keys
+from whyte.core.bus import encoding, enqueue_until_stopped, open_session, zenoh_config
+from whyte.core.errors import Rejected
+from whyte.core.processes import peak_rss_bytes
+from whyte.core.settings import ConfigError
+from whyte.core.signing import Signer
+from whyte.formats import tombstone, wire
+from whyte.formats.day import DAY_SCHEMA, DAYS_SCHEMA, day_payload
+from whyte.formats.validation import DeadLetters, Limits, validate
 from whyte.store.engine import ShardStore
 from whyte.store.errors import StoreError
 from whyte.store.sync import SyncPolicy
-from whyte.store.wire import DAY_SCHEMA, DAYS_SCHEMA, day_payload
 
 NAME = "whyte-store serve"
 

@@ -16,7 +16,7 @@ from datetime import date
 from pathlib import Path
 from typing import Any
 
-from whyte.ingest.wire import WireError, decode
+from whyte.formats.wire import WireError, decode
 from whyte.store.day_summary import DayState
 from whyte.store.errors import CorruptShard, StoreError
 from whyte.store.framing import FRAME, MAX_RECORD_BYTES, scan_file, unpack_record

@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from whyte.query.core.processes import free_port, start_logged, stop, wait_until
-from whyte.query.core.settings import dumps as dump_toml
-from whyte.trainer.launch import sim_robot
+from whyte.core.processes import free_port, start_logged, stop, wait_until
+from whyte.core.settings import dumps as dump_toml
+from whyte.deploy.launch import sim_robot
 
 REPO = Path(__file__).resolve().parents[1]
 SITE = "site1"
@@ -138,7 +138,7 @@ class Stack:
         proc = self.start(
             "router",
             "-m",
-            "whyte.query.router",
+            "whyte.deploy.router",
             "--listen",
             self.endpoint,
             "--config",
@@ -210,21 +210,21 @@ class Stack:
 
     def client_config(self):
         """A zenoh client config for the test itself, from the stack's whyte.toml."""
-        from whyte.query.core.bus import zenoh_config
-        from whyte.query.core.settings import load
+        from whyte.core.bus import zenoh_config
+        from whyte.core.settings import load
 
         return zenoh_config(load(self.config, environ={}))
 
     def trust(self, role: str = "trainer"):
         """The verifier of the stack's signatures (its keys directory), as processes use it."""
-        from whyte.query.core.settings import load
-        from whyte.query.core.signing import Verifier
+        from whyte.core.settings import load
+        from whyte.core.signing import Verifier
 
         return Verifier.from_config(load(self.config, environ={}), role)
 
     def signer(self, role: str = "trainer"):
         """Signs as the stack's `role` (the key the process makes on first start, made now)."""
-        from whyte.query.core.signing import Signer, ensure_key
+        from whyte.core.signing import Signer, ensure_key
 
         return Signer(ensure_key(self.root / "keys", SITE, role)[0], role)
 

@@ -21,9 +21,9 @@ from pathlib import Path
 
 import zenoh
 
-from whyte.query.core import signing
-from whyte.query.core.bus import stop_event_on_signals
-from whyte.query.core.processes import wait_until
+from whyte.core import signing
+from whyte.core.bus import stop_event_on_signals
+from whyte.core.processes import wait_until
 
 
 def config(spec: str) -> zenoh.Config:

@@ -16,9 +16,9 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from whyte.query.core.processes import free_port, port_open, wait_until
-from whyte.query.core.processes import stop as stop_process
-from whyte.query.core.signing import ensure_key
+from whyte.core.processes import free_port, port_open, wait_until
+from whyte.core.processes import stop as stop_process
+from whyte.core.signing import ensure_key
 from whyte.query.model import WhyteModel
 
 __all__ = ["free_port", "wait_until"]  # the harness's, for the query tests
@@ -63,7 +63,7 @@ ENV = {**os.environ, "PYTHONPATH": str(REPO), "WHYTE_SITE_KEYS_DIR": str(KEYS)}
 
 def trust():
     """The verifier the helpers' routers use: trainer keys in KEYS."""
-    from whyte.query.core.signing import Verifier
+    from whyte.core.signing import Verifier
 
     return Verifier(KEYS, "trainer")
 
@@ -71,7 +71,7 @@ def trust():
 def start_router(port: int, *extra: str) -> subprocess.Popen:
     """The project's router process on tcp/127.0.0.1:port (multicast off)."""
     return subprocess.Popen(
-        [sys.executable, "-m", "whyte.query.router", "--listen", f"tcp/127.0.0.1:{port}", *extra],
+        [sys.executable, "-m", "whyte.deploy.router", "--listen", f"tcp/127.0.0.1:{port}", *extra],
         cwd=REPO,
         env=ENV,
         stdout=subprocess.DEVNULL,
@@ -108,7 +108,7 @@ def _close_pipes(process: subprocess.Popen) -> None:
 
 
 def client_config(port: int):
-    from whyte.query.core.bus import build_config
+    from whyte.core.bus import build_config
 
     return build_config("", "client", [], [f"tcp/127.0.0.1:{port}"])
 

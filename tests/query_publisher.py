@@ -22,9 +22,9 @@ from pathlib import Path
 
 import zenoh
 
-from whyte.query.core.bus import encoding, stop_event_on_signals
-from whyte.query.core.processes import wait_until
-from whyte.query.core.signing import Signer, ensure_key, site_of
+from whyte.core.bus import encoding, stop_event_on_signals
+from whyte.core.processes import wait_until
+from whyte.core.signing import Signer, ensure_key, site_of
 
 
 def matched(publisher: zenoh.Publisher, stop: threading.Event, timeout_s: float = 15.0) -> bool:

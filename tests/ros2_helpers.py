@@ -11,7 +11,7 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from whyte.ingest.bags import extra_types
+from whyte.ros.bags import extra_types
 
 T0 = 1_780_000_000.0  # a fixed epoch for the recordings (2026-05-28)
 

@@ -1,6 +1,6 @@
 """End to end over a loopback router: robots -> ingest -> store, exactly once.
 
-Real processes (`python -m whyte.query.router`, `whyte-ingest serve`, `whyte-store
+Real processes (`python -m whyte.deploy.router`, `whyte-ingest serve`, `whyte-store
 serve`, three `whyte-ingest publish --sim`), multicast off, a free port per
 test. The shards must hold exactly the simulated detections of each robot,
 once each, also when one process is killed with SIGKILL mid-stream and
@@ -125,7 +125,7 @@ def test_bad_configuration_exits_2_with_one_line(stack):
             "--file",
             "x.txt",
         ],
-        ["-m", "whyte.query.router", "--config", str(stack.root / "missing.toml")],
+        ["-m", "whyte.deploy.router", "--config", str(stack.root / "missing.toml")],
     ):
         proc = stack.start("bad", *argv)
         assert proc.wait(30) == 2, proc.log()

@@ -26,9 +26,9 @@ from bus_stack import (
     wait_until,
 )
 
-from whyte.ingest import wire
-from whyte.ingest.validate import read_dead_letters
-from whyte.query.core import keys
+from whyte.core import keys
+from whyte.formats import wire
+from whyte.formats.validation import read_dead_letters
 
 pytestmark = pytest.mark.bus
 

@@ -25,10 +25,10 @@ from bus_stack import (
     wait_until,
 )
 
-from whyte.ingest import wire
+from whyte.core import keys
+from whyte.formats import wire
+from whyte.formats.validation import read_dead_letters
 from whyte.ingest.publisher import sim_source
-from whyte.ingest.validate import read_dead_letters
-from whyte.query.core import keys
 from whyte.store.engine import ShardStore
 from whyte.store.framing import FRAME, scan_file
 from whyte.store.reader import ShardReader

@@ -10,10 +10,10 @@ import zenoh
 from bus_stack import SITE, wait_until
 from query_helpers import corrupt, handmade_model
 
+from whyte.core import keys
+from whyte.formats.day import read_day_payload
 from whyte.query import snapshot
-from whyte.query.core import keys
 from whyte.store.reader import ShardReader
-from whyte.store.wire import read_day_payload
 
 pytestmark = pytest.mark.bus
 

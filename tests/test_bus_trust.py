@@ -27,10 +27,10 @@ from bus_stack import (
 )
 from query_helpers import handmade_model, with_version
 
-from whyte.ingest import wire
+from whyte.core import keys
+from whyte.core.signing import Signer, ensure_key
+from whyte.formats import wire
 from whyte.query import snapshot
-from whyte.query.core import keys
-from whyte.query.core.signing import Signer, ensure_key
 from whyte.query.peer import QueryPeer
 
 pytestmark = pytest.mark.bus
@@ -181,7 +181,7 @@ _BLOCK = zenoh.CongestionControl.BLOCK
 # -- router exposure -------------------------------------------------------------------------
 def _router(*argv: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "whyte.query.router", *argv],
+        [sys.executable, "-m", "whyte.deploy.router", *argv],
         cwd=REPO,
         capture_output=True,
         text=True,

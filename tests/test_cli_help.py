@@ -45,9 +45,9 @@ CLIS = {
     "whyte.store.cli": [],
     "whyte.trainer.cli": [],
     "whyte.query.cli": [],
-    "whyte.trainer.stack": [],
-    "whyte.query.fleet.cli": ["generate", "check", "refusals"],
-    "whyte.query.router": [],
+    "whyte.deploy.stack": [],
+    "whyte.deploy.fleet.cli": ["generate", "check", "refusals"],
+    "whyte.deploy.router": [],
 }
 
 

@@ -3,7 +3,7 @@
 import re
 from pathlib import Path
 
-from whyte.query.core.settings import SETTINGS, markdown_table
+from whyte.core.settings import SETTINGS, markdown_table
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
@@ -15,7 +15,7 @@ def test_the_readme_settings_table_is_the_settings_table():
     written = README[start:].split("\n\n", 1)[0].strip()
     assert written == markdown_table(), (
         "README's settings table differs from the settings table; paste the output of "
-        "python -c 'from whyte.query.core.settings import markdown_table; print(markdown_table())'"
+        "python -c 'from whyte.core.settings import markdown_table; print(markdown_table())'"
     )
 
 
@@ -48,7 +48,7 @@ def test_readme_names_no_path_of_this_machine():
 def test_the_example_config_names_every_setting_and_loads():
     import tomllib
 
-    from whyte.query.core.settings import load
+    from whyte.core.settings import load
 
     names = list(SETTINGS)
     example = ROOT / "deploy" / "whyte.toml"

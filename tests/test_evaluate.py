@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import whyte.trainer.evaluation.scoring as ev
-from whyte.ingest.readers import TextData, TextDataError, parse_lines, read_text
+from whyte.formats.files import TextData, TextDataError, parse_lines, read_text
 from whyte.ingest.sim import Simulator
 from whyte.trainer.baselines import Hist
 from whyte.trainer.cli import main

@@ -7,8 +7,8 @@ import json
 import pytest
 from bus_stack import SITE, Stack, wait_until
 
+from whyte.core import keys
 from whyte.query import status
-from whyte.query.core import keys
 
 NOW = 1_800_000_000.0
 
@@ -203,7 +203,7 @@ def test_two_linked_site_routers_show_the_whole_fleet(stack, tmp_path):
     router2 = stack.start(
         "router2",
         "-m",
-        "whyte.query.router",
+        "whyte.deploy.router",
         "--listen",
         f"tcp/127.0.0.1:{port}",
         "--config",

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from whyte.query.fleet import acl
-from whyte.query.fleet.cli import acl_decisions, main
-from whyte.query.fleet.inventory import InventoryError, load, parse
+from whyte.deploy.fleet import acl
+from whyte.deploy.fleet.cli import acl_decisions, main
+from whyte.deploy.fleet.inventory import InventoryError, load, parse
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "deploy" / "fleet.example.toml"

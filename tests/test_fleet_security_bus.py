@@ -30,9 +30,9 @@ from tests.bus_stack import (
     wait_until,
 )
 from tests.query_helpers import handmade_model
+from whyte.deploy.fleet.cli import acl_decisions
+from whyte.deploy.fleet.cli import main as fleet_main
 from whyte.query import snapshot
-from whyte.query.fleet.cli import acl_decisions
-from whyte.query.fleet.cli import main as fleet_main
 
 pytestmark = pytest.mark.bus
 
@@ -115,7 +115,7 @@ class Fleet:
         env = {**self.env, "RUST_LOG": ACL_LOG}
         argv = [
             "-m",
-            "whyte.query.router",
+            "whyte.deploy.router",
             "--config",
             str(self.out / site / "router" / "whyte.toml"),
         ]

@@ -8,12 +8,12 @@ from pathlib import Path
 
 import pytest
 
+from whyte.deploy.fleet.cli import build_parser as fleet_parser
+from whyte.deploy.stack import build_parser as stack_parser
 from whyte.ingest.cli import build_parser as ingest_parser
 from whyte.query.cli import build_parser as query_parser
-from whyte.query.fleet.cli import build_parser as fleet_parser
 from whyte.store.cli import build_parser as store_parser
 from whyte.trainer.cli import build_parser as trainer_parser
-from whyte.trainer.stack import build_parser as stack_parser
 
 REPO = Path(__file__).resolve().parents[1]
 PARSERS = {
@@ -49,7 +49,7 @@ def test_no_help_text_shows_raw_markup():
 
 
 def test_the_router_help_is_plain(capsys):
-    from whyte.query.router import main
+    from whyte.deploy.router import main
 
     with pytest.raises(SystemExit):
         main(["--help"])

@@ -7,10 +7,10 @@ import itertools
 import numpy as np
 import pytest
 
+from whyte.core.signing import Verifier
+from whyte.formats import wire
 from whyte.ingest import publisher as pub
-from whyte.ingest import wire
 from whyte.ingest.spool import Spool, SpoolError
-from whyte.query.core.signing import Verifier
 
 START_T = 1772409600.0  # 2026-03-02 00:00 UTC
 

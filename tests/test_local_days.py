@@ -7,7 +7,7 @@ from zoneinfo import ZoneInfo
 
 import pytest
 
-from whyte.query.core.local_days import LocalDays
+from whyte.core.local_days import LocalDays
 
 
 @pytest.mark.parametrize(

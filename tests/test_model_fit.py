@@ -322,7 +322,7 @@ def test_screening_picks_among_shortlisted_periods_by_rmsd():
 
 
 def test_settings_map_to_fit_options():
-    from whyte.query.core.settings import load
+    from whyte.core.settings import load
     from whyte.trainer.settings import fit_options
 
     config = load(
@@ -340,7 +340,7 @@ def test_settings_map_to_fit_options():
 def test_the_model_section_defaults_are_fit_options_defaults():
     from dataclasses import fields
 
-    from whyte.query.core.settings import SETTINGS, ModelSettings
+    from whyte.core.settings import SETTINGS, ModelSettings
     from whyte.trainer.em import INITS
 
     for f in fields(ModelSettings):

@@ -11,13 +11,13 @@ from zoneinfo import ZoneInfo
 import numpy as np
 import pytest
 
+from whyte.core.settings import ConfigError
+from whyte.formats.files import TextDataError, read_detections
+from whyte.formats.wire import CoverageReport, DetectionBatch
 from whyte.ingest import publisher as pub
 from whyte.ingest.cli import DEFAULT_SPEED, build_parser, parse_start
-from whyte.ingest.readers import TextDataError, read_detections
 from whyte.ingest.sim import BOUNDS, Simulator
-from whyte.ingest.wire import CoverageReport, DetectionBatch
 from whyte.query import snapshot
-from whyte.query.core.settings import ConfigError
 from whyte.store.cli import main as store_main
 from whyte.store.engine import ShardStore
 from whyte.store.reader import ShardReader

@@ -7,7 +7,7 @@ import zipfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-IGNORED = (".git", ".venv", "build", "*.egg-info", "__pycache__", "var", ".*_cache", "deploy")
+IGNORED = (".git", ".venv", "build", "*.egg-info", "__pycache__", "var", ".*_cache")
 
 
 def build_wheel(out: Path) -> Path:
@@ -31,7 +31,7 @@ def test_wheel_holds_only_the_whyte_package_and_imports_beside_decoy_folders(tmp
         top_level = next(n for n in names if n.endswith("top_level.txt"))
         assert archive.read(top_level).decode().split() == ["whyte"]
     assert {n.split("/")[0] for n in names} == {"whyte", wheel.name.split("-py3")[0] + ".dist-info"}
-    for module in ("ingest/wire.py", "store/engine.py", "trainer/fit.py", "query/core/keys.py"):
+    for module in ("formats/wire.py", "store/engine.py", "trainer/fit.py", "core/keys.py"):
         assert f"whyte/{module}" in names, module
 
     site = tmp_path / "site"
@@ -58,7 +58,8 @@ def test_wheel_holds_only_the_whyte_package_and_imports_beside_decoy_folders(tmp
         (work / decoy / "__init__.py").write_text("raise ImportError('decoy imported')\n")
     code = (
         f"import sys; sys.path.insert(0, {str(site)!r}); "
-        "import whyte, whyte.trainer.fit, whyte.store.engine, whyte.query.peer, whyte.ingest.wire; "
+        "import whyte, whyte.trainer.fit, whyte.store.engine, whyte.query.peer, whyte.formats.wire;"
+        " "
         "print(whyte.__file__, whyte.trainer.fit.__file__)"
     )
     done = subprocess.run(

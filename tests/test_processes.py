@@ -1,4 +1,4 @@
-"""The process harness (whyte.query.core.processes) and the package's import graph."""
+"""The process harness (whyte.core.processes) and the package's import graph."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from whyte.query.core.processes import (
+from whyte.core.processes import (
     Supervisor,
     free_port,
     peak_rss_bytes,
@@ -24,7 +24,8 @@ from whyte.query.core.processes import (
 )
 
 REPO = Path(__file__).resolve().parents[1]
-PACKAGES = {"whyte": "whyte", "ingest": "whyte.ingest", "store": "whyte.store"}
+PACKAGES = {top: f"whyte.{top}" for top in ("core", "formats", "query", "ingest", "store")}
+PACKAGES |= {"whyte": "whyte", "ros": "whyte.ros", "deploy": "whyte.deploy"}
 PACKAGES |= {"trainer": "whyte.trainer", "query": "whyte.query"}
 
 # a child that says it is ready, then ignores SIGINT until killed
@@ -132,5 +133,5 @@ def test_no_whyte_module_imports_one_that_imports_it_back():
 
     for name in sorted(graph):
         visit(name, [])
-    assert "whyte.trainer.launch" in graph["whyte.trainer.stack"]
-    assert "whyte.trainer.launch" in graph["whyte.trainer.demo"]
+    assert "whyte.deploy.launch" in graph["whyte.deploy.stack"]
+    assert "whyte.deploy.launch" in graph["whyte.deploy.demo"]

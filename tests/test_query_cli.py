@@ -24,10 +24,10 @@ from query_helpers import (
     wait_port,
 )
 
+from whyte.core import keys
 from whyte.ingest.sim import BOUNDS, Simulator
 from whyte.query import snapshot
 from whyte.query.cli import main
-from whyte.query.core import keys
 from whyte.trainer.domain import Domain
 from whyte.trainer.fit import FitOptions, fit
 

@@ -40,7 +40,7 @@ def test_query_peer_and_cli_import_only_numpy_msgpack_zenoh_cryptography():
         "whyte.query.cli",
         "whyte.query.questions",
         "whyte.query.render",
-        "whyte.query.timeparse",
+        "whyte.core.timeparse",
     )
     assert not loaded & FORBIDDEN, loaded & FORBIDDEN
     assert {"numpy", "msgpack", "zenoh", "cryptography"} <= loaded  # signatures: cryptography

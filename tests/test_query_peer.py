@@ -26,9 +26,9 @@ from query_helpers import (
     wait_until,
 )
 
+from whyte.core import keys
+from whyte.core.settings import load
 from whyte.query import snapshot
-from whyte.query.core import keys
-from whyte.query.core.settings import load
 from whyte.query.model import WhyteModel
 from whyte.query.peer import NoModelError, QueryPeer
 

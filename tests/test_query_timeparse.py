@@ -1,4 +1,4 @@
-"""Times and durations as typed on the command line (query/timeparse.py)."""
+"""Times and durations as typed on the command line (core/timeparse.py)."""
 
 from datetime import UTC, datetime, timedelta
 from zoneinfo import ZoneInfo
@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from whyte.query.timeparse import format_duration, parse_duration, parse_time
+from whyte.core.timeparse import format_duration, parse_duration, parse_time
 
 PRAGUE = ZoneInfo("Europe/Prague")
 # Monday 14 December 2026, 10:15 in Prague (UTC+1)

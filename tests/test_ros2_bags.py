@@ -12,9 +12,9 @@ import pytest
 import ros2_helpers as rh
 from bus_stack import sorted_rows, stored_detections
 
-from whyte.ingest import bags
+from whyte.formats.files import TextDataError, read_detections
 from whyte.ingest.cli import main as ingest_main
-from whyte.ingest.readers import TextDataError, read_detections
+from whyte.ros import bags
 from whyte.trainer.cli import main as trainer_main
 
 RNG = np.random.default_rng(7)

@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 import ros2_helpers as rh
 
-from whyte.ingest import bags, ros2, wire
+from whyte.formats import wire
+from whyte.formats.validation import DeadLetters, read_dead_letters
 from whyte.ingest.cli import main as ingest_main
-from whyte.ingest.validate import DeadLetters, read_dead_letters
-from whyte.query import rmw
+from whyte.ros import bags, rmw
+from whyte.ros import rmw_ingest as ros2
 
 KEY = "0/people/people_msgs::msg::dds_::People_/RIHS01_x"
 

@@ -11,9 +11,8 @@ import ros2_helpers as rh
 import zenoh
 from bus_stack import sorted_rows, stored_detections, wait_until
 
-from whyte.ingest import bags
-from whyte.ingest.validate import read_dead_letters
-from whyte.query import rmw
+from whyte.formats.validation import read_dead_letters
+from whyte.ros import bags, rmw
 
 pytestmark = pytest.mark.bus
 

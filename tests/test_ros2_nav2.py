@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 from rosbags.typesys import Stores, get_typestore
 
-from whyte.query import nav2, rmw, snapshot
+from whyte.query import snapshot
 from whyte.query.cli import main
 from whyte.query.model import WhyteModel
+from whyte.ros import nav2, rmw
 
 DAY_S = 86_400.0
 T = 1_780_000_000.0
@@ -191,8 +192,8 @@ def test_costmap_published_live_as_occupancy_grid(tmp_path):
         wait_until,
     )
 
-    from whyte.query.core import keys
-    from whyte.query.core.signing import ensure_key
+    from whyte.core import keys
+    from whyte.core.signing import ensure_key
 
     ensure_key(KEYS, "rossite", "trainer")  # the model is signed as rossite's trainer
     snap = tmp_path / "corner.snap"

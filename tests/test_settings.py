@@ -8,7 +8,7 @@ from dataclasses import FrozenInstanceError
 
 import pytest
 
-from whyte.query.core.settings import (
+from whyte.core.settings import (
     SECTIONS,
     SETTINGS,
     ConfigError,
@@ -81,7 +81,7 @@ def test_an_unknown_override_is_refused_with_the_nearest_name():
 _EVERY_SECTION = """
 import json, sys, tempfile
 from pathlib import Path
-from whyte.query.core.settings import SECTIONS, SETTINGS, ConfigError, load
+from whyte.core.settings import SECTIONS, SETTINGS, ConfigError, load
 
 refused = {}
 for section in SECTIONS:
@@ -242,7 +242,7 @@ TYPO = '[store]\ndata_dirr = "x"\n'
         (["whyte.ingest", "publish", "--sim", "--robot", ".."], {}, "robot must be"),
         (["whyte.query", "--site", "..", "info"], {}, "site must be"),
         (["whyte.query", "status", "--site", "."], {}, "site must be"),
-        (["whyte.query.router", "--config", "typo.toml"], {}, "did you mean"),
+        (["whyte.deploy.router", "--config", "typo.toml"], {}, "did you mean"),
         (["whyte.trainer", "run-once", "--config", "typo.toml"], {}, "did you mean"),
     ],
 )

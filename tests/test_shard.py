@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from whyte.ingest.wire import CoverageReport, DetectionBatch
+from whyte.formats.wire import CoverageReport, DetectionBatch
 from whyte.store.engine import ShardStore
 from whyte.store.errors import StoreError
 from whyte.store.framing import FRAME, scan_file
@@ -548,7 +548,7 @@ def test_disk_full_during_appends_back_pressures_then_recovers(tmp_path, monkeyp
 
 
 def test_sync_policy_from_config():
-    from whyte.query.core.settings import load
+    from whyte.core.settings import load
 
     config = load(environ={"WHYTE_STORE_SYNC_EVERY_RECORDS": "7", "WHYTE_STORE_FSYNC": "off"})
     assert SyncPolicy.from_config(config) == SyncPolicy(7, 16 * 1024 * 1024, 0.2, False)

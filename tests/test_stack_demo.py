@@ -22,7 +22,7 @@ def test_a_shortened_demo_accounts_for_every_published_detection(tmp_path):
         [
             sys.executable,
             "-m",
-            "whyte.trainer.stack",
+            "whyte.deploy.stack",
             "demo",
             "--days",
             "2.6",
@@ -70,7 +70,7 @@ def test_up_starts_every_process_and_ctrl_c_stops_them_cleanly(tmp_path):
     with stack.config.open("a") as config:
         config.write(f'[router]\nlisten = ["{stack.endpoint}"]\n')
     up = subprocess.Popen(
-        [sys.executable, "-m", "whyte.trainer.stack", "up", "--config", str(stack.config)],
+        [sys.executable, "-m", "whyte.deploy.stack", "up", "--config", str(stack.config)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

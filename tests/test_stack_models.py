@@ -16,8 +16,8 @@ import zenoh
 from bus_stack import SITE, Stack, wait_until
 from query_helpers import corrupt
 
+from whyte.core import keys
 from whyte.query import snapshot
-from whyte.query.core import keys
 from whyte.query.peer import QueryPeer
 from whyte.query.snapshot import SNAPSHOT_SCHEMA
 from whyte.query.status import by_process

@@ -14,7 +14,7 @@ from zoneinfo import ZoneInfo
 import numpy as np
 import pytest
 
-from whyte.ingest.wire import CoverageReport, DetectionBatch
+from whyte.formats.wire import CoverageReport, DetectionBatch
 from whyte.store.cli import main
 from whyte.store.engine import ShardStore
 from whyte.store.framing import FRAME, scan_file
@@ -159,7 +159,7 @@ def test_console_script_process(data_dir):
 
 
 def test_export_reads_back_with_the_trainer_text_reader(data_dir):
-    from whyte.ingest import readers
+    from whyte.formats import files as readers
 
     code, text = run("export", "2026-03-04", *common(data_dir))
     parsed = readers.parse_lines(text.splitlines(), "export")

@@ -6,12 +6,12 @@ import time
 
 import numpy as np
 
-from whyte.ingest import wire
-from whyte.query.core.settings import load
+from whyte.core.settings import load
+from whyte.formats import wire
+from whyte.formats.day import day_payload, read_day_payload
 from whyte.store.engine import ShardStore
 from whyte.store.errors import StoreError
 from whyte.store.serve import StoreService
-from whyte.store.wire import day_payload, read_day_payload
 
 START_T = 1772409600.0
 

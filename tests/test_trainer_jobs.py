@@ -133,7 +133,7 @@ def test_archive_keeps_every_version_and_skips_a_corrupt_latest(tmp_path):
 
 
 def test_the_overnight_retrain_fires_once_per_night_at_the_local_hour(tmp_path):
-    from whyte.query.core.settings import load
+    from whyte.core.settings import load
     from whyte.trainer.serve import Trainer
 
     config = load(
@@ -163,7 +163,7 @@ def test_the_snapshot_check_compares_the_in_memory_model_with_its_bytes():
 def test_a_restarted_trainer_refits_only_when_a_day_closed_that_its_model_has_not_seen(
     tmp_path, capsys
 ):
-    from whyte.query.core.settings import load
+    from whyte.core.settings import load
     from whyte.trainer.serve import Trainer
 
     days = simulated_days(2)
@@ -217,7 +217,7 @@ class StatusOnPut:
 
 
 def test_status_shows_the_fit_running_until_its_publication_is_recorded(tmp_path, capsys):
-    from whyte.query.core.settings import load
+    from whyte.core.settings import load
     from whyte.trainer.serve import Trainer
 
     days = simulated_days(2)
@@ -237,7 +237,7 @@ def test_status_shows_the_fit_running_until_its_publication_is_recorded(tmp_path
 
 
 def test_a_refused_snapshot_is_logged_with_the_reason_and_the_version_that_stays(tmp_path, capsys):
-    from whyte.query.core.settings import load
+    from whyte.core.settings import load
     from whyte.trainer.serve import Trainer
 
     days = simulated_days(2)

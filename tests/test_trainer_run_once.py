@@ -7,7 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from whyte.ingest import wire
+from whyte.formats import wire
 from whyte.ingest.sim import BOUNDS, Simulator
 from whyte.query import snapshot
 from whyte.query.coverage import WeekCoverage

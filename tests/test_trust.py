@@ -13,16 +13,16 @@ from pathlib import Path
 import pytest
 from query_helpers import handmade_model, with_version
 
-from whyte.ingest import wire
+from whyte.core import signing
+from whyte.core.bus import zenoh_error_text
+from whyte.core.settings import ConfigError
+from whyte.core.signing import SignatureError, Signer, Verifier
+from whyte.deploy.fleet.cli import main as fleet_main
+from whyte.deploy.router import exposure, is_loopback, router_config
+from whyte.formats import wire
 from whyte.ingest.publisher import Publisher, PublisherSettings
 from whyte.ingest.spool import Spool
 from whyte.query import snapshot
-from whyte.query.core import signing
-from whyte.query.core.bus import zenoh_error_text
-from whyte.query.core.settings import ConfigError
-from whyte.query.core.signing import SignatureError, Signer, Verifier
-from whyte.query.fleet.cli import main as fleet_main
-from whyte.query.router import exposure, is_loopback, router_config
 
 REPO = Path(__file__).resolve().parents[1]
 KEY = "whyte/s1/models/main"
@@ -210,7 +210,7 @@ def test_refusals_into_a_closed_pipe_end_quietly(tmp_path):
     )
     log.write_text("\n".join(line.format(i) for i in range(20_000)) + "\n")
     done = subprocess.run(
-        f"{sys.executable} -m whyte.query.fleet.cli refusals --log {log} | head -n 2",
+        f"{sys.executable} -m whyte.deploy.fleet.cli refusals --log {log} | head -n 2",
         shell=True,
         cwd=tmp_path,
         capture_output=True,

@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from whyte.ingest.validate import DeadLetters, Limits, Rejected, read_dead_letters, validate
-from whyte.ingest.wire import Ack, CoverageReport, DetectionBatch, encode
+from whyte.formats.validation import DeadLetters, Limits, Rejected, read_dead_letters, validate
+from whyte.formats.wire import Ack, CoverageReport, DetectionBatch, encode
 
 NOW = 1.8e9
 LIMITS = Limits(
@@ -149,7 +149,7 @@ def test_dead_letters(tmp_path):
 
 
 def test_limits_from_config():
-    from whyte.query.core.settings import load
+    from whyte.core.settings import load
 
     config = load(environ={"WHYTE_INGEST_MAX_BATCH": "12"})
     limits = Limits.from_config(config)

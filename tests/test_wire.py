@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from whyte.ingest.wire import (
+from whyte.formats.wire import (
     ACK_SCHEMA,
     COVERAGE_SCHEMA,
     DETECTIONS_SCHEMA,

@@ -14,10 +14,10 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from whyte.ingest import bags
-from whyte.ingest.readers import TextDataError, read_detections
-from whyte.query.core.settings import ConfigError
-from whyte.query.timeparse import parse_duration
+from whyte.core.settings import ConfigError
+from whyte.core.timeparse import parse_duration
+from whyte.formats.files import TextDataError, read_detections
+from whyte.ros import bags
 from whyte.trainer import offline
 
 USAGE_ERROR = 2

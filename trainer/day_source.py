@@ -9,10 +9,9 @@ import msgpack
 import numpy as np
 import zenoh
 
-from whyte.query.core import keys
-from whyte.store.day_data import DayData
+from whyte.core import keys
+from whyte.formats.day import DayData, read_day_payload
 from whyte.store.reader import ShardReader
-from whyte.store.wire import read_day_payload
 from whyte.trainer.jobs import TrainingDay
 
 

@@ -23,8 +23,8 @@ from datetime import timedelta
 
 import numpy as np
 
-from whyte.query.core.local_days import LocalDays
-from whyte.query.timeparse import parse_closed_hours
+from whyte.core.local_days import LocalDays
+from whyte.core.timeparse import parse_closed_hours
 
 DAY_S = 86_400.0
 

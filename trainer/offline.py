@@ -2,7 +2,7 @@
 
     whyte-trainer fit 2017-05-25.txt --out lincoln.snap --site lincoln --tz Europe/London
 
-Files are read by ``whyte.ingest.readers.read_detections`` (text, CSV, .npy,
+Files are read by ``whyte.formats.files.read_detections`` (text, CSV, .npy,
 a store JSON export). What was watched: the coverage a file declares
 (``# coverage`` lines, a JSON export's reports), else its range header, else
 each local day's first to last detection. The area is the union of the files'
@@ -21,10 +21,10 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
 
-from whyte.ingest import bags
-from whyte.ingest.readers import TextData, TextDataError, read_detections, watched_spans
-from whyte.query.core.keys import check_segment
-from whyte.query.core.settings import ConfigError, load
+from whyte.core.keys import check_segment
+from whyte.core.settings import ConfigError, load
+from whyte.formats.files import TextData, TextDataError, read_detections, watched_spans
+from whyte.ros import bags
 
 
 def add_fit_arguments(parser: argparse.ArgumentParser) -> None:

@@ -24,12 +24,12 @@ from zoneinfo import ZoneInfo
 
 import zenoh
 
+from whyte.core import keys
+from whyte.core.bus import encoding, open_session, zenoh_config
+from whyte.core.processes import peak_rss_bytes
+from whyte.core.settings import Config, ConfigError, load
+from whyte.core.signing import SignatureError, Signer, Verifier
 from whyte.query import snapshot
-from whyte.query.core import keys
-from whyte.query.core.bus import encoding, open_session, zenoh_config
-from whyte.query.core.processes import peak_rss_bytes
-from whyte.query.core.settings import Config, ConfigError, load
-from whyte.query.core.signing import SignatureError, Signer, Verifier
 from whyte.trainer.day_source import DaySource
 from whyte.trainer.jobs import Job, Outcome, run
 from whyte.trainer.settings import fit_options
@@ -429,7 +429,7 @@ def _source(config: Config, session: zenoh.Session | None) -> DaySource:
 
 
 def run_serve(args) -> int:
-    from whyte.query.core.bus import stop_event_on_signals
+    from whyte.core.bus import stop_event_on_signals
 
     config = load(args.config)
     stop = stop_event_on_signals()

@@ -1,13 +1,13 @@
 """The `[model]` settings as the fit's options.
 
 The section itself (`ModelSettings`) is in the shared table of
-`whyte.query.core.settings`, which cannot import the fit; its defaults equal
+`whyte.core.settings`, which cannot import the fit; its defaults equal
 `FitOptions`' (tested). `model.clusters = 0` means "choose on held-out days".
 """
 
 from __future__ import annotations
 
-from whyte.query.core.settings import Config
+from whyte.core.settings import Config
 from whyte.trainer.fit import FitOptions
 
 

@@ -1,6 +1,6 @@
 """Local days of the evaluation (the options' time zone), on the shared `LocalDays`.
 
-Midnights come from `whyte.query.core.local_days.LocalDays` (DST-correct,
+Midnights come from `whyte.core.local_days.LocalDays` (DST-correct,
 the same days as the store's shards); `local_day_starts` and `daily_watch`
 are the domain's.
 """
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from whyte.query.core.local_days import LocalDays
+from whyte.core.local_days import LocalDays
 from whyte.trainer.domain import daily_watch, local_day_starts, merge_spans
 
 __all__ = ["daily_watch", "day_starts", "next_midnight", "whole_days"]

@@ -19,7 +19,7 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 
-from whyte.ingest.readers import TextData
+from whyte.formats.files import TextData
 from whyte.trainer.evaluation.options import METHODS, SCORINGS, EvalOptions, EvaluationError
 
 PROTOCOLS = ("lodo", "forward")

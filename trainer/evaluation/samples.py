@@ -9,7 +9,7 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 
-from whyte.ingest.readers import TextData
+from whyte.formats.files import TextData
 from whyte.store.expansion import expand
 from whyte.trainer.domain import Domain, merge_spans
 from whyte.trainer.evaluation.local_days import daily_watch, whole_days

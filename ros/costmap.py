@@ -1,7 +1,7 @@
 """``whyte-query costmap``: the nav2 mask published live as a ROS 2 OccupancyGrid.
 
 Every ``--period`` the latest model snapshot (held by a `QueryPeer` on the same
-session) is turned into the mask of ``whyte.query.nav2`` over
+session) is turned into the mask of ``whyte.ros.nav2`` over
 ``[now, now + --for)`` and put, as ``nav_msgs/msg/OccupancyGrid`` CDR, on the
 rmw_zenoh key of ``--topic`` (``<domain>/<topic>/nav_msgs::msg::dds_::OccupancyGrid_/
 <Jazzy type hash>``) with rmw_zenoh's attachment (sequence number, source
@@ -23,12 +23,13 @@ from typing import Any
 import zenoh
 import zenoh.ext
 
-from whyte.query import nav2, questions, rmw
-from whyte.query.core import keys
-from whyte.query.core.bus import open_session, stop_event_on_signals, zenoh_config
-from whyte.query.core.settings import ConfigError, load
+from whyte.core import keys
+from whyte.core.bus import open_session, stop_event_on_signals, zenoh_config
+from whyte.core.settings import ConfigError, load
+from whyte.core.timeparse import parse_duration
+from whyte.query import questions
 from whyte.query.peer import QueryPeer
-from whyte.query.timeparse import parse_duration
+from whyte.ros import nav2, rmw
 
 # reliability default (reliable), durability 1 = TRANSIENT_LOCAL, history keep-last depth 1
 COSTMAP_QOS = ":1:,1:,:,:,,"

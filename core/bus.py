@@ -18,7 +18,7 @@ from typing import Any
 
 import zenoh
 
-from whyte.query.core.settings import ConfigError
+from whyte.core.settings import ConfigError
 
 MSGPACK = "application/msgpack"
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import msgpack
 
-from whyte.query.core.errors import WireError
+from whyte.core.errors import WireError
 
 SCHEMA = "whyte/rejected/1"
 MAX_REASON = 512

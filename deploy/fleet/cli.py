@@ -38,12 +38,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from whyte.query.core import helptext, signing
-from whyte.query.core.bus import DEFAULT_MAX_MESSAGE_BYTES
-from whyte.query.core.settings import dumps as dump_toml
-from whyte.query.fleet import acl
-from whyte.query.fleet.acl import Credentials
-from whyte.query.fleet.inventory import Inventory, InventoryError, Site, load
+from whyte.core import helptext, signing
+from whyte.core.bus import DEFAULT_MAX_MESSAGE_BYTES
+from whyte.core.settings import dumps as dump_toml
+from whyte.deploy.fleet import acl
+from whyte.deploy.fleet.acl import Credentials
+from whyte.deploy.fleet.inventory import Inventory, InventoryError, Site, load
 
 NAME = "whyte-fleet"
 PRIVATE = 0o600
@@ -350,7 +350,7 @@ def summary_text(inv: Inventory, prefix: Path) -> str:
             "",
             f"Router: `{acl.endpoint(site.host, site.port)}` "
             f"(listens on `{acl.endpoint(site.listen_host, site.port)}`), "
-            f"run `python -m whyte.query.router --config {prefix / site.id}/router/whyte.toml`.",
+            f"run `python -m whyte.deploy.router --config {prefix / site.id}/router/whyte.toml`.",
             "",
             "| identity | kind | may | key expressions |",
             "|---|---|---|---|",

@@ -24,19 +24,20 @@ from zoneinfo import ZoneInfo
 import numpy as np
 import zenoh
 
-from whyte.ingest import sim, wire
-from whyte.query.core import keys
-from whyte.query.core.bus import encoding, open_session, zenoh_config
-from whyte.query.core.local_days import LocalDays
-from whyte.query.core.processes import Supervisor, free_port, wait_until
-from whyte.query.core.settings import dumps as dump_toml
-from whyte.query.core.settings import load
-from whyte.query.core.signing import Verifier
+from whyte.core import keys
+from whyte.core.bus import encoding, open_session, zenoh_config
+from whyte.core.local_days import LocalDays
+from whyte.core.processes import Supervisor, free_port, wait_until
+from whyte.core.settings import dumps as dump_toml
+from whyte.core.settings import load
+from whyte.core.signing import Verifier
+from whyte.deploy.launch import sim_robot, start_services
+from whyte.formats import wire
+from whyte.ingest import sim
 from whyte.query.peer import QueryPeer
 from whyte.query.questions import PresenceMap, presence_map
 from whyte.query.render import heat_map, legend
 from whyte.query.status import by_process
-from whyte.trainer.launch import sim_robot, start_services
 
 SITE = "demo"
 TZ = "Europe/London"

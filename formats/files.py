@@ -6,7 +6,7 @@
 - ``.npy``: an n x 3 (or wider) float array of t, x, y;
 - ``.json``: a day written by ``whyte-store export --json``;
 - a ROS bag — a rosbag2 directory (holding ``metadata.yaml``), ``.db3``,
-  ``.mcap`` or a ROS 1 ``.bag`` — read by ``whyte.ingest.bags`` (needs the
+  ``.mcap`` or a ROS 1 ``.bag`` — read by ``whyte.ros.bags`` (needs the
   ``rosbags`` library, ``whyte[ros]``) with the options of ``bag``.
 
 Every reader returns a ``TextData``; its ``coverage`` holds the spans the file
@@ -43,9 +43,9 @@ from typing import Any
 
 import numpy as np
 
-from whyte.ingest import bags
-from whyte.ingest.bags import Origin
-from whyte.query.core.local_days import LocalDays
+from whyte.core.local_days import LocalDays
+from whyte.ros import bags
+from whyte.ros.bags import Origin
 
 __all__ = [
     "Origin",
@@ -87,7 +87,7 @@ class TextData:
 def read_detections(path: str | Path, weighted: bool = False, bag: Any = None) -> TextData:
     """Read one detection file or ROS bag of any supported kind; TextDataError if unusable.
 
-    `bag` is a ``whyte.ingest.bags.BagOptions`` (topic, --msg-def files, time
+    `bag` is a ``whyte.ros.bags.BagOptions`` (topic, --msg-def files, time
     source, frame, transform), used when `path` is a bag; None = its defaults.
     """
     if bags.is_bag(path):

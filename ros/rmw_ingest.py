@@ -2,10 +2,10 @@
 
 ROS 2 with rmw_zenoh publishes each message as CDR on the key
 ``<domain>/<topic>/<type>/<type_hash>`` with an attachment (sequence number,
-source timestamp, publisher GID; ``whyte.query.rmw``). This process subscribes
+source timestamp, publisher GID; ``whyte.ros.rmw``). This process subscribes
 to ``<domain>/<topic>/*/*`` on the robot's session (any type, any hash, so an
 unexpected type is seen and counted rather than silently missed), decodes
-each message (``whyte.ingest.bags.decode_cdr``: rosbags' deserializer, or the
+each message (``whyte.ros.bags.decode_cdr``: rosbags' deserializer, or the
 tested fast reader for the array types), and feeds the robot-side publisher —
 disk spool, seqs, acks, retransmission — exactly as a replay does: a ROS 2
 robot becomes a whyte robot with one command.
@@ -37,10 +37,10 @@ from typing import Any
 
 import numpy as np
 
-from whyte.ingest import bags, wire
-from whyte.ingest.validate import DeadLetters
-from whyte.query import rmw
-from whyte.query.core.errors import Rejected
+from whyte.core.errors import Rejected
+from whyte.formats import wire
+from whyte.formats.validation import DeadLetters
+from whyte.ros import bags, rmw
 
 Sample = tuple[str, bytes, bytes | None, float]  # key, payload, attachment, receive time
 
@@ -340,9 +340,9 @@ def run(args: Any, config: Any, stop: threading.Event, log: Callable[[str], None
     """Subscribe, decode, spool and publish until `stop`; see the module docstring."""
     import zenoh
 
+    from whyte.core import keys
+    from whyte.core.bus import open_session, zenoh_config
     from whyte.ingest import publisher as pub
-    from whyte.query.core import keys
-    from whyte.query.core.bus import open_session, zenoh_config
 
     site = keys.check_segment(config["site.id"], "site")
     robot = keys.check_segment(args.robot or config["ingest.robot"], "robot")

@@ -7,16 +7,47 @@ store's day listing. Both are answered on ``keys.shards(site)``.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import msgpack
 import numpy as np
 
-from whyte.query.core.errors import DataError
-from whyte.store.day_data import DayData
+from whyte.core.errors import DataError
 
 DAY_SCHEMA = "whyte/day/1"
 DAYS_SCHEMA = "whyte/days/1"
+
+
+@dataclass(frozen=True)
+class CoverageSpans:
+    """Watched spans of one day: robot codes (index into DayData.robots), t0, t1, area (n, 4)."""
+
+    robot: np.ndarray
+    t0: np.ndarray
+    t1: np.ndarray
+    area: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class DayData:
+    """One day read back, sorted by t. Raw detections always; `expanded` only if asked."""
+
+    day: str
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    confidence: np.ndarray  # NaN where a batch carried none
+    robot: np.ndarray  # int32 codes into `robots`
+    robots: tuple[str, ...]
+    coverage: CoverageSpans
+    rejected: int
+    expanded: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None  # t, x, y, w
+    expand_m: float | None = None
+    tz: str = ""  # the time zone the shard was written with
+
+    def __len__(self) -> int:
+        return int(self.t.size)
 
 
 def _f64(a: np.ndarray) -> bytes:

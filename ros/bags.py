@@ -15,7 +15,7 @@ detection in another frame is moved by a planar static transform, given
 (``transform``) or found on the bag's ``/tf_static``; without one the frame is
 refused with one line naming it. Type definitions come from the bag itself,
 from ``msg_defs`` files, or from the ``people_msgs`` definitions shipped in
-``whyte/ingest/msg/``. rosbag2 payloads of the People, PositionMeasurementArray
+``ros/msg/``. rosbag2 payloads of the People, PositionMeasurementArray
 and PoseArray types are decoded by a small CDR reader of our own (tested
 against rosbags' deserializer), the rest by rosbags.
 """

@@ -12,7 +12,7 @@ is ``markdown_table()`` (checked by ``tests/test_docs.py``).
 A new setting is a field of its section, ``setting(default, help, check)``
 (a new section is a dataclass and a row of ``SECTIONS``), a line in
 ``deploy/whyte.toml`` and the README's table regenerated (``python -c "from
-whyte.query.core.settings import markdown_table; print(markdown_table())"``).
+whyte.core.settings import markdown_table; print(markdown_table())"``).
 
 Kept light on purpose (stdlib and ``whyte.query`` only): query peers on
 robots import it.
@@ -31,8 +31,8 @@ from dataclasses import Field, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal, TypeVar, overload
 
-from whyte.query.core.keys import SEGMENT_RULE, is_segment
-from whyte.query.timeparse import parse_closed_hours, parse_duration, site_zone
+from whyte.core.keys import SEGMENT_RULE, is_segment
+from whyte.core.timeparse import parse_closed_hours, parse_duration, site_zone
 
 __all__ = [
     "SECTIONS",

@@ -1,6 +1,6 @@
 """The local zenoh router of a whyte stack (the Python package ships no zenohd).
 
-``python -m whyte.query.router --listen tcp/127.0.0.1:7447 [--config whyte.toml]``
+``python -m whyte.deploy.router --listen tcp/127.0.0.1:7447 [--config whyte.toml]``
 opens a session in router mode and relays pub/sub, queries and liveliness
 between the clients of the site until SIGINT/SIGTERM. With ``router.keep_models``
 it also keeps the latest sample of every ``whyte/*/models/*`` key and answers
@@ -24,17 +24,17 @@ from collections.abc import Sequence
 
 import zenoh
 
-from whyte.query import snapshot
-from whyte.query.core import helptext, keys
-from whyte.query.core.bus import (
+from whyte.core import helptext, keys
+from whyte.core.bus import (
     DEFAULT_MAX_MESSAGE_BYTES,
     build_config,
     open_session,
     stop_event_on_signals,
 )
-from whyte.query.core.processes import peak_rss_bytes
-from whyte.query.core.settings import ConfigError, load
-from whyte.query.core.signing import SignatureError, Verifier, attachment_bytes
+from whyte.core.processes import peak_rss_bytes
+from whyte.core.settings import ConfigError, load
+from whyte.core.signing import SignatureError, Verifier, attachment_bytes
+from whyte.query import snapshot
 
 NAME = "whyte-router"
 
@@ -261,7 +261,7 @@ def run(
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m whyte.query.router", description=helptext.summary(__doc__)
+        prog="python -m whyte.deploy.router", description=helptext.summary(__doc__)
     )
     parser.add_argument("--config", help="whyte TOML config (router.*, bus.zenoh_config)")
     parser.add_argument(

@@ -1,6 +1,6 @@
 """Fleet security as data: access-control rules and zenoh configs from an inventory (pure).
 
-Nothing here touches the disk, zenoh or openssl: `query.fleet_security` feeds
+Nothing here touches the disk, zenoh or openssl: `deploy.fleet.cli` feeds
 the PEM texts and passwords in and writes what comes out. Everything is
 default-deny; a grant is a *capability* (what an identity may do) on a list
 of key expressions, expanded into zenoh ACL rules (message types × flows):
@@ -48,8 +48,8 @@ import itertools
 from dataclasses import dataclass
 from typing import Any
 
-from whyte.query.core.bus import DEFAULT_MAX_MESSAGE_BYTES
-from whyte.query.fleet.inventory import Inventory, Site, detections_read, models_read
+from whyte.core.bus import DEFAULT_MAX_MESSAGE_BYTES
+from whyte.deploy.fleet.inventory import Inventory, Site, detections_read, models_read
 
 ROOT = "whyte"
 
@@ -94,7 +94,7 @@ class Identity:
     grants: tuple[Grant, ...]
 
 
-# -- key expressions of a site (mirrors query/core/keys.py, with ACL wildcards) --------------
+# -- key expressions of a site (mirrors core/keys.py, with ACL wildcards) --------------
 
 
 def _site(site: str) -> str:

@@ -12,7 +12,7 @@ the unique id used for de-duplication and acknowledgements.
 
 `decode` checks structure only (types, lengths, schema, version) and raises
 `WireError` on anything malformed -- never another exception. Semantic
-checks (finite numbers, bounds, times, site) live in `ingest.validate`.
+checks (finite numbers, bounds, times, site) live in `formats.validation`.
 Field-by-field layout: docs/datapath-formats.md.
 """
 
@@ -24,7 +24,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from whyte.query.core.errors import WireError
+from whyte.core.errors import WireError
 
 __all__ = [
     "ACK_SCHEMA",

@@ -39,8 +39,8 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
-from whyte.query.core import keys
-from whyte.query.core.settings import ConfigError
+from whyte.core import keys
+from whyte.core.settings import ConfigError
 
 SIG_SCHEMA = "whyte/sig/1"
 ROLES = ("store", "trainer")

@@ -19,12 +19,12 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from whyte.query.core import helptext
-from whyte.query.core.bus import stop_event_on_signals
-from whyte.query.core.processes import Supervisor
-from whyte.query.core.settings import ConfigError, load
-from whyte.trainer.demo import run_demo
-from whyte.trainer.launch import start_services
+from whyte.core import helptext
+from whyte.core.bus import stop_event_on_signals
+from whyte.core.processes import Supervisor
+from whyte.core.settings import ConfigError, load
+from whyte.deploy.demo import run_demo
+from whyte.deploy.launch import start_services
 
 
 def log(message: str) -> None:

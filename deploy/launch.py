@@ -8,10 +8,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from whyte.query.core.processes import Supervisor, port_open, python_module, wait_until
+from whyte.core.processes import Supervisor, port_open, python_module, wait_until
 
 SERVICES = (
-    ("router", "whyte.query.router", ()),
+    ("router", "whyte.deploy.router", ()),
     ("store", "whyte.store", ("serve",)),
     ("ingest", "whyte.ingest", ("serve",)),
     ("trainer", "whyte.trainer", ("serve",)),

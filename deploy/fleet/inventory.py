@@ -3,7 +3,7 @@
 One TOML file (``deploy/fleet.example.toml``) is the single source of every
 security artefact ``whyte-fleet generate`` writes: certificates, passwords,
 router and client zenoh configs and the access-control rules. This module
-only parses and checks it; `query.fleet_acl` turns it into configs as data.
+only parses and checks it; `deploy.fleet.acl` turns it into configs as data.
 
 Names are identities: a robot or service name is its certificate common name,
 its zenoh user name and (for robots) its key segment, so every name is unique
@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from whyte.query.core.keys import check_segment
+from whyte.core.keys import check_segment
 
 ROLES = ("store", "ingest", "trainer", "query")
 TOPOLOGIES = ("mesh", "hub")

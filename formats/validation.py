@@ -19,10 +19,10 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from whyte.ingest.wire import DEFAULT_MAX_BYTES, Ack, CoverageReport, DetectionBatch, decode
-from whyte.query.core.errors import Rejected, WireError
-from whyte.query.core.keys import check_segment
-from whyte.query.core.settings import Config
+from whyte.core.errors import Rejected, WireError
+from whyte.core.keys import check_segment
+from whyte.core.settings import Config
+from whyte.formats.wire import DEFAULT_MAX_BYTES, Ack, CoverageReport, DetectionBatch, decode
 
 __all__ = ["DeadLetters", "Limits", "Rejected", "read_dead_letters", "validate"]
 

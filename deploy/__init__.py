@@ -1,0 +1,1 @@
+"""Site operations: the router, the fleet generator, the launcher and the demo."""

@@ -1,0 +1,1 @@
+"""The wire and file formats every process shares: one module per format."""

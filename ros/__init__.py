@@ -1,0 +1,1 @@
+"""ROS: bags, rmw_zenoh keys and live detections, nav2 masks and costmaps."""
