@@ -1,6 +1,6 @@
 """zenoh plumbing shared by every whyte process: session config, encodings, shutdown.
 
-Rules this module enforces (see README, "Bus rules"): sessions are opened with
+Rules this module enforces (docs/design.md, "Bus rules"): sessions are opened with
 ``with open_session(config)`` so they are always closed; multicast scouting is
 off unless configured; SIGINT/SIGTERM set a stop event that the process loop
 waits on, so the ``with`` block is left and the session closed.

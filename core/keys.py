@@ -1,4 +1,4 @@
-"""Every zenoh key expression whyte uses, in one place (tabled in the README).
+"""Every zenoh key expression whyte uses, in one place (tabled in docs/design.md).
 
 Layout: ``whyte/<site>/<role>/...``. A site is one zenoh key space prefix so
 that a fleet can share a router mesh and still keep sites apart; a robot

@@ -15,7 +15,7 @@ time asked about:
   Poisson count whose mean is the prediction — not a posterior over the
   model: it ignores the error of the fit itself, and detections arrive in
   groups (people walk together), so real counts are more spread out than
-  Poisson (measured on the Lincoln days: README, "How sure the answers are");
+  Poisson (measured on the Lincoln days: docs/design.md, "How sure the answers are");
 - *coverage*: the share of the question's time in hours the training data
   observed, the site declared closed, or nobody ever watched
   (``Exposure``; ``None`` when the snapshot records no coverage, format 1).

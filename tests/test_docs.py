@@ -1,4 +1,4 @@
-"""The README documents every setting, and its Quick start is what CI runs."""
+"""docs/settings.md documents every setting, and the README's Quick start is what CI runs."""
 
 import re
 from pathlib import Path
@@ -7,14 +7,15 @@ from whyte.core.settings import SETTINGS, markdown_table
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
+SETTINGS_DOC = (ROOT / "docs" / "settings.md").read_text()
 
 
-def test_the_readme_settings_table_is_the_settings_table():
+def test_the_documented_settings_table_is_the_settings_table():
     """Every setting with its default, variable and help, in the table's order."""
-    start = README.index("| setting | default | valid | environment | meaning |")
-    written = README[start:].split("\n\n", 1)[0].strip()
+    start = SETTINGS_DOC.index("| setting | default | valid | environment | meaning |")
+    written = SETTINGS_DOC[start:].split("\n\n", 1)[0].strip()
     assert written == markdown_table(), (
-        "README's settings table differs from the settings table; paste the output of "
+        "docs/settings.md's settings table differs from the settings table; paste the output of "
         "python -c 'from whyte.core.settings import markdown_table; print(markdown_table())'"
     )
 

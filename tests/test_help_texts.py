@@ -1,4 +1,4 @@
-"""Every --help reads as plain text, and the README's command table matches the parsers."""
+"""Every --help reads as plain text, and docs/commands.md's command table matches the parsers."""
 
 from __future__ import annotations
 
@@ -57,13 +57,12 @@ def test_the_router_help_is_plain(capsys):
 
 
 def command_rows() -> list[str]:
-    text = (REPO / "README.md").read_text()
-    section = text.split("## Commands", 1)[1].split("\n## ", 1)[0]
+    section = (REPO / "docs" / "commands.md").read_text()
     rows = [line for line in section.splitlines() if line.startswith("| `whyte-")]
     return [re.split(r"(?<!\\)\|", line)[1] for line in rows]  # cells, not escaped bars
 
 
-def test_every_option_in_the_readme_command_table_exists():
+def test_every_option_in_the_command_table_exists():
     texts = all_helps()
     rows = command_rows()
     assert len(rows) >= 10
