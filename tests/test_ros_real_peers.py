@@ -28,8 +28,7 @@ PEOPLE_2 = (
     "std_msgs/Header header\npeople_msgs/Person[] people\n"
     + HEADER_2
     + f"{SEP}MSG: people_msgs/Person\nstring name\ngeometry_msgs/Point position\n"
-    "geometry_msgs/Point velocity\nfloat64 reliability\nstring[] tagnames\nstring[] tags\n"
-    + POINT
+    "geometry_msgs/Point velocity\nfloat64 reliability\nstring[] tagnames\nstring[] tags\n" + POINT
 )
 POSE_ARRAY_2 = (
     "std_msgs/Header header\ngeometry_msgs/Pose[] poses\n"
