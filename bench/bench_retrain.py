@@ -111,13 +111,13 @@ def main() -> int:
         print(f"wrote 14 closed days in {time.perf_counter() - started:.1f} s", file=sys.stderr)
         port = free_port()
         config_path = write_config(root, port)
-        config = load(config_path)
+        settings = load(config_path)
         latencies, fits = [], []
         with Supervisor(quiet=not args.verbose) as supervisor:
             start_services(supervisor, config_path, port)
             with (
-                open_session(zenoh_config(config)) as session,
-                QueryPeer(session, SITE, trust=Verifier.from_config(config, "trainer")) as peer,
+                open_session(zenoh_config(settings.bus)) as session,
+                QueryPeer(session, SITE, trust=Verifier.for_site(settings.site, "trainer")) as peer,
             ):
                 closed: dict[str, float] = {}
                 lock = threading.Lock()

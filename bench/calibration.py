@@ -67,14 +67,14 @@ def main(argv: list[str] | None = None) -> int:
     from whyte.query import snapshot
     from whyte.trainer.offline import fit_files
 
-    config = load(None)
+    settings = load(None, overrides={"site.tz": TZ, "site.id": "lincoln", "trainer.area": "main"})
     rng = np.random.default_rng(0)
     rows = []
     models = {}
     for train, test in PAIRS:
         if train not in models:
             data = read_detections(Path(args.data) / f"{train}.txt")
-            blob = fit_files([data], TZ, "", 1, "lincoln", "main", config)
+            blob = fit_files([data], settings, 1)
             models[train] = snapshot.loads(blob)
         model = models[train]
         day = read_detections(Path(args.data) / f"{test}.txt")

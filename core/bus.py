@@ -13,12 +13,11 @@ import queue
 import re
 import signal
 import threading
-from collections.abc import Mapping, Sequence
-from typing import Any
+from collections.abc import Sequence
 
 import zenoh
 
-from whyte.core.settings import ConfigError
+from whyte.core.settings import BusSettings, ConfigError
 
 MSGPACK = "application/msgpack"
 
@@ -29,23 +28,23 @@ def encoding(schema: str) -> zenoh.Encoding:
 
 
 def zenoh_config(
-    config: Mapping[str, Any],
+    bus: BusSettings,
     mode: str | None = None,
     listen: list[str] | None = None,
     connect: list[str] | None = None,
 ) -> zenoh.Config:
-    """A zenoh config from whyte settings (``bus.*``); arguments override them."""
+    """A zenoh config from the `[bus]` settings; arguments override them."""
     return build_config(
-        config["bus.zenoh_config"],
-        mode or config["bus.mode"],
-        config["bus.listen"] if listen is None else listen,
-        config["bus.connect"] if connect is None else connect,
-        bool(config["bus.multicast"]),
-        int(config["bus.max_message_bytes"]),
+        bus.zenoh_config,
+        mode or bus.mode,
+        bus.listen if listen is None else listen,
+        bus.connect if connect is None else connect,
+        bus.multicast,
+        bus.max_message_bytes,
     )
 
 
-DEFAULT_MAX_MESSAGE_BYTES = 32 * 1024 * 1024  # bus.max_message_bytes
+DEFAULT_MAX_MESSAGE_BYTES = BusSettings().max_message_bytes  # checked by the setting's rule
 
 
 def build_config(
@@ -64,8 +63,6 @@ def build_config(
     (default 1 GiB: two 900 MB puts cost a router and ingest 1.8 GB each), so
     every session, router or client, gets `max_message_bytes` there.
     """
-    if max_message_bytes < 65_536:
-        raise ConfigError(f"bus.max_message_bytes must be at least 65536, got {max_message_bytes}")
     try:
         conf = zenoh.Config.from_file(path) if path else zenoh.Config()
         conf.insert_json5("transport/link/rx/max_message_size", json.dumps(max_message_bytes))

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from datetime import date, datetime, timedelta
-from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+
+from whyte.core.timeparse import site_zone
 
 __all__ = ["LocalDays"]
 
@@ -29,9 +30,9 @@ class LocalDays:
     def __init__(self, tz: str, error: type[Exception] = ValueError) -> None:
         self._error = error
         try:
-            self.zone = ZoneInfo(tz)
-        except (ZoneInfoNotFoundError, ValueError, TypeError) as exc:
-            raise error(f"unknown time zone {tz!r}: {exc}") from None
+            self.zone = site_zone(tz)
+        except ValueError as exc:
+            raise error(str(exc)) from None
         self.tz = tz
         self._starts: dict[date, float] = {}
 

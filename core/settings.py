@@ -26,10 +26,11 @@ import math
 import os
 import re
 import tomllib
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import Field, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Literal, TypeVar, overload
+from typing import Any, TypeVar
+from zoneinfo import ZoneInfo
 
 from whyte.core.keys import SEGMENT_RULE, is_segment
 from whyte.core.timeparse import parse_closed_hours, parse_duration, site_zone
@@ -38,13 +39,15 @@ __all__ = [
     "SECTIONS",
     "SETTINGS",
     "BusSettings",
-    "Config",
     "ConfigError",
     "IngestSettings",
     "ModelSettings",
     "QuerySettings",
+    "Ros2Settings",
     "RouterSettings",
     "Setting",
+    "Settings",
+    "Site",
     "SiteSettings",
     "StoreSettings",
     "TrainerSettings",
@@ -622,9 +625,8 @@ class TrainerSettings(Section):
 
 @dataclass(frozen=True)
 class ModelSettings(Section):
-    """`[model]`: the fit's options. Defaults equal `whyte.trainer.fit.FitOptions`' (tested),
-    which this module cannot import (scikit-learn); `whyte.trainer.settings.fit_options`
-    converts."""
+    """`[model]`: the fit's options. `whyte.trainer.fit.FitOptions` takes its defaults from
+    these; `whyte.trainer.settings.fit_options` converts."""
 
     clusters: int = setting(
         3, "Clusters of the mixture; 0 = choose on held-out days.", NOT_NEGATIVE
@@ -778,51 +780,59 @@ def _unknown(kind: str, what: str, known: list[str]) -> str:
 # -- resolved settings -------------------------------------------------------------------------
 
 
-class Config(Mapping[str, Any]):
-    """Resolved settings: a read-only mapping from `section.key` to value, and each section as
-    its dataclass (`section("store")` -> `StoreSettings`)."""
+@dataclass(frozen=True)
+class Site:
+    """The `[site]` section resolved: the site's id, its zone as a `ZoneInfo`, its area, its
+    closed hours and its signing keys."""
 
-    def __init__(self, sections: Mapping[str, Section], source: str = "defaults") -> None:
-        self._sections = dict(sections)
-        self.source = source
+    id: str
+    zone: ZoneInfo
+    bounds: tuple[float, float, float, float]
+    closed: str  # `HH:MM-HH:MM` local, or "" (none)
+    keys_dir: Path
+    signed: bool
 
-    def __getitem__(self, name: str) -> Any:
-        if name not in SETTINGS:
-            raise KeyError(_unknown("setting", name, list(SETTINGS)))
-        section, _, key = name.partition(".")
-        return getattr(self._sections[section], key)
+    @classmethod
+    def from_section(cls, section: SiteSettings) -> Site:
+        """The checked section as a Site (its zone name was checked by `TIME_ZONE`)."""
+        return cls(
+            section.id,
+            ZoneInfo(section.tz),
+            section.bounds,
+            section.closed,
+            Path(section.keys_dir),
+            section.signed,
+        )
 
-    def __iter__(self) -> Iterator[str]:
-        return iter(SETTINGS)
+    @property
+    def closed_hours(self) -> tuple[float, float] | None:
+        """The closed hours as (start, end) local hours, None when the site has none."""
+        return parse_closed_hours(self.closed) if self.closed else None
 
-    def __len__(self) -> int:
-        return len(SETTINGS)
 
-    @overload
-    def section(self, name: Literal["site"]) -> SiteSettings: ...
-    @overload
-    def section(self, name: Literal["bus"]) -> BusSettings: ...
-    @overload
-    def section(self, name: Literal["router"]) -> RouterSettings: ...
-    @overload
-    def section(self, name: Literal["ingest"]) -> IngestSettings: ...
-    @overload
-    def section(self, name: Literal["store"]) -> StoreSettings: ...
-    @overload
-    def section(self, name: Literal["trainer"]) -> TrainerSettings: ...
-    @overload
-    def section(self, name: Literal["model"]) -> ModelSettings: ...
-    @overload
-    def section(self, name: Literal["query"]) -> QuerySettings: ...
-    def section(self, name: str) -> Section:
-        """The `[name]` section as its frozen dataclass."""
-        if name not in SECTIONS:
-            raise KeyError(_unknown("section", name, list(SECTIONS)))
-        return self._sections[name]
+@dataclass(frozen=True)
+class Settings:
+    """Resolved settings: every section as its frozen dataclass (`settings.store.data_dir`),
+    `[site]` as a `Site`; the rules across sections are checked here, once."""
 
-    def with_overrides(self, overrides: Mapping[str, Any], origin: str = "command line") -> Config:
-        """A copy with `overrides` (`section.key` -> value or text) parsed, checked and set."""
-        return Config(_build(dict(self), _parsed(overrides, origin)), self.source)
+    site: Site
+    bus: BusSettings
+    router: RouterSettings
+    ingest: IngestSettings
+    ros2: Ros2Settings
+    store: StoreSettings
+    trainer: TrainerSettings
+    model: ModelSettings
+    query: QuerySettings
+    source: str = "defaults"  # the file they were read from
+
+    def __post_init__(self) -> None:
+        # zenoh would drop, unseen, messages ingest is meant to accept
+        if self.ingest.max_bytes > self.bus.max_message_bytes:
+            raise ConfigError(
+                f"settings: ingest.max_bytes ({self.ingest.max_bytes}) must not exceed "
+                f"bus.max_message_bytes ({self.bus.max_message_bytes})"
+            )
 
 
 def _parsed(raw: Mapping[str, Any], origin: str) -> dict[str, Any]:
@@ -834,8 +844,8 @@ def _parsed(raw: Mapping[str, Any], origin: str) -> dict[str, Any]:
     return values
 
 
-def _build(*layers: Mapping[str, Any]) -> dict[str, Section]:
-    """The section dataclasses from `section.key` values (later layers win)."""
+def _build(*layers: Mapping[str, Any], source: str = "defaults") -> Settings:
+    """The settings from `section.key` values (later layers win)."""
     merged: dict[str, dict[str, Any]] = {section: {} for section in SECTIONS}
     for layer in layers:
         for name, value in layer.items():
@@ -847,7 +857,8 @@ def _build(*layers: Mapping[str, Any]) -> dict[str, Section]:
             built[section] = cls(**merged[section])
         except ValueError as exc:  # a rule across fields (each value was checked already)
             raise ConfigError(f"settings [{section}]: {exc}") from None
-    return built
+    site = Site.from_section(built.pop("site"))  # type: ignore[arg-type]
+    return Settings(site, **built, source=source)  # type: ignore[arg-type]
 
 
 def parse_overrides(items: list[str] | tuple[str, ...] | None) -> dict[str, str]:
@@ -865,7 +876,7 @@ def load(
     path: str | Path | None = None,
     environ: Mapping[str, str] | None = None,
     overrides: Mapping[str, Any] | None = None,
-) -> Config:
+) -> Settings:
     """Defaults, then the TOML file at `path`, then WHYTE_* variables, then overrides; every
     section and value checked against the table. Variables that name no setting are left
     alone (other tools share the prefix, e.g. WHYTE_ROUTER_ARGS of the systemd units)."""
@@ -877,7 +888,7 @@ def load(
         if s.env in environ
     }
     from_flags = _parsed(overrides or {}, "command line")
-    return Config(_build(from_file, from_env, from_flags), str(path) if path else "defaults")
+    return _build(from_file, from_env, from_flags, source=str(path) if path else "defaults")
 
 
 def _read_toml(path: Path) -> dict[str, Any]:
@@ -915,12 +926,34 @@ def _toml_value(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, str):
-        return json.dumps(value)  # a TOML basic string is a JSON string
+        return _toml_string(value)
     if isinstance(value, list | tuple):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     if isinstance(value, int | float):
         return repr(value)
     raise TypeError(f"cannot write {type(value).__name__} to TOML")
+
+
+_TOML_ESCAPES = {
+    '"': '\\"',
+    "\\": "\\\\",
+    "\b": "\\b",
+    "\t": "\\t",
+    "\n": "\\n",
+    "\f": "\\f",
+    "\r": "\\r",
+}
+
+
+def _toml_string(text: str) -> str:
+    """A TOML basic string: quotes, backslashes and control characters escaped, every other
+    character as itself (JSON's surrogate pairs, `\\ud83d\\ude00`, are not TOML)."""
+    if any("\ud800" <= c <= "\udfff" for c in text):
+        raise ValueError(f"cannot write a lone surrogate to TOML: {text!r}")
+    escaped = "".join(
+        _TOML_ESCAPES.get(c) or (f"\\u{ord(c):04x}" if c < " " or c == "\x7f" else c) for c in text
+    )
+    return f'"{escaped}"'
 
 
 def markdown_table() -> str:

@@ -30,7 +30,6 @@ import os
 import re
 import threading
 import time
-from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +39,7 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from whyte.core import keys
-from whyte.core.settings import ConfigError
+from whyte.core.settings import ConfigError, Site
 
 SIG_SCHEMA = "whyte/sig/1"
 ROLES = ("store", "trainer")
@@ -167,10 +166,10 @@ class Signer:
         self.kid = None if private is None else key_id(private.public_key())
 
     @classmethod
-    def from_config(cls, config: Mapping[str, Any], role: str) -> Signer:
-        if not config["site.signed"]:
+    def for_site(cls, site: Site, role: str) -> Signer:
+        if not site.signed:
             return cls(None, role)
-        private, _ = ensure_key(Path(config["site.keys_dir"]), config["site.id"], role)
+        private, _ = ensure_key(site.keys_dir, site.id, role)
         return cls(private, role)
 
     def attachment(self, key_expr: str, payload: bytes) -> bytes | None:
@@ -198,8 +197,8 @@ class Verifier:
         self._scanned_at = float("-inf")
 
     @classmethod
-    def from_config(cls, config: Mapping[str, Any], role: str) -> Verifier:
-        return cls(Path(config["site.keys_dir"]), role, bool(config["site.signed"]))
+    def for_site(cls, site: Site, role: str) -> Verifier:
+        return cls(site.keys_dir, role, site.signed)
 
     def _scan(self) -> None:
         found: dict[tuple[str, bytes], Ed25519PublicKey] = {}

@@ -46,12 +46,13 @@ _HELP = (
 
 
 def site_zone(name: str | tzinfo) -> tzinfo:
-    """The time zone of a site from its IANA name (``Europe/London``)."""
+    """The time zone of a site from its IANA name (``Europe/London``): the one check of a
+    zone name, from settings, flags, snapshots or files, and its one wording."""
     if isinstance(name, tzinfo):
         return name
     try:
         return ZoneInfo(name)
-    except (ZoneInfoNotFoundError, ValueError):
+    except (ZoneInfoNotFoundError, ValueError, TypeError):
         raise ValueError(
             f"unknown time zone {name!r}: expected an IANA name such as 'Europe/London' or 'UTC'"
         ) from None

@@ -28,8 +28,8 @@ from whyte.core import keys
 from whyte.core.bus import encoding, open_session, zenoh_config
 from whyte.core.local_days import LocalDays
 from whyte.core.processes import Supervisor, free_port, wait_until
+from whyte.core.settings import Site, load
 from whyte.core.settings import dumps as dump_toml
-from whyte.core.settings import load
 from whyte.core.signing import Verifier
 from whyte.deploy.launch import sim_robot, start_services
 from whyte.formats import wire
@@ -122,7 +122,7 @@ def run_demo(directory: Path, args: argparse.Namespace, stop: threading.Event) -
     directory.mkdir(parents=True, exist_ok=True)
     port = free_port()
     config_path = write_config(directory, port)
-    config = load(config_path)
+    settings = load(config_path)
     start = replay_start(time.time())
     log(
         f"site {SITE} in {directory}; replaying {args.days:g} days from "
@@ -131,7 +131,7 @@ def run_demo(directory: Path, args: argparse.Namespace, stop: threading.Event) -
     )
     with Supervisor(quiet=args.quiet) as supervisor:
         start_services(supervisor, config_path, port)
-        with open_session(zenoh_config(config)) as session:
+        with open_session(zenoh_config(settings.bus)) as session:
             wait_until(
                 lambda: {"store", "ingest", "trainer"} <= set(statuses(session)),
                 60.0,
@@ -141,7 +141,7 @@ def run_demo(directory: Path, args: argparse.Namespace, stop: threading.Event) -
             visitor = inject_visitor(session, start, args.seed)
             _wait_for_robots(supervisor, robots, stop)
             status = _wait_for_training(session, stop)
-            summary = _summary(session, robots, visitor, status, args, start, config)
+            summary = _summary(session, robots, visitor, status, args, start, settings.site)
         supervisor.stop_all()
     summary["wall_s"] = round(time.monotonic() - started, 1)
     if args.json:
@@ -218,7 +218,7 @@ def _robot_counts(robots: list) -> dict[str, dict]:
     return counts
 
 
-def _summary(session, robots, visitor, status, args, start, config) -> dict:
+def _summary(session, robots, visitor, status, args, start, site: Site) -> dict:
     per_robot = _robot_counts(robots)
     ingest, store, trainer = status["ingest"], status["store"], status["trainer"]
     published = visitor["detections"] + sum(  # every detection put on the bus, resends too
@@ -236,7 +236,7 @@ def _summary(session, robots, visitor, status, args, start, config) -> dict:
         for h in trainer["history"]
         if h.get("published")
     ]
-    maps = _maps(session, args, start, trainer.get("latest_version") or 1, config)
+    maps = _maps(session, args, start, trainer.get("latest_version") or 1, site)
     return {
         "published": published,
         "stored": stored,
@@ -251,9 +251,9 @@ def _summary(session, robots, visitor, status, args, start, config) -> dict:
     }
 
 
-def _maps(session: zenoh.Session, args, start: float, version: int, config) -> dict:
+def _maps(session: zenoh.Session, args, start: float, version: int, site: Site) -> dict:
     """Predicted (by model `version`) and true presence for the coming Tuesday."""
-    with QueryPeer(session, SITE, trust=Verifier.from_config(config, "trainer")) as peer:
+    with QueryPeer(session, SITE, trust=Verifier.for_site(site, "trainer")) as peer:
         model = peer.wait_for_model(timeout=10.0, newer_than=version - 1)
     simulator = sim.Simulator(seed=args.seed, detections_per_day=args.per_day, tz=TZ)
     day = datetime.fromtimestamp(start, ZoneInfo(TZ)) + timedelta(days=8)  # Tuesday, week 2

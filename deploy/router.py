@@ -289,23 +289,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     stop = stop_event_on_signals()
     try:
-        config = load(args.config)
-        listen = args.listen or config["router.listen"]
-        zconf = (
-            args.zenoh_config if args.zenoh_config is not None else config["router.zenoh_config"]
-        )
-        site = keys.check_segment(config["site.id"], "site")
+        settings = load(args.config)
+        router = settings.router
+        listen = args.listen or router.listen
+        zconf = args.zenoh_config if args.zenoh_config is not None else router.zenoh_config
         ident = keys.check_segment(args.ident or f"{socket.gethostname()}-{os.getpid()}", "--ident")
         return run(
             listen,
             zconf,
-            config["router.keep_models"] and not args.no_models,
+            router.keep_models and not args.no_models,
             stop,
             connect=args.connect,
-            site=site,
+            site=settings.site.id,
             ident=ident,
-            verifier=Verifier.from_config(config, "trainer"),
-            max_message_bytes=int(config["bus.max_message_bytes"]),
+            verifier=Verifier.for_site(settings.site, "trainer"),
+            max_message_bytes=settings.bus.max_message_bytes,
             insecure=args.insecure,
         )
     except (ConfigError, ValueError) as exc:

@@ -22,7 +22,7 @@ from pathlib import Path
 from whyte.core import helptext
 from whyte.core.bus import stop_event_on_signals
 from whyte.core.processes import Supervisor
-from whyte.core.settings import ConfigError, load
+from whyte.core.settings import ConfigError, RouterSettings, load
 from whyte.deploy.demo import run_demo
 from whyte.deploy.launch import start_services
 
@@ -31,9 +31,9 @@ def log(message: str) -> None:
     print(f"[stack] {message}", file=sys.stderr, flush=True)
 
 
-def router_port(config) -> int:
+def router_port(router: RouterSettings) -> int:
     """The TCP port of the first `router.listen` endpoint (tcp/<host>:<port>)."""
-    endpoints = list(config["router.listen"])
+    endpoints = router.listen
     if not endpoints:
         raise ConfigError("router.listen is empty: the stack needs a local router endpoint")
     try:
@@ -52,11 +52,11 @@ def watch(supervisor: Supervisor, stop: threading.Event) -> int:
 
 
 def up(args: argparse.Namespace, stop: threading.Event) -> int:
-    config = load(args.config)
-    port = router_port(config)
+    settings = load(args.config)
+    port = router_port(settings.router)
     with Supervisor() as supervisor:
         start_services(supervisor, Path(args.config), port)
-        log(f"up: router on port {port}, site {config['site.id']}; Ctrl-C stops everything")
+        log(f"up: router on port {port}, site {settings.site.id}; Ctrl-C stops everything")
         code = watch(supervisor, stop)
         codes = supervisor.stop_all()
     log("stopped: " + ", ".join(f"{name} {code}" for name, code in codes.items()))

@@ -133,10 +133,7 @@ def daily_watch(t: np.ndarray, tz: str) -> np.ndarray:
     """Each local day's first to last detection: the robot's watch when a file does not say."""
     if t.size == 0:
         return np.empty((0, 2))
-    try:
-        local = LocalDays(tz)
-    except ValueError:
-        raise TextDataError(f"unknown time zone {tz!r}") from None
+    local = LocalDays(tz, TextDataError)
     ts = np.sort(np.asarray(t, dtype=float))
     first, last = local.day_of(float(ts[0])), local.day_of(float(ts[-1]))
     starts = np.array([local.start(day) for day in local.days(first, last)])

@@ -21,7 +21,7 @@ import numpy as np
 
 from whyte.core.errors import Rejected, WireError
 from whyte.core.keys import check_segment
-from whyte.core.settings import Config
+from whyte.core.settings import IngestSettings, Settings
 from whyte.formats.wire import DEFAULT_MAX_BYTES, Ack, CoverageReport, DetectionBatch, decode
 
 __all__ = ["DeadLetters", "Limits", "Rejected", "read_dead_letters", "validate"]
@@ -39,11 +39,11 @@ class Limits:
     max_span_s: float = 86_400.0
 
     @classmethod
-    def from_config(cls, config: Config) -> Limits:
+    def from_settings(cls, settings: Settings) -> Limits:
         """Limits from resolved settings (`site.bounds`, `ingest.*`)."""
-        ingest = config.section("ingest")
+        ingest = settings.ingest
         return cls(
-            bounds=config.section("site").bounds,
+            bounds=settings.site.bounds,
             max_future_s=ingest.max_future_s,
             max_past_s=ingest.max_past_s,
             max_batch=ingest.max_batch,
@@ -198,6 +198,16 @@ class DeadLetters:
         self.recorded = 0
         self.dropped = 0
         self.bytes_written = 0
+
+    @classmethod
+    def from_settings(cls, ingest: IngestSettings, ident: str | None = None) -> DeadLetters:
+        """The dead letters of ingest as the `[ingest] dead_letter_*` settings say."""
+        return cls(
+            Path(ingest.dead_letter_dir),
+            max_raw_bytes=ingest.dead_letter_max_raw_bytes,
+            max_total_bytes=ingest.dead_letter_max_total_bytes,
+            ident=ident,
+        )
 
     def record(self, raw: bytes, rejected: Rejected, key: str, now: float | None = None) -> None:
         """Write one dead letter (or count it in `dropped` when the byte budget is spent)."""

@@ -21,11 +21,11 @@ from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
-from whyte.core import helptext, keys
+from whyte.core import helptext
 from whyte.core.bus import open_session, stop_event_on_signals, zenoh_config
 from whyte.core.errors import DataError
 from whyte.core.local_days import LocalDays
-from whyte.core.settings import ConfigError, load, parse_overrides
+from whyte.core.settings import ConfigError, IngestSettings, Settings, load, parse_overrides
 from whyte.ingest.spool import Spool, SpoolError
 from whyte.ros import bags
 
@@ -64,21 +64,26 @@ def parse_start(text: str, tz: str, now: float | None = None) -> float:
 def publish(args: argparse.Namespace, stop: threading.Event) -> int:
     from whyte.ingest import publisher as pub
 
-    config = load(args.config, overrides=parse_overrides(args.set))
-    site = keys.check_segment(config["site.id"], "site")
-    robot = keys.check_segment(args.robot or config["ingest.robot"], "robot")
+    settings = _settings(args)
+    site, robot = settings.site.id, settings.ingest.robot
     if args.speed < 0:
         raise ConfigError(f"--speed must be >= 0, got {args.speed}")
-    spool = pub.spool_from_config(config, site, robot)
+    spool = pub.spool_from_settings(settings.ingest, site, robot)
     try:
-        return _publish(args, config, site, robot, spool, stop)
+        return _publish(args, settings, site, robot, spool, stop)
     finally:
         spool.close()
 
 
+def _settings(args: argparse.Namespace) -> Settings:
+    """The settings with --set and --robot laid over them (checked by the same rules)."""
+    robot = {"ingest.robot": args.robot} if args.robot else {}
+    return load(args.config, overrides={**parse_overrides(args.set), **robot})
+
+
 def _publish(
     args: argparse.Namespace,
-    config: Any,
+    settings: Settings,
     site: str,
     robot: str,
     spool: Spool,
@@ -86,15 +91,11 @@ def _publish(
 ) -> int:
     from whyte.ingest import publisher as pub
 
-    source, first_seq = _source(args, config, robot, spool)
-    planned = pub.plan(
-        source,
-        config["ingest.batch_size"],
-        config["ingest.batch_age_s"],
-        config["ingest.coverage_interval_s"],
-    )
+    ingest = settings.ingest
+    source, first_seq = _source(args, settings, robot, spool)
+    planned = pub.plan(source, ingest.batch_size, ingest.batch_age_s, ingest.coverage_interval_s)
     messages = pub.encoded(
-        source, planned, site, robot, config["ingest.frame"], first_seq, skip_below=spool.next_seq
+        source, planned, site, robot, ingest.frame, first_seq, skip_below=spool.next_seq
     )
     plog = pub.stderr_log(f"whyte-ingest publish {robot}")
     if not len(source) and not source.spans and not spool.pending:
@@ -106,14 +107,13 @@ def _publish(
         + (f", cut a torn tail of {spool.torn_bytes} bytes" if spool.torn_bytes else "")
     )
     with (
-        open_session(zenoh_config(config)) as session,
-        pub.publisher_from_config(
-            session, config, site, robot, spool, plog, source.spans
+        open_session(zenoh_config(settings.bus)) as session,
+        pub.publisher_from_settings(
+            session, settings, robot, spool, plog, source.spans
         ) as publisher,
     ):
-        code = publisher.run(
-            messages, args.speed, stop, wait=not args.no_wait, timeout_s=_ack_timeout(args, config)
-        )
+        timeout_s = _ack_timeout(args, settings.ingest)
+        code = publisher.run(messages, args.speed, stop, wait=not args.no_wait, timeout_s=timeout_s)
     plog("done" if code == 0 else f"failed (exit {code})")
     if args.json:
         c = publisher.counters
@@ -136,23 +136,20 @@ def _publish(
     return code
 
 
-def _ack_timeout(args: argparse.Namespace, config: Any) -> float | None:
+def _ack_timeout(args: argparse.Namespace, ingest: IngestSettings) -> float | None:
     """--timeout, else ingest.ack_timeout_s; negative = wait forever (None)."""
-    timeout = config["ingest.ack_timeout_s"] if args.timeout is None else args.timeout
+    timeout = ingest.ack_timeout_s if args.timeout is None else args.timeout
     return None if timeout < 0 else float(timeout)
 
 
-def _source(args: argparse.Namespace, config: Any, robot: str, spool: Spool):
+def _source(args: argparse.Namespace, settings: Settings, robot: str, spool: Spool):
     """The replayed source, attached to the spool (a restart reuses the recorded start)."""
     from whyte.ingest import publisher as pub
 
-    tz = config["site.tz"]
+    tz = settings.site.zone.key
     start = parse_start(args.start, tz)
-    batching = (
-        config["ingest.batch_size"],
-        config["ingest.batch_age_s"],
-        config["ingest.coverage_interval_s"],
-    )
+    ingest = settings.ingest
+    batching = (ingest.batch_size, ingest.batch_age_s, ingest.coverage_interval_s)
     if args.sim == bool(args.file):
         raise ConfigError("give exactly one of --sim or --file FILE")
     if args.sim:
@@ -177,7 +174,7 @@ def _source(args: argparse.Namespace, config: Any, robot: str, spool: Spool):
             )
         else:
             source = pub.lincoln_source(
-                path, start_used, tz, tuple(config["site.bounds"]), align_midnight=True, bag=bag
+                path, start_used, tz, settings.site.bounds, align_midnight=True, bag=bag
             )
     except (OSError, ValueError) as exc:
         raise ConfigError(str(exc)) from None
@@ -201,8 +198,7 @@ def _signature(*parts: object) -> str:
 def serve(args: argparse.Namespace, stop: threading.Event) -> int:
     from whyte.ingest.serve import run
 
-    config = load(args.config, overrides=parse_overrides(args.set))
-    return run(config, stop)
+    return run(load(args.config, overrides=parse_overrides(args.set)), stop)
 
 
 # -- ros2 ----------------------------------------------------------------------------
@@ -212,9 +208,9 @@ def ros2(args: argparse.Namespace, stop: threading.Event) -> int:
     from whyte.ingest import publisher as pub
     from whyte.ros import rmw_ingest as live
 
-    config = load(args.config, overrides=parse_overrides(args.set))
-    robot = args.robot or config["ingest.robot"]
-    return live.run(args, config, stop, pub.stderr_log(f"whyte-ingest ros2 {robot}"))
+    settings = _settings(args)
+    log = pub.stderr_log(f"whyte-ingest ros2 {settings.ingest.robot}")
+    return live.run(args, settings, stop, log)
 
 
 def _add_ros2(sub: Any) -> None:

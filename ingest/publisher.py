@@ -23,11 +23,10 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import Any
 from zoneinfo import ZoneInfo
 
 import numpy as np
@@ -38,6 +37,7 @@ from whyte.core import keys
 from whyte.core.bus import encoding
 from whyte.core.local_days import LocalDays
 from whyte.core.processes import peak_rss_bytes
+from whyte.core.settings import IngestSettings, Settings
 from whyte.core.signing import SignatureError, Verifier, attachment_bytes
 from whyte.formats import wire
 from whyte.formats.files import read_detections, watched_spans
@@ -233,30 +233,29 @@ class PublisherSettings:
     state_sync_s: float = 0.5
 
 
-def spool_from_config(config: Mapping[str, Any], site: str, robot: str) -> Spool:
+def spool_from_settings(ingest: IngestSettings, site: str, robot: str) -> Spool:
     """The robot's disk spool as the `[ingest]` settings say."""
     return Spool(
-        Path(config["ingest.spool_dir"]) / site / robot,
-        max_bytes=config["ingest.spool_max_bytes"],
-        segment_bytes=config["ingest.spool_segment_bytes"],
-        fsync=config["ingest.spool_fsync"],
+        Path(ingest.spool_dir) / site / robot,
+        max_bytes=ingest.spool_max_bytes,
+        segment_bytes=ingest.spool_segment_bytes,
+        fsync=ingest.spool_fsync,
     )
 
 
-def _settings_from_config(config: Mapping[str, Any]) -> PublisherSettings:
+def _publisher_settings(ingest: IngestSettings) -> PublisherSettings:
     """Publisher timing and flow control as the `[ingest]` settings say."""
     return PublisherSettings(
-        retransmit_s=config["ingest.retransmit_s"],
-        window_bytes=config["ingest.window_bytes"],
-        cache_samples=config["ingest.cache_samples"],
-        progress_s=config["ingest.progress_s"],
+        retransmit_s=ingest.retransmit_s,
+        window_bytes=ingest.window_bytes,
+        cache_samples=ingest.cache_samples,
+        progress_s=ingest.progress_s,
     )
 
 
-def publisher_from_config(
+def publisher_from_settings(
     session: zenoh.Session,
-    config: Mapping[str, Any],
-    site: str,
+    settings: Settings,
     robot: str,
     spool: Spool,
     log: Callable[[str], None],
@@ -265,13 +264,13 @@ def publisher_from_config(
     """The robot's publisher as the settings say; only the store's signed acks trim its spool."""
     return Publisher(
         session,
-        site,
+        settings.site.id,
         robot,
         spool,
-        _settings_from_config(config),
+        _publisher_settings(settings.ingest),
         log,
-        Verifier.from_config(config, "store"),
-        config["site.tz"],
+        Verifier.for_site(settings.site, "store"),
+        settings.site.zone.key,
         watched,
     )
 

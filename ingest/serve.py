@@ -23,7 +23,6 @@ import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -33,7 +32,7 @@ from whyte.core import keys
 from whyte.core.bus import encoding, enqueue_until_stopped, open_session, zenoh_config
 from whyte.core.errors import Rejected
 from whyte.core.processes import peak_rss_bytes
-from whyte.core.settings import ConfigError
+from whyte.core.settings import ConfigError, IngestSettings, Settings
 from whyte.formats import tombstone, wire
 from whyte.formats.validation import DeadLetters, Limits, validate
 
@@ -205,12 +204,14 @@ class IngestCore:
 class IngestService:
     """The bus adapter around `IngestCore`; `run` blocks until `stop` is set."""
 
-    def __init__(self, session: zenoh.Session, config: Any, core: IngestCore, ident: str) -> None:
+    def __init__(
+        self, session: zenoh.Session, ingest: IngestSettings, core: IngestCore, ident: str
+    ) -> None:
         self.session = session
-        self.config = config
+        self.settings = ingest
         self.core = core
         self.ident = ident
-        self.queue: queue.Queue = queue.Queue(maxsize=max(1, int(config["ingest.queue"])))
+        self.queue: queue.Queue = queue.Queue(maxsize=ingest.queue)
         self.stop = threading.Event()
         self._publishers: dict[tuple[str, str], zenoh.Publisher] = {}
         self._lock = threading.Lock()  # counters are read by the status queryable
@@ -288,7 +289,7 @@ class IngestService:
     def run(self, stop: threading.Event) -> None:
         site = self.core.site
         hist = zenoh.ext.HistoryConfig(
-            detect_late_publishers=True, max_samples=int(self.config["ingest.history_samples"])
+            detect_late_publishers=True, max_samples=self.settings.history_samples
         )
         subs = []
         listeners = []
@@ -307,7 +308,7 @@ class IngestService:
             keys.status(site, "ingest", self.ident), self.on_status
         )
         log(f"serving site {site} as {self.ident}")
-        progress_s = float(self.config["ingest.progress_s"])
+        progress_s = self.settings.progress_s
         last = time.monotonic()
         try:
             while not stop.is_set():
@@ -337,28 +338,18 @@ class IngestService:
         )
 
 
-def run(config: Any, stop: threading.Event) -> int:
+def run(settings: Settings, stop: threading.Event) -> int:
     """Serve until `stop` is set; returns the exit code."""
-    site = keys.check_segment(config["site.id"], "site")
     try:
-        limits = Limits.from_config(config)
+        limits = Limits.from_settings(settings)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"bad validation limits: {exc}") from None
-    if limits.max_bytes > int(config["bus.max_message_bytes"]):
-        raise ConfigError(  # zenoh would drop, unseen, messages ingest is meant to accept
-            f"ingest.max_bytes ({limits.max_bytes}) exceeds bus.max_message_bytes "
-            f"({config['bus.max_message_bytes']})"
-        )
-    ident = config["ingest.ident"] or f"{socket.gethostname()}-{os.getpid()}"
-    keys.check_segment(ident, "ingest.ident")
-    dead = DeadLetters(
-        Path(config["ingest.dead_letter_dir"]),
-        max_raw_bytes=config["ingest.dead_letter_max_raw_bytes"],
-        max_total_bytes=config["ingest.dead_letter_max_total_bytes"],
-        ident=ident,
-    )
-    core = IngestCore(site, limits, dead, config["ingest.dedup_size"])
-    with open_session(zenoh_config(config)) as session:
-        IngestService(session, config, core, ident).run(stop)
+    ingest = settings.ingest
+    ident = ingest.ident or f"{socket.gethostname()}-{os.getpid()}"
+    keys.check_segment(ident, "ingest.ident")  # the host name, when the setting is empty
+    dead = DeadLetters.from_settings(ingest, ident)
+    core = IngestCore(settings.site.id, limits, dead, ingest.dedup_size)
+    with open_session(zenoh_config(settings.bus)) as session:
+        IngestService(session, ingest, core, ident).run(stop)
     log("stopped")
     return 0

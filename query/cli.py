@@ -216,6 +216,12 @@ def _add_best_time(p: argparse.ArgumentParser) -> None:
 
 
 # -- the model source -----------------------------------------------------------
+def _place_overrides(args: argparse.Namespace) -> dict[str, str]:
+    """--site and --area as the settings they stand for (checked by their rules)."""
+    flags = {"site.id": getattr(args, "site", None), "query.area": getattr(args, "area", None)}
+    return {name: value for name, value in flags.items() if value}
+
+
 class Context:
     """Resolved settings, the held snapshot and the zone answers are read in."""
 
@@ -223,26 +229,18 @@ class Context:
         self.args = args
         self.now = time.time()  # one "now" for every time of the question
         self.json = bool(getattr(args, "json", False))
-        config_path = getattr(args, "config", None)
         try:
-            self.config = load(config_path)
+            self.settings = load(getattr(args, "config", None), overrides=_place_overrides(args))
         except ConfigError as exc:
             raise UsageError(str(exc)) from None
-        self.site = getattr(args, "site", None) or self.config["site.id"]
-        self.area = getattr(args, "area", None) or self.config["query.area"]
-        try:
-            keys.model(self.site, self.area)
-        except ValueError as exc:
-            raise UsageError(str(exc)) from None
+        self.site, self.area = self.settings.site.id, self.settings.query.area
         self.held = self._held()
         self.model = self.held.model
         meta = self.model.metadata
         if getattr(args, "snapshot", None) is not None:  # offline: the model says where it is
             self.site = getattr(args, "site", None) or meta.get("site") or self.site
             self.area = getattr(args, "area", None) or meta.get("area") or self.area
-        zone_name = (
-            getattr(args, "tz", None) or self.model.metadata.get("tz") or self.config["site.tz"]
-        )
+        zone_name = getattr(args, "tz", None) or meta.get("tz") or self.settings.site.zone.key
         try:
             self.zone: tzinfo = site_zone(zone_name)
         except ValueError as exc:
@@ -254,7 +252,7 @@ class Context:
         if path is not None:
             return _from_file(path)
         timeout = getattr(self.args, "timeout", None)
-        timeout = float(self.config["query.timeout"] if timeout is None else timeout)
+        timeout = float(self.settings.query.timeout if timeout is None else timeout)
         if not (timeout > 0 and math.isfinite(timeout)):
             raise UsageError(f"--timeout must be a positive number of seconds, got {timeout:g}")
         connect = getattr(self.args, "connect", None)
@@ -262,8 +260,8 @@ class Context:
         from whyte.core.signing import Verifier
 
         try:
-            conf = zenoh_config(self.config, connect=connect)
-            trust = Verifier.from_config(self.config, "trainer")
+            conf = zenoh_config(self.settings.bus, connect=connect)
+            trust = Verifier.for_site(self.settings.site, "trainer")
             with QueryPeer(
                 conf, self.site, self.area, query_timeout_s=timeout, trust=trust
             ) as peer:
@@ -393,7 +391,7 @@ def _training_span(meta: dict[str, Any]) -> tuple[float, float] | None:
 
 
 def _radius(ctx: Context) -> float:
-    radius = ctx.args.radius if ctx.args.radius is not None else ctx.config["query.radius_m"]
+    radius = ctx.args.radius if ctx.args.radius is not None else ctx.settings.query.radius_m
     if not (math.isfinite(radius) and radius > 0):
         raise UsageError(f"--radius must be a positive number of metres, got {radius:g}")
     return float(radius)
@@ -476,10 +474,10 @@ def run_map(ctx: Context) -> dict[str, Any]:
     if ctx.args.out:
         raise UsageError("--out is the prefix of --format nav2")
     t = ctx.time(ctx.args.t_at, "--at")
-    cell = ctx.args.cell if ctx.args.cell is not None else ctx.config["query.cell_m"]
+    cell = ctx.args.cell if ctx.args.cell is not None else ctx.settings.query.cell_m
     if not (math.isfinite(cell) and cell > 0):
         raise UsageError(f"--cell must be a positive number of metres, got {cell:g}")
-    bounds = questions.model_bounds(ctx.model, ctx.config["site.bounds"])
+    bounds = questions.model_bounds(ctx.model, ctx.settings.site.bounds)
     terminal = not (ctx.json or ctx.args.csv or ctx.args.png)
     if terminal and ctx.args.cell is None:
         cell = _cell_fitting_terminal(cell, bounds[1] - bounds[0])
@@ -537,10 +535,10 @@ def run_nav2_map(ctx: Context) -> dict[str, Any]:
         raise UsageError("--format nav2 needs --out PREFIX (and no --csv/--png)")
     t0 = ctx.time(ctx.args.t_at, "--at")
     t1 = t0 + _duration(ctx.args.span, "--for")
-    cell = ctx.args.cell if ctx.args.cell is not None else ctx.config["query.cell_m"]
+    cell = ctx.args.cell if ctx.args.cell is not None else ctx.settings.query.cell_m
     if not (math.isfinite(cell) and cell > 0):
         raise UsageError(f"--cell must be a positive number of metres, got {cell:g}")
-    bounds = questions.model_bounds(ctx.model, ctx.config["site.bounds"])
+    bounds = questions.model_bounds(ctx.model, ctx.settings.site.bounds)
     try:
         xe, ye, counts = questions.presence_counts(ctx.model, t0, t1, cell, bounds)
         mask = nav2.mask_from_counts(counts, xe, ye)
@@ -654,7 +652,7 @@ def run_best_time(ctx: Context) -> dict[str, Any]:
     if end <= start:
         raise UsageError(f"--between: T2 ({ctx.show(end)}) must be after T1 ({ctx.show(start)})")
     duration = _duration(ctx.args.duration, "--duration")
-    step = _duration(ctx.args.step or ctx.config["query.step"], "--step")
+    step = _duration(ctx.args.step or ctx.settings.query.step, "--step")
     if ctx.args.top < 1:
         raise UsageError(f"--top must be at least 1, got {ctx.args.top}")
     radius = _radius(ctx)

@@ -20,11 +20,12 @@ interval across a DST change is off by the hour for its part after it).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import datetime, tzinfo
 from typing import Any
-from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
+
+from whyte.core.timeparse import site_zone
 
 WEEK_S = 7 * 86_400.0
 DEFAULT_BIN_S = 900.0
@@ -152,11 +153,8 @@ class WeekCoverage:
         return bits[index].astype(float)
 
 
-def _zone(tz: str) -> ZoneInfo:
-    try:
-        return ZoneInfo(str(tz))
-    except (ZoneInfoNotFoundError, ValueError):
-        raise ValueError(f"unknown time zone {tz!r}") from None
+def _zone(tz: str) -> tzinfo:
+    return site_zone(str(tz))
 
 
 def _week_time(t: np.ndarray, tz: str) -> np.ndarray:

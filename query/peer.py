@@ -30,7 +30,7 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,7 +39,7 @@ import zenoh
 
 from whyte.core import keys
 from whyte.core.bus import open_session, zenoh_config
-from whyte.core.settings import load
+from whyte.core.settings import Settings, load
 from whyte.core.signing import SignatureError, Verifier, attachment_bytes
 from whyte.query import questions, snapshot
 
@@ -79,19 +79,19 @@ class QueryPeer:
     """Holds the latest valid model snapshot of ``(site, area)``; thread-safe.
 
     ``session_or_config`` is an open ``zenoh.Session`` (borrowed: not closed
-    by the peer), a ``zenoh.Config``, or whyte settings (a mapping with the
-    ``bus.*`` settings); with the last two the peer opens and closes its own
+    by the peer), a ``zenoh.Config``, or whyte `Settings` (``load()``: its
+    ``[bus]`` section); with the last two the peer opens and closes its own
     session. Use it as a context manager, or call ``close()``. With
     ``status_id`` the peer also answers ``keys.status(site, "query", status_id)``
     with its counters and held version as JSON (what a fleet operator asks).
     ``trust`` verifies the snapshots' signatures; by default it is made from
-    the ``site.keys_dir``/``site.signed`` settings (of the mapping given, else
+    the ``site.keys_dir``/``site.signed`` settings (of the settings given, else
     of the environment).
     """
 
     def __init__(
         self,
-        session_or_config: zenoh.Session | zenoh.Config | Mapping[str, Any] | None,
+        session_or_config: zenoh.Session | zenoh.Config | Settings | None,
         site: str,
         area: str = "main",
         *,
@@ -105,8 +105,8 @@ class QueryPeer:
         self.key = keys.model(site, area)
         self._decode = decode
         if trust is None and session_or_config is not None:
-            settings = session_or_config if isinstance(session_or_config, Mapping) else load(None)
-            trust = Verifier.from_config(settings, "trainer")
+            settings = session_or_config if isinstance(session_or_config, Settings) else load(None)
+            trust = Verifier.for_site(settings.site, "trainer")
         self.trust = trust or Verifier(None, "trainer", required=False)
         self._changed = threading.Condition()
         self._held: HeldSnapshot | None = None
@@ -149,12 +149,12 @@ class QueryPeer:
         return peer
 
     def _start(
-        self, source: zenoh.Session | zenoh.Config | Mapping[str, Any], query_timeout_s: float
+        self, source: zenoh.Session | zenoh.Config | Settings, query_timeout_s: float
     ) -> None:
         if isinstance(source, zenoh.Session):
             self._session = source
         else:
-            conf = source if isinstance(source, zenoh.Config) else zenoh_config(source)
+            conf = source if isinstance(source, zenoh.Config) else zenoh_config(source.bus)
             self._session = open_session(conf)
             self._own_session = True
         try:

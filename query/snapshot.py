@@ -32,11 +32,11 @@ import os
 import zlib
 from pathlib import Path
 from typing import Any, BinaryIO
-from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import msgpack
 import numpy as np
 
+from whyte.core.timeparse import site_zone
 from whyte.query.coverage import WeekCoverage
 from whyte.query.model import WhyteModel
 
@@ -225,10 +225,7 @@ def _span(value: Any) -> list[float]:
 
 
 def _check_zone(name: str) -> None:
-    try:
-        ZoneInfo(name)
-    except (ZoneInfoNotFoundError, ValueError):
-        raise ValueError(f"unknown time zone {name!r}") from None
+    site_zone(name)
 
 
 def _unpack(data: bytes, what: str) -> Any:

@@ -363,17 +363,14 @@ def _session_and_site(args: Any) -> tuple[zenoh.Config, str | None, float]:
     from whyte.core.bus import zenoh_config
     from whyte.core.settings import load
 
-    config = load(getattr(args, "config", None))
-    site = (
-        None if getattr(args, "all", False) else (getattr(args, "site", None) or config["site.id"])
-    )
-    if site is not None:
-        keys.check_segment(site, "site")
+    given = getattr(args, "site", None)
+    settings = load(getattr(args, "config", None), overrides={"site.id": given} if given else {})
+    site = None if getattr(args, "all", False) else settings.site.id
     timeout = getattr(args, "timeout", None)
     timeout = 3.0 if timeout is None else float(timeout)
     if not 0 < timeout < 3600:
         raise ValueError(f"--timeout must be a positive number of seconds, got {timeout:g}")
-    return zenoh_config(config, connect=getattr(args, "connect", None)), site, timeout
+    return zenoh_config(settings.bus, connect=getattr(args, "connect", None)), site, timeout
 
 
 def _fail(message: str) -> int:

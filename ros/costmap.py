@@ -23,9 +23,9 @@ from typing import Any
 import zenoh
 import zenoh.ext
 
-from whyte.core import keys
 from whyte.core.bus import open_session, stop_event_on_signals, zenoh_config
 from whyte.core.settings import ConfigError, load
+from whyte.core.signing import Verifier
 from whyte.core.timeparse import parse_duration
 from whyte.query import questions
 from whyte.query.peer import QueryPeer
@@ -59,20 +59,20 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    config = load(getattr(args, "config", None))
-    site = getattr(args, "site", None) or config["site.id"]
-    area = getattr(args, "area", None) or config["query.area"]
-    keys.model(site, area)
+    flags = {"site.id": getattr(args, "site", None), "query.area": getattr(args, "area", None)}
+    settings = load(getattr(args, "config", None), overrides={k: v for k, v in flags.items() if v})
+    site, area = settings.site.id, settings.query.area
     period, span = parse_duration(args.period), parse_duration(args.span)
     if not (period > 0 and span > 0):
         raise ValueError("--period and --for must be positive durations")
-    cell = float(args.cell if args.cell is not None else config["query.cell_m"])
+    cell = float(args.cell if args.cell is not None else settings.query.cell_m)
     if not (math.isfinite(cell) and cell > 0):
         raise ValueError(f"--cell must be a positive number of metres, got {cell:g}")
     key = rmw.topic_key(args.domain, args.topic, nav2.OCCUPANCY_GRID, nav2.OCCUPANCY_GRID_HASH)
     stop = stop_event_on_signals()
-    conf = zenoh_config(config, connect=getattr(args, "connect", None))
-    with open_session(conf) as session, QueryPeer(session, site, area) as peer:
+    conf = zenoh_config(settings.bus, connect=getattr(args, "connect", None))
+    trust = Verifier.for_site(settings.site, "trainer")  # the keys of --config, not of the env
+    with open_session(conf) as session, QueryPeer(session, site, area, trust=trust) as peer:
         zid = str(session.info.zid())
         names = [
             rmw.liveliness_token(args.domain, zid, 0, "NN", args.node),
@@ -104,7 +104,7 @@ def _run(args: argparse.Namespace) -> int:
                     stop.wait(0.2)  # no model yet
                     continue
                 now = time.time()
-                mask = _mask(peer.model, now, span, cell, config)
+                mask = _mask(peer.model, now, span, cell, settings.site.bounds)
                 payload = nav2.occupancy_grid_cdr(mask, now, args.frame)
                 sent += 1
                 att = rmw.Attachment(sent, time.time_ns(), gid)
@@ -122,8 +122,10 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _mask(model: Any, now: float, span: float, cell: float, config: Any) -> nav2.Mask:
-    bounds = questions.model_bounds(model, config["site.bounds"])
+def _mask(
+    model: Any, now: float, span: float, cell: float, site_bounds: tuple[float, ...]
+) -> nav2.Mask:
+    bounds = questions.model_bounds(model, site_bounds)
     xe, ye, counts = questions.presence_counts(model, now, now + span, cell, bounds)
     return nav2.mask_from_counts(counts, xe, ye)
 

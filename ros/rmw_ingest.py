@@ -32,12 +32,12 @@ import time
 from collections import OrderedDict, deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from whyte.core.errors import Rejected
+from whyte.core.settings import Ros2Settings, Settings
 from whyte.formats import wire
 from whyte.formats.validation import DeadLetters
 from whyte.ros import bags, rmw
@@ -336,25 +336,18 @@ def live_messages(
 # -- the bus adapter --------------------------------------------------------------------
 
 
-def run(args: Any, config: Any, stop: threading.Event, log: Callable[[str], None]) -> int:
+def run(args: Any, settings: Settings, stop: threading.Event, log: Callable[[str], None]) -> int:
     """Subscribe, decode, spool and publish until `stop`; see the module docstring."""
     import zenoh
 
-    from whyte.core import keys
     from whyte.core.bus import open_session, zenoh_config
     from whyte.ingest import publisher as pub
 
-    site = keys.check_segment(config["site.id"], "site")
-    robot = keys.check_segment(args.robot or config["ingest.robot"], "robot")
-    options = options_from(args, config)
-    bounds = tuple(float(v) for v in config["site.bounds"])
-    dead = DeadLetters(
-        Path(config["ingest.dead_letter_dir"]),
-        max_raw_bytes=config["ingest.dead_letter_max_raw_bytes"],
-        max_total_bytes=config["ingest.dead_letter_max_total_bytes"],
-    )
-    decoder = Decoder(options, bounds, dead, robot)  # type: ignore[arg-type]
-    samples = SampleQueue(config["ros2.queue"])
+    site, robot, ingest = settings.site.id, settings.ingest.robot, settings.ingest
+    options = options_from(args, settings.ros2)
+    bounds = settings.site.bounds
+    decoder = Decoder(options, bounds, DeadLetters.from_settings(ingest), robot)
+    samples = SampleQueue(settings.ros2.queue)
     lost = Ros2Counters()
 
     def on_sample(sample: zenoh.Sample) -> None:  # only copies into the bounded queue
@@ -371,23 +364,23 @@ def run(args: Any, config: Any, stop: threading.Event, log: Callable[[str], None
         except Exception:  # never raise into zenoh
             lost.undecodable += 1
 
-    spool = pub.spool_from_config(config, site, robot)
+    spool = pub.spool_from_settings(ingest, site, robot)
     try:
         first_seq, _ = spool.begin_source(f"ros2|{os.urandom(8).hex()}", time.time())
         key = f"{options.domain}/{rmw.topic_segment(options.topic)}/*/*"  # any type, any hash
         with (
-            open_session(zenoh_config(config)) as session,
-            pub.publisher_from_config(session, config, site, robot, spool, log) as publisher,
+            open_session(zenoh_config(settings.bus)) as session,
+            pub.publisher_from_settings(session, settings, robot, spool, log) as publisher,
         ):
             batcher = Batcher(
                 site,
                 robot,
-                config["ingest.frame"],
-                bounds,  # type: ignore[arg-type]
+                ingest.frame,
+                bounds,
                 first_seq,
-                config["ingest.batch_size"],
-                config["ingest.batch_age_s"],
-                config["ingest.coverage_interval_s"],
+                ingest.batch_size,
+                ingest.batch_age_s,
+                ingest.coverage_interval_s,
                 time.time(),
             )
             subscriber = session.declare_subscriber(key, on_sample)
@@ -397,7 +390,7 @@ def run(args: Any, config: Any, stop: threading.Event, log: Callable[[str], None
             try:
                 messages = live_messages(samples, decoder, batcher, stop, publisher.housekeeping)
                 code = publisher.run(
-                    messages, 0.0, halt, wait=True, timeout_s=config["ros2.flush_timeout_s"]
+                    messages, 0.0, halt, wait=True, timeout_s=settings.ros2.flush_timeout_s
                 )
             finally:
                 subscriber.undeclare()
@@ -427,15 +420,15 @@ def _declare_tokens(session: Any, options: Ros2Options, robot: str, decoder: Dec
     return [session.liveliness().declare_token(name) for name in names]
 
 
-def options_from(args: Any, config: Any) -> Ros2Options:
+def options_from(args: Any, ros2: Ros2Settings) -> Ros2Options:
     """Flags first, then the ``[ros2]`` section of the config."""
     transform = tuple(args.tf) if args.tf else None
     return Ros2Options(
-        topic=args.topic or config["ros2.topic"],
-        type=args.type or config["ros2.type"],
-        domain=int(config["ros2.domain"] if args.domain is None else args.domain),
-        frame=args.frame or config["ros2.frame"],
+        topic=args.topic or ros2.topic,
+        type=args.type or ros2.type,
+        domain=int(ros2.domain if args.domain is None else args.domain),
+        frame=args.frame or ros2.frame,
         transform=transform,  # type: ignore[arg-type]
-        time=args.time or config["ros2.time"],
+        time=args.time or ros2.time,
         msg_defs=tuple(args.msg_def),
     )

@@ -32,9 +32,8 @@ import numpy as np
 
 from whyte.core import helptext
 from whyte.core.errors import DataError
-from whyte.core.keys import check_segment
 from whyte.core.local_days import LocalDays
-from whyte.core.settings import ConfigError, load, parse_overrides
+from whyte.core.settings import ConfigError, Settings, load, parse_overrides
 from whyte.formats.day import DayData
 from whyte.ros import bags
 from whyte.store.day_summary import DayInfo
@@ -49,22 +48,26 @@ def log(message: str) -> None:
     print(f"whyte-store: {message}", file=sys.stderr, flush=True)
 
 
-def resolve(args: argparse.Namespace) -> Any:
+def resolve(args: argparse.Namespace) -> Settings:
     """Settings from --config, the environment, --set, then --data-dir/--site."""
     overrides: dict[str, Any] = parse_overrides(getattr(args, "set", None))
     if getattr(args, "data_dir", None):
         overrides["store.data_dir"] = args.data_dir
     if getattr(args, "site", None):
-        overrides["site.id"] = check_segment(args.site, "--site")
+        overrides["site.id"] = args.site
     return load(args.config, overrides=overrides)
 
 
-def reader(config: Any) -> ShardReader:
-    site = check_segment(config["site.id"], "site")
-    data_dir = Path(config["store.data_dir"])
-    if not data_dir.is_dir():
-        raise StoreError(f"data directory {data_dir} does not exist")
-    return ShardReader(data_dir, site, config["site.tz"])
+def data_dir(settings: Settings) -> Path:
+    """`store.data_dir`, which must exist."""
+    directory = Path(settings.store.data_dir)
+    if not directory.is_dir():
+        raise StoreError(f"data directory {directory} does not exist")
+    return directory
+
+
+def reader(settings: Settings) -> ShardReader:
+    return ShardReader(data_dir(settings), settings.site.id, settings.site.zone.key)
 
 
 # -- ls ----------------------------------------------------------------------------------
@@ -150,10 +153,11 @@ def cmd_verify(args: argparse.Namespace, out: TextIO) -> int:
 
 
 def cmd_repair(args: argparse.Namespace, out: TextIO) -> int:
-    config = resolve(args)
-    site = check_segment(config["site.id"], "site")
-    data_dir = Path(config["store.data_dir"])
-    reports = repair(data_dir, site, config["site.tz"], time.time(), day=args.day)
+    settings = resolve(args)
+    site = settings.site
+    reports = repair(
+        Path(settings.store.data_dir), site.id, site.zone.key, time.time(), day=args.day
+    )
     if args.json:
         json.dump([r.as_dict() for r in reports], out, indent=1)
         out.write("\n")
@@ -176,18 +180,19 @@ def cmd_repair(args: argparse.Namespace, out: TextIO) -> int:
 
 
 def cmd_export(args: argparse.Namespace, out: TextIO) -> int:
-    config = resolve(args)
+    settings = resolve(args)
     day = parse_day(args.day)
     if args.expand is not None and not args.expand > 0:
         raise StoreError(f"--expand must be a positive diameter in metres, got {args.expand}")
-    data = reader(config).read_day(day, expand_m=args.expand)
+    data = reader(settings).read_day(day, expand_m=args.expand)
+    bounds = settings.site.bounds
     spans = watched_spans(data)
     if spans.size:  # the header must hold every detection too (readers check it)
         ends = [float(spans[0, 0]), float(spans[-1, 1]), *_extent(data.t)]
-        domain = (min(ends), max(ends), *_area(data, config["site.bounds"]))
+        domain = (min(ends), max(ends), *_area(data, bounds))
     else:  # nothing watched and nothing seen: the local day, as before
-        local = LocalDays(data.tz or config["site.tz"])
-        domain = (local.start(day), local.end(day), *config["site.bounds"])
+        local = LocalDays(data.tz or settings.site.zone.key)
+        domain = (local.start(day), local.end(day), *bounds)
     if args.json:
         _export_json(data, domain, out)
     elif args.format == "csv":
@@ -309,18 +314,11 @@ def cmd_import(args: argparse.Namespace, out: TextIO) -> int:
     from whyte.store.engine import ShardStore
     from whyte.store.importer import import_files
 
-    config = resolve(args)
-    site = check_segment(config["site.id"], "site")
-    data_dir = Path(config["store.data_dir"])
-    if not data_dir.is_dir():
-        raise StoreError(f"data directory {data_dir} does not exist")
-    with ShardStore(data_dir, site, config["site.tz"]) as store:
+    settings = resolve(args)
+    site = settings.site
+    with ShardStore(data_dir(settings), site.id, site.zone.key) as store:
         results = import_files(
-            args.files,
-            store,
-            config["site.tz"],
-            tuple(config["site.bounds"]),
-            bag=bags.options_from_args(args),
+            args.files, store, site.zone.key, site.bounds, bag=bags.options_from_args(args)
         )
         closed = [] if args.keep_open else store.close_days_before(time.time())
     if args.json:

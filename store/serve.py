@@ -41,7 +41,7 @@ from whyte.core import keys
 from whyte.core.bus import encoding, enqueue_until_stopped, open_session, zenoh_config
 from whyte.core.errors import Rejected
 from whyte.core.processes import peak_rss_bytes
-from whyte.core.settings import ConfigError
+from whyte.core.settings import ConfigError, Settings
 from whyte.core.signing import Signer
 from whyte.formats import tombstone, wire
 from whyte.formats.day import DAY_SCHEMA, DAYS_SCHEMA, day_payload
@@ -63,21 +63,21 @@ class StoreService:
     def __init__(
         self,
         session: zenoh.Session,
-        config: Any,
+        settings: Settings,
         shards: ShardStore,
         ident: str,
         dead_letters: DeadLetters | None = None,
         signer: Signer | None = None,
     ) -> None:
         self.session = session
-        self.config = config
+        self.settings = settings.store
         self.shards = shards
         self.site = shards.site
         self.ident = ident
-        self.limits = store_limits(config)
-        self.dead_letters = dead_letters or DeadLetters(Path(config["store.dead_letter_dir"]))
+        self.limits = store_limits(settings)
+        self.dead_letters = dead_letters or DeadLetters(Path(self.settings.dead_letter_dir))
         self.signer = signer or Signer(None, "store")  # robots trust only signed acks
-        self.queue: queue.Queue = queue.Queue(maxsize=max(1, int(config["store.queue"])))
+        self.queue: queue.Queue = queue.Queue(maxsize=self.settings.queue)
         self.alive: queue.Queue = queue.Queue(maxsize=4096)  # (robot, joined) from liveliness
         self.stop = threading.Event()
         self.counters = dict.fromkeys(
@@ -277,7 +277,7 @@ class StoreService:
         if now - self._last_error_log >= 1.0:
             log(f"store error (nothing unflushed is acknowledged; robots resend): {exc}")
             self._last_error_log = now
-        if now - self._failing_since >= float(self.config["store.error_exit_s"]):
+        if now - self._failing_since >= self.settings.error_exit_s:
             self.fatal = f"writes failing for {now - self._failing_since:.0f} s: {exc}"
 
     def after_work(self, now: float) -> None:
@@ -306,7 +306,7 @@ class StoreService:
             self._last_ack = now
             flushes = self.shards.counters["flushes"]
         self._last_flushes = flushes
-        if now - self._last_repeat >= float(self.config["store.ack_repeat_s"]):
+        if now - self._last_repeat >= self.settings.ack_repeat_s:
             self.publish_acks(sorted(self.shards.acks()))
             self._last_repeat = now
         for day in self.shards.close_due():
@@ -360,7 +360,7 @@ class StoreService:
             keys.all_robots(self.site, "alive"), self.on_alive, history=True
         )
         log(f"serving site {self.site} as {self.ident} into {self.shards.directory}")
-        progress_s = float(self.config["store.progress_s"])
+        progress_s = self.settings.progress_s
         last = time.monotonic()
         try:
             while not stop.is_set() and not self.fatal:
@@ -401,10 +401,10 @@ class StoreService:
         )
 
 
-def store_limits(config: Any) -> Limits:
+def store_limits(settings: Settings) -> Limits:
     """Ingest's limits, with one day more of past: what ingest just passed is not refused here
     because the store sees it a little later (a robot's spool replayed after a long outage)."""
-    limits = Limits.from_config(config)
+    limits = Limits.from_settings(settings)
     return dataclasses.replace(limits, max_past_s=limits.max_past_s + 86_400.0)
 
 
@@ -421,20 +421,19 @@ def log_quarantine(shards: ShardStore) -> None:
         )
 
 
-def run(config: Any, stop: threading.Event) -> int:
-    site = keys.check_segment(config["site.id"], "site")
-    ident = config["store.ident"] or f"{socket.gethostname()}-{os.getpid()}"
-    keys.check_segment(ident, "store.ident")
+def run(settings: Settings, stop: threading.Event) -> int:
+    store = settings.store
+    ident = store.ident or f"{socket.gethostname()}-{os.getpid()}"
+    keys.check_segment(ident, "store.ident")  # the host name, when the setting is empty
     try:
-        policy = SyncPolicy.from_config(config)
         shards = ShardStore(
-            Path(config["store.data_dir"]),
-            site,
-            config["site.tz"],
-            policy,
-            grace_s=float(config["store.close_grace_s"]),
-            quorum=float(config["store.close_quorum"]),
-            idle_s=float(config["store.close_idle_s"]),
+            Path(store.data_dir),
+            settings.site.id,
+            settings.site.zone.key,
+            SyncPolicy.from_settings(store),
+            grace_s=store.close_grace_s,
+            quorum=store.close_quorum,
+            idle_s=store.close_idle_s,
         )
     except (StoreError, ValueError) as exc:
         raise ConfigError(str(exc)) from None
@@ -444,9 +443,9 @@ def run(config: Any, stop: threading.Event) -> int:
             f"{shards.counters['torn_bytes_truncated']}"
         )
         log_quarantine(shards)
-        signer = Signer.from_config(config, "store")  # the key is made on first start
-        with open_session(zenoh_config(config)) as session:
-            code = StoreService(session, config, shards, ident, signer=signer).run(stop)
+        signer = Signer.for_site(settings.site, "store")  # the key is made on first start
+        with open_session(zenoh_config(settings.bus)) as session:
+            code = StoreService(session, settings, shards, ident, signer=signer).run(stop)
     finally:
         with contextlib.suppress(StoreError):
             shards.close()

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+
+from whyte.core.settings import StoreSettings
 
 __all__ = ["SyncPolicy"]
 
@@ -22,10 +23,10 @@ class SyncPolicy:
     fsync: bool = True
 
     @classmethod
-    def from_config(cls, config: Any) -> SyncPolicy:
+    def from_settings(cls, store: StoreSettings) -> SyncPolicy:
         return cls(
-            every_records=int(config["store.sync_every_records"]),
-            every_bytes=int(config["store.sync_every_bytes"]),
-            every_s=float(config["store.sync_every_s"]),
-            fsync=bool(config["store.fsync"]),
+            every_records=store.sync_every_records,
+            every_bytes=store.sync_every_bytes,
+            every_s=store.sync_every_s,
+            fsync=store.fsync,
         )

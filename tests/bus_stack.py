@@ -213,14 +213,14 @@ class Stack:
         from whyte.core.bus import zenoh_config
         from whyte.core.settings import load
 
-        return zenoh_config(load(self.config, environ={}))
+        return zenoh_config(load(self.config, environ={}).bus)
 
     def trust(self, role: str = "trainer"):
         """The verifier of the stack's signatures (its keys directory), as processes use it."""
         from whyte.core.settings import load
         from whyte.core.signing import Verifier
 
-        return Verifier.from_config(load(self.config, environ={}), role)
+        return Verifier.for_site(load(self.config, environ={}).site, role)
 
     def signer(self, role: str = "trainer"):
         """Signs as the stack's `role` (the key the process makes on first start, made now)."""

@@ -280,3 +280,17 @@ def test_refusals_counts_each_refusal_of_a_router_log(tmp_path, capsys):
         "whyte/a/models/main",
     ]
     assert main(["refusals", "--log", str(tmp_path / "missing")]) == 2
+
+
+@needs_openssl
+def test_generate_bounds_every_config_by_the_bus_max_message_bytes_setting(tmp_path):
+    out, bound = tmp_path / "fleet", 1 << 20
+    argv = ["generate", "--inventory", str(EXAMPLE), "--out", str(out)]
+    assert main([*argv, "--set", f"bus.max_message_bytes={bound}"]) == 0
+    robot = out / "lincoln" / "robots" / "lincoln-r1"
+    router = out / "lincoln" / "router"
+    for config in (_json5(robot / "zenoh.json5"), _json5(router / "router.json5")):
+        assert config["transport"]["link"]["rx"]["max_message_size"] == bound
+    for toml in (robot / "whyte.toml", router / "whyte.toml"):
+        assert f"max_message_bytes = {bound}" in toml.read_text()
+    assert main([*argv, "--set", "bus.max_message_bytes=10"]) == 2  # the setting's own rule

@@ -332,9 +332,9 @@ def test_settings_map_to_fit_options():
             "WHYTE_MODEL_BIN_S": "600",
         }
     )
-    options = fit_options(config)
+    options = fit_options(config.model)
     assert options.clusters is None and options.init == "kmeans++" and options.bin_s == 600.0
-    assert fit_options(load(environ={})) == FitOptions()
+    assert fit_options(load(environ={}).model) == FitOptions()
 
 
 def test_the_model_section_defaults_are_fit_options_defaults():

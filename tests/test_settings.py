@@ -1,17 +1,28 @@
 """The settings loader: file, environment, overrides, and the writer tools use."""
 
+import dataclasses
 import json
 import os
 import subprocess
 import sys
+import tomllib
 from dataclasses import FrozenInstanceError
+from pathlib import Path
+from zoneinfo import ZoneInfo
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from whyte.core.settings import (
     SECTIONS,
-    SETTINGS,
+    BusSettings,
     ConfigError,
+    IngestSettings,
+    ModelSettings,
+    Settings,
+    Site,
+    SiteSettings,
     StoreSettings,
     dumps,
     load,
@@ -31,11 +42,11 @@ def test_a_written_config_loads_back_with_environment_and_overrides_on_top(tmp_p
             header="a test config",
         )
     )
-    config = load(path, environ={"WHYTE_INGEST_BATCH_SIZE": "70"}, overrides={"site.id": "lab2"})
-    assert config["site.bounds"] == (0.0, 5.0, 0.0, 4.0)
-    assert config["bus.connect"] == ["tcp/127.0.0.1:7447"]
-    assert config["ingest.spool_dir"] == 'a "quoted" dir'
-    assert config["ingest.batch_size"] == 70 and config["site.id"] == "lab2"
+    settings = load(path, environ={"WHYTE_INGEST_BATCH_SIZE": "70"}, overrides={"site.id": "lab2"})
+    assert settings.site.bounds == (0.0, 5.0, 0.0, 4.0)
+    assert settings.bus.connect == ["tcp/127.0.0.1:7447"]
+    assert settings.ingest.spool_dir == 'a "quoted" dir'
+    assert settings.ingest.batch_size == 70 and settings.site.id == "lab2"
 
 
 def test_unknown_sections_and_keys_are_one_clear_error(tmp_path):
@@ -121,27 +132,12 @@ def test_defaults_then_file_then_environment_then_overrides(tmp_path):
     path.write_text(dumps({"store": {"queue": 10, "progress_s": 3.0}}))
     env = {"WHYTE_STORE_QUEUE": "20", "WHYTE_STORE_PROGRESS_S": "4"}
     flags = parse_overrides(["store.queue=30"])
-    assert load(environ={})["store.queue"] == 512
-    assert load(path, environ={})["store.queue"] == 10
-    assert load(path, environ=env)["store.queue"] == 20
-    config = load(path, environ=env, overrides=flags)
-    assert config["store.queue"] == 30 and config["store.progress_s"] == 4.0
-    assert config.section("store").queue == 30
-    assert load(environ=env, overrides=flags)["store.queue"] == 30
-
-
-def test_typed_sections_agree_with_the_mapping_and_are_frozen():
-    config = load(environ={"WHYTE_STORE_DATA_DIR": "/srv/data", "WHYTE_SITE_ID": "lab"})
-    store = config.section("store")
-    assert isinstance(store, StoreSettings) and store.data_dir == config["store.data_dir"]
-    assert config.section("site").id == "lab"
-    assert dict(config) == {name: config[name] for name in SETTINGS}
-    with pytest.raises(FrozenInstanceError):
-        store.queue = 1  # type: ignore[misc]
-    with pytest.raises(KeyError, match="did you mean"):
-        config.section("stor")
-    with pytest.raises(KeyError, match=r"did you mean 'store\.queue'"):
-        config["store.queu"]
+    assert load(environ={}).store.queue == 512
+    assert load(path, environ={}).store.queue == 10
+    assert load(path, environ=env).store.queue == 20
+    settings = load(path, environ=env, overrides=flags)
+    assert settings.store.queue == 30 and settings.store.progress_s == 4.0
+    assert load(environ=env, overrides=flags).store.queue == 30
 
 
 @pytest.mark.parametrize(
@@ -208,8 +204,9 @@ def test_sensible_edge_values_are_accepted():
             "bus.connect": "tcp/10.0.0.1:7447,tls/[::1]:7448",
         },
     )
-    assert config["bus.connect"] == ["tcp/10.0.0.1:7447", "tls/[::1]:7448"]
-    assert config["ingest.ack_timeout_s"] == -1.0 and config["site.id"] == "lincoln.uk"
+    assert config.bus.connect == ["tcp/10.0.0.1:7447", "tls/[::1]:7448"]
+    assert config.ingest.ack_timeout_s == -1.0 and config.site.id == "lincoln.uk"
+    assert config.site.closed_hours == (19.0, 7.0)
 
 
 def test_rules_across_a_section_and_direct_construction_are_checked():
@@ -221,7 +218,7 @@ def test_rules_across_a_section_and_direct_construction_are_checked():
 
 def test_variables_that_name_no_setting_are_left_alone():
     config = load(environ={"WHYTE_ROUTER_ARGS": "--connect tcp/10.0.2.1:7447", "WHYTE_CHAOS": "1"})
-    assert config["router.listen"] == ["tcp/127.0.0.1:7447"]
+    assert config.router.listen == ["tcp/127.0.0.1:7447"]
 
 
 TYPO = '[store]\ndata_dirr = "x"\n'
@@ -236,12 +233,13 @@ TYPO = '[store]\ndata_dirr = "x"\n'
             {},
             "store.sync_every_records must be a positive integer, got -1",
         ),
-        (["whyte.store", "ls", "--site", ".."], {}, "--site must be"),
+        (["whyte.store", "ls", "--site", ".."], {}, "command line: site.id must be"),
         (["whyte.store", "ls"], {"WHYTE_SITE_ID": ".."}, "WHYTE_SITE_ID: site.id must be"),
         (["whyte.ingest", "serve", "--config", "typo.toml"], {}, "did you mean 'store.data_dir'"),
-        (["whyte.ingest", "publish", "--sim", "--robot", ".."], {}, "robot must be"),
-        (["whyte.query", "--site", "..", "info"], {}, "site must be"),
-        (["whyte.query", "status", "--site", "."], {}, "site must be"),
+        (["whyte.ingest", "publish", "--sim", "--robot", ".."], {}, "ingest.robot must be"),
+        (["whyte.query", "--site", "..", "info"], {}, "command line: site.id must be"),
+        (["whyte.query", "status", "--site", "."], {}, "command line: site.id must be"),
+        (["whyte.trainer", "fit", "x.txt", "--out", "m", "--tz", "Mars"], {}, "site.tz is"),
         (["whyte.deploy.router", "--config", "typo.toml"], {}, "did you mean"),
         (["whyte.trainer", "run-once", "--config", "typo.toml"], {}, "did you mean"),
     ],
@@ -260,3 +258,108 @@ def test_commands_refuse_bad_settings_in_one_line_with_exit_2(tmp_path, argv, en
     )
     assert done.returncode == 2, done.stderr
     assert words in done.stderr and len(done.stderr.strip().splitlines()) == 1, done.stderr
+
+
+# -- typed settings: sections as attributes, the site resolved, each rule in one place --------
+
+
+def test_load_returns_typed_sections_and_the_site_resolved(tmp_path):
+    path = tmp_path / "whyte.toml"
+    path.write_text(
+        dumps({"site": {"id": "lincoln", "tz": "Europe/London", "closed": "22:00-06:30"}})
+    )
+    settings = load(path, environ={"WHYTE_STORE_DATA_DIR": "/srv/data"})
+    assert isinstance(settings, Settings) and settings.source == str(path)
+    assert isinstance(settings.store, StoreSettings) and settings.store.data_dir == "/srv/data"
+    assert isinstance(settings.model, ModelSettings) and settings.model.clusters == 3
+    site = settings.site
+    assert isinstance(site, Site) and site.id == "lincoln"
+    assert site.zone == ZoneInfo("Europe/London") and isinstance(site.zone, ZoneInfo)
+    assert site.bounds == SiteSettings().bounds and site.closed_hours == (22.0, 6.5)
+    assert site.keys_dir == Path("keys") and site.signed is True
+    assert load(environ={}).site.closed_hours is None
+    with pytest.raises(FrozenInstanceError):
+        settings.store = StoreSettings()  # type: ignore[misc]
+    with pytest.raises(FrozenInstanceError):
+        site.id = "x"  # type: ignore[misc]
+
+
+ZONE_WORDS = (
+    "site.tz is invalid: unknown time zone 'Mars/Olympus': expected an IANA name such as "
+    "'Europe/London' or 'UTC'"
+)
+
+
+@pytest.mark.parametrize(
+    "name, value, words",
+    [
+        ("site.tz", "Mars/Olympus", ZONE_WORDS),
+        ("site.id", "a/b", "site.id must be one key segment"),
+        ("bus.max_message_bytes", "1000", "bus.max_message_bytes must be at least 65536, got 1000"),
+    ],
+)
+def test_each_rule_has_one_wording_from_file_environment_and_flags(tmp_path, name, value, words):
+    section, key = name.split(".")
+    path = tmp_path / "whyte.toml"
+    path.write_text(dumps({section: {key: value}}))
+    env = f"WHYTE_{name.upper().replace('.', '_')}"
+    messages = []
+    for kwargs in ({"path": path}, {"environ": {env: value}}, {"overrides": {name: value}}):
+        with pytest.raises(ConfigError) as info:
+            load(**{"environ": {}, **kwargs})
+        messages.append(str(info.value).split(": ", 1)[1])  # less the origin
+    assert messages == [messages[0]] * 3 and messages[0].startswith(words), messages
+
+
+def test_a_zone_is_refused_in_the_same_words_wherever_it_is_read():
+    from whyte.core.timeparse import site_zone
+
+    with pytest.raises(ValueError) as info:
+        site_zone("Mars/Olympus")  # what whyte-query --tz and snapshots' zones go through
+    assert ZONE_WORDS.endswith(str(info.value))
+
+
+def test_a_rule_across_sections_is_checked_once_in_the_settings():
+    too_big = {"ingest.max_bytes": str(1 << 20), "bus.max_message_bytes": str(1 << 19)}
+    words = r"settings: ingest\.max_bytes \(1048576\) must not exceed bus\.max_message_bytes"
+    with pytest.raises(ConfigError, match=words):
+        load(environ={}, overrides=too_big)
+    fine = load(environ={})
+    with pytest.raises(ConfigError, match=words):
+        dataclasses.replace(
+            fine,
+            bus=BusSettings(max_message_bytes=1 << 19),
+            ingest=IngestSettings(max_bytes=1 << 20),
+        )
+
+
+def test_fit_options_take_their_defaults_from_the_model_section():
+    from whyte.trainer.fit import FitOptions
+
+    model, options = ModelSettings(), FitOptions()
+    for f in dataclasses.fields(ModelSettings):
+        expected = getattr(model, f.name)
+        if f.name == "clusters":
+            expected = expected or None  # 0 = choose on held-out days
+        assert getattr(options, f.name) == expected, f.name
+
+
+@given(st.text())
+def test_written_strings_read_back_through_tomllib_and_load(tmp_path_factory, text):
+    document = dumps({"ingest": {"spool_dir": text, "frame": "map"}, "bus": {"connect": [text]}})
+    assert tomllib.loads(document) == {
+        "ingest": {"spool_dir": text, "frame": "map"},
+        "bus": {"connect": [text]},
+    }
+    if text.strip():
+        path = tmp_path_factory.mktemp("toml") / "whyte.toml"
+        path.write_text(dumps({"ingest": {"spool_dir": text}}), encoding="utf-8")
+        assert load(path, environ={}).ingest.spool_dir == text
+
+
+def test_characters_outside_the_basic_plane_and_controls_are_valid_toml():
+    text = 'smile \U0001f600, tab\t, nul\x00, del\x7f, quote " and \\'
+    assert tomllib.loads(dumps({"ingest": {"frame": text}}))["ingest"]["frame"] == text
+    assert "\\ud83d" not in dumps({"ingest": {"frame": text}})  # JSON's escape is not TOML
+    with pytest.raises(ValueError, match="lone surrogate"):
+        dumps({"ingest": {"frame": "\ud83d"}})

@@ -547,11 +547,11 @@ def test_disk_full_during_appends_back_pressures_then_recovers(tmp_path, monkeyp
     assert ShardReader(tmp_path, "s1").verify()[0].ok
 
 
-def test_sync_policy_from_config():
+def test_sync_policy_from_settings():
     from whyte.core.settings import load
 
-    config = load(environ={"WHYTE_STORE_SYNC_EVERY_RECORDS": "7", "WHYTE_STORE_FSYNC": "off"})
-    assert SyncPolicy.from_config(config) == SyncPolicy(7, 16 * 1024 * 1024, 0.2, False)
+    settings = load(environ={"WHYTE_STORE_SYNC_EVERY_RECORDS": "7", "WHYTE_STORE_FSYNC": "off"})
+    assert SyncPolicy.from_settings(settings.store) == SyncPolicy(7, 16 * 1024 * 1024, 0.2, False)
 
 
 def test_a_tombstone_goes_to_the_streams_latest_day_not_todays(tmp_path):

@@ -124,7 +124,7 @@ def test_export_csv_json_and_expand(data_dir):
         (["export", "2026-01-01"], "no shard"),
         (["export", "2026-03-04", "--expand", "-1"], "--expand"),
         (["ls", "--config", "/nonexistent/whyte.toml"], "config file not found"),
-        (["ls", "--site", "../etc"], "site must be"),
+        (["ls", "--site", "../etc"], "site.id must be"),
         (["ls", "--set", "nonsense"], "--set expects"),
     ],
 )

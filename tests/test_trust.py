@@ -15,7 +15,7 @@ from query_helpers import handmade_model, with_version
 
 from whyte.core import signing
 from whyte.core.bus import zenoh_error_text
-from whyte.core.settings import ConfigError
+from whyte.core.settings import ConfigError, load
 from whyte.core.signing import SignatureError, Signer, Verifier
 from whyte.deploy.fleet.cli import main as fleet_main
 from whyte.deploy.router import exposure, is_loopback, router_config
@@ -132,8 +132,8 @@ def test_loopback_endpoints_and_what_an_exposed_router_needs():
 def test_every_session_bounds_the_messages_zenoh_reassembles():
     conf = router_config(["tcp/127.0.0.1:7447"], max_message_bytes=1 << 20)
     assert json.loads(conf.get_json("transport/link/rx/max_message_size")) == 1 << 20
-    with pytest.raises(ConfigError, match="at least 65536"):
-        router_config([], max_message_bytes=10)
+    with pytest.raises(ConfigError, match=r"bus\.max_message_bytes must be at least 65536"):
+        load(environ={}, overrides={"bus.max_message_bytes": "10"})
 
 
 def test_zenoh_errors_lose_their_rust_source_path():

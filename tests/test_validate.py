@@ -148,9 +148,9 @@ def test_dead_letters(tmp_path):
     assert sum(p.stat().st_size for p in (tmp_path / "dl").iterdir()) <= 2000
 
 
-def test_limits_from_config():
+def test_limits_from_settings():
     from whyte.core.settings import load
 
-    config = load(environ={"WHYTE_INGEST_MAX_BATCH": "12"})
-    limits = Limits.from_config(config)
-    assert limits.max_batch == 12 and limits.bounds == tuple(config["site.bounds"])
+    settings = load(environ={"WHYTE_INGEST_MAX_BATCH": "12"})
+    limits = Limits.from_settings(settings)
+    assert limits.max_batch == 12 and limits.bounds == settings.site.bounds

@@ -293,10 +293,7 @@ def daily_watch(t, tz: str = "UTC") -> np.ndarray:
 
 
 def _local_days(tz: str) -> LocalDays:
-    try:
-        return LocalDays(tz)
-    except ValueError:
-        raise ValueError(f"unknown time zone {tz!r}") from None
+    return LocalDays(tz)  # ValueError in `site_zone`'s words for an unknown zone
 
 
 def _spans_array(spans, name: str) -> np.ndarray:

@@ -25,6 +25,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from whyte.core.settings import ModelSettings
 from whyte.query.disc import DEFAULT_POINTS, disc_covariance, disc_stencil
 from whyte.query.model import WhyteModel, project_time
 from whyte.trainer.domain import DAY_S, Domain, _near_mask, merge_spans
@@ -42,27 +43,29 @@ from whyte.trainer.select import Tools, select_structure
 
 Progress = Callable[[str], None] | None
 KEEP_MEMBERSHIPS = 1 << 24  # grid values (128 MiB) up to which one pass serves α and the RMSD
+_MODEL = ModelSettings()  # the `[model]` defaults: one source for the settings and the fit
 
 
 @dataclass(frozen=True)
 class FitOptions:
-    """Hyper-parameters of `fit` (defaults suit people in buildings)."""
+    """Hyper-parameters of `fit` (defaults suit people in buildings); those that are settings
+    take their defaults from the `[model]` section's."""
 
-    clusters: int | None = 3  # None: choose on held-out days from cluster_range
+    clusters: int | None = _MODEL.clusters or None  # None: choose on held-out days (cluster_range)
     cluster_range: tuple[int, int] = (1, 6)
-    min_period_s: float = 4 * 3600.0
-    max_period_s: float = 14 * DAY_S
-    max_periods: int = 4
+    min_period_s: float = _MODEL.min_period_s
+    max_period_s: float = _MODEL.max_period_s
+    max_periods: int = _MODEL.max_periods
     screen: int = 0  # >0: shortlist this many per ranking and pick by RMSD (slower)
     periods_s: tuple[float, ...] | None = None  # fixed periods: no search
     offer_periods_s: tuple[float, ...] = ()  # further periods the selection tries (e.g. shifts)
-    disc_diameter_m: float = 0.5
+    disc_diameter_m: float = _MODEL.disc_diameter_m
     stencil_points: int = DEFAULT_POINTS
-    init: str = "poisson"
+    init: str = _MODEL.init
     n_init: int = 3  # starts per step; the lowest training RMSD wins
-    cell_m: float = 0.5
-    bin_s: float = 1800.0
-    seed: int = 0
+    cell_m: float = _MODEL.cell_m
+    bin_s: float = _MODEL.bin_s
+    seed: int = _MODEL.seed
     max_iter: int = 300
     tol: float = 1e-5
     reg_covar: float = 1e-6
@@ -73,8 +76,8 @@ class FitOptions:
     poisson_iter: int = 0  # Poisson-likelihood iterations over the observed domain (em.py)
     space: str = "data"  # "data": cells near detections; "bounds": the whole rectangle
     time_floor_s: float = 0.0  # temporal smoothing floor: least spread of a kernel in time, s
-    select: bool = True  # choose the structure by forward validation (select.py)
-    select_budget_s: float = 120.0  # wall-time bound of that search
+    select: bool = _MODEL.select  # choose the structure by forward validation (select.py)
+    select_budget_s: float = _MODEL.select_budget_s  # wall-time bound of that search
     select_stages: tuple[str, ...] = ("periods", "clusters", "floor", "poisson")  # what it varies
 
     def __post_init__(self) -> None:

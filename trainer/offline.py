@@ -17,12 +17,10 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
 
-from whyte.core.keys import check_segment
-from whyte.core.settings import ConfigError, load
+from whyte.core.settings import ConfigError, Settings, load
 from whyte.formats.files import TextData, TextDataError, read_detections, watched_spans
 from whyte.ros import bags
 
@@ -48,23 +46,13 @@ def add_fit_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_fit(args: argparse.Namespace) -> int:
 
-    config = load(args.config)
-    tz = args.tz or config["site.tz"]
-    try:
-        site = check_segment(args.site or config["site.id"], "site")
-        area = check_segment(args.area or config["trainer.area"], "area")
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
-    try:
-        ZoneInfo(tz)
-    except (ValueError, ZoneInfoNotFoundError):
-        raise ConfigError(f"--tz: unknown time zone {tz!r}") from None
-    closed = config["site.closed"] if args.closed is None else args.closed
+    settings = load(args.config, overrides=_flag_overrides(args))
+    site, area, tz = settings.site.id, settings.trainer.area, settings.site.zone.key
     if args.version < 0:
         raise ConfigError(f"--version must be >= 0, got {args.version}")
     bag = bags.options_from_args(args)
     files = [read_detections(path, args.weighted, bag) for path in args.files]
-    data = fit_files(files, tz, closed, args.version, site, area, config)
+    data = fit_files(files, settings, args.version)
     try:
         Path(args.out).write_bytes(data)
     except OSError as exc:
@@ -73,9 +61,16 @@ def run_fit(args: argparse.Namespace) -> int:
     return 0
 
 
-def fit_files(
-    files: list[TextData], tz: str, closed: str, version: int, site: str, area: str, config
-) -> bytes:
+def _flag_overrides(args: argparse.Namespace) -> dict[str, str]:
+    """--site, --area, --tz and --closed as the settings they stand for (checked by their rules)."""
+    flags = {"site.id": args.site, "trainer.area": args.area, "site.tz": args.tz}
+    overrides = {name: value for name, value in flags.items() if value}
+    if args.closed is not None:  # "" = no closed hours
+        overrides["site.closed"] = args.closed
+    return overrides
+
+
+def fit_files(files: list[TextData], settings: Settings, version: int) -> bytes:
     """The snapshot of a model fitted on `files` (see the module docstring)."""
     from whyte.query import snapshot
     from whyte.trainer.domain import Domain
@@ -83,7 +78,8 @@ def fit_files(
     from whyte.trainer.jobs import coverage_metadata
     from whyte.trainer.settings import fit_options
 
-    options = fit_options(config)
+    options = fit_options(settings.model)
+    tz, closed = settings.site.zone.key, settings.site.closed
     t = np.concatenate([f.t for f in files])
     if t.size == 0:
         raise TextDataError("the files hold no detections")
@@ -99,7 +95,7 @@ def fit_files(
         print(f"fit: {line}", file=sys.stderr, flush=True)
 
     model = fit(t, x, y, weights=w, domain=domain, options=options, progress=progress)
-    meta = coverage_metadata(t, spans, tz, closed, site, area)
+    meta = coverage_metadata(t, spans, tz, closed, settings.site.id, settings.trainer.area)
     return snapshot.dumps(model, version, bounds=list(bounds), **meta)
 
 

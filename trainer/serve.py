@@ -20,14 +20,13 @@ import threading
 import time
 from datetime import datetime
 from pathlib import Path
-from zoneinfo import ZoneInfo
 
 import zenoh
 
 from whyte.core import keys
 from whyte.core.bus import encoding, open_session, zenoh_config
 from whyte.core.processes import peak_rss_bytes
-from whyte.core.settings import Config, ConfigError, load
+from whyte.core.settings import ConfigError, Settings, load
 from whyte.core.signing import SignatureError, Signer, Verifier
 from whyte.query import snapshot
 from whyte.trainer.day_source import DaySource
@@ -64,14 +63,14 @@ class SnapshotArchive:
         self.verifier = verifier or Verifier(None, "trainer", required=False)
 
     @classmethod
-    def from_config(cls, config: Config) -> SnapshotArchive:
-        site, area = config["site.id"], config["trainer.area"]
+    def from_settings(cls, settings: Settings) -> SnapshotArchive:
+        site, area = settings.site, settings.trainer.area
         return cls(
-            Path(config["trainer.snapshot_dir"]),
+            Path(settings.trainer.snapshot_dir),
             area,
-            keys.model(site, area),
-            Signer.from_config(config, "trainer"),
-            Verifier.from_config(config, "trainer"),
+            keys.model(site.id, area),
+            Signer.for_site(site, "trainer"),
+            Verifier.for_site(site, "trainer"),
         )
 
     def attachment(self, data: bytes) -> bytes | None:
@@ -136,8 +135,8 @@ def plan(source: DaySource, days: int, handled_through: str | None) -> tuple[lis
 class Trainer:
     """Decides when to retrain, runs fits in a worker, publishes and archives snapshots."""
 
-    def __init__(self, config: Config, source: DaySource, archive: SnapshotArchive) -> None:
-        self.config = config
+    def __init__(self, settings: Settings, source: DaySource, archive: SnapshotArchive) -> None:
+        self.settings = settings
         self.source = source
         self.archive = archive
         self.requests: queue.Queue[str] = queue.Queue()
@@ -157,10 +156,10 @@ class Trainer:
         self.requests.put(str(sample.key_expr).split("/")[-2])
 
     def due_by_clock(self, now: float) -> bool:
-        hour = int(self.config["trainer.retrain_hour"])
+        hour = self.settings.trainer.retrain_hour
         if hour < 0:
             return False
-        local = datetime.fromtimestamp(now, ZoneInfo(self.config["site.tz"]))
+        local = datetime.fromtimestamp(now, self.settings.site.zone)
         stamp = local.strftime("%Y-%m-%d")
         if local.hour == hour and self._last_hour_run != stamp:
             self._last_hour_run = stamp
@@ -175,7 +174,7 @@ class Trainer:
         """
         if self.pending is not None:
             return False
-        train, holdout = plan(self.source, int(self.config["trainer.days"]), self.handled_through)
+        train, holdout = plan(self.source, self.settings.trainer.days, self.handled_through)
         if not train:
             since = f" since {self.handled_through}" if self.handled_through else " yet"
             log(f"not retraining: no newly closed day{since}")
@@ -189,7 +188,7 @@ class Trainer:
                 + (f"; {holdout} is held out to score the next fit" if holdout else "")
             )
             return False
-        job = build_job(self.config, self.source, train, holdout, self.latest)
+        job = build_job(self.settings, self.source, train, holdout, self.latest)
         log(
             f"fitting v{job.version} on {len(train)} day(s) {train[0]}..{train[-1]}"
             + (f", holding out {holdout}" if holdout else "")
@@ -364,12 +363,12 @@ def _fit_in_worker(job: Job, sender) -> None:
         sender.close()
 
 
-def serve(config: Config, source: DaySource | None, stop: threading.Event, ident: str) -> int:
+def serve(settings: Settings, source: DaySource | None, stop: threading.Event, ident: str) -> int:
     """Serve until `stop`; `source` None reads the shards over this process's session."""
-    site, area = config["site.id"], config["trainer.area"]
-    archive = SnapshotArchive.from_config(config)
-    with open_session(zenoh_config(config)) as session:
-        trainer = Trainer(config, source or _source(config, session), archive)
+    site, area = settings.site.id, settings.trainer.area
+    archive = SnapshotArchive.from_settings(settings)
+    with open_session(zenoh_config(settings.bus)) as session:
+        trainer = Trainer(settings, source or _source(settings, session), archive)
         trainer.status_key = keys.status(site, "trainer", ident)
         publisher = session.declare_publisher(
             keys.model(site, area),
@@ -380,7 +379,7 @@ def serve(config: Config, source: DaySource | None, stop: threading.Event, ident
             session.declare_queryable(keys.model(site, area), trainer.answer_latest, complete=True),
             session.declare_queryable(keys.status(site, "trainer", ident), trainer.answer_status),
         ]
-        if config["trainer.on_day_closed"]:
+        if settings.trainer.on_day_closed:
             entities.append(
                 session.declare_subscriber(keys.all_days_closed(site), trainer.on_day_closed)
             )
@@ -419,35 +418,37 @@ def _loop(trainer: Trainer, publisher: zenoh.Publisher, stop: threading.Event) -
 # -- command line (the arguments are declared in trainer.cli) ----------------------------
 
 
-def _source(config: Config, session: zenoh.Session | None) -> DaySource:
+def _source(settings: Settings, session: zenoh.Session | None) -> DaySource:
     from whyte.trainer.day_source import BusSource, LocalSource
 
-    if config["trainer.source"] == "local":
-        return LocalSource(Path(config["store.data_dir"]), config["site.id"], config["site.tz"])
+    site = settings.site
+    if settings.trainer.source == "local":
+        return LocalSource(Path(settings.store.data_dir), site.id, site.zone.key)
     assert session is not None  # trainer.source is "bus" (the settings allow no other)
-    return BusSource(session, config["site.id"])
+    return BusSource(session, site.id)
 
 
 def run_serve(args) -> int:
     from whyte.core.bus import stop_event_on_signals
 
-    config = load(args.config)
+    settings = load(args.config)
     stop = stop_event_on_signals()
     ident = f"{socket.gethostname()}-{os.getpid()}"
-    if config["trainer.source"] == "local":
-        return serve(config, _source(config, None), stop, ident)
+    if settings.trainer.source == "local":
+        return serve(settings, _source(settings, None), stop, ident)
     # the bus source shares the serving session: opened inside serve()
-    return serve(config, None, stop, ident)
+    return serve(settings, None, stop, ident)
 
 
 def run_once(args) -> int:
-    config = load(args.config)
-    site, area = config["site.id"], config["trainer.area"]
-    archive = SnapshotArchive.from_config(config)
-    needs_bus = args.publish or config["trainer.source"] == "bus"
-    with open_session(zenoh_config(config)) if needs_bus else contextlib.nullcontext() as session:
-        source = _source(config, session)
-        train, holdout = plan(source, int(config["trainer.days"]), None)
+    settings = load(args.config)
+    site, area = settings.site.id, settings.trainer.area
+    archive = SnapshotArchive.from_settings(settings)
+    needs_bus = args.publish or settings.trainer.source == "bus"
+    bus = open_session(zenoh_config(settings.bus)) if needs_bus else contextlib.nullcontext()
+    with bus as session:
+        source = _source(settings, session)
+        train, holdout = plan(source, settings.trainer.days, None)
         if not train:
             raise ConfigError("no closed days to train on")
         print(
@@ -456,7 +457,7 @@ def run_once(args) -> int:
             file=sys.stderr,
             flush=True,
         )
-        job = build_job(config, source, train, holdout, archive.latest())
+        job = build_job(settings, source, train, holdout, archive.latest())
         outcome = run(job, progress=lambda line: print(f"  {line}", file=sys.stderr, flush=True))
         if args.out and outcome.snapshot is not None:
             Path(args.out).write_bytes(outcome.snapshot)
@@ -483,7 +484,7 @@ def run_once(args) -> int:
 
 
 def build_job(
-    config: Config,
+    settings: Settings,
     source: DaySource,
     train: list[str],
     holdout: str | None,
@@ -493,14 +494,14 @@ def build_job(
     return Job(
         train=[source.read(day) for day in train],
         holdout=source.read(holdout) if holdout else None,
-        bounds=tuple(config["site.bounds"]),
-        closed_hours=config["site.closed"],
-        tz=config["site.tz"],
-        options=fit_options(config),
+        bounds=settings.site.bounds,
+        closed_hours=settings.site.closed,
+        tz=settings.site.zone.key,
+        options=fit_options(settings.model),
         version=(latest[0] if latest else 0) + 1,
         current=latest[1] if latest else None,
-        policy=config["trainer.publish_if"],
-        tolerance=float(config["trainer.tolerance"]),
-        site=config["site.id"],
-        area=config["trainer.area"],
+        policy=settings.trainer.publish_if,
+        tolerance=settings.trainer.tolerance,
+        site=settings.site.id,
+        area=settings.trainer.area,
     )

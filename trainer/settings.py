@@ -1,19 +1,18 @@
 """The `[model]` settings as the fit's options.
 
 The section itself (`ModelSettings`) is in the shared table of
-`whyte.core.settings`, which cannot import the fit; its defaults equal
-`FitOptions`' (tested). `model.clusters = 0` means "choose on held-out days".
+`whyte.core.settings`, which cannot import the fit; `FitOptions` takes its
+defaults from the section's. `model.clusters = 0` means "choose on held-out days".
 """
 
 from __future__ import annotations
 
-from whyte.core.settings import Config
+from whyte.core.settings import ModelSettings
 from whyte.trainer.fit import FitOptions
 
 
-def fit_options(config: Config) -> FitOptions:
-    """FitOptions from resolved settings."""
-    model = config.section("model")
+def fit_options(model: ModelSettings) -> FitOptions:
+    """FitOptions from the resolved `[model]` section."""
     return FitOptions(
         clusters=None if model.clusters == 0 else model.clusters,
         min_period_s=model.min_period_s,

@@ -48,7 +48,6 @@ import itertools
 from dataclasses import dataclass
 from typing import Any
 
-from whyte.core.bus import DEFAULT_MAX_MESSAGE_BYTES
 from whyte.deploy.fleet.inventory import Inventory, Site, detections_read, models_read
 
 ROOT = "whyte"
@@ -319,8 +318,9 @@ def endpoint(host: str, port: int) -> str:
     return f"tls/[{host}]:{port}" if ":" in host else f"tls/{host}:{port}"
 
 
-def client_config(site: Site, cred: Credentials) -> dict[str, Any]:
-    """A robot's or a service's zenoh config: a TLS (mTLS) client of its site router."""
+def client_config(site: Site, cred: Credentials, max_message_bytes: int) -> dict[str, Any]:
+    """A robot's or a service's zenoh config: a TLS (mTLS) client of its site router, which
+    drops messages bigger than `max_message_bytes` (`bus.max_message_bytes`)."""
     return {
         "mode": "client",
         "connect": {"endpoints": [endpoint(site.host, site.port)]},
@@ -341,14 +341,14 @@ def client_config(site: Site, cred: Credentials) -> dict[str, Any]:
                 "tx": {
                     "queue": {"congestion_control": {"block": {"wait_before_close": 10_000_000}}}
                 },
-                "rx": {"max_message_size": DEFAULT_MAX_MESSAGE_BYTES},
+                "rx": {"max_message_size": max_message_bytes},
             },
         },
     }
 
 
 def router_config(
-    inv: Inventory, site: Site, cred: Credentials, dictionary_file: str
+    inv: Inventory, site: Site, cred: Credentials, dictionary_file: str, max_message_bytes: int
 ) -> dict[str, Any]:
     """A site router: TLS listener with mTLS, user/password dictionary, ACL, router links."""
     connect = [endpoint(inv.site(b).host, inv.site(b).port) for a, b in inv.links() if a == site.id]
@@ -376,7 +376,7 @@ def router_config(
                 }
             },
             # a hostile 900 MB put is dropped before it is reassembled (bus.max_message_bytes)
-            "link": {"tls": tls, "rx": {"max_message_size": DEFAULT_MAX_MESSAGE_BYTES}},
+            "link": {"tls": tls, "rx": {"max_message_size": max_message_bytes}},
         },
         "access_control": access_control(identities(inv, site)),
     }

@@ -39,7 +39,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from whyte.core import helptext, signing
-from whyte.core.bus import DEFAULT_MAX_MESSAGE_BYTES
+from whyte.core.settings import BusSettings, ConfigError, parse_overrides
+from whyte.core.settings import load as load_settings
 from whyte.core.settings import dumps as dump_toml
 from whyte.deploy.fleet import acl
 from whyte.deploy.fleet.acl import Credentials
@@ -218,7 +219,7 @@ def ensure_identity(out: Path, bundle: Bundle, days: int, fresh_ca: bool) -> Cre
     )
 
 
-def whyte_toml(inv: Inventory, bundle: Bundle, prefix: Path) -> str:
+def whyte_toml(inv: Inventory, bundle: Bundle, prefix: Path, bus: BusSettings) -> str:
     """The whyte settings this identity needs (merge with the site's own deploy/whyte.toml)."""
     site = bundle.site
     own = prefix / bundle.rel
@@ -234,7 +235,7 @@ def whyte_toml(inv: Inventory, bundle: Bundle, prefix: Path) -> str:
             "connect": [acl.endpoint(site.host, site.port)],
             "multicast": False,
             "zenoh_config": str(own / "zenoh.json5"),
-            "max_message_bytes": DEFAULT_MAX_MESSAGE_BYTES,
+            "max_message_bytes": bus.max_message_bytes,
         },
     }
     if bundle.is_router:
@@ -284,8 +285,12 @@ def install_keys(inv: Inventory, out: Path, bundle: Bundle) -> list[Path]:
     return written
 
 
-def generate(inv: Inventory, out: Path, prefix: Path | None = None) -> list[Path]:
-    """Write every artefact of the fleet into `out`; returns the files written."""
+def generate(
+    inv: Inventory, out: Path, prefix: Path | None = None, bus: BusSettings | None = None
+) -> list[Path]:
+    """Write every artefact of the fleet into `out`; returns the files written. `bus` (the
+    `[bus]` settings, default theirs) bounds the messages of every zenoh config written."""
+    bus = bus or BusSettings()
     out = out.resolve()
     prefix = prefix or out
     (out / "ca").mkdir(parents=True, exist_ok=True)
@@ -303,15 +308,15 @@ def generate(inv: Inventory, out: Path, prefix: Path | None = None) -> list[Path
             accepted = [i.name for i in acl.identities(inv, b.site)]
             write_private(directory / "users.txt", acl.dictionary(passwords, accepted))
             config = acl.router_config(
-                inv, b.site, creds[b.name], str(prefix / b.rel / "users.txt")
+                inv, b.site, creds[b.name], str(prefix / b.rel / "users.txt"), bus.max_message_bytes
             )
             target = directory / "router.json5"
             written.append(directory / "users.txt")
         else:
-            config = acl.client_config(b.site, creds[b.name])
+            config = acl.client_config(b.site, creds[b.name], bus.max_message_bytes)
             target = directory / "zenoh.json5"
         write_private(target, _json5_header(b) + json.dumps(config, indent=2) + "\n")
-        (directory / "whyte.toml").write_text(whyte_toml(inv, b, prefix))
+        (directory / "whyte.toml").write_text(whyte_toml(inv, b, prefix, bus))
         written += [target, directory / "whyte.toml", *install_keys(inv, out, b)]
     summary = out / "README.md"
     summary.write_text(summary_text(inv, prefix))
@@ -422,6 +427,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="output directory, created (default: %(default)s, ignored by git)",
     )
     gen.add_argument("--prefix", help="where OUT is installed on the machines (default: OUT)")
+    _add_settings_arguments(gen)
     chk = sub.add_parser("check", help="parse the inventory and print its links and identities")
     chk.add_argument("--inventory", required=True, help="fleet inventory TOML")
     ref = sub.add_parser("refusals", help="list the ACL refusals in a router log (RUST_LOG trace)")
@@ -440,9 +446,19 @@ def build_parser() -> argparse.ArgumentParser:
         rot.add_argument("--prefix", help="where OUT is installed on the machines (default: OUT)")
         rot.add_argument("--site", required=True, help="site id")
         rot.add_argument("--role", required=True, choices=signing.ROLES)
+        _add_settings_arguments(rot)
         if verb == "retire-key":
             rot.add_argument("--key-id", required=True, help="16 hex digits (rotate-key prints it)")
     return parser
+
+
+def _add_settings_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--config", help="whyte TOML config whose [bus] settings (max_message_bytes) they follow"
+    )
+    parser.add_argument(
+        "--set", action="append", metavar="SECTION.KEY=VALUE", help="override a setting"
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -454,10 +470,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "check":
             print(summary_text(inv, Path("PREFIX")))
             return 0
+        bus = load_settings(args.config, overrides=parse_overrides(args.set)).bus
         if args.command in ("rotate-key", "retire-key"):
             _change_key(inv, args)
-        written = generate(inv, Path(args.out), Path(args.prefix) if args.prefix else None)
-    except InventoryError as exc:
+        written = generate(inv, Path(args.out), Path(args.prefix) if args.prefix else None, bus)
+    except (InventoryError, ConfigError) as exc:
         log(f"error: {exc}")
         return 2
     except (FleetError, OSError) as exc:

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
 
+from whyte.core.timeparse import site_zone
 from whyte.trainer.domain import parse_closed_hours
 
 DAY_S = 86_400.0
@@ -74,11 +74,9 @@ def _positive_list(text: str, flag: str, what: str) -> tuple[float, ...]:
 def check_options(options: EvalOptions) -> None:
     """Raise EvaluationError for options that cannot work."""
     try:
-        ZoneInfo(options.tz)
-    except (ZoneInfoNotFoundError, ValueError):
-        raise EvaluationError(
-            f"--tz: unknown time zone {options.tz!r} (expected an IANA name such as Europe/London)"
-        ) from None
+        site_zone(options.tz)
+    except ValueError as exc:
+        raise EvaluationError(f"--tz: {exc}") from None
     if options.closed:
         try:
             parse_closed_hours(options.closed)
