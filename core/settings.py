@@ -6,15 +6,19 @@ whole file against that table, whichever process reads it: an unknown section
 or key is refused with the nearest valid name, and every value is parsed and
 checked by its field's own rule. A setting ``store.data_dir`` is ``[store]
 data_dir = ...`` in TOML, ``WHYTE_STORE_DATA_DIR`` in the environment and
-``--set store.data_dir=...`` on a command line. The README's settings table
-is ``markdown_table()`` (checked by ``tests/test_docs.py``).
+``--set store.data_dir=...`` on a command line. ``load`` returns one frozen
+``Settings``: each section as an attribute (``settings.store.data_dir``),
+``[site]`` resolved as a ``Site`` (its zone a ``ZoneInfo``), and the rules
+across sections checked there, once (docs/configuration.md). The documented
+settings table is ``markdown_table()`` (checked by ``tests/test_docs.py``).
 
 A new setting is a field of its section, ``setting(default, help, check)``
-(a new section is a dataclass and a row of ``SECTIONS``), a line in
-``deploy/whyte.toml`` and the README's table regenerated (``python -c "from
-whyte.core.settings import markdown_table; print(markdown_table())"``).
+(a new section is a dataclass, a row of ``SECTIONS`` and a field of
+``Settings``), a line in ``deploy/whyte.toml`` and the table regenerated
+(``python -c "from whyte.core.settings import markdown_table;
+print(markdown_table())"``).
 
-Kept light on purpose (stdlib and ``whyte.query`` only): query peers on
+Kept light on purpose (stdlib and ``whyte.core`` only): query peers on
 robots import it.
 """
 

@@ -278,6 +278,7 @@ def test_load_returns_typed_sections_and_the_site_resolved(tmp_path):
     assert site.bounds == SiteSettings().bounds and site.closed_hours == (22.0, 6.5)
     assert site.keys_dir == Path("keys") and site.signed is True
     assert load(environ={}).site.closed_hours is None
+    assert [f.name for f in dataclasses.fields(Settings)] == [*SECTIONS, "source"]
     with pytest.raises(FrozenInstanceError):
         settings.store = StoreSettings()  # type: ignore[misc]
     with pytest.raises(FrozenInstanceError):
