@@ -72,7 +72,11 @@ def test_the_example_inventory_parses():
         (lambda d: d["site"][0].update(share_detections_with=["mars"]), "unknown site 'mars'"),
         (lambda d: d["fleet"].update(topology="hub"), "fleet.hub"),
         (lambda d: d["site"][0].update(colour="red"), "unknown key 'colour'"),
-        (lambda d: d["site"][0].update(bounds=[1, 0, 0, 1]), "xmin < xmax"),
+        (
+            lambda d: d["site"][0].update(bounds=[1, 0, 0, 1]),
+            "site.bounds is invalid: expected .* min < max",
+        ),
+        (lambda d: d["site"][0].update(tz="Mars/Olympus"), "site.tz is invalid: unknown time zone"),
     ],
 )
 def test_bad_inventories_are_refused_with_one_clear_line(change, message):

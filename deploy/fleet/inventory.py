@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from whyte.core.keys import check_segment
+from whyte.core.settings import SETTINGS, ConfigError
 
 ROLES = ("store", "ingest", "trainer", "query")
 TOPOLOGIES = ("mesh", "hub")
@@ -153,8 +154,8 @@ def _site(raw: dict[str, Any], index: int) -> Site:
         host=host,
         port=port,
         listen_host=listen_host,
-        tz=str(raw.get("tz", "UTC")),
-        bounds=_bounds(raw.get("bounds"), where),
+        tz=_setting("site.tz", raw.get("tz"), where),
+        bounds=_setting("site.bounds", raw.get("bounds"), where),
         robots=tuple(
             _name(r, f"{where} robot") for r in _list(raw.get("robots", []), f"{where} robots")
         ),
@@ -291,16 +292,11 @@ def _endpoint(value: Any, where: str) -> tuple[str, int]:
     return host, int(port)
 
 
-def _bounds(value: Any, where: str) -> tuple[float, float, float, float]:
-    if value is None:
-        return (-8.0, 10.0, -2.0, 15.0)
-    if (
-        not isinstance(value, list)
-        or len(value) != 4
-        or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
-    ):
-        raise InventoryError(f"{where} bounds must be [xmin, xmax, ymin, ymax], got {value!r}")
-    xmin, xmax, ymin, ymax = (float(v) for v in value)
-    if not (xmin < xmax and ymin < ymax):
-        raise InventoryError(f"{where} bounds must have xmin < xmax and ymin < ymax")
-    return (xmin, xmax, ymin, ymax)
+def _setting(name: str, value: Any, where: str) -> Any:
+    """`value` (None: the setting's default) checked by the rule of the whyte setting `name`,
+    the one the generated whyte.toml is loaded with."""
+    setting = SETTINGS[name]
+    try:
+        return setting.value(setting.default if value is None else value, where)
+    except ConfigError as exc:
+        raise InventoryError(str(exc)) from None
