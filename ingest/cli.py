@@ -70,7 +70,7 @@ def publish(args: argparse.Namespace, stop: threading.Event) -> int:
         raise ConfigError(f"--speed must be >= 0, got {args.speed}")
     spool = pub.spool_from_settings(settings.ingest, site, robot)
     try:
-        return _publish(args, settings, site, robot, spool, stop)
+        return _publish(args, settings, spool, stop)
     finally:
         spool.close()
 
@@ -82,16 +82,11 @@ def _settings(args: argparse.Namespace) -> Settings:
 
 
 def _publish(
-    args: argparse.Namespace,
-    settings: Settings,
-    site: str,
-    robot: str,
-    spool: Spool,
-    stop: threading.Event,
+    args: argparse.Namespace, settings: Settings, spool: Spool, stop: threading.Event
 ) -> int:
     from whyte.ingest import publisher as pub
 
-    ingest = settings.ingest
+    site, robot, ingest = settings.site.id, settings.ingest.robot, settings.ingest
     source, first_seq = _source(args, settings, robot, spool)
     planned = pub.plan(source, ingest.batch_size, ingest.batch_age_s, ingest.coverage_interval_s)
     messages = pub.encoded(
