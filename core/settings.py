@@ -157,7 +157,7 @@ def _parser_like(default: Any) -> Callable[[Any], Any]:
 @dataclass(frozen=True)
 class Check:
     """What values of a setting make sense: `test` raises ValueError("must be ..."), `rule`
-    says it in the README's table."""
+    says it in docs/settings.md's table."""
 
     rule: str
     test: Callable[[Any], None]
@@ -261,7 +261,7 @@ FRACTION_BELOW_ONE = Check("[0, 1)", _fraction_below_one)
 def setting(
     default: T, help: str, check: Check | None = None, parse: Callable[[Any], Any] | None = None
 ) -> T:
-    """A field of a section: its default, its help (the README's meaning column), how a TOML
+    """A field of a section: its default, its help (docs/settings.md's meaning column), how a TOML
     value or environment text becomes a value (`parse`, by the default's type unless given)
     and which values are valid (`check`)."""
     metadata = {"help": help, "parse": parse or _parser_like(default), "check": check}
@@ -723,7 +723,7 @@ class Setting:
 
     @property
     def rule(self) -> str:
-        """The valid values in words (the README's table)."""
+        """The valid values in words (docs/settings.md's table)."""
         kind = _KINDS.get(self.parse, "text")
         if self.check is None:
             return kind
@@ -913,7 +913,7 @@ def _read_toml(path: Path) -> dict[str, Any]:
     return _parsed(raw, str(path))
 
 
-# -- writers: a TOML file for tools, the README's table -----------------------------------------
+# -- writers: a TOML file for tools, docs/settings.md's table-------------------------------------
 
 
 def dumps(sections: Mapping[str, Mapping[str, Any]], header: str = "") -> str:
@@ -961,7 +961,7 @@ def _toml_string(text: str) -> str:
 
 
 def markdown_table() -> str:
-    """The README's settings table: every setting, its default as TOML, the valid values,
+    """docs/settings.md's settings table: every setting, its default as TOML, the valid values,
     its variable and help."""
     rows = ["| setting | default | valid | environment | meaning |", "|---|---|---|---|---|"]
     rows += [
