@@ -913,7 +913,7 @@ def _read_toml(path: Path) -> dict[str, Any]:
     return _parsed(raw, str(path))
 
 
-# -- writers: a TOML file for tools, docs/settings.md's table-------------------------------------
+# -- writers: a TOML file for tools, docs/settings.md's table ---------------------------------
 
 
 def dumps(sections: Mapping[str, Mapping[str, Any]], header: str = "") -> str:
