@@ -1,30 +1,22 @@
-"""Validation of incoming messages, and the dead-letter file for what is refused.
+"""Validation of incoming messages: what ingest accepts, and why it refuses the rest.
 
 `validate` is pure (bytes, site, limits, clock value in; a message or
-`Rejected` out). `DeadLetters` is the only I/O here: an append-only msgpack
-stream per process and UTC day holding the (bounded) raw bytes, the reason,
-the robot and seq when known, the key and the time of every rejection.
+`Rejected` out). What is refused is kept in the dead-letter file
+(`formats.dead_letters`).
 """
 
 from __future__ import annotations
 
-import os
-import socket
-import time
-from collections.abc import Iterator
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
 
-import msgpack
 import numpy as np
 
 from whyte.core.errors import Rejected, WireError
 from whyte.core.keys import check_segment
-from whyte.core.settings import IngestSettings, Settings
+from whyte.core.settings import Settings
 from whyte.formats.wire import DEFAULT_MAX_BYTES, Ack, CoverageReport, DetectionBatch, decode
 
-__all__ = ["DeadLetters", "Limits", "Rejected", "read_dead_letters", "validate"]
+__all__ = ["Limits", "Rejected", "validate"]
 
 
 @dataclass(frozen=True)
@@ -168,80 +160,3 @@ def _check_times(
             f"time {first:.3f} is {now - first:.0f} s in the past "
             f"(limit {limits.max_past_s:.0f} s)",
         )
-
-
-# -- dead letters ---------------------------------------------------------------
-
-
-class DeadLetters:
-    """Append-only dead-letter files: one msgpack map per rejected message.
-
-    Files are ``<directory>/<YYYY-MM-DD>-<host>-<pid>.deadletters`` (UTC day),
-    so several ingest processes never share a file. Each record holds
-    ``time, key, reason, robot, seq, raw_len, raw`` with `raw` cut to
-    `max_raw_bytes`. After `max_total_bytes` written by this object, further
-    letters are counted in `dropped` but not written (disk stays bounded).
-    Each record is written with one ``write`` and flushed (not fsynced).
-    """
-
-    def __init__(
-        self,
-        directory: Path,
-        max_raw_bytes: int = 65_536,
-        max_total_bytes: int = 256 * 1024 * 1024,
-        ident: str | None = None,
-    ) -> None:
-        self.directory = Path(directory)
-        self.max_raw_bytes = int(max_raw_bytes)
-        self.max_total_bytes = int(max_total_bytes)
-        self.ident = ident or f"{socket.gethostname()}-{os.getpid()}"
-        self.recorded = 0
-        self.dropped = 0
-        self.bytes_written = 0
-
-    @classmethod
-    def from_settings(cls, ingest: IngestSettings, ident: str | None = None) -> DeadLetters:
-        """The dead letters of ingest as the `[ingest] dead_letter_*` settings say."""
-        return cls(
-            Path(ingest.dead_letter_dir),
-            max_raw_bytes=ingest.dead_letter_max_raw_bytes,
-            max_total_bytes=ingest.dead_letter_max_total_bytes,
-            ident=ident,
-        )
-
-    def record(self, raw: bytes, rejected: Rejected, key: str, now: float | None = None) -> None:
-        """Write one dead letter (or count it in `dropped` when the byte budget is spent)."""
-        now = time.time() if now is None else float(now)
-        raw = bytes(raw)
-        letter = {
-            "time": now,
-            "key": str(key)[:512],
-            "reason": rejected.reason[:1024],
-            "robot": rejected.robot,
-            "seq": rejected.seq,
-            "raw_len": len(raw),
-            "raw": raw[: self.max_raw_bytes],
-        }
-        packed = msgpack.packb(letter, use_bin_type=True)
-        if self.bytes_written + len(packed) > self.max_total_bytes:
-            self.dropped += 1
-            return
-        self.directory.mkdir(parents=True, exist_ok=True)
-        day = time.strftime("%Y-%m-%d", time.gmtime(now))
-        path = self.directory / f"{day}-{self.ident}.deadletters"
-        with open(path, "ab") as handle:
-            handle.write(packed)
-        self.bytes_written += len(packed)
-        self.recorded += 1
-
-
-def read_dead_letters(directory: Path) -> Iterator[dict[str, Any]]:
-    """Every dead letter under `directory`, file by file (a torn last record is skipped)."""
-    for path in sorted(Path(directory).glob("*.deadletters")):
-        unpacker = msgpack.Unpacker(
-            raw=False, strict_map_key=True, max_buffer_size=DEFAULT_MAX_BYTES
-        )
-        with open(path, "rb") as handle:
-            while chunk := handle.read(1 << 20):
-                unpacker.feed(chunk)
-                yield from (letter for letter in unpacker if isinstance(letter, dict))

@@ -34,7 +34,8 @@ from whyte.core.errors import Rejected
 from whyte.core.processes import peak_rss_bytes
 from whyte.core.settings import ConfigError, IngestSettings, Settings
 from whyte.formats import tombstone, wire
-from whyte.formats.validation import DeadLetters, Limits, validate
+from whyte.formats.dead_letters import DeadLetters
+from whyte.formats.validation import Limits, validate
 
 NAME = "whyte-ingest serve"
 LEAVES = ("detections", "coverage")

@@ -39,7 +39,7 @@ import numpy as np
 from whyte.core.errors import Rejected
 from whyte.core.settings import Ros2Settings, Settings
 from whyte.formats import wire
-from whyte.formats.validation import DeadLetters
+from whyte.formats.dead_letters import DeadLetters
 from whyte.ros import bags, rmw
 
 Sample = tuple[str, bytes, bytes | None, float]  # key, payload, attachment, receive time

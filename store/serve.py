@@ -45,7 +45,8 @@ from whyte.core.settings import ConfigError, Settings
 from whyte.core.signing import Signer
 from whyte.formats import tombstone, wire
 from whyte.formats.day import DAY_SCHEMA, DAYS_SCHEMA, day_payload
-from whyte.formats.validation import DeadLetters, Limits, validate
+from whyte.formats.dead_letters import DeadLetters
+from whyte.formats.validation import Limits, validate
 from whyte.store.engine import ShardStore
 from whyte.store.errors import StoreError
 from whyte.store.sync import SyncPolicy

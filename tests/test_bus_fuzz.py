@@ -28,7 +28,7 @@ from bus_stack import (
 
 from whyte.core import keys
 from whyte.formats import wire
-from whyte.formats.validation import read_dead_letters
+from whyte.formats.dead_letters import read_dead_letters
 
 pytestmark = pytest.mark.bus
 
@@ -191,7 +191,7 @@ def test_fuzzing_over_the_bus(stack):
     assert store["tombstones"] == ingest["tombstones"] > 0, (store, ingest)
     letters = list(read_dead_letters(stack.root / "dead"))
     assert len(letters) == len(bad)
-    assert all(letter["reason"] for letter in letters)
+    assert all(letter.reason for letter in letters)
     for name in ("router", "ingest", "store"):
         assert stack.procs[name].alive(), f"{name} died\n{stack.procs[name].log()[-3000:]}"
         assert stack.procs[name].terminate(10) == 0

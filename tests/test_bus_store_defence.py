@@ -27,7 +27,7 @@ from bus_stack import (
 
 from whyte.core import keys
 from whyte.formats import wire
-from whyte.formats.validation import read_dead_letters
+from whyte.formats.dead_letters import read_dead_letters
 from whyte.ingest.publisher import sim_source
 from whyte.store.engine import ShardStore
 from whyte.store.framing import FRAME, scan_file
@@ -187,8 +187,8 @@ def test_puts_that_skip_ingest_are_refused_counted_and_dead_lettered(stack):
     assert state["dead_letters"] == 3 and state["invalid"] == 0
     assert ingest["rejected"] == 0  # they never went through ingest
     letters = list(read_dead_letters(stack.root / "store-dead"))
-    reasons = sorted(letter["reason"] for letter in letters)
-    assert len(letters) == 3 and [letter["seq"] for letter in letters] == [
+    reasons = sorted(letter.reason for letter in letters)
+    assert len(letters) == 3 and [letter.seq for letter in letters] == [
         900_001,
         900_002,
         900_003,

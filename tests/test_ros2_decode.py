@@ -7,7 +7,7 @@ import pytest
 import ros2_helpers as rh
 
 from whyte.formats import wire
-from whyte.formats.validation import DeadLetters, read_dead_letters
+from whyte.formats.dead_letters import DeadLetters, read_dead_letters
 from whyte.ingest.cli import main as ingest_main
 from whyte.ros import bags, rmw
 from whyte.ros import rmw_ingest as ros2
@@ -60,7 +60,7 @@ def test_decoder_refuses_and_dead_letters(tmp_path):
         assert getattr(dec.counters, counter) == before + 1, counter
     letters = list(read_dead_letters(tmp_path))
     assert len(letters) == len(cases) == dec.counters.rejected
-    assert {letter["robot"] for letter in letters} == {"r1"}
+    assert {letter.robot for letter in letters} == {"r1"}
 
 
 def test_batcher_seqs_batches_and_coverage():

@@ -11,7 +11,7 @@ import ros2_helpers as rh
 import zenoh
 from bus_stack import sorted_rows, stored_detections, wait_until
 
-from whyte.formats.validation import read_dead_letters
+from whyte.formats.dead_letters import read_dead_letters
 from whyte.ros import bags, rmw
 
 pytestmark = pytest.mark.bus
@@ -108,7 +108,7 @@ def test_live_people_stored_exactly_once_bad_ones_dead_lettered(stack):
         assert re.search(rf"\b{counter} {n}\b", log), (counter, log)
     letters = _letters(stack)
     assert len(letters) == 5, letters
-    assert any("frame 'laser'" in str(letter["reason"]) for letter in letters)
+    assert any("frame 'laser'" in str(letter.reason) for letter in letters)
     for name in ("ingest", "store", "router"):
         assert stack.procs[name].terminate(10) == 0
     have = stored_detections(stack.root / "data")["rosbot"]

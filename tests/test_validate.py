@@ -8,7 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from whyte.formats.validation import DeadLetters, Limits, Rejected, read_dead_letters, validate
+from whyte.formats.dead_letters import DeadLetters, read_dead_letters
+from whyte.formats.validation import Limits, Rejected, validate
 from whyte.formats.wire import Ack, CoverageReport, DetectionBatch, encode
 
 NOW = 1.8e9
@@ -140,10 +141,10 @@ def test_dead_letters(tmp_path):
     for _ in range(20):
         letters.record(b"x" * 500, Rejected("spam"), "k", now=NOW)
     read = list(read_dead_letters(tmp_path / "dl"))
-    assert read[0]["robot"] == "robot1" and read[0]["seq"] == 3
-    assert read[0]["raw_len"] == len(raw) and read[0]["raw"] == raw[:100]
-    assert "not finite" in read[0]["reason"]
-    assert read[1]["robot"] is None and read[1]["raw"] == b"junk"
+    assert read[0].robot == "robot1" and read[0].seq == 3
+    assert read[0].raw_len == len(raw) and read[0].raw == raw[:100]
+    assert "not finite" in read[0].reason
+    assert read[1].robot is None and read[1].raw == b"junk"
     assert letters.recorded == len(read) and letters.dropped == 22 - len(read) > 0
     assert sum(p.stat().st_size for p in (tmp_path / "dl").iterdir()) <= 2000
 

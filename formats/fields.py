@@ -1,0 +1,179 @@
+"""Bounded msgpack decoding and the field checks every format module shares.
+
+Everything here raises the error class it is given (a format's own error),
+never another exception: bytes from the bus or from disk are hostile.
+``unpack_map`` unpacks with ``raw=False``, ``strict_map_key=True``, no ext
+types and explicit bounds; ``schema_version`` refuses unknown schemas and
+versions with a message that names what was expected.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Collection
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import numpy as np
+
+__all__ = [
+    "MAX_NAME_LEN",
+    "MAX_SEQ",
+    "Bounds",
+    "as_integer",
+    "as_number",
+    "column",
+    "integer",
+    "name",
+    "number",
+    "only_keys",
+    "pack",
+    "schema_to_write",
+    "schema_version",
+    "show",
+    "unpack_map",
+    "unpack_versioned",
+]
+
+MAX_NAME_LEN = 128  # site, robot, frame, day
+MAX_SEQ = 2**63 - 1
+
+ErrorType = Callable[[str], Exception]
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """What one format's unpacker accepts: total bytes, and per-object limits."""
+
+    max_bytes: int
+    max_str_len: int = 64 * 1024
+    max_array_len: int = 16
+    max_map_len: int = 32
+
+
+def unpack_map(data: Any, bounds: Bounds, error: ErrorType, what: str) -> dict[str, Any]:
+    """One msgpack map from `data`, or `error` (too big, not msgpack, not a map)."""
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise error(f"{what}: expected bytes, got {type(data).__name__}")
+    if len(data) > bounds.max_bytes:
+        raise error(f"{what} of {len(data)} bytes exceeds the limit of {bounds.max_bytes}")
+    try:
+        doc = msgpack.unpackb(
+            data,
+            raw=False,
+            strict_map_key=True,
+            max_bin_len=bounds.max_bytes,
+            max_str_len=bounds.max_str_len,
+            max_array_len=bounds.max_array_len,
+            max_map_len=bounds.max_map_len,
+            max_ext_len=0,
+        )
+    except (ValueError, TypeError, OverflowError, msgpack.UnpackException) as exc:
+        raise error(f"{what} is not valid msgpack: {type(exc).__name__}: {exc}"[:200]) from None
+    if not isinstance(doc, dict):
+        raise error(f"{what}: expected a msgpack map, got {type(doc).__name__}")
+    return doc
+
+
+def pack(doc: dict[str, Any], error: ErrorType) -> bytes:
+    """msgpack bytes of a format's map, or `error` if a value cannot be packed."""
+    try:
+        return msgpack.packb(doc, use_bin_type=True)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise error(f"cannot encode {doc.get('schema')}: {exc}") from None
+
+
+def schema_version(
+    doc: dict[str, Any], versions: dict[str, Collection[int]], error: ErrorType
+) -> tuple[str, int]:
+    """(name, version) of ``doc["schema"]`` (``name/version``), if `versions` lists it."""
+    schema = doc.get("schema")
+    if not isinstance(schema, str):
+        raise error(f"missing schema (expected one of {sorted(versions)})")
+    schema_name, _, version_text = schema.rpartition("/")
+    if schema_name not in versions:
+        raise error(f"unknown schema {schema[:80]!r} (expected one of {sorted(versions)})")
+    readable = versions[schema_name]
+    digits = version_text.isascii() and version_text.isdigit()
+    if not digits or int(version_text) not in readable:
+        raise error(
+            f"{schema_name}: unsupported version {version_text[:20]!r} "
+            f"(this build reads {sorted(readable)})"
+        )
+    return schema_name, int(version_text)
+
+
+def unpack_versioned(
+    data: Any, bounds: Bounds, versions: dict[str, Collection[int]], error: ErrorType, what: str
+) -> tuple[dict[str, Any], int]:
+    """A format's map and its version: `unpack_map`, then `schema_version`."""
+    doc = unpack_map(data, bounds, error, what)
+    _, version = schema_version(doc, versions, error)
+    return doc, version
+
+
+def schema_to_write(
+    schema_name: str, version: int, readable: Collection[int], error: ErrorType
+) -> str:
+    """``name/version`` for an object about to be encoded, if this build reads that version."""
+    if version not in readable:
+        raise error(
+            f"{schema_name}: unsupported version {version!r} (this build writes {sorted(readable)})"
+        )
+    return f"{schema_name}/{version}"
+
+
+def only_keys(doc: dict[str, Any], allowed: Collection[str], error: ErrorType) -> None:
+    extra = set(doc) - set(allowed)
+    if extra:
+        raise error(f"unexpected fields {sorted(extra)[:5]}")
+
+
+def name(doc: dict[str, Any], key: str, error: ErrorType, max_len: int = MAX_NAME_LEN) -> str:
+    """A non-empty string of at most `max_len` characters."""
+    value = doc.get(key)
+    if not isinstance(value, str) or not 0 < len(value) <= max_len:
+        raise error(f"{key} must be a non-empty string of at most {max_len} characters")
+    return value
+
+
+def integer(doc: dict[str, Any], key: str, low: int, high: int, error: ErrorType) -> int:
+    return as_integer(doc.get(key), key, low, high, error)
+
+
+def as_integer(value: Any, key: str, low: int, high: int, error: ErrorType) -> int:
+    if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
+        raise error(f"{key} must be an integer in [{low}, {high}], got {show(value)}")
+    return value
+
+
+def number(doc: dict[str, Any], key: str, error: ErrorType) -> float:
+    return as_number(doc.get(key), key, error)
+
+
+def as_number(value: Any, key: str, error: ErrorType) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise error(f"{key} must be a number, got {show(value)}")
+    try:
+        return float(value)
+    except OverflowError:
+        raise error(f"{key} is out of range") from None
+
+
+def column(
+    doc: dict[str, Any], key: str, n: int, error: ErrorType, dtype: str = "<f8"
+) -> np.ndarray:
+    """A ``bin`` field holding exactly `n` little-endian values of `dtype`."""
+    raw = doc.get(key)
+    item = np.dtype(dtype)
+    if not isinstance(raw, bytes):
+        raise error(f"column {key} must be bin ({item.name}), got {show(raw)}")
+    if len(raw) != n * item.itemsize:
+        raise error(f"column {key} has {len(raw)} bytes, expected {n * item.itemsize} for n={n}")
+    return np.frombuffer(raw, dtype=item)
+
+
+def show(value: Any) -> str:
+    """A short repr of a hostile value, for error messages."""
+    text = repr(value)
+    return text if len(text) <= 40 else f"{type(value).__name__} ({len(text)} chars)"
