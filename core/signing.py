@@ -4,8 +4,8 @@ What is signed travels unchanged (a snapshot, an ack): the signature rides in
 the zenoh attachment of the sample (or in a ``.sig`` file beside an archived
 snapshot), so `snapshot.loads` and `wire.decode` keep reading plain bytes.
 
-Attachment (`SIG_SCHEMA`): msgpack ``{"schema": "whyte/sig/1", "k": <key id,
-8 bytes>, "s": <64-byte Ed25519 signature>}``. The signed message is
+Attachment: the ``whyte/sig/1`` format of `core.signature` (key id and
+signature). The signed message is
 ``b"whyte/sig/1\\0" + role + b"\\0" + key expression + b"\\0" + payload``: a
 signature binds the bytes to the key they were put on (an ack of robot1 is
 not one of robot2, a model of site A is not one of site B) and to the role of
@@ -33,21 +33,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-import msgpack
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
-from whyte.core import keys
+from whyte.core import keys, signature
 from whyte.core.settings import ConfigError, Site
+from whyte.core.signature import SignatureAttachment, SignatureError
 
-SIG_SCHEMA = "whyte/sig/1"
+SIG_SCHEMA = signature.SCHEMA
 ROLES = ("store", "trainer")
-_MAX_ATTACHMENT = 256  # a signature attachment is ~90 bytes
-
-
-class SignatureError(ValueError):
-    """A signature is missing, malformed, by an unknown key or does not match."""
 
 
 def key_id(public: Ed25519PublicKey) -> bytes:
@@ -176,7 +171,7 @@ class Signer:
         if self.private is None:
             return None
         sig = self.private.sign(_message(self.role, key_expr, payload))
-        return msgpack.packb({"schema": SIG_SCHEMA, "k": self.kid, "s": sig}, use_bin_type=True)
+        return signature.encode(SignatureAttachment(self.kid, sig))
 
 
 _PUB = re.compile(r"^(?P<site>[A-Za-z0-9_.\-]+?)\.(?P<role>store|trainer)(\.[0-9a-f]{16})?\.pub$")
@@ -228,17 +223,8 @@ class Verifier:
             return
         if attachment is None:
             raise SignatureError("unsigned")
-        if len(attachment) > _MAX_ATTACHMENT:
-            raise SignatureError(f"signature attachment of {len(attachment)} bytes")
-        try:
-            doc = msgpack.unpackb(attachment, raw=False, strict_map_key=True)
-        except (ValueError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError):
-            raise SignatureError("signature attachment is not msgpack") from None
-        if not isinstance(doc, dict) or doc.get("schema") != SIG_SCHEMA:
-            raise SignatureError("signature attachment of an unknown schema")
-        kid, sig = doc.get("k"), doc.get("s")
-        if not isinstance(kid, bytes) or not isinstance(sig, bytes) or len(sig) != 64:
-            raise SignatureError("signature attachment lacks its key id or signature")
+        found = signature.decode(attachment)
+        kid = found.key_id
         site = site_of(key_expr)
         public = self._key(site, kid)
         if public is None:
@@ -247,7 +233,7 @@ class Verifier:
                 f"site {site} in {self.directory} has that id)"
             )
         try:
-            public.verify(sig, _message(self.role, key_expr, payload))
+            public.verify(found.signature, _message(self.role, key_expr, payload))
         except InvalidSignature:
             raise SignatureError(f"bad signature (key {kid.hex()})") from None
 

@@ -21,6 +21,7 @@ __all__ = [
     "MAX_SEQ",
     "Bounds",
     "as_integer",
+    "as_name",
     "as_number",
     "column",
     "integer",
@@ -131,7 +132,10 @@ def only_keys(doc: dict[str, Any], allowed: Collection[str], error: ErrorType) -
 
 def name(doc: dict[str, Any], key: str, error: ErrorType, max_len: int = MAX_NAME_LEN) -> str:
     """A non-empty string of at most `max_len` characters."""
-    value = doc.get(key)
+    return as_name(doc.get(key), key, error, max_len)
+
+
+def as_name(value: Any, key: str, error: ErrorType, max_len: int = MAX_NAME_LEN) -> str:
     if not isinstance(value, str) or not 0 < len(value) <= max_len:
         raise error(f"{key} must be a non-empty string of at most {max_len} characters")
     return value

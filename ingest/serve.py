@@ -35,6 +35,7 @@ from whyte.core.processes import peak_rss_bytes
 from whyte.core.settings import ConfigError, IngestSettings, Settings
 from whyte.formats import tombstone, wire
 from whyte.formats.dead_letters import DeadLetters
+from whyte.formats.tombstone import Tombstone
 from whyte.formats.validation import Limits, validate
 
 NAME = "whyte-ingest serve"
@@ -182,7 +183,7 @@ class IngestCore:
         ):
             return None
         self.counters.tombstones += 1
-        return "rejected", robot, tombstone.encode(robot, msg.seq, rejected.reason)
+        return "rejected", robot, tombstone.encode(Tombstone(robot, msg.seq, rejected.reason))
 
     def reject(self, key: str, payload: bytes, rejected: Rejected) -> None:
         c = self.counters

@@ -35,8 +35,8 @@ from whyte.core.errors import DataError
 from whyte.core.local_days import LocalDays
 from whyte.core.settings import ConfigError, Settings, load, parse_overrides
 from whyte.formats.day import DayData
+from whyte.formats.day_list import DayInfo
 from whyte.ros import bags
-from whyte.store.day_summary import DayInfo
 from whyte.store.errors import StoreError
 from whyte.store.quarantine import QuarantinedShard
 from whyte.store.reader import ShardReader

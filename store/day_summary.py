@@ -7,24 +7,9 @@ from datetime import date
 from pathlib import Path
 from typing import Any
 
-__all__ = ["DayInfo", "DayState", "VerifyReport"]
+from whyte.formats.day_list import DayInfo
 
-
-@dataclass(frozen=True)
-class DayInfo:
-    day: str
-    detections: int
-    records: int
-    coverage_spans: int
-    coverage_s: float  # summed over robots (overlaps between robots counted twice)
-    robots: tuple[str, ...]
-    closed: bool
-    bytes: int
-    late_records: int  # appended after the day was closed and compacted (not yet recompacted)
-    rejected: int  # tombstones of rejected seqs
-    t_min: float | None
-    t_max: float | None
-    path: str
+__all__ = ["DayState", "VerifyReport"]
 
 
 @dataclass(frozen=True)

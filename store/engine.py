@@ -21,9 +21,10 @@ import numpy as np
 
 from whyte.core.local_days import LocalDays
 from whyte.formats.day import DayData
+from whyte.formats.day_list import DayInfo
 from whyte.formats.wire import Ack, CoverageReport, DetectionBatch, encode
 from whyte.store.day_data import read_shard
-from whyte.store.day_summary import DayInfo, DayState
+from whyte.store.day_summary import DayState
 from whyte.store.dir_lock import DirectoryLock
 from whyte.store.disk import rewrite_shard
 from whyte.store.errors import CorruptShard, StoreError

@@ -6,8 +6,9 @@ from datetime import date
 from pathlib import Path
 
 from whyte.formats.day import DayData
+from whyte.formats.day_list import DayInfo
 from whyte.store.day_data import read_day_file
-from whyte.store.day_summary import DayInfo, VerifyReport
+from whyte.store.day_summary import VerifyReport
 from whyte.store.errors import StoreError
 from whyte.store.quarantine import Quarantine, QuarantinedShard
 from whyte.store.shard_file import (

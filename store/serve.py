@@ -15,8 +15,8 @@ Defence in depth: every message is validated again with ingest's own
 ``valid/<robot>/*`` that skipped ingest is refused, counted and dead-lettered
 (``store.dead_letter_dir``), never stored and never acknowledged.
 
-Queryables: ``keys.shards(site)`` (list of days, msgpack), ``keys.shards(site)
-+ "/<day>"`` (one day as msgpack columns, see `day_payload`) and
+Queryables: ``keys.shards(site)`` (the day list, `formats.day_list`), ``keys.shards(site)
++ "/<day>"`` (one day as msgpack columns, `formats.day`) and
 ``keys.status(site, "store", ident)`` (JSON counters, quarantined shards).
 """
 
@@ -34,7 +34,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import msgpack
 import zenoh
 
 from whyte.core import keys
@@ -43,8 +42,8 @@ from whyte.core.errors import Rejected
 from whyte.core.processes import peak_rss_bytes
 from whyte.core.settings import ConfigError, Settings
 from whyte.core.signing import Signer
-from whyte.formats import tombstone, wire
-from whyte.formats.day import DAY_SCHEMA, DAYS_SCHEMA, day_payload
+from whyte.formats import day as day_format
+from whyte.formats import day_list, tombstone, wire
 from whyte.formats.dead_letters import DeadLetters
 from whyte.formats.validation import Limits, validate
 from whyte.store.engine import ShardStore
@@ -143,19 +142,14 @@ class StoreService:
             root = keys.shards(self.site)
             days = self.shards.days()
             if query.key_expr.intersects(zenoh.KeyExpr(root)):
-                listing = [dataclasses.asdict(d) for d in days]
-                query.reply(
-                    root,
-                    msgpack.packb({"schema": DAYS_SCHEMA, "days": listing}, use_bin_type=True),
-                    encoding=encoding(DAYS_SCHEMA),
-                )
+                query.reply(root, day_list.encode(days), encoding=encoding(day_list.SCHEMA))
             for info in days:
                 key = f"{root}/{info.day}"
                 if query.key_expr.intersects(zenoh.KeyExpr(key)):
                     query.reply(
                         key,
-                        day_payload(self.shards.read_day(info.day)),
-                        encoding=encoding(DAY_SCHEMA),
+                        day_format.encode(self.shards.read_day(info.day)),
+                        encoding=encoding(day_format.SCHEMA),
                     )
         except Exception as exc:
             self.counters["callback_errors"] += 1

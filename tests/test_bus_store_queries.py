@@ -3,7 +3,6 @@ the router's latest-model cache for late joiners."""
 
 from __future__ import annotations
 
-import msgpack
 import numpy as np
 import pytest
 import zenoh
@@ -11,7 +10,8 @@ from bus_stack import SITE, wait_until
 from query_helpers import corrupt, handmade_model
 
 from whyte.core import keys
-from whyte.formats.day import read_day_payload
+from whyte.formats import day as day_format
+from whyte.formats import day_list
 from whyte.query import snapshot
 from whyte.store.reader import ShardReader
 
@@ -44,20 +44,20 @@ def test_days_close_and_shards_are_served_over_the_bus(stack):
         # coverage travel on separate keys, so their order is not kept across the two)
         assert set(closed) == {keys.day_closed(SITE, "2026-03-02")}
         listing = [r.ok for r in session.get(keys.shards(SITE), timeout=5.0) if r.ok]
-        days = msgpack.unpackb(listing[0].payload.to_bytes(), raw=False)["days"]
-        assert [d["day"] for d in days] == ["2026-03-02", "2026-03-03"]
-        assert days[0]["closed"] and not days[1]["closed"]
+        days = day_list.decode(listing[0].payload.to_bytes())
+        assert [d.day for d in days] == ["2026-03-02", "2026-03-03"]
+        assert days[0].closed and not days[1].closed
         replies = [
             r.ok for r in session.get(keys.shards(SITE) + "/2026-03-02", timeout=10.0) if r.ok
         ]
         assert len(replies) == 1
-        remote = read_day_payload(replies[0].payload.to_bytes())
+        remote = day_format.decode(replies[0].payload.to_bytes())
         sub.undeclare()
     local = ShardReader(stack.root / "data", SITE).read_day("2026-03-02")
-    assert remote["n"] == len(local) > 0
-    assert np.array_equal(remote["t"], local.t) and np.array_equal(remote["x"], local.x)
-    assert remote["robots"] == list(local.robots)
-    assert len(remote["coverage"]["t0"]) == len(local.coverage.t0) > 0
+    assert len(remote) == len(local) > 0
+    assert np.array_equal(remote.t, local.t) and np.array_equal(remote.x, local.x)
+    assert remote.robots == local.robots
+    assert len(remote.coverage.t0) == len(local.coverage.t0) > 0
 
 
 def test_router_keeps_the_highest_valid_model_for_late_joiners(stack):

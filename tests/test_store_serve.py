@@ -7,8 +7,8 @@ import time
 import numpy as np
 
 from whyte.core.settings import load
+from whyte.formats import day as day_format
 from whyte.formats import wire
-from whyte.formats.day import day_payload, read_day_payload
 from whyte.store.engine import ShardStore
 from whyte.store.errors import StoreError
 from whyte.store.serve import StoreService
@@ -28,12 +28,12 @@ def test_day_payload_round_trip(tmp_path):
         wire.CoverageReport("site1", "r1", 1, START_T + 3.6e4, START_T + 3.7e4, (-8, 10, -2, 15))
     )
     data = shards.read_day("2026-03-02")
-    doc = read_day_payload(day_payload(data))
+    back = day_format.decode(day_format.encode(data))
     shards.close()
-    assert doc["n"] == 5 and doc["robots"] == ["r1"]
-    assert np.array_equal(doc["t"], t) and np.array_equal(doc["y"], -np.ones(5))
-    assert np.isnan(doc["confidence"]).all()
-    assert doc["coverage"]["area"].shape == (1, 4) and doc["coverage"]["t0"][0] == START_T + 3.6e4
+    assert len(back) == 5 and back.robots == ("r1",) and back.day == "2026-03-02"
+    assert np.array_equal(back.t, t) and np.array_equal(back.y, -np.ones(5))
+    assert np.isnan(back.confidence).all()
+    assert back.coverage.area.shape == (1, 4) and back.coverage.t0[0] == START_T + 3.6e4
 
 
 class FailingShards:

@@ -5,12 +5,14 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Protocol
 
-import msgpack
 import numpy as np
 import zenoh
 
 from whyte.core import keys
-from whyte.formats.day import DayData, read_day_payload
+from whyte.core.errors import WireError
+from whyte.formats import day as day_format
+from whyte.formats import day_list
+from whyte.formats.day import DayData
 from whyte.store.reader import ShardReader
 from whyte.trainer.jobs import TrainingDay
 
@@ -61,14 +63,20 @@ class BusSource:
         raise SourceError(f"no store answered {key} (is whyte-store serve running?)")
 
     def closed_days(self) -> list[str]:
-        doc = msgpack.unpackb(self._get(self._root), raw=False, strict_map_key=True)
-        return sorted(day["day"] for day in doc["days"] if day["closed"])
+        try:
+            days = day_list.decode(self._get(self._root))
+        except WireError as exc:
+            raise SourceError(f"the store's day list is malformed: {exc.reason}") from None
+        return sorted(info.day for info in days if info.closed)
 
     def read(self, day: str) -> TrainingDay:
-        doc = read_day_payload(self._get(f"{self._root}/{day}"))
-        cov = doc["coverage"]
-        spans = np.column_stack([cov["t0"], cov["t1"]]).reshape(-1, 2)
-        return TrainingDay(day, doc["t"], doc["x"], doc["y"], spans)
+        try:
+            data = day_format.decode(self._get(f"{self._root}/{day}"))
+        except WireError as exc:
+            raise SourceError(f"the store's answer for {day} is malformed: {exc.reason}") from None
+        if data.day != day:
+            raise SourceError(f"asked the store for {day}, it answered {data.day}")
+        return training_day(data)
 
 
 class SourceError(RuntimeError):
