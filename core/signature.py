@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import msgpack
+from whyte.core.bounded_msgpack import Bounds, pack, unpack_map
 
 __all__ = [
     "KEY_ID_BYTES",
@@ -52,27 +52,14 @@ def encode(attachment: SignatureAttachment) -> bytes:
     if attachment.version != VERSION:
         raise SignatureError(f"{NAME}: unsupported version {attachment.version!r}")
     doc = {"schema": SCHEMA, "k": attachment.key_id, "s": attachment.signature}
-    return msgpack.packb(doc, use_bin_type=True)
+    return pack(doc, SignatureError)
 
 
 def decode(data: bytes, max_bytes: int = MAX_BYTES) -> SignatureAttachment:
     """An attachment from bytes; raises SignatureError (only) on anything malformed."""
-    if len(data) > max_bytes:
-        raise SignatureError(f"signature attachment of {len(data)} bytes (limit {max_bytes})")
-    try:
-        doc = msgpack.unpackb(
-            data,
-            raw=False,
-            strict_map_key=True,
-            max_bin_len=max_bytes,
-            max_str_len=max_bytes,
-            max_array_len=4,
-            max_map_len=4,
-            max_ext_len=0,
-        )
-    except (ValueError, TypeError, msgpack.UnpackException):
-        raise SignatureError("signature attachment is not msgpack") from None
-    if not isinstance(doc, dict) or doc.get("schema") != SCHEMA or set(doc) != {"schema", "k", "s"}:
+    bounds = Bounds(max_bytes, max_str_len=max_bytes, max_array_len=4, max_map_len=4)
+    doc = unpack_map(data, bounds, SignatureError, "signature attachment")
+    if doc.get("schema") != SCHEMA or set(doc) != {"schema", "k", "s"}:
         raise SignatureError(f"signature attachment is not {SCHEMA} ({_schema(doc)})")
     kid, sig = doc["k"], doc["s"]
     if not (isinstance(kid, bytes) and len(kid) == KEY_ID_BYTES):
@@ -82,6 +69,6 @@ def decode(data: bytes, max_bytes: int = MAX_BYTES) -> SignatureAttachment:
     return SignatureAttachment(kid, sig)
 
 
-def _schema(doc: object) -> str:
-    schema = doc.get("schema") if isinstance(doc, dict) else None
+def _schema(doc: dict) -> str:
+    schema = doc.get("schema")
     return f"schema {schema[:40]!r}" if isinstance(schema, str) else "no schema"

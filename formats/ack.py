@@ -11,9 +11,10 @@ from dataclasses import dataclass, field
 from functools import partial
 from typing import Any
 
+from whyte.core.bounded_msgpack import Bounds, pack
 from whyte.core.errors import WireError
 from whyte.formats import fields
-from whyte.formats.fields import MAX_SEQ, Bounds
+from whyte.formats.fields import MAX_SEQ
 
 __all__ = [
     "MAX_ACK_EXTRA",
@@ -88,7 +89,7 @@ def from_map(doc: dict[str, Any], version: int) -> Ack:
 
 
 def encode(ack: Ack) -> bytes:
-    return fields.pack(to_map(ack), partial(WireError, robot=ack.robot))
+    return pack(to_map(ack), partial(WireError, robot=ack.robot))
 
 
 def decode(data: bytes, max_bytes: int = MAX_BYTES) -> Ack:

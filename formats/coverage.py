@@ -11,9 +11,10 @@ from dataclasses import dataclass
 from functools import partial
 from typing import Any
 
+from whyte.core.bounded_msgpack import Bounds, pack
 from whyte.core.errors import WireError
 from whyte.formats import fields
-from whyte.formats.fields import MAX_SEQ, Bounds
+from whyte.formats.fields import MAX_SEQ
 
 __all__ = [
     "MAX_BYTES",
@@ -89,7 +90,7 @@ def from_map(doc: dict[str, Any], version: int) -> CoverageReport:
 
 
 def encode(report: CoverageReport) -> bytes:
-    return fields.pack(to_map(report), partial(WireError, robot=report.robot, seq=report.seq))
+    return pack(to_map(report), partial(WireError, robot=report.robot, seq=report.seq))
 
 
 def decode(data: bytes, max_bytes: int = MAX_BYTES) -> CoverageReport:

@@ -17,10 +17,11 @@ from typing import Any
 
 import numpy as np
 
+from whyte.core.bounded_msgpack import Bounds, pack
 from whyte.core.errors import WireError
 from whyte.formats import fields
 from whyte.formats.day_list import MAX_ROBOTS
-from whyte.formats.fields import MAX_SEQ, Bounds
+from whyte.formats.fields import MAX_SEQ
 
 __all__ = [
     "MAX_BYTES",
@@ -115,7 +116,7 @@ def encode(data: DayData) -> bytes:
         },
         "rejected": int(data.rejected),
     }
-    return fields.pack(doc, WireError)
+    return pack(doc, WireError)
 
 
 def decode(payload: bytes, max_bytes: int = MAX_BYTES) -> DayData:

@@ -15,9 +15,10 @@ from dataclasses import dataclass
 from datetime import date
 from typing import Any
 
+from whyte.core.bounded_msgpack import Bounds, pack
 from whyte.core.errors import WireError
 from whyte.formats import fields
-from whyte.formats.fields import MAX_NAME_LEN, MAX_SEQ, Bounds
+from whyte.formats.fields import MAX_NAME_LEN, MAX_SEQ
 
 __all__ = ["MAX_BYTES", "MAX_DAYS", "NAME", "SCHEMA", "VERSIONS", "DayInfo", "decode", "encode"]
 
@@ -57,7 +58,7 @@ KEYS = tuple(f.name for f in dataclasses.fields(DayInfo))
 
 def encode(days: list[DayInfo]) -> bytes:
     listing = [{**dataclasses.asdict(info), "robots": list(info.robots)} for info in days]
-    return fields.pack({"schema": SCHEMA, "days": listing}, WireError)
+    return pack({"schema": SCHEMA, "days": listing}, WireError)
 
 
 def decode(data: bytes, max_bytes: int = MAX_BYTES) -> list[DayInfo]:

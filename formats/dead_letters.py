@@ -21,11 +21,12 @@ from typing import Any
 
 import msgpack
 
+from whyte.core.bounded_msgpack import Bounds, pack, unpack_map
 from whyte.core.errors import DataError, Rejected
 from whyte.core.settings import IngestSettings
 from whyte.formats import fields
 from whyte.formats.detections import MAX_BYTES as MAX_RAW_BYTES
-from whyte.formats.fields import MAX_NAME_LEN, MAX_SEQ, Bounds
+from whyte.formats.fields import MAX_NAME_LEN, MAX_SEQ
 
 __all__ = [
     "MAX_BYTES",
@@ -88,13 +89,13 @@ def encode(letter: DeadLetter) -> bytes:
         "raw_len": letter.raw_len,
         "raw": letter.raw,
     }
-    return fields.pack(doc, DataError)
+    return pack(doc, DataError)
 
 
 def decode(data: bytes, max_bytes: int = MAX_BYTES) -> DeadLetter:
     """A dead letter from bytes; raises DataError (only) on anything malformed."""
     bounds = Bounds(max_bytes, BOUNDS.max_str_len)
-    return from_map(fields.unpack_map(data, bounds, DataError, "dead letter"))
+    return from_map(unpack_map(data, bounds, DataError, "dead letter"))
 
 
 def from_map(doc: dict[str, Any]) -> DeadLetter:
@@ -107,21 +108,14 @@ def from_map(doc: dict[str, Any]) -> DeadLetter:
         raise DataError(f"raw must be bin, got {fields.show(raw)}")
     return DeadLetter(
         time=fields.number(doc, "time", DataError),
-        key=_text(doc, "key", MAX_KEY),
-        reason=_text(doc, "reason", MAX_REASON),
+        key=fields.text(doc, "key", MAX_KEY, DataError),
+        reason=fields.text(doc, "reason", MAX_REASON, DataError),
         robot=None if robot is None else fields.name(doc, "robot", DataError),
         seq=None if seq is None else fields.integer(doc, "seq", 0, MAX_SEQ, DataError),
         raw_len=fields.integer(doc, "raw_len", len(raw), MAX_SEQ, DataError),
         raw=raw,
         version=version,
     )
-
-
-def _text(doc: dict[str, Any], key: str, max_len: int) -> str:
-    value = doc.get(key)
-    if not isinstance(value, str) or len(value) > max_len:
-        raise DataError(f"{key} must be a string of at most {max_len} characters")
-    return value
 
 
 class DeadLetters:

@@ -15,9 +15,10 @@ from typing import Any
 
 import numpy as np
 
+from whyte.core.bounded_msgpack import Bounds, pack
 from whyte.core.errors import WireError
 from whyte.formats import fields
-from whyte.formats.fields import MAX_SEQ, Bounds
+from whyte.formats.fields import MAX_SEQ
 
 __all__ = [
     "MAX_BYTES",
@@ -130,7 +131,7 @@ def from_map(doc: dict[str, Any], version: int) -> DetectionBatch:
 
 
 def encode(batch: DetectionBatch) -> bytes:
-    return fields.pack(to_map(batch), partial(WireError, robot=batch.robot, seq=batch.seq))
+    return pack(to_map(batch), partial(WireError, robot=batch.robot, seq=batch.seq))
 
 
 def decode(data: bytes, max_bytes: int = MAX_BYTES) -> DetectionBatch:

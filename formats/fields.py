@@ -1,25 +1,24 @@
-"""Bounded msgpack decoding and the field checks every format module shares.
+"""The checks every format module shares: schema and version, fields, columns.
 
 Everything here raises the error class it is given (a format's own error),
 never another exception: bytes from the bus or from disk are hostile.
-``unpack_map`` unpacks with ``raw=False``, ``strict_map_key=True``, no ext
-types and explicit bounds; ``schema_version`` refuses unknown schemas and
-versions with a message that names what was expected.
+`unpack_versioned` reads a map within its bounds (`core.bounded_msgpack`)
+and refuses unknown schemas and versions with a message naming what this
+build reads.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Collection
-from dataclasses import dataclass
+from collections.abc import Collection
 from typing import Any
 
-import msgpack
 import numpy as np
+
+from whyte.core.bounded_msgpack import Bounds, ErrorType, unpack_map
 
 __all__ = [
     "MAX_NAME_LEN",
     "MAX_SEQ",
-    "Bounds",
     "as_integer",
     "as_name",
     "as_number",
@@ -28,60 +27,15 @@ __all__ = [
     "name",
     "number",
     "only_keys",
-    "pack",
     "schema_to_write",
     "schema_version",
     "show",
-    "unpack_map",
+    "text",
     "unpack_versioned",
 ]
 
 MAX_NAME_LEN = 128  # site, robot, frame, day
 MAX_SEQ = 2**63 - 1
-
-ErrorType = Callable[[str], Exception]
-
-
-@dataclass(frozen=True)
-class Bounds:
-    """What one format's unpacker accepts: total bytes, and per-object limits."""
-
-    max_bytes: int
-    max_str_len: int = 64 * 1024
-    max_array_len: int = 16
-    max_map_len: int = 32
-
-
-def unpack_map(data: Any, bounds: Bounds, error: ErrorType, what: str) -> dict[str, Any]:
-    """One msgpack map from `data`, or `error` (too big, not msgpack, not a map)."""
-    if not isinstance(data, bytes | bytearray | memoryview):
-        raise error(f"{what}: expected bytes, got {type(data).__name__}")
-    if len(data) > bounds.max_bytes:
-        raise error(f"{what} of {len(data)} bytes exceeds the limit of {bounds.max_bytes}")
-    try:
-        doc = msgpack.unpackb(
-            data,
-            raw=False,
-            strict_map_key=True,
-            max_bin_len=bounds.max_bytes,
-            max_str_len=bounds.max_str_len,
-            max_array_len=bounds.max_array_len,
-            max_map_len=bounds.max_map_len,
-            max_ext_len=0,
-        )
-    except (ValueError, TypeError, OverflowError, msgpack.UnpackException) as exc:
-        raise error(f"{what} is not valid msgpack: {type(exc).__name__}: {exc}"[:200]) from None
-    if not isinstance(doc, dict):
-        raise error(f"{what}: expected a msgpack map, got {type(doc).__name__}")
-    return doc
-
-
-def pack(doc: dict[str, Any], error: ErrorType) -> bytes:
-    """msgpack bytes of a format's map, or `error` if a value cannot be packed."""
-    try:
-        return msgpack.packb(doc, use_bin_type=True)
-    except (TypeError, ValueError, OverflowError) as exc:
-        raise error(f"cannot encode {doc.get('schema')}: {exc}") from None
 
 
 def schema_version(
@@ -138,6 +92,14 @@ def name(doc: dict[str, Any], key: str, error: ErrorType, max_len: int = MAX_NAM
 def as_name(value: Any, key: str, error: ErrorType, max_len: int = MAX_NAME_LEN) -> str:
     if not isinstance(value, str) or not 0 < len(value) <= max_len:
         raise error(f"{key} must be a non-empty string of at most {max_len} characters")
+    return value
+
+
+def text(doc: dict[str, Any], key: str, max_len: int, error: ErrorType) -> str:
+    """A string (possibly empty) of at most `max_len` characters."""
+    value = doc.get(key)
+    if not isinstance(value, str) or len(value) > max_len:
+        raise error(f"{key} must be a string of at most {max_len} characters")
     return value
 
 

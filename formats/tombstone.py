@@ -18,9 +18,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from whyte.core.bounded_msgpack import Bounds, pack
 from whyte.core.errors import WireError
 from whyte.formats import fields
-from whyte.formats.fields import MAX_SEQ, Bounds
+from whyte.formats.fields import MAX_SEQ
 
 __all__ = ["MAX_BYTES", "MAX_REASON", "NAME", "SCHEMA", "VERSIONS", "Tombstone", "decode", "encode"]
 
@@ -53,7 +54,7 @@ def encode(notice: Tombstone) -> bytes:
         "seq": int(notice.seq),
         "reason": notice.reason,
     }
-    return fields.pack(doc, WireError)
+    return pack(doc, WireError)
 
 
 def decode(data: bytes, max_bytes: int = MAX_BYTES) -> Tombstone:
@@ -61,12 +62,6 @@ def decode(data: bytes, max_bytes: int = MAX_BYTES) -> Tombstone:
     bounds = Bounds(max_bytes, max_str_len=4 * MAX_REASON, max_array_len=0, max_map_len=8)
     doc, version = fields.unpack_versioned(data, bounds, {NAME: VERSIONS}, WireError, "notice")
     fields.only_keys(doc, KEYS, WireError)
-    reason = doc.get("reason")
-    if not isinstance(reason, str) or len(reason) > MAX_REASON:
-        raise WireError(f"reason must be a string of at most {MAX_REASON} characters")
-    return Tombstone(
-        robot=fields.name(doc, "robot", WireError),
-        seq=fields.integer(doc, "seq", 0, MAX_SEQ, WireError),
-        reason=reason,
-        version=version,
-    )
+    robot = fields.name(doc, "robot", WireError)
+    seq = fields.integer(doc, "seq", 0, MAX_SEQ, WireError)
+    return Tombstone(robot, seq, fields.text(doc, "reason", MAX_REASON, WireError), version)

@@ -19,12 +19,13 @@ from __future__ import annotations
 
 from typing import Any
 
+from whyte.core.bounded_msgpack import Bounds, unpack_map
 from whyte.core.errors import WireError
 from whyte.formats import ack, coverage, detections, fields
 from whyte.formats.ack import MAX_ACK_EXTRA, Ack
 from whyte.formats.coverage import CoverageReport
 from whyte.formats.detections import DetectionBatch
-from whyte.formats.fields import MAX_NAME_LEN, MAX_SEQ, Bounds
+from whyte.formats.fields import MAX_NAME_LEN, MAX_SEQ
 
 __all__ = [
     "ACK_SCHEMA",
@@ -72,7 +73,7 @@ def encode(msg: Message) -> bytes:
 def decode(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> Message:
     """Parse message bytes; raises WireError (only) on anything malformed."""
     bounds = Bounds(max_bytes, max_array_len=MAX_ACK_EXTRA)
-    doc = fields.unpack_map(data, bounds, WireError, "message")
+    doc = unpack_map(data, bounds, WireError, "message")
     robot, seq = _peek_id(doc)
     try:
         name, version = fields.schema_version(doc, READABLE, WireError)

@@ -57,7 +57,7 @@ def test_a_signature_binds_payload_key_and_role(tmp_path):
         verifier.check("whyte/s2/models/main", b"model", sig)
     with pytest.raises(SignatureError, match="unknown key"):  # a store key signs no model
         Verifier(tmp_path, "store").check(KEY, b"model", sig)
-    for bad, reason in ((None, "unsigned"), (b"\xc1", "not msgpack"), (b"x" * 300, "bytes")):
+    for bad, reason in ((None, "unsigned"), (b"\xc1", "not valid msgpack"), (b"x" * 300, "bytes")):
         with pytest.raises(SignatureError, match=reason):
             verifier.check(KEY, b"model", bad)
     Verifier(tmp_path, "trainer", required=False).check(KEY, b"model", None)  # plain mode
