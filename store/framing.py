@@ -9,12 +9,13 @@ from __future__ import annotations
 import os
 import struct
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import msgpack
 
+from whyte.core.bounded_msgpack import Bounds, unpack_map
 from whyte.store.errors import CorruptShard, StoreError
 
 __all__ = [
@@ -31,6 +32,7 @@ __all__ = [
 MAGIC = b"WHR1"
 FRAME = struct.Struct("<4sII")  # magic, payload length, crc32 of payload
 MAX_RECORD_BYTES = 64 * 1024 * 1024
+RECORD_BOUNDS = Bounds(MAX_RECORD_BYTES, max_str_len=1 << 16, max_array_len=64, max_map_len=32)
 
 
 # -- framing ----------------------------------------------------------------------
@@ -47,22 +49,13 @@ def pack_record(record: dict[str, Any]) -> bytes:
     return msgpack.packb(record, use_bin_type=True)
 
 
-def unpack_record(payload: bytes | memoryview) -> dict[str, Any]:
-    try:
-        record = msgpack.unpackb(
-            payload,
-            raw=False,
-            strict_map_key=True,
-            max_bin_len=MAX_RECORD_BYTES,
-            max_str_len=1 << 16,
-            max_array_len=64,
-            max_map_len=32,
-            max_ext_len=0,
-        )
-    except (ValueError, TypeError, msgpack.UnpackException) as exc:
-        raise CorruptShard(f"record is not msgpack: {exc}") from None
-    if not isinstance(record, dict) or not isinstance(record.get("k"), str):
-        raise CorruptShard("record is not a whyte shard record")
+def unpack_record(payload: bytes | memoryview, max_bytes: int = MAX_RECORD_BYTES) -> dict[str, Any]:
+    """The msgpack map of one record's payload; CorruptShard (only) if it is not one."""
+    record = unpack_map(
+        payload, replace(RECORD_BOUNDS, max_bytes=max_bytes), CorruptShard, "record"
+    )
+    if not isinstance(record.get("k"), str):
+        raise CorruptShard("record is not a whyte shard record (no kind 'k')")
     return record
 
 

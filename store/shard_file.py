@@ -26,10 +26,12 @@ __all__ = [
     "SUFFIX",
     "ShardFile",
     "check_data_record",
+    "check_header",
     "check_wire",
     "header_mismatch",
     "load_state",
     "parse_day",
+    "read_record",
 ]
 
 FORMAT_VERSION = 1
@@ -61,6 +63,21 @@ def check_data_record(record: dict[str, Any]) -> None:
         raise CorruptShard("detection record without n")
 
 
+def check_header(record: dict[str, Any]) -> None:
+    if record.get("v") != FORMAT_VERSION:
+        raise CorruptShard(f"shard format version {record.get('v')!r}, expected {FORMAT_VERSION}")
+
+
+def read_record(payload: bytes | memoryview, max_bytes: int = MAX_RECORD_BYTES) -> dict[str, Any]:
+    """One record's map, checked as a header or a data record; CorruptShard (only) if neither."""
+    record = unpack_record(payload, max_bytes)
+    if record["k"] == "h":
+        check_header(record)
+    else:
+        check_data_record(record)
+    return record
+
+
 class ShardFile:
     """Reads one shard: its header and its records (decoded outer maps)."""
 
@@ -83,11 +100,10 @@ class ShardFile:
         self.problems = []
         for i, (offset, length) in enumerate(self.scan.records):
             try:
-                record = unpack_record(self.payload(offset, length))
+                record = read_record(self.payload(offset, length))
                 if record["k"] == "h":
-                    self._take_header(record, i, offset)
+                    self._take_header(record, i)
                     continue
-                check_data_record(record)
             except CorruptShard as exc:
                 self.problems.append(f"record at byte {offset}: {exc.reason}")
                 continue
@@ -108,13 +124,9 @@ class ShardFile:
             found.append("no readable shard header")
         return found
 
-    def _take_header(self, record: dict[str, Any], index: int, offset: int) -> None:
+    def _take_header(self, record: dict[str, Any], index: int) -> None:
         if index != 0:
             raise CorruptShard("a second header record")
-        if record.get("v") != FORMAT_VERSION:
-            raise CorruptShard(
-                f"shard format version {record.get('v')!r}, expected {FORMAT_VERSION}"
-            )
         self.header = record
 
 
