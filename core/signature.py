@@ -59,8 +59,9 @@ def decode(data: bytes, max_bytes: int = MAX_BYTES) -> SignatureAttachment:
     """An attachment from bytes; raises SignatureError (only) on anything malformed."""
     bounds = Bounds(max_bytes, max_str_len=max_bytes, max_array_len=4, max_map_len=4)
     doc = unpack_map(data, bounds, SignatureError, "signature attachment")
-    if doc.get("schema") != SCHEMA or set(doc) != {"schema", "k", "s"}:
-        raise SignatureError(f"signature attachment is not {SCHEMA} ({_schema(doc)})")
+    _check_schema(doc.get("schema"))
+    if set(doc) != {"schema", "k", "s"}:
+        raise SignatureError(f"signature attachment has fields {sorted(doc)[:5]}, not k and s")
     kid, sig = doc["k"], doc["s"]
     if not (isinstance(kid, bytes) and len(kid) == KEY_ID_BYTES):
         raise SignatureError("signature attachment lacks its key id")
@@ -69,6 +70,11 @@ def decode(data: bytes, max_bytes: int = MAX_BYTES) -> SignatureAttachment:
     return SignatureAttachment(kid, sig)
 
 
-def _schema(doc: dict) -> str:
-    schema = doc.get("schema")
-    return f"schema {schema[:40]!r}" if isinstance(schema, str) else "no schema"
+def _check_schema(schema: object) -> None:
+    if not isinstance(schema, str):
+        raise SignatureError(f"signature attachment without a schema (expected {SCHEMA})")
+    name, _, version = schema.rpartition("/")
+    if name != NAME:
+        raise SignatureError(f"signature attachment of an unknown schema {schema[:40]!r}")
+    if version != str(VERSION):
+        raise SignatureError(f"{NAME}: unsupported version {version[:20]!r} (this build reads 1)")

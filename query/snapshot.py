@@ -85,12 +85,12 @@ def dumps(model: WhyteModel, version: int, **meta: Any) -> bytes:
     )
 
 
-def loads(data: bytes) -> WhyteModel:
+def loads(data: bytes, max_bytes: int = MAX_SNAPSHOT_BYTES) -> WhyteModel:
     """Parse a snapshot; raises SnapshotError with a clear message if it is unusable."""
     if not isinstance(data, bytes | bytearray | memoryview):
         raise SnapshotError(f"snapshot must be bytes, got {type(data).__name__}")
-    if len(data) > MAX_SNAPSHOT_BYTES:
-        raise SnapshotError(f"snapshot of {len(data)} bytes exceeds {MAX_SNAPSHOT_BYTES}")
+    if len(data) > max_bytes:
+        raise SnapshotError(f"snapshot of {len(data)} bytes exceeds {max_bytes}")
     outer = _unpack(bytes(data), "snapshot")
     if not isinstance(outer, dict) or "whyte" not in outer:
         raise SnapshotError("not a whyte snapshot (no 'whyte' format field)")
@@ -229,7 +229,9 @@ def _check_zone(name: str) -> None:
 
 
 def _unpack(data: bytes, what: str) -> Any:
-    unpacker = msgpack.Unpacker(raw=False, strict_map_key=True, max_buffer_size=MAX_SNAPSHOT_BYTES)
+    unpacker = msgpack.Unpacker(
+        raw=False, strict_map_key=True, max_buffer_size=MAX_SNAPSHOT_BYTES, max_ext_len=0
+    )
     try:
         unpacker.feed(data)
         value = unpacker.unpack()

@@ -1,14 +1,13 @@
-"""Wire formats: round trips, speed, and decode never raising anything but WireError."""
+"""The robot-key messages: schema names, acks, speed, and the reason of each malformed field
+(round trips and fuzzing of every format: tests/test_formats_contract.py)."""
 
 from __future__ import annotations
 
-import contextlib
 import time
 
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from whyte.formats.wire import (
@@ -43,36 +42,6 @@ def batch(n: int = 1000, seed: int = 0, confidence: bool = False) -> DetectionBa
     )
 
 
-@given(
-    names,
-    names,
-    names,
-    seqs,
-    st.lists(st.tuples(floats, floats, floats), max_size=50),
-    st.booleans(),
-)
-def test_detections_round_trip(site, robot, frame, seq, rows, with_confidence):
-    t, x, y = (np.array([r[i] for r in rows], dtype=float) for i in range(3))
-    msg = DetectionBatch(site, robot, frame, seq, t, x, y, t * 0.5 if with_confidence else None)
-    back = decode(encode(msg))
-    assert back == msg
-    assert back.t.dtype == np.float64 and len(back) == len(rows)
-
-
-@given(names, names, seqs, floats, floats, st.tuples(floats, floats, floats, floats))
-def test_coverage_round_trip(site, robot, seq, t0, t1, area):
-    msg = CoverageReport(site, robot, seq, t0, t1, area)
-    back = decode(encode(msg))
-    assert isinstance(back, CoverageReport)
-    assert np.array_equal([back.t0, back.t1, *back.area], [t0, t1, *area], equal_nan=True)
-
-
-@given(names, names, st.integers(-1, 2**63 - 1), st.lists(seqs, max_size=100))
-def test_ack_round_trip(site, robot, through, stored):
-    msg = Ack(site, robot, through, stored)
-    assert decode(encode(msg)) == msg
-
-
 def test_schema_names():
     assert schema_of(batch(3)) == DETECTIONS_SCHEMA == "whyte/detections/1"
     assert schema_of(CoverageReport("s", "r", 0, 0, 1, (0, 1, 0, 1))) == COVERAGE_SCHEMA
@@ -95,79 +64,6 @@ def test_thousand_detections_well_under_a_millisecond():
         decode(encode(msg))
     per_round_s = (time.perf_counter() - start) / rounds
     assert per_round_s < 0.5e-3, per_round_s
-
-
-@settings(max_examples=400)
-@given(st.binary(max_size=2000))
-def test_random_bytes_raise_only_wire_error(data):
-    with pytest.raises(WireError):
-        decode(data)
-
-
-json_like = st.recursive(
-    st.none()
-    | st.booleans()
-    | st.integers(-(2**64), 2**64 - 1)
-    | floats
-    | st.text(max_size=8)
-    | st.binary(max_size=64),
-    lambda inner: (
-        st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=4)
-    ),
-    max_leaves=12,
-)
-
-
-def _packable(value):
-    try:
-        return msgpack.packb(value, use_bin_type=True)
-    except (OverflowError, ValueError, TypeError):
-        return None
-
-
-@settings(max_examples=200)
-@given(
-    st.sampled_from(
-        [
-            DETECTIONS_SCHEMA,
-            COVERAGE_SCHEMA,
-            ACK_SCHEMA,
-            "whyte/detections/2",
-            "whyte/x/1",
-            "whyte/detections/²",
-            "nope",
-        ]
-    ),
-    st.dictionaries(
-        st.sampled_from(
-            [
-                "site",
-                "robot",
-                "frame",
-                "seq",
-                "n",
-                "t",
-                "x",
-                "y",
-                "c",
-                "t0",
-                "t1",
-                "area",
-                "through",
-                "stored",
-                "zzz",
-            ]
-        ),
-        json_like,
-        max_size=10,
-    ),
-)
-def test_structured_garbage_raises_only_wire_error(schema, fields):
-    data = _packable({"schema": schema, **fields})
-    if data is None:
-        return
-    with contextlib.suppress(WireError):
-        decode(data)
 
 
 def mutate(msg_bytes: bytes, **changes) -> bytes:
