@@ -21,6 +21,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import zenoh
 
@@ -40,12 +41,17 @@ NAME = "whyte-router"
 
 
 INSECURE = "INSECURE (--insecure: reachable beyond loopback without TLS and authentication)"
-_insecure = False  # set once by run(); then every log line says so
 
 
-def log(message: str) -> None:
-    tag = f" [{INSECURE}]" if _insecure else ""
-    print(f"{NAME}: {message}{tag}", file=sys.stderr, flush=True)
+@dataclass(frozen=True)
+class RouterLog:
+    """The router's stderr lines; an insecure router (``--insecure``) says so in every one."""
+
+    insecure: bool = False
+
+    def __call__(self, message: str) -> None:
+        tag = f" [{INSECURE}]" if self.insecure else ""
+        print(f"{NAME}: {message}{tag}", file=sys.stderr, flush=True)
 
 
 def router_config(
@@ -116,7 +122,8 @@ class LatestModels:
     without a signature, and the trainer never deletes.
     """
 
-    def __init__(self, verifier: Verifier | None = None) -> None:
+    def __init__(self, verifier: Verifier | None = None, log: RouterLog | None = None) -> None:
+        self.log = log or RouterLog()
         self._lock = threading.Lock()
         self._latest: dict[str, tuple[int, bytes, zenoh.Encoding, bytes | None]] = {}
         self.verifier = verifier or Verifier(None, "trainer", required=False)
@@ -130,7 +137,7 @@ class LatestModels:
             key = str(sample.key_expr)
             if sample.kind == zenoh.SampleKind.DELETE:
                 self.deletes_refused += 1
-                log(f"refused a DELETE on {key}: the cached model is kept")
+                self.log(f"refused a DELETE on {key}: the cached model is kept")
                 return
             payload = sample.payload.to_bytes()
             attachment = attachment_bytes(sample)
@@ -138,13 +145,13 @@ class LatestModels:
                 self.verifier.check(key, payload, attachment)
             except SignatureError as exc:
                 self.forged += 1
-                log(f"refused a snapshot on {key} ({len(payload)} bytes): {exc}")
+                self.log(f"refused a snapshot on {key} ({len(payload)} bytes): {exc}")
                 return
             try:
                 version = snapshot.snapshot_version(payload)
             except snapshot.SnapshotError as exc:
                 self.refused += 1
-                log(f"not caching an invalid snapshot on {key}: {exc}")
+                self.log(f"not caching an invalid snapshot on {key}: {exc}")
                 return
             with self._lock:
                 held = self._latest.get(key)
@@ -152,7 +159,12 @@ class LatestModels:
                     self._latest[key] = (version, payload, sample.encoding, attachment)
         except Exception as exc:  # callbacks must not raise into zenoh
             self.errors += 1
-            log(f"model cache error: {exc!r}")
+            self.log(f"model cache error: {exc!r}")
+
+    def __len__(self) -> int:
+        """How many model keys have a cached snapshot."""
+        with self._lock:
+            return len(self._latest)
 
     def on_query(self, query: zenoh.Query) -> None:
         try:
@@ -163,7 +175,7 @@ class LatestModels:
                     query.reply(key, payload, encoding=enc, attachment=attachment)
         except Exception as exc:
             self.errors += 1
-            log(f"model query error: {exc!r}")
+            self.log(f"model query error: {exc!r}")
 
 
 class RouterStatus:
@@ -176,8 +188,9 @@ class RouterStatus:
         cache: LatestModels | None,
         listen: Sequence[str],
         connect: Sequence[str],
+        log: RouterLog,
     ) -> None:
-        self.session, self.key, self.cache = session, key, cache
+        self.session, self.key, self.cache, self.log = session, key, cache, log
         self.listen, self.connect = list(listen), list(connect)
         self.started = time.time()
 
@@ -194,11 +207,11 @@ class RouterStatus:
             "routers": len(list(info.routers_zid())),
             "peers": len(list(info.peers_zid())),
             "up_s": round(time.time() - self.started),
-            "models": 0 if cache is None else len(cache._latest),
+            "models": 0 if cache is None else len(cache),
             "model_errors": 0 if cache is None else cache.errors + cache.refused,
             "models_forged": 0 if cache is None else cache.forged,
             "model_deletes_refused": 0 if cache is None else cache.deletes_refused,
-            "insecure": _insecure,
+            "insecure": self.log.insecure,
             "peak_rss": peak_rss_bytes(),
         }
 
@@ -210,7 +223,7 @@ class RouterStatus:
                 encoding=zenoh.Encoding.APPLICATION_JSON,
             )
         except Exception as exc:  # callbacks must not raise into zenoh
-            log(f"status query error: {exc!r}")
+            self.log(f"status query error: {exc!r}")
 
 
 def run(
@@ -225,24 +238,28 @@ def run(
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
     insecure: bool = False,
 ) -> int:
-    global _insecure
     conf = router_config(listen, zenoh_config, connect, max_message_bytes)
     unsafe = exposure(listen, conf)
     if unsafe and not insecure:
         raise ConfigError(f"refusing to start: the router {unsafe}; pass --insecure to run anyway")
-    _insecure = bool(unsafe)
-    with open_session(conf) as session:
+    log = RouterLog(insecure=bool(unsafe))
+    try:
+        opened = open_session(conf)
+    except ConfigError as exc:
+        log(f"error: {exc}")  # said here, so that an insecure router's last line says so too
+        return 2
+    with opened as session:
         entities = []
         cache = None
         if keep_models:
-            cache = LatestModels(verifier)
+            cache = LatestModels(verifier, log)
             entities.append(session.declare_subscriber(keys.all_models("*"), cache.on_sample))
             entities.append(
                 session.declare_queryable(keys.all_models("*"), cache.on_query, complete=True)
             )
         if site:
             status = RouterStatus(
-                session, keys.status(site, "router", ident), cache, listen, connect
+                session, keys.status(site, "router", ident), cache, listen, connect, log
             )
             entities.append(session.declare_queryable(status.key, status.on_query))
         log(
@@ -307,7 +324,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             insecure=args.insecure,
         )
     except (ConfigError, ValueError) as exc:
-        log(f"error: {exc}")
+        RouterLog()(f"error: {exc}")
         return 2
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
+from functools import cached_property
 from zoneinfo import ZoneInfo
 
 import numpy as np
@@ -45,6 +46,11 @@ class Flow:
     sigma: tuple[float, float]  # spatial spread along x and y, metres
     peak_hour: float
     width_h: float  # standard deviation of the daily bump, hours
+
+    @cached_property
+    def corridor_mass(self) -> float:
+        """Mass of the flow's Gaussian inside the corridors (computed once per flow)."""
+        return _corridor_mass(self)
 
 
 FLOWS = (
@@ -219,8 +225,7 @@ def _draw_positions(flow: Flow, n: int, rng: np.random.Generator) -> tuple[np.nd
     return np.concatenate(xs)[:n], np.concatenate(ys)[:n]
 
 
-def _flow_density(flow: Flow, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Spatial density (per m²) of a flow: its Gaussian truncated to the corridors."""
+def _gaussian(flow: Flow, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     g = np.exp(
         -0.5
         * (
@@ -228,28 +233,19 @@ def _flow_density(flow: Flow, x: np.ndarray, y: np.ndarray) -> np.ndarray:
             + ((y - flow.centre[1]) / flow.sigma[1]) ** 2
         )
     )
-    g /= 2 * np.pi * flow.sigma[0] * flow.sigma[1]
-    return np.where(_in_corridors(x, y), g / _corridor_mass(flow), 0.0)
+    return g / (2 * np.pi * flow.sigma[0] * flow.sigma[1])
 
 
-_MASS_CACHE: dict[str, float] = {}
+def _flow_density(flow: Flow, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Spatial density (per m²) of a flow: its Gaussian truncated to the corridors."""
+    return np.where(_in_corridors(x, y), _gaussian(flow, x, y) / flow.corridor_mass, 0.0)
 
 
 def _corridor_mass(flow: Flow) -> float:
     """Probability mass of the flow's Gaussian inside the corridors (grid quadrature)."""
-    if flow.name not in _MASS_CACHE:
-        x0, x1, y0, y1 = BOUNDS
-        gx, gy = np.meshgrid(np.arange(x0, x1, 0.02) + 0.01, np.arange(y0, y1, 0.02) + 0.01)
-        g = np.exp(
-            -0.5
-            * (
-                ((gx - flow.centre[0]) / flow.sigma[0]) ** 2
-                + ((gy - flow.centre[1]) / flow.sigma[1]) ** 2
-            )
-        )
-        g /= 2 * np.pi * flow.sigma[0] * flow.sigma[1]
-        _MASS_CACHE[flow.name] = float((g * _in_corridors(gx, gy)).sum() * 0.02 * 0.02)
-    return _MASS_CACHE[flow.name]
+    x0, x1, y0, y1 = BOUNDS
+    gx, gy = np.meshgrid(np.arange(x0, x1, 0.02) + 0.01, np.arange(y0, y1, 0.02) + 0.01)
+    return float((_gaussian(flow, gx, gy) * _in_corridors(gx, gy)).sum() * 0.02 * 0.02)
 
 
 def _robot_of(x: np.ndarray, y: np.ndarray, n_robots: int) -> np.ndarray:

@@ -418,7 +418,6 @@ def _string_end(buf: bytes | memoryview, pos: int) -> int:
 
 
 _HEAD = struct.Struct("<xBxxiII")  # encapsulation, stamp sec, nanosec, frame_id length
-_FRAMES: dict[bytes, str] = {}  # decoded frame ids (few distinct ones per bag)
 
 
 def _header(buf: bytes | memoryview) -> tuple[float, str, int]:
@@ -429,12 +428,7 @@ def _header(buf: bytes | memoryview) -> tuple[float, str, int]:
     end = 16 + n
     if kind != 1 or n == 0 or end > len(buf):  # encapsulation CDR_LE (0x0001)
         raise CdrError("not a little-endian CDR message with a header")
-    raw = bytes(buf[16 : end - 1])
-    frame = _FRAMES.get(raw)
-    if frame is None:
-        frame = raw.decode("utf-8", "replace")
-        if len(_FRAMES) < 256:
-            _FRAMES[raw] = frame
+    frame = bytes(buf[16 : end - 1]).decode("utf-8", "replace")
     return sec + nsec * 1e-9, frame, end
 
 

@@ -7,7 +7,7 @@ from model_helpers import BOUNDS, DAY_S, LINCOLN, lincoln_day, sim_sample
 from whyte.query import snapshot
 from whyte.query.model import project_time
 from whyte.trainer.domain import Domain
-from whyte.trainer.em import _peak_ratio
+from whyte.trainer.em import kernel_peak_ratio
 from whyte.trainer.fit import FitOptions, fit
 from whyte.trainer.jobs import coverage_metadata
 from whyte.trainer.select import PARAM_BYTES, Structure, fold_days
@@ -116,7 +116,7 @@ def test_poisson_refinement_never_predicts_twice_the_observed_peak_where_unobser
     tc, _ = domain.time_bins(1800.0)
     probe = project_time(hours, model.periods_s)
     for j in range(model.n_clusters):
-        ratio = _peak_ratio(
+        ratio = kernel_peak_ratio(
             model.means[j], model.covariances[j], project_time(tc, model.periods_s), probe
         )
         assert ratio <= 2.0 + 1e-6

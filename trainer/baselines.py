@@ -38,7 +38,7 @@ import numpy as np
 
 from whyte.trainer.domain import Domain
 
-__all__ = ["CellSeries", "FreMEn", "Hist", "Mean", "cell_series", "fremen_periods"]
+__all__ = ["CellSeries", "FreMEn", "Hist", "Mean", "cell_series", "fremen_periods", "utc_offsets"]
 
 DAY_S = 86_400.0
 WEEK_S = 7 * DAY_S
@@ -290,7 +290,7 @@ class Hist(_CellModel):
         self.seen_s_ = seen
 
     def _part_of(self, t: np.ndarray) -> np.ndarray:
-        day = np.mod(t + _utc_offsets(t, self.tz), DAY_S)
+        day = np.mod(t + utc_offsets(t, self.tz), DAY_S)
         return np.minimum((day / DAY_S * self.intervals).astype(np.int64), self.intervals - 1)
 
     def _rate_at(self, t: np.ndarray) -> np.ndarray:
@@ -512,7 +512,7 @@ def _in_spans(t: np.ndarray, spans: list[Span]) -> np.ndarray:
     return inside
 
 
-def _utc_offsets(t: np.ndarray, tz: str) -> np.ndarray:
+def utc_offsets(t: np.ndarray, tz: str) -> np.ndarray:
     """UTC offset (s) of the zone at each time, looked up once per distinct hour."""
     if tz == "UTC":
         return np.zeros_like(t)

@@ -364,7 +364,7 @@ def poisson_refine(
     (`_plausible`) and, given the hypertime points of the observed times
     `seen_h` and of probe times over all of the week `probe_h`, its peak over
     all times is at most `peak_ratio` times its peak over the observed times
-    (`_peak_ratio`: a narrow kernel whose tail alone touches the observed
+    (`kernel_peak_ratio`: a narrow kernel whose tail alone touches the observed
     bins once got α = 1.4e28 and predicted 5.5e9 detections/h at 04:00, an
     hour never observed); then α_j = m_j / v_j. The circle
     identity cos² + sin² = 1 makes one direction per period irrelevant; it is
@@ -398,7 +398,7 @@ def poisson_refine(
             mu_j, cov_j = new
             if not _plausible(mu_j, lo, hi):
                 continue
-            if seen_h is not None and _peak_ratio(mu_j, cov_j, seen_h, probe_h) > peak_ratio:
+            if seen_h is not None and kernel_peak_ratio(mu_j, cov_j, seen_h, probe_h) > peak_ratio:
                 continue
             col_i, col_b = _log_kernel(ti, tb, mu_j, cov_j, extra, iu)
             v_j = float(fb @ np.exp(col_b))
@@ -430,7 +430,7 @@ def _plausible(mu: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
     return inside and bool(np.all(np.hypot(hyper[:, 0], hyper[:, 1]) <= 1.0))
 
 
-def _peak_ratio(mu: np.ndarray, cov: np.ndarray, seen_h: np.ndarray, probe_h) -> float:
+def kernel_peak_ratio(mu: np.ndarray, cov: np.ndarray, seen_h: np.ndarray, probe_h) -> float:
     """A kernel's peak over all probe times / its peak over the observed times.
 
     Over space the kernel at a fixed time peaks at its time factor

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from whyte.trainer.baselines import FreMEn, Hist, Mean, _utc_offsets, cell_series
+from whyte.trainer.baselines import FreMEn, Hist, Mean, cell_series, utc_offsets
 from whyte.trainer.evaluation.baseline_params import (
     Folds,
     fold_series,
@@ -106,7 +106,7 @@ class TrainedTimes:
             self.seen[self._slot(minutes)] = True
 
     def _slot(self, t: np.ndarray) -> np.ndarray:
-        local = t + _utc_offsets(t, self.tz)
+        local = t + utc_offsets(t, self.tz)
         return (np.floor(np.mod(local, self.cycle_s) / 60.0)).astype(np.int64) % self.seen.size
 
     def contains(self, t: np.ndarray) -> np.ndarray:
