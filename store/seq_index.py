@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from bisect import bisect_right
 
-from whyte.formats.wire import MAX_ACK_EXTRA
+from whyte.formats.ack import MAX_ACK_EXTRA
 
 __all__ = ["SeqIndex"]
 
