@@ -47,17 +47,19 @@ DETECTIONS_SCHEMA = detections.SCHEMA
 COVERAGE_SCHEMA = coverage.SCHEMA
 ACK_SCHEMA = ack.SCHEMA
 DEFAULT_MAX_BYTES = detections.MAX_BYTES  # the largest of the three
-READABLE = {detections.NAME: detections.VERSIONS, coverage.NAME: coverage.VERSIONS}
-READABLE[ack.NAME] = ack.VERSIONS
+MODULES: tuple[Any, ...] = (detections, coverage, ack)
+BY_NAME = {module.NAME: module for module in MODULES}
+READABLE = {module.NAME: module.VERSIONS for module in MODULES}
+BY_TYPE = {DetectionBatch: detections, CoverageReport: coverage, Ack: ack}
 
 Message = DetectionBatch | CoverageReport | Ack
 
 
 def _module(msg: Message) -> Any:
-    for module, kind in ((detections, DetectionBatch), (coverage, CoverageReport), (ack, Ack)):
-        if isinstance(msg, kind):
-            return module
-    raise WireError(f"not a whyte message: {type(msg).__name__}")
+    module = BY_TYPE.get(type(msg))
+    if module is None:
+        raise WireError(f"not a whyte message: {type(msg).__name__}")
+    return module
 
 
 def schema_of(msg: Message) -> str:
@@ -77,11 +79,7 @@ def decode(data: bytes, max_bytes: int = DEFAULT_MAX_BYTES) -> Message:
     robot, seq = _peek_id(doc)
     try:
         name, version = fields.schema_version(doc, READABLE, WireError)
-        if name == detections.NAME:
-            return detections.from_map(doc, version)
-        if name == coverage.NAME:
-            return coverage.from_map(doc, version)
-        return ack.from_map(doc, version)
+        return BY_NAME[name].from_map(doc, version)
     except WireError as exc:
         raise WireError(exc.reason, robot, seq) from None
 
