@@ -49,7 +49,7 @@ def schema_version(
     if schema_name not in versions:
         raise error(f"unknown schema {schema[:80]!r} (expected one of {sorted(versions)})")
     readable = versions[schema_name]
-    digits = version_text.isascii() and version_text.isdigit()
+    digits = version_text.isascii() and version_text.isdigit() and len(version_text) <= 9
     if not digits or int(version_text) not in readable:
         raise error(
             f"{schema_name}: unsupported version {version_text[:20]!r} "

@@ -64,29 +64,29 @@ class Format:
     decode: Callable[[bytes, int], Any]  # (data, max_bytes)
     error: type[Exception]  # the only exception `decode` may raise
     bound: int  # the default max_bytes of `decode`
-    claim: Callable[[bytes, int], bytes]  # the same bytes, claiming another version
+    claim: Callable[[bytes, int | str], bytes]  # the same bytes, claiming another version
 
     def __str__(self) -> str:
         return self.name
 
 
-def schema_claim(name: str) -> Callable[[bytes, int], bytes]:
-    def claim(data: bytes, version: int) -> bytes:
+def schema_claim(name: str) -> Callable[[bytes, int | str], bytes]:
+    def claim(data: bytes, version: int | str) -> bytes:
         doc = msgpack.unpackb(data, raw=False)
         return msgpack.packb({**doc, "schema": f"{name}/{version}"}, use_bin_type=True)
 
     return claim
 
 
-def field_claim(key: str) -> Callable[[bytes, int], bytes]:
-    def claim(data: bytes, version: int) -> bytes:
+def field_claim(key: str) -> Callable[[bytes, int | str], bytes]:
+    def claim(data: bytes, version: int | str) -> bytes:
         doc = msgpack.unpackb(data, raw=False)
         return msgpack.packb({**doc, key: version}, use_bin_type=True)
 
     return claim
 
 
-def header_claim(data: bytes, version: int) -> bytes:
+def header_claim(data: bytes, version: int | str) -> bytes:
     """A shard record as the header of a file of another format version (data records
     have none of their own: the header's version is the file's)."""
     doc = msgpack.unpackb(data, raw=False)
@@ -348,11 +348,20 @@ def test_bytes_over_the_default_bound_are_refused_unread(fmt: Format) -> None:
 @FUZZ
 @given(data=st.data(), version=st.sampled_from([0, 3, 99, 2**31]))
 def test_an_unknown_version_is_refused_and_named(
-    fmt: Format, data: st.DataObject, version: int
+    fmt: Format, data: st.DataObject, version: int | str
 ) -> None:
     encoded = fmt.claim(fmt.encode(data.draw(fmt.values)), version)
     with pytest.raises(fmt.error, match="version"):
         fmt.decode(encoded, fmt.bound)
+
+
+@formats
+@FUZZ
+@given(data=st.data())
+def test_a_version_of_thousands_of_digits_is_refused(fmt: Format, data: st.DataObject) -> None:
+    encoded = fmt.claim(fmt.encode(data.draw(fmt.values)), "9" * 5000)  # past int()'s digit limit
+    with pytest.raises(fmt.error):
+        fmt.decode(encoded, max(fmt.bound, 2 * len(encoded)))
 
 
 @formats
