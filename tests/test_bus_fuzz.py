@@ -198,6 +198,6 @@ def test_fuzzing_over_the_bus(stack):
     assert_exactly_once(expected_detections(["robot1"]), stored_detections(stack.root / "data"))
     log = stack.procs["ingest"].log()
     assert f"robot=robot1 seq={BASE + 1}: x[1] is not finite" in log  # one line per rejection
-    oob = [d for d in letters if d["seq"] == BASE + 3]
-    assert len(oob) == 1 and "outside the site bounds" in oob[0]["reason"]
-    assert oob[0]["robot"] == "robot1" and oob[0]["key"] == keys.detections(SITE, "robot1")
+    oob = [d for d in letters if d.seq == BASE + 3]
+    assert len(oob) == 1 and "outside the site bounds" in oob[0].reason
+    assert oob[0].robot == "robot1" and oob[0].key == keys.detections(SITE, "robot1")

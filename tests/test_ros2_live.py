@@ -11,7 +11,7 @@ import ros2_helpers as rh
 import zenoh
 from bus_stack import sorted_rows, stored_detections, wait_until
 
-from whyte.formats.dead_letters import read_dead_letters
+from whyte.formats.dead_letters import DeadLetter, read_dead_letters
 from whyte.ros import bags, rmw
 
 pytestmark = pytest.mark.bus
@@ -123,5 +123,5 @@ def _stored(stack) -> int:
         return 0
 
 
-def _letters(stack) -> list[dict]:
+def _letters(stack) -> list[DeadLetter]:
     return list(read_dead_letters(stack.root / "dead"))
