@@ -95,5 +95,4 @@ def encode(ack: Ack) -> bytes:
 def decode(data: bytes, max_bytes: int = MAX_BYTES) -> Ack:
     """An ack from bytes; raises WireError (only) on anything malformed."""
     bounds = Bounds(max_bytes, max_array_len=MAX_ACK_EXTRA)
-    found = fields.unpack_versioned(data, bounds, {NAME: VERSIONS}, WireError, "ack")
-    return from_map(*found)
+    return from_map(*fields.unpack_versioned(data, bounds, {NAME: VERSIONS}, WireError, "ack"))

@@ -61,14 +61,13 @@ def schema(report: CoverageReport) -> str:
 
 
 def to_map(report: CoverageReport) -> dict[str, Any]:
+    head = {"schema": schema(report), "site": report.site, "robot": report.robot}
     return {
-        "schema": schema(report),
-        "site": report.site,
-        "robot": report.robot,
+        **head,
         "seq": int(report.seq),
         "t0": report.t0,
         "t1": report.t1,
-        "area": list(report.area),
+        "area": [*report.area],
     }
 
 
@@ -78,15 +77,11 @@ def from_map(doc: dict[str, Any], version: int) -> CoverageReport:
     area = doc.get("area")
     if not isinstance(area, list) or len(area) != 4:
         raise WireError("area must be a list [xmin, xmax, ymin, ymax]")
-    return CoverageReport(
-        site=fields.name(doc, "site", WireError),
-        robot=fields.name(doc, "robot", WireError),
-        seq=fields.integer(doc, "seq", 0, MAX_SEQ, WireError),
-        t0=fields.number(doc, "t0", WireError),
-        t1=fields.number(doc, "t1", WireError),
-        area=tuple(fields.as_number(v, "area", WireError) for v in area),  # type: ignore[arg-type]
-        version=version,
-    )
+    site, robot = fields.name(doc, "site", WireError), fields.name(doc, "robot", WireError)
+    seq = fields.integer(doc, "seq", 0, MAX_SEQ, WireError)
+    t0, t1 = fields.number(doc, "t0", WireError), fields.number(doc, "t1", WireError)
+    xmin, xmax, ymin, ymax = (fields.as_number(v, "area", WireError) for v in area)
+    return CoverageReport(site, robot, seq, t0, t1, (xmin, xmax, ymin, ymax), version)
 
 
 def encode(report: CoverageReport) -> bytes:
@@ -95,7 +90,5 @@ def encode(report: CoverageReport) -> bytes:
 
 def decode(data: bytes, max_bytes: int = MAX_BYTES) -> CoverageReport:
     """A report from bytes; raises WireError (only) on anything malformed."""
-    found = fields.unpack_versioned(
-        data, Bounds(max_bytes), {NAME: VERSIONS}, WireError, "coverage report"
-    )
-    return from_map(*found)
+    bounds = Bounds(max_bytes)
+    return from_map(*fields.unpack_versioned(data, bounds, {NAME: VERSIONS}, WireError, "report"))

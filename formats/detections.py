@@ -136,7 +136,5 @@ def encode(batch: DetectionBatch) -> bytes:
 
 def decode(data: bytes, max_bytes: int = MAX_BYTES) -> DetectionBatch:
     """A batch from bytes; raises WireError (only) on anything malformed."""
-    found = fields.unpack_versioned(
-        data, Bounds(max_bytes), {NAME: VERSIONS}, WireError, "detection batch"
-    )
-    return from_map(*found)
+    bounds = Bounds(max_bytes)
+    return from_map(*fields.unpack_versioned(data, bounds, {NAME: VERSIONS}, WireError, "batch"))

@@ -12,20 +12,6 @@ from whyte.formats.day_list import DayInfo
 __all__ = ["DayState", "VerifyReport"]
 
 
-@dataclass(frozen=True)
-class VerifyReport:
-    path: str
-    day: str
-    records: int
-    bad_regions: list[str]
-    torn_bytes: int
-    problems: list[str]
-
-    @property
-    def ok(self) -> bool:
-        return not (self.bad_regions or self.torn_bytes or self.problems)
-
-
 @dataclass
 class DayState:
     day: date
@@ -81,3 +67,19 @@ class DayState:
             self.t_max if finite else None,
             str(self.path),
         )
+
+
+@dataclass(frozen=True)
+class VerifyReport:
+    """What `whyte-store verify` found in one shard: damaged regions, a torn tail, problems."""
+
+    path: str
+    day: str
+    records: int
+    bad_regions: list[str]
+    torn_bytes: int
+    problems: list[str]
+
+    @property
+    def ok(self) -> bool:
+        return not (self.bad_regions or self.torn_bytes or self.problems)
