@@ -147,7 +147,7 @@ def _robots(doc: dict[str, Any]) -> tuple[str, ...]:
 
 
 def _codes(doc: dict[str, Any], key: str, n: int, robots: int) -> np.ndarray:
-    codes = fields.column(doc, key, n, WireError, "<i4")
+    codes = fields.column(doc, key, n, WireError, fields.I32)
     if codes.size and not (int(codes.min()) >= 0 and int(codes.max()) < robots):
         raise WireError(f"{key} codes must index the {robots} robots")
     return codes

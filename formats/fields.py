@@ -17,6 +17,8 @@ import numpy as np
 from whyte.core.bounded_msgpack import Bounds, ErrorType, unpack_map
 
 __all__ = [
+    "F64",
+    "I32",
     "MAX_NAME_LEN",
     "MAX_SEQ",
     "as_integer",
@@ -36,6 +38,8 @@ __all__ = [
 
 MAX_NAME_LEN = 128  # site, robot, frame, day
 MAX_SEQ = 2**63 - 1
+F64 = np.dtype("<f8")  # columns: little-endian float64
+I32 = np.dtype("<i4")  # robot codes: little-endian int32
 
 
 def schema_version(
@@ -79,7 +83,7 @@ def schema_to_write(
 
 
 def only_keys(doc: dict[str, Any], allowed: Collection[str], error: ErrorType) -> None:
-    extra = set(doc) - set(allowed)
+    extra = doc.keys() - allowed
     if extra:
         raise error(f"unexpected fields {sorted(extra)[:5]}")
 
@@ -127,16 +131,15 @@ def as_number(value: Any, key: str, error: ErrorType) -> float:
 
 
 def column(
-    doc: dict[str, Any], key: str, n: int, error: ErrorType, dtype: str = "<f8"
+    doc: dict[str, Any], key: str, n: int, error: ErrorType, dtype: np.dtype = F64
 ) -> np.ndarray:
     """A ``bin`` field holding exactly `n` little-endian values of `dtype`."""
     raw = doc.get(key)
-    item = np.dtype(dtype)
     if not isinstance(raw, bytes):
-        raise error(f"column {key} must be bin ({item.name}), got {show(raw)}")
-    if len(raw) != n * item.itemsize:
-        raise error(f"column {key} has {len(raw)} bytes, expected {n * item.itemsize} for n={n}")
-    return np.frombuffer(raw, dtype=item)
+        raise error(f"column {key} must be bin ({dtype.name}), got {show(raw)}")
+    if len(raw) != n * dtype.itemsize:
+        raise error(f"column {key} has {len(raw)} bytes, expected {n * dtype.itemsize} for n={n}")
+    return np.frombuffer(raw, dtype=dtype)
 
 
 def show(value: Any) -> str:
