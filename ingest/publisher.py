@@ -356,7 +356,7 @@ class Publisher:
         self.tz = tz
         self.watched = sorted(watched)
         self._clock: tuple[float, float, float] | None = None  # wall0, event0, speed of run()
-        self._next_t: float | None = None  # event time of the message being published
+        self.replay_t: float | None = None  # event time of the message being published
 
     # -- lifecycle ---------------------------------------------------------------
     def __enter__(self) -> Publisher:
@@ -425,16 +425,25 @@ class Publisher:
 
     def _on_ack(self, sample: zenoh.Sample) -> None:
         try:
-            self._acks.put((sample.payload.to_bytes(), attachment_bytes(sample)))
+            self.receive_ack(sample.payload.to_bytes(), attachment_bytes(sample))
         except Exception:  # never raise into zenoh
             self.counters.ack_errors += 1
 
+    def receive_ack(self, payload: bytes, attachment: bytes | None) -> None:
+        """Hand an ack (and its signature attachment) to the publishing loop's next
+        `handle_acks`; nothing is trusted before that checks it."""
+        self._acks.put((payload, attachment))
+
     # -- sending -------------------------------------------------------------------
     def send(self, item: Pending) -> None:
-        self.spool.mark_sent(item, time.monotonic())
-        self._highest_sent = max(self._highest_sent, item.seq)
+        self.note_sent(item, time.monotonic())
         tag = f"{self._boot}.{item.attempts}".encode()  # lets ingest drop zenoh-level replays only
         self._publishers[item.leaf].put(item.payload, attachment=tag)
+
+    def note_sent(self, item: Pending, now: float) -> None:
+        """`item` went on the bus at `now` (monotonic s): acks may trim up to its seq."""
+        self.spool.mark_sent(item, now)
+        self._highest_sent = max(self._highest_sent, item.seq)
 
     def pump(self) -> None:
         """Send spooled, never-sent messages in seq order while the window has room.
@@ -543,9 +552,9 @@ class Publisher:
 
     def _replay_position(self, now: float) -> str:
         """`replay_position` of the event time the replay has reached, if it has started."""
-        if self._next_t is None:
+        if self.replay_t is None:
             return ""
-        t = self._next_t
+        t = self.replay_t
         if self._clock is not None and self._clock[2] > 0:  # the clock, unless publishing lags
             wall0, event0, speed = self._clock
             t = min(t, event0 + (now - wall0) * speed)
@@ -579,7 +588,7 @@ class Publisher:
             if wall0 is None:
                 wall0, event0 = time.monotonic(), ready_t
                 self._clock = (wall0, event0, speed)
-            self._next_t = ready_t
+            self.replay_t = ready_t
             if not self._wait_until(wall0, event0, ready_t, speed, stop, len(payload)):
                 return self._stopped()
             self._unsent.append(spool.append(seq, leaf, payload))

@@ -195,7 +195,7 @@ def test_progress_lines_carry_the_replay_position(tmp_path):
     publisher.progress(0.0)
     assert "replaying" not in lines[-1]  # nothing replayed yet
     publisher.tz, publisher.watched = "UTC", [(0.0, 3600.0)]
-    publisher._next_t = 7200.0
+    publisher.replay_t = 7200.0
     publisher.progress(1.0)
     assert lines[-1].endswith(
         "0 detections/s; replaying Thu 1970-01-01 02:00 UTC, unobserved (the robot is not watching)"

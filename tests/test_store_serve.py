@@ -20,7 +20,7 @@ def _store(tmp_path) -> ShardStore:
     return ShardStore(tmp_path, "site1", "UTC")
 
 
-def test_day_payload_round_trip(tmp_path):
+def test_a_stored_day_round_trips_through_its_format(tmp_path):
     shards = _store(tmp_path)
     t = START_T + 36_000 + np.arange(5.0)
     shards.append(wire.DetectionBatch("site1", "r1", "map", 0, t, np.arange(5.0), -np.ones(5)))

@@ -92,15 +92,14 @@ def test_a_robot_trims_only_on_signed_acks_and_never_beyond_what_it_sent(tmp_pat
         Verifier(tmp_path / "keys", "store"),
     )
     for item in list(spool.pending.values())[:2]:  # seqs 0 and 1 are on the bus, 2 and 3 not yet
-        publisher.spool.mark_sent(item, 0.0)
-        publisher._highest_sent = item.seq
+        publisher.note_sent(item, 0.0)
     key = "whyte/s1/acks/r1"
     huge = wire.encode(wire.Ack(site="s1", robot="r1", stored_through=10**12, stored=[3]))
-    publisher._acks.put((huge, None))  # forged: unsigned
+    publisher.receive_ack(huge, None)  # forged: unsigned
     publisher.handle_acks()
     assert (publisher.counters.acks_forged, len(spool.pending)) == (1, 4)
     assert "nothing trimmed" in lines[-1]
-    publisher._acks.put((huge, store_key.attachment(key, huge)))  # signed, but beyond what was sent
+    publisher.receive_ack(huge, store_key.attachment(key, huge))  # signed, but beyond what was sent
     publisher.handle_acks()
     assert sorted(spool.pending) == [2, 3] and publisher.counters.acks_beyond_sent == 1
     spool.close()
