@@ -1,17 +1,21 @@
-"""How often do observed counts fall inside the answers' 90 % Poisson interval? (Lincoln days)
+"""How often do a later day's counts fall inside the answers' 90 % interval? (Lincoln days)
 
-    python bench/calibration.py [--data DIR] [--level 0.9]
+    python bench/calibration.py [--data DIR] [--level 0.9] [--json]
 
-Fits whyte on one Lincoln day (the trainer's defaults, as ``whyte-trainer
-fit``) and, for each grid of cells x time bins over the watched hours of a
-*later* day, counts the detections per bin and checks whether each count lies
-inside the model's central Poisson interval for that bin
-(``whyte.query.questions.poisson_intervals``). A calibrated interval holds
-about 90 % of the bins (a bit more for small means: counts are integers).
-Also printed: the same on the training day itself, and the share for a
-simulated Poisson truth drawn from the model's own means (what the interval
-promises, the reference). The computation is numpy only; the fit uses the
-trainer.
+For each pair of training days and a *later* test day of the Lincoln May
+sample (clipped to the two processing runs' common extent, x -8..12,
+y -3..17 m; zone Europe/London), fits whyte as ``whyte-trainer fit`` does
+(the trainer's defaults: structure selection, and the dispersion measured on
+its held-out training days, trainer/dispersion.py) and, for each grid of
+cells x time bins over the test day's watch, counts the detections per bin
+and checks whether each count lies inside the answer's central interval
+(``whyte.query.questions.count_intervals`` with the snapshot's dispersion)
+and inside the Poisson one (dispersion 0, what the answers gave before).
+Judged on the busy bins (expected count >= 1), where an interval says more
+than "0 or 1"; the target is 0.80-0.97 in every grid. Beside each share, the
+median width (high - low) of the busy bins' intervals: the price paid.
+A training set of one day has no held-out day: the fit measures no
+dispersion and its answers stay Poisson (said in the table).
 """
 
 from __future__ import annotations
@@ -24,37 +28,65 @@ from pathlib import Path
 import numpy as np
 
 from whyte.formats.files import daily_watch, read_detections
-from whyte.query.questions import poisson_intervals
+from whyte.query.questions import count_intervals, dispersion_of
 
 REPO = Path(__file__).resolve().parents[1]
 TZ = "Europe/London"
-PAIRS = (("2017-05-25", "2017-05-26"), ("2017-05-25", "2017-05-25"), ("2017-05-24", "2017-05-25"))
+COMMON_EXTENT = (-8.0, 12.0, -3.0, 17.0)  # the data README: the two runs' common field
+PAIRS = (
+    (("2017-05-24",), "2017-05-25"),
+    (("2017-05-24",), "2017-05-26"),
+    (("2017-05-25",), "2017-05-26"),
+    (("2017-05-24", "2017-05-25"), "2017-05-26"),
+)
 CELLS_M = (0.5, 1.0)
 BINS_MIN = (10, 30, 60)
+BUSY = 1.0  # expected count from which a bin's interval is judged
+TARGET = (0.80, 0.97)
 
 
-def coverage_share(model, t, x, y, watch, bounds, cell_m, bin_s, level, rng):
-    """(share of observed counts inside the interval, share for Poisson draws, bins, mean)."""
-    x_edges = np.arange(bounds[0], bounds[1] + cell_m / 2, cell_m)
-    y_edges = np.arange(bounds[2], bounds[3] + cell_m / 2, cell_m)
-    t_edges = np.arange(watch[0], watch[1] - bin_s / 2, bin_s)
-    t_edges = np.append(t_edges, t_edges[-1] + bin_s)
+def grid_counts(model, day, cell_m: float, bin_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(predicted, observed) counts per time bin x cell over the day's watch and the area."""
+    x0, x1, y0, y1 = COMMON_EXTENT
+    x_edges = np.arange(x0, x1 + cell_m / 2, cell_m)
+    y_edges = np.arange(y0, y1 + cell_m / 2, cell_m)
+    start, end = daily_watch(day.t, TZ)[0]
+    t_edges = start + bin_s * np.arange(int(np.ceil((end - start) / bin_s)) + 1)
     predicted = model.grid_counts(x_edges, y_edges, t_edges)
-    observed, _ = np.histogramdd(np.column_stack([t, x, y]), bins=(t_edges, x_edges, y_edges))
-    low, high = poisson_intervals(predicted, level)
-    inside = (observed >= low) & (observed <= high)
-    draws = rng.poisson(predicted)
-    reference = (draws >= low) & (draws <= high)
-    busy = predicted >= 1.0  # where an interval says something beyond "0 or 1"
-    return {
-        "bins": int(observed.size),
-        "inside": float(inside.mean()),
-        "inside_busy": float(inside[busy].mean()) if busy.any() else None,
-        "busy_bins": int(busy.sum()),
-        "poisson_reference": float(reference.mean()),
-        "below": float((observed < low).mean()),
-        "above": float((observed > high).mean()),
-    }
+    columns = np.column_stack([day.t, day.x, day.y])
+    observed, _ = np.histogramdd(columns, bins=(t_edges, x_edges, y_edges))
+    return predicted, observed
+
+
+def interval_row(predicted: np.ndarray, observed: np.ndarray, dispersion: float, level: float):
+    """Share of the busy bins inside their interval, and its median width there."""
+    busy = predicted >= BUSY
+    if not busy.any():
+        return None, None
+    low, high = count_intervals(predicted[busy], level, dispersion)
+    inside = (observed[busy] >= low) & (observed[busy] <= high)
+    return float(inside.mean()), float(np.median(high - low))
+
+
+def pair_rows(model, train: tuple[str, ...], day, test: str, level: float) -> list[dict]:
+    dispersion = dispersion_of(model)
+    rows = []
+    for cell in CELLS_M:
+        for minutes in BINS_MIN:
+            predicted, observed = grid_counts(model, day, cell, 60.0 * minutes)
+            share, width = interval_row(predicted, observed, dispersion, level)
+            poisson_share, poisson_width = interval_row(predicted, observed, 0.0, level)
+            rows.append({
+                "train": "+".join(d[-2:] for d in train), "test": test, "cell_m": cell,
+                "bin_min": minutes, "dispersion": dispersion,
+                "busy_bins": int((predicted >= BUSY).sum()), "inside": share, "width": width,
+                "poisson_inside": poisson_share, "poisson_width": poisson_width,
+            })  # fmt: skip
+    return rows
+
+
+def load_day(data_dir: Path, name: str):
+    return read_detections(data_dir / f"{name}.txt").clipped(COMMON_EXTENT)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -68,40 +100,33 @@ def main(argv: list[str] | None = None) -> int:
     from whyte.trainer.offline import fit_files
 
     settings = load(None, overrides={"site.tz": TZ, "site.id": "lincoln", "trainer.area": "main"})
-    rng = np.random.default_rng(0)
+    data_dir = Path(args.data)
     rows = []
-    models = {}
     for train, test in PAIRS:
-        if train not in models:
-            data = read_detections(Path(args.data) / f"{train}.txt")
-            blob = fit_files([data], settings, 1)
-            models[train] = snapshot.loads(blob)
-        model = models[train]
-        day = read_detections(Path(args.data) / f"{test}.txt")
-        watch = daily_watch(day.t, TZ)[0]
-        bounds = model.metadata["bounds"]
-        for cell in CELLS_M:
-            for minutes in BINS_MIN:
-                row = coverage_share(
-                    model, day.t, day.x, day.y, watch, bounds, cell, 60.0 * minutes, args.level,
-                    rng,
-                )  # fmt: skip
-                rows.append({"train": train, "test": test, "cell_m": cell, "bin_min": minutes,
-                             **row})  # fmt: skip
+        days = [load_day(data_dir, name) for name in train]
+        model = snapshot.loads(fit_files(days, settings, 1))
+        rows += pair_rows(model, train, load_day(data_dir, test), test, args.level)
     if args.json:
         print(json.dumps(rows))
         return 0
-    print(f"share of bins whose observed count lies inside the {args.level:.0%} Poisson interval")
-    print("train      test        cell  bin    bins  inside  (mean>=1: share, bins)  "
-          "below  above  Poisson draws")  # fmt: skip
-    for r in rows:
-        busy = "   -  " if r["inside_busy"] is None else f"{r['inside_busy']:6.3f}"
-        print(
-            f"{r['train']} {r['test']}  {r['cell_m']:4g} m {r['bin_min']:3d}m {r['bins']:7d}  "
-            f"{r['inside']:6.3f}  {busy} {r['busy_bins']:6d}          "
-            f"{r['below']:5.3f}  {r['above']:5.3f}  {r['poisson_reference']:6.3f}"
-        )
+    print_table(rows, args.level)
     return 0
+
+
+def print_table(rows: list[dict], level: float) -> None:
+    lo, hi = TARGET
+    print(f"busy bins (expected >= {BUSY:g}) inside the {level:.0%} interval, target {lo}-{hi};")
+    print("negative binomial at the snapshot's dispersion, beside Poisson (width: median high-low)")
+    print("train  test        disp   cell  bin  busy   inside width   Poisson width")
+    for r in rows:
+        if r["inside"] is None:
+            continue
+        mark = "" if lo <= r["inside"] <= hi else "  (outside the target)"
+        print(
+            f"{r['train']:6s} {r['test']} {r['dispersion']:6.3g} {r['cell_m']:4g} m "
+            f"{r['bin_min']:3d}m {r['busy_bins']:5d}  {r['inside']:6.3f} {r['width']:5.0f}   "
+            f"{r['poisson_inside']:6.3f} {r['poisson_width']:5.0f}{mark}"
+        )
 
 
 if __name__ == "__main__":

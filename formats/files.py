@@ -83,6 +83,14 @@ class TextData:
     def __len__(self) -> int:
         return int(self.t.size)
 
+    def clipped(self, bounds: tuple[float, float, float, float]) -> TextData:
+        """The detections inside `bounds` (xmin, xmax, ymin, ymax), which become the area:
+        days seen by different fields of view are compared on their common extent."""
+        x0, x1, y0, y1 = (float(v) for v in bounds)
+        keep = (self.x >= x0) & (self.x <= x1) & (self.y >= y0) & (self.y <= y1)
+        t, x, y, w = self.t[keep], self.x[keep], self.y[keep], self.w[keep]
+        return replace(self, t=t, x=x, y=y, w=w, bounds=(x0, x1, y0, y1))
+
 
 def read_detections(path: str | Path, weighted: bool = False, bag: Any = None) -> TextData:
     """Read one detection file or ROS bag of any supported kind; TextDataError if unusable.

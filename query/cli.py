@@ -434,8 +434,13 @@ def run_at(ctx: Context) -> dict[str, Any]:
 
 
 def _uncertainty(answer: questions.Count) -> str:
+    spread = (
+        f"negative binomial, dispersion {answer.dispersion:.3g}"
+        if answer.dispersion > 0
+        else "Poisson"
+    )
     return (
-        f"{answer.level:.0%} Poisson interval {answer.low}–{answer.high}; "
+        f"{answer.level:.0%} interval {answer.low}–{answer.high} ({spread}); "
         f"P(at least one) {_percent(answer.p_any)}"
     )
 

@@ -9,13 +9,14 @@
 Every answer also says how sure it is and whether the model ever saw the
 time asked about:
 
-- *uncertainty*: a count answer (``Count``) carries a central Poisson
-  interval (90 % by default) and the probability of at least one detection,
-  1 - exp(-expected). This is the model's own variance — the spread of a
-  Poisson count whose mean is the prediction — not a posterior over the
-  model: it ignores the error of the fit itself, and detections arrive in
-  groups (people walk together), so real counts are more spread out than
-  Poisson (measured on the Lincoln days: docs/design.md, "How sure the answers are");
+- *uncertainty*: a count answer (``Count``) carries a central interval
+  (90 % by default) and the probability of at least one detection. The
+  count is negative binomial, variance mean + dispersion x mean², with the
+  dispersion the trainer measured on held-out training days (snapshot field
+  ``dispersion``): detections arrive in groups (people walk together) and
+  the model's rhythm is not exact, so real counts are more spread out than
+  Poisson. A snapshot recording no dispersion answers as a Poisson count
+  (1 - exp(-expected) for P(any)), as before (docs/query.md, "Intervals");
 - *coverage*: the share of the question's time in hours the training data
   observed, the site declared closed, or nobody ever watched
   (``Exposure``; ``None`` when the snapshot records no coverage, format 1).
@@ -29,6 +30,7 @@ exactly (``WhyteModel.box_counts``).
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -44,7 +46,11 @@ __all__ = [
     "Exposure",
     "PresenceMap",
     "best_times",
+    "check_dispersion",
+    "count_interval",
+    "count_intervals",
     "coverage_of",
+    "dispersion_of",
     "expected_near",
     "model_bounds",
     "p_any",
@@ -56,67 +62,132 @@ __all__ = [
 
 DEFAULT_LEVEL = 0.9
 QUANTITIES = ("rate", "count", "p-any")
+MAX_DISPERSION = 100.0  # beyond, an interval says nothing: a snapshot claiming more is refused
+PMF_BUDGET = 4_000_000  # pmf values summed at once when computing many intervals
 
 
-def poisson_interval(mean: float, level: float = DEFAULT_LEVEL) -> tuple[int, int]:
-    """Central interval [low, high] of a Poisson count: P(N < low), P(N > high) <= (1-level)/2.
+def count_interval(
+    mean: float, level: float = DEFAULT_LEVEL, dispersion: float = 0.0
+) -> tuple[int, int]:
+    """Central interval [low, high] of a count: P(N < low), P(N > high) <= (1-level)/2.
 
-    Counts are integers, so the interval holds at least `level` of the mass
-    (more for small means: a mean of 0.02 gives [0, 0], which holds 98 %).
+    The count is negative binomial with variance mean + dispersion·mean²
+    (Poisson at dispersion 0). Counts are integers, so the interval holds at
+    least `level` of the mass (more for small means: a Poisson mean of 0.02
+    gives [0, 0], which holds 98 %).
     """
     lam = float(mean)
     if not (math.isfinite(lam) and lam >= 0):
-        raise ValueError(f"a Poisson mean must be finite and >= 0, got {mean!r}")
-    if not 0 < level < 1:
-        raise ValueError(f"level must be in (0, 1), got {level!r}")
-    if lam == 0:
-        return 0, 0
-    tail = (1.0 - level) / 2.0
-    width = 12.0 * math.sqrt(lam) + 12.0  # the mass beyond 12 sd is below 1e-30
-    k = np.arange(max(0, math.floor(lam - width)), math.ceil(lam + width) + 1, dtype=float)
-    cdf = np.cumsum(np.exp(k * math.log(lam) - lam - _log_factorial(k)))
-    below = np.concatenate([[0.0], cdf[:-1]])  # P(N < k)
-    slack = 1e-12  # rounding of the summed pmf
-    low = int(k[np.nonzero(below <= tail + slack)[0][-1]])
-    high = int(k[min(k.size - 1, int(np.searchsorted(cdf, 1.0 - tail - slack)))])
-    return low, high
+        raise ValueError(f"a count's mean must be finite and >= 0, got {mean!r}")
+    low, high = count_intervals(np.array([lam]), level, dispersion)
+    return int(low[0]), int(high[0])
 
 
-def poisson_intervals(means: Any, level: float = DEFAULT_LEVEL) -> tuple[np.ndarray, np.ndarray]:
-    """``poisson_interval`` for an array of means (the same bounds, vectorised)."""
+def count_intervals(
+    means: Any, level: float = DEFAULT_LEVEL, dispersion: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """``count_interval`` for an array of means (the same bounds, vectorised).
+
+    Means are taken in bands of magnitude so that each band sums its pmf only
+    as far as its own largest mean needs (a map of small means stays cheap
+    beside one busy cell)."""
     lam = np.asarray(means, dtype=float)
     if not (np.all(np.isfinite(lam)) and np.all(lam >= 0)):
-        raise ValueError("Poisson means must be finite and >= 0")
+        raise ValueError("a count's means must be finite and >= 0")
     if not 0 < level < 1:
         raise ValueError(f"level must be in (0, 1), got {level!r}")
+    alpha = check_dispersion(dispersion)
     flat = lam.ravel()
     low, high = np.zeros(flat.size, dtype=int), np.zeros(flat.size, dtype=int)
-    tail, slack = (1.0 - level) / 2.0, 1e-12
-    top = int(np.ceil(flat.max() + 12 * np.sqrt(flat.max()) + 12)) if flat.size else 0
-    k = np.arange(top + 1, dtype=float)
-    log_k_factorial = _log_factorial(k)
-    step = max(1, 4_000_000 // (top + 1))
-    for lo in range(0, flat.size, step):
-        part = flat[lo : lo + step]
-        positive = part > 0
-        safe = np.where(positive, part, 1.0)
-        log_pmf = k[None, :] * np.log(safe)[:, None] - safe[:, None] - log_k_factorial[None, :]
-        cdf = np.cumsum(np.exp(log_pmf), axis=1)
-        below = np.concatenate([np.zeros((part.size, 1)), cdf[:, :-1]], axis=1)
-        low_part = np.sum(below <= tail + slack, axis=1) - 1  # the largest k with P(N<k) <= tail
-        high_part = np.argmax(cdf >= 1.0 - tail - slack, axis=1)
-        low[lo : lo + step] = np.where(positive, low_part, 0)
-        high[lo : lo + step] = np.where(positive, high_part, 0)
+    order = np.argsort(flat, kind="stable")
+    ranked = flat[order]
+    tail = (1.0 - level) / 2.0
+    edges = np.searchsorted(ranked, [0.0, *(2.0 ** np.arange(64)), np.inf], side="right")
+    for lo, hi in itertools.pairwise(edges):
+        if hi <= lo:
+            continue
+        top = _upper_reach(float(ranked[hi - 1]), alpha, tail)
+        log_norm = _log_pmf_norm(top, alpha)
+        step = max(1, PMF_BUDGET // (top + 1))
+        for start in range(lo, hi, step):
+            rows = order[start : min(hi, start + step)]
+            low[rows], high[rows] = _quantiles(flat[rows], alpha, log_norm, tail)
     return low.reshape(lam.shape), high.reshape(lam.shape)
 
 
-def _log_factorial(k: np.ndarray) -> np.ndarray:
-    return np.array([math.lgamma(v + 1.0) for v in k])
+def poisson_interval(mean: float, level: float = DEFAULT_LEVEL) -> tuple[int, int]:
+    """``count_interval`` of a Poisson count (dispersion 0)."""
+    return count_interval(mean, level)
 
 
-def p_any(mean: Any) -> Any:
-    """Probability of at least one detection for a Poisson mean (array or scalar)."""
-    return -np.expm1(-np.asarray(mean, dtype=float))
+def poisson_intervals(means: Any, level: float = DEFAULT_LEVEL) -> tuple[np.ndarray, np.ndarray]:
+    """``count_intervals`` of Poisson counts (dispersion 0)."""
+    return count_intervals(means, level)
+
+
+def check_dispersion(dispersion: Any) -> float:
+    """A dispersion as a float, refused unless finite and >= 0."""
+    if isinstance(dispersion, bool) or not isinstance(dispersion, int | float | np.floating):
+        raise ValueError(f"dispersion must be a number, got {dispersion!r}")
+    alpha = float(dispersion)
+    if not (math.isfinite(alpha) and 0 <= alpha <= MAX_DISPERSION):
+        raise ValueError(f"dispersion must be in [0, {MAX_DISPERSION:g}], got {dispersion!r}")
+    return alpha
+
+
+def _upper_reach(mean: float, alpha: float, tail: float) -> int:
+    """A count above the (1 - tail) quantile of every mean up to `mean`: by Cantelli's
+    inequality P(N >= mean + z sd) <= 1 / (1 + z²), so z > sqrt(1/tail) suffices."""
+    sd = math.sqrt(mean + alpha * mean * mean)
+    z = max(12.0, math.sqrt(1.0 / tail) + 1.0)
+    return math.ceil(mean + z * sd + 12.0)
+
+
+def _log_pmf_norm(top: int, alpha: float) -> np.ndarray:
+    """The part of log P(N = k), k = 0..top, that does not depend on the mean:
+    -log k! (Poisson), or log Γ(k + r) - log Γ(r) - log k! with r = 1/alpha."""
+    k = np.arange(top + 1, dtype=float)
+    log_k_factorial = np.concatenate([[0.0], np.cumsum(np.log(k[1:]))])
+    if alpha == 0:
+        return -log_k_factorial
+    r = 1.0 / alpha
+    rising = np.concatenate([[0.0], np.cumsum(np.log(k[:-1] + r))])  # log Γ(k+r)/Γ(r)
+    return rising - log_k_factorial
+
+
+def _quantiles(mu: np.ndarray, alpha: float, log_norm: np.ndarray, tail: float):
+    """(low, high) of the central interval for the means `mu` (one band)."""
+    k = np.arange(log_norm.size, dtype=float)
+    positive = mu > 0
+    safe = np.where(positive, mu, 1.0)
+    if alpha == 0:
+        log_pmf = log_norm + k * np.log(safe)[:, None] - safe[:, None]
+    else:
+        r = 1.0 / alpha
+        log_q = np.log(safe / (safe + r))  # log of the success odds μ / (μ + r)
+        log_pmf = log_norm + k * log_q[:, None] + (r * np.log(r / (safe + r)))[:, None]
+    cdf = np.cumsum(np.exp(log_pmf), axis=1)
+    below = np.concatenate([np.zeros((mu.size, 1)), cdf[:, :-1]], axis=1)
+    slack = 1e-12  # rounding of the summed pmf
+    low = np.sum(below <= tail + slack, axis=1) - 1  # the largest k with P(N<k) <= tail
+    high = np.argmax(cdf >= 1.0 - tail - slack, axis=1)
+    return np.where(positive, low, 0), np.where(positive, high, 0)
+
+
+def p_any(mean: Any, dispersion: float = 0.0) -> Any:
+    """Probability of at least one detection for a mean (array or scalar): 1 - exp(-mean)
+    for a Poisson count, 1 - (1 + dispersion·mean)^(-1/dispersion) for a negative binomial."""
+    mu = np.asarray(mean, dtype=float)
+    alpha = check_dispersion(dispersion)
+    if alpha == 0:
+        return -np.expm1(-mu)
+    return -np.expm1(-np.log1p(alpha * mu) / alpha)
+
+
+def dispersion_of(model: Any) -> float:
+    """The over-dispersion of a model's counts (snapshot field ``dispersion``); 0: Poisson
+    (a snapshot written before dispersions were estimated)."""
+    return check_dispersion((getattr(model, "metadata", {}) or {}).get("dispersion", 0.0))
 
 
 def coverage_of(model: Any) -> WeekCoverage | None:
@@ -146,7 +217,10 @@ def exposure_of(model: Any, t0: float, t1: float) -> Exposure | None:
 
 @dataclass(frozen=True)
 class Count:
-    """An expected count with its Poisson interval and the coverage of the time asked."""
+    """An expected count with its interval and the coverage of the time asked.
+
+    The interval is negative binomial with the model's `dispersion` (Poisson
+    at 0: a snapshot that records none)."""
 
     expected: float
     low: int
@@ -154,11 +228,19 @@ class Count:
     level: float
     p_any: float  # probability of at least one detection
     exposure: Exposure | None  # None: the model records no coverage
+    dispersion: float = 0.0  # variance = expected + dispersion * expected²
 
     @classmethod
-    def of(cls, expected: float, exposure: Exposure | None, level: float = DEFAULT_LEVEL) -> Count:
-        low, high = poisson_interval(expected, level)
-        return cls(float(expected), low, high, float(level), float(p_any(expected)), exposure)
+    def of(
+        cls,
+        expected: float,
+        exposure: Exposure | None,
+        level: float = DEFAULT_LEVEL,
+        dispersion: float = 0.0,
+    ) -> Count:
+        low, high = count_interval(expected, level, dispersion)
+        chance = float(p_any(expected, dispersion))
+        return cls(float(expected), low, high, float(level), chance, exposure, float(dispersion))
 
     def __float__(self) -> float:
         return self.expected
@@ -173,6 +255,7 @@ class Count:
             "expected": self.expected,
             "interval": [self.low, self.high],
             "level": self.level,
+            "dispersion": self.dispersion,
             "p_any": self.p_any,
             "coverage": None if self.exposure is None else self.exposure.as_dict(),
             "unobserved": self.unobserved,
@@ -207,7 +290,7 @@ def expected_near(
     r = _check_radius(radius_m)
     _check_interval(t0, t1)
     expected = float(model.box_counts(x - r, x + r, y - r, y + r, t0, t1))
-    return Count.of(expected, exposure_of(model, t0, t1), level)
+    return Count.of(expected, exposure_of(model, t0, t1), level, dispersion_of(model))
 
 
 def model_bounds(
@@ -236,6 +319,7 @@ class PresenceMap:
     y_edges: np.ndarray
     rate: np.ndarray  # (nx, ny) detections per m² per hour
     exposure: Exposure | None = None  # of the instant t; None: coverage not recorded
+    dispersion: float = 0.0  # of the counts (p-any), as in `Count`
 
     @property
     def cell_m(self) -> tuple[float, float]:
@@ -255,7 +339,7 @@ class PresenceMap:
         if name == "count":
             return self.per_cell_hour
         if name == "p-any":
-            return p_any(self.per_cell_hour)
+            return p_any(self.per_cell_hour, self.dispersion)
         raise ValueError(f"quantity must be one of {', '.join(QUANTITIES)}, got {name!r}")
 
     def centres(self) -> tuple[np.ndarray, np.ndarray]:
@@ -281,7 +365,8 @@ def presence_map(
     """The model's predicted rate on a grid of `cell_m` cells over `bounds` at time t."""
     xe, ye = _grid_edges(model, cell_m, bounds, fallback_bounds, max_cells)
     rate = np.asarray(model.map(xe, ye, float(t)))
-    return PresenceMap(float(t), xe, ye, rate, exposure_of(model, float(t), float(t)))
+    exposure = exposure_of(model, float(t), float(t))
+    return PresenceMap(float(t), xe, ye, rate, exposure, dispersion_of(model))
 
 
 def _grid_edges(
@@ -335,6 +420,7 @@ class BestTimes:
     least: bool
     shares: np.ndarray | None = None  # (n, 3) observed, closed, unobserved; None: unknown
     level: float = DEFAULT_LEVEL
+    dispersion: float = 0.0  # of the counts, as in `Count`
 
     @property
     def coverage_known(self) -> bool:
@@ -364,7 +450,7 @@ class BestTimes:
         """The full answer (interval, P(any), coverage) for the candidate starting at `start`."""
         i = int(np.argmin(np.abs(self.starts - start)))
         exposure = None if self.shares is None else Exposure(*(float(v) for v in self.shares[i]))
-        return Count.of(float(self.expected[i]), exposure, self.level)
+        return Count.of(float(self.expected[i]), exposure, self.level, self.dispersion)
 
     @property
     def best(self) -> tuple[float, float]:
@@ -405,6 +491,8 @@ def best_times(
     shares = None
     if coverage is not None:
         shares = np.column_stack(coverage.fractions(starts, starts + duration_s))
+    expected = np.asarray(expected, dtype=float)
+    dispersion = dispersion_of(model)
     return BestTimes(
-        starts, np.asarray(expected, dtype=float), float(duration_s), bool(least), shares
+        starts, expected, float(duration_s), bool(least), shares, dispersion=dispersion
     )

@@ -13,12 +13,18 @@ Layout (msgpack map, string keys)::
      "meta": {…plain values…},
      # format 2: what the model covers, each optional, validated on load
      "site": str, "area": str, "tz": IANA zone, "span": [t0, t1] of training,
-     "week": {"tz", "bin_s", "observed": <bits>, "closed": <bits>}}
+     "week": {"tz", "bin_s", "observed": <bits>, "closed": <bits>},
+     # optional in format 2: the counts' over-dispersion (absent: Poisson)
+     "dispersion": float >= 0}
 
 Format 2 adds the coverage fields; they come from, and load back into, the
 metadata keys ``site``, ``area``, ``tz``, ``training_span`` and ``week`` (the
 plain form of `whyte.query.coverage.WeekCoverage`). Format 1 snapshots (no
 coverage fields) still load: their answers say the coverage is unknown.
+``dispersion`` (metadata key ``dispersion``) is the negative binomial
+dispersion of the answers' intervals, measured on held-out training days; a
+snapshot without it (written before it was measured) answers with Poisson
+intervals, as it did.
 
 The crc32 covers the body bytes, so any flipped bit is caught before the body
 is parsed. Only upper triangles of the covariances are stored (a 3-cluster,
@@ -39,6 +45,7 @@ import numpy as np
 from whyte.core.timeparse import site_zone
 from whyte.query.coverage import WeekCoverage
 from whyte.query.model import WhyteModel
+from whyte.query.questions import check_dispersion
 
 FORMAT_VERSION = 2
 READABLE_VERSIONS = (1, 2)
@@ -179,7 +186,7 @@ COVERAGE_KEYS = ("site", "area", "tz", "training_span", "week")
 
 
 def _coverage_fields(metadata: dict[str, Any]) -> dict[str, Any]:
-    """Pop the coverage keys out of `metadata` into checked body fields (format 2)."""
+    """Pop the coverage keys and the dispersion out of `metadata` into checked body fields."""
     fields: dict[str, Any] = {}
     for name in ("site", "area", "tz"):
         value = metadata.pop(name, None)
@@ -195,11 +202,14 @@ def _coverage_fields(metadata: dict[str, Any]) -> dict[str, Any]:
         fields["week"] = WeekCoverage.from_plain(week).to_plain()
     if "tz" in fields:
         _check_zone(fields["tz"])
+    dispersion = metadata.pop("dispersion", None)
+    if dispersion is not None:
+        fields["dispersion"] = check_dispersion(dispersion)
     return fields
 
 
 def _coverage_meta(body: dict) -> dict[str, Any]:
-    """The format-2 coverage fields as metadata; absent fields stay absent."""
+    """The format-2 coverage fields and the dispersion as metadata; absent ones stay absent."""
     meta: dict[str, Any] = {}
     for name in ("site", "area", "tz"):
         if name in body:
@@ -212,6 +222,8 @@ def _coverage_meta(body: dict) -> dict[str, Any]:
         meta["training_span"] = _span(body["span"])
     if "week" in body:
         meta["week"] = WeekCoverage.from_plain(body["week"]).to_plain()
+    if "dispersion" in body:
+        meta["dispersion"] = check_dispersion(body["dispersion"])
     return meta
 
 

@@ -225,7 +225,7 @@ def test_offline_info_shows_the_models_site_area_and_zone(capsys, tmp_path):
                          "2017-06-01T08:00", "--to", "2017-06-01T09:00")  # fmt: skip
     assert code == 0, err
     assert "Europe/London" in out and "never observed" in out
-    assert "90% Poisson interval" in out and "P(at least one)" in out
+    assert "90% interval" in out and "(Poisson)" in out and "P(at least one)" in out
 
 
 def test_from_now_to_now_is_refused(capsys):

@@ -163,10 +163,10 @@ def _fit(t, x, y, weights, domain, opt: FitOptions, progress: Progress) -> Whyte
         domain = Domain.from_data(t, x, y)
     domain = _with_space(domain, x, y, opt)
     data = prepare(t, x, y, w, domain, opt)
-    selection, record, start = None, None, None
+    selection, record, start, dispersion = None, None, None, None
     if opt.select:
         tools = Tools(prepare, fit_from, predicted_histogram)
-        opt, record, start = select_structure(t, x, y, w, domain, opt, tools, progress)
+        opt, record, start, dispersion = select_structure(t, x, y, w, domain, opt, tools, progress)
     k = opt.clusters
     if k is None:
         k, selection = choose_clusters(t, x, y, w, domain, opt, progress)
@@ -177,6 +177,8 @@ def _fit(t, x, y, weights, domain, opt: FitOptions, progress: Progress) -> Whyte
         meta["k_scores"] = selection
     if record is not None:
         meta["selection"] = record
+    if dispersion is not None:
+        meta["dispersion"] = dispersion  # the answers' intervals (trainer/dispersion.py)
     return model.with_metadata(meta)
 
 

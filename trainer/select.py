@@ -30,7 +30,9 @@ keep the simpler model). So no choice ever
 raises the held-out deviance. With one observed day nothing can be
 validated: the defaults stand (and the period search runs as before); with
 two, one fold of one training day: 7 d cannot be validated. The record of
-what was tried and why goes into the snapshot metadata (compact).
+what was tried and why goes into the snapshot metadata (compact). The
+winner's predictions on the folds also give the answers' dispersion
+(dispersion.py).
 """
 
 from __future__ import annotations
@@ -48,10 +50,12 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from whyte.trainer.dispersion import calibrated_dispersion, raw_counts
 from whyte.trainer.domain import DAY_S, Domain
 from whyte.trainer.em import resized
 from whyte.trainer.periods import candidate_periods, strongest_period
 
+HOUR_S = 3600.0
 WEEK_S = 7 * DAY_S
 CALENDAR_S = (DAY_S, WEEK_S)
 CLUSTERS = (2, 5, 8)
@@ -124,13 +128,15 @@ class _Fold:
     train: _Data
     test: _Data
     test_day: float  # UTC midnight of the held-out day
+    counts: np.ndarray  # (K, nx, ny) raw detections in the test day's bins
 
 
 def select_structure(
     t, x, y, w, domain: Domain, opt: FitOptions, tools: Tools, progress: Progress = None
-) -> tuple[FitOptions, dict, Any]:
-    """The options of the chosen structure, the record of the choice, and the winner's EM
-    mixture on the newest fold (the final fit's warm start; None if nothing was fitted)."""
+) -> tuple[FitOptions, dict, Any, float | None]:
+    """The options of the chosen structure, the record of the choice, the winner's EM
+    mixture on the newest fold (the final fit's warm start; None if nothing was fitted),
+    and the dispersion of the winner's held-out counts (None: not measured)."""
     _STATE["tools"] = tools
     say = progress or (lambda _line: None)
     started = time.perf_counter()
@@ -138,14 +144,20 @@ def select_structure(
     base = Structure(tuple(opt.periods_s or ()), int(opt.clusters or 3))
     folds = _folds(t, x, y, w, domain, opt)
     record: dict = {"folds": len(folds)}
+    work = replace(opt, select=False, refine_iter=min(opt.refine_iter, 10))
     if not folds:
         record["note"] = "one observed day: nothing validated, defaults and period search kept"
         say("selection: one observed day, nothing to validate on")
-        return replace(opt, select=False), record, None
-    work = replace(opt, select=False, refine_iter=min(opt.refine_iter, 10))
+        return (
+            replace(opt, select=False),
+            record,
+            None,
+            _one_day_dispersion(base, t, x, y, w, domain, work),
+        )
     tried: dict[Structure, Score] = {}
     residuals: dict[Structure, np.ndarray] = {}  # on the newest fold's training days
     mixtures: dict[tuple[Structure, int], Any] = {}  # each fold's fitted EM mixture
+    predicted: dict[tuple[Structure, int], np.ndarray] = {}  # each fold's held-out counts
     pool = _pool(folds, work, int(np.asarray(t).size))
     say(f"selection: {len(folds)} fold(s), {1 if pool is None else _workers()} worker(s)")
     try:
@@ -163,6 +175,7 @@ def select_structure(
                 results = list(pool.map(_task, *zip(*jobs, strict=True)))
             for (c, i, _), result in zip(jobs, results, strict=True):
                 mixtures[(c, i)] = result[4]
+                predicted[(c, i)] = result[5]
             for c in fresh:
                 mine = [r for (cand, _, _), r in zip(jobs, results, strict=True) if cand is c]
                 tried[c] = _combine(mine)
@@ -197,8 +210,11 @@ def select_structure(
         if pool is not None:
             pool.shutdown(cancel_futures=True)
     record.update(_summary(best, base, tried, folds, opt, stages))
+    dispersion = calibrated_dispersion(
+        [(predicted[(best, i)], fold.counts) for i, fold in enumerate(folds)]
+    )
     record["s"] = round(time.perf_counter() - started, 2)
-    say(f"selection: chose {best.label()} ({record['why']})")
+    say(f"selection: chose {best.label()} ({record['why']}), dispersion {dispersion}")
     chosen = replace(
         opt,
         select=False,
@@ -207,7 +223,7 @@ def select_structure(
         time_floor_s=best.time_floor_s,
         poisson_iter=best.poisson_iter,
     )
-    return chosen, record, mixtures.get((best, 0))
+    return chosen, record, mixtures.get((best, 0)), dispersion
 
 
 def _period_stage(best, newest, work, tried, residuals, score_all, deadline) -> Structure:
@@ -284,7 +300,8 @@ def winner(incumbent, challengers: list, scores: dict):
 def _fold_error(cand: Structure, fold: _Fold, work: FitOptions, start=None) -> tuple:
     """(squared error, deviance, bins) of the candidate fitted on the fold (from `start`,
     a warm start, if given), on its test day; the fit's residual per training time bin
-    (the next period is sought in it) and its EM mixture (its challengers' warm start)."""
+    (the next period is sought in it), its EM mixture (its challengers' warm start) and
+    its predicted counts on the test day (the winner's give the dispersion)."""
     opt = replace(work, time_floor_s=cand.time_floor_s, poisson_iter=cand.poisson_iter)
     k = min(cand.clusters, fold.train.w.size)
     tools = _STATE["tools"]
@@ -298,6 +315,7 @@ def _fold_error(cand: Structure, fold: _Fold, work: FitOptions, start=None) -> t
         fold.test.tc.size * int(fold.test.inside.sum()),
         residual,
         mixture,
+        pred,
     )
 
 
@@ -369,8 +387,39 @@ def _folds(t, x, y, w, domain: Domain, opt: FitOptions) -> list[_Fold]:
             )
         except ValueError:  # a day with nothing inside the domain's space: no fold
             continue
-        folds.append(_Fold(train, test, start))
+        folds.append(_Fold(train, test, start, raw_counts(test, opt.cell_m, opt.bin_s)))
     return folds
+
+
+def _one_day_dispersion(
+    base: Structure, t, x, y, w, domain: Domain, work: FitOptions
+) -> float | None:
+    """The dispersion with one observed day: the default structure fitted on its even
+    hours, its counts held out on the odd ones (None if either half is empty)."""
+    fold = _interleaved_fold(t, x, y, w, domain, work)
+    if fold is None:
+        return None
+    tools = _STATE["tools"]
+    k = min(base.clusters, fold.train.w.size)
+    model = tools.fit_from(fold.train, base.periods_s, k, work)[0]
+    return calibrated_dispersion([(tools.predicted_histogram(model, fold.test), fold.counts)])
+
+
+def _interleaved_fold(t, x, y, w, domain: Domain, opt: FitOptions) -> _Fold | None:
+    """Even hours (since the epoch) of the domain's span to train on, odd ones to test."""
+    first, last = (int(v // HOUR_S) for v in domain.span)
+    hours = np.arange(first, last + 1, dtype=float) * HOUR_S
+    even, odd = (np.column_stack([h, h + HOUR_S]) for h in (hours[::2], hours[1::2]))
+    halves = []
+    for spans in (even, odd) if first % 2 == 0 else (odd, even):
+        part = domain.within(spans)
+        keep = part.contains_time(t)
+        try:
+            halves.append(_STATE["tools"].prepare(t[keep], x[keep], y[keep], w[keep], part, opt))
+        except ValueError:  # no detection in this half
+            return None
+    train, test = halves
+    return _Fold(train, test, domain.span[0], raw_counts(test, opt.cell_m, opt.bin_s))
 
 
 def _thinned(t, x, y, w, seed: int):
