@@ -79,6 +79,7 @@ class TextData:
     name: str = "<data>"
     coverage: np.ndarray | None = None  # (n, 2) watched [t0, t1) spans the file declares
     origins: tuple[Origin, ...] = ()  # bags: bag, topic and frame of the rows
+    tz: str | None = None  # the site's zone, where the file records it (a store export)
 
     def __len__(self) -> int:
         return int(self.t.size)
@@ -321,8 +322,11 @@ def _read_json(path: Path, weighted: bool) -> TextData:
         raise TextDataError(f"{path}: columns t, x, y have different lengths")
     if not all(np.all(np.isfinite(c)) for c in (*cols, w, spans)):
         raise TextDataError(f"{path}: values must be finite")
+    tz = doc.get("tz")
+    if tz is not None and not (isinstance(tz, str) and tz):
+        raise TextDataError(f"{path}: tz must be a zone name, got {tz!r}")
     order = np.argsort(cols[0], kind="stable")
-    data = TextData(*(c[order] for c in cols), w[order], name=str(path))
+    data = TextData(*(c[order] for c in cols), w[order], name=str(path), tz=tz)
     return replace(data, coverage=spans) if spans.size else data
 
 

@@ -293,6 +293,8 @@ def _export_json(data: DayData, domain: tuple[float, ...], out: TextIO) -> None:
             "area": data.coverage.area.tolist(),
         },
     }
+    if data.tz:
+        doc["tz"] = data.tz  # the site's zone: readers' local days (evaluate --tz)
     if data.expanded is not None:
         doc["expanded"] = dict(zip("txyw", (a.tolist() for a in data.expanded), strict=True))
         doc["expand_m"] = data.expand_m

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -45,6 +46,29 @@ def _clusters(text: str) -> int | str:
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer or 'auto', got {text!r}")
     return value
+
+
+def _signed_duration(text: str) -> float:
+    """'1h', '-90m', '+1h', '0' -> seconds."""
+    sign = -1.0 if text.strip().startswith("-") else 1.0
+    if text.strip().lstrip("+-") == "0":
+        return 0.0
+    try:
+        return sign * parse_duration(text.strip().lstrip("+-"))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _bounds(text: str) -> tuple[float, float, float, float]:
+    try:
+        x0, x1, y0, y1 = (float(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected XMIN,XMAX,YMIN,YMAX in metres, got {text!r}"
+        ) from None
+    if not (x0 < x1 and y0 < y1) or not all(map(math.isfinite, (x0, x1, y0, y1))):
+        raise argparse.ArgumentTypeError(f"expected XMIN < XMAX and YMIN < YMAX, got {text!r}")
+    return x0, x1, y0, y1
 
 
 def _periods(text: str) -> tuple[float, ...]:
@@ -123,9 +147,27 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--tz",
-        default="UTC",
+        default=None,
         metavar="ZONE",
-        help="IANA time zone of days and closed hours (default: %(default)s)",
+        help="IANA time zone of days and closed hours (default: the zone the files record, "
+        "as a whyte-store JSON export does, else --config's site.tz, else UTC)",
+    )
+    parser.add_argument("--config", help="whyte TOML config (its site.tz is the default --tz)")
+    parser.add_argument(
+        "--shift",
+        type=_signed_duration,
+        default=0.0,
+        metavar="D",
+        help="--protocol lodo: move the test day's times by D (e.g. 1h, -1h), as after a "
+        "timetable change (default: 0)",
+    )
+    parser.add_argument(
+        "--clip",
+        type=_bounds,
+        default=None,
+        metavar="XMIN,XMAX,YMIN,YMAX",
+        help="keep the detections inside this rectangle (m), which becomes the area: days "
+        "seen by different fields of view compared on their common extent",
     )
     parser.add_argument(
         "--disc",
@@ -161,7 +203,6 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
 def run_evaluate(args: argparse.Namespace) -> int:
     from whyte.trainer.evaluate import (
         EvalOptions,
-        EvaluationError,
         check_options,
         check_samples,
         format_report,
@@ -175,24 +216,27 @@ def run_evaluate(args: argparse.Namespace) -> int:
     def progress(message: str) -> None:
         print(f"evaluate: {message}", file=sys.stderr, flush=True)
 
+    _check_inputs(args)
+    bag = bags.options_from_args(args)
+    files = {
+        flag: [_read(p, args, bag) for p in getattr(args, flag) or ()]
+        for flag in ("train", "test", "days")
+    }
     options = EvalOptions(
         cells_m=parse_cells(args.cells),
         bins_min=parse_bins(args.bins),
-        tz=args.tz,
+        tz=_evaluation_zone(args, [f for group in files.values() for f in group]),
         closed=args.closed,
         disc_m=args.disc,
         clusters=args.clusters,
         seed=args.seed,
         periods_s=args.periods,
         select=args.select,
+        shift_s=args.shift,
     )
     check_options(options)
-    bag = bags.options_from_args(args)
     out = Path(args.out) if args.out else None
     if args.protocol is not None:
-        if args.train or args.test or not args.days:
-            raise EvaluationError("--protocol takes --days FILE... instead of --train/--test")
-        days = [read_detections(p, args.weighted, bag) for p in args.days]
 
         def one(rotation, prefix: str) -> dict:
             train = sample_of(rotation.train, options, "--days")
@@ -201,7 +245,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
                 train, test, options, lambda m: progress(prefix + m), out, rotation
             )
 
-        result = run_protocol(days, args.protocol, options, one, progress)
+        progress(f"zone {options.tz}")
+        result = run_protocol(files["days"], args.protocol, options, one, progress)
         if out is not None:
             (out / "summary.json").write_text(json.dumps(result["summary"]) + "\n", "utf-8")
         if args.json:
@@ -212,20 +257,49 @@ def run_evaluate(args: argparse.Namespace) -> int:
                 print(format_report(rot["result"]))
             print(format_summary(result["summary"]), end="")
         return 0
-    if not args.train or not args.test or args.days:
-        raise EvaluationError("give --train FILE... and --test FILE... (or --protocol and --days)")
-    train = sample_of(
-        [read_detections(p, args.weighted, bag) for p in args.train], options, "--train"
-    )
-    test = sample_of([read_detections(p, args.weighted, bag) for p in args.test], options, "--test")
+    train = sample_of(files["train"], options, "--train")
+    test = sample_of(files["test"], options, "--test")
     check_samples(train, test)
-    progress(f"{len(train)} training and {len(test)} test detections")
+    progress(f"{len(train)} training and {len(test)} test detections, zone {options.tz}")
     result = _evaluate_once(train, test, options, progress, out, None)
     if args.json:
         print(json.dumps(result, sort_keys=False))
     else:
         print(format_report(result), end="")
     return 0
+
+
+def _check_inputs(args: argparse.Namespace) -> None:
+    from whyte.trainer.evaluate import EvaluationError
+
+    if args.protocol is not None:
+        if args.train or args.test or not args.days:
+            raise EvaluationError("--protocol takes --days FILE... instead of --train/--test")
+        return
+    if not args.train or not args.test or args.days:
+        raise EvaluationError("give --train FILE... and --test FILE... (or --protocol and --days)")
+    if args.shift:
+        raise EvaluationError("--shift moves the test days of --protocol lodo")
+
+
+def _read(path: str, args: argparse.Namespace, bag):
+    data = read_detections(path, args.weighted, bag)
+    return data if args.clip is None else data.clipped(args.clip)
+
+
+def _evaluation_zone(args: argparse.Namespace, files: list) -> str:
+    """--tz, else the one zone the files record, else --config's site.tz (UTC by default)."""
+    from whyte.core.settings import load
+    from whyte.trainer.evaluate import EvaluationError
+
+    if args.tz:
+        return args.tz
+    recorded = {f.tz for f in files if f.tz}
+    if len(recorded) > 1:
+        raise EvaluationError(f"the files record different zones {sorted(recorded)}: give --tz")
+    if recorded:
+        return recorded.pop()
+    return load(args.config)["site.tz"]
 
 
 def _evaluate_once(train, test, options, progress, out: Path | None, rotation) -> dict:

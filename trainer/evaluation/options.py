@@ -28,6 +28,9 @@ METHODS = ("whyte", "mean", "hist", "fremen")
 SCORINGS = ("domain", "watched", "trained")
 
 
+HEADLINE_ORDER = ("trained", "watched", "domain")  # reports: trained first, the paper's last
+
+
 Progress = Callable[[str], None]
 
 
@@ -46,6 +49,7 @@ class EvalOptions:
     seed: int = 0  # whyte's fit and structure selection (their random samples)
     periods_s: tuple[float, ...] | None = None  # whyte's fixed periods (no search); None = search
     select: bool = True  # whyte chooses its structure on held-out training days (select.py)
+    shift_s: float = 0.0  # lodo: the test days' times moved by this (a timetable change)
 
 
 def parse_cells(text: str) -> tuple[float, ...]:

@@ -3,7 +3,7 @@
 Writes ``result.json`` (what ``--json`` prints), ``whyte.snap`` (the fitted
 snapshot, readable by ``whyte-query --snapshot``), ``bins.csv`` (per grid
 and test time bin: observed and predicted counts summed over the area, and
-whether the bin is scored as `watched` and `trained`) and, with the `plot`
+the share of the bin scored as `watched` and as `trained`) and, with the `plot`
 extra installed (matplotlib), ``ratios.png`` (the paper's Fig. 3: ratio per
 grid and method, one panel per scoring) and ``series.png`` (predicted vs
 observed counts per time bin on the coarsest grid).

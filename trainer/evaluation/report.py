@@ -2,14 +2,24 @@
 
 from __future__ import annotations
 
-from whyte.trainer.evaluation.options import METHODS, SCORINGS, TABLE_CELLS_M
+from whyte.trainer.evaluation.options import HEADLINE_ORDER, METHODS, TABLE_CELLS_M
+from whyte.trainer.evaluation.scoring import WORST
+
+HEADLINE = {
+    "trained": "headline: watched bins at times of day the training watched",
+    "watched": "the bins the test robot watched",
+    "domain": "the paper's protocol: every bin of the test days",
+}
 
 
 def format_report(result: dict) -> str:
     """The human-readable tables (Fig. 3 as numbers, Table I, fit times, what was found)."""
     lines = []
-    for scoring in SCORINGS:
-        lines.append(f"RMSD per box and ratio = 1 - RMSD/RMSD_Mean, scoring '{scoring}'")
+    for scoring in HEADLINE_ORDER:
+        lines.append(
+            f"RMSD per box and ratio = 1 - RMSD/RMSD_Mean, scoring '{scoring}' "
+            f"({HEADLINE[scoring]})"
+        )
         lines.append(
             f"{'cell':>6} {'bin':>7}  " + "  ".join(f"{m:>17}" for m in METHODS) + "  whyte best"
         )
@@ -28,6 +38,7 @@ def format_report(result: dict) -> str:
                 + ("  yes" if best else "  no")
             )
         lines.append(f"whyte's ratio above Hist's and FreMEn's in {wins} of {total} grids")
+        lines.extend(_error_lines([g for g in result["grids"] if g["scoring"] == scoring]))
         lines.append("")
     methods = result["methods"]
     lines.append("Model size (Table I; baselines: float64 parameters in every cell of the area)")
@@ -64,6 +75,31 @@ def format_report(result: dict) -> str:
     if top:
         lines.append(top)
     return "\n".join(lines) + "\n"
+
+
+def _error_lines(grids: list[dict]) -> list[str]:
+    """Where the error is (share held by the worst cells and time bins, on the coarsest
+    grid) and how sure the ratio is (its day-level bootstrap interval, if several days)."""
+    if not grids:
+        return []
+    g = max(grids, key=lambda r: (r["cell_m"], r["bin_min"]))
+    shares = g.get("worst_share")
+    lines = []
+    if shares:
+        lines.append(
+            f"share of the squared error in the {WORST} worst cells / time bins at "
+            f"{g['cell_m']:g} m x {g['bin_min']:g} min: "
+            + ", ".join(f"{m} {shares[m]['cells']:.0%} / {shares[m]['bins']:.0%}" for m in METHODS)
+        )
+    interval = g.get("ratio_interval")
+    if interval:
+        lines.append(
+            "90 % day-level bootstrap interval of the ratio there: "
+            + ", ".join(
+                f"{m} {interval[m][0]:+.3f}..{interval[m][1]:+.3f}" for m in METHODS if m != "mean"
+            )
+        )
+    return lines
 
 
 def _choices_line(params: dict, name: str, key: str) -> str:
@@ -124,16 +160,22 @@ def format_summary(summary: dict) -> str:
         f"Summary over {summary['rotations']} rotations ({summary['protocol']}): "
         "ratio 1 - RMSD/RMSD_Mean, median / worst"
     ]
-    for scoring in SCORINGS:
+    for scoring in HEADLINE_ORDER:
         rows = [r for r in summary["grids"] if r["scoring"] == scoring]
         if not rows:
             continue
-        lines.append(f"scoring '{scoring}'")
+        lines.append(f"scoring '{scoring}' ({HEADLINE[scoring]})")
         names = [m for m in METHODS if m != "mean"]
-        lines.append(f"{'cell':>6} {'bin':>7}  " + "  ".join(f"{m:>17}" for m in names))
+        lines.append(
+            f"{'cell':>6} {'bin':>7}  "
+            + "  ".join(f"{m:>17}" for m in names)
+            + "  whyte over all days (90 % bootstrap)"
+        )
         for r in rows:
             cells = [f"{r['median'][m]:+.3f} / {r['worst'][m]:+.3f}".rjust(17) for m in names]
-            lines.append(f"{r['cell_m']:>5g}m {r['bin_min']:>4g}min  " + "  ".join(cells))
+            lines.append(
+                f"{r['cell_m']:>5g}m {r['bin_min']:>4g}min  " + "  ".join(cells) + _pooled(r)
+            )
     lines.append("")
     lines.append(
         "per rotation: grids where whyte is above Hist and FreMEn, and grids where whyte "
@@ -143,8 +185,18 @@ def format_summary(summary: dict) -> str:
         parts = [
             f"{s}: above both {rot['above_both'][s]}/{rot['grids'][s]}, "
             f"below Mean {rot['below_mean'][s]}"
-            for s in SCORINGS
+            for s in HEADLINE_ORDER
             if s in rot["grids"]
         ]
         lines.append(f"  {rot['test']}: " + "; ".join(parts))
     return "\n".join(lines) + "\n"
+
+
+def _pooled(row: dict) -> str:
+    if "pooled" not in row:
+        return ""
+    text = f"  {row['pooled']['whyte']:+.3f}"
+    interval = row.get("pooled_interval")
+    if interval:
+        text += f" ({interval['whyte'][0]:+.3f}..{interval['whyte'][1]:+.3f})"
+    return text

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from whyte.core.local_days import LocalDays
 from whyte.trainer.baselines import FreMEn, Hist, Mean, cell_series, utc_offsets
 from whyte.trainer.evaluation.baseline_params import (
     Folds,
@@ -28,6 +29,7 @@ from whyte.trainer.evaluation.options import (
 from whyte.trainer.evaluation.samples import Points, Sample, check_samples, expanded
 
 WEEK_S = 7 * DAY_S
+WORST = 5  # cells and time bins whose share of the squared error is reported
 
 
 def evaluate(
@@ -237,55 +239,136 @@ def _grid_scores(
             (test.domain.bounds[2], test.domain.bounds[3]),
         )
     )
-    sq = {name: {s: 0.0 for s in SCORINGS} for name in models}
-    boxes = dict.fromkeys(SCORINGS, 0)
+    errors = {s: GridErrors(list(models), trained.tz) for s in SCORINGS}
     for t0, t1 in test.spans:
         t_edges = _time_edges(t0, t1, bin_s)
         counts = _histogram(test_points, x_edges, y_edges, t_edges)
-        centres = 0.5 * (t_edges[:-1] + t_edges[1:])
-        watched = in_any(centres, test.watched)
-        masks = {
-            "domain": np.ones(centres.size, bool),
-            "watched": watched,
-            "trained": watched & trained.contains(centres),
-        }
-        for s, mask in masks.items():
-            boxes[s] += int(mask.sum()) * counts.shape[1] * counts.shape[2]
+        watched, in_trained = scored_shares(t_edges, test.watched, trained)
+        weights = {"domain": np.ones(watched.size), "watched": watched, "trained": in_trained}
         totals = {"observed": counts.sum(axis=(1, 2))}
         for name, model in models.items():
             predicted = model.grid_counts(x_edges, y_edges, t_edges)
             totals[name] = predicted.sum(axis=(1, 2))
-            per_bin = ((predicted - counts) ** 2).sum(axis=(1, 2))
-            for s, mask in masks.items():
-                sq[name][s] += float(per_bin[mask].sum())
-        for k in range(centres.size):
+            for s, weight in weights.items():
+                # a bin watched in part: its watched part against the observed counts,
+                # weighing that share of a bin; `domain` scores whole bins (the paper's)
+                scale = 1.0 if s == "domain" else watched[:, None, None]
+                errors[s].add(name, t_edges, weight, (predicted * scale - counts) ** 2)
+        for k in range(t_edges.size - 1):
             bin_rows.append(
                 {
                     "cell_m": float(cell_m),
                     "bin_min": bin_s / 60.0,
                     "t0": float(t_edges[k]),
                     "t1": float(t_edges[k + 1]),
-                    "watched": bool(watched[k]),
-                    "trained": bool(masks["trained"][k]),
+                    "watched": float(watched[k]),
+                    "trained": float(in_trained[k]),
                     **{name: float(v[k]) for name, v in totals.items()},
                 }
             )
-    out = []
-    for s in SCORINGS:
-        rmsd = {name: float(np.sqrt(sq[name][s] / max(boxes[s], 1))) for name in models}
-        base = rmsd["mean"]
-        ratio = {name: (1.0 - r / base) if base > 0 else 0.0 for name, r in rmsd.items()}
-        out.append(
-            {
-                "cell_m": float(cell_m),
-                "bin_min": bin_s / 60.0,
-                "scoring": s,
-                "rmsd": rmsd,
-                "ratio": ratio,
-                "boxes": boxes[s],
-                "params": params,
-            }
-        )
+    return [
+        {
+            "cell_m": float(cell_m),
+            "bin_min": bin_s / 60.0,
+            "scoring": s,
+            **errors[s].summary(),
+            "params": params,
+        }
+        for s in SCORINGS
+    ]
+
+
+def scored_shares(t_edges: np.ndarray, watched: np.ndarray, trained) -> tuple:
+    """Per bin, the share of its minutes watched, and watched at a time the training saw."""
+    shares_w, shares_t = np.zeros(t_edges.size - 1), np.zeros(t_edges.size - 1)
+    for k in range(t_edges.size - 1):
+        minutes = np.arange(t_edges[k] + 30.0, t_edges[k + 1], 60.0)
+        if minutes.size == 0:  # a bin shorter than a minute: its middle
+            minutes = np.array([0.5 * (t_edges[k] + t_edges[k + 1])])
+        seen = in_any(minutes, watched)
+        shares_w[k] = seen.mean()
+        shares_t[k] = (seen & trained.contains(minutes)).mean()
+    return shares_w, shares_t
+
+
+class GridErrors:
+    """One scoring's squared errors on one grid: per method in total, per cell, per time
+    bin and per local test day (the bootstrap's unit), each box weighted by its share of
+    scored time (pro rata)."""
+
+    def __init__(self, methods: list[str], tz: str) -> None:
+        self.methods = methods
+        self.days = LocalDays(tz)
+        self.boxes: dict = {}  # local day -> scored boxes (weighted)
+        self.sq: dict = {m: {} for m in methods}  # method -> local day -> squared error
+        self.cells: dict = {m: 0.0 for m in methods}  # method -> (nx, ny) squared error
+        self.bins: dict = {m: [] for m in methods}  # method -> squared error per time bin
+
+    def add(self, name: str, t_edges, weight: np.ndarray, sq: np.ndarray) -> None:
+        weighted = sq * weight[:, None, None]
+        per_bin = weighted.sum(axis=(1, 2))
+        self.cells[name] = self.cells[name] + weighted.sum(axis=0)
+        self.bins[name].extend(per_bin[weight > 0].tolist())
+        first = name == self.methods[0]
+        for k, day in enumerate(self._days(t_edges)):
+            self.sq[name][day] = self.sq[name].get(day, 0.0) + float(per_bin[k])
+            if first:
+                self.boxes[day] = self.boxes.get(day, 0.0) + float(weight[k] * sq[k].size)
+
+    def _days(self, t_edges) -> list[str]:
+        middles = 0.5 * (t_edges[:-1] + t_edges[1:])
+        return [self.days.day_of(float(t)).isoformat() for t in middles]
+
+    def summary(self) -> dict:
+        """RMSD and ratio per method, the share of the squared error in the worst cells and
+        bins, the day-level bootstrap interval of the ratio, and the per-day sums."""
+        days = sorted(d for d, b in self.boxes.items() if b > 0)
+        boxes = np.array([self.boxes[d] for d in days])
+        sq = {m: np.array([self.sq[m][d] for d in days]) for m in self.methods}
+        total = max(float(boxes.sum()), 1.0)
+        rmsd = {m: float(np.sqrt(sq[m].sum() / total)) for m in self.methods}
+        return {
+            "rmsd": rmsd,
+            "ratio": ratios(rmsd),
+            "boxes": round(float(boxes.sum())),
+            "worst_share": {m: self._worst_share(m) for m in self.methods},
+            "ratio_interval": bootstrap_ratio(sq, boxes),
+            "per_day": {"days": days, "boxes": boxes.tolist(),
+                        "sq": {m: v.tolist() for m, v in sq.items()}},
+        }  # fmt: skip
+
+    def _worst_share(self, name: str) -> dict:
+        """Share of the squared error held by the WORST cells and the WORST time bins."""
+        cells = np.sort(np.ravel(self.cells[name]))[::-1]
+        bins = np.sort(np.asarray(self.bins[name]))[::-1]
+        total = float(cells.sum())
+        if total <= 0:
+            return {"cells": 0.0, "bins": 0.0}
+        return {
+            "cells": float(cells[:WORST].sum() / total),
+            "bins": float(bins[:WORST].sum() / total),
+        }
+
+
+def ratios(rmsd: dict) -> dict:
+    """1 - RMSD / RMSD_Mean per method (0 when Mean's error is 0)."""
+    base = rmsd["mean"]
+    return {name: (1.0 - r / base) if base > 0 else 0.0 for name, r in rmsd.items()}
+
+
+def bootstrap_ratio(sq: dict, boxes: np.ndarray, draws: int = 2000) -> dict | None:
+    """Each method's ratio over test days drawn with replacement: its 5th and 95th
+    percentiles (a 90 % interval); None with one test day (no spread to draw from)."""
+    if boxes.size < 2:
+        return None
+    rng = np.random.default_rng(0)
+    picks = rng.integers(0, boxes.size, (draws, boxes.size))
+    mean = np.sqrt(sq["mean"][picks].sum(axis=1) / boxes[picks].sum(axis=1))
+    out = {}
+    for name, values in sq.items():
+        rmsd = np.sqrt(values[picks].sum(axis=1) / boxes[picks].sum(axis=1))
+        ratio = np.where(mean > 0, 1.0 - rmsd / np.where(mean > 0, mean, 1.0), 0.0)
+        out[name] = [float(np.percentile(ratio, 5)), float(np.percentile(ratio, 95))]
     return out
 
 
