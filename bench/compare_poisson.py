@@ -37,14 +37,14 @@ import argparse
 import statistics
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from whyte.formats.files import TextData, read_detections, watched_spans
+from whyte.formats.files import read_detections, watched_spans
 from whyte.ingest.sim import BOUNDS, Simulator
 from whyte.query.model import WhyteModel
 from whyte.trainer.domain import Domain
@@ -84,7 +84,7 @@ def lincoln_cases() -> list[Case]:
     if missing:
         print(f"Lincoln: skipped, {', '.join(missing)} not found in {LINCOLN}")
         return []
-    days = [_clipped(read_detections(LINCOLN / n)) for n in LINCOLN_DAYS]
+    days = [read_detections(LINCOLN / n).clipped(LINCOLN_BOUNDS) for n in LINCOLN_DAYS]
     cases = []
     for rot in rotations(days, "lodo"):
         train_t = np.concatenate([d.t for d in rot.train])
@@ -102,13 +102,6 @@ def lincoln_cases() -> list[Case]:
             )
         )
     return cases
-
-
-def _clipped(data: TextData) -> TextData:
-    """The detections inside the common extent (the 24th's run saw a wider field)."""
-    x0, x1, y0, y1 = LINCOLN_BOUNDS
-    keep = (data.x >= x0) & (data.x <= x1) & (data.y >= y0) & (data.y <= y1)
-    return replace(data, t=data.t[keep], x=data.x[keep], y=data.y[keep], w=data.w[keep])
 
 
 def sim_cases(per_day: float) -> list[Case]:

@@ -12,6 +12,7 @@ from whyte.query.model import WhyteModel
 
 MONDAY = 1_700_438_400.0  # 2023-11-20 00:00 UTC, a Monday
 LINCOLN = Path(__file__).resolve().parents[2] / "shared/data/lincoln"
+COMMON_EXTENT = (-8.0, 12.0, -3.0, 17.0)  # the Lincoln runs' common field (the data's README)
 
 
 @lru_cache(maxsize=8)
@@ -38,8 +39,20 @@ def random_model(rng: np.random.Generator, clusters: int, periods: int) -> Whyte
 
 
 def lincoln_day(name: str):
+    """A Lincoln day's t, x, y inside the common extent (days are compared on it)."""
     data = np.loadtxt(LINCOLN / name, usecols=(0, 1, 2))
-    return data[:, 0], data[:, 1], data[:, 2]
+    x0, x1, y0, y1 = COMMON_EXTENT
+    keep = (data[:, 1] >= x0) & (data[:, 1] <= x1) & (data[:, 2] >= y0) & (data[:, 2] <= y1)
+    return data[keep, 0], data[keep, 1], data[keep, 2]
 
 
-__all__ = ["BOUNDS", "DAY_S", "LINCOLN", "MONDAY", "lincoln_day", "random_model", "sim_sample"]
+__all__ = [
+    "BOUNDS",
+    "COMMON_EXTENT",
+    "DAY_S",
+    "LINCOLN",
+    "MONDAY",
+    "lincoln_day",
+    "random_model",
+    "sim_sample",
+]

@@ -424,6 +424,7 @@ def test_lincoln_whyte_beats_mean_and_the_json_has_the_documented_shape(capsys):
             str(LINCOLN / "2017-05-25.txt"),
             "--test",
             str(LINCOLN / "2017-05-26.txt"),
+            "--clip=-8,12,-3,17",  # the runs' common extent (the data's README)
             "--cells",
             "0.5,1",
             "--bins",
