@@ -131,6 +131,8 @@ def test_clip_keeps_the_common_extent_and_makes_it_the_area(tmp_path, monkeypatc
     assert all(r["test"].endswith("shifted -1 h") for r in result["rotations"])
     summary = result["summary"]["grids"][0]
     assert "pooled" in summary and len(summary["pooled_interval"]["whyte"]) == 2
+    for rot in result["summary"]["per_rotation"]:  # the paper's claim, counted
+        assert rot["above_both_by_5"]["trained"] <= rot["above_both"]["trained"]
     code, _, err = _evaluate(capsys, "--train", *texts[:2], "--test", texts[2], "--shift", "1h")
     assert code == 2 and "--shift" in err
     code, _, err = _evaluate(capsys, "--train", *texts[:2], "--test", texts[2], "--clip", "1,0,0,1")

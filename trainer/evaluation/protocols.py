@@ -98,13 +98,20 @@ def summarise(protocol: str, results: list[tuple[str, dict]]) -> dict:
         )
     per_rotation = []
     for label, result in results:
-        counts: dict[str, dict[str, int]] = {"grids": {}, "above_both": {}, "below_mean": {}}
+        counts: dict[str, dict[str, int]] = {
+            "grids": {},
+            "above_both": {},
+            "above_both_by_5": {},  # the paper's claim: 5 points above both baselines
+            "below_mean": {},
+        }
         for s in SCORINGS:
             rows = [g for g in result["grids"] if g["scoring"] == s]
+            lead = [
+                g["ratio"]["whyte"] - max(g["ratio"]["hist"], g["ratio"]["fremen"]) for g in rows
+            ]
             counts["grids"][s] = len(rows)
-            counts["above_both"][s] = sum(
-                g["ratio"]["whyte"] > max(g["ratio"]["hist"], g["ratio"]["fremen"]) for g in rows
-            )
+            counts["above_both"][s] = sum(d > 0 for d in lead)
+            counts["above_both_by_5"][s] = sum(d >= 0.05 for d in lead)
             counts["below_mean"][s] = sum(g["ratio"]["whyte"] < 0 for g in rows)
         per_rotation.append({"test": label, **counts})
     return {

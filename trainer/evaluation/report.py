@@ -178,13 +178,13 @@ def format_summary(summary: dict) -> str:
             )
     lines.append("")
     lines.append(
-        "per rotation: grids where whyte is above Hist and FreMEn, and grids where whyte "
-        "is below Mean"
+        "per rotation: grids where whyte is above Hist and FreMEn (and by at least 5 "
+        "points), and grids where whyte is below Mean"
     )
     for rot in summary["per_rotation"]:
         parts = [
-            f"{s}: above both {rot['above_both'][s]}/{rot['grids'][s]}, "
-            f"below Mean {rot['below_mean'][s]}"
+            f"{s}: above both {rot['above_both'][s]}/{rot['grids'][s]} "
+            f"(by 5 points {rot['above_both_by_5'][s]}), below Mean {rot['below_mean'][s]}"
             for s in HEADLINE_ORDER
             if s in rot["grids"]
         ]
