@@ -111,6 +111,7 @@ def test_export_csv_json_and_expand(data_dir):
     code, text = run("export", "2026-03-04", "--json", *common(data_dir))
     doc = json.loads(text)
     assert code == 0 and len(doc["t"]) == 50 and doc["coverage"]["t1"] == [T0 + 7200]
+    assert doc["tz"] == TZ  # the site's zone: evaluate's default --tz for this file
     code, text = run("export", "2026-03-04", "--expand", "0.5", *common(data_dir))
     table = np.loadtxt(io.StringIO(text), skiprows=3)  # loadtxt skips '# coverage' lines
     assert code == 0 and table.shape[1] == 4 and np.isclose(table[:, 3].sum(), 50, rtol=1e-4)
