@@ -299,7 +299,7 @@ def _evaluation_zone(args: argparse.Namespace, files: list) -> str:
         raise EvaluationError(f"the files record different zones {sorted(recorded)}: give --tz")
     if recorded:
         return recorded.pop()
-    return load(args.config)["site.tz"]
+    return load(args.config).site.zone.key
 
 
 def _evaluate_once(train, test, options, progress, out: Path | None, rotation) -> dict:
