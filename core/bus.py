@@ -13,10 +13,12 @@ import queue
 import re
 import signal
 import threading
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 
 import zenoh
 
+from whyte.core.processes import Backoff
 from whyte.core.settings import BusSettings, ConfigError
 
 MSGPACK = "application/msgpack"
@@ -97,6 +99,49 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
         raise ConfigError(f"cannot open zenoh session: {zenoh_error_text(exc)}") from None
+
+
+UNREACHABLE = "Unable to connect"  # zenoh's words when no connect endpoint answers
+
+
+def open_when_reachable(
+    conf: zenoh.Config,
+    stop: threading.Event,
+    wait_s: float,
+    say: Callable[[str], None],
+    what: str = "the router",
+) -> zenoh.Session | None:
+    """Open a service's session, waiting for an unreachable router with backoff.
+
+    Services may start in any order (a reboot, systemd, `whyte-stack up`):
+    while no connect endpoint answers, each try is logged with what is awaited
+    and the next delay (0.5 s doubling to 10 s). `wait_s` bounds the wait (0:
+    forever); any other error (a bad certificate, a bad config) is raised at
+    once, since waiting would not cure it. None when `stop` is set first.
+    """
+    backoff = Backoff()
+    started = time.monotonic()
+    while True:
+        try:
+            return open_session(conf)
+        except ConfigError as exc:
+            waited = time.monotonic() - started
+            if UNREACHABLE not in str(exc) or (wait_s and waited >= wait_s):
+                suffix = f" (waited {waited:.0f} s for {what})" if waited >= 1 else ""
+                raise ConfigError(f"{exc}{suffix}") from None
+            delay = backoff.next_delay()
+            say(f"waiting for {what}: {exc}; next try in {delay:g} s")
+            if stop.wait(delay):
+                return None
+
+
+def open_service_session(
+    bus: BusSettings, stop: threading.Event, say: Callable[[str], None]
+) -> zenoh.Session | None:
+    """A service's session from the `[bus]` settings, waiting `bus.router_wait_s` for its
+    router."""
+    what = f"the router at {', '.join(bus.connect) or '(no endpoint)'}"
+    return open_when_reachable(zenoh_config(bus), stop, bus.router_wait_s, say, what)
 
 
 def stop_event_on_signals() -> threading.Event:

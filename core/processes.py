@@ -66,6 +66,23 @@ def wait_until(
         time.sleep(interval_s)
 
 
+@dataclass
+class Backoff:
+    """Delays that double from `first_s` up to `max_s` (retries and restarts), reset on success."""
+
+    first_s: float = 0.5
+    max_s: float = 10.0
+    tries: int = 0
+
+    def next_delay(self) -> float:
+        delay = min(self.max_s, self.first_s * 2.0 ** min(self.tries, 30))
+        self.tries += 1
+        return delay
+
+    def reset(self) -> None:
+        self.tries = 0
+
+
 def python_module(module: str, *args: str) -> list[str]:
     """argv to run `python -m module args...` with this interpreter."""
     return [sys.executable, "-m", module, *args]
@@ -120,36 +137,118 @@ class Child:
     process: subprocess.Popen
     lines: list[str] = field(default_factory=list)  # stdout lines (kept for the caller)
     relays: list[threading.Thread] = field(default_factory=list)  # readers of its pipes
+    argv: list[str] = field(default_factory=list)  # how to start it again
+    env: dict[str, str] = field(default_factory=dict)
+    restarts: int = 0
+    crashes: list[float] = field(default_factory=list)  # monotonic times, within the window
+    restart_at: float | None = None  # when a crashed child is due to start again
+
+
+@dataclass(frozen=True)
+class RestartPolicy:
+    """systemd's ``Restart=on-failure`` with ``StartLimitBurst``/``StartLimitIntervalSec``.
+
+    A child that exits non-zero (or by a signal) is started again after a
+    delay doubling from `first_delay_s` to `max_delay_s`; `burst` crashes
+    within `window_s` give up (the caller stops everything). A clean exit
+    (code 0) is not restarted.
+    """
+
+    first_delay_s: float = 1.0
+    max_delay_s: float = 30.0
+    burst: int = 5
+    window_s: float = 300.0
+    final_codes: tuple[int, ...] = (0, 2)  # a clean stop; a refused config (a restart won't cure)
+
+
+RESTARTS_ENV = "WHYTE_RESTARTS"  # how often the supervisor restarted this child (status shows it)
+
+
+def supervisor_restarts(environ: Mapping[str, str] = os.environ) -> int:
+    """How often this process was restarted by its `Supervisor` (0 when not supervised)."""
+    text = environ.get(RESTARTS_ENV, "0")
+    return int(text) if text.isdigit() else 0
 
 
 class Supervisor:
     """Starts children, relays their stderr prefixed with their name, stops them all.
 
     Children stop with SIGINT, then SIGKILL after a grace period, in the
-    reverse order of their start.
+    reverse order of their start. With a `RestartPolicy`, `supervise` starts
+    crashed children again.
     """
 
-    def __init__(self, log: TextIO = sys.stderr, quiet: bool = False) -> None:
+    def __init__(
+        self, log: TextIO = sys.stderr, quiet: bool = False, restart: RestartPolicy | None = None
+    ) -> None:
         self.children: list[Child] = []
         self._log = log
         self._quiet = quiet
+        self._restart = restart
         self._lock = threading.Lock()
 
     def start(self, name: str, argv: Sequence[str], env: dict[str, str] | None = None) -> Child:
-        process = subprocess.Popen(
+        child = Child(name, self._spawn(argv, env or {}), argv=list(argv), env=dict(env or {}))
+        self.children.append(child)
+        self._relay_all(child)
+        return child
+
+    @staticmethod
+    def _spawn(argv: Sequence[str], env: Mapping[str, str]) -> subprocess.Popen:
+        return subprocess.Popen(
             list(argv),
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
+            env={**os.environ, "PYTHONUNBUFFERED": "1", **env},
         )
-        child = Child(name, process)
-        self.children.append(child)
+
+    def _relay_all(self, child: Child) -> None:
+        process = child.process
+        child.relays = []
         for stream, is_log in ((process.stderr, True), (process.stdout, False)):
             relay = threading.Thread(target=self._relay, args=(child, stream, is_log), daemon=True)
             relay.start()
             child.relays.append(relay)
-        return child
+
+    def supervise(self, now: float | None = None) -> str | None:
+        """Restart crashed children when due; the reason to stop everything, if one gave up."""
+        now = time.monotonic() if now is None else now
+        for child in self.exited():
+            if child.restart_at is None:
+                reason = self._crashed(child, now)
+                if reason:
+                    return reason
+            elif now >= child.restart_at:
+                self._restart_now(child)
+        return None
+
+    def _crashed(self, child: Child, now: float) -> str | None:
+        """Note a child's exit: schedule its restart, or say why the stack must stop."""
+        code = child.process.returncode
+        policy = self._restart
+        if policy is None or code in policy.final_codes:
+            return f"{child.name} exited with code {code}: stopping the stack"
+        child.crashes = [t for t in child.crashes if now - t < policy.window_s] + [now]
+        if len(child.crashes) >= policy.burst:
+            return (
+                f"{child.name} crashed {len(child.crashes)} times within {policy.window_s:g} s "
+                f"(last exit code {code}): stopping the stack"
+            )
+        delay = min(policy.max_delay_s, policy.first_delay_s * 2 ** (len(child.crashes) - 1))
+        child.restart_at = now + delay
+        self._say(f"{child.name} exited with code {code}: restarting in {delay:g} s")
+        return None
+
+    def _restart_now(self, child: Child) -> None:
+        for relay in child.relays:
+            relay.join(2.0)  # the dead child's last lines first
+        child.restarts += 1
+        child.restart_at = None
+        env = {**child.env, RESTARTS_ENV: str(child.restarts)}
+        child.process = self._spawn(child.argv, env)
+        self._relay_all(child)
+        self._say(f"{child.name} restarted (restart {child.restarts}, pid {child.process.pid})")
 
     def _relay(self, child: Child, stream: TextIO, is_log: bool) -> None:
         for line in stream:
@@ -161,7 +260,7 @@ class Supervisor:
                     print(f"[{child.name}] {line}", file=self._log, flush=True)
 
     def exited(self) -> list[Child]:
-        """Children that have exited (crashed or finished)."""
+        """Children that have exited (crashed or finished, restarted or not yet)."""
         return [c for c in self.children if c.process.poll() is not None]
 
     def stop(self, child: Child, grace_s: float = 10.0) -> int:

@@ -342,6 +342,13 @@ class BusSettings(Section):
         "reassembled. At least `ingest.max_bytes`; it also bounds a day's shard reply.",
         Check("≥ 65536", _at_least_64k),
     )
+    router_wait_s: float = setting(
+        0.0,
+        "Services (`serve`, `publish`, `ros2`): how long to wait at start for an unreachable "
+        "router, retrying with backoff and saying so, seconds; 0 = forever (start in any "
+        "order). One-shot commands never wait.",
+        NOT_NEGATIVE,
+    )
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,7 @@ from whyte.core.bus import (
     open_session,
     stop_event_on_signals,
 )
-from whyte.core.processes import peak_rss_bytes
+from whyte.core.processes import peak_rss_bytes, supervisor_restarts
 from whyte.core.settings import ConfigError, load
 from whyte.core.signing import SignatureError, Verifier, attachment_bytes
 from whyte.query import snapshot
@@ -213,6 +213,7 @@ class RouterStatus:
             "model_deletes_refused": 0 if cache is None else cache.deletes_refused,
             "insecure": self.log.insecure,
             "peak_rss": peak_rss_bytes(),
+            "restarts": supervisor_restarts(),
         }
 
     def on_query(self, query: zenoh.Query) -> None:

@@ -5,8 +5,12 @@
                                            robots replaying a week at high speed
 
 Children are separate processes (``python -m <package> ...``) whose log lines
-are prefixed with their name; Ctrl-C (or SIGTERM) stops them all cleanly, in
-reverse order of their start, so buffers are flushed and sessions closed.
+are prefixed with their name. A child that crashes is started again after a
+delay doubling from 1 s to 30 s (systemd's ``Restart=on-failure``); five
+crashes of one child within 300 s, or an exit with code 0 or 2 (stopped,
+config refused), stop the stack with one line. Ctrl-C (or SIGTERM) stops them
+all cleanly, in reverse order of their start, so buffers are flushed and
+sessions closed.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ from pathlib import Path
 
 from whyte.core import helptext
 from whyte.core.bus import stop_event_on_signals
-from whyte.core.processes import Supervisor
+from whyte.core.processes import RestartPolicy, Supervisor
 from whyte.core.settings import ConfigError, RouterSettings, load
 from whyte.deploy.demo import run_demo
 from whyte.deploy.launch import start_services
@@ -43,18 +47,19 @@ def router_port(router: RouterSettings) -> int:
 
 
 def watch(supervisor: Supervisor, stop: threading.Event) -> int:
-    """Wait for Ctrl-C; a service that dies stops the stack with its exit code."""
+    """Wait for Ctrl-C, restarting crashed services; 1 when one keeps crashing."""
     while not stop.wait(0.2):
-        for child in supervisor.exited():
-            log(f"{child.name} exited with code {child.process.returncode}: stopping the stack")
-            return child.process.returncode or 1
+        reason = supervisor.supervise()
+        if reason:
+            log(reason)
+            return 1
     return 0
 
 
 def up(args: argparse.Namespace, stop: threading.Event) -> int:
     settings = load(args.config)
     port = router_port(settings.router)
-    with Supervisor() as supervisor:
+    with Supervisor(restart=RestartPolicy()) as supervisor:
         start_services(supervisor, Path(args.config), port)
         log(f"up: router on port {port}, site {settings.site.id}; Ctrl-C stops everything")
         code = watch(supervisor, stop)

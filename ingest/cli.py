@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from whyte.core import helptext
-from whyte.core.bus import open_session, stop_event_on_signals, zenoh_config
+from whyte.core.bus import open_service_session, stop_event_on_signals
 from whyte.core.errors import DataError
 from whyte.core.local_days import LocalDays
 from whyte.core.settings import ConfigError, IngestSettings, Settings, load, parse_overrides
@@ -101,8 +101,11 @@ def _publish(
         f"spool next seq {spool.next_seq}, {len(spool.pending)} unacknowledged"
         + (f", cut a torn tail of {spool.torn_bytes} bytes" if spool.torn_bytes else "")
     )
+    session = open_service_session(settings.bus, stop, plog)
+    if session is None:  # stopped while waiting for the router: the spool keeps everything
+        return 0
     with (
-        open_session(zenoh_config(settings.bus)) as session,
+        session,
         pub.publisher_from_settings(
             session, settings, robot, spool, plog, source.spans
         ) as publisher,

@@ -29,9 +29,9 @@ import zenoh
 import zenoh.ext
 
 from whyte.core import keys
-from whyte.core.bus import encoding, enqueue_until_stopped, open_session, zenoh_config
+from whyte.core.bus import encoding, enqueue_until_stopped, open_service_session
 from whyte.core.errors import Rejected
-from whyte.core.processes import peak_rss_bytes
+from whyte.core.processes import peak_rss_bytes, supervisor_restarts
 from whyte.core.settings import ConfigError, IngestSettings, Settings
 from whyte.formats import tombstone, wire
 from whyte.formats.dead_letters import DeadLetters
@@ -249,6 +249,7 @@ class IngestService:
                 ident=self.ident,
                 queue=self.queue.qsize(),
                 peak_rss=peak_rss_bytes(),
+                restarts=supervisor_restarts(),
             )
             key = keys.status(self.core.site, "ingest", self.ident)  # the query may be a wildcard
             query.reply(key, json.dumps(status).encode(), encoding=zenoh.Encoding.APPLICATION_JSON)
@@ -351,7 +352,10 @@ def run(settings: Settings, stop: threading.Event) -> int:
     keys.check_segment(ident, "ingest.ident")  # the host name, when the setting is empty
     dead = DeadLetters.from_settings(ingest, ident)
     core = IngestCore(settings.site.id, limits, dead, ingest.dedup_size)
-    with open_session(zenoh_config(settings.bus)) as session:
+    session = open_service_session(settings.bus, stop, log)
+    if session is None:  # stopped while waiting for the router
+        return 0
+    with session:
         IngestService(session, ingest, core, ident).run(stop)
     log("stopped")
     return 0

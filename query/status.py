@@ -28,6 +28,8 @@ from whyte.core import keys
 
 Status = dict[str, Any]
 ORDER = ("router", "ingest", "store", "trainer", "query", "robot")
+SERVICES = ("router", "ingest", "store", "trainer")  # what every site runs
+ROBOT_RECENT_S = 86_400.0  # a robot the store heard from within a day is expected to answer
 
 
 # -- key helpers ---------------------------------------------------------------------
@@ -118,7 +120,16 @@ def _note(status: Status) -> str:
         return f"{status['retransmitted']} retransmitted"
     if process == "query" and status.get("forged"):
         return f"{status['forged']} forged snapshots refused"
-    return ""
+    return _waiting(status)
+
+
+def _restarted(status: Status) -> str:
+    restarts = _n(status, "restarts")
+    return f"RESTARTED {restarts}x; " if restarts else ""
+
+
+def _waiting(status: Status) -> str:
+    return f"WAITING for {status['waiting_for']}"[:90] if status.get("waiting_for") else ""
 
 
 def status_rows(replies: Mapping[str, Status], now: float | None = None) -> list[dict[str, Any]]:
@@ -163,7 +174,8 @@ def status_rows(replies: Mapping[str, Status], now: float | None = None) -> list
                 "peak_rss_mb": None
                 if not isinstance(status.get("peak_rss"), int)
                 else round(status["peak_rss"] / 1e6),
-                "note": _note(status),
+                "restarts": _n(status, "restarts"),
+                "note": _restarted(status) + _note(status),
             }
         )
     rank = {p: i for i, p in enumerate(ORDER)}
@@ -205,11 +217,48 @@ def render_status(rows: list[dict[str, Any]], selector: str) -> str:
     return _table(rows, STATUS_COLUMNS) + f"\n{len(rows)} processes answered on {selector}"
 
 
-def verdict(replies: Mapping[str, Status]) -> tuple[int, str]:
-    """Exit code and reason: 1 when nothing answered, a store's writes are failing, or a store
-    holds quarantined shards (damage waits for an operator: `whyte-store repair`)."""
+def missing(
+    replies: Mapping[str, Status],
+    sites: Iterable[str],
+    now: float,
+    expect: Iterable[str] = SERVICES,
+) -> list[str]:
+    """What the sites should have and did not answer: each expected service, and each
+    robot a store heard from within `ROBOT_RECENT_S` (wall clock) that gave no status."""
+    answered = {parsed[:2] for key in replies if (parsed := parse_status_key(key))}
+    robots = {(p[0], p[2]) for key in replies if (p := parse_status_key(key)) and p[1] == "robot"}
+    absent = []
+    for site in sorted(set(sites)):
+        absent += [f"{site} {kind}" for kind in expect if (site, kind) not in answered]
+        for robot, seen in sorted(_robots_heard(replies, site).items()):
+            if now - seen <= ROBOT_RECENT_S and (site, robot) not in robots:
+                absent.append(f"{site} robot {robot} (last heard {_when(seen, now)})")
+    return absent
+
+
+def _robots_heard(replies: Mapping[str, Status], site: str) -> dict[str, float]:
+    """robot -> when (wall clock) any store of `site` last heard from it; hostile input skipped."""
+    heard: dict[str, float] = {}
+    for key, status in replies.items():
+        parsed = parse_status_key(key)
+        seen = status.get("robots_heard")
+        if not (parsed and parsed[:2] == (site, "store") and isinstance(seen, dict)):
+            continue
+        for robot, t in seen.items():
+            if isinstance(robot, str) and keys.is_segment(robot) and isinstance(t, int | float):
+                heard[robot] = max(float(t), heard.get(robot, float("-inf")))
+    return heard
+
+
+def verdict(replies: Mapping[str, Status], absent: Iterable[str] = ()) -> tuple[int, str]:
+    """Exit code and reason: 1 when nothing answered, something expected is missing
+    (`absent`, from `missing`), a store's writes are failing or it holds quarantined shards
+    (damage waits for an operator: `whyte-store repair`), or a trainer waits for its store."""
+    absent = list(absent)
     if not replies:
         return 1, "no process answered"
+    if absent:
+        return 1, f"missing: {', '.join(absent)}"
     failing = [
         k
         for k, s in replies.items()
@@ -222,6 +271,13 @@ def verdict(replies: Mapping[str, Status]) -> tuple[int, str]:
     ]
     if damaged:
         return 1, f"store has quarantined shards (run whyte-store repair): {', '.join(damaged)}"
+    waiting = [
+        f"{k} (waiting for {s['waiting_for']})"
+        for k, s in replies.items()
+        if s.get("process") == "trainer" and s.get("waiting_for")
+    ]
+    if waiting:
+        return 1, f"trainer not training: {', '.join(waiting)}"
     return 0, "ok"
 
 
@@ -344,11 +400,23 @@ PROG = "whyte-query"
 
 
 def add_status_arguments(parser: Any) -> None:
+    add_site_arguments(parser)
+    parser.add_argument(
+        "--expect",
+        default=",".join(SERVICES),
+        metavar="LIST",
+        help="services every site must have answering, comma-separated (default "
+        f"{','.join(SERVICES)}; empty: none); robots the store heard from in the last day "
+        "are expected too",
+    )
+
+
+def add_site_arguments(parser: Any) -> None:
     parser.add_argument("--all", action="store_true", help="every site, not only --site")
 
 
 def add_fleet_arguments(parser: Any) -> None:
-    add_status_arguments(parser)
+    add_site_arguments(parser)
     parser.add_argument(
         "--window",
         type=float,
@@ -380,18 +448,30 @@ def _fail(message: str) -> int:
     return 2
 
 
+def expected_services(text: str) -> list[str]:
+    """`--expect`: process kinds, comma-separated (ValueError for an unknown one)."""
+    kinds = [kind.strip() for kind in text.split(",") if kind.strip()]
+    unknown = sorted(set(kinds) - set(ORDER))
+    if unknown:
+        raise ValueError(f"--expect: unknown process {unknown[0]!r} (one of {', '.join(ORDER)})")
+    return kinds
+
+
 def run_status(args: Any) -> int:
-    """Print the status table (or JSON); exit 1 when nothing answers or a store is failing."""
+    """Print the status table (or JSON); exit 1 when something expected is missing or failing."""
     from whyte.core.bus import open_session
     from whyte.core.settings import ConfigError
 
     try:
+        expect = expected_services(getattr(args, "expect", ",".join(SERVICES)))
         conf, site, timeout = _session_and_site(args)
         with open_session(conf) as session:
             replies = gather_status(session, status_selector(site), timeout)
     except (ConfigError, ValueError) as exc:
         return _fail(str(exc))
-    code, reason = verdict(replies)
+    sites = [site] if site else [p[0] for key in replies if (p := parse_status_key(key))]
+    absent = missing(replies, sites, time.time(), expect)
+    code, reason = verdict(replies, absent)
     rows = status_rows(replies)
     if getattr(args, "json", False):
         print(
@@ -400,6 +480,7 @@ def run_status(args: Any) -> int:
                     "selector": status_selector(site),
                     "ok": code == 0,
                     "reason": reason,
+                    "missing": absent,
                     "rows": rows,
                     "status": replies,
                 }
@@ -407,6 +488,8 @@ def run_status(args: Any) -> int:
         )
     else:
         print(render_status(rows, status_selector(site)))
+        for what in absent:
+            print(f"MISSING {what}")
         if code:
             print(f"not healthy: {reason}")
     return code

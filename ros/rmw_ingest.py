@@ -340,7 +340,7 @@ def run(args: Any, settings: Settings, stop: threading.Event, log: Callable[[str
     """Subscribe, decode, spool and publish until `stop`; see the module docstring."""
     import zenoh
 
-    from whyte.core.bus import open_session, zenoh_config
+    from whyte.core.bus import open_service_session
     from whyte.ingest import publisher as pub
 
     site, robot, ingest = settings.site.id, settings.ingest.robot, settings.ingest
@@ -368,8 +368,11 @@ def run(args: Any, settings: Settings, stop: threading.Event, log: Callable[[str
     try:
         first_seq, _ = spool.begin_source(f"ros2|{os.urandom(8).hex()}", time.time())
         key = f"{options.domain}/{rmw.topic_segment(options.topic)}/*/*"  # any type, any hash
+        session = open_service_session(settings.bus, stop, log)
+        if session is None:  # stopped while waiting for the router
+            return 0
         with (
-            open_session(zenoh_config(settings.bus)) as session,
+            session,
             pub.publisher_from_settings(session, settings, robot, spool, log) as publisher,
         ):
             batcher = Batcher(

@@ -37,9 +37,9 @@ from typing import Any
 import zenoh
 
 from whyte.core import keys
-from whyte.core.bus import encoding, enqueue_until_stopped, open_session, zenoh_config
+from whyte.core.bus import encoding, enqueue_until_stopped, open_service_session
 from whyte.core.errors import Rejected
-from whyte.core.processes import peak_rss_bytes
+from whyte.core.processes import peak_rss_bytes, supervisor_restarts
 from whyte.core.settings import ConfigError, Settings
 from whyte.core.signing import Signer
 from whyte.formats import day as day_format
@@ -103,6 +103,7 @@ class StoreService:
             0,
         )
         self._touched: set[str] = set()
+        self.robots_heard: dict[str, float] = {}  # robot -> wall time of its latest message
         self._ack_pubs: dict[str, zenoh.Publisher] = {}
         self._last_flushes = 0
         self._last_ack = 0.0
@@ -179,6 +180,8 @@ class StoreService:
             closed_days=[d.day for d in days if d.closed],
             detections=sum(d.detections for d in days),
             peak_rss=peak_rss_bytes(),
+            restarts=supervisor_restarts(),
+            robots_heard=dict(self.robots_heard),
             shard=dict(self.shards.counters),
             quarantined=[q.as_dict() for q in self.shards.quarantined],
             watermark=self.shards.watermarks.site(),
@@ -206,6 +209,7 @@ class StoreService:
                 else:
                     c["duplicates"] += 1
                 self._touched.add(notice.robot)
+                self.robots_heard[notice.robot] = time.time()
                 return
             msg = validate(payload, self.site, self.limits, time.time(), robot=key_robot)
             if self.shards.append(msg):
@@ -217,6 +221,7 @@ class StoreService:
                 if isinstance(msg, wire.DetectionBatch):
                     c["duplicate_detections"] += len(msg)
             self._touched.add(msg.robot)
+            self.robots_heard[msg.robot] = time.time()
         except Rejected as exc:  # did not come through ingest, or ingest is wrong: not stored
             self.refuse(key, payload, exc)
         except wire.WireError as exc:  # an unreadable rejection notice
@@ -325,6 +330,7 @@ class StoreService:
             except ValueError:
                 continue
             self.shards.robot_alive(robot, joined)
+            self.robots_heard[robot] = time.time()  # joined or left: heard of it just now
 
     def work(self, timeout: float, limit: int = 256) -> int:
         done = 0
@@ -439,7 +445,10 @@ def run(settings: Settings, stop: threading.Event) -> int:
         )
         log_quarantine(shards)
         signer = Signer.for_site(settings.site, "store")  # the key is made on first start
-        with open_session(zenoh_config(settings.bus)) as session:
+        session = open_service_session(settings.bus, stop, log)
+        if session is None:  # stopped while waiting for the router
+            return 0
+        with session:
             code = StoreService(session, settings, shards, ident, signer=signer).run(stop)
     finally:
         with contextlib.suppress(StoreError):

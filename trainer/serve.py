@@ -24,12 +24,12 @@ from pathlib import Path
 import zenoh
 
 from whyte.core import keys
-from whyte.core.bus import encoding, open_session, zenoh_config
-from whyte.core.processes import peak_rss_bytes
+from whyte.core.bus import encoding, open_service_session, open_session, zenoh_config
+from whyte.core.processes import Backoff, peak_rss_bytes, supervisor_restarts
 from whyte.core.settings import ConfigError, Settings, load
 from whyte.core.signing import SignatureError, Signer, Verifier
 from whyte.query import snapshot
-from whyte.trainer.day_source import DaySource
+from whyte.trainer.day_source import DaySource, SourceError
 from whyte.trainer.jobs import Job, Outcome, run
 from whyte.trainer.settings import fit_options
 
@@ -150,6 +150,7 @@ class Trainer:
         self._lock = threading.Lock()
         self._last_hour_run: str | None = None
         self.status_key: str | None = None  # keys.status(site, "trainer", ident), set by serve
+        self.waiting = ""  # what the trainer waits for (the store), shown in status
 
     # -- requests ---------------------------------------------------------------
     def on_day_closed(self, sample: zenoh.Sample) -> None:
@@ -272,6 +273,7 @@ class Trainer:
                 "fitting": self.pending is not None,
                 "handled_through": self.handled_through,
                 "trained_through": self.latest_trained_through,
+                "waiting_for": self.waiting or None,
                 **self.counters,
                 "history": self.history[-50:],
             }
@@ -283,6 +285,7 @@ class Trainer:
             "latest_at": saved.stat().st_mtime if saved and saved.exists() else None,
             **state,
             "peak_rss": peak_rss_bytes(),
+            "restarts": supervisor_restarts(),
         }
 
     def answer_status(self, query: zenoh.Query) -> None:
@@ -367,7 +370,10 @@ def serve(settings: Settings, source: DaySource | None, stop: threading.Event, i
     """Serve until `stop`; `source` None reads the shards over this process's session."""
     site, area = settings.site.id, settings.trainer.area
     archive = SnapshotArchive.from_settings(settings)
-    with open_session(zenoh_config(settings.bus)) as session:
+    session = open_service_session(settings.bus, stop, log)
+    if session is None:  # stopped while waiting for the router
+        return 0
+    with session:
         trainer = Trainer(settings, source or _source(settings, session), archive)
         trainer.status_key = keys.status(site, "trainer", ident)
         publisher = session.declare_publisher(
@@ -401,6 +407,7 @@ def serve(settings: Settings, source: DaySource | None, stop: threading.Event, i
 
 def _loop(trainer: Trainer, publisher: zenoh.Publisher, stop: threading.Event) -> None:
     wanted = True  # days may have closed while the trainer was not running
+    store_wait, retry_at = Backoff(), 0.0
     while not stop.is_set():
         try:
             day = trainer.requests.get(timeout=0.1)
@@ -410,8 +417,17 @@ def _loop(trainer: Trainer, publisher: zenoh.Publisher, stop: threading.Event) -
             pass
         wanted = wanted or trainer.due_by_clock(time.time())
         trainer.collect(publisher)
-        if wanted and trainer.pending is None:
-            trainer.maybe_start()
+        if wanted and trainer.pending is None and time.monotonic() >= retry_at:
+            try:  # the store may still be starting or recovering: wait for it, never exit
+                trainer.maybe_start()
+            except SourceError as exc:
+                delay = store_wait.next_delay()
+                trainer.waiting = f"the store: {exc}"
+                log(f"waiting for {trainer.waiting}; next try in {delay:g} s")
+                retry_at = time.monotonic() + delay
+                continue
+            trainer.waiting = ""
+            store_wait.reset()
             wanted = False
 
 
