@@ -76,6 +76,38 @@ def test_a_store_with_quarantined_shards_is_not_healthy():
     assert status.verdict({key: {**damaged, "quarantined": []}}) == (0, "ok")
 
 
+def test_status_knows_what_a_site_should_have_and_says_what_is_missing():
+    heard = {"robot1": NOW - 60, "robot2": NOW - 2 * 86_400, "../x": NOW}  # hostile names skipped
+    replies = {
+        keys.status(SITE, "router", "r"): {"process": "router"},
+        keys.status(SITE, "store", "s"): {"process": "store", "robots_heard": heard},
+        keys.status(SITE, "trainer", "t"): {"process": "trainer", "restarts": 2},
+    }
+    absent = status.missing(replies, [SITE], NOW)
+    assert absent == [f"{SITE} ingest", f"{SITE} robot robot1 (last heard 60 s ago)"]
+    code, reason = status.verdict(replies, absent)
+    assert code == 1 and reason == f"missing: {', '.join(absent)}"
+    replies[keys.status(SITE, "ingest", "i")] = {"process": "ingest"}
+    replies[keys.status(SITE, "robot", "robot1")] = {"process": "robot"}
+    assert status.missing(replies, [SITE], NOW) == []
+    assert status.verdict(replies, []) == (0, "ok")
+    assert status.missing(replies, ["other"], NOW, expect=["store"]) == ["other store"]
+    trainer = next(r for r in status.status_rows(replies, NOW) if r["process"] == "trainer")
+    assert trainer["restarts"] == 2 and trainer["note"].startswith("RESTARTED 2x")
+
+
+def test_a_trainer_waiting_for_its_store_is_not_healthy():
+    key = keys.status(SITE, "trainer", "t")
+    waiting = {"process": "trainer", "waiting_for": "the store: no store answered"}
+    code, reason = status.verdict({key: waiting})
+    assert code == 1 and "waiting for the store" in reason
+    (row,) = status.status_rows({key: waiting}, NOW)
+    assert row["note"] == "WAITING for the store: no store answered"
+    with pytest.raises(ValueError, match="unknown process 'stroe'"):
+        status.expected_services("store,stroe")
+    assert status.expected_services("") == []
+
+
 def test_fleet_rows_join_liveliness_and_robot_status():
     statuses = {
         keys.status("a", "robot", "r1"): {
@@ -177,7 +209,10 @@ def check_status_and_fleet(stack: Stack) -> None:
 def test_status_says_so_when_nothing_answers(stack):
     stack.router()
     code, out, _ = query(stack, "status")
-    assert code == 0 and "1 processes answered" in out  # the router itself
+    assert code == 1 and "1 processes answered" in out  # the router itself, and no more
+    assert f"MISSING {SITE} store" in out and "not healthy: missing: site1 ingest," in out
+    code, out, _ = query(stack, "status", "--expect", "router")
+    assert code == 0, out
     code, out, _ = query(stack, "status", "--site", "elsewhere")
     assert code == 1 and "no process answered on whyte/elsewhere/status/**" in out
     code, out, _ = query(stack, "fleet", "--window", "0.3")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import re
 import signal
 import socket
 import subprocess
@@ -13,6 +14,9 @@ from pathlib import Path
 import pytest
 
 from whyte.core.processes import (
+    RESTARTS_ENV,
+    Backoff,
+    RestartPolicy,
     Supervisor,
     free_port,
     peak_rss_bytes,
@@ -20,6 +24,7 @@ from whyte.core.processes import (
     python_module,
     start_logged,
     stop,
+    supervisor_restarts,
     wait_until,
 )
 
@@ -86,6 +91,46 @@ def test_supervisor_keeps_stdout_relays_stderr_and_stops_in_reverse_order(tmp_pa
     assert codes == {"second": -signal.SIGINT, "first": -signal.SIGKILL}
     assert time.monotonic() - started < 30
     assert "[stack] first did not stop within 0 s: killed" in log_path.read_text()
+
+
+def test_backoff_doubles_up_to_its_bound_and_starts_over_on_reset():
+    backoff = Backoff(first_s=0.5, max_s=3.0)
+    assert [backoff.next_delay() for _ in range(5)] == [0.5, 1.0, 2.0, 3.0, 3.0]
+    backoff.reset()
+    assert backoff.next_delay() == 0.5
+
+
+# a child that says how often it was restarted, then crashes (exit 3)
+CRASHING = (
+    f"import os; print(os.environ.get('{RESTARTS_ENV}', '0'), flush=True); raise SystemExit(3)"
+)
+
+
+def test_supervisor_restarts_a_crashed_child_with_backoff_then_gives_up(tmp_path):
+    log_path = tmp_path / "relay.log"
+    policy = RestartPolicy(first_delay_s=0.01, max_delay_s=0.04, burst=4, window_s=60)
+    with log_path.open("w") as log, Supervisor(log=log, restart=policy) as supervisor:
+        child = supervisor.start("flaky", [sys.executable, "-c", CRASHING])
+        reason = wait_until(supervisor.supervise, 60, "the supervisor to give up", interval_s=0.01)
+    assert child.restarts == 3 and child.lines == ["0", "1", "2", "3"]
+    assert reason == "flaky crashed 4 times within 60 s (last exit code 3): stopping the stack"
+    text = log_path.read_text()
+    delays = re.findall(r"\[stack\] flaky exited with code 3: restarting in ([\d.]+) s", text)
+    assert delays == ["0.01", "0.02", "0.04"]
+    assert "[stack] flaky restarted (restart 3, pid " in text
+
+
+@pytest.mark.parametrize("code", [0, 2])
+def test_a_clean_exit_or_a_refused_config_is_not_restarted(code):
+    with Supervisor(restart=RestartPolicy(first_delay_s=0.01)) as supervisor:
+        child = supervisor.start("once", [sys.executable, "-c", f"raise SystemExit({code})"])
+        reason = wait_until(supervisor.supervise, 30, "the exit to be noticed", interval_s=0.01)
+    assert reason == f"once exited with code {code}: stopping the stack" and child.restarts == 0
+
+
+def test_supervisor_restarts_reads_only_a_count():
+    assert supervisor_restarts({RESTARTS_ENV: "4"}) == 4
+    assert supervisor_restarts({RESTARTS_ENV: "-1; rm"}) == supervisor_restarts({}) == 0
 
 
 def test_peak_rss_grows_with_what_this_process_touches():
