@@ -62,10 +62,60 @@ def job(train, holdout=None, current=None, version=1, **extra) -> Job:
 
 def test_plan_holds_out_the_latest_closed_day_and_skips_what_was_trained():
     days = [f"2026-03-{d:02d}" for d in range(2, 9)]
-    assert plan(FakeSource([]), 14, None) == ([], None)
-    assert plan(FakeSource(days[:1]), 14, None) == (days[:1], None)
-    assert plan(FakeSource(days), 3, None) == (days[-4:-1], days[-1])
-    assert plan(FakeSource(days), 3, days[-1]) == ([], None)
+    assert plan(FakeSource([]), 14) == ([], None)
+    assert plan(FakeSource(days[:1]), 14) == (days[:1], None)
+    assert plan(FakeSource(days), 3) == (days[-4:-1], days[-1])
+    assert plan(FakeSource(days), 3, days) == ([], None)
+    late = days[:3] + days[4:]  # 2026-03-05 had not closed yet
+    assert plan(FakeSource(days), 3, late) == (days[-4:-1], days[-1])
+
+
+def test_a_day_that_closes_late_triggers_a_retrain_that_includes_it(tmp_path, capsys):
+    from whyte.core.settings import load
+    from whyte.trainer.serve import Trainer
+
+    days = simulated_days(3)
+    archive = SnapshotArchive(tmp_path, "main")
+    newer = [days[0], days[2]]  # 2026-03-03 arrives late (a robot that was offline)
+    archive.save(1, run(job(newer[:1], holdout=newer[1])).snapshot)
+    source = FakeSource([d.day for d in newer])
+    fast = {"WHYTE_TRAINER_DAYS": "3", "WHYTE_MODEL_SELECT": "0", "WHYTE_MODEL_MAX_PERIODS": "1"}
+    trainer = Trainer(load(None, environ=fast), source, archive)
+    assert not trainer.maybe_start()  # v1 already saw 2026-03-02, 2026-03-04 is held out
+    source.days = [d.day for d in days]  # the late day closed
+    trainer.source = ReadingSource(days)
+    assert trainer.maybe_start(), capsys.readouterr().err
+    try:
+        assert "(closed late: 2026-03-03)" in capsys.readouterr().err
+        outcome = wait_for_fit(trainer)
+        assert outcome.metrics["train_days"] == ["2026-03-02", "2026-03-03"]
+        assert (
+            snapshot.loads(outcome.snapshot).metadata["train_days"] == outcome.metrics["train_days"]
+        )
+    finally:
+        if trainer.pending is not None:
+            trainer.pending.stop()
+    assert not trainer.maybe_start()  # handled now
+    assert "no newly closed day since 2026-03-04" in capsys.readouterr().err
+
+
+class ReadingSource(FakeSource):
+    def __init__(self, days: list[TrainingDay]) -> None:
+        super().__init__([d.day for d in days])
+        self.by_day = {d.day: d for d in days}
+
+    def read(self, day: str) -> TrainingDay:
+        return self.by_day[day]
+
+
+def wait_for_fit(trainer):
+    from whyte.core.processes import wait_until
+
+    class Publisher:
+        def put(self, data: bytes, attachment: bytes | None = None) -> None:
+            pass
+
+    return wait_until(lambda: trainer.collect(Publisher()), 120, "the fit to finish")
 
 
 def test_decide_publishes_the_first_model_and_only_not_worse_ones():
@@ -223,7 +273,7 @@ def test_status_shows_the_fit_running_until_its_publication_is_recorded(tmp_path
     days = simulated_days(2)
     trainer = Trainer(load(None, environ={}), FakeSource([]), SnapshotArchive(tmp_path, "main"))
     trainer.pending = DoneFit(run(job(days[:1])))
-    trainer.pending_days = ([days[0].day], days[1].day)
+    trainer.pending_closed = [days[0].day, days[1].day]
     publisher = StatusOnPut(trainer)
     assert trainer.collect(publisher) is not None
     (during,) = publisher.seen  # a status query answered while the snapshot was being put
@@ -245,7 +295,7 @@ def test_a_refused_snapshot_is_logged_with_the_reason_and_the_version_that_stays
     archive.save(1, run(job(days[:1])).snapshot)
     trainer = Trainer(load(None, environ={}), FakeSource([]), archive)
     refused = replace(run(job(days[:1])), publish=False, reason="holdout RMSD 3 worse than 2")
-    trainer.pending, trainer.pending_days = DoneFit(refused), ([days[0].day], days[1].day)
+    trainer.pending, trainer.pending_closed = DoneFit(refused), [days[0].day, days[1].day]
     trainer.collect(StatusOnPut(trainer))
     status = trainer.status()
     assert (status["fits"], status["published"], status["not_published"]) == (1, 0, 1)

@@ -92,6 +92,7 @@ def run(job: Job, progress: Callable[[str], None] | None = None) -> Outcome:
         job.version,
         **coverage_metadata(t, spans, job.tz, job.closed_hours, job.site, job.area),
         trained_through=job.train[-1].day,
+        train_days=[d.day for d in job.train],  # a day that closes late is new to this model
         holdout=metrics.get("holdout_day"),
         holdout_rmsd=metrics.get("holdout_rmsd"),
     )

@@ -18,6 +18,7 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Collection
 from datetime import datetime
 from pathlib import Path
 
@@ -122,10 +123,19 @@ class SnapshotArchive:
         return None
 
 
-def plan(source: DaySource, days: int, handled_through: str | None) -> tuple[list[str], str | None]:
-    """Which days to train on and which to hold out, or ([], None) if nothing is new."""
-    closed = source.closed_days()
-    if not closed or closed[-1] == handled_through:
+def plan(
+    source: DaySource, days: int, handled: Collection[str] = ()
+) -> tuple[list[str], str | None]:
+    """Which days to train on and which to hold out, or ([], None) if no closed day is new."""
+    return plan_days(source.closed_days(), days, handled)
+
+
+def plan_days(
+    closed: list[str], days: int, handled: Collection[str] = ()
+) -> tuple[list[str], str | None]:
+    """The latest `days` closed days but the newest, held out; ([], None) when every closed
+    day was `handled` already. A day that closed late (older than the newest) is new too."""
+    if not closed or set(closed) <= set(handled):
         return [], None
     if len(closed) == 1:
         return closed, None
@@ -142,9 +152,11 @@ class Trainer:
         self.requests: queue.Queue[str] = queue.Queue()
         self.latest = archive.latest()
         self.latest_trained_through = _trained_through(self.latest)  # decoded once per version
-        self.handled_through: str | None = None  # the last closed day considered
+        self.latest_train_days = _train_days(self.latest)
+        self.handled_through: str | None = None  # the newest closed day considered
+        self.handled: set[str] = set()  # every closed day considered (a late one is new)
         self.pending: FitRun | None = None
-        self.pending_days: tuple[list[str], str | None] = ([], None)
+        self.pending_closed: list[str] = []  # the closed days when the running fit started
         self.counters = {"fits": 0, "published": 0, "not_published": 0, "failed": 0}
         self.history: list[dict] = []
         self._lock = threading.Lock()
@@ -175,29 +187,53 @@ class Trainer:
         """
         if self.pending is not None:
             return False
-        train, holdout = plan(self.source, self.settings.trainer.days, self.handled_through)
+        closed = self.source.closed_days()
+        train, holdout = plan_days(closed, self.settings.trainer.days, self.handled)
         if not train:
             since = f" since {self.handled_through}" if self.handled_through else " yet"
             log(f"not retraining: no newly closed day{since}")
             return False
-        if train[-1] == self.latest_trained_through:  # e.g. a restart: nothing new to learn
+        skip = self._nothing_new(closed, train, holdout)
+        if skip:
             with self._lock:
-                self.handled_through = holdout or train[-1]
-            version = self.latest[0] if self.latest else None
-            log(
-                f"not retraining: v{version} already trained through {train[-1]}"
-                + (f"; {holdout} is held out to score the next fit" if holdout else "")
-            )
+                self._handle(closed)
+            log(f"not retraining: {skip}")
             return False
+        late = sorted(set(closed) - self.handled - {closed[-1]}) if self.handled else []
         job = build_job(self.settings, self.source, train, holdout, self.latest)
         log(
             f"fitting v{job.version} on {len(train)} day(s) {train[0]}..{train[-1]}"
             + (f", holding out {holdout}" if holdout else "")
+            + (f" (closed late: {', '.join(late)})" if late else "")
         )
         fit_run = FitRun(job)
         with self._lock:
-            self.pending, self.pending_days = fit_run, (train, holdout)
+            self.pending, self.pending_closed = fit_run, closed
         return True
+
+    def _nothing_new(self, closed: list[str], train: list[str], holdout: str | None) -> str:
+        """Why a fit on `train` would learn nothing new ("" when it would)."""
+        version = self.latest[0] if self.latest else None
+        if self.latest_train_days is not None:
+            trained = set(train) <= self.latest_train_days  # e.g. a restart
+        else:  # a snapshot from before train_days were recorded: its last day decides
+            trained = train[-1] == self.latest_trained_through
+        if trained:
+            return f"v{version} already trained through {train[-1]}" + (
+                f"; {holdout} is held out to score the next fit" if holdout else ""
+            )
+        new = set(closed) - self.handled
+        if self.handled and not new & {*train, holdout}:
+            return (
+                f"{', '.join(sorted(new))} closed late but are older than the "
+                f"{len(train)} training days (trainer.days)"
+            )
+        return ""
+
+    def _handle(self, closed: list[str]) -> None:
+        """The days of `closed` were considered (call with the lock held)."""
+        self.handled.update(closed)
+        self.handled_through = closed[-1] if closed else self.handled_through
 
     def collect(self, publisher: zenoh.Publisher) -> Outcome | None:
         """Handle a finished fit: archive and publish it when it qualifies.
@@ -209,7 +245,6 @@ class Trainer:
         fit_run = self.pending
         if fit_run is None or not fit_run.done():
             return None
-        train, holdout = self.pending_days
         try:
             outcome: Outcome | None = fit_run.result()
         except Exception as exc:  # a failed fit must not stop the trainer
@@ -223,7 +258,7 @@ class Trainer:
                 self.counters["fits"] += 1
                 self.counters["published" if entry["published"] else "not_published"] += 1
                 self.history.append(entry)
-            self.handled_through = holdout or train[-1]
+            self._handle(self.pending_closed)
             self.pending = None
         return outcome
 
@@ -241,6 +276,7 @@ class Trainer:
         with self._lock:
             self.latest = (version, outcome.snapshot)
             self.latest_trained_through = outcome.metrics["train_days"][-1]
+            self.latest_train_days = set(outcome.metrics["train_days"])
         publisher.put(outcome.snapshot, attachment=self.archive.attachment(outcome.snapshot))
         entry.update(
             version=version,
@@ -308,6 +344,12 @@ def _exit_with_parent(parent: int) -> None:
     while os.getppid() == parent:
         time.sleep(1.0)
     os._exit(1)
+
+
+def _train_days(latest: tuple[int, bytes] | None) -> set[str] | None:
+    """The days a published snapshot trained on; None if it does not say (older snapshots)."""
+    days = snapshot.loads(latest[1]).metadata.get("train_days") if latest else None
+    return {str(day) for day in days} if isinstance(days, list) else None
 
 
 def _trained_through(latest: tuple[int, bytes] | None) -> str | None:
@@ -464,7 +506,7 @@ def run_once(args) -> int:
     bus = open_session(zenoh_config(settings.bus)) if needs_bus else contextlib.nullcontext()
     with bus as session:
         source = _source(settings, session)
-        train, holdout = plan(source, settings.trainer.days, None)
+        train, holdout = plan(source, settings.trainer.days)
         if not train:
             raise ConfigError("no closed days to train on")
         print(
