@@ -190,6 +190,31 @@ def test_trained_scoring_drops_test_hours_the_training_never_watched():
     assert by["trained"]["boxes"] < by["watched"]["boxes"]
 
 
+def test_a_bag_and_a_text_file_of_the_same_data_are_binned_and_scored_alike(result):
+    """A bag's span starts at its first message, a text file's at local midnight: the bins
+    start at local midnight for both (issue 19: watched RMSD 146.368 against 146.126)."""
+    from dataclasses import replace
+
+    from whyte.ros.bags import Origin
+
+    train = _sample(_sim_days(0, 2, seed=1), name="train")
+    d = _sim_days(2, 1, seed=2)
+    text = _text(d.t, d.x, d.y, "test.txt")
+    span = (float(d.t.min()), float(d.t.max()))  # 09:0x, not a bin boundary
+    bag = replace(
+        text, coverage=np.array([span]), origins=(Origin("rec", "/people", "map", *span),)
+    )
+    options = EvalOptions(cells_m=(1.0,), bins_min=(60.0, 25.0))
+    scores = {}
+    for name, data in (("text", text), ("bag", bag)):
+        out = evaluate(train, sample_of([data], options, name), options, whyte_fit=_stand_in_fit)
+        grids = [g for g in out["grids"] if g["scoring"] != "domain"]  # the domains differ
+        scores[name] = {(g["bin_min"], g["scoring"]): g["rmsd"] for g in grids}
+    assert scores["bag"] == scores["text"]
+    edges = ev.time_edges(span[0], span[1], 1500.0, "Europe/London")
+    assert (edges[0] - MONDAY - 2 * DAY) % 1500.0 == 0 and edges[0] <= span[0] < edges[1]
+
+
 def test_the_baselines_beat_mean_on_rhythmic_data(result):
     watched = [g for g in result["grids"] if g["scoring"] == "watched"]
     assert all(g["ratio"]["hist"] > 0.2 for g in watched)

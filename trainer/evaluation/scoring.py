@@ -226,11 +226,12 @@ def _score_grid(run: _Run, cell_m: float, bin_s: float) -> list[dict]:
         {"hist": {"h": h}, "fremen": {"f": f}},
         run.trained,
         run.bin_rows,
+        options.tz,
     )
 
 
 def _grid_scores(
-    cell_m, bin_s, models, test: Sample, test_points: Points, params, trained, bin_rows
+    cell_m, bin_s, models, test: Sample, test_points: Points, params, trained, bin_rows, tz: str
 ) -> list[dict]:
     x_edges, y_edges = (
         lattice(lo, hi, cell_m)
@@ -241,7 +242,7 @@ def _grid_scores(
     )
     errors = {s: GridErrors(list(models), trained.tz) for s in SCORINGS}
     for t0, t1 in test.spans:
-        t_edges = _time_edges(t0, t1, bin_s)
+        t_edges = time_edges(t0, t1, bin_s, tz)
         counts = _histogram(test_points, x_edges, y_edges, t_edges)
         watched, in_trained = scored_shares(t_edges, test.watched, trained)
         weights = {"domain": np.ones(watched.size), "watched": watched, "trained": in_trained}
@@ -379,10 +380,19 @@ def lattice(lo: float, hi: float, cell_m: float) -> np.ndarray:
     return cell_m * np.arange(i0, i1 + 1)
 
 
-def _time_edges(t0: float, t1: float, bin_s: float) -> np.ndarray:
-    n = max(1, int(np.ceil((t1 - t0) / bin_s - 1e-9)))
-    edges = t0 + bin_s * np.arange(n + 1)
-    edges[-1] = min(edges[-1], t1)
+def time_edges(t0: float, t1: float, bin_s: float, tz: str) -> np.ndarray:
+    """Edges of the bins covering [t0, t1), on the grid of `bin_s` from the local midnight of
+    the day holding t0, the last one clipped at the midnight after t1.
+
+    The same bins whatever the source: a bag's span starts at its first
+    message and ends at its last, a text file's runs midnight to midnight.
+    """
+    days = LocalDays(tz)
+    origin = days.start(days.day_of(float(t0)))
+    first = origin + bin_s * np.floor((t0 - origin) / bin_s + 1e-9)
+    n = max(1, int(np.ceil((t1 - first) / bin_s - 1e-9)))
+    edges = first + bin_s * np.arange(n + 1)
+    edges[-1] = min(edges[-1], days.end(days.day_of(float(np.nextafter(t1, -np.inf)))))
     return edges
 
 
