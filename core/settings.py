@@ -55,8 +55,10 @@ __all__ = [
     "SiteSettings",
     "StoreSettings",
     "TrainerSettings",
+    "add_set_argument",
     "dumps",
     "load",
+    "load_for",
     "markdown_table",
     "parse_overrides",
 ]
@@ -870,6 +872,25 @@ def _build(*layers: Mapping[str, Any], source: str = "defaults") -> Settings:
             raise ConfigError(f"settings [{section}]: {exc}") from None
     site = Site.from_section(built.pop("site"))  # type: ignore[arg-type]
     return Settings(site, **built, source=source)  # type: ignore[arg-type]
+
+
+SET_HELP = "override a setting, e.g. store.fsync=false (repeatable; after the file and WHYTE_*)"
+
+
+def add_set_argument(parser: Any, **extra: Any) -> None:
+    """`--set SECTION.KEY=VALUE`, on every command that reads a config (`extra`: e.g. a
+    shared group's ``default=argparse.SUPPRESS``)."""
+    parser.add_argument(
+        "--set", action="append", metavar="SECTION.KEY=VALUE", help=SET_HELP, **extra
+    )
+
+
+def load_for(args: Any, flags: Mapping[str, Any] | None = None) -> Settings:
+    """The settings of a command: its ``--config`` file, its ``--set`` flags on top, then the
+    `flags` that stand for a setting (``{"site.id": args.site}``; None values skipped)."""
+    given = {name: value for name, value in (flags or {}).items() if value is not None}
+    overrides = {**parse_overrides(getattr(args, "set", None)), **given}
+    return load(getattr(args, "config", None), overrides=overrides)
 
 
 def parse_overrides(items: list[str] | tuple[str, ...] | None) -> dict[str, str]:

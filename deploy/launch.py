@@ -19,11 +19,13 @@ SERVICES = (
 
 
 def start_services(
-    supervisor: Supervisor, config_path: Path, port: int, timeout_s: float = 30.0
+    supervisor: Supervisor, config_path: Path, port: int, *extra: str, timeout_s: float = 30.0
 ) -> None:
-    """Start router, then store, ingest and trainer; return when the router accepts links."""
+    """Start router, then store, ingest and trainer (each with `extra` arguments, e.g.
+    ``--set=...``); return when the router accepts links."""
     for name, module, args in SERVICES:
-        supervisor.start(name, python_module(module, *args, "--config", str(config_path)))
+        argv = python_module(module, *args, "--config", str(config_path), *extra)
+        supervisor.start(name, argv)
         if name == "router":
             wait_until(lambda: port_open(port), timeout_s, f"the router on port {port}")
     crashed = supervisor.exited()

@@ -33,7 +33,7 @@ from whyte.core.bus import (
     stop_event_on_signals,
 )
 from whyte.core.processes import peak_rss_bytes, supervisor_restarts
-from whyte.core.settings import ConfigError, load
+from whyte.core.settings import ConfigError, add_set_argument, load_for
 from whyte.core.signing import SignatureError, Verifier, attachment_bytes
 from whyte.query import snapshot
 
@@ -282,6 +282,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="python -m whyte.deploy.router", description=helptext.summary(__doc__)
     )
     parser.add_argument("--config", help="whyte TOML config (router.*, bus.zenoh_config)")
+    add_set_argument(parser)
     parser.add_argument(
         "--listen",
         action="append",
@@ -307,7 +308,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     stop = stop_event_on_signals()
     try:
-        settings = load(args.config)
+        settings = load_for(args)
         router = settings.router
         listen = args.listen or router.listen
         zconf = args.zenoh_config if args.zenoh_config is not None else router.zenoh_config

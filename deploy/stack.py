@@ -26,7 +26,7 @@ from pathlib import Path
 from whyte.core import helptext
 from whyte.core.bus import stop_event_on_signals
 from whyte.core.processes import RestartPolicy, Supervisor
-from whyte.core.settings import ConfigError, RouterSettings, load
+from whyte.core.settings import ConfigError, RouterSettings, add_set_argument, load_for
 from whyte.deploy.demo import run_demo
 from whyte.deploy.launch import start_services
 
@@ -57,10 +57,11 @@ def watch(supervisor: Supervisor, stop: threading.Event) -> int:
 
 
 def up(args: argparse.Namespace, stop: threading.Event) -> int:
-    settings = load(args.config)
+    settings = load_for(args)
     port = router_port(settings.router)
+    overrides = [f"--set={item}" for item in args.set or ()]
     with Supervisor(restart=RestartPolicy()) as supervisor:
-        start_services(supervisor, Path(args.config), port)
+        start_services(supervisor, Path(args.config), port, *overrides)
         log(f"up: router on port {port}, site {settings.site.id}; Ctrl-C stops everything")
         code = watch(supervisor, stop)
         codes = supervisor.stop_all()
@@ -83,6 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("up", help="run router, store, ingest and trainer from one config")
     p.add_argument("--config", required=True, help="whyte TOML config (see deploy/whyte.toml)")
+    add_set_argument(p)  # passed on to every service
     p.set_defaults(func=up)
     d = sub.add_parser("demo", help="the stack with simulated robots replaying a week")
     d.add_argument(

@@ -15,9 +15,7 @@ import argparse
 import json
 import sys
 import threading
-import time
 from collections.abc import Sequence
-from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +23,8 @@ from whyte.core import helptext
 from whyte.core.bus import open_service_session, stop_event_on_signals
 from whyte.core.errors import DataError
 from whyte.core.local_days import LocalDays
-from whyte.core.settings import ConfigError, IngestSettings, Settings, load, parse_overrides
+from whyte.core.settings import ConfigError, IngestSettings, Settings, add_set_argument, load_for
+from whyte.core.timeparse import parse_time
 from whyte.ingest.spool import Spool, SpoolError
 from whyte.ros import bags
 
@@ -37,25 +36,18 @@ def log(message: str) -> None:
 
 
 def parse_start(text: str, tz: str, now: float | None = None) -> float:
-    """The local midnight a replay's first day moves to: today (`now`, `today`), `yesterday`,
-    or an ISO date.
+    """The local midnight a replay's first day moves to: the day of any time of the one
+    grammar (`whyte.core.timeparse`: `now`, `yesterday`, `monday`, an ISO date, ...).
 
     Replays shift by whole days, so every detection keeps its time of day; a
-    date-time is accepted and its local date used.
+    time of day given is dropped and its local date used.
     """
-    back = {"now": 0, "today": 0, "yesterday": 1}
     try:
         days = LocalDays(tz)
-        if text in back:
-            current = time.time() if now is None else now
-            return days.start(days.day_of(current) - timedelta(days=back[text]))
-        moment = datetime.fromisoformat(text)
-        moment = moment.replace(tzinfo=days.zone) if moment.tzinfo is None else moment
+        moment = parse_time(text, days.zone, now)
     except ValueError as exc:
-        raise ConfigError(
-            f"--start expects 'now', 'yesterday' or an ISO date (YYYY-MM-DD), got {text!r}: {exc}"
-        ) from None
-    return days.start(moment.astimezone(days.zone).date())
+        raise ConfigError(f"--start: {exc}") from None
+    return days.start(days.day_of(moment.timestamp()))
 
 
 # -- publish -------------------------------------------------------------------------
@@ -77,8 +69,7 @@ def publish(args: argparse.Namespace, stop: threading.Event) -> int:
 
 def _settings(args: argparse.Namespace) -> Settings:
     """The settings with --set and --robot laid over them (checked by the same rules)."""
-    robot = {"ingest.robot": args.robot} if args.robot else {}
-    return load(args.config, overrides={**parse_overrides(args.set), **robot})
+    return load_for(args, {"ingest.robot": args.robot})
 
 
 def _publish(
@@ -135,7 +126,7 @@ def _publish(
 
 
 def _ack_timeout(args: argparse.Namespace, ingest: IngestSettings) -> float | None:
-    """--timeout, else ingest.ack_timeout_s; negative = wait forever (None)."""
+    """--ack-timeout, else ingest.ack_timeout_s; negative = wait forever (None)."""
     timeout = ingest.ack_timeout_s if args.timeout is None else args.timeout
     return None if timeout < 0 else float(timeout)
 
@@ -196,7 +187,7 @@ def _signature(*parts: object) -> str:
 def serve(args: argparse.Namespace, stop: threading.Event) -> int:
     from whyte.ingest.serve import run
 
-    return run(load(args.config, overrides=parse_overrides(args.set)), stop)
+    return run(load_for(args), stop)
 
 
 # -- ros2 ----------------------------------------------------------------------------
@@ -217,12 +208,7 @@ def _add_ros2(sub: Any) -> None:
         help="live detections of a ROS 2 robot from its rmw_zenoh bus, through a disk spool",
     )
     r.add_argument("--config", help="whyte TOML config")
-    r.add_argument(
-        "--set",
-        action="append",
-        metavar="SECTION.KEY=VALUE",
-        help="override a setting (repeatable)",
-    )
+    add_set_argument(r)
     r.add_argument("--robot", help="robot name (default: setting ingest.robot)")
     r.add_argument("--topic", help="ROS topic, e.g. /people (default: setting ros2.topic)")
     r.add_argument(
@@ -262,12 +248,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("publish", help="replay detections as a robot, through a disk spool")
     p.add_argument("--config", help="whyte TOML config")
-    p.add_argument(
-        "--set",
-        action="append",
-        metavar="SECTION.KEY=VALUE",
-        help="override a setting (repeatable)",
-    )
+    add_set_argument(p)
     p.add_argument("--robot", help="robot name (default: setting ingest.robot)")
     p.add_argument(
         "--file",
@@ -289,9 +270,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--start",
         default="now",
-        help="the day the replay's first day moves to: 'now' (today), 'yesterday' or an "
-        "ISO date (site tz); whole days, so times of day are kept; ingest refuses "
-        "detections more than ingest.max_future_s ahead (default: %(default)s)",
+        help="the day the replay's first day moves to, any time of whyte-query's grammar "
+        "(site tz): 'now' (today), 'yesterday', 'now-3d', 'tomorrow 09:00', an ISO date; whole "
+        "days, so times of day are kept; ingest refuses detections more than "
+        "ingest.max_future_s ahead (default: %(default)s)",
     )
     p.add_argument(
         "--speed",
@@ -308,10 +290,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--json", action="store_true", help="print a summary as one JSON line on stdout at the end"
     )
-    p.add_argument(
+    p.add_argument(  # named for what it waits for; --timeout is the old spelling, kept
+        "--ack-timeout",
         "--timeout",
+        dest="timeout",
         type=float,
         default=None,
+        metavar="SECONDS",
         help="seconds to wait for acks after the last message (default: setting "
         "ingest.ack_timeout_s; negative = forever)",
     )
@@ -321,12 +306,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("serve", help="validate every robot's messages and forward them")
     s.add_argument("--config", help="whyte TOML config")
-    s.add_argument(
-        "--set",
-        action="append",
-        metavar="SECTION.KEY=VALUE",
-        help="override a setting (repeatable)",
-    )
+    add_set_argument(s)
     s.set_defaults(func=serve)
     return parser
 

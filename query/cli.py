@@ -25,7 +25,7 @@ from typing import Any, NoReturn
 import numpy as np
 
 from whyte.core import keys
-from whyte.core.settings import ConfigError, load
+from whyte.core.settings import ConfigError, add_set_argument, load_for
 from whyte.core.timeparse import format_duration, parse_duration, parse_time, site_zone
 from whyte.query import questions, render, status
 from whyte.query.coverage import WeekCoverage
@@ -92,16 +92,19 @@ def _common(parser: argparse.ArgumentParser, model: bool = True) -> None:
     group.add_argument(
         "--config", metavar="FILE", default=s, help="whyte TOML config (site.*, bus.*, query.*)"
     )
+    add_set_argument(group, default=s)
     group.add_argument("--site", default=s, help="site name (default: setting site.id)")
     group.add_argument("--area", default=s, help="area of the site (default: query.area)")
-    group.add_argument(
+    group.add_argument(  # named for what it waits for; --timeout is the old spelling, kept
+        "--model-timeout" if model else "--reply-timeout",
         "--timeout",
+        dest="timeout",
         type=float,
         metavar="SECONDS",
         default=s,
-        help="how long to wait for a snapshot (default: query.timeout)"
+        help="how long to wait for a model snapshot (default: query.timeout)"
         if model
-        else "how long to collect replies (default 3 s)",
+        else "how long to collect status replies (default 3 s)",
     )
     group.add_argument(
         "--tz",
@@ -230,7 +233,7 @@ class Context:
         self.now = time.time()  # one "now" for every time of the question
         self.json = bool(getattr(args, "json", False))
         try:
-            self.settings = load(getattr(args, "config", None), overrides=_place_overrides(args))
+            self.settings = load_for(args, _place_overrides(args))
         except ConfigError as exc:
             raise UsageError(str(exc)) from None
         self.site, self.area = self.settings.site.id, self.settings.query.area
@@ -254,7 +257,9 @@ class Context:
         timeout = getattr(self.args, "timeout", None)
         timeout = float(self.settings.query.timeout if timeout is None else timeout)
         if not (timeout > 0 and math.isfinite(timeout)):
-            raise UsageError(f"--timeout must be a positive number of seconds, got {timeout:g}")
+            raise UsageError(
+                f"--model-timeout must be a positive number of seconds, got {timeout:g}"
+            )
         connect = getattr(self.args, "connect", None)
         from whyte.core.bus import zenoh_config
         from whyte.core.signing import Verifier

@@ -429,15 +429,14 @@ def add_fleet_arguments(parser: Any) -> None:
 def _session_and_site(args: Any) -> tuple[zenoh.Config, str | None, float]:
     """zenoh config, site (None = every site) and timeout from the common options."""
     from whyte.core.bus import zenoh_config
-    from whyte.core.settings import load
+    from whyte.core.settings import load_for
 
-    given = getattr(args, "site", None)
-    settings = load(getattr(args, "config", None), overrides={"site.id": given} if given else {})
+    settings = load_for(args, {"site.id": getattr(args, "site", None)})
     site = None if getattr(args, "all", False) else settings.site.id
     timeout = getattr(args, "timeout", None)
     timeout = 3.0 if timeout is None else float(timeout)
     if not 0 < timeout < 3600:
-        raise ValueError(f"--timeout must be a positive number of seconds, got {timeout:g}")
+        raise ValueError(f"--reply-timeout must be a positive number of seconds, got {timeout:g}")
     return zenoh_config(settings.bus, connect=getattr(args, "connect", None)), site, timeout
 
 

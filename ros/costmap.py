@@ -24,7 +24,7 @@ import zenoh
 import zenoh.ext
 
 from whyte.core.bus import open_session, stop_event_on_signals, zenoh_config
-from whyte.core.settings import ConfigError, load
+from whyte.core.settings import ConfigError, load_for
 from whyte.core.signing import Verifier
 from whyte.core.timeparse import parse_duration
 from whyte.query import questions
@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     flags = {"site.id": getattr(args, "site", None), "query.area": getattr(args, "area", None)}
-    settings = load(getattr(args, "config", None), overrides={k: v for k, v in flags.items() if v})
+    settings = load_for(args, flags)
     site, area = settings.site.id, settings.query.area
     period, span = parse_duration(args.period), parse_duration(args.span)
     if not (period > 0 and span > 0):

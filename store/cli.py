@@ -33,7 +33,7 @@ import numpy as np
 from whyte.core import helptext
 from whyte.core.errors import DataError
 from whyte.core.local_days import LocalDays
-from whyte.core.settings import ConfigError, Settings, load, parse_overrides
+from whyte.core.settings import ConfigError, Settings, add_set_argument, load, parse_overrides
 from whyte.formats.day import DayData
 from whyte.formats.day_list import DayInfo
 from whyte.ros import bags
@@ -358,12 +358,7 @@ def _common(parser: argparse.ArgumentParser, json_flag: bool = True) -> None:
     parser.add_argument("--config", help="whyte TOML config")
     parser.add_argument("--data-dir", help="data directory (default: setting store.data_dir)")
     parser.add_argument("--site", help="site id (default: setting site.id)")
-    parser.add_argument(
-        "--set",
-        action="append",
-        metavar="SECTION.KEY=VALUE",
-        help="override a setting (repeatable)",
-    )
+    add_set_argument(parser)
     if json_flag:
         parser.add_argument("--json", action="store_true", help="machine-readable output")
 

@@ -136,7 +136,7 @@ def test_bad_configuration_exits_2_with_one_line(stack):
 def test_publisher_exits_1_when_acks_never_come_and_resends_later(stack):
     stack.router()
     stack.ingest()  # no store: nothing is ever acknowledged
-    pub = stack.publisher("robot1", "--timeout", "1.5", robots=1, per_day=500.0)
+    pub = stack.publisher("robot1", "--ack-timeout", "1.5", robots=1, per_day=500.0)
     assert pub.wait(30) == 1, pub.log()
     errors = [line for line in pub.log().splitlines() if "error:" in line]
     assert len(errors) == 1 and "stay in the spool" in errors[0], pub.log()

@@ -75,3 +75,49 @@ def test_the_probe_would_see_scikit_learn():
         [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120
     )
     assert done.stdout.strip() == "True"  # so an empty list above means something
+
+
+def _parsers(parser, prefix=()):
+    import argparse
+
+    yield " ".join(prefix) or "(top)", parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, child in action.choices.items():
+                yield from _parsers(child, (*prefix, name))
+
+
+def _options(parser) -> list[list[str]]:
+    return [action.option_strings for action in parser._actions]
+
+
+@pytest.mark.parametrize(
+    "module",
+    [
+        "whyte.ingest.cli",
+        "whyte.store.cli",
+        "whyte.trainer.cli",
+        "whyte.query.cli",
+        "whyte.deploy.stack",
+    ],
+)
+def test_every_command_that_reads_a_config_takes_set_and_names_what_it_waits_for(module):
+    import importlib
+
+    for name, parser in _parsers(importlib.import_module(module).build_parser()):
+        flags = {flag for strings in _options(parser) for flag in strings}
+        if "--config" in flags:
+            assert "--set" in flags, f"{module} {name}: --config without --set"
+        for strings in _options(parser):
+            if "--timeout" in strings:  # the old spelling, kept beside a name that says what
+                assert any(s.endswith("-timeout") and s != "--timeout" for s in strings), (
+                    f"{module} {name}: a bare --timeout"
+                )
+
+
+def test_the_router_takes_set_too(capsys):
+    from whyte.deploy.router import main
+
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    assert "--set SECTION.KEY=VALUE" in capsys.readouterr().out

@@ -138,7 +138,7 @@ def test_key_parsing():
 
 
 def query(stack: Stack, *argv: str) -> tuple[int, str, str]:
-    done = stack.whyte_query(*argv, "--timeout", "3")
+    done = stack.whyte_query(*argv, "--reply-timeout", "3")
     return done.returncode, done.stdout, done.stderr
 
 

@@ -67,7 +67,7 @@ def fill(directory: Path) -> Path:
 
 
 def status(stack: Stack) -> tuple[int, dict]:
-    done = stack.whyte_query("status", "--json", "--timeout", "3")
+    done = stack.whyte_query("status", "--json", "--reply-timeout", "3")
     return done.returncode, json.loads(done.stdout)
 
 

@@ -87,7 +87,7 @@ def served_model(stack: Stack) -> int | None:
 
 
 def status_code(stack: Stack) -> tuple[int, str]:
-    done = stack.whyte_query("status", "--timeout", "2")
+    done = stack.whyte_query("status", "--reply-timeout", "2")
     return done.returncode, done.stdout
 
 

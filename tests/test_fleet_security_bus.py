@@ -522,7 +522,7 @@ def test_robot_ingest_store_trainer_under_tls_and_acl(fleet, tmp_path):
             "ingest.batch_age_s=60.0",
             "--set",
             "ingest.retransmit_s=1.0",
-            "--timeout",
+            "--ack-timeout",
             "40",
         )
         for r in ("robot1", "robot2")

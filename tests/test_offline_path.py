@@ -197,7 +197,11 @@ def test_publish_start_is_a_whole_day_and_the_default_speed_replays_a_day_in_a_m
     now = monday + 15 * 3600 + 47 * 60
     assert parse_start("now", TZ, now=now) == monday
     assert parse_start("yesterday", TZ, now=now) == monday - 86_400
-    with pytest.raises(ConfigError):
+    # the one grammar of every command (whyte-query's): day words, clock times, offsets
+    assert parse_start("yesterday 18:00", TZ, now=now) == monday - 86_400
+    assert parse_start("now - 3d", TZ, now=now) == monday - 3 * 86_400
+    assert parse_start("tomorrow 09:00", TZ, now=now) == monday + 86_400
+    with pytest.raises(ConfigError, match=r"--start: bad time 'next week': expected ISO"):
         parse_start("next week", TZ)
     args = build_parser().parse_args(["publish", "--sim"])
     assert args.speed == DEFAULT_SPEED and 86_400 / args.speed == pytest.approx(60.0)

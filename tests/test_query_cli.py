@@ -522,7 +522,7 @@ def test_help_explains_times_and_exits_0(capsys):
 @pytest.mark.parametrize("command", ["status", "fleet"])
 def test_status_and_fleet_read_the_bus_and_offer_no_snapshot_option(capsys, command):
     code, out, _ = run(capsys, command, "--help")
-    assert code == 0 and "--connect" in out and "--timeout" in out
+    assert code == 0 and "--connect" in out and "--reply-timeout" in out
     assert "--snapshot" not in out and "snapshot" not in out  # nor "wait for a snapshot"
     code, out, _ = run(capsys, "info", "--help")
     assert code == 0 and "--snapshot FILE" in out  # the model commands keep it
@@ -573,7 +573,7 @@ def test_cli_over_the_bus(capsys, snap, tmp_path, monkeypatch):
             "testsite",
             "--area",
             "hall",
-            "--timeout",
+            "--model-timeout",
             "5",
         ]
         code, _, err = run(capsys, *connect[:-1], "0.5", "info")
@@ -596,6 +596,6 @@ def test_cli_over_the_bus(capsys, snap, tmp_path, monkeypatch):
 
 def test_unreachable_router_is_one_line(capsys):
     port = free_port()  # nothing listens there
-    code, _, err = run(capsys, "--connect", f"tcp/127.0.0.1:{port}", "--timeout", "1", "info")
+    code, _, err = run(capsys, "--connect", f"tcp/127.0.0.1:{port}", "--model-timeout", "1", "info")
     assert code == 2
     assert err.startswith("whyte-query: error: cannot open zenoh session") and err.count("\n") == 1

@@ -15,7 +15,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from whyte.core.settings import ConfigError
+from whyte.core.settings import ConfigError, add_set_argument
 from whyte.core.timeparse import parse_duration
 from whyte.formats.files import TextDataError, read_detections
 from whyte.ros import bags
@@ -319,6 +319,7 @@ def _evaluate_once(train, test, options, progress, out: Path | None, rotation) -
 # -- serve, run-once ----------------------------------------------------------------
 def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", help="whyte TOML config (see deploy/whyte.toml)")
+    add_set_argument(parser)
 
 
 def add_run_once_arguments(parser: argparse.ArgumentParser) -> None:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from whyte.core.settings import ConfigError, Settings, load
+from whyte.core.settings import ConfigError, Settings, add_set_argument, load_for
 from whyte.formats.files import TextData, TextDataError, read_detections, watched_spans
 from whyte.ros import bags
 
@@ -29,6 +29,7 @@ def add_fit_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("files", nargs="+", metavar="FILE", help="detection files (any reader)")
     parser.add_argument("--out", required=True, metavar="FILE", help="snapshot file to write")
     parser.add_argument("--config", help="whyte TOML config ([model], site.* defaults)")
+    add_set_argument(parser)
     parser.add_argument("--site", help="site recorded in the snapshot (default: site.id)")
     parser.add_argument("--area", help="area recorded in the snapshot (default: trainer.area)")
     parser.add_argument("--tz", metavar="ZONE", help="IANA zone of the site (default: site.tz)")
@@ -46,7 +47,7 @@ def add_fit_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_fit(args: argparse.Namespace) -> int:
 
-    settings = load(args.config, overrides=_flag_overrides(args))
+    settings = load_for(args, _flag_overrides(args))
     site, area, tz = settings.site.id, settings.trainer.area, settings.site.zone.key
     if args.version < 0:
         raise ConfigError(f"--version must be >= 0, got {args.version}")

@@ -27,7 +27,7 @@ import zenoh
 from whyte.core import keys
 from whyte.core.bus import encoding, open_service_session, open_session, zenoh_config
 from whyte.core.processes import Backoff, peak_rss_bytes, supervisor_restarts
-from whyte.core.settings import ConfigError, Settings, load
+from whyte.core.settings import ConfigError, Settings, load_for
 from whyte.core.signing import SignatureError, Signer, Verifier
 from whyte.query import snapshot
 from whyte.trainer.day_source import DaySource, SourceError
@@ -489,7 +489,7 @@ def _source(settings: Settings, session: zenoh.Session | None) -> DaySource:
 def run_serve(args) -> int:
     from whyte.core.bus import stop_event_on_signals
 
-    settings = load(args.config)
+    settings = load_for(args)
     stop = stop_event_on_signals()
     ident = f"{socket.gethostname()}-{os.getpid()}"
     if settings.trainer.source == "local":
@@ -499,7 +499,7 @@ def run_serve(args) -> int:
 
 
 def run_once(args) -> int:
-    settings = load(args.config)
+    settings = load_for(args)
     site, area = settings.site.id, settings.trainer.area
     archive = SnapshotArchive.from_settings(settings)
     needs_bus = args.publish or settings.trainer.source == "bus"
