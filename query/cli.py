@@ -32,6 +32,7 @@ from whyte.query.coverage import WeekCoverage
 from whyte.query.peer import HeldSnapshot, NoModelError, QueryPeer
 from whyte.query.snapshot import SnapshotError
 from whyte.ros import costmap as nav2_live
+from whyte.ros import nav2
 
 PROG = "whyte-query"
 DESCRIPTION = (
@@ -194,6 +195,7 @@ def _add_map(p: argparse.ArgumentParser) -> None:
         metavar="D",
         help="--format nav2: the interval [--at, --at + D) the cost covers (default 1h)",
     )
+    nav2.add_unobserved_argument(p)
 
 
 def _add_best_time(p: argparse.ArgumentParser) -> None:
@@ -539,8 +541,6 @@ def run_map(ctx: Context) -> dict[str, Any]:
 
 def run_nav2_map(ctx: Context) -> dict[str, Any]:
     """PREFIX.pgm + PREFIX.yaml as nav2's map_server loads them (see ros/nav2.py)."""
-    from whyte.ros import nav2
-
     if not ctx.args.out or ctx.args.csv or ctx.args.png:
         raise UsageError("--format nav2 needs --out PREFIX (and no --csv/--png)")
     t0 = ctx.time(ctx.args.t_at, "--at")
@@ -549,9 +549,11 @@ def run_nav2_map(ctx: Context) -> dict[str, Any]:
     if not (math.isfinite(cell) and cell > 0):
         raise UsageError(f"--cell must be a positive number of metres, got {cell:g}")
     bounds = questions.model_bounds(ctx.model, ctx.settings.site.bounds)
+    exposure = questions.exposure_of(ctx.model, t0, t1)
     try:
+        fill = nav2.parse_unobserved(ctx.args.unobserved)
         xe, ye, counts = questions.presence_counts(ctx.model, t0, t1, cell, bounds)
-        mask = nav2.mask_from_counts(counts, xe, ye)
+        mask, warning = nav2.covered_mask(nav2.mask_from_counts(counts, xe, ye), exposure, fill)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     try:
@@ -559,9 +561,11 @@ def run_nav2_map(ctx: Context) -> dict[str, Any]:
     except OSError as exc:
         raise UsageError(f"cannot write {ctx.args.out}.pgm/.yaml: {exc.strerror or exc}") from None
     if not ctx.json:
+        if warning:
+            print(warning)
         print(
             f"wrote {pgm} + {yml}: {mask.width} x {mask.height} cells of {cell:g} m, "
-            f"{ctx.show(t0)}..{ctx.show(t1)} {ctx.zone_name}, max cost {int(mask.cost.max())}"
+            f"{ctx.show(t0)}..{ctx.show(t1)} {ctx.zone_name}, {mask.summary()}"
         )
     return {
         "from": ctx.iso(t0),
@@ -570,7 +574,11 @@ def run_nav2_map(ctx: Context) -> dict[str, Any]:
         "origin": [mask.origin_x, mask.origin_y, 0.0],
         "width": mask.width,
         "height": mask.height,
-        "max_cost": int(mask.cost.max()),
+        "max_cost": mask.max_known_cost(),
+        "unknown_cells": mask.unknown_cells(),
+        "coverage": None if exposure is None else exposure.as_dict(),
+        "unobserved": None if exposure is None else exposure.any_unobserved,
+        "warning": warning,
         "pgm": str(pgm),
         "yaml": str(yml),
         "version": ctx.held.version,
@@ -791,7 +799,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         if getattr(args, "ops", False):  # status, fleet: the bus, not a model
-            if getattr(args, "snapshot", None) is not None:
+            if getattr(args, "snapshot", None) is not None and not getattr(
+                args, "snapshot_ok", False
+            ):
                 raise UsageError(f"{args.command} reads the bus: --snapshot does not apply")
             return args.run(args)
         ctx = Context(args)

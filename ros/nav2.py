@@ -15,6 +15,14 @@ cell is exactly the cost, with no thresholds involved (``negate``,
 requires them; raw mode ignores them). ``origin`` is the world position of
 the lower-left corner of the lower-left cell, yaw 0.
 
+Hours nobody watched are not free: when most of [t0, t1) falls in hours the
+model never observed (`Exposure.unobserved` ≥ ``UNWATCHED_SHARE``), every
+cell is unknown (pixel 255, which raw mode reads as −1, "unknown", and a
+speed or keepout filter does not read as "no limit") or a conservative cost
+the operator declares (``--unobserved 60``); a partly unwatched interval
+keeps its prediction with a warning. A snapshot without coverage is warned
+about and kept.
+
 The live output is the same grid as a ``nav_msgs/msg/OccupancyGrid`` in CDR
 (hand-encoded here, numpy only; tested against rosbags' deserializer):
 ``data[i + width * j]`` is cell (x index i, y index j), row-major from the
@@ -27,18 +35,24 @@ import math
 import struct
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from whyte.query.coverage import Exposure
 from whyte.query.questions import p_any
 
 __all__ = [
     "OCCUPANCY_GRID",
     "OCCUPANCY_GRID_HASH",
     "ROS_DISTRO",
+    "UNKNOWN",
     "Mask",
+    "add_unobserved_argument",
+    "covered_mask",
     "mask_from_counts",
     "occupancy_grid_cdr",
+    "parse_unobserved",
     "write_map",
 ]
 
@@ -48,6 +62,35 @@ OCCUPANCY_GRID = "nav_msgs/msg/OccupancyGrid"
 # rosbags' Typestore.hash_rihs01 on its Jazzy store (the test recomputes it, and checks the
 # same computation gives std_msgs/msg/String the hash printed in rmw_zenoh's design.md).
 OCCUPANCY_GRID_HASH = "RIHS01_8d348150c12913a31ee0ec170fbf25089e4745d17035792a1ba94d6f0bc0cfc7"
+
+
+UNKNOWN = 255  # map_server (mode raw) keeps 0..100 and reads anything else as unknown (-1)
+UNWATCHED_SHARE = 0.5  # an interval at least this unobserved is not predicted at all
+
+
+def add_unobserved_argument(parser: Any) -> None:
+    """`--unobserved` of `map --format nav2` and `costmap`: the value of hours nobody watched."""
+    parser.add_argument(
+        "--unobserved",
+        default="unknown",
+        metavar="unknown|COST",
+        help="nav2 masks: every cell's value when most of the interval falls in hours the "
+        "model never observed: unknown (pixel 255, -1 in the grid; default) or a "
+        "conservative cost 0..100; never 'free'",
+    )
+
+
+def parse_unobserved(text: str) -> int:
+    """`--unobserved`: ``unknown`` (255 → −1) or a cost 0..100 declared for unwatched hours."""
+    if str(text).strip().lower() == "unknown":
+        return UNKNOWN
+    try:
+        cost = int(text)
+    except ValueError:
+        cost = -1
+    if not 0 <= cost <= 100:
+        raise ValueError(f"--unobserved expects 'unknown' or a cost 0..100, got {text!r}")
+    return cost
 
 
 @dataclass(frozen=True)
@@ -67,6 +110,21 @@ class Mask:
     def height(self) -> int:
         return int(self.cost.shape[1])
 
+    def unknown_cells(self) -> int:
+        return int((self.cost == UNKNOWN).sum())
+
+    def max_known_cost(self) -> int | None:
+        """The highest cost of a known cell; None when every cell is unknown."""
+        known = self.cost[self.cost != UNKNOWN]
+        return int(known.max()) if known.size else None
+
+    def summary(self) -> str:
+        """'max cost 37' (and how many cells are unknown), for log lines."""
+        top, unknown = self.max_known_cost(), self.unknown_cells()
+        if top is None:
+            return "every cell unknown"
+        return f"max cost {top}" + (f", {unknown} cells unknown" if unknown else "")
+
 
 def mask_from_counts(counts: np.ndarray, x_edges: np.ndarray, y_edges: np.ndarray) -> Mask:
     """The mask of expected detections per cell (nx, ny) over an interval."""
@@ -79,6 +137,21 @@ def mask_from_counts(counts: np.ndarray, x_edges: np.ndarray, y_edges: np.ndarra
     lam = np.clip(np.nan_to_num(counts, nan=0.0, posinf=1e300), 0.0, None)
     cost = np.rint(100.0 * p_any(lam)).astype(np.uint8)  # whyte-query map --quantity p-any
     return Mask(cost, float(x_edges[0]), float(y_edges[0]), dx)
+
+
+def covered_mask(mask: Mask, exposure: Exposure | None, fill: int) -> tuple[Mask, str | None]:
+    """The mask, every cell `fill` when the interval was mostly never observed; and the
+    warning to show (None when all of it was observed or declared closed)."""
+    if exposure is None:
+        return mask, "note: this snapshot records no coverage: the mask may cover unwatched hours"
+    if not exposure.any_unobserved:
+        return mask, None
+    share = f"{exposure.unobserved:.0%} of this interval falls in hours the model never observed"
+    if exposure.unobserved < UNWATCHED_SHARE:
+        return mask, f"WARNING: {share}: the cost there is an extrapolation"
+    what = "unknown (-1)" if fill == UNKNOWN else f"cost {fill} (declared for unwatched hours)"
+    filled = Mask(np.full_like(mask.cost, fill), mask.origin_x, mask.origin_y, mask.resolution)
+    return filled, f"WARNING: {share}: every cell is {what}, not free"
 
 
 def pgm_bytes(mask: Mask) -> bytes:

@@ -15,6 +15,7 @@ from whyte.ros import nav2, rmw
 
 DAY_S = 86_400.0
 T = 1_780_000_000.0
+T0 = 1_780_272_000.0  # 2026-06-01 00:00 UTC, a Monday
 CORNER = (9.75, 5.75)  # inside the top-right cell of a 0.5 m grid over [0, 10] x [0, 6]
 
 
@@ -278,3 +279,134 @@ def test_costmap_published_live_as_occupancy_grid(tmp_path):
         assert grid[11, 19] == grid.max() > 50 and grid[:6, :10].max() == 0  # the corner
     assert any("/MP/%/%/whyte_costmap/%whyte%mask/" in t for t in tokens), tokens
     assert any("/NN/%/%/whyte_costmap" in t for t in tokens), tokens
+
+
+# -- hours nobody watched: unknown, or the operator's conservative cost, never free ----------
+def watched_model(observed: list[tuple[float, float]]) -> WhyteModel:
+    """The corner model with the coverage a trainer records of `observed` spans."""
+    from whyte.trainer.jobs import coverage_metadata
+
+    spans = np.array(observed, dtype=float)
+    meta = coverage_metadata(spans[:, 0], spans, "UTC", "", "rossite", "main")
+    model = corner_model()
+    return WhyteModel(
+        model.periods_s,
+        model.means,
+        model.covariances,
+        model.alpha,
+        cell_m=model.cell_m,
+        bin_s=model.bin_s,
+        metadata={**model.metadata, **meta},
+    )
+
+
+WEEK_09_18 = [(T0 + d * DAY_S + 9 * 3600, T0 + d * DAY_S + 18 * 3600) for d in range(7)]
+
+
+@pytest.mark.parametrize(
+    ("at", "flags", "cells", "unknown"),
+    [
+        ("2026-06-04T03:00Z", [], {255}, True),  # never watched: unknown (map_server: -1)
+        ("2026-06-04T03:00Z", ["--unobserved", "60"], {60}, True),  # the declared cost
+        ("2026-06-04T10:00Z", [], None, False),  # watched: the prediction
+    ],
+)
+def test_a_nav2_mask_for_hours_nobody_watched_is_unknown_not_free(
+    tmp_path, capsys, at, flags, cells, unknown
+):
+    snap = tmp_path / "watched.snap"
+    snap.write_bytes(snapshot.dumps(watched_model(WEEK_09_18), 4))
+    prefix = tmp_path / "people"
+    argv = ["--snapshot", str(snap), "map", "--at", at, "--cell", "0.5", *flags]
+    code = main([*argv, "--format", "nav2", "--out", str(prefix), "--json"])
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    result = json.loads(out.out)
+    data, *_, pixels = load_like_map_server(prefix.with_suffix(".yaml"))
+    if cells is None:
+        assert result["warning"] is None and result["unknown_cells"] == 0
+        assert pixels[0, -1] == pixels.max() > 50  # the corner, as predicted
+        assert result["coverage"]["observed"] == 1.0
+        return
+    assert set(np.unique(pixels)) == cells and result["coverage"]["unobserved"] == 1.0
+    assert "never observed" in result["warning"] and "not free" in result["warning"]
+    assert (result["unknown_cells"] == data.size) == (cells == {255})
+    if cells == {255}:
+        assert (data == -1).all() and result["max_cost"] is None
+    code = main([*argv, "--format", "nav2", "--out", str(prefix)])  # text: the warning first
+    text = capsys.readouterr().out.splitlines()
+    assert text[0].startswith("WARNING: 100% of this interval") and "wrote " in text[1]
+
+
+def test_unobserved_accepts_unknown_or_a_cost(tmp_path, capsys):
+    assert nav2.parse_unobserved("Unknown") == nav2.UNKNOWN and nav2.parse_unobserved("0") == 0
+    for bad in ("101", "-1", "free"):
+        with pytest.raises(ValueError, match=r"--unobserved expects 'unknown' or a cost 0\.\.100"):
+            nav2.parse_unobserved(bad)
+    snap = tmp_path / "watched.snap"
+    snap.write_bytes(snapshot.dumps(watched_model(WEEK_09_18), 4))
+    argv = ["--snapshot", str(snap), "map", "--at", "2026-06-04T03:00Z", "--format", "nav2"]
+    assert main([*argv, "--out", str(tmp_path / "m"), "--unobserved", "free"]) == 2
+    assert "--unobserved expects" in capsys.readouterr().err
+
+
+def test_a_partly_watched_interval_keeps_its_prediction_with_a_warning():
+    from whyte.query.coverage import Exposure
+
+    mask = nav2.Mask(np.array([[0, 40]], np.uint8), 0.0, 0.0, 0.5)
+    kept, warning = nav2.covered_mask(mask, Exposure(0.75, 0.0, 0.25), nav2.UNKNOWN)
+    assert kept is mask and warning.startswith("WARNING: 25% of this interval")
+    assert nav2.covered_mask(mask, None, nav2.UNKNOWN)[1].startswith("note: this snapshot")
+    assert nav2.covered_mask(mask, Exposure(0.5, 0.5, 0.0), 60) == (mask, None)
+
+
+def test_costmap_from_a_snapshot_file_publishes_unknown_for_hours_nobody_watched(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    import zenoh
+    from query_helpers import (
+        ENV,
+        REPO,
+        client_config,
+        free_port,
+        start_router,
+        stop,
+        wait_port,
+        wait_until,
+    )
+
+    now = time.time()  # the costmap covers [now, now + 1h): watched every day but then
+    snap = tmp_path / "watched.snap"
+    days = [(now + 3 * 3600 + d * DAY_S, now + 23 * 3600 + d * DAY_S) for d in range(-7, 0)]
+    snap.write_bytes(snapshot.dumps(watched_model(days), 5))
+    port = free_port()
+    router = start_router(port, "--no-models")
+    grids = []
+    try:
+        wait_port(port)
+        with zenoh.open(client_config(port)) as session:
+            sub = session.declare_subscriber(
+                "0/whyte/mask/*/*", lambda s: grids.append(s.payload.to_bytes())
+            )
+            query = [sys.executable, "-m", "whyte.query", "--connect", f"tcp/127.0.0.1:{port}"]
+            costmap = ["costmap", "--snapshot", str(snap), "--topic", "/whyte/mask", "--count", "1"]
+            done = subprocess.run(
+                [*query, *costmap, "--cell", "0.5"],
+                cwd=REPO,
+                env=ENV,
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
+            wait_until(lambda: grids, 10, f"the grid: {done.stderr}")
+            sub.undeclare()
+    finally:
+        stop(router)
+    assert done.returncode == 0, done.stderr
+    assert "of this interval falls in hours the model never observed" in done.stderr
+    assert "every cell is unknown (-1), not free" in done.stderr
+    assert "model v5, every cell unknown" in done.stderr
+    msg = get_typestore(Stores.ROS2_JAZZY).deserialize_cdr(grids[0], nav2.OCCUPANCY_GRID)
+    assert (msg.info.width, msg.info.height) == (20, 12) and (msg.data == -1).all()
