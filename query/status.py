@@ -106,6 +106,8 @@ def _note(status: Status) -> str:
     if process == "store" and status.get("quarantined"):
         days = ", ".join(q.get("day", "?") for q in status["quarantined"])
         return f"QUARANTINED {days} (whyte-store repair)"[:90]
+    if process == "store" and isinstance(status.get("open_days"), list):
+        return _open_days(status["open_days"])
     if process == "ingest" and status.get("misses"):
         return f"{status['misses']} zenoh misses (resent)"
     if process == "router":
@@ -121,6 +123,18 @@ def _note(status: Status) -> str:
     if process == "query" and status.get("forged"):
         return f"{status['forged']} forged snapshots refused"
     return _waiting(status)
+
+
+def _open_days(days: list[Any]) -> str:
+    """'open: 2026-03-02 (robot1 connected)': the days that wait, and for whom."""
+    parts = []
+    for day in days:
+        if not isinstance(day, dict) or not isinstance(day.get("day"), str):
+            continue
+        robots = [r for r in day.get("robots_connected") or () if isinstance(r, str)]
+        why = f"{', '.join(robots)} connected" if robots else "watermark or idle"
+        parts.append(f"{day['day'][:10]} ({why})")
+    return f"open: {'; '.join(parts)}"[:90] if parts else ""
 
 
 def _restarted(status: Status) -> str:

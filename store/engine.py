@@ -80,6 +80,7 @@ class ShardStore:
         self._pending: list[tuple[str, int]] = []
         self._writer = DayWriter(self.directory, self.sync, clock)
         self._states: dict[date, DayState] = {}
+        self._left: dict[str, float] = {}  # robot -> wall time its liveliness token went
         self.event_time_max: float | None = None
         self.counters: dict[str, int] = dict.fromkeys(
             (
@@ -98,6 +99,7 @@ class ShardStore:
                 "compactions",
                 "quarantined",
                 "days_closed_idle",
+                "days_closed_watchers_left",
                 "flush_errors",
             ),
             0,
@@ -471,19 +473,31 @@ class ShardStore:
         with self._lock:
             if joined:
                 self.watermarks.expect(robot)
+                self._left.pop(robot, None)
             else:
                 self.watermarks.forget_if_silent(robot)
+                self._left[robot] = self._wall_clock()
 
     def close_due(self) -> list[str]:
-        """Close the days the watermark has passed, and past days idle for `idle_s` (wall time).
+        """Close the days the watermark has passed, the past days whose every watcher has
+        left, and past days idle for `idle_s` (wall time).
 
-        The wall-time rule closes the last day of a replay and the days of a
-        site whose robots are gone: the day ended more than the grace ago and
-        no record for it arrived during the last `idle_s` seconds.
+        A robot leaving (its liveliness token gone: the publisher exits only
+        once the store acknowledged everything) says its coverage ended, so a
+        lone day of a replay closes at once instead of after `idle_s`. The
+        wall-time rule closes the days of a site whose robots are gone while
+        no store watched: the day ended more than the grace ago and no record
+        for it arrived during the last `idle_s` seconds.
         """
         with self._lock:
             closed = self.close_days_before()
             now = self._wall_clock()
+            left = [
+                day
+                for day, state in self._states.items()
+                if not state.closed and self._watchers_left(day, state, now)
+            ]
+            closed += self._close_counted(left, "days_closed_watchers_left")
             idle = [
                 day
                 for day, state in self._states.items()
@@ -491,11 +505,41 @@ class ShardStore:
                 and self.days_of.end(day) + self.grace_s <= now
                 and now - state.last_record_at >= self.idle_s
             ]
-            if not idle:
-                return closed
-            by_idle = self._close(idle)
-            self.counters["days_closed_idle"] += len(by_idle)
-            return closed + by_idle
+            return closed + self._close_counted(idle, "days_closed_idle")
+
+    def _watchers_left(self, day: date, state: DayState, now: float) -> bool:
+        """The day is over and every robot with records in it left after its last record."""
+        gone = [self._left.get(robot, float("-inf")) for robot in state.robots]
+        return self.days_of.end(day) <= now and bool(gone) and min(gone) >= state.last_record_at
+
+    def _close_counted(self, days: list[date], counter: str) -> list[str]:
+        if not days:
+            return []
+        closed = self._close(days)
+        self.counters[counter] += len(closed)
+        return closed
+
+    def open_days(self) -> list[dict[str, Any]]:
+        """Every open day and what its closing waits for (for status)."""
+        with self._lock:
+            site_mark = self.watermarks.site()
+            rows = []
+            for day, state in sorted(self._states.items()):
+                if state.closed:
+                    continue
+                connected = sorted(r for r in state.robots if r not in self._left)
+                rows.append(
+                    {
+                        "day": day.isoformat(),
+                        "robots_connected": connected,
+                        "closes_at_watermark": self.days_of.end(day) + self.grace_s,
+                        "watermark": site_mark,
+                        "closes_idle_at": max(
+                            state.last_record_at + self.idle_s, self.days_of.end(day) + self.grace_s
+                        ),
+                    }
+                )
+            return rows
 
     def _close(self, ended: list[date]) -> list[str]:
         ended = sorted(ended)

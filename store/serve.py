@@ -182,6 +182,7 @@ class StoreService:
             peak_rss=peak_rss_bytes(),
             restarts=supervisor_restarts(),
             robots_heard=dict(self.robots_heard),
+            open_days=self.shards.open_days(),
             shard=dict(self.shards.counters),
             quarantined=[q.as_dict() for q in self.shards.quarantined],
             watermark=self.shards.watermarks.site(),

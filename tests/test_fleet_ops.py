@@ -96,6 +96,13 @@ def test_status_knows_what_a_site_should_have_and_says_what_is_missing():
     assert trainer["restarts"] == 2 and trainer["note"].startswith("RESTARTED 2x")
 
 
+def test_status_says_which_days_wait_and_for_whom():
+    key = keys.status(SITE, "store", "s")
+    days = [{"day": "2026-03-02", "robots_connected": ["robot1"]}, {"day": "2026-03-03"}, 7]
+    (row,) = status.status_rows({key: {"process": "store", "open_days": days}}, NOW)
+    assert row["note"] == "open: 2026-03-02 (robot1 connected); 2026-03-03 (watermark or idle)"
+
+
 def test_a_trainer_waiting_for_its_store_is_not_healthy():
     key = keys.status(SITE, "trainer", "t")
     waiting = {"process": "trainer", "waiting_for": "the store: no store answered"}

@@ -174,6 +174,30 @@ def test_one_stray_batch_does_not_move_the_watermark():
         Watermarks(1.0)
 
 
+def test_a_lone_day_closes_when_every_robot_that_watched_it_has_left(tmp_path):
+    wall = {"now": T0 + 86_400}  # the replayed day (it holds T0) is over
+    with ShardStore(
+        tmp_path, "s1", "UTC", MANUAL, grace_s=3600.0, wall_clock=lambda: wall["now"]
+    ) as s:
+        for robot in ("r1", "r2"):
+            s.robot_alive(robot, joined=True)
+            s.append(batch(0, robot=robot))
+        assert s.close_due() == []  # no next day: the watermark never passes it
+        (waiting,) = s.open_days()
+        assert waiting["day"] == DAY and waiting["robots_connected"] == ["r1", "r2"]
+        s.robot_alive("r1", joined=False)  # r1's publisher exited: everything acked
+        assert s.close_due() == [] and s.open_days()[0]["robots_connected"] == ["r2"]
+        s.robot_alive("r2", joined=False)
+        assert s.close_due() == [DAY] and s.open_days() == []
+        assert s.counters["days_closed_watchers_left"] == 1
+        s.robot_alive("r1", joined=True)  # back, with today's data: today waits for it
+        wall["now"] = T0 + 2 * 86_400
+        s.append(batch(1, robot="r1", start=T0 + 86_400))
+        s.robot_alive("r1", joined=False)
+        s.robot_alive("r1", joined=True)
+        assert s.close_due() == []
+
+
 def test_days_close_on_the_quorum_watermark_and_by_wall_time_when_idle(tmp_path):
     wall = {"now": T0}
     with ShardStore(
