@@ -236,6 +236,7 @@ def _add_ros2(sub: Any) -> None:
         metavar="TYPE=FILE",
         help="a .msg definition for a type rosbags does not know (repeatable)",
     )
+    bags.add_positions_argument(r)
     r.set_defaults(func=ros2)
 
 

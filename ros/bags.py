@@ -7,7 +7,10 @@ becomes rows (t, x, y):
 - ``people_msgs/msg/People``: one row per person (``position``);
 - ``people_msgs/msg/PositionMeasurementArray``: one row per measurement (``pos``);
 - ``geometry_msgs/msg/PoseArray``: one row per pose;
-- ``geometry_msgs/msg/PointStamped`` / ``PoseStamped``: one row per message.
+- ``geometry_msgs/msg/PointStamped`` / ``PoseStamped``: one row per message;
+- any other type the bag or ``--msg-def`` defines, with ``--positions PATH``
+  naming the field path to its points (``people[].pose.position``, see
+  ``fieldpath.py``), checked against the definition before reading.
 
 t is the message's header stamp (``time="header"``) or the bag's receive time
 (``time="receive"``). Positions must be in the map frame (``frame``); a
@@ -30,6 +33,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from whyte.ros.fieldpath import FieldPath, FieldPathError
 
 __all__ = ["SUPPORTED_TYPES", "BagData", "BagError", "BagOptions", "Origin", "is_bag", "read_bag"]
 
@@ -84,6 +89,7 @@ class BagOptions:
     time: str = "header"  # or "receive"
     frame: str = "map"
     transform: tuple[float, float, float] | None = None  # x, y, yaw: message frame -> map
+    positions: str | None = None  # a field path (fieldpath.py): any type, not only the five
 
 
 def is_bag(path: str | Path) -> bool:
@@ -141,12 +147,15 @@ def typestore(msg_defs: tuple[str, ...] = ()) -> Any:
     return store
 
 
-def decode_cdr(raw: bytes | memoryview, msgtype: str, store: Any) -> tuple[float, str, Any, Any]:
-    """(stamp, frame, xs, ys) of one CDR message of a supported type."""
-    fast = FAST_CDR.get(msgtype)
+def decode_cdr(
+    raw: bytes | memoryview, msgtype: str, store: Any, extract: Extract | None = None
+) -> tuple[float, str, Any, Any]:
+    """(stamp, frame, xs, ys) of one CDR message of a supported type, or of any type whose
+    rows `extract` reads (a field path's, see `extractor`)."""
+    fast = FAST_CDR.get(msgtype) if extract is None else None
     if fast is not None:
         return fast(raw)
-    return EXTRACT[msgtype](store.deserialize_cdr(raw, msgtype))
+    return (extract or EXTRACT[msgtype])(store.deserialize_cdr(raw, msgtype))
 
 
 def _read(path: Path, options: BagOptions) -> BagData:
@@ -155,10 +164,11 @@ def _read(path: Path, options: BagOptions) -> BagData:
     fallback = typestore(options.msg_defs)
     with AnyReader(_reader_paths(path), default_typestore=fallback) as reader:
         _register_missing(reader, options.msg_defs)
-        connections = _topic(reader, path, options.topic)
+        connections = _topic(reader, path, options.topic, options.positions is not None)
         msgtype = connections[0].msgtype
+        extract = extractor(msgtype, options.positions, reader.typestore.fielddefs)
         frames = _static_frames(reader, options)
-        t, x, y, runs, span = _rows(reader, connections, msgtype, options, reader.is2)
+        t, x, y, runs, span = _rows(reader, connections, extract, options, reader.is2)
         topic = connections[0].topic
         if span is None:
             raise BagError(f"{path}: no messages on topic {topic}")
@@ -220,11 +230,27 @@ def _register_missing(reader: Any, msg_defs: tuple[str, ...]) -> None:
     reader.typestore.register({k: v for k, v in extra.items() if k not in known})
 
 
-def _topic(reader: Any, path: Path, topic: str | None) -> list[Any]:
-    """The connections of the wanted topic (checked: present, supported type)."""
+def extractor(msgtype: str, positions: str | None, fielddefs: Any) -> Extract:
+    """How rows come out of a decoded message: the `positions` field path (checked against the
+    type's definition), else the extractor of a supported type."""
+    if positions is None:
+        return EXTRACT[msgtype]
+    try:
+        path = FieldPath.parse(positions)
+        path.check(msgtype, fielddefs)
+    except FieldPathError as exc:
+        raise BagError(str(exc)) from None
+    return path.extract
+
+
+def _topic(reader: Any, path: Path, topic: str | None, any_type: bool = False) -> list[Any]:
+    """The connections of the wanted topic (checked: present, of a supported type unless
+    `any_type`: a field path reads it)."""
     topics = {c.topic: c.msgtype for c in reader.connections}
     if topic is None:
-        usable = sorted(t for t, m in topics.items() if m in SUPPORTED_TYPES)
+        usable = sorted(
+            t for t, m in topics.items() if m in SUPPORTED_TYPES or (any_type and t != TF_STATIC)
+        )
         if len(usable) != 1:
             listing = ", ".join(f"{t} ({m})" for t, m in sorted(topics.items())) or "none"
             raise BagError(
@@ -236,10 +262,10 @@ def _topic(reader: Any, path: Path, topic: str | None) -> list[Any]:
     if topic not in topics:
         listing = ", ".join(sorted(topics)) or "none"
         raise BagError(f"{path}: no topic {topic} in the bag (topics: {listing})")
-    if topics[topic] not in SUPPORTED_TYPES:
+    if topics[topic] not in SUPPORTED_TYPES and not any_type:
         raise BagError(
             f"{path}: topic {topic} has type {topics[topic]}, not one of "
-            f"{', '.join(SUPPORTED_TYPES)}"
+            f"{', '.join(SUPPORTED_TYPES)} (another type: name its positions with --positions)"
         )
     return [c for c in reader.connections if c.topic == topic]
 
@@ -300,12 +326,12 @@ Extract = Callable[[Any], tuple[float, str, list[float], list[float]]]
 
 
 def _rows(
-    reader: Any, connections: list[Any], msgtype: str, options: BagOptions, cdr: bool
+    reader: Any, connections: list[Any], slow: Extract, options: BagOptions, cdr: bool
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tuple[str, int]], tuple[float, float] | None]:
-    """Rows of the topic, their frames as runs (frame, rows), and the topic's time span
-    (empty messages included)."""
-    fast = _BARE_CDR.get(msgtype) if cdr else None
-    slow = EXTRACT[msgtype]
+    """Rows of the topic (`slow` reads a decoded message), their frames as runs (frame,
+    rows), and the topic's time span (empty messages included)."""
+    msgtype = connections[0].msgtype
+    fast = _BARE_CDR.get(msgtype) if cdr and options.positions is None else None
     receive = options.time == "receive"
     stamps: list[float] = []  # per message with people
     counts: list[int] = []
@@ -576,6 +602,7 @@ def add_bag_arguments(parser: Any) -> None:
         metavar="TYPE=FILE",
         help="a .msg definition for a type the bag does not carry (repeatable)",
     )
+    add_positions_argument(group)
     group.add_argument(
         "--time",
         choices=("header", "receive"),
@@ -595,6 +622,15 @@ def add_bag_arguments(parser: Any) -> None:
     )
 
 
+def add_positions_argument(parser: Any) -> None:
+    parser.add_argument(
+        "--positions",
+        metavar="PATH",
+        help="field path to the people's positions in a message of any type the bag or "
+        "--msg-def defines, e.g. people[].pose.position (default: the five known types)",
+    )
+
+
 def options_from_args(args: Any) -> BagOptions:
     """BagOptions from the flags of `add_bag_arguments`."""
     return BagOptions(
@@ -603,4 +639,5 @@ def options_from_args(args: Any) -> BagOptions:
         time=args.time,
         frame=args.frame,
         transform=tuple(args.tf) if args.tf else None,
+        positions=args.positions,
     )

@@ -54,6 +54,7 @@ class Ros2Options:
     transform: tuple[float, float, float] | None = None
     time: str = "header"  # or "receive"
     msg_defs: tuple[str, ...] = ()
+    positions: str | None = None  # a field path (ros/fieldpath.py): any type --msg-def gives
 
 
 @dataclass
@@ -86,9 +87,10 @@ class Decoder:
         robot: str,
         max_publishers: int = 4096,
     ) -> None:
-        if options.type not in bags.SUPPORTED_TYPES:
+        if options.type not in bags.SUPPORTED_TYPES and options.positions is None:
             raise ValueError(
-                f"--type must be one of {', '.join(bags.SUPPORTED_TYPES)}, got {options.type!r}"
+                f"--type must be one of {', '.join(bags.SUPPORTED_TYPES)}, got {options.type!r} "
+                "(another type: name its positions with --positions)"
             )
         if options.time not in ("header", "receive"):
             raise ValueError(f"--time must be 'header' or 'receive', got {options.time!r}")
@@ -99,6 +101,11 @@ class Decoder:
         self.robot = robot
         self.counters = Ros2Counters()
         self.typestore = bags.typestore(options.msg_defs)
+        self.extract = (
+            None
+            if options.positions is None
+            else bags.extractor(options.type, options.positions, self.typestore.fielddefs)
+        )
         self.type_segment = rmw.dds_type(options.type)
         self._last_seq: OrderedDict[bytes, int] = OrderedDict()
         self._max_publishers = max_publishers
@@ -136,7 +143,7 @@ class Decoder:
         if attachment is not None and self._duplicate(attachment):
             raise _Refused("duplicates", "")
         try:
-            stamp, frame, px, py = bags.decode_cdr(payload, o.type, self.typestore)
+            stamp, frame, px, py = bags.decode_cdr(payload, o.type, self.typestore, self.extract)
         except Exception as exc:  # rosbags raises several kinds on bad CDR
             raise _Refused("undecodable", f"undecodable {o.type}: {bags.reason(exc)}") from None
         xs = px if type(px) is list else [float(v) for v in px]
@@ -434,4 +441,5 @@ def options_from(args: Any, ros2: Ros2Settings) -> Ros2Options:
         transform=transform,  # type: ignore[arg-type]
         time=args.time or ros2.time,
         msg_defs=tuple(args.msg_def),
+        positions=args.positions,
     )

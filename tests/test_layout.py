@@ -47,7 +47,7 @@ def test_readme_architecture_names_only_modules_that_exist():
 ROOMS = ("core", "formats", "query", "ingest", "store", "trainer", "deploy")
 # ROS codecs import nothing of whyte, so any room may read bags or rmw_zenoh keys with them;
 # the other ROS modules are adapters on top of query and ingest, reached only from CLIs.
-ROS_CODECS = {"whyte.ros.bags", "whyte.ros.rmw"}
+ROS_CODECS = {"whyte.ros.bags", "whyte.ros.fieldpath", "whyte.ros.rmw"}
 WHYTE_MODULES = {
     ".".join(["whyte", *path.relative_to(ROOT).with_suffix("").parts]).removesuffix(".__init__")
     for room in (*ROOMS, "ros")
@@ -78,6 +78,7 @@ def _room_violations(path: Path) -> list[str]:
         if room == "ros":
             allowed = other in ("core", "formats", "query", "ingest") and path.stem not in {
                 "bags",
+                "fieldpath",
                 "rmw",
             }
         elif other == "ros":
