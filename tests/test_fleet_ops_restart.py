@@ -166,6 +166,7 @@ def test_stack_up_comes_back_on_a_site_with_a_week_and_restarts_what_is_killed(
 def kill_and_see_restarted(stack: Stack, up, name: str) -> None:
     before = wait_until(lambda: answering(stack).get(name), 30, f"{name} to answer", up.log)
     pid = pid_of(before)
+    killed = time.monotonic()
     subprocess.run(["kill", "-9", str(pid)], check=True)
     wait_until(
         lambda: (
@@ -178,3 +179,4 @@ def kill_and_see_restarted(stack: Stack, up, name: str) -> None:
     )
     assert re.search(rf"\[stack\] {name} exited with code -9: restarting in \d+ s", up.log())
     assert f"[stack] {name} restarted (restart 1, pid " in up.log()
+    print(f"{name}: killed with SIGKILL, answering again {time.monotonic() - killed:.1f} s later")
