@@ -39,14 +39,16 @@ def test_days_close_and_shards_are_served_over_the_bus(stack):
         assert [kind for _, kind in alive][:2] == ["SampleKind.PUT", "SampleKind.DELETE"]
         assert alive[0][0] == keys.alive(SITE, "robot1")
         token_sub.undeclare()
-        wait_until(lambda: closed, 20, "a day_closed sample", stack.logs)
+        # Monday closes on the watermark (Tuesday's detections), Tuesday, the robot's last
+        # day, once the robot that watched it has left (its token gone); a sample may be
         # repeated when late records of a closed day were compacted in (detections and
         # coverage travel on separate keys, so their order is not kept across the two)
-        assert set(closed) == {keys.day_closed(SITE, "2026-03-02")}
+        both = {keys.day_closed(SITE, "2026-03-02"), keys.day_closed(SITE, "2026-03-03")}
+        wait_until(lambda: set(closed) == both, 20, "both days to close", stack.logs)
         listing = [r.ok for r in session.get(keys.shards(SITE), timeout=5.0) if r.ok]
         days = day_list.decode(listing[0].payload.to_bytes())
         assert [d.day for d in days] == ["2026-03-02", "2026-03-03"]
-        assert days[0].closed and not days[1].closed
+        assert days[0].closed and days[1].closed
         replies = [
             r.ok for r in session.get(keys.shards(SITE) + "/2026-03-02", timeout=10.0) if r.ok
         ]
