@@ -265,34 +265,34 @@ def _robots_heard(replies: Mapping[str, Status], site: str) -> dict[str, float]:
 
 
 def verdict(replies: Mapping[str, Status], absent: Iterable[str] = ()) -> tuple[int, str]:
-    """Exit code and reason: 1 when nothing answered, something expected is missing
-    (`absent`, from `missing`), a store's writes are failing or it holds quarantined shards
-    (damage waits for an operator: `whyte-store repair`), or a trainer waits for its store."""
-    absent = list(absent)
+    """Exit code and reason: 1 when nothing answered, a store's writes are failing or it holds
+    quarantined shards (damage waits for an operator: `whyte-store repair`), a trainer waits
+    for its store, or something expected is missing (`absent`, from `missing`); every reason
+    found, failures first."""
     if not replies:
         return 1, "no process answered"
-    if absent:
-        return 1, f"missing: {', '.join(absent)}"
-    failing = [
-        k
-        for k, s in replies.items()
-        if s.get("process") == "store" and s.get("failing_s") is not None
-    ]
-    if failing:
-        return 1, f"store writes failing: {', '.join(failing)}"
-    damaged = [
-        k for k, s in replies.items() if s.get("process") == "store" and s.get("quarantined")
-    ]
-    if damaged:
-        return 1, f"store has quarantined shards (run whyte-store repair): {', '.join(damaged)}"
+
+    def keys_of(process: str, test) -> list[str]:
+        return [k for k, s in replies.items() if s.get("process") == process and test(s)]
+
+    failing = keys_of("store", lambda s: s.get("failing_s") is not None)
+    damaged = keys_of("store", lambda s: s.get("quarantined"))
     waiting = [
-        f"{k} (waiting for {s['waiting_for']})"
-        for k, s in replies.items()
-        if s.get("process") == "trainer" and s.get("waiting_for")
+        f"{k} (waiting for {replies[k]['waiting_for']})"
+        for k in keys_of("trainer", lambda s: s.get("waiting_for"))
     ]
-    if waiting:
-        return 1, f"trainer not training: {', '.join(waiting)}"
-    return 0, "ok"
+    absent = list(absent)
+    reasons = [
+        f"{label}: {', '.join(found)}"
+        for label, found in (
+            ("store writes failing", failing),
+            ("store has quarantined shards (run whyte-store repair)", damaged),
+            ("trainer not training", waiting),
+            ("missing", absent),
+        )
+        if found
+    ]
+    return (1, "; ".join(reasons)) if reasons else (0, "ok")
 
 
 def fleet_rows(

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pytest
 from bus_stack import (
+    SITE,
     Stack,
     assert_exactly_once,
     expected_detections,
@@ -66,8 +67,8 @@ def fill(directory: Path) -> Path:
     return path
 
 
-def status(stack: Stack) -> tuple[int, dict]:
-    done = stack.whyte_query("status", "--json", "--reply-timeout", "3")
+def status(stack: Stack, *argv: str) -> tuple[int, dict]:
+    done = stack.whyte_query("status", "--json", "--reply-timeout", "3", *argv)
     return done.returncode, json.loads(done.stdout)
 
 
@@ -127,8 +128,12 @@ def test_full_disk_refuses_loudly_gives_up_then_a_restart_stores_everything_once
         stack.store()
         for robot in ROBOTS:
             assert stack.procs[f"pub-{robot}"].wait(90) == 0, stack.logs()
-        code, doc = status(stack)
-        assert code == 0 and of(doc, "store")["failing_s"] is None
+        code, doc = status(stack, "--expect", "router,ingest,store")  # no trainer here
+        assert of(doc, "store")["failing_s"] is None and "failing" not in doc["reason"]
+        # healthy but for the robots: heard within the day, and gone now that they finished
+        assert code == 1 and [m.split(" (")[0] for m in doc["missing"]] == [
+            f"{SITE} robot {r}" for r in ROBOTS
+        ]
         assert stack.procs["store"].terminate(20) == 0
         assert_exactly_once(expected_detections(ROBOTS, n_robots=2), stored_detections(data))
 

@@ -548,7 +548,7 @@ def test_robot_ingest_store_trainer_under_tls_and_acl(fleet, tmp_path):
         "whyte-query fleet to list both robots",
     )
     assert {r["robot"] for r in fleet_view["robots"]} == {"robot1", "robot2"}
-    status = query("status")
+    status = query("status", "--expect", "router,ingest,store")  # the trainer starts below
     assert {"router", "ingest", "store", "robot"} <= {r["process"] for r in status["rows"]}, status
     for pub in pubs:
         assert pub.wait(60) == 0, pub.log()[-3000:]

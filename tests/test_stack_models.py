@@ -44,7 +44,8 @@ def start_trainer(stack: Stack):
 
 
 def replay_until_first_model(stack: Stack):
-    """Monday to Wednesday noon: Monday and Tuesday close; the trainer publishes v1 (maybe v2)."""
+    """Monday to Wednesday noon: Monday and Tuesday close on the watermark, Wednesday once the
+    robot has left; the trainer publishes v1 (maybe v2)."""
     stack.router()
     stack.store()
     stack.ingest()
@@ -53,12 +54,12 @@ def replay_until_first_model(stack: Stack):
     assert publisher.wait(120) == 0, stack.logs()
     with zenoh.open(stack.client_config()) as session:
 
-        def retrained_on_tuesday() -> bool:
+        def retrained_on_wednesday() -> bool:
             status = trainer_status(session)
-            return status.get("handled_through") == "2026-03-03" and not status["fitting"]
+            return status.get("handled_through") == "2026-03-04" and not status["fitting"]
 
         wait_until(
-            retrained_on_tuesday, 120, "the trainer to retrain after Tuesday closed", stack.logs
+            retrained_on_wednesday, 120, "the trainer to retrain after Wednesday closed", stack.logs
         )
     archive = SnapshotArchive(stack.root / "snapshots", "main")
     assert archive.versions(), trainer.log()
@@ -89,7 +90,8 @@ def test_a_replay_yields_a_snapshot_that_a_separate_peer_evaluates_like_the_trai
     expected = archived.density(x, y, t)
     assert np.max(expected) > 0
     np.testing.assert_array_equal(model.density(x, y, t), expected)
-    assert entry["train_days"] == ["2026-03-02"] and len(archived.periods_s) >= 1
+    assert entry["train_days"] in (["2026-03-02"], ["2026-03-02", "2026-03-03"])
+    assert len(archived.periods_s) >= 1
     # and from a terminal: whyte-query against the router
     info = subprocess.run(
         [

@@ -199,7 +199,8 @@ class Trainer:
                 self._handle(closed)
             log(f"not retraining: {skip}")
             return False
-        late = sorted(set(closed) - self.handled - {closed[-1]}) if self.handled else []
+        newest = max(self.handled, default="")
+        late = sorted(day for day in set(closed) - self.handled if day < newest)
         job = build_job(self.settings, self.source, train, holdout, self.latest)
         log(
             f"fitting v{job.version} on {len(train)} day(s) {train[0]}..{train[-1]}"
