@@ -66,7 +66,7 @@ def train_offline(stack: Stack, monkeypatch, tmp_path: Path) -> int:
     assert trainer_main(["run-once", "--config", str(stack.config), "--out", str(out)]) == 0
     monkeypatch.delenv("WHYTE_TRAINER_SOURCE")
     data = out.read_bytes()
-    SnapshotArchive.from_config(load(stack.config, environ={})).save(1, data)
+    SnapshotArchive.from_settings(load(stack.config, environ={})).save(1, data)
     return snapshot.snapshot_version(data)
 
 
