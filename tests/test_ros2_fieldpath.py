@@ -8,8 +8,8 @@ import pytest
 import ros2_helpers as rh
 from rosbags.typesys import get_types_from_msg
 
-from whyte.formats.files import read_detections
 from whyte.formats.dead_letters import DeadLetters
+from whyte.formats.files import read_detections
 from whyte.ros import bags, rmw
 from whyte.ros import rmw_ingest as ros2
 from whyte.ros.fieldpath import FieldPath, FieldPathError
