@@ -20,7 +20,8 @@ unobserved). 0.5 m disc expansion. The first line says which.
   initialisations (poisson = the paper's Algorithm 1, kmeans++).
 
 Targets: fit with selection ≤ 5 s (issue 12), without ≤ 10 s, ≤ 2 GiB peak
-RSS; one map ≤ 5 ms; 24 maps ≤ 100 ms.
+RSS; one map ≤ 5 ms; 24 maps ≤ 100 ms; the selected model's snapshot ≤ 16 KiB
+(issue 17).
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from whyte.core.processes import peak_rss_bytes
 from whyte.ingest.sim import BOUNDS, Simulator
 from whyte.query.model import project_time
+from whyte.query.snapshot import dumps
 from whyte.store.expansion import expand
 from whyte.trainer.domain import Domain
 from whyte.trainer.fit import FitOptions, fit, fit_periods, prepare
@@ -204,6 +206,9 @@ def main(argv=None) -> int:
                 searched = model  # the plain-way comparison replays its search steps
             if select and rep == 0:
                 print(f"  selection record: {model.metadata.get('selection')}")
+                snapshot_bytes = len(dumps(model, 1))
+                layer = "none" if model.spatial is None else f"{model.spatial.shape} cells"
+                print(f"  snapshot: {snapshot_bytes:,} B (spatial layer: {layer})")
     wall = statistics.median(walls[False])
     wall_sel = statistics.median(walls[True])
     rss = peak_rss_mib()
@@ -218,6 +223,7 @@ def main(argv=None) -> int:
         f"24 hourly maps: {day:.1f} ms (median of 10)"
     )
     ok = wall <= 10.0 and wall_sel <= 5.0 and rss <= 2048 and one <= 5.0 and day <= 100.0
+    ok = ok and snapshot_bytes <= 16 * 1024
     if not args.skip_plain:
         plain = bench_plain(det, searched, args.plain_points)
         print(
@@ -235,7 +241,7 @@ def main(argv=None) -> int:
             bench_stability(det, masked, (86_400.0, 604_800.0), args.seeds, n_init)
     print(
         "targets (fit with selection <= 5 s, without <= 10 s, RSS <= 2 GiB, map <= 5 ms, "
-        "24 maps <= 100 ms):",
+        "24 maps <= 100 ms, snapshot <= 16 KiB):",
         "met" if ok else "NOT met",
     )
     return 0

@@ -29,6 +29,9 @@ from typing import Any
 
 import numpy as np
 
+from whyte.query.spatial import SpatialLayer
+from whyte.query.watch import DailyWatch
+
 _CHUNK = 1 << 22  # evaluation points per chunk: bounds memory to ~100 MB
 
 
@@ -43,6 +46,9 @@ class WhyteModel:
     alpha : (c,) cluster weights α_j = m_j / v_j (detections per basic volume at peak).
     cell_m, bin_s : the basic volume b = cell_m² × bin_s the densities refer to.
     metadata : plain msgpack-able values (periods tried, RMSDs, coverage …).
+    spatial : optional per-cell factors under the mixture (query/spatial.py); None: none.
+    watch : optional hours of day the training watched, and the fallback just outside
+        them (query/watch.py); None: the mixture alone everywhere.
     """
 
     def __init__(
@@ -54,6 +60,8 @@ class WhyteModel:
         cell_m: float,
         bin_s: float,
         metadata: Mapping[str, Any] | None = None,
+        spatial: SpatialLayer | None = None,
+        watch: DailyWatch | None = None,
     ) -> None:
         periods = _frozen(periods_s, 1, "periods_s")
         # Means, covariances and weights are held at float32 precision (as
@@ -87,6 +95,8 @@ class WhyteModel:
         self.periods_s, self.means, self.covariances, self.alpha = periods, means, covs, alpha
         self.cell_m, self.bin_s = float(cell_m), float(bin_s)
         self.metadata = dict(metadata or {})
+        self.spatial = _checked(spatial, SpatialLayer, "spatial")
+        self.watch = _checked(watch, DailyWatch, "watch")
         self._prepare()
 
     def with_metadata(self, metadata: Mapping[str, Any]) -> WhyteModel:
@@ -94,6 +104,18 @@ class WhyteModel:
         precisions are shared, not validated and inverted again."""
         other = copy.copy(self)
         other.metadata = dict(metadata)
+        return other
+
+    def with_spatial(self, spatial: SpatialLayer | None) -> WhyteModel:
+        """The same mixture with another spatial layer (None: the mixture alone)."""
+        other = copy.copy(self)
+        other.spatial = _checked(spatial, SpatialLayer, "spatial")
+        return other
+
+    def with_watch(self, watch: DailyWatch | None) -> WhyteModel:
+        """The same model with another daily watch (None: no fallback outside it)."""
+        other = copy.copy(self)
+        other.watch = _checked(watch, DailyWatch, "watch")
         return other
 
     # -- shape ----------------------------------------------------------------
@@ -133,12 +155,25 @@ class WhyteModel:
         x, y, t = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, y, t)))
         _check_finite(x, y, t)
         flat = [a.ravel() for a in (x, y, t)]
+        out = self._density_chunked(*flat)
+        if self.watch is not None:
+            edge, weight = self.watch.nearest(flat[2])
+            held = weight > 0
+            if held.any():
+                fallback = weight[held] * self._density_chunked(
+                    flat[0][held], flat[1][held], edge[held]
+                )
+                out[held] = np.maximum(out[held], fallback)
+        return out.reshape(x.shape)
+
+    def _density_chunked(self, x, y, t) -> np.ndarray:
         out = np.empty(x.size)
         step = max(1, _CHUNK // (4 * self.means.shape[1]))
         for lo in range(0, x.size, step):
-            part = [a[lo : lo + step] for a in flat]
-            out[lo : lo + step] = self._density_flat(*part)
-        return out.reshape(x.shape)
+            out[lo : lo + step] = self._density_flat(
+                x[lo : lo + step], y[lo : lo + step], t[lo : lo + step]
+            )
+        return out
 
     def rate(self, x, y, t) -> np.ndarray:
         """Expected detections per m² per hour at (x, y, t); broadcasts."""
@@ -151,6 +186,8 @@ class WhyteModel:
             diff = z - self.means[j]
             maha = np.einsum("nd,de,ne->n", diff, self._precisions[j], diff)
             total += self.alpha[j] * np.exp(-0.5 * maha)
+        if self.spatial is not None:
+            total *= self.spatial.at(x, y)
         return total
 
     # -- grids (factorised) ---------------------------------------------------
@@ -158,10 +195,22 @@ class WhyteModel:
         """Density at the grid of points xc × yc at times tc: shape (nt, nx, ny)."""
         xc, yc, tc = (np.asarray(a, dtype=float).ravel() for a in (xc, yc, tc))
         _check_finite(xc, yc, tc)
+        out = self._grid_density_all(xc, yc, tc)
+        if self.watch is not None:
+            edge, weight = self.watch.nearest(tc)
+            held = weight > 0
+            if held.any():
+                fallback = weight[held, None, None] * self._grid_density_all(xc, yc, edge[held])
+                out[held] = np.maximum(out[held], fallback)
+        return out
+
+    def _grid_density_all(self, xc, yc, tc) -> np.ndarray:
         out = np.empty((tc.size, xc.size, yc.size))
         step = max(1, _CHUNK // max(1, xc.size * yc.size))
         for lo in range(0, tc.size, step):
             out[lo : lo + step] = self._grid_density_chunk(xc, yc, tc[lo : lo + step])
+        if self.spatial is not None:
+            out *= self.spatial.on_grid(xc, yc)
         return out
 
     def component_grid(self, xc, yc, tc) -> np.ndarray:
@@ -308,7 +357,10 @@ class WhyteModel:
             getattr(self, name).flags.writeable = False
 
     def _space_nodes(self, extent_m: float) -> int:
-        return int(np.clip(np.ceil(2.0 * extent_m / self._sigma_space_min) + 1, 1, 16))
+        scale_m = self._sigma_space_min
+        if self.spatial is not None:  # enough nodes to see each layer cell a box covers
+            scale_m = min(scale_m, self.spatial.cell_m)
+        return int(np.clip(np.ceil(2.0 * extent_m / scale_m) + 1, 1, 16))
 
     def _time_nodes(self, extent_s: float) -> int:
         if self.n_periods == 0:
@@ -331,6 +383,12 @@ def project_time(t, periods_s) -> np.ndarray:
         out[..., 2 * k] = np.cos(phase)
         out[..., 2 * k + 1] = np.sin(phase)
     return out
+
+
+def _checked(value: Any, kind: type, name: str) -> Any:
+    if value is not None and not isinstance(value, kind):
+        raise ValueError(f"{name} must be a {kind.__name__} or None, got {type(value).__name__}")
+    return value
 
 
 def _frozen(a, ndim: int, name: str, single: bool = False) -> np.ndarray:

@@ -15,7 +15,11 @@ Layout (msgpack map, string keys)::
      "site": str, "area": str, "tz": IANA zone, "span": [t0, t1] of training,
      "week": {"tz", "bin_s", "observed": <bits>, "closed": <bits>},
      # optional in format 2: the counts' over-dispersion (absent: Poisson)
-     "dispersion": float >= 0}
+     "dispersion": float >= 0,
+     # optional in format 2: the per-cell spatial layer (query/spatial.py)
+     "sp": {"x0", "y0", "cell", "nx", "ny", "q": <zlib int8 codes>},
+     # optional in format 2: the hours of day the training watched (query/watch.py)
+     "hold": {"bin": bin_s, "bits": <packed bits>}}
 
 Format 2 adds the coverage fields; they come from, and load back into, the
 metadata keys ``site``, ``area``, ``tz``, ``training_span`` and ``week`` (the
@@ -25,6 +29,9 @@ coverage fields) still load: their answers say the coverage is unknown.
 dispersion of the answers' intervals, measured on held-out training days; a
 snapshot without it (written before it was measured) answers with Poisson
 intervals, as it did.
+A body without ``sp`` has no spatial layer, one without ``hold`` no
+fallback outside the watched hours: the mixture alone answers, as before
+either existed.
 
 The crc32 covers the body bytes, so any flipped bit is caught before the body
 is parsed. Only upper triangles of the covariances are stored (a 3-cluster,
@@ -46,6 +53,8 @@ from whyte.core.timeparse import site_zone
 from whyte.query.coverage import WeekCoverage
 from whyte.query.model import WhyteModel
 from whyte.query.questions import check_dispersion
+from whyte.query.spatial import SpatialLayer
+from whyte.query.watch import DailyWatch
 
 FORMAT_VERSION = 2
 READABLE_VERSIONS = (1, 2)
@@ -82,6 +91,10 @@ def dumps(model: WhyteModel, version: int, **meta: Any) -> bytes:
         "meta": metadata,
         **fields,
     }
+    if model.spatial is not None:
+        body["sp"] = model.spatial.to_plain()
+    if model.watch is not None:
+        body["hold"] = model.watch.to_plain()
     try:
         body_bytes = msgpack.packb(body, use_bin_type=True)
     except (TypeError, ValueError) as exc:
@@ -179,6 +192,8 @@ def _model(body: dict) -> WhyteModel:
         float(body["cell"]),
         float(body["bin"]),
         meta,
+        SpatialLayer.from_plain(body["sp"]) if "sp" in body else None,
+        DailyWatch.from_plain(body["hold"]) if "hold" in body else None,
     )
 
 

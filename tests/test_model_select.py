@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from model_helpers import BOUNDS, DAY_S, LINCOLN, lincoln_day, sim_sample
+from model_helpers import BOUNDS, DAY_S, LINCOLN, MONDAY, lincoln_day, sim_sample
 
 from whyte.query import snapshot
 from whyte.query.model import project_time
@@ -72,10 +72,24 @@ def test_no_candidate_too_big_for_the_snapshot_is_tried(selected):
         assert Structure((DAY_S,) * count, int(clusters[1:])).param_bytes() <= PARAM_BYTES
 
 
-def test_selection_is_stable_across_seeds(ten_days, selected):
+def test_the_chosen_structure_is_stable_across_seeds(ten_days, selected):
     for seed in (1, 2):
         other = _select(*ten_days, seed=seed)
-        assert sorted(other.periods_s) == sorted(selected.periods_s)
+        assert other.metadata["selection"]["chosen"] == selected.metadata["selection"]["chosen"]
+
+
+def test_the_same_data_and_seed_give_the_same_model(ten_days, selected):
+    again = _select(*ten_days)
+    for name in ("periods_s", "means", "covariances", "alpha"):
+        assert np.array_equal(getattr(again, name), getattr(selected, name)), name
+    assert (again.spatial is None) == (selected.spatial is None)
+    if selected.spatial is not None:
+        assert np.array_equal(again.spatial.codes, selected.spatial.codes)
+    timing = ("fit_s", "s")  # wall times: the only things allowed to differ
+    record, first = again.metadata["selection"], selected.metadata["selection"]
+    assert {k: v for k, v in record.items() if k not in timing} == {
+        k: v for k, v in first.items() if k not in timing
+    }
 
 
 def test_one_day_says_nothing_was_validated():
@@ -151,3 +165,50 @@ def test_fold_days_start_in_the_sites_night_not_at_utc_midnight():
         assert start + 1 <= lo and hi <= start + DAY_S - 1  # each working day held out whole
         assert int(((t >= start) & (t < start + DAY_S)).sum()) == 500
     assert all((s % DAY_S) / 3600 == 16 for s in starts)  # 01:00 local, mid-gap
+
+
+def _midday_crowd(sd_h: float, days: int = 6, per_day: int = 3000, seed: int = 0):
+    """Days watched 07–20 h: 60 % a crowd around 13:00 (sd `sd_h`), 40 % spread evenly."""
+    rng = np.random.default_rng(seed)
+    parts = []
+    for day in range(days):
+        n = rng.poisson(per_day)
+        crowd = rng.random(n) < 0.6
+        hour = np.where(crowd, rng.normal(13.0, sd_h, n), rng.uniform(7.0, 20.0, n))
+        x = np.where(crowd, rng.normal(2.0, 1.0, n), rng.normal(-2.0, 2.0, n))
+        keep = (hour > 7.0) & (hour < 20.0)
+        t = MONDAY + day * DAY_S + hour * 3600.0
+        parts.append(np.column_stack([t, x, rng.normal(0.0, 1.5, n)])[keep])
+    t, x, y = np.concatenate(parts).T
+    watch = [
+        (MONDAY + d * DAY_S + 7 * 3600.0, MONDAY + d * DAY_S + 20 * 3600.0) for d in range(days)
+    ]
+    return t, x, y, Domain.from_coverage(watch, (-8.0, 8.0, -6.0, 6.0))
+
+
+def test_a_shifted_day_fold_turns_down_harmonics_that_do_not_survive_an_hour_out():
+    t, x, y, domain = _midday_crowd(1.0)
+    fits = {}
+    for shifts in ((), (3600.0, -3600.0)):
+        options = FitOptions(
+            clusters=3,
+            select_stages=("periods",),
+            offer_periods_s=(12 * 3600.0, 8 * 3600.0),
+            shift_folds_s=shifts,
+        )
+        fits[shifts] = fit(t, x, y, domain=domain, options=options)
+    blind, shifted = fits[()], fits[(3600.0, -3600.0)]
+    # in season alone, a third period sharpens the crowd; an hour out it loses
+    assert len(blind.periods_s) > len(shifted.periods_s) >= 1, (
+        blind.metadata["selection"],
+        shifted.metadata["selection"],
+    )
+    rows = {
+        r.rsplit(" ", 1)[0]: r.rsplit(" ", 1)[1] for r in shifted.metadata["selection"]["tried"]
+    }
+    chosen, other = shifted.metadata["selection"]["chosen"], blind.metadata["selection"]["chosen"]
+    in_season, on_shift = (
+        {label: float(rows[label].split("/")[i]) for label in (chosen, other)} for i in (1, 2)
+    )
+    assert in_season[chosen] <= 1.02 * in_season[other]  # in season: not paid for
+    assert on_shift[chosen] < on_shift[other]

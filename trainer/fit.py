@@ -28,6 +28,7 @@ from threadpoolctl import threadpool_limits
 from whyte.core.settings import ModelSettings
 from whyte.query.disc import DEFAULT_POINTS, disc_covariance, disc_stencil
 from whyte.query.model import WhyteModel, project_time
+from whyte.query.watch import WATCH_BIN_S, DailyWatch
 from whyte.trainer.domain import DAY_S, Domain, _near_mask, merge_spans
 from whyte.trainer.em import (
     INITS,
@@ -39,7 +40,8 @@ from whyte.trainer.em import (
     refine,
 )
 from whyte.trainer.periods import candidate_periods, shortlist, strongest_period
-from whyte.trainer.select import Tools, select_structure
+from whyte.trainer.select import STAGES, Tools, select_structure
+from whyte.trainer.spatial import fit_layer
 
 Progress = Callable[[str], None] | None
 KEEP_MEMBERSHIPS = 1 << 24  # grid values (128 MiB) up to which one pass serves α and the RMSD
@@ -76,9 +78,11 @@ class FitOptions:
     poisson_iter: int = 0  # Poisson-likelihood iterations over the observed domain (em.py)
     space: str = "data"  # "data": cells near detections; "bounds": the whole rectangle
     time_floor_s: float = 0.0  # temporal smoothing floor: least spread of a kernel in time, s
+    spatial_prior: float = 0.0  # >0: a per-cell spatial layer of this Gamma prior (spatial.py)
+    shift_folds_s: tuple[float, ...] = (3600.0, -3600.0)  # the selection's shifted test days
     select: bool = _MODEL.select  # choose the structure by forward validation (select.py)
     select_budget_s: float = _MODEL.select_budget_s  # wall-time bound of that search
-    select_stages: tuple[str, ...] = ("periods", "clusters", "floor", "poisson")  # what it varies
+    select_stages: tuple[str, ...] = STAGES  # what it varies
 
     def __post_init__(self) -> None:
         if self.clusters is not None and (
@@ -111,7 +115,11 @@ class FitOptions:
             raise ValueError("time_floor_s must be >= 0")
         if not self.select_budget_s > 0:
             raise ValueError("select_budget_s must be > 0")
-        unknown = set(self.select_stages) - {"periods", "clusters", "floor", "poisson"}
+        if not (np.isfinite(self.spatial_prior) and self.spatial_prior >= 0):
+            raise ValueError("spatial_prior must be >= 0")
+        if not all(np.isfinite(s) and s != 0 for s in self.shift_folds_s):
+            raise ValueError("shift_folds_s must be finite and non-zero")
+        unknown = set(self.select_stages) - set(STAGES)
         if unknown:
             raise ValueError(f"select_stages: unknown stage(s) {sorted(unknown)}")
         if self.periods_s is not None and any(not p > 0 for p in self.periods_s):
@@ -165,12 +173,15 @@ def _fit(t, x, y, weights, domain, opt: FitOptions, progress: Progress) -> Whyte
     data = prepare(t, x, y, w, domain, opt)
     selection, record, start, dispersion = None, None, None, None
     if opt.select:
-        tools = Tools(prepare, fit_from, predicted_histogram)
+        tools = Tools(prepare, fit_from, predicted_histogram, with_layer)
         opt, record, start, dispersion = select_structure(t, x, y, w, domain, opt, tools, progress)
     k = opt.clusters
     if k is None:
         k, selection = choose_clusters(t, x, y, w, domain, opt, progress)
     model = search(data, int(k), opt, progress, start)
+    if opt.spatial_prior > 0:
+        model = with_layer(model, data, opt.spatial_prior)
+    model = model.with_watch(DailyWatch.from_spans(data.domain.counted, WATCH_BIN_S))
     meta = dict(model.metadata)
     meta["fit_s"] = round(time.perf_counter() - started, 3)
     if selection is not None:
@@ -464,6 +475,15 @@ def predicted_histogram(model: WhyteModel, data: _Data) -> np.ndarray:
     """Model counts on the data's observed bins (K, nx, ny), zero outside the domain."""
     pred = model.grid_density(data.xc, data.yc, data.tc) * data.frac[:, None, None]
     return pred * data.inside
+
+
+def with_layer(model: WhyteModel, data: _Data, prior: float) -> WhyteModel:
+    """The model with a spatial layer fitted on the data's watch (trainer/spatial.py)."""
+    observed = np.sum(data.hist * data.inside, axis=0)
+    predicted = np.sum(predicted_histogram(model.with_spatial(None), data), axis=0)
+    origin = (data.domain.bounds[0], data.domain.bounds[2])  # the cell grid's corner
+    layer = fit_layer(observed, predicted, data.inside, origin, model.cell_m, prior)
+    return model.with_spatial(layer)
 
 
 def holdout_rmsd(model: WhyteModel, data: _Data) -> float:

@@ -18,21 +18,33 @@ the incumbent of the last:
    switched on (or off, if the first period came with it: the first period
    step offers each period with and without the floor, as the floor acts
    on periods only);
-4. Poisson refinement (`POISSON_ITER` iterations, em.py).
+4. Poisson refinement (`POISSON_ITER` iterations, em.py);
+5. a per-cell spatial layer under the mixture (trainer/spatial.py) of each
+   prior strength in `SPATIAL_PRIORS`, laid on the incumbent's fitted
+   model on each fold (no refit: the layer only redraws space).
+
+Each test day is also scored moved by each of `shift_folds_s` (default one
+hour earlier and later: a crowd that arrives an hour early or late, as
+after a timetable change). A challenger must win in season as before, and
+must not raise the blended deviance, in which the shifted days weigh
+`SHIFT_WEIGHT`: a sharper structure whose small in-season gain is bought
+with a larger loss an hour out is turned down, and in-season accuracy is
+never traded away for robustness (the shifted days veto, they never buy).
 
 A candidate whose parameters would take more than `PARAM_BYTES` in the
-snapshot (8 clusters with 3 periods: 1,440 B) is not tried: the snapshot
-stays under 2 KiB with its metadata. A challenger wins when its held-out
-Poisson deviance (per bin, over the observed bins of the test days) is
-not higher, its held-out RMSD not higher by more than `RMSD_SLACK`, and the
-geometric mean of the two ratios lower by at least `MIN_GAIN` (near-ties
-keep the simpler model). So no choice ever
-raises the held-out deviance. With one observed day nothing can be
-validated: the defaults stand (and the period search runs as before); with
-two, one fold of one training day: 7 d cannot be validated. The record of
-what was tried and why goes into the snapshot metadata (compact). The
-winner's predictions on the folds also give the answers' dispersion
-(dispersion.py).
+snapshot (8 clusters with 3 periods: 1,440 B) is not tried: without a
+spatial layer the snapshot stays under 2 KiB with its metadata, and a layer
+adds at most 4,096 int8 cells before compression (16 KiB is the budget). A
+challenger wins when its held-out Poisson deviance (per bin, over the
+observed bins of the test days) is not higher, its held-out RMSD not higher
+by more than `RMSD_SLACK`, and the geometric mean of the two ratios lower
+by at least `MIN_GAIN` (near-ties keep the simpler model), and the blend
+above is not higher. So no choice ever raises the held-out deviance. With
+one observed day nothing can be validated: the defaults stand (and the
+period search runs as before); with two, one fold of one training day: 7 d
+cannot be validated. The record of what was tried and why goes into the
+snapshot metadata (compact). The winner's predictions on the folds also
+give the answers' dispersion (dispersion.py).
 """
 
 from __future__ import annotations
@@ -44,12 +56,13 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from whyte.query.watch import WATCH_BIN_S, DailyWatch
 from whyte.trainer.dispersion import calibrated_dispersion, raw_counts
 from whyte.trainer.domain import DAY_S, Domain
 from whyte.trainer.em import resized
@@ -58,15 +71,18 @@ from whyte.trainer.periods import candidate_periods, strongest_period
 HOUR_S = 3600.0
 WEEK_S = 7 * DAY_S
 CALENDAR_S = (DAY_S, WEEK_S)
+STAGES = ("periods", "clusters", "floor", "poisson", "spatial")
 CLUSTERS = (2, 5, 8)
 FLOOR_S = 3600.0
+SPATIAL_PRIORS = (3.0, 30.0)  # Gamma prior strengths of the spatial layer, in detections
+SHIFT_WEIGHT = 0.2  # the shifted days' share of the blended deviance: a guard, not the goal
 POISSON_ITER = 10
 MAX_FOLDS = 2
 RMSD_SLACK = 0.02
 MIN_GAIN = 0.005
 PARALLEL_MIN = 40_000  # detections: below, two spawned workers cost more than they save
-PARAM_BYTES = 1000  # a candidate's parameters at most: the snapshot stays under 2 KiB
-MAX_ROWS = 6  # tried candidates kept in the record (the snapshot stays under 2 KiB)
+PARAM_BYTES = 1000  # a candidate's mixture parameters at most (2 KiB without a layer)
+MAX_ROWS = 6  # tried candidates kept in the record (a compact record)
 SAMPLE = 20_000  # training detections per fold: candidates are compared, not finished
 
 Progress = Callable[[str], None] | None
@@ -82,6 +98,7 @@ class Tools:
     prepare: Callable
     fit_from: Callable
     predicted_histogram: Callable
+    with_layer: Callable
 
 
 _STATE: dict = {}  # the tools (and, in a worker, the folds and options)
@@ -95,6 +112,7 @@ class Structure:
     clusters: int
     time_floor_s: float = 0.0
     poisson_iter: int = 0
+    spatial_prior: float = 0.0  # 0: no spatial layer
 
     def param_bytes(self) -> int:
         """Snapshot bytes of the parameters: float32 means, covariance triangles, weights."""
@@ -109,6 +127,8 @@ class Structure:
             text += f" f{self.time_floor_s / 3600:.3g}h"
         if self.poisson_iter > 0:
             text += f" p{self.poisson_iter}"
+        if self.spatial_prior > 0:
+            text += f" s{self.spatial_prior:g}"
         return text
 
 
@@ -116,11 +136,23 @@ class Structure:
 class Score:
     rmsd: float
     deviance: float  # mean Poisson deviance per observed bin
+    shifted_deviance: float | None = None  # the same on the shifted test days; None: none
+
+    @property
+    def blend(self) -> float:
+        """The deviance a gain is judged on: the in-season one, `SHIFT_WEIGHT` of it the
+        shifted days'."""
+        if self.shifted_deviance is None:
+            return self.deviance
+        return (1.0 - SHIFT_WEIGHT) * self.deviance + SHIFT_WEIGHT * self.shifted_deviance
 
     def beats(self, other: Score) -> bool:
+        """The in-season rule (deviance not higher, RMSD within `RMSD_SLACK`, a gain of
+        `MIN_GAIN`), and no higher blended deviance: the shifted days can veto, never buy."""
         r = self.rmsd / max(other.rmsd, 1e-300)
         d = self.deviance / max(other.deviance, 1e-300)
-        return d <= 1.0 and r <= 1.0 + RMSD_SLACK and math.sqrt(r * d) < 1.0 - MIN_GAIN
+        in_season = d <= 1.0 and r <= 1.0 + RMSD_SLACK and math.sqrt(r * d) < 1.0 - MIN_GAIN
+        return in_season and self.blend <= other.blend
 
 
 @dataclass
@@ -129,6 +161,7 @@ class _Fold:
     test: _Data
     test_day: float  # UTC midnight of the held-out day
     counts: np.ndarray  # (K, nx, ny) raw detections in the test day's bins
+    shifted: list[_Data] = field(default_factory=list)  # the test day moved by each shift
 
 
 def select_structure(
@@ -158,31 +191,40 @@ def select_structure(
     residuals: dict[Structure, np.ndarray] = {}  # on the newest fold's training days
     mixtures: dict[tuple[Structure, int], Any] = {}  # each fold's fitted EM mixture
     predicted: dict[tuple[Structure, int], np.ndarray] = {}  # each fold's held-out counts
+    models: dict[tuple[Structure, int], Any] = {}  # each fold's fitted model
     pool = _pool(folds, work, int(np.asarray(t).size))
     say(f"selection: {len(folds)} fold(s), {1 if pool is None else _workers()} worker(s)")
     try:
 
         def score_all(cands: list[Structure], incumbent: Structure | None = None) -> None:
             fresh = [c for c in cands if c not in tried and c.param_bytes() <= PARAM_BYTES]
+            layered = [c for c in fresh if _layers_on(c, incumbent)]
             jobs = [
                 (c, i, _warm_start(c, incumbent, mixtures.get((incumbent, i))))
                 for c in fresh
+                if c not in layered
                 for i in range(len(folds))
             ]
             if pool is None:
                 results = [_fold_error(c, folds[i], work, start) for c, i, start in jobs]
             else:
                 results = list(pool.map(_task, *zip(*jobs, strict=True)))
+            for c in layered:  # cheap: laid on the incumbent's models, in this process
+                for i, fold in enumerate(folds):
+                    jobs.append((c, i, None))
+                    start = mixtures[(incumbent, i)]
+                    results.append(_layer_error(c, fold, models[(incumbent, i)], start))
             for (c, i, _), result in zip(jobs, results, strict=True):
-                mixtures[(c, i)] = result[4]
-                predicted[(c, i)] = result[5]
+                mixtures[(c, i)], models[(c, i)] = result.mixture, result.model
+                predicted[(c, i)] = result.predicted
             for c in fresh:
                 mine = [r for (cand, _, _), r in zip(jobs, results, strict=True) if cand is c]
                 tried[c] = _combine(mine)
-                residuals[c] = mine[0][3]
+                if mine[0].residual is not None:
+                    residuals[c] = mine[0].residual
                 say(
                     f"selection: {c.label()}: held-out RMSD {tried[c].rmsd:.4g}, "
-                    f"deviance {tried[c].deviance:.4g}"
+                    f"deviance {tried[c].deviance:.4g}, shifted {_shown(tried[c])}"
                 )
 
         best = base
@@ -198,6 +240,7 @@ def select_structure(
                 lambda b: [replace(b, time_floor_s=FLOOR_S - b.time_floor_s)] * bool(b.periods_s),
             ),
             ("poisson", lambda b: [replace(b, poisson_iter=POISSON_ITER)]),
+            ("spatial", lambda b: [replace(b, spatial_prior=a) for a in SPATIAL_PRIORS]),
         ):
             if stage not in opt.select_stages:
                 continue
@@ -222,6 +265,7 @@ def select_structure(
         periods_s=best.periods_s,
         time_floor_s=best.time_floor_s,
         poisson_iter=best.poisson_iter,
+        spatial_prior=best.spatial_prior,
     )
     return chosen, record, mixtures.get((best, 0)), dispersion
 
@@ -297,24 +341,69 @@ def winner(incumbent, challengers: list, scores: dict):
     return min(wins, key=lambda c: (scores[c].deviance, scores[c].rmsd))
 
 
-def _fold_error(cand: Structure, fold: _Fold, work: FitOptions, start=None) -> tuple:
-    """(squared error, deviance, bins) of the candidate fitted on the fold (from `start`,
-    a warm start, if given), on its test day; the fit's residual per training time bin
-    (the next period is sought in it), its EM mixture (its challengers' warm start) and
-    its predicted counts on the test day (the winner's give the dispersion)."""
+@dataclass
+class _FoldResult:
+    """One candidate on one fold: its held-out sums, and what later stages reuse."""
+
+    sq: float  # squared error over the test day's observed bins
+    deviance: float  # Poisson deviance over them
+    bins: int
+    shifted_deviance: float  # over the shifted test days' observed bins
+    shifted_bins: int
+    residual: np.ndarray | None  # per training time bin (the next period is sought in it)
+    mixture: Any  # the EM mixture (its challengers' warm start)
+    model: Any  # the fitted model (a spatial layer is laid on it)
+    predicted: np.ndarray  # its counts on the test day (the winner's give the dispersion)
+
+
+def _fold_error(cand: Structure, fold: _Fold, work: FitOptions, start=None) -> _FoldResult:
+    """The candidate fitted on the fold (from `start`, a warm start, if given), scored on
+    its test day and the shifted copies of it."""
     opt = replace(work, time_floor_s=cand.time_floor_s, poisson_iter=cand.poisson_iter)
     k = min(cand.clusters, fold.train.w.size)
     tools = _STATE["tools"]
     model, _, residual, mixture = tools.fit_from(fold.train, cand.periods_s, k, opt, start)
-    pred = tools.predicted_histogram(model, fold.test)
-    obs = fold.test.hist * fold.test.inside
-    sq = float(np.sum((pred - obs) ** 2))
+    return _held_out(model, fold, tools.predicted_histogram, residual, mixture)
+
+
+def _layers_on(cand: Structure, incumbent: Structure | None) -> bool:
+    """True if the candidate is the incumbent with a spatial layer added."""
     return (
-        sq,
+        incumbent is not None
+        and cand.spatial_prior > 0
+        and incumbent.spatial_prior == 0
+        and replace(cand, spatial_prior=0.0) == incumbent
+    )
+
+
+def _layer_error(cand: Structure, fold: _Fold, model, mixture) -> _FoldResult:
+    """The incumbent's model on the fold with a spatial layer of the candidate's prior
+    (its mixture, the incumbent's, stays the final fit's warm start)."""
+    tools = _STATE["tools"]
+    layered = tools.with_layer(model, fold.train, cand.spatial_prior)
+    return _held_out(layered, fold, tools.predicted_histogram, None, mixture)
+
+
+def _held_out(model, fold: _Fold, predicted_histogram, residual, mixture) -> _FoldResult:
+    """Scored as the final model will answer: with the fold's watch and its fallback."""
+    watched = model.with_watch(DailyWatch.from_spans(fold.train.domain.counted, WATCH_BIN_S))
+    pred = predicted_histogram(watched, fold.test)
+    obs = fold.test.hist * fold.test.inside
+    shifted_dev, shifted_bins = 0.0, 0
+    for day in fold.shifted:
+        shifted_dev += poisson_deviance(
+            predicted_histogram(watched, day), day.hist * day.inside, day.inside
+        )
+        shifted_bins += day.tc.size * int(day.inside.sum())
+    return _FoldResult(
+        float(np.sum((pred - obs) ** 2)),
         poisson_deviance(pred, obs, fold.test.inside),
         fold.test.tc.size * int(fold.test.inside.sum()),
+        shifted_dev,
+        shifted_bins,
         residual,
         mixture,
+        model,
         pred,
     )
 
@@ -326,11 +415,25 @@ def poisson_deviance(pred: np.ndarray, obs: np.ndarray, inside: np.ndarray) -> f
     return float(2.0 * np.sum(term * inside))
 
 
-def _combine(results: list[tuple]) -> Score:
-    sq = sum(r[0] for r in results)
-    dev = sum(r[1] for r in results)
-    bins = max(1, sum(r[2] for r in results))
-    return Score(float(np.sqrt(sq / bins)), float(dev / bins))
+def _combine(results: list[_FoldResult]) -> Score:
+    bins = max(1, sum(r.bins for r in results))
+    shifted_bins = sum(r.shifted_bins for r in results)
+    shifted = sum(r.shifted_deviance for r in results) / shifted_bins if shifted_bins else None
+    return Score(
+        float(np.sqrt(sum(r.sq for r in results) / bins)),
+        float(sum(r.deviance for r in results) / bins),
+        shifted,
+    )
+
+
+def _row(score: Score) -> str:
+    """RMSD/deviance in season, /deviance on the shifted days if they were scored."""
+    text = f"{score.rmsd:.4g}/{score.deviance:.4g}"
+    return text if score.shifted_deviance is None else f"{text}/{score.shifted_deviance:.4g}"
+
+
+def _shown(score: Score) -> str:
+    return "-" if score.shifted_deviance is None else f"{score.shifted_deviance:.4g}"
 
 
 def fold_days(t, w, domain: Domain) -> list[float]:
@@ -380,15 +483,27 @@ def _folds(t, x, y, w, domain: Domain, opt: FitOptions) -> list[_Fold]:
         train_dom = domain.within(np.array([[domain.span[0], start]]))
         test_dom = domain.within(np.array([[start, end]]))
         tt, tx, ty, tw = _thinned(t[train_t], x[train_t], y[train_t], w[train_t], opt.seed)
+        prepare = _STATE["tools"].prepare
+        test_day = (t[test_t], x[test_t], y[test_t], w[test_t])
         try:
-            train = _STATE["tools"].prepare(tt, tx, ty, tw, train_dom, opt)
-            test = _STATE["tools"].prepare(
-                t[test_t], x[test_t], y[test_t], w[test_t], test_dom, opt
-            )
+            train = prepare(tt, tx, ty, tw, train_dom, opt)
+            test = prepare(*test_day, test_dom, opt)
         except ValueError:  # a day with nothing inside the domain's space: no fold
             continue
-        folds.append(_Fold(train, test, start, raw_counts(test, opt.cell_m, opt.bin_s)))
+        shifted = [_shifted_day(test_day, test_dom, shift, opt) for shift in opt.shift_folds_s]
+        counts = raw_counts(test, opt.cell_m, opt.bin_s)
+        folds.append(_Fold(train, test, start, counts, [d for d in shifted if d is not None]))
     return folds
+
+
+def _shifted_day(day: tuple, domain: Domain, shift_s: float, opt: FitOptions) -> _Data | None:
+    """A test day whose crowd came shift_s later (earlier if < 0), under the same watch:
+    the timetable moved, the robot's rounds did not. None if no detection stays watched."""
+    t, x, y, w = day
+    try:
+        return _STATE["tools"].prepare(t + shift_s, x, y, w, domain, opt)
+    except ValueError:
+        return None
 
 
 def _one_day_dispersion(
@@ -441,7 +556,7 @@ def _summary(best, base, tried, folds, opt, stages) -> dict:
     """Compact record: folds, what was tried with its held-out scores, the winner, why."""
     keep = sorted(tried, key=lambda c: tried[c].deviance)[: MAX_ROWS - 2]
     shown = [c for c in tried if c in keep or c in (best, base)]  # in the order tried
-    rows = [f"{c.label()} {tried[c].rmsd:.4g}/{tried[c].deviance:.4g}" for c in shown]
+    rows = [f"{c.label()} {_row(tried[c])}" for c in shown]
     newest = folds[0].train
     not_validated = []
     if WEEK_S not in identifiable_calendar(newest):
