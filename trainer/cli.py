@@ -153,6 +153,7 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
         "as a whyte-store JSON export does, else --config's site.tz, else UTC)",
     )
     parser.add_argument("--config", help="whyte TOML config (its site.tz is the default --tz)")
+    add_set_argument(parser)
     parser.add_argument(
         "--shift",
         type=_signed_duration,
@@ -289,7 +290,7 @@ def _read(path: str, args: argparse.Namespace, bag):
 
 def _evaluation_zone(args: argparse.Namespace, files: list) -> str:
     """--tz, else the one zone the files record, else --config's site.tz (UTC by default)."""
-    from whyte.core.settings import load
+    from whyte.core.settings import load_for
     from whyte.trainer.evaluate import EvaluationError
 
     if args.tz:
@@ -299,7 +300,7 @@ def _evaluation_zone(args: argparse.Namespace, files: list) -> str:
         raise EvaluationError(f"the files record different zones {sorted(recorded)}: give --tz")
     if recorded:
         return recorded.pop()
-    return load(args.config).site.zone.key
+    return load_for(args).site.zone.key
 
 
 def _evaluate_once(train, test, options, progress, out: Path | None, rotation) -> dict:
