@@ -20,128 +20,21 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from whyte.core.settings import ModelSettings
-from whyte.query.disc import DEFAULT_POINTS, disc_covariance, disc_stencil
-from whyte.query.model import WhyteModel, project_time
+from whyte.query.model import WhyteModel
 from whyte.query.watch import WATCH_BIN_S, DailyWatch
+from whyte.trainer.clustering import FitData, fit_from, predicted_histogram, prepare, with_layer
 from whyte.trainer.domain import DAY_S, Domain, _near_mask, merge_spans
-from whyte.trainer.em import (
-    INITS,
-    Mixture,
-    extend,
-    fit_mixture,
-    poisson_refine,
-    posteriors,
-    refine,
-)
+from whyte.trainer.em import Mixture
+from whyte.trainer.options import FitOptions
 from whyte.trainer.periods import candidate_periods, shortlist, strongest_period
-from whyte.trainer.select import STAGES, Tools, select_structure
-from whyte.trainer.spatial import fit_layer
+from whyte.trainer.select import select_structure
 
 Progress = Callable[[str], None] | None
-KEEP_MEMBERSHIPS = 1 << 24  # grid values (128 MiB) up to which one pass serves α and the RMSD
-_MODEL = ModelSettings()  # the `[model]` defaults: one source for the settings and the fit
-
-
-@dataclass(frozen=True)
-class FitOptions:
-    """Hyper-parameters of `fit` (defaults suit people in buildings); those that are settings
-    take their defaults from the `[model]` section's."""
-
-    clusters: int | None = _MODEL.clusters or None  # None: choose on held-out days (cluster_range)
-    cluster_range: tuple[int, int] = (1, 6)
-    min_period_s: float = _MODEL.min_period_s
-    max_period_s: float = _MODEL.max_period_s
-    max_periods: int = _MODEL.max_periods
-    screen: int = 0  # >0: shortlist this many per ranking and pick by RMSD (slower)
-    periods_s: tuple[float, ...] | None = None  # fixed periods: no search
-    offer_periods_s: tuple[float, ...] = ()  # further periods the selection tries (e.g. shifts)
-    disc_diameter_m: float = _MODEL.disc_diameter_m
-    stencil_points: int = DEFAULT_POINTS
-    init: str = _MODEL.init
-    n_init: int = 3  # starts per step; the lowest training RMSD wins
-    cell_m: float = _MODEL.cell_m
-    bin_s: float = _MODEL.bin_s
-    seed: int = _MODEL.seed
-    max_iter: int = 300
-    tol: float = 1e-5
-    reg_covar: float = 1e-6
-    subsample: int | None = 20_000
-    refine_iter: int = (
-        50  # EM iterations on all detections after the subsample (not before poisson_iter)
-    )
-    poisson_iter: int = 0  # Poisson-likelihood iterations over the observed domain (em.py)
-    space: str = "data"  # "data": cells near detections; "bounds": the whole rectangle
-    time_floor_s: float = 0.0  # temporal smoothing floor: least spread of a kernel in time, s
-    spatial_prior: float = 0.0  # >0: a per-cell spatial layer of this Gamma prior (spatial.py)
-    shift_folds_s: tuple[float, ...] = (3600.0, -3600.0)  # the selection's shifted test days
-    select: bool = _MODEL.select  # choose the structure by forward validation (select.py)
-    select_budget_s: float = _MODEL.select_budget_s  # wall-time bound of that search
-    select_stages: tuple[str, ...] = STAGES  # what it varies
-
-    def __post_init__(self) -> None:
-        if self.clusters is not None and (
-            isinstance(self.clusters, bool)
-            or int(self.clusters) != self.clusters
-            or self.clusters < 1
-        ):
-            raise ValueError(f"clusters must be a positive integer or None, got {self.clusters!r}")
-        lo, hi = self.cluster_range
-        if not 1 <= lo <= hi:
-            raise ValueError(
-                f"cluster_range must be (lo, hi) with 1 <= lo <= hi, got {self.cluster_range!r}"
-            )
-        if not 0 < self.min_period_s <= self.max_period_s:
-            raise ValueError("need 0 < min_period_s <= max_period_s")
-        if self.screen < 0:
-            raise ValueError("screen must be >= 0")
-        if self.max_periods < 0:
-            raise ValueError("max_periods must be >= 0")
-        if self.init not in INITS:
-            raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
-        if self.space not in ("data", "bounds"):
-            raise ValueError(f"space must be 'data' or 'bounds', got {self.space!r}")
-        for name in ("cell_m", "bin_s"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0")
-        if not (np.isfinite(self.disc_diameter_m) and self.disc_diameter_m >= 0):
-            raise ValueError("disc_diameter_m must be >= 0")
-        if not (np.isfinite(self.time_floor_s) and self.time_floor_s >= 0):
-            raise ValueError("time_floor_s must be >= 0")
-        if not self.select_budget_s > 0:
-            raise ValueError("select_budget_s must be > 0")
-        if not (np.isfinite(self.spatial_prior) and self.spatial_prior >= 0):
-            raise ValueError("spatial_prior must be >= 0")
-        if not all(np.isfinite(s) and s != 0 for s in self.shift_folds_s):
-            raise ValueError("shift_folds_s must be finite and non-zero")
-        unknown = set(self.select_stages) - set(STAGES)
-        if unknown:
-            raise ValueError(f"select_stages: unknown stage(s) {sorted(unknown)}")
-        if self.periods_s is not None and any(not p > 0 for p in self.periods_s):
-            raise ValueError("periods_s must all be > 0")
-
-
-@dataclass
-class _Data:
-    """A training (or held-out) set laid on its observed bins."""
-
-    t: np.ndarray
-    x: np.ndarray
-    y: np.ndarray
-    w: np.ndarray
-    domain: Domain
-    tc: np.ndarray  # (K,) time-bin centres
-    frac: np.ndarray  # (K,) covered fraction of each bin
-    xc: np.ndarray
-    yc: np.ndarray
-    inside: np.ndarray  # (nx, ny) cells in the spatial domain
-    hist: np.ndarray  # (K, nx, ny) expanded detections per bin
-    dropped: float  # weight outside the domain
 
 
 def fit(
@@ -173,8 +66,7 @@ def _fit(t, x, y, weights, domain, opt: FitOptions, progress: Progress) -> Whyte
     data = prepare(t, x, y, w, domain, opt)
     selection, record, start, dispersion = None, None, None, None
     if opt.select:
-        tools = Tools(prepare, fit_from, predicted_histogram, with_layer)
-        opt, record, start, dispersion = select_structure(t, x, y, w, domain, opt, tools, progress)
+        opt, record, start, dispersion = select_structure(t, x, y, w, domain, opt, progress)
     k = opt.clusters
     if k is None:
         k, selection = choose_clusters(t, x, y, w, domain, opt, progress)
@@ -231,34 +123,8 @@ def validate_detections(t, x, y, weights=None):
     return t, x, y, w
 
 
-def prepare(t, x, y, w, domain: Domain, opt: FitOptions) -> _Data:
-    """Keep the detections inside the domain and histogram them over its bins."""
-    keep = domain.contains_time(t) & domain.in_space(x, y) & (w > 0)
-    dropped = float(w[~keep].sum())
-    t, x, y, w = t[keep], x[keep], y[keep], w[keep]
-    if w.sum() <= 0:
-        raise ValueError("no detection falls inside the observed domain")
-    tc, frac = domain.time_bins(opt.bin_s)
-    xe, ye, inside = domain.cells(opt.cell_m)
-    hist = _histogram(t, x, y, w, tc, xe, ye, opt)
-    return _Data(
-        t,
-        x,
-        y,
-        w,
-        domain,
-        tc,
-        frac,
-        0.5 * (xe[:-1] + xe[1:]),
-        0.5 * (ye[:-1] + ye[1:]),
-        inside,
-        hist,
-        dropped,
-    )
-
-
 def search(
-    data: _Data, k: int, opt: FitOptions, progress: Progress = None, start: Mixture | None = None
+    data: FitData, k: int, opt: FitOptions, progress: Progress = None, start: Mixture | None = None
 ) -> WhyteModel:
     """The iterative period search; returns the model with the lowest RMSD.
 
@@ -308,7 +174,7 @@ def _next_period(data, residual, candidates, periods, k, opt, say) -> float | No
 
 
 def fit_periods(
-    data: _Data, periods: tuple[float, ...], k: int, opt: FitOptions, quick: bool = False
+    data: FitData, periods: tuple[float, ...], k: int, opt: FitOptions, quick: bool = False
 ) -> tuple[WhyteModel, float, np.ndarray]:
     """One clustering step: mixture in space-hypertime, weights over the domain.
 
@@ -321,172 +187,7 @@ def fit_periods(
     return fit_from(data, periods, k, opt, quick=quick)[:3]
 
 
-def fit_from(
-    data: _Data,
-    periods: tuple[float, ...],
-    k: int,
-    opt: FitOptions,
-    start: Mixture | None = None,
-    quick: bool = False,
-) -> tuple[WhyteModel, float, np.ndarray, Mixture]:
-    """`fit_periods`, also returning the EM mixture, and warm-started from `start` if given:
-    a mixture of k components fitted on a prefix of these periods (em.extend), in place of
-    the `n_init` seeded starts."""
-    z = np.column_stack([data.x, data.y, project_time(data.t, periods)])
-    d = z.shape[1]
-    extra = np.zeros((d, d))
-    extra[0, 0] = extra[1, 1] = disc_covariance(opt.disc_diameter_m)
-    floor = hypertime_floor(periods, opt.bin_s, opt.time_floor_s)
-    em_opt = dict(
-        extra_cov=extra, floor=floor, max_iter=opt.max_iter, tol=opt.tol, reg_covar=opt.reg_covar
-    )
-    if start is not None:
-        mix = extend(z, data.w, start, seed=opt.seed, subsample=opt.subsample, **em_opt)
-        best = (*_assemble(data, z, mix, periods, extra, opt), mix)
-    else:
-        best = None
-        for attempt in range(1 if quick else opt.n_init):
-            mix = fit_mixture(
-                z,
-                data.w,
-                k,
-                init=opt.init,
-                seed=opt.seed + 7919 * attempt,
-                n_init=1,
-                subsample=opt.subsample,
-                refine_iter=0,
-                **em_opt,
-            )
-            scored = (*_assemble(data, z, mix, periods, extra, opt), mix)
-            if best is None or scored[1] < best[1]:
-                best = scored
-    if quick:
-        return best
-    mix = best[3]
-    # The Poisson refinement refits the kernels on its own sample of `subsample`
-    # detections: EM-polishing them on all detections first only costs time.
-    if opt.poisson_iter <= 0 and opt.subsample is not None and data.w.size > opt.subsample:
-        em_opt["max_iter"] = opt.refine_iter
-        mix = refine(z, data.w, mix, **em_opt)
-    model, rmsd, residual = _assemble(data, z, mix, periods, extra, opt)
-    if opt.poisson_iter <= 0:
-        return model, rmsd, residual, mix
-    zb, fb = _domain_points(data, periods)
-    zp, wp = _poisson_sample(z, data.w, opt)
-    span = data.domain.span
-    probe = np.arange(span[0], span[1] + 14 * DAY_S, 0.5 * opt.bin_s)  # two weeks past the end
-    means, covs, alpha, _ = poisson_refine(
-        zp,
-        wp,
-        zb,
-        fb,
-        model.means,
-        model.covariances,
-        model.alpha,
-        extra_cov=extra,
-        iters=opt.poisson_iter,
-        seen_h=project_time(data.tc, periods),
-        probe_h=project_time(probe, periods),
-    )
-    return (*_assemble(data, z, mix, periods, extra, opt, (means, covs, alpha)), mix)
-
-
-def _poisson_sample(z: np.ndarray, w: np.ndarray, opt: FitOptions):
-    """The detections the Poisson refinement sees: a weighted sample of `subsample` of them.
-
-    Its Newton steps touch every point many times (line search), which on
-    290,000 detections took a minute; the EM's subsample size carries the
-    same information for a few kernels' moments.
-    """
-    if opt.subsample is None or w.size <= opt.subsample:
-        return z, w
-    rng = np.random.default_rng(opt.seed + 15_485_863)
-    pick = rng.choice(w.size, size=opt.subsample, replace=False, p=w / w.sum())
-    return z[pick], np.full(opt.subsample, w.sum() / opt.subsample)
-
-
-def _domain_points(data: _Data, periods) -> tuple[np.ndarray, np.ndarray]:
-    """Space-hypertime centres of the observed bins and their covered fractions."""
-    gx, gy = np.meshgrid(data.xc, data.yc, indexing="ij")
-    xs, ys = gx[data.inside], gy[data.inside]
-    k = data.tc.size
-    zb = np.column_stack(
-        [np.tile(xs, k), np.tile(ys, k), project_time(np.repeat(data.tc, xs.size), periods)]
-    )
-    return zb, np.repeat(data.frac, xs.size)
-
-
-def _assemble(data: _Data, z, mix, periods, extra, opt: FitOptions, given=None):
-    """Weights α_j = m_j / v_j over the observed domain, then RMSD and residual.
-
-    `given` = (means, covariances, alpha) from the Poisson refinement, whose
-    α already are m_j / v_j with the intensity's own posteriors.
-    """
-    meta = {"loglik": round(float(mix.loglik), 6)}
-    kept: list[np.ndarray] = []  # the memberships, when small enough to keep for the RMSD
-    if given is not None:
-        model = WhyteModel(periods, *given, opt.cell_m, opt.bin_s, meta)
-    else:
-        k = mix.means.shape[0]
-        mass = data.w @ posteriors(z, mix, extra)  # m_j (eq. 7)
-        unit = WhyteModel(periods, mix.means, mix.covariances, np.ones(k), opt.cell_m, opt.bin_s)
-        keep = k * data.tc.size * data.inside.size <= KEEP_MEMBERSHIPS
-        volume = np.zeros(k)
-        for sl in _time_chunks(data):
-            u = unit.component_grid(data.xc, data.yc, data.tc[sl])
-            cover = (data.frac[sl, None, None] * data.inside).ravel()
-            volume += u.reshape(k, -1) @ cover  # v_j (eq. 8)
-            if keep:
-                kept.append(u)
-        alpha = np.where(volume > 0, mass / np.maximum(volume, 1e-300), 0.0)
-        model = WhyteModel(periods, mix.means, mix.covariances, alpha, opt.cell_m, opt.bin_s, meta)
-    sq, residual = 0.0, np.empty(data.tc.size)
-    for i, sl in enumerate(_time_chunks(data)):
-        if kept:
-            dens = np.tensordot(model.alpha, kept[i], axes=1)
-        else:
-            dens = model.grid_density(data.xc, data.yc, data.tc[sl])
-        diff = (dens * data.frac[sl, None, None] - data.hist[sl]) * data.inside
-        sq += float(np.sum(diff * diff))
-        residual[sl] = diff.sum(axis=(1, 2))
-    rmsd = float(np.sqrt(sq / max(1, data.tc.size * int(data.inside.sum()))))
-    return model, rmsd, residual
-
-
-def hypertime_floor(periods, bin_s: float, time_floor_s: float = 0.0) -> np.ndarray:
-    """Per-axis variance floor: no kernel narrower in phase than half a time bin.
-
-    Hypertime points lie on circles, so a component can shrink across its
-    circle without limit and the likelihood grows without bound; a phase
-    resolution of half a bin (2π · bin_s / 2T per period) is all the data
-    can tell anyway. Space needs no floor: the disc kernel is one.
-    `time_floor_s` (the smoothing floor of the structure selection) raises
-    it to a spread of that many seconds, 2π · time_floor_s / T in phase:
-    a crowd that comes an hour later on another day still finds a kernel.
-    """
-    spread_s = max(0.5 * bin_s, time_floor_s)
-    floor = [0.0, 0.0]
-    for period in periods:
-        floor += [(2 * np.pi * spread_s / period) ** 2] * 2
-    return np.asarray(floor)
-
-
-def predicted_histogram(model: WhyteModel, data: _Data) -> np.ndarray:
-    """Model counts on the data's observed bins (K, nx, ny), zero outside the domain."""
-    pred = model.grid_density(data.xc, data.yc, data.tc) * data.frac[:, None, None]
-    return pred * data.inside
-
-
-def with_layer(model: WhyteModel, data: _Data, prior: float) -> WhyteModel:
-    """The model with a spatial layer fitted on the data's watch (trainer/spatial.py)."""
-    observed = np.sum(data.hist * data.inside, axis=0)
-    predicted = np.sum(predicted_histogram(model.with_spatial(None), data), axis=0)
-    origin = (data.domain.bounds[0], data.domain.bounds[2])  # the cell grid's corner
-    layer = fit_layer(observed, predicted, data.inside, origin, model.cell_m, prior)
-    return model.with_spatial(layer)
-
-
-def holdout_rmsd(model: WhyteModel, data: _Data) -> float:
+def holdout_rmsd(model: WhyteModel, data: FitData) -> float:
     diff = (predicted_histogram(model, data) - data.hist) * data.inside
     return float(np.sqrt(np.sum(diff * diff) / max(1, data.tc.size * int(data.inside.sum()))))
 
@@ -534,32 +235,6 @@ def choose_clusters(
 
 
 # -- helpers ------------------------------------------------------------------
-def _histogram(t, x, y, w, tc, xe, ye, opt: FitOptions) -> np.ndarray:
-    """Weight of the expanded detections in each (time bin, cell)."""
-    nk, nx, ny = tc.size, xe.size - 1, ye.size - 1
-    bin_id = np.floor(tc / opt.bin_s).astype(np.int64)
-    det_id = np.floor(t / opt.bin_s).astype(np.int64)
-    k = np.searchsorted(bin_id, det_id)
-    ok_t = (k < nk) & (bin_id[np.minimum(k, nk - 1)] == det_id)
-    dx, dy = disc_stencil(opt.disc_diameter_m, opt.stencil_points)
-    hist = np.zeros(nk * nx * ny)
-    share = w / dx.size
-    for ox, oy in zip(dx, dy, strict=True):
-        i = np.floor((x + ox - xe[0]) / opt.cell_m).astype(np.int64)
-        j = np.floor((y + oy - ye[0]) / opt.cell_m).astype(np.int64)
-        ok = ok_t & (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
-        flat = (k[ok] * nx + i[ok]) * ny + j[ok]
-        hist += np.bincount(flat, weights=share[ok], minlength=hist.size)
-    return hist.reshape(nk, nx, ny)
-
-
-def _time_chunks(data: _Data, budget: int = 1 << 22):
-    per_bin = max(1, data.xc.size * data.yc.size * 3)
-    step = max(1, budget // per_bin)
-    for lo in range(0, data.tc.size, step):
-        yield slice(lo, lo + step)
-
-
 def _with_space(domain: Domain, x, y, opt: FitOptions) -> Domain:
     """Add a cell mask near detections when asked and the domain has none."""
     if opt.space != "data" or domain.space_mask is not None:

@@ -50,28 +50,26 @@ give the answers' dispersion (dispersion.py).
 from __future__ import annotations
 
 import math
-import multiprocessing
 import os
-import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
-from typing import Any
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
+from whyte.query.model import WhyteModel
 from whyte.query.watch import WATCH_BIN_S, DailyWatch
+from whyte.trainer.clustering import FitData, fit_from, predicted_histogram, prepare, with_layer
 from whyte.trainer.dispersion import calibrated_dispersion, raw_counts
 from whyte.trainer.domain import DAY_S, Domain
-from whyte.trainer.em import resized
+from whyte.trainer.em import Mixture, resized
+from whyte.trainer.options import FitOptions
 from whyte.trainer.periods import candidate_periods, strongest_period
+from whyte.trainer.workers import SharedWorkers, can_spawn
 
 HOUR_S = 3600.0
 WEEK_S = 7 * DAY_S
 CALENDAR_S = (DAY_S, WEEK_S)
-STAGES = ("periods", "clusters", "floor", "poisson", "spatial")
 CLUSTERS = (2, 5, 8)
 FLOOR_S = 3600.0
 SPATIAL_PRIORS = (3.0, 30.0)  # Gamma prior strengths of the spatial layer, in detections
@@ -86,22 +84,6 @@ MAX_ROWS = 6  # tried candidates kept in the record (a compact record)
 SAMPLE = 20_000  # training detections per fold: candidates are compared, not finished
 
 Progress = Callable[[str], None] | None
-FitOptions = Any  # trainer.fit's; this module cannot import it (fit imports this one)
-_Data = Any
-
-
-@dataclass(frozen=True)
-class Tools:
-    """The fit's machinery the selection runs, handed over by `trainer.fit` (which imports
-    this module, so this one cannot import it back)."""
-
-    prepare: Callable
-    fit_from: Callable
-    predicted_histogram: Callable
-    with_layer: Callable
-
-
-_STATE: dict = {}  # the tools (and, in a worker, the folds and options)
 
 
 @dataclass(frozen=True)
@@ -157,20 +139,19 @@ class Score:
 
 @dataclass
 class _Fold:
-    train: _Data
-    test: _Data
+    train: FitData
+    test: FitData
     test_day: float  # UTC midnight of the held-out day
     counts: np.ndarray  # (K, nx, ny) raw detections in the test day's bins
-    shifted: list[_Data] = field(default_factory=list)  # the test day moved by each shift
+    shifted: list[FitData] = field(default_factory=list)  # the test day moved by each shift
 
 
 def select_structure(
-    t, x, y, w, domain: Domain, opt: FitOptions, tools: Tools, progress: Progress = None
-) -> tuple[FitOptions, dict, Any, float | None]:
+    t, x, y, w, domain: Domain, opt: FitOptions, progress: Progress = None
+) -> tuple[FitOptions, dict, Mixture | None, float | None]:
     """The options of the chosen structure, the record of the choice, the winner's EM
     mixture on the newest fold (the final fit's warm start; None if nothing was fitted),
     and the dispersion of the winner's held-out counts (None: not measured)."""
-    _STATE["tools"] = tools
     say = progress or (lambda _line: None)
     started = time.perf_counter()
     deadline = started + opt.select_budget_s
@@ -189,10 +170,10 @@ def select_structure(
         )
     tried: dict[Structure, Score] = {}
     residuals: dict[Structure, np.ndarray] = {}  # on the newest fold's training days
-    mixtures: dict[tuple[Structure, int], Any] = {}  # each fold's fitted EM mixture
+    mixtures: dict[tuple[Structure, int], Mixture] = {}  # each fold's fitted EM mixture
     predicted: dict[tuple[Structure, int], np.ndarray] = {}  # each fold's held-out counts
-    models: dict[tuple[Structure, int], Any] = {}  # each fold's fitted model
-    pool = _pool(folds, work, int(np.asarray(t).size))
+    models: dict[tuple[Structure, int], WhyteModel] = {}  # each fold's fitted model
+    pool = _pool(folds, work, int(np.asarray(t).size), say)
     say(f"selection: {len(folds)} fold(s), {1 if pool is None else _workers()} worker(s)")
     try:
 
@@ -208,7 +189,7 @@ def select_structure(
             if pool is None:
                 results = [_fold_error(c, folds[i], work, start) for c, i, start in jobs]
             else:
-                results = list(pool.map(_task, *zip(*jobs, strict=True)))
+                results = pool.map(jobs)
             for c in layered:  # cheap: laid on the incumbent's models, in this process
                 for i, fold in enumerate(folds):
                     jobs.append((c, i, None))
@@ -251,7 +232,7 @@ def select_structure(
             best = _challenge(best, make(best), tried, score_all)
     finally:
         if pool is not None:
-            pool.shutdown(cancel_futures=True)
+            pool.close()
     record.update(_summary(best, base, tried, folds, opt, stages))
     dispersion = calibrated_dispersion(
         [(predicted[(best, i)], fold.counts) for i, fold in enumerate(folds)]
@@ -287,7 +268,7 @@ def _period_stage(best, newest, work, tried, residuals, score_all, deadline) -> 
 
 
 def _proposals(
-    best: Structure, residual: np.ndarray, train: _Data, opt: FitOptions
+    best: Structure, residual: np.ndarray, train: FitData, opt: FitOptions
 ) -> list[tuple[float, ...]]:
     """The search's next period in the incumbent's residual on the newest fold's training
     days (kept from its scoring), and the calendar ones."""
@@ -303,7 +284,7 @@ def _proposals(
     return [(*best.periods_s, p) for p in fresh]
 
 
-def identifiable_calendar(data: _Data) -> list[float]:
+def identifiable_calendar(data: FitData) -> list[float]:
     """Calendar periods these training days can identify: 24 h always, 7 d over a week."""
     span = data.domain.span
     return [p for p in CALENDAR_S if p <= DAY_S or span[1] - span[0] >= p - 1.0]
@@ -351,8 +332,8 @@ class _FoldResult:
     shifted_deviance: float  # over the shifted test days' observed bins
     shifted_bins: int
     residual: np.ndarray | None  # per training time bin (the next period is sought in it)
-    mixture: Any  # the EM mixture (its challengers' warm start)
-    model: Any  # the fitted model (a spatial layer is laid on it)
+    mixture: Mixture  # the EM mixture (its challengers' warm start)
+    model: WhyteModel  # the fitted model (a spatial layer is laid on it)
     predicted: np.ndarray  # its counts on the test day (the winner's give the dispersion)
 
 
@@ -361,9 +342,8 @@ def _fold_error(cand: Structure, fold: _Fold, work: FitOptions, start=None) -> _
     its test day and the shifted copies of it."""
     opt = replace(work, time_floor_s=cand.time_floor_s, poisson_iter=cand.poisson_iter)
     k = min(cand.clusters, fold.train.w.size)
-    tools = _STATE["tools"]
-    model, _, residual, mixture = tools.fit_from(fold.train, cand.periods_s, k, opt, start)
-    return _held_out(model, fold, tools.predicted_histogram, residual, mixture)
+    model, _, residual, mixture = fit_from(fold.train, cand.periods_s, k, opt, start)
+    return _held_out(model, fold, residual, mixture)
 
 
 def _layers_on(cand: Structure, incumbent: Structure | None) -> bool:
@@ -379,12 +359,11 @@ def _layers_on(cand: Structure, incumbent: Structure | None) -> bool:
 def _layer_error(cand: Structure, fold: _Fold, model, mixture) -> _FoldResult:
     """The incumbent's model on the fold with a spatial layer of the candidate's prior
     (its mixture, the incumbent's, stays the final fit's warm start)."""
-    tools = _STATE["tools"]
-    layered = tools.with_layer(model, fold.train, cand.spatial_prior)
-    return _held_out(layered, fold, tools.predicted_histogram, None, mixture)
+    layered = with_layer(model, fold.train, cand.spatial_prior)
+    return _held_out(layered, fold, None, mixture)
 
 
-def _held_out(model, fold: _Fold, predicted_histogram, residual, mixture) -> _FoldResult:
+def _held_out(model: WhyteModel, fold: _Fold, residual, mixture) -> _FoldResult:
     """Scored as the final model will answer: with the fold's watch and its fallback."""
     watched = model.with_watch(DailyWatch.from_spans(fold.train.domain.counted, WATCH_BIN_S))
     pred = predicted_histogram(watched, fold.test)
@@ -483,7 +462,6 @@ def _folds(t, x, y, w, domain: Domain, opt: FitOptions) -> list[_Fold]:
         train_dom = domain.within(np.array([[domain.span[0], start]]))
         test_dom = domain.within(np.array([[start, end]]))
         tt, tx, ty, tw = _thinned(t[train_t], x[train_t], y[train_t], w[train_t], opt.seed)
-        prepare = _STATE["tools"].prepare
         test_day = (t[test_t], x[test_t], y[test_t], w[test_t])
         try:
             train = prepare(tt, tx, ty, tw, train_dom, opt)
@@ -496,12 +474,12 @@ def _folds(t, x, y, w, domain: Domain, opt: FitOptions) -> list[_Fold]:
     return folds
 
 
-def _shifted_day(day: tuple, domain: Domain, shift_s: float, opt: FitOptions) -> _Data | None:
+def _shifted_day(day: tuple, domain: Domain, shift_s: float, opt: FitOptions) -> FitData | None:
     """A test day whose crowd came shift_s later (earlier if < 0), under the same watch:
     the timetable moved, the robot's rounds did not. None if no detection stays watched."""
     t, x, y, w = day
     try:
-        return _STATE["tools"].prepare(t + shift_s, x, y, w, domain, opt)
+        return prepare(t + shift_s, x, y, w, domain, opt)
     except ValueError:
         return None
 
@@ -514,10 +492,9 @@ def _one_day_dispersion(
     fold = _interleaved_fold(t, x, y, w, domain, work)
     if fold is None:
         return None
-    tools = _STATE["tools"]
     k = min(base.clusters, fold.train.w.size)
-    model = tools.fit_from(fold.train, base.periods_s, k, work)[0]
-    return calibrated_dispersion([(tools.predicted_histogram(model, fold.test), fold.counts)])
+    model = fit_from(fold.train, base.periods_s, k, work)[0]
+    return calibrated_dispersion([(predicted_histogram(model, fold.test), fold.counts)])
 
 
 def _interleaved_fold(t, x, y, w, domain: Domain, opt: FitOptions) -> _Fold | None:
@@ -530,7 +507,7 @@ def _interleaved_fold(t, x, y, w, domain: Domain, opt: FitOptions) -> _Fold | No
         part = domain.within(spans)
         keep = part.contains_time(t)
         try:
-            halves.append(_STATE["tools"].prepare(t[keep], x[keep], y[keep], w[keep], part, opt))
+            halves.append(prepare(t[keep], x[keep], y[keep], w[keep], part, opt))
         except ValueError:  # no detection in this half
             return None
     train, test = halves
@@ -586,39 +563,24 @@ def _workers() -> int:
 
 
 # -- the worker pool: candidates are independent -------------------------------------
-def _pool(folds: list[_Fold], work: FitOptions, size: int) -> ProcessPoolExecutor | None:
-    """Two spawned workers holding the folds, or None (serial) for small data or one core.
+def _pool(folds: list[_Fold], work: FitOptions, size: int, say) -> SharedWorkers | None:
+    """Two spawned workers holding the folds, or None (serial): small data, one core, or a
+    main script that spawned workers would run again (`workers.can_spawn`).
 
-    Spawn, never fork: the trainer service fits in a worker it spawned after
-    its zenoh session opened, and a fork would copy that session's threads.
     Threads measured no faster than serial here (the EM's arrays are small:
     the GIL, not numpy, bounds them).
     """
     if _workers() < 2 or size < PARALLEL_MIN:
         return None
-    return ProcessPoolExecutor(
-        max_workers=_workers(),
-        mp_context=multiprocessing.get_context("spawn"),
-        initializer=_init_worker,
-        initargs=(folds, work, os.getpid(), _STATE["tools"]),
-    )
+    if not can_spawn():
+        say("selection: serial (the main script calls the fit outside `if __name__ == '__main__'`)")
+        return None
+    return SharedWorkers(_task, (folds, work), _workers())
 
 
-def _init_worker(folds: list[_Fold], work: FitOptions, parent: int, tools: Tools) -> None:
-    limits = threadpool_limits(limits=1, user_api="blas")
-    _STATE.update(folds=folds, work=work, tools=tools, limits=limits)
-    threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
-
-
-def _exit_with_parent(parent: int) -> None:
-    """A worker whose parent was killed (a stopped trainer) ends instead of lingering."""
-    while os.getppid() == parent:
-        time.sleep(1.0)
-    os._exit(0)
-
-
-def _task(cand: Structure, fold: int, start) -> tuple:
-    return _fold_error(cand, _STATE["folds"][fold], _STATE["work"], start)
+def _task(shared: tuple[list[_Fold], FitOptions], cand: Structure, fold: int, start) -> _FoldResult:
+    folds, work = shared
+    return _fold_error(cand, folds[fold], work, start)
 
 
 def _sig(value: float) -> float:

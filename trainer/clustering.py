@@ -1,0 +1,259 @@
+"""One clustering step of the fit: a given structure fitted to prepared data.
+
+`prepare` lays detections on the observed bins of their domain (`FitData`);
+`fit_from` fits a mixture of k components in the space-hypertime of given
+periods, its weights α_j = m_j / v_j over the observed domain (eq. 7, 8),
+its RMSD (eq. 6) and residual per time bin; `predicted_histogram` is a
+model's counts on held-out bins. The period search (`fit.py`) and the
+structure selection (`select.py`) both run these steps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from whyte.query.disc import disc_covariance, disc_stencil
+from whyte.query.model import WhyteModel, project_time
+from whyte.trainer.domain import DAY_S, Domain
+from whyte.trainer.em import Mixture, extend, fit_mixture, poisson_refine, posteriors, refine
+from whyte.trainer.options import FitOptions
+from whyte.trainer.spatial import fit_layer
+
+KEEP_MEMBERSHIPS = 1 << 24  # grid values (128 MiB) up to which one pass serves α and the RMSD
+
+
+@dataclass
+class FitData:
+    """A training (or held-out) set laid on its observed bins."""
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    w: np.ndarray
+    domain: Domain
+    tc: np.ndarray  # (K,) time-bin centres
+    frac: np.ndarray  # (K,) covered fraction of each bin
+    xc: np.ndarray
+    yc: np.ndarray
+    inside: np.ndarray  # (nx, ny) cells in the spatial domain
+    hist: np.ndarray  # (K, nx, ny) expanded detections per bin
+    dropped: float  # weight outside the domain
+
+
+def prepare(t, x, y, w, domain: Domain, opt: FitOptions) -> FitData:
+    """Keep the detections inside the domain and histogram them over its bins."""
+    keep = domain.contains_time(t) & domain.in_space(x, y) & (w > 0)
+    dropped = float(w[~keep].sum())
+    t, x, y, w = t[keep], x[keep], y[keep], w[keep]
+    if w.sum() <= 0:
+        raise ValueError("no detection falls inside the observed domain")
+    tc, frac = domain.time_bins(opt.bin_s)
+    xe, ye, inside = domain.cells(opt.cell_m)
+    hist = _histogram(t, x, y, w, tc, xe, ye, opt)
+    return FitData(
+        t,
+        x,
+        y,
+        w,
+        domain,
+        tc,
+        frac,
+        0.5 * (xe[:-1] + xe[1:]),
+        0.5 * (ye[:-1] + ye[1:]),
+        inside,
+        hist,
+        dropped,
+    )
+
+
+def fit_from(
+    data: FitData,
+    periods: tuple[float, ...],
+    k: int,
+    opt: FitOptions,
+    start: Mixture | None = None,
+    quick: bool = False,
+) -> tuple[WhyteModel, float, np.ndarray, Mixture]:
+    """`fit_periods`, also returning the EM mixture, and warm-started from `start` if given:
+    a mixture of k components fitted on a prefix of these periods (em.extend), in place of
+    the `n_init` seeded starts."""
+    z = np.column_stack([data.x, data.y, project_time(data.t, periods)])
+    d = z.shape[1]
+    extra = np.zeros((d, d))
+    extra[0, 0] = extra[1, 1] = disc_covariance(opt.disc_diameter_m)
+    floor = hypertime_floor(periods, opt.bin_s, opt.time_floor_s)
+    em_opt = dict(
+        extra_cov=extra, floor=floor, max_iter=opt.max_iter, tol=opt.tol, reg_covar=opt.reg_covar
+    )
+    if start is not None:
+        mix = extend(z, data.w, start, seed=opt.seed, subsample=opt.subsample, **em_opt)
+        best = (*_assemble(data, z, mix, periods, extra, opt), mix)
+    else:
+        best = None
+        for attempt in range(1 if quick else opt.n_init):
+            mix = fit_mixture(
+                z,
+                data.w,
+                k,
+                init=opt.init,
+                seed=opt.seed + 7919 * attempt,
+                n_init=1,
+                subsample=opt.subsample,
+                refine_iter=0,
+                **em_opt,
+            )
+            scored = (*_assemble(data, z, mix, periods, extra, opt), mix)
+            if best is None or scored[1] < best[1]:
+                best = scored
+    if quick:
+        return best
+    mix = best[3]
+    # The Poisson refinement refits the kernels on its own sample of `subsample`
+    # detections: EM-polishing them on all detections first only costs time.
+    if opt.poisson_iter <= 0 and opt.subsample is not None and data.w.size > opt.subsample:
+        em_opt["max_iter"] = opt.refine_iter
+        mix = refine(z, data.w, mix, **em_opt)
+    model, rmsd, residual = _assemble(data, z, mix, periods, extra, opt)
+    if opt.poisson_iter <= 0:
+        return model, rmsd, residual, mix
+    zb, fb = _domain_points(data, periods)
+    zp, wp = _poisson_sample(z, data.w, opt)
+    span = data.domain.span
+    probe = np.arange(span[0], span[1] + 14 * DAY_S, 0.5 * opt.bin_s)  # two weeks past the end
+    means, covs, alpha, _ = poisson_refine(
+        zp,
+        wp,
+        zb,
+        fb,
+        model.means,
+        model.covariances,
+        model.alpha,
+        extra_cov=extra,
+        iters=opt.poisson_iter,
+        seen_h=project_time(data.tc, periods),
+        probe_h=project_time(probe, periods),
+    )
+    return (*_assemble(data, z, mix, periods, extra, opt, (means, covs, alpha)), mix)
+
+
+def _poisson_sample(z: np.ndarray, w: np.ndarray, opt: FitOptions):
+    """The detections the Poisson refinement sees: a weighted sample of `subsample` of them.
+
+    Its Newton steps touch every point many times (line search), which on
+    290,000 detections took a minute; the EM's subsample size carries the
+    same information for a few kernels' moments.
+    """
+    if opt.subsample is None or w.size <= opt.subsample:
+        return z, w
+    rng = np.random.default_rng(opt.seed + 15_485_863)
+    pick = rng.choice(w.size, size=opt.subsample, replace=False, p=w / w.sum())
+    return z[pick], np.full(opt.subsample, w.sum() / opt.subsample)
+
+
+def _domain_points(data: FitData, periods) -> tuple[np.ndarray, np.ndarray]:
+    """Space-hypertime centres of the observed bins and their covered fractions."""
+    gx, gy = np.meshgrid(data.xc, data.yc, indexing="ij")
+    xs, ys = gx[data.inside], gy[data.inside]
+    k = data.tc.size
+    zb = np.column_stack(
+        [np.tile(xs, k), np.tile(ys, k), project_time(np.repeat(data.tc, xs.size), periods)]
+    )
+    return zb, np.repeat(data.frac, xs.size)
+
+
+def _assemble(data: FitData, z, mix, periods, extra, opt: FitOptions, given=None):
+    """Weights α_j = m_j / v_j over the observed domain, then RMSD and residual.
+
+    `given` = (means, covariances, alpha) from the Poisson refinement, whose
+    α already are m_j / v_j with the intensity's own posteriors.
+    """
+    meta = {"loglik": round(float(mix.loglik), 6)}
+    kept: list[np.ndarray] = []  # the memberships, when small enough to keep for the RMSD
+    if given is not None:
+        model = WhyteModel(periods, *given, opt.cell_m, opt.bin_s, meta)
+    else:
+        k = mix.means.shape[0]
+        mass = data.w @ posteriors(z, mix, extra)  # m_j (eq. 7)
+        unit = WhyteModel(periods, mix.means, mix.covariances, np.ones(k), opt.cell_m, opt.bin_s)
+        keep = k * data.tc.size * data.inside.size <= KEEP_MEMBERSHIPS
+        volume = np.zeros(k)
+        for sl in _time_chunks(data):
+            u = unit.component_grid(data.xc, data.yc, data.tc[sl])
+            cover = (data.frac[sl, None, None] * data.inside).ravel()
+            volume += u.reshape(k, -1) @ cover  # v_j (eq. 8)
+            if keep:
+                kept.append(u)
+        alpha = np.where(volume > 0, mass / np.maximum(volume, 1e-300), 0.0)
+        model = WhyteModel(periods, mix.means, mix.covariances, alpha, opt.cell_m, opt.bin_s, meta)
+    sq, residual = 0.0, np.empty(data.tc.size)
+    for i, sl in enumerate(_time_chunks(data)):
+        if kept:
+            dens = np.tensordot(model.alpha, kept[i], axes=1)
+        else:
+            dens = model.grid_density(data.xc, data.yc, data.tc[sl])
+        diff = (dens * data.frac[sl, None, None] - data.hist[sl]) * data.inside
+        sq += float(np.sum(diff * diff))
+        residual[sl] = diff.sum(axis=(1, 2))
+    rmsd = float(np.sqrt(sq / max(1, data.tc.size * int(data.inside.sum()))))
+    return model, rmsd, residual
+
+
+def hypertime_floor(periods, bin_s: float, time_floor_s: float = 0.0) -> np.ndarray:
+    """Per-axis variance floor: no kernel narrower in phase than half a time bin.
+
+    Hypertime points lie on circles, so a component can shrink across its
+    circle without limit and the likelihood grows without bound; a phase
+    resolution of half a bin (2π · bin_s / 2T per period) is all the data
+    can tell anyway. Space needs no floor: the disc kernel is one.
+    `time_floor_s` (the smoothing floor of the structure selection) raises
+    it to a spread of that many seconds, 2π · time_floor_s / T in phase:
+    a crowd that comes an hour later on another day still finds a kernel.
+    """
+    spread_s = max(0.5 * bin_s, time_floor_s)
+    floor = [0.0, 0.0]
+    for period in periods:
+        floor += [(2 * np.pi * spread_s / period) ** 2] * 2
+    return np.asarray(floor)
+
+
+def predicted_histogram(model: WhyteModel, data: FitData) -> np.ndarray:
+    """Model counts on the data's observed bins (K, nx, ny), zero outside the domain."""
+    pred = model.grid_density(data.xc, data.yc, data.tc) * data.frac[:, None, None]
+    return pred * data.inside
+
+
+def with_layer(model: WhyteModel, data: FitData, prior: float) -> WhyteModel:
+    """The model with a spatial layer fitted on the data's watch (trainer/spatial.py)."""
+    observed = np.sum(data.hist * data.inside, axis=0)
+    predicted = np.sum(predicted_histogram(model.with_spatial(None), data), axis=0)
+    origin = (data.domain.bounds[0], data.domain.bounds[2])  # the cell grid's corner
+    layer = fit_layer(observed, predicted, data.inside, origin, model.cell_m, prior)
+    return model.with_spatial(layer)
+
+
+def _histogram(t, x, y, w, tc, xe, ye, opt: FitOptions) -> np.ndarray:
+    """Weight of the expanded detections in each (time bin, cell)."""
+    nk, nx, ny = tc.size, xe.size - 1, ye.size - 1
+    bin_id = np.floor(tc / opt.bin_s).astype(np.int64)
+    det_id = np.floor(t / opt.bin_s).astype(np.int64)
+    k = np.searchsorted(bin_id, det_id)
+    ok_t = (k < nk) & (bin_id[np.minimum(k, nk - 1)] == det_id)
+    dx, dy = disc_stencil(opt.disc_diameter_m, opt.stencil_points)
+    hist = np.zeros(nk * nx * ny)
+    share = w / dx.size
+    for ox, oy in zip(dx, dy, strict=True):
+        i = np.floor((x + ox - xe[0]) / opt.cell_m).astype(np.int64)
+        j = np.floor((y + oy - ye[0]) / opt.cell_m).astype(np.int64)
+        ok = ok_t & (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+        flat = (k[ok] * nx + i[ok]) * ny + j[ok]
+        hist += np.bincount(flat, weights=share[ok], minlength=hist.size)
+    return hist.reshape(nk, nx, ny)
+
+
+def _time_chunks(data: FitData, budget: int = 1 << 22):
+    per_bin = max(1, data.xc.size * data.yc.size * 3)
+    step = max(1, budget // per_bin)
+    for lo in range(0, data.tc.size, step):
+        yield slice(lo, lo + step)
