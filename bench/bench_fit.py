@@ -236,7 +236,7 @@ def main(argv=None) -> int:
 
         threadpool_limits(limits=1, user_api="blas")  # as fit() does
         masked = fit_domain(model, domain, det)
-        bench_stability(det, masked, tuple(model.periods_s), args.seeds, FitOptions().n_init)
+        bench_stability(det, masked, tuple(model.periods_), args.seeds, FitOptions().n_init)
         for n_init in (1, 3):
             bench_stability(det, masked, (86_400.0, 604_800.0), args.seeds, n_init)
     print(

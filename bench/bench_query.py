@@ -213,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "snapshot_bytes": len(data),
         "clusters": model.n_clusters,
-        "periods_h": [p / 3600 for p in model.periods_s],
+        "periods_h": [p / 3600 for p in model.periods_],
         "in_process": in_process(data, args.repeat),
     }
     if not args.no_zenoh:

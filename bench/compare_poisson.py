@@ -158,7 +158,7 @@ def run_case(case: Case, k: int, iters: list[int], repeats: int) -> list[dict]:
                 "dev": poisson_deviance(pred, test.hist * test.inside, test.inside) / bins,
                 "rmsd": holdout_rmsd(model, test),
                 "s": statistics.median(times),
-                "alpha_max": float(np.max(model.alpha)),
+                "alpha_max": float(np.max(model.alphas_)),
             }
         )
     return rows

@@ -314,14 +314,14 @@ def run_info(ctx: Context) -> dict[str, Any]:
     model, meta = ctx.model, dict(ctx.model.metadata)
     clusters = []
     for j in range(model.n_clusters):
-        sd = np.sqrt(np.diag(model.covariances[j])[:2])
+        sd = np.sqrt(np.diag(model.covariances_[j])[:2])
         clusters.append(
             {
-                "x_m": float(model.means[j, 0]),
-                "y_m": float(model.means[j, 1]),
+                "x_m": float(model.means_[j, 0]),
+                "y_m": float(model.means_[j, 1]),
                 "sd_x_m": float(sd[0]),
                 "sd_y_m": float(sd[1]),
-                "weight": float(model.alpha[j]),
+                "weight": float(model.alphas_[j]),
             }
         )
     span = _training_span(meta)
@@ -344,7 +344,7 @@ def run_info(ctx: Context) -> dict[str, Any]:
             "end": ctx.iso(span[1]),
             "days": (span[1] - span[0]) / 86400.0,
         },
-        "periods_s": [float(p) for p in model.periods_s],
+        "periods_s": [float(p) for p in model.periods_],
         "clusters": clusters,
         "cell_m": model.cell_m,
         "bin_s": model.bin_s,

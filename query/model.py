@@ -49,6 +49,11 @@ class WhyteModel:
     spatial : optional per-cell factors under the mixture (query/spatial.py); None: none.
     watch : optional hours of day the training watched, and the fallback just outside
         them (query/watch.py); None: the mixture alone everywhere.
+
+    Attributes
+    ----------
+    periods_, means_, covariances_, alphas_ : the parameters above, read-only
+        arrays, under the names `WhyteEstimator` gives them after ``fit``.
     """
 
     def __init__(
@@ -92,7 +97,7 @@ class WhyteModel:
             raise ValueError("covariances must be symmetric")
         if not (float(cell_m) > 0 and float(bin_s) > 0):
             raise ValueError(f"cell_m and bin_s must be > 0, got {cell_m}, {bin_s}")
-        self.periods_s, self.means, self.covariances, self.alpha = periods, means, covs, alpha
+        self.periods_, self.means_, self.covariances_, self.alphas_ = periods, means, covs, alpha
         self.cell_m, self.bin_s = float(cell_m), float(bin_s)
         self.metadata = dict(metadata or {})
         self.spatial = _checked(spatial, SpatialLayer, "spatial")
@@ -121,11 +126,11 @@ class WhyteModel:
     # -- shape ----------------------------------------------------------------
     @property
     def n_clusters(self) -> int:
-        return int(self.means.shape[0])
+        return int(self.means_.shape[0])
 
     @property
     def n_periods(self) -> int:
-        return int(self.periods_s.size)
+        return int(self.periods_.size)
 
     @property
     def basic_volume_m2_s(self) -> float:
@@ -133,7 +138,7 @@ class WhyteModel:
         return self.cell_m**2 * self.bin_s
 
     def __repr__(self) -> str:
-        hours = ", ".join(f"{p / 3600:g} h" for p in self.periods_s)
+        hours = ", ".join(f"{p / 3600:g} h" for p in self.periods_)
         return (
             f"WhyteModel(clusters={self.n_clusters}, periods=[{hours}], "
             f"cell_m={self.cell_m:g}, bin_s={self.bin_s:g})"
@@ -142,7 +147,7 @@ class WhyteModel:
     # -- projection -----------------------------------------------------------
     def project_time(self, t) -> np.ndarray:
         """Hypertime coordinates of times t: shape t.shape + (2p,)."""
-        return project_time(t, self.periods_s)
+        return project_time(t, self.periods_)
 
     def project(self, x, y, t) -> np.ndarray:
         """Space-hypertime vectors of (x, y, t) (broadcast): shape + (2 + 2p,)."""
@@ -168,7 +173,7 @@ class WhyteModel:
 
     def _density_chunked(self, x, y, t) -> np.ndarray:
         out = np.empty(x.size)
-        step = max(1, _CHUNK // (4 * self.means.shape[1]))
+        step = max(1, _CHUNK // (4 * self.means_.shape[1]))
         for lo in range(0, x.size, step):
             out[lo : lo + step] = self._density_flat(
                 x[lo : lo + step], y[lo : lo + step], t[lo : lo + step]
@@ -180,12 +185,12 @@ class WhyteModel:
         return self.density(x, y, t) / self._volume_m2_h
 
     def _density_flat(self, x, y, t) -> np.ndarray:
-        z = np.column_stack([x, y, project_time(t, self.periods_s)])
+        z = np.column_stack([x, y, project_time(t, self.periods_)])
         total = np.zeros(x.size)
         for j in range(self.n_clusters):
-            diff = z - self.means[j]
+            diff = z - self.means_[j]
             maha = np.einsum("nd,de,ne->n", diff, self._precisions[j], diff)
-            total += self.alpha[j] * np.exp(-0.5 * maha)
+            total += self.alphas_[j] * np.exp(-0.5 * maha)
         if self.spatial is not None:
             total *= self.spatial.at(x, y)
         return total
@@ -217,14 +222,14 @@ class WhyteModel:
         """Memberships u_j (without α_j) on the grid xc × yc at times tc: (c, nt, nx, ny)."""
         xc, yc, tc = (np.asarray(a, dtype=float).ravel() for a in (xc, yc, tc))
         _check_finite(xc, yc, tc)
-        h = project_time(tc, self.periods_s)
+        h = project_time(tc, self.periods_)
         return np.stack([self._membership_grid(j, xc, yc, h) for j in range(self.n_clusters)])
 
     def _grid_density_chunk(self, xc, yc, tc) -> np.ndarray:
         out = np.zeros((tc.size, xc.size, yc.size))
-        h = project_time(tc, self.periods_s)
+        h = project_time(tc, self.periods_)
         for j in range(self.n_clusters):
-            out += self.alpha[j] * self._membership_grid(j, xc, yc, h)
+            out += self.alphas_[j] * self._membership_grid(j, xc, yc, h)
         return out
 
     def _membership_grid(self, j: int, xc, yc, h) -> np.ndarray:
@@ -240,7 +245,7 @@ class WhyteModel:
 
     def _time_factor(self, j: int, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """log time factor (nt,) and conditional spatial centre (nt, 2) of cluster j."""
-        mu = self.means[j]
+        mu = self.means_[j]
         if self.n_periods == 0:
             return np.zeros(h.shape[0]), np.broadcast_to(mu[:2], (h.shape[0], 2))
         dh = h - mu[2:]
@@ -329,21 +334,21 @@ class WhyteModel:
         return self.cell_m**2 * self.bin_s / 3600.0
 
     def _prepare(self) -> None:
-        _c, d = self.means.shape
+        _c, d = self.means_.shape
         try:
-            np.linalg.cholesky(self.covariances)
+            np.linalg.cholesky(self.covariances_)
         except np.linalg.LinAlgError:
             raise ValueError("covariances must be positive definite") from None
-        self._precisions = np.linalg.inv(self.covariances)
+        self._precisions = np.linalg.inv(self.covariances_)
         self._precisions = 0.5 * (self._precisions + np.swapaxes(self._precisions, 1, 2))
         lss = self._precisions[:, :2, :2]
         self._spatial_precision = np.stack([lss[:, 0, 0], lss[:, 0, 1], lss[:, 1, 1]], axis=1)
         cond_var = np.linalg.inv(lss)
         self._sigma_space_min = float(np.sqrt(np.min(np.linalg.eigvalsh(cond_var))))
         if d > 2:
-            s_hh = self.covariances[:, 2:, 2:]
+            s_hh = self.covariances_[:, 2:, 2:]
             self._hyper_precision = np.linalg.inv(s_hh)
-            self._gain = self.covariances[:, :2, 2:] @ self._hyper_precision  # Σ_sh Σ_hh⁻¹
+            self._gain = self.covariances_[:, :2, 2:] @ self._hyper_precision  # Σ_sh Σ_hh⁻¹
             # The time scale on which a kernel changes at a fixed place: its
             # hypertime width, or the time its spatial centre takes to move by
             # its spatial width (the centre moves with gain Σ_sh Σ_hh⁻¹).
@@ -353,7 +358,7 @@ class WhyteModel:
             self._sigma_hyper_min = float(
                 np.min(np.minimum(sigma_h, sigma_s / np.maximum(gain, 1e-12)))
             )
-        for name in ("periods_s", "means", "covariances", "alpha"):
+        for name in ("periods_", "means_", "covariances_", "alphas_"):
             getattr(self, name).flags.writeable = False
 
     def _space_nodes(self, extent_m: float) -> int:
@@ -365,7 +370,7 @@ class WhyteModel:
     def _time_nodes(self, extent_s: float) -> int:
         if self.n_periods == 0:
             return 1
-        scale_s = self._sigma_hyper_min * float(np.min(self.periods_s)) / (2 * np.pi)
+        scale_s = self._sigma_hyper_min * float(np.min(self.periods_)) / (2 * np.pi)
         return int(np.clip(np.ceil(2.0 * extent_s / max(scale_s, 1e-9)) + 1, 1, 32))
 
 

@@ -75,7 +75,7 @@ def dumps(model: WhyteModel, version: int, **meta: Any) -> bytes:
     """
     if isinstance(version, bool) or not isinstance(version, int) or not 0 <= version <= MAX_VERSION:
         raise ValueError(f"version must be an integer in 0..{MAX_VERSION}, got {version!r}")
-    c, d = model.means.shape
+    c, d = model.means_.shape
     iu = np.triu_indices(d)
     metadata = _plain({**model.metadata, **meta})
     fields = _coverage_fields(metadata)
@@ -84,10 +84,10 @@ def dumps(model: WhyteModel, version: int, **meta: Any) -> bytes:
         "c": c,
         "cell": model.cell_m,
         "bin": model.bin_s,
-        "p": _raw(model.periods_s),
-        "mu": _raw(model.means, "<f4"),
-        "cov": _raw(model.covariances[:, iu[0], iu[1]], "<f4"),
-        "a": _raw(model.alpha, "<f4"),
+        "p": _raw(model.periods_),
+        "mu": _raw(model.means_, "<f4"),
+        "cov": _raw(model.covariances_[:, iu[0], iu[1]], "<f4"),
+        "a": _raw(model.alphas_, "<f4"),
         "meta": metadata,
         **fields,
     }

@@ -110,10 +110,20 @@ def test_saved_and_loaded_model_predicts_bit_identically(tmp_path):
         loaded = whyte.load(source)
         assert isinstance(loaded, WhyteModel)
         np.testing.assert_array_equal(loaded.rate(x, y, t), expected)
-        np.testing.assert_array_equal(loaded.periods_s, model.periods_)
+        np.testing.assert_array_equal(loaded.periods_, model.periods_)
     assert whyte.load(model.to_bytes(version=7)).metadata["version"] == 7
     boxes = (-1.0, 1.0, 6.0, 10.0, t.min(), t.min() + 3600.0)
     assert whyte.load(path).box_counts(*boxes) == model.box_counts(*boxes)
+
+
+def test_a_loaded_model_answers_with_the_estimators_names():
+    model = fitted()
+    loaded = whyte.load(model.to_bytes())
+    for name in ("periods_", "means_", "covariances_", "alphas_"):
+        np.testing.assert_array_equal(getattr(loaded, name), getattr(model, name))
+        np.testing.assert_array_equal(getattr(model.model_, name), getattr(model, name))
+    for old in ("periods_s", "means", "covariances", "alpha"):
+        assert not hasattr(loaded, old), old
 
 
 def test_load_refuses_what_is_not_a_snapshot(tmp_path):

@@ -42,7 +42,7 @@ def test_search_finds_24_h_then_7_d_from_weekday_office_hours(weekday_fit):
     tried = model.metadata["tried_s"]
     assert abs(tried[0] / DAY_S - 1) < 0.01
     assert abs(tried[1] / WEEK_S - 1) < 0.01
-    assert abs(model.periods_s[0] / DAY_S - 1) < 0.01
+    assert abs(model.periods_[0] / DAY_S - 1) < 0.01
     rmsd = model.metadata["rmsd"]
     assert rmsd[1] < 0.7 * rmsd[0]  # the daily period cuts the error by a third or more
 
@@ -68,7 +68,7 @@ def test_both_periods_are_kept_when_whole_weeks_are_watched():
         domain=Domain.from_coverage(det.coverage, BOUNDS),
         options=FitOptions(select=False, max_periods=2),
     )
-    found = sorted(model.periods_s)
+    found = sorted(model.periods_)
     assert len(found) == 2
     assert abs(found[0] / DAY_S - 1) < 0.01 and abs(found[1] / WEEK_S - 1) < 0.01
 
@@ -170,9 +170,11 @@ def test_fast_disc_path_matches_the_plain_mixture_on_materialised_points():
     plain = GaussianMixture(
         3, covariance_type="full", n_init=3, random_state=0, reg_covar=1e-6, tol=1e-5
     ).fit(ze)
-    order_f, order_p = np.argsort(fast.means[:, 0]), np.argsort(plain.means_[:, 0])
-    assert np.allclose(fast.means[order_f], plain.means_[order_p], atol=0.03)
-    assert np.allclose(fast.covariances[order_f], plain.covariances_[order_p], atol=0.02, rtol=0.03)
+    order_f, order_p = np.argsort(fast.means_[:, 0]), np.argsort(plain.means_[:, 0])
+    assert np.allclose(fast.means_[order_f], plain.means_[order_p], atol=0.03)
+    assert np.allclose(
+        fast.covariances_[order_f], plain.covariances_[order_p], atol=0.02, rtol=0.03
+    )
     assert np.allclose(fast.weights[order_f], plain.weights_[order_p], atol=0.01)
 
 
@@ -183,8 +185,8 @@ def test_weights_act_like_repeated_detections():
     weighted = fit(det.t, det.x, det.y, weights=np.full(len(det), 2.0), domain=domain, options=opt)
     rep = [np.repeat(a, 2) for a in (det.t, det.x, det.y)]
     repeated = fit(*rep, domain=domain, options=opt)
-    assert np.allclose(weighted.means, repeated.means, atol=1e-4)
-    assert np.allclose(weighted.alpha, repeated.alpha, rtol=1e-3)
+    assert np.allclose(weighted.means_, repeated.means_, atol=1e-4)
+    assert np.allclose(weighted.alphas_, repeated.alphas_, rtol=1e-3)
 
 
 # -- seeds ----------------------------------------------------------------------
@@ -213,7 +215,7 @@ def test_same_seed_same_model():
     b = fit(
         det.t, det.x, det.y, domain=domain, options=FitOptions(select=False, periods_s=(DAY_S,))
     )
-    assert np.array_equal(a.means, b.means) and np.array_equal(a.alpha, b.alpha)
+    assert np.array_equal(a.means_, b.means_) and np.array_equal(a.alphas_, b.alphas_)
 
 
 # -- cluster count --------------------------------------------------------------
@@ -318,7 +320,7 @@ def test_screening_picks_among_shortlisted_periods_by_rmsd():
         domain=Domain.from_coverage(det.coverage, BOUNDS),
         options=FitOptions(select=False, screen=2, max_periods=1),
     )
-    assert model.periods_s.tolist() == [DAY_S]  # 24 h beats the window's 4 h comb on RMSD
+    assert model.periods_.tolist() == [DAY_S]  # 24 h beats the window's 4 h comb on RMSD
 
 
 def test_settings_map_to_fit_options():

@@ -39,7 +39,7 @@ def test_density_is_the_sum_of_weighted_unnormalised_kernels(model):
     z = model.project(x, y, t)
     expect = sum(
         a * np.exp(-0.5 * (z - mu) @ np.linalg.inv(cov) @ (z - mu))
-        for a, mu, cov in zip(model.alpha, model.means, model.covariances, strict=True)
+        for a, mu, cov in zip(model.alphas_, model.means_, model.covariances_, strict=True)
     )
     assert model.density(x, y, t) == pytest.approx(expect, rel=1e-12)
     assert model.rate(x, y, t) == pytest.approx(expect / (0.25 * 0.5), rel=1e-12)
@@ -87,7 +87,7 @@ def test_counts_are_additive_over_splits(model):
 
 def test_model_arrays_are_read_only_and_shapes_are_checked(model):
     with pytest.raises(ValueError):
-        model.means[0, 0] = 1.0
+        model.means_[0, 0] = 1.0
     with pytest.raises(ValueError, match="columns"):
         WhyteModel([86_400.0], np.zeros((2, 2)), np.stack([np.eye(2)] * 2), [1, 1], 0.5, 1800)
     with pytest.raises(ValueError, match="positive definite"):

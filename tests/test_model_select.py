@@ -43,8 +43,8 @@ def _has(periods, period):
 
 def test_selection_keeps_24_h_and_7_d_and_rejects_a_planted_period(selected):
     record = selected.metadata["selection"]
-    assert _has(selected.periods_s, DAY_S) and _has(selected.periods_s, WEEK_S), record
-    assert not _has(selected.periods_s, PLANTED_S)
+    assert _has(selected.periods_, DAY_S) and _has(selected.periods_, WEEK_S), record
+    assert not _has(selected.periods_, PLANTED_S)
     # it was tried, and lost on the held-out days
     assert any("selection: k3 24h+" in line and "37h" in line for line in PROGRESS), PROGRESS
     labels = [row.rsplit(" ", 1)[0] for row in record["tried"]]
@@ -80,7 +80,7 @@ def test_the_chosen_structure_is_stable_across_seeds(ten_days, selected):
 
 def test_the_same_data_and_seed_give_the_same_model(ten_days, selected):
     again = _select(*ten_days)
-    for name in ("periods_s", "means", "covariances", "alpha"):
+    for name in ("periods_", "means_", "covariances_", "alphas_"):
         assert np.array_equal(getattr(again, name), getattr(selected, name)), name
     assert (again.spatial is None) == (selected.spatial is None)
     if selected.spatial is not None:
@@ -128,10 +128,10 @@ def test_poisson_refinement_never_predicts_twice_the_observed_peak_where_unobser
     totals = np.array([model.box_counts(*BOUNDS, h - 1800.0, h + 1800.0) for h in hours])
     assert totals[~seen].max() <= 2.0 * totals[seen].max()
     tc, _ = domain.time_bins(1800.0)
-    probe = project_time(hours, model.periods_s)
+    probe = project_time(hours, model.periods_)
     for j in range(model.n_clusters):
         ratio = kernel_peak_ratio(
-            model.means[j], model.covariances[j], project_time(tc, model.periods_s), probe
+            model.means_[j], model.covariances_[j], project_time(tc, model.periods_), probe
         )
         assert ratio <= 2.0 + 1e-6
 
@@ -199,7 +199,7 @@ def test_a_shifted_day_fold_turns_down_harmonics_that_do_not_survive_an_hour_out
         fits[shifts] = fit(t, x, y, domain=domain, options=options)
     blind, shifted = fits[()], fits[(3600.0, -3600.0)]
     # in season alone, a third period sharpens the crowd; an hour out it loses
-    assert len(blind.periods_s) > len(shifted.periods_s) >= 1, (
+    assert len(blind.periods_) > len(shifted.periods_) >= 1, (
         blind.metadata["selection"],
         shifted.metadata["selection"],
     )

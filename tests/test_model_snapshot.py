@@ -31,7 +31,7 @@ def test_a_round_trip_predicts_exactly_the_same(seed, clusters, periods, version
     xe, ye, te = np.linspace(-5, 5, 6), np.linspace(-4, 4, 5), 1.6e9 + np.arange(4) * 1800.0
     assert np.array_equal(model.grid_counts(xe, ye, te), back.grid_counts(xe, ye, te))
     assert back.metadata["version"] == version and back.metadata["note"] == "x"
-    assert np.array_equal(back.periods_s, model.periods_s)
+    assert np.array_equal(back.periods_, model.periods_)
 
 
 @pytest.fixture(scope="module")

@@ -123,7 +123,7 @@ def test_info_json(capsys, snap, fitted):
     assert info["size_bytes"] == snap.stat().st_size
     assert len(info["clusters"]) == 3
     assert sorted(round(c["x_m"]) for c in info["clusters"]) == sorted(
-        round(x) for x in fitted.means[:, 0]
+        round(x) for x in fitted.means_[:, 0]
     )
     assert info["fit"]["rmsd"] == fitted.metadata["rmsd"]
     assert info["fit"]["holdout_rmsd"] == 0.25 and info["fit"]["holdout"] == "2026-12-11"
@@ -328,7 +328,7 @@ def test_best_time_with_the_periods_the_trainer_searched(capsys, tmp_path):
         domain=Domain.from_coverage(data.coverage, BOUNDS),
         options=FitOptions(select=False, clusters=3, seed=0),
     )
-    assert any(abs(p - 86_400.0) < 600 for p in model.periods_s), model.periods_s
+    assert any(abs(p - 86_400.0) < 600 for p in model.periods_), model.periods_
     path = tmp_path / "searched.snap"
     path.write_bytes(snapshot.dumps(model, 1))
     result = run_json(

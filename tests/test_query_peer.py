@@ -38,10 +38,10 @@ SITE, AREA = "testsite", "hall"
 def other_model() -> WhyteModel:
     base = handmade_model()
     return WhyteModel(
-        base.periods_s,
-        base.means,
-        base.covariances,
-        base.alpha * 2.0,
+        base.periods_,
+        base.means_,
+        base.covariances_,
+        base.alphas_ * 2.0,
         base.cell_m,
         base.bin_s,
         base.metadata,

@@ -91,7 +91,7 @@ def test_a_replay_yields_a_snapshot_that_a_separate_peer_evaluates_like_the_trai
     assert np.max(expected) > 0
     np.testing.assert_array_equal(model.density(x, y, t), expected)
     assert entry["train_days"] in (["2026-03-02"], ["2026-03-02", "2026-03-03"])
-    assert len(archived.periods_s) >= 1
+    assert len(archived.periods_) >= 1
     # and from a terminal: whyte-query against the router
     info = subprocess.run(
         [

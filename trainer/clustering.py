@@ -127,9 +127,9 @@ def fit_from(
         wp,
         zb,
         fb,
-        model.means,
-        model.covariances,
-        model.alpha,
+        model.means_,
+        model.covariances_,
+        model.alphas_,
         extra_cov=extra,
         iters=opt.poisson_iter,
         seen_h=project_time(data.tc, periods),
@@ -190,7 +190,7 @@ def _assemble(data: FitData, z, mix, periods, extra, opt: FitOptions, given=None
     sq, residual = 0.0, np.empty(data.tc.size)
     for i, sl in enumerate(_time_chunks(data)):
         if kept:
-            dens = np.tensordot(model.alpha, kept[i], axes=1)
+            dens = np.tensordot(model.alphas_, kept[i], axes=1)
         else:
             dens = model.grid_density(data.xc, data.yc, data.tc[sl])
         diff = (dens * data.frac[sl, None, None] - data.hist[sl]) * data.inside

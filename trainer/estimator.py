@@ -170,10 +170,10 @@ class WhyteEstimator:
 
     def _set_fitted(self, model: WhyteModel, domain: Domain) -> None:
         self.model_ = model
-        self.periods_ = model.periods_s
-        self.means_ = model.means
-        self.covariances_ = model.covariances
-        self.alphas_ = model.alpha
+        self.periods_ = model.periods_
+        self.means_ = model.means_
+        self.covariances_ = model.covariances_
+        self.alphas_ = model.alphas_
         self.n_clusters_ = model.n_clusters
         self.domain_ = domain
         self.rmsd_ = float(min(model.metadata["rmsd"]))

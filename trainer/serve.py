@@ -281,12 +281,12 @@ class Trainer:
         publisher.put(outcome.snapshot, attachment=self.archive.attachment(outcome.snapshot))
         entry.update(
             version=version,
-            periods_s=[float(p) for p in model.periods_s],
+            periods_s=[float(p) for p in model.periods_],
             clusters=model.n_clusters,
             bytes=len(outcome.snapshot),
         )
         log(
-            f"published v{version}: periods {_hours(model.periods_s)}, "
+            f"published v{version}: periods {_hours(model.periods_)}, "
             f"{model.n_clusters} clusters, {len(outcome.snapshot)} B ({outcome.reason})"
         )
         return entry

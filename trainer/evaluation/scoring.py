@@ -159,7 +159,7 @@ def _default_whyte_fit(train: Sample, options: EvalOptions, say: Progress):
         raise EvaluationError(f"whyte cannot be fitted: {exc}") from None
     info = {
         "clusters": model.n_clusters,
-        "periods_h": [round(float(p) / 3600.0, 3) for p in model.periods_s],
+        "periods_h": [round(float(p) / 3600.0, 3) for p in model.periods_],
         "bytes": len(dumps(model, 0)),
     }
     if "selection" in model.metadata:
