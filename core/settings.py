@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 from zoneinfo import ZoneInfo
 
+from whyte.core.errors import WhyteError
 from whyte.core.keys import SEGMENT_RULE, is_segment
 from whyte.core.timeparse import parse_closed_hours, parse_duration, site_zone
 
@@ -64,7 +65,7 @@ __all__ = [
 ]
 
 
-class ConfigError(ValueError):
+class ConfigError(WhyteError, ValueError):
     """A configuration file, variable or flag is missing or malformed."""
 
 

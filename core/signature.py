@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from whyte.core.bounded_msgpack import Bounds, pack, unpack_map
+from whyte.core.errors import WhyteError
 
 __all__ = [
     "KEY_ID_BYTES",
@@ -35,7 +36,7 @@ KEY_ID_BYTES = 8
 SIGNATURE_BYTES = 64
 
 
-class SignatureError(ValueError):
+class SignatureError(WhyteError, ValueError):
     """A signature is missing, malformed, by an unknown key or does not match."""
 
 

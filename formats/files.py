@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from whyte.core.errors import WhyteError
 from whyte.core.local_days import LocalDays
 from whyte.ros import bags
 from whyte.ros.bags import Origin
@@ -62,7 +63,7 @@ __all__ = [
 COVERAGE_TAG = "# coverage"
 
 
-class TextDataError(ValueError):
+class TextDataError(WhyteError, ValueError):
     """A detection file is missing, unreadable or malformed."""
 
 

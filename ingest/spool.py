@@ -33,6 +33,8 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from whyte.core.errors import WhyteError
+
 MAGIC = b"WSP1"
 HEADER = struct.Struct("<4sIIq")
 LEAVES = {b"d": "detections", b"c": "coverage"}
@@ -40,7 +42,7 @@ LEAF_BYTE = {v: k for k, v in LEAVES.items()}
 MAX_RECORD = 64 * 1024 * 1024
 
 
-class SpoolError(OSError):
+class SpoolError(WhyteError, OSError):
     """The spool directory cannot be used (permissions, a foreign file, a full disk)."""
 
 

@@ -33,6 +33,7 @@ from whyte.query.spatial import SpatialLayer
 from whyte.query.watch import DailyWatch
 
 _CHUNK = 1 << 22  # evaluation points per chunk: bounds memory to ~100 MB
+MAX_UNIX_S = 1e10  # 2286-11-20: a later "time" is milliseconds (or finer), not seconds
 
 
 class WhyteModel:
@@ -159,6 +160,7 @@ class WhyteModel:
         """Expected detections per basic volume b around (x, y, t); broadcasts."""
         x, y, t = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, y, t)))
         _check_finite(x, y, t)
+        check_unix_seconds(t)
         flat = [a.ravel() for a in (x, y, t)]
         out = self._density_chunked(*flat)
         if self.watch is not None:
@@ -200,6 +202,7 @@ class WhyteModel:
         """Density at the grid of points xc × yc at times tc: shape (nt, nx, ny)."""
         xc, yc, tc = (np.asarray(a, dtype=float).ravel() for a in (xc, yc, tc))
         _check_finite(xc, yc, tc)
+        check_unix_seconds(tc)
         out = self._grid_density_all(xc, yc, tc)
         if self.watch is not None:
             edge, weight = self.watch.nearest(tc)
@@ -222,6 +225,7 @@ class WhyteModel:
         """Memberships u_j (without α_j) on the grid xc × yc at times tc: (c, nt, nx, ny)."""
         xc, yc, tc = (np.asarray(a, dtype=float).ravel() for a in (xc, yc, tc))
         _check_finite(xc, yc, tc)
+        check_unix_seconds(tc)
         h = project_time(tc, self.periods_)
         return np.stack([self._membership_grid(j, xc, yc, h) for j in range(self.n_clusters)])
 
@@ -302,6 +306,8 @@ class WhyteModel:
             *(np.asarray(a, dtype=float) for a in (x0, x1, y0, y1, t0, t1))
         )
         _check_finite(*arrays)
+        check_unix_seconds(arrays[4])
+        check_unix_seconds(arrays[5])
         shape = arrays[0].shape
         bx0, bx1, by0, by1, bt0, bt1 = (a.ravel() for a in arrays)
         if np.any(bx1 < bx0) or np.any(by1 < by0) or np.any(bt1 < bt0):
@@ -404,6 +410,24 @@ def _frozen(a, ndim: int, name: str, single: bool = False) -> np.ndarray:
     if arr.ndim != ndim:
         raise ValueError(f"{name} must be {ndim}-dimensional, got shape {arr.shape}")
     return arr
+
+
+def check_unix_seconds(t: np.ndarray) -> None:
+    """Refuse times that cannot be Unix seconds, on the fit's side and the query's alike.
+
+    Past `MAX_UNIX_S` (the year 2286) a time is milliseconds (1.5e12 in 2017)
+    or finer, which read as seconds would be tens of thousands of years away.
+    Earlier times, even negative ones, are accepted: simulations may start at 0.
+    """
+    t = np.asarray(t, dtype=float)
+    if t.size == 0:
+        return
+    worst = float(np.max(np.abs(t)))
+    if worst > MAX_UNIX_S:  # NaN compares False: the finite checks report it
+        raise ValueError(
+            f"times must be Unix seconds, got {worst:.6g}: after the year 2286 "
+            "(milliseconds? divide by 1000)"
+        )
 
 
 def _check_finite(*arrays: np.ndarray) -> None:

@@ -39,6 +39,7 @@ import zenoh
 
 from whyte.core import keys
 from whyte.core.bus import open_session, zenoh_config
+from whyte.core.errors import WhyteError
 from whyte.core.settings import Settings, load
 from whyte.core.signing import SignatureError, Verifier, attachment_bytes
 from whyte.query import questions, snapshot
@@ -48,7 +49,7 @@ __all__ = ["HeldSnapshot", "NoModelError", "QueryPeer"]
 log = logging.getLogger("whyte.query.peer")
 
 
-class NoModelError(TimeoutError):
+class NoModelError(WhyteError, TimeoutError):
     """No valid model snapshot was received (yet)."""
 
 

@@ -49,6 +49,7 @@ from typing import Any, BinaryIO
 import msgpack
 import numpy as np
 
+from whyte.core.errors import SnapshotError
 from whyte.core.timeparse import site_zone
 from whyte.query.coverage import WeekCoverage
 from whyte.query.model import WhyteModel
@@ -61,10 +62,6 @@ READABLE_VERSIONS = (1, 2)
 SNAPSHOT_SCHEMA = "whyte/snapshot/2"  # the zenoh encoding schema of a published snapshot
 MAX_SNAPSHOT_BYTES = 1 << 20  # unpack bound: a model is a few KiB
 MAX_VERSION = (1 << 53) - 1  # versions count retrains; beyond this a JSON reader loses digits
-
-
-class SnapshotError(ValueError):
-    """A snapshot is corrupt, of an unknown format version, or fails its checksum."""
 
 
 def dumps(model: WhyteModel, version: int, **meta: Any) -> bytes:

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 import sklearn.base
 import sklearn.exceptions
+import sklearn.utils.validation
 
 import whyte
 from whyte.ingest.sim import Simulator
@@ -45,6 +46,15 @@ def sim_day(seed: int = 1, per_day: float = 4000.0, watch=(9.0, 18.0)):
 def fitted() -> WhyteEstimator:
     _, day = sim_day()
     return whyte.fit(day.t, day.x, day.y)
+
+
+def run_python(code: str) -> str:
+    """The standard output of `code` run by a fresh interpreter (which must succeed)."""
+    run = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    return run.stdout
 
 
 def probe_points():
@@ -81,7 +91,10 @@ def test_rate_is_detections_per_square_metre_per_hour():
 
 def test_same_seed_same_model():
     _, day = sim_day()
-    a, b = whyte.fit(day.t, day.x, day.y, seed=4), whyte.fit(day.t, day.x, day.y, seed=4)
+    a, b = (
+        whyte.fit(day.t, day.x, day.y, random_state=4),
+        whyte.fit(day.t, day.x, day.y, random_state=4),
+    )
     for name in ("periods_", "means_", "covariances_", "alphas_"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
 
@@ -145,6 +158,7 @@ def test_load_refuses_what_is_not_a_snapshot(tmp_path):
 def test_parameters_are_the_fit_options_with_their_defaults():
     signature = inspect.signature(WhyteEstimator)
     expected = {f.name: getattr(FitOptions(), f.name) for f in fields(FitOptions)}
+    expected["random_state"] = expected.pop("seed")  # scikit-learn's name for the seed
     assert {name: p.default for name, p in signature.parameters.items()} == expected
     assert all(p.kind is inspect.Parameter.KEYWORD_ONLY for p in signature.parameters.values())
     assert WhyteEstimator().get_params() == expected == PARAMS
@@ -161,11 +175,11 @@ def test_init_only_stores_and_fit_validates():
 
 
 def test_get_params_set_params_and_clone():
-    estimator = WhyteEstimator(clusters=2, seed=5)
+    estimator = WhyteEstimator(clusters=2, random_state=5)
     assert estimator.set_params(bin_s=900.0, periods_s=(DAY_S,)) is estimator
     params = estimator.get_params()
-    assert (params["clusters"], params["seed"], params["bin_s"]) == (2, 5, 900.0)
-    expected = "WhyteEstimator(clusters=2, periods_s=(86400.0,), bin_s=900.0, seed=5)"
+    assert (params["clusters"], params["random_state"], params["bin_s"]) == (2, 5, 900.0)
+    expected = "WhyteEstimator(clusters=2, periods_s=(86400.0,), bin_s=900.0, random_state=5)"
     assert repr(estimator) == expected
     assert repr(WhyteEstimator(periods_s=np.array([DAY_S]))).startswith("WhyteEstimator(periods_s=")
     with pytest.raises(ValueError, match=r"unknown parameter 'bins_s'.*'bin_s'"):
@@ -188,11 +202,96 @@ def test_unfitted_estimator_says_so():
     ):
         with pytest.raises(whyte.NotFittedError, match=r"not fitted yet.*call fit"):
             use()
-    assert issubclass(whyte.NotFittedError, sklearn.exceptions.NotFittedError)
     assert issubclass(whyte.NotFittedError, ValueError | AttributeError)
+    assert issubclass(whyte.NotFittedError, whyte.WhyteError)
+    with pytest.raises(sklearn.exceptions.NotFittedError):
+        sklearn.utils.validation.check_is_fitted(estimator)
     assert not Path("never-written.whyte").exists()
     with pytest.raises(AttributeError, match="no attribute 'colour'"):
         estimator.colour  # noqa: B018 (a plain typo is not "not fitted")
+
+
+def test_check_is_fitted_and_random_state_follow_scikit_learn():
+    assert isinstance(WhyteEstimator(), sklearn.base.BaseEstimator)
+    sklearn.utils.validation.check_is_fitted(fitted())  # no exception: fitted
+    _, day = sim_day()
+    with pytest.raises(ValueError, match="random_state must be an int, got None"):
+        whyte.fit(day.t, day.x, day.y, random_state=None)
+    with pytest.raises(TypeError, match=r"unknown parameter 'seed'.*did you mean 'random_state'"):
+        WhyteEstimator(seed=3)
+
+
+# -- errors and the namespace ---------------------------------------------------------
+def test_every_error_whyte_raises_is_one_tree():
+    from whyte.core import errors, settings, signing
+    from whyte.deploy.fleet import cli as fleet_cli
+    from whyte.deploy.fleet import inventory
+    from whyte.formats import files
+    from whyte.ingest import spool
+    from whyte.query import peer
+    from whyte.store import errors as store_errors
+    from whyte.trainer import day_source
+    from whyte.trainer.evaluation import options
+
+    tree = [
+        errors.DataError,
+        errors.WireError,
+        errors.Rejected,
+        store_errors.CorruptShard,
+        errors.SnapshotError,
+        errors.NotFittedError,
+        settings.ConfigError,
+        signing.SignatureError,
+        files.TextDataError,
+        peer.NoModelError,
+        spool.SpoolError,
+        day_source.SourceError,
+        options.EvaluationError,
+        inventory.InventoryError,
+        fleet_cli.FleetError,
+    ]
+    drawn = errors.__doc__
+    for error in tree:
+        assert issubclass(error, whyte.WhyteError), error
+        assert error.__name__ in drawn, error  # drawn at the top of core/errors.py
+    assert whyte.SnapshotError is errors.SnapshotError is whyte.query.snapshot.SnapshotError
+
+
+def test_catching_whyte_errors_on_a_robot_loads_no_scikit_learn():
+    code = (
+        "import sys, whyte\n"
+        "try:\n"
+        "    whyte.load(b'not a snapshot')\n"
+        "except (whyte.NotFittedError, whyte.DataError, whyte.WhyteError) as exc:\n"
+        "    assert isinstance(exc, whyte.SnapshotError), exc\n"
+        "assert 'sklearn' not in sys.modules, 'scikit-learn was imported'\n"
+        "print('ok')\n"
+    )
+    assert run_python(code).strip() == "ok"
+
+
+def test_dir_shows_only_the_api():
+    whyte.fit  # noqa: B018 (loads the trainer: its sub-packages must not show)
+    assert dir(whyte) == sorted(whyte.__all__)
+    assert {"fit", "load", "WhyteModel", "WhyteError", "__version__"} <= set(dir(whyte))
+    assert not {"annotations", "import_module", "core", "trainer"} & set(dir(whyte))
+
+
+def test_times_in_milliseconds_are_refused_by_the_fit_and_the_model():
+    _, day = sim_day()
+    with pytest.raises(ValueError, match=r"Unix seconds, got 1\.79.*e\+12.*milliseconds"):
+        whyte.fit(day.t * 1000.0, day.x, day.y)
+    noon_ms = (MONDAY + DAY_S + 12 * 3600) * 1000.0
+    model, robot = fitted(), whyte.load(fitted().to_bytes())
+    for answer in (
+        lambda: model.rate(0.0, 8.0, noon_ms),
+        lambda: robot.rate(0.0, 8.0, noon_ms),
+        lambda: robot.map([0.0, 1.0], [0.0, 1.0], noon_ms),
+        lambda: robot.box_counts(0.0, 1.0, 0.0, 1.0, noon_ms, noon_ms + 3.6e6),
+    ):
+        with pytest.raises(ValueError, match=r"Unix seconds.*milliseconds\? divide by 1000"):
+            answer()
+    assert model.rate(0.0, 8.0, noon_ms / 1000.0) > 0  # the same time in seconds answers
 
 
 # -- inputs ---------------------------------------------------------------------------
@@ -302,10 +401,7 @@ def test_import_whyte_load_and_query_peer_stay_light(tmp_path):
         "whyte.fit\n"
         "print(json.dumps([first, light, sorted(sys.modules), rate]))\n"
     )
-    done = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
-    )
-    first, light, after_fit, rate = json.loads(done.stdout)
+    first, light, after_fit, rate = json.loads(run_python(code))
     heavy = ("sklearn", "scipy", "whyte.trainer")
     assert not [m for m in first if m.startswith(heavy) or m == "numpy"]
     assert not [m for m in light if m.startswith(heavy)]
@@ -317,16 +413,21 @@ def test_import_whyte_load_and_query_peer_stay_light(tmp_path):
 def test_public_names():
     assert sorted(whyte.__all__) == sorted(
         [
+            "ConfigError",
+            "DataError",
+            "NoModelError",
             "NotFittedError",
             "QueryPeer",
             "SnapshotError",
+            "WhyteError",
             "WhyteEstimator",
             "WhyteModel",
+            "__version__",
             "fit",
             "load",
         ]
     )
-    for name in whyte.__all__:
+    for name in set(whyte.__all__) - {"__version__"}:
         assert getattr(whyte, name).__module__.startswith("whyte."), name
         assert name in dir(whyte)
     assert whyte.load is whyte.query.snapshot.load

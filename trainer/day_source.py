@@ -9,7 +9,7 @@ import numpy as np
 import zenoh
 
 from whyte.core import keys
-from whyte.core.errors import WireError
+from whyte.core.errors import WhyteError, WireError
 from whyte.formats import day as day_format
 from whyte.formats import day_list
 from whyte.formats.day import DayData
@@ -79,5 +79,5 @@ class BusSource:
         return training_day(data)
 
 
-class SourceError(RuntimeError):
+class SourceError(WhyteError, RuntimeError):
     """The shards could not be read (store unreachable, malformed answer)."""

@@ -1,11 +1,14 @@
 """`WhyteEstimator`: the fit behind `whyte.fit`, in scikit-learn's manner where it fits.
 
-Where it follows scikit-learn: the hyper-parameters are `FitOptions`' fields,
-given as keyword arguments and only stored by ``__init__``; ``fit`` validates
-them and the data and returns ``self``; learned state ends in ``_``;
-``get_params``/``set_params`` work (so ``sklearn.base.clone`` does); using an
-unfitted estimator raises `NotFittedError` (a subclass of scikit-learn's);
-the same ``seed`` gives the same model.
+Where it follows scikit-learn: it is a ``BaseEstimator``; the
+hyper-parameters are `FitOptions`' fields (its ``seed`` named
+``random_state``), given as keyword arguments and only stored by
+``__init__``; ``fit`` validates them and the data and returns ``self``;
+learned state ends in ``_``; ``get_params``/``set_params`` work (so
+``sklearn.base.clone`` does) and ``check_is_fitted`` knows a fitted one;
+using an unfitted estimator raises `whyte.NotFittedError` (a ValueError and
+an AttributeError, as scikit-learn's, in whyte's own tree so that robots
+catch it without scikit-learn); the same ``random_state`` gives the same model.
 
 Where it does not, and why:
 
@@ -15,7 +18,8 @@ Where it does not, and why:
 - Times are Unix seconds (float), places metres in the site's frame.
 - ``fit`` also needs to know *when and where was watched* (``observed``,
   ``bounds``, ``closed``, ``tz``): unobserved time is not "no people".
-- The randomness parameter is ``seed`` (an int), not ``random_state``.
+- ``random_state`` is an int only (the fit is reproducible by design), not
+  a ``RandomState`` or None.
 - A model is persisted with ``save``/``whyte.load`` as a versioned msgpack
   snapshot of plain arrays, never pickled. Loading gives the query side's
   `WhyteModel` (numpy only, what robots run), not an estimator: it answers
@@ -35,8 +39,9 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from sklearn.exceptions import NotFittedError as _SklearnNotFittedError
+from sklearn.base import BaseEstimator
 
+from whyte.core.errors import NotFittedError
 from whyte.query import snapshot
 from whyte.query.coverage import WeekCoverage
 from whyte.query.model import WhyteModel
@@ -44,22 +49,23 @@ from whyte.trainer.domain import Domain, daily_watch
 from whyte.trainer.fit import FitOptions, validate_detections
 from whyte.trainer.fit import fit as fit_model
 
+# FitOptions' fields under scikit-learn's names where they differ.
+RENAMED = {"seed": "random_state"}
 # The parameters: FitOptions' fields, in order, with their defaults.
-PARAMS: dict[str, Any] = {f.name: getattr(FitOptions(), f.name) for f in fields(FitOptions)}
+PARAMS: dict[str, Any] = {
+    RENAMED.get(f.name, f.name): getattr(FitOptions(), f.name) for f in fields(FitOptions)
+}
 COLUMNS = ("t", "x", "y")
 PAD_M = 1.0  # default bounds: the detections' box grown by this much
 
 
-class NotFittedError(_SklearnNotFittedError):
-    """The estimator was used before ``fit`` (a ValueError and an AttributeError)."""
-
-
-class WhyteEstimator:
+class WhyteEstimator(BaseEstimator):
     """A warped-hypertime model of human presence, fitted to detections.
 
-    Parameters are `whyte.trainer.fit.FitOptions`' fields, keyword only, with
-    its defaults (``clusters=3``, ``periods_s=None`` (searched),
-    ``disc_diameter_m=0.5``, ``cell_m=0.5``, ``bin_s=1800``, ``seed=0``, …).
+    Parameters are `whyte.trainer.options.FitOptions`' fields, keyword only,
+    with its defaults (``clusters=3``, ``periods_s=None`` (searched),
+    ``disc_diameter_m=0.5``, ``cell_m=0.5``, ``bin_s=1800``, …), its ``seed``
+    named ``random_state`` (an int, default 0).
 
     Attributes (after ``fit``)
     --------------------------
@@ -165,8 +171,16 @@ class WhyteEstimator:
         self.tz_ = tz
         return self
 
+    def __sklearn_is_fitted__(self) -> bool:
+        return "model_" in vars(self)
+
     def _options(self) -> FitOptions:
-        return FitOptions(**self.get_params())  # validates every parameter
+        params = self.get_params()
+        seed = params["random_state"]
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
+            raise ValueError(f"random_state must be an int, got {seed!r}")
+        names = {new: old for old, new in RENAMED.items()}
+        return FitOptions(**{names.get(k, k): v for k, v in params.items()})  # validates all
 
     def _set_fitted(self, model: WhyteModel, domain: Domain) -> None:
         self.model_ = model
@@ -337,7 +351,7 @@ def _domain(
 
 
 def _unknown_message(name: str) -> str:
-    near = difflib.get_close_matches(name, PARAMS, n=1)
+    near = [RENAMED[name]] if name in RENAMED else difflib.get_close_matches(name, PARAMS, n=1)
     hint = f" (did you mean {near[0]!r}?)" if near else ""
     names = ", ".join(PARAMS)
     return f"unknown parameter {name!r}{hint}; parameters are FitOptions' fields: {names}"

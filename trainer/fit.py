@@ -25,7 +25,7 @@ from dataclasses import replace
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from whyte.query.model import WhyteModel
+from whyte.query.model import WhyteModel, check_unix_seconds
 from whyte.query.watch import WATCH_BIN_S, DailyWatch
 from whyte.trainer.clustering import FitData, fit_from, predicted_histogram, prepare, with_layer
 from whyte.trainer.domain import DAY_S, Domain, _near_mask, merge_spans
@@ -108,6 +108,7 @@ def validate_detections(t, x, y, weights=None):
                 f"{name} has {int(bad.sum())} non-finite values (NaN or inf), "
                 f"first at index {int(np.argmax(bad))}"
             )
+    check_unix_seconds(t)
     if weights is None:
         w = np.ones(t.size)
     else:

@@ -16,7 +16,9 @@ WhyteEstimator()
 True
 
 Importing whyte is light: `fit` and `WhyteEstimator` load the trainer (and
-scikit-learn) on first use; `load`, `WhyteModel` and `QueryPeer` never do.
+scikit-learn) on first use; `load`, `WhyteModel`, `QueryPeer` and the
+exceptions never do. Every exception whyte raises on purpose is a
+`WhyteError` (the tree is drawn in `whyte.core.errors`).
 """
 
 from __future__ import annotations
@@ -28,11 +30,16 @@ from typing import TYPE_CHECKING, Any
 __version__ = "0.1.0"
 
 __all__ = [
+    "ConfigError",
+    "DataError",
+    "NoModelError",
     "NotFittedError",
     "QueryPeer",
     "SnapshotError",
+    "WhyteError",
     "WhyteEstimator",
     "WhyteModel",
+    "__version__",
     "fit",
     "load",
 ]
@@ -41,18 +48,24 @@ __all__ = [
 _HOMES = {
     "fit": "whyte.trainer.estimator",
     "WhyteEstimator": "whyte.trainer.estimator",
-    "NotFittedError": "whyte.trainer.estimator",
     "load": "whyte.query.snapshot",
-    "SnapshotError": "whyte.query.snapshot",
+    "WhyteError": "whyte.core.errors",
+    "DataError": "whyte.core.errors",
+    "NotFittedError": "whyte.core.errors",
+    "SnapshotError": "whyte.core.errors",
+    "ConfigError": "whyte.core.settings",
+    "NoModelError": "whyte.query.peer",
     "WhyteModel": "whyte.query.model",
     "QueryPeer": "whyte.query.peer",
 }
 
 if TYPE_CHECKING:
+    from whyte.core.errors import DataError, NotFittedError, SnapshotError, WhyteError
+    from whyte.core.settings import ConfigError
     from whyte.query.model import WhyteModel
-    from whyte.query.peer import QueryPeer
-    from whyte.query.snapshot import SnapshotError, load
-    from whyte.trainer.estimator import NotFittedError, WhyteEstimator, fit
+    from whyte.query.peer import NoModelError, QueryPeer
+    from whyte.query.snapshot import load
+    from whyte.trainer.estimator import WhyteEstimator, fit
 
 
 def __getattr__(name: str) -> Any:
@@ -64,4 +77,4 @@ def __getattr__(name: str) -> Any:
 
 
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+    return sorted(__all__)  # the API only, not this module's helpers or loaded sub-packages

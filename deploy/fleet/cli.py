@@ -38,6 +38,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from whyte.core.errors import WhyteError
 from whyte.core import helptext, signing
 from whyte.core.settings import BusSettings, ConfigError, parse_overrides
 from whyte.core.settings import load as load_settings
@@ -50,7 +51,7 @@ NAME = "whyte-fleet"
 PRIVATE = 0o600
 
 
-class FleetError(RuntimeError):
+class FleetError(WhyteError, RuntimeError):
     """openssl failed or an output file cannot be written."""
 
 

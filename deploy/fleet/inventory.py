@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from whyte.core.errors import WhyteError
 from whyte.core.keys import check_segment
 from whyte.core.settings import SETTINGS, ConfigError
 
@@ -26,7 +27,7 @@ TOPOLOGIES = ("mesh", "hub")
 ALL = "*"
 
 
-class InventoryError(ValueError):
+class InventoryError(WhyteError, ValueError):
     """The inventory is malformed: unknown role, duplicate name, invalid name, bad link."""
 
 

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from whyte.core.errors import WhyteError
 from whyte.core.timeparse import site_zone
 from whyte.trainer.domain import parse_closed_hours
 
@@ -34,7 +35,7 @@ HEADLINE_ORDER = ("trained", "watched", "domain")  # reports: trained first, the
 Progress = Callable[[str], None]
 
 
-class EvaluationError(ValueError):
+class EvaluationError(WhyteError, ValueError):
     """The evaluation cannot run on these inputs (a user error: one clear line)."""
 
 
