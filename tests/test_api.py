@@ -358,8 +358,9 @@ def test_default_domain_is_each_days_watch_with_every_detection_inside():
     assert observed.shape == (2, 2)  # the night between is not watched
     np.testing.assert_allclose(observed, daily_watch(days.t), atol=1e-6)
     assert model.model_.metadata["dropped"] == 0
+    pad = 0.25  # the disc's radius, as `whyte-trainer fit` pads a file's detections
     assert model.domain_.bounds == pytest.approx(
-        (days.x.min() - 1, days.x.max() + 1, days.y.min() - 1, days.y.max() + 1)
+        (days.x.min() - pad, days.x.max() + pad, days.y.min() - pad, days.y.max() + pad)
     )
 
 
@@ -474,3 +475,23 @@ def test_whyte_docstring_example_runs():
     tests = doctest.DocTestFinder().find(whyte)
     result = run_doctests(tests)
     assert result.attempted >= 5 and result.failed == 0
+
+
+# -- the API and the command agree -----------------------------------------------------
+def test_whyte_fit_and_whyte_trainer_fit_give_the_same_model(tmp_path, capsys):
+    from whyte.formats.files import read_detections
+    from whyte.trainer.cli import main as trainer_main
+
+    sim = Simulator(seed=6, detections_per_day=2500)
+    days = sim.sample(MONDAY + DAY_S, days=2, watch=(8.0, 19.0))
+    path = tmp_path / "two-days.txt"
+    np.savetxt(path, np.column_stack([days.t, days.x, days.y]), fmt="%.6f")
+    assert trainer_main(["fit", str(path), "--out", str(tmp_path / "cli.whyte")]) == 0
+    capsys.readouterr()
+    command = whyte.load(tmp_path / "cli.whyte")
+    same = read_detections(path)  # the file's values, as the command read them
+    api = whyte.load(whyte.fit(same.t, same.x, same.y).to_bytes())
+    assert command.metadata["selection"]["chosen"] == api.metadata["selection"]["chosen"]
+    for name in ("periods_", "means_", "covariances_", "alphas_"):
+        np.testing.assert_array_equal(getattr(command, name), getattr(api, name), err_msg=name)
+    assert command.metadata["coverage"] == api.metadata["coverage"]

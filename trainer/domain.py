@@ -292,6 +292,26 @@ def daily_watch(t, tz: str = "UTC") -> np.ndarray:
     return merge_spans(np.array(out))
 
 
+def default_watch(t, tz: str = "UTC") -> np.ndarray:
+    """What was watched when nothing says: `daily_watch`, each day's last detection kept
+    inside its (half-open) span. `whyte.fit` and `whyte-trainer fit` both default to it."""
+    watch = daily_watch(t, tz)
+    watch[:, 1] = np.nextafter(watch[:, 1], np.inf)
+    return watch
+
+
+def detections_box(x, y, pad_m: float) -> tuple[float, float, float, float]:
+    """(xmin, xmax, ymin, ymax) of the detections grown by `pad_m` (the disc's radius:
+    where their discs reach), the default area of `whyte.fit` and `whyte-trainer fit`."""
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    return (
+        float(x.min() - pad_m),
+        float(x.max() + pad_m),
+        float(y.min() - pad_m),
+        float(y.max() + pad_m),
+    )
+
+
 def _local_days(tz: str) -> LocalDays:
     return LocalDays(tz)  # ValueError in `site_zone`'s words for an unknown zone
 

@@ -45,7 +45,7 @@ from whyte.core.errors import NotFittedError
 from whyte.query import snapshot
 from whyte.query.coverage import WeekCoverage
 from whyte.query.model import WhyteModel
-from whyte.trainer.domain import Domain, daily_watch
+from whyte.trainer.domain import Domain, default_watch, detections_box
 from whyte.trainer.fit import FitOptions, validate_detections
 from whyte.trainer.fit import fit as fit_model
 
@@ -56,7 +56,6 @@ PARAMS: dict[str, Any] = {
     RENAMED.get(f.name, f.name): getattr(FitOptions(), f.name) for f in fields(FitOptions)
 }
 COLUMNS = ("t", "x", "y")
-PAD_M = 1.0  # default bounds: the detections' box grown by this much
 
 
 class WhyteEstimator(BaseEstimator):
@@ -150,14 +149,15 @@ class WhyteEstimator(BaseEstimator):
         - ``observed=Domain(...)``: a `whyte.trainer.domain.Domain`, as is.
 
         ``bounds=(xmin, xmax, ymin, ymax)`` in metres (default: the
-        detections' box grown by 1 m; with ``space="data"`` only cells within
+        detections' box grown by the disc's radius, as ``whyte-trainer fit``
+        takes it; with ``space="data"`` only cells within
         1 m of a detection count). ``closed="19:00-07:00"`` declares local
         hours empty: watched, with no one there.
         """
         options = self._options()
         t, x, y = _columns(t, x, y)
         t, x, y, w = validate_detections(t, x, y, weights)
-        domain = _domain(t, x, y, observed, bounds, closed, tz)
+        domain = _domain(t, x, y, observed, bounds, closed, tz, 0.5 * options.disc_diameter_m)
         model = fit_model(t, x, y, weights=w, domain=domain, options=options)
         dropped = float(model.metadata.get("dropped", 0.0))
         if dropped > 0:
@@ -328,9 +328,18 @@ def _has_column(table: Any, name: str) -> bool:
 
 
 def _domain(
-    t: np.ndarray, x: np.ndarray, y: np.ndarray, observed: Any, bounds: Any, closed: Any, tz: str
+    t: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    observed: Any,
+    bounds: Any,
+    closed: Any,
+    tz: str,
+    pad_m: float,
 ) -> Domain:
-    """The observed domain the fit sums over (see `WhyteEstimator.fit`)."""
+    """The observed domain the fit sums over (see `WhyteEstimator.fit`); by default the
+    one `whyte-trainer fit` takes for a file that does not say (`default_watch`, the
+    detections' box grown by the disc's radius `pad_m`)."""
     if isinstance(observed, Domain):
         if bounds is not None or closed is not None:
             raise ValueError("with observed=Domain(...), give bounds and closed hours in it")
@@ -342,11 +351,9 @@ def _domain(
             f"observed must be None, 'detections', spans or a Domain, got {observed!r}"
         )
     if bounds is None:
-        bounds = (x.min() - PAD_M, x.max() + PAD_M, y.min() - PAD_M, y.max() + PAD_M)
+        bounds = detections_box(x, y, pad_m)
     if observed is None:
-        observed = daily_watch(t, tz)
-        # Spans are half-open: keep each day's last detection inside its watch.
-        observed[:, 1] = np.nextafter(observed[:, 1], np.inf)
+        observed = default_watch(t, tz)
     return Domain.from_coverage(observed, bounds, closed, tz)
 
 

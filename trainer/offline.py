@@ -23,6 +23,7 @@ import numpy as np
 from whyte.core.settings import ConfigError, Settings, add_set_argument, load_for
 from whyte.formats.files import TextData, TextDataError, read_detections, watched_spans
 from whyte.ros import bags
+from whyte.trainer.domain import default_watch, detections_box
 
 
 def add_fit_arguments(parser: argparse.ArgumentParser) -> None:
@@ -85,7 +86,7 @@ def fit_files(files: list[TextData], settings: Settings, version: int) -> bytes:
     if t.size == 0:
         raise TextDataError("the files hold no detections")
     x, y, w = (np.concatenate([getattr(f, c) for f in files]) for c in ("x", "y", "w"))
-    spans = np.concatenate([watched_spans(f, tz) for f in files])
+    spans = np.concatenate([_watched(f, tz) for f in files])
     bounds = _bounds(files, 0.5 * options.disc_diameter_m)
     try:
         domain = Domain.from_coverage(spans, bounds, closed or None, tz)
@@ -100,11 +101,17 @@ def fit_files(files: list[TextData], settings: Settings, version: int) -> bytes:
     return snapshot.dumps(model, version, bounds=list(bounds), **meta)
 
 
+def _watched(data: TextData, tz: str) -> np.ndarray:
+    """The file's coverage or range header; else the default of `whyte.fit`, so that both
+    fit the same model to the same file."""
+    if (data.coverage is None or not data.coverage.size) and data.span is None:
+        return default_watch(data.t, tz)
+    return watched_spans(data, tz)
+
+
 def _bounds(files: list[TextData], pad: float) -> tuple[float, float, float, float]:
     boxes = [f.bounds for f in files if f.bounds is not None]
-    for f in files:
-        if len(f):
-            boxes.append((f.x.min() - pad, f.x.max() + pad, f.y.min() - pad, f.y.max() + pad))
+    boxes += [detections_box(f.x, f.y, pad) for f in files if len(f)]
     return (
         float(min(b[0] for b in boxes)),
         float(max(b[1] for b in boxes)),
