@@ -2,7 +2,7 @@
 
     python bench/bench_fleet_tls.py [--count 3000] [--batch 1000]
 
-Generates a one-site fleet (`whyte-fleet generate`, openssl) in a temporary
+Generates a one-site fleet (`whyte-fleet generate`) in a temporary
 directory, then for each mode starts a router, a subscriber with the ingest
 identity on ``whyte/bench/robots/*/detections`` and a publisher with the robot
 identity putting `--count` encoded detection batches (BLOCK) on its own key:

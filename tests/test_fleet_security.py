@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import json
-import shutil
 import stat
-import subprocess
 from pathlib import Path
 
 import pytest
+from cryptography import x509
+from cryptography.hazmat.primitives import serialization
+from cryptography.x509.oid import ExtendedKeyUsageOID
 
 from whyte.deploy.fleet import acl
 from whyte.deploy.fleet.cli import acl_decisions, main
@@ -186,16 +187,17 @@ def test_acl_decisions_skip_zenohs_permission_listings():
     assert acl_decisions(lines) == ["r1: Put (ingress) on whyte/a/robots/r2/detections"]
 
 
-# -- generation (openssl) ----------------------------------------------------------------
+# -- generation (cryptography.x509) -------------------------------------------------------
 
-needs_openssl = pytest.mark.skipif(shutil.which("openssl") is None, reason="no openssl command")
+
+def _certificate(path: Path) -> x509.Certificate:
+    return x509.load_pem_x509_certificate(path.read_bytes())
 
 
 def _json5(path: Path) -> dict:
     return json.loads("\n".join(x for x in path.read_text().splitlines() if not x.startswith("//")))
 
 
-@needs_openssl
 def test_generate_writes_configs_certificates_and_private_files(tmp_path):
     out = tmp_path / "fleet"
     assert (
@@ -233,23 +235,21 @@ def test_generate_writes_configs_certificates_and_private_files(tmp_path):
         'zenoh_config = "/etc/whyte/lincoln/robots/lincoln-r1/zenoh.json5"'
         in (robot / "whyte.toml").read_text()
     )
-    subject = subprocess.run(
-        ["openssl", "x509", "-in", str(robot / "cert.pem"), "-noout", "-subject"],
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout
-    assert "CN = lincoln-r1" in subject or "CN=lincoln-r1" in subject
-    verify = subprocess.run(
-        ["openssl", "verify", "-CAfile", str(out / "ca" / "ca.crt"), str(router / "cert.pem")],
-        capture_output=True,
-        text=True,
-    )
-    assert verify.returncode == 0, verify.stderr
+    ca = _certificate(out / "ca" / "ca.crt")
+    leaf, served = _certificate(robot / "cert.pem"), _certificate(router / "cert.pem")
+    assert leaf.subject.rfc4514_string() == "CN=lincoln-r1"
+    for cert in (leaf, served):
+        cert.verify_directly_issued_by(ca)  # raises if the CA did not sign it
+    assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+    purposes = served.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+    assert ExtendedKeyUsageOID.SERVER_AUTH in purposes
+    names = served.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "router.lincoln.example.org" in names.get_values_for_type(x509.DNSName)
+    key = serialization.load_pem_private_key((robot / "key.pem").read_bytes(), password=None)
+    assert key.public_key() == leaf.public_key()
     assert "lincoln-r1" in (out / "README.md").read_text()
 
 
-@needs_openssl
 def test_generate_again_keeps_the_ca_keys_and_passwords(tmp_path):
     out = tmp_path / "fleet"
     assert main(["generate", "--inventory", str(EXAMPLE), "--out", str(out)]) == 0

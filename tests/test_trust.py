@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 import stat
 import subprocess
 import sys
@@ -222,7 +221,6 @@ def test_refusals_into_a_closed_pipe_end_quietly(tmp_path):
 
 
 # -- the fleet's signing keys ------------------------------------------------------------------
-@pytest.mark.skipif(shutil.which("openssl") is None, reason="no openssl command")
 def test_fleet_keys_are_generated_distributed_rotated_and_retired(tmp_path, capsys):
     example = REPO / "deploy" / "fleet.example.toml"
     out = tmp_path / "fleet"

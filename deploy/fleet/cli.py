@@ -18,33 +18,31 @@ password. Paths written into configs (``users.txt``, ``zenoh.json5``) are under
 ``--prefix`` (default: OUT itself), i.e. where OUT is copied on the machines.
 Running `generate` again keeps the CA, keys and passwords already in OUT
 (adding a robot re-issues nothing); delete a bundle to re-issue it.
-Certificates are made with the ``openssl`` command (a subprocess).
+Certificates are made with ``cryptography.x509`` (`whyte.deploy.fleet.certs`).
 """
 
 from __future__ import annotations
 
 import argparse
 import base64
-import ipaddress
 import json
 import os
 import re
 import secrets
 import shutil
-import subprocess
 import sys
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from whyte.core.errors import WhyteError
 from whyte.core import helptext, signing
+from whyte.core.errors import WhyteError
 from whyte.core.settings import BusSettings, ConfigError, parse_overrides
-from whyte.core.settings import load as load_settings
 from whyte.core.settings import dumps as dump_toml
+from whyte.core.settings import load as load_settings
 from whyte.deploy.fleet import acl
 from whyte.deploy.fleet.acl import Credentials
+from whyte.deploy.fleet.certs import make_ca, make_leaf
 from whyte.deploy.fleet.inventory import Inventory, InventoryError, Site, load
 
 NAME = "whyte-fleet"
@@ -52,7 +50,7 @@ PRIVATE = 0o600
 
 
 class FleetError(WhyteError, RuntimeError):
-    """openssl failed or an output file cannot be written."""
+    """An output file of the fleet cannot be written, or a key cannot be used."""
 
 
 @dataclass(frozen=True)
@@ -80,98 +78,7 @@ def bundles(inv: Inventory) -> list[Bundle]:
     return out
 
 
-# -- openssl ------------------------------------------------------------------------------
-
-
-def _openssl(*args: str) -> None:
-    exe = shutil.which("openssl")
-    if exe is None:
-        raise FleetError("the openssl command is needed to make certificates (not found)")
-    done = subprocess.run([exe, *args], capture_output=True, text=True, check=False)
-    if done.returncode != 0:
-        last = (done.stderr.strip().splitlines() or ["no output"])[-1]
-        raise FleetError(f"openssl {args[0]} failed: {last}")
-
-
-_EC = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes")
-
-
-def make_ca(ca_dir: Path, common_name: str, days: int) -> None:
-    _openssl(
-        "req",
-        "-x509",
-        *_EC,
-        "-keyout",
-        str(ca_dir / "ca.key"),
-        "-out",
-        str(ca_dir / "ca.crt"),
-        "-days",
-        str(days),
-        "-subj",
-        f"/CN={common_name}",
-        "-addext",
-        "basicConstraints=critical,CA:TRUE",
-        "-addext",
-        "keyUsage=critical,keyCertSign,cRLSign",
-    )
-    os.chmod(ca_dir / "ca.key", PRIVATE)
-
-
-def san_of(hosts: Sequence[str]) -> str:
-    """subjectAltName entries for a router's addresses (IP or DNS)."""
-    entries = []
-    for host in dict.fromkeys(hosts):
-        try:
-            entries.append(f"IP:{ipaddress.ip_address(host)}")
-        except ValueError:
-            entries.append(f"DNS:{host}")
-    return ",".join(entries)
-
-
-def make_leaf(
-    directory: Path, ca_dir: Path, name: str, server_hosts: Sequence[str], days: int
-) -> None:
-    """cert.pem/key.pem with CN = name; routers also get serverAuth and their addresses."""
-    eku = "serverAuth,clientAuth" if server_hosts else "clientAuth"
-    ext = [
-        "basicConstraints=critical,CA:FALSE",
-        "keyUsage=critical,digitalSignature",
-        f"extendedKeyUsage={eku}",
-    ]
-    if server_hosts:
-        ext.append(f"subjectAltName={san_of(server_hosts)}")
-    with tempfile.TemporaryDirectory(dir=directory) as tmp:
-        csr, extfile = Path(tmp) / "req.csr", Path(tmp) / "ext.cnf"
-        extfile.write_text("\n".join(ext) + "\n")
-        _openssl(
-            "req",
-            *_EC,
-            "-keyout",
-            str(directory / "key.pem"),
-            "-out",
-            str(csr),
-            "-subj",
-            f"/CN={name}",
-        )
-        os.chmod(directory / "key.pem", PRIVATE)
-        _openssl(
-            "x509",
-            "-req",
-            "-in",
-            str(csr),
-            "-CA",
-            str(ca_dir / "ca.crt"),
-            "-CAkey",
-            str(ca_dir / "ca.key"),
-            "-set_serial",
-            f"0x{secrets.token_hex(16)}",
-            "-days",
-            str(days),
-            "-out",
-            str(directory / "cert.pem"),
-            "-extfile",
-            str(extfile),
-        )
+# -- certificates ---------------------------------------------------------------------------
 
 
 def router_hosts(site: Site) -> list[str]:
