@@ -31,6 +31,7 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -68,8 +69,10 @@ class StoreService:
         ident: str,
         dead_letters: DeadLetters | None = None,
         signer: Signer | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.session = session
+        self.clock = clock  # seconds, monotonic: every time the service compares
         self.settings = settings.store
         self.shards = shards
         self.site = shards.site
@@ -190,7 +193,7 @@ class StoreService:
             last_error=self.last_error,
             failing_s=None
             if self._failing_since is None
-            else round(time.monotonic() - self._failing_since, 1),
+            else round(self.clock() - self._failing_since, 1),
         )
         return status
 
@@ -269,7 +272,7 @@ class StoreService:
 
     def store_error(self, exc: StoreError) -> None:
         """Count and log (once a second) a failing disk; give up after `store.error_exit_s`."""
-        now = time.monotonic()
+        now = self.clock()
         self.counters["store_errors"] += 1
         self.last_error = str(exc)[:300]
         if self._failing_since is None:
@@ -363,11 +366,11 @@ class StoreService:
         )
         log(f"serving site {self.site} as {self.ident} into {self.shards.directory}")
         progress_s = self.settings.progress_s
-        last = time.monotonic()
+        last = self.clock()
         try:
             while not stop.is_set() and not self.fatal:
                 self.work(0.05)
-                now = time.monotonic()
+                now = self.clock()
                 self.after_work(now)
                 if now - last >= progress_s:
                     self.progress()
@@ -377,7 +380,7 @@ class StoreService:
             sub.undeclare()
             while not self.fatal and self.work(0.0):  # store what was already received
                 pass
-            self.after_work(time.monotonic())
+            self.after_work(self.clock())
             with contextlib.suppress(StoreError):
                 self.shards.flush()
                 self.publish_acks(sorted(self.shards.acks()))

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 from whyte.core.settings import load
@@ -45,11 +43,25 @@ class FailingShards:
         raise StoreError("cannot write shards: No space left on device")
 
 
+class Clock:
+    """A monotonic clock the test moves by hand."""
+
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
 def test_a_failing_disk_is_counted_then_fatal(tmp_path):
     config = load(None, overrides={"store.error_exit_s": "0.2"})
-    service = StoreService(None, config, FailingShards(), "test")  # no bus needed here
-    service.after_work(0.0)
+    clock = Clock()
+    service = StoreService(None, config, FailingShards(), "test", clock=clock)  # no bus
+    service.after_work(clock())
     assert service.counters["store_errors"] == 1 and not service.fatal
-    time.sleep(0.25)
-    service.after_work(0.0)
+    clock.now += 0.1
+    service.after_work(clock())
+    assert service.counters["store_errors"] == 2 and not service.fatal
+    clock.now += 0.15  # 0.25 s of errors: past store.error_exit_s
+    service.after_work(clock())
     assert service.fatal.startswith("writes failing")
