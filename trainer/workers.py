@@ -123,17 +123,27 @@ class SharedWorkers:
         self.close()
 
     def map(self, jobs: Sequence[tuple]) -> list[Any]:
-        """``function(shared, *job)`` for each job, in the jobs' order; a job's exception is
-        raised here, and a worker that died raises RuntimeError."""
+        """``function(shared, *job)`` for each job, in the jobs' order. A job's exception is
+        raised here once the jobs in hand are answered (the workers stay usable); a worker
+        that died raises RuntimeError."""
         answers: list[Any] = [None] * len(jobs)
         queue = iter(enumerate(jobs))
         busy: dict[Connection, int] = {}
+        failure: BaseException | None = None
         for link in self._links:
             _hand_out(link, queue, busy)
         while busy:
             for link in wait(list(busy)):
-                answers[busy.pop(link)] = _answer(link)
-                _hand_out(link, queue, busy)
+                index = busy.pop(link)
+                ok, value = _receive(link)
+                if ok:
+                    answers[index] = value
+                elif failure is None:
+                    failure = value
+                if failure is None:
+                    _hand_out(link, queue, busy)
+        if failure is not None:
+            raise failure
         return answers
 
     def close(self) -> None:
@@ -161,14 +171,12 @@ def _hand_out(
         busy[link] = item[0]
 
 
-def _answer(link: Connection) -> Any:
+def _receive(link: Connection) -> tuple[bool, Any]:
+    """(True, answer) or (False, the job's exception) from the worker behind `link`."""
     try:
-        ok, value = link.recv()
+        return link.recv()
     except EOFError:
         raise RuntimeError("a worker process ended before it answered") from None
-    if not ok:
-        raise value
-    return value
 
 
 def _serve(link: Connection, function: Callable[..., Any], parent: int) -> None:
