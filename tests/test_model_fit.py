@@ -170,11 +170,9 @@ def test_fast_disc_path_matches_the_plain_mixture_on_materialised_points():
     plain = GaussianMixture(
         3, covariance_type="full", n_init=3, random_state=0, reg_covar=1e-6, tol=1e-5
     ).fit(ze)
-    order_f, order_p = np.argsort(fast.means_[:, 0]), np.argsort(plain.means_[:, 0])
-    assert np.allclose(fast.means_[order_f], plain.means_[order_p], atol=0.03)
-    assert np.allclose(
-        fast.covariances_[order_f], plain.covariances_[order_p], atol=0.02, rtol=0.03
-    )
+    order_f, order_p = np.argsort(fast.means[:, 0]), np.argsort(plain.means_[:, 0])
+    assert np.allclose(fast.means[order_f], plain.means_[order_p], atol=0.03)
+    assert np.allclose(fast.covariances[order_f], plain.covariances_[order_p], atol=0.02, rtol=0.03)
     assert np.allclose(fast.weights[order_f], plain.weights_[order_p], atol=0.01)
 
 
