@@ -18,7 +18,7 @@
      ├── SourceError (RuntimeError)  (trainer/day_source.py) closed days could not be read
      ├── EvaluationError (ValueError)  (trainer/evaluation/options.py) evaluate cannot run
      ├── InventoryError (ValueError) (deploy/fleet/inventory.py) a malformed fleet inventory
-     └── FleetError (RuntimeError)   (deploy/fleet/cli.py) a certificate or file not written
+     └── FleetError (RuntimeError)   (deploy/fleet/certs.py) a fleet CA or file not usable
 
 Each keeps the built-in base it had, so ``except ValueError`` still works. The
 ROS codecs' errors (`ros/bags.py`, `ros/rmw.py`) stay outside: those modules

@@ -261,6 +261,16 @@ def test_generate_again_keeps_the_ca_keys_and_passwords(tmp_path):
     assert all(p.read_bytes() == data for p, data in before)
 
 
+def test_a_damaged_ca_is_one_clear_error(tmp_path, capsys):
+    out = tmp_path / "fleet"
+    assert main(["generate", "--inventory", str(EXAMPLE), "--out", str(out)]) == 0
+    (out / "lincoln" / "robots" / "lincoln-r1" / "cert.pem").unlink()  # to be issued again
+    (out / "ca" / "ca.key").write_text("-----BEGIN PRIVATE KEY-----\nbroken\n")
+    capsys.readouterr()
+    assert main(["generate", "--inventory", str(EXAMPLE), "--out", str(out)]) == 1
+    assert "the fleet CA cannot be read" in capsys.readouterr().err
+
+
 def test_check_prints_links_and_the_acl_table(capsys):
     assert main(["check", "--inventory", str(EXAMPLE)]) == 0
     out = capsys.readouterr().out

@@ -19,8 +19,14 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from whyte.core.errors import WhyteError
+
 PRIVATE = 0o600
 BACKDATE = datetime.timedelta(minutes=5)  # clocks of the machines differ a little
+
+
+class FleetError(WhyteError, RuntimeError):
+    """An output file of the fleet cannot be written, or its CA cannot be used."""
 
 
 def make_ca(ca_dir: Path, common_name: str, days: int) -> None:
@@ -43,8 +49,7 @@ def make_leaf(
     directory: Path, ca_dir: Path, name: str, server_hosts: Sequence[str], days: int
 ) -> None:
     """cert.pem/key.pem with CN = name; routers also get serverAuth and their addresses."""
-    ca_cert = x509.load_pem_x509_certificate((ca_dir / "ca.crt").read_bytes())
-    ca_key = serialization.load_pem_private_key((ca_dir / "ca.key").read_bytes(), password=None)
+    ca_cert, ca_key = _load_ca(ca_dir)
     key = ec.generate_private_key(ec.SECP256R1())
     purposes = [ExtendedKeyUsageOID.CLIENT_AUTH]
     if server_hosts:
@@ -75,6 +80,18 @@ def san_of(hosts: Sequence[str]) -> x509.SubjectAlternativeName:
         except ValueError:
             entries.append(x509.DNSName(host))
     return x509.SubjectAlternativeName(entries)
+
+
+def _load_ca(ca_dir: Path) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+    """The fleet CA kept in OUT (a file there may be damaged or foreign: checked)."""
+    try:
+        cert = x509.load_pem_x509_certificate((ca_dir / "ca.crt").read_bytes())
+        key = serialization.load_pem_private_key((ca_dir / "ca.key").read_bytes(), password=None)
+    except (ValueError, TypeError) as exc:
+        raise FleetError(f"{ca_dir}: the fleet CA cannot be read ({exc})") from None
+    if not isinstance(key, ec.EllipticCurvePrivateKey) or key.public_key() != cert.public_key():
+        raise FleetError(f"{ca_dir}: ca.key is not the EC key of ca.crt")
+    return cert, key
 
 
 def _name(common_name: str) -> x509.Name:

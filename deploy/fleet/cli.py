@@ -36,21 +36,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from whyte.core import helptext, signing
-from whyte.core.errors import WhyteError
 from whyte.core.settings import BusSettings, ConfigError, parse_overrides
 from whyte.core.settings import dumps as dump_toml
 from whyte.core.settings import load as load_settings
 from whyte.deploy.fleet import acl
 from whyte.deploy.fleet.acl import Credentials
-from whyte.deploy.fleet.certs import make_ca, make_leaf
+from whyte.deploy.fleet.certs import FleetError, make_ca, make_leaf
 from whyte.deploy.fleet.inventory import Inventory, InventoryError, Site, load
 
 NAME = "whyte-fleet"
 PRIVATE = 0o600
-
-
-class FleetError(WhyteError, RuntimeError):
-    """An output file of the fleet cannot be written, or a key cannot be used."""
 
 
 @dataclass(frozen=True)
