@@ -205,7 +205,7 @@ def coverage_of(model: Any) -> WeekCoverage | None:
 
 def _daily(model: Any) -> bool:
     """Every period divides a day (a model with no period repeats every day too)."""
-    periods = np.asarray(getattr(model, "periods_s", []), dtype=float)
+    periods = np.asarray(getattr(model, "periods_", []), dtype=float)
     ratios = 86_400.0 / periods if periods.size else np.array([1.0])
     return bool(np.all(np.abs(ratios - np.round(ratios)) < 1e-6) and np.all(ratios >= 1 - 1e-9))
 

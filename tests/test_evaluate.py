@@ -7,14 +7,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from query_helpers import handmade_model
 
 import whyte.trainer.evaluation.scoring as ev
 from whyte.formats.files import TextData, TextDataError, parse_lines, read_text
 from whyte.ingest.sim import Simulator
+from whyte.query.snapshot import load
 from whyte.trainer.baselines import Hist
 from whyte.trainer.cli import main
 from whyte.trainer.evaluate import EvalOptions, EvaluationError, evaluate, format_report, sample_of
 from whyte.trainer.evaluation.baseline_params import folds_of
+from whyte.trainer.evaluation.output import write_outputs
 from whyte.trainer.evaluation.protocols import rotations
 from whyte.trainer.evaluation.samples import expanded
 from whyte.trainer.select import Score, fold_days, winner
@@ -594,6 +597,16 @@ def test_protocol_summary_and_out_dir(files, monkeypatch, capsys, tmp_path):
     else:
         assert (folder / "ratios.png").read_bytes()[:4] == b"\x89PNG"
         assert (folder / "series.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_out_dir_keeps_the_fitted_model_as_a_snapshot(tmp_path):
+    model = handmade_model()
+    result = {"grids": []}
+    write_outputs(tmp_path / "real", result, {"model": model, "series": []})
+    back = load(tmp_path / "real" / "whyte.snap")
+    np.testing.assert_array_equal(back.means_, model.means_)
+    write_outputs(tmp_path / "stand-in", result, {"model": object(), "series": []})
+    assert not (tmp_path / "stand-in" / "whyte.snap").exists()  # not a WhyteModel: no snapshot
 
 
 def test_protocol_and_train_test_do_not_mix(files, capsys):

@@ -22,6 +22,7 @@ CSV_FIELDS = ("cell_m", "bin_min", "t0", "t1", "watched", "trained", "observed",
 
 def write_outputs(out: Path, result: dict, keep: dict) -> list[str]:
     """Write the files into `out` (created); returns one line per file, or a skip note."""
+    from whyte.query.model import WhyteModel
     from whyte.query.snapshot import dumps
 
     try:
@@ -30,7 +31,7 @@ def write_outputs(out: Path, result: dict, keep: dict) -> list[str]:
         raise EvaluationError(f"--out: cannot create {out}: {exc.strerror}") from None
     (out / "result.json").write_text(json.dumps(result) + "\n", encoding="utf-8")
     written = [f"{out / 'result.json'}"]
-    if keep.get("model") is not None and hasattr(keep["model"], "means"):
+    if keep.get("model") is not None and isinstance(keep["model"], WhyteModel):
         (out / "whyte.snap").write_bytes(dumps(keep["model"], 0))
         written.append(f"{out / 'whyte.snap'}")
     with (out / "bins.csv").open("w", newline="", encoding="utf-8") as handle:
