@@ -43,12 +43,20 @@ def _week() -> str:
     return WEEK.format(parallel_min=PARALLEL_MIN)
 
 
-def test_a_script_without_a_main_guard_fits_a_week(tmp_path):
+THREADED = "import threading\n\ndef fit_week():\n{body}\n" + (
+    "worker = threading.Thread(target=fit_week)\nworker.start()\nworker.join()\n"
+)
+
+
+@pytest.mark.parametrize("how", ["at its top level", "in a thread"])
+def test_a_script_without_a_main_guard_fits_a_week(tmp_path, how):
     script = tmp_path / "plain.py"
-    script.write_text(_week() + FIT + 'print("done")\n')
+    call = FIT if how == "at its top level" else THREADED.format(body=textwrap.indent(FIT, "    "))
+    # Flushed at once: a spawned child ends with os._exit, which would drop a buffered line.
+    script.write_text('print("started", flush=True)\n' + _week() + call)
     run = _run([sys.executable, str(script)], tmp_path)
     assert run.returncode == 0, run.stderr[-3000:]
-    assert run.stdout.count("done") == 1  # no child ran the script again
+    assert run.stdout.count("started") == 1  # no child ran the script again
     assert "periods_h" in run.stdout and "24.0" in run.stdout
 
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import ast
 import contextlib
-import inspect
 import multiprocessing
 import os
 import sys
@@ -54,8 +53,9 @@ def can_spawn() -> bool:
 
 
 def _main_frame(main: ModuleType) -> FrameType | None:
-    """The frame running the main module's top level, if it is on the call stack."""
-    frame = inspect.currentframe()
+    """The frame running the main module's top level, if the main thread is in it (the
+    fit may be called from another thread that the script started)."""
+    frame = sys._current_frames().get(threading.main_thread().ident or -1)
     while frame is not None:
         if frame.f_globals is main.__dict__ and frame.f_code.co_name == "<module>":
             return frame
