@@ -296,7 +296,6 @@ def test_refusals_counts_each_refusal_of_a_router_log(tmp_path, capsys):
     assert main(["refusals", "--log", str(tmp_path / "missing")]) == 2
 
 
-@needs_openssl
 def test_generate_bounds_every_config_by_the_bus_max_message_bytes_setting(tmp_path):
     out, bound = tmp_path / "fleet", 8 << 20  # below the default, above ingest.max_bytes
     argv = ["generate", "--inventory", str(EXAMPLE), "--out", str(out)]
