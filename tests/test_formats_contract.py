@@ -307,7 +307,7 @@ msgpack_values = st.recursive(
 def same(fmt: Format, a: Any, b: Any) -> bool:
     if fmt.name == "snapshot":
         (model_a, version_a), (model_b, version_b) = a, b
-        arrays = ("periods_s", "means", "covariances", "alpha")
+        arrays = ("periods_", "means_", "covariances_", "alphas_")
         return version_a == version_b and all(
             np.array_equal(
                 getattr(model_a, k).astype(np.float32), getattr(model_b, k).astype(np.float32)
