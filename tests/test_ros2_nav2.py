@@ -290,10 +290,10 @@ def watched_model(observed: list[tuple[float, float]]) -> WhyteModel:
     meta = coverage_metadata(spans[:, 0], spans, "UTC", "", "rossite", "main")
     model = corner_model()
     return WhyteModel(
-        model.periods_s,
-        model.means,
-        model.covariances,
-        model.alpha,
+        model.periods_,
+        model.means_,
+        model.covariances_,
+        model.alphas_,
         cell_m=model.cell_m,
         bin_s=model.bin_s,
         metadata={**model.metadata, **meta},
