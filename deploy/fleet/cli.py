@@ -326,7 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--inventory", required=True, help="fleet inventory TOML")
     gen.add_argument(
         "--out",
-        default="deploy/fleet",
+        default="fleet",
         help="output directory, created (default: %(default)s, ignored by git)",
     )
     gen.add_argument("--prefix", help="where OUT is installed on the machines (default: OUT)")
@@ -345,7 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
     ):
         rot = sub.add_parser(verb, help=text)
         rot.add_argument("--inventory", required=True, help="fleet inventory TOML")
-        rot.add_argument("--out", default="deploy/fleet", help="the generated directory")
+        rot.add_argument("--out", default="fleet", help="the generated directory")
         rot.add_argument("--prefix", help="where OUT is installed on the machines (default: OUT)")
         rot.add_argument("--site", required=True, help="site id")
         rot.add_argument("--role", required=True, choices=signing.ROLES)
