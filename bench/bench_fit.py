@@ -249,9 +249,9 @@ def main(argv=None) -> int:
 
 def fit_domain(model, domain, det):
     """The domain fit() used (it adds the cell mask near detections)."""
-    from whyte.trainer.fit import _with_space
+    from whyte.trainer.fit import with_space
 
-    return _with_space(domain, det.x, det.y, FitOptions())
+    return with_space(domain, det.x, det.y, FitOptions())
 
 
 if __name__ == "__main__":

@@ -51,11 +51,11 @@ from whyte.trainer.domain import Domain
 from whyte.trainer.evaluation.protocols import rotations
 from whyte.trainer.fit import (
     FitOptions,
-    _with_space,
     fit,
     holdout_rmsd,
     predicted_histogram,
     prepare,
+    with_space,
 )
 from whyte.trainer.select import poisson_deviance
 
@@ -137,7 +137,7 @@ def train_ipp(model: WhyteModel, data) -> float:
 def run_case(case: Case, k: int, iters: list[int], repeats: int) -> list[dict]:
     base = FitOptions(clusters=k, periods_s=case.periods_s, select=False)
     every = np.concatenate([case.train_spans, case.test_spans])
-    domain = _with_space(Domain.from_coverage(every, case.bounds), *case.train[1:], base)
+    domain = with_space(Domain.from_coverage(every, case.bounds), *case.train[1:], base)
     train_dom, test_dom = domain.within(case.train_spans), domain.within(case.test_spans)
     train = prepare(*case.train, np.ones(case.train[0].size), train_dom, base)
     test = prepare(*case.test, np.ones(case.test[0].size), test_dom, base)

@@ -106,3 +106,18 @@ def test_the_store_imports_no_ingest_module():
         if name.startswith("whyte.ingest")
     ]
     assert not found, found
+
+
+def test_no_private_name_is_imported_across_modules():
+    found = []
+    for path in sorted(ROOT.rglob("*.py")):
+        if ".venv" in path.parts or "build" in path.parts:
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("whyte"):
+                found += [
+                    f"{path.relative_to(ROOT)}: {node.module}.{alias.name}"
+                    for alias in node.names
+                    if alias.name.startswith("_")
+                ]
+    assert not found, found

@@ -89,9 +89,9 @@ def test_predictions_summed_over_the_observed_training_bins_equal_the_training_w
 
 
 def _masked(domain, det):
-    from whyte.trainer.fit import _with_space
+    from whyte.trainer.fit import with_space
 
-    return _with_space(domain, det.x, det.y, FitOptions(select=False))
+    return with_space(domain, det.x, det.y, FitOptions(select=False))
 
 
 # -- coverage -------------------------------------------------------------------

@@ -118,7 +118,7 @@ class Domain:
                 raise ValueError("detections have no spatial extent and no bounds were given")
         ts = np.sort(t)
         observed = merge_spans(np.column_stack([ts - neighbourhood_s, ts + neighbourhood_s]))
-        mask = _near_mask(x, y, tuple(bounds), neighbourhood_m, mask_cell_m)
+        mask = near_mask(x, y, tuple(bounds), neighbourhood_m, mask_cell_m)
         closed = np.empty((0, 2))
         if closed_hours:
             closed = closed_spans(closed_hours, observed[0, 0], observed[-1, 1], tz)
@@ -343,7 +343,7 @@ def _overlap(lo: np.ndarray, hi: np.ndarray, spans: np.ndarray) -> np.ndarray:
     return np.maximum(out, 0.0)
 
 
-def _near_mask(x, y, bounds, radius_m: float, cell_m: float) -> np.ndarray:
+def near_mask(x, y, bounds, radius_m: float, cell_m: float) -> np.ndarray:
     """Cells (of cell_m from the bounds' min) whose centre is within radius_m of a detection."""
     xmin, xmax, ymin, ymax = bounds
     nx = max(1, int(np.ceil((xmax - xmin) / cell_m)))

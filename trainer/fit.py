@@ -28,7 +28,7 @@ from threadpoolctl import threadpool_limits
 from whyte.query.model import WhyteModel, check_unix_seconds
 from whyte.query.watch import WATCH_BIN_S, DailyWatch
 from whyte.trainer.clustering import FitData, fit_from, predicted_histogram, prepare, with_layer
-from whyte.trainer.domain import DAY_S, Domain, _near_mask, merge_spans
+from whyte.trainer.domain import DAY_S, Domain, merge_spans, near_mask
 from whyte.trainer.em import Mixture
 from whyte.trainer.options import FitOptions
 from whyte.trainer.periods import candidate_periods, shortlist, strongest_period
@@ -62,7 +62,7 @@ def _fit(t, x, y, weights, domain, opt: FitOptions, progress: Progress) -> Whyte
     t, x, y, w = validate_detections(t, x, y, weights)
     if domain is None:
         domain = Domain.from_data(t, x, y)
-    domain = _with_space(domain, x, y, opt)
+    domain = with_space(domain, x, y, opt)
     data = prepare(t, x, y, w, domain, opt)
     selection, record, start, dispersion = None, None, None, None
     if opt.select:
@@ -236,12 +236,12 @@ def choose_clusters(
 
 
 # -- helpers ------------------------------------------------------------------
-def _with_space(domain: Domain, x, y, opt: FitOptions) -> Domain:
+def with_space(domain: Domain, x, y, opt: FitOptions) -> Domain:
     """Add a cell mask near detections when asked and the domain has none."""
     if opt.space != "data" or domain.space_mask is not None:
         return domain
     cell = min(0.25, opt.cell_m)
-    mask = _near_mask(x, y, domain.bounds, 1.0, cell)
+    mask = near_mask(x, y, domain.bounds, 1.0, cell)
     return Domain(domain.bounds, domain.observed, domain.closed, mask, cell)
 
 
