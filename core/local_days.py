@@ -6,18 +6,32 @@ re-timing, the simulator's watched hours, closed hours and the demo's replay
 all use it. A local day is 23, 24 or 25 hours long across a DST change; never
 add 86,400 s (or ``timedelta(days=1)`` to an aware datetime) to find the next
 midnight.
+
+`WallClock` is the same zone as a vectorised clock: Unix instants to the
+site's wall-clock seconds (UTC + the zone's offset at that instant), which is
+the time the model's circles keep, and back. The autumn repeat maps two
+instants to one wall-clock time (`utc` picks the first); the spring gap is a
+wall-clock hour no instant has (`utc` maps it to the change itself).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
-from datetime import date, datetime, timedelta
+from dataclasses import dataclass
+from datetime import UTC, date, datetime, timedelta
+
+import numpy as np
 
 from whyte.core.timeparse import site_zone
 
-__all__ = ["LocalDays"]
+__all__ = ["LocalDays", "OffsetTable", "WallClock"]
 
 ONE_DAY = timedelta(days=1)
+DAY_S = 86_400.0
+# Instants datetime can place in any zone (years 1 and 9999 spared a day for offsets).
+FIRST_S = datetime(1, 1, 3, tzinfo=UTC).timestamp()
+LAST_S = datetime(9999, 12, 29, tzinfo=UTC).timestamp()
+MAX_RANGE_DAYS = 400  # times within this many days: probe every day, else only theirs
 
 
 class LocalDays:
@@ -51,6 +65,16 @@ class LocalDays:
         """`hour` hours after the local midnight of `day` (elapsed time, not wall clock)."""
         return self.start(day) + hour * 3600.0
 
+    def wall(self, day: date, hour: float) -> float:
+        """The instant the site's clocks show `hour` (0..24) on `day`.
+
+        In the autumn repeat the first of the two instants; in the spring gap
+        the change itself (the first instant the clocks show a later time).
+        """
+        clock = WallClock(self.tz, self._error)
+        naive = datetime(day.year, day.month, day.day, tzinfo=UTC).timestamp() + hour * 3600.0
+        return float(clock.utc(np.array([naive]))[0])
+
     def day_of(self, t: float) -> date:
         """The local day holding instant `t`."""
         try:
@@ -73,3 +97,103 @@ class LocalDays:
         while day <= last:
             yield day
             day += ONE_DAY
+
+
+@dataclass(frozen=True)
+class OffsetTable:
+    """A zone's UTC offsets over a stretch of time: `offsets[i]` holds from `starts[i]` on.
+
+    `starts[0]` is -inf; the other starts are the zone's changes (whole
+    seconds) inside the stretch the table was built for.
+    """
+
+    starts: np.ndarray  # (n,) Unix s, increasing
+    offsets: np.ndarray  # (n,) s east of UTC
+
+    def offset(self, t: np.ndarray) -> np.ndarray:
+        """The offset in force at each instant."""
+        return self.offsets[np.searchsorted(self.starts, t, side="right") - 1]
+
+    def utc(self, local: np.ndarray) -> np.ndarray:
+        """Instants showing wall-clock time `local`: a repeat's first, a gap's change."""
+        wall_starts = self.starts + self.offsets  # where each offset's wall-clock stretch starts
+        wall_ends = np.append(self.starts[1:] + self.offsets[:-1], np.inf)
+        i = np.maximum(np.searchsorted(wall_starts, local, side="right") - 1, 0)
+        earlier = np.maximum(i - 1, 0)
+        repeat = (i > 0) & (local < wall_ends[earlier])  # an earlier offset shows it too
+        i = np.where(repeat, earlier, i)
+        gap = local >= wall_ends[i]
+        after = np.minimum(i + 1, self.starts.size - 1)
+        return np.where(gap, self.starts[after], local - self.offsets[i])
+
+
+class WallClock:
+    """The wall-clock seconds of a zone (Unix seconds + its offset), vectorised.
+
+    Offsets are looked up at the start of each UTC day the times asked
+    about touch and of the day after (every day between, for times within
+    `MAX_RANGE_DAYS`): a map at one time costs two lookups, a fortnight of
+    training bins sixteen. A day whose two ends differ holds
+    a change, found to the second by bisection. (Two changes within one
+    day, which no zone has made, would be seen as one.)
+    """
+
+    def __init__(self, tz: str, error: type[Exception] = ValueError) -> None:
+        try:
+            self.zone = site_zone(tz)
+        except ValueError as exc:
+            raise error(str(exc)) from None
+        self.tz = tz
+        self.fixed = str(tz) in ("UTC", "Etc/UTC")
+
+    def local(self, t) -> np.ndarray:
+        """Wall-clock seconds of instants `t` (any shape)."""
+        t = np.asarray(t, dtype=float)
+        if self.fixed or t.size == 0:
+            return t.copy()
+        return t + self.table(t).offset(t)
+
+    def utc(self, local) -> np.ndarray:
+        """Instants of wall-clock seconds `local` (any shape); see `OffsetTable.utc`."""
+        local = np.asarray(local, dtype=float)
+        if self.fixed or local.size == 0:
+            return local.copy()
+        near = np.concatenate([local.ravel() - DAY_S, local.ravel() + DAY_S])
+        return self.table(near).utc(local)
+
+    def table(self, t: np.ndarray) -> OffsetTable:
+        """The offsets in force at every instant of the UTC days holding `t`."""
+        t = np.asarray(t, dtype=float)
+        finite = np.clip(t[np.isfinite(t)], FIRST_S, LAST_S)
+        if finite.size == 0:
+            return OffsetTable(np.array([-np.inf]), np.zeros(1))
+        first, last = np.floor(finite.min() / DAY_S), np.floor(finite.max() / DAY_S)
+        if last - first <= MAX_RANGE_DAYS:  # every day between: no sort of the times
+            days = np.arange(first, last + 1)
+        else:
+            days = np.unique(np.floor(finite / DAY_S))
+        probes = np.union1d(days, days + 1) * DAY_S
+        offsets = np.array([self._offset(p) for p in probes])
+        starts, values = [-np.inf], [offsets[0]]
+        for k in np.flatnonzero(np.diff(offsets) != 0):
+            a, b = probes[k], probes[k + 1]
+            # days apart: no time asked about lies between, so change at the later probe
+            starts.append(self._change(a, b) if b - a <= DAY_S else b)
+            values.append(offsets[k + 1])
+        return OffsetTable(np.array(starts), np.array(values))
+
+    def _offset(self, t: float) -> float:
+        offset = datetime.fromtimestamp(t, self.zone).utcoffset()
+        return offset.total_seconds() if offset is not None else 0.0
+
+    def _change(self, a: float, b: float) -> float:
+        """The first whole second in (a, b] with the offset in force at b."""
+        after = self._offset(b)
+        lo, hi = int(a), int(b)
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            if self._offset(mid) == after:
+                hi = mid
+            else:
+                lo = mid
+        return float(hi)

@@ -16,13 +16,12 @@ The layout spans about x -8..10 m, y -2..15 m, like the Lincoln junction.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from datetime import datetime, timedelta
+from datetime import timedelta
 from functools import cached_property
-from zoneinfo import ZoneInfo
 
 import numpy as np
 
-from whyte.core.local_days import LocalDays
+from whyte.core.local_days import LocalDays, WallClock
 
 DAY_S = 86_400.0
 WEEK_S = 7 * DAY_S
@@ -98,8 +97,7 @@ class Simulator:
     def local_hour_and_weekday(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Local hour of day (float) and weekday (0 = Monday) of Unix times."""
         t = np.asarray(t, dtype=float)
-        offset = self._utc_offsets(t)
-        local = t + offset
+        local = WallClock(self.tz).local(t)
         days = np.floor(local / DAY_S)
         hour = (local - days * DAY_S) / 3600.0
         weekday = (days.astype(np.int64) + 3) % 7  # 1970-01-01 was a Thursday
@@ -180,22 +178,11 @@ class Simulator:
         while local.start(day) < end:
             if not (weekdays_only and day.weekday() >= 5):
                 lo, hi = (0.0, 24.0) if watch is None else watch
-                t0, t1 = max(local.at(day, lo), start), min(local.at(day, hi), end)
+                t0, t1 = max(local.wall(day, lo), start), min(local.wall(day, hi), end)
                 if t1 > t0:
                     spans.append((t0, t1))
             day += timedelta(days=1)
         return tuple(spans)
-
-    def _utc_offsets(self, t: np.ndarray) -> np.ndarray:
-        if self.tz == "UTC":
-            return np.zeros_like(t)
-        zone = ZoneInfo(self.tz)
-        hours = np.floor(t / 3600.0)
-        unique, inverse = np.unique(hours, return_inverse=True)
-        offsets = np.array(
-            [datetime.fromtimestamp(h * 3600.0, zone).utcoffset().total_seconds() for h in unique]
-        )
-        return offsets[inverse].reshape(t.shape)
 
 
 def _steps_within(coverage: tuple[tuple[float, float], ...]) -> np.ndarray:

@@ -20,11 +20,12 @@ interval across a DST change is off by the hour for its part after it).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from datetime import datetime, tzinfo
+from datetime import tzinfo
 from typing import Any
 
 import numpy as np
 
+from whyte.core.local_days import WallClock
 from whyte.core.timeparse import site_zone
 
 WEEK_S = 7 * 86_400.0
@@ -159,16 +160,7 @@ def _zone(tz: str) -> tzinfo:
 
 def _week_time(t: np.ndarray, tz: str) -> np.ndarray:
     """Seconds since local Monday 00:00 (unbounded: add the UTC offset, shift to Monday)."""
-    zone = _zone(tz)
-    hours = np.floor(t / 3600.0)
-    unique, inverse = np.unique(hours, return_inverse=True)
-    offsets = np.array(
-        [
-            datetime.fromtimestamp(h * 3600.0, zone).utcoffset().total_seconds()  # type: ignore[union-attr]
-            for h in unique
-        ]
-    )
-    local = t + offsets[inverse].reshape(t.shape)
+    local = WallClock(str(tz)).local(t)
     return local - 4 * 86_400.0  # the Unix epoch was a Thursday: Monday is 4 days before
 
 

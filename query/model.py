@@ -19,6 +19,12 @@ Fast grids factorise: at a fixed time the hypertime coordinates are fixed, so
 each kernel is a 2-D Gaussian in space with the conditional mean
 μ_s + Σ_sh Σ_hh⁻¹ (h − μ_h), the conditional precision Λ_ss and the time
 factor exp(-½ (h − μ_h)ᵀ Σ_hh⁻¹ (h − μ_h)).
+
+Time is the site's wall-clock time: people keep the clock, so the daily
+pattern moves by an hour in UTC at every daylight-saving change. A model with
+a `clock_tz` projects t + the zone's offset at t (`whyte.core.local_days.
+WallClock`); every method still takes and returns Unix seconds. A model
+without one (snapshot formats 1 and 2) projects UTC seconds, as it was fitted.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ import numpy as np
 
 from whyte.query.spatial import SpatialLayer
 from whyte.query.watch import DailyWatch
+from whyte.core.local_days import WallClock
 
 _CHUNK = 1 << 22  # evaluation points per chunk: bounds memory to ~100 MB
 
@@ -49,6 +56,7 @@ class WhyteModel:
     spatial : optional per-cell factors under the mixture (query/spatial.py); None: none.
     watch : optional hours of day the training watched, and the fallback just outside
         them (query/watch.py); None: the mixture alone everywhere.
+    clock_tz : IANA zone whose wall-clock time the circles keep; None: UTC seconds.
     """
 
     def __init__(
@@ -62,6 +70,7 @@ class WhyteModel:
         metadata: Mapping[str, Any] | None = None,
         spatial: SpatialLayer | None = None,
         watch: DailyWatch | None = None,
+        clock_tz: str | None = None,
     ) -> None:
         periods = _frozen(periods_s, 1, "periods_s")
         # Means, covariances and weights are held at float32 precision (as
@@ -97,6 +106,8 @@ class WhyteModel:
         self.metadata = dict(metadata or {})
         self.spatial = _checked(spatial, SpatialLayer, "spatial")
         self.watch = _checked(watch, DailyWatch, "watch")
+        self.clock_tz = clock_tz
+        self._clock = None if clock_tz is None else WallClock(clock_tz)
         self._prepare()
 
     def with_metadata(self, metadata: Mapping[str, Any]) -> WhyteModel:
@@ -136,13 +147,18 @@ class WhyteModel:
         hours = ", ".join(f"{p / 3600:g} h" for p in self.periods_s)
         return (
             f"WhyteModel(clusters={self.n_clusters}, periods=[{hours}], "
-            f"cell_m={self.cell_m:g}, bin_s={self.bin_s:g})"
+            f"cell_m={self.cell_m:g}, bin_s={self.bin_s:g}, clock={self.clock_tz or 'UTC'})"
         )
 
     # -- projection -----------------------------------------------------------
+    def model_time(self, t) -> np.ndarray:
+        """The seconds the circles keep for Unix times t: wall-clock with a `clock_tz`."""
+        t = np.asarray(t, dtype=float)
+        return t if self._clock is None else self._clock.local(t)
+
     def project_time(self, t) -> np.ndarray:
-        """Hypertime coordinates of times t: shape t.shape + (2p,)."""
-        return project_time(t, self.periods_s)
+        """Hypertime coordinates of Unix times t: shape t.shape + (2p,)."""
+        return project_time(self.model_time(t), self.periods_s)
 
     def project(self, x, y, t) -> np.ndarray:
         """Space-hypertime vectors of (x, y, t) (broadcast): shape + (2 + 2p,)."""
@@ -180,7 +196,7 @@ class WhyteModel:
         return self.density(x, y, t) / self._volume_m2_h
 
     def _density_flat(self, x, y, t) -> np.ndarray:
-        z = np.column_stack([x, y, project_time(t, self.periods_s)])
+        z = np.column_stack([x, y, self.project_time(t)])
         total = np.zeros(x.size)
         for j in range(self.n_clusters):
             diff = z - self.means[j]
@@ -217,12 +233,12 @@ class WhyteModel:
         """Memberships u_j (without α_j) on the grid xc × yc at times tc: (c, nt, nx, ny)."""
         xc, yc, tc = (np.asarray(a, dtype=float).ravel() for a in (xc, yc, tc))
         _check_finite(xc, yc, tc)
-        h = project_time(tc, self.periods_s)
+        h = self.project_time(tc)
         return np.stack([self._membership_grid(j, xc, yc, h) for j in range(self.n_clusters)])
 
     def _grid_density_chunk(self, xc, yc, tc) -> np.ndarray:
         out = np.zeros((tc.size, xc.size, yc.size))
-        h = project_time(tc, self.periods_s)
+        h = self.project_time(tc)
         for j in range(self.n_clusters):
             out += self.alpha[j] * self._membership_grid(j, xc, yc, h)
         return out
@@ -371,6 +387,8 @@ class WhyteModel:
 
 def project_time(t, periods_s) -> np.ndarray:
     """(cos 2πt/T_k, sin 2πt/T_k) for each period: shape t.shape + (2p,).
+
+    `t` is in the model's time (`WhyteModel.model_time`), not necessarily UTC.
 
     The phase is reduced modulo each period first, in float64, so t and t + T
     project to the same point to rounding.

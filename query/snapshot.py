@@ -19,7 +19,9 @@ Layout (msgpack map, string keys)::
      # optional in format 2: the per-cell spatial layer (query/spatial.py)
      "sp": {"x0", "y0", "cell", "nx", "ny", "q": <zlib int8 codes>},
      # optional in format 2: the hours of day the training watched (query/watch.py)
-     "hold": {"bin": bin_s, "bits": <packed bits>}}
+     "hold": {"bin": bin_s, "bits": <packed bits>},
+     # format 3, optional: the zone whose wall-clock time the model keeps
+     "clock": IANA zone}
 
 Format 2 adds the coverage fields; they come from, and load back into, the
 metadata keys ``site``, ``area``, ``tz``, ``training_span`` and ``week`` (the
@@ -32,6 +34,11 @@ intervals, as it did.
 A body without ``sp`` has no spatial layer, one without ``hold`` no
 fallback outside the watched hours: the mixture alone answers, as before
 either existed.
+
+Format 3 changes what time means: a model with a ``clock`` zone projects
+wall-clock seconds of that zone (`WhyteModel.clock_tz`); without one it
+projects UTC seconds. Formats 1 and 2 were all fitted on UTC seconds, so
+they load with no clock whatever their ``tz`` says, and answer as before.
 
 The crc32 covers the body bytes, so any flipped bit is caught before the body
 is parsed. Only upper triangles of the covariances are stored (a 3-cluster,
@@ -56,9 +63,9 @@ from whyte.query.questions import check_dispersion
 from whyte.query.spatial import SpatialLayer
 from whyte.query.watch import DailyWatch
 
-FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
-SNAPSHOT_SCHEMA = "whyte/snapshot/2"  # the zenoh encoding schema of a published snapshot
+FORMAT_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
+SNAPSHOT_SCHEMA = "whyte/snapshot/3"  # the zenoh encoding schema of a published snapshot
 MAX_SNAPSHOT_BYTES = 1 << 20  # unpack bound: a model is a few KiB
 MAX_VERSION = (1 << 53) - 1  # versions count retrains; beyond this a JSON reader loses digits
 
@@ -95,6 +102,8 @@ def dumps(model: WhyteModel, version: int, **meta: Any) -> bytes:
         body["sp"] = model.spatial.to_plain()
     if model.watch is not None:
         body["hold"] = model.watch.to_plain()
+    if model.clock_tz is not None:
+        body["clock"] = model.clock_tz
     try:
         body_bytes = msgpack.packb(body, use_bin_type=True)
     except (TypeError, ValueError) as exc:
@@ -126,7 +135,7 @@ def loads(data: bytes, max_bytes: int = MAX_SNAPSHOT_BYTES) -> WhyteModel:
         raise SnapshotError("snapshot checksum mismatch: the data is corrupt")
     body = _unpack(body_bytes, "snapshot body")
     try:
-        return _model(body)
+        return _model(body, clock_tz=_clock(body) if outer["whyte"] >= 3 else None)
     except (KeyError, TypeError, ValueError) as exc:
         raise SnapshotError(f"snapshot body is malformed: {exc}") from None
 
@@ -167,7 +176,18 @@ def snapshot_version(data: bytes) -> int:
     return int(loads(data).metadata["version"])
 
 
-def _model(body: dict) -> WhyteModel:
+def _clock(body: dict) -> str | None:
+    """The format-3 model clock: an IANA zone, or None (UTC seconds) when absent."""
+    if "clock" not in body:
+        return None
+    clock = body["clock"]
+    if not isinstance(clock, str) or not clock:
+        raise ValueError("field 'clock' must be a non-empty string")
+    _check_zone(clock)
+    return clock
+
+
+def _model(body: dict, clock_tz: str | None) -> WhyteModel:
     c = int(body["c"])
     periods = _array(body["p"], "p")
     p = periods.size
@@ -194,6 +214,7 @@ def _model(body: dict) -> WhyteModel:
         meta,
         SpatialLayer.from_plain(body["sp"]) if "sp" in body else None,
         DailyWatch.from_plain(body["hold"]) if "hold" in body else None,
+        clock_tz=clock_tz,
     )
 
 

@@ -70,10 +70,10 @@ def msgpack_format(data: bytes) -> int:
     return msgpack.unpackb(data, raw=False)["whyte"]
 
 
-def test_format_2_records_site_area_zone_span_and_the_week_bitmap():
+def test_format_3_records_site_area_zone_span_and_the_week_bitmap():
     model = covered_model()
     data = snapshot.dumps(model, 4)
-    assert msgpack_format(data) == snapshot.FORMAT_VERSION == 2
+    assert msgpack_format(data) == snapshot.FORMAT_VERSION == 3
     back = snapshot.loads(data)
     assert (back.metadata["site"], back.metadata["area"], back.metadata["tz"]) == (
         "lincoln",

@@ -17,7 +17,8 @@ learned as "no people"; closed hours, declared as observed, are.
 - ``Mean``: one rate per cell, its count over its observed time.
 - ``Hist``: the (local) day split into ``h`` equal intervals; one rate per
   interval; an interval never observed falls back to the cell's mean rate.
-- ``FreMEn``: rate(t) = g0 + Σ 2|g_k| cos(2π t / T_k + arg g_k) over the
+- ``FreMEn``: rate(t) = g0 + Σ 2|g_k| cos(2π t / T_k + arg g_k) (t in the
+  site's wall-clock seconds, as whyte's circles keep time) over the
   ``f`` strongest components of the non-uniform spectrum of the cell's
   history (candidate periods 1 week / n down to ``min_period_s``), clipped at
   zero and rescaled so that it integrates to the cell's count over the
@@ -31,14 +32,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from datetime import datetime
-from zoneinfo import ZoneInfo
 
 import numpy as np
 
+from whyte.core.local_days import WallClock
 from whyte.trainer.domain import Domain
 
-__all__ = ["CellSeries", "FreMEn", "Hist", "Mean", "cell_series", "fremen_periods", "utc_offsets"]
+__all__ = ["CellSeries", "FreMEn", "Hist", "Mean", "cell_series", "fremen_periods"]
 
 DAY_S = 86_400.0
 WEEK_S = 7 * DAY_S
@@ -290,7 +290,7 @@ class Hist(_CellModel):
         self.seen_s_ = seen
 
     def _part_of(self, t: np.ndarray) -> np.ndarray:
-        day = np.mod(t + utc_offsets(t, self.tz), DAY_S)
+        day = np.mod(WallClock(self.tz).local(t), DAY_S)
         return np.minimum((day / DAY_S * self.intervals).astype(np.int64), self.intervals - 1)
 
     def _rate_at(self, t: np.ndarray) -> np.ndarray:
@@ -330,7 +330,7 @@ class FreMEn(_CellModel):
         self.min_period_s = min_period_s
 
     def _fit_rates(self, series: CellSeries) -> None:
-        spectrum = fremen_spectrum(series, fremen_periods(self.min_period_s))
+        spectrum = fremen_spectrum(series, fremen_periods(self.min_period_s), self.tz)
         self._fit_from_spectrum(series, spectrum)
 
     def _fit_from_spectrum(self, series: CellSeries, spectrum: FremenSpectrum) -> FreMEn:
@@ -371,6 +371,7 @@ class FreMEn(_CellModel):
 
     def _rate_at(self, t: np.ndarray) -> np.ndarray:
         basis = np.empty((2 * self.basis_periods_s_.size, t.size))
+        t = WallClock(self.tz).local(t)
         for k, period in enumerate(self.basis_periods_s_):
             phase = 2 * np.pi * (np.mod(t, period) / period)  # reduced first: t is ~1e9 s
             basis[2 * k], basis[2 * k + 1] = np.cos(phase), np.sin(phase)
@@ -406,14 +407,15 @@ class FremenSpectrum:
     gamma: np.ndarray  # (cells, periods) complex, per second
 
 
-def fremen_spectrum(series: CellSeries, periods_s: np.ndarray) -> FremenSpectrum:
+def fremen_spectrum(series: CellSeries, periods_s: np.ndarray, tz: str = "UTC") -> FremenSpectrum:
     """g_τ = Σ_k (c_k - g0 e_k) exp(-2πi t_k / T_τ) / Σ_k e_k over the observed bins.
 
     This is FreMEn's transform of the rate series c_k / e_k, each bin weighted
-    by its observed time e_k, so partly observed bins count for what they saw.
+    by its observed time e_k, so partly observed bins count for what they saw;
+    t_k is the wall-clock time (zone `tz`) of bin k's centre.
     """
     exposure = series.exposure_s
-    centres = series.starts + 0.5 * series.bin_s
+    centres = WallClock(tz).local(series.starts + 0.5 * series.bin_s)
     mean_rate = series.counts.sum(axis=1) / exposure.sum()
     residual = series.counts - mean_rate[:, None] * exposure[None, :]
     basis = np.exp(-2j * np.pi * centres[:, None] / periods_s[None, :])  # (bins, periods)
@@ -510,18 +512,6 @@ def _in_spans(t: np.ndarray, spans: list[Span]) -> np.ndarray:
     for t0, t1 in spans:
         inside |= (t >= t0) & (t < t1)
     return inside
-
-
-def utc_offsets(t: np.ndarray, tz: str) -> np.ndarray:
-    """UTC offset (s) of the zone at each time, looked up once per distinct hour."""
-    if tz == "UTC":
-        return np.zeros_like(t)
-    zone = ZoneInfo(tz)
-    hours, inverse = np.unique(np.floor(t / 3600.0), return_inverse=True)
-    offsets = np.array(
-        [datetime.fromtimestamp(h * 3600.0, zone).utcoffset().total_seconds() for h in hours]
-    )
-    return offsets[inverse].reshape(t.shape)
 
 
 def _check_positive(**values: float) -> None:

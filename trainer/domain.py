@@ -10,6 +10,11 @@ Three kinds of time (Unix seconds):
 - anything else is *unobserved*: it never enters a volume or a histogram, so a
   robot away at night does not teach the model that nights are empty.
 
+Times are Unix seconds; `tz` is the site's zone, whose wall-clock time the
+model keeps (`wall_clock`): bins, volumes and histograms stay in real time (an
+autumn day of 25 hours has 25 hours of bins), and only their projection onto
+the circles is in wall-clock time.
+
 Space is the bounds rectangle, optionally restricted by a cell mask (the
 estimated domain: cells near detections). Volumes (eq. 8) and histograms
 (eq. 6) are sums over bins of `cell_m` × `bin_s` whose centres fall in the
@@ -23,7 +28,7 @@ from datetime import timedelta
 
 import numpy as np
 
-from whyte.core.local_days import LocalDays
+from whyte.core.local_days import LocalDays, WallClock
 from whyte.core.timeparse import parse_closed_hours
 
 DAY_S = 86_400.0
@@ -38,6 +43,7 @@ class Domain:
     closed: np.ndarray = field(default_factory=lambda: np.empty((0, 2)))  # known empty
     space_mask: np.ndarray | None = None  # bool (nx, ny) over mask_cell_m cells from bounds' min
     mask_cell_m: float = 0.0
+    tz: str = "UTC"  # the site's zone: the model keeps its wall-clock time
 
     def __post_init__(self) -> None:
         bounds = tuple(float(b) for b in self.bounds)
@@ -61,6 +67,16 @@ class Domain:
             if mask.ndim != 2 or not self.mask_cell_m > 0:
                 raise ValueError("space_mask must be a 2-D bool array with mask_cell_m > 0")
             object.__setattr__(self, "space_mask", mask)
+        _local_days(self.tz)
+
+    @property
+    def wall_clock(self) -> WallClock:
+        """The site's wall clock: the time the model's circles keep."""
+        return WallClock(self.tz)
+
+    def with_space(self, space_mask: np.ndarray, mask_cell_m: float) -> Domain:
+        """The same times (and zone) over a cell mask."""
+        return Domain(self.bounds, self.observed, self.closed, space_mask, mask_cell_m, self.tz)
 
     # -- constructors ---------------------------------------------------------
     @classmethod
@@ -82,7 +98,7 @@ class Domain:
         closed = np.empty((0, 2))
         if closed_hours and observed.shape[0]:
             closed = closed_spans(closed_hours, observed[0, 0], observed[-1, 1], tz)
-        return cls(tuple(bounds), observed, closed, space_mask, mask_cell_m)
+        return cls(tuple(bounds), observed, closed, space_mask, mask_cell_m, tz)
 
     @classmethod
     def from_data(
@@ -122,7 +138,7 @@ class Domain:
         closed = np.empty((0, 2))
         if closed_hours:
             closed = closed_spans(closed_hours, observed[0, 0], observed[-1, 1], tz)
-        return cls(tuple(bounds), observed, closed, mask, mask_cell_m)
+        return cls(tuple(bounds), observed, closed, mask, mask_cell_m, tz)
 
     # -- time -----------------------------------------------------------------
     @property
@@ -162,6 +178,7 @@ class Domain:
             intersect_spans(self.closed, spans),
             self.space_mask,
             self.mask_cell_m,
+            self.tz,
         )
 
     # -- space ----------------------------------------------------------------
@@ -253,15 +270,26 @@ def in_spans(t, spans) -> np.ndarray:
 
 
 def closed_spans(closed_hours, t0: float, t1: float, tz: str = "UTC") -> np.ndarray:
-    """Closed-hours spans over the local days from the one holding t0 to the one holding t1."""
+    """Closed-hours spans over the local days from the one holding t0 to the one holding t1.
+
+    The hours are wall-clock hours (`LocalDays.wall`): on a day the clocks
+    change, 19:00 is still 19:00; an end in the spring gap is the change itself.
+    """
     start_h, end_h = parse_closed_hours(closed_hours)
     days = _local_days(tz)
     first, last = days.day_of(t0), days.day_of(t1 - 1e-6)
     spans = [
-        (days.at(day, start_h), days.at(day, end_h if end_h > start_h else end_h + 24.0))
+        (days.wall(day, start_h), _wall_end(days, day, start_h, end_h))
         for day in days.days(first - timedelta(days=1), last)
     ]
     return intersect_spans(spans, [(days.start(first), days.end(last))])
+
+
+def _wall_end(days: LocalDays, day, start_h: float, end_h: float) -> float:
+    """Where closed hours from `start_h` on `day` end: `end_h` that day, or the next if wrapped."""
+    if end_h > start_h:
+        return days.wall(day, end_h)
+    return days.wall(day + timedelta(days=1), end_h)
 
 
 def local_day_starts(t, tz: str = "UTC") -> np.ndarray:

@@ -11,9 +11,12 @@
 
 Everything that is summed over bins (volumes, histograms, residuals, RMSD)
 runs over the observed domain only (`Domain`), so unobserved time teaches
-nothing. The disc expansion is never materialised for the mixture: the
-disc's covariance enters the EM (em.py); histograms spread each detection over
-the disc stencil.
+nothing. Bins are real time; what goes onto the circles (detections, bin
+centres, the period search's times) is the site's wall-clock time
+(`Domain.tz`), and the model keeps that clock (`WhyteModel.clock_tz`). The
+disc expansion is never materialised for the mixture: the disc's
+covariance enters the EM (em.py); histograms spread each detection over the
+disc stencil.
 """
 
 from __future__ import annotations
@@ -136,6 +139,8 @@ class _Data:
     w: np.ndarray
     domain: Domain
     tc: np.ndarray  # (K,) time-bin centres
+    t_wall: np.ndarray  # wall-clock seconds of t: what is projected
+    tc_wall: np.ndarray  # (K,) wall-clock seconds of the bin centres
     frac: np.ndarray  # (K,) covered fraction of each bin
     xc: np.ndarray
     yc: np.ndarray
@@ -241,6 +246,7 @@ def prepare(t, x, y, w, domain: Domain, opt: FitOptions) -> _Data:
     tc, frac = domain.time_bins(opt.bin_s)
     xe, ye, inside = domain.cells(opt.cell_m)
     hist = _histogram(t, x, y, w, tc, xe, ye, opt)
+    clock = domain.wall_clock
     return _Data(
         t,
         x,
@@ -248,6 +254,8 @@ def prepare(t, x, y, w, domain: Domain, opt: FitOptions) -> _Data:
         w,
         domain,
         tc,
+        clock.local(t),
+        clock.local(tc),
         frac,
         0.5 * (xe[:-1] + xe[1:]),
         0.5 * (ye[:-1] + ye[1:]),
@@ -298,8 +306,8 @@ def search(
 def _next_period(data, residual, candidates, periods, k, opt, say) -> float | None:
     """The strongest unused period; with screening, the shortlisted one of lowest RMSD."""
     if opt.screen <= 0:
-        return strongest_period(data.tc, residual, data.frac, candidates, periods)[0]
-    picks = shortlist(data.tc, residual, data.frac, candidates, periods, opt.screen)
+        return strongest_period(data.tc_wall, residual, data.frac, candidates, periods)[0]
+    picks = shortlist(data.tc_wall, residual, data.frac, candidates, periods, opt.screen)
     if len(picks) <= 1:
         return picks[0] if picks else None
     scores = {p: fit_periods(data, (*periods, p), k, opt, quick=True)[1] for p in picks}
@@ -332,7 +340,7 @@ def fit_from(
     """`fit_periods`, also returning the EM mixture, and warm-started from `start` if given:
     a mixture of k components fitted on a prefix of these periods (em.extend), in place of
     the `n_init` seeded starts."""
-    z = np.column_stack([data.x, data.y, project_time(data.t, periods)])
+    z = np.column_stack([data.x, data.y, project_time(data.t_wall, periods)])
     d = z.shape[1]
     extra = np.zeros((d, d))
     extra[0, 0] = extra[1, 1] = disc_covariance(opt.disc_diameter_m)
@@ -385,8 +393,8 @@ def fit_from(
         model.alpha,
         extra_cov=extra,
         iters=opt.poisson_iter,
-        seen_h=project_time(data.tc, periods),
-        probe_h=project_time(probe, periods),
+        seen_h=project_time(data.tc_wall, periods),
+        probe_h=project_time(data.domain.wall_clock.local(probe), periods),
     )
     return (*_assemble(data, z, mix, periods, extra, opt, (means, covs, alpha)), mix)
 
@@ -411,7 +419,7 @@ def _domain_points(data: _Data, periods) -> tuple[np.ndarray, np.ndarray]:
     xs, ys = gx[data.inside], gy[data.inside]
     k = data.tc.size
     zb = np.column_stack(
-        [np.tile(xs, k), np.tile(ys, k), project_time(np.repeat(data.tc, xs.size), periods)]
+        [np.tile(xs, k), np.tile(ys, k), project_time(np.repeat(data.tc_wall, xs.size), periods)]
     )
     return zb, np.repeat(data.frac, xs.size)
 
@@ -423,13 +431,16 @@ def _assemble(data: _Data, z, mix, periods, extra, opt: FitOptions, given=None):
     α already are m_j / v_j with the intensity's own posteriors.
     """
     meta = {"loglik": round(float(mix.loglik), 6)}
+    clock = data.domain.tz
     kept: list[np.ndarray] = []  # the memberships, when small enough to keep for the RMSD
     if given is not None:
-        model = WhyteModel(periods, *given, opt.cell_m, opt.bin_s, meta)
+        model = WhyteModel(periods, *given, opt.cell_m, opt.bin_s, meta, clock_tz=clock)
     else:
         k = mix.means.shape[0]
         mass = data.w @ posteriors(z, mix, extra)  # m_j (eq. 7)
-        unit = WhyteModel(periods, mix.means, mix.covariances, np.ones(k), opt.cell_m, opt.bin_s)
+        unit = WhyteModel(
+            periods, mix.means, mix.covariances, np.ones(k), opt.cell_m, opt.bin_s, clock_tz=clock
+        )
         keep = k * data.tc.size * data.inside.size <= KEEP_MEMBERSHIPS
         volume = np.zeros(k)
         for sl in _time_chunks(data):
@@ -439,7 +450,9 @@ def _assemble(data: _Data, z, mix, periods, extra, opt: FitOptions, given=None):
             if keep:
                 kept.append(u)
         alpha = np.where(volume > 0, mass / np.maximum(volume, 1e-300), 0.0)
-        model = WhyteModel(periods, mix.means, mix.covariances, alpha, opt.cell_m, opt.bin_s, meta)
+        model = WhyteModel(
+            periods, mix.means, mix.covariances, alpha, opt.cell_m, opt.bin_s, meta, clock_tz=clock
+        )
     sq, residual = 0.0, np.empty(data.tc.size)
     for i, sl in enumerate(_time_chunks(data)):
         if kept:
@@ -502,12 +515,14 @@ def choose_clusters(
     same half-rate process, so a model fitted on one is scored on the other.
     """
     say = progress or (lambda _line: None)
-    days = np.unique(np.floor(t / DAY_S))
+    clock = domain.wall_clock
+    day_of = np.floor(clock.local(t) / DAY_S)  # local days, from wall-clock midnight
+    days = np.unique(day_of)
     rng = np.random.default_rng(opt.seed)
     if days.size >= 2:
         held = days[3::4] if days.size >= 4 else days[-1:]
-        held_spans = np.column_stack([held * DAY_S, (held + 1) * DAY_S])
-        test_mask = np.isin(np.floor(t / DAY_S), held)
+        held_spans = np.column_stack([clock.utc(held * DAY_S), clock.utc((held + 1) * DAY_S)])
+        test_mask = np.isin(day_of, held)
         train_dom = domain.within(_complement(held_spans, domain.span))
         test_dom = domain.within(held_spans)
         train = (t[~test_mask], x[~test_mask], y[~test_mask], w[~test_mask], train_dom)
@@ -566,7 +581,7 @@ def _with_space(domain: Domain, x, y, opt: FitOptions) -> Domain:
         return domain
     cell = min(0.25, opt.cell_m)
     mask = _near_mask(x, y, domain.bounds, 1.0, cell)
-    return Domain(domain.bounds, domain.observed, domain.closed, mask, cell)
+    return domain.with_space(mask, cell)
 
 
 def _annotate(model, data, k, opt, tried, rmsds, periods) -> WhyteModel:

@@ -293,7 +293,7 @@ def _proposals(
     days (kept from its scoring), and the calendar ones."""
     span = train.domain.span
     candidates = candidate_periods(opt.min_period_s, opt.max_period_s, span[1] - span[0])
-    found, _ = strongest_period(train.tc, residual, train.frac, candidates, best.periods_s)
+    found, _ = strongest_period(train.tc_wall, residual, train.frac, candidates, best.periods_s)
     offered = [] if found is None else [found]
     for period in (*identifiable_calendar(train), *opt.offer_periods_s):
         if period not in offered:
@@ -439,7 +439,8 @@ def _shown(score: Score) -> str:
 def fold_days(t, w, domain: Domain) -> list[float]:
     """The held-out days of the rolling origin: their starts (Unix s), newest first.
 
-    A fold day runs 24 h from `day_offset` (the site's quiet hours, not UTC
+    A fold day runs a wall-clock day (`domain.tz`: 23 or 25 h across a
+    daylight-saving change) from `day_offset` (the site's quiet hours, not
     midnight). The newest days holding weighted detections in the domain's
     observed time, each with such a day before it, at most `MAX_FOLDS`;
     fold i trains on the domain before its day and is scored on that day.
@@ -448,18 +449,22 @@ def fold_days(t, w, domain: Domain) -> list[float]:
     """
     t, w = np.asarray(t, float), np.asarray(w, float)
     seen = domain.contains_time(t) & (w > 0)
-    offset = day_offset(t[seen], w[seen])
-    days = np.unique(np.floor((t[seen] - offset) / DAY_S))
-    return [float(day * DAY_S + offset) for day in days[::-1][: min(MAX_FOLDS, days.size - 1)]]
+    clock = domain.wall_clock
+    wall = clock.local(t[seen])
+    offset = day_offset(wall, w[seen])
+    days = np.unique(np.floor((wall - offset) / DAY_S))
+    newest = days[::-1][: min(MAX_FOLDS, days.size - 1)]
+    return [float(start) for start in clock.utc(newest * DAY_S + offset)]
 
 
 def day_offset(t: np.ndarray, w: np.ndarray) -> float:
-    """Where fold days start, in seconds after UTC midnight: in the site's quietest hours.
+    """Where fold days start, in seconds after midnight of `t`'s clock: in the quietest hours.
 
-    A UTC day would cut a working day in two far from Greenwich (UTC midnight
-    is 09:00 in Tokyo), and the data have no time zone. The detections know
-    where the night is: the middle of the longest run of hours of day (UTC,
-    around the clock) that hold the least weight, on the hour.
+    Even a local midnight can cut a working day in two (a night shift), and
+    a site left in UTC would cut it far from Greenwich (UTC midnight is
+    09:00 in Tokyo). The detections know where the night is: the middle of
+    the longest run of hours of day (around the clock) that hold the least
+    weight, on the hour.
     """
     if t.size == 0:
         return 0.0
@@ -476,8 +481,9 @@ def day_offset(t: np.ndarray, w: np.ndarray) -> float:
 def _folds(t, x, y, w, domain: Domain, opt: FitOptions) -> list[_Fold]:
     """Rolling origin: the newest observed days held out in turn, each after the days before."""
     folds = []
+    clock = domain.wall_clock
     for start in fold_days(t, w, domain):
-        end = start + DAY_S
+        end = float(clock.utc(clock.local(start) + DAY_S))
         train_t = t < start
         test_t = (t >= start) & (t < end)
         train_dom = domain.within(np.array([[domain.span[0], start]]))

@@ -100,7 +100,7 @@ def select_parameter(fold_series, cell_m, bin_s, options: EvalOptions, method) -
         boxes += b.counts.size
         if a.exposure_s.size == 0 or b.exposure_s.size == 0:
             continue
-        spectrum = fremen_spectrum(a, fremen_periods()) if method == "fremen" else None
+        spectrum = fremen_spectrum(a, fremen_periods(), options.tz) if method == "fremen" else None
         for p in candidates:
             if method == "hist":
                 model = Hist(p, cell_m, bin_s, options.tz).fit_series(a)

@@ -8,8 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from whyte.core.local_days import LocalDays
-from whyte.trainer.baselines import FreMEn, Hist, Mean, cell_series, utc_offsets
+from whyte.core.local_days import LocalDays, WallClock
+from whyte.trainer.baselines import FreMEn, Hist, Mean, cell_series
 from whyte.trainer.evaluation.baseline_params import (
     Folds,
     fold_series,
@@ -108,7 +108,7 @@ class TrainedTimes:
             self.seen[self._slot(minutes)] = True
 
     def _slot(self, t: np.ndarray) -> np.ndarray:
-        local = t + utc_offsets(t, self.tz)
+        local = WallClock(self.tz).local(t)
         return (np.floor(np.mod(local, self.cycle_s) / 60.0)).astype(np.int64) % self.seen.size
 
     def contains(self, t: np.ndarray) -> np.ndarray:
