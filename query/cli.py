@@ -332,6 +332,7 @@ def run_info(ctx: Context) -> dict[str, Any]:
         "site": meta.get("site"),
         "area": meta.get("area"),
         "model_tz": meta.get("tz"),
+        "model_clock": model.clock_tz,
         "week_coverage_h": None if coverage is None else coverage.hours(),
         "answer_coverage_h": None if coverage is None else questions.coverage_of(model).hours(),
         "source": ctx.held.source,

@@ -21,6 +21,12 @@ def period_text(period_s: float) -> str:
     return text
 
 
+def _clock_text(clock: str | None) -> str:
+    if clock is None:
+        return "UTC seconds (an older snapshot without a clock: not the site's wall clock)"
+    return f"wall-clock time of {clock} (daylight-saving changes followed)"
+
+
 def info_text(info: dict[str, Any]) -> str:
     lines = [
         f"model      {info['key']}  version {info['version']}",
@@ -28,6 +34,7 @@ def info_text(info: dict[str, Any]) -> str:
         f"site       {info.get('site') or '(not recorded)'}  area "
         f"{info.get('area') or '(not recorded)'}  zone {info.get('model_tz') or '(not recorded)'}"
         f"  (answers in {info['tz']})",
+        f"clock      {_clock_text(info.get('model_clock'))}",
     ]
     week = info.get("week_coverage_h")
     if week:
