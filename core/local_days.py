@@ -32,6 +32,8 @@ DAY_S = 86_400.0
 FIRST_S = datetime(1, 1, 3, tzinfo=UTC).timestamp()
 LAST_S = datetime(9999, 12, 29, tzinfo=UTC).timestamp()
 MAX_RANGE_DAYS = 400  # times within this many days: probe every day, else only theirs
+FIRST_DAY, LAST_DAY = int(FIRST_S // DAY_S), int(LAST_S // DAY_S)
+PAD_DAYS = 7  # days probed either side of a stretch, so that the next times find it kept
 
 
 class LocalDays:
@@ -132,10 +134,11 @@ class WallClock:
 
     Offsets are looked up at the start of each UTC day the times asked
     about touch and of the day after (every day between, for times within
-    `MAX_RANGE_DAYS`): a map at one time costs two lookups, a fortnight of
-    training bins sixteen. A day whose two ends differ holds
-    a change, found to the second by bisection. (Two changes within one
-    day, which no zone has made, would be seen as one.)
+    `MAX_RANGE_DAYS`, and `PAD_DAYS` either side); a day whose two ends
+    differ holds a change, found to the second by bisection. (Two changes
+    within one day, which no zone has made, would be seen as one.) The last
+    table is kept: a model answering about the coming hours, or a fit over
+    its bins, looks the zone up once.
     """
 
     def __init__(self, tz: str, error: type[Exception] = ValueError) -> None:
@@ -145,13 +148,17 @@ class WallClock:
             raise error(str(exc)) from None
         self.tz = tz
         self.fixed = str(tz) in ("UTC", "Etc/UTC")
+        self._kept: tuple[float, float, OffsetTable] | None = None  # (first, last probe, table)
 
     def local(self, t) -> np.ndarray:
         """Wall-clock seconds of instants `t` (any shape)."""
         t = np.asarray(t, dtype=float)
         if self.fixed or t.size == 0:
             return t.copy()
-        return t + self.table(t).offset(t)
+        table = self.table(t)
+        if table.offsets.size == 1:
+            return t + table.offsets[0]
+        return t + table.offset(t)
 
     def utc(self, local) -> np.ndarray:
         """Instants of wall-clock seconds `local` (any shape); see `OffsetTable.utc`."""
@@ -162,25 +169,47 @@ class WallClock:
         return self.table(near).utc(local)
 
     def table(self, t: np.ndarray) -> OffsetTable:
-        """The offsets in force at every instant of the UTC days holding `t`."""
+        """The offsets in force at every instant of the UTC days holding `t`.
+
+        The last table built over a stretch of days (padded by `PAD_DAYS`)
+        is kept and serves any later times inside it: a peer answering about
+        the coming hours looks nothing up again.
+        """
         t = np.asarray(t, dtype=float)
-        finite = np.clip(t[np.isfinite(t)], FIRST_S, LAST_S)
-        if finite.size == 0:
+        span = _finite_span(t)
+        if span is None:
             return OffsetTable(np.array([-np.inf]), np.zeros(1))
-        first, last = np.floor(finite.min() / DAY_S), np.floor(finite.max() / DAY_S)
-        if last - first <= MAX_RANGE_DAYS:  # every day between: no sort of the times
-            days = np.arange(first, last + 1)
-        else:
-            days = np.unique(np.floor(finite / DAY_S))
-        probes = np.union1d(days, days + 1) * DAY_S
-        offsets = np.array([self._offset(p) for p in probes])
+        kept = self._kept
+        if kept is not None and kept[0] <= span[0] and span[1] < kept[1]:
+            return kept[2]
+        probes = self._probes(t, *span)
+        table = self._build(probes)
+        if probes[-1] - probes[0] <= (MAX_RANGE_DAYS + 2 * PAD_DAYS + 1) * DAY_S:
+            self._kept = (probes[0], probes[-1], table)  # every day between was probed
+        return table
+
+    def _build(self, probes: list[float]) -> OffsetTable:
+        offsets = [self._offset(p) for p in probes]
         starts, values = [-np.inf], [offsets[0]]
-        for k in np.flatnonzero(np.diff(offsets) != 0):
-            a, b = probes[k], probes[k + 1]
-            # days apart: no time asked about lies between, so change at the later probe
-            starts.append(self._change(a, b) if b - a <= DAY_S else b)
-            values.append(offsets[k + 1])
+        for k in range(len(probes) - 1):
+            if offsets[k + 1] != offsets[k]:
+                a, b = probes[k], probes[k + 1]
+                # days apart: no time asked about lies between, so change at the later probe
+                starts.append(self._change(a, b) if b - a <= DAY_S else b)
+                values.append(offsets[k + 1])
         return OffsetTable(np.array(starts), np.array(values))
+
+    @staticmethod
+    def _probes(t: np.ndarray, lo: float, hi: float) -> list[float]:
+        """Starts of the UTC days holding `t` and of the days after them (plain floats)."""
+        first = int(np.floor(min(max(lo, FIRST_S), LAST_S) / DAY_S))
+        last = int(np.floor(min(max(hi, FIRST_S), LAST_S) / DAY_S))
+        if last - first <= MAX_RANGE_DAYS:  # every day between (and around): no sort
+            days = range(max(first - PAD_DAYS, FIRST_DAY), min(last + 2 + PAD_DAYS, LAST_DAY + 2))
+            return [day * DAY_S for day in days]
+        finite = t[np.isfinite(t)]
+        days = np.unique(np.floor(np.clip(finite, FIRST_S, LAST_S) / DAY_S))
+        return (np.union1d(days, days + 1) * DAY_S).tolist()
 
     def _offset(self, t: float) -> float:
         offset = datetime.fromtimestamp(t, self.zone).utcoffset()
@@ -197,3 +226,14 @@ class WallClock:
             else:
                 lo = mid
         return float(hi)
+
+
+def _finite_span(t: np.ndarray) -> tuple[float, float] | None:
+    """(min, max) of the finite values of `t`; None if there are none."""
+    if t.size == 0:
+        return None
+    lo, hi = float(np.min(t)), float(np.max(t))
+    if np.isfinite(lo) and np.isfinite(hi):
+        return lo, hi
+    finite = t[np.isfinite(t)]
+    return (float(np.min(finite)), float(np.max(finite))) if finite.size else None
