@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np
 
 from whyte.core.local_days import WallClock
-from whyte.ingest.sim import BOUNDS, DAY_S, Simulator
+from whyte.ingest.sim import BOUNDS, Simulator
 from whyte.trainer.domain import Domain
 from whyte.trainer.fit import FitOptions, fit
 
@@ -76,7 +76,7 @@ def relative_rmsd(pred: np.ndarray, truth: np.ndarray) -> float:
 
 def run_case(det, spans, first: str, tz: str, truth, hours) -> dict:
     t0 = midnight(first)
-    t1 = WallClock(TZ).utc(WallClock(TZ).local(t0) + 14 * DAY_S)
+    t1 = float(WallClock(TZ).days_later(t0, 14))
     keep = (det.t >= t0) & (det.t < t1)
     train = spans[(spans[:, 0] >= t0) & (spans[:, 1] <= t1)]
     domain = Domain.from_coverage(train, BOUNDS, tz=tz)

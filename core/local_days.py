@@ -168,6 +168,11 @@ class WallClock:
         near = np.concatenate([local.ravel() - DAY_S, local.ravel() + DAY_S])
         return self.table(near).utc(local)
 
+    def days_later(self, t, days: float = 1.0) -> np.ndarray:
+        """Instants showing the wall-clock times of `t` `days` later (23 or 25 h a day apart
+        across a change)."""
+        return self.utc(self.local(t) + days * DAY_S)
+
     def table(self, t: np.ndarray) -> OffsetTable:
         """The offsets in force at every instant of the UTC days holding `t`.
 

@@ -129,3 +129,10 @@ def test_wall_times_of_a_day_follow_the_clock_not_elapsed_hours():
     assert days.wall(autumn, 1.5) == AUTUMN_2017 - 1800  # the first 01:30
     assert days.wall(spring, 1.5) == SPRING_2017  # no 01:30: the change
     assert days.wall(autumn, 24.0) == days.end(autumn)
+
+
+def test_days_later_keeps_the_wall_clock_across_a_change():
+    clock = WallClock("Europe/London")
+    noon = np.array([AUTUMN_2017 - 13 * 3600.0])  # Saturday 28 Oct 2017 12:00 BST
+    assert (clock.days_later(noon) - noon).tolist() == [25 * 3600.0]
+    assert (clock.days_later(noon, 7) - noon).tolist() == [7 * 86_400.0 + 3600.0]

@@ -189,8 +189,7 @@ CROSS_SHIFT_DAYS = 21  # 2 Oct .. 15 Oct (BST) moved on to 23 Oct .. 5 Nov (the 
 
 def _moved(t: np.ndarray, days: float) -> np.ndarray:
     """The same wall-clock times `days` later."""
-    clock = WallClock(TZ)
-    return clock.utc(clock.local(t) + days * DAY_S)
+    return WallClock(TZ).days_later(t, days)
 
 
 @lru_cache(maxsize=2)

@@ -149,7 +149,8 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
         "--tz",
         default=None,
         metavar="ZONE",
-        help="IANA time zone of days and closed hours (default: the zone the files record, "
+        help="IANA time zone of days and closed hours, and the wall clock every method keeps "
+        "(default: the zone the files record, "
         "as a whyte-store JSON export does, else --config's site.tz, else UTC)",
     )
     parser.add_argument("--config", help="whyte TOML config (its site.tz is the default --tz)")

@@ -483,7 +483,7 @@ def _folds(t, x, y, w, domain: Domain, opt: FitOptions) -> list[_Fold]:
     folds = []
     clock = domain.wall_clock
     for start in fold_days(t, w, domain):
-        end = float(clock.utc(clock.local(start) + DAY_S))
+        end = float(clock.days_later(start))
         train_t = t < start
         test_t = (t >= start) & (t < end)
         train_dom = domain.within(np.array([[domain.span[0], start]]))

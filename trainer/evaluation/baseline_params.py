@@ -22,7 +22,6 @@ from whyte.trainer.baselines import (
     fremen_periods,
     fremen_spectrum,
 )
-from whyte.trainer.domain import DAY_S
 from whyte.trainer.evaluation.options import EvalOptions
 from whyte.trainer.evaluation.samples import Sample
 from whyte.trainer.select import Score, day_name, fold_days, poisson_deviance, winner
@@ -38,7 +37,8 @@ class Folds:
     """How the baselines' parameters are chosen on the training data."""
 
     method: str  # "forward" (whyte's rolling origin) or "defaults" (no fold)
-    days: tuple[float, ...]  # UTC midnights of the held-out days, newest first
+    days: tuple[float, ...]  # starts of the held-out days (Unix s), newest first
+    ends: tuple[float, ...]  # their ends: a wall-clock day later (23 or 25 h across a change)
 
     def __len__(self) -> int:
         return len(self.days)
@@ -56,7 +56,8 @@ class Folds:
 def folds_of(train: Sample) -> Folds:
     """whyte's folds for these training days (`trainer.select.fold_days`)."""
     days = tuple(fold_days(train.t, train.w, train.domain))
-    return Folds("forward" if days else "defaults", days)
+    ends = tuple(float(end) for end in train.domain.wall_clock.days_later(np.array(days)))
+    return Folds("forward" if days else "defaults", days, ends)
 
 
 def fold_series(series: CellSeries, folds: Folds) -> list[tuple[CellSeries, CellSeries]]:
@@ -68,8 +69,8 @@ def fold_series(series: CellSeries, folds: Folds) -> list[tuple[CellSeries, Cell
     """
     centre = series.starts + 0.5 * series.bin_s
     return [
-        (_bins(series, centre < day), _bins(series, (centre >= day) & (centre < day + DAY_S)))
-        for day in folds.days
+        (_bins(series, centre < day), _bins(series, (centre >= day) & (centre < end)))
+        for day, end in zip(folds.days, folds.ends, strict=True)
     ]
 
 
