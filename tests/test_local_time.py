@@ -242,3 +242,17 @@ def test_fold_days_start_at_the_same_wall_clock_hour_across_the_change():
     np.testing.assert_array_equal(starts[1], _moved(starts[0], CROSS_SHIFT_DAYS))
     shown = {datetime.fromtimestamp(v, LONDON).strftime("%H:%M") for v in starts[1]}
     assert len(shown) == 1 and starts[1][0] > local("2017-10-29T02:00")  # GMT days
+
+
+def test_whyte_fit_keeps_the_sites_clock_into_the_snapshot():
+    import whyte
+
+    sim = Simulator(seed=3, detections_per_day=800.0, tz=TZ)
+    det = sim.sample(local("2017-10-27T00:00"), 4)  # Fri 27 Oct .. Mon 30 Oct, across the change
+    quick = {"select": False, "periods_s": (DAY_S,), "n_init": 1}
+    est = whyte.fit(det.t, det.x, det.y, observed=det.coverage, bounds=BOUNDS, tz=TZ, **quick)
+    back = snapshot.loads(est.to_bytes(1))
+    assert est.model_.clock_tz == back.clock_tz == back.metadata["tz"] == TZ
+    own = Domain.from_coverage(det.coverage, BOUNDS, tz="America/New_York")
+    est = whyte.fit(det.t, det.x, det.y, observed=own, **quick)
+    assert est.model_.clock_tz == est.tz_ == "America/New_York"

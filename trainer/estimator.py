@@ -141,7 +141,12 @@ class WhyteEstimator:
           warning says how many).
         - ``observed="detections"``: the paper's estimate, the union of
           ±15 min around each detection.
-        - ``observed=Domain(...)``: a `whyte.trainer.domain.Domain`, as is.
+        - ``observed=Domain(...)``: a `whyte.trainer.domain.Domain`, as is
+          (its ``tz``, not the argument, is the site's zone).
+
+        ``tz`` is the site's IANA zone: its local days, its closed hours and
+        the wall clock the model keeps (``model_.clock_tz``: 10:00 is 10:00
+        in summer and in winter).
 
         ``bounds=(xmin, xmax, ymin, ymax)`` in metres (default: the
         detections' box grown by 1 m; with ``space="data"`` only cells within
@@ -162,7 +167,7 @@ class WhyteEstimator:
                 stacklevel=2,
             )
         self._set_fitted(model, domain)
-        self.tz_ = tz
+        self.tz_ = domain.tz  # the site's zone: its days, closed hours and the model's clock
         return self
 
     def _options(self) -> FitOptions:
