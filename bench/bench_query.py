@@ -11,7 +11,8 @@ snapshot, the same plus decoding (what a late-joining peer pays), and the time
 from a trainer's ``put`` of a new version to the peer holding it.
 
 Without ``--snapshot`` a model is fitted by the trainer on two simulated
-weeks (3 clusters, periods 1 d and 7 d: the paper's size).
+weeks in Europe/London (3 clusters, periods 1 d and 7 d: the paper's size),
+so every answer goes through the site's wall clock.
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ from whyte.query.peer import QueryPeer
 REPO = Path(__file__).resolve().parents[1]
 T_MORNING = 1_765_785_600.0 + 8 * 3600  # Tuesday 2025-12-16 08:00 UTC
 SITE, AREA = "bench", "main"
+TZ = "Europe/London"
 
 
 def fitted_snapshot() -> bytes:
@@ -51,12 +53,13 @@ def fitted_snapshot() -> bytes:
     from whyte.trainer.fit import FitOptions, fit
 
     start = T_MORNING - 8 * 3600 - 15 * 86400.0
-    data = Simulator(seed=0, detections_per_day=32_000.0).sample(start, 14, watch=(6.0, 21.0))
+    sim = Simulator(seed=0, detections_per_day=32_000.0, tz=TZ)
+    data = sim.sample(start, 14, watch=(6.0, 21.0))
     model = fit(
         data.t,
         data.x,
         data.y,
-        domain=Domain.from_coverage(data.coverage, BOUNDS),
+        domain=Domain.from_coverage(data.coverage, BOUNDS, tz=TZ),  # answers on the site's clock
         options=FitOptions(clusters=3, periods_s=(86_400.0, 604_800.0)),
     )
     return snapshot.dumps(model, 1)
