@@ -256,3 +256,32 @@ def test_whyte_fit_keeps_the_sites_clock_into_the_snapshot():
     own = Domain.from_coverage(det.coverage, BOUNDS, tz="America/New_York")
     est = whyte.fit(det.t, det.x, det.y, observed=own, **quick)
     assert est.model_.clock_tz == est.tz_ == "America/New_York"
+
+
+def _weekday_error(sim: Simulator, det, train_from: str, asked_from: str, tz: str) -> float:
+    """Relative RMSD of site-wide hourly counts over the asked week's watched hours."""
+    t0 = local(train_from)
+    t1 = float(WallClock(TZ).days_later(t0, 14))
+    spans = np.asarray(det.coverage)
+    keep = (det.t >= t0) & (det.t < t1)
+    domain = Domain.from_coverage(spans[(spans[:, 0] >= t0) & (spans[:, 1] <= t1)], BOUNDS, tz=tz)
+    quick = FitOptions(select=False, periods_s=(DAY_S,), n_init=1)
+    model = fit(det.t[keep], det.x[keep], det.y[keep], domain=domain, options=quick)
+    hours = [
+        (a, a + 3600.0)
+        for lo, hi in sim.watched_spans(local(asked_from), 5, (9.0, 18.0), True)
+        for a in np.arange(lo, hi, 3600.0)
+    ]
+    pred = np.array([model.box_counts(*BOUNDS, a, b) for a, b in hours])
+    truth = np.array([sim.expected_count(a, b) for a, b in hours])
+    return float(np.sqrt(np.mean((pred - truth) ** 2)) / truth.mean())
+
+
+def test_the_week_after_the_change_is_answered_as_well_as_the_week_before():
+    sim = Simulator(seed=2, detections_per_day=3000.0, tz=TZ)
+    det = sim.sample(local("2017-10-09T00:00"), 26)
+    before = _weekday_error(sim, det, "2017-10-09T00:00", "2017-10-23T00:00", TZ)
+    after = _weekday_error(sim, det, "2017-10-16T00:00", "2017-10-30T00:00", TZ)
+    assert after == pytest.approx(before, rel=0.1)
+    utc_after = _weekday_error(sim, det, "2017-10-16T00:00", "2017-10-30T00:00", "UTC")
+    assert utc_after > 2 * before  # on UTC seconds the week after is an hour off
