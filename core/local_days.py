@@ -50,6 +50,7 @@ class LocalDays:
         except ValueError as exc:
             raise error(str(exc)) from None
         self.tz = tz
+        self.clock = WallClock(tz, error)  # keeps its offsets: `wall` day after day is cheap
         self._starts: dict[date, float] = {}
 
     def start(self, day: date) -> float:
@@ -73,9 +74,8 @@ class LocalDays:
         In the autumn repeat the first of the two instants; in the spring gap
         the change itself (the first instant the clocks show a later time).
         """
-        clock = WallClock(self.tz, self._error)
         naive = datetime(day.year, day.month, day.day, tzinfo=UTC).timestamp() + hour * 3600.0
-        return float(clock.utc(np.array([naive]))[0])
+        return float(self.clock.utc(np.array([naive]))[0])
 
     def day_of(self, t: float) -> date:
         """The local day holding instant `t`."""
