@@ -16,6 +16,7 @@ wall-clock hour no instant has (`utc` maps it to the change itself).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import UTC, date, datetime, timedelta
@@ -237,8 +238,8 @@ def _finite_span(t: np.ndarray) -> tuple[float, float] | None:
     """(min, max) of the finite values of `t`; None if there are none."""
     if t.size == 0:
         return None
-    lo, hi = float(np.min(t)), float(np.max(t))
-    if np.isfinite(lo) and np.isfinite(hi):
+    lo, hi = float(t.min()), float(t.max())
+    if math.isfinite(lo) and math.isfinite(hi):
         return lo, hi
     finite = t[np.isfinite(t)]
     return (float(np.min(finite)), float(np.max(finite))) if finite.size else None
