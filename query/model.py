@@ -106,7 +106,7 @@ class WhyteModel:
         self.metadata = dict(metadata or {})
         self.spatial = _checked(spatial, SpatialLayer, "spatial")
         self.watch = _checked(watch, DailyWatch, "watch")
-        self.clock_tz = clock_tz
+        self.clock_tz = None if clock_tz is None else str(clock_tz)
         self._clock = None if clock_tz is None else WallClock(clock_tz)
         self._prepare()
 
