@@ -346,7 +346,7 @@ def test_bytes_over_the_default_bound_are_refused_unread(fmt: Format) -> None:
 
 @formats
 @FUZZ
-@given(data=st.data(), version=st.sampled_from([0, 3, 99, 2**31]))
+@given(data=st.data(), version=st.sampled_from([0, 7, 99, 2**31]))  # 7: past every version
 def test_an_unknown_version_is_refused_and_named(
     fmt: Format, data: st.DataObject, version: int | str
 ) -> None:
