@@ -35,9 +35,9 @@ from typing import Any
 
 import numpy as np
 
+from whyte.core.local_days import WallClock
 from whyte.query.spatial import SpatialLayer
 from whyte.query.watch import DailyWatch
-from whyte.core.local_days import WallClock
 
 _CHUNK = 1 << 22  # evaluation points per chunk: bounds memory to ~100 MB
 
@@ -173,7 +173,7 @@ class WhyteModel:
         flat = [a.ravel() for a in (x, y, t)]
         out = self._density_chunked(*flat)
         if self.watch is not None:
-            edge, weight = self.watch.nearest(flat[2])
+            edge, weight = self._watch_edge(flat[2])
             held = weight > 0
             if held.any():
                 fallback = weight[held] * self._density_chunked(
@@ -181,6 +181,12 @@ class WhyteModel:
                 )
                 out[held] = np.maximum(out[held], fallback)
         return out.reshape(x.shape)
+
+    def _watch_edge(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`DailyWatch.nearest` on the model's clock: the watch holds hours of its day."""
+        wall = self.model_time(t)
+        edge, weight = self.watch.nearest(wall)
+        return t + (edge - wall), weight
 
     def _density_chunked(self, x, y, t) -> np.ndarray:
         out = np.empty(x.size)
@@ -213,7 +219,7 @@ class WhyteModel:
         _check_finite(xc, yc, tc)
         out = self._grid_density_all(xc, yc, tc)
         if self.watch is not None:
-            edge, weight = self.watch.nearest(tc)
+            edge, weight = self._watch_edge(tc)
             held = weight > 0
             if held.any():
                 fallback = weight[held, None, None] * self._grid_density_all(xc, yc, edge[held])

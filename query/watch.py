@@ -32,7 +32,8 @@ WATCH_BIN_S = 900.0  # the trainer's bins of the day: 96 bits, 12 bytes
 
 @dataclass(frozen=True, eq=False)
 class DailyWatch:
-    """Which `bin_s` bins of the (UTC) day any training day watched: bits (n,) bool."""
+    """Which `bin_s` bins of the model's day (wall clock with a `clock_tz`, else UTC) any
+    training day watched: bits (n,) bool."""
 
     bin_s: float
     bits: np.ndarray

@@ -45,7 +45,7 @@ def with_clock(model: WhyteModel, clock: str | None) -> WhyteModel:
         model.cell_m,
         model.bin_s,
         model.metadata,
-        clock,
+        clock_tz=clock,
     )
 
 

@@ -186,7 +186,8 @@ def _fit(t, x, y, weights, domain, opt: FitOptions, progress: Progress) -> Whyte
     model = search(data, int(k), opt, progress, start)
     if opt.spatial_prior > 0:
         model = with_layer(model, data, opt.spatial_prior)
-    model = model.with_watch(DailyWatch.from_spans(data.domain.counted, WATCH_BIN_S))
+    watched = data.domain.wall_clock.local(data.domain.counted)  # hours of the site's day
+    model = model.with_watch(DailyWatch.from_spans(watched, WATCH_BIN_S))
     meta = dict(model.metadata)
     meta["fit_s"] = round(time.perf_counter() - started, 3)
     if selection is not None:
