@@ -19,6 +19,12 @@ Fast grids factorise: at a fixed time the hypertime coordinates are fixed, so
 each kernel is a 2-D Gaussian in space with the conditional mean
 μ_s + Σ_sh Σ_hh⁻¹ (h − μ_h), the conditional precision Λ_ss and the time
 factor exp(-½ (h − μ_h)ᵀ Σ_hh⁻¹ (h − μ_h)).
+
+Time is the site's wall-clock time: people keep the clock, so the daily
+pattern moves by an hour in UTC at every daylight-saving change. A model with
+a `clock_tz` projects t + the zone's offset at t (`whyte.core.local_days.
+WallClock`); every method still takes and returns Unix seconds. A model
+without one (snapshot formats 1 and 2) projects UTC seconds, as it was fitted.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from whyte.core.local_days import WallClock
 from whyte.query.spatial import SpatialLayer
 from whyte.query.watch import DailyWatch
 
@@ -50,6 +57,7 @@ class WhyteModel:
     spatial : optional per-cell factors under the mixture (query/spatial.py); None: none.
     watch : optional hours of day the training watched, and the fallback just outside
         them (query/watch.py); None: the mixture alone everywhere.
+    clock_tz : IANA zone whose wall-clock time the circles keep; None: UTC seconds.
 
     Attributes
     ----------
@@ -68,6 +76,7 @@ class WhyteModel:
         metadata: Mapping[str, Any] | None = None,
         spatial: SpatialLayer | None = None,
         watch: DailyWatch | None = None,
+        clock_tz: str | None = None,
     ) -> None:
         periods = _frozen(periods_s, 1, "periods_s")
         # Means, covariances and weights are held at float32 precision (as
@@ -103,6 +112,8 @@ class WhyteModel:
         self.metadata = dict(metadata or {})
         self.spatial = _checked(spatial, SpatialLayer, "spatial")
         self.watch = _checked(watch, DailyWatch, "watch")
+        self.clock_tz = None if clock_tz is None else str(clock_tz)
+        self._clock = None if clock_tz is None else WallClock(clock_tz)
         self._prepare()
 
     def with_metadata(self, metadata: Mapping[str, Any]) -> WhyteModel:
@@ -142,13 +153,18 @@ class WhyteModel:
         hours = ", ".join(f"{p / 3600:g} h" for p in self.periods_)
         return (
             f"WhyteModel(clusters={self.n_clusters}, periods=[{hours}], "
-            f"cell_m={self.cell_m:g}, bin_s={self.bin_s:g})"
+            f"cell_m={self.cell_m:g}, bin_s={self.bin_s:g}, clock={self.clock_tz or 'UTC'})"
         )
 
     # -- projection -----------------------------------------------------------
+    def model_time(self, t) -> np.ndarray:
+        """The seconds the circles keep for Unix times t: wall-clock with a `clock_tz`."""
+        t = np.asarray(t, dtype=float)
+        return t if self._clock is None else self._clock.local(t)
+
     def project_time(self, t) -> np.ndarray:
-        """Hypertime coordinates of times t: shape t.shape + (2p,)."""
-        return project_time(t, self.periods_)
+        """Hypertime coordinates of Unix times t: shape t.shape + (2p,)."""
+        return project_time(self.model_time(t), self.periods_)
 
     def project(self, x, y, t) -> np.ndarray:
         """Space-hypertime vectors of (x, y, t) (broadcast): shape + (2 + 2p,)."""
@@ -164,7 +180,7 @@ class WhyteModel:
         flat = [a.ravel() for a in (x, y, t)]
         out = self._density_chunked(*flat)
         if self.watch is not None:
-            edge, weight = self.watch.nearest(flat[2])
+            edge, weight = self._watch_edge(flat[2])
             held = weight > 0
             if held.any():
                 fallback = weight[held] * self._density_chunked(
@@ -172,6 +188,12 @@ class WhyteModel:
                 )
                 out[held] = np.maximum(out[held], fallback)
         return out.reshape(x.shape)
+
+    def _watch_edge(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`DailyWatch.nearest` on the model's clock: the watch holds hours of its day."""
+        wall = self.model_time(t)
+        edge, weight = self.watch.nearest(wall)
+        return t + (edge - wall), weight
 
     def _density_chunked(self, x, y, t) -> np.ndarray:
         out = np.empty(x.size)
@@ -187,7 +209,7 @@ class WhyteModel:
         return self.density(x, y, t) / self._volume_m2_h
 
     def _density_flat(self, x, y, t) -> np.ndarray:
-        z = np.column_stack([x, y, project_time(t, self.periods_)])
+        z = np.column_stack([x, y, self.project_time(t)])
         total = np.zeros(x.size)
         for j in range(self.n_clusters):
             diff = z - self.means_[j]
@@ -205,7 +227,7 @@ class WhyteModel:
         check_unix_seconds(tc)
         out = self._grid_density_all(xc, yc, tc)
         if self.watch is not None:
-            edge, weight = self.watch.nearest(tc)
+            edge, weight = self._watch_edge(tc)
             held = weight > 0
             if held.any():
                 fallback = weight[held, None, None] * self._grid_density_all(xc, yc, edge[held])
@@ -226,12 +248,12 @@ class WhyteModel:
         xc, yc, tc = (np.asarray(a, dtype=float).ravel() for a in (xc, yc, tc))
         _check_finite(xc, yc, tc)
         check_unix_seconds(tc)
-        h = project_time(tc, self.periods_)
+        h = self.project_time(tc)
         return np.stack([self._membership_grid(j, xc, yc, h) for j in range(self.n_clusters)])
 
     def _grid_density_chunk(self, xc, yc, tc) -> np.ndarray:
         out = np.zeros((tc.size, xc.size, yc.size))
-        h = project_time(tc, self.periods_)
+        h = self.project_time(tc)
         for j in range(self.n_clusters):
             out += self.alphas_[j] * self._membership_grid(j, xc, yc, h)
         return out
@@ -382,6 +404,8 @@ class WhyteModel:
 
 def project_time(t, periods_s) -> np.ndarray:
     """(cos 2πt/T_k, sin 2πt/T_k) for each period: shape t.shape + (2p,).
+
+    `t` is in the model's time (`WhyteModel.model_time`), not necessarily UTC.
 
     The phase is reduced modulo each period first, in float64, so t and t + T
     project to the same point to rounding.

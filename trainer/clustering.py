@@ -34,6 +34,8 @@ class FitData:
     w: np.ndarray
     domain: Domain
     tc: np.ndarray  # (K,) time-bin centres
+    t_wall: np.ndarray  # wall-clock seconds of t: what is projected
+    tc_wall: np.ndarray  # (K,) wall-clock seconds of the bin centres
     frac: np.ndarray  # (K,) covered fraction of each bin
     xc: np.ndarray
     yc: np.ndarray
@@ -52,6 +54,7 @@ def prepare(t, x, y, w, domain: Domain, opt: FitOptions) -> FitData:
     tc, frac = domain.time_bins(opt.bin_s)
     xe, ye, inside = domain.cells(opt.cell_m)
     hist = _histogram(t, x, y, w, tc, xe, ye, opt)
+    clock = domain.wall_clock
     return FitData(
         t,
         x,
@@ -59,6 +62,8 @@ def prepare(t, x, y, w, domain: Domain, opt: FitOptions) -> FitData:
         w,
         domain,
         tc,
+        clock.local(t),
+        clock.local(tc),
         frac,
         0.5 * (xe[:-1] + xe[1:]),
         0.5 * (ye[:-1] + ye[1:]),
@@ -79,7 +84,7 @@ def fit_from(
     """`fit_periods`, also returning the EM mixture, and warm-started from `start` if given:
     a mixture of k components fitted on a prefix of these periods (em.extend), in place of
     the `n_init` seeded starts."""
-    z = np.column_stack([data.x, data.y, project_time(data.t, periods)])
+    z = np.column_stack([data.x, data.y, project_time(data.t_wall, periods)])
     d = z.shape[1]
     extra = np.zeros((d, d))
     extra[0, 0] = extra[1, 1] = disc_covariance(opt.disc_diameter_m)
@@ -132,8 +137,8 @@ def fit_from(
         model.alphas_,
         extra_cov=extra,
         iters=opt.poisson_iter,
-        seen_h=project_time(data.tc, periods),
-        probe_h=project_time(probe, periods),
+        seen_h=project_time(data.tc_wall, periods),
+        probe_h=project_time(data.domain.wall_clock.local(probe), periods),
     )
     return (*_assemble(data, z, mix, periods, extra, opt, (means, covs, alpha)), mix)
 
@@ -158,7 +163,7 @@ def _domain_points(data: FitData, periods) -> tuple[np.ndarray, np.ndarray]:
     xs, ys = gx[data.inside], gy[data.inside]
     k = data.tc.size
     zb = np.column_stack(
-        [np.tile(xs, k), np.tile(ys, k), project_time(np.repeat(data.tc, xs.size), periods)]
+        [np.tile(xs, k), np.tile(ys, k), project_time(np.repeat(data.tc_wall, xs.size), periods)]
     )
     return zb, np.repeat(data.frac, xs.size)
 
@@ -170,13 +175,16 @@ def _assemble(data: FitData, z, mix, periods, extra, opt: FitOptions, given=None
     α already are m_j / v_j with the intensity's own posteriors.
     """
     meta = {"loglik": round(float(mix.loglik), 6)}
+    clock = data.domain.tz
     kept: list[np.ndarray] = []  # the memberships, when small enough to keep for the RMSD
     if given is not None:
-        model = WhyteModel(periods, *given, opt.cell_m, opt.bin_s, meta)
+        model = WhyteModel(periods, *given, opt.cell_m, opt.bin_s, meta, clock_tz=clock)
     else:
         k = mix.means.shape[0]
         mass = data.w @ posteriors(z, mix, extra)  # m_j (eq. 7)
-        unit = WhyteModel(periods, mix.means, mix.covariances, np.ones(k), opt.cell_m, opt.bin_s)
+        unit = WhyteModel(
+            periods, mix.means, mix.covariances, np.ones(k), opt.cell_m, opt.bin_s, clock_tz=clock
+        )
         keep = k * data.tc.size * data.inside.size <= KEEP_MEMBERSHIPS
         volume = np.zeros(k)
         for sl in _time_chunks(data):
@@ -186,7 +194,9 @@ def _assemble(data: FitData, z, mix, periods, extra, opt: FitOptions, given=None
             if keep:
                 kept.append(u)
         alpha = np.where(volume > 0, mass / np.maximum(volume, 1e-300), 0.0)
-        model = WhyteModel(periods, mix.means, mix.covariances, alpha, opt.cell_m, opt.bin_s, meta)
+        model = WhyteModel(
+            periods, mix.means, mix.covariances, alpha, opt.cell_m, opt.bin_s, meta, clock_tz=clock
+        )
     sq, residual = 0.0, np.empty(data.tc.size)
     for i, sl in enumerate(_time_chunks(data)):
         if kept:

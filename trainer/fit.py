@@ -11,9 +11,12 @@
 
 Everything that is summed over bins (volumes, histograms, residuals, RMSD)
 runs over the observed domain only (`Domain`), so unobserved time teaches
-nothing. The disc expansion is never materialised for the mixture: the
-disc's covariance enters the EM (em.py); histograms spread each detection over
-the disc stencil.
+nothing. Bins are real time; what goes onto the circles (detections, bin
+centres, the period search's times) is the site's wall-clock time
+(`Domain.tz`), and the model keeps that clock (`WhyteModel.clock_tz`). The
+disc expansion is never materialised for the mixture: the disc's
+covariance enters the EM (em.py); histograms spread each detection over the
+disc stencil.
 """
 
 from __future__ import annotations
@@ -73,7 +76,8 @@ def _fit(t, x, y, weights, domain, opt: FitOptions, progress: Progress) -> Whyte
     model = search(data, int(k), opt, progress, start)
     if opt.spatial_prior > 0:
         model = with_layer(model, data, opt.spatial_prior)
-    model = model.with_watch(DailyWatch.from_spans(data.domain.counted, WATCH_BIN_S))
+    watched = data.domain.wall_clock.local(data.domain.counted)  # hours of the site's day
+    model = model.with_watch(DailyWatch.from_spans(watched, WATCH_BIN_S))
     meta = dict(model.metadata)
     meta["fit_s"] = round(time.perf_counter() - started, 3)
     if selection is not None:
@@ -165,8 +169,8 @@ def search(
 def _next_period(data, residual, candidates, periods, k, opt, say) -> float | None:
     """The strongest unused period; with screening, the shortlisted one of lowest RMSD."""
     if opt.screen <= 0:
-        return strongest_period(data.tc, residual, data.frac, candidates, periods)[0]
-    picks = shortlist(data.tc, residual, data.frac, candidates, periods, opt.screen)
+        return strongest_period(data.tc_wall, residual, data.frac, candidates, periods)[0]
+    picks = shortlist(data.tc_wall, residual, data.frac, candidates, periods, opt.screen)
     if len(picks) <= 1:
         return picks[0] if picks else None
     scores = {p: fit_periods(data, (*periods, p), k, opt, quick=True)[1] for p in picks}
@@ -204,12 +208,14 @@ def choose_clusters(
     same half-rate process, so a model fitted on one is scored on the other.
     """
     say = progress or (lambda _line: None)
-    days = np.unique(np.floor(t / DAY_S))
+    clock = domain.wall_clock
+    day_of = np.floor(clock.local(t) / DAY_S)  # local days, from wall-clock midnight
+    days = np.unique(day_of)
     rng = np.random.default_rng(opt.seed)
     if days.size >= 2:
         held = days[3::4] if days.size >= 4 else days[-1:]
-        held_spans = np.column_stack([held * DAY_S, (held + 1) * DAY_S])
-        test_mask = np.isin(np.floor(t / DAY_S), held)
+        held_spans = np.column_stack([clock.utc(held * DAY_S), clock.utc((held + 1) * DAY_S)])
+        test_mask = np.isin(day_of, held)
         train_dom = domain.within(_complement(held_spans, domain.span))
         test_dom = domain.within(held_spans)
         train = (t[~test_mask], x[~test_mask], y[~test_mask], w[~test_mask], train_dom)
@@ -242,7 +248,7 @@ def with_space(domain: Domain, x, y, opt: FitOptions) -> Domain:
         return domain
     cell = min(0.25, opt.cell_m)
     mask = near_mask(x, y, domain.bounds, 1.0, cell)
-    return Domain(domain.bounds, domain.observed, domain.closed, mask, cell)
+    return domain.with_space(mask, cell)
 
 
 def _annotate(model, data, k, opt, tried, rmsds, periods) -> WhyteModel:
