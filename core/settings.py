@@ -321,6 +321,19 @@ class SiteSettings(Section):
         "Sign acks (store) and models (trainer) and refuse unsigned or forged ones (robots, "
         "routers, query peers). Off only for a measurement: then anyone on the bus can forge both.",
     )
+    state_dir: str = setting(
+        "",
+        "Directory where routers and query peers remember the highest model version they accepted "
+        "per site and area (`<site>.<router|query>.versions.json`), so that after a restart an "
+        "older genuine snapshot is refused (no rollback); empty = remembered in memory only.",
+    )
+    strict_key_modes: bool = setting(
+        True,
+        "Refuse to start when `site.keys_dir` or a key file in it is writable by group or others "
+        "or not owned by the user running the process (like OpenSSH's StrictModes): whoever can "
+        "write there can plant a key and forge acks. False only where the directory is guarded "
+        "otherwise.",
+    )
 
 
 @dataclass(frozen=True)
@@ -805,6 +818,8 @@ class Site:
     closed: str  # `HH:MM-HH:MM` local, or "" (none)
     keys_dir: Path
     signed: bool
+    state_dir: Path | None = None  # None: versions accepted are remembered in memory only
+    strict_key_modes: bool = True
 
     @classmethod
     def from_section(cls, section: SiteSettings) -> Site:
@@ -816,6 +831,8 @@ class Site:
             section.closed,
             Path(section.keys_dir),
             section.signed,
+            Path(section.state_dir) if section.state_dir else None,
+            section.strict_key_modes,
         )
 
     @property

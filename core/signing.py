@@ -16,10 +16,17 @@ Key files, in one directory per machine (``site.keys_dir``):
 ``<site>.<role>.pub`` (raw public key, base64, one line). Rotation keeps the
 previous public key as ``<site>.<role>.<key id>.pub``, so what the old key
 signed still verifies until it is retired (its file removed). A verifier
-accepts a signature by any public key file of the site and role it finds, and
-rescans the directory (at most once a second) when it meets a key id it does
-not know, so a key made on first start or rotated is picked up without a
-restart.
+accepts a signature by any public key file of the site and role it finds. It
+rescans the directory when it meets a key id it does not know (at most once a
+second), so a key made on first start or rotated is picked up without a
+restart; and whenever the directory changed (a key file added or removed) or
+`REFRESH_S` seconds passed, so a retired key (its file removed) stops
+verifying in every running process at once (within `REFRESH_S` at worst).
+
+Like OpenSSH's StrictModes, a keys directory or key file that is writable by
+group or others, or not owned by the user running the process, is refused
+(`check_key_modes`): whoever can write there could plant a key and forge acks.
+``site.strict_key_modes = false`` turns the check off.
 """
 
 from __future__ import annotations
@@ -43,6 +50,7 @@ from whyte.core.signature import SignatureAttachment, SignatureError
 
 SIG_SCHEMA = signature.SCHEMA
 ROLES = ("store", "trainer")
+REFRESH_S = 5.0  # a retired key is dropped by every verifier within this time
 
 
 def key_id(public: Ed25519PublicKey) -> bytes:
@@ -152,6 +160,40 @@ def load_public(path: Path) -> Ed25519PublicKey:
         raise ConfigError(f"cannot read the public key {path}: {exc}") from None
 
 
+def mode_problem(path: Path) -> str | None:
+    """Why `path` cannot be trusted to hold keys (writable by others, someone else's), or None."""
+    try:
+        info = path.lstat()
+    except OSError as exc:
+        return f"cannot stat {path}: {exc.strerror or exc}"
+    if info.st_uid != os.geteuid():
+        return f"{path} is owned by uid {info.st_uid}, not by this user (uid {os.geteuid()})"
+    if info.st_mode & 0o022:
+        return f"{path} is writable by group or others (mode {info.st_mode & 0o777:o})"
+    return None
+
+
+def check_key_modes(directory: Path) -> None:
+    """Refuse (ConfigError) a keys directory or key file another local user could write."""
+    directory = Path(directory)
+    if not directory.exists():
+        return  # made 0700 with the first key
+    paths = [directory, *(p for p in directory.iterdir() if p.name.endswith((".pub", ".key")))]
+    for path in paths:
+        problem = mode_problem(path)
+        if problem:
+            raise ConfigError(
+                f"refusing the keys in {directory}: {problem}; chmod go-w it "
+                "(or set site.strict_key_modes = false)"
+            )
+
+
+def _checked_keys_dir(site: Site) -> Path:
+    if site.strict_key_modes:
+        check_key_modes(site.keys_dir)
+    return site.keys_dir
+
+
 # -- signing and verifying --------------------------------------------------------------------
 class Signer:
     """Signs what one role of one site puts; `attachment` is None when signing is off."""
@@ -164,7 +206,7 @@ class Signer:
     def for_site(cls, site: Site, role: str) -> Signer:
         if not site.signed:
             return cls(None, role)
-        private, _ = ensure_key(site.keys_dir, site.id, role)
+        private, _ = ensure_key(_checked_keys_dir(site), site.id, role)
         return cls(private, role)
 
     def attachment(self, key_expr: str, payload: bytes) -> bytes | None:
@@ -181,19 +223,24 @@ class Verifier:
     """Checks signatures of one role (any site) against the public keys in a directory.
 
     ``required=False`` (``site.signed = false``) accepts everything: plain mode
-    for measurements only.
+    for measurements only. ``strict`` skips key files another user could have
+    written (``site.strict_key_modes``).
     """
 
-    def __init__(self, directory: Path | None, role: str, required: bool = True) -> None:
+    def __init__(
+        self, directory: Path | None, role: str, required: bool = True, strict: bool = True
+    ) -> None:
         self.directory = None if directory is None else Path(directory)
-        self.role, self.required = role, required
+        self.role, self.required, self.strict = role, required, strict
         self._lock = threading.Lock()
         self._keys: dict[tuple[str, bytes], Ed25519PublicKey] = {}
         self._scanned_at = float("-inf")
+        self._scanned_stamp: tuple[int, int] | None = None  # the directory's (mtime, inode)
 
     @classmethod
     def for_site(cls, site: Site, role: str) -> Verifier:
-        return cls(site.keys_dir, role, site.signed)
+        directory = _checked_keys_dir(site) if site.signed else site.keys_dir
+        return cls(directory, role, site.signed, site.strict_key_modes)
 
     def _scan(self) -> None:
         found: dict[tuple[str, bytes], Ed25519PublicKey] = {}
@@ -201,6 +248,8 @@ class Verifier:
             for path in self.directory.iterdir():
                 match = _PUB.match(path.name)
                 if match and match["role"] == self.role:
+                    if self.strict and mode_problem(path):
+                        continue  # planted by someone who may not sign for this site
                     try:
                         public = load_public(path)
                     except ConfigError:
@@ -208,11 +257,22 @@ class Verifier:
                     found[(match["site"], key_id(public))] = public
         self._keys = found
         self._scanned_at = time.monotonic()
+        self._scanned_stamp = self._stamp()
+
+    def _stamp(self) -> tuple[int, int] | None:
+        """The directory's (mtime, inode): adding or removing a key file changes it."""
+        try:
+            info = os.stat(self.directory) if self.directory is not None else None
+        except OSError:
+            return None
+        return None if info is None else (info.st_mtime_ns, info.st_ino)
 
     def _key(self, site: str, kid: bytes) -> Ed25519PublicKey | None:
         with self._lock:
             public = self._keys.get((site, kid))
-            if public is None and time.monotonic() - self._scanned_at >= 1.0:
+            since = time.monotonic() - self._scanned_at
+            changed = self._stamp() != self._scanned_stamp  # e.g. a key retired just now
+            if changed or since >= REFRESH_S or (public is None and since >= 1.0):
                 self._scan()
                 public = self._keys.get((site, kid))
             return public
@@ -229,7 +289,7 @@ class Verifier:
         public = self._key(site, kid)
         if public is None:
             raise SignatureError(
-                f"signed by an unknown key {kid.hex()} (no {self.role} key of "
+                f"signed by an unknown key {kid.hex()} (retired, or no {self.role} key of "
                 f"site {site} in {self.directory} has that id)"
             )
         try:

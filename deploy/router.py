@@ -36,6 +36,7 @@ from whyte.core.processes import peak_rss_bytes, supervisor_restarts
 from whyte.core.settings import ConfigError, add_set_argument, load_for
 from whyte.core.signing import SignatureError, Verifier, attachment_bytes
 from whyte.query import snapshot
+from whyte.query.floor import VersionFloor
 
 NAME = "whyte-router"
 
@@ -117,19 +118,29 @@ class LatestModels:
 
     A snapshot that is unsigned or not signed by the site's trainer key, a
     corrupted one, or an older version replayed after a newer one is not
-    cached: a late joiner must get the best genuine model there is. A DELETE
-    on a model key is refused (counted): nobody may clear the cached model
-    without a signature, and the trainer never deletes.
+    cached: a late joiner must get the best genuine model there is. The
+    highest version accepted per key is remembered (`floor`, on disk with
+    ``site.state_dir``): after a restart a genuine but older snapshot is
+    refused (counted `rolled_back`). A DELETE on a model key is refused
+    (counted): nobody may clear the cached model without a signature, and the
+    trainer never deletes.
     """
 
-    def __init__(self, verifier: Verifier | None = None, log: RouterLog | None = None) -> None:
+    def __init__(
+        self,
+        verifier: Verifier | None = None,
+        log: RouterLog | None = None,
+        floor: VersionFloor | None = None,
+    ) -> None:
         self.log = log or RouterLog()
         self._lock = threading.Lock()
         self._latest: dict[str, tuple[int, bytes, zenoh.Encoding, bytes | None]] = {}
         self.verifier = verifier or Verifier(None, "trainer", required=False)
+        self.floor = floor or VersionFloor(None)
         self.errors = 0
         self.refused = 0  # invalid snapshots
         self.forged = 0  # unsigned or badly signed snapshots
+        self.rolled_back = 0  # genuine snapshots older than one accepted before
         self.deletes_refused = 0
 
     def on_sample(self, sample: zenoh.Sample) -> None:
@@ -153,10 +164,18 @@ class LatestModels:
                 self.refused += 1
                 self.log(f"not caching an invalid snapshot on {key}: {exc}")
                 return
+            if not self.floor.admits(key, version):
+                self.rolled_back += 1
+                self.log(
+                    f"refused snapshot v{version} on {key}: v{self.floor.floor(key)} was "
+                    "accepted before (no rollback)"
+                )
+                return
             with self._lock:
                 held = self._latest.get(key)
                 if held is None or version > held[0]:
                     self._latest[key] = (version, payload, sample.encoding, attachment)
+            self.floor.raise_to(key, version)
         except Exception as exc:  # callbacks must not raise into zenoh
             self.errors += 1
             self.log(f"model cache error: {exc!r}")
@@ -210,6 +229,7 @@ class RouterStatus:
             "models": 0 if cache is None else len(cache),
             "model_errors": 0 if cache is None else cache.errors + cache.refused,
             "models_forged": 0 if cache is None else cache.forged,
+            "models_rolled_back": 0 if cache is None else cache.rolled_back,
             "model_deletes_refused": 0 if cache is None else cache.deletes_refused,
             "insecure": self.log.insecure,
             "peak_rss": peak_rss_bytes(),
@@ -238,6 +258,7 @@ def run(
     verifier: Verifier | None = None,
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
     insecure: bool = False,
+    floor: VersionFloor | None = None,
 ) -> int:
     conf = router_config(listen, zenoh_config, connect, max_message_bytes)
     unsafe = exposure(listen, conf)
@@ -253,7 +274,7 @@ def run(
         entities = []
         cache = None
         if keep_models:
-            cache = LatestModels(verifier, log)
+            cache = LatestModels(verifier, log, floor)
             entities.append(session.declare_subscriber(keys.all_models("*"), cache.on_sample))
             entities.append(
                 session.declare_queryable(keys.all_models("*"), cache.on_query, complete=True)
@@ -324,6 +345,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             verifier=Verifier.for_site(settings.site, "trainer"),
             max_message_bytes=settings.bus.max_message_bytes,
             insecure=args.insecure,
+            floor=VersionFloor.for_site(settings.site, "router"),
         )
     except (ConfigError, ValueError) as exc:
         RouterLog()(f"error: {exc}")

@@ -265,12 +265,14 @@ class Context:
         connect = getattr(self.args, "connect", None)
         from whyte.core.bus import zenoh_config
         from whyte.core.signing import Verifier
+        from whyte.query.floor import VersionFloor
 
         try:
             conf = zenoh_config(self.settings.bus, connect=connect)
             trust = Verifier.for_site(self.settings.site, "trainer")
+            floor = VersionFloor.for_site(self.settings.site, "query")
             with QueryPeer(
-                conf, self.site, self.area, query_timeout_s=timeout, trust=trust
+                conf, self.site, self.area, query_timeout_s=timeout, trust=trust, floor=floor
             ) as peer:
                 peer.wait_for_model(timeout)
                 return peer.held  # type: ignore[return-value]

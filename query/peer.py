@@ -6,7 +6,9 @@ snapshot at once from whoever keeps it (the trainer's or the router's
 latest-value queryable). It always holds the latest *valid* snapshot:
 
 - versions are monotonic: a snapshot whose version is older than or equal to
-  the held one is ignored (counted as ``stale``);
+  the held one is ignored (counted as ``stale``), and one older than the
+  highest ever accepted on the key (a ``VersionFloor``, kept on disk with
+  ``site.state_dir`` across restarts) is refused (counted as ``rolled_back``);
 - a snapshot that is unsigned, or not signed by a trainer key of the site
   (``core.signing``: the signature rides in the zenoh attachment), is
   refused before it is decoded, counted as ``refused`` and ``forged``; so the
@@ -43,6 +45,7 @@ from whyte.core.errors import WhyteError
 from whyte.core.settings import Settings, load
 from whyte.core.signing import SignatureError, Verifier, attachment_bytes
 from whyte.query import questions, snapshot
+from whyte.query.floor import VersionFloor
 
 __all__ = ["HeldSnapshot", "NoModelError", "QueryPeer"]
 
@@ -87,7 +90,9 @@ class QueryPeer:
     with its counters and held version as JSON (what a fleet operator asks).
     ``trust`` verifies the snapshots' signatures; by default it is made from
     the ``site.keys_dir``/``site.signed`` settings (of the settings given, else
-    of the environment).
+    of the environment). ``floor`` remembers the highest version accepted; by
+    default it is made from ``site.state_dir`` of the settings given (else it
+    is kept in memory).
     """
 
     def __init__(
@@ -100,6 +105,7 @@ class QueryPeer:
         status_id: str | None = None,
         decode: Callable[[bytes], Any] = _decode,
         trust: Verifier | None = None,
+        floor: VersionFloor | None = None,
     ) -> None:
         self.site = site
         self.area = area
@@ -109,6 +115,9 @@ class QueryPeer:
             settings = session_or_config if isinstance(session_or_config, Settings) else load(None)
             trust = Verifier.for_site(settings.site, "trainer")
         self.trust = trust or Verifier(None, "trainer", required=False)
+        if floor is None and isinstance(session_or_config, Settings):
+            floor = VersionFloor.for_site(session_or_config.site, "query")
+        self.floor = floor or VersionFloor(None)
         self._changed = threading.Condition()
         self._held: HeldSnapshot | None = None
         self._counts = {
@@ -117,6 +126,7 @@ class QueryPeer:
             "stale": 0,
             "refused": 0,
             "forged": 0,
+            "rolled_back": 0,
             "errors": 0,
         }
         self.last_refusal: str | None = None
@@ -227,6 +237,13 @@ class QueryPeer:
             version = version_of(model)
         except (snapshot.SnapshotError, ValueError, KeyError, TypeError) as exc:
             return self._refuse(f"{type(exc).__name__}: {exc}", len(data), source)
+        held = self.held
+        newer = held is None or version > held.version  # else: stale, counted below
+        if newer and not self.floor.admits(self.key, version):
+            with self._changed:
+                self._counts["rolled_back"] += 1
+            floor = self.floor.floor(self.key)
+            return self._refuse(f"rollback: v{version} is older than v{floor}", len(data), source)
         candidate = HeldSnapshot(model, version, len(data), time.time(), source)
         with self._changed:
             self._counts["received"] += 1
@@ -243,6 +260,7 @@ class QueryPeer:
                 return False
             self._held = candidate
             self._counts["accepted"] += 1
+            self.floor.raise_to(self.key, version)  # under the lock: floors rise in order
             self._changed.notify_all()
         log.info(
             "holding snapshot version %d (%d bytes, from %s) for %s",

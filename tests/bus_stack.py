@@ -82,7 +82,12 @@ class Stack:
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         sections: dict[str, dict[str, Any]] = {
-            "site": {"id": SITE, "tz": "UTC", "keys_dir": str(self.root / "keys")},
+            "site": {
+                "id": SITE,
+                "tz": "UTC",
+                "keys_dir": str(self.root / "keys"),
+                "state_dir": str(self.root / "state"),
+            },
             "bus": {"connect": [self.endpoint], "multicast": False},
             "ingest": {
                 "spool_dir": str(self.root / "spool"),

@@ -107,6 +107,7 @@ def test_offer_keeps_versions_monotonic_and_refuses_bad_snapshots(snapshots, cap
         "stale": 2,
         "refused": 3,
         "forged": 0,
+        "rolled_back": 0,
         "errors": 0,
         "version": 2,
         "last_refusal": peer.last_refusal,

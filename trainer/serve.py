@@ -41,12 +41,20 @@ def log(message: str) -> None:
     print(f"{NAME}: {message}", file=sys.stderr, flush=True)
 
 
+class ArchiveError(ConfigError):
+    """A version that would rewrite an archived snapshot."""
+
+
 class SnapshotArchive:
     """Every published snapshot of one area: ``<dir>/<area>/v000001.whyte``, written atomically,
     with its signature beside it (``v000001.whyte.sig``, the zenoh attachment it was put with).
 
     Only snapshots whose signature verifies are taken back at start: a file
-    planted in the archive is skipped, and said so.
+    planted in the archive is skipped, and said so. Versions never go back and
+    an archived snapshot is never rewritten: the next version is above every
+    archived one, whatever key signed it (a retired key's snapshots stop
+    verifying, but their versions were published), and `save` refuses a
+    version already on disk.
     """
 
     def __init__(
@@ -87,14 +95,26 @@ class SnapshotArchive:
                 continue
         return sorted(found)
 
+    def next_version(self) -> int:
+        """One above every archived version (verified or not): what the next fit publishes."""
+        return max(self.versions(), default=0) + 1
+
     def save(self, version: int, data: bytes) -> Path:
+        """Archive `data` as `version`; ArchiveError if that version is archived already."""
         path = self.directory / f"v{version:06d}.whyte"
         temporary = path.with_suffix(".tmp")
         with open(temporary, "wb") as handle:
             handle.write(data)
             handle.flush()
             os.fsync(handle.fileno())
-        os.replace(temporary, path)
+        try:
+            os.link(temporary, path)  # unlike a rename, never replaces what is there
+        except FileExistsError:
+            raise ArchiveError(
+                f"{path} is archived already: snapshots are never rewritten"
+            ) from None
+        finally:
+            temporary.unlink()
         signature = self.attachment(data)
         if signature is not None:
             sig_path = path.with_name(path.name + ".sig")
@@ -201,7 +221,9 @@ class Trainer:
             return False
         newest = max(self.handled, default="")
         late = sorted(day for day in set(closed) - self.handled if day < newest)
-        job = build_job(self.settings, self.source, train, holdout, self.latest)
+        job = build_job(
+            self.settings, self.source, train, holdout, self.latest, self.archive.next_version()
+        )
         log(
             f"fitting v{job.version} on {len(train)} day(s) {train[0]}..{train[-1]}"
             + (f", holding out {holdout}" if holdout else "")
@@ -432,9 +454,7 @@ def serve(settings: Settings, source: DaySource | None, stop: threading.Event, i
             entities.append(
                 session.declare_subscriber(keys.all_days_closed(site), trainer.on_day_closed)
             )
-        if trainer.latest is not None:
-            publisher.put(trainer.latest[1], attachment=archive.attachment(trainer.latest[1]))
-            log(f"republished v{trainer.latest[0]} from {archive.directory}")
+        _republish(trainer.latest, archive, publisher)
         log(f"serving site {site} area {area}")
         try:
             _loop(trainer, publisher, stop)
@@ -446,6 +466,24 @@ def serve(settings: Settings, source: DaySource | None, stop: threading.Event, i
                 entity.undeclare()
             publisher.undeclare()
     return 0
+
+
+def _republish(
+    latest: tuple[int, bytes] | None, archive: SnapshotArchive, publisher: zenoh.Publisher
+) -> None:
+    """Put the newest archived snapshot again, unless a newer one exists that no longer
+    verifies (its key retired): peers hold that one, and an older one would roll them back."""
+    newest = archive.next_version() - 1
+    if latest is None:
+        return
+    if latest[0] < newest:
+        log(
+            f"not republishing v{latest[0]}: v{newest} is archived but does not verify; "
+            f"the next fit publishes v{newest + 1}"
+        )
+        return
+    publisher.put(latest[1], attachment=archive.attachment(latest[1]))
+    log(f"republished v{latest[0]} from {archive.directory}")
 
 
 def _loop(trainer: Trainer, publisher: zenoh.Publisher, stop: threading.Event) -> None:
@@ -516,7 +554,9 @@ def run_once(args) -> int:
             file=sys.stderr,
             flush=True,
         )
-        job = build_job(settings, source, train, holdout, archive.latest())
+        job = build_job(
+            settings, source, train, holdout, archive.latest(), archive.next_version()
+        )
         outcome = run(job, progress=lambda line: print(f"  {line}", file=sys.stderr, flush=True))
         if args.out and outcome.snapshot is not None:
             Path(args.out).write_bytes(outcome.snapshot)
@@ -548,8 +588,10 @@ def build_job(
     train: list[str],
     holdout: str | None,
     latest: tuple[int, bytes] | None,
+    version: int,
 ) -> Job:
-    """The retraining job for these days, to beat the latest published snapshot."""
+    """The retraining job for these days, to beat the latest published snapshot, published
+    as `version` (above every archived one)."""
     return Job(
         train=[source.read(day) for day in train],
         holdout=source.read(holdout) if holdout else None,
@@ -557,7 +599,7 @@ def build_job(
         closed_hours=settings.site.closed,
         tz=settings.site.zone.key,
         options=fit_options(settings.model),
-        version=(latest[0] if latest else 0) + 1,
+        version=version,
         current=latest[1] if latest else None,
         policy=settings.trainer.publish_if,
         tolerance=settings.trainer.tolerance,

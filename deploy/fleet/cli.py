@@ -132,6 +132,7 @@ def whyte_toml(inv: Inventory, bundle: Bundle, prefix: Path, bus: BusSettings) -
             "tz": site.tz,
             "bounds": list(site.bounds),
             "keys_dir": str(own / "keys"),
+            "state_dir": str(own / "state"),
             "signed": True,
         },
         "bus": {
