@@ -31,7 +31,14 @@ from whyte.store.errors import CorruptShard, StoreError
 from whyte.store.framing import FRAME, frame, pack_record
 from whyte.store.quarantine import Quarantine, QuarantinedShard
 from whyte.store.seq_index import SeqIndex
-from whyte.store.shard_file import FORMAT_VERSION, SUFFIX, ShardFile, header_mismatch, parse_day
+from whyte.store.shard_file import (
+    FORMAT_VERSION,
+    SUFFIX,
+    ShardFile,
+    closed_integrity,
+    header_mismatch,
+    parse_day,
+)
 from whyte.store.sync import SyncPolicy
 from whyte.store.watermarks import Watermarks
 from whyte.store.writer import DayWriter
@@ -568,8 +575,9 @@ class ShardStore:
             kept = _compaction_order(shard)
             damage = shard.damage()
             if not damage:
-                header = self._header(day, closed=True, compacted=len(kept))
                 spans = [(offset, length) for _, offset, length, _ in kept]
+                header = self._header(day, closed=True, compacted=len(kept))
+                header.update(closed_integrity(shard.payload(o, n) for o, n in spans))
                 rewrite_shard(state.path, shard, header, spans)
         finally:
             shard.close()

@@ -1,6 +1,12 @@
 """One shard file: its name, its header and its data records (decoded outer maps).
 
 The first record is a header (``k: "h"``: site, day, tz, closed, compacted).
+A closed day's header is its integrity record, written at close: the number
+of data records of the compacted day (``compacted``), their framed bytes
+(``data_bytes``) and the SHA-256 of their payloads in order (``digest``). A
+closed day holding fewer of them, or others, is damage (`ShardFile.damage`),
+never a crash's torn tail: records are only appended after them (late
+records), so a crash can only tear what follows.
 Every other record is one part of one message: a detection batch or a
 coverage report, split at local midnight when it spans two days (the parts of
 a message share its (robot, seq) and carry ``p``/``np``), or a tombstone
@@ -10,8 +16,9 @@ kept verbatim (``w``).
 
 from __future__ import annotations
 
+import hashlib
 import os
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from datetime import date
 from pathlib import Path
 from typing import Any
@@ -28,6 +35,7 @@ __all__ = [
     "check_data_record",
     "check_header",
     "check_wire",
+    "closed_integrity",
     "header_mismatch",
     "load_state",
     "parse_day",
@@ -96,20 +104,28 @@ class ShardFile:
         return os.pread(self._fd, length, offset + FRAME.size)
 
     def records(self) -> Iterator[tuple[int, int, dict[str, Any]]]:
-        """(offset, length, record) of every data record; the header is taken aside."""
+        """(offset, length, record) of every data record; the header is taken aside.
+
+        Once all are read, a closed day that does not match its integrity
+        record is one more problem."""
         self.problems = []
+        closed = _ClosedCheck()
         for i, (offset, length) in enumerate(self.scan.records):
             try:
-                record = read_record(self.payload(offset, length))
+                payload = self.payload(offset, length)
+                record = read_record(payload)
                 if record["k"] == "h":
                     self._take_header(record, i)
+                    closed = _ClosedCheck(record)
                     continue
             except CorruptShard as exc:
                 self.problems.append(f"record at byte {offset}: {exc.reason}")
                 continue
             if self.header is None and i == 0:
                 self.problems.append("the first record is not a shard header")
+            closed.add(payload, FRAME.size + length)
             yield offset, length, record
+        self.problems.extend(closed.problems())
 
     def damage(self) -> list[str]:
         """What of this shard could not be read (call after `records()`); [] if healthy.
@@ -128,6 +144,51 @@ class ShardFile:
         if index != 0:
             raise CorruptShard("a second header record")
         self.header = record
+
+
+def closed_integrity(payloads: Iterable[bytes]) -> dict[str, Any]:
+    """The integrity record of a closed day: its data records' count, framed bytes, digest."""
+    digest, count, size = hashlib.sha256(), 0, 0
+    for payload in payloads:
+        digest.update(payload)
+        count += 1
+        size += FRAME.size + len(payload)
+    return {"compacted": count, "data_bytes": size, "digest": digest.hexdigest()}
+
+
+class _ClosedCheck:
+    """Matches the first data records of a closed day against its header's integrity record."""
+
+    def __init__(self, header: dict[str, Any] | None = None) -> None:
+        header = header or {}
+        self.closed = bool(header.get("closed"))
+        self.expected = header.get("compacted", -1)
+        self.expected_bytes = header.get("data_bytes")
+        self.expected_digest = header.get("digest")
+        self.digest, self.count, self.bytes = hashlib.sha256(), 0, 0
+
+    def add(self, payload: bytes, framed: int) -> None:
+        if self.closed and isinstance(self.expected, int) and self.count < self.expected:
+            self.digest.update(payload)
+            self.count += 1
+            self.bytes += framed
+
+    def problems(self) -> list[str]:
+        if not (self.closed and isinstance(self.expected, int) and self.expected >= 0):
+            return []
+        if self.count < self.expected:
+            return [
+                f"closed day cut short: {self.count} of the {self.expected} records written "
+                "at close are there (not a crash's torn tail: a closed day is never appended "
+                "to mid-record)"
+            ]
+        if self.expected_bytes is not None and self.bytes != self.expected_bytes:
+            return [
+                f"closed day holds {self.bytes} bytes of records, {self.expected_bytes} at close"
+            ]
+        if self.expected_digest is not None and self.digest.hexdigest() != self.expected_digest:
+            return ["closed day's records do not match the digest written at close"]
+        return []
 
 
 def header_mismatch(header: dict[str, Any], path: Path, site: str) -> list[str]:

@@ -218,3 +218,76 @@ def test_days_close_on_the_quorum_watermark_and_by_wall_time_when_idle(tmp_path)
         wall["now"] += 300.0
         assert s.close_due() == ["2026-03-06"]
         assert s.counters["days_closed_idle"] == 2
+
+
+# -- a closed day carries its integrity record (issue 18, point 5) ---------------------------
+def closed_day(root: Path, count: int = 6) -> Path:
+    """A day of `count` 50-detection records, closed and compacted (and the store stopped)."""
+    shard = written(root, count)
+    with store(root) as s:
+        assert s.close_days_before(T0 + 2 * 86_400) == [DAY]
+    return shard
+
+
+def cut_out_record(shard: Path, index: int) -> None:
+    """Remove one whole record (its framing intact around it): no checksum can see it."""
+    scan, fd = scan_file(shard)
+    os.close(fd)
+    off, length = scan.records[index]
+    raw = shard.read_bytes()
+    shard.write_bytes(raw[:off] + raw[off + FRAME.size + length :])
+
+
+@pytest.mark.parametrize("cut", ["half", "record boundary", "middle record"])
+def test_a_closed_day_cut_short_is_quarantined_whole_not_taken_for_a_torn_tail(
+    tmp_path, capsys, cut
+):
+    shard = closed_day(tmp_path)
+    size = shard.stat().st_size
+    scan, fd = scan_file(shard)
+    os.close(fd)
+    if cut == "half":  # truncate -s 50%: mid-record, what a crash's torn tail looks like
+        os.truncate(shard, size // 2)
+    elif cut == "record boundary":  # the last two records gone, exactly
+        os.truncate(shard, scan.records[-2][0])
+    else:
+        cut_out_record(shard, 3)
+    damaged = shard.read_bytes()
+    assert cli("ls", root=tmp_path)[0] == 1
+    err = capsys.readouterr().err
+    assert "DAMAGED 2026-03-04" in err and "closed day cut short" in err, err
+    with store(tmp_path) as s:
+        assert s.counters["torn_bytes_truncated"] == 0  # not cut as a crash's torn tail
+        assert s.counters["quarantined"] == 1 and s.days() == []
+        assert [q.day for q in s.quarantined] == [DAY]
+        copy = Path(s.quarantined[0].path)
+    assert not shard.exists() and copy.read_bytes() == damaged  # moved whole
+    code, out = cli("verify", root=tmp_path)
+    assert code == 1 and "quarantined" in out + capsys.readouterr().err
+    with store(tmp_path) as s:  # still reported on every later start, until repaired
+        assert [q.day for q in s.quarantined] == [DAY]
+
+
+def test_a_closed_day_whose_records_were_swapped_fails_its_digest(tmp_path, capsys):
+    shard = closed_day(tmp_path)
+    scan, fd = scan_file(shard)
+    os.close(fd)
+    raw = shard.read_bytes()
+    (a, la), (b, lb) = scan.records[1], scan.records[2]
+    first, second = raw[a : a + FRAME.size + la], raw[b : b + FRAME.size + lb]
+    shard.write_bytes(raw[:a] + second + first + raw[b + FRAME.size + lb :])  # same bytes, count
+    assert cli("ls", root=tmp_path)[0] == 1
+    assert "do not match the digest written at close" in capsys.readouterr().err
+    with store(tmp_path) as s:
+        assert s.counters["quarantined"] == 1
+
+
+def test_a_closed_day_keeps_taking_late_records_and_a_torn_late_one_is_still_cut(tmp_path):
+    shard = closed_day(tmp_path)
+    with store(tmp_path) as s:
+        s.append(batch(100))  # a late record, appended after the integrity record's ones
+        s.flush()
+    os.truncate(shard, shard.stat().st_size - 9)  # a crash mid-way through the late one
+    with store(tmp_path) as s:
+        assert s.counters["quarantined"] == 0 and s.counters["torn_bytes_truncated"] > 0
+        assert [d.day for d in s.days()] == [DAY]
