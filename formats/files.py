@@ -29,6 +29,15 @@ non-negative weight, e.g. an aggregated count). A file may start with a
 Blank lines and lines starting with ``#`` are skipped, except ``# coverage T0
 T1`` (a watched span, as ``whyte-store export`` writes them). Every problem
 is a ``TextDataError`` naming the file and line.
+
+Whatever the kind, what is read is hostile until checked: a file over
+`MAX_FILE_BYTES` is refused before it is read (a bag is bounded by its row
+count instead), and `read_detections` applies the one plausibility rule of
+``formats/validation.py``: detections stamped before 2000-01-01 or beyond
+``max_future_s`` ahead, or placed beyond `MAX_COORD_M`, are left out and
+counted (``TextData.left_out``); watched spans are clipped to the same
+times; a file left with nothing, or whose times span more than
+`MAX_EXTENT_S`, is refused.
 """
 
 from __future__ import annotations
@@ -36,6 +45,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import time
 from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -45,6 +55,7 @@ import numpy as np
 
 from whyte.core.errors import WhyteError
 from whyte.core.local_days import LocalDays
+from whyte.formats.validation import extent_problem, plausible_rows, plausible_window
 from whyte.ros import bags
 from whyte.ros.bags import Origin
 
@@ -61,6 +72,9 @@ __all__ = [
 ]
 
 COVERAGE_TAG = "# coverage"
+MAX_FILE_BYTES = 256 * 1024 * 1024  # a text, CSV or .npy file: parsed well under 2 GB
+MAX_JSON_BYTES = 64 * 1024 * 1024  # a JSON export: its parsed form is ~10x its size
+DEFAULT_MAX_FUTURE_S = 3600.0  # ingest.max_future_s's default
 
 
 class TextDataError(WhyteError, ValueError):
@@ -81,6 +95,7 @@ class TextData:
     coverage: np.ndarray | None = None  # (n, 2) watched [t0, t1) spans the file declares
     origins: tuple[Origin, ...] = ()  # bags: bag, topic and frame of the rows
     tz: str | None = None  # the site's zone, where the file records it (a store export)
+    left_out: int = 0  # detections not plausible (validation.plausible_rows): not here
 
     def __len__(self) -> int:
         return int(self.t.size)
@@ -94,28 +109,92 @@ class TextData:
         return replace(self, t=t, x=x, y=y, w=w, bounds=(x0, x1, y0, y1))
 
 
-def read_detections(path: str | Path, weighted: bool = False, bag: Any = None) -> TextData:
+def read_detections(
+    path: str | Path,
+    weighted: bool = False,
+    bag: Any = None,
+    now: float | None = None,
+    max_future_s: float = DEFAULT_MAX_FUTURE_S,
+) -> TextData:
     """Read one detection file or ROS bag of any supported kind; TextDataError if unusable.
 
     `bag` is a ``whyte.ros.bags.BagOptions`` (topic, --msg-def files, time
     source, frame, transform), used when `path` is a bag; None = its defaults.
+    Implausible detections are left out and counted (see the module docstring);
+    `now` (default: the clock) and `max_future_s` set how far ahead is too far.
     """
+    window = plausible_window(time.time() if now is None else now, max_future_s)
     if bags.is_bag(path):
-        return _read_bag(path, bag)
+        options = bag if bag is not None else bags.BagOptions()
+        return plausible(_read_bag(path, replace(options, window=window)), window)
     path = Path(path)
     suffix = path.suffix.lower()
+    _check_size(path, MAX_JSON_BYTES if suffix == ".json" else MAX_FILE_BYTES)
     if suffix == ".npy":
-        return _read_npy(path)
-    if suffix == ".csv":
-        return _read_csv(path, weighted)
-    if suffix == ".json":
-        return _read_json(path, weighted)
-    return read_text(path, weighted)
+        data = _read_npy(path)
+    elif suffix == ".csv":
+        data = _read_csv(path, weighted)
+    elif suffix == ".json":
+        data = _read_json(path, weighted)
+    else:
+        data = read_text(path, weighted)
+    return plausible(data, window)
+
+
+def _check_size(path: Path, limit: int) -> None:
+    """Refuse a file over `limit` bytes before reading it (a sparse file is as big as it says)."""
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        raise TextDataError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise TextDataError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if size > limit:
+        raise TextDataError(
+            f"{path}: {size} bytes, over the {limit} a detection file may have; split it"
+        )
+
+
+def plausible(data: TextData, window: tuple[float, float]) -> TextData:
+    """`data` without its implausible detections (counted in `left_out`), its watched spans
+    clipped to `window`; TextDataError if nothing is left or it spans too many days."""
+    keep = plausible_rows(data.t, data.x, data.y, window)
+    dropped = int(keep.size - np.count_nonzero(keep))
+    if dropped and not keep.any():
+        raise TextDataError(
+            f"{data.name}: none of its {dropped} detections is plausible (times from "
+            "2000-01-01 to ingest.max_future_s ahead, places within 100 km of the origin)"
+        )
+    coverage = None if data.coverage is None else _clipped(data.coverage, window)
+    span = None if data.span is None else _clipped(np.array([data.span]), window)
+    kept = replace(
+        data,
+        t=data.t[keep],
+        x=data.x[keep],
+        y=data.y[keep],
+        w=data.w[keep],
+        span=tuple(span[0]) if span is not None and span.size else None,
+        coverage=coverage,
+        left_out=data.left_out + dropped,
+    )
+    times = [kept.t] + [s.ravel() for s in (coverage, span) if s is not None]
+    joined = np.concatenate(times)
+    problem = extent_problem(float(joined.min()), float(joined.max())) if joined.size else None
+    if problem:
+        raise TextDataError(f"{data.name}: {problem}; refused")
+    return kept
+
+
+def _clipped(spans: np.ndarray, window: tuple[float, float]) -> np.ndarray:
+    """Watched spans cut to `window`; those wholly outside dropped."""
+    spans = np.asarray(spans, dtype=float).reshape(-1, 2)
+    meets = (spans[:, 1] >= window[0]) & (spans[:, 0] <= window[1])
+    return np.clip(spans[meets], *window)
 
 
 def _read_bag(path: str | Path, options: Any) -> TextData:
     try:
-        got = bags.read_bag(path, options if options is not None else bags.BagOptions())
+        got = bags.read_bag(path, options)
     except bags.BagError as exc:
         raise TextDataError(str(exc)) from None
     return TextData(
@@ -126,6 +205,7 @@ def _read_bag(path: str | Path, options: Any) -> TextData:
         name=got.name,
         coverage=np.array([got.span], dtype=float),
         origins=got.origins,
+        left_out=got.left_out,
     )
 
 
@@ -309,6 +389,8 @@ def _read_json(path: Path, weighted: bool) -> TextData:
         raise TextDataError(f"{path}: no such file") from None
     except (OSError, UnicodeDecodeError, ValueError) as exc:
         raise TextDataError(f"{path}: not a readable JSON export: {exc}") from None
+    except RecursionError:
+        raise TextDataError(f"{path}: not a readable JSON export: nested too deeply") from None
     try:
         source = doc["expanded"] if weighted else doc
         cols = [np.asarray(source[c], dtype=float).ravel() for c in ("t", "x", "y")]
@@ -361,6 +443,7 @@ def concat(parts: list[TextData], name: str) -> TextData:
         name,
         np.concatenate(covered) if covered else None,
         tuple(o for p in parts for o in p.origins),
+        sum(p.left_out for p in parts),
     )
 
 

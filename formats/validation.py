@@ -16,7 +16,48 @@ from whyte.core.keys import check_segment
 from whyte.core.settings import Settings
 from whyte.formats.wire import DEFAULT_MAX_BYTES, Ack, CoverageReport, DetectionBatch, decode
 
-__all__ = ["Limits", "Rejected", "validate"]
+__all__ = [
+    "EARLIEST_T",
+    "MAX_COORD_M",
+    "MAX_EXTENT_S",
+    "Limits",
+    "Rejected",
+    "extent_problem",
+    "plausible_rows",
+    "plausible_window",
+    "validate",
+]
+
+# -- the one rule for plausible detections, wherever they enter (ingest, the store's
+# re-validation, import, fit, evaluate, text and bag readers) --------------------------------
+EARLIEST_T = 946_684_800.0  # 2000-01-01 00:00 UTC: nothing of this system recorded earlier
+MAX_COORD_M = 100_000.0  # no site is 100 km from its map origin
+MAX_EXTENT_S = 400 * 86_400.0  # the most one robot's file can span (ingest.max_past_s too)
+
+
+def plausible_window(now: float, max_future_s: float) -> tuple[float, float]:
+    """Detection times a robot could have recorded: from 2000-01-01 to `max_future_s` ahead."""
+    return EARLIEST_T, now + max_future_s
+
+
+def plausible_rows(
+    t: np.ndarray, x: np.ndarray, y: np.ndarray, window: tuple[float, float]
+) -> np.ndarray:
+    """True where a detection's time is in `window` and its place within `MAX_COORD_M`
+    of the origin (NaN is neither)."""
+    lo, hi = window
+    return (t >= lo) & (t <= hi) & (np.abs(x) <= MAX_COORD_M) & (np.abs(y) <= MAX_COORD_M)
+
+
+def extent_problem(first: float, last: float) -> str | None:
+    """Why detections and watched spans from `first` to `last` cannot come from one robot's
+    recording (more days than `MAX_EXTENT_S`: a shard would be made for each), or None."""
+    if last - first <= MAX_EXTENT_S:
+        return None
+    return (
+        f"its times span {(last - first) / 86_400:.0f} days, more than the "
+        f"{MAX_EXTENT_S / 86_400:.0f} days one robot's recording can"
+    )
 
 
 @dataclass(frozen=True)
@@ -154,6 +195,8 @@ def _check_times(
             f"time {last:.3f} is {last - now:.0f} s in the future "
             f"(limit {limits.max_future_s:.0f} s)",
         )
+    if first < EARLIEST_T:
+        raise _fail(msg, f"time {first:.3f} is before 2000-01-01 (not a plausible detection time)")
     if first < now - limits.max_past_s:
         raise _fail(
             msg,

@@ -75,6 +75,7 @@ class BagData:
     span: tuple[float, float]  # the topic's first to last message (the watched time)
     origins: tuple[Origin, ...]
     name: str
+    left_out: int = 0  # detections of messages stamped outside `BagOptions.window`
 
     def __len__(self) -> int:
         return int(self.t.size)
@@ -90,6 +91,8 @@ class BagOptions:
     frame: str = "map"
     transform: tuple[float, float, float] | None = None  # x, y, yaw: message frame -> map
     positions: str | None = None  # a field path (fieldpath.py): any type, not only the five
+    window: tuple[float, float] | None = None  # plausible times; messages outside are left out
+    max_rows: int = 20_000_000  # detections held at most (memory stays bounded)
 
 
 def is_bag(path: str | Path) -> bool:
@@ -168,10 +171,13 @@ def _read(path: Path, options: BagOptions) -> BagData:
         msgtype = connections[0].msgtype
         extract = extractor(msgtype, options.positions, reader.typestore.fielddefs)
         frames = _static_frames(reader, options)
-        t, x, y, runs, span = _rows(reader, connections, extract, options, reader.is2)
+        t, x, y, runs, span, left_out = _rows(
+            reader, connections, extract, options, reader.is2, path
+        )
         topic = connections[0].topic
         if span is None:
-            raise BagError(f"{path}: no messages on topic {topic}")
+            detail = f" stamped in {options.window}" if left_out else ""
+            raise BagError(f"{path}: no messages on topic {topic}{detail}")
         x, y = _to_map(x, y, runs, frames, options, path)
     order = np.argsort(t, kind="stable")
     frames_seen = sorted({f for f, _ in runs}) or [options.frame]
@@ -182,6 +188,7 @@ def _read(path: Path, options: BagOptions) -> BagData:
         span,
         tuple(Origin(str(path), topic, f, *span) for f in frames_seen),
         str(path),
+        left_out,
     )
 
 
@@ -326,36 +333,37 @@ Extract = Callable[[Any], tuple[float, str, list[float], list[float]]]
 
 
 def _rows(
-    reader: Any, connections: list[Any], slow: Extract, options: BagOptions, cdr: bool
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tuple[str, int]], tuple[float, float] | None]:
+    reader: Any, connections: list[Any], slow: Extract, options: BagOptions, cdr: bool, path: Path
+) -> tuple[
+    np.ndarray, np.ndarray, np.ndarray, list[tuple[str, int]], tuple[float, float] | None, int
+]:
     """Rows of the topic (`slow` reads a decoded message), their frames as runs (frame,
-    rows), and the topic's time span (empty messages included)."""
+    rows), the topic's time span (empty messages included) and the detections of messages
+    stamped outside `options.window`."""
     msgtype = connections[0].msgtype
-    fast = _BARE_CDR.get(msgtype) if cdr and options.positions is None else None
-    receive = options.time == "receive"
     stamps: list[float] = []  # per message with people
     counts: list[int] = []
     xs: list[float] = []
     ys: list[float] = []
     runs: list[tuple[str, int]] = []  # (frame, rows): frames change rarely
     lo, hi = math.inf, -math.inf
-    for conn, stamp_ns, raw in reader.messages(connections=connections):
-        if fast is not None:
-            try:
-                stamp, frame, px, py = fast(raw)
-            except (CdrError, struct.error) as exc:
-                why = exc if isinstance(exc, CdrError) else "message is truncated"
-                raise BagError(f"a {msgtype} message on {conn.topic}: {why}") from None
-        else:
-            stamp, frame, px, py = slow(reader.deserialize(raw, conn.msgtype))
-        t = stamp_ns * 1e-9 if receive else stamp
-        if t < lo:
-            lo = t
-        if t > hi:
-            hi = t
+    left_out = 0
+    decode = _message_decoder(reader, msgtype, slow, options, cdr)
+    for index, (conn, stamp_ns, raw) in enumerate(reader.messages(connections=connections)):
+        try:
+            t, frame, px, py = decode(conn, stamp_ns, raw)
+        except (CdrError, struct.error, ValueError, TypeError, AttributeError, LookupError) as exc:
+            why = "message is truncated" if isinstance(exc, struct.error) else reason(exc)
+            raise BagError(f"{path}: message {index} ({msgtype} on {conn.topic}): {why}") from None
         n = len(px)
+        if options.window is not None and not options.window[0] <= t <= options.window[1]:
+            left_out += n  # an implausible stamp: neither rows nor watched time
+            continue
+        lo, hi = min(lo, t), max(hi, t)
         if not n:
             continue
+        if len(xs) + n > options.max_rows:
+            raise BagError(f"{path}: more than {options.max_rows} detections; split the bag")
         stamps.append(t)
         counts.append(n)
         xs.extend(px)
@@ -368,8 +376,25 @@ def _rows(
     t_all = np.repeat(np.array(stamps, dtype=float), np.array(counts, dtype=np.int64))
     x_all, y_all = np.array(xs, dtype=float), np.array(ys, dtype=float)
     if not (np.isfinite(x_all).all() and np.isfinite(y_all).all() and np.isfinite(t_all).all()):
-        raise BagError("a message holds a non-finite time or position")
-    return t_all, x_all, y_all, [(bare(f), n) for f, n in runs], span
+        raise BagError(f"{path}: a message holds a non-finite time or position")
+    return t_all, x_all, y_all, [(bare(f), n) for f, n in runs], span, left_out
+
+
+def _message_decoder(
+    reader: Any, msgtype: str, slow: Extract, options: BagOptions, cdr: bool
+) -> Callable[[Any, int, Any], tuple[float, str, Any, Any]]:
+    """(connection, receive stamp in ns, raw bytes) -> (t, frame, xs, ys) of one message."""
+    fast = _BARE_CDR.get(msgtype) if cdr and options.positions is None else None
+    receive = options.time == "receive"
+
+    def decode(conn: Any, stamp_ns: int, raw: Any) -> tuple[float, str, Any, Any]:
+        if fast is not None:
+            stamp, frame, px, py = fast(raw)
+        else:
+            stamp, frame, px, py = slow(reader.deserialize(raw, conn.msgtype))
+        return (stamp_ns * 1e-9 if receive else stamp), frame, px, py
+
+    return decode
 
 
 def _stamp(header: Any) -> float:

@@ -320,8 +320,14 @@ def cmd_import(args: argparse.Namespace, out: TextIO) -> int:
     site = settings.site
     with ShardStore(data_dir(settings), site.id, site.zone.key) as store:
         results = import_files(
-            args.files, store, site.zone.key, site.bounds, bag=bags.options_from_args(args)
+            args.files,
+            store,
+            site.zone.key,
+            site.bounds,
+            bag=bags.options_from_args(args),
+            max_future_s=settings.ingest.max_future_s,
         )
+    with ShardStore(data_dir(settings), site.id, site.zone.key) as store:  # what it committed
         closed = [] if args.keep_open else store.close_days_before(time.time())
     if args.json:
         json.dump({"files": [asdict(r) for r in results], "closed_days": closed}, out)
@@ -335,6 +341,11 @@ def cmd_import(args: argparse.Namespace, out: TextIO) -> int:
         )
         if r.outside:
             out.write(f"  left out {r.outside} detections outside site.bounds\n")
+        if r.implausible:
+            out.write(
+                f"  left out {r.implausible} implausible detections (time before 2000-01-01 or "
+                "in the future, or place beyond 100 km)\n"
+            )
     if closed:
         out.write(f"closed {len(closed)} day(s): {', '.join(closed)}\n")
     return 0

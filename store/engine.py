@@ -38,6 +38,7 @@ from whyte.store.shard_file import (
     closed_integrity,
     header_mismatch,
     parse_day,
+    shard_paths,
 )
 from whyte.store.sync import SyncPolicy
 from whyte.store.watermarks import Watermarks
@@ -124,7 +125,7 @@ class ShardStore:
         for stale in self.directory.glob(f"*{SUFFIX}.tmp"):
             stale.unlink()  # an interrupted compaction: the original is intact
         self.quarantined = self.quarantine.entries()
-        for path in sorted(p for p in self.directory.iterdir() if p.suffix == SUFFIX):
+        for path in shard_paths(self.directory):
             self._recover_file(path)
         for entry in self.quarantined:  # what is readable there is stored: not taken twice
             self._index_quarantined(Path(entry.path))

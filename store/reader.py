@@ -18,6 +18,7 @@ from whyte.store.shard_file import (
     header_mismatch,
     load_state,
     parse_day,
+    shard_paths,
 )
 
 __all__ = ["ShardReader"]
@@ -35,7 +36,7 @@ class ShardReader:
     def paths(self) -> list[Path]:
         if not self.directory.is_dir():
             return []
-        return sorted(p for p in self.directory.iterdir() if p.suffix == SUFFIX)
+        return shard_paths(self.directory)
 
     def _path(self, day: str | date) -> Path:
         day = parse_day(day) if isinstance(day, str) else day

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import stat
 from collections.abc import Iterable, Iterator
 from datetime import date
 from pathlib import Path
@@ -40,6 +41,7 @@ __all__ = [
     "load_state",
     "parse_day",
     "read_record",
+    "shard_paths",
 ]
 
 FORMAT_VERSION = 1
@@ -51,6 +53,19 @@ def parse_day(text: str) -> date:
         return date.fromisoformat(text)
     except (TypeError, ValueError):
         raise StoreError(f"bad day {text!r}: expected YYYY-MM-DD") from None
+
+
+def shard_paths(directory: Path) -> list[Path]:
+    """The shard files of a site directory, sorted; StoreError for anything named like a
+    shard that is not a regular file (a directory, a link, a device): never read as one."""
+    found = []
+    for path in directory.iterdir():
+        if path.suffix != SUFFIX:
+            continue
+        if not stat.S_ISREG(path.lstat().st_mode):
+            raise StoreError(f"{path} is named like a shard but is not a regular file: move it")
+        found.append(path)
+    return sorted(found)
 
 
 def check_data_record(record: dict[str, Any]) -> None:

@@ -222,10 +222,11 @@ def test_the_python_api_snapshot_records_the_zone_and_the_watched_hours(day):
 
 def test_csv_without_header_and_weighted_exports_read_back(tmp_path, stored, day):
     plain = tmp_path / "plain.csv"
-    plain.write_text("# coverage 100 200\n150,1.5,2.5\n120,0.5,-1\n")
+    t0 = 1.7e9  # 2023-11-14: a plausible time (the readers leave out what is not)
+    plain.write_text(f"# coverage {t0 + 100} {t0 + 200}\n{t0 + 150},1.5,2.5\n{t0 + 120},0.5,-1\n")
     data = read_detections(plain)
-    assert data.t.tolist() == [120.0, 150.0] and data.x.tolist() == [0.5, 1.5]
-    assert data.coverage.tolist() == [[100.0, 200.0]]
+    assert data.t.tolist() == [t0 + 120, t0 + 150] and data.x.tolist() == [0.5, 1.5]
+    assert data.coverage.tolist() == [[t0 + 100, t0 + 200]]
     for flags, suffix in ((["--format", "csv"], "csv"), (["--json"], "json"), ([], "txt")):
         code, text = run_store("export", DAY, "--expand", "0.5", *store_args(stored, *flags))
         path = tmp_path / f"expanded.{suffix}"

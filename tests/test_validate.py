@@ -155,3 +155,16 @@ def test_limits_from_settings():
     settings = load(environ={"WHYTE_INGEST_MAX_BATCH": "12"})
     limits = Limits.from_settings(settings)
     assert limits.max_batch == 12 and limits.bounds == settings.site.bounds
+
+
+def test_times_before_2000_are_refused_whatever_max_past_s_allows():
+    """The one plausibility rule (the readers apply it too): ingest.max_past_s cannot let a
+    1969 batch through."""
+    lenient = Limits(bounds=LIMITS.bounds, max_past_s=1e12)
+    for t in (-5.0, 946_684_799.0):
+        msg = batch(3, t=np.array([NOW - 10, t, NOW - 5]))
+        with pytest.raises(Rejected, match="before 2000-01-01"):
+            validate(encode(msg), "site1", lenient, NOW)
+    with pytest.raises(Rejected, match="before 2000-01-01"):
+        validate(encode(coverage(t0=-5.0, t1=30.0)), "site1", lenient, NOW)
+    assert validate(encode(batch(3)), "site1", lenient, NOW)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from whyte.core.settings import ConfigError, add_set_argument
 from whyte.core.timeparse import parse_duration
-from whyte.formats.files import TextDataError, read_detections
+from whyte.formats.files import TextDataError
 from whyte.ros import bags
 from whyte.trainer import offline
 
@@ -284,7 +284,7 @@ def _check_inputs(args: argparse.Namespace) -> None:
 
 
 def _read(path: str, args: argparse.Namespace, bag):
-    data = read_detections(path, args.weighted, bag)
+    (data,) = offline.read_files([path], args.weighted, bag)  # says what it left out
     return data if args.clip is None else data.clipped(args.clip)
 
 

@@ -17,6 +17,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -53,7 +54,7 @@ def run_fit(args: argparse.Namespace) -> int:
     if args.version < 0:
         raise ConfigError(f"--version must be >= 0, got {args.version}")
     bag = bags.options_from_args(args)
-    files = [read_detections(path, args.weighted, bag) for path in args.files]
+    files = read_files(args.files, args.weighted, bag)
     data = fit_files(files, settings, args.version)
     try:
         Path(args.out).write_bytes(data)
@@ -70,6 +71,20 @@ def _flag_overrides(args: argparse.Namespace) -> dict[str, str]:
     if args.closed is not None:  # "" = no closed hours
         overrides["site.closed"] = args.closed
     return overrides
+
+
+def read_files(paths: list[str], weighted: bool, bag: Any) -> list[TextData]:
+    """Read detection files, saying on stderr how many implausible detections each left out."""
+    files = [read_detections(path, weighted, bag) for path in paths]
+    for data in files:
+        if data.left_out:
+            print(
+                f"{data.name}: left out {data.left_out} implausible detections "
+                "(time before 2000-01-01 or in the future, or place beyond 100 km)",
+                file=sys.stderr,
+                flush=True,
+            )
+    return files
 
 
 def fit_files(files: list[TextData], settings: Settings, version: int) -> bytes:

@@ -554,9 +554,7 @@ def run_once(args) -> int:
             file=sys.stderr,
             flush=True,
         )
-        job = build_job(
-            settings, source, train, holdout, archive.latest(), archive.next_version()
-        )
+        job = build_job(settings, source, train, holdout, archive.latest(), archive.next_version())
         outcome = run(job, progress=lambda line: print(f"  {line}", file=sys.stderr, flush=True))
         if args.out and outcome.snapshot is not None:
             Path(args.out).write_bytes(outcome.snapshot)
