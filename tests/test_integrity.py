@@ -143,3 +143,34 @@ def test_strict_key_modes_off_starts_anyway(tmp_path):
 
 def _log(tmp_path: Path) -> list[str]:
     return (tmp_path / "whyte.log").read_text().strip().splitlines()
+
+
+class Recorder:
+    """Stands in for the trainer's zenoh publisher."""
+
+    def __init__(self) -> None:
+        self.puts: list[bytes] = []
+
+    def put(self, payload: bytes, attachment: bytes | None = None) -> None:
+        self.puts.append(payload)
+
+
+def test_a_restarted_trainer_never_republishes_below_its_newest_archived_version(
+    tmp_path, capsys
+):
+    from whyte.trainer.serve import republish_latest
+
+    keys_dir = tmp_path / "keys"
+    old = signer(keys_dir, "trainer")
+    archive = SnapshotArchive(tmp_path / "snap", "main", "whyte/s1/models/main", old)
+    archive.verifier = Verifier(keys_dir, "trainer")
+    archive.save(1, snapshot.dumps(_model(), 1))
+    old_id, _ = signing.rotate_key(keys_dir, "s1", "trainer")
+    archive.signer = signer(keys_dir, "trainer")
+    archive.save(2, snapshot.dumps(_model(), 2))  # then the new key signs v1's successor
+    (archive.directory / "v000002.whyte.sig").write_bytes(old.attachment(archive.key_expr, b"x"))
+    publisher = Recorder()
+    republish_latest(archive.latest(), archive, publisher)  # v1 verifies (old key), v2 not
+    assert publisher.puts == [] and "not republishing v1: v2 is archived" in capsys.readouterr().err
+    (keys_dir / f"s1.trainer.{old_id.hex()}.pub").unlink()
+    assert archive.latest() is None and archive.next_version() == 3

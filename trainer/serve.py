@@ -454,7 +454,7 @@ def serve(settings: Settings, source: DaySource | None, stop: threading.Event, i
             entities.append(
                 session.declare_subscriber(keys.all_days_closed(site), trainer.on_day_closed)
             )
-        _republish(trainer.latest, archive, publisher)
+        republish_latest(trainer.latest, archive, publisher)
         log(f"serving site {site} area {area}")
         try:
             _loop(trainer, publisher, stop)
@@ -468,7 +468,7 @@ def serve(settings: Settings, source: DaySource | None, stop: threading.Event, i
     return 0
 
 
-def _republish(
+def republish_latest(
     latest: tuple[int, bytes] | None, archive: SnapshotArchive, publisher: zenoh.Publisher
 ) -> None:
     """Put the newest archived snapshot again, unless a newer one exists that no longer
