@@ -324,8 +324,9 @@ class SiteSettings(Section):
     state_dir: str = setting(
         "",
         "Directory where routers and query peers remember the highest model version they accepted "
-        "per site and area (`<site>.<router|query>.versions.json`), so that after a restart an "
-        "older genuine snapshot is refused (no rollback); empty = remembered in memory only.",
+        "per site and area (`<site>.router.versions.json`, `<site>.query.versions.json`), so "
+        "that after a restart an older genuine snapshot is refused (no rollback); empty = "
+        "remembered in memory only.",
     )
     strict_key_modes: bool = setting(
         True,

@@ -155,9 +155,7 @@ class Recorder:
         self.puts.append(payload)
 
 
-def test_a_restarted_trainer_never_republishes_below_its_newest_archived_version(
-    tmp_path, capsys
-):
+def test_a_restarted_trainer_never_republishes_below_its_newest_archived_version(tmp_path, capsys):
     from whyte.trainer.serve import republish_latest
 
     keys_dir = tmp_path / "keys"
