@@ -105,6 +105,7 @@ def _write_private(path: Path, private: Ed25519PrivateKey) -> None:
 def _write_public(path: Path, public: Ed25519PublicKey) -> None:
     temporary = path.with_name(path.name + ".tmp")
     temporary.write_text(public_text(public))
+    os.chmod(temporary, 0o644)  # never group-writable, whatever the umask (strict key modes)
     os.replace(temporary, path)
 
 

@@ -180,6 +180,7 @@ def install_keys(inv: Inventory, out: Path, bundle: Bundle) -> list[Path]:
     for site in inv.sites:
         for public in sorted((out / site.id / "keys").glob("*.pub")):
             shutil.copyfile(public, directory / public.name)
+            os.chmod(directory / public.name, 0o644)  # whatever the umask: strict key modes
             written.append(directory / public.name)
     role = SIGNING_ROLES.get(bundle.kind)
     if role is not None:
