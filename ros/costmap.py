@@ -30,6 +30,7 @@ from whyte.core.settings import ConfigError, load_for
 from whyte.core.signing import Verifier
 from whyte.core.timeparse import parse_duration
 from whyte.query import questions
+from whyte.query.floor import VersionFloor
 from whyte.query.peer import QueryPeer
 from whyte.query.snapshot import SnapshotError
 from whyte.ros import nav2, rmw
@@ -83,7 +84,11 @@ def _run(args: argparse.Namespace) -> int:
     stop = stop_event_on_signals()
     conf = zenoh_config(settings.bus, connect=getattr(args, "connect", None))
     trust = Verifier.for_site(settings.site, "trainer")  # the keys of --config, not of the env
-    with open_session(conf) as session, _model_peer(args, session, site, area, trust) as peer:
+    floor = VersionFloor.for_site(settings.site, "query")
+    with (
+        open_session(conf) as session,
+        _model_peer(args, session, site, area, trust, floor) as peer,
+    ):
         zid = str(session.info.zid())
         names = [
             rmw.liveliness_token(args.domain, zid, 0, "NN", args.node),
@@ -118,7 +123,12 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _model_peer(
-    args: argparse.Namespace, session: zenoh.Session, site: str, area: str, trust: Verifier
+    args: argparse.Namespace,
+    session: zenoh.Session,
+    site: str,
+    area: str,
+    trust: Verifier,
+    floor: VersionFloor,
 ) -> QueryPeer:
     """The model: the site's latest on the bus (signatures checked), or a snapshot file
     (`--snapshot`: the operator's own, read as `whyte-query --snapshot` reads it)."""
@@ -130,7 +140,7 @@ def _model_peer(
             raise ValueError(f"cannot read snapshot {args.snapshot}: {why}") from None
         except SnapshotError as exc:
             raise ValueError(f"unusable snapshot {args.snapshot}: {exc}") from None
-    return QueryPeer(session, site, area, trust=trust)
+    return QueryPeer(session, site, area, trust=trust, floor=floor)
 
 
 @dataclass(frozen=True)
