@@ -209,3 +209,25 @@ def test_an_import_that_fails_midway_leaves_the_data_directory_as_it_was(tmp_pat
         (result,) = import_files([str(second)], store, "UTC", (-50.0, 50.0, -50.0, 50.0))
     assert result.stored_detections == result.detections > 0
     assert len(snapshot_of(data)) == 2
+
+
+def test_a_truncated_cdr_message_names_the_bag_and_the_message_index(tmp_path):
+    rh = pytest.importorskip("ros2_helpers")
+    from rosbags.rosbag2 import Writer
+
+    types = rh.typestore()
+    msgtype = "people_msgs/msg/People"
+    path = tmp_path / "torn"
+    (tmp_path / "data").mkdir()
+    with Writer(path, version=9) as writer:
+        conn = writer.add_connection("/people", msgtype, typestore=types)
+        for k in range(3):
+            raw = types.serialize_cdr(rh.people(types, rh.T0 + k, [(1.0, 2.0)]), msgtype)
+            writer.write(conn, int((rh.T0 + k) * 1e9), raw[: len(raw) // 2] if k == 2 else raw)
+    code, _, _, err = measured(
+        ["-m", "whyte.store", "import", str(path), "--data-dir", str(tmp_path / "data")]
+        + ["--site", "s1", "--set", "site.tz=UTC"],
+        tmp_path / "log",
+    )
+    assert code == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert f"{path}: message 2 ({msgtype} on /people): message is truncated" in err, err
