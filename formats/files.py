@@ -115,6 +115,7 @@ def read_detections(
     bag: Any = None,
     now: float | None = None,
     max_future_s: float = DEFAULT_MAX_FUTURE_S,
+    retimed: bool = False,
 ) -> TextData:
     """Read one detection file or ROS bag of any supported kind; TextDataError if unusable.
 
@@ -122,10 +123,14 @@ def read_detections(
     source, frame, transform), used when `path` is a bag; None = its defaults.
     Implausible detections are left out and counted (see the module docstring);
     `now` (default: the clock) and `max_future_s` set how far ahead is too far.
+    `retimed`: the caller moves the times (a replay), so they are taken as
+    they are; the rule then applies to what it makes of them (ingest's).
     """
     window = plausible_window(time.time() if now is None else now, max_future_s)
     if bags.is_bag(path):
         options = bag if bag is not None else bags.BagOptions()
+        if retimed:
+            return _read_bag(path, options)
         return plausible(_read_bag(path, replace(options, window=window)), window)
     path = Path(path)
     suffix = path.suffix.lower()
@@ -138,7 +143,7 @@ def read_detections(
         data = _read_json(path, weighted)
     else:
         data = read_text(path, weighted)
-    return plausible(data, window)
+    return data if retimed else plausible(data, window)
 
 
 def _check_size(path: Path, limit: int) -> None:

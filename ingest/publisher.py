@@ -69,7 +69,7 @@ def read_lincoln(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, ...] | None]:
     """Columns t, x, y of a detection file (any ``formats.files`` kind: text, CSV, .npy,
     JSON export) and its optional header (t0 t1 xmin xmax ymin ymax)."""
-    data = read_detections(path)
+    data = read_detections(path, retimed=True)  # re-timed: ingest checks what is sent
     header = None
     if data.span is not None and data.bounds is not None:
         header = (*data.span, *data.bounds)
@@ -94,7 +94,7 @@ def lincoln_source(
     bag: its topic's first to last message), else each local day's first to
     last detection. `bag` holds the ``BagOptions`` of a bag.
     """
-    data = read_detections(path, bag=bag)
+    data = read_detections(path, bag=bag, retimed=True)  # ingest checks what is sent
     order = np.argsort(data.t, kind="stable")
     t, x, y = data.t[order], data.x[order], data.y[order]
     if t.size == 0 and data.span is None and data.coverage is None:

@@ -224,10 +224,7 @@ def test_a_truncated_cdr_message_names_the_bag_and_the_message_index(tmp_path):
         for k in range(3):
             raw = types.serialize_cdr(rh.people(types, rh.T0 + k, [(1.0, 2.0)]), msgtype)
             writer.write(conn, int((rh.T0 + k) * 1e9), raw[: len(raw) // 2] if k == 2 else raw)
-    code, _, _, err = measured(
-        ["-m", "whyte.store", "import", str(path), "--data-dir", str(tmp_path / "data")]
-        + ["--site", "s1", "--set", "site.tz=UTC"],
-        tmp_path / "log",
-    )
+    where = ["--data-dir", str(tmp_path / "data"), "--site", "s1", "--set", "site.tz=UTC"]
+    code, _, _, err = measured(["-m", "whyte.store", "import", str(path), *where], tmp_path / "log")
     assert code == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
     assert f"{path}: message 2 ({msgtype} on /people): message is truncated" in err, err
