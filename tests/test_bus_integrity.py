@@ -10,11 +10,19 @@ import json
 
 import pytest
 import zenoh
-from bus_stack import SITE, Stack, wait_until
+from bus_stack import (
+    SITE,
+    Stack,
+    assert_exactly_once,
+    expected_detections,
+    stored_detections,
+    wait_until,
+)
 from query_helpers import handmade_model
 
 from whyte.core import keys, signing
 from whyte.core.signing import Signer
+from whyte.formats import wire
 from whyte.query import snapshot
 from whyte.query.floor import VersionFloor
 from whyte.query.peer import QueryPeer
@@ -24,8 +32,8 @@ pytestmark = pytest.mark.bus
 KEY = keys.model(SITE, "main")
 
 
-def status(session: zenoh.Session, process: str) -> dict:
-    for reply in session.get(f"whyte/{SITE}/status/{process}/*", timeout=3.0):
+def status(session: zenoh.Session, process: str, ident: str = "*") -> dict:
+    for reply in session.get(f"whyte/{SITE}/status/{process}/{ident}", timeout=3.0):
         if reply.ok is not None:
             return json.loads(reply.ok.payload.to_string())
     return {}
@@ -118,3 +126,39 @@ def test_a_genuine_older_snapshot_is_refused_after_a_router_or_peer_restart(stac
     assert "no rollback" in stack.procs["router"].log()
     info = stack.whyte_query("info", "--timeout", "3")
     assert info.returncode != 0 or "version 1" not in info.stdout, info.stdout
+
+
+def test_an_ack_signed_by_a_retired_store_key_trims_nothing_at_a_running_robot(stack: Stack):
+    stack.router()
+    stack.ingest()
+    robot = "robot1"
+    old = stack.signer("store")  # the store key before the rotation (the store is down)
+    proc = stack.publisher(robot, robots=1)
+    ack_key = keys.ack(SITE, robot)
+    probe = wire.encode(wire.Ack(site=SITE, robot=robot, stored_through=-1, stored=[10**9]))
+    forged = wire.encode(wire.Ack(site=SITE, robot=robot, stored_through=10**12, stored=[]))
+    with zenoh.open(stack.client_config()) as attacker:
+
+        def robot_status() -> dict:
+            return status(attacker, "robot", robot)
+
+        def acked_probe() -> bool:  # a verified ack that trims nothing: the key is cached
+            attacker.put(ack_key, probe, attachment=old.attachment(ack_key, probe))
+            return robot_status().get("acks_beyond_sent", 0) >= 1
+
+        wait_until(lambda: robot_status().get("published", 0) > 0, 30, "the robot to publish")
+        wait_until(acked_probe, 30, "the robot to take the old key's ack", interval_s=0.5)
+        old_id, _ = signing.rotate_key(stack.root / "keys", SITE, "store")
+        (stack.root / "keys" / f"{SITE}.store.{old_id.hex()}.pub").unlink()  # retire-key
+
+        def attacked() -> bool:
+            attacker.put(ack_key, forged, attachment=old.attachment(ack_key, forged))
+            return robot_status().get("acks_forged", 0) >= 1
+
+        wait_until(attacked, 30, "the robot to refuse the retired key's ack", interval_s=0.5)
+        state = robot_status()
+        assert state["acked"] == 0 and state["backlog"] == state["published"] > 0, state
+        stack.store()  # the real store, with the new key: everything stored, once
+        assert proc.wait(60) == 0, stack.logs()
+    expected = expected_detections([robot], n_robots=1)
+    assert_exactly_once(expected, stored_detections(stack.root / "data"))
