@@ -57,7 +57,7 @@ def run_once_config(tmp_path: Path) -> Path:
 def test_after_a_key_retirement_the_next_version_is_above_every_archived_one(tmp_path):
     closed_shards(tmp_path / "data", 2)
     config = run_once_config(tmp_path)
-    archive = SnapshotArchive.from_config(load(config, environ={}))
+    archive = SnapshotArchive.from_settings(load(config, environ={}))
     for version in (1, 2):
         archive.save(version, snapshot.dumps(_model(), version))
     with pytest.raises(ArchiveError, match="never rewritten"):
@@ -128,7 +128,7 @@ def test_a_keys_directory_others_can_write_is_refused_at_start(tmp_path, planted
     assert len(lines) == 1 and "writable by group or others" in lines[0], lines
     assert "site.strict_key_modes" in lines[0]
     with pytest.raises(ConfigError, match="writable by group or others"):
-        Verifier.from_config(load(keys_config(tmp_path), environ={}), "store")
+        Verifier.for_site(load(keys_config(tmp_path), environ={}).site, "store")
 
 
 def test_strict_key_modes_off_starts_anyway(tmp_path):
