@@ -110,16 +110,22 @@ def test_a_genuine_older_snapshot_is_refused_after_a_router_or_peer_restart(stac
         router.kill9()  # the trainer is stopped: nobody holds v2 on the bus now
         stack.router()
         wait_until(lambda: status(session, "router") != {}, 20, "the restarted router")
-        put(session, v1, trainer)  # the genuine archived v000001.whyte with its .sig
-        wait_until(
-            lambda: status(session, "router").get("models_rolled_back") == 1,
-            15,
+        put_until(  # the genuine archived v000001.whyte with its .sig
+            session,
+            v1,
+            trainer,
+            lambda: status(session, "router").get("models_rolled_back", 0) >= 1,
             "the restarted router to refuse v1",
         )
         assert router_version(session) is None
         with QueryPeer(session, SITE, trust=stack.trust(), floor=VersionFloor(floor_file)) as peer:
-            put(session, v1, trainer)
-            wait_until(lambda: peer.stats()["rolled_back"] == 1, 15, "the peer to refuse v1")
+            put_until(
+                session,
+                v1,
+                trainer,
+                lambda: peer.stats()["rolled_back"] >= 1,
+                "the restarted peer to refuse v1",
+            )
             assert peer.version is None
             put(session, v2, trainer)  # the same version again is taken (a republish)
             wait_until(lambda: peer.version == 2, 15, "v2 again at the restarted peer")
