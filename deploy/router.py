@@ -171,11 +171,11 @@ class LatestModels:
                     "accepted before (no rollback)"
                 )
                 return
-            with self._lock:
+            self.floor.raise_to(key, version)  # durable before it is served: a kill -9 after
+            with self._lock:  # a late joiner got it cannot let an older one back in
                 held = self._latest.get(key)
                 if held is None or version > held[0]:
                     self._latest[key] = (version, payload, sample.encoding, attachment)
-            self.floor.raise_to(key, version)
         except Exception as exc:  # callbacks must not raise into zenoh
             self.errors += 1
             self.log(f"model cache error: {exc!r}")
