@@ -31,7 +31,15 @@ from whyte.store.errors import CorruptShard, StoreError
 from whyte.store.framing import FRAME, frame, pack_record
 from whyte.store.quarantine import Quarantine, QuarantinedShard
 from whyte.store.seq_index import SeqIndex
-from whyte.store.shard_file import FORMAT_VERSION, SUFFIX, ShardFile, header_mismatch, parse_day
+from whyte.store.shard_file import (
+    FORMAT_VERSION,
+    SUFFIX,
+    ShardFile,
+    closed_integrity,
+    header_mismatch,
+    parse_day,
+    shard_paths,
+)
 from whyte.store.sync import SyncPolicy
 from whyte.store.watermarks import Watermarks
 from whyte.store.writer import DayWriter
@@ -117,7 +125,7 @@ class ShardStore:
         for stale in self.directory.glob(f"*{SUFFIX}.tmp"):
             stale.unlink()  # an interrupted compaction: the original is intact
         self.quarantined = self.quarantine.entries()
-        for path in sorted(p for p in self.directory.iterdir() if p.suffix == SUFFIX):
+        for path in shard_paths(self.directory):
             self._recover_file(path)
         for entry in self.quarantined:  # what is readable there is stored: not taken twice
             self._index_quarantined(Path(entry.path))
@@ -568,8 +576,9 @@ class ShardStore:
             kept = _compaction_order(shard)
             damage = shard.damage()
             if not damage:
-                header = self._header(day, closed=True, compacted=len(kept))
                 spans = [(offset, length) for _, offset, length, _ in kept]
+                header = self._header(day, closed=True, compacted=len(kept))
+                header.update(closed_integrity(shard.payload(o, n) for o, n in spans))
                 rewrite_shard(state.path, shard, header, spans)
         finally:
             shard.close()
