@@ -46,7 +46,8 @@ import csv
 import json
 import math
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -240,9 +241,15 @@ def daily_watch(t: np.ndarray, tz: str) -> np.ndarray:
 def read_text(path: str | Path, weighted: bool = False) -> TextData:
     """Read one file; raises TextDataError with the file name (and line) on any problem."""
     path = Path(path)
+    with _read_errors(path), path.open("r", encoding="utf-8", errors="strict") as handle:
+        return parse_lines(handle, str(path), weighted)
+
+
+@contextmanager
+def _read_errors(path: Path) -> Iterator[None]:
+    """One line naming the file for whatever stops it being read as text."""
     try:
-        with path.open("r", encoding="utf-8", errors="strict") as handle:
-            return parse_lines(handle, str(path), weighted)
+        yield
     except FileNotFoundError:
         raise TextDataError(f"{path}: no such file") from None
     except IsADirectoryError:
@@ -324,15 +331,8 @@ def _read_npy(path: Path) -> TextData:
 
 
 def _read_csv(path: Path, weighted: bool) -> TextData:
-    try:
-        with path.open("r", encoding="utf-8", errors="strict", newline="") as handle:
-            lines = handle.read().splitlines()
-    except FileNotFoundError:
-        raise TextDataError(f"{path}: no such file") from None
-    except UnicodeDecodeError:
-        raise TextDataError(f"{path}: not a text file (invalid UTF-8)") from None
-    except OSError as exc:
-        raise TextDataError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    with _read_errors(path), path.open("r", encoding="utf-8", errors="strict", newline="") as f:
+        lines = f.read().splitlines()
     coverage, body = [], []
     for number, line in enumerate(lines, start=1):
         text = line.strip()
