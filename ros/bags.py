@@ -397,55 +397,13 @@ def _message_decoder(
     return decode
 
 
-def _stamp(header: Any) -> float:
-    return header.stamp.sec + header.stamp.nanosec * 1e-9
-
-
-def _people(msg: Any) -> tuple[float, str, list[float], list[float]]:
-    people = msg.people
-    return (
-        _stamp(msg.header),
-        msg.header.frame_id,
-        [p.position.x for p in people],
-        [p.position.y for p in people],
-    )
-
-
-def _measurements(msg: Any) -> tuple[float, str, list[float], list[float]]:
-    people = msg.people
-    return (
-        _stamp(msg.header),
-        msg.header.frame_id,
-        [p.pos.x for p in people],
-        [p.pos.y for p in people],
-    )
-
-
-def _pose_array(msg: Any) -> tuple[float, str, list[float], list[float]]:
-    poses = msg.poses
-    return (
-        _stamp(msg.header),
-        msg.header.frame_id,
-        [p.position.x for p in poses],
-        [p.position.y for p in poses],
-    )
-
-
-def _point(msg: Any) -> tuple[float, str, list[float], list[float]]:
-    return _stamp(msg.header), msg.header.frame_id, [msg.point.x], [msg.point.y]
-
-
-def _pose(msg: Any) -> tuple[float, str, list[float], list[float]]:
-    p = msg.pose.position
-    return _stamp(msg.header), msg.header.frame_id, [p.x], [p.y]
-
-
+# The five known types are field paths too: one walk of the decoded message for all.
 EXTRACT: dict[str, Extract] = {
-    PEOPLE: _people,
-    MEASUREMENTS: _measurements,
-    POSE_ARRAY: _pose_array,
-    POINT: _point,
-    POSE: _pose,
+    PEOPLE: FieldPath.parse("people[].position").extract,
+    MEASUREMENTS: FieldPath.parse("people[].pos").extract,
+    POSE_ARRAY: FieldPath.parse("poses[].position").extract,
+    POINT: FieldPath.parse("point").extract,
+    POSE: FieldPath.parse("pose.position").extract,
 }
 
 
