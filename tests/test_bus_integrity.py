@@ -82,11 +82,16 @@ def test_a_retired_key_is_refused_at_once_by_a_running_router_and_peer(stack: St
         put_until(session, v2, stack.signer(), lambda: peer.version == 2, "v2 at the peer")
         put(session, snapshot.dumps(model, 3), old)  # the old key still verifies: not retired
         wait_until(lambda: peer.version == 3, 15, "v3 (old key, before retirement)")
+        # v2's puts before a rescan met the new key as unknown: count refusals from here on
+        wait_until(lambda: router_version(session) == 3, 15, "v3 at the router")
+        peer_forged = peer.stats()["forged"]
+        router_status = wait_until(lambda: status(session, "router"), 15, "the router's status")
+        router_forged = router_status.get("models_forged", 0)
         (stack.root / "keys" / f"{SITE}.trainer.{old_id.hex()}.pub").unlink()  # retire-key
         put(session, snapshot.dumps(model, 50), old)
-        wait_until(lambda: peer.stats()["forged"] == 1, 15, "the peer to refuse v50")
+        wait_until(lambda: peer.stats()["forged"] == peer_forged + 1, 15, "the peer to refuse v50")
         wait_until(
-            lambda: status(session, "router").get("models_forged") == 1,
+            lambda: status(session, "router").get("models_forged") == router_forged + 1,
             15,
             "the router to refuse v50",
         )
