@@ -5,17 +5,18 @@
 For each pair of training days and a *later* test day of the Lincoln May
 sample (clipped to the two processing runs' common extent, x -8..12,
 y -3..17 m; zone Europe/London), fits whyte as ``whyte-trainer fit`` does
-(the trainer's defaults: structure selection, and the dispersion measured on
-its held-out training days, trainer/dispersion.py) and, for each grid of
-cells x time bins over the test day's watch, counts the detections per bin
-and checks whether each count lies inside the answer's central interval
-(``whyte.query.questions.count_intervals`` with the snapshot's dispersion)
+(the trainer's defaults: structure selection, and the dispersions measured
+by box size on its held-out training days, trainer/dispersion.py) and, for
+each grid of cells x time bins over the test day's watch, counts the
+detections per bin and checks whether each count lies inside the answer's
+central interval (``whyte.query.questions.count_intervals`` with the
+snapshot's dispersion for a box of that cell and bin, ``dispersion_of``)
 and inside the Poisson one (dispersion 0, what the answers gave before).
 Judged on the busy bins (expected count >= 1), where an interval says more
 than "0 or 1"; the target is 0.80-0.97 in every grid. Beside each share, the
 median width (high - low) of the busy bins' intervals: the price paid.
-A training set of one day has no held-out day: the fit measures no
-dispersion and its answers stay Poisson (said in the table).
+A training set of one day has no held-out day: the fit measures the
+dispersions on its odd hours, held out from a fit on its even ones.
 """
 
 from __future__ import annotations
@@ -69,10 +70,10 @@ def interval_row(predicted: np.ndarray, observed: np.ndarray, dispersion: float,
 
 
 def pair_rows(model, train: tuple[str, ...], day, test: str, level: float) -> list[dict]:
-    dispersion = dispersion_of(model)
     rows = []
     for cell in CELLS_M:
         for minutes in BINS_MIN:
+            dispersion = dispersion_of(model, cell * cell * 60.0 * minutes)
             predicted, observed = grid_counts(model, day, cell, 60.0 * minutes)
             share, width = interval_row(predicted, observed, dispersion, level)
             poisson_share, poisson_width = interval_row(predicted, observed, 0.0, level)
@@ -101,32 +102,46 @@ def main(argv: list[str] | None = None) -> int:
 
     settings = load(None, overrides={"site.tz": TZ, "site.id": "lincoln", "trainer.area": "main"})
     data_dir = Path(args.data)
-    rows = []
+    rows, tables = [], {}
     for train, test in PAIRS:
         days = [load_day(data_dir, name) for name in train]
         model = snapshot.loads(fit_files(days, settings, 1))
+        tables["+".join(d[-2:] for d in train)] = model.metadata.get("dispersion_table")
         rows += pair_rows(model, train, load_day(data_dir, test), test, args.level)
     if args.json:
-        print(json.dumps(rows))
+        print(json.dumps({"grids": rows, "tables": tables}))
         return 0
     print_table(rows, args.level)
+    print_tables(tables)
     return 0
 
 
 def print_table(rows: list[dict], level: float) -> None:
     lo, hi = TARGET
     print(f"busy bins (expected >= {BUSY:g}) inside the {level:.0%} interval, target {lo}-{hi};")
-    print("negative binomial at the snapshot's dispersion, beside Poisson (width: median high-low)")
+    print("negative binomial at the snapshot's dispersion for the grid's box, beside Poisson")
+    print("(width: median high-low of the busy bins' intervals)")
     print("train  test        disp   cell  bin  busy   inside width   Poisson width")
+    met = 0
     for r in rows:
         if r["inside"] is None:
             continue
+        met += lo <= r["inside"] <= hi
         mark = "" if lo <= r["inside"] <= hi else "  (outside the target)"
         print(
             f"{r['train']:6s} {r['test']} {r['dispersion']:6.3g} {r['cell_m']:4g} m "
             f"{r['bin_min']:3d}m {r['busy_bins']:5d}  {r['inside']:6.3f} {r['width']:5.0f}   "
             f"{r['poisson_inside']:6.3f} {r['poisson_width']:5.0f}{mark}"
         )
+    print(f"{met} of {len(rows)} grids in the target")
+
+
+def print_tables(tables: dict[str, list | None]) -> None:
+    """Each training's dispersions by box volume, as its snapshot records them."""
+    print("dispersion by box volume (m² s) on the held-out training days:")
+    for train, table in tables.items():
+        rows = "  ".join(f"{v:g}: {a:.3g}" for v, a in table or [])
+        print(f"{train:6s} {rows or 'none (one value for every box)'}")
 
 
 if __name__ == "__main__":

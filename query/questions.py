@@ -38,8 +38,10 @@ from typing import Any
 import numpy as np
 
 from whyte.query.coverage import Exposure, WeekCoverage
+from whyte.query.dispersion import MAX_DISPERSION, DispersionTable, check_dispersion
 
 __all__ = [
+    "MAX_DISPERSION",
     "QUANTITIES",
     "BestTimes",
     "Count",
@@ -62,7 +64,6 @@ __all__ = [
 
 DEFAULT_LEVEL = 0.9
 QUANTITIES = ("rate", "count", "p-any")
-MAX_DISPERSION = 100.0  # beyond, an interval says nothing: a snapshot claiming more is refused
 PMF_BUDGET = 4_000_000  # pmf values summed at once when computing many intervals
 
 
@@ -125,16 +126,6 @@ def poisson_intervals(means: Any, level: float = DEFAULT_LEVEL) -> tuple[np.ndar
     return count_intervals(means, level)
 
 
-def check_dispersion(dispersion: Any) -> float:
-    """A dispersion as a float, refused unless finite and >= 0."""
-    if isinstance(dispersion, bool) or not isinstance(dispersion, int | float | np.floating):
-        raise ValueError(f"dispersion must be a number, got {dispersion!r}")
-    alpha = float(dispersion)
-    if not (math.isfinite(alpha) and 0 <= alpha <= MAX_DISPERSION):
-        raise ValueError(f"dispersion must be in [0, {MAX_DISPERSION:g}], got {dispersion!r}")
-    return alpha
-
-
 def _upper_reach(mean: float, alpha: float, tail: float) -> int:
     """A count above the (1 - tail) quantile of every mean up to `mean`: by Cantelli's
     inequality P(N >= mean + z sd) <= 1 / (1 + z²), so z > sqrt(1/tail) suffices."""
@@ -184,10 +175,16 @@ def p_any(mean: Any, dispersion: float = 0.0) -> Any:
     return -np.expm1(-np.log1p(alpha * mu) / alpha)
 
 
-def dispersion_of(model: Any) -> float:
-    """The over-dispersion of a model's counts (snapshot field ``dispersion``); 0: Poisson
-    (a snapshot written before dispersions were estimated)."""
-    return check_dispersion((getattr(model, "metadata", {}) or {}).get("dispersion", 0.0))
+def dispersion_of(model: Any, volume_m2s: float | None = None) -> float:
+    """The over-dispersion of a model's counts in a box of `volume_m2s` (m² s): from the
+    snapshot's table by box size (``dispersion_table``, query/dispersion.py) when it has
+    one and a volume is given, else its one ``dispersion``; 0: Poisson (a snapshot
+    written before dispersions were estimated)."""
+    meta = getattr(model, "metadata", {}) or {}
+    rows = meta.get("dispersion_table")
+    if rows is not None and volume_m2s is not None:
+        return DispersionTable.from_plain(rows).at(volume_m2s)
+    return check_dispersion(meta.get("dispersion", 0.0))
 
 
 def coverage_of(model: Any) -> WeekCoverage | None:
@@ -290,7 +287,8 @@ def expected_near(
     r = _check_radius(radius_m)
     _check_interval(t0, t1)
     expected = float(model.box_counts(x - r, x + r, y - r, y + r, t0, t1))
-    return Count.of(expected, exposure_of(model, t0, t1), level, dispersion_of(model))
+    dispersion = dispersion_of(model, (2 * r) ** 2 * (t1 - t0))
+    return Count.of(expected, exposure_of(model, t0, t1), level, dispersion)
 
 
 def model_bounds(
@@ -366,7 +364,8 @@ def presence_map(
     xe, ye = _grid_edges(model, cell_m, bounds, fallback_bounds, max_cells)
     rate = np.asarray(model.map(xe, ye, float(t)))
     exposure = exposure_of(model, float(t), float(t))
-    return PresenceMap(float(t), xe, ye, rate, exposure, dispersion_of(model))
+    cell_hour = (xe[1] - xe[0]) * (ye[1] - ye[0]) * 3600.0  # the box of `per_cell_hour`
+    return PresenceMap(float(t), xe, ye, rate, exposure, dispersion_of(model, cell_hour))
 
 
 def _grid_edges(
@@ -492,7 +491,7 @@ def best_times(
     if coverage is not None:
         shares = np.column_stack(coverage.fractions(starts, starts + duration_s))
     expected = np.asarray(expected, dtype=float)
-    dispersion = dispersion_of(model)
+    dispersion = dispersion_of(model, (2 * r) ** 2 * duration_s)
     return BestTimes(
         starts, expected, float(duration_s), bool(least), shares, dispersion=dispersion
     )

@@ -16,6 +16,8 @@ Layout (msgpack map, string keys)::
      "week": {"tz", "bin_s", "observed": <bits>, "closed": <bits>},
      # optional in format 2: the counts' over-dispersion (absent: Poisson)
      "dispersion": float >= 0,
+     # optional in format 2: the dispersion by box volume (query/dispersion.py)
+     "dtab": [[volume_m2s, dispersion], ...],
      # optional in format 2: the per-cell spatial layer (query/spatial.py)
      "sp": {"x0", "y0", "cell", "nx", "ny", "q": <zlib int8 codes>},
      # optional in format 2: the hours of day the training watched (query/watch.py)
@@ -30,7 +32,10 @@ coverage fields) still load: their answers say the coverage is unknown.
 ``dispersion`` (metadata key ``dispersion``) is the negative binomial
 dispersion of the answers' intervals, measured on held-out training days; a
 snapshot without it (written before it was measured) answers with Poisson
-intervals, as it did.
+intervals, as it did. ``dtab`` (metadata key ``dispersion_table``) is that
+dispersion measured at several box volumes; an answer interpolates it for
+its own box. A snapshot without it answers every box with ``dispersion``,
+and a build that predates it ignores it and does the same.
 A body without ``sp`` has no spatial layer, one without ``hold`` no
 fallback outside the watched hours: the mixture alone answers, as before
 either existed.
@@ -59,8 +64,8 @@ import numpy as np
 from whyte.core.errors import SnapshotError
 from whyte.core.timeparse import site_zone
 from whyte.query.coverage import WeekCoverage
+from whyte.query.dispersion import DispersionTable, check_dispersion
 from whyte.query.model import WhyteModel
-from whyte.query.questions import check_dispersion
 from whyte.query.spatial import SpatialLayer
 from whyte.query.watch import DailyWatch
 
@@ -219,7 +224,7 @@ COVERAGE_KEYS = ("site", "area", "tz", "training_span", "week")
 
 
 def _coverage_fields(metadata: dict[str, Any]) -> dict[str, Any]:
-    """Pop the coverage keys and the dispersion out of `metadata` into checked body fields."""
+    """Pop the coverage keys and the dispersions out of `metadata` into checked body fields."""
     fields: dict[str, Any] = {}
     for name in ("site", "area", "tz"):
         value = metadata.pop(name, None)
@@ -238,11 +243,14 @@ def _coverage_fields(metadata: dict[str, Any]) -> dict[str, Any]:
     dispersion = metadata.pop("dispersion", None)
     if dispersion is not None:
         fields["dispersion"] = check_dispersion(dispersion)
+    table = metadata.pop("dispersion_table", None)
+    if table is not None:
+        fields["dtab"] = DispersionTable.from_plain(table).to_plain()
     return fields
 
 
 def _coverage_meta(body: dict) -> dict[str, Any]:
-    """The format-2 coverage fields and the dispersion as metadata; absent ones stay absent."""
+    """The format-2 coverage fields and the dispersions as metadata; absent ones stay absent."""
     meta: dict[str, Any] = {}
     for name in ("site", "area", "tz"):
         if name in body:
@@ -257,6 +265,8 @@ def _coverage_meta(body: dict) -> dict[str, Any]:
         meta["week"] = WeekCoverage.from_plain(body["week"]).to_plain()
     if "dispersion" in body:
         meta["dispersion"] = check_dispersion(body["dispersion"])
+    if "dtab" in body:
+        meta["dispersion_table"] = DispersionTable.from_plain(body["dtab"]).to_plain()
     return meta
 
 

@@ -23,19 +23,30 @@ measured, the answers stay Poisson.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 
-from whyte.query.questions import DEFAULT_LEVEL, MAX_DISPERSION, count_intervals
+from whyte.query.dispersion import MAX_DISPERSION, DispersionTable
+from whyte.query.questions import DEFAULT_LEVEL, count_intervals
 
 BUSY = 1.0  # expected count from which a bin's interval is judged
 LEAST = 1e-3  # dispersions below count as none (the Poisson interval is as good)
 STEPS = 14  # bisection steps in log dispersion: about 3 significant digits
-COARSER = 2  # the second scale: twice the cell side and the bin duration
+COARSER = 2  # the single value's second scale: twice the cell side and the bin duration
+# (space, time) merges of the model's bins the table is measured at: with 0.5 m x 30 min
+# bins, 0.5 m x 30 / 60 min, 1 m x 30 / 60 min, 1.5 m x 90 min and 2 m x 2 h
+SCALES = ((1, 1), (1, 2), (2, 1), (2, 2), (3, 3), (4, 4))
+MIN_BUSY = 50  # busy boxes a scale needs: a 5 % tail of fewer is a count of one or two
 
-__all__ = ["calibrated_dispersion", "coverage", "raw_counts"]
+__all__ = [
+    "calibrated_dispersion",
+    "coverage",
+    "dispersion_table",
+    "measured_dispersion",
+    "raw_counts",
+]
 
 
 def raw_counts(data: Any, cell_m: float, bin_s: float) -> np.ndarray:
@@ -61,13 +72,56 @@ def calibrated_dispersion(
     """The least dispersion putting `level` of the busy bins inside their interval (the
     mean share over both scales), over every (predicted, observed) pair of (K, nx, ny)
     arrays; None: no busy bin."""
-    scales = [_busy(held_out, 1), _busy(held_out, COARSER)]
+    scales = [_busy(held_out, (1, 1)), _busy(held_out, (COARSER, COARSER))]
     scales = [(mu, n) for mu, n in scales if mu.size]
     if not scales:
         return None
+    return _least(lambda alpha: np.mean([coverage(mu, n, alpha, level) for mu, n in scales]), level)
+
+
+def dispersion_table(
+    held_out: Sequence[tuple[np.ndarray, np.ndarray]],
+    cell_m: float,
+    bin_s: float,
+    level: float = DEFAULT_LEVEL,
+) -> DispersionTable | None:
+    """The least dispersion of each box scale in `SCALES` (the held-out bins of `cell_m`
+    x `bin_s` merged), by box volume; scales with fewer than `MIN_BUSY` busy boxes are
+    left out (too few to measure a tail share on). None: no scale has enough."""
+    rows = []
+    for space, time in SCALES:
+        mu, n = _busy(held_out, (time, space))
+        if mu.size >= MIN_BUSY:
+            volume = (space * cell_m) ** 2 * time * bin_s
+            rows.append((volume, _least(lambda a, mu=mu, n=n: coverage(mu, n, a, level), level)))
+    if not rows:
+        return None
+    volumes, alphas = zip(*sorted(rows), strict=True)
+    return DispersionTable(np.array(volumes), np.array(alphas))
+
+
+def measured_dispersion(
+    held_out: Sequence[tuple[np.ndarray, np.ndarray]], cell_m: float, bin_s: float
+) -> dict[str, Any]:
+    """The snapshot metadata of the answers' intervals: ``dispersion`` (one value, what
+    a build without tables answers with) and ``dispersion_table`` (by box volume), each
+    absent when the held-out days could not measure it."""
+    meta: dict[str, Any] = {}
+    alpha = calibrated_dispersion(held_out)
+    if alpha is not None:
+        meta["dispersion"] = alpha
+    table = dispersion_table(held_out, cell_m, bin_s)
+    if table is not None:
+        meta["dispersion_table"] = table.to_plain()
+    return meta
+
+
+def _least(share: Callable[[float], float], level: float) -> float:
+    """The least dispersion whose `share` of busy bins inside reaches `level`, to about
+    3 significant digits (share grows with the dispersion)."""
 
     def enough(alpha: float) -> bool:
-        return np.mean([coverage(mu, n, alpha, level) for mu, n in scales]) >= level
+        return share(alpha) >= level
 
     if enough(0.0):
         return 0.0
@@ -88,21 +142,22 @@ def coverage(expected: np.ndarray, observed: np.ndarray, dispersion: float, leve
     return float(np.mean((observed >= low) & (observed <= high)))
 
 
-def _busy(held_out, factor: int) -> tuple[np.ndarray, np.ndarray]:
-    """Predicted and observed counts of the busy bins, the bins merged `factor` at a time
-    along each axis (time bins of the held-out day in order: its watch is contiguous)."""
+def _busy(held_out, factors: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted and observed counts of the busy bins, the bins merged (time, space)
+    `factors` at a time (time bins of the held-out day in order: its watch is contiguous)."""
     mus, counts = [], []
     for pred, obs in held_out:
-        mu, n = _merged(pred, factor), _merged(obs, factor)
+        mu, n = _merged(pred, factors), _merged(obs, factors)
         busy = mu >= BUSY
         mus.append(mu[busy])
         counts.append(np.round(n[busy]))
     return np.concatenate(mus), np.concatenate(counts)
 
 
-def _merged(a: np.ndarray, factor: int) -> np.ndarray:
-    """Sums over blocks of `factor` along each axis (the last block may be partial)."""
-    pad = [(0, -size % factor) for size in a.shape]
-    padded = np.pad(a, pad)
-    shape = [n for size in padded.shape for n in (size // factor, factor)]
+def _merged(a: np.ndarray, factors: tuple[int, int]) -> np.ndarray:
+    """Sums over blocks of (time, space, space) `factors` (the last block may be partial)."""
+    time, space = factors
+    blocks = (time, space, space)
+    padded = np.pad(a, [(0, -size % b) for size, b in zip(a.shape, blocks, strict=True)])
+    shape = [n for size, b in zip(padded.shape, blocks, strict=True) for n in (size // b, b)]
     return padded.reshape(shape).sum(axis=(1, 3, 5))

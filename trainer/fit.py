@@ -67,7 +67,7 @@ def _fit(t, x, y, weights, domain, opt: FitOptions, progress: Progress) -> Whyte
         domain = Domain.from_data(t, x, y)
     domain = with_space(domain, x, y, opt)
     data = prepare(t, x, y, w, domain, opt)
-    selection, record, start, dispersion = None, None, None, None
+    selection, record, start, dispersion = None, None, None, {}
     if opt.select:
         opt, record, start, dispersion = select_structure(t, x, y, w, domain, opt, progress)
     k = opt.clusters
@@ -84,8 +84,7 @@ def _fit(t, x, y, weights, domain, opt: FitOptions, progress: Progress) -> Whyte
         meta["k_scores"] = selection
     if record is not None:
         meta["selection"] = record
-    if dispersion is not None:
-        meta["dispersion"] = dispersion  # the answers' intervals (trainer/dispersion.py)
+    meta.update(dispersion)  # the answers' intervals (trainer/dispersion.py)
     return model.with_metadata(meta)
 
 

@@ -54,13 +54,14 @@ import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
 from whyte.query.model import WhyteModel
 from whyte.query.watch import WATCH_BIN_S, DailyWatch
 from whyte.trainer.clustering import FitData, fit_from, predicted_histogram, prepare, with_layer
-from whyte.trainer.dispersion import calibrated_dispersion, raw_counts
+from whyte.trainer.dispersion import measured_dispersion, raw_counts
 from whyte.trainer.domain import DAY_S, Domain
 from whyte.trainer.em import Mixture, resized
 from whyte.trainer.options import FitOptions
@@ -148,10 +149,11 @@ class _Fold:
 
 def select_structure(
     t, x, y, w, domain: Domain, opt: FitOptions, progress: Progress = None
-) -> tuple[FitOptions, dict, Mixture | None, float | None]:
+) -> tuple[FitOptions, dict, Mixture | None, dict[str, Any]]:
     """The options of the chosen structure, the record of the choice, the winner's EM
     mixture on the newest fold (the final fit's warm start; None if nothing was fitted),
-    and the dispersion of the winner's held-out counts (None: not measured)."""
+    and the dispersion of the winner's held-out counts as snapshot metadata
+    (dispersion.measured_dispersion: empty if not measured)."""
     say = progress or (lambda _line: None)
     started = time.perf_counter()
     deadline = started + opt.select_budget_s
@@ -234,11 +236,11 @@ def select_structure(
         if pool is not None:
             pool.close()
     record.update(_summary(best, base, tried, folds, opt, stages))
-    dispersion = calibrated_dispersion(
-        [(predicted[(best, i)], fold.counts) for i, fold in enumerate(folds)]
+    dispersion = measured_dispersion(
+        [(predicted[(best, i)], fold.counts) for i, fold in enumerate(folds)], opt.cell_m, opt.bin_s
     )
     record["s"] = round(time.perf_counter() - started, 2)
-    say(f"selection: chose {best.label()} ({record['why']}), dispersion {dispersion}")
+    say(f"selection: chose {best.label()} ({record['why']}), {_dispersions(dispersion)}")
     chosen = replace(
         opt,
         select=False,
@@ -492,15 +494,25 @@ def _shifted_day(day: tuple, domain: Domain, shift_s: float, opt: FitOptions) ->
 
 def _one_day_dispersion(
     base: Structure, t, x, y, w, domain: Domain, work: FitOptions
-) -> float | None:
+) -> dict[str, Any]:
     """The dispersion with one observed day: the default structure fitted on its even
-    hours, its counts held out on the odd ones (None if either half is empty)."""
+    hours, its counts held out on the odd ones (empty if either half is empty)."""
     fold = _interleaved_fold(t, x, y, w, domain, work)
     if fold is None:
-        return None
+        return {}
     k = min(base.clusters, fold.train.w.size)
     model = fit_from(fold.train, base.periods_s, k, work)[0]
-    return calibrated_dispersion([(predicted_histogram(model, fold.test), fold.counts)])
+    held_out = [(predicted_histogram(model, fold.test), fold.counts)]
+    return measured_dispersion(held_out, work.cell_m, work.bin_s)
+
+
+def _dispersions(meta: dict[str, Any]) -> str:
+    """The measured dispersions in a progress line: ``dispersion 0.9 (0.5 to 1.7 by box)``."""
+    if "dispersion" not in meta:
+        return "no dispersion measured"
+    alphas = [alpha for _, alpha in meta.get("dispersion_table", [])]
+    by_box = f" ({min(alphas):.3g} to {max(alphas):.3g} by box)" if alphas else ""
+    return f"dispersion {meta['dispersion']:.3g}{by_box}"
 
 
 def _interleaved_fold(t, x, y, w, domain: Domain, opt: FitOptions) -> _Fold | None:
