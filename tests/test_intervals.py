@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import zlib
 
 import msgpack
@@ -11,7 +12,8 @@ from model_helpers import MONDAY, sim_sample
 from query_helpers import handmade_model
 
 from whyte.query import questions, snapshot
-from whyte.trainer.dispersion import calibrated_dispersion, coverage
+from whyte.query.dispersion import DispersionTable
+from whyte.trainer.dispersion import calibrated_dispersion, coverage, dispersion_table
 from whyte.trainer.domain import DAY_S, Domain
 from whyte.trainer.fit import FitOptions, fit
 
@@ -73,13 +75,18 @@ def test_answers_use_the_snapshots_dispersion_and_without_one_stay_poisson():
 
 @pytest.mark.parametrize("bad", [-1.0, float("nan"), "wide", True, [0.3]])
 def test_a_snapshot_with_a_hostile_dispersion_is_refused(bad):
+    with pytest.raises(snapshot.SnapshotError, match="dispersion"):
+        snapshot.loads(snapshot_with("dispersion", bad, 2))
+
+
+def snapshot_with(name: str, value, fmt: int) -> bytes:
+    """A handmade model's snapshot (format `fmt`) whose body field `name` is `value`,
+    its checksum recomputed: only the field's own check can refuse it."""
     outer = msgpack.unpackb(snapshot.dumps(handmade_model(), 1))
     body = msgpack.unpackb(outer["body"])
-    body["dispersion"] = bad
+    body[name] = value
     packed = msgpack.packb(body, use_bin_type=True)
-    data = msgpack.packb({"whyte": 2, "body": packed, "crc32": zlib.crc32(packed)})
-    with pytest.raises(snapshot.SnapshotError, match="dispersion"):
-        snapshot.loads(data)
+    return msgpack.packb({"whyte": fmt, "body": packed, "crc32": zlib.crc32(packed)})
 
 
 def block_over_dispersed(rng, mean: np.ndarray, dispersion: float) -> np.ndarray:
@@ -110,7 +117,8 @@ def test_calibration_on_simulated_over_dispersed_counts():
 def test_the_fit_measures_the_dispersion_of_clumped_detections_on_held_out_days():
     """Each simulated person is reported a random number of times (a tracker's repeats):
     counts spread beyond Poisson, the fit records a dispersion and a later day's counts
-    fall inside the answers' intervals about as often as promised."""
+    fall inside the answers' intervals (at the dispersion of their box) about as often as
+    promised."""
     _, det = sim_sample(days=4, per_day=1500.0, seed=4)
     rng = np.random.default_rng(2)
     repeats = rng.geometric(0.25, det.t.size)
@@ -128,6 +136,103 @@ def test_the_fit_measures_the_dispersion_of_clumped_detections_on_held_out_days(
     observed, _ = np.histogramdd(np.column_stack([t[later], x[later], y[later]]),
                                  bins=(edges_t, xe, ye))  # fmt: skip
     busy = predicted >= 1.0
-    inside = coverage(predicted[busy], observed[busy], model.metadata["dispersion"], 0.9)
+    assert len(model.metadata["dispersion_table"]) >= 2  # measured at several box scales
+    alpha = questions.dispersion_of(model, 1.0 * 1.0 * 1800.0)  # 1 m x 30 min boxes
+    inside = coverage(predicted[busy], observed[busy], alpha, 0.9)
     assert 0.8 <= inside <= 0.97
     assert coverage(predicted[busy], observed[busy], 0.0, 0.9) < 0.75
+
+
+def merged(a: np.ndarray, space: int, time: int) -> np.ndarray:
+    """Sums over blocks of `time` bins x `space` x `space` cells (sides divisible)."""
+    k, nx, ny = a.shape
+    return a.reshape(k // time, time, nx // space, space, ny // space, space).sum(axis=(1, 3, 5))
+
+
+def core_and_halo_day(rng, mean: np.ndarray) -> np.ndarray:
+    """Counts whose error grows with the box: a gamma factor shared by each 4 x 4 x 4 block,
+    of dispersion 0.05 in the busy core (x cells < 24) and 2 in its faint halo. Small boxes
+    are busy only in the core, large ones in the halo too (a model surest where it is
+    busiest: a crowd's centre, not the stray walkers around it)."""
+    k, nx, ny = mean.shape
+    spread = np.where(np.arange(nx // 4) < 6, 0.05, 2.0)[None, :, None]
+    factor = rng.gamma(1.0 / spread, spread, (k // 4, nx // 4, ny // 4))
+    return rng.poisson(mean * factor.repeat(4, 0).repeat(4, 1).repeat(4, 2))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_dispersion_per_box_scale_calibrates_every_scale_where_one_value_cannot(seed):
+    rng = np.random.default_rng(seed)
+    mean = np.zeros((32, 48, 48))
+    mean[:, :24], mean[:, 24:] = 6.0, 0.3  # per 0.5 m x 30 min bin
+    held_out = [(mean, core_and_halo_day(rng, mean))]
+    table = dispersion_table(held_out, 0.5, 1800.0)
+    one = calibrated_dispersion(held_out)
+    later = core_and_halo_day(rng, mean)  # another day of the same site
+    shares = {}
+    for space, time in ((1, 1), (2, 2), (4, 4)):
+        mu, n = merged(mean, space, time), merged(later, space, time)
+        busy = mu >= 1.0
+        volume = (0.5 * space) ** 2 * 1800.0 * time
+        alpha = table.at(volume)
+        shares[space] = (
+            coverage(mu[busy], n[busy], alpha, 0.9),
+            coverage(mu[busy], n[busy], one, 0.9),
+        )
+    assert all(0.85 <= by_scale <= 0.95 for by_scale, _ in shares.values()), shares
+    assert not all(0.8 <= single <= 0.97 for _, single in shares.values()), shares
+    assert table.at(450.0) < table.at(28_800.0)  # large boxes need more
+
+
+def test_the_table_is_interpolated_in_log_volume_and_clamped_at_its_ends():
+    table = DispersionTable(np.array([450.0, 3600.0]), np.array([0.2, 0.8]))
+    assert table.at(450.0) == 0.2 and table.at(3600.0) == 0.8
+    assert table.at(math.sqrt(450.0 * 3600.0)) == pytest.approx(0.5)
+    assert table.at(10.0) == 0.2 and table.at(1e9) == 0.8
+    with pytest.raises(ValueError):
+        table.at(0.0)
+
+
+def test_answers_take_the_dispersion_of_their_box_and_old_snapshots_answer_as_before():
+    model = handmade_model()
+    rows = [[450.0, 0.2], [3600.0, 0.8], [28_800.0, 1.5]]
+    tabled = snapshot.loads(snapshot.dumps(model, 1, dispersion=0.5, dispersion_table=rows))
+    assert tabled.metadata["dispersion_table"] == rows
+    t0 = MONDAY + 12.5 * 3600
+    small = questions.expected_near(tabled, 0, 0, t0, t0 + 1800, radius_m=0.25)  # 450 m² s
+    large = questions.expected_near(tabled, 0, 0, t0, t0 + 3600, radius_m=0.5)  # 3,600 m² s
+    assert (small.dispersion, large.dispersion) == (0.2, 0.8)
+    assert (large.low, large.high) == questions.count_interval(large.expected, 0.9, 0.8)
+    assert questions.best_times(tabled, 0, 0, t0, t0 + 7200, 1800, radius_m=0.25).dispersion == 0.2
+    hourly_cells = questions.presence_map(tabled, t0, cell_m=1.0, bounds=(-2, 2, -2, 2))
+    assert hourly_cells.dispersion == 0.8  # p-any per 1 m cell per hour
+    single = snapshot.loads(snapshot.dumps(model, 1, dispersion=0.5))  # written before tables
+    for radius, hours in ((0.25, 0.5), (0.5, 1.0), (3.0, 8.0)):
+        count = questions.expected_near(single, 0, 0, t0, t0 + hours * 3600, radius_m=radius)
+        assert count.dispersion == 0.5
+        assert (count.low, count.high) == questions.count_interval(count.expected, 0.9, 0.5)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        "wide",
+        [],
+        [[450.0, 0.2]] * 17,
+        [[450.0]],
+        [[450.0, 0.2, 1.0]],
+        [[3600.0, 0.8], [450.0, 0.2]],
+        [[450.0, 0.2], [450.0, 0.3]],
+        [[-1.0, 0.2]],
+        [[float("nan"), 0.2]],
+        [[450.0, float("inf")]],
+        [[450.0, -0.1]],
+        [[450.0, 1e9]],
+        [[True, 0.2]],
+        [["450", 0.2]],
+        {"450": 0.2},
+    ],
+)
+def test_a_snapshot_with_a_hostile_dispersion_table_is_refused(bad):
+    with pytest.raises(snapshot.SnapshotError, match="dispersion"):
+        snapshot.loads(snapshot_with("dtab", bad, 3))
