@@ -138,7 +138,8 @@ def print_table(rows: list[dict], level: float) -> None:
 
 def print_tables(tables: dict[str, list | None]) -> None:
     """Each training's dispersions by box volume, as its snapshot records them."""
-    print("dispersion by box volume (m² s) on the held-out training days:")
+    print("dispersion by box volume (m² s): on the held-out training days; one training day:")
+    print("the final model against that day moved by the shift folds (an hour early, late)")
     for train, table in tables.items():
         rows = "  ".join(f"{v:g}: {a:.3g}" for v, a in table or [])
         print(f"{train:6s} {rows or 'none (one value for every box)'}")

@@ -114,33 +114,42 @@ def test_calibration_on_simulated_over_dispersed_counts():
     assert calibrated_dispersion([(np.full((4, 3, 3), 0.1), np.zeros((4, 3, 3)))]) is None
 
 
-def test_the_fit_measures_the_dispersion_of_clumped_detections_on_held_out_days():
+# One training day has no later day to show how the next departs from it: the stand-in
+# (the day also an hour early and late) is on the wide side where, as in the simulator,
+# every day keeps the timetable to the minute (0.966-0.975 at 1 m x 60 min, seeds 4-6).
+TIMETABLE_KEPT = 0.98
+
+
+@pytest.mark.parametrize("train_days", [3, 1])
+def test_the_fit_measures_the_dispersion_of_clumped_detections(train_days):
     """Each simulated person is reported a random number of times (a tracker's repeats):
-    counts spread beyond Poisson, the fit records a dispersion and a later day's counts
-    fall inside the answers' intervals (at the dispersion of their box) about as often as
-    promised."""
+    counts spread beyond Poisson, the fit records a dispersion by box scale (on its
+    held-out days; with one day, on that day moved an hour early and late) and a later
+    day's counts fall inside the answers' intervals (at the dispersion of their box)
+    about as often as promised."""
     _, det = sim_sample(days=4, per_day=1500.0, seed=4)
     rng = np.random.default_rng(2)
     repeats = rng.geometric(0.25, det.t.size)
     t, x, y = (np.repeat(a, repeats) for a in (det.t, det.x, det.y))
-    train = t < MONDAY + 3 * DAY_S
+    train = t < MONDAY + train_days * DAY_S
     domain = Domain.from_coverage(det.coverage, (-8.0, 10.0, -2.0, 15.0))
     options = FitOptions(select_stages=("clusters",), periods_s=(DAY_S,), max_iter=60)
-    model = fit(t[train], x[train], y[train], domain=domain.within(det.coverage[:3]),
+    model = fit(t[train], x[train], y[train], domain=domain.within(det.coverage[:train_days]),
                 options=options)  # fmt: skip
     assert model.metadata["dispersion"] > 0.05
-    later = ~train
-    edges_t = MONDAY + 3 * DAY_S + np.arange(9.0 * 3600, 18.0 * 3600 + 1, 1800.0)
-    xe, ye = np.arange(-8.0, 10.01, 1.0), np.arange(-2.0, 15.01, 1.0)
-    predicted = model.grid_counts(xe, ye, edges_t)
-    observed, _ = np.histogramdd(np.column_stack([t[later], x[later], y[later]]),
-                                 bins=(edges_t, xe, ye))  # fmt: skip
-    busy = predicted >= 1.0
     assert len(model.metadata["dispersion_table"]) >= 2  # measured at several box scales
-    alpha = questions.dispersion_of(model, 1.0 * 1.0 * 1800.0)  # 1 m x 30 min boxes
-    inside = coverage(predicted[busy], observed[busy], alpha, 0.9)
-    assert 0.8 <= inside <= 0.97
-    assert coverage(predicted[busy], observed[busy], 0.0, 0.9) < 0.75
+    later = t >= MONDAY + 3 * DAY_S
+    xe, ye = np.arange(-8.0, 10.01, 1.0), np.arange(-2.0, 15.01, 1.0)
+    for bin_s in (1800.0, 3600.0):  # 1 m x 30 min and 1 m x 60 min boxes
+        edges_t = MONDAY + 3 * DAY_S + np.arange(9.0 * 3600, 18.0 * 3600 + 1, bin_s)
+        predicted = model.grid_counts(xe, ye, edges_t)
+        observed, _ = np.histogramdd(np.column_stack([t[later], x[later], y[later]]),
+                                     bins=(edges_t, xe, ye))  # fmt: skip
+        busy = predicted >= 1.0
+        alpha = questions.dispersion_of(model, 1.0 * 1.0 * bin_s)
+        inside = coverage(predicted[busy], observed[busy], alpha, 0.9)
+        assert 0.8 <= inside <= (0.97 if train_days > 1 else TIMETABLE_KEPT), (bin_s, inside)
+        assert coverage(predicted[busy], observed[busy], 0.0, 0.9) < 0.75
 
 
 def merged(a: np.ndarray, space: int, time: int) -> np.ndarray:

@@ -35,7 +35,7 @@ from whyte.trainer.domain import DAY_S, Domain, merge_spans, near_mask
 from whyte.trainer.em import Mixture
 from whyte.trainer.options import FitOptions
 from whyte.trainer.periods import candidate_periods, shortlist, strongest_period
-from whyte.trainer.select import select_structure
+from whyte.trainer.select import select_structure, shifted_day_dispersion
 
 Progress = Callable[[str], None] | None
 
@@ -78,6 +78,8 @@ def _fit(t, x, y, weights, domain, opt: FitOptions, progress: Progress) -> Whyte
         model = with_layer(model, data, opt.spatial_prior)
     watched = data.domain.wall_clock.local(data.domain.counted)  # hours of the site's day
     model = model.with_watch(DailyWatch.from_spans(watched, WATCH_BIN_S))
+    if record is not None and not record["folds"]:  # one observed day: no later day held out
+        dispersion = shifted_day_dispersion(model, t, x, y, w, domain, opt)
     meta = dict(model.metadata)
     meta["fit_s"] = round(time.perf_counter() - started, 3)
     if selection is not None:

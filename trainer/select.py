@@ -68,7 +68,6 @@ from whyte.trainer.options import FitOptions
 from whyte.trainer.periods import candidate_periods, strongest_period
 from whyte.trainer.workers import SharedWorkers, can_spawn
 
-HOUR_S = 3600.0
 WEEK_S = 7 * DAY_S
 CALENDAR_S = (DAY_S, WEEK_S)
 CLUSTERS = (2, 5, 8)
@@ -164,12 +163,7 @@ def select_structure(
     if not folds:
         record["note"] = "one observed day: nothing validated, defaults and period search kept"
         say("selection: one observed day, nothing to validate on")
-        return (
-            replace(opt, select=False),
-            record,
-            None,
-            _one_day_dispersion(base, t, x, y, w, domain, work),
-        )
+        return replace(opt, select=False), record, None, {}  # fit.py: shifted_day_dispersion
     tried: dict[Structure, Score] = {}
     residuals: dict[Structure, np.ndarray] = {}  # on the newest fold's training days
     mixtures: dict[tuple[Structure, int], Mixture] = {}  # each fold's fitted EM mixture
@@ -492,18 +486,26 @@ def _shifted_day(day: tuple, domain: Domain, shift_s: float, opt: FitOptions) ->
         return None
 
 
-def _one_day_dispersion(
-    base: Structure, t, x, y, w, domain: Domain, work: FitOptions
+def shifted_day_dispersion(
+    model: WhyteModel, t, x, y, w, domain: Domain, opt: FitOptions
 ) -> dict[str, Any]:
-    """The dispersion with one observed day: the default structure fitted on its even
-    hours, its counts held out on the odd ones (empty if either half is empty)."""
-    fold = _interleaved_fold(t, x, y, w, domain, work)
-    if fold is None:
-        return {}
-    k = min(base.clusters, fold.train.w.size)
-    model = fit_from(fold.train, base.periods_s, k, work)[0]
-    held_out = [(predicted_histogram(model, fold.test), fold.counts)]
-    return measured_dispersion(held_out, work.cell_m, work.bin_s)
+    """The dispersion with one observed day, as snapshot metadata (empty: nothing busy).
+
+    No later day is held out, so none can show how the next day departs from the
+    model; the selection's stand-in for one is its shifted folds (a crowd an hour
+    early or late). So the final model is scored against its own day as it was and
+    moved by each of `opt.shift_folds_s`, pooled: a later day may keep the timetable
+    or not. A rhythm fitted sharply to one day errs there as it will on the next day.
+    (The day's odd hours held out from a fit on its even ones measured about two
+    thirds of the dispersion a later Lincoln day showed at 1 m x 60 min: they share
+    the day's own timing; docs/evaluation.md.)"""
+    held_out = []
+    for shift in (0.0, *opt.shift_folds_s):
+        day = _shifted_day((t, x, y, w), domain, shift, opt)
+        if day is not None:
+            counts = raw_counts(day, opt.cell_m, opt.bin_s)
+            held_out.append((predicted_histogram(model, day), counts))
+    return measured_dispersion(held_out, opt.cell_m, opt.bin_s)
 
 
 def _dispersions(meta: dict[str, Any]) -> str:
@@ -513,23 +515,6 @@ def _dispersions(meta: dict[str, Any]) -> str:
     alphas = [alpha for _, alpha in meta.get("dispersion_table", [])]
     by_box = f" ({min(alphas):.3g} to {max(alphas):.3g} by box)" if alphas else ""
     return f"dispersion {meta['dispersion']:.3g}{by_box}"
-
-
-def _interleaved_fold(t, x, y, w, domain: Domain, opt: FitOptions) -> _Fold | None:
-    """Even hours (since the epoch) of the domain's span to train on, odd ones to test."""
-    first, last = (int(v // HOUR_S) for v in domain.span)
-    hours = np.arange(first, last + 1, dtype=float) * HOUR_S
-    even, odd = (np.column_stack([h, h + HOUR_S]) for h in (hours[::2], hours[1::2]))
-    halves = []
-    for spans in (even, odd) if first % 2 == 0 else (odd, even):
-        part = domain.within(spans)
-        keep = part.contains_time(t)
-        try:
-            halves.append(prepare(t[keep], x[keep], y[keep], w[keep], part, opt))
-        except ValueError:  # no detection in this half
-            return None
-    train, test = halves
-    return _Fold(train, test, domain.span[0], raw_counts(test, opt.cell_m, opt.bin_s))
 
 
 def _thinned(t, x, y, w, seed: int):
