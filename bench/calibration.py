@@ -16,7 +16,9 @@ Judged on the busy bins (expected count >= 1), where an interval says more
 than "0 or 1"; the target is 0.80-0.97 in every grid. Beside each share, the
 median width (high - low) of the busy bins' intervals: the price paid.
 A training set of one day has no held-out day: the fit measures the
-dispersions on its odd hours, held out from a fit on its even ones.
+dispersions on the final model against that day as it was and moved an
+hour early and late (the selection's shift folds). Below the grids, each
+training's dispersions by box volume, as its snapshot records them.
 """
 
 from __future__ import annotations

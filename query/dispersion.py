@@ -4,7 +4,7 @@ A count is negative binomial, variance mu + alpha mu². Large boxes need a
 larger alpha than small ones: the model's rhythm errs over whole hours and
 whole stretches of the floor at once, so its errors do not average out in a
 larger box as a count's own noise does (on Lincoln, a later day's
-0.5 m x 10 min bins needed alpha 0.2-0.4, its 1 m x 60 min ones 0.8-1.3).
+0.5 m x 10 min bins needed alpha 0-0.4, its 1 m x 60 min ones 0.8-1.3).
 The trainer measures alpha on held-out days at several box scales
 (trainer/dispersion.py) and records them as (box volume in m² s, alpha);
 an answer takes the alpha of its own box, interpolated in log volume and

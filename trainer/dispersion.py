@@ -4,20 +4,24 @@ People walk in groups and a tracker reports one person many times, and the
 model's rhythm is never exact: a later day's counts spread well beyond a
 Poisson count of the predicted mean (30-85 % of the busy Lincoln bins fell
 inside the 90 % Poisson interval). The answers' intervals are therefore
-negative binomial, variance mu + alpha mu², with one dispersion alpha per
-model, measured where the model is tested as a forecast: on the held-out days
-of the structure selection (select.py), from the winner's predictions there
-and the raw detections counted in the same bins.
+negative binomial, variance mu + alpha mu², with alpha measured where the
+model is tested as a forecast: on the held-out days of the structure
+selection (select.py), from the winner's predictions there and the raw
+detections counted in the same bins (one training day: select.py,
+`shifted_day_dispersion`).
 
-The dispersion is the smallest that puts `level` of the busy bins
+A dispersion is the smallest that puts `level` of the busy bins
 (expected >= 1, where an interval says more than "0 or 1") inside their
-interval, on average over the model's bins and bins of twice the side and
-twice the duration (an answer may ask about either; small bins need less
-dispersion than large ones, so one value is a compromise: the average keeps
-both near the level rather than the large ones at it and the small ones
-far above). The interval is as wide as the held-out days say it must be,
-and no wider. None when the held-out days have no busy bin: nothing
-measured, the answers stay Poisson.
+interval. Large boxes need more than small ones (the rhythm errs over whole
+hours and stretches of floor at once: on Lincoln, 0.5 m x 10 min bins of a
+later day needed 0-0.4, 1 m x 60 min ones 0.8-1.3), so it is measured at
+each of `SCALES`, the model's bins merged in space and time, and recorded
+as a table by box volume (query/dispersion.py) that each answer
+interpolates for its own box. The single value of before (the average of
+the model's bins and bins of twice the side and duration) is still
+recorded: a build that predates tables answers with it. The interval is as
+wide as the held-out days say it must be, and no wider. Nothing is recorded
+when the held-out days have no busy bin: the answers stay Poisson.
 """
 
 from __future__ import annotations
