@@ -12,11 +12,13 @@ time asked about:
 - *uncertainty*: a count answer (``Count``) carries a central interval
   (90 % by default) and the probability of at least one detection. The
   count is negative binomial, variance mean + dispersion x mean², with the
-  dispersion the trainer measured on held-out training days (snapshot field
-  ``dispersion``): detections arrive in groups (people walk together) and
-  the model's rhythm is not exact, so real counts are more spread out than
-  Poisson. A snapshot recording no dispersion answers as a Poisson count
-  (1 - exp(-expected) for P(any)), as before (docs/query.md, "Intervals");
+  dispersion the trainer measured on held-out training days for a box of the
+  answer's size (snapshot field ``dtab``, query/dispersion.py; one value,
+  ``dispersion``, in snapshots written before tables): detections arrive in
+  groups (people walk together) and the model's rhythm is not exact, so real
+  counts are more spread out than Poisson. A snapshot recording no
+  dispersion answers as a Poisson count (1 - exp(-expected) for P(any)), as
+  before (docs/query.md, "Intervals");
 - *coverage*: the share of the question's time in hours the training data
   observed, the site declared closed, or nobody ever watched
   (``Exposure``; ``None`` when the snapshot records no coverage, format 1).
