@@ -160,11 +160,11 @@ def merged(a: np.ndarray, space: int, time: int) -> np.ndarray:
 
 def core_and_halo_day(rng, mean: np.ndarray) -> np.ndarray:
     """Counts whose error grows with the box: a gamma factor shared by each 4 x 4 x 4 block,
-    of dispersion 0.05 in the busy core (x cells < 24) and 2 in its faint halo. Small boxes
-    are busy only in the core, large ones in the halo too (a model surest where it is
-    busiest: a crowd's centre, not the stray walkers around it)."""
+    of dispersion 0.05 in the busy core (x cells < 24) and 0.8 in its faint halo. Small
+    boxes are busy only in the core, large ones in the halo too (a model surest where it
+    is busiest: a crowd's centre, not the stray walkers around it)."""
     k, nx, ny = mean.shape
-    spread = np.where(np.arange(nx // 4) < 6, 0.05, 2.0)[None, :, None]
+    spread = np.where(np.arange(nx // 4) < 6, 0.05, 0.8)[None, :, None]
     factor = rng.gamma(1.0 / spread, spread, (k // 4, nx // 4, ny // 4))
     return rng.poisson(mean * factor.repeat(4, 0).repeat(4, 1).repeat(4, 2))
 

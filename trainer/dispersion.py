@@ -37,12 +37,13 @@ from whyte.query.questions import DEFAULT_LEVEL, count_intervals
 
 BUSY = 1.0  # expected count from which a bin's interval is judged
 LEAST = 1e-3  # dispersions below count as none (the Poisson interval is as good)
-STEPS = 14  # bisection steps in log dispersion: about 3 significant digits
+STEPS = 8  # bisection steps in log dispersion from a factor of 4: within 0.5 %
 COARSER = 2  # the single value's second scale: twice the cell side and the bin duration
 # (space, time) merges of the model's bins the table is measured at: with 0.5 m x 30 min
 # bins, 0.5 m x 30 / 60 min, 1 m x 30 / 60 min, 1.5 m x 90 min and 2 m x 2 h
 SCALES = ((1, 1), (1, 2), (2, 1), (2, 2), (3, 3), (4, 4))
 MIN_BUSY = 50  # busy boxes a scale needs: a 5 % tail of fewer is a count of one or two
+MAX_BOXES = 2000  # busy boxes a share is measured on (to about 0.7 %): the pmf sums cost
 
 __all__ = [
     "calibrated_dispersion",
@@ -77,10 +78,10 @@ def calibrated_dispersion(
     mean share over both scales), over every (predicted, observed) pair of (K, nx, ny)
     arrays; None: no busy bin."""
     scales = [_busy(held_out, (1, 1)), _busy(held_out, (COARSER, COARSER))]
-    scales = [(mu, n) for mu, n in scales if mu.size]
-    if not scales:
+    shares = [_share_of(mu, n, level) for mu, n in scales if mu.size]
+    if not shares:
         return None
-    return _least(lambda alpha: np.mean([coverage(mu, n, alpha, level) for mu, n in scales]), level)
+    return _least(lambda alpha: float(np.mean([share(alpha) for share in shares])), level)
 
 
 def dispersion_table(
@@ -97,7 +98,7 @@ def dispersion_table(
         mu, n = _busy(held_out, (time, space))
         if mu.size >= MIN_BUSY:
             volume = (space * cell_m) ** 2 * time * bin_s
-            rows.append((volume, _least(lambda a, mu=mu, n=n: coverage(mu, n, a, level), level)))
+            rows.append((volume, _least(_share_of(mu, n, level), level)))
     if not rows:
         return None
     volumes, alphas = zip(*sorted(rows), strict=True)
@@ -121,23 +122,50 @@ def measured_dispersion(
 
 
 def _least(share: Callable[[float], float], level: float) -> float:
-    """The least dispersion whose `share` of busy bins inside reaches `level`, to about
-    3 significant digits (share grows with the dispersion)."""
+    """The least dispersion whose `share` of busy bins inside reaches `level` (share grows
+    with the dispersion): bracketed within a factor of 4 from 1, then bisected `STEPS`
+    times in log dispersion; 0 if Poisson is enough, `MAX_DISPERSION` at most."""
 
     def enough(alpha: float) -> bool:
         return share(alpha) >= level
 
     if enough(0.0):
         return 0.0
-    lo, hi = LEAST, 1.0
-    while not enough(hi):
-        if hi >= MAX_DISPERSION:
-            return MAX_DISPERSION
-        lo, hi = hi, min(MAX_DISPERSION, 4.0 * hi)
+    lo, hi = 0.25, 1.0
+    if enough(hi):
+        while lo > LEAST and enough(lo):
+            lo, hi = lo / 4.0, lo
+    else:
+        lo = hi
+        while not enough(hi):
+            if hi >= MAX_DISPERSION:
+                return MAX_DISPERSION
+            lo, hi = hi, min(MAX_DISPERSION, 4.0 * hi)
     for _ in range(STEPS):
         mid = math.sqrt(lo * hi)
         lo, hi = (lo, mid) if enough(mid) else (mid, hi)
     return float(f"{hi:.3g}")
+
+
+def _share_of(expected: np.ndarray, observed: np.ndarray, level: float) -> Callable[[float], float]:
+    """``coverage`` of these counts as a function of the dispersion, on every k-th count
+    when there are more than `MAX_BOXES` (deterministic), and computed on those outside
+    their Poisson interval only: the others are inside at any dispersion (a negative
+    binomial interval holds the Poisson one), and they are most of them."""
+    step = -(-expected.size // MAX_BOXES)
+    expected, observed = expected[::step], observed[::step]
+    low, high = count_intervals(expected, level)
+    outside = (observed < low) | (observed > high)
+    mu, n = expected[outside], observed[outside]
+    always = expected.size - mu.size
+
+    def share(dispersion: float) -> float:
+        if dispersion == 0 or not mu.size:
+            return always / expected.size
+        low, high = count_intervals(mu, level, dispersion)
+        return (always + int(np.sum((n >= low) & (n <= high)))) / expected.size
+
+    return share
 
 
 def coverage(expected: np.ndarray, observed: np.ndarray, dispersion: float, level: float) -> float:
