@@ -348,8 +348,8 @@ class QueryPeer:
         level: float = questions.DEFAULT_LEVEL,
     ) -> questions.Count:
         """Detections in the square of half-side `radius_m` around (x, y) in [t0, t1):
-        expected, interval (negative binomial at the snapshot's dispersion, else Poisson),
-        P(at least one), share of the time never observed."""
+        expected, interval (negative binomial at the snapshot's dispersion for the box, else
+        Poisson), P(at least one), share of the time never observed."""
         return questions.expected_near(self.model, x, y, t0, t1, radius_m, level)
 
     def presence_map(
