@@ -11,11 +11,17 @@ profile (local time) and all with a weekly rhythm:
 
 Weekdays differ (Monday busiest, Friday quiet); weekends are almost empty.
 The layout spans about x -8..10 m, y -2..15 m, like the Lincoln junction.
+
+Two options change the rhythm, both off by default: `day_flows` gives some
+weekdays flows of their own daily shape (`FRIDAY_FLOWS`: the evening
+departure at 15:00 and a smaller lunch crowd), and `timetable_from` /
+`timetable_shift_h` move every flow's peak by that many hours from an
+instant on (a timetable change).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import timedelta
 from functools import cached_property
 
@@ -57,6 +63,13 @@ FLOWS = (
     Flow("stem", 0.30, (0.0, 8.0), (0.7, 3.0), 12.5, 0.8),
     Flow("east-arm", 0.35, (5.5, 0.0), (2.2, 0.7), 17.0, 1.0),
 )
+# A Friday of its own shape: people leave at 15:00, and fewer stay for lunch.
+FRIDAY_FLOWS = (
+    FLOWS[0],
+    replace(FLOWS[1], share=0.15),
+    replace(FLOWS[2], peak_hour=15.0),
+)
+FRIDAY = 4  # weekday index, 0 = Monday
 
 
 @dataclass(frozen=True)
@@ -86,12 +99,28 @@ class Simulator:
 
     `detections_per_day` is the expected number of detections over a whole
     Wednesday (weekly factor 1.0); the real Lincoln days have about 32,000.
+    `day_flows` pairs weekdays (0 = Monday) with flows of their own shape
+    (the same walks in the same places, at other hours or in other shares;
+    e.g. ``((FRIDAY, FRIDAY_FLOWS),)``); other days keep `FLOWS`. From
+    `timetable_from` (Unix s; None: never) every flow peaks
+    `timetable_shift_h` hours later (earlier if negative).
     """
 
     seed: int = 0
     detections_per_day: float = 32_000.0
     tz: str = "UTC"
     robots: tuple[str, ...] = ("robot1",)
+    day_flows: tuple[tuple[int, tuple[Flow, ...]], ...] = ()
+    timetable_from: float | None = None
+    timetable_shift_h: float = 0.0
+
+    def __post_init__(self) -> None:
+        for weekday, flows in self.day_flows:
+            if weekday not in range(7):
+                raise ValueError(f"day_flows: weekday must be 0..6, got {weekday!r}")
+            places = [(f.centre, f.sigma) for f in flows]
+            if places != [(f.centre, f.sigma) for f in FLOWS]:
+                raise ValueError("day_flows: each day's flows must walk where FLOWS walk")
 
     # -- ground truth -------------------------------------------------------
     def local_hour_and_weekday(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -105,14 +134,22 @@ class Simulator:
 
     def temporal_rate(self, t: np.ndarray) -> np.ndarray:
         """Expected detections per hour of each flow at times t, shape (flows, n)."""
-        hour, weekday = self.local_hour_and_weekday(t)
+        t = np.asarray(t, dtype=float)
+        hour, weekday = self.local_hour_and_weekday(t.ravel())
+        if self.timetable_from is not None:
+            hour = hour - self.timetable_shift_h * (t.ravel() >= self.timetable_from)
         week = WEEKLY_FACTOR[weekday]
-        rates = []
-        for flow in FLOWS:
-            bump = np.exp(-0.5 * ((hour - flow.peak_hour) / flow.width_h) ** 2)
-            per_hour = self.detections_per_day * flow.share / (flow.width_h * np.sqrt(2 * np.pi))
-            rates.append(per_hour * bump * week)
-        return np.array(rates)
+        rates = np.zeros((len(FLOWS), hour.size))
+        shapes = dict(self.day_flows)
+        usual = ~np.isin(weekday, list(shapes))
+        for days, flows in [(usual, FLOWS)] + [(weekday == d, f) for d, f in shapes.items()]:
+            for k, flow in enumerate(flows):
+                rates[k, days] = self._per_hour(flow) * _bump(flow, hour[days]) * week[days]
+        return rates.reshape((len(FLOWS), *t.shape))
+
+    def _per_hour(self, flow: Flow) -> float:
+        """A flow's detections per hour at its peak on a Wednesday."""
+        return self.detections_per_day * flow.share / (flow.width_h * np.sqrt(2 * np.pi))
 
     def intensity(self, x: np.ndarray, y: np.ndarray, t: np.ndarray) -> np.ndarray:
         """True expected detections per m² per hour at (x, y, t); broadcasts."""
@@ -183,6 +220,11 @@ class Simulator:
                     spans.append((t0, t1))
             day += timedelta(days=1)
         return tuple(spans)
+
+
+def _bump(flow: Flow, hour: np.ndarray) -> np.ndarray:
+    """A flow's daily bump at these hours of day (1 at its peak)."""
+    return np.exp(-0.5 * ((hour - flow.peak_hour) / flow.width_h) ** 2)
 
 
 def _steps_within(coverage: tuple[tuple[float, float], ...]) -> np.ndarray:

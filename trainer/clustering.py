@@ -42,6 +42,22 @@ class FitData:
     inside: np.ndarray  # (nx, ny) cells in the spatial domain
     hist: np.ndarray  # (K, nx, ny) expanded detections per bin
     dropped: float  # weight outside the domain
+    half_life_s: float = 0.0  # >0: the kernels' fit weighs older days less (`recency`)
+
+    def recency(self, t: np.ndarray) -> np.ndarray:
+        """Each time's weight in the kernels' fit: 2^(-age / half_life_s), the age counted
+        back from the end of the domain (all 1 without a half-life).
+
+        Only where and when people come (the kernels: EM) follows the newest
+        days; how many (α_j = m_j / v_j, eq. 7-8) still counts every day alike,
+        so a weekly rhythm of volumes is not forgotten with the shape. (Weighting
+        α too let a 24 h model's level follow the last, nearly empty weekend.)
+        The Poisson refinement fits kernels and α together: it weighs the
+        detections and the exposure alike, so its α stay rates.
+        """
+        if self.half_life_s <= 0:
+            return np.ones_like(t)
+        return np.exp2(-(self.domain.span[1] - t) / self.half_life_s)
 
 
 def prepare(t, x, y, w, domain: Domain, opt: FitOptions) -> FitData:
@@ -85,6 +101,7 @@ def fit_from(
     a mixture of k components fitted on a prefix of these periods (em.extend), in place of
     the `n_init` seeded starts."""
     z = np.column_stack([data.x, data.y, project_time(data.t_wall, periods)])
+    em_w = data.w * data.recency(data.t)
     d = z.shape[1]
     extra = np.zeros((d, d))
     extra[0, 0] = extra[1, 1] = disc_covariance(opt.disc_diameter_m)
@@ -93,14 +110,14 @@ def fit_from(
         extra_cov=extra, floor=floor, max_iter=opt.max_iter, tol=opt.tol, reg_covar=opt.reg_covar
     )
     if start is not None:
-        mix = extend(z, data.w, start, seed=opt.seed, subsample=opt.subsample, **em_opt)
+        mix = extend(z, em_w, start, seed=opt.seed, subsample=opt.subsample, **em_opt)
         best = (*_assemble(data, z, mix, periods, extra, opt), mix)
     else:
         best = None
         for attempt in range(1 if quick else opt.n_init):
             mix = fit_mixture(
                 z,
-                data.w,
+                em_w,
                 k,
                 init=opt.init,
                 seed=opt.seed + 7919 * attempt,
@@ -119,12 +136,12 @@ def fit_from(
     # detections: EM-polishing them on all detections first only costs time.
     if opt.poisson_iter <= 0 and opt.subsample is not None and data.w.size > opt.subsample:
         em_opt["max_iter"] = opt.refine_iter
-        mix = refine(z, data.w, mix, **em_opt)
+        mix = refine(z, em_w, mix, **em_opt)
     model, rmsd, residual = _assemble(data, z, mix, periods, extra, opt)
     if opt.poisson_iter <= 0:
         return model, rmsd, residual, mix
     zb, fb = _domain_points(data, periods)
-    zp, wp = _poisson_sample(z, data.w, opt)
+    zp, wp = _poisson_sample(z, em_w, opt)
     span = data.domain.span
     probe = np.arange(span[0], span[1] + 14 * DAY_S, 0.5 * opt.bin_s)  # two weeks past the end
     means, covs, alpha, _ = poisson_refine(
@@ -165,7 +182,7 @@ def _domain_points(data: FitData, periods) -> tuple[np.ndarray, np.ndarray]:
     zb = np.column_stack(
         [np.tile(xs, k), np.tile(ys, k), project_time(np.repeat(data.tc_wall, xs.size), periods)]
     )
-    return zb, np.repeat(data.frac, xs.size)
+    return zb, np.repeat(data.frac * data.recency(data.tc), xs.size)
 
 
 def _assemble(data: FitData, z, mix, periods, extra, opt: FitOptions, given=None):

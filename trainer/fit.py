@@ -70,6 +70,7 @@ def _fit(t, x, y, weights, domain, opt: FitOptions, progress: Progress) -> Whyte
     selection, record, start, dispersion = None, None, None, {}
     if opt.select:
         opt, record, start, dispersion = select_structure(t, x, y, w, domain, opt, progress)
+    data = replace(data, half_life_s=opt.half_life_s)
     k = opt.clusters
     if k is None:
         k, selection = choose_clusters(t, x, y, w, domain, opt, progress)

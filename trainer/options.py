@@ -16,7 +16,10 @@ from whyte.query.disc import DEFAULT_POINTS
 from whyte.trainer.em import INITS
 
 _MODEL = ModelSettings()  # the `[model]` defaults: one source for the settings and the fit
-STAGES = ("periods", "clusters", "floor", "poisson", "spatial")  # what the selection may vary
+# What the selection may vary. "recency" (the newest days weighing more) is offered, not a
+# default: measured, it did not absorb a timetable change and cost a steady site (docs/model.md).
+STAGES = ("periods", "recency", "clusters", "floor", "poisson", "spatial")
+DEFAULT_STAGES = tuple(stage for stage in STAGES if stage != "recency")
 
 
 @dataclass(frozen=True)
@@ -50,10 +53,11 @@ class FitOptions:
     space: str = "data"  # "data": cells near detections; "bounds": the whole rectangle
     time_floor_s: float = 0.0  # temporal smoothing floor: least spread of a kernel in time, s
     spatial_prior: float = 0.0  # >0: a per-cell spatial layer of this Gamma prior (spatial.py)
+    half_life_s: float = 0.0  # >0: older detections and exposure weigh 2^(-age / this)
     shift_folds_s: tuple[float, ...] = (3600.0, -3600.0)  # the selection's shifted test days
     select: bool = _MODEL.select  # choose the structure by forward validation (select.py)
     select_budget_s: float = _MODEL.select_budget_s  # wall-time bound of that search
-    select_stages: tuple[str, ...] = STAGES  # what it varies
+    select_stages: tuple[str, ...] = DEFAULT_STAGES  # what it varies (of STAGES)
 
     def __post_init__(self) -> None:
         if self.clusters is not None and (
@@ -86,6 +90,8 @@ class FitOptions:
             raise ValueError("time_floor_s must be >= 0")
         if not self.select_budget_s > 0:
             raise ValueError("select_budget_s must be > 0")
+        if not (np.isfinite(self.half_life_s) and self.half_life_s >= 0):
+            raise ValueError("half_life_s must be >= 0")
         if not (np.isfinite(self.spatial_prior) and self.spatial_prior >= 0):
             raise ValueError("spatial_prior must be >= 0")
         if not all(np.isfinite(s) and s != 0 for s in self.shift_folds_s):

@@ -72,6 +72,7 @@ WEEK_S = 7 * DAY_S
 CALENDAR_S = (DAY_S, WEEK_S)
 CLUSTERS = (2, 5, 8)
 FLOOR_S = 3600.0
+HALF_LIVES_S = (DAY_S, 2 * DAY_S, 4 * DAY_S)  # recency weighting: the newest days count more
 SPATIAL_PRIORS = (3.0, 30.0)  # Gamma prior strengths of the spatial layer, in detections
 SHIFT_WEIGHT = 0.2  # the shifted days' share of the blended deviance: a guard, not the goal
 POISSON_ITER = 10
@@ -95,6 +96,7 @@ class Structure:
     time_floor_s: float = 0.0
     poisson_iter: int = 0
     spatial_prior: float = 0.0  # 0: no spatial layer
+    half_life_s: float = 0.0  # 0: every training day weighs the same
 
     def param_bytes(self) -> int:
         """Snapshot bytes of the parameters: float32 means, covariance triangles, weights."""
@@ -107,6 +109,8 @@ class Structure:
         text = f"k{self.clusters} {periods}"
         if self.time_floor_s > 0:
             text += f" f{self.time_floor_s / 3600:.3g}h"
+        if self.half_life_s > 0:
+            text += f" h{self.half_life_s / DAY_S:g}d"
         if self.poisson_iter > 0:
             text += f" p{self.poisson_iter}"
         if self.spatial_prior > 0:
@@ -211,12 +215,13 @@ def select_structure(
             stages.append("periods")
             best = _period_stage(best, folds[0], work, tried, residuals, score_all, deadline)
         for stage, make in (
+            ("recency", lambda b: _recency(b, opt)),
             ("clusters", lambda b: [replace(b, clusters=k) for k in CLUSTERS if k != b.clusters]),
             (
                 "floor",
                 lambda b: [replace(b, time_floor_s=FLOOR_S - b.time_floor_s)] * bool(b.periods_s),
             ),
-            ("poisson", lambda b: [replace(b, poisson_iter=POISSON_ITER)]),
+            ("poisson", lambda b: [replace(b, poisson_iter=POISSON_ITER)] * (b.half_life_s == 0)),
             ("spatial", lambda b: [replace(b, spatial_prior=a) for a in SPATIAL_PRIORS]),
         ):
             if stage not in opt.select_stages:
@@ -243,19 +248,25 @@ def select_structure(
         time_floor_s=best.time_floor_s,
         poisson_iter=best.poisson_iter,
         spatial_prior=best.spatial_prior,
+        half_life_s=best.half_life_s,
     )
     return chosen, record, mixtures.get((best, 0)), dispersion
 
 
 def _period_stage(best, newest, work, tried, residuals, score_all, deadline) -> Structure:
-    """Add periods forward while one of the proposals wins on the held-out days."""
+    """Add periods forward while one of the proposals wins on the held-out days. Recency
+    competes with them (`_recency`): the newest days may differ from the others by a
+    rhythm the model lacks, or because the site changed; the folds tell which."""
     while len(best.periods_s) < work.max_periods and time.perf_counter() < deadline:
         proposals = _proposals(best, residuals[best], newest.train, work)
         if not proposals:
             break
-        cands = [replace(best, periods_s=p) for p in proposals]
+        cands = [_with_periods(best, p) for p in proposals]
+        more = _more_clusters(best.clusters)
+        cands += [replace(c, clusters=more) for c in cands if more and _opens_days(c, best)]
         if not best.periods_s and best.time_floor_s == 0:  # the floor only acts on periods
             cands += [replace(c, time_floor_s=FLOOR_S) for c in cands]
+        cands += _recency(best, work)
         challenger = _challenge(best, cands, tried, score_all)
         if challenger is best:
             break
@@ -278,6 +289,39 @@ def _proposals(
     used = np.asarray(best.periods_s)
     fresh = [p for p in offered if not (used.size and np.any(np.abs(used - p) < 1e-3 * p))]
     return [(*best.periods_s, p) for p in fresh]
+
+
+def _with_periods(best: Structure, periods: tuple[float, ...]) -> Structure:
+    """The incumbent with these periods; one longer than a day drops its recency (`_daily`)."""
+    half_life_s = best.half_life_s if max(periods) <= DAY_S else 0.0
+    return replace(best, periods_s=periods, half_life_s=half_life_s)
+
+
+def _recency(best: Structure, opt: FitOptions) -> list[Structure]:
+    """The incumbent with the newest days weighing more (`HALF_LIVES_S`), if the selection may
+    vary recency and the incumbent is daily and not yet weighted."""
+    if "recency" not in opt.select_stages or not _daily(best) or best.half_life_s > 0:
+        return []
+    return [replace(best, half_life_s=h) for h in HALF_LIVES_S]
+
+
+def _more_clusters(clusters: int) -> int | None:
+    """The next cluster count of `CLUSTERS` above this one (None: none)."""
+    return next((k for k in CLUSTERS if k > clusters), None)
+
+
+def _opens_days(cand: Structure, incumbent: Structure) -> bool:
+    """True if the candidate adds the week to a daily model: then some weekdays can take a
+    shape of their own, and a shape of its own needs components of its own."""
+    return DAY_S in incumbent.periods_s and cand.periods_s[-1] == WEEK_S
+
+
+def _daily(structure: Structure) -> bool:
+    """True if the structure has periods and none longer than a day: every day folds onto
+    the same circles, so weighing the newest days more redraws the daily shape alone. With
+    the week in the model it would pull the kernels' weekly phases to the newest weekdays
+    (measured: a steady site's next-day error 0.34 -> 0.88 after a weekend)."""
+    return bool(structure.periods_s) and max(structure.periods_s) <= DAY_S
 
 
 def identifiable_calendar(data: FitData) -> list[float]:
@@ -338,7 +382,8 @@ def _fold_error(cand: Structure, fold: _Fold, work: FitOptions, start=None) -> _
     its test day and the shifted copies of it."""
     opt = replace(work, time_floor_s=cand.time_floor_s, poisson_iter=cand.poisson_iter)
     k = min(cand.clusters, fold.train.w.size)
-    model, _, residual, mixture = fit_from(fold.train, cand.periods_s, k, opt, start)
+    train = replace(fold.train, half_life_s=cand.half_life_s)
+    model, _, residual, mixture = fit_from(train, cand.periods_s, k, opt, start)
     return _held_out(model, fold, residual, mixture)
 
 

@@ -1,0 +1,172 @@
+"""A timetable change mid-stream, through the nightly retrain: how soon is it absorbed?
+
+    python bench/bench_timetable.py [--per-day 3000] [--nights 8] [--shift-h 1] [--seed 1]
+
+The seeded simulator (`ingest/sim.py`) watched 06:00-21:00 every day runs
+three weeks on its usual timetable; from the fourth Monday every flow comes
+`--shift-h` hours later. Each night the trainer's job is run as the service
+runs it (`trainer.jobs.fit_days` on the last `trainer.days` closed days, the
+structure selection on), and the model is asked about the next day. The
+error is the relative RMSD of the hourly site-wide counts over that day's
+watched hours against the simulator's expected counts (its truth, not a
+sample), in units of a watched week's mean hourly count (so the nearly
+empty weekend days are on the same scale): sqrt(mean((model - truth)^2)) /
+mean(week's hourly truth).
+
+Printed per night after the change, beside each other:
+- `change`: the site whose timetable moved, fitted as the trainer fits (the
+  default selection);
+- `steady`: the same seed with no change (the steady error of that day);
+- `new only`: a model trained on the new timetable's days alone (from the
+  second night: a reference of what the new days can teach);
+- the same two sites with the selection's `recency` stage on (the newest
+  days weighing more, the half-life chosen on the folds; not a default).
+"Absorbed" at a night: `change` within `TOLERANCE` times `steady` on that
+night's next day. A night's model trains on the closed days before the
+newest (held out, as the service does), so night n has n - 1 new days.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np
+
+from whyte.core.settings import TrainerSettings
+from whyte.ingest.sim import BOUNDS, DAY_S, Simulator
+from whyte.query.model import WhyteModel
+from whyte.trainer.jobs import Job, TrainingDay, fit_days
+from whyte.trainer.options import STAGES, FitOptions
+from whyte.trainer.serve import plan_days
+
+MONDAY = 1_700_438_400.0  # 2023-11-20 00:00 UTC, a Monday
+CHANGE_DAY = 21  # the fourth Monday: three weeks on the old timetable before it
+WATCH = (6.0, 21.0)
+TOLERANCE = 1.25  # absorbed: the error at most this many times the steady site's
+Site = tuple[Simulator, list[TrainingDay]]  # a simulator and its days
+CELLS = (np.linspace(BOUNDS[0], BOUNDS[1], 37), np.linspace(BOUNDS[2], BOUNDS[3], 35))
+
+
+def simulated_days(sim: Simulator, days: int) -> list[TrainingDay]:
+    """The simulator's days as the store would hand them to the trainer: one per day."""
+    sample = sim.sample(MONDAY, days, watch=WATCH, weekdays_only=False)
+    out = []
+    for t0, t1 in sample.coverage:
+        keep = (sample.t >= t0) & (sample.t < t1)
+        name = time.strftime("%Y-%m-%d", time.gmtime(t0))
+        out.append(
+            TrainingDay(name, sample.t[keep], sample.x[keep], sample.y[keep], np.array([[t0, t1]]))
+        )
+    return out
+
+
+def hourly_truth(sim: Simulator, day: TrainingDay) -> tuple[np.ndarray, np.ndarray]:
+    """The day's watched hours (edges, Unix s) and the simulator's expected site counts in them."""
+    t0, t1 = day.coverage[0]
+    edges = np.arange(t0, t1 + 1.0, 3600.0)
+    return edges, np.array([sim.expected_count(a, b) for a, b in itertools.pairwise(edges)])
+
+
+def hourly_error(model: WhyteModel, sim: Simulator, day: TrainingDay, scale: float) -> float:
+    """RMSD of the model's hourly site counts against the truth over the day's watch, in units
+    of `scale` (a watched week's mean hourly count: weekend days, nearly empty, are not
+    blown up by their own small mean)."""
+    edges, truth = hourly_truth(sim, day)
+    predicted = model.grid_counts(*CELLS, edges).sum(axis=(1, 2))
+    return float(np.sqrt(np.mean((predicted - truth) ** 2)) / scale)
+
+
+def nightly(
+    site: Site, night: int, options: FitOptions, window: int, scale: float, new_only: bool = False
+):
+    """The model of the `night`-th night after the change (the days up to CHANGE_DAY + night - 1
+    closed) and its error on the next day, with the service's choice of days: the last
+    `window` closed days but the newest, held out (`plan_days`). `new_only`: the new
+    timetable's days among them alone."""
+    sim, days = site
+    closed = [d.day for d in days[: CHANGE_DAY + night]]
+    names, _ = plan_days(closed, window)
+    train = [d for d in days if d.day in names]
+    if new_only:
+        train = [d for d in train if d.coverage[0][0] >= sim.timetable_from]
+    job = Job(train, None, BOUNDS, "", "UTC", options, version=night)
+    model = fit_days(train, job)
+    chosen = model.metadata.get("selection", {}).get("chosen", "-")
+    return hourly_error(model, sim, days[CHANGE_DAY + night], scale), chosen
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--per-day", type=float, default=3000.0)
+    parser.add_argument("--nights", type=int, default=8)
+    parser.add_argument("--shift-h", type=float, default=1.0)
+    parser.add_argument("--seed", type=int, default=1)
+    args = parser.parse_args(argv)
+    window = TrainerSettings().days
+    total = CHANGE_DAY + args.nights + 1
+    moved_at = MONDAY + CHANGE_DAY * DAY_S
+    steady = Simulator(seed=args.seed, detections_per_day=args.per_day)
+    moved = replace(steady, timetable_from=moved_at, timetable_shift_h=args.shift_h)
+    change: Site = (moved, simulated_days(moved, total))
+    still: Site = (steady, simulated_days(steady, total))
+    week = still[1][CHANGE_DAY - 7 : CHANGE_DAY]
+    scale = float(np.mean(np.concatenate([hourly_truth(steady, day)[1] for day in week])))
+    default = FitOptions()
+    recency = FitOptions(select_stages=STAGES)
+    print(
+        f"timetable +{args.shift_h:g} h from {time.strftime('%a %Y-%m-%d', time.gmtime(moved_at))}"
+        f"; {args.per_day:g} detections a Wednesday, watched {WATCH[0]:g}-{WATCH[1]:g} h daily;"
+        f" window {window} days; error: RMSD of the next day's hourly site counts against the"
+        f" truth / a watched week's mean hourly count ({scale:.0f})"
+    )
+    print(
+        f"{'night':>5} {'next day':>8} {'new days':>8} | {'change':>7} {'steady':>7} "
+        f"{'new only':>8} | {'change, recency':>15} {'steady, recency':>15} | chosen: change; "
+        "with recency"
+    )
+    rows = []
+    started = time.perf_counter()
+    for night in range(1, args.nights + 1):
+        err, chosen = nightly(change, night, default, window, scale)
+        err_steady, _ = nightly(still, night, default, window, scale)
+        fresh = nightly(change, night, default, window, scale, True)[0] if night >= 2 else None
+        rec_err, rec_chosen = nightly(change, night, recency, window, scale)
+        rec_steady, _ = nightly(still, night, recency, window, scale)
+        rows.append((err, err_steady, rec_err, rec_steady))
+        name = time.strftime("%a", time.gmtime(change[1][CHANGE_DAY + night].coverage[0][0]))
+        shown = "-" if fresh is None else f"{fresh:.3f}"
+        print(
+            f"{night:>5} {name:>8} {night - 1:>8} | {err:>7.3f} {err_steady:>7.3f} {shown:>8} | "
+            f"{rec_err:>15.3f} {rec_steady:>15.3f} | {chosen}; {rec_chosen}",
+            flush=True,
+        )
+    print(f"absorbed (error <= {TOLERANCE:g} x steady): " + summary(rows))
+    print(f"{time.perf_counter() - started:.0f} s")
+    return 0
+
+
+def summary(rows: list[tuple[float, float, float, float]]) -> str:
+    """The first night absorbed, by default and with recency, and recency's cost when steady."""
+
+    def first(column: int) -> str:
+        for night, row in enumerate(rows, start=1):
+            if row[column] <= TOLERANCE * row[column + 1]:
+                return f"night {night}"
+        return "not within the nights run"
+
+    cost = np.mean([r[3] for r in rows]) / np.mean([r[1] for r in rows])
+    return (
+        f"by default {first(0)}, with recency {first(2)}; the steady site's mean error with "
+        f"recency {cost:.3f}x its default"
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())

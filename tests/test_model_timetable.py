@@ -1,0 +1,105 @@
+"""Weekdays of their own shape, and a timetable change: the simulator's options and the fit."""
+
+from dataclasses import replace
+
+import pytest
+from model_helpers import BOUNDS, DAY_S, MONDAY
+
+from whyte.ingest.sim import FLOWS, FRIDAY, FRIDAY_FLOWS, Simulator
+from whyte.trainer.domain import Domain
+from whyte.trainer.fit import FitOptions, fit
+
+WEEK_S = 7 * DAY_S
+HOUR_S = 3600.0
+EVERY_DAY = (7.0, 20.0)  # watched every day, weekends too: the week can be seen whole
+FRIDAYS = Simulator(seed=1, detections_per_day=3000.0, day_flows=((FRIDAY, FRIDAY_FLOWS),))
+
+
+def _site_count(model_or_sim, t0: float, t1: float) -> float:
+    """Expected detections over the whole site in [t0, t1)."""
+    if isinstance(model_or_sim, Simulator):
+        return model_or_sim.expected_count(t0, t1)
+    x0, x1, y0, y1 = BOUNDS
+    return float(model_or_sim.box_counts(x0, x1, y0, y1, t0, t1))
+
+
+def _around(day: float, hour: float) -> tuple[float, float]:
+    """The hour centred on `hour` of the day starting at `day` (UTC: the simulator's zone)."""
+    return day + (hour - 0.5) * HOUR_S, day + (hour + 0.5) * HOUR_S
+
+
+def test_a_friday_of_its_own_shape_leaves_at_15_and_the_other_days_keep_theirs():
+    thursday, friday = MONDAY + 3 * DAY_S, MONDAY + 4 * DAY_S
+    usual = Simulator(seed=1, detections_per_day=3000.0)
+    assert FRIDAYS.expected_count(*_around(friday, 15)) > FRIDAYS.expected_count(
+        *_around(friday, 17)
+    )
+    assert usual.expected_count(*_around(friday, 17)) > usual.expected_count(*_around(friday, 15))
+    for hour in (9, 12, 15, 17):  # only Friday differs
+        assert FRIDAYS.expected_count(*_around(thursday, hour)) == usual.expected_count(
+            *_around(thursday, hour)
+        )
+    day = (friday, friday + DAY_S)
+    assert FRIDAYS.expected_count(*day) < usual.expected_count(*day)  # a smaller lunch crowd
+
+
+def test_flows_of_a_day_must_walk_where_the_usual_flows_walk():
+    moved = replace(FLOWS[0], centre=(0.0, 5.0))
+    with pytest.raises(ValueError, match="walk where"):
+        Simulator(day_flows=((FRIDAY, (moved, *FLOWS[1:])),))
+    with pytest.raises(ValueError, match="weekday"):
+        Simulator(day_flows=((7, FLOWS),))
+
+
+def test_a_timetable_change_moves_every_flow_from_its_instant_on():
+    change = MONDAY + 7 * DAY_S
+    sim = Simulator(seed=1, timetable_from=change, timetable_shift_h=1.0)
+    usual = Simulator(seed=1)
+    before, after = MONDAY + 1 * DAY_S, change + 1 * DAY_S  # two Tuesdays
+    for hour in (8.75, 12.5, 17.0):
+        assert sim.expected_count(*_around(before, hour)) == usual.expected_count(
+            *_around(before, hour)
+        )
+        assert sim.expected_count(*_around(after, hour + 1)) == pytest.approx(
+            usual.expected_count(*_around(before, hour)), rel=1e-9
+        )
+
+
+def _fridays(days: int, **options):
+    """The Friday site from a Monday for `days` days, watched 07:00-20:00 every day."""
+    det = FRIDAYS.sample(MONDAY, days, watch=EVERY_DAY, weekdays_only=False)
+    domain = Domain.from_coverage(det.coverage, BOUNDS)
+    return fit(det.t, det.x, det.y, domain=domain, options=FitOptions(**options))
+
+
+def _has(periods, period):
+    return any(abs(p / period - 1) < 1e-3 for p in periods)
+
+
+def test_a_site_whose_fridays_differ_keeps_24_h_and_7_d():
+    # Two weeks and five days: the held-out days are the third Thursday and Friday. Adding
+    # the week to 3 clusters lost (no cluster left for a Friday of its own) and, before the
+    # week was offered with more clusters, 24 h alone was chosen.
+    model = _fridays(19)
+    record = model.metadata["selection"]
+    assert _has(model.periods_, DAY_S), record
+    assert _has(model.periods_, WEEK_S), record
+
+
+def _leaves_at_15_on_fridays(model, friday: float) -> bool:
+    return _site_count(model, *_around(friday, 15)) > _site_count(model, *_around(friday, 17))
+
+
+def test_the_fit_answers_the_next_fridays_15_00_departure():
+    model = _fridays(26)  # three weeks and five days, to a Friday
+    assert _has(model.periods_, WEEK_S), model.metadata["selection"]
+    thursday = MONDAY + 31 * DAY_S  # the week after the training days
+    friday = thursday + DAY_S
+    truth = _site_count(FRIDAYS, *_around(friday, 15))
+    assert _site_count(model, *_around(friday, 15)) == pytest.approx(truth, rel=0.25)
+    assert _leaves_at_15_on_fridays(model, friday)
+    # ... while Thursday still leaves at 17:00
+    assert _site_count(model, *_around(thursday, 17)) > _site_count(model, *_around(thursday, 15))
+    # the check can fail: a model without the week leaves at 17:00 on Fridays too
+    daily = _fridays(26, periods_s=(DAY_S,), select=False)
+    assert not _leaves_at_15_on_fridays(daily, friday)
