@@ -19,10 +19,12 @@ Printed per night after the change, beside each other:
 - `steady`: the same seed with no change (the steady error of that day);
 - `new only`: a model trained on the new timetable's days alone (from the
   second night: a reference of what the new days can teach);
-- the same two sites with the selection's `recency` stage on (the newest
-  days weighing more, the half-life chosen on the folds; not a default).
-"Absorbed" at a night: `change` within `TOLERANCE` times `steady` on that
-night's next day. A night's model trains on the closed days before the
+- the same two sites with the selection's `recency` stage off (every
+  training day weighing the same: the selection before it).
+"Absorbed" from a night: `change` within `TOLERANCE` times `steady` on the
+next day of that night and of every later one, weekdays only (a nearly
+empty weekend day's error says whether the model has the week, not whether
+it followed the timetable). A night's model trains on the closed days before the
 newest (held out, as the service does), so night n has n - 1 new days.
 """
 
@@ -119,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     week = still[1][CHANGE_DAY - 7 : CHANGE_DAY]
     scale = float(np.mean(np.concatenate([hourly_truth(steady, day)[1] for day in week])))
     default = FitOptions()
-    recency = FitOptions(select_stages=STAGES)
+    before = FitOptions(select_stages=tuple(stage for stage in STAGES if stage != "recency"))
     print(
         f"timetable +{args.shift_h:g} h from {time.strftime('%a %Y-%m-%d', time.gmtime(moved_at))}"
         f"; {args.per_day:g} detections a Wednesday, watched {WATCH[0]:g}-{WATCH[1]:g} h daily;"
@@ -128,43 +130,47 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(
         f"{'night':>5} {'next day':>8} {'new days':>8} | {'change':>7} {'steady':>7} "
-        f"{'new only':>8} | {'change, recency':>15} {'steady, recency':>15} | chosen: change; "
-        "with recency"
+        f"{'new only':>8} | {'change, no recency':>18} {'steady, no recency':>18} | chosen: "
+        "change; no recency"
     )
-    rows = []
+    rows, weekdays = [], []
     started = time.perf_counter()
     for night in range(1, args.nights + 1):
         err, chosen = nightly(change, night, default, window, scale)
         err_steady, _ = nightly(still, night, default, window, scale)
         fresh = nightly(change, night, default, window, scale, True)[0] if night >= 2 else None
-        rec_err, rec_chosen = nightly(change, night, recency, window, scale)
-        rec_steady, _ = nightly(still, night, recency, window, scale)
-        rows.append((err, err_steady, rec_err, rec_steady))
+        old_err, old_chosen = nightly(change, night, before, window, scale)
+        old_steady, _ = nightly(still, night, before, window, scale)
+        rows.append((err, err_steady, old_err, old_steady))
         name = time.strftime("%a", time.gmtime(change[1][CHANGE_DAY + night].coverage[0][0]))
+        weekdays.append(name not in ("Sat", "Sun"))
         shown = "-" if fresh is None else f"{fresh:.3f}"
         print(
             f"{night:>5} {name:>8} {night - 1:>8} | {err:>7.3f} {err_steady:>7.3f} {shown:>8} | "
-            f"{rec_err:>15.3f} {rec_steady:>15.3f} | {chosen}; {rec_chosen}",
+            f"{old_err:>18.3f} {old_steady:>18.3f} | {chosen}; {old_chosen}",
             flush=True,
         )
-    print(f"absorbed (error <= {TOLERANCE:g} x steady): " + summary(rows))
+    print(f"absorbed (error <= {TOLERANCE:g} x steady): " + summary(rows, weekdays))
     print(f"{time.perf_counter() - started:.0f} s")
     return 0
 
 
-def summary(rows: list[tuple[float, float, float, float]]) -> str:
-    """The first night absorbed, by default and with recency, and recency's cost when steady."""
+def summary(rows: list[tuple[float, float, float, float]], weekdays: list[bool]) -> str:
+    """The first night from which every weekday's error stays absorbed, with recency (the
+    default) and without, and what recency costs the steady site. Weekends are left out:
+    nearly empty, their error is whether the model has the week, not the timetable."""
 
     def first(column: int) -> str:
-        for night, row in enumerate(rows, start=1):
-            if row[column] <= TOLERANCE * row[column + 1]:
+        judged = [(n, row) for n, row in enumerate(rows, start=1) if weekdays[n - 1]]
+        for i, (night, _) in enumerate(judged):
+            if all(row[column] <= TOLERANCE * row[column + 1] for _, row in judged[i:]):
                 return f"night {night}"
         return "not within the nights run"
 
-    cost = np.mean([r[3] for r in rows]) / np.mean([r[1] for r in rows])
+    cost = np.mean([r[1] for r in rows]) / np.mean([r[3] for r in rows])
     return (
-        f"by default {first(0)}, with recency {first(2)}; the steady site's mean error with "
-        f"recency {cost:.3f}x its default"
+        f"with recency from {first(0)}, without from {first(2)}; the steady site's mean error "
+        f"with recency {cost:.3f}x its error without"
     )
 
 

@@ -1,5 +1,6 @@
 """Weekdays of their own shape, and a timetable change: the simulator's options and the fit."""
 
+import re
 from dataclasses import replace
 
 import pytest
@@ -8,6 +9,7 @@ from model_helpers import BOUNDS, DAY_S, MONDAY
 from whyte.ingest.sim import FLOWS, FRIDAY, FRIDAY_FLOWS, Simulator
 from whyte.trainer.domain import Domain
 from whyte.trainer.fit import FitOptions, fit
+from whyte.trainer.options import STAGES
 
 WEEK_S = 7 * DAY_S
 HOUR_S = 3600.0
@@ -103,3 +105,44 @@ def test_the_fit_answers_the_next_fridays_15_00_departure():
     # the check can fail: a model without the week leaves at 17:00 on Fridays too
     daily = _fridays(26, periods_s=(DAY_S,), select=False)
     assert not _leaves_at_15_on_fridays(daily, friday)
+
+
+# -- a timetable change, through the nightly retrain's window --------------------------
+CHANGE = MONDAY + 14 * DAY_S  # a Monday
+WINDOW_START = MONDAY + 3 * DAY_S  # a Thursday: 14 days to the Wednesday after the change
+ROUND_THE_DAY = (6.0, 21.0)  # the evening, an hour later, stays watched
+NO_RECENCY = tuple(stage for stage in STAGES if stage != "recency")
+
+
+def _fortnight(sim: Simulator, stages=STAGES):
+    """The nightly retrain's 14 days, the last three (Monday to Wednesday) on the new
+    timetable if `sim` changes it, fitted with the selection's `stages`."""
+    det = sim.sample(WINDOW_START, 14, watch=ROUND_THE_DAY, weekdays_only=False)
+    domain = Domain.from_coverage(det.coverage, BOUNDS)
+    return fit(det.t, det.x, det.y, domain=domain, options=FitOptions(select_stages=stages))
+
+
+def _weighs_recent_days(model) -> bool:
+    """True if the chosen structure's label has a half-life (``h2d``)."""
+    label = model.metadata["selection"]["chosen"]
+    return any(re.fullmatch(r"h[\d.]+d", part) for part in label.split())
+
+
+def _evening_at_18(model, day: float) -> bool:
+    return _site_count(model, *_around(day, 18)) > _site_count(model, *_around(day, 17))
+
+
+def test_three_days_after_a_timetable_change_the_evening_peak_is_at_the_new_hour():
+    sim = Simulator(seed=1, detections_per_day=3000.0, timetable_from=CHANGE, timetable_shift_h=1)
+    model = _fortnight(sim)
+    thursday = CHANGE + 3 * DAY_S
+    assert _evening_at_18(sim, thursday)
+    assert _evening_at_18(model, thursday), model.metadata["selection"]
+    assert _weighs_recent_days(model)
+    # the check can fail: every day weighing the same, the evening stays at 17:00
+    assert not _evening_at_18(_fortnight(sim, NO_RECENCY), thursday)
+
+
+def test_a_steady_site_keeps_its_long_memory():
+    model = _fortnight(Simulator(seed=1, detections_per_day=3000.0))
+    assert not _weighs_recent_days(model), model.metadata["selection"]

@@ -16,10 +16,7 @@ from whyte.query.disc import DEFAULT_POINTS
 from whyte.trainer.em import INITS
 
 _MODEL = ModelSettings()  # the `[model]` defaults: one source for the settings and the fit
-# What the selection may vary. "recency" (the newest days weighing more) is offered, not a
-# default: measured, it did not absorb a timetable change and cost a steady site (docs/model.md).
-STAGES = ("periods", "recency", "clusters", "floor", "poisson", "spatial")
-DEFAULT_STAGES = tuple(stage for stage in STAGES if stage != "recency")
+STAGES = ("periods", "recency", "clusters", "floor", "poisson", "spatial")  # what it may vary
 
 
 @dataclass(frozen=True)
@@ -57,7 +54,7 @@ class FitOptions:
     shift_folds_s: tuple[float, ...] = (3600.0, -3600.0)  # the selection's shifted test days
     select: bool = _MODEL.select  # choose the structure by forward validation (select.py)
     select_budget_s: float = _MODEL.select_budget_s  # wall-time bound of that search
-    select_stages: tuple[str, ...] = DEFAULT_STAGES  # what it varies (of STAGES)
+    select_stages: tuple[str, ...] = STAGES  # what it varies
 
     def __post_init__(self) -> None:
         if self.clusters is not None and (

@@ -12,14 +12,25 @@ the incumbent of the last:
    included) and the calendar periods 24 h and 7 d whenever the training
    days make them identifiable (24 h: always; 7 d: the fold's training days
    span a week), whatever the span rule says, and any `offer_periods_s`;
-   the best of them is added while it wins;
-2. clusters: `CLUSTERS` besides the incumbent's;
-3. a temporal smoothing floor of `FLOOR_S` (no kernel narrower in time),
+   the best of them is added while it wins; the week added to a daily
+   model is also offered with the next cluster count of `CLUSTERS` (a
+   weekday of its own shape needs components of its own), and a daily
+   incumbent is also challenged by itself with recency (2.): the newest
+   days may differ by a rhythm the model lacks or because the site changed
+   its timetable, and the folds tell which;
+2. recency: a daily model (no period over a day) with its kernels fitted to
+   the newest days first (`FitData.recency`, half-lives `HALF_LIVES_S`),
+   when the newest fold's training days span a week; its α still count
+   every day alike, so the weekly volumes are not forgotten;
+3. clusters: `CLUSTERS` besides the incumbent's;
+4. a temporal smoothing floor of `FLOOR_S` (no kernel narrower in time),
    switched on (or off, if the first period came with it: the first period
    step offers each period with and without the floor, as the floor acts
    on periods only);
-4. Poisson refinement (`POISSON_ITER` iterations, em.py);
-5. a per-cell spatial layer under the mixture (trainer/spatial.py) of each
+5. Poisson refinement (`POISSON_ITER` iterations, em.py), not with recency:
+   it fits kernels and levels on one likelihood, so the levels would follow
+   the newest days too;
+6. a per-cell spatial layer under the mixture (trainer/spatial.py) of each
    prior strength in `SPATIAL_PRIORS`, laid on the incumbent's fitted
    model on each fold (no refit: the layer only redraws space).
 
@@ -215,7 +226,7 @@ def select_structure(
             stages.append("periods")
             best = _period_stage(best, folds[0], work, tried, residuals, score_all, deadline)
         for stage, make in (
-            ("recency", lambda b: _recency(b, opt)),
+            ("recency", lambda b: _recency(b, opt, folds[0].train)),
             ("clusters", lambda b: [replace(b, clusters=k) for k in CLUSTERS if k != b.clusters]),
             (
                 "floor",
@@ -266,7 +277,7 @@ def _period_stage(best, newest, work, tried, residuals, score_all, deadline) -> 
         cands += [replace(c, clusters=more) for c in cands if more and _opens_days(c, best)]
         if not best.periods_s and best.time_floor_s == 0:  # the floor only acts on periods
             cands += [replace(c, time_floor_s=FLOOR_S) for c in cands]
-        cands += _recency(best, work)
+        cands += _recency(best, work, newest.train)
         challenger = _challenge(best, cands, tried, score_all)
         if challenger is best:
             break
@@ -297,10 +308,13 @@ def _with_periods(best: Structure, periods: tuple[float, ...]) -> Structure:
     return replace(best, periods_s=periods, half_life_s=half_life_s)
 
 
-def _recency(best: Structure, opt: FitOptions) -> list[Structure]:
+def _recency(best: Structure, opt: FitOptions, train: FitData) -> list[Structure]:
     """The incumbent with the newest days weighing more (`HALF_LIVES_S`), if the selection may
-    vary recency and the incumbent is daily and not yet weighted."""
+    vary recency, the incumbent is daily and not yet weighted, and the newest fold's training
+    days span a week (a shorter memory has nothing to forget: every day is recent)."""
     if "recency" not in opt.select_stages or not _daily(best) or best.half_life_s > 0:
+        return []
+    if WEEK_S not in identifiable_calendar(train):
         return []
     return [replace(best, half_life_s=h) for h in HALF_LIVES_S]
 
