@@ -44,20 +44,31 @@ class FitData:
     dropped: float  # weight outside the domain
     half_life_s: float = 0.0  # >0: the kernels' fit weighs older days less (`recency`)
 
-    def recency(self, t: np.ndarray) -> np.ndarray:
+    def recency(self, t: np.ndarray, weekly: bool = False) -> np.ndarray:
         """Each time's weight in the kernels' fit: 2^(-age / half_life_s), the age counted
         back from the end of the domain (all 1 without a half-life).
 
         Only where and when people come (the kernels: EM) follows the newest
         days; how many (α_j = m_j / v_j, eq. 7-8) still counts every day alike,
-        so a weekly rhythm of volumes is not forgotten with the shape. (Weighting
-        α too let a 24 h model's level follow the last, nearly empty weekend.)
-        The Poisson refinement fits kernels and α together: it weighs the
-        detections and the exposure alike, so its α stay rates.
+        so the volumes are not forgotten with the shape. (Weighting α too let a
+        daily model's level follow the last, nearly empty weekend.) `weekly`
+        (a model with the week): each weekday keeps its share of the fit, the
+        newest of its days counting most, so the kernels' weekly phases are
+        not pulled to the newest weekdays. The Poisson refinement fits kernels
+        and α together: it weighs the detections and the exposure alike, so
+        its α stay rates.
         """
         if self.half_life_s <= 0:
             return np.ones_like(t)
-        return np.exp2(-(self.domain.span[1] - t) / self.half_life_s)
+        weights = np.exp2(-(self.domain.span[1] - t) / self.half_life_s)
+        if not weekly:
+            return weights
+        per_bin = np.exp2(-(self.domain.span[1] - self.tc) / self.half_life_s)
+        day_of_bin = _weekday(self.tc_wall)
+        exposure = np.bincount(day_of_bin, weights=self.frac, minlength=7)
+        weighted = np.bincount(day_of_bin, weights=self.frac * per_bin, minlength=7)
+        mean = np.where(exposure > 0, weighted / np.maximum(exposure, 1e-300), 1.0)
+        return weights / mean[_weekday(self.domain.wall_clock.local(t))]
 
 
 def prepare(t, x, y, w, domain: Domain, opt: FitOptions) -> FitData:
@@ -101,7 +112,7 @@ def fit_from(
     a mixture of k components fitted on a prefix of these periods (em.extend), in place of
     the `n_init` seeded starts."""
     z = np.column_stack([data.x, data.y, project_time(data.t_wall, periods)])
-    em_w = data.w * data.recency(data.t)
+    em_w = data.w * data.recency(data.t, weekly=bool(periods) and max(periods) > DAY_S)
     d = z.shape[1]
     extra = np.zeros((d, d))
     extra[0, 0] = extra[1, 1] = disc_covariance(opt.disc_diameter_m)
@@ -182,7 +193,8 @@ def _domain_points(data: FitData, periods) -> tuple[np.ndarray, np.ndarray]:
     zb = np.column_stack(
         [np.tile(xs, k), np.tile(ys, k), project_time(np.repeat(data.tc_wall, xs.size), periods)]
     )
-    return zb, np.repeat(data.frac * data.recency(data.tc), xs.size)
+    weekly = bool(periods) and max(periods) > DAY_S
+    return zb, np.repeat(data.frac * data.recency(data.tc, weekly), xs.size)
 
 
 def _assemble(data: FitData, z, mix, periods, extra, opt: FitOptions, given=None):
@@ -258,6 +270,11 @@ def with_layer(model: WhyteModel, data: FitData, prior: float) -> WhyteModel:
     origin = (data.domain.bounds[0], data.domain.bounds[2])  # the cell grid's corner
     layer = fit_layer(observed, predicted, data.inside, origin, model.cell_m, prior)
     return model.with_spatial(layer)
+
+
+def _weekday(wall: np.ndarray) -> np.ndarray:
+    """Weekday (0 = Monday) of wall-clock seconds."""
+    return ((np.floor(wall / DAY_S).astype(np.int64) + 3) % 7).astype(np.int64)
 
 
 def _histogram(t, x, y, w, tc, xe, ye, opt: FitOptions) -> np.ndarray:

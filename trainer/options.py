@@ -50,7 +50,7 @@ class FitOptions:
     space: str = "data"  # "data": cells near detections; "bounds": the whole rectangle
     time_floor_s: float = 0.0  # temporal smoothing floor: least spread of a kernel in time, s
     spatial_prior: float = 0.0  # >0: a per-cell spatial layer of this Gamma prior (spatial.py)
-    half_life_s: float = 0.0  # >0: older detections and exposure weigh 2^(-age / this)
+    half_life_s: float = 0.0  # >0: the kernels' fit weighs older days 2^(-age / this)
     shift_folds_s: tuple[float, ...] = (3600.0, -3600.0)  # the selection's shifted test days
     select: bool = _MODEL.select  # choose the structure by forward validation (select.py)
     select_budget_s: float = _MODEL.select_budget_s  # wall-time bound of that search

@@ -14,14 +14,14 @@ the incumbent of the last:
    span a week), whatever the span rule says, and any `offer_periods_s`;
    the best of them is added while it wins; the week added to a daily
    model is also offered with the next cluster count of `CLUSTERS` (a
-   weekday of its own shape needs components of its own), and a daily
+   weekday of its own shape needs components of its own), and the
    incumbent is also challenged by itself with recency (2.): the newest
    days may differ by a rhythm the model lacks or because the site changed
    its timetable, and the folds tell which;
-2. recency: a daily model (no period over a day) with its kernels fitted to
-   the newest days first (`FitData.recency`, half-lives `HALF_LIVES_S`),
-   when the newest fold's training days span a week; its α still count
-   every day alike, so the weekly volumes are not forgotten;
+2. recency: the model's kernels fitted to the newest days first
+   (`FitData.recency`, half-lives `HALF_LIVES_S`; with the week, each
+   weekday keeping its share), when the newest fold's training days span a
+   week; its α still count every day alike, so volumes are not forgotten;
 3. clusters: `CLUSTERS` besides the incumbent's;
 4. a temporal smoothing floor of `FLOOR_S` (no kernel narrower in time),
    switched on (or off, if the first period came with it: the first period
@@ -272,7 +272,7 @@ def _period_stage(best, newest, work, tried, residuals, score_all, deadline) -> 
         proposals = _proposals(best, residuals[best], newest.train, work)
         if not proposals:
             break
-        cands = [_with_periods(best, p) for p in proposals]
+        cands = [replace(best, periods_s=p) for p in proposals]
         more = _more_clusters(best.clusters)
         cands += [replace(c, clusters=more) for c in cands if more and _opens_days(c, best)]
         if not best.periods_s and best.time_floor_s == 0:  # the floor only acts on periods
@@ -302,17 +302,11 @@ def _proposals(
     return [(*best.periods_s, p) for p in fresh]
 
 
-def _with_periods(best: Structure, periods: tuple[float, ...]) -> Structure:
-    """The incumbent with these periods; one longer than a day drops its recency (`_daily`)."""
-    half_life_s = best.half_life_s if max(periods) <= DAY_S else 0.0
-    return replace(best, periods_s=periods, half_life_s=half_life_s)
-
-
 def _recency(best: Structure, opt: FitOptions, train: FitData) -> list[Structure]:
     """The incumbent with the newest days weighing more (`HALF_LIVES_S`), if the selection may
-    vary recency, the incumbent is daily and not yet weighted, and the newest fold's training
-    days span a week (a shorter memory has nothing to forget: every day is recent)."""
-    if "recency" not in opt.select_stages or not _daily(best) or best.half_life_s > 0:
+    vary recency, the incumbent has periods and is not yet weighted, and the newest fold's
+    training days span a week (a shorter memory has nothing to forget: every day is recent)."""
+    if "recency" not in opt.select_stages or not best.periods_s or best.half_life_s > 0:
         return []
     if WEEK_S not in identifiable_calendar(train):
         return []
@@ -328,14 +322,6 @@ def _opens_days(cand: Structure, incumbent: Structure) -> bool:
     """True if the candidate adds the week to a daily model: then some weekdays can take a
     shape of their own, and a shape of its own needs components of its own."""
     return DAY_S in incumbent.periods_s and cand.periods_s[-1] == WEEK_S
-
-
-def _daily(structure: Structure) -> bool:
-    """True if the structure has periods and none longer than a day: every day folds onto
-    the same circles, so weighing the newest days more redraws the daily shape alone. With
-    the week in the model it would pull the kernels' weekly phases to the newest weekdays
-    (measured: a steady site's next-day error 0.34 -> 0.88 after a weekend)."""
-    return bool(structure.periods_s) and max(structure.periods_s) <= DAY_S
 
 
 def identifiable_calendar(data: FitData) -> list[float]:
