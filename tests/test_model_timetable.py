@@ -3,10 +3,12 @@
 import re
 from dataclasses import replace
 
+import numpy as np
 import pytest
 from model_helpers import BOUNDS, DAY_S, MONDAY
 
 from whyte.ingest.sim import FLOWS, FRIDAY, FRIDAY_FLOWS, Simulator
+from whyte.trainer.clustering import prepare
 from whyte.trainer.domain import Domain
 from whyte.trainer.fit import FitOptions, fit
 from whyte.trainer.options import STAGES
@@ -146,3 +148,22 @@ def test_three_days_after_a_timetable_change_the_evening_peak_is_at_the_new_hour
 def test_a_steady_site_keeps_its_long_memory():
     model = _fortnight(Simulator(seed=1, detections_per_day=3000.0))
     assert not _weighs_recent_days(model), model.metadata["selection"]
+
+
+def test_recency_halves_a_days_weight_and_keeps_each_weekdays_share_with_the_week():
+    det = Simulator(seed=2, detections_per_day=500.0).sample(MONDAY, 14, watch=ROUND_THE_DAY)
+    domain = Domain.from_coverage(det.coverage, BOUNDS)
+    data = prepare(det.t, det.x, det.y, np.ones(det.t.size), domain, FitOptions())
+    assert np.all(data.recency(data.t) == 1.0)  # no half-life: every day alike
+    weighted = replace(data, half_life_s=DAY_S)
+    end = domain.span[1]
+    assert weighted.recency(np.array([end - DAY_S, end - 2 * DAY_S])) == pytest.approx([0.5, 0.25])
+    weekly = weighted.recency(data.tc, weekly=True)
+    weekday = (np.floor(data.tc_wall / DAY_S).astype(int) + 3) % 7
+    for day in np.unique(weekday):
+        on = weekday == day
+        assert np.sum(data.frac[on] * weekly[on]) == pytest.approx(np.sum(data.frac[on]))
+    # ... and within a weekday the newer of its two days weighs more
+    mondays = weekday == 0
+    newer = data.tc > MONDAY + 7 * DAY_S
+    assert weekly[mondays & newer].min() > weekly[mondays & ~newer].max()
