@@ -596,7 +596,7 @@ def _summary(best, base, tried, folds, opt, stages) -> dict:
     out = {
         "tried_n": len(tried),
         "test_days": [day_name(f.test_day) for f in folds],
-        "stages": "".join(stage[0] for stage in stages),  # p(eriods) c(lusters) f(loor) p(oisson)
+        "stages": "".join(stage[0] for stage in stages),  # p(eriods) r(ecency) c(lusters) …
         "tried": rows,
         "chosen": best.label(),
         "why": why,
