@@ -134,6 +134,7 @@ class Score:
     rmsd: float
     deviance: float  # mean Poisson deviance per observed bin
     shifted_deviance: float | None = None  # the same on the shifted test days; None: none
+    by_fold: tuple[float, ...] = ()  # the deviance per observed bin of each fold's test day
 
     @property
     def blend(self) -> float:
@@ -332,7 +333,20 @@ def identifiable_calendar(data: FitData) -> list[float]:
 
 def _challenge(best: Structure, cands: list[Structure], tried, score_all) -> Structure:
     score_all(cands, best)
-    return winner(best, cands, tried)
+    return winner(best, [c for c in cands if _vouched(c, best, tried)], tried)
+
+
+def _vouched(cand: Structure, incumbent: Structure, tried: dict) -> bool:
+    """False for a candidate that forgets faster than the incumbent unless it lowers the
+    deviance on every fold's test day: a change shows on all the newest days, a chance
+    gain on one (measured: a steady site's two near-empty weekend folds chose a half-life
+    whose next Tuesday's error was 7 times the long memory's)."""
+    if cand.half_life_s == 0 or cand.half_life_s == incumbent.half_life_s:
+        return True
+    if cand not in tried or incumbent not in tried:
+        return False
+    mine, theirs = tried[cand].by_fold, tried[incumbent].by_fold
+    return all(a < b for a, b in zip(mine, theirs, strict=True))
 
 
 def _warm_start(cand: Structure, incumbent: Structure | None, mixture):
@@ -443,6 +457,7 @@ def _combine(results: list[_FoldResult]) -> Score:
         float(np.sqrt(sum(r.sq for r in results) / bins)),
         float(sum(r.deviance for r in results) / bins),
         shifted,
+        tuple(r.deviance / max(1, r.bins) for r in results),
     )
 
 
