@@ -12,14 +12,25 @@ the incumbent of the last:
    included) and the calendar periods 24 h and 7 d whenever the training
    days make them identifiable (24 h: always; 7 d: the fold's training days
    span a week), whatever the span rule says, and any `offer_periods_s`;
-   the best of them is added while it wins;
-2. clusters: `CLUSTERS` besides the incumbent's;
-3. a temporal smoothing floor of `FLOOR_S` (no kernel narrower in time),
+   the best of them is added while it wins; the week added to a daily
+   model is also offered with the next cluster count of `CLUSTERS` (a
+   weekday of its own shape needs components of its own), and the
+   incumbent is also challenged by itself with recency (2.): the newest
+   days may differ by a rhythm the model lacks or because the site changed
+   its timetable, and the folds tell which;
+2. recency: the model's kernels fitted to the newest days first
+   (`FitData.recency`, half-lives `HALF_LIVES_S`; with the week, each
+   weekday keeping its share), when the newest fold's training days span a
+   week; its α still count every day alike, so volumes are not forgotten;
+3. clusters: `CLUSTERS` besides the incumbent's;
+4. a temporal smoothing floor of `FLOOR_S` (no kernel narrower in time),
    switched on (or off, if the first period came with it: the first period
    step offers each period with and without the floor, as the floor acts
    on periods only);
-4. Poisson refinement (`POISSON_ITER` iterations, em.py);
-5. a per-cell spatial layer under the mixture (trainer/spatial.py) of each
+5. Poisson refinement (`POISSON_ITER` iterations, em.py), not with recency:
+   it fits kernels and levels on one likelihood, so the levels would follow
+   the newest days too;
+6. a per-cell spatial layer under the mixture (trainer/spatial.py) of each
    prior strength in `SPATIAL_PRIORS`, laid on the incumbent's fitted
    model on each fold (no refit: the layer only redraws space).
 
@@ -72,6 +83,7 @@ WEEK_S = 7 * DAY_S
 CALENDAR_S = (DAY_S, WEEK_S)
 CLUSTERS = (2, 5, 8)
 FLOOR_S = 3600.0
+HALF_LIVES_S = (DAY_S, 2 * DAY_S, 4 * DAY_S)  # recency weighting: the newest days count more
 SPATIAL_PRIORS = (3.0, 30.0)  # Gamma prior strengths of the spatial layer, in detections
 SHIFT_WEIGHT = 0.2  # the shifted days' share of the blended deviance: a guard, not the goal
 POISSON_ITER = 10
@@ -95,6 +107,7 @@ class Structure:
     time_floor_s: float = 0.0
     poisson_iter: int = 0
     spatial_prior: float = 0.0  # 0: no spatial layer
+    half_life_s: float = 0.0  # 0: every training day weighs the same
 
     def param_bytes(self) -> int:
         """Snapshot bytes of the parameters: float32 means, covariance triangles, weights."""
@@ -107,6 +120,8 @@ class Structure:
         text = f"k{self.clusters} {periods}"
         if self.time_floor_s > 0:
             text += f" f{self.time_floor_s / 3600:.3g}h"
+        if self.half_life_s > 0:
+            text += f" h{self.half_life_s / DAY_S:g}d"
         if self.poisson_iter > 0:
             text += f" p{self.poisson_iter}"
         if self.spatial_prior > 0:
@@ -119,6 +134,7 @@ class Score:
     rmsd: float
     deviance: float  # mean Poisson deviance per observed bin
     shifted_deviance: float | None = None  # the same on the shifted test days; None: none
+    by_fold: tuple[float, ...] = ()  # the deviance per observed bin of each fold's test day
 
     @property
     def blend(self) -> float:
@@ -211,12 +227,13 @@ def select_structure(
             stages.append("periods")
             best = _period_stage(best, folds[0], work, tried, residuals, score_all, deadline)
         for stage, make in (
+            ("recency", lambda b: _recency(b, opt, folds[0].train)),
             ("clusters", lambda b: [replace(b, clusters=k) for k in CLUSTERS if k != b.clusters]),
             (
                 "floor",
                 lambda b: [replace(b, time_floor_s=FLOOR_S - b.time_floor_s)] * bool(b.periods_s),
             ),
-            ("poisson", lambda b: [replace(b, poisson_iter=POISSON_ITER)]),
+            ("poisson", lambda b: [replace(b, poisson_iter=POISSON_ITER)] * (b.half_life_s == 0)),
             ("spatial", lambda b: [replace(b, spatial_prior=a) for a in SPATIAL_PRIORS]),
         ):
             if stage not in opt.select_stages:
@@ -243,19 +260,25 @@ def select_structure(
         time_floor_s=best.time_floor_s,
         poisson_iter=best.poisson_iter,
         spatial_prior=best.spatial_prior,
+        half_life_s=best.half_life_s,
     )
     return chosen, record, mixtures.get((best, 0)), dispersion
 
 
 def _period_stage(best, newest, work, tried, residuals, score_all, deadline) -> Structure:
-    """Add periods forward while one of the proposals wins on the held-out days."""
+    """Add periods forward while one of the proposals wins on the held-out days. Recency
+    competes with them (`_recency`): the newest days may differ from the others by a
+    rhythm the model lacks, or because the site changed; the folds tell which."""
     while len(best.periods_s) < work.max_periods and time.perf_counter() < deadline:
         proposals = _proposals(best, residuals[best], newest.train, work)
         if not proposals:
             break
         cands = [replace(best, periods_s=p) for p in proposals]
+        more = _more_clusters(best.clusters)
+        cands += [replace(c, clusters=more) for c in cands if more and _opens_days(c, best)]
         if not best.periods_s and best.time_floor_s == 0:  # the floor only acts on periods
             cands += [replace(c, time_floor_s=FLOOR_S) for c in cands]
+        cands += _recency(best, work, newest.train)
         challenger = _challenge(best, cands, tried, score_all)
         if challenger is best:
             break
@@ -280,6 +303,28 @@ def _proposals(
     return [(*best.periods_s, p) for p in fresh]
 
 
+def _recency(best: Structure, opt: FitOptions, train: FitData) -> list[Structure]:
+    """The incumbent with the newest days weighing more (`HALF_LIVES_S`), if the selection may
+    vary recency, the incumbent has periods and is not yet weighted, and the newest fold's
+    training days span a week (a shorter memory has nothing to forget: every day is recent)."""
+    if "recency" not in opt.select_stages or not best.periods_s or best.half_life_s > 0:
+        return []
+    if WEEK_S not in identifiable_calendar(train):
+        return []
+    return [replace(best, half_life_s=h) for h in HALF_LIVES_S]
+
+
+def _more_clusters(clusters: int) -> int | None:
+    """The next cluster count of `CLUSTERS` above this one (None: none)."""
+    return next((k for k in CLUSTERS if k > clusters), None)
+
+
+def _opens_days(cand: Structure, incumbent: Structure) -> bool:
+    """True if the candidate adds the week to a daily model: then some weekdays can take a
+    shape of their own, and a shape of its own needs components of its own."""
+    return DAY_S in incumbent.periods_s and cand.periods_s[-1] == WEEK_S
+
+
 def identifiable_calendar(data: FitData) -> list[float]:
     """Calendar periods these training days can identify: 24 h always, 7 d over a week."""
     span = data.domain.span
@@ -288,7 +333,20 @@ def identifiable_calendar(data: FitData) -> list[float]:
 
 def _challenge(best: Structure, cands: list[Structure], tried, score_all) -> Structure:
     score_all(cands, best)
-    return winner(best, cands, tried)
+    return winner(best, [c for c in cands if _vouched(c, best, tried)], tried)
+
+
+def _vouched(cand: Structure, incumbent: Structure, tried: dict) -> bool:
+    """False for a candidate that forgets faster than the incumbent unless it lowers the
+    deviance on every fold's test day: a change shows on all the newest days, a chance
+    gain on one (measured: a steady site's two near-empty weekend folds chose a half-life
+    whose next Tuesday's error was 7 times the long memory's)."""
+    if cand.half_life_s == 0 or cand.half_life_s == incumbent.half_life_s:
+        return True
+    if cand not in tried or incumbent not in tried:
+        return False
+    mine, theirs = tried[cand].by_fold, tried[incumbent].by_fold
+    return all(a < b for a, b in zip(mine, theirs, strict=True))
 
 
 def _warm_start(cand: Structure, incumbent: Structure | None, mixture):
@@ -338,7 +396,8 @@ def _fold_error(cand: Structure, fold: _Fold, work: FitOptions, start=None) -> _
     its test day and the shifted copies of it."""
     opt = replace(work, time_floor_s=cand.time_floor_s, poisson_iter=cand.poisson_iter)
     k = min(cand.clusters, fold.train.w.size)
-    model, _, residual, mixture = fit_from(fold.train, cand.periods_s, k, opt, start)
+    train = replace(fold.train, half_life_s=cand.half_life_s)
+    model, _, residual, mixture = fit_from(train, cand.periods_s, k, opt, start)
     return _held_out(model, fold, residual, mixture)
 
 
@@ -398,6 +457,7 @@ def _combine(results: list[_FoldResult]) -> Score:
         float(np.sqrt(sum(r.sq for r in results) / bins)),
         float(sum(r.deviance for r in results) / bins),
         shifted,
+        tuple(r.deviance / max(1, r.bins) for r in results),
     )
 
 
@@ -551,7 +611,7 @@ def _summary(best, base, tried, folds, opt, stages) -> dict:
     out = {
         "tried_n": len(tried),
         "test_days": [day_name(f.test_day) for f in folds],
-        "stages": "".join(stage[0] for stage in stages),  # p(eriods) c(lusters) f(loor) p(oisson)
+        "stages": "".join(stage[0] for stage in stages),  # p(eriods) r(ecency) c(lusters) …
         "tried": rows,
         "chosen": best.label(),
         "why": why,
