@@ -5,8 +5,9 @@
 The seeded simulator (`ingest/sim.py`) watched 06:00-21:00 every day runs
 three weeks on its usual timetable; from the fourth Monday every flow comes
 `--shift-h` hours later. Each night the trainer's job is run as the service
-runs it (`trainer.jobs.fit_days` on the last `trainer.days` closed days, the
-structure selection on), and the model is asked about the next day. The
+runs it (`trainer.jobs.run`: fitted on the `trainer.days` closed days before
+the newest, compared on the newest and refitted with it; the structure
+selection on), and the model is asked about the next day. The
 error is the relative RMSD of the hourly site-wide counts over that day's
 watched hours against the simulator's expected counts (its truth, not a
 sample), in units of a watched week's mean hourly count (so the nearly
@@ -24,8 +25,8 @@ Printed per night after the change, beside each other:
 "Absorbed" from a night: `change` within `TOLERANCE` times `steady` on the
 next day of that night and of every later one, weekdays only (a nearly
 empty weekend day's error says whether the model has the week, not whether
-it followed the timetable). A night's model trains on the closed days before the
-newest (held out, as the service does), so night n has n - 1 new days.
+it followed the timetable). Night n's model has seen n new days (n - 1
+without the refit: `change, no refit`).
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ import numpy as np
 from whyte.core.settings import TrainerSettings
 from whyte.ingest.sim import BOUNDS, DAY_S, Simulator
 from whyte.query.model import WhyteModel
-from whyte.trainer.jobs import Job, TrainingDay, fit_days
+from whyte.trainer.jobs import Job, TrainingDay, run
 from whyte.trainer.options import STAGES, FitOptions
 from whyte.trainer.serve import plan_days
 
@@ -86,20 +87,28 @@ def hourly_error(model: WhyteModel, sim: Simulator, day: TrainingDay, scale: flo
 
 
 def nightly(
-    site: Site, night: int, options: FitOptions, window: int, scale: float, new_only: bool = False
+    site: Site,
+    night: int,
+    options: FitOptions,
+    window: int,
+    scale: float,
+    new_only: bool = False,
+    refit: bool = True,
 ):
     """The model of the `night`-th night after the change (the days up to CHANGE_DAY + night - 1
     closed) and its error on the next day, with the service's choice of days: the last
-    `window` closed days but the newest, held out (`plan_days`). `new_only`: the new
+    `window` closed days but the newest, held out (`plan_days`), compared on it and
+    refitted with it (`trainer.jobs.run`; `refit` False: not). `new_only`: the new
     timetable's days among them alone."""
     sim, days = site
     closed = [d.day for d in days[: CHANGE_DAY + night]]
-    names, _ = plan_days(closed, window)
+    names, held = plan_days(closed, window)
     train = [d for d in days if d.day in names]
     if new_only:
         train = [d for d in train if d.coverage[0][0] >= sim.timetable_from]
-    job = Job(train, None, BOUNDS, "", "UTC", options, version=night)
-    model = fit_days(train, job)
+    holdout = next(d for d in days if d.day == held)
+    job = Job(train, holdout, BOUNDS, "", "UTC", options, version=night, refit=refit)
+    model = run(job).model  # no current model: it passes, and is refitted with the holdout
     chosen = model.metadata.get("selection", {}).get("chosen", "-")
     return hourly_error(model, sim, days[CHANGE_DAY + night], scale), chosen
 
@@ -130,8 +139,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(
         f"{'night':>5} {'next day':>8} {'new days':>8} | {'change':>7} {'steady':>7} "
-        f"{'new only':>8} | {'change, no recency':>18} {'steady, no recency':>18} | chosen: "
-        "change; no recency"
+        f"{'new only':>8} {'change, no refit':>16} | {'change, no recency':>18} "
+        f"{'steady, no recency':>18} | chosen: change; no recency"
     )
     rows, weekdays = [], []
     started = time.perf_counter()
@@ -139,14 +148,16 @@ def main(argv: list[str] | None = None) -> int:
         err, chosen = nightly(change, night, default, window, scale)
         err_steady, _ = nightly(still, night, default, window, scale)
         fresh = nightly(change, night, default, window, scale, True)[0] if night >= 2 else None
+        unrefitted = nightly(change, night, default, window, scale, refit=False)[0]
         old_err, old_chosen = nightly(change, night, before, window, scale)
         old_steady, _ = nightly(still, night, before, window, scale)
         rows.append((err, err_steady, old_err, old_steady))
         name = time.strftime("%a", time.gmtime(change[1][CHANGE_DAY + night].coverage[0][0]))
         weekdays.append(name not in ("Sat", "Sun"))
-        shown = "-" if fresh is None else f"{fresh:.3f}"
         print(
-            f"{night:>5} {name:>8} {night - 1:>8} | {err:>7.3f} {err_steady:>7.3f} {shown:>8} | "
+            f"{night:>5} {name:>8} {night:>8} | {err:>7.3f} {err_steady:>7.3f} "
+            f"{'-' if fresh is None else f'{fresh:.3f}':>8} "
+            f"{unrefitted:>16.3f} | "
             f"{old_err:>18.3f} {old_steady:>18.3f} | {chosen}; {old_chosen}",
             flush=True,
         )

@@ -616,8 +616,8 @@ class TrainerSettings(Section):
     )
     days: int = setting(
         14,
-        "Train on the last N closed days (the most recent one is held out "
-        "to score the new model against the current one).",
+        "Train on the N closed days before the newest, score that model and the "
+        "current one on the newest, and publish it refitted with the newest too.",
         POSITIVE,
     )
     on_day_closed: bool = setting(

@@ -90,7 +90,10 @@ def test_a_replay_yields_a_snapshot_that_a_separate_peer_evaluates_like_the_trai
     expected = archived.density(x, y, t)
     assert np.max(expected) > 0
     np.testing.assert_array_equal(model.density(x, y, t), expected)
-    assert entry["train_days"] in (["2026-03-02"], ["2026-03-02", "2026-03-03"])
+    # the first closed days; once compared on the newest, refitted with it
+    assert entry["train_days"][0] == "2026-03-02"
+    assert entry["train_days"] == sorted(set(entry["train_days"]))
+    assert entry["train_days"][: len(entry["validated_days"])] == entry["validated_days"]
     assert len(archived.periods_) >= 1
     # and from a terminal: whyte-query against the router
     info = subprocess.run(

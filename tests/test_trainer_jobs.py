@@ -88,7 +88,9 @@ def test_a_day_that_closes_late_triggers_a_retrain_that_includes_it(tmp_path, ca
     try:
         assert "(closed late: 2026-03-03)" in capsys.readouterr().err
         outcome = wait_for_fit(trainer)
-        assert outcome.metrics["train_days"] == ["2026-03-02", "2026-03-03"]
+        assert outcome.metrics["validated_days"] == ["2026-03-02", "2026-03-03"]
+        assert outcome.metrics["train_days"] == ["2026-03-02", "2026-03-03", "2026-03-04"]
+        assert outcome.metrics["current_saw_holdout"]  # v1 was refitted with 2026-03-04
         assert (
             snapshot.loads(outcome.snapshot).metadata["train_days"] == outcome.metrics["train_days"]
         )
@@ -132,7 +134,9 @@ def test_new_and_current_models_are_scored_on_a_day_neither_saw():
     assert first.publish and first.metrics["train_days"] == [days[0].day]
     assert snapshot.loads(first.snapshot).metadata["trained_through"] == days[0].day
     second = run(job(days[:2], holdout=days[2], current=first.snapshot, version=2))
-    assert second.metrics["train_days"] == [days[0].day, days[1].day]
+    assert second.metrics["validated_days"] == [days[0].day, days[1].day]
+    published = [days[0].day, days[1].day] + [days[2].day] * second.publish
+    assert second.metrics["train_days"] == published  # refitted with the day once it passed
     assert second.metrics["holdout_day"] == days[2].day
     assert second.metrics["holdout_rmsd"] > 0 and second.metrics["current_holdout_rmsd"] > 0
     assert second.publish == (
@@ -143,13 +147,30 @@ def test_new_and_current_models_are_scored_on_a_day_neither_saw():
 
 def test_a_model_worse_on_the_holdout_day_is_not_published():
     days = simulated_days(3)
-    oracle = run(job(days[2:3]))  # fitted on the holdout day itself: hard to beat
+    # fitted on the holdout day's detections under another day's name: hard to beat, and
+    # not a model that trained on the holdout day (that one would not be compared at all)
+    twin = TrainingDay("2026-03-01", days[2].t, days[2].x, days[2].y, days[2].coverage)
+    oracle = run(job([twin]))
     thin = TrainingDay(
         days[0].day, days[0].t[::50], days[0].x[::50], days[0].y[::50], days[0].coverage
     )
     outcome = run(job([thin], holdout=days[2], current=oracle.snapshot, version=2))
     assert outcome.metrics["holdout_rmsd"] > outcome.metrics["current_holdout_rmsd"]
     assert not outcome.publish
+    assert outcome.metrics["train_days"] == [thin.day]  # no refit for a model not published
+
+
+def test_a_published_model_is_refitted_with_the_holdout_day():
+    days = simulated_days(3)
+    outcome = run(job(days[:2], holdout=days[2]))
+    assert outcome.publish
+    meta = snapshot.loads(outcome.snapshot).metadata
+    assert meta["train_days"] == [d.day for d in days] and meta["trained_through"] == days[2].day
+    assert meta["holdout"] == days[2].day  # the comparison's day, scored before the refit
+    assert holdout_rmsd(outcome.model, days[2], BOUNDS) < outcome.metrics["holdout_rmsd"]
+    unrefitted = run(job(days[:2], holdout=days[2], refit=False))
+    assert unrefitted.metrics["train_days"] == [days[0].day, days[1].day]
+    assert unrefitted.metrics["holdout_rmsd"] == outcome.metrics["holdout_rmsd"]
 
 
 def test_holdout_rmsd_is_lower_for_a_model_of_the_same_rhythm_than_for_an_empty_guess():

@@ -70,11 +70,12 @@ def test_run_once_fits_the_closed_days_and_writes_a_snapshot(tmp_path):
     assert done.returncode == 0, done.stderr
     summary = json.loads(done.stdout)
     assert summary["version"] == 1 and not summary["published"]
-    assert summary["train_days"] == ["2026-03-02", "2026-03-03"]
-    assert summary["holdout_day"] == "2026-03-04"
+    assert summary["validated_days"] == ["2026-03-02", "2026-03-03"]
+    assert summary["holdout_day"] == "2026-03-04"  # compared on it, then refitted with it
+    assert summary["train_days"] == ["2026-03-02", "2026-03-03", "2026-03-04"]
     assert "training on 2 day(s)" in done.stderr and "period" in done.stderr  # progress lines
     model = snapshot.loads((tmp_path / "model.whyte").read_bytes())
-    assert model.metadata["trained_through"] == "2026-03-03"
+    assert model.metadata["trained_through"] == "2026-03-04"
     # the config's site, area and zone, and the hours the two days were watched
     meta = model.metadata
     assert (meta["site"], meta["area"], meta["tz"]) == ("site1", "main", "UTC")

@@ -38,7 +38,8 @@ class TrainingDay:
 
 @dataclass(frozen=True)
 class Job:
-    """Fit on `train`; score it and the current model on `holdout`, which neither saw."""
+    """Fit on `train`; score it and the current model on `holdout`, which neither saw; if
+    it passes, refit on `train` and `holdout` (`refit`)."""
 
     train: Sequence[TrainingDay]
     holdout: TrainingDay | None  # the most recent closed day
@@ -52,6 +53,7 @@ class Job:
     tolerance: float = 0.0  # relative slack on the holdout RMSD
     site: str = ""  # recorded in the snapshot (empty: not recorded)
     area: str = ""
+    refit: bool = True  # publish a model refitted with the holdout day, once it has passed
 
 
 @dataclass
@@ -64,37 +66,47 @@ class Outcome:
 
 
 def run(job: Job, progress: Callable[[str], None] | None = None) -> Outcome:
-    """Fit on the training days, score new and current on the holdout day, decide.
+    """Fit on the training days, score new and current on the holdout day, decide; publish
+    the new model refitted with the holdout day too (`job.refit`).
 
     The holdout day is the most recent closed day: the current model was
     trained before it closed and the new one is trained without it, so both
-    are scored on a day neither saw (the published model lags one day; that
-    is the price of an honest comparison).
+    are scored on a day neither saw. Once the new model has passed, the same
+    fit is run again with that day included: the comparison judged the
+    procedure on the newest day, and the newest day is the one a changed
+    timetable shows first (without the refit the published model lags a day).
     """
     started = time.perf_counter()
     model = fit_days(job.train, job, progress)
-    t, _, _, spans = _concatenate(job.train)
-    metrics: dict = {
-        "train_days": [d.day for d in job.train],
-        "train_detections": int(t.size),
-        "fit_s": round(time.perf_counter() - started, 3),
-    }
+    metrics: dict = {"validated_days": [d.day for d in job.train]}
     current = _load_current(job.current)
     if job.holdout is not None and len(job.holdout):
         metrics.update(
             holdout_day=job.holdout.day, holdout_rmsd=holdout_rmsd(model, job.holdout, job.bounds)
         )
-        if current is not None:
+        if current is not None and job.holdout.day in current.metadata.get("train_days", ()):
+            metrics["current_saw_holdout"] = True  # refitted with it: no honest comparison
+        elif current is not None:
             metrics["current_holdout_rmsd"] = holdout_rmsd(current, job.holdout, job.bounds)
     publish, reason = decide(metrics, current is not None, job.policy, job.tolerance)
+    days = list(job.train)
+    if publish and job.refit and "holdout_day" in metrics:
+        days.append(job.holdout)
+        model = fit_days(days, job, progress)
+    t, _, _, spans = _concatenate(days)
+    metrics.update(
+        train_days=[d.day for d in days],
+        train_detections=int(t.size),
+        fit_s=round(time.perf_counter() - started, 3),
+    )
     data = snapshot.dumps(
         model,
         job.version,
         **coverage_metadata(t, spans, job.tz, job.closed_hours, job.site, job.area),
-        trained_through=job.train[-1].day,
-        train_days=[d.day for d in job.train],  # a day that closes late is new to this model
+        trained_through=days[-1].day,
+        train_days=metrics["train_days"],  # a day that closes late is new to this model
         holdout=metrics.get("holdout_day"),
-        holdout_rmsd=metrics.get("holdout_rmsd"),
+        holdout_rmsd=metrics.get("holdout_rmsd"),  # of the fit without the holdout day
     )
     metrics["snapshot_check_max_diff"] = snapshot_difference(
         model, data, job.bounds, (float(t.min()), float(t.max()))
@@ -166,6 +178,8 @@ def decide(metrics: dict, has_current: bool, policy: str, tolerance: float) -> t
     if policy == "always":
         return True, "policy: always publish"
     new, old = metrics.get("holdout_rmsd"), metrics.get("current_holdout_rmsd")
+    if metrics.get("current_saw_holdout"):  # a day closed late, no newer one since
+        return True, f"the current model trained on {metrics['holdout_day']}: nothing to compare on"
     if new is None or old is None:
         return True, "no holdout day to compare on"
     if new <= old * (1.0 + tolerance):

@@ -237,14 +237,13 @@ class Trainer:
     def _nothing_new(self, closed: list[str], train: list[str], holdout: str | None) -> str:
         """Why a fit on `train` would learn nothing new ("" when it would)."""
         version = self.latest[0] if self.latest else None
-        if self.latest_train_days is not None:
-            trained = set(train) <= self.latest_train_days  # e.g. a restart
+        newest = holdout or train[-1]  # a fit that passes is refitted with its holdout day
+        if self.latest_train_days is not None:  # e.g. a restart
+            trained = {*train, newest} <= self.latest_train_days
         else:  # a snapshot from before train_days were recorded: its last day decides
-            trained = train[-1] == self.latest_trained_through
+            trained = newest == self.latest_trained_through
         if trained:
-            return f"v{version} already trained through {train[-1]}" + (
-                f"; {holdout} is held out to score the next fit" if holdout else ""
-            )
+            return f"v{version} already trained through {newest}"
         new = set(closed) - self.handled
         if self.handled and not new & {*train, holdout}:
             return (
