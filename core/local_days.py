@@ -25,7 +25,7 @@ import numpy as np
 
 from whyte.core.timeparse import site_zone
 
-__all__ = ["LocalDays", "OffsetTable", "WallClock"]
+__all__ = ["LocalDays", "OffsetTable", "WallClock", "weekday_of"]
 
 ONE_DAY = timedelta(days=1)
 DAY_S = 86_400.0
@@ -232,6 +232,12 @@ class WallClock:
             else:
                 lo = mid
         return float(hi)
+
+
+def weekday_of(wall: np.ndarray) -> np.ndarray:
+    """Weekday (0 = Monday) of wall-clock seconds (`WallClock.local`); 1970-01-01 was a
+    Thursday."""
+    return (np.floor(np.asarray(wall, dtype=float) / DAY_S).astype(np.int64) + 3) % 7
 
 
 def _finite_span(t: np.ndarray) -> tuple[float, float] | None:

@@ -27,7 +27,7 @@ from functools import cached_property
 
 import numpy as np
 
-from whyte.core.local_days import LocalDays, WallClock
+from whyte.core.local_days import LocalDays, WallClock, weekday_of
 
 DAY_S = 86_400.0
 WEEK_S = 7 * DAY_S
@@ -129,8 +129,7 @@ class Simulator:
         local = WallClock(self.tz).local(t)
         days = np.floor(local / DAY_S)
         hour = (local - days * DAY_S) / 3600.0
-        weekday = (days.astype(np.int64) + 3) % 7  # 1970-01-01 was a Thursday
-        return hour, weekday
+        return hour, weekday_of(local)
 
     def temporal_rate(self, t: np.ndarray) -> np.ndarray:
         """Expected detections per hour of each flow at times t, shape (flows, n)."""

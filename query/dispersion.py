@@ -29,10 +29,8 @@ __all__ = ["MAX_DISPERSION", "DispersionTable", "check_dispersion"]
 
 def check_dispersion(dispersion: Any) -> float:
     """A dispersion as a float, refused unless finite and >= 0."""
-    if isinstance(dispersion, bool) or not isinstance(dispersion, int | float | np.floating):
-        raise ValueError(f"dispersion must be a number, got {dispersion!r}")
-    alpha = float(dispersion)
-    if not (math.isfinite(alpha) and 0 <= alpha <= MAX_DISPERSION):
+    alpha = _number(dispersion, "dispersion")
+    if not 0 <= alpha <= MAX_DISPERSION:
         raise ValueError(f"dispersion must be in [0, {MAX_DISPERSION:g}], got {dispersion!r}")
     return alpha
 

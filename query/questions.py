@@ -40,10 +40,9 @@ from typing import Any
 import numpy as np
 
 from whyte.query.coverage import Exposure, WeekCoverage
-from whyte.query.dispersion import MAX_DISPERSION, DispersionTable, check_dispersion
+from whyte.query.dispersion import DispersionTable, check_dispersion
 
 __all__ = [
-    "MAX_DISPERSION",
     "QUANTITIES",
     "BestTimes",
     "Count",

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from model_helpers import BOUNDS, DAY_S, MONDAY
 
+from whyte.core.local_days import weekday_of
 from whyte.ingest.sim import FLOWS, FRIDAY, FRIDAY_FLOWS, Simulator
 from whyte.trainer.clustering import prepare
 from whyte.trainer.domain import Domain
@@ -159,7 +160,7 @@ def test_recency_halves_a_days_weight_and_keeps_each_weekdays_share_with_the_wee
     end = domain.span[1]
     assert weighted.recency(np.array([end - DAY_S, end - 2 * DAY_S])) == pytest.approx([0.5, 0.25])
     weekly = weighted.recency(data.tc, weekly=True)
-    weekday = (np.floor(data.tc_wall / DAY_S).astype(int) + 3) % 7
+    weekday = weekday_of(data.tc_wall)
     for day in np.unique(weekday):
         on = weekday == day
         assert np.sum(data.frac[on] * weekly[on]) == pytest.approx(np.sum(data.frac[on]))

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from whyte.core.local_days import weekday_of
 from whyte.query.disc import disc_covariance, disc_stencil
 from whyte.query.model import WhyteModel, project_time
 from whyte.trainer.domain import DAY_S, Domain
@@ -64,11 +65,11 @@ class FitData:
         if not weekly:
             return weights
         per_bin = np.exp2(-(self.domain.span[1] - self.tc) / self.half_life_s)
-        day_of_bin = _weekday(self.tc_wall)
+        day_of_bin = weekday_of(self.tc_wall)
         exposure = np.bincount(day_of_bin, weights=self.frac, minlength=7)
         weighted = np.bincount(day_of_bin, weights=self.frac * per_bin, minlength=7)
         mean = np.where(exposure > 0, weighted / np.maximum(exposure, 1e-300), 1.0)
-        return weights / mean[_weekday(self.domain.wall_clock.local(t))]
+        return weights / mean[weekday_of(self.domain.wall_clock.local(t))]
 
 
 def prepare(t, x, y, w, domain: Domain, opt: FitOptions) -> FitData:
@@ -112,7 +113,7 @@ def fit_from(
     a mixture of k components fitted on a prefix of these periods (em.extend), in place of
     the `n_init` seeded starts."""
     z = np.column_stack([data.x, data.y, project_time(data.t_wall, periods)])
-    em_w = data.w * data.recency(data.t, weekly=bool(periods) and max(periods) > DAY_S)
+    em_w = data.w * data.recency(data.t, weekly=has_week(periods))
     d = z.shape[1]
     extra = np.zeros((d, d))
     extra[0, 0] = extra[1, 1] = disc_covariance(opt.disc_diameter_m)
@@ -193,8 +194,7 @@ def _domain_points(data: FitData, periods) -> tuple[np.ndarray, np.ndarray]:
     zb = np.column_stack(
         [np.tile(xs, k), np.tile(ys, k), project_time(np.repeat(data.tc_wall, xs.size), periods)]
     )
-    weekly = bool(periods) and max(periods) > DAY_S
-    return zb, np.repeat(data.frac * data.recency(data.tc, weekly), xs.size)
+    return zb, np.repeat(data.frac * data.recency(data.tc, has_week(periods)), xs.size)
 
 
 def _assemble(data: FitData, z, mix, periods, extra, opt: FitOptions, given=None):
@@ -272,9 +272,10 @@ def with_layer(model: WhyteModel, data: FitData, prior: float) -> WhyteModel:
     return model.with_spatial(layer)
 
 
-def _weekday(wall: np.ndarray) -> np.ndarray:
-    """Weekday (0 = Monday) of wall-clock seconds."""
-    return ((np.floor(wall / DAY_S).astype(np.int64) + 3) % 7).astype(np.int64)
+def has_week(periods) -> bool:
+    """True if the periods reach beyond a day: the model tells weekdays apart (recency then
+    keeps each weekday's share, `FitData.recency`)."""
+    return bool(periods) and max(periods) > DAY_S
 
 
 def _histogram(t, x, y, w, tc, xe, ye, opt: FitOptions) -> np.ndarray:
