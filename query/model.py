@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from whyte.core.local_days import WallClock
+from whyte.query.levels import WeekdayLevels
 from whyte.query.spatial import SpatialLayer
 from whyte.query.watch import DailyWatch
 
@@ -58,6 +59,7 @@ class WhyteModel:
     watch : optional hours of day the training watched, and the fallback just outside
         them (query/watch.py); None: the mixture alone everywhere.
     clock_tz : IANA zone whose wall-clock time the circles keep; None: UTC seconds.
+    levels : optional factor per weekday over the mixture (query/levels.py); None: none.
 
     Attributes
     ----------
@@ -77,6 +79,7 @@ class WhyteModel:
         spatial: SpatialLayer | None = None,
         watch: DailyWatch | None = None,
         clock_tz: str | None = None,
+        levels: WeekdayLevels | None = None,
     ) -> None:
         periods = _frozen(periods_s, 1, "periods_s")
         # Means, covariances and weights are held at float32 precision (as
@@ -112,6 +115,7 @@ class WhyteModel:
         self.metadata = dict(metadata or {})
         self.spatial = _checked(spatial, SpatialLayer, "spatial")
         self.watch = _checked(watch, DailyWatch, "watch")
+        self.levels = _checked(levels, WeekdayLevels, "levels")
         self.clock_tz = None if clock_tz is None else str(clock_tz)
         self._clock = None if clock_tz is None else WallClock(clock_tz)
         self._prepare()
@@ -133,6 +137,12 @@ class WhyteModel:
         """The same model with another daily watch (None: no fallback outside it)."""
         other = copy.copy(self)
         other.watch = _checked(watch, DailyWatch, "watch")
+        return other
+
+    def with_levels(self, levels: WeekdayLevels | None) -> WhyteModel:
+        """The same mixture with other weekday levels (None: every day at the mixture's)."""
+        other = copy.copy(self)
+        other.levels = _checked(levels, WeekdayLevels, "levels")
         return other
 
     # -- shape ----------------------------------------------------------------
@@ -217,6 +227,8 @@ class WhyteModel:
             total += self.alphas_[j] * np.exp(-0.5 * maha)
         if self.spatial is not None:
             total *= self.spatial.at(x, y)
+        if self.levels is not None:
+            total *= self.levels.at(self.model_time(t))
         return total
 
     # -- grids (factorised) ---------------------------------------------------
@@ -241,6 +253,8 @@ class WhyteModel:
             out[lo : lo + step] = self._grid_density_chunk(xc, yc, tc[lo : lo + step])
         if self.spatial is not None:
             out *= self.spatial.on_grid(xc, yc)
+        if self.levels is not None:
+            out *= self.levels.at(self.model_time(tc))[:, None, None]
         return out
 
     def component_grid(self, xc, yc, tc) -> np.ndarray:

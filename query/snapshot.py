@@ -23,7 +23,9 @@ Layout (msgpack map, string keys)::
      # optional in format 2: the hours of day the training watched (query/watch.py)
      "hold": {"bin": bin_s, "bits": <packed bits>},
      # format 3, optional: the zone whose wall-clock time the model keeps
-     "clock": IANA zone}
+     "clock": IANA zone,
+     # format 4: a level per weekday over the mixture (query/levels.py)
+     "wk": [7 numbers, Monday first]}
 
 Format 2 adds the coverage fields; they come from, and load back into, the
 metadata keys ``site``, ``area``, ``tz``, ``training_span`` and ``week`` (the
@@ -45,6 +47,12 @@ wall-clock seconds of that zone (`WhyteModel.clock_tz`); without one it
 projects UTC seconds. Formats 1 and 2 were all fitted on UTC seconds, so
 they load with no clock whatever their ``tz`` says, and answer as before.
 
+Format 4 is format 3 with weekday levels (``wk``), and only a model that has
+them is written as format 4: a build that predates them refuses the
+snapshot ("format version 4 is not supported") instead of answering every
+weekday at the mixture's level without a word; a model without levels stays
+format 3, readable by every robot that reads format 3.
+
 The crc32 covers the body bytes, so any flipped bit is caught before the body
 is parsed. Only upper triangles of the covariances are stored (a 3-cluster,
 2-period model is about 0.7 KiB with its metadata). Arrays round-trip
@@ -65,12 +73,14 @@ from whyte.core.errors import SnapshotError
 from whyte.core.timeparse import site_zone
 from whyte.query.coverage import WeekCoverage
 from whyte.query.dispersion import DispersionTable, check_dispersion
+from whyte.query.levels import WeekdayLevels
 from whyte.query.model import WhyteModel
 from whyte.query.spatial import SpatialLayer
 from whyte.query.watch import DailyWatch
 
-FORMAT_VERSION = 3
-READABLE_VERSIONS = (1, 2, 3)
+FORMAT_VERSION = 3  # of a model without weekday levels
+LEVELS_FORMAT = 4  # of a model with them
+READABLE_VERSIONS = (1, 2, 3, 4)
 SNAPSHOT_SCHEMA = "whyte/snapshot/3"  # the zenoh encoding schema of a published snapshot
 MAX_SNAPSHOT_BYTES = 1 << 20  # unpack bound: a model is a few KiB
 MAX_VERSION = (1 << 53) - 1  # versions count retrains; beyond this a JSON reader loses digits
@@ -106,12 +116,18 @@ def dumps(model: WhyteModel, version: int, **meta: Any) -> bytes:
         body["hold"] = model.watch.to_plain()
     if model.clock_tz is not None:
         body["clock"] = model.clock_tz
+    if model.levels is not None:
+        body["wk"] = model.levels.to_plain()
     try:
         body_bytes = msgpack.packb(body, use_bin_type=True)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"snapshot metadata must be plain msgpack values: {exc}") from None
     return msgpack.packb(
-        {"whyte": FORMAT_VERSION, "body": body_bytes, "crc32": zlib.crc32(body_bytes)},
+        {
+            "whyte": FORMAT_VERSION if model.levels is None else LEVELS_FORMAT,
+            "body": body_bytes,
+            "crc32": zlib.crc32(body_bytes),
+        },
         use_bin_type=True,
     )
 
@@ -137,7 +153,8 @@ def loads(data: bytes, max_bytes: int = MAX_SNAPSHOT_BYTES) -> WhyteModel:
         raise SnapshotError("snapshot checksum mismatch: the data is corrupt")
     body = _unpack(body_bytes, "snapshot body")
     try:
-        return _model(body, clock_tz=_clock(body) if outer["whyte"] >= 3 else None)
+        model = _model(body, clock_tz=_clock(body) if outer["whyte"] >= 3 else None)
+        return model.with_levels(_levels(body, outer["whyte"]))
     except (KeyError, TypeError, ValueError) as exc:
         raise SnapshotError(f"snapshot body is malformed: {exc}") from None
 
@@ -187,6 +204,17 @@ def _clock(body: dict) -> str | None:
         raise ValueError("field 'clock' must be a non-empty string")
     _check_zone(clock)
     return clock
+
+
+def _levels(body: dict, fmt: int) -> WeekdayLevels | None:
+    """The weekday levels: in format 4, and only there (a format-3 reader would drop them)."""
+    if fmt < LEVELS_FORMAT:
+        if "wk" in body:
+            raise ValueError(f"weekday levels ('wk') need format {LEVELS_FORMAT}, not {fmt}")
+        return None
+    if "wk" not in body:
+        raise ValueError(f"a format-{LEVELS_FORMAT} snapshot must have its weekday levels ('wk')")
+    return WeekdayLevels.from_plain(body["wk"])
 
 
 def _model(body: dict, clock_tz: str | None) -> WhyteModel:

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from model_helpers import BOUNDS, random_model, sim_sample
 
-from whyte.query.snapshot import FORMAT_VERSION, SnapshotError, dumps, loads
+from whyte.query.snapshot import READABLE_VERSIONS, SnapshotError, dumps, loads
 from whyte.trainer.domain import Domain
 from whyte.trainer.fit import FitOptions, fit
 
@@ -69,7 +69,7 @@ def test_corruption_wrong_version_and_garbage_raise_snapshot_errors(fitted):
     with pytest.raises(SnapshotError, match=r"checksum|msgpack|malformed"):
         loads(bytes(flipped))
     with pytest.raises(SnapshotError, match="format version"):
-        loads(_tamper(data, whyte=FORMAT_VERSION + 1))
+        loads(_tamper(data, whyte=max(READABLE_VERSIONS) + 1))
     with pytest.raises(SnapshotError, match="checksum"):
         loads(_tamper(data, crc32=zlib.crc32(b"other")))
     with pytest.raises(SnapshotError, match="msgpack"):

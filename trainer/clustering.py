@@ -16,6 +16,7 @@ import numpy as np
 
 from whyte.core.local_days import weekday_of
 from whyte.query.disc import disc_covariance, disc_stencil
+from whyte.query.levels import WeekdayLevels
 from whyte.query.model import WhyteModel, project_time
 from whyte.trainer.domain import DAY_S, Domain
 from whyte.trainer.em import Mixture, extend, fit_mixture, poisson_refine, posteriors, refine
@@ -270,6 +271,27 @@ def with_layer(model: WhyteModel, data: FitData, prior: float) -> WhyteModel:
     origin = (data.domain.bounds[0], data.domain.bounds[2])  # the cell grid's corner
     layer = fit_layer(observed, predicted, data.inside, origin, model.cell_m, prior)
     return model.with_spatial(layer)
+
+
+LEVEL_PRIOR = 30.0  # detections: a weekday seen this little stays near the mixture's level
+
+
+def with_levels(model: WhyteModel, data: FitData) -> WhyteModel:
+    """The model with a level per weekday fitted on the data's watch (query/levels.py).
+
+    With the observed counts y_d and the mixture's predicted counts μ_d over
+    the watched bins of weekday d and a Gamma(a, a) prior on the level (mean
+    1: the mixture is right unless the data say otherwise), the posterior
+    mean is (y_d + a) / (μ_d + a); a weekday never watched keeps 1.
+    """
+    day = weekday_of(data.tc_wall)
+    observed = np.bincount(day, weights=np.sum(data.hist * data.inside, axis=(1, 2)), minlength=7)
+    mixture = model.with_levels(None).with_spatial(None)
+    predicted = np.bincount(
+        day, weights=np.sum(predicted_histogram(mixture, data), axis=(1, 2)), minlength=7
+    )
+    levels = (observed + LEVEL_PRIOR) / (predicted + LEVEL_PRIOR)
+    return model.with_levels(WeekdayLevels(levels))
 
 
 def has_week(periods) -> bool:

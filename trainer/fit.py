@@ -30,7 +30,14 @@ from threadpoolctl import threadpool_limits
 
 from whyte.query.model import WhyteModel, check_unix_seconds
 from whyte.query.watch import WATCH_BIN_S, DailyWatch
-from whyte.trainer.clustering import FitData, fit_from, predicted_histogram, prepare, with_layer
+from whyte.trainer.clustering import (
+    FitData,
+    fit_from,
+    predicted_histogram,
+    prepare,
+    with_layer,
+    with_levels,
+)
 from whyte.trainer.domain import DAY_S, Domain, merge_spans, near_mask
 from whyte.trainer.em import Mixture
 from whyte.trainer.options import FitOptions
@@ -75,6 +82,8 @@ def _fit(t, x, y, weights, domain, opt: FitOptions, progress: Progress) -> Whyte
     if k is None:
         k, selection = choose_clusters(t, x, y, w, domain, opt, progress)
     model = search(data, int(k), opt, progress, start)
+    if opt.weekday_levels:
+        model = with_levels(model, data)
     if opt.spatial_prior > 0:
         model = with_layer(model, data, opt.spatial_prior)
     watched = data.domain.wall_clock.local(data.domain.counted)  # hours of the site's day

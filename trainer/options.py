@@ -16,7 +16,8 @@ from whyte.query.disc import DEFAULT_POINTS
 from whyte.trainer.em import INITS
 
 _MODEL = ModelSettings()  # the `[model]` defaults: one source for the settings and the fit
-STAGES = ("periods", "recency", "clusters", "floor", "poisson", "spatial")  # what it may vary
+# what the selection may vary, in this order
+STAGES = ("periods", "recency", "clusters", "levels", "floor", "poisson", "spatial")
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,7 @@ class FitOptions:
     time_floor_s: float = 0.0  # temporal smoothing floor: least spread of a kernel in time, s
     spatial_prior: float = 0.0  # >0: a per-cell spatial layer of this Gamma prior (spatial.py)
     half_life_s: float = 0.0  # >0: the kernels' fit weighs older days 2^(-age / this)
+    weekday_levels: bool = False  # a level per weekday over the mixture (query/levels.py)
     shift_folds_s: tuple[float, ...] = (3600.0, -3600.0)  # the selection's shifted test days
     select: bool = _MODEL.select  # choose the structure by forward validation (select.py)
     select_budget_s: float = _MODEL.select_budget_s  # wall-time bound of that search

@@ -1,4 +1,4 @@
-"""Structure selection by forward validation: clusters, periods, smoothing, Poisson refinement.
+"""Structure selection by forward validation: periods, recency, clusters, levels, smoothing, ….
 
 The training fit cannot choose the model's structure: two days 48 h apart
 fit a 22.4 h period as well as 24 h, and a week later its phase is wrong.
@@ -23,14 +23,17 @@ the incumbent of the last:
    weekday keeping its share), when the newest fold's training days span a
    week; its α still count every day alike, so volumes are not forgotten;
 3. clusters: `CLUSTERS` besides the incumbent's;
-4. a temporal smoothing floor of `FLOOR_S` (no kernel narrower in time),
+4. weekday levels (query/levels.py: how many people each weekday, the
+   mixture keeping where and when), when the newest fold's training days
+   span a week; laid on the incumbent's fitted mixture on each fold;
+5. a temporal smoothing floor of `FLOOR_S` (no kernel narrower in time),
    switched on (or off, if the first period came with it: the first period
    step offers each period with and without the floor, as the floor acts
    on periods only);
-5. Poisson refinement (`POISSON_ITER` iterations, em.py), not with recency:
+6. Poisson refinement (`POISSON_ITER` iterations, em.py), not with recency:
    it fits kernels and levels on one likelihood, so the levels would follow
    the newest days too;
-6. a per-cell spatial layer under the mixture (trainer/spatial.py) of each
+7. a per-cell spatial layer under the mixture (trainer/spatial.py) of each
    prior strength in `SPATIAL_PRIORS`, laid on the incumbent's fitted
    model on each fold (no refit: the layer only redraws space).
 
@@ -38,9 +41,11 @@ Each test day is also scored moved by each of `shift_folds_s` (default one
 hour earlier and later: a crowd that arrives an hour early or late, as
 after a timetable change). A challenger must win in season as before, and
 must not raise the blended deviance, in which the shifted days weigh
-`SHIFT_WEIGHT`: a sharper structure whose small in-season gain is bought
-with a larger loss an hour out is turned down, and in-season accuracy is
-never traded away for robustness (the shifted days veto, they never buy).
+`SHIFT_WEIGHT`, unless it wins the in-season deviance by `VETO_BELOW` or
+more: a sharper structure whose small in-season gain is bought with a
+larger loss an hour out is turned down, and in-season accuracy is never
+traded away for robustness (the shifted days veto near-ties, they never
+buy).
 
 A candidate whose parameters would take more than `PARAM_BYTES` in the
 snapshot (8 clusters with 3 periods: 1,440 B) is not tried: without a
@@ -71,7 +76,14 @@ import numpy as np
 
 from whyte.query.model import WhyteModel
 from whyte.query.watch import WATCH_BIN_S, DailyWatch
-from whyte.trainer.clustering import FitData, fit_from, predicted_histogram, prepare, with_layer
+from whyte.trainer.clustering import (
+    FitData,
+    fit_from,
+    predicted_histogram,
+    prepare,
+    with_layer,
+    with_levels,
+)
 from whyte.trainer.dispersion import measured_dispersion, raw_counts
 from whyte.trainer.domain import DAY_S, Domain
 from whyte.trainer.em import Mixture, resized
@@ -86,6 +98,7 @@ FLOOR_S = 3600.0
 HALF_LIVES_S = (DAY_S, 2 * DAY_S, 4 * DAY_S)  # recency weighting: the newest days count more
 SPATIAL_PRIORS = (3.0, 30.0)  # Gamma prior strengths of the spatial layer, in detections
 SHIFT_WEIGHT = 0.2  # the shifted days' share of the blended deviance: a guard, not the goal
+VETO_BELOW = 0.05  # the shifted days veto an in-season deviance gain below this share only
 POISSON_ITER = 10
 MAX_FOLDS = 2
 RMSD_SLACK = 0.02
@@ -108,6 +121,7 @@ class Structure:
     poisson_iter: int = 0
     spatial_prior: float = 0.0  # 0: no spatial layer
     half_life_s: float = 0.0  # 0: every training day weighs the same
+    weekday_levels: bool = False  # a level per weekday over the mixture (query/levels.py)
 
     def param_bytes(self) -> int:
         """Snapshot bytes of the parameters: float32 means, covariance triangles, weights."""
@@ -122,6 +136,8 @@ class Structure:
             text += f" f{self.time_floor_s / 3600:.3g}h"
         if self.half_life_s > 0:
             text += f" h{self.half_life_s / DAY_S:g}d"
+        if self.weekday_levels:
+            text += " w"
         if self.poisson_iter > 0:
             text += f" p{self.poisson_iter}"
         if self.spatial_prior > 0:
@@ -146,11 +162,14 @@ class Score:
 
     def beats(self, other: Score) -> bool:
         """The in-season rule (deviance not higher, RMSD within `RMSD_SLACK`, a gain of
-        `MIN_GAIN`), and no higher blended deviance: the shifted days can veto, never buy."""
+        `MIN_GAIN`), and, for an in-season gain under `VETO_BELOW`, no higher blended
+        deviance: the shifted days can veto a near-tie, never buy, and never cost a clear
+        in-season gain (measured: after a timetable change the veto kept a 1 h floor that
+        the newest days had outgrown, 18 % worse in season)."""
         r = self.rmsd / max(other.rmsd, 1e-300)
         d = self.deviance / max(other.deviance, 1e-300)
         in_season = d <= 1.0 and r <= 1.0 + RMSD_SLACK and math.sqrt(r * d) < 1.0 - MIN_GAIN
-        return in_season and self.blend <= other.blend
+        return in_season and (d <= 1.0 - VETO_BELOW or self.blend <= other.blend)
 
 
 @dataclass
@@ -229,6 +248,7 @@ def select_structure(
         for stage, make in (
             ("recency", lambda b: _recency(b, opt, folds[0].train)),
             ("clusters", lambda b: [replace(b, clusters=k) for k in CLUSTERS if k != b.clusters]),
+            ("levels", lambda b: _levels(b, folds[0].train)),
             (
                 "floor",
                 lambda b: [replace(b, time_floor_s=FLOOR_S - b.time_floor_s)] * bool(b.periods_s),
@@ -261,6 +281,7 @@ def select_structure(
         poisson_iter=best.poisson_iter,
         spatial_prior=best.spatial_prior,
         half_life_s=best.half_life_s,
+        weekday_levels=best.weekday_levels,
     )
     return chosen, record, mixtures.get((best, 0)), dispersion
 
@@ -312,6 +333,14 @@ def _recency(best: Structure, opt: FitOptions, train: FitData) -> list[Structure
     if WEEK_S not in identifiable_calendar(train):
         return []
     return [replace(best, half_life_s=h) for h in HALF_LIVES_S]
+
+
+def _levels(best: Structure, train: FitData) -> list[Structure]:
+    """The incumbent with a level per weekday, if it has periods and the newest fold's
+    training days span a week (each weekday's level is then learnt from days before)."""
+    if best.weekday_levels or not best.periods_s or WEEK_S not in identifiable_calendar(train):
+        return []
+    return [replace(best, weekday_levels=True)]
 
 
 def _more_clusters(clusters: int) -> int | None:
@@ -398,23 +427,30 @@ def _fold_error(cand: Structure, fold: _Fold, work: FitOptions, start=None) -> _
     k = min(cand.clusters, fold.train.w.size)
     train = replace(fold.train, half_life_s=cand.half_life_s)
     model, _, residual, mixture = fit_from(train, cand.periods_s, k, opt, start)
+    if cand.weekday_levels:
+        model = with_levels(model, train)
     return _held_out(model, fold, residual, mixture)
 
 
 def _layers_on(cand: Structure, incumbent: Structure | None) -> bool:
-    """True if the candidate is the incumbent with a spatial layer added."""
-    return (
-        incumbent is not None
-        and cand.spatial_prior > 0
-        and incumbent.spatial_prior == 0
-        and replace(cand, spatial_prior=0.0) == incumbent
+    """True if the candidate is the incumbent with a spatial layer or weekday levels added:
+    laid on the incumbent's fitted mixture, with no refit (neither changes the kernels)."""
+    if incumbent is None:
+        return False
+    spatial = incumbent.spatial_prior == 0 and cand.spatial_prior > 0
+    levels = cand.weekday_levels and not incumbent.weekday_levels
+    return spatial != levels and replace(cand, spatial_prior=0.0, weekday_levels=False) == replace(
+        incumbent, spatial_prior=0.0, weekday_levels=False
     )
 
 
 def _layer_error(cand: Structure, fold: _Fold, model, mixture) -> _FoldResult:
-    """The incumbent's model on the fold with a spatial layer of the candidate's prior
-    (its mixture, the incumbent's, stays the final fit's warm start)."""
-    layered = with_layer(model, fold.train, cand.spatial_prior)
+    """The incumbent's model on the fold with the candidate's spatial layer or weekday
+    levels (its mixture, the incumbent's, stays the final fit's warm start)."""
+    if cand.weekday_levels and model.levels is None:
+        layered = with_levels(model, fold.train)
+    else:
+        layered = with_layer(model, fold.train, cand.spatial_prior)
     return _held_out(layered, fold, None, mixture)
 
 
