@@ -25,7 +25,10 @@ Printed per night after the change, beside each other:
 "Absorbed" from a night: `change` within `TOLERANCE` times `steady` on the
 next day of that night and of every later one, weekdays only (a nearly
 empty weekend day's error says whether the model has the week, not whether
-it followed the timetable). Night n's model has seen n new days (n - 1
+it followed the timetable); printed again with a `SLACK` beside the ratio
+(within it of `steady` counts too): with weekday levels the steady error
+is 0.004-0.12, and 1.25 times that is a narrower band than the steady
+site's own swing from one night to the next. Night n's model has seen n new days (n - 1
 without the refit: `change, no refit`).
 """
 
@@ -52,7 +55,8 @@ from whyte.trainer.serve import plan_days
 MONDAY = 1_700_438_400.0  # 2023-11-20 00:00 UTC, a Monday
 CHANGE_DAY = 21  # the fourth Monday: three weeks on the old timetable before it
 WATCH = (6.0, 21.0)
-TOLERANCE = 1.25  # absorbed: the error at most this many times the steady site's
+TOLERANCE = 1.25  # absorbed: the error at most this many times the steady site's ...
+SLACK = 0.05  # ... or at most this much above it (the steady error swings more between nights)
 Site = tuple[Simulator, list[TrainingDay]]  # a simulator and its days
 CELLS = (np.linspace(BOUNDS[0], BOUNDS[1], 37), np.linspace(BOUNDS[2], BOUNDS[3], 35))
 
@@ -162,19 +166,29 @@ def main(argv: list[str] | None = None) -> int:
             flush=True,
         )
     print(f"absorbed (error <= {TOLERANCE:g} x steady): " + summary(rows, weekdays))
+    print(
+        f"absorbed (error <= {TOLERANCE:g} x steady or <= steady + {SLACK:g}): "
+        + summary(rows, weekdays, SLACK)
+    )
     print(f"{time.perf_counter() - started:.0f} s")
     return 0
 
 
-def summary(rows: list[tuple[float, float, float, float]], weekdays: list[bool]) -> str:
-    """The first night from which every weekday's error stays absorbed, with recency (the
-    default) and without, and what recency costs the steady site. Weekends are left out:
-    nearly empty, their error is whether the model has the week, not the timetable."""
+def summary(
+    rows: list[tuple[float, float, float, float]], weekdays: list[bool], slack: float = 0.0
+) -> str:
+    """The first night from which every weekday's error stays absorbed (within `TOLERANCE`
+    times the steady error, or within `slack` of it), with recency (the default) and
+    without, and what recency costs the steady site. Weekends are left out: nearly
+    empty, their error is whether the model has the week, not the timetable."""
+
+    def absorbed(error: float, steady: float) -> bool:
+        return error <= max(TOLERANCE * steady, steady + slack)
 
     def first(column: int) -> str:
         judged = [(n, row) for n, row in enumerate(rows, start=1) if weekdays[n - 1]]
         for i, (night, _) in enumerate(judged):
-            if all(row[column] <= TOLERANCE * row[column + 1] for _, row in judged[i:]):
+            if all(absorbed(row[column], row[column + 1]) for _, row in judged[i:]):
                 return f"night {night}"
         return "not within the nights run"
 

@@ -10,7 +10,7 @@ from whyte.trainer.domain import Domain
 from whyte.trainer.em import kernel_peak_ratio
 from whyte.trainer.fit import FitOptions, fit
 from whyte.trainer.jobs import coverage_metadata
-from whyte.trainer.select import PARAM_BYTES, Structure, fold_days
+from whyte.trainer.select import PARAM_BYTES, VETO_BELOW, Score, Structure, fold_days
 
 WEEK_S = 7 * DAY_S
 PLANTED_S = 37 * 3600.0  # a period the simulator does not have
@@ -212,3 +212,14 @@ def test_a_shifted_day_fold_turns_down_harmonics_that_do_not_survive_an_hour_out
     )
     assert in_season[chosen] <= 1.02 * in_season[other]  # in season: not paid for
     assert on_shift[chosen] < on_shift[other]
+
+
+def test_the_shifted_days_veto_a_near_tie_but_never_a_clear_in_season_gain():
+    incumbent = Score(rmsd=1.0, deviance=1.0, shifted_deviance=2.0)
+    # 0.7 % better in season, 5.7 % worse an hour out: turned down
+    assert not Score(0.993, 0.993, 2.114).beats(incumbent)
+    assert Score(0.993, 0.993, 2.0).beats(incumbent)  # ... and taken when the shift agrees
+    # 18 % better in season (the floor a timetable change had outgrown), 64 % worse shifted
+    assert Score(0.876, 0.82, 3.28).beats(incumbent)
+    assert Score(0.9, 1.0 - VETO_BELOW, 5.0).beats(incumbent)
+    assert not Score(0.9, 1.0 - VETO_BELOW + 0.001, 5.0).beats(incumbent)
