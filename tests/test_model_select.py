@@ -167,6 +167,26 @@ def test_fold_days_start_in_the_sites_night_not_at_utc_midnight():
     assert all((s % DAY_S) / 3600 == 16 for s in starts)  # 01:00 local, mid-gap
 
 
+def test_nearly_empty_days_are_not_held_out_while_a_fuller_day_is_left():
+    rng = np.random.default_rng(1)
+    spans = [(MONDAY + d * DAY_S + 7 * 3600, MONDAY + d * DAY_S + 20 * 3600) for d in range(9)]
+    per_day = [1000, 1000, 1000, 1000, 1000, 40, 30, 1000, 50]  # Mon-Fri, a weekend, Mon, Tue
+    t = np.concatenate([rng.uniform(lo, hi, n) for (lo, hi), n in zip(spans, per_day, strict=True)])
+    domain = Domain.from_coverage(np.array(spans), BOUNDS)
+
+    def held_out(days: int) -> list[int]:
+        n = sum(per_day[:days])
+        return [int((s - MONDAY) // DAY_S) for s in fold_days(t[:n], np.ones(n), domain)]
+
+    assert held_out(5) == [4, 3]  # full days: the newest two
+    assert held_out(7) == [4, 3]  # after a weekend: Friday and Thursday
+    assert held_out(8) == [7, 4]  # Monday, then Friday
+    assert held_out(9) == [7, 4]
+    assert held_out(2) == [1]  # a day before it: held out
+    light = np.concatenate([t[:1000], t[5000:5040]])  # Monday, then a nearly empty Saturday
+    assert len(fold_days(light, np.ones(light.size), domain)) == 1  # no fuller day: as before
+
+
 def _midday_crowd(sd_h: float, days: int = 6, per_day: int = 3000, seed: int = 0):
     """Days watched 07–20 h: 60 % a crowd around 13:00 (sd `sd_h`), 40 % spread evenly."""
     rng = np.random.default_rng(seed)

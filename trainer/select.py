@@ -101,6 +101,7 @@ SHIFT_WEIGHT = 0.2  # the shifted days' share of the blended deviance: a guard, 
 VETO_BELOW = 0.05  # the shifted days veto an in-season deviance gain below this share only
 POISSON_ITER = 10
 MAX_FOLDS = 2
+LIGHT_DAY = 0.25  # a day under this share of the median day's weight is not held out
 RMSD_SLACK = 0.02
 MIN_GAIN = 0.005
 PARALLEL_MIN = 40_000  # detections: below, two spawned workers cost more than they save
@@ -513,8 +514,15 @@ def fold_days(t, w, domain: Domain) -> list[float]:
     A fold day runs a wall-clock day (`domain.tz`: 23 or 25 h across a
     daylight-saving change) from `day_offset` (the site's quiet hours, not
     midnight). The newest days holding weighted detections in the domain's
-    observed time, each with such a day before it, at most `MAX_FOLDS`;
-    fold i trains on the domain before its day and is scored on that day.
+    observed time, each with such a day before it, at most `MAX_FOLDS`,
+    passing over nearly empty days (under `LIGHT_DAY` of the median day's
+    weight) while a fuller day is left: a weekend's two folds cannot tell a
+    model that answers Monday from one that answers only weekends (measured:
+    both sites of the timetable bench chose `k3 168h` on a Sunday night, a
+    Monday error of 1.3 weeks' mean hourly count; holding out the Friday and
+    Thursday instead, 0.04-0.12). The weekend is still trained on, and
+    weekday levels carry its volume. Fold i trains on the domain before its
+    day and is scored on that day.
     Empty with one observed day. The baselines' parameters are chosen on the
     same days (trainer.evaluation.baseline_params).
     """
@@ -523,8 +531,11 @@ def fold_days(t, w, domain: Domain) -> list[float]:
     clock = domain.wall_clock
     wall = clock.local(t[seen])
     offset = day_offset(wall, w[seen])
-    days = np.unique(np.floor((wall - offset) / DAY_S))
-    newest = days[::-1][: min(MAX_FOLDS, days.size - 1)]
+    days, index = np.unique(np.floor((wall - offset) / DAY_S), return_inverse=True)
+    weight = np.bincount(index, weights=w[seen])
+    later = days[1:]  # the first day has no day before it
+    full = later[weight[1:] >= LIGHT_DAY * np.median(weight)]
+    newest = (full if full.size else later)[::-1][:MAX_FOLDS]
     return [float(start) for start in clock.utc(newest * DAY_S + offset)]
 
 
