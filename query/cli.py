@@ -29,6 +29,7 @@ from whyte.core.settings import ConfigError, add_set_argument, load_for
 from whyte.core.timeparse import format_duration, parse_duration, parse_time, site_zone
 from whyte.query import questions, render, status
 from whyte.query.coverage import WeekCoverage
+from whyte.query.levels import WEEKDAYS
 from whyte.query.peer import HeldSnapshot, NoModelError, QueryPeer
 from whyte.query.snapshot import SnapshotError
 from whyte.ros import costmap as nav2_live
@@ -348,6 +349,9 @@ def run_info(ctx: Context) -> dict[str, Any]:
             "days": (span[1] - span[0]) / 86400.0,
         },
         "periods_s": [float(p) for p in model.periods_],
+        "weekday_levels": None
+        if model.levels is None
+        else dict(zip(WEEKDAYS, model.levels.to_plain(), strict=True)),
         "clusters": clusters,
         "cell_m": model.cell_m,
         "bin_s": model.bin_s,

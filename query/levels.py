@@ -29,6 +29,7 @@ import numpy as np
 from whyte.core.local_days import weekday_of
 
 DAYS = 7
+WEEKDAYS = ("Mon", "Tue", "Wed", "Thu", "Fri", "Sat", "Sun")  # the levels' order
 MIN_LEVEL, MAX_LEVEL = 2.0**-10, 2.0**10  # beyond these a stored level is not a level
 
 

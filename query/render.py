@@ -57,6 +57,10 @@ def info_text(info: dict[str, Any]) -> str:
         lines.append("trained on (span not recorded in the snapshot)")
     periods = ", ".join(period_text(p) for p in info["periods_s"]) or "none (static model)"
     lines.append(f"periods    {periods}")
+    levels = info.get("weekday_levels")
+    if levels:
+        days = "  ".join(f"{day} {level:.2f}" for day, level in levels.items())
+        lines.append(f"weekdays   {days}  (levels over the mixture)")
     lines.append(
         f"basic vol. {info['cell_m']:g} m x {info['cell_m']:g} m x "
         f"{format_duration(info['bin_s'])}  (weights are detections per basic volume)"

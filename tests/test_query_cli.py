@@ -28,6 +28,7 @@ from whyte.core import keys
 from whyte.ingest.sim import BOUNDS, Simulator
 from whyte.query import snapshot
 from whyte.query.cli import main
+from whyte.query.levels import WEEKDAYS, WeekdayLevels
 from whyte.trainer.domain import Domain
 from whyte.trainer.fit import FitOptions, fit
 
@@ -130,6 +131,21 @@ def test_info_json(capsys, snap, fitted):
     assert local(info["training_span"]["start"]) == START.replace(hour=6, minute=30)
     assert info["training_span"]["days"] == pytest.approx(11 + 13.5 / 24)
     assert info["metadata"]["trainer"] == "test"
+
+
+def test_info_shows_weekday_levels_when_the_model_has_them(capsys, fitted, tmp_path):
+    path = tmp_path / "levels.snap"
+    levels = WeekdayLevels([1.2, 1.1, 1.0, 1.0, 0.9, 0.3, 0.125])
+    path.write_bytes(snapshot.dumps(fitted.with_levels(levels), 3))
+    code, out, err = run(capsys, "--snapshot", str(path), "--tz", TZ, "info")
+    assert code == 0, err
+    assert "weekdays   Mon 1.20  Tue 1.10  Wed 1.00  Thu 1.00  Fri 0.90  Sat 0.30  Sun 0.12" in out
+    info = run_json(capsys, path, "info")
+    assert info["weekday_levels"] == dict(zip(WEEKDAYS, levels.to_plain(), strict=True))
+
+
+def test_info_json_has_no_levels_for_a_model_without(capsys, snap):
+    assert run_json(capsys, snap, "info")["weekday_levels"] is None
 
 
 # -- at -----------------------------------------------------------------------------
