@@ -10,7 +10,8 @@ from model_helpers import BOUNDS, DAY_S, MONDAY, random_model
 from whyte.core.errors import SnapshotError
 from whyte.ingest.sim import Simulator
 from whyte.query import snapshot
-from whyte.query.levels import WeekdayLevels
+from whyte.query.levels import MAX_LEVEL, WeekdayLevels
+from whyte.trainer.clustering import LEVEL_PRIOR, prepare, with_levels
 from whyte.trainer.domain import Domain
 from whyte.trainer.fit import FitOptions, fit
 from whyte.trainer.options import STAGES
@@ -118,3 +119,26 @@ def test_after_a_timetable_change_a_daily_model_keeps_thursdays_volume_with_leve
     )
     assert plain.levels is None
     assert _day_error(sim, plain, thursday) > 0.2, plain.metadata["selection"]["chosen"]
+
+
+def test_levels_are_the_shrunk_ratio_per_weekday_and_clipped_where_the_mixture_is_blind():
+    sim = Simulator(seed=2, detections_per_day=500.0)
+    det = sim.sample(MONDAY, 7, watch=ROUND_THE_DAY, weekdays_only=False)
+    domain = Domain.from_coverage(det.coverage, BOUNDS)
+    options = FitOptions(select=False, clusters=3, periods_s=(DAY_S,))
+    model = fit(det.t, det.x, det.y, domain=domain, options=options)
+    data = prepare(det.t, det.x, det.y, np.ones(det.t.size), domain, options)
+    levelled = with_levels(model, data).levels.factors
+    x0, x1, y0, y1 = BOUNDS
+    for day in range(7):  # (observed + a) / (predicted + a) on each day's watch
+        t0, t1 = MONDAY + day * DAY_S + ROUND_THE_DAY[0] * HOUR_S, MONDAY + (day + 1) * DAY_S
+        observed = np.sum(data.hist[(data.tc >= t0) & (data.tc < t1)] * data.inside)
+        predicted = float(model.box_counts(x0, x1, y0, y1, t0, t1))
+        expected = (observed + LEVEL_PRIOR) / (predicted + LEVEL_PRIOR)
+        assert levelled[day] == pytest.approx(expected, rel=0.02)
+    assert levelled[5] < 0.5 < 1.0 < levelled[2]  # the weekend is quieter than a Wednesday
+    blind = type(model)(
+        model.periods_, model.means_, model.covariances_, model.alphas_ * 1e-12, 0.5, 1800.0
+    )
+    heavy = prepare(det.t, det.x, det.y, np.full(det.t.size, 100.0), domain, options)
+    assert with_levels(blind, heavy).levels.factors[2] == MAX_LEVEL  # clipped, not refused

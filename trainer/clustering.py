@@ -16,7 +16,7 @@ import numpy as np
 
 from whyte.core.local_days import weekday_of
 from whyte.query.disc import disc_covariance, disc_stencil
-from whyte.query.levels import WeekdayLevels
+from whyte.query.levels import MAX_LEVEL, MIN_LEVEL, WeekdayLevels
 from whyte.query.model import WhyteModel, project_time
 from whyte.trainer.domain import DAY_S, Domain
 from whyte.trainer.em import Mixture, extend, fit_mixture, poisson_refine, posteriors, refine
@@ -24,6 +24,7 @@ from whyte.trainer.options import FitOptions
 from whyte.trainer.spatial import fit_layer
 
 KEEP_MEMBERSHIPS = 1 << 24  # grid values (128 MiB) up to which one pass serves α and the RMSD
+LEVEL_PRIOR = 30.0  # detections: a weekday seen this little stays near the mixture's level
 
 
 @dataclass
@@ -273,16 +274,15 @@ def with_layer(model: WhyteModel, data: FitData, prior: float) -> WhyteModel:
     return model.with_spatial(layer)
 
 
-LEVEL_PRIOR = 30.0  # detections: a weekday seen this little stays near the mixture's level
-
-
 def with_levels(model: WhyteModel, data: FitData) -> WhyteModel:
     """The model with a level per weekday fitted on the data's watch (query/levels.py).
 
     With the observed counts y_d and the mixture's predicted counts μ_d over
     the watched bins of weekday d and a Gamma(a, a) prior on the level (mean
     1: the mixture is right unless the data say otherwise), the posterior
-    mean is (y_d + a) / (μ_d + a); a weekday never watched keeps 1.
+    mean is (y_d + a) / (μ_d + a); a weekday never watched keeps 1, and a
+    level is clipped to the range a snapshot holds (a weekday the mixture
+    misses entirely cannot be repaired by its level alone).
     """
     day = weekday_of(data.tc_wall)
     observed = np.bincount(day, weights=np.sum(data.hist * data.inside, axis=(1, 2)), minlength=7)
@@ -291,7 +291,7 @@ def with_levels(model: WhyteModel, data: FitData) -> WhyteModel:
         day, weights=np.sum(predicted_histogram(mixture, data), axis=(1, 2)), minlength=7
     )
     levels = (observed + LEVEL_PRIOR) / (predicted + LEVEL_PRIOR)
-    return model.with_levels(WeekdayLevels(levels))
+    return model.with_levels(WeekdayLevels(np.clip(levels, MIN_LEVEL, MAX_LEVEL)))
 
 
 def has_week(periods) -> bool:

@@ -438,10 +438,10 @@ def _layers_on(cand: Structure, incumbent: Structure | None) -> bool:
     laid on the incumbent's fitted mixture, with no refit (neither changes the kernels)."""
     if incumbent is None:
         return False
-    spatial = incumbent.spatial_prior == 0 and cand.spatial_prior > 0
-    levels = cand.weekday_levels and not incumbent.weekday_levels
-    return spatial != levels and replace(cand, spatial_prior=0.0, weekday_levels=False) == replace(
-        incumbent, spatial_prior=0.0, weekday_levels=False
+    adds_layer = incumbent.spatial_prior == 0 < cand.spatial_prior
+    adds_levels = cand.weekday_levels and not incumbent.weekday_levels
+    return (adds_layer and replace(cand, spatial_prior=0.0) == incumbent) or (
+        adds_levels and replace(cand, weekday_levels=False) == incumbent
     )
 
 
