@@ -18,6 +18,11 @@ Printed per night after the change, beside each other:
 - `change`: the site whose timetable moved, fitted as the trainer fits (the
   default selection);
 - `steady`: the same seed with no change (the steady error of that day);
+- `same`: the steady site fitted with the structure the change site chose
+  that night (`k3 24h h1d w` …), no selection: what that structure scores
+  where nothing changed, so `change` against `same` is the timetable's
+  share of the error and `same` against `steady` the cost of the structure
+  (a short memory learns from fewer days);
 - `new only`: a model trained on the new timetable's days alone (from the
   second night: a reference of what the new days can teach);
 - the same two sites with the selection's `recency` stage off (every
@@ -28,8 +33,8 @@ empty weekend day's error says whether the model has the week, not whether
 it followed the timetable); printed again with a `SLACK` beside the ratio
 (within it of `steady` counts too): with weekday levels the steady error
 is 0.004-0.12, and 1.25 times that is a narrower band than the steady
-site's own swing from one night to the next. Night n's model has seen n new days (n - 1
-without the refit: `change, no refit`).
+site's own swing from one night to the next; and against `same`. Night n's
+model has seen n new days (n - 1 without the refit: `change, no refit`).
 """
 
 from __future__ import annotations
@@ -117,6 +122,28 @@ def nightly(
     return hourly_error(model, sim, days[CHANGE_DAY + night], scale), chosen
 
 
+def fixed_options(label: str) -> FitOptions:
+    """The options of a structure the selection chose, from its label (``k3 24h h1d w s30``;
+    periods as the label rounds them), with no selection."""
+    clusters, periods, *rest = label.split()
+    hours = () if periods == "static" else tuple(float(p[:-1]) for p in periods.split("+"))
+    options: dict = {"select": False, "clusters": int(clusters[1:])}
+    options["periods_s"] = tuple(3600.0 * h for h in hours)
+    for part in rest:
+        kind, value = part[0], part[1:]
+        if kind == "w":
+            options["weekday_levels"] = True
+        elif kind == "f":
+            options["time_floor_s"] = 3600.0 * float(value.rstrip("h"))
+        elif kind == "h":
+            options["half_life_s"] = DAY_S * float(value.rstrip("d"))
+        elif kind == "p":
+            options["poisson_iter"] = int(value)
+        elif kind == "s":
+            options["spatial_prior"] = float(value)
+    return FitOptions(**options)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--per-day", type=float, default=3000.0)
@@ -142,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         f" truth / a watched week's mean hourly count ({scale:.0f})"
     )
     print(
-        f"{'night':>5} {'next day':>8} {'new days':>8} | {'change':>7} {'steady':>7} "
+        f"{'night':>5} {'next day':>8} {'new days':>8} | {'change':>7} {'steady':>7} {'same':>6} "
         f"{'new only':>8} {'change, no refit':>16} | {'change, no recency':>18} "
         f"{'steady, no recency':>18} | chosen: change; no recency"
     )
@@ -151,15 +178,16 @@ def main(argv: list[str] | None = None) -> int:
     for night in range(1, args.nights + 1):
         err, chosen = nightly(change, night, default, window, scale)
         err_steady, _ = nightly(still, night, default, window, scale)
+        same, _ = nightly(still, night, fixed_options(chosen), window, scale)
         fresh = nightly(change, night, default, window, scale, True)[0] if night >= 2 else None
         unrefitted = nightly(change, night, default, window, scale, refit=False)[0]
         old_err, old_chosen = nightly(change, night, before, window, scale)
         old_steady, _ = nightly(still, night, before, window, scale)
-        rows.append((err, err_steady, old_err, old_steady))
+        rows.append((err, err_steady, old_err, old_steady, same))
         name = time.strftime("%a", time.gmtime(change[1][CHANGE_DAY + night].coverage[0][0]))
         weekdays.append(name not in ("Sat", "Sun"))
         print(
-            f"{night:>5} {name:>8} {night:>8} | {err:>7.3f} {err_steady:>7.3f} "
+            f"{night:>5} {name:>8} {night:>8} | {err:>7.3f} {err_steady:>7.3f} {same:>6.3f} "
             f"{'-' if fresh is None else f'{fresh:.3f}':>8} "
             f"{unrefitted:>16.3f} | "
             f"{old_err:>18.3f} {old_steady:>18.3f} | {chosen}; {old_chosen}",
@@ -170,32 +198,36 @@ def main(argv: list[str] | None = None) -> int:
         f"absorbed (error <= {TOLERANCE:g} x steady or <= steady + {SLACK:g}): "
         + summary(rows, weekdays, SLACK)
     )
+    same_structure = [(r[0], r[4]) for r in rows]
+    print(
+        f"absorbed (error <= {TOLERANCE:g} x same, the steady site with the change site's "
+        f"structure): from {first_night(same_structure, weekdays)}"
+    )
     print(f"{time.perf_counter() - started:.0f} s")
     return 0
 
 
-def summary(
-    rows: list[tuple[float, float, float, float]], weekdays: list[bool], slack: float = 0.0
-) -> str:
-    """The first night from which every weekday's error stays absorbed (within `TOLERANCE`
-    times the steady error, or within `slack` of it), with recency (the default) and
-    without, and what recency costs the steady site. Weekends are left out: nearly
-    empty, their error is whether the model has the week, not the timetable."""
+def first_night(pairs: list[tuple[float, float]], weekdays: list[bool], slack: float = 0.0) -> str:
+    """The first night from which every weekday's (error, reference) pair stays absorbed:
+    the error within `TOLERANCE` times the reference, or within `slack` of it. Weekends
+    are left out: nearly empty, their error is whether the model has the week, not the
+    timetable."""
+    judged = [(n, pair) for n, pair in enumerate(pairs, start=1) if weekdays[n - 1]]
+    for i, (night, _) in enumerate(judged):
+        if all(e <= max(TOLERANCE * ref, ref + slack) for _, (e, ref) in judged[i:]):
+            return f"night {night}"
+    return "not within the nights run"
 
-    def absorbed(error: float, steady: float) -> bool:
-        return error <= max(TOLERANCE * steady, steady + slack)
 
-    def first(column: int) -> str:
-        judged = [(n, row) for n, row in enumerate(rows, start=1) if weekdays[n - 1]]
-        for i, (night, _) in enumerate(judged):
-            if all(absorbed(row[column], row[column + 1]) for _, row in judged[i:]):
-                return f"night {night}"
-        return "not within the nights run"
-
+def summary(rows: list[tuple[float, ...]], weekdays: list[bool], slack: float = 0.0) -> str:
+    """When the change is absorbed against the steady site, with recency (the default) and
+    without, and what recency costs the steady site."""
+    with_recency = first_night([(r[0], r[1]) for r in rows], weekdays, slack)
+    without = first_night([(r[2], r[3]) for r in rows], weekdays, slack)
     cost = np.mean([r[1] for r in rows]) / np.mean([r[3] for r in rows])
     return (
-        f"with recency from {first(0)}, without from {first(2)}; the steady site's mean error "
-        f"with recency {cost:.3f}x its error without"
+        f"with recency from {with_recency}, without from {without}; the steady site's mean "
+        f"error with recency {cost:.3f}x its error without"
     )
 
 
