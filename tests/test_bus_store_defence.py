@@ -179,8 +179,11 @@ def test_puts_that_skip_ingest_are_refused_counted_and_dead_lettered(stack):
                 wire.encode(msg),
                 congestion_control=zenoh.CongestionControl.BLOCK,
             )
-        state = wait_until(
-            lambda: (s := status(session))["refused"] >= 3 and s, 20, "3 refusals", stack.logs
+        state = wait_until(  # the dead letter is counted once written, after the refusal
+            lambda: (s := status(session))["refused"] >= 3 and s["dead_letters"] >= 3 and s,
+            20,
+            "3 refusals, dead-lettered",
+            stack.logs,
         )
         ingest = status(session, "ingest", "ingest")
     assert state["refused"] == 3 and state["refused_detections"] == 150, state
