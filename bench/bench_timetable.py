@@ -127,8 +127,11 @@ def fixed_options(label: str) -> FitOptions:
     periods as the label rounds them), with no selection."""
     clusters, periods, *rest = label.split()
     hours = () if periods == "static" else tuple(float(p[:-1]) for p in periods.split("+"))
-    options: dict = {"select": False, "clusters": int(clusters[1:])}
-    options["periods_s"] = tuple(3600.0 * h for h in hours)
+    options: dict = {
+        "select": False,
+        "clusters": int(clusters[1:]),
+        "periods_s": tuple(3600.0 * h for h in hours),
+    }
     for part in rest:
         kind, value = part[0], part[1:]
         if kind == "w":
