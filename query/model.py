@@ -219,7 +219,8 @@ class WhyteModel:
         return self.density(x, y, t) / self._volume_m2_h
 
     def _density_flat(self, x, y, t) -> np.ndarray:
-        z = np.column_stack([x, y, self.project_time(t)])
+        wall = self.model_time(t)  # once: the circles and the weekday levels both read it
+        z = np.column_stack([x, y, project_time(wall, self.periods_)])
         total = np.zeros(x.size)
         for j in range(self.n_clusters):
             diff = z - self.means_[j]
@@ -228,7 +229,7 @@ class WhyteModel:
         if self.spatial is not None:
             total *= self.spatial.at(x, y)
         if self.levels is not None:
-            total *= self.levels.at(self.model_time(t))
+            total *= self.levels.at(wall)
         return total
 
     # -- grids (factorised) ---------------------------------------------------
@@ -248,13 +249,14 @@ class WhyteModel:
 
     def _grid_density_all(self, xc, yc, tc) -> np.ndarray:
         out = np.empty((tc.size, xc.size, yc.size))
+        wall = self.model_time(tc)  # once: the circles and the weekday levels both read it
         step = max(1, _CHUNK // max(1, xc.size * yc.size))
         for lo in range(0, tc.size, step):
-            out[lo : lo + step] = self._grid_density_chunk(xc, yc, tc[lo : lo + step])
+            out[lo : lo + step] = self._grid_density_chunk(xc, yc, wall[lo : lo + step])
         if self.spatial is not None:
             out *= self.spatial.on_grid(xc, yc)
         if self.levels is not None:
-            out *= self.levels.at(self.model_time(tc))[:, None, None]
+            out *= self.levels.at(wall)[:, None, None]
         return out
 
     def component_grid(self, xc, yc, tc) -> np.ndarray:
@@ -265,9 +267,10 @@ class WhyteModel:
         h = self.project_time(tc)
         return np.stack([self._membership_grid(j, xc, yc, h) for j in range(self.n_clusters)])
 
-    def _grid_density_chunk(self, xc, yc, tc) -> np.ndarray:
-        out = np.zeros((tc.size, xc.size, yc.size))
-        h = self.project_time(tc)
+    def _grid_density_chunk(self, xc, yc, wall) -> np.ndarray:
+        """The mixture at xc × yc at model times `wall` (`model_time`, not Unix s)."""
+        out = np.zeros((wall.size, xc.size, yc.size))
+        h = project_time(wall, self.periods_)
         for j in range(self.n_clusters):
             out += self.alphas_[j] * self._membership_grid(j, xc, yc, h)
         return out

@@ -286,9 +286,9 @@ def with_levels(model: WhyteModel, data: FitData) -> WhyteModel:
     """
     day = weekday_of(data.tc_wall)
     observed = np.bincount(day, weights=np.sum(data.hist * data.inside, axis=(1, 2)), minlength=7)
-    mixture = model.with_levels(None).with_spatial(None)
+    unlevelled = model.with_levels(None)  # the levels go on top of everything else
     predicted = np.bincount(
-        day, weights=np.sum(predicted_histogram(mixture, data), axis=(1, 2)), minlength=7
+        day, weights=np.sum(predicted_histogram(unlevelled, data), axis=(1, 2)), minlength=7
     )
     levels = (observed + LEVEL_PRIOR) / (predicted + LEVEL_PRIOR)
     return model.with_levels(WeekdayLevels(np.clip(levels, MIN_LEVEL, MAX_LEVEL)))

@@ -331,17 +331,21 @@ def _recency(best: Structure, opt: FitOptions, train: FitData) -> list[Structure
     training days span a week (a shorter memory has nothing to forget: every day is recent)."""
     if "recency" not in opt.select_stages or not best.periods_s or best.half_life_s > 0:
         return []
-    if WEEK_S not in identifiable_calendar(train):
-        return []
-    return [replace(best, half_life_s=h) for h in HALF_LIVES_S]
+    return [replace(best, half_life_s=h) for h in HALF_LIVES_S] * _spans_week(train)
 
 
 def _levels(best: Structure, train: FitData) -> list[Structure]:
     """The incumbent with a level per weekday, if it has periods and the newest fold's
     training days span a week (each weekday's level is then learnt from days before)."""
-    if best.weekday_levels or not best.periods_s or WEEK_S not in identifiable_calendar(train):
+    if best.weekday_levels or not best.periods_s:
         return []
-    return [replace(best, weekday_levels=True)]
+    return [replace(best, weekday_levels=True)] * _spans_week(train)
+
+
+def _spans_week(train: FitData) -> bool:
+    """True if these training days span a week: recency has old days to forget, and each
+    weekday's level is learnt from days before the fold's test day."""
+    return WEEK_S in identifiable_calendar(train)
 
 
 def _more_clusters(clusters: int) -> int | None:
