@@ -3,7 +3,11 @@
 A ``QueryPeer`` subscribes to ``keys.model(site, area)`` and, at start, sends
 a ``get`` on the same key so that a peer joining late receives the latest
 snapshot at once from whoever keeps it (the trainer's or the router's
-latest-value queryable). It always holds the latest *valid* snapshot:
+latest-value queryable). While it holds no model it asks again, after 0.5 s,
+then twice as long each time up to 30 s: a peer that started before its
+router or trainer did, or whose first question crossed the keeper's
+declaration on the way, would otherwise wait for the next retraining (a
+night). It always holds the latest *valid* snapshot:
 
 - versions are monotonic: a snapshot whose version is older than or equal to
   the held one is ignored (counted as ``stale``), and one older than the
@@ -50,6 +54,9 @@ from whyte.query.floor import VersionFloor
 __all__ = ["HeldSnapshot", "NoModelError", "QueryPeer"]
 
 log = logging.getLogger("whyte.query.peer")
+
+ASK_AGAIN_FIRST_S = 0.5  # the first re-ask, while no model is held; doubled each time
+ASK_AGAIN_MAX_S = 30.0
 
 
 class NoModelError(WhyteError, TimeoutError):
@@ -134,6 +141,8 @@ class QueryPeer:
         self._own_session = False
         self._subscriber: zenoh.Subscriber | None = None
         self._status: zenoh.Queryable | None = None
+        self._closing = threading.Event()
+        self._asker: threading.Thread | None = None
         self.status_key = None if status_id is None else keys.status(site, "query", status_id)
         if session_or_config is not None:
             self._start(session_or_config, query_timeout_s)
@@ -174,15 +183,39 @@ class QueryPeer:
                 self._status = self._session.declare_queryable(
                     self.status_key, self._on_status_query
                 )
-            self._session.get(
-                self.key,
-                self._on_reply,
-                consolidation=zenoh.ConsolidationMode.NONE,
-                timeout=query_timeout_s,
-            )
+            self._ask(self._session, query_timeout_s)
         except BaseException:
             self.close()
             raise
+        self._asker = threading.Thread(
+            target=self._ask_until_held,
+            args=(query_timeout_s,),
+            name=f"whyte-query-ask {self.key}",
+            daemon=True,
+        )
+        self._asker.start()
+
+    def _ask(self, session: zenoh.Session, timeout_s: float) -> None:
+        """One latest-snapshot question; the replies arrive in ``_on_reply``."""
+        session.get(
+            self.key,
+            self._on_reply,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=timeout_s,
+        )
+
+    def _ask_until_held(self, timeout_s: float) -> None:
+        interval = ASK_AGAIN_FIRST_S
+        while not self._closing.wait(interval):
+            session = self._session
+            if self._held is not None or session is None:
+                return
+            try:
+                self._ask(session, timeout_s)
+            except zenoh.ZError as exc:  # the caller closed a session it lent us
+                log.debug("asking again for %s: %s", self.key, exc)
+                return
+            interval = min(2 * interval, ASK_AGAIN_MAX_S)
 
     # -- callbacks (zenoh threads): decode, then swap under the lock ----------
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -379,6 +412,10 @@ class QueryPeer:
     # -- lifetime -------------------------------------------------------------
     def close(self) -> None:
         """Undeclare the subscriber; close the session if the peer opened it. Idempotent."""
+        self._closing.set()
+        asker, self._asker = self._asker, None
+        if asker is not None and asker is not threading.current_thread():
+            asker.join()
         for entity in (self._subscriber, self._status):
             if entity is not None:
                 try:

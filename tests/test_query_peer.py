@@ -229,6 +229,22 @@ def test_late_peer_gets_the_snapshot_from_the_router_after_the_trainer_exited(sn
 
 
 @pytest.mark.bus
+def test_a_peer_started_before_the_keeper_asks_again(router, snapshots):
+    """The keeper starts after the peer's first question and publishes nothing: only asking
+    again fetches its snapshot (a peer that asked once would wait for the next retraining)."""
+    with QueryPeer(client_config(router), SITE, AREA, trust=trust()) as peer:
+        key = keys.model(SITE, AREA)
+        publisher = start_publisher(router, key, [], serve=snapshots["v1"], subscribers=0)
+        try:
+            assert publisher.stdout.readline().strip() == "published 0"
+            peer.wait_for_model(10.0)
+            assert (peer.version, peer.held.source) == (1, "query")
+        finally:
+            assert finish(publisher)[0] == 0
+    assert not [t for t in threading.enumerate() if t.name.startswith("whyte-query-ask")]
+
+
+@pytest.mark.bus
 def test_no_model_on_the_bus_times_out(router):
     settings = load(environ={}, overrides={"bus.connect": [f"tcp/127.0.0.1:{router}"]})
     with (
