@@ -46,6 +46,7 @@ import zenoh
 from whyte.core import keys
 from whyte.core.bus import open_session, zenoh_config
 from whyte.core.errors import WhyteError
+from whyte.core.processes import Backoff
 from whyte.core.settings import Settings, load
 from whyte.core.signing import SignatureError, Verifier, attachment_bytes
 from whyte.query import questions, snapshot
@@ -205,8 +206,8 @@ class QueryPeer:
         )
 
     def _ask_until_held(self, timeout_s: float) -> None:
-        interval = ASK_AGAIN_FIRST_S
-        while not self._closing.wait(interval):
+        delays = Backoff(ASK_AGAIN_FIRST_S, ASK_AGAIN_MAX_S)
+        while not self._closing.wait(delays.next_delay()):
             session = self._session
             if self._held is not None or session is None:
                 return
@@ -215,7 +216,6 @@ class QueryPeer:
             except zenoh.ZError as exc:  # the caller closed a session it lent us
                 log.debug("asking again for %s: %s", self.key, exc)
                 return
-            interval = min(2 * interval, ASK_AGAIN_MAX_S)
 
     # -- callbacks (zenoh threads): decode, then swap under the lock ----------
     def _on_sample(self, sample: zenoh.Sample) -> None:
