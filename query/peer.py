@@ -7,7 +7,12 @@ latest-value queryable). While it holds no model it asks again, after 0.5 s,
 then twice as long each time up to 30 s: a peer that started before its
 router or trainer did, or whose first question crossed the keeper's
 declaration on the way, would otherwise wait for the next retraining (a
-night). It always holds the latest *valid* snapshot:
+night). Holding one, it asks every ``refresh_s`` (5 min): a snapshot
+published while the peer was cut off (its router restarting) is not heard
+by the subscriber, and would otherwise be missed until the next one. A reply
+with the very bytes held is a confirmation: counted as ``confirmed``, not
+logged, not decoded again. It
+always holds the latest *valid* snapshot:
 
 - versions are monotonic: a snapshot whose version is older than or equal to
   the held one is ignored (counted as ``stale``), and one older than the
@@ -32,6 +37,7 @@ module).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import threading
@@ -58,6 +64,7 @@ log = logging.getLogger("whyte.query.peer")
 
 ASK_AGAIN_FIRST_S = 0.5  # the first re-ask, while no model is held; doubled each time
 ASK_AGAIN_MAX_S = 30.0
+REFRESH_S = 300.0  # holding a model: ask this often for one missed while cut off
 
 
 class NoModelError(WhyteError, TimeoutError):
@@ -73,6 +80,11 @@ class HeldSnapshot:
     size_bytes: int
     received_at: float  # Unix seconds (wall clock) when it was accepted
     source: str  # "subscriber", "query" or a file path
+    digest: bytes = b""  # of the snapshot's bytes: a refresh answering them is no news
+
+
+def _digest(data: bytes) -> bytes:
+    return hashlib.blake2b(data, digest_size=16).digest()
 
 
 def _decode(data: bytes) -> Any:
@@ -96,6 +108,8 @@ class QueryPeer:
     session. Use it as a context manager, or call ``close()``. With
     ``status_id`` the peer also answers ``keys.status(site, "query", status_id)``
     with its counters and held version as JSON (what a fleet operator asks).
+    ``refresh_s``: how often a peer holding a model asks for a newer one it may
+    have missed (the module's docstring says why).
     ``trust`` verifies the snapshots' signatures; by default it is made from
     the ``site.keys_dir``/``site.signed`` settings (of the settings given, else
     of the environment). ``floor`` remembers the highest version accepted; by
@@ -110,6 +124,7 @@ class QueryPeer:
         area: str = "main",
         *,
         query_timeout_s: float = 5.0,
+        refresh_s: float = REFRESH_S,
         status_id: str | None = None,
         decode: Callable[[bytes], Any] = _decode,
         trust: Verifier | None = None,
@@ -136,6 +151,7 @@ class QueryPeer:
             "forged": 0,
             "rolled_back": 0,
             "errors": 0,
+            "confirmed": 0,  # refreshes answered with the held snapshot's very bytes
         }
         self.last_refusal: str | None = None
         self._session: zenoh.Session | None = None
@@ -144,6 +160,7 @@ class QueryPeer:
         self._status: zenoh.Queryable | None = None
         self._closing = threading.Event()
         self._asker: threading.Thread | None = None
+        self._refresh_s = refresh_s
         self.status_key = None if status_id is None else keys.status(site, "query", status_id)
         if session_or_config is not None:
             self._start(session_or_config, query_timeout_s)
@@ -165,7 +182,9 @@ class QueryPeer:
         data = Path(path).read_bytes()
         peer = cls(None, site, area, decode=decode)
         model = decode(data)
-        peer._held = HeldSnapshot(model, version_of(model), len(data), time.time(), str(path))
+        peer._held = HeldSnapshot(
+            model, version_of(model), len(data), time.time(), str(path), _digest(data)
+        )
         peer._counts.update(received=1, accepted=1)
         return peer
 
@@ -189,30 +208,33 @@ class QueryPeer:
             self.close()
             raise
         self._asker = threading.Thread(
-            target=self._ask_until_held,
+            target=self._ask_again,
             args=(query_timeout_s,),
             name=f"whyte-query-ask {self.key}",
             daemon=True,
         )
         self._asker.start()
 
-    def _ask(self, session: zenoh.Session, timeout_s: float) -> None:
+    def _ask(self, session: zenoh.Session, timeout_s: float, source: str = "query") -> None:
         """One latest-snapshot question; the replies arrive in ``_on_reply``."""
         session.get(
             self.key,
-            self._on_reply,
+            lambda reply: self._on_reply(reply, source),
             consolidation=zenoh.ConsolidationMode.NONE,
             timeout=timeout_s,
         )
 
-    def _ask_until_held(self, timeout_s: float) -> None:
+    def _ask_again(self, timeout_s: float) -> None:
+        """Backed-off questions while nothing is held, then one every ``refresh_s``."""
         delays = Backoff(ASK_AGAIN_FIRST_S, ASK_AGAIN_MAX_S)
-        while not self._closing.wait(delays.next_delay()):
+        while not self._closing.wait(
+            delays.next_delay() if self._held is None else self._refresh_s
+        ):
             session = self._session
-            if self._held is not None or session is None:
+            if session is None:
                 return
             try:
-                self._ask(session, timeout_s)
+                self._ask(session, timeout_s, "query" if self._held is None else "refresh")
             except zenoh.ZError as exc:  # the caller closed a session it lent us
                 log.debug("asking again for %s: %s", self.key, exc)
                 return
@@ -225,10 +247,10 @@ class QueryPeer:
         except Exception as exc:  # zenoh would only log it: count it ourselves
             self._callback_error(exc)
 
-    def _on_reply(self, reply: zenoh.Reply) -> None:
+    def _on_reply(self, reply: zenoh.Reply, source: str) -> None:
         try:
             if reply.ok is not None:
-                self.offer(reply.ok.payload.to_bytes(), "query", attachment_bytes(reply.ok))
+                self.offer(reply.ok.payload.to_bytes(), source, attachment_bytes(reply.ok))
             elif reply.err is not None:
                 text = reply.err.payload.to_string()
                 if text != "Timeout":
@@ -259,6 +281,12 @@ class QueryPeer:
         trainer or does not decode is refused (logged and counted) and the held
         model kept.
         """
+        digest = _digest(data)
+        held = self.held
+        if source == "refresh" and held is not None and held.digest == digest:
+            with self._changed:
+                self._counts["confirmed"] += 1
+            return False
         try:
             self.trust.check(self.key, data, signature)
         except SignatureError as exc:
@@ -277,7 +305,7 @@ class QueryPeer:
                 self._counts["rolled_back"] += 1
             floor = self.floor.floor(self.key)
             return self._refuse(f"rollback: v{version} is older than v{floor}", len(data), source)
-        candidate = HeldSnapshot(model, version, len(data), time.time(), source)
+        candidate = HeldSnapshot(model, version, len(data), time.time(), source, digest)
         with self._changed:
             self._counts["received"] += 1
             held = self._held

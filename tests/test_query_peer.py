@@ -109,6 +109,7 @@ def test_offer_keeps_versions_monotonic_and_refuses_bad_snapshots(snapshots, cap
         "forged": 0,
         "rolled_back": 0,
         "errors": 0,
+        "confirmed": 0,
         "version": 2,
         "last_refusal": peer.last_refusal,
     }
@@ -242,6 +243,33 @@ def test_a_peer_started_before_the_keeper_asks_again(router, snapshots):
         finally:
             assert finish(publisher)[0] == 0
     assert not [t for t in threading.enumerate() if t.name.startswith("whyte-query-ask")]
+
+
+@pytest.mark.bus
+def test_a_holding_peer_refreshes_and_finds_a_snapshot_it_was_not_sent(router, snapshots):
+    """The v2 keeper never publishes to this peer (as if v2 went out while it was cut off)."""
+    key = keys.model(SITE, AREA)
+    with QueryPeer(client_config(router), SITE, AREA, refresh_s=0.2, trust=trust()) as peer:
+        first = start_publisher(router, key, [], serve=snapshots["v1"], subscribers=0)
+        try:
+            assert first.stdout.readline().strip() == "published 0"
+            peer.wait_for_model(10.0)
+            wait_until(lambda: peer.stats()["confirmed"] >= 2, 10.0, "two confirmations of v1")
+            before = peer.stats()
+            wait_until(
+                lambda: peer.stats()["confirmed"] >= before["confirmed"] + 2, 10.0, "two more"
+            )
+            after = peer.stats()
+            assert (after["received"], after["stale"]) == (before["received"], before["stale"])
+        finally:
+            assert finish(first)[0] == 0
+        second = start_publisher(router, key, [], serve=snapshots["v2"], subscribers=0)
+        try:
+            assert second.stdout.readline().strip() == "published 0"
+            peer.wait_for_model(10.0, newer_than=1)
+            assert (peer.version, peer.held.source) == (2, "refresh")
+        finally:
+            assert finish(second)[0] == 0
 
 
 @pytest.mark.bus
