@@ -79,7 +79,7 @@ class HeldSnapshot:
     version: int
     size_bytes: int
     received_at: float  # Unix seconds (wall clock) when it was accepted
-    source: str  # "subscriber", "query" or a file path
+    source: str  # "subscriber", "query", "refresh" or a file path
     digest: bytes = b""  # of the snapshot's bytes: a refresh answering them is no news
 
 
@@ -227,14 +227,15 @@ class QueryPeer:
     def _ask_again(self, timeout_s: float) -> None:
         """Backed-off questions while nothing is held, then one every ``refresh_s``."""
         delays = Backoff(ASK_AGAIN_FIRST_S, ASK_AGAIN_MAX_S)
-        while not self._closing.wait(
-            delays.next_delay() if self._held is None else self._refresh_s
-        ):
+        while True:
+            holding = self.held is not None
+            if self._closing.wait(self._refresh_s if holding else delays.next_delay()):
+                return
             session = self._session
             if session is None:
                 return
             try:
-                self._ask(session, timeout_s, "query" if self._held is None else "refresh")
+                self._ask(session, timeout_s, "refresh" if holding else "query")
             except zenoh.ZError as exc:  # the caller closed a session it lent us
                 log.debug("asking again for %s: %s", self.key, exc)
                 return
