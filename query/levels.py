@@ -21,7 +21,7 @@ every snapshot field is hostile until proven not.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -37,7 +37,7 @@ MIN_LEVEL, MAX_LEVEL = 2.0**-10, 2.0**10  # beyond these a stored level is not a
 class WeekdayLevels:
     """Multiplicative factors (7,) > 0 of the weekdays, Monday first."""
 
-    factors: np.ndarray = field()
+    factors: np.ndarray
 
     def __post_init__(self) -> None:
         factors = np.array(self.factors, dtype="<f4").astype(float)

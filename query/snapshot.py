@@ -153,8 +153,8 @@ def loads(data: bytes, max_bytes: int = MAX_SNAPSHOT_BYTES) -> WhyteModel:
         raise SnapshotError("snapshot checksum mismatch: the data is corrupt")
     body = _unpack(body_bytes, "snapshot body")
     try:
-        model = _model(body, clock_tz=_clock(body) if outer["whyte"] >= 3 else None)
-        return model.with_levels(_levels(body, outer["whyte"]))
+        fmt = outer["whyte"]
+        return _model(body, _clock(body) if fmt >= 3 else None, _levels(body, fmt))
     except (KeyError, TypeError, ValueError) as exc:
         raise SnapshotError(f"snapshot body is malformed: {exc}") from None
 
@@ -217,7 +217,7 @@ def _levels(body: dict, fmt: int) -> WeekdayLevels | None:
     return WeekdayLevels.from_plain(body["wk"])
 
 
-def _model(body: dict, clock_tz: str | None) -> WhyteModel:
+def _model(body: dict, clock_tz: str | None, levels: WeekdayLevels | None) -> WhyteModel:
     c = int(body["c"])
     periods = _array(body["p"], "p")
     p = periods.size
@@ -245,6 +245,7 @@ def _model(body: dict, clock_tz: str | None) -> WhyteModel:
         SpatialLayer.from_plain(body["sp"]) if "sp" in body else None,
         DailyWatch.from_plain(body["hold"]) if "hold" in body else None,
         clock_tz=clock_tz,
+        levels=levels,
     )
 
 
